@@ -1,0 +1,1 @@
+"""MuJoCo / MJX environments (mujoco_playground's file split: constants, base, task, randomize)."""

@@ -1,0 +1,3 @@
+from jaxschur.cli import main
+
+raise SystemExit(main())

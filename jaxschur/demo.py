@@ -1,0 +1,66 @@
+"""The README's demo: robot motions written in our file format and rendered to mp4.
+
+Grows with the pipeline (issue #11): today it writes the standing pose and a short scripted motion
+(squat, arm wave, a half turn), checks that each file's keypoints equal FK of its root and DoF, and
+renders both. Feet are kept on the floor by lifting or lowering the pelvis with FK each frame.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxschur.robot import constants as C
+from jaxschur.robot.keypoints import KEYPOINT_NAMES
+from jaxschur.robot.motion import Motion, keypoints_for, save_motion
+
+
+def _joint(q: np.ndarray, name: str) -> np.ndarray:
+    return q[:, 7 + C.JOINT_NAMES.index(name)]
+
+
+def scripted_qpos(seconds: float = 4.0, fps: float = C.DEFAULT_FPS) -> np.ndarray:
+    """(T, 36): squat twice while waving the right arm and turning half a revolution, feet on the floor."""
+    T = int(round(seconds * fps))
+    s = np.linspace(0.0, 1.0, T)
+    q = np.tile(C.stand_qpos().astype(np.float64), (T, 1))
+    squat = 0.5 * (1 - np.cos(4 * np.pi * s))  # 0 -> 1 -> 0, twice
+    for side in ("left", "right"):
+        q[:, 7 + C.JOINT_NAMES.index(f"{side}_hip_pitch_joint")] = -0.6 * squat
+        q[:, 7 + C.JOINT_NAMES.index(f"{side}_knee_joint")] = 1.2 * squat
+        q[:, 7 + C.JOINT_NAMES.index(f"{side}_ankle_pitch_joint")] = -0.6 * squat
+    q[:, 7 + C.JOINT_NAMES.index("right_shoulder_roll_joint")] = -1.4 - 0.4 * np.sin(8 * np.pi * s)
+    q[:, 7 + C.JOINT_NAMES.index("right_elbow_joint")] = 0.4 + 0.3 * np.sin(8 * np.pi * s)
+    q[:, 7 + C.JOINT_NAMES.index("left_shoulder_pitch_joint")] = 0.2 - 0.5 * squat  # arm forward for balance
+    yaw = np.pi * s
+    q[:, 3], q[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
+    # Keep the lower ankle at its standing height.
+    kpos, _ = keypoints_for(q)
+    ankles = [KEYPOINT_NAMES.index("left_ankle"), KEYPOINT_NAMES.index("right_ankle")]
+    stand_ankle = keypoints_for(C.stand_qpos()[None])[0][0, ankles, 2].min()
+    q[:, 2] -= kpos[:, ankles, 2].min(axis=1) - stand_ankle
+    return q.astype(np.float32)
+
+
+def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto") -> dict[str, Path]:
+    from jaxschur.render import render_motion
+
+    out_dir = Path(out_dir)
+    t0 = time.time()
+    motions = {
+        "stand": Motion.from_qpos(np.tile(C.stand_qpos(), (60, 1)), text="the robot stands still"),
+        "scripted": Motion.from_qpos(scripted_qpos(), text="squats twice while waving and turning around"),
+    }
+    written = {}
+    for name, motion in motions.items():
+        path = save_motion(out_dir / f"{name}.npz", motion)
+        pos_err, rot_err = motion.fk_error()
+        video = out_dir / f"{name}.mp4"
+        used = render_motion(motion, video, backend=backend)
+        print(f"  {name:9s} {motion.num_frames:4d} frames  fk err {pos_err:.1e} m / {rot_err:.1e} rad"
+              f"  -> {path}  {video} ({used})")  # fmt: skip
+        written[name] = video
+    print(f"demo done in {time.time() - t0:.1f} s; outputs in {out_dir.resolve()}")
+    return written
