@@ -10,43 +10,16 @@ file that replaces the target only when complete.
 from __future__ import annotations
 
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # read by mujoco at import; headless machines have no glfw
 
+from jaxschur.core.io import atomic_write  # noqa: E402
 from jaxschur.robot.keypoints import BONES  # noqa: E402
 from jaxschur.robot.motion import Motion  # noqa: E402
 
 BACKENDS = ("auto", "mujoco", "stick")
-
-
-class _Writer:
-    """An mp4 written to a temp file in the target folder, moved into place on close."""
-
-    def __init__(self, out: Path, fps: float, size: tuple[int, int]):
-        import cv2
-
-        self.out = Path(out)
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, self.tmp = tempfile.mkstemp(dir=self.out.parent, prefix=f".{self.out.stem}.", suffix=".mp4")
-        os.close(fd)
-        self.writer = cv2.VideoWriter(self.tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
-        if not self.writer.isOpened():
-            os.unlink(self.tmp)
-            raise RuntimeError("opencv could not open an mp4 writer (mp4v); is opencv built with video I/O?")
-
-    def write_rgb(self, rgb: np.ndarray) -> None:
-        self.writer.write(np.ascontiguousarray(rgb[..., ::-1]))
-
-    def close(self, ok: bool) -> None:
-        self.writer.release()
-        if ok:
-            os.replace(self.tmp, self.out)
-        else:
-            Path(self.tmp).unlink(missing_ok=True)
 
 
 def _mujoco_frames(motion: Motion, width: int, height: int):
@@ -143,12 +116,17 @@ def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, b
                                    "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
     if frames is None:
         frames = _stick_frames(motion, width, height)
-    writer = _Writer(Path(out), motion.fps, (width, height))
-    ok = False
-    try:
-        for rgb in frames:
-            writer.write_rgb(rgb)
-        ok = True
-    finally:
-        writer.close(ok)
+    def write(tmp: str) -> None:
+        import cv2
+
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(motion.fps), (width, height))
+        if not writer.isOpened():
+            raise RuntimeError("opencv could not open an mp4 writer (mp4v); is opencv built with video I/O?")
+        try:
+            for rgb in frames:
+                writer.write(np.ascontiguousarray(rgb[..., ::-1]))  # RGB -> BGR
+        finally:
+            writer.release()
+
+    atomic_write(out, write, suffix=".mp4")
     return used

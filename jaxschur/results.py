@@ -68,7 +68,7 @@ def run_header(preset: str, command: str | None = None) -> dict:
 
 def record_run(name: str, run: dict, results_dir: Path | None = None) -> Path:
     """Append `run` to `results/<name>`, replacing a run with the same device and preset."""
-    from jaxschur.robot.motion import atomic_write_bytes
+    from jaxschur.core.io import atomic_write_bytes
 
     path = Path(results_dir or RESULTS_DIR) / name
     doc = json.loads(path.read_text()) if path.is_file() else {"runs": []}

@@ -19,7 +19,6 @@ import dataclasses
 import json
 import os
 import re
-import tempfile
 from typing import Any
 
 import jax
@@ -30,6 +29,7 @@ from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
 from jaxschur.core.config import to_dict
+from jaxschur.core.io import atomic_write
 
 FORMAT = "jaxschur-ckpt-1"
 PARAMS_FILE, OPT_FILE, META_FILE = "params.safetensors", "opt_state.safetensors", "config.json"
@@ -102,36 +102,6 @@ def unflatten_pytree(flat: dict[str, Any]) -> dict:
 # ------------------------------------------------------------------------------ file primitives
 
 
-def _atomic_write(path: str, write) -> None:
-    """write(tmp_path) into a temp file beside path, fsync, then os.replace onto path."""
-    directory, name = os.path.split(path)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    _fsync_dir(directory)
-
-
-def _fsync_dir(directory: str) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _save_arrays(path: str, tree) -> None:
     flat, dtypes = {}, {}
     for k, x in flatten_pytree(tree).items():
@@ -140,7 +110,7 @@ def _save_arrays(path: str, tree) -> None:
             x = x.view(np.dtype(f"u{x.dtype.itemsize}"))
         flat[k] = x if x.flags.c_contiguous else x.copy(order="C")  # ascontiguousarray would make 0-d 1-d
     metadata = {_DTYPES_KEY: json.dumps(dtypes)} if dtypes else None
-    _atomic_write(path, lambda tmp: save_file(flat, tmp, metadata=metadata))
+    atomic_write(path, lambda tmp: save_file(flat, tmp, metadata=metadata))
 
 
 def _load_arrays(path: str) -> dict[str, np.ndarray]:
@@ -238,7 +208,7 @@ def save_checkpoint(ckpt_dir: str, params, *, config, step: int, rng=None, opt_s
     def write(tmp):
         with open(tmp, "w") as f:
             f.write(text)
-    _atomic_write(meta_path, write)
+    atomic_write(meta_path, write)
     return ckpt_dir
 
 

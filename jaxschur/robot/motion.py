@@ -23,14 +23,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core.io import atomic_write_bytes
 from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
 from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS
@@ -160,22 +159,6 @@ def keypoints_for(qpos) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- file I/O
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file so that readers see either the old or the whole new content."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_motion(path, motion: Motion) -> Path:

@@ -1,0 +1,56 @@
+"""Atomic file writes: readers see the old file or the whole new one, never a torn one.
+
+Everything the pipeline writes (motions, clips, shards, manifests, checkpoints, results, videos)
+goes through `atomic_write`: the content is written to a temp file in the target's folder, fsynced,
+and `os.replace`d onto the target, then the folder is fsynced so the rename survives a crash.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+
+def _fsync_dir(directory: str) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path, write: Callable[[str], None], *, suffix: str = ".tmp") -> Path:
+    """Call `write(tmp_path)` on a temp file beside `path`, then move it onto `path`.
+
+    `suffix` lets writers that pick a format from the extension (opencv's VideoWriter) see the right one.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    _fsync_dir(str(path.parent))
+    return path
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    return atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def atomic_write_text(path, text: str) -> Path:
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
