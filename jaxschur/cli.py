@@ -14,7 +14,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first `import mujo
 
 # verb -> (help, issue that builds it)
 _PLANNED = {
-    "data": ("build and inspect the dataset store (human sources, captions, shards)", 3),
     "video": ("video file -> captioned human clip (pose estimation)", 4),
     "retarget": ("human clips -> G1 motion by batched Gauss-Newton IK", 5),
     "tokenizer": ("train / evaluate the FSQ or VQ motion tokenizer", 6),
@@ -69,6 +68,93 @@ def _demo(args) -> int:
     return 0
 
 
+def _data_build(args) -> int:
+    from jaxschur.dataset import DatasetStore, StoreError, build
+
+    kind, rest = args.source[0], args.source[1:]
+    if kind == "synth":
+        if rest:
+            print("error: --source synth takes no path", file=sys.stderr)
+            return 2
+        if args.hours is None:
+            print("error: --source synth needs --hours", file=sys.stderr)
+            return 2
+        try:
+            from jaxschur.human.synth import SynthConfig
+        except ImportError as e:
+            print(f"error: the synthesiser is not available ({e})", file=sys.stderr)
+            return 1
+        path_or_cfg, options = SynthConfig(seed=args.seed, infeasible_share=args.infeasible_share), {}
+    else:
+        if len(rest) != 1:
+            print(f"error: --source {kind} needs exactly one PATH", file=sys.stderr)
+            return 2
+        path_or_cfg, options = rest[0], ({"joint_map": args.joint_map} if args.joint_map else {})
+    try:
+        rep = build(args.dir, kind, path_or_cfg, hours=args.hours, shard_frames=args.shard_frames,
+                    progress=not args.quiet, **options)  # fmt: skip
+        with DatasetStore.open(args.dir) as store:
+            info = store.info()
+    except (StoreError, ValueError, TypeError, FileNotFoundError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"{args.dir}: added {rep.added} clips ({rep.hours:.3f} h) in {rep.shards} shard(s), {rep.rejected} rejected,"
+          f" {rep.skipped} already present, in {rep.seconds:.1f} s"
+          + ("" if rep.complete else " (source stopped early: see rejected.jsonl)"))  # fmt: skip
+    print(f"store now: {info['clips']} clips, {info['hours']:.3f} h, {info['rejected']} rejected")
+    return 0
+
+
+def _data_info(args) -> int:
+    import json
+
+    from jaxschur.dataset import DatasetStore, StoreError
+
+    try:
+        with DatasetStore.open(args.dir) as store:
+            info = store.info()
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    shards = sum(s["shards"] for s in info["streams"].values())
+    print(f"{info['dir']}: {info['clips']} clips, {info['hours']:.3f} h ({info['frames']} frames at {info['fps']:g} fps), {shards} shard(s)")
+    print("  splits   " + "  ".join(f"{k} {v['clips']} ({v['hours']:.3f} h)" for k, v in info["splits"].items()))
+    print("  sources  " + ("  ".join(f"{k} {v['clips']} ({v['hours']:.3f} h)" for k, v in info["sources"].items()) or "-"))
+    tags = sorted(info["tags"].items(), key=lambda kv: -kv[1])
+    print("  tags     " + (", ".join(f"{k} {v}" for k, v in tags[:20]) + (f", ... ({len(tags)} tags)" if len(tags) > 20 else "") or "-"))
+    print("  streams  " + "  ".join(f"{k} {v['clips']}" for k, v in info["streams"].items()) + f"  curated {info['curated']}")
+    by = ", ".join(f"{k} {v}" for k, v in info["rejected_by_source"].items())
+    print(f"  rejected {info['rejected']}" + (f" ({by})" if by else ""))
+    return 0
+
+
+def _data_export(args) -> int:
+    from pathlib import Path
+
+    from jaxschur.dataset import DatasetStore, StoreError
+
+    if (args.clip is None) == (args.split is None):
+        print("error: give --clip ID or --split NAME", file=sys.stderr)
+        return 2
+    try:
+        with DatasetStore.open(args.dir) as store:
+            if args.clip is not None:
+                store.export_clip(args.clip, args.out)
+                print(f"wrote {args.out}")
+                return 0
+            recs = store.clips(split=args.split, fraction=args.fraction)
+            for r in recs:
+                store.export_clip(r.id, Path(args.out) / f"{r.id}.npz")
+            print(f"wrote {len(recs)} clips to {args.out}/")
+            return 0
+    except (StoreError, KeyError, ValueError) as e:
+        print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
+        return 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m jaxschur", description="SCHUR / Humanoid-Union text-to-motion for the Unitree G1, in JAX.")
     sub = p.add_subparsers(dest="verb", metavar="COMMAND")
@@ -100,6 +186,32 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="demo_out")
     d.add_argument("--backend", default="auto", choices=("auto", "mujoco", "stick"))
     d.set_defaults(func=_demo)
+
+    data = sub.add_parser("data", help="build and inspect the dataset store (human sources, shards, splits)")
+    dsub = data.add_subparsers(dest="data_verb", metavar="ACTION", required=True)
+    b = dsub.add_parser("build", help="add a human source to a store (created if missing; a killed build resumes)")
+    b.add_argument("dir")
+    b.add_argument("--source", nargs="+", required=True, metavar=("KIND", "PATH"),
+                   help="synth (with --hours), or humanml3d|bvh|joints and a file or folder")  # fmt: skip
+    b.add_argument("--hours", type=float, default=None, help="synth: hours of motion (a larger value extends the same seed)")
+    b.add_argument("--seed", type=int, default=0, help="synth: seed")
+    b.add_argument("--infeasible-share", type=float, default=0.1, help="synth: share of clips the robot cannot perform")
+    b.add_argument("--joint-map", default=None, help="joints/bvh: JSON file mapping your joints to the 22 SMPL joints, or a ready-made map name"
+                        " (joints: SMPL_H_52, SMPL_24; default: <file>.json or joint_map.json beside the arrays)")  # fmt: skip
+    b.add_argument("--shard-frames", type=int, default=1 << 16, help="frames per shard (default 65536)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_data_build)
+    di = dsub.add_parser("info", help="hours, clips, per-source / tag / split counts, rejected")
+    di.add_argument("dir")
+    di.add_argument("--json", action="store_true", help="print the counts as JSON")
+    di.set_defaults(func=_data_info)
+    de = dsub.add_parser("export", help="one clip (or a split) -> .npz: human joints and, once retargeted, robot motion")
+    de.add_argument("dir")
+    de.add_argument("--clip", default=None, help="clip id")
+    de.add_argument("--split", default=None, choices=("train", "test", "val"), help="export every clip of a split")
+    de.add_argument("--fraction", type=float, default=None, help="with --split train: the nested data-fraction subset")
+    de.add_argument("--out", required=True, help="CLIP.npz, or a folder with --split")
+    de.set_defaults(func=_data_export)
 
     for verb, (text, issue) in _PLANNED.items():
         s = sub.add_parser(verb, help=f"{text} [not built yet: issue #{issue}]", add_help=False)

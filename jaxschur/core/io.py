@@ -26,6 +26,13 @@ def _fsync_dir(directory: str) -> None:
         os.close(fd)
 
 
+def _file_mode() -> int:
+    """0o666 less the umask: what `open()` would have created (mkstemp makes 0o600 files)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write(path, write: Callable[[str], None], *, suffix: str = ".tmp") -> Path:
     """Call `write(tmp_path)` on a temp file beside `path`, then move it onto `path`.
 
@@ -37,6 +44,7 @@ def atomic_write(path, write: Callable[[str], None], *, suffix: str = ".tmp") ->
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, _file_mode())  # shared datasets and results must stay readable by others
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
