@@ -144,17 +144,11 @@ def _keypoint_fk_batch():
 def keypoints_for(qpos) -> tuple[np.ndarray, np.ndarray]:
     """qpos (T, 36) -> keypoint positions (T, N, 3) and rotations (T, N, 4), by our FK.
 
-    Frames go through in fixed chunks of `FK_CHUNK` (the last one padded), so clips of any length
-    reuse one compiled function.
+    Frames go through in fixed chunks of `FK_CHUNK`, so clips of any length reuse one compiled function.
     """
-    qpos = np.asarray(qpos, np.float32)
-    T = qpos.shape[0]
-    pad = (-T) % FK_CHUNK
-    padded = np.concatenate([qpos, np.repeat(qpos[-1:], pad, axis=0)], axis=0) if pad else qpos
-    fk = _keypoint_fk_batch()
-    outs = [fk(jnp.asarray(padded[i : i + FK_CHUNK])) for i in range(0, padded.shape[0], FK_CHUNK)]
-    kpos = np.concatenate([np.asarray(o[0]) for o in outs])[:T]
-    kquat = np.concatenate([np.asarray(o[1]) for o in outs])[:T]
+    from jaxschur.robot.kinematics import map_in_chunks
+
+    kpos, kquat = map_in_chunks(_keypoint_fk_batch(), np.asarray(qpos, np.float32), FK_CHUNK)
     return kpos.astype(np.float32), kquat.astype(np.float32)
 
 

@@ -1,0 +1,160 @@
+"""Retarget many human clips at once: targets, batched IK in lanes, post-processing, robot motions.
+
+Scheduling: the clips' first frames are solved together (`ik.solve_first`); then every clip is
+placed, longest first, on the least loaded of B "lanes", each lane a stream of clips back to back
+with a reset flag at each clip start, and the lanes run through `ik.solve_window` W frames at a time,
+carrying the last two solutions between windows. Two compiled shapes serve a whole dataset of any
+clip lengths, padding is at most one window per lane, and B can be made large enough (thousands) to
+fill a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxschur.human.skeleton import HumanClip
+from jaxschur.retarget import calibrate, ik, postprocess
+from jaxschur.robot.motion import Motion
+
+
+@dataclasses.dataclass(frozen=True)
+class RetargetConfig:
+    ik: ik.IKConfig = dataclasses.field(default_factory=ik.IKConfig)
+    lanes: int = 64  # clips solved side by side (B)
+    window: int = 64  # frames per compiled call (W)
+    first_chunk: int = 256  # first frames per compiled call
+    smooth_sigma: float = 1.0  # frames; 0 disables
+    height_correction: bool = True
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RetargetResult:
+    clip_id: str
+    motion: Motion
+    kp_error: np.ndarray  # (T,) mean keypoint distance to the targets, metres (before post-processing)
+    calibration: calibrate.Calibration
+    unreachable: bool  # mean error above IKConfig.unreachable_m: targets the G1 cannot follow
+
+    @property
+    def mean_error(self) -> float:
+        return float(self.kp_error.mean())
+
+
+def _stack(trees: list[dict]) -> dict:
+    return {k: np.stack([t[k] for t in trees]) for k in trees[0]}
+
+
+def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
+
+
+def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """IK for a list of per-clip targets (leaves (T_i, ...)). Returns [(qpos (T_i, 36), err (T_i,))]."""
+    n = len(targets)
+    if n == 0:
+        return []
+    icfg = cfg.ik
+    # 1) First frames, in fixed chunks.
+    firsts = _stack([{k: v[0] for k, v in t.items()} for t in targets])
+    q0 = np.zeros((n, 36), np.float32)
+    for i in range(0, n, cfg.first_chunk):
+        chunk = {k: _pad_rows(v[i : i + cfg.first_chunk], cfg.first_chunk) for k, v in firsts.items()}
+        q, _ = solve_first(icfg, chunk)
+        q0[i : i + cfg.first_chunk] = np.asarray(q)[: min(cfg.first_chunk, n - i)]
+    # 2) Pack clips onto lanes, longest first onto the least loaded lane.
+    B, W = min(cfg.lanes, n), cfg.window
+    lengths = np.array([len(t["kpos"]) for t in targets])
+    load = np.zeros(B, int)
+    plan: list[list[int]] = [[] for _ in range(B)]
+    for c in np.argsort(-lengths, kind="stable"):
+        lane = int(np.argmin(load))
+        plan[lane].append(int(c))
+        load[lane] += lengths[c]
+    total = int(np.ceil(load.max() / W) * W)
+    keys = list(targets[0])
+    streams = {k: np.zeros((B, total) + targets[0][k].shape[1:], np.float32) for k in keys}
+    reset = np.zeros((B, total), bool)
+    valid = np.zeros((B, total), bool)
+    q_first = np.zeros((B, total, 36), np.float32)
+    where = {}  # clip -> (lane, start)
+    for lane, clips in enumerate(plan):
+        t = 0
+        for c in clips:
+            T = lengths[c]
+            for k in keys:
+                streams[k][lane, t : t + T] = targets[c][k]
+            reset[lane, t] = True
+            valid[lane, t : t + T] = True
+            q_first[lane, t] = q0[c]
+            where[c] = (lane, t)
+            t += T
+        for k in keys:  # padding copies the last valid target so padded frames stay well posed
+            if 0 < t < total:
+                streams[k][lane, t:] = streams[k][lane, t - 1]
+    # 3) Run the lanes window by window.
+    carry = (jnp.asarray(q0[[p[0] for p in plan]]), jnp.asarray(q0[[p[0] for p in plan]]))
+    qpos = np.zeros((B, total, 36), np.float32)
+    err = np.zeros((B, total), np.float32)
+    for s in range(0, total, W):
+        sl = np.s_[:, s : s + W]
+        carry, (q, e) = solve_window(icfg, carry, {k: v[sl] for k, v in streams.items()}, reset[sl], valid[sl], q_first[sl])
+        qpos[sl], err[sl] = np.asarray(q), np.asarray(e)
+    out = []
+    for c in range(n):
+        lane, t = where[c]
+        T = lengths[c]
+        out.append((qpos[lane, t : t + T], err[lane, t : t + T]))
+    return out
+
+
+def solve_first(icfg, chunk):
+    return ik.solve_first(icfg, {k: jnp.asarray(v) for k, v in chunk.items()})
+
+
+def solve_window(icfg, carry, tgt, reset, valid, q_first):
+    return ik.solve_window(icfg, carry, {k: jnp.asarray(v) for k, v in tgt.items()},
+                           jnp.asarray(reset), jnp.asarray(valid), jnp.asarray(q_first))  # fmt: skip
+
+
+def finish(clip: HumanClip, qpos: np.ndarray, err: np.ndarray, calib, cfg: RetargetConfig) -> RetargetResult:
+    """Post-process one clip's IK solution into a robot Motion."""
+    q = postprocess.smooth_qpos(qpos, cfg.smooth_sigma) if cfg.smooth_sigma > 0 else qpos
+    if cfg.height_correction:
+        q = postprocess.correct_height(q, postprocess.human_contacts(clip.joints, clip.fps))
+    motion = Motion.from_qpos(q, fps=clip.fps, text=clip.captions)
+    return RetargetResult(clip.clip_id, motion, err, calib, bool(err.mean() > cfg.ik.unreachable_m))
+
+
+def retarget_clips(clips: Sequence[HumanClip], cfg: RetargetConfig | None = None,
+                   progress: Callable[[int], None] | None = None) -> list[RetargetResult]:  # fmt: skip
+    """Human clips (any lengths, 30 fps) -> robot motions, in one batched IK pass."""
+    cfg = cfg or RetargetConfig()
+    calibs = [calibrate.calibrate(c.joints) for c in clips]
+    targets = [calibrate.make_targets(c.joints, k) for c, k in zip(clips, calibs)]
+    solved = solve_targets(targets, cfg)
+    results = []
+    for clip, (q, e), k in zip(clips, solved, calibs):
+        results.append(finish(clip, q, e, k, cfg))
+        if progress:
+            progress(1)
+    return results
+
+
+def retarget_clip(clip: HumanClip, cfg: RetargetConfig | None = None) -> RetargetResult:
+    return retarget_clips([clip], cfg)[0]
+
+
+def throughput(targets: Sequence[dict], cfg: RetargetConfig) -> tuple[float, float]:
+    """(frames/s of the IK after compilation, seconds) for a list of targets: runs twice, times the second."""
+    solve_targets(targets[: max(1, cfg.lanes)], cfg)  # compile both shapes
+    frames = sum(len(t["kpos"]) for t in targets)
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve_targets(targets, cfg)[-1][0])
+    dt = time.perf_counter() - t0
+    return frames / dt, dt

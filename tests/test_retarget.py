@@ -1,0 +1,91 @@
+"""Retargeting: IK recovers FK-generated poses, respects limits, batch == loop, calibration invariance."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxschur.human.skeleton import HumanClip
+from jaxschur.retarget import calibrate, ik, pipeline
+from jaxschur.robot import constants as C
+from jaxschur.robot.keypoints import KEYPOINT_NAMES
+from jaxschur.robot.motion import Motion
+from tests.helpers import spinning_qpos
+from tests.test_dataset_store import standing_joints
+
+CFG = pipeline.RetargetConfig(lanes=2, window=16, first_chunk=4)
+
+
+def robot_targets(q):
+    m = Motion.from_qpos(q)
+    return {k: np.asarray(v) for k, v in ik.targets_from_keypoints(jnp.asarray(m.keypoint_pos), jnp.asarray(m.keypoint_quat)).items()}
+
+
+# Weak priors: reaching exact FK targets is the solver's test; the priors trade accuracy for smoothness.
+EXACT = pipeline.RetargetConfig(ik=ik.IKConfig(w_posture=1e-3, w_smooth=0.02), lanes=2, window=16, first_chunk=4)
+
+
+@pytest.fixture(scope="module")
+def fk_solution():
+    q = spinning_qpos(40)
+    (qs, err), = pipeline.solve_targets([robot_targets(q)], EXACT)
+    return q, qs, err
+
+
+def test_closed_form_jacobian_equals_autodiff():
+    q = spinning_qpos(10)
+    tgt = jax.tree.map(lambda a: jnp.asarray(a[3]), robot_targets(q))
+    x = (jnp.asarray(q[3, :3]), jnp.asarray(q[3, 3:7]), jnp.asarray(q[3, 7:]) + 0.1)
+    r1, j1 = ik.residual_and_jacobian(ik.IKConfig(), x, x, tgt)
+    r2, j2 = ik.residual_and_jacobian(ik.IKConfig(), x, x, tgt, autodiff=True)
+    np.testing.assert_allclose(j1, j2, atol=1e-5)
+
+
+def test_fk_targets_are_reached_and_angles_recovered(fk_solution):
+    q, qs, err = fk_solution
+    assert err.mean() < 1e-3 and err.max() < 3e-3  # mean keypoint error under 1 mm
+    legs = [7 + C.JOINT_NAMES.index(n) for n in C.JOINT_NAMES if "hip" in n or "knee" in n or "ankle" in n]
+    np.testing.assert_allclose(qs[:, legs], q[:, legs], atol=0.05)
+    np.testing.assert_allclose(qs[:, :3], q[:, :3], atol=0.01)
+
+
+def test_batch_equals_per_frame_loop(fk_solution):
+    q, qs, _ = fk_solution
+    tgt = robot_targets(q)
+    cfg = EXACT.ik
+    first = {k: jnp.asarray(v[:1]) for k, v in tgt.items()}
+    q0 = np.asarray(ik.solve_first(cfg, first)[0][0])
+    carry = (jnp.asarray(q0), jnp.asarray(q0))
+    step = jax.jit(lambda c, inp: ik.stream_step(cfg, c, inp))
+    loop = []
+    for t in range(len(q)):
+        inp = ({k: jnp.asarray(v[t]) for k, v in tgt.items()}, jnp.asarray(t == 0), jnp.asarray(True), jnp.asarray(q0))
+        carry, (qt, _) = step(carry, inp)
+        loop.append(np.asarray(qt))
+    np.testing.assert_allclose(np.stack(loop), qs, atol=2e-4)
+
+
+def test_limits_hold_and_unreachable_targets_are_flagged():
+    q = spinning_qpos(20)
+    far = robot_targets(q)
+    rng = np.random.default_rng(0)
+    far["kpos"] = far["kpos"] + rng.normal(scale=1.0, size=far["kpos"].shape).astype(np.float32)
+    (qs, err), = pipeline.solve_targets([far], CFG)
+    assert np.isfinite(qs).all() and np.isfinite(err).all()
+    dof = qs[:, 7:]
+    assert (dof >= C.JOINT_LIMITS[:, 0] - 1e-6).all() and (dof <= C.JOINT_LIMITS[:, 1] + 1e-6).all()
+    assert err.mean() > CFG.ik.unreachable_m
+
+
+def test_calibration_makes_tall_and_short_humans_step_alike():
+    base = standing_joints(45, 3)
+    tall = HumanClip(base * (1.9 / 1.7), clip_id="tall")
+    short = HumanClip(base * (1.5 / 1.7), clip_id="short")
+    assert calibrate.calibrate(tall.joints).root_scale < calibrate.calibrate(short.joints).root_scale
+    a, b = pipeline.retarget_clips([tall, short], CFG)
+    feet = [KEYPOINT_NAMES.index("left_ankle"), KEYPOINT_NAMES.index("right_ankle")]
+    np.testing.assert_allclose(a.motion.keypoint_pos[:, feet], b.motion.keypoint_pos[:, feet], atol=0.01)
+    for r in (a, b):
+        assert not r.unreachable and r.motion.limit_violations() == 0
+        assert r.motion.fk_error()[0] < 1e-5
+        low = pipeline.postprocess.lowest_foot_point(r.motion.qpos)
+        assert low.min() > -1e-3  # no penetration
