@@ -15,7 +15,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first `import mujo
 # verb -> (help, issue that builds it)
 _PLANNED = {
     "video": ("video file -> captioned human clip (pose estimation)", 4),
-    "retarget": ("human clips -> G1 motion by batched Gauss-Newton IK", 5),
     "tokenizer": ("train / evaluate the FSQ or VQ motion tokenizer", 6),
     "generate": ("text -> motion tokens -> G1 motion", 7),
     "tracker": ("train the MJX whole-body tracker with Brax PPO", 8),
@@ -212,12 +211,102 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--fraction", type=float, default=None, help="with --split train: the nested data-fraction subset")
     de.add_argument("--out", required=True, help="CLIP.npz, or a folder with --split")
     de.set_defaults(func=_data_export)
+    dr = dsub.add_parser("retarget", help="retarget every clip without robot motion and store it (resumable)")
+    dr.add_argument("dir")
+    _ik_args(dr)
+    dr.set_defaults(func=_data_retarget)
+
+    rt = sub.add_parser("retarget", help="human clips -> G1 motion files by batched Levenberg-Marquardt IK")
+    rt.add_argument("input", help="a human clip .npz (ours, e.g. from `data export`), or a file/folder of --format")
+    rt.add_argument("--format", default=None, choices=("humanml3d", "bvh", "joints"), help="read INPUT with this loader")
+    rt.add_argument("--joint-map", default=None, help="joints/bvh: JSON joint map or a ready-made map name")
+    rt.add_argument("--out", required=True, help="OUT.npz for one clip, or a folder")
+    _ik_args(rt)
+    rt.set_defaults(func=_retarget)
 
     for verb, (text, issue) in _PLANNED.items():
         s = sub.add_parser(verb, help=f"{text} [not built yet: issue #{issue}]", add_help=False)
         s.set_defaults(func=lambda a, v=verb, i=issue: _planned(v, i))
         s.add_argument("rest", nargs=argparse.REMAINDER)
     return p
+
+
+def _ik_args(p) -> None:
+    p.add_argument("--lanes", type=int, default=64, help="clips solved side by side (GPU: thousands)")
+    p.add_argument("--window", type=int, default=64, help="frames per compiled call")
+    p.add_argument("--iters", type=int, default=4, help="LM iterations per frame")
+
+
+def _retarget_config(args):
+    from jaxschur.retarget.ik import IKConfig
+    from jaxschur.retarget.pipeline import RetargetConfig
+
+    return RetargetConfig(ik=IKConfig(iters=args.iters), lanes=args.lanes, window=args.window)
+
+
+def _read_human(args):
+    """Clips from INPUT: our human .npz (a file or a folder of them) or a loader format."""
+    from pathlib import Path
+
+    from jaxschur.human import skeleton as S
+
+    if args.format:
+        from jaxschur.human.formats import iter_source
+
+        opts = {"joint_map": args.joint_map} if args.joint_map else {}
+        items = list(iter_source(args.format, args.input, **opts))
+    else:
+        path = Path(args.input)
+        files = sorted(path.glob("*.npz")) if path.is_dir() else [path]
+        items = []
+        for f in files:
+            try:
+                items.append(S.load_clip(f))
+            except Exception as e:  # a bad file is reported and skipped
+                items.append(S.Rejected(f.stem, "npz", f"not a human clip: {e}", str(f)))
+    clips = []
+    for it in items:
+        if isinstance(it, S.Rejected):
+            print(f"skipped {it.clip_id}: {it.reason}", file=sys.stderr)
+            continue
+        reasons = S.check_clip(it.joints, it.fps)
+        if reasons:
+            print(f"skipped {it.clip_id}: {'; '.join(reasons)}", file=sys.stderr)
+            continue
+        if abs(it.fps - S.FPS) > 1e-6:
+            it = S.HumanClip(S.resample(it.joints, it.fps), S.FPS, it.captions, it.source, it.tags, it.clip_id)
+        clips.append(it)
+    return clips
+
+
+def _retarget(args) -> int:
+    from pathlib import Path
+
+    from jaxschur.retarget.pipeline import retarget_clips
+    from jaxschur.robot.motion import save_motion
+
+    clips = _read_human(args)
+    if not clips:
+        print("error: no usable clips in the input", file=sys.stderr)
+        return 1
+    out = Path(args.out)
+    single = out.suffix == ".npz"
+    if single and len(clips) > 1:
+        print(f"error: {len(clips)} clips but --out is one file; give a folder", file=sys.stderr)
+        return 1
+    for r in retarget_clips(clips, _retarget_config(args)):
+        path = out if single else out / f"{r.clip_id or 'clip'}.npz"
+        save_motion(path, r.motion)
+        flag = "  UNREACHABLE targets" if r.unreachable else ""
+        print(f"{path}: {r.motion.num_frames} frames, mean keypoint error {100 * r.mean_error:.1f} cm{flag}")
+    return 0
+
+
+def _data_retarget(args) -> int:
+    from jaxschur.retarget.pipeline import retarget_store
+
+    print(retarget_store(args.dir, _retarget_config(args)))
+    return 0
 
 
 def _planned(verb: str, issue: int) -> int:

@@ -34,7 +34,7 @@ def _mujoco_frames(motion: Motion, width: int, height: int):
     renderer = mujoco.Renderer(model, height, width)  # raises where no GL context can be made
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.distance, cam.azimuth, cam.elevation = 3.2, 150.0, -15.0
+    cam.distance, cam.azimuth, cam.elevation = _DIST, _AZ, -_EL
     qpos = motion.qpos
 
     def frames():
@@ -42,7 +42,7 @@ def _mujoco_frames(motion: Motion, width: int, height: int):
             for q in qpos:
                 data.qpos[:] = q
                 mujoco.mj_kinematics(model, data)
-                cam.lookat[:] = [q[0], q[1], 0.75]
+                cam.lookat[:] = _camera(q[:3])[1]
                 renderer.update_scene(data, cam)
                 # Shadows and floor reflections cost ~3x per frame under software GL (Mesa llvmpipe).
                 renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
@@ -67,39 +67,47 @@ def _project(points: np.ndarray, eye: np.ndarray, target: np.ndarray, width: int
     return np.stack([width / 2 + f * x / z, height / 2 - f * y / z], axis=-1)
 
 
-def _stick_frames(motion: Motion, width: int, height: int):
+_AZ, _EL, _DIST = 150.0, 15.0, 3.2  # the camera both renderers use, following the pelvis
+
+
+def _camera(root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    target = np.array([root[0], root[1], 0.75])
+    az, el = np.radians(_AZ), np.radians(_EL)
+    offset = _DIST * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    return target + offset, target
+
+
+def draw_stick(points: np.ndarray, bones, names, root: np.ndarray, width: int, height: int, label: str = "") -> np.ndarray:
+    """One RGB image of a stick figure (points (M, 3), bones as index pairs) on a floor grid."""
     import cv2
 
-    az = np.radians(150.0)
-    offset = 3.2 * np.array([np.cos(az), np.sin(az), 0.0]) * np.cos(np.radians(15)) + [0, 0, 3.2 * np.sin(np.radians(15))]
-    grid = np.arange(-3.0, 3.01, 0.5)
-    caption = motion.text[0] if motion.text else ""
-    for t in range(motion.num_frames):
-        root = motion.root_pos[t]
-        target = np.array([root[0], root[1], 0.75])
-        eye = target + offset
-        img = np.full((height, width, 3), 235, np.uint8)
-        cx, cy = np.round(root[0] * 2) / 2, np.round(root[1] * 2) / 2
-        for g in grid:  # floor grid around the robot
-            for a, b in (([cx + g, cy - 3, 0], [cx + g, cy + 3, 0]), ([cx - 3, cy + g, 0], [cx + 3, cy + g, 0])):
-                p = _project(np.array([a, b], float), eye, target, width, height)
-                cv2.line(img, tuple(int(v) for v in p[0]), tuple(int(v) for v in p[1]), (205, 205, 205), 1, cv2.LINE_AA)
-        px = _project(motion.keypoint_pos[t].astype(float), eye, target, width, height)
-        for i, j in BONES:
-            left = "left" in _name(j)
-            color = (40, 90, 200) if left else (200, 80, 40) if "right" in _name(j) else (60, 60, 60)
-            cv2.line(img, tuple(int(v) for v in px[i]), tuple(int(v) for v in px[j]), color, 4, cv2.LINE_AA)
-        for p in px:
-            cv2.circle(img, (int(p[0]), int(p[1])), 5, (30, 30, 30), -1, cv2.LINE_AA)
-        label = f"{t / motion.fps:5.2f}s  {caption}"[:80]
-        cv2.putText(img, label, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (20, 20, 20), 1, cv2.LINE_AA)
-        yield img
+    eye, target = _camera(root)
+    img = np.full((height, width, 3), 235, np.uint8)
+    cx, cy = np.round(root[0] * 2) / 2, np.round(root[1] * 2) / 2
+    for g in np.arange(-3.0, 3.01, 0.5):  # floor grid around the figure
+        for a, b in (([cx + g, cy - 3, 0], [cx + g, cy + 3, 0]), ([cx - 3, cy + g, 0], [cx + 3, cy + g, 0])):
+            p = _project(np.array([a, b], float), eye, target, width, height)
+            cv2.line(img, tuple(int(v) for v in p[0]), tuple(int(v) for v in p[1]), (205, 205, 205), 1, cv2.LINE_AA)
+    px = _project(points.astype(float), eye, target, width, height)
+    for i, j in bones:
+        n = names[j]
+        left, right = n.startswith(("left", "l_")), n.startswith(("right", "r_"))
+        color = (40, 90, 200) if left else (200, 80, 40) if right else (60, 60, 60)
+        cv2.line(img, tuple(int(v) for v in px[i]), tuple(int(v) for v in px[j]), color, 4, cv2.LINE_AA)
+    for p in px:
+        cv2.circle(img, (int(p[0]), int(p[1])), 5, (30, 30, 30), -1, cv2.LINE_AA)
+    if label:
+        cv2.putText(img, label[:80], (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (20, 20, 20), 1, cv2.LINE_AA)
+    return img
 
 
-def _name(i: int) -> str:
+def _stick_frames(motion: Motion, width: int, height: int):
     from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
-    return KEYPOINT_NAMES[i]
+    caption = motion.text[0] if motion.text else ""
+    for t in range(motion.num_frames):
+        yield draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height,
+                         f"{t / motion.fps:5.2f}s  {caption}")  # fmt: skip
 
 
 def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, backend: str = "auto") -> str:
@@ -129,4 +137,32 @@ def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, b
             writer.release()
 
     atomic_write(out, write, suffix=".mp4")
+    return used
+
+
+def before_after(human, motion: Motion, out, *, frames: int = 4, size: tuple[int, int] = (320, 360), backend: str = "auto") -> str:
+    """A PNG: the human skeleton (top row) above the retargeted G1 (bottom row) at `frames` instants.
+
+    human: a `HumanClip` at the motion's frame rate. Returns the robot renderer used.
+    """
+    import cv2
+
+    from jaxschur.human import skeleton as S
+
+    w, h = size
+    ts = np.linspace(0, motion.num_frames - 1, frames).round().astype(int)
+    sub = Motion(motion.fps, motion.root_pos[ts], motion.root_quat[ts], motion.dof_pos[ts],
+                 motion.keypoint_pos[ts], motion.keypoint_quat[ts], motion.text)  # fmt: skip
+    robot, used = None, "stick"
+    if backend in ("auto", "mujoco"):
+        try:
+            robot, used = list(_mujoco_frames(sub, w, h)), "mujoco"
+        except Exception:
+            if backend == "mujoco":
+                raise
+    if robot is None:
+        robot = list(_stick_frames(sub, w, h))
+    top = [draw_stick(human.joints[t], S.BONES, S.JOINT_NAMES, human.joints[t, 0], w, h, f"human {t / human.fps:.1f}s") for t in ts]
+    grid = np.concatenate([np.concatenate(top, axis=1), np.concatenate(robot, axis=1)], axis=0)
+    atomic_write(out, lambda tmp: cv2.imwrite(tmp, np.ascontiguousarray(grid[..., ::-1])), suffix=".png")
     return used

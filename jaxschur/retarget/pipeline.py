@@ -158,3 +158,32 @@ def throughput(targets: Sequence[dict], cfg: RetargetConfig) -> tuple[float, flo
     jax.block_until_ready(solve_targets(targets, cfg)[-1][0])
     dt = time.perf_counter() - t0
     return frames / dt, dt
+
+
+def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 512, progress: bool = True) -> dict:
+    """Retarget every clip of a dataset store that has no robot stream yet, and store the motions.
+
+    Committed batch by batch (`DatasetStore.add_robot`), so a killed run resumes where it stopped.
+    Each clip's record gets `retarget = {mean_err_m, unreachable}` for curation and filtering.
+    """
+    from tqdm import tqdm
+
+    from jaxschur.dataset.store import DatasetStore
+
+    cfg = cfg or RetargetConfig()
+    store = DatasetStore.open(root, write=True)
+    done = {r.id for r in store.clips(stream="robot")}
+    todo = [r.id for r in store.clips() if r.id not in done]
+    bar = tqdm(total=len(todo), desc="retarget", unit="clip", disable=not progress)
+    n_unreachable = 0
+    try:
+        for i in range(0, len(todo), batch_clips):
+            ids = todo[i : i + batch_clips]
+            res = retarget_clips([store.load_human(c) for c in ids], cfg, progress=bar.update)
+            store.add_robot([(r.clip_id, r.motion) for r in res])
+            store.update_clips({r.clip_id: {"retarget": {"mean_err_m": round(r.mean_error, 5), "unreachable": r.unreachable}} for r in res})
+            n_unreachable += sum(r.unreachable for r in res)
+    finally:
+        bar.close()
+        store.close()
+    return {"retargeted": len(todo), "already_done": len(done), "unreachable": n_unreachable}

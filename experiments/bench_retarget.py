@@ -1,0 +1,136 @@
+"""Our batched LM retargeting against mink (the IK library behind GMR) on the same targets.
+
+Command:   python -m experiments.bench_retarget [--clips 64] [--mink-frames 600] [--lanes 64]
+           (mink comes from `pip install mink`; without it only our side runs)
+Runtime:   ~2 min on the 2-core CPU (compile ~40 s); ~3 min on one H100 with --clips 4096 --lanes 4096.
+Expected:  similar keypoint error (ours a few mm, limits never violated), ours several times mink's
+           frames/s on the CPU and over 1e6 frames/s on one H100 at thousands of lanes.
+Writes:    results/bench_retarget.json (frames, ours/mink frames/s, mean error, limit violations,
+           plus foot penetration and jerk).
+
+Targets: synthetic human clips (`human/synth.py`, feasible only) through `retarget/calibrate.py`,
+so both solvers see identical keypoint targets. mink: one FrameTask per keypoint (a site at the
+keypoint offset; position cost 1, orientation cost 0.2 on pelvis and thorax as ours), a posture
+task towards the standing pose (cost 0.02), configuration limits, daqp, 3 iterations per frame
+warm-started from the previous frame (DESIGN.md's baseline: ~1,400 frames/s here). Errors are
+measured on the raw IK output (before smoothing / height correction), by the same FK.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from jaxschur import results
+from jaxschur.retarget import calibrate, ik, pipeline
+from jaxschur.robot import constants as C
+from jaxschur.robot.keypoints import KEYPOINT_NAMES, load_keypoints
+from jaxschur.robot.motion import keypoints_for
+
+
+def human_targets(n_clips: int, seed: int = 0) -> list[dict]:
+    from jaxschur.human import synth
+
+    cfg = synth.SynthConfig(seed=seed, infeasible_share=0.0)
+    return [calibrate.make_targets(c.joints) for c in synth.iter_clips(cfg, 0, n_clips)]
+
+
+def metrics(qpos_list: list[np.ndarray], targets: list[dict], fps: float = 30.0) -> dict:
+    errs, viol, pen, jerk = [], 0, [], []
+    from jaxschur.retarget.postprocess import lowest_foot_point
+
+    for q, t in zip(qpos_list, targets):
+        kpos, _ = keypoints_for(q)
+        errs.append(np.linalg.norm(kpos - t["kpos"], axis=-1).mean())
+        dof = q[:, 7:]
+        viol += int(((dof < C.JOINT_LIMITS[:, 0] - 1e-4) | (dof > C.JOINT_LIMITS[:, 1] + 1e-4)).sum())
+        pen.append(max(0.0, -float(lowest_foot_point(q).min())))
+        if len(q) > 3:
+            jerk.append(float(np.abs(np.diff(dof, n=3, axis=0)).mean() * fps**3))
+    return {"mean_err_m": float(np.mean(errs)), "limit_violations": viol,
+            "max_penetration_m": float(np.max(pen)), "mean_dof_jerk": float(np.mean(jerk))}  # fmt: skip
+
+
+def run_mink(targets: list[dict], max_frames: int, iters: int = 3) -> tuple[list[np.ndarray], float, list[dict]]:
+    import mink
+    import mujoco
+
+    from jaxschur.robot import g1
+
+    spec = mujoco.MjSpec.from_file(str(g1.model_path("g1")))
+    kps = load_keypoints()
+    for name, body, pos, quat in zip(kps.names, kps.bodies, kps.pos, kps.quat):
+        spec.body(body).add_site(name=f"kp_{name}", pos=pos.astype(float), quat=quat.astype(float))
+    model = spec.compile()
+    config = mink.Configuration(model)
+    rot = {"pelvis": 0, "thorax": 1}
+    tasks = [mink.FrameTask(f"kp_{n}", "site", position_cost=1.0, orientation_cost=0.2 if n in rot else 0.0) for n in KEYPOINT_NAMES]
+    posture = mink.PostureTask(model, cost=0.02)
+    limits = [mink.ConfigurationLimit(model)]
+    used, frames, out = [], 0, []
+    t0 = time.perf_counter()
+    for tgt in targets:
+        if frames >= max_frames:
+            break
+        T = len(tgt["kpos"])
+        q0 = np.concatenate([*[np.asarray(a) for a in ik.initial_guess({k: v[0] for k, v in tgt.items()})]])
+        config.update(q0.astype(np.float64))
+        posture.set_target(C.stand_qpos().astype(np.float64))
+        qs = np.zeros((T, 36), np.float32)
+        for t in range(T):
+            for i, n in enumerate(KEYPOINT_NAMES):
+                R = np.eye(3)
+                if n in rot:
+                    x, z = tgt["kaxes"][t, rot[n]]
+                    R = np.stack([x, np.cross(z, x), z], axis=1)
+                tasks[i].set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(R), tgt["kpos"][t, i].astype(float)))
+            for _ in range(iters if t else 10 * iters):
+                vel = mink.solve_ik(config, [*tasks, posture], 0.02, solver="daqp", damping=1e-3, limits=limits)
+                config.integrate_inplace(vel, 0.02)
+            qs[t] = config.q
+        out.append(qs)
+        used.append(tgt)
+        frames += T
+    return out, frames / (time.perf_counter() - t0), used
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--clips", type=int, default=64)
+    p.add_argument("--lanes", type=int, default=64)
+    p.add_argument("--window", type=int, default=64)
+    p.add_argument("--mink-frames", type=int, default=600)
+    p.add_argument("--preset", default=None)
+    args = p.parse_args(argv)
+    targets = human_targets(args.clips)
+    cfg = pipeline.RetargetConfig(lanes=args.lanes, window=args.window)
+    ours_fps, _ = pipeline.throughput(targets, cfg)
+    ours_q = [q for q, _ in pipeline.solve_targets(targets, cfg)]
+    frames = sum(len(t["kpos"]) for t in targets)
+    run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
+    run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window)
+    ours_m = metrics(ours_q, targets)
+    try:
+        mink_q, mink_fps, used = run_mink(targets, args.mink_frames)
+        n = len(used)
+        ours_same = metrics(ours_q[:n], used)
+        mink_m = metrics(mink_q, used)
+        run.update(mink_frames=sum(len(t["kpos"]) for t in used), mink_frames_per_s=round(mink_fps),
+                   ratio=round(ours_fps / mink_fps, 1),
+                   ours_mean_err_m=round(ours_same["mean_err_m"], 5), mink_mean_err_m=round(mink_m["mean_err_m"], 5),
+                   ours_limit_violations=ours_same["limit_violations"], mink_limit_violations=mink_m["limit_violations"],
+                   ours_max_penetration_m=round(ours_same["max_penetration_m"], 4), mink_max_penetration_m=round(mink_m["max_penetration_m"], 4),
+                   ours_mean_dof_jerk=round(ours_same["mean_dof_jerk"], 1), mink_mean_dof_jerk=round(mink_m["mean_dof_jerk"], 1),
+                   note="errors on the clips both solved; mink single thread, daqp, 3 iterations/frame")  # fmt: skip
+    except ImportError:
+        run.update(ours_mean_err_m=round(ours_m["mean_err_m"], 5), ours_limit_violations=ours_m["limit_violations"],
+                   note="mink not installed: ours only")  # fmt: skip
+    run.update(ours_all_clips=ours_m)
+    path = results.record_run("bench_retarget.json", run)
+    print({k: v for k, v in run.items() if k not in ("versions",)}, "->", path)
+
+
+if __name__ == "__main__":
+    main()
