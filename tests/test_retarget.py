@@ -21,7 +21,8 @@ def robot_targets(q):
 
 
 # Weak priors: reaching exact FK targets is the solver's test; the priors trade accuracy for smoothness.
-EXACT = pipeline.RetargetConfig(ik=ik.IKConfig(w_posture=1e-3, w_smooth=0.02), lanes=2, window=16, first_chunk=4)
+EXACT = pipeline.RetargetConfig(ik=ik.IKConfig(w_posture=1e-3, w_smooth=0.02, rot_keypoints=ik.ALL_ROT_KEYPOINTS),
+                                lanes=2, window=16, first_chunk=4)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +36,9 @@ def test_closed_form_jacobian_equals_autodiff():
     q = spinning_qpos(10)
     tgt = jax.tree.map(lambda a: jnp.asarray(a[3]), robot_targets(q))
     x = (jnp.asarray(q[3, :3]), jnp.asarray(q[3, 3:7]), jnp.asarray(q[3, 7:]) + 0.1)
-    r1, j1 = ik.residual_and_jacobian(ik.IKConfig(), x, x, tgt)
-    r2, j2 = ik.residual_and_jacobian(ik.IKConfig(), x, x, tgt, autodiff=True)
+    cfg = ik.IKConfig(rot_keypoints=ik.ALL_ROT_KEYPOINTS)
+    r1, j1 = ik.residual_and_jacobian(cfg, x, x, tgt)
+    r2, j2 = ik.residual_and_jacobian(cfg, x, x, tgt, autodiff=True)
     np.testing.assert_allclose(j1, j2, atol=1e-5)
 
 
@@ -69,11 +71,11 @@ def test_limits_hold_and_unreachable_targets_are_flagged():
     far = robot_targets(q)
     rng = np.random.default_rng(0)
     far["kpos"] = far["kpos"] + rng.normal(scale=1.0, size=far["kpos"].shape).astype(np.float32)
-    (qs, err), = pipeline.solve_targets([far], CFG)
+    (qs, err), = pipeline.solve_targets([far], EXACT)
     assert np.isfinite(qs).all() and np.isfinite(err).all()
     dof = qs[:, 7:]
     assert (dof >= C.JOINT_LIMITS[:, 0] - 1e-6).all() and (dof <= C.JOINT_LIMITS[:, 1] + 1e-6).all()
-    assert err.mean() > CFG.ik.unreachable_m
+    assert err.mean() > EXACT.ik.unreachable_m
 
 
 def test_calibration_makes_tall_and_short_humans_step_alike():

@@ -109,7 +109,7 @@ def _frame_axes(y_dir, z_dir):
 
 def make_targets(joints: np.ndarray, calib: Calibration | None = None) -> dict:
     """Human joints (T, 22, 3) -> IK targets (see `ik.py`) with leading T axis, as numpy float32."""
-    from jaxschur.retarget.ik import ROT_KP
+    from jaxschur.retarget.ik import HUMAN_ROT_KEYPOINTS
 
     calib = calib or calibrate(joints)
     hk = human_keypoints(joints)  # (T, N, 3)
@@ -120,12 +120,9 @@ def make_targets(joints: np.ndarray, calib: Calibration | None = None) -> dict:
         tgt[:, c] = tgt[:, p] + calib.bone_scale[b] * (hk[:, c] - hk[:, p])
     pelvis_axes = _frame_axes(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["spine1"]] - joints[:, J["pelvis"]])
     torso_axes = _frame_axes(joints[:, J["l_shoulder"]] - joints[:, J["r_shoulder"]], joints[:, J["neck"]] - joints[:, J["spine3"]])
-    kaxes = np.zeros((T, len(ROT_KP), 2, 3), np.float32)
-    kaxes[:, :, 0, 0] = 1.0
-    kaxes[:, :, 1, 2] = 1.0
-    kaxes[:, 0], kaxes[:, 1] = pelvis_axes, torso_axes
-    rot_weight = np.zeros((T, len(ROT_KP)), np.float32)
-    rot_weight[:, :2] = 1.0
+    assert HUMAN_ROT_KEYPOINTS == ("pelvis", "thorax")
+    kaxes = np.stack([pelvis_axes, torso_axes], axis=1).astype(np.float32)  # (T, 2, 2, 3)
+    rot_weight = np.ones((T, 2), np.float32)
     toe = np.stack([joints[:, J["l_foot"]] - joints[:, J["l_ankle"]], joints[:, J["r_foot"]] - joints[:, J["r_ankle"]]], 1)
     heading = _unit(toe[..., :2])
     return {

@@ -45,10 +45,17 @@ NX = 6 + C.NUM_DOF  # 35 update variables
 KP = {n: i for i, n in enumerate(KEYPOINT_NAMES)}
 
 
+# Keypoints that can carry an orientation target (`IKConfig.rot_keypoints`): a human skeleton of
+# joint positions defines the pelvis and torso frames; robot-to-robot targets also feet and wrists.
+HUMAN_ROT_KEYPOINTS = ("pelvis", "thorax")
+ALL_ROT_KEYPOINTS = ("pelvis", "thorax", "left_ankle", "right_ankle", "left_wrist", "right_wrist")
+
+
 @dataclasses.dataclass(frozen=True)
 class IKConfig:
     iters_first: int = 40  # first frame, from the standing pose
     iters: int = 4  # later frames, warm-started from the previous frame
+    rot_keypoints: tuple[str, ...] = HUMAN_ROT_KEYPOINTS  # targets carry kaxes for exactly these
     lam_init: float = 1e-2
     line_search: bool = False  # accept/reject steps on warm-started frames (first frames always do)
     w_pos: float = 1.0  # keypoint positions (metres)
@@ -61,7 +68,7 @@ class IKConfig:
 
 # IK targets are a dict pytree; for one frame:
 #   kpos (N, 3) keypoint positions, kweight (N,) their weights (0 = no target),
-#   kaxes (6, 2, 3) x and z axes of the `ROT_KP` keypoint frames, rot_weight (6,),
+#   kaxes (R, 2, 3) x and z axes of the `IKConfig.rot_keypoints` frames, rot_weight (R,),
 #   heading (2, 2) unit xy forward direction of the left and right foot, heading_weight (2,).
 # `targets_from_motion` builds them from a robot motion (FK targets), `calibrate.make_targets` from
 # a human clip.
@@ -124,22 +131,20 @@ def _frame_axes(q):
     return jnp.stack([R.quat_rotate(q, ex), R.quat_rotate(q, ez)], axis=-2)
 
 
-# Keypoints that can carry an orientation target: the human skeleton defines the pelvis and torso
-# frames; robot-to-robot targets (and hand-tracking sources) also define feet and wrists.
-ROT_KP = (KP["pelvis"], KP["thorax"], KP["left_ankle"], KP["right_ankle"], KP["left_wrist"], KP["right_wrist"])
 _FOOT_KP = (KP["left_ankle"], KP["right_ankle"])
 
 
-def targets_from_keypoints(kpos, kquat):
+def targets_from_keypoints(kpos, kquat, rot_keypoints: tuple[str, ...] = ALL_ROT_KEYPOINTS):
     """Exact targets from robot keypoint poses (T, N, 3), (T, N, 4): for tests and round trips."""
     axes = _frame_axes(kquat)  # (T, N, 2, 3)
+    rot = jnp.array([KP[n] for n in rot_keypoints])
     foot_x = axes[:, jnp.array(_FOOT_KP), 0, :2]
     T = kpos.shape[0]
     return {
         "kpos": kpos,
         "kweight": jnp.ones((T, NUM_KEYPOINTS), kpos.dtype),
-        "kaxes": axes[:, jnp.array(ROT_KP)],
-        "rot_weight": jnp.ones((T, len(ROT_KP)), kpos.dtype),
+        "kaxes": axes[:, rot],
+        "rot_weight": jnp.ones((T, len(rot_keypoints)), kpos.dtype),
         "heading": foot_x / jnp.linalg.norm(foot_x, axis=-1, keepdims=True),
         "heading_weight": jnp.ones((T, 2), kpos.dtype),
     }
@@ -155,17 +160,19 @@ def residual_and_jacobian(cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = Fal
     mask = jnp.asarray(s["mask"])  # (N, 29)
     root_pos, root_quat, dof = x
     kpos, kquat, axes, anchors = _kinematics(x)
-    rot_axes = _frame_axes(kquat[jnp.array(ROT_KP)])  # (6, 2, 3): keypoint x [x axis, z axis]
+    rot_kp = jnp.array([KP[n] for n in cfg.rot_keypoints])
+    assert tgt["kaxes"].shape == (len(cfg.rot_keypoints), 2, 3), "targets and IKConfig.rot_keypoints disagree"
+    rot_axes = _frame_axes(kquat[rot_kp])  # (R, 2, 3): keypoint x [x axis, z axis]
     foot_x = _frame_axes(kquat[jnp.array(_FOOT_KP)])[:, 0]  # (2, 3)
     foot_xy = foot_x[:, :2]
     foot_len = jnp.sqrt(jnp.sum(foot_xy**2, axis=-1, keepdims=True) + 1e-8)  # (2, 1)
     foot_dir = foot_xy / foot_len  # heading is the direction of the toe axis on the ground
     w_kp = cfg.w_pos * tgt["kweight"][:, None]  # (N, 1)
-    w_rot = cfg.w_rot * tgt["rot_weight"][:, None, None]  # (6, 1, 1)
+    w_rot = cfg.w_rot * tgt["rot_weight"][:, None, None]  # (R, 1, 1)
     w_head = cfg.w_heading * tgt["heading_weight"][:, None]  # (2, 1)
     parts = [
         (w_kp * (kpos - tgt["kpos"])).reshape(-1),  # (3N,)
-        (w_rot * (rot_axes - tgt["kaxes"])).reshape(-1),  # (36,)
+        (w_rot * (rot_axes - tgt["kaxes"])).reshape(-1),  # (6R,)
         (w_head * (foot_dir - tgt["heading"])).reshape(-1),  # (4,)
         cfg.w_posture * (dof - jnp.asarray(s["rest"])),  # (29,)
         cfg.w_smooth * (root_pos - x_prev[0]),  # (3,)
@@ -184,12 +191,12 @@ def residual_and_jacobian(cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = Fal
     # smoothness rows are diagonal and go straight into the normal equations (`_normal_equations`).
     # For hinge j with world axis a_j through anchor o_j: d p / d q_j = a_j x p - a_j x o_j and
     # d u / d q_j = a_j x u, so one small matmul with the axes' cross-product matrices gives all.
-    vecs = jnp.concatenate([kpos, rot_axes.reshape(-1, 3), foot_x])  # (V = N + 12 + 2, 3)
+    vecs = jnp.concatenate([kpos, rot_axes.reshape(-1, 3), foot_x])  # (V = N + 2R + 2, 3)
     # elementwise cross products (XLA CPU runs these as one fused loop; batched tiny einsums are slow)
     cross = jnp.swapaxes(jnp.cross(axes[None], vecs[:, None]), 1, 2)  # (V, 3, 29)
     a_x_o = jnp.cross(axes, anchors).T  # (3, 29)
     n_kp, n_rot = kpos.shape[0], rot_axes.shape[0] * 2
-    m_rot = jnp.repeat(mask[jnp.array(ROT_KP)], 2, axis=0)  # (12, 29)
+    m_rot = jnp.repeat(mask[rot_kp], 2, axis=0)  # (2R, 29)
     j_kp = jnp.concatenate([
         jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), (n_kp, 3, 3)),
         _skew_cols(kpos - root_pos[None]),
@@ -198,7 +205,7 @@ def residual_and_jacobian(cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = Fal
     u_rot = rot_axes.reshape(-1, 3)
     j_rot = jnp.concatenate([
         jnp.zeros((n_rot, 3, 3), r.dtype), _skew_cols(u_rot), cross[n_kp : n_kp + n_rot] * m_rot[:, None, :],
-    ], axis=-1) * jnp.repeat(w_rot[:, 0], 2, axis=0)[:, None, :]  # (12, 3, 35)  # fmt: skip
+    ], axis=-1) * jnp.repeat(w_rot[:, 0], 2, axis=0)[:, None, :]  # (2R, 3, 35)  # fmt: skip
     j_foot = jnp.concatenate([
         jnp.zeros((2, 3, 3), r.dtype), _skew_cols(foot_x), cross[n_kp + n_rot :] * mask[jnp.array(_FOOT_KP)][:, None, :],
     ], axis=-1)[:, :2]  # (2, 2, 35)  # fmt: skip
