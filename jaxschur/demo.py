@@ -1,8 +1,10 @@
 """The README's demo: robot motions written in our file format and rendered to mp4.
 
-Grows with the pipeline (issue #11): today it writes the standing pose and a short scripted motion
-(squat, arm wave, a half turn), checks that each file's keypoints equal FK of its root and DoF, and
-renders both. Feet are kept on the floor by lifting or lowering the pelvis with FK each frame.
+Grows with the pipeline (issue #11). Today: (1) the standing pose and a short scripted motion
+(squat, arm wave, a half turn; feet kept on the floor with FK), written in our motion format with
+keypoints checked against FK, and rendered; (2) a small synthetic human dataset built into a store;
+(3) a few of its clips retargeted to the G1 in one batched IK call, stored as the robot stream,
+one rendered and shown beside its human source.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ def scripted_qpos(seconds: float = 4.0, fps: float = C.DEFAULT_FPS) -> np.ndarra
     return q.astype(np.float32)
 
 
-def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto") -> dict[str, Path]:
+def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: float = 0.05) -> dict[str, Path]:
     from jaxschur.render import render_motion
 
     out_dir = Path(out_dir)
@@ -62,5 +64,29 @@ def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto") -> dict[st
         print(f"  {name:9s} {motion.num_frames:4d} frames  fk err {pos_err:.1e} m / {rot_err:.1e} rad"
               f"  -> {path}  {video} ({used})")  # fmt: skip
         written[name] = video
+    written.update(_dataset_demo(out_dir, backend, hours))
     print(f"demo done in {time.time() - t0:.1f} s; outputs in {out_dir.resolve()}")
     return written
+
+
+def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
+    from jaxschur.dataset.build import build
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.render import before_after, render_motion
+    from jaxschur.retarget.pipeline import RetargetConfig, retarget_store
+
+    data = out_dir / "data"
+    t = time.time()
+    report = build(data, "synth", None, hours=hours, progress=True)
+    print(f"  dataset   {report.added} new synthetic clips ({report.hours:.2f} h) -> {data}  [{time.time() - t:.1f} s]")
+    t = time.time()
+    summary = retarget_store(data, RetargetConfig(lanes=16, window=64, first_chunk=16))
+    print(f"  retarget  {summary}  [{time.time() - t:.1f} s]")
+    store = DatasetStore.open(data)
+    rec = store.clips(stream="robot")[0]
+    human, motion = store.load_human(rec.id), store.load_robot(rec.id)
+    video, figure = out_dir / "retargeted.mp4", out_dir / "retargeted.png"
+    render_motion(motion, video, backend=backend)
+    before_after(human, motion, figure, backend=backend)
+    print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video}, {figure}")
+    return {"retargeted": video, "figure": figure}

@@ -408,7 +408,9 @@ def test_cli_build_synth_end_to_end(tmp_path, capsys):
     d = tmp_path / "ds"
     assert cli.main(["data", "build", str(d), "--source", "synth", "--hours", "0.01", "--quiet"]) == 0
     store = DatasetStore.open(d)
-    n = synth.clips_for_hours(synth.SynthConfig(), 0.01)
+    from jaxschur.dataset.build import synth_clip_count
+
+    n = synth_clip_count(synth.SynthConfig(), 0.01)
     assert len(store) + len(store.rejected()) == n and len(store) > 0
     r = store.clips()[0]
     ref = synth.make_clip(synth.SynthConfig(), int(r.id.rsplit("-", 1)[1]))

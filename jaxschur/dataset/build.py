@@ -63,6 +63,19 @@ class BuildReport:
         return self.frames / S.FPS / 3600
 
 
+def synth_clip_count(cfg, hours: float, probe: int = 64) -> int:
+    """Clips for about `hours` of synthetic motion: hours / the mean duration of the first `probe` clips.
+
+    A count fixed up front (not a running total) keeps the source positional, so a killed build
+    resumes at its position without regenerating what it already stored; the build report gives
+    the exact hours.
+    """
+    from jaxschur.human import synth
+
+    mean = float(np.mean([c.duration for c in synth.iter_clips(cfg, 0, probe)]))
+    return max(1, int(np.ceil(hours * 3600.0 / mean)))
+
+
 def synth_source(cfg=None, hours: float | None = None, clips: int | None = None) -> Source:
     """The procedural synthesiser as a positional source: `hours` of motion (or `clips` clips)."""
     from jaxschur.human import synth
@@ -71,7 +84,7 @@ def synth_source(cfg=None, hours: float | None = None, clips: int | None = None)
     if clips is None:
         if hours is None:
             raise ValueError("synth source needs hours= (or clips=)")
-        clips = synth.clips_for_hours(cfg, hours)
+        clips = synth_clip_count(cfg, hours)
     n = int(clips)
     seed = getattr(cfg, "seed", 0)
 
