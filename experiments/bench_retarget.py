@@ -102,17 +102,22 @@ def main(argv=None) -> None:
     p.add_argument("--lanes", type=int, default=64)
     p.add_argument("--window", type=int, default=64)
     p.add_argument("--mink-frames", type=int, default=600)
+    p.add_argument("--iters", type=int, default=ik.IKConfig.iters)
+    p.add_argument("--w-smooth", type=float, default=ik.IKConfig.w_smooth)
     p.add_argument("--preset", default=None)
     args = p.parse_args(argv)
     targets = human_targets(args.clips)
-    cfg = pipeline.RetargetConfig(lanes=args.lanes, window=args.window)
+    cfg = pipeline.RetargetConfig(ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window)
     ours_fps, _ = pipeline.throughput(targets, cfg)
     ours_q = [q for q, _ in pipeline.solve_targets(targets, cfg)]
     frames = sum(len(t["kpos"]) for t in targets)
     run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
-    run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window)
+    run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window,
+               iters=args.iters, w_smooth=args.w_smooth)  # fmt: skip
     ours_m = metrics(ours_q, targets)
     try:
+        if args.mink_frames <= 0:
+            raise ImportError("mink not asked for (--mink-frames 0)")
         mink_q, mink_fps, used = run_mink(targets, args.mink_frames)
         n = len(used)
         ours_same = metrics(ours_q[:n], used)
@@ -124,9 +129,9 @@ def main(argv=None) -> None:
                    ours_max_penetration_m=round(ours_same["max_penetration_m"], 4), mink_max_penetration_m=round(mink_m["max_penetration_m"], 4),
                    ours_mean_dof_jerk=round(ours_same["mean_dof_jerk"], 1), mink_mean_dof_jerk=round(mink_m["mean_dof_jerk"], 1),
                    note="errors on the clips both solved; mink single thread, daqp, 3 iterations/frame")  # fmt: skip
-    except ImportError:
+    except ImportError as e:
         run.update(ours_mean_err_m=round(ours_m["mean_err_m"], 5), ours_limit_violations=ours_m["limit_violations"],
-                   note="mink not installed: ours only")  # fmt: skip
+                   note=f"ours only: {e}")  # fmt: skip
     run.update(ours_all_clips=ours_m)
     path = results.record_run("bench_retarget.json", run)
     print({k: v for k, v in run.items() if k not in ("versions",)}, "->", path)

@@ -60,9 +60,9 @@ class IKConfig:
     line_search: bool = False  # accept/reject steps on warm-started frames (first frames always do)
     w_pos: float = 1.0  # keypoint positions (metres)
     w_rot: float = 0.2  # pelvis / torso axes (unitless, ~radians)
-    w_heading: float = 0.2  # feet heading
-    w_posture: float = 0.02  # DoF towards the standing pose (radians)
-    w_smooth: float = 0.1  # root position and DoF towards the constant-velocity prediction
+    w_heading: float = 0.05  # feet heading
+    w_posture: float = 0.01  # DoF towards the standing pose (radians)
+    w_smooth: float = 0.03  # root position and DoF towards the constant-velocity prediction
     unreachable_m: float = 0.08  # mean keypoint error above which a frame is flagged
 
 
