@@ -14,7 +14,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first `import mujo
 
 # verb -> (help, issue that builds it)
 _PLANNED = {
-    "video": ("video file -> captioned human clip (pose estimation)", 4),
     "tokenizer": ("train / evaluate the FSQ or VQ motion tokenizer", 6),
     "generate": ("text -> motion tokens -> G1 motion", 7),
     "tracker": ("train the MJX whole-body tracker with Brax PPO", 8),
@@ -101,6 +100,37 @@ def _data_build(args) -> int:
           f" {rep.skipped} already present, in {rep.seconds:.1f} s"
           + ("" if rep.complete else " (source stopped early: see rejected.jsonl)"))  # fmt: skip
     print(f"store now: {info['clips']} clips, {info['hours']:.3f} h, {info['rejected']} rejected")
+    return 0
+
+
+def _video(args) -> int:
+    from pathlib import Path
+
+    from jaxschur.human import video as V
+
+    try:
+        backend = V.MediaPipePose(model_complexity=args.model_complexity)
+    except (ValueError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    items = V.load_video(args.path, backend, V.VideoConfig(focal=args.focal), progress=not args.quiet)
+    clips = [i for i in items if isinstance(i, V.VideoClip)]
+    for r in items:
+        if not isinstance(r, V.VideoClip):
+            print(f"rejected {r.clip_id}: {r.reason}", file=sys.stderr)
+    if not clips:
+        print(f"error: no usable clip in {args.path}", file=sys.stderr)
+        return 1
+    out = Path(args.out)
+    if len(clips) > 1 and out.suffix == ".npz":  # several shots: CLIP.npz, CLIP_1.npz, ...
+        paths = [out] + [out.with_name(f"{out.stem}_{k}.npz") for k in range(1, len(clips))]
+    else:
+        paths = [out] if out.suffix == ".npz" else [out / f"{c.clip.clip_id}.npz" for c in clips]
+    for path, vc in zip(paths, clips):
+        V.save_video_clip(path, vc)
+        cap = vc.clip.captions[0] if vc.clip.captions else "(no caption)"
+        print(f"wrote {path}: {vc.clip.num_frames} frames ({vc.clip.duration:.2f} s), mean visibility "
+              f"{vc.visibility.mean():.2f}: {cap}")  # fmt: skip
     return 0
 
 
@@ -191,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = dsub.add_parser("build", help="add a human source to a store (created if missing; a killed build resumes)")
     b.add_argument("dir")
     b.add_argument("--source", nargs="+", required=True, metavar=("KIND", "PATH"),
-                   help="synth (with --hours), or humanml3d|bvh|joints and a file or folder")  # fmt: skip
+                   help="synth (with --hours), or humanml3d|bvh|joints|video and a file or folder")  # fmt: skip
     b.add_argument("--hours", type=float, default=None, help="synth: hours of motion (a larger value extends the same seed)")
     b.add_argument("--seed", type=int, default=0, help="synth: seed")
     b.add_argument("--infeasible-share", type=float, default=0.1, help="synth: share of clips the robot cannot perform")
@@ -215,6 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("dir")
     _ik_args(dr)
     dr.set_defaults(func=_data_retarget)
+
+    v = sub.add_parser("video", help="video file -> human clip .npz by pose estimation (MediaPipe BlazePose)")
+    v.add_argument("path", help="a video file (any fps, any length)")
+    v.add_argument("--out", required=True, help="CLIP.npz (more shots: CLIP_1.npz, ...), or a folder")
+    v.add_argument("--focal", type=float, default=1.0, help="assumed focal length in units of the larger image side")
+    v.add_argument("--model-complexity", type=int, default=1,
+                   help="BlazePose model; only 1 (full) ships offline, 0 and 2 need a download and are refused")  # fmt: skip
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_video)
 
     rt = sub.add_parser("retarget", help="human clips -> G1 motion files by batched Levenberg-Marquardt IK")
     rt.add_argument("input", help="a human clip .npz (ours, e.g. from `data export`), or a file/folder of --format")

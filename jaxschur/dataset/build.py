@@ -118,7 +118,28 @@ def file_source(kind: str, path, **options) -> Source:
     return Source(kind, key, lambda start: formats.iter_source(kind, path, **opts), describe, path=str(path))
 
 
+def video_source(path, cache=None, progress: bool = False, focal: float = 1.0) -> Source:
+    """A video file or folder of videos through pose estimation (`jaxschur.human.video.iter_videos`).
+
+    cache: folder for each finished video's landmarks, so a killed build re-runs pose estimation only
+    on the videos it had not finished (`build` puts it in the store as `video_cache/`).
+    """
+    from jaxschur.human import video
+
+    path = Path(path).resolve()
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    cfg = video.VideoConfig(focal=float(focal))
+    describe = {"path": str(path), "options": {"focal": cfg.focal, "backend": video.MediaPipePose.name}}
+    key = f"video:{path}" + (f":focal={cfg.focal:g}" if cfg.focal != 1.0 else "")
+    return Source("video", key, lambda start: video.iter_videos(path, cache, progress, cfg=cfg), describe, path=str(path))
+
+
 def make_source(kind: str, path_or_cfg=None, *, hours: float | None = None, **options) -> Source:
+    if kind == "video":
+        if path_or_cfg is None:
+            raise ValueError("source 'video' needs a path")
+        return video_source(path_or_cfg, **options)
     if kind == "synth":
         return synth_source(path_or_cfg, hours=hours, **options)
     if path_or_cfg is None:
@@ -134,10 +155,12 @@ def build(directory, source: str | Source, path_or_cfg=None, *, hours: float | N
           shard_frames: int = DEFAULT_SHARD_FRAMES, progress: bool = False, **options) -> BuildReport:  # fmt: skip
     """Add one source to the store at `directory` (created if missing), resuming a killed run.
 
-    source: a `Source`, or a kind ("synth", "humanml3d", "bvh", "joints") with `path_or_cfg`
+    source: a `Source`, or a kind ("synth", "humanml3d", "bvh", "joints", "video") with `path_or_cfg`
     (a `SynthConfig` or a path) and `hours` / loader options (`joint_map=` for "joints").
     """
     t0 = time.time()
+    if source == "video":
+        options = {"cache": Path(directory) / "video_cache", "progress": progress, **options}
     src = source if isinstance(source, Source) else make_source(source, path_or_cfg, hours=hours, **options)
     with DatasetStore.open(directory, write=True, create=True) as store:
         return _Builder(store, src, shard_frames, progress).run(t0)
