@@ -398,6 +398,12 @@ def test_cli_build_joints_files_end_to_end(tmp_path, capsys):
     assert len(store) == 6 and len(store.rejected()) == 2
     assert {r["id"] for r in store.rejected()} == {"take_nan", "take_junk"}
     np.testing.assert_allclose(store.load_human(store.clips()[2].id).joints, fake_clip(2).joints, atol=1e-6)
+    # joint arrays carry no text: the kinematic captioner describes each clip's stored motion
+    from jaxschur.human.captioner import describe
+
+    for r in store.clips():
+        assert "auto_caption" in r.tags and len(r.captions) == 1 and r.captions[0]
+        assert r.captions[0] == describe(store.load_human(r.id)).caption
     before = _tree_hashes(d)
     assert cli.main(args) == 0  # re-reading the same folder adds nothing
     assert _tree_hashes(d)["clips.jsonl"] == before["clips.jsonl"] and len(DatasetStore.open(d).rejected()) == 2

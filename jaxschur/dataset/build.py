@@ -2,7 +2,8 @@
 
 A `Source` yields `HumanClip`s and `Rejected`s (the synthesiser by index, the file loaders of
 `jaxschur.human.formats` by walking a folder). `build` checks every clip with
-`skeleton.check_clip` (after resampling to the store's fps), buffers the good ones into a shard and
+`skeleton.check_clip` (after resampling to the store's fps), captions clips that have no text with
+the kinematic captioner (tagged `auto_caption`), buffers the good ones into a shard and
 commits the shard when it holds `shard_frames` frames; bad clips, loader rejections, exceptions of a
 source and duplicate ids become lines of rejected.jsonl, committed with the next shard.
 
@@ -265,8 +266,14 @@ class _Builder:
         if reasons:
             self._reject(cid, name, "", "; ".join(reasons))
             return
-        clip = S.HumanClip(joints=joints.astype(np.float32), fps=fps, captions=tuple(str(c) for c in item.captions),
-                           source=name, tags=tuple(str(t) for t in item.tags), clip_id=cid)  # fmt: skip
+        captions = tuple(str(c) for c in item.captions if str(c).strip())
+        tags = tuple(str(t) for t in item.tags)
+        if not captions:  # mocap and video come without text: describe the motion from its joints
+            from jaxschur.human.captioner import describe
+
+            captions = (describe(S.HumanClip(joints=joints.astype(np.float32), fps=fps)).caption,)
+            tags += ("auto_caption",)
+        clip = S.HumanClip(joints=joints.astype(np.float32), fps=fps, captions=captions, source=name, tags=tags, clip_id=cid)
         self.clips.append(clip)
         self.frames += clip.num_frames
 
