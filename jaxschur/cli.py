@@ -7,10 +7,11 @@ Heavy imports happen inside the handlers so `--help` stays fast.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first `import mujoco`
+from jaxschur.gl import configure_mujoco_gl  # noqa: E402
+
+configure_mujoco_gl()  # before the first `import mujoco`
 
 # verb -> (help, issue that builds it)
 _PLANNED = {

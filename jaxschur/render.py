@@ -9,11 +9,12 @@ file that replaces the target only when complete.
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # read by mujoco at import; headless machines have no glfw
+from jaxschur.gl import configure_mujoco_gl  # noqa: E402
+
+configure_mujoco_gl()  # before the first `import mujoco`
 
 from jaxschur.core.io import atomic_write  # noqa: E402
 from jaxschur.robot.keypoints import BONES  # noqa: E402

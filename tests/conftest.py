@@ -3,7 +3,9 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-os.environ.setdefault("MUJOCO_GL", "egl")
+from jaxschur.gl import configure_mujoco_gl  # noqa: E402
+
+configure_mujoco_gl()  # before the first `import mujoco`
 
 import jax  # noqa: E402
 

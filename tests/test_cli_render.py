@@ -74,3 +74,17 @@ def test_scripted_motion_keeps_feet_on_floor():
     stand = keypoints_for(C.stand_qpos()[None])[0][0, ankles, 2].min()
     np.testing.assert_allclose(kpos[:, ankles, 2].min(axis=1), stand, atol=1e-4)
     assert q[:, 2].min() < C.STAND_ROOT_POS[2] - 0.05  # it does squat
+
+
+def test_gl_backend_only_egl_where_libegl_exists(monkeypatch):
+    import ctypes.util
+
+    from jaxschur.gl import configure_mujoco_gl
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
+    assert configure_mujoco_gl() is None  # no libEGL: leave mujoco importable, render falls back
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: "libEGL.so.1")
+    assert configure_mujoco_gl() == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert configure_mujoco_gl() == "osmesa"  # the user's choice wins

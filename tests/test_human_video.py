@@ -9,7 +9,9 @@ a clear rejection (not a crash) for empty, corrupt, truncated and person-less vi
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before the first `import mujoco` (conftest does too)
+from jaxschur.gl import configure_mujoco_gl  # noqa: E402
+
+configure_mujoco_gl()  # before the first `import mujoco`
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
