@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _ik_args(p) -> None:
     p.add_argument("--lanes", type=int, default=64, help="clips solved side by side (GPU: thousands)")
     p.add_argument("--window", type=int, default=64, help="frames per compiled call")
-    p.add_argument("--iters", type=int, default=4, help="LM iterations per frame")
+    p.add_argument("--iters", type=int, default=2, help="LM iterations per frame")
 
 
 def _retarget_config(args):

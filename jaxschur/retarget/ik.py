@@ -54,7 +54,7 @@ ALL_ROT_KEYPOINTS = ("pelvis", "thorax", "left_ankle", "right_ankle", "left_wris
 @dataclasses.dataclass(frozen=True)
 class IKConfig:
     iters_first: int = 40  # first frame, from the standing pose
-    iters: int = 4  # later frames, warm-started from the previous frame
+    iters: int = 2  # later frames, warm-started from the constant-velocity prediction (2 vs 4: same error on synthetic clips)
     rot_keypoints: tuple[str, ...] = HUMAN_ROT_KEYPOINTS  # targets carry kaxes for exactly these
     lam_init: float = 1e-2
     line_search: bool = False  # accept/reject steps on warm-started frames (first frames always do)
