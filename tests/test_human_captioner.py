@@ -138,11 +138,14 @@ class _Server:
                 outer.requests.append((self.path, dict(self.headers), json.loads(self.rfile.read(n))))
                 time.sleep(delay)
                 data = body if isinstance(body, bytes) else json.dumps(body).encode()
-                self.send_response(status)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(data)))
-                self.end_headers()
-                self.wfile.write(data)
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):  # the timeout test's client has gone
+                    pass
 
             def log_message(self, *args):
                 pass
