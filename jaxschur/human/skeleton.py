@@ -112,15 +112,9 @@ def check_clip(joints: np.ndarray, fps: float) -> list[str]:
 
 def resample(joints: np.ndarray, fps: float, target_fps: float = FPS) -> np.ndarray:
     """Linear resampling along time: (T, ..., 3) at `fps` -> (T', ..., 3) at `target_fps`."""
-    if abs(fps - target_fps) < 1e-9:
-        return joints
-    T = joints.shape[0]
-    n = max(1, int(round((T - 1) * target_fps / fps)) + 1)
-    t = np.clip(np.arange(n) * fps / target_fps, 0, T - 1)
-    i0 = np.floor(t).astype(int)
-    i1 = np.minimum(i0 + 1, T - 1)
-    w = (t - i0).reshape((n,) + (1,) * (joints.ndim - 1))
-    return ((1 - w) * joints[i0] + w * joints[i1]).astype(joints.dtype)
+    from jaxschur.core.timeseries import resample_linear
+
+    return resample_linear(joints, fps, target_fps)
 
 
 def clip_to_arrays(clip: HumanClip) -> dict[str, np.ndarray]:

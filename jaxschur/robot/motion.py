@@ -255,16 +255,10 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
 def resample(motion: Motion, fps: float) -> Motion:
     """Resample to a new frame rate: linear for positions and angles, normalised lerp (nlerp) on the
     sign-aligned root quaternions, keypoints recomputed by FK."""
+    from jaxschur.core.timeseries import resample_linear
+
     if abs(fps - motion.fps) < 1e-9:
         return motion
-    T = motion.num_frames
-    n = max(1, int(round((T - 1) * fps / motion.fps)) + 1)
-    t_new = np.arange(n) / fps * motion.fps  # in source frame units
-    t_new = np.clip(t_new, 0, T - 1)
-    i0 = np.floor(t_new).astype(int)
-    i1 = np.minimum(i0 + 1, T - 1)
-    w = (t_new - i0)[:, None]
     q = motion.qpos.astype(np.float64)
     q[:, 3:7] = R.quat_continuous(q[:, 3:7])
-    out = (1 - w) * q[i0] + w * q[i1]
-    return Motion.from_qpos(out, fps=fps, text=motion.text)
+    return Motion.from_qpos(resample_linear(q, motion.fps, fps), fps=fps, text=motion.text)
