@@ -1,6 +1,6 @@
 """The README's retargeting figure: a synthetic human clip above its retargeted G1, four instants.
 
-Command:   python -m experiments.figure_retarget [--index 3] [--out results/retarget_before_after.png]
+Command:   python -m experiments.figure_retarget [--index 0] [--out results/retarget_before_after.png]
 Runtime:   ~1 min on the 2-core CPU (IK compile dominates); seconds on a GPU.
 Expected:  the G1 (bottom row, MuJoCo render or stick figure without GL) follows the human's
            (top row) pose and heading, feet on the floor.
@@ -17,7 +17,7 @@ from jaxschur.retarget.pipeline import RetargetConfig, retarget_clip
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--index", type=int, default=3, help="synthetic clip index (seed 0, feasible clips)")
+    p.add_argument("--index", type=int, default=0, help="synthetic clip index (seed 0, feasible clips)")
     p.add_argument("--out", default="results/retarget_before_after.png")
     args = p.parse_args(argv)
     clip = synth.make_clip(synth.SynthConfig(seed=0, infeasible_share=0.0), args.index)

@@ -71,18 +71,20 @@ def _project(points: np.ndarray, eye: np.ndarray, target: np.ndarray, width: int
 _AZ, _EL, _DIST = 150.0, 15.0, 3.2  # the camera both renderers use, following the pelvis
 
 
-def _camera(root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    target = np.array([root[0], root[1], 0.75])
+def _camera(root: np.ndarray, look_z: float = 0.75) -> tuple[np.ndarray, np.ndarray]:
+    target = np.array([root[0], root[1], look_z])
     az, el = np.radians(_AZ), np.radians(_EL)
     offset = _DIST * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
     return target + offset, target
 
 
-def draw_stick(points: np.ndarray, bones, names, root: np.ndarray, width: int, height: int, label: str = "") -> np.ndarray:
-    """One RGB image of a stick figure (points (M, 3), bones as index pairs) on a floor grid."""
+def draw_stick(points: np.ndarray, bones, names, root: np.ndarray, width: int, height: int, label: str = "",
+               look_z: float = 0.75) -> np.ndarray:  # fmt: skip
+    """One RGB image of a stick figure (points (M, 3), bones as index pairs) on a floor grid;
+    the camera looks at (root x, root y, look_z)."""
     import cv2
 
-    eye, target = _camera(root)
+    eye, target = _camera(root, look_z)
     img = np.full((height, width, 3), 235, np.uint8)
     cx, cy = np.round(root[0] * 2) / 2, np.round(root[1] * 2) / 2
     for g in np.arange(-3.0, 3.01, 0.5):  # floor grid around the figure
@@ -163,7 +165,10 @@ def before_after(human, motion: Motion, out, *, frames: int = 4, size: tuple[int
                 raise
     if robot is None:
         robot = list(_stick_frames(sub, w, h))
-    top = [draw_stick(human.joints[t], S.BONES, S.JOINT_NAMES, human.joints[t, 0], w, h, f"human {t / human.fps:.1f}s") for t in ts]
+    # the camera aims at the same fraction of body height as for the robot (0.75 m of a 1.3 m G1)
+    look_z = 0.75 / 1.3 * S.estimate_height(human.joints)
+    top = [draw_stick(human.joints[t], S.BONES, S.JOINT_NAMES, human.joints[t, 0], w, h, f"human {t / human.fps:.1f}s", look_z)
+           for t in ts]  # fmt: skip
     grid = np.concatenate([np.concatenate(top, axis=1), np.concatenate(robot, axis=1)], axis=0)
     atomic_write(out, lambda tmp: cv2.imwrite(tmp, np.ascontiguousarray(grid[..., ::-1])), suffix=".png")
     return used
