@@ -29,7 +29,7 @@ import jax.numpy as jnp
 def init_vq_state(key, codebook_size: int, code_dim: int) -> dict:
     """Fresh EMA state; the codebook starts N(0, 1) and is replaced by batch vectors at the first train step."""
     cb = jax.random.normal(key, (codebook_size, code_dim), jnp.float32)
-    return {"codebook": cb, "cluster_size": jnp.ones((codebook_size,), jnp.float32), "embed_sum": cb,
+    return {"codebook": cb, "cluster_size": jnp.ones((codebook_size,), jnp.float32), "embed_sum": jnp.array(cb, copy=True),
             "unused": jnp.zeros((codebook_size,), jnp.int32), "initialised": jnp.zeros((), jnp.bool_)}
 
 

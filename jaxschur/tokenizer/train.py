@@ -1,0 +1,207 @@
+"""Training loop of the motion tokenizer: jitted data-parallel step, resumable Python loop.
+
+State is a dict pytree {"params", "qstate", "opt"}. One code path for 1 CPU or N devices: a 1-D mesh
+over the local devices with axis "data"; batches are sharded along their batch axis
+(NamedSharding(mesh, P("data"))), the state is replicated (P()), and XLA inserts the gradient
+all-reduce. Per-step randomness is jax.random.fold_in(train_key, step), and the data of step s is
+WindowSampler.batch_at(s), so a run resumed from a checkpoint at step s continues exactly.
+
+Checkpoint layout (jaxschur.core.ckpt, one directory per step, out_dir/step_XXXXXXXX):
+  params.safetensors    {"params": model params, "qstate": quantiser state} -- qstate is {} for FSQ
+                        (contributes no keys) and the VQ EMA codebook state for VQ
+  opt_state.safetensors the optimiser state (AdamW moments + count)
+  config.json           the TrainConfig, step, and extra {"data_step": step}
+Load for inference with `load_tokenizer(ckpt_dir, cfg)` -> (params, qstate).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig, init_tokenizer, tokenizer_loss
+from jaxschur.tokenizer.data import FrameSet, WindowSampler, eval_windows
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Tokenizer training run. log/eval/ckpt_every <= 0 disables that periodic action
+    (a final checkpoint is always written)."""
+    steps: int = 10_000
+    batch: int = 32
+    window: int = 64
+    seed: int = 0
+    log_every: int = 100
+    eval_every: int = 1000
+    ckpt_every: int = 1000
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    model: TokenizerConfig = dataclasses.field(default_factory=lambda: PRESETS["small"])
+
+
+# --------------------------------------------------------------------------------- keys, mesh
+
+
+def root_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """(init_key, train_key) derived from the seed; step s uses fold_in(train_key, s)."""
+    k_init, k_train = jax.random.split(jax.random.key(seed))
+    return k_init, k_train
+
+
+def make_mesh(devices=None) -> Mesh:
+    """1-D mesh with axis "data" over `devices` (default: all local devices)."""
+    devices = jax.local_devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def replicate(tree, mesh: Mesh):
+    """Place every leaf, replicated, on the mesh. Leaves go through distinct host copies first: the
+    state is donated to the step, and a tree with two leaves sharing one buffer (vq.init_vq_state's
+    embed_sum is its codebook) would be donated twice (an error on 1 device, a crash on several)."""
+    host = jax.tree_util.tree_map(lambda a: np.array(a, copy=True), jax.device_get(tree))
+    return jax.device_put(host, NamedSharding(mesh, P()))
+
+
+def shard_batch(x, mesh: Mesh) -> jax.Array:
+    n = mesh.devices.size
+    assert x.shape[0] % n == 0, (f"batch size {x.shape[0]} must be divisible by the number of devices "
+                                 f"in the mesh ({n})")
+    return jax.device_put(x, NamedSharding(mesh, P("data")))
+
+
+# --------------------------------------------------------------------------------- state, step
+
+
+def init_state(cfg: TrainConfig) -> dict:
+    """Fresh {"params", "qstate", "opt"} from cfg.seed (host/default-device arrays)."""
+    k_init, _ = root_keys(cfg.seed)
+    params, qstate = init_tokenizer(k_init, cfg.model)
+    opt_init, _ = make_optimizer(cfg.optim)
+    return {"params": params, "qstate": qstate, "opt": opt_init(params)}
+
+
+def make_train_step(cfg: TrainConfig) -> Callable:
+    """step_fn(state, batch (B, window, E), key) -> (state, metrics). Jit it by the caller:
+    jax.jit(make_train_step(cfg), donate_argnums=0). metrics: loss, recon, recon_l1, usage,
+    perplexity, commit_loss (+ n_reset for VQ), grad_norm, lr -- scalar arrays."""
+    _, opt_update = make_optimizer(cfg.optim)
+    grad_fn = jax.value_and_grad(tokenizer_loss, has_aux=True)
+    model = cfg.model
+
+    def step_fn(state, batch, key):
+        (loss, (aux, qstate)), grads = grad_fn(state["params"], state["qstate"], model, batch, key, True)
+        params, opt, stats = opt_update(grads, state["opt"], state["params"])
+        metrics = {k: jnp.asarray(v, jnp.float32) for k, v in aux.items()}
+        metrics.update(loss=loss, **stats)
+        return {"params": params, "qstate": qstate, "opt": opt}, metrics
+
+    return step_fn
+
+
+def make_eval_fn(cfg: TrainConfig) -> Callable:
+    """eval_fn(params, qstate, x) -> aux of tokenizer_loss with train=False (no EMA update)."""
+    def eval_fn(params, qstate, x):
+        _, (aux, _) = tokenizer_loss(params, qstate, cfg.model, x, None, False)
+        return aux
+    return jax.jit(eval_fn)
+
+
+def evaluate(cfg: TrainConfig, state: dict, test_set: FrameSet, eval_fn=None, max_windows: int = 4096) -> dict:
+    """Mean eval metrics over the test set's non-overlapping windows (weighted by window count)."""
+    eval_fn = eval_fn or make_eval_fn(cfg)
+    windows, _ = eval_windows(test_set, cfg.window)
+    windows = windows[:max_windows]
+    if windows.shape[0] == 0:
+        return {}
+    sums, n = {}, 0
+    for i in range(0, windows.shape[0], cfg.batch):
+        x = windows[i:i + cfg.batch]
+        aux = jax.device_get(eval_fn(state["params"], state["qstate"], jnp.asarray(x)))
+        for k, v in aux.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * x.shape[0]
+        n += x.shape[0]
+    return {f"eval_{k}": v / n for k, v in sums.items()}
+
+
+# --------------------------------------------------------------------------------- checkpoints
+
+
+def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int) -> str:
+    host = jax.device_get(state)
+    return save_checkpoint(step_dir(out_dir, step), {"params": host["params"], "qstate": host["qstate"]},
+                           config=cfg, step=step, opt_state=host["opt"], extra_state={"data_step": int(step)})
+
+
+def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
+    """Restore {"params", "qstate", "opt"} shaped like `like`; returns (state (numpy), step)."""
+    tmpl = {"params": like["params"], "qstate": like["qstate"]}
+    tree, meta = load_checkpoint(ckpt_dir, like=tmpl, opt_like=like["opt"])
+    if meta["opt_state"] is None:
+        raise ValueError(f"{ckpt_dir} has no optimiser state; cannot resume training from it")
+    return {"params": tree["params"], "qstate": tree["qstate"], "opt": meta["opt_state"]}, int(meta["step"])
+
+
+def load_tokenizer(ckpt_dir: str, cfg: TokenizerConfig) -> tuple[dict, dict]:
+    """(params, qstate) of a training checkpoint, for inference."""
+    like_p, like_q = jax.eval_shape(lambda: init_tokenizer(jax.random.key(0), cfg))
+    tree, _ = load_checkpoint(ckpt_dir, like={"params": like_p, "qstate": like_q})
+    return tree["params"], tree["qstate"]
+
+
+# --------------------------------------------------------------------------------- loop
+
+
+def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSet | None = None,
+          resume: bool = True, *, mesh: Mesh | None = None, log_fn: Callable[[int, dict], None] | None = None
+          ) -> dict:
+    """Train to cfg.steps; returns the final state (replicated device arrays).
+
+    resume: continue from latest_checkpoint(out_dir) if there is one (params, qstate, opt, step;
+    the data position is the step). mesh: defaults to make_mesh() over all local devices.
+    log_fn(step, metrics dict of floats) is called every log_every steps and after each eval
+    (default: logging.info).
+    """
+    mesh = make_mesh() if mesh is None else mesh
+    n_dev = mesh.devices.size
+    assert cfg.batch % n_dev == 0, f"batch {cfg.batch} must be divisible by the device count {n_dev}"
+    log_fn = log_fn or (lambda s, m: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in m.items())))
+    sampler = WindowSampler(train_set, cfg.window, cfg.batch, cfg.seed)
+    _, k_train = root_keys(cfg.seed)
+
+    state, start = init_state(cfg), 0
+    ckpt = latest_checkpoint(out_dir) if resume else None
+    if ckpt is not None:
+        state, start = load_state(ckpt, state)
+        log.info("resumed from %s at step %d", ckpt, start)
+    state = replicate(state, mesh)
+
+    step_fn = jax.jit(make_train_step(cfg), donate_argnums=0)
+    eval_fn = make_eval_fn(cfg) if test_set is not None else None
+    t0, last_saved = time.perf_counter(), start
+    for step in range(start, cfg.steps):
+        batch = shard_batch(sampler.batch_at(step), mesh)
+        key = jax.random.fold_in(k_train, step)
+        state, metrics = step_fn(state, batch, key)
+        done = step + 1
+        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
+            log_fn(done, m)
+        if eval_fn is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
+            log_fn(done, evaluate(cfg, state, test_set, eval_fn))
+        if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
+            save_state(out_dir, cfg, state, done)
+            last_saved = done
+    if last_saved != cfg.steps and cfg.steps > start:
+        save_state(out_dir, cfg, state, cfg.steps)
+    return state
