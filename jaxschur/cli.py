@@ -15,7 +15,6 @@ configure_mujoco_gl()  # before the first `import mujoco`
 
 # verb -> (help, issue that builds it)
 _PLANNED = {
-    "tokenizer": ("train / evaluate the FSQ or VQ motion tokenizer", 6),
     "generate": ("text -> motion tokens -> G1 motion", 7),
     "tracker": ("train the MJX whole-body tracker with Brax PPO", 8),
     "curate": ("replay every clip with the tracker, drop failures", 8),
@@ -263,6 +262,11 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--out", required=True, help="OUT.npz for one clip, or a folder")
     _ik_args(rt)
     rt.set_defaults(func=_retarget)
+
+    from jaxschur.tokenizer import cli as tokenizer_cli  # argparse only at import time
+
+    tokenizer_cli.add_parser(sub)
+    sub.choices["tokenizer"].set_defaults(func=tokenizer_cli.run)
 
     for verb, (text, issue) in _PLANNED.items():
         s = sub.add_parser(verb, help=f"{text} [not built yet: issue #{issue}]", add_help=False)

@@ -41,8 +41,9 @@ def test_bad_file_gives_error_exit(tmp_path, capsys):
 
 
 def test_planned_verb_says_not_built(capsys):
-    assert cli.main(["tokenizer", "train"]) == 2
-    assert "issue #6" in capsys.readouterr().err
+    verb, issue = next(iter(cli._PLANNED.items()))
+    assert cli.main([verb, "x"]) == 2
+    assert f"issue #{issue[1]}" in capsys.readouterr().err
 
 
 def _frames(path):

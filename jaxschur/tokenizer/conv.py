@@ -42,6 +42,7 @@ class TokenizerConfig:
     dead_threshold: float = 1.0   # EMA count below which a vq code is reset (T2M-GPT)
     dead_steps: int = 100         # ... or unused for this many training steps
     recon: str = "smooth_l1"      # "smooth_l1" (T2M-GPT, beta 1) | "l1"
+    compute_dtype: str = "float32"  # encoder/decoder activations and matmuls: "float32" | "bfloat16"
 
     @property
     def latent(self) -> int:
@@ -213,20 +214,34 @@ def indices_to_latent(params: dict, qstate: dict, cfg: TokenizerConfig, indices:
 def tokens_to_motion(params: dict, qstate: dict, cfg: TokenizerConfig, indices: jax.Array) -> jax.Array:
     """indices (B, S) int -> motion (B, S * 2^down, E)."""
     assert indices.ndim == 2, indices.shape
-    return decode(params, cfg, indices_to_latent(params, qstate, cfg, indices))
+    zq = indices_to_latent(params, qstate, cfg, indices).astype(compute_dtype(cfg))
+    return decode(params, cfg, zq).astype(jnp.float32)
 
 
 def motion_to_tokens(params: dict, qstate: dict, cfg: TokenizerConfig, x: jax.Array) -> jax.Array:
     """x (B, T, E) -> indices (B, T / 2^down) (inference: no EMA update)."""
-    _, indices, _, _ = quantize(params, qstate, cfg, encode(params, cfg, x))
+    z = encode(params, cfg, x.astype(compute_dtype(cfg))).astype(jnp.float32)
+    _, indices, _, _ = quantize(params, qstate, cfg, z)
     return indices
+
+
+def compute_dtype(cfg: TokenizerConfig):
+    if cfg.compute_dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {cfg.compute_dtype!r}")
+    return jnp.dtype(cfg.compute_dtype)
 
 
 def apply(params: dict, qstate: dict, cfg: TokenizerConfig, x: jax.Array, key=None, train: bool = False
           ) -> tuple[jax.Array, jax.Array, dict, dict]:
-    """x (B, T, E) -> (recon (B, T, E), indices (B, S), aux, new_qstate)."""
-    zq, indices, aux, qstate = quantize(params, qstate, cfg, encode(params, cfg, x), key=key, train=train)
-    return decode(params, cfg, zq), indices, aux, qstate
+    """x (B, T, E) -> (recon (B, T, E) float32, indices (B, S), aux, new_qstate).
+
+    The convolutions run in cfg.compute_dtype (parameters stay float32 and are cast per use); the
+    bottleneck (projection, bounding, rounding, codebook distances) always runs in float32.
+    """
+    dt = compute_dtype(cfg)
+    z = encode(params, cfg, x.astype(dt)).astype(jnp.float32)
+    zq, indices, aux, qstate = quantize(params, qstate, cfg, z, key=key, train=train)
+    return decode(params, cfg, zq.astype(dt)).astype(jnp.float32), indices, aux, qstate
 
 
 def _smooth_l1(d: jax.Array, beta: float = 1.0) -> jax.Array:

@@ -162,14 +162,15 @@ def load_tokenizer(ckpt_dir: str, cfg: TokenizerConfig) -> tuple[dict, dict]:
 
 
 def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSet | None = None,
-          resume: bool = True, *, mesh: Mesh | None = None, log_fn: Callable[[int, dict], None] | None = None
-          ) -> dict:
+          resume: bool = True, *, mesh: Mesh | None = None, log_fn: Callable[[int, dict], None] | None = None,
+          eval_fn: Callable[[dict], dict] | None = None) -> dict:
     """Train to cfg.steps; returns the final state (replicated device arrays).
 
     resume: continue from latest_checkpoint(out_dir) if there is one (params, qstate, opt, step;
     the data position is the step). mesh: defaults to make_mesh() over all local devices.
     log_fn(step, metrics dict of floats) is called every log_every steps and after each eval
-    (default: logging.info).
+    (default: logging.info). eval_fn(state) -> metrics dict runs every eval_every steps (default
+    with a test_set: the loss terms of `evaluate`; run.train_run passes MPJPE/MPKPE/L1/usage).
     """
     mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
@@ -186,7 +187,9 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     state = replicate(state, mesh)
 
     step_fn = jax.jit(make_train_step(cfg), donate_argnums=0)
-    eval_fn = make_eval_fn(cfg) if test_set is not None else None
+    if eval_fn is None and test_set is not None:
+        loss_eval = make_eval_fn(cfg)
+        eval_fn = lambda st: evaluate(cfg, st, test_set, loss_eval)  # noqa: E731
     t0, last_saved = time.perf_counter(), start
     for step in range(start, cfg.steps):
         batch = shard_batch(sampler.batch_at(step), mesh)
@@ -198,7 +201,7 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
             m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
             log_fn(done, m)
         if eval_fn is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
-            log_fn(done, evaluate(cfg, state, test_set, eval_fn))
+            log_fn(done, eval_fn(state))
         if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
             save_state(out_dir, cfg, state, done)
             last_saved = done

@@ -1,0 +1,281 @@
+"""A tokenizer run directory: train from a dataset store, load for inference, evaluate, encode, decode.
+
+Layout of a run directory (what `python -m jaxschur tokenizer train --out RUN` writes):
+  RUN/run.json            {"train": TrainConfig as a dict, "layout": "full"|"naive", "data": {...}}
+  RUN/normalizer.npz      mean, std of the training frames (the model sees normalised frames)
+  RUN/step_XXXXXXXX/      checkpoints (train.py); the highest complete one is used by default
+  RUN/log.jsonl           one JSON object per logged step / eval
+  RUN/metrics.json        test-split metrics of the final checkpoint
+
+`Tokenizer.load(RUN)` gives the model and the frame conventions together, so encode/decode need no
+other arguments: motion (T frames, any length) -> S = ceil(T / stride) token indices, and back.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxschur.core.config import from_dict, to_dict
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
+from jaxschur.core.io import atomic_write, atomic_write_text
+from jaxschur.robot.representation import FrameLayout, Normalizer, unpack
+from jaxschur.tokenizer import conv
+from jaxschur.tokenizer import metrics as M
+from jaxschur.tokenizer.data import FrameSet, as_layout, eval_windows, motion_frames
+
+log = logging.getLogger(__name__)
+
+RUN_FILE = "run.json"
+NORMALIZER_FILE = "normalizer.npz"
+LOG_FILE = "log.jsonl"
+METRICS_FILE = "metrics.json"
+
+
+def resolve_precision(precision: str) -> str:
+    """"auto" -> "bfloat16" on GPU/TPU, "float32" on CPU; "fp32"/"bf16" aliases accepted."""
+    alias = {"fp32": "float32", "float32": "float32", "bf16": "bfloat16", "bfloat16": "bfloat16"}
+    if precision == "auto":
+        return "float32" if jax.default_backend() == "cpu" else "bfloat16"
+    if precision not in alias:
+        raise ValueError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    return alias[precision]
+
+
+# ------------------------------------------------------------------------------------ the model
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Tokenizer:
+    """A trained tokenizer with its frame conventions (layout, normaliser)."""
+
+    cfg: conv.TokenizerConfig
+    params: dict
+    qstate: dict
+    normalizer: Normalizer
+    layout: FrameLayout
+    step: int = 0
+    path: str = ""
+
+    @classmethod
+    def load(cls, run_or_ckpt, step: int | None = None, precision: str | None = None) -> Tokenizer:
+        """From a run directory (its latest checkpoint, or `step`) or one step_XXXXXXXX directory."""
+        from jaxschur.tokenizer.train import TrainConfig, load_tokenizer
+
+        run_dir, ckpt = _locate(Path(run_or_ckpt), step)
+        meta = json.loads((run_dir / RUN_FILE).read_text())
+        tcfg = from_dict(TrainConfig, meta["train"])
+        model = tcfg.model if precision is None else dataclasses.replace(tcfg.model, compute_dtype=resolve_precision(precision))
+        params, qstate = load_tokenizer(str(ckpt), model)
+        with np.load(run_dir / NORMALIZER_FILE) as z:
+            normalizer = Normalizer.from_arrays({k: z[k] for k in z.files})
+        _, info = load_checkpoint(str(ckpt))
+        return cls(model, jax.device_put(params), jax.device_put(qstate), normalizer, as_layout(meta["layout"]),
+                   int(info["step"]), str(ckpt))
+
+    @property
+    def num_codes(self) -> int:
+        return conv.num_codes(self.cfg)
+
+    @property
+    def stride(self) -> int:
+        return self.cfg.stride
+
+    # -- frames <-> tokens (un-normalised frames in, un-normalised frames out)
+
+    def encode_frames(self, frames) -> np.ndarray:
+        """frames (T, E) -> indices (ceil(T / stride),) int32. The tail is padded by repeating the last frame."""
+        frames = np.asarray(frames, np.float32)
+        assert frames.ndim == 2 and frames.shape[1] == self.layout.dim, (frames.shape, self.layout.dim)
+        T = frames.shape[0]
+        S = -(-T // self.stride)
+        pad = _bucket(S) * self.stride - T  # bucketed lengths: few compilations over a dataset
+        x = np.concatenate([frames, np.repeat(frames[-1:], pad, axis=0)])
+        x = np.asarray(self.normalizer.normalize(x), np.float32)[None]
+        return np.asarray(_encode_fn(self.cfg)(self.params, self.qstate, jnp.asarray(x)))[0, :S].astype(np.int32)
+
+    def decode_frames(self, indices) -> np.ndarray:
+        """indices (S,) -> frames (S * stride, E), un-normalised."""
+        idx = np.asarray(indices).reshape(-1).astype(np.int32)
+        if idx.size == 0:
+            raise ValueError("no tokens to decode")
+        if idx.min() < 0 or idx.max() >= self.num_codes:
+            raise ValueError(f"token indices span [{idx.min()}, {idx.max()}], outside the codebook [0, {self.num_codes})")
+        S = idx.size
+        padded = np.concatenate([idx, np.repeat(idx[-1:], _bucket(S) - S)])[None]
+        x = np.asarray(_decode_fn(self.cfg)(self.params, self.qstate, jnp.asarray(padded)))[0, : S * self.stride]
+        return np.asarray(self.normalizer.denormalize(x), np.float32)
+
+    def encode_motion(self, motion) -> np.ndarray:
+        return self.encode_frames(motion_frames(motion, self.layout))
+
+    def decode_motion(self, indices, fps: float = 30.0, text=()):
+        """indices (S,) -> robot Motion: root + DoF from the decoded frame (DoF clipped to the joint
+        limits), keypoints recomputed by FK so the file is self-consistent."""
+        return frames_to_motion(self.decode_frames(indices), self.layout, fps, text)
+
+
+def frames_to_motion(frames, layout: FrameLayout, fps: float = 30.0, text=()):
+    """Un-normalised frames (T, E) -> Motion (keypoints by FK of the root + clipped DoF)."""
+    from jaxschur.robot import constants as C
+    from jaxschur.robot.motion import Motion
+
+    parts = {k: np.asarray(v) for k, v in unpack(jnp.asarray(frames), layout).items()}
+    dof = np.clip(parts["dof"], C.JOINT_LIMITS[:, 0], C.JOINT_LIMITS[:, 1])
+    qpos = np.concatenate([parts["root_pos"], parts["root_quat"], dof], axis=-1)
+    return Motion.from_qpos(qpos, fps=fps, text=text)
+
+
+def _bucket(n: int) -> int:
+    """Round a token count up to a multiple of 16 (or the next power of two below 16)."""
+    return 1 << max(n - 1, 0).bit_length() if n < 16 else -(-n // 16) * 16
+
+
+@functools.cache
+def _encode_fn(cfg):
+    return jax.jit(lambda p, q, x: conv.motion_to_tokens(p, q, cfg, x))
+
+
+@functools.cache
+def _decode_fn(cfg):
+    return jax.jit(lambda p, q, i: conv.tokens_to_motion(p, q, cfg, i))
+
+
+@functools.cache
+def _recon_fn(cfg):
+    def f(p, q, x):
+        recon, indices, _, _ = conv.apply(p, q, cfg, x)
+        return recon, indices
+    return jax.jit(f)
+
+
+def _locate(path: Path, step: int | None) -> tuple[Path, Path]:
+    if (path / RUN_FILE).exists():
+        run_dir = path
+        if step is not None:
+            ckpt = path / f"step_{int(step):08d}"
+        else:
+            latest = latest_checkpoint(str(path))
+            if latest is None:
+                raise FileNotFoundError(f"{path}: a tokenizer run with no complete checkpoint yet")
+            ckpt = Path(latest)
+    elif (path.parent / RUN_FILE).exists():
+        run_dir, ckpt = path.parent, path
+    else:
+        raise FileNotFoundError(f"{path}: not a tokenizer run directory (no {RUN_FILE}) nor one of its checkpoints")
+    if not (ckpt / "config.json").exists():
+        raise FileNotFoundError(f"{ckpt}: no complete checkpoint there")
+    return run_dir, ckpt
+
+
+# ------------------------------------------------------------------------------------ evaluation
+
+
+def reconstruct_windows(cfg, params, qstate, windows, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised windows (N, T, E) -> (reconstructions (N, T, E), indices (N, S)), in fixed-size batches."""
+    fn = _recon_fn(cfg)
+    N = windows.shape[0]
+    recons, idx = [], []
+    for i in range(0, N, batch):
+        x = windows[i:i + batch]
+        n = x.shape[0]
+        if n < batch:  # pad to the compiled shape
+            x = np.concatenate([x, np.repeat(x[-1:], batch - n, axis=0)])
+        r, k = jax.device_get(fn(params, qstate, jnp.asarray(x)))
+        recons.append(np.asarray(r)[:n])
+        idx.append(np.asarray(k)[:n])
+    return np.concatenate(recons), np.concatenate(idx)
+
+
+def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, batch: int = 64,
+                   max_windows: int | None = None) -> dict:
+    """Paper Sec. V-B metrics over the split's non-overlapping windows.
+
+    Returns {"mpjpe", "mpkpe" (m), "l1", "usage" (share of the real code count), "perplexity",
+    "windows", "frames"}.
+    """
+    windows, _ = eval_windows(frameset, window)
+    if max_windows is not None:
+        windows = windows[:max_windows]
+    if windows.shape[0] == 0:
+        raise ValueError(f"split {frameset.split!r} has no clip of at least {window} frames")
+    recon, indices = reconstruct_windows(cfg, params, qstate, windows, batch)
+    out = M.evaluate_reconstruction(windows, recon, frameset.normalizer, frameset.layout)
+    n = conv.num_codes(cfg)
+    out.update(usage=M.usage(indices, n), perplexity=M.perplexity(indices, n), codebook=n,
+               windows=int(windows.shape[0]), frames=int(windows.shape[0] * window))
+    return out
+
+
+# ------------------------------------------------------------------------------------ training
+
+
+def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) -> None:
+    """run.json + normalizer.npz; an existing run must have the same config (resume) or it is an error."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"train": to_dict(tcfg), "layout": as_layout(layout).name, "data": data}
+    run_file = out / RUN_FILE
+    if run_file.exists():
+        old = json.loads(run_file.read_text())
+        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
+            raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
+        return
+    def write_norm(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **normalizer.to_arrays())
+    atomic_write(out / NORMALIZER_FILE, write_norm)
+    atomic_write_text(run_file, json.dumps(meta, indent=2))
+
+
+def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
+              eval_windows_max: int = 2048, resume: bool = True) -> dict:
+    """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
+    on test_set and write metrics.json. Returns the final metrics (empty without a test set)."""
+    from jaxschur.tokenizer import train as T
+
+    write_run_file(out_dir, tcfg, train_set.layout, data or {}, train_set.normalizer)
+    log_path = Path(out_dir) / LOG_FILE
+
+    def log_fn(step, m):
+        line = json.dumps({"step": step, **{k: float(v) for k, v in m.items()}})
+        with open(log_path, "a") as f:
+            f.write(line + "\n")
+        log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in m.items()))
+
+    eval_fn = None
+    if test_set is not None:
+        def eval_fn(state):
+            m = evaluate_split(tcfg.model, state["params"], state["qstate"], test_set, tcfg.window,
+                               max_windows=eval_windows_max)
+            return {f"eval_{k}": v for k, v in m.items()}
+    state = T.train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn)
+    if test_set is None:
+        return {}
+    metrics = evaluate_split(tcfg.model, state["params"], state["qstate"], test_set, tcfg.window)
+    metrics["steps"] = tcfg.steps
+    atomic_write_text(Path(out_dir) / METRICS_FILE, json.dumps(metrics, indent=2))
+    return metrics
+
+
+def framesets_from_store(store, layout="full", fraction: float | None = None, test_split: str = "test"
+                         ) -> tuple[FrameSet, FrameSet | None]:
+    """(train, test) FrameSets of a store's robot stream; test uses the train normaliser (None if empty)."""
+    train = FrameSet.from_store(store, "train", fraction=fraction, layout=layout)
+    try:
+        test = FrameSet.from_store(store, test_split, layout=layout, normalizer=train.normalizer)
+    except ValueError as e:
+        log.warning("no %s split to evaluate on: %s", test_split, e)
+        test = None
+    return train, test
+
+
+def checkpoint_steps(run_dir) -> list[int]:
+    return sorted(int(n[5:]) for n in os.listdir(run_dir) if n.startswith("step_") and n[5:].isdigit())
