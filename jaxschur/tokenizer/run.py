@@ -260,7 +260,7 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
     if test_set is None:
         return {}
     metrics = evaluate_split(tcfg.model, state["params"], state["qstate"], test_set, tcfg.window)
-    metrics["steps"] = tcfg.steps
+    metrics.update(steps=tcfg.steps, train_clips=train_set.num_clips, train_frames=train_set.num_frames)
     atomic_write_text(Path(out_dir) / METRICS_FILE, json.dumps(metrics, indent=2))
     return metrics
 

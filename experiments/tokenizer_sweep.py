@@ -1,0 +1,249 @@
+"""Paper Fig. 3 and Table I for the tokenizer: FSQ vs VQ-VAE over codebook sizes, and the ablations.
+
+Command:   python -m experiments.tokenizer_sweep --data STORE --out RUNS [--which sweep|ablation|both]
+           [--preset small] [--steps 3000] [--batch 256] [--time-budget 540] [--set KEY=VALUE ...]
+           python -m experiments.tokenizer_sweep --plot-only      (PNGs from the committed JSON)
+Runtime:   one cell of the default sweep (small preset, 3000 steps of 256 x 64 frames) takes about a
+           minute on one H100; all 10 sweep cells + 3 ablation cells ~15 min. `--time-budget` stops
+           starting new cells after that many seconds, so a 10-minute GPU job does what fits and the
+           next job goes on (finished cells are skipped, an interrupted one resumes from its checkpoint).
+Expected:  the paper's shape: FSQ's codebook usage stays high as the codebook grows while VQ's
+           collapses; FSQ's reconstruction improves with size; the full 137-d representation beats
+           root + DoF, and 20% of the data is worse than all of it.
+Writes:    results/tokenizer_sweep.json (rows: quantizer, codebook, mpjpe, mpkpe, l1, usage, steps),
+           results/tokenizer_ablation.json (rows: setting, mpjpe, mpkpe, l1), and the plots
+           results/tokenizer_sweep.png, results/tokenizer_ablation.png.
+
+The experiment is declared as data (`SWEEP`, `ABLATION`): `cells(spec)` turns a spec into named cells,
+`run_cell` trains and evaluates one (through jaxschur.tokenizer.run, the code `tokenizer train` uses).
+`experiments.scale_sweep` (#10) imports these. Every cell of one spec sees the same data, steps,
+batch and model size; only the quantizer, the codebook or the ablated setting changes.
+
+Ablation "human_motion" (train on human joints, retarget the decoded motion for evaluation) is
+declared but not run yet: it needs a human-joint frame layout for the tokenizer; its row is left out
+of the results until it is built (see the README).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+from jaxschur import results
+from jaxschur.core.config import apply_overrides, get_preset
+from jaxschur.robot.representation import LAYOUTS
+
+SWEEP = {
+    "name": "sweep",
+    "preset": "small",
+    "steps": 3000,
+    "batch": 256,
+    "window": 64,
+    "lr": 2e-4,
+    "quantizers": ["fsq", "vq"],
+    "codebooks": [256, 1024, 4096, 16384, 65536],
+}
+
+ABLATION = {
+    "name": "ablation",
+    "preset": "small",
+    "steps": 3000,
+    "batch": 256,
+    "window": 64,
+    "lr": 2e-4,
+    "quantizer": "fsq",
+    "codebook": 65536,
+    # setting -> (layout, data fraction); "human_motion" is declared, not built (see the docstring)
+    "settings": {"ours": ("full", None), "data_20": ("full", 0.2), "naive_repr": ("naive", None)},
+}
+
+BUILT_SETTINGS = ("ours", "data_20", "naive_repr")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    name: str
+    train: object  # TrainConfig
+    layout: str = "full"
+    fraction: float | None = None
+    row: dict = dataclasses.field(default_factory=dict)  # the fixed fields of its results row
+
+
+def _train_config(spec: dict, quantizer: str, codebook: int, layout: str, overrides=()):
+    from jaxschur.core.optim import OptimConfig
+    from jaxschur.tokenizer.conv import PRESETS
+    from jaxschur.tokenizer.fsq import fsq_levels_for
+    from jaxschur.tokenizer.run import resolve_precision
+    from jaxschur.tokenizer.train import TrainConfig
+
+    model = get_preset(PRESETS, spec["preset"])
+    model = dataclasses.replace(
+        model, quantizer=quantizer, codebook_size=codebook, in_dim=LAYOUTS[layout].dim,
+        levels=fsq_levels_for(codebook) if quantizer == "fsq" else model.levels,
+        compute_dtype=resolve_precision(spec.get("precision", "auto")))  # fmt: skip
+    steps = int(spec["steps"])
+    cfg = TrainConfig(steps=steps, batch=int(spec["batch"]), window=int(spec["window"]), seed=int(spec.get("seed", 0)),
+                      log_every=max(steps // 20, 1), eval_every=max(steps // 4, 1), ckpt_every=max(steps // 6, 1),
+                      optim=OptimConfig(lr=float(spec["lr"]), total_steps=steps, warmup_steps=min(200, steps // 10)),
+                      model=model)  # fmt: skip
+    return apply_overrides(cfg, list(overrides))
+
+
+def cells(spec: dict, overrides=()) -> list[Cell]:
+    """The named cells of a sweep or ablation spec."""
+    from jaxschur.tokenizer.conv import num_codes
+
+    out = []
+    if spec["name"] == "sweep":
+        for q in spec["quantizers"]:
+            for cb in spec["codebooks"]:
+                cfg = _train_config(spec, q, cb, "full", overrides)
+                out.append(Cell(f"{q}_{cb}", cfg, row={"quantizer": q, "codebook": num_codes(cfg.model), "steps": cfg.steps}))
+    elif spec["name"] == "ablation":
+        for setting, (layout, fraction) in spec["settings"].items():
+            cfg = _train_config(spec, spec["quantizer"], spec["codebook"], layout, overrides)
+            out.append(Cell(f"ablation_{setting}", cfg, layout, fraction, row={"setting": setting, "steps": cfg.steps}))
+    else:
+        raise ValueError(f"unknown spec {spec['name']!r}")
+    return out
+
+
+_FRAMESETS: dict = {}
+
+
+def framesets(store: str, layout: str, fraction: float | None):
+    """(train, test) for the store, cached per (layout, fraction) within one process."""
+    from jaxschur.tokenizer.run import framesets_from_store
+
+    key = (str(store), layout, fraction)
+    if key not in _FRAMESETS:
+        _FRAMESETS[key] = framesets_from_store(store, layout, fraction)
+    return _FRAMESETS[key]
+
+
+def run_cell(cell: Cell, store: str, out_root) -> dict:
+    """Train + evaluate one cell (resumable); the final test metrics (from metrics.json when done)."""
+    from jaxschur.tokenizer.run import METRICS_FILE, train_run
+
+    out = Path(out_root) / cell.name
+    done = out / METRICS_FILE
+    if done.exists():
+        return json.loads(done.read_text())
+    train, test = framesets(store, cell.layout, cell.fraction)
+    if test is None:
+        raise ValueError(f"{store}: no test split to evaluate on")
+    data = {"store": str(Path(store).resolve()), "fraction": cell.fraction, "train_clips": train.num_clips,
+            "train_frames": train.num_frames}
+    return train_run(cell.train, train, out, test, data=data)
+
+
+def row(cell: Cell, metrics: dict, keys) -> dict:
+    return {**cell.row, **{k: metrics[k] for k in keys}, "train_frames": metrics.get("train_frames")}
+
+
+# ------------------------------------------------------------------------------------------ plots
+
+
+def plot_sweep(doc: dict, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = doc["runs"][-1]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    for ax, (key, label) in zip(axes, [("mpjpe", "MPJPE (m)"), ("mpkpe", "MPKPE (m)"), ("l1", "L1 (normalised)"),
+                                       ("usage", "codebook usage")]):
+        for q, style in (("fsq", "o-"), ("vq", "s--")):
+            rows = sorted((r for r in run["rows"] if r["quantizer"] == q), key=lambda r: r["codebook"])
+            if rows:
+                ax.plot([r["codebook"] for r in rows], [r[key] for r in rows], style, label=q.upper())
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("codebook size (codes)")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"tokenizer sweep, {run['device']}, {run['rows'][0]['steps'] if run['rows'] else '?'} steps ({run['preset']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_ablation(doc: dict, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = doc["runs"][-1]
+    rows = run["rows"]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, key in zip(axes, ("mpjpe", "mpkpe", "l1")):
+        ax.bar([r["setting"] for r in rows], [r[key] for r in rows], color=["C0", "C1", "C2", "C3"][: len(rows)])
+        ax.set_title(key.upper())
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"tokenizer ablations at the largest codebook, {run['device']} ({run['preset']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_all(results_dir: Path = results.RESULTS_DIR) -> None:
+    for name, fn in (("tokenizer_sweep", plot_sweep), ("tokenizer_ablation", plot_ablation)):
+        f = results_dir / f"{name}.json"
+        if f.exists():
+            fn(json.loads(f.read_text()), results_dir / f"{name}.png")
+
+
+# ------------------------------------------------------------------------------------------ main
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", help="dataset store with robot clips")
+    p.add_argument("--out", default="runs/tokenizer", help="run directories, one per cell")
+    p.add_argument("--which", choices=["sweep", "ablation", "both"], default="both")
+    p.add_argument("--preset", default=None, help="model preset for every cell (default: the spec's)")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--codebooks", default=None, help="comma list, e.g. 256,1024 (sweep only)")
+    p.add_argument("--time-budget", type=float, default=None, help="seconds; start no new cell after this")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="TrainConfig overrides for every cell")
+    p.add_argument("--plot-only", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.plot_only:
+        plot_all()
+        return
+    if not args.data:
+        p.error("--data is required unless --plot-only")
+    t0 = time.perf_counter()
+    specs = {"sweep": [SWEEP], "ablation": [ABLATION], "both": [SWEEP, ABLATION]}[args.which]
+    for spec in specs:
+        spec = dict(spec)
+        for k in ("preset", "steps", "batch"):
+            if getattr(args, k) is not None:
+                spec[k] = getattr(args, k)
+        if args.codebooks and spec["name"] == "sweep":
+            spec["codebooks"] = [int(v) for v in args.codebooks.split(",")]
+        rows, pending = [], []
+        for cell in cells(spec, args.set):
+            if args.time_budget is not None and time.perf_counter() - t0 > args.time_budget:
+                pending.append(cell.name)
+                continue
+            m = run_cell(cell, args.data, args.out)
+            keys = ("mpjpe", "mpkpe", "l1", "usage") if spec["name"] == "sweep" else ("mpjpe", "mpkpe", "l1")
+            rows.append(row(cell, m, keys))
+            print(f"{cell.name}: " + " ".join(f"{k}={m[k]:.4g}" for k in keys), flush=True)
+        run = results.run_header(preset=f"{spec['preset']}-{spec['steps']}steps")
+        run.update(rows=rows, pending=pending, batch=spec["batch"], window=spec["window"], store=str(args.data))
+        name = "tokenizer_sweep.json" if spec["name"] == "sweep" else "tokenizer_ablation.json"
+        if rows:
+            path = results.record_run(name, run)
+            print(f"-> {path}" + (f" ({len(pending)} cells pending: rerun to continue)" if pending else ""))
+    plot_all()
+
+
+if __name__ == "__main__":
+    main()
