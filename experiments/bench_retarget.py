@@ -105,6 +105,7 @@ def main(argv=None) -> None:
     p.add_argument("--iters", type=int, default=ik.IKConfig.iters)
     p.add_argument("--w-smooth", type=float, default=ik.IKConfig.w_smooth)
     p.add_argument("--preset", default=None)
+    p.add_argument("--metric-clips", type=int, default=None, help="measure errors on the first N clips only (default all)")
     args = p.parse_args(argv)
     targets = human_targets(args.clips)
     cfg = pipeline.RetargetConfig(ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window)
@@ -114,7 +115,8 @@ def main(argv=None) -> None:
     run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
     run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window,
                iters=args.iters, w_smooth=args.w_smooth)  # fmt: skip
-    ours_m = metrics(ours_q, targets)
+    k = len(targets) if args.metric_clips is None else args.metric_clips
+    ours_m = metrics(ours_q[:k], targets[:k])
     try:
         if args.mink_frames <= 0:
             raise ImportError("mink not asked for (--mink-frames 0)")
