@@ -19,9 +19,9 @@ The experiment is declared as data (`SWEEP`, `ABLATION`): `cells(spec)` turns a 
 `experiments.scale_sweep` (#10) imports these. Every cell of one spec sees the same data, steps,
 batch and model size; only the quantizer, the codebook or the ablated setting changes.
 
-Ablation "human_motion" (train on human joints, retarget the decoded motion for evaluation) is
-declared but not run yet: it needs a human-joint frame layout for the tokenizer; its row is left out
-of the results until it is built (see the README).
+Ablation "human_motion" trains the same network on human joints (jaxschur/tokenizer/human.py) and
+scores it after retargeting both the original and the decoded test windows with #5's IK; its periodic
+evaluation is the human-frame L1 only (retargeting every few steps would dominate the run).
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ from pathlib import Path
 
 from jaxschur import results
 from jaxschur.core.config import apply_overrides, get_preset
-from jaxschur.robot.representation import LAYOUTS
+from jaxschur.tokenizer.data import as_layout
 
 SWEEP = {
     "name": "sweep",
@@ -56,11 +56,11 @@ ABLATION = {
     "lr": 2e-4,
     "quantizer": "fsq",
     "codebook": 65536,
-    # setting -> (layout, data fraction); "human_motion" is declared, not built (see the docstring)
-    "settings": {"ours": ("full", None), "data_20": ("full", 0.2), "naive_repr": ("naive", None)},
+    # setting -> (frame layout, data fraction); "human" trains on human joints, scored after retargeting
+    "settings": {"ours": ("full", None), "data_20": ("full", 0.2), "naive_repr": ("naive", None),
+                 "human_motion": ("human", None)},
+    "human_eval_windows": 512,  # test windows retargeted twice (original, decoded) for human_motion
 }
-
-BUILT_SETTINGS = ("ours", "data_20", "naive_repr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +81,7 @@ def _train_config(spec: dict, quantizer: str, codebook: int, layout: str, overri
 
     model = get_preset(PRESETS, spec["preset"])
     model = dataclasses.replace(
-        model, quantizer=quantizer, codebook_size=codebook, in_dim=LAYOUTS[layout].dim,
+        model, quantizer=quantizer, codebook_size=codebook, in_dim=as_layout(layout).dim,
         levels=fsq_levels_for(codebook) if quantizer == "fsq" else model.levels,
         compute_dtype=resolve_precision(spec.get("precision", "auto")))  # fmt: skip
     steps = int(spec["steps"])
@@ -105,7 +105,8 @@ def cells(spec: dict, overrides=()) -> list[Cell]:
     elif spec["name"] == "ablation":
         for setting, (layout, fraction) in spec["settings"].items():
             cfg = _train_config(spec, spec["quantizer"], spec["codebook"], layout, overrides)
-            out.append(Cell(f"ablation_{setting}", cfg, layout, fraction, row={"setting": setting, "steps": cfg.steps}))
+            extra = {"human_eval_windows": spec.get("human_eval_windows")} if layout == "human" else {}
+            out.append(Cell(f"ablation_{setting}", cfg, layout, fraction, row={"setting": setting, "steps": cfg.steps, **extra}))
     else:
         raise ValueError(f"unknown spec {spec['name']!r}")
     return out
@@ -115,12 +116,20 @@ _FRAMESETS: dict = {}
 
 
 def framesets(store: str, layout: str, fraction: float | None):
-    """(train, test) for the store, cached per (layout, fraction) within one process."""
+    """(train, test) for the store, cached per (layout, fraction) within one process.
+
+    A data fraction uses the full train split's normaliser, so its L1 (on normalised frames) is
+    measured in the same units as the other cells'."""
+    from jaxschur.tokenizer.data import FrameSet
     from jaxschur.tokenizer.run import framesets_from_store
 
     key = (str(store), layout, fraction)
     if key not in _FRAMESETS:
-        _FRAMESETS[key] = framesets_from_store(store, layout, fraction)
+        if fraction is None:
+            _FRAMESETS[key] = framesets_from_store(store, layout, None)
+        else:
+            full_train, test = framesets(store, layout, None)
+            _FRAMESETS[key] = (FrameSet.from_store(store, "train", fraction, layout, full_train.normalizer), test)
     return _FRAMESETS[key]
 
 
@@ -132,16 +141,40 @@ def run_cell(cell: Cell, store: str, out_root) -> dict:
     done = out / METRICS_FILE
     if done.exists():
         return json.loads(done.read_text())
+    data = {"store": str(Path(store).resolve()), "fraction": cell.fraction}
+    if cell.layout == "human":
+        return _run_human(cell, store, out, data)
     train, test = framesets(store, cell.layout, cell.fraction)
     if test is None:
         raise ValueError(f"{store}: no test split to evaluate on")
-    data = {"store": str(Path(store).resolve()), "fraction": cell.fraction, "train_clips": train.num_clips,
-            "train_frames": train.num_frames}
     return train_run(cell.train, train, out, test, data=data)
 
 
+def _run_human(cell: Cell, store: str, out, data: dict) -> dict:
+    from jaxschur.tokenizer.human import evaluate_human_route, human_frameset
+    from jaxschur.tokenizer.metrics import l1
+    from jaxschur.tokenizer.run import reconstruct_windows, train_run
+    from jaxschur.tokenizer.data import eval_windows
+
+    train = human_frameset(store, "train", cell.fraction)
+    test = human_frameset(store, "test", normalizer=train.normalizer)
+    robot_norm = framesets(store, "full", None)[0].normalizer
+    model, window = cell.train.model, cell.train.window
+    final_windows = cell.row.get("human_eval_windows")
+
+    def score(params, qstate, max_windows):
+        if max_windows is not None:  # periodic: the human-frame L1, cheap
+            w, _ = eval_windows(test, window)
+            w = w[:max_windows]
+            return {"human_l1": l1(w, reconstruct_windows(model, params, qstate, w)[0])}
+        return evaluate_human_route(model, params, qstate, test, robot_norm, window, max_windows=final_windows)
+
+    return train_run(cell.train, train, out, test, data=data, score=score)
+
+
 def row(cell: Cell, metrics: dict, keys) -> dict:
-    return {**cell.row, **{k: metrics[k] for k in keys}, "train_frames": metrics.get("train_frames")}
+    fixed = {k: v for k, v in cell.row.items() if k != "human_eval_windows"}
+    return {**fixed, **{k: metrics[k] for k in keys}, "train_frames": metrics.get("train_frames")}
 
 
 # ------------------------------------------------------------------------------------------ plots

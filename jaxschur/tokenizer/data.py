@@ -25,9 +25,13 @@ FORMAT_VERSION = 1
 
 
 def as_layout(layout) -> FrameLayout:
-    """A `FrameLayout` from itself or its name ("full" | "naive")."""
+    """A `FrameLayout` from itself or its name ("full" | "naive" | "human")."""
     if isinstance(layout, FrameLayout):
         return layout
+    if layout == "human":  # 22 human joints, the "trained on human motion" ablation
+        from jaxschur.tokenizer.human import HUMAN
+
+        return HUMAN
     try:
         return LAYOUTS[layout]
     except KeyError:

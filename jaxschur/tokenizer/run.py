@@ -236,9 +236,13 @@ def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) ->
 
 
 def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
-              eval_windows_max: int = 2048, resume: bool = True) -> dict:
+              eval_windows_max: int = 2048, resume: bool = True, score=None) -> dict:
     """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
-    on test_set and write metrics.json. Returns the final metrics (empty without a test set)."""
+    and write metrics.json. Returns the final metrics (empty without a test set or `score`).
+
+    score(params, qstate, max_windows) -> metrics dict; default: `evaluate_split` on test_set (the
+    periodic evaluation caps it at eval_windows_max windows, the final one uses every window).
+    """
     from jaxschur.tokenizer import train as T
 
     write_run_file(out_dir, tcfg, train_set.layout, data or {}, train_set.normalizer)
@@ -250,16 +254,18 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
             f.write(line + "\n")
         log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in m.items()))
 
+    if score is None and test_set is not None:
+        def score(params, qstate, max_windows):
+            return evaluate_split(tcfg.model, params, qstate, test_set, tcfg.window, max_windows=max_windows)
     eval_fn = None
-    if test_set is not None:
+    if score is not None:
         def eval_fn(state):
-            m = evaluate_split(tcfg.model, state["params"], state["qstate"], test_set, tcfg.window,
-                               max_windows=eval_windows_max)
+            m = score(state["params"], state["qstate"], eval_windows_max)
             return {f"eval_{k}": v for k, v in m.items()}
     state = T.train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn)
-    if test_set is None:
+    if score is None:
         return {}
-    metrics = evaluate_split(tcfg.model, state["params"], state["qstate"], test_set, tcfg.window)
+    metrics = score(state["params"], state["qstate"], None)
     metrics.update(steps=tcfg.steps, train_clips=train_set.num_clips, train_frames=train_set.num_frames)
     atomic_write_text(Path(out_dir) / METRICS_FILE, json.dumps(metrics, indent=2))
     return metrics

@@ -1,0 +1,108 @@
+"""Table I's "human motion" ablation: a tokenizer trained on human joints, scored after retargeting.
+
+The human frame is the 22 joint positions (66 numbers), each clip canonicalised like the robot's
+(frame 0's pelvis at the xy origin, facing +x; heights untouched). The tokenizer is the same network
+with in_dim 66. Scoring (paper Sec. V-B, "directly training on human motion and subsequently applying
+retargeting to robot motion for evaluation"): every non-overlapping test window is decoded, and both
+the original and the decoded window go through the same retargeting (#5, calibrated per window);
+MPJPE / MPKPE compare the two robot motions' FK body and keypoint positions, L1 their 137-d frames
+normalised with the robot train statistics. Both sides share the retargeter, so the numbers measure
+what the tokenizer loses, seen through the robot.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from jaxschur.robot.representation import FULL, FrameLayout, Normalizer, pack
+from jaxschur.tokenizer.data import FrameSet, eval_windows
+
+NUM_JOINTS = 22
+
+
+@dataclasses.dataclass(frozen=True)
+class JointLayout(FrameLayout):
+    """Frames of J human joint positions, (J * 3,)."""
+
+    joints: int = NUM_JOINTS
+
+    @property
+    def dim(self) -> int:
+        return 3 * self.joints
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        return {"joints": slice(0, 3 * self.joints)}
+
+
+HUMAN = JointLayout("human", keypoints=False)
+
+
+def canonical_joints(joints) -> np.ndarray:
+    """(T, 22, 3) -> the same clip with frame 0's pelvis at the xy origin, facing +x (yaw from the hips)."""
+    j = np.asarray(joints, np.float64)
+    across = j[0, 1, :2] - j[0, 2, :2]  # left hip - right hip: +y when facing +x
+    fwd = np.array([across[1], -across[0]])
+    yaw = np.arctan2(fwd[1], fwd[0])
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    origin = np.array([j[0, 0, 0], j[0, 0, 1], 0.0])
+    return ((j - origin) @ rot.T).astype(np.float32)
+
+
+def human_frameset(store, split: str = "train", fraction: float | None = None,
+                   normalizer: Normalizer | None = None) -> FrameSet:  # fmt: skip
+    """Human joints of a store's clips that also have a robot stream (the same clips as the robot route)."""
+    from jaxschur.dataset.store import DatasetStore
+
+    opened = not isinstance(store, DatasetStore)
+    store = DatasetStore.open(store) if opened else store
+    try:
+        records = store.clips(split=split, fraction=fraction, stream="robot")
+        if not records:
+            raise ValueError(f"{store.root}: no retargeted clips in split {split!r}")
+        clips = [canonical_joints(store.load_human(r.id).joints).reshape(-1, HUMAN.dim) for r in records]
+        return FrameSet.from_frames(clips, [r.id for r in records], HUMAN, normalizer, split)
+    finally:
+        if opened:
+            store.close()
+
+
+def _robot_frames(motion) -> np.ndarray:
+    """A retargeted Motion -> (T, 137) frames in its own world frame (no re-canonicalisation)."""
+    return np.asarray(pack(motion.root_pos, motion.root_quat, motion.dof_pos, motion.keypoint_pos,
+                           motion.keypoint_quat, layout=FULL), np.float32)  # fmt: skip
+
+
+def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: Normalizer, window: int = 64,
+                         max_windows: int | None = None, retarget_cfg=None) -> dict:  # fmt: skip
+    """Decode the human test windows, retarget original and decoded alike, compare on the robot.
+
+    Returns {"mpjpe", "mpkpe" (m), "l1" (robot frames, robot train statistics), "usage", "windows"}.
+    """
+    from jaxschur.human.skeleton import HumanClip
+    from jaxschur.retarget.pipeline import RetargetConfig, retarget_clips
+    from jaxschur.tokenizer import conv
+    from jaxschur.tokenizer import metrics as M
+    from jaxschur.tokenizer.run import reconstruct_windows
+
+    assert test.layout.dim == HUMAN.dim, test.layout
+    windows, ids = eval_windows(test, window)
+    if max_windows is not None:
+        windows, ids = windows[:max_windows], ids[:max_windows]
+    if windows.shape[0] == 0:
+        raise ValueError(f"split {test.split!r} has no clip of at least {window} frames")
+    recon, indices = reconstruct_windows(cfg, params, qstate, windows)
+    N = windows.shape[0]
+    joints = np.asarray(test.normalizer.denormalize(np.concatenate([windows, recon])), np.float32)
+    joints = joints.reshape(2 * N, window, NUM_JOINTS, 3)
+    clips = [HumanClip(joints=j, clip_id=f"w{i}") for i, j in enumerate(joints)]
+    rcfg = retarget_cfg or RetargetConfig(lanes=min(len(clips), 4096))
+    motions = [r.motion for r in retarget_clips(clips, rcfg)]
+    orig = np.stack([_robot_frames(m) for m in motions[:N]])  # (N, W, 137)
+    dec = np.stack([_robot_frames(m) for m in motions[N:]])
+    mpjpe, mpkpe = M.per_frame_errors(orig.reshape(-1, FULL.dim), dec.reshape(-1, FULL.dim), FULL)
+    l1 = M.l1(robot_normalizer.normalize(orig), robot_normalizer.normalize(dec))
+    return {"mpjpe": float(mpjpe.mean()), "mpkpe": float(mpkpe.mean()), "l1": l1,
+            "usage": M.usage(indices, conv.num_codes(cfg)), "windows": int(N), "frames": int(N * window)}

@@ -1,0 +1,62 @@
+"""Human-motion ablation: canonical human frames, and the retarget-then-compare scoring (identical
+decoding scores zero; a perturbed decoding scores more)."""
+import jax
+import numpy as np
+import pytest
+
+from jaxschur.retarget import pipeline
+from jaxschur.tokenizer import conv, human, run
+from tests.test_retarget import CFG  # the retarget shapes the retarget tests already compile
+
+
+def _walker(T=40, yaw=0.7, offset=(2.0, -1.0)):
+    from jaxschur.human import synth
+
+    clip = next(iter(synth.iter_clips(synth.SynthConfig(seed=3, infeasible_share=0.0), 0, 1)))
+    j = clip.joints[:T].astype(np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return (j @ rot.T + np.array([*offset, 0.0])).astype(np.float32), clip.joints[:T]
+
+
+def test_canonical_joints_origin_and_heading():
+    moved, _ = _walker()
+    can = human.canonical_joints(moved)
+    np.testing.assert_allclose(can[0, 0, :2], 0.0, atol=1e-5)
+    across = can[0, 1, :2] - can[0, 2, :2]  # left - right hip points to +y when facing +x
+    assert abs(across[0]) < 1e-4 and across[1] > 0
+    np.testing.assert_allclose(can[..., 2], moved[..., 2], atol=1e-6)  # heights untouched
+    # the same clip placed anywhere canonicalises to the same frames
+    other, _ = _walker(yaw=-2.0, offset=(-5.0, 3.0))
+    np.testing.assert_allclose(human.canonical_joints(other), can, atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from jaxschur.robot.representation import Normalizer
+    from jaxschur.tokenizer.data import FrameSet
+
+    _, joints = _walker(T=64)
+    frames = human.canonical_joints(joints).reshape(64, human.HUMAN.dim)
+    fs = FrameSet.from_frames([frames], ["a"], human.HUMAN, split="test")
+    cfg = conv.PRESETS["mu"]
+    cfg = conv.TokenizerConfig(**{**cfg.__dict__, "in_dim": human.HUMAN.dim})
+    params, qstate = conv.init_tokenizer(jax.random.key(0), cfg)
+    robot_norm = Normalizer(np.zeros(137, np.float32), np.ones(137, np.float32))
+    return cfg, params, qstate, fs, robot_norm
+
+
+def test_identical_decoding_scores_zero(setup, monkeypatch):
+    cfg, params, qstate, fs, robot_norm = setup
+    monkeypatch.setattr(run, "reconstruct_windows",
+                        lambda c, p, q, w, batch=64: (w.copy(), np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))
+    m = human.evaluate_human_route(cfg, params, qstate, fs, robot_norm, window=32, retarget_cfg=CFG)
+    assert m["windows"] == 2
+    assert m["mpjpe"] < 1e-6 and m["mpkpe"] < 1e-6 and m["l1"] < 1e-6
+    # a decoding that moves every joint by 5 cm shows up on the robot side
+    shift = np.zeros(human.HUMAN.dim, np.float32)
+    shift[0::3] = 0.05 / fs.normalizer.std[0::3]
+    monkeypatch.setattr(run, "reconstruct_windows",
+                        lambda c, p, q, w, batch=64: (w + shift, np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))
+    m2 = human.evaluate_human_route(cfg, params, qstate, fs, robot_norm, window=32, retarget_cfg=CFG)
+    assert 0.01 < m2["mpjpe"] < 0.2, m2
