@@ -37,6 +37,15 @@ def _motion_import(args) -> int:
     return 0
 
 
+def _motion_export(args) -> int:
+    from jaxschur.robot.export import export_motion
+    from jaxschur.robot.motion import load_motion
+
+    path = export_motion(load_motion(args.file), args.format, args.out)
+    print(f"wrote {path} ({args.format})")
+    return 0
+
+
 def _motion_info(args) -> int:
     from jaxschur.robot.motion import load_motion
 
@@ -192,13 +201,18 @@ def build_parser() -> argparse.ArgumentParser:
     msub = motion.add_subparsers(dest="motion_verb", metavar="ACTION", required=True)
     imp = msub.add_parser("import", help="bring existing G1 motion into our .npz (keypoints filled by FK)")
     imp.add_argument("file")
-    imp.add_argument("--format", required=True, choices=("qpos", "g1csv"),
+    imp.add_argument("--format", required=True, choices=("qpos", "g1csv", "beyondmimic"),
                      help="qpos: (T, 36) MuJoCo qpos (.npy/.npz/.csv/.txt); g1csv: Unitree LAFAN1 G1 CSV (root xyz, quat xyzw, 29 DoF)")  # fmt: skip
     imp.add_argument("--fps", type=float, default=None, help="frame rate of the input (default 30)")
     imp.add_argument("--target-fps", type=float, default=None, help="resample to this frame rate")
     imp.add_argument("--text", action="append", help="caption (repeatable)")
     imp.add_argument("--out", required=True)
     imp.set_defaults(func=_motion_import)
+    exp = msub.add_parser("export", help="our motion .npz -> Unitree G1 CSV (30 fps), BeyondMimic npz (50 Hz) or npz")
+    exp.add_argument("file")
+    exp.add_argument("--format", required=True, choices=("g1csv", "beyondmimic", "npz"))
+    exp.add_argument("--out", required=True)
+    exp.set_defaults(func=_motion_export)
     info = msub.add_parser("info", help="summarise and check a motion file")
     info.add_argument("file")
     info.set_defaults(func=_motion_info)

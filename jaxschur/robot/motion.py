@@ -205,7 +205,7 @@ def load_motion(path) -> Motion:
 
 # ----------------------------------------------------------------------------- imports
 
-IMPORT_FORMATS = ("qpos", "g1csv")
+IMPORT_FORMATS = ("qpos", "g1csv", "beyondmimic")
 
 
 def _read_table(path: Path) -> np.ndarray:
@@ -230,13 +230,18 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
     """Read robot motion in another layout and return a Motion with FK keypoints.
 
     fmt: "qpos" — (T, 36) MuJoCo qpos (root xyz, quat wxyz, 29 DoF) in .npy/.npz/.csv/.txt;
-         "g1csv" — Unitree's LAFAN1 G1 CSV (root xyz, quat x y z w, 29 DoF), 30 fps by default.
+         "g1csv" — Unitree's LAFAN1 G1 CSV (root xyz, quat x y z w, 29 DoF), 30 fps by default;
+         "beyondmimic" — BeyondMimic-style motion .npz (robot/export.py), at the fps it names.
     """
     path = Path(path)
     if fmt not in IMPORT_FORMATS:
         raise MotionFileError(f"unknown import format {fmt!r}; choose from {IMPORT_FORMATS}")
     if not path.is_file():
         raise MotionFileError(f"{path}: no such file")
+    if fmt == "beyondmimic":  # carries its own fps (50 Hz as exported)
+        from jaxschur.robot.export import import_beyondmimic
+
+        return import_beyondmimic(path, text=text)
     table = np.asarray(_read_table(path), np.float64)
     _check(table.ndim == 2 and table.shape[1] == C.QPOS_SIZE,
            f"{path}: expected a (T, {C.QPOS_SIZE}) table for format {fmt!r}, got shape {table.shape}")  # fmt: skip
