@@ -18,7 +18,6 @@ _PLANNED = {
     "generate": ("text -> motion tokens -> G1 motion", 7),
     "tracker": ("train the MJX whole-body tracker with Brax PPO", 8),
     "curate": ("replay every clip with the tracker, drop failures", 8),
-    "evaluate": ("FID, R-precision, diversity with the trained evaluator", 9),
 }
 
 
@@ -281,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     tokenizer_cli.add_parser(sub)
     sub.choices["tokenizer"].set_defaults(func=tokenizer_cli.run)
+    from jaxschur.evaluate import cli as evaluate_cli
+
+    evaluate_cli.add_parser(sub)
+    sub.choices["evaluate"].set_defaults(func=evaluate_cli.run)
 
     for verb, (text, issue) in _PLANNED.items():
         s = sub.add_parser(verb, help=f"{text} [not built yet: issue #{issue}]", add_help=False)

@@ -1,0 +1,191 @@
+"""`python -m jaxschur evaluate [score|train] ...`: generation metrics, and training the evaluator.
+
+  evaluate [score]  --evaluator RUN --data STORE --split test [--motions DIR_OR_NPZ --setting ours]
+                    [--real-only] [--force] [--out-md FILE]: the reference row (ground truth of the
+                    split) and, with --motions, one row of generated motion; prints the table and
+                    writes markdown + results/generation_eval.json
+  evaluate train    --data STORE --out RUN [--size mu|small|base] [--steps N] ...: train an evaluator
+                    (resumes from RUN's latest checkpoint), then score the test split's ground truth
+                    into RUN/metrics.json
+
+Generated motions: robot motion files (jaxschur.robot.motion.save_motion) whose `text` holds the
+caption: one file, or a folder of them; the folder's `mm/` subfolder, if any, holds several samples
+per caption for multimodality (Guo et al.: 30 samples for each of 100 captions).
+`--generator CKPT` is accepted but not wired yet (the generator, jaxschur/generate, lands separately).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_EVALUATOR = Path(__file__).resolve().parents[2] / "assets" / "evaluator"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("evaluate", help="FID, R-precision, diversity with the trained evaluator; `evaluate train` trains one",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("action", nargs="?", choices=("score", "train"), default="score",
+                   help="score (default): the metrics table; train: train an evaluator on --data")  # fmt: skip
+    g = p.add_argument_group("score")
+    g.add_argument("--evaluator", default=None, help=f"evaluator run directory or checkpoint (default {DEFAULT_EVALUATOR})")
+    g.add_argument("--data", default=None, help="dataset store (score: default the one the evaluator was trained on)")
+    g.add_argument("--split", default="test", choices=("train", "test", "val"))
+    g.add_argument("--motions", default=None, help="generated robot motion .npz (caption in `text`), or a folder of them")
+    g.add_argument("--setting", default="ours", help="row name of --motions: ours | human_route | data_20 | mdm")
+    g.add_argument("--generator", default=None, help="generator checkpoint (not wired yet: generate to a folder, pass --motions)")
+    g.add_argument("--real-only", action="store_true", help="score only the ground truth (the reference row)")
+    g.add_argument("--force", action="store_true", help="score a store of another dataset version than the evaluator's")
+    g.add_argument("--out-md", default=None, help="markdown table (default: RESULTS_DIR/generation_eval.md)")
+    g.add_argument("--results-dir", default=None, help="where generation_eval.json goes (default: the repo's results/)")
+    g.add_argument("--preset", default=None, help="dataset preset name for results (default: the evaluator's)")
+    g.add_argument("--repeats", type=int, default=20)
+    g.add_argument("--seed", type=int, default=0)
+    t = p.add_argument_group("train")
+    t.add_argument("--out", default=None, help="train: run directory")
+    t.add_argument("--size", default="base", help="train: model size mu | small | base (default base)")
+    t.add_argument("--steps", type=int, default=None)
+    t.add_argument("--batch", type=int, default=None)
+    t.add_argument("--lr", type=float, default=None)
+    t.add_argument("--max-len", type=int, default=None, help="motion frames the evaluator sees (default 196)")
+    t.add_argument("--layout", choices=("full", "naive"), default=None)
+    t.add_argument("--eval-every", type=int, default=None)
+    t.add_argument("--ckpt-every", type=int, default=None)
+    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=128")
+    t.add_argument("--no-resume", action="store_true", help="start over even if --out has checkpoints")
+
+
+def run(args) -> int:
+    from jaxschur.dataset.store import StoreError
+    from jaxschur.robot.motion import MotionFileError
+
+    try:
+        return _train(args) if args.action == "train" else _score(args)
+    except (ValueError, FileNotFoundError, StoreError, MotionFileError, NotImplementedError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry (`python -m jaxschur.evaluate ...`) until the verb is registered in jaxschur.cli."""
+    parser = argparse.ArgumentParser(prog="python -m jaxschur")
+    add_parser(parser.add_subparsers(dest="verb", required=True))
+    return run(parser.parse_args(["evaluate", *(sys.argv[1:] if argv is None else argv)]))
+
+
+# ------------------------------------------------------------------------------------------ score
+
+
+def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
+    """(captions, motions, {caption: [samples]}) from a motion .npz or a folder of them (+ its mm/)."""
+    from jaxschur.robot.motion import load_motion
+
+    path = Path(path)
+    if path.is_file():
+        files, mm_files = [path], []
+    elif path.is_dir():
+        files, mm_files = sorted(path.glob("*.npz")), sorted((path / "mm").glob("*.npz"))
+    else:
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    if not files:
+        raise FileNotFoundError(f"{path}: no motion .npz files")
+
+    def read(f):
+        m = load_motion(f)
+        if not m.text:
+            raise ValueError(f"{f}: no caption in the motion's `text`; the metrics pair each motion with its text")
+        return m.text[0], m
+
+    texts, motions = zip(*(read(f) for f in files))
+    mm: dict[str, list] = {}
+    for f in mm_files:
+        cap, m = read(f)
+        mm.setdefault(cap, []).append(m)
+    return list(texts), list(motions), mm
+
+
+def _score(args) -> int:
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.evaluate import report
+    from jaxschur.evaluate.evaluator import Evaluator
+    from jaxschur.evaluate.metrics import evaluate_motions, real_set, score_real
+
+    if args.generator:
+        print(f"error: --generator is not wired yet (the generator in jaxschur/generate is still being written). "
+              f"Generate motions to a folder of robot motion .npz files with their captions in `text`, then run "
+              f"`python -m jaxschur evaluate --motions DIR --split {args.split}`.", file=sys.stderr)  # fmt: skip
+        return 2
+    if args.real_only and args.motions:
+        raise ValueError("--real-only and --motions exclude each other")
+    ev = Evaluator.load(args.evaluator or DEFAULT_EVALUATOR)
+    data = args.data or ev.meta["dataset"]["store"]
+    kw = {"repeats": args.repeats, "seed": args.seed}
+    with DatasetStore.open(data) as store:
+        warning = ev.check_dataset(store, force=args.force)
+        if warning:
+            print(warning, file=sys.stderr)
+        rows = [report.make_row("real", score_real(ev, store, args.split, **kw))]
+        if args.motions:
+            texts, motions, mm = load_generated(args.motions)
+            _, real, _ = real_set(store, args.split, ev.layout, ev.cfg.max_len)
+            metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
+            rows.append(report.make_row(args.setting, metrics))
+    preset = args.preset or ev.meta["dataset"].get("preset", "default")
+    json_path, md_path, merged = report.record(rows, preset=preset, evaluator=ev, results_dir=args.results_dir,
+                                               out_md=args.out_md)  # fmt: skip
+    print(report.markdown_table(merged))
+    print(f"wrote {json_path} and {md_path}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ train
+
+
+def train_config_from_args(args):
+    from jaxschur.core.config import apply_overrides, get_preset
+    from jaxschur.evaluate.evaluator import VARIANTS
+    from jaxschur.evaluate.train import TrainConfig
+    from jaxschur.robot.representation import LAYOUTS
+
+    model = get_preset(VARIANTS, args.size)
+    layout = args.layout or "full"
+    model = dataclasses.replace(model, motion_dim=LAYOUTS[layout].dim, **({"max_len": args.max_len} if args.max_len else {}))
+    cfg = TrainConfig(model=model, layout=layout)
+    top = {k: v for k, v in dict(steps=args.steps, batch=args.batch, seed=args.seed, eval_every=args.eval_every,
+                                 ckpt_every=args.ckpt_every).items() if v is not None}  # fmt: skip
+    cfg = dataclasses.replace(cfg, **top)
+    if args.lr:
+        cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr=args.lr))
+    return apply_overrides(cfg, args.set)
+
+
+def _train(args) -> int:
+    import logging
+
+    from jaxschur.core.io import atomic_write_text
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.evaluate import train as T
+    from jaxschur.evaluate.metrics import score_real
+    from jaxschur.text.encoder import load_text_encoder
+
+    if not args.data or not args.out:
+        raise ValueError("evaluate train needs --data STORE and --out DIR")
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    cfg = train_config_from_args(args)
+    enc = load_text_encoder(cfg.text)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, text_dim=enc.dim))
+    print(f"evaluator: size {args.size}, latent {cfg.model.latent}, {cfg.steps} steps of batch {cfg.batch}, "
+          f"max_len {cfg.model.max_len} frames, text encoder {enc.name}")  # fmt: skip
+    ev = T.train(cfg, args.data, args.out, resume=not args.no_resume, text_encoder=enc, preset=args.preset)
+    with DatasetStore.open(args.data) as store:
+        if not any(r.captions for r in store.clips(split="test", stream="robot")):
+            print(f"wrote {args.out} (no captioned robot clip in the test split to score)")
+            return 0
+        m = score_real(ev, store, "test", repeats=args.repeats, seed=args.seed)
+    m.update(step=ev.step, dataset_version=ev.dataset_version, split="test")
+    atomic_write_text(Path(args.out) / T.METRICS_FILE, json.dumps(m, indent=2))
+    print(json.dumps({k: m[k] for k in ("r1", "r2", "r3", "matching", "diversity", "r_batch")}))
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,264 @@
+"""The text-motion evaluator: two transformer encoders into one latent, trained contrastively.
+
+Follows TMR (Petrovich et al. 2023) as MotionStreamer (Xiao et al. 2025) uses it for its evaluator:
+  * text encoder: the frozen MiniLM word states (jaxschur.text, 384-d) -> linear -> a learned [CLS]
+    token prepended -> L pre-norm transformer blocks -> LayerNorm -> the [CLS] output -> linear to
+    the latent. No position embedding: the MiniLM states already carry positions.
+  * motion encoder: un-normalised 137-d frames, standardised with the evaluator's own normaliser,
+    -> linear -> [CLS] + learned positions (max_len + 1) -> the same kind of blocks -> latent.
+  * both embeddings are L2-normalised (B, latent); the loss is TMR's symmetric InfoNCE on
+    cos / temperature (0.1), where a negative whose caption's sentence embedding is too close to the
+    positive's ((cos + 1) / 2 > 0.8, TMR's `threshold_selfsim`) or that is the same clip is masked out.
+    The metrics then use Euclidean distance between these unit vectors (monotone in cosine).
+Departures from TMR: contrastive only (TMR also trains a VAE motion decoder and a KL term, which the
+evaluator does not need); pre-norm blocks (core.nn layers) instead of PyTorch's post-norm
+`nn.TransformerEncoderLayer`; no dropout. Blocks are stacked and applied with one `lax.scan`.
+
+An `Evaluator` is a trained one loaded from its run directory (see train.py), with its config,
+normaliser, frozen text encoder and the *dataset version* it was trained on: `dataset_fingerprint`
+(sha256 over the sorted (clip id, split, captions, robot frame count) of every robot clip, and the
+robot stream's rounded mean/std, which change when clips are re-retargeted). The store's manifest
+has no version number, as jaxschur.text.cache notes; that cache's `dataset_text_key` covers captions
+only, and the evaluator also depends on the motions. `check_dataset` refuses another version unless
+forced.
+
+Shapes: text states (B, S, 384), text mask (B, S) bool; motion (B, T, E) normalised, mask (B, T)
+bool (True = a real frame); embeddings (B, latent) float32, unit norm.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxschur.core import nn
+from jaxschur.robot.representation import FrameLayout, Normalizer
+
+Params = dict
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluatorConfig:
+    """Encoder sizes. text_dim: the frozen text encoder's width; motion_dim: frame features (137 full,
+    35 naive); max_len: motion frames the encoder sees (longer motions are cut to their first max_len
+    frames; 196 is HumanML3D's cap, 6.5 s at our 30 fps)."""
+    latent: int = 256
+    width: int = 256
+    heads: int = 4
+    mlp: int = 1024
+    text_layers: int = 6
+    motion_layers: int = 6
+    text_dim: int = 384
+    motion_dim: int = 137
+    max_len: int = 196
+
+
+# TMR / MotionStreamer: latent 256, 6 layers, 4 heads, FFN 1024, for both encoders.
+VARIANTS = {
+    "mu": EvaluatorConfig(latent=16, width=32, heads=2, mlp=64, text_layers=1, motion_layers=1, max_len=64),
+    "small": EvaluatorConfig(latent=256, width=128, heads=4, mlp=512, text_layers=2, motion_layers=4),
+    "base": EvaluatorConfig(),
+}
+
+
+# ------------------------------------------------------------------------------------- encoders
+
+
+def _init_block(key, d: int, heads: int, mlp: int) -> Params:
+    k_att, k_up, k_down = jax.random.split(key, 3)
+    del key
+    return {"ln1": nn.init_layernorm(None, d), "att": nn.init_attention(k_att, nn.AttentionConfig(d, heads, bias=True)),
+            "ln2": nn.init_layernorm(None, d), "up": nn.init_dense(k_up, d, mlp), "down": nn.init_dense(k_down, mlp, d)}
+
+
+def _block(p: Params, x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Pre-norm transformer block. x (B, S, D), mask (B, S) bool (valid keys)."""
+    x = x + nn.attention(p["att"], nn.layernorm(p["ln1"], x), mask[:, None, :])  # (B, S, D), keys masked
+    return x + nn.dense(p["down"], nn.gelu(nn.dense(p["up"], nn.layernorm(p["ln2"], x))))
+
+
+def _init_tower(key, d_in: int, cfg: EvaluatorConfig, layers: int, positions: int) -> Params:
+    k_in, k_cls, k_pos, k_layers, k_out = jax.random.split(key, 5)
+    del key
+    p = {"in": nn.init_dense(k_in, d_in, cfg.width), "cls": 0.02 * jax.random.normal(k_cls, (cfg.width,), jnp.float32),
+         "layers": jax.vmap(lambda k: _init_block(k, cfg.width, cfg.heads, cfg.mlp))(jax.random.split(k_layers, layers)),
+         "ln": nn.init_layernorm(None, cfg.width), "out": nn.init_dense(k_out, cfg.width, cfg.latent)}
+    if positions:
+        p["pos"] = nn.init_embedding(k_pos, positions, cfg.width)
+    return p
+
+
+def _tower(p: Params, x: jax.Array, mask: jax.Array) -> jax.Array:
+    """x (B, S, d_in), mask (B, S) -> unit embeddings (B, latent) from the [CLS] slot."""
+    b, s, _ = x.shape
+    assert mask.shape == (b, s) and mask.dtype == jnp.bool_, (x.shape, mask.shape, mask.dtype)
+    h = nn.dense(p["in"], x.astype(jnp.float32))  # (B, S, D)
+    cls = jnp.broadcast_to(p["cls"][None, None, :], (b, 1, h.shape[-1]))  # (B, 1, D)
+    h = jnp.concatenate([cls, h], axis=1)  # (B, S + 1, D)
+    if "pos" in p:
+        h = h + p["pos"]["table"][None, : s + 1]
+    m = jnp.concatenate([jnp.ones((b, 1), jnp.bool_), mask], axis=1)  # (B, S + 1)
+    h, _ = jax.lax.scan(lambda c, lp: (_block(lp, c, m), None), h, p["layers"])
+    z = nn.dense(p["out"], nn.layernorm(p["ln"], h[:, 0]))  # (B, latent)
+    return z / jnp.maximum(jnp.linalg.norm(z, axis=-1, keepdims=True), 1e-8)
+
+
+def init_evaluator(key, cfg: EvaluatorConfig) -> Params:
+    """{"text": tower, "motion": tower}; the motion tower has positions for [CLS] + max_len frames."""
+    k_text, k_motion = jax.random.split(key)
+    del key
+    return {"text": _init_tower(k_text, cfg.text_dim, cfg, cfg.text_layers, 0),
+            "motion": _init_tower(k_motion, cfg.motion_dim, cfg, cfg.motion_layers, cfg.max_len + 1)}
+
+
+def encode_text(params: Params, states: jax.Array, mask: jax.Array) -> jax.Array:
+    """Frozen text-encoder states (B, S, text_dim) and mask (B, S) -> (B, latent) unit vectors."""
+    return _tower(params["text"], states, mask)
+
+
+def encode_motion(params: Params, frames: jax.Array, mask: jax.Array) -> jax.Array:
+    """Normalised frames (B, T, motion_dim), T <= max_len, and mask (B, T) -> (B, latent) unit vectors."""
+    assert frames.shape[1] + 1 <= params["motion"]["pos"]["table"].shape[0], (frames.shape, "longer than max_len")
+    return _tower(params["motion"], jnp.where(mask[..., None], frames, 0.0), mask)
+
+
+def contrastive_loss(params: Params, batch: dict, temperature: float) -> tuple[jax.Array, dict]:
+    """Symmetric InfoNCE (CLIP / TMR) over a batch of (text, motion) pairs.
+
+    batch: text (B, S, text_dim), text_mask (B, S), motion (B, T, E), motion_mask (B, T),
+    neg_mask (B, B) bool: True where motion j is *not* used as a negative for text i (i != j).
+    Returns (loss, {"loss_t2m", "loss_m2t", "acc_t2m", "pos_sim"}), float32.
+    """
+    t = encode_text(params, batch["text"], batch["text_mask"])  # (B, latent)
+    m = encode_motion(params, batch["motion"], batch["motion_mask"])  # (B, latent)
+    b = t.shape[0]
+    eye = jnp.eye(b, dtype=jnp.bool_)
+    logits = jnp.einsum("il,jl->ij", t, m) / temperature  # (B, B) float32
+    logits = jnp.where(batch["neg_mask"] & ~eye, -1e9, logits)
+    diag = jnp.diagonal(logits)
+    loss_t2m = jnp.mean(jax.nn.logsumexp(logits, axis=1) - diag)
+    loss_m2t = jnp.mean(jax.nn.logsumexp(logits, axis=0) - diag)
+    acc = jnp.mean((jnp.argmax(logits, axis=1) == jnp.arange(b)).astype(jnp.float32))
+    aux = {"loss_t2m": loss_t2m, "loss_m2t": loss_m2t, "acc_t2m": acc, "pos_sim": jnp.mean(diag) * temperature}
+    return 0.5 * (loss_t2m + loss_m2t), aux
+
+
+@functools.cache
+def jitted_encoders():
+    """(jit(encode_text), jit(encode_motion)), built once per process."""
+    return jax.jit(encode_text), jax.jit(encode_motion)
+
+
+# ----------------------------------------------------------------------------- dataset version
+
+
+class DatasetVersionError(ValueError):
+    """The store differs from the one the evaluator was trained on."""
+
+
+def dataset_fingerprint(store) -> str:
+    """sha256 of a DatasetStore's robot clips: sorted (id, split, captions, robot frames), plus the robot
+    stream's mean/std rounded to 4 decimals (they move when the same clips are retargeted again)."""
+    items = sorted((r.id, r.split, list(r.captions), int(r.streams["robot"]["stop"]) - int(r.streams["robot"]["start"]))
+                   for r in store.clips(stream="robot"))
+    stats = store.manifest["streams"].get("robot", {}).get("stats") or {}
+    rounded = {k: np.round(np.asarray(stats[k], np.float64), 4).tolist() for k in ("mean", "std") if k in stats}
+    text = json.dumps({"clips": items, "robot_stats": rounded}, ensure_ascii=False, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+# ------------------------------------------------------------------------------- the evaluator
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Evaluator:
+    """A trained evaluator. `embed_texts` / `embed_frames` / `embed_motions` give (N, latent) float32.
+
+    meta: the run's record (run.json): {"dataset": {"fingerprint", "text_key", "store", "preset",
+    ...}, "text_encoder": {"name", "max_len", "fingerprint", "dtype"}, "layout", ...}.
+    """
+
+    cfg: EvaluatorConfig
+    params: Params
+    normalizer: Normalizer
+    layout: FrameLayout
+    text_encoder: object
+    meta: dict
+    step: int = 0
+    path: str = ""
+    batch: int = 64  # rows per encoder call (padded, so one compile per text length bucket)
+
+    @classmethod
+    def load(cls, run_or_ckpt, text_encoder=None, step: int | None = None) -> Evaluator:
+        """From a run directory (its latest checkpoint, or `step`) or one of its step_XXXXXXXX folders.
+        text_encoder: reuse a loaded one (must have the fingerprint the evaluator was trained with)."""
+        from jaxschur.evaluate.train import load_run
+
+        return load_run(run_or_ckpt, text_encoder=text_encoder, step=step)
+
+    # -- dataset version
+
+    @property
+    def dataset_version(self) -> str:
+        return self.meta["dataset"]["fingerprint"]
+
+    def check_dataset(self, store, force: bool = False) -> str | None:
+        """Raise DatasetVersionError if `store` is another version than the training one (unless
+        force, which returns the warning text instead). Returns None when the versions match."""
+        found = dataset_fingerprint(store)
+        if found == self.dataset_version:
+            return None
+        trained_on = self.meta["dataset"].get("store", "?")
+        msg = (f"{store.root} is dataset version {found[:12]}, but this evaluator ({self.path}) was trained on "
+               f"version {self.dataset_version[:12]} ({trained_on}). Its embeddings and normaliser are fit to that "
+               f"data, so scores on another version are not comparable with published ones. Train an evaluator on "
+               f"this store (`python -m jaxschur evaluate train --data {store.root} --out DIR`) or pass --force "
+               f"to score anyway.")  # fmt: skip
+        if not force:
+            raise DatasetVersionError(msg)
+        return "warning (--force): " + msg
+
+    # -- embeddings
+
+    def embed_texts(self, texts) -> np.ndarray:
+        """Captions (N,) -> (N, latent). States go through the dtype the training cache stored
+        (float16 by default), so a caption embeds exactly as it did in training."""
+        texts = list(texts)
+        out = np.zeros((len(texts), self.cfg.latent), np.float32)
+        enc_text, _ = jitted_encoders()
+        dtype = self.meta.get("text_encoder", {}).get("dtype", "float32")
+        for i in range(0, len(texts), self.batch):
+            chunk = texts[i : i + self.batch]
+            states, mask = self.text_encoder.encode(chunk)  # (n, S, 384), (n, S)
+            states = states.astype(dtype).astype(np.float32)
+            n = len(chunk)
+            st = np.zeros((self.batch,) + states.shape[1:], np.float32)
+            mk = np.zeros((self.batch, states.shape[1]), bool)
+            st[:n], mk[:n] = states, mask
+            out[i : i + n] = np.asarray(enc_text(self.params, jnp.asarray(st), jnp.asarray(mk)))[:n]
+        return out
+
+    def embed_frames(self, clips) -> np.ndarray:
+        """Un-normalised canonical frames [(T_i, E), ...] (first max_len used) -> (N, latent)."""
+        from jaxschur.evaluate.data import pad_windows
+
+        clips = list(clips)
+        out = np.zeros((len(clips), self.cfg.latent), np.float32)
+        _, enc_motion = jitted_encoders()
+        for i in range(0, len(clips), self.batch):
+            chunk = clips[i : i + self.batch]
+            x, mask = pad_windows(chunk, self.cfg.max_len, self.normalizer, rows=self.batch)  # (batch, L, E)
+            out[i : i + len(chunk)] = np.asarray(enc_motion(self.params, jnp.asarray(x), jnp.asarray(mask)))[: len(chunk)]
+        return out
+
+    def embed_motions(self, motions) -> np.ndarray:
+        """Robot `Motion`s or frame arrays (T_i, E), mixed freely -> (N, latent)."""
+        from jaxschur.evaluate.data import as_frames
+
+        return self.embed_frames([as_frames(m, self.layout, self.cfg.max_len) for m in motions])
+

@@ -1,0 +1,316 @@
+"""Training the evaluator: jitted donated contrastive step, resumable loop, run directory.
+
+MotionStreamer's recipe (TMR's contrastive objective): symmetric InfoNCE at temperature 0.1 with
+near-duplicate negatives masked, AdamW at 1e-4 (PyTorch's defaults otherwise: betas 0.9/0.999,
+weight decay 0.01; a constant rate after a short warmup), batch 256, on the train split.
+The step is the tokenizer's pattern (jaxschur.tokenizer.train): a 1-D "data" mesh over the local
+devices, state replicated, batch sharded, state donated; the batch of step s is
+`PairSampler.batch_at(s)`, so a run resumed from a checkpoint continues exactly.
+
+Run directory (what `python -m jaxschur evaluate train --out RUN` writes):
+  RUN/run.json          {"train": TrainConfig, "layout", "dataset": {"fingerprint", "text_key", "store",
+                         "preset", "train_clips"}, "text_encoder": {"name", "max_len", "fingerprint", "dtype"}}
+  RUN/normalizer.npz    mean, std of the train split's frames (the evaluator's own normaliser)
+  RUN/step_XXXXXXXX/    checkpoints (core.ckpt); extra = {"data_step", "dataset": fingerprint ...}
+  RUN/log.jsonl         one JSON object per logged step / validation
+  RUN/metrics.json      the final checkpoint's reference row (ground truth of the test split)
+Resuming into a directory with another config or another dataset version is refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.config import from_dict, to_dict
+from jaxschur.core.io import atomic_write, atomic_write_text
+from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.evaluate.evaluator import (
+    VARIANTS, Evaluator, EvaluatorConfig, contrastive_loss, dataset_fingerprint, jitted_encoders,
+)  # fmt: skip
+from jaxschur.robot.representation import Normalizer
+from jaxschur.text.encoder import TextEncoderConfig
+
+log = logging.getLogger(__name__)
+
+RUN_FILE = "run.json"
+NORMALIZER_FILE = "normalizer.npz"
+LOG_FILE = "log.jsonl"
+METRICS_FILE = "metrics.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Evaluator training run. log/eval/ckpt_every <= 0 disables that periodic action (a final
+    checkpoint is always written). neg_threshold: TMR's `threshold_selfsim` on (cos + 1) / 2."""
+    steps: int = 20_000
+    batch: int = 256
+    seed: int = 0
+    temperature: float = 0.1
+    neg_threshold: float = 0.8
+    layout: str = "full"
+    log_every: int = 100
+    eval_every: int = 1000
+    ckpt_every: int = 1000
+    eval_repeats: int = 5
+    text: TextEncoderConfig = dataclasses.field(default_factory=TextEncoderConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=lambda: OptimConfig(
+        lr=1e-4, b2=0.999, weight_decay=0.01, clip_norm=1.0, warmup_steps=100, final_lr_frac=1.0))
+    model: EvaluatorConfig = dataclasses.field(default_factory=lambda: VARIANTS["base"])
+
+
+# --------------------------------------------------------------------------------- state, step
+
+
+def init_state(cfg: TrainConfig) -> dict:
+    """Fresh {"params", "opt"} from cfg.seed."""
+    from jaxschur.evaluate.evaluator import init_evaluator
+
+    k_init, _ = jax.random.split(jax.random.key(cfg.seed))
+    params = init_evaluator(k_init, cfg.model)
+    opt_init, _ = make_optimizer(cfg.optim)
+    return {"params": params, "opt": opt_init(params)}
+
+
+def make_train_step(cfg: TrainConfig) -> Callable:
+    """step_fn(state, batch) -> (state, metrics); jit it with donate_argnums=0. No randomness inside
+    (no dropout): the batch alone decides the step."""
+    return _step_fn(cfg.optim, cfg.temperature)
+
+
+def _step_fn(optim: OptimConfig, temperature: float) -> Callable:
+    _, opt_update = make_optimizer(optim)
+    grad_fn = jax.value_and_grad(contrastive_loss, has_aux=True)
+
+    def step_fn(state, batch):
+        (loss, aux), grads = grad_fn(state["params"], batch, temperature)
+        params, opt, stats = opt_update(grads, state["opt"], state["params"])
+        return {"params": params, "opt": opt}, {"loss": loss, **aux, **stats}
+
+    return step_fn
+
+
+@functools.cache
+def _jitted_step(optim: OptimConfig, temperature: float) -> Callable:
+    """One jitted step per (optimiser, temperature): runs that differ only in length or logging reuse its compile."""
+    return jax.jit(_step_fn(optim, temperature), donate_argnums=0)
+
+
+# --------------------------------------------------------------------------------- validation
+
+
+def make_scorer(cfg: TrainConfig, cache, frameset, normalizer: Normalizer, repeats: int) -> Callable[[dict], dict]:
+    """params -> the protocol's metrics on `frameset` (first max_len frames, every caption from the
+    cache), without running the text encoder again."""
+    from jaxschur.evaluate.data import pad_windows
+    from jaxschur.evaluate.metrics import evaluate_embeddings
+
+    ids = [c for c in frameset.clip_ids if cache.rows(c)]
+    idx = {c: i for i, c in enumerate(frameset.clip_ids)}
+    x, mask = pad_windows([frameset.clip(idx[c]) for c in ids], cfg.model.max_len, normalizer)
+    rows = [cache.rows(c) for c in ids]
+    flat = sorted({r for rr in rows for r in rr})
+    states, smask = cache.batch(flat)
+    enc_t, enc_m = jitted_encoders()
+
+    def chunks(fn, params, a, m, n=64):  # fixed-size calls: one compile
+        out = []
+        for i in range(0, a.shape[0], n):
+            aa, mm = a[i : i + n], m[i : i + n]
+            k = aa.shape[0]
+            aa = np.concatenate([aa, np.zeros((n - k,) + aa.shape[1:], aa.dtype)])
+            mm = np.concatenate([mm, np.zeros((n - k,) + mm.shape[1:], bool)])
+            out.append(np.asarray(fn(params, jnp.asarray(aa), jnp.asarray(mm)))[:k])
+        return np.concatenate(out)
+
+    def score(params) -> dict:
+        t = chunks(enc_t, params, states, smask)  # (R, latent)
+        where = {r: i for i, r in enumerate(flat)}
+        text_sets = [t[[where[r] for r in rr]] for rr in rows]
+        emb = chunks(enc_m, params, x, mask)
+        return evaluate_embeddings(text_sets, emb, emb, None, repeats=repeats, seed=cfg.seed)
+
+    return score
+
+
+# --------------------------------------------------------------------------------- run directory
+
+
+def _locate(path: Path, step: int | None) -> tuple[Path, Path]:
+    if (path / RUN_FILE).exists():
+        run_dir = path
+        if step is not None:
+            ckpt = Path(step_dir(str(path), step))
+        else:
+            latest = latest_checkpoint(str(path))
+            if latest is None:
+                raise FileNotFoundError(f"{path}: an evaluator run with no complete checkpoint yet")
+            ckpt = Path(latest)
+    elif (path.parent / RUN_FILE).exists():
+        run_dir, ckpt = path.parent, path
+    else:
+        raise FileNotFoundError(f"{path}: not an evaluator run directory (no {RUN_FILE}) nor one of its checkpoints")
+    if not (ckpt / "config.json").exists():
+        raise FileNotFoundError(f"{ckpt}: no complete checkpoint there")
+    return run_dir, ckpt
+
+
+def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer) -> None:
+    """run.json + normalizer.npz; an existing run must have the same config and dataset version."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = json.loads(json.dumps({"train": to_dict(cfg), **meta}))
+    run_file = out / RUN_FILE
+    if run_file.exists():
+        old = json.loads(run_file.read_text())
+        if old.get("train") != meta["train"] or old.get("layout") != meta["layout"]:
+            raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
+        if old.get("dataset", {}).get("fingerprint") != meta["dataset"]["fingerprint"]:
+            raise ValueError(f"{out} was trained on another dataset version ({old['dataset']['fingerprint'][:12]}, "
+                             f"now {meta['dataset']['fingerprint'][:12]}); use a new --out")  # fmt: skip
+        return
+
+    def write_norm(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **normalizer.to_arrays())
+
+    atomic_write(out / NORMALIZER_FILE, write_norm)
+    atomic_write_text(run_file, json.dumps(meta, indent=2))
+
+
+def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int, dataset: dict) -> str:
+    host = jax.device_get(state)
+    return save_checkpoint(step_dir(out_dir, step), host["params"], config=cfg, step=step, opt_state=host["opt"],
+                           extra_state={"data_step": int(step), "dataset": dataset})  # fmt: skip
+
+
+def load_run(run_or_ckpt, text_encoder=None, step: int | None = None) -> Evaluator:
+    """An `Evaluator` from a run directory (latest checkpoint, or `step`) or one checkpoint of it."""
+    from jaxschur.evaluate.evaluator import init_evaluator
+    from jaxschur.text.encoder import load_text_encoder
+    from jaxschur.tokenizer.data import as_layout
+
+    run_dir, ckpt = _locate(Path(run_or_ckpt), step)
+    meta = json.loads((run_dir / RUN_FILE).read_text())
+    cfg = from_dict(TrainConfig, meta["train"])
+    like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), cfg.model))
+    params, info = load_checkpoint(str(ckpt), like=like)
+    with np.load(run_dir / NORMALIZER_FILE) as z:
+        normalizer = Normalizer.from_arrays({k: z[k] for k in z.files})
+    enc = text_encoder if text_encoder is not None else load_text_encoder(cfg.text)
+    want = meta["text_encoder"]["fingerprint"]
+    if enc.fingerprint != want:
+        raise ValueError(f"{run_dir}: trained with text encoder {meta['text_encoder']['name']} fingerprint {want[:12]}, "
+                         f"the one loaded is {enc.fingerprint[:12]}; its word states would not be the ones it learned")  # fmt: skip
+    meta = {**meta, "dataset": {**meta["dataset"], **info["extra"].get("dataset", {})}}
+    return Evaluator(cfg.model, jax.device_put(params), normalizer, as_layout(meta["layout"]), enc, meta,
+                     int(info["step"]), str(ckpt))  # fmt: skip
+
+
+def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
+    """Copy a run's checkpoint (latest, or `step`) to `dst` without the optimiser state, with its
+    run.json, normaliser and metrics.json: the folder to commit as the default evaluator."""
+    import shutil
+
+    run_dir, ckpt = _locate(Path(run_or_ckpt), step)
+    dst = Path(dst)
+    params, info = load_checkpoint(str(ckpt))
+    meta = json.loads((ckpt / "config.json").read_text())
+    save_checkpoint(step_dir(str(dst), info["step"]), params, config=meta["config"], step=info["step"],
+                    extra_state=info["extra"])  # fmt: skip
+    for name in (RUN_FILE, NORMALIZER_FILE, METRICS_FILE):
+        if (run_dir / name).exists():
+            shutil.copy(run_dir / name, dst / name)
+    return dst
+
+
+# --------------------------------------------------------------------------------- loop
+
+
+def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder=None, preset: str | None = None,
+          mesh=None, log_fn: Callable[[int, dict], None] | None = None, val_split: str = "val") -> Evaluator:  # fmt: skip
+    """Train on `store`'s train split (a DatasetStore or its folder) to cfg.steps; returns the Evaluator.
+
+    Writes the run directory (module docstring), validates every eval_every steps on `val_split`
+    (the test split if val has no captioned robot clip), logs to log.jsonl. preset: the dataset's
+    name in results files (default the store folder's name).
+    """
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.evaluate.data import PairSampler, RobotClips
+    from jaxschur.text.cache import build_text_cache
+    from jaxschur.text.encoder import load_text_encoder
+    from jaxschur.tokenizer.data import FrameSet
+    from jaxschur.tokenizer.train import make_mesh, replicate, shard_batch
+
+    opened = not isinstance(store, DatasetStore)
+    store = DatasetStore.open(store) if opened else store
+    try:
+        enc = text_encoder if text_encoder is not None else load_text_encoder(cfg.text)
+        if enc.dim != cfg.model.text_dim:
+            raise ValueError(f"model.text_dim={cfg.model.text_dim} but the text encoder {enc.name} is {enc.dim} wide")
+        cache = build_text_cache(store, enc)
+        train_fs = FrameSet.from_store(store, "train", layout=cfg.layout)  # whole clips: the normaliser
+        normalizer, layout, n_train = train_fs.normalizer, train_fs.layout, train_fs.num_clips
+        del train_fs
+        val_fs = None
+        for split in dict.fromkeys((val_split, "test")):
+            if any(r.captions for r in store.clips(split=split, stream="robot")):
+                val_fs = FrameSet.from_store(store, split, layout=layout, normalizer=normalizer)
+                break
+        dataset = {"fingerprint": dataset_fingerprint(store), "text_key": cache.dataset_key,
+                   "store": str(Path(store.root).resolve()), "preset": preset or Path(store.root).resolve().name,
+                   "train_clips": int(n_train)}  # fmt: skip
+        text_meta = {"name": enc.name, "max_len": int(enc.max_len), "fingerprint": enc.fingerprint, "dtype": cache.dtype}
+        meta = {"layout": layout.name, "dataset": dataset, "text_encoder": text_meta}
+        write_run_file(out_dir, cfg, meta, normalizer)
+        sampler = PairSampler(RobotClips.from_store(store, "train"), normalizer, layout, cache, batch=cfg.batch,
+                              max_len=cfg.model.max_len, seed=cfg.seed, neg_threshold=cfg.neg_threshold)  # fmt: skip
+        score = make_scorer(cfg, cache, val_fs, normalizer, cfg.eval_repeats) if val_fs is not None else None
+    finally:
+        if opened:
+            store.close()
+
+    mesh = make_mesh() if mesh is None else mesh
+    assert cfg.batch % mesh.devices.size == 0, f"batch {cfg.batch} must be divisible by the device count {mesh.devices.size}"
+    log_path = Path(out_dir) / LOG_FILE
+
+    def write_log(step, m):
+        with open(log_path, "a") as f:
+            f.write(json.dumps({"step": step, **m}) + "\n")
+        (log_fn or (lambda s, mm: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in mm.items()))))(step, m)
+
+    state, start = init_state(cfg), 0
+    ckpt = latest_checkpoint(str(out_dir)) if resume else None
+    if ckpt is not None:
+        tree, info = load_checkpoint(ckpt, like=state["params"], opt_like=state["opt"])
+        state, start = {"params": tree, "opt": info["opt_state"]}, int(info["step"])
+        log.info("resumed from %s at step %d", ckpt, start)
+    state = replicate(state, mesh)
+    step_fn = _jitted_step(cfg.optim, cfg.temperature)
+    t0, last_saved = time.perf_counter(), start
+    for step in range(start, cfg.steps):
+        batch = jax.tree.map(lambda a: shard_batch(a, mesh), sampler.batch_at(step))
+        state, metrics = step_fn(state, batch)
+        done = step + 1
+        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
+            write_log(done, m)
+        if score is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
+            r = score(state["params"])
+            write_log(done, {f"val_{k}": r[k] for k in ("r1", "r2", "r3", "matching", "diversity")})
+        if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
+            save_state(str(out_dir), cfg, state, done, dataset)
+            last_saved = done
+    if (last_saved != cfg.steps and cfg.steps > start) or latest_checkpoint(str(out_dir)) is None:
+        save_state(str(out_dir), cfg, state, max(cfg.steps, start), dataset)
+    return load_run(out_dir, text_encoder=enc)
