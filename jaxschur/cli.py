@@ -15,7 +15,6 @@ configure_mujoco_gl()  # before the first `import mujoco`
 
 # verb -> (help, issue that builds it)
 _PLANNED = {
-    "generate": ("text -> motion tokens -> G1 motion", 7),
     "tracker": ("train the MJX whole-body tracker with Brax PPO", 8),
     "curate": ("replay every clip with the tracker, drop failures", 8),
 }
@@ -280,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     tokenizer_cli.add_parser(sub)
     sub.choices["tokenizer"].set_defaults(func=tokenizer_cli.run)
+    from jaxschur.generate import cli as generate_cli
+
+    generate_cli.add_parsers(sub)
     from jaxschur.evaluate import cli as evaluate_cli
 
     evaluate_cli.add_parser(sub)

@@ -1,0 +1,202 @@
+"""Text -> motion end to end: training data from a store + tokenizer run, and generation from prompts.
+
+Generator run directory (`python -m jaxschur generator train --out RUN`):
+  RUN/run.json       {"train": generate.TrainConfig dict, "tokenizer": tokenizer run path,
+                      "text_encoder": TextEncoderConfig dict, "data": {...}}
+  RUN/tokens.npz     the store's clips tokenised by that tokenizer (tokenizer/cli.py's token file), made once
+  RUN/step_XXXXXXXX/ checkpoints (generate/train.py)
+
+Training examples are (caption, clip) pairs: every caption of a clip is one example with the clip's
+tokens, its text states read from the store's text cache (jaxschur.text.cache, built once per
+dataset version). Generation: the prompt is split at ", then" (long horizon: each part conditioned on
+its text and the previous parts' tokens), sampled with the KV cache, decoded by the tokenizer, and the
+root + DoF are re-solved by the retargeting IK against the decoded keypoints (warm-started, within
+joint limits), so the written motion's root, DoF and keypoints agree (keypoints recomputed by FK).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from jaxschur.core.config import from_dict, to_dict
+from jaxschur.core.io import atomic_write_text
+
+log = logging.getLogger(__name__)
+
+RUN_FILE = "run.json"
+TOKENS_FILE = "tokens.npz"
+
+
+# ------------------------------------------------------------------------------------ data
+
+
+def tokenize_store(tokenizer, store, out_path) -> dict:
+    """Every robot clip of the store -> token file (reused when it exists and matches the tokenizer)."""
+    from jaxschur.tokenizer.cli import load_tokens, save_tokens
+
+    out_path = Path(out_path)
+    if out_path.exists():
+        tf = load_tokens(out_path)
+        if tf["codebook"] == tokenizer.num_codes and tf["run"] == str(tokenizer.path):
+            return tf
+    ids, toks, splits = [], [], []
+    for r in store.clips(stream="robot"):
+        try:
+            toks.append(tokenizer.encode_motion(store.load_robot(r.id)))
+        except Exception as e:  # noqa: BLE001 -- a bad clip is reported and skipped
+            log.warning("skipped %s: %s", r.id, e)
+            continue
+        ids.append(r.id)
+        splits.append(r.split)
+    save_tokens(out_path, ids, toks, splits, tokenizer.num_codes, tokenizer.stride, str(tokenizer.path))
+    return load_tokens(out_path)
+
+
+def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int) -> dict:
+    """{"train": TokenSet, "test": TokenSet | None}: one example per (caption, clip)."""
+    from jaxschur.generate.train import TokenSet
+
+    by_split: dict[str, tuple[list, list]] = {}
+    for cid, split in zip(tokens["ids"], tokens["splits"]):
+        for row in cache.rows(cid):
+            rows, seqs = by_split.setdefault(split, ([], []))
+            rows.append(row)
+            seqs.append(tokens["clips"][cid])
+    out = {}
+    for split in ("train", "test"):
+        if split not in by_split:
+            out[split] = None
+            continue
+        rows, seqs = by_split[split]
+        states, mask = cache.batch(rows)
+        out[split] = TokenSet.from_sequences(states.astype(np.float32), mask, seqs, pad_id, max_len)
+    return out
+
+
+def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"train": to_dict(tcfg), "tokenizer": str(Path(tokenizer_run).resolve()), "text_encoder": to_dict(text_cfg),
+            "data": data}
+    path = out / RUN_FILE
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("tokenizer") != meta["tokenizer"]:
+            raise ValueError(f"{out} holds a generator run with a different config or tokenizer; use a new --out")
+        return
+    atomic_write_text(path, json.dumps(meta, indent=2))
+
+
+def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max_tokens: int | None = None) -> dict:
+    """Tokenise the store, cache its text states, train the generator (resumable). Returns test metrics."""
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.generate import train as G
+    from jaxschur.text import TextEncoderConfig, build_text_cache, load_text_encoder
+    from jaxschur.tokenizer.run import Tokenizer
+
+    text_cfg = text_cfg or TextEncoderConfig()
+    tok = Tokenizer.load(tokenizer_run)
+    if tok.num_codes != tcfg.model.codebook_size:
+        raise ValueError(f"the tokenizer has {tok.num_codes} codes but the generator's codebook_size is "
+                         f"{tcfg.model.codebook_size}")
+    write_run(out_dir, tcfg, tokenizer_run, text_cfg, {"store": str(Path(store_dir).resolve())})
+    with DatasetStore.open(store_dir) as store:
+        tokens = tokenize_store(tok, store, Path(out_dir) / TOKENS_FILE)
+        enc = load_text_encoder(text_cfg)
+        cache = build_text_cache(store, enc)
+        longest = max((len(t) for t in tokens["clips"].values()), default=1)
+        sets = token_sets(store, tokens, cache, tcfg.model.pad_id, max_tokens or longest)
+    if sets["train"] is None or len(sets["train"]) == 0:
+        raise ValueError(f"{store_dir}: no captioned train clips with robot motion")
+    log.info("generator data: %d train examples, %s test; %d tokens max", len(sets["train"]),
+             len(sets["test"]) if sets["test"] is not None else 0, sets["train"].tokens.shape[1])
+    state = G.train(tcfg, sets["train"], str(out_dir), sets["test"])
+    return G.evaluate(tcfg, state["params"], sets["test"]) if sets["test"] is not None else {}
+
+
+# ------------------------------------------------------------------------------------ generation
+
+
+@dataclasses.dataclass
+class TextToMotion:
+    """A trained generator with its tokenizer and text encoder, ready to sample."""
+
+    params: dict
+    cfg: object  # GeneratorConfig
+    tokenizer: object  # tokenizer.run.Tokenizer
+    encoder: object  # text encoder
+    path: str = ""
+
+    @classmethod
+    def load(cls, run_dir, step: int | None = None, tokenizer_run: str | None = None) -> TextToMotion:
+        from jaxschur.core.ckpt import latest_checkpoint
+        from jaxschur.generate.train import load_generator
+        from jaxschur.text import TextEncoderConfig, load_text_encoder
+        from jaxschur.tokenizer.run import Tokenizer
+
+        run_dir = Path(run_dir)
+        meta_path = run_dir / RUN_FILE
+        if not meta_path.exists():
+            raise FileNotFoundError(f"{run_dir}: not a generator run directory (no {RUN_FILE})")
+        meta = json.loads(meta_path.read_text())
+        ckpt = str(run_dir / f"step_{int(step):08d}") if step is not None else latest_checkpoint(str(run_dir))
+        if ckpt is None or not Path(ckpt, "config.json").exists():
+            raise FileNotFoundError(f"{run_dir}: no complete generator checkpoint yet")
+        params, cfg = load_generator(ckpt)
+        tok = Tokenizer.load(tokenizer_run or meta["tokenizer"])
+        enc = load_text_encoder(from_dict(TextEncoderConfig, meta.get("text_encoder", {})))
+        return cls(params, cfg, tok, enc, ckpt)
+
+    def tokens(self, prompts: list[str], *, seconds: float = 10.0, seed: int = 0, temperature: float = 1.0,
+               top_k: int = 0, top_p: float = 1.0, cfg_scale: float = 1.0) -> list[np.ndarray]:
+        """Prompts -> token arrays (END/PAD stripped). A prompt with ", then" is generated part by part."""
+        from jaxschur.generate.sample import SampleConfig, generate_long, generate_tokens, split_horizon
+
+        max_len = max(1, int(round(seconds * 30.0 / self.tokenizer.stride)))
+        sc = SampleConfig(max_len=max_len, temperature=temperature, top_k=top_k, top_p=top_p, cfg_scale=cfg_scale)
+        out = []
+        for i, prompt in enumerate(prompts):
+            parts = split_horizon(prompt)
+            if len(parts) > 1:
+                per = dataclasses.replace(sc, max_len=max(1, max_len // len(parts)))
+                encoded = [self.encoder.encode([p]) for p in parts]
+                toks, lengths = generate_long(self.params, self.cfg, encoded, key=seed + i, sample_cfg=per)
+            else:
+                states, mask = self.encoder.encode([prompt])
+                toks, lengths = generate_tokens(self.params, self.cfg, states, mask, key=seed + i, sample_cfg=sc)
+            t = np.asarray(toks).reshape(-1)[: int(np.asarray(lengths).reshape(-1)[0])]
+            out.append(t[t < self.tokenizer.num_codes].astype(np.int32))
+        return out
+
+    def motion(self, tokens, text=(), fps: float = 30.0, consistent: bool = True):
+        """Tokens -> robot Motion; consistent=True re-solves root + DoF against the decoded keypoints."""
+        if len(tokens) == 0:
+            raise ValueError("the generator produced no motion tokens (END came first); try another seed")
+        frames = self.tokenizer.decode_frames(tokens)
+        if consistent and self.tokenizer.layout.keypoints:
+            return consistent_motion(frames, self.tokenizer.layout, fps, text)
+        from jaxschur.tokenizer.run import frames_to_motion
+
+        return frames_to_motion(frames, self.tokenizer.layout, fps, text)
+
+
+def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=None):
+    """Decoded frames (T, E) -> Motion whose root + DoF best reproduce the decoded keypoints: the
+    retargeting IK (#5) with exact keypoint targets (positions, pelvis/thorax frames, feet headings)."""
+    import jax.numpy as jnp
+
+    from jaxschur.retarget import ik
+    from jaxschur.retarget.pipeline import RetargetConfig, solve_targets
+    from jaxschur.robot.motion import Motion
+    from jaxschur.robot.representation import unpack
+
+    parts = unpack(jnp.asarray(frames), layout)
+    cfg = retarget_cfg or RetargetConfig(lanes=1)
+    targets = ik.targets_from_keypoints(parts["kpos"], parts["kquat"], cfg.ik.rot_keypoints)
+    targets = {k: np.asarray(v, np.float32) for k, v in targets.items()}
+    (qpos, _), = solve_targets([targets], cfg)
+    return Motion.from_qpos(qpos, fps=fps, text=text)

@@ -1,0 +1,197 @@
+"""Sampling motion tokens from the generator: KV cache, temperature / top-k / top-p, classifier-free
+guidance, per-row stopping, and long-horizon "A, then B, then C" prompts.
+
+One jitted function per (model config, sampling config): the prefix [text | START | context] is run
+once (`transformer.prefill`), then a `lax.while_loop` appends one token per row per iteration
+(`transformer.decode_step`) until every row has emitted END or max_len tokens are out, so latency is
+not bound by Python dispatch. Row b's next token at step t uses the key fold_in(key, t) (categorical
+over the batch), so results depend on the key, not on how many rows finished early.
+
+Classifier-free guidance (Ho & Salimans 2022, as T2M-GPT / ScaMo apply it to logits): the batch is
+doubled, the second half with every text slot masked (only START remains, the "null prefix" the
+model was trained on 10% of the time), and logits = uncond + scale * (cond - uncond); both halves are
+fed the same sampled token. Scale 1 skips the unconditional half unless `guided=True` is forced.
+
+Filtering order follows Hugging Face `generate`: temperature, then top-k, then top-p (nucleus,
+Holtzman et al. 2020: keep the smallest set of most likely tokens whose mass reaches top_p). PAD is
+never sampled, and END not before min_len tokens. temperature 0 is greedy (argmax).
+
+Long horizon: `generate_long` samples part i conditioned on its own text and on the last `window`
+tokens generated so far as motion context (in the KV cache after START), and concatenates the parts'
+tokens into one sequence per row. Keep window + max_len within the training sequence length, where
+the RoPE positions have been seen.
+
+Outputs: tokens (B, max_len) int32, PAD after each row's end (END itself is not included), and
+lengths (B,) int32 = number of motion tokens before END (max_len if END never came).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import re
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxschur.generate.transformer import GeneratorConfig, decode_step, prefill, prepare_decode
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleConfig:
+    """Sampling settings; static under jit (a new value compiles a new sampler), except cfg_scale
+    (traced: guidance sweeps reuse one compiled sampler) and window (used outside the jit)."""
+    max_len: int = 50          # motion-token cap per prompt (or per part); 50 tokens = 200 frames at x4
+    min_len: int = 1           # END is masked before this many tokens
+    temperature: float = 1.0   # 0 -> greedy
+    top_k: int = 0             # 0 -> off
+    top_p: float = 1.0         # 1 -> off
+    cfg_scale: float = 1.0     # classifier-free guidance; 1 -> conditional only
+    window: int = 32           # long horizon: context = the last `window` tokens so far (0: parts independent)
+
+
+def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
+    """Masked logits (B, V) float32 after the PAD/END rules, temperature, top-k and top-p
+    (-inf outside the kept set). step: the index of the token being chosen (scalar)."""
+    v = logits.shape[-1]
+    ids = jnp.arange(v)[None, :]  # (1, V)
+    banned = (ids == cfg.pad_id) | ((ids == cfg.end_id) & (step < sc.min_len))
+    logits = jnp.where(banned, -jnp.inf, logits.astype(jnp.float32))
+    if sc.temperature > 0:
+        logits = logits / sc.temperature
+    if 0 < sc.top_k < v:
+        kth = jax.lax.top_k(logits, sc.top_k)[0][:, -1:]  # (B, 1)
+        logits = jnp.where(logits < kth, -jnp.inf, logits)
+    if sc.top_p < 1.0:
+        srt = jnp.sort(logits, axis=-1)[:, ::-1]  # (B, V) descending
+        probs = jax.nn.softmax(srt, axis=-1)
+        before = jnp.cumsum(probs, axis=-1) - probs  # mass of the strictly more likely tokens
+        keep = before < sc.top_p  # the top token is always kept
+        cutoff = jnp.min(jnp.where(keep, srt, jnp.inf), axis=-1, keepdims=True)  # (B, 1)
+        logits = jnp.where(logits < cutoff, -jnp.inf, logits)
+    return logits
+
+
+def _choose(key, logits, sc: SampleConfig):
+    if sc.temperature == 0:
+        return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided"))
+def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg_scale, *, cfg, sc, guided):
+    b, s, _ = text_states.shape
+    c = context.shape[1]
+    if guided:
+        text_states = jnp.concatenate([text_states, text_states], axis=0)  # (2B, S, d_text)
+        text_mask = jnp.concatenate([text_mask, jnp.zeros_like(text_mask)], axis=0)
+        context = jnp.concatenate([context, context], axis=0)
+        context_valid = jnp.concatenate([context_valid, context_valid], axis=0)
+    logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, s + 1 + c + sc.max_len)
+    params = prepare_decode(params, cfg)  # split and cast once, outside the loop
+
+    def guide(lg):
+        if not guided:
+            return lg
+        cond, uncond = lg[:b], lg[b:]
+        return uncond + cfg_scale * (cond - uncond)
+
+    def cond_fn(carry):
+        t, _, _, done, _, _ = carry
+        return (t < sc.max_len) & ~jnp.all(done)
+
+    def body(carry):
+        t, lg, cache, done, out, lengths = carry
+        tok = _choose(jax.random.fold_in(key, t), filter_logits(guide(lg), sc, t, cfg), sc)  # (B,)
+        is_end = (tok == cfg.end_id) & ~done
+        lengths = jnp.where(is_end, t, lengths)
+        tok = jnp.where(done | is_end, cfg.pad_id, tok)
+        done = done | is_end
+        out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
+        feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
+        lg, cache = decode_step(params, cfg, cache, feed)
+        return t + 1, lg, cache, done, out, lengths
+
+    init = (jnp.zeros((), jnp.int32), logits, cache, jnp.zeros((b,), jnp.bool_),
+            jnp.full((b, sc.max_len), cfg.pad_id, jnp.int32), jnp.full((b,), sc.max_len, jnp.int32))
+    _, _, _, _, out, lengths = jax.lax.while_loop(cond_fn, body, init)
+    return out, lengths
+
+
+def _as_key(key):
+    return jax.random.key(key) if isinstance(key, int) else key
+
+
+def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: SampleConfig, *, context=None,
+           context_lengths=None, guided: bool | None = None):
+    """Sample a batch of motion-token sequences (jitted; device arrays out).
+
+    text_states (B, S, d_text), text_mask (B, S) bool; context (B, C) int motion tokens to continue
+    from (right-padded), context_lengths (B,) (default C). guided: run the unconditional half
+    (default: only when sc.cfg_scale != 1). Returns (tokens (B, sc.max_len) int32, lengths (B,) int32).
+    """
+    text_states = jnp.asarray(text_states)
+    b = text_states.shape[0]
+    text_mask = jnp.asarray(text_mask, jnp.bool_)
+    assert text_mask.shape == text_states.shape[:2], (text_mask.shape, text_states.shape)
+    if context is None:
+        context = jnp.zeros((b, 0), jnp.int32)
+    context = jnp.asarray(context, jnp.int32)
+    c = context.shape[1]
+    lengths = jnp.full((b,), c, jnp.int32) if context_lengths is None else jnp.asarray(context_lengths, jnp.int32)
+    context_valid = jnp.arange(c)[None, :] < lengths[:, None]  # (B, C)
+    guided = sc.cfg_scale != 1.0 if guided is None else bool(guided)
+    static = dataclasses.replace(sc, cfg_scale=1.0, window=0)  # the scale is traced: no recompile per scale
+    return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
+                       jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided)
+
+
+def generate_tokens(params, cfg: GeneratorConfig, text_states, text_mask, *, key,
+                    sample_cfg: SampleConfig | None = None, context=None, context_lengths=None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The CLI's entry point: text-encoder states -> motion tokens, as numpy.
+
+    text_states (B, S, d_text), text_mask (B, S) bool; key: a PRNG key or an int seed.
+    Returns (tokens (B, max_len) int32 with PAD after each row's end, lengths (B,) int32).
+    """
+    sc = sample_cfg or SampleConfig()
+    out, lengths = sample(key, params, cfg, text_states, text_mask, sc, context=context,
+                          context_lengths=context_lengths)
+    return np.asarray(out), np.asarray(lengths)
+
+
+def split_horizon(prompt: str) -> list[str]:
+    """'A, then B, and then C' -> ['A', 'B', 'C'] (splits on 'then', keeps a prompt without it whole)."""
+    parts = re.split(r"\s*[,;.]?\s*\b(?:and\s+)?then\b\s*[,]?\s*", prompt.strip(), flags=re.IGNORECASE)
+    return [p.strip() for p in parts if p.strip()]
+
+
+def generate_long(params, cfg: GeneratorConfig, parts: Sequence[tuple], *, key, sample_cfg: SampleConfig | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Long-horizon generation: one part per (text_states (B, S, d_text), text_mask (B, S)) in order.
+
+    Part i is sampled with its own text as prefix and the last sc.window tokens of the sequence so
+    far as context (none for the first part, or when window is 0), using fold_in(key, i).
+    Returns (tokens (B, len(parts) * max_len) int32, PAD-padded, lengths (B,)): the parts concatenated.
+    """
+    sc = sample_cfg or SampleConfig()
+    key = _as_key(key)
+    b = np.shape(parts[0][0])[0]
+    seqs = [np.zeros((0,), np.int32) for _ in range(b)]
+    for i, (states, mask) in enumerate(parts):
+        ctx = ctx_len = None
+        if i > 0 and sc.window > 0:
+            ctx = np.full((b, sc.window), cfg.pad_id, np.int32)  # (B, window), right-padded
+            ctx_len = np.zeros((b,), np.int32)
+            for r, seq in enumerate(seqs):
+                tail = seq[-sc.window:]
+                ctx[r, :tail.size], ctx_len[r] = tail, tail.size
+        toks, lens = generate_tokens(params, cfg, states, mask, key=jax.random.fold_in(key, i), sample_cfg=sc,
+                                     context=ctx, context_lengths=ctx_len)
+        seqs = [np.concatenate([seq, toks[r, :lens[r]]]) for r, seq in enumerate(seqs)]
+    lengths = np.array([seq.size for seq in seqs], np.int32)
+    out = np.full((b, len(parts) * sc.max_len), cfg.pad_id, np.int32)
+    for r, seq in enumerate(seqs):
+        out[r, :seq.size] = seq
+    return out, lengths

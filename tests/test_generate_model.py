@@ -1,0 +1,257 @@
+"""Generator model and sampler: prefix-mask invariants, padding invariance, KV cache == recomputation,
+classifier-free guidance limits, logit filters, context continuation and long-horizon generation."""
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxschur.core.nn import count_params
+from jaxschur.generate import sample as S
+from jaxschur.generate import transformer as G
+
+MU = dataclasses.replace(G.PRESETS["mu"], codebook_size=32, d_text=16, compute_dtype="float32")
+_apply = jax.jit(G.apply, static_argnums=1)
+_forward = jax.jit(G.forward, static_argnums=(1, 4))
+_prefill = jax.jit(G.prefill, static_argnums=(1, 6))
+_decode = jax.jit(G.decode_step, static_argnums=1)
+
+
+@functools.lru_cache(maxsize=None)
+def _params():
+    return jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), MU)
+
+
+def _text(seed=0, b=3, s=6, valid=(6, 4, 2)):
+    rng = np.random.default_rng(seed)
+    states = rng.normal(size=(b, s, MU.d_text)).astype(np.float32)
+    mask = np.arange(s)[None, :] < np.asarray(valid)[:, None]  # (B, S)
+    return jnp.asarray(states), jnp.asarray(mask)
+
+
+def _tokens(seed=0, b=3, t=7):
+    return jnp.asarray(np.random.default_rng(seed).integers(0, MU.codebook_size, size=(b, t)), jnp.int32)
+
+
+def test_shapes_sizes_and_jit():
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    logits = _apply(params, MU, states, mask, tokens)
+    assert logits.shape == (3, 8, MU.vocab) and logits.dtype == jnp.float32
+    assert np.isfinite(np.asarray(logits)).all()
+    np.testing.assert_allclose(G.apply(params, MU, states, mask, tokens), logits, atol=2e-5)
+    assert params["layers"]["wqkv"].shape == (2, 64, 3, 4, 16) and params["layers"]["w_in"].shape == (2, 64, 2, 256)
+    # LLaMA's FFN rule: 8/3 D rounded up to a multiple of 256
+    assert [G.PRESETS[k].ffn_dim for k in ("44M", "111M", "343M", "775M", "1B")] == [1536, 2048, 2816, 3584, 4096]
+    shapes = jax.eval_shape(lambda: G.init_generator(jax.random.key(0), dataclasses.replace(
+        G.PRESETS["44M"], codebook_size=15360)))
+    assert abs(count_params(shapes) / 1e6 - 43.2) < 0.1
+    assert G.compute_dtype(dataclasses.replace(MU, compute_dtype="auto")) == jnp.float32  # CPU
+    assert G.resolve_attention(MU) == "xla"  # "auto" picks cuDNN only on GPU in bfloat16
+
+
+def test_changing_motion_token_leaves_earlier_logits_unchanged():
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    base = np.asarray(_apply(params, MU, states, mask, tokens))
+    for t in (0, 3, 6):
+        changed = tokens.at[:, t].set((tokens[:, t] + 5) % MU.codebook_size)
+        out = np.asarray(_apply(params, MU, states, mask, changed))
+        # row j predicts token j from slots up to m_{j-1}: rows 0..t never see m_t
+        np.testing.assert_array_equal(out[:, :t + 1], base[:, :t + 1])
+        assert np.all(np.abs(out[:, t + 1:] - base[:, t + 1:]).max(axis=-1) > 1e-6)
+
+
+def test_changing_any_text_token_changes_every_position():
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    base = np.asarray(_apply(params, MU, states, mask, tokens))
+    x, valid = G.embed_sequence(params, MU, states, mask, tokens, jnp.ones(tokens.shape, bool))
+    h_base = np.asarray(_forward(params, MU, x, valid, 7)[0])
+    for s in range(2):  # rows 0..2 have >= 2 valid text slots
+        changed = states.at[:, s].add(1.0)
+        out = np.asarray(_apply(params, MU, changed, mask, tokens))
+        assert np.all(np.abs(out - base).max(axis=-1) > 1e-6), s  # every START / motion row of every example
+        # bidirectional text: the first text slot sees the second and vice versa
+        x2, _ = G.embed_sequence(params, MU, changed, mask, tokens, jnp.ones(tokens.shape, bool))
+        h2 = np.asarray(_forward(params, MU, x2, valid, 7)[0])
+        assert np.all(np.abs(h2[:, 1 - s] - h_base[:, 1 - s]).max(axis=-1) > 1e-6)
+    # a padded (masked) text slot has no effect at all
+    changed = states.at[2, 3].add(10.0)
+    np.testing.assert_array_equal(np.asarray(_apply(params, MU, changed, mask, tokens))[2], base[2])
+
+
+def test_output_does_not_depend_on_text_padding_amount():
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    base = _apply(params, MU, states, mask, tokens)
+    wide = jnp.concatenate([states, jnp.ones((3, 5, MU.d_text))], axis=1)  # 5 more masked slots
+    wide_mask = jnp.concatenate([mask, jnp.zeros((3, 5), bool)], axis=1)
+    np.testing.assert_allclose(_apply(params, MU, wide, wide_mask, tokens), base, atol=1e-5)
+
+
+def _greedy_by_recomputation(params, states, mask, max_len, min_len):
+    """Greedy decoding re-running the whole sequence for every token (no cache). The token buffer
+    has a fixed length (one compile): row t of `apply` only sees tokens before t."""
+    b = states.shape[0]
+    seq = np.full((b, max_len), MU.pad_id, np.int32)
+    out = np.full((b, max_len), MU.pad_id, np.int32)
+    lengths = np.full((b,), max_len, np.int32)
+    done = np.zeros((b,), bool)
+    for t in range(max_len):
+        logits = np.array(_apply(params, MU, states, mask, jnp.asarray(seq), jnp.full((b,), t, jnp.int32))[:, t])
+        logits[:, MU.pad_id] = -np.inf
+        if t < min_len:
+            logits[:, MU.end_id] = -np.inf
+        tok = logits.argmax(-1).astype(np.int32)
+        for r in range(b):
+            if not done[r]:
+                if tok[r] == MU.end_id:
+                    done[r], lengths[r] = True, t
+                else:
+                    out[r, t] = tok[r]
+        seq[:, t] = np.where(done, MU.pad_id, tok)
+        if done.all():
+            break
+    return out, lengths
+
+
+GREEDY = S.SampleConfig(max_len=10, min_len=3, temperature=0.0, window=4)  # shared: one compile per shape
+
+
+def test_kv_cache_matches_full_recomputation():
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens(t=5)
+    # logits: prefill + decode steps == teacher-forced apply
+    full = np.asarray(_apply(params, MU, states, mask, tokens))  # (B, 6, V)
+    empty = jnp.zeros((3, 0), jnp.int32)
+    logits, cache = _prefill(params, MU, states, mask, empty, jnp.zeros((3, 0), bool), 6 + 1 + 5)
+    np.testing.assert_allclose(logits, full[:, 0], atol=1e-4)
+    for t in range(5):
+        logits, cache = _decode(params, MU, cache, tokens[:, t])
+        np.testing.assert_allclose(logits, full[:, t + 1], atol=1e-4)
+    # greedy sampling with the cache == greedy by recomputation, token for token
+    toks, lens = S.generate_tokens(params, MU, states, mask, key=0, sample_cfg=GREEDY)
+    ref_toks, ref_lens = _greedy_by_recomputation(params, states, mask, 10, 3)
+    np.testing.assert_array_equal(lens, ref_lens)
+    np.testing.assert_array_equal(toks, ref_toks)
+
+
+def test_prefill_with_padded_context_continues_the_sequence():
+    params = _params()
+    states, mask = _text()
+    ctx = _tokens(seed=3, t=6)
+    ctx_len = jnp.asarray([6, 3, 0], jnp.int32)  # right-padded context of different lengths
+    full = np.asarray(_apply(params, MU, states, mask, ctx, ctx_len))  # row j predicts token j
+    ctx_valid = jnp.arange(6)[None, :] < ctx_len[:, None]
+    logits, cache = _prefill(params, MU, states, mask, ctx, ctx_valid, 6 + 1 + 6 + 2)
+    for r, n in enumerate([6, 3, 0]):
+        np.testing.assert_allclose(logits[r], full[r, n], atol=1e-4)
+    # one more token after the context == teacher forcing with that token appended
+    nxt = np.asarray([1, 2, 3], np.int32)
+    logits, _ = _decode(params, MU, cache, jnp.asarray(nxt))
+    seq = np.concatenate([np.asarray(ctx), np.zeros((3, 1), np.int32)], axis=1)  # (B, 7)
+    seq[np.arange(3), np.asarray(ctx_len)] = nxt
+    ref = np.asarray(_apply(params, MU, states, mask, jnp.asarray(seq), ctx_len + 1))
+    for r, n in enumerate([6, 3, 0]):
+        np.testing.assert_allclose(logits[r], ref[r, n + 1], atol=1e-4)
+
+
+def test_classifier_free_guidance_limits():
+    params = _params()
+    states, mask = _text()
+    key = jax.random.key(7)
+    sc = S.SampleConfig(max_len=8, min_len=2, temperature=1.0, cfg_scale=1.0)
+    cond = S.sample(key, params, MU, states, mask, sc, guided=False)
+    guided = S.sample(key, params, MU, states, mask, sc, guided=True)  # the 2B-batch path at scale 1
+    np.testing.assert_array_equal(cond[0], guided[0])
+    np.testing.assert_array_equal(cond[1], guided[1])
+    # scale 0 is unconditional: the same as sampling with all text masked
+    sc0 = dataclasses.replace(sc, cfg_scale=0.0)
+    uncond = S.sample(key, params, MU, states, jnp.zeros_like(mask), sc, guided=False)
+    zero = S.sample(key, params, MU, states, mask, sc0)
+    np.testing.assert_array_equal(uncond[0], zero[0])
+
+
+def test_filter_logits_rules():
+    cfg = MU
+    v = cfg.vocab
+    logits = jnp.full((1, v), -1e9).at[0, :4].set(jnp.log(jnp.asarray([0.5, 0.3, 0.15, 0.05])))
+    logits = logits.at[0, cfg.pad_id].set(5.0).at[0, cfg.end_id].set(4.0)
+    kept = lambda lg: set(np.flatnonzero(np.isfinite(np.asarray(lg[0]))).tolist())  # noqa: E731
+    base = S.SampleConfig(min_len=1)
+    assert cfg.pad_id not in kept(S.filter_logits(logits, base, 5, cfg))
+    assert cfg.end_id not in kept(S.filter_logits(logits, base, 0, cfg))  # before min_len
+    assert cfg.end_id in kept(S.filter_logits(logits, base, 1, cfg))
+    no_end = logits.at[0, cfg.end_id].set(-1e9)
+    assert kept(S.filter_logits(no_end, dataclasses.replace(base, top_k=2), 1, cfg)) == {0, 1}
+    assert kept(S.filter_logits(no_end, dataclasses.replace(base, top_p=0.45), 1, cfg)) == {0}
+    assert kept(S.filter_logits(no_end, dataclasses.replace(base, top_p=0.6), 1, cfg)) == {0, 1}
+    assert kept(S.filter_logits(no_end, dataclasses.replace(base, top_p=0.9), 1, cfg)) == {0, 1, 2}
+
+
+def test_sampling_stops_and_pads():
+    params = _params()
+    states, mask = _text()
+    sc = S.SampleConfig(max_len=12, min_len=1, temperature=1.5, top_k=8, top_p=0.95)
+    toks, lens = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
+    assert toks.shape == (3, 12) and lens.shape == (3,)
+    for r in range(3):
+        assert (toks[r, :lens[r]] < MU.codebook_size).all()
+        assert (toks[r, lens[r]:] == MU.pad_id).all()
+    again, _ = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
+    np.testing.assert_array_equal(toks, again)
+
+
+def test_long_horizon_parts_are_concatenated():
+    params = _params()
+    parts = [_text(seed=i) for i in range(3)]
+    sc = GREEDY
+    toks, lens = S.generate_long(params, MU, parts, key=0, sample_cfg=sc)
+    assert toks.shape == (3, 30)
+    first, first_len = S.generate_tokens(params, MU, *parts[0], key=jax.random.fold_in(jax.random.key(0), 0),
+                                         sample_cfg=sc)
+    for r in range(3):
+        assert lens[r] >= 3 * 3 and (toks[r, lens[r]:] == MU.pad_id).all()
+        np.testing.assert_array_equal(toks[r, :first_len[r]], first[r, :first_len[r]])
+    # part 2 continues from the last <= 4 tokens of part 1 (greedy: reproducible by hand)
+    ctx = np.full((3, 4), MU.pad_id, np.int32)
+    ctx_len = np.minimum(first_len, 4)
+    for r in range(3):
+        ctx[r, :ctx_len[r]] = first[r, :first_len[r]][-4:]
+    second, second_len = S.generate_tokens(params, MU, *parts[1], key=0, sample_cfg=sc, context=ctx,
+                                           context_lengths=ctx_len)
+    for r in range(3):
+        np.testing.assert_array_equal(toks[r, first_len[r]:first_len[r] + second_len[r]], second[r, :second_len[r]])
+
+
+@pytest.mark.parametrize("prompt,parts", [
+    ("walk forward, then turn left, then sit down", ["walk forward", "turn left", "sit down"]),
+    ("jump. Then wave and then bow", ["jump", "wave", "bow"]),
+    ("a person runs in a circle", ["a person runs in a circle"]),
+])
+def test_split_horizon(prompt, parts):
+    assert S.split_horizon(prompt) == parts
+
+
+def test_bfloat16_and_remat_paths():
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    ref = _apply(params, MU, states, mask, tokens)
+    bf16 = _apply(params, dataclasses.replace(MU, compute_dtype="bfloat16"), states, mask, tokens)
+    assert bf16.dtype == jnp.float32  # logits (and the loss) stay float32
+    assert float(jnp.max(jnp.abs(bf16 - ref))) < 0.1
+    # rematerialisation changes memory, not values
+    loss = lambda p, c: jnp.mean(G.apply(p, c, states, mask, tokens) ** 2)  # noqa: E731
+    g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, MU)
+    g_full = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, remat="full"))
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_full), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
