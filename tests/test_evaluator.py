@@ -266,9 +266,11 @@ def test_score_cli_real_generated_and_version_guard(run_dir, store_dir, tmp_path
     assert rows["ours"]["diversity"] == pytest.approx(rows["real"]["diversity"], rel=1e-5)
     assert rows["ours"]["multimodality"] > 0 and rows["real"]["multimodality"] is None
     assert (res / "generation_eval.md").read_text().count("\n|---|") == 1  # one table, rows merged
-    # the generator is not wired yet: a clear message, no traceback
-    assert main([*common, "--generator", "ckpt"]) == 2
-    assert "not wired yet" in capsys.readouterr().err
+    # a generator path that is no generator run: one clear line, no traceback
+    assert main([*common, "--data", str(store_dir), "--generator", str(tmp_path)]) == 1
+    assert "not a generator run" in capsys.readouterr().err
+    assert main([*common, "--generator", str(tmp_path), "--motions", str(gen)]) == 1
+    assert "not both" in capsys.readouterr().err
 
     other = tmp_path / "other"
     shutil.copytree(store_dir, other)

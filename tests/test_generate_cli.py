@@ -39,3 +39,18 @@ def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # 
     assert main(args[:-4] + ["--lr", "0.5"]) == 1
     assert "different config" in capsys.readouterr().err
     assert main(["generate", "--generator", str(tmp_path), "--text", "x", "--out", str(out)]) == 1
+
+
+def test_evaluate_scores_a_generator_run(store_dir, run_dir, tmp_path):  # noqa: F811
+    import json
+
+    gen, ev, res = tmp_path / "gen", tmp_path / "ev", tmp_path / "res"
+    assert main(["generator", "train", "--data", str(store_dir), "--tokenizer", str(run_dir), "--out", str(gen),
+                 "--steps", "2", "--batch", "4"]) == 0
+    assert main(["evaluate", "train", "--data", str(store_dir), "--out", str(ev), "--size", "mu", "--steps", "2",
+                 "--batch", "4"]) == 0
+    assert main(["evaluate", "--evaluator", str(ev), "--data", str(store_dir), "--generator", str(gen), "--seconds", "2",
+                 "--repeats", "2", "--mm-texts", "2", "--mm-samples", "2", "--results-dir", str(res)]) == 0
+    rows = {r["setting"]: r for r in json.loads((res / "generation_eval.json").read_text())["runs"][0]["rows"]}
+    assert set(rows) == {"real", "ours"}
+    assert rows["ours"]["fid"] > 0 and 0 <= rows["ours"]["r1"] <= 1 and rows["ours"]["multimodality"] is not None

@@ -11,7 +11,8 @@
 Generated motions: robot motion files (jaxschur.robot.motion.save_motion) whose `text` holds the
 caption: one file, or a folder of them; the folder's `mm/` subfolder, if any, holds several samples
 per caption for multimodality (Guo et al.: 30 samples for each of 100 captions).
-`--generator CKPT` is accepted but not wired yet (the generator, jaxschur/generate, lands separately).
+`--generator RUN` generates one motion per split clip from its first caption (and, with --mm-texts N,
+--mm-samples samples for N captions) with a generator run, then scores them as the "ours" row.
 """
 from __future__ import annotations
 
@@ -35,7 +36,11 @@ def add_parser(sub) -> None:
     g.add_argument("--split", default="test", choices=("train", "test", "val"))
     g.add_argument("--motions", default=None, help="generated robot motion .npz (caption in `text`), or a folder of them")
     g.add_argument("--setting", default="ours", help="row name of --motions: ours | human_route | data_20 | mdm")
-    g.add_argument("--generator", default=None, help="generator checkpoint (not wired yet: generate to a folder, pass --motions)")
+    g.add_argument("--generator", default=None, help="generator run: generate one motion per split clip from its first caption, then score")
+    g.add_argument("--seconds", type=float, default=10.0, help="--generator: length cap of a generated motion")
+    g.add_argument("--cfg-scale", type=float, default=1.0, help="--generator: classifier-free guidance scale")
+    g.add_argument("--mm-texts", type=int, default=0, help="--generator: captions for multimodality (the protocol's 100)")
+    g.add_argument("--mm-samples", type=int, default=30, help="--generator: samples per multimodality caption")
     g.add_argument("--real-only", action="store_true", help="score only the ground truth (the reference row)")
     g.add_argument("--force", action="store_true", help="score a store of another dataset version than the evaluator's")
     g.add_argument("--out-md", default=None, help="markdown table (default: RESULTS_DIR/generation_eval.md)")
@@ -106,19 +111,47 @@ def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
     return list(texts), list(motions), mm
 
 
+def generated_set(args, ev, store):
+    """Motions of a generator run for the split's captions: (texts, frames, {caption: samples}, real frames).
+
+    One motion per clip from its first caption, decoded by the generator's tokenizer (frames straight
+    from the decoder; the evaluator reads frames, so no IK pass is needed)."""
+    from jaxschur.evaluate.metrics import real_set
+    from jaxschur.generate.pipeline import TextToMotion
+
+    t2m = TextToMotion.load(args.generator)
+    if t2m.tokenizer.layout.name != ev.layout.name:
+        raise ValueError(f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}")
+    captions, real, _ = real_set(store, args.split, ev.layout, ev.cfg.max_len)
+    prompts = [c[0] for c in captions]
+    opts = dict(seconds=args.seconds, cfg_scale=args.cfg_scale)
+    texts, motions, empty = [], [], 0
+    for prompt, toks in zip(prompts, t2m.tokens(prompts, seed=args.seed, **opts)):
+        if len(toks) == 0:
+            empty += 1
+            continue
+        texts.append(prompt)
+        motions.append(t2m.tokenizer.decode_frames(toks))
+    if empty:
+        print(f"{empty} of {len(prompts)} captions gave no motion tokens (END first); scored without them", file=sys.stderr)
+    mm = {}
+    for i, prompt in enumerate(prompts[: args.mm_texts]):
+        toks = t2m.tokens([prompt] * args.mm_samples, seed=10_000 * (i + 1) + args.seed, **opts)
+        mm[prompt] = [t2m.tokenizer.decode_frames(t) for t in toks if len(t)]
+    mm = {k: v for k, v in mm.items() if len(v) >= 2}
+    return texts, motions, mm, real
+
+
 def _score(args) -> int:
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate import report
     from jaxschur.evaluate.evaluator import Evaluator
     from jaxschur.evaluate.metrics import evaluate_motions, real_set, score_real
 
-    if args.generator:
-        print(f"error: --generator is not wired yet (the generator in jaxschur/generate is still being written). "
-              f"Generate motions to a folder of robot motion .npz files with their captions in `text`, then run "
-              f"`python -m jaxschur evaluate --motions DIR --split {args.split}`.", file=sys.stderr)  # fmt: skip
-        return 2
-    if args.real_only and args.motions:
-        raise ValueError("--real-only and --motions exclude each other")
+    if args.real_only and (args.motions or args.generator):
+        raise ValueError("--real-only excludes --motions and --generator")
+    if args.motions and args.generator:
+        raise ValueError("give --motions or --generator, not both")
     ev = Evaluator.load(args.evaluator or DEFAULT_EVALUATOR)
     data = args.data or ev.meta["dataset"]["store"]
     kw = {"repeats": args.repeats, "seed": args.seed}
@@ -130,6 +163,10 @@ def _score(args) -> int:
         if args.motions:
             texts, motions, mm = load_generated(args.motions)
             _, real, _ = real_set(store, args.split, ev.layout, ev.cfg.max_len)
+            metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
+            rows.append(report.make_row(args.setting, metrics))
+        elif args.generator:
+            texts, motions, mm, real = generated_set(args, ev, store)
             metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
             rows.append(report.make_row(args.setting, metrics))
     preset = args.preset or ev.meta["dataset"].get("preset", "default")

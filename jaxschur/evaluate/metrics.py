@@ -50,7 +50,9 @@ def top_k_hits(dist: np.ndarray, top_k: int = TOP_K) -> np.ndarray:
     """Square distance matrix (B, B), row i's positive at column i -> (B, top_k) bool, cumulative:
     [i, k] is True when motion i ranks within the k + 1 nearest of text i (ties broken by index)."""
     order = np.argsort(dist, axis=1, kind="stable")  # (B, B)
-    hit = order[:, :top_k] == np.arange(dist.shape[0])[:, None]  # (B, top_k)
+    hit = order[:, :top_k] == np.arange(dist.shape[0])[:, None]  # (B, min(top_k, B))
+    if hit.shape[1] < top_k:  # fewer candidates than k: the positive is always within the k nearest
+        hit = np.concatenate([hit, np.zeros((hit.shape[0], top_k - hit.shape[1]), bool)], axis=1)
     return np.cumsum(hit, axis=1) > 0
 
 
