@@ -69,7 +69,7 @@ def _render(args) -> int:
 def _demo(args) -> int:
     from jaxschur.demo import run_demo
 
-    run_demo(args.out, backend=args.backend)
+    run_demo(args.out, backend=args.backend, hours=args.hours, train_steps=args.steps)
     return 0
 
 
@@ -223,9 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--height", type=int, default=480)
     r.set_defaults(func=_render)
 
-    d = sub.add_parser("demo", help="the README demo: write and render robot motions")
+    d = sub.add_parser("demo", help="the README demo: data, retargeting, tiny tokenizer + generator, three prompts rendered")
     d.add_argument("--out", default="demo_out")
     d.add_argument("--backend", default="auto", choices=("auto", "mujoco", "stick"))
+    d.add_argument("--hours", type=float, default=0.2, help="synthetic data to build")
+    d.add_argument("--steps", type=int, default=300, help="training steps of the tiny tokenizer and generator (0: skip)")
     d.set_defaults(func=_demo)
 
     data = sub.add_parser("data", help="build and inspect the dataset store (human sources, shards, splits)")

@@ -3,8 +3,11 @@
 Grows with the pipeline (issue #11). Today: (1) the standing pose and a short scripted motion
 (squat, arm wave, a half turn; feet kept on the floor with FK), written in our motion format with
 keypoints checked against FK, and rendered; (2) a small synthetic human dataset built into a store;
-(3) a few of its clips retargeted to the G1 in one batched IK call, stored as the robot stream,
-one rendered and shown beside its human source.
+(3) its clips retargeted to the G1 in one batched IK call, stored as the robot stream, one rendered
+and shown beside its human source; (4) a "mu" FSQ tokenizer and (5) a "mu" generator trained on it
+for a few hundred CPU steps (through the same CLI verbs a user runs); (6) three prompts generated,
+written as motion files and rendered. The tiny models only show the path end to end: their motion
+is not good, and the README says how to train real ones.
 """
 
 from __future__ import annotations
@@ -46,7 +49,11 @@ def scripted_qpos(seconds: float = 4.0, fps: float = C.DEFAULT_FPS) -> np.ndarra
     return q.astype(np.float32)
 
 
-def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: float = 0.05) -> dict[str, Path]:
+PROMPTS = ("a person walks forward", "a person waves with the right hand", "a person squats, then jumps")
+
+
+def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: float = 0.2, train_steps: int = 300
+             ) -> dict[str, Path]:  # fmt: skip
     from jaxschur.render import render_motion
 
     out_dir = Path(out_dir)
@@ -65,6 +72,8 @@ def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: flo
               f"  -> {path}  {video} ({used})")  # fmt: skip
         written[name] = video
     written.update(_dataset_demo(out_dir, backend, hours))
+    if train_steps > 0:
+        written.update(_text_to_motion_demo(out_dir, backend, train_steps))
     print(f"demo done in {time.time() - t0:.1f} s; outputs in {out_dir.resolve()}")
     return written
 
@@ -90,3 +99,43 @@ def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
     before_after(human, motion, figure, backend=backend)
     print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video}, {figure}")
     return {"retargeted": video, "figure": figure}
+
+
+def _run_cli(argv: list[str]) -> None:
+    from jaxschur.cli import main
+
+    print("  $ python -m jaxschur " + " ".join(argv), flush=True)
+    rc = main(argv)
+    if rc:
+        raise RuntimeError(f"demo step failed (exit {rc}): python -m jaxschur {' '.join(argv)}")
+
+
+def _text_to_motion_demo(out_dir: Path, backend: str, steps: int) -> dict[str, Path]:
+    from jaxschur.generate.pipeline import TextToMotion
+    from jaxschur.render import render_motion
+
+    data, tok, gen = out_dir / "data", out_dir / "tokenizer", out_dir / "generator"
+    t = time.time()
+    _run_cli(["tokenizer", "train", "--data", str(data), "--out", str(tok), "--preset", "mu", "--steps", str(steps),
+              "--batch", "16", "--set", f"log_every={max(steps // 3, 1)}", f"eval_every={steps}", f"ckpt_every={steps}"])
+    print(f"  tokenizer trained  [{time.time() - t:.1f} s]")
+    t = time.time()
+    _run_cli(["generator", "train", "--data", str(data), "--tokenizer", str(tok), "--out", str(gen), "--preset", "mu",
+              "--steps", str(steps), "--batch", "16",
+              "--set", f"log_every={max(steps // 3, 1)}", f"eval_every={steps}", f"ckpt_every={steps}"])
+    print(f"  generator trained  [{time.time() - t:.1f} s]")
+    t = time.time()
+    t2m = TextToMotion.load(gen)
+    written = {}
+    for i, (prompt, toks) in enumerate(zip(PROMPTS, t2m.tokens(list(PROMPTS), seconds=4.0, seed=0))):
+        if len(toks) == 0:
+            print(f"  '{prompt}': the tiny generator ended at once; skipped")
+            continue
+        motion = t2m.motion(toks, text=(prompt,))
+        path = save_motion(out_dir / f"generated_{i}.npz", motion)
+        video = out_dir / f"generated_{i}.mp4"
+        used = render_motion(motion, video, backend=backend)
+        print(f"  '{prompt}': {motion.num_frames} frames -> {path}, {video} ({used})")
+        written[f"generated_{i}"] = video
+    print(f"  generated  [{time.time() - t:.1f} s]")
+    return written
