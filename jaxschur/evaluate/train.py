@@ -145,23 +145,10 @@ def make_scorer(cfg: TrainConfig, cache, frameset, normalizer: Normalizer, repea
 # --------------------------------------------------------------------------------- run directory
 
 
-def _locate(path: Path, step: int | None) -> tuple[Path, Path]:
-    if (path / RUN_FILE).exists():
-        run_dir = path
-        if step is not None:
-            ckpt = Path(step_dir(str(path), step))
-        else:
-            latest = latest_checkpoint(str(path))
-            if latest is None:
-                raise FileNotFoundError(f"{path}: an evaluator run with no complete checkpoint yet")
-            ckpt = Path(latest)
-    elif (path.parent / RUN_FILE).exists():
-        run_dir, ckpt = path.parent, path
-    else:
-        raise FileNotFoundError(f"{path}: not an evaluator run directory (no {RUN_FILE}) nor one of its checkpoints")
-    if not (ckpt / "config.json").exists():
-        raise FileNotFoundError(f"{ckpt}: no complete checkpoint there")
-    return run_dir, ckpt
+def _locate(path, step: int | None) -> tuple[Path, Path]:
+    from jaxschur.core.ckpt import locate_run
+
+    return locate_run(path, step, RUN_FILE, "an evaluator run")
 
 
 def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer) -> None:

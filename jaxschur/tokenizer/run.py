@@ -156,23 +156,10 @@ def _recon_fn(cfg):
     return jax.jit(f)
 
 
-def _locate(path: Path, step: int | None) -> tuple[Path, Path]:
-    if (path / RUN_FILE).exists():
-        run_dir = path
-        if step is not None:
-            ckpt = path / f"step_{int(step):08d}"
-        else:
-            latest = latest_checkpoint(str(path))
-            if latest is None:
-                raise FileNotFoundError(f"{path}: a tokenizer run with no complete checkpoint yet")
-            ckpt = Path(latest)
-    elif (path.parent / RUN_FILE).exists():
-        run_dir, ckpt = path.parent, path
-    else:
-        raise FileNotFoundError(f"{path}: not a tokenizer run directory (no {RUN_FILE}) nor one of its checkpoints")
-    if not (ckpt / "config.json").exists():
-        raise FileNotFoundError(f"{ckpt}: no complete checkpoint there")
-    return run_dir, ckpt
+def _locate(path, step: int | None) -> tuple[Path, Path]:
+    from jaxschur.core.ckpt import locate_run
+
+    return locate_run(path, step, RUN_FILE, "a tokenizer run")
 
 
 # ------------------------------------------------------------------------------------ evaluation
