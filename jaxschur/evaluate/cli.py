@@ -111,22 +111,22 @@ def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
     return list(texts), list(motions), mm
 
 
-def generated_set(args, ev, store):
-    """Motions of a generator run for the split's captions: (texts, frames, {caption: samples}, real frames).
+def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0, cfg_scale: float = 1.0, seed: int = 0,
+                  mm_texts: int = 0, mm_samples: int = 30):  # fmt: skip
+    """Motions of a generator (`generate.pipeline.TextToMotion`) for the split's captions:
+    (texts, frames, {caption: samples}, real frames).
 
     One motion per clip from its first caption, decoded by the generator's tokenizer (frames straight
     from the decoder; the evaluator reads frames, so no IK pass is needed)."""
     from jaxschur.evaluate.metrics import real_set
-    from jaxschur.generate.pipeline import TextToMotion
 
-    t2m = TextToMotion.load(args.generator)
     if t2m.tokenizer.layout.name != ev.layout.name:
         raise ValueError(f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}")
-    captions, real, _ = real_set(store, args.split, ev.layout, ev.cfg.max_len)
+    captions, real, _ = real_set(store, split, ev.layout, ev.cfg.max_len)
     prompts = [c[0] for c in captions]
-    opts = dict(seconds=args.seconds, cfg_scale=args.cfg_scale)
+    opts = dict(seconds=seconds, cfg_scale=cfg_scale)
     texts, motions, empty = [], [], 0
-    for prompt, toks in zip(prompts, t2m.tokens(prompts, seed=args.seed, **opts)):
+    for prompt, toks in zip(prompts, t2m.tokens(prompts, seed=seed, **opts)):
         if len(toks) == 0:
             empty += 1
             continue
@@ -135,8 +135,8 @@ def generated_set(args, ev, store):
     if empty:
         print(f"{empty} of {len(prompts)} captions gave no motion tokens (END first); scored without them", file=sys.stderr)
     mm = {}
-    for i, prompt in enumerate(prompts[: args.mm_texts]):
-        toks = t2m.tokens([prompt] * args.mm_samples, seed=10_000 * (i + 1) + args.seed, **opts)
+    for i, prompt in enumerate(prompts[:mm_texts]):
+        toks = t2m.tokens([prompt] * mm_samples, seed=10_000 * (i + 1) + seed, **opts)
         mm[prompt] = [t2m.tokenizer.decode_frames(t) for t in toks if len(t)]
     mm = {k: v for k, v in mm.items() if len(v) >= 2}
     return texts, motions, mm, real
@@ -166,7 +166,11 @@ def _score(args) -> int:
             metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
             rows.append(report.make_row(args.setting, metrics))
         elif args.generator:
-            texts, motions, mm, real = generated_set(args, ev, store)
+            from jaxschur.generate.pipeline import TextToMotion
+
+            texts, motions, mm, real = generated_set(
+                TextToMotion.load(args.generator), ev, store, args.split, seconds=args.seconds, cfg_scale=args.cfg_scale,
+                seed=args.seed, mm_texts=args.mm_texts, mm_samples=args.mm_samples)  # fmt: skip
             metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
             rows.append(report.make_row(args.setting, metrics))
     preset = args.preset or ev.meta["dataset"].get("preset", "default")

@@ -1,0 +1,270 @@
+"""The paper's scaling study: stage 1 (tokenizer, FSQ vs VQ over codebook sizes, Fig. 3) and stage 2
+(generator sizes x two codebook sizes, Fig. 4), on our data.
+
+Command:   python -m experiments.scale_sweep --data DIR [--preset tiny|small|paper] [--only stage1|stage2]
+           [--out runs/scale_sweep] [--evaluator assets/evaluator] [--time-budget 540]
+           python -m experiments.scale_sweep --plot-only       (table and plots from the committed JSON)
+Runtime:   tiny: a few minutes on the 2-core CPU (2 cells: one "mu" tokenizer, one "mu" generator);
+           small: sized for about 30 minutes of one H100 (10 tokenizer cells, 2 x 3 generator cells);
+           paper: the full grid (codebooks 2^8..2^16, generators mu..1B), for users with the hardware.
+Expected:  stage 1 as the tokenizer sweep (FSQ keeps codebook usage, VQ collapses); stage 2: FID falls
+           and R-precision rises with parameters, more so with the large codebook (the paper's finding).
+Writes:    results/scale_sweep/results.json (cells: stage, quantizer, codebook, size, params, metrics),
+           results/scale_sweep/table.md, stage1.png, stage2.png.
+
+Cells are keyed by a hash of their full config (and the store), so a changed setting is a new cell
+and a finished one is never redone; a cell's run directory resumes from its last checkpoint, and
+`--time-budget` stops starting cells after that many seconds: the sweep runs as a sequence of GPU
+jobs of at most ten minutes, each going on where the last stopped. Stage 2 uses the FSQ tokenizer of
+stage 1 at each of its codebook sizes (trained there if stage 1 did not include it). Generation is
+scored with the trained evaluator (#9) when one is given or committed for the store's version;
+otherwise (or when the evaluator refuses the store's version) stage 2 reports the generator's test
+loss and token accuracy only, with the reason in the cell's metrics; delete a cell's metrics.json to
+score it again.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+
+from jaxschur import results
+from jaxschur.core.config import get_preset, to_dict
+
+PRESETS = {
+    "tiny": {"stage1": {"name": "sweep", "preset": "mu", "steps": 30, "batch": 8, "window": 32, "lr": 1e-3,
+                        "quantizers": ["fsq"], "codebooks": [256]},
+             "stage2": {"sizes": ["mu"], "codebooks": [256], "steps": 30, "batch": 8, "lr": 1e-3,
+                        "seconds": 4.0, "repeats": 2}},
+    "small": {"stage1": {"name": "sweep", "preset": "small", "steps": 2000, "batch": 256, "window": 64, "lr": 2e-4,
+                         "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
+              "stage2": {"sizes": ["mu", "44M", "111M"], "codebooks": [256, 65536], "steps": 3000, "batch": 128,
+                         "lr": 2e-4, "seconds": 10.0, "repeats": 20}},
+    "paper": {"stage1": {"name": "sweep", "preset": "t2m", "steps": 20000, "batch": 256, "window": 64, "lr": 2e-4,
+                         "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
+              "stage2": {"sizes": ["44M", "111M", "343M", "775M", "1B"], "codebooks": [256, 65536], "steps": 100000,
+                         "batch": 256, "lr": 2e-4, "seconds": 10.0, "repeats": 20}},
+}
+
+RESULTS_SUBDIR = "scale_sweep"
+
+
+def cell_key(config: dict) -> str:
+    return hashlib.sha1(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+# ------------------------------------------------------------------------------------------ stage 1
+
+
+def stage1_cells(spec: dict, store: str):
+    from experiments.tokenizer_sweep import cells
+
+    out = []
+    for cell in cells(spec):
+        key = cell_key({"stage": 1, "train": to_dict(cell.train), "store": str(Path(store).resolve())})
+        out.append((f"s1-{cell.name}-{key}", cell))
+    return out
+
+
+def run_stage1(name: str, cell, store: str, out_root: Path) -> dict:
+    from experiments.tokenizer_sweep import run_cell
+    from jaxschur.tokenizer.conv import num_codes
+
+    m = run_cell(dataclasses.replace(cell, name=name), store, out_root)
+    return {"stage": 1, "name": name, "quantizer": cell.train.model.quantizer, "codebook": num_codes(cell.train.model),
+            "size": cell.train.model.width, "params": None, "run": str(out_root / name),
+            "metrics": {k: m[k] for k in ("mpjpe", "mpkpe", "l1", "usage") if k in m}}
+
+
+def fsq_tokenizer_for(codebook: int, s1: dict, store: str, out_root: Path) -> str:
+    """Run directory of stage 1's FSQ tokenizer at `codebook` (trained now if absent)."""
+    spec = dict(s1, quantizers=["fsq"], codebooks=[codebook])
+    (name, cell), = stage1_cells(spec, store)
+    run_stage1(name, cell, store, out_root)
+    return str(out_root / name)
+
+
+# ------------------------------------------------------------------------------------------ stage 2
+
+
+def stage2_cells(spec: dict, s1: dict, store: str, out_root: Path):
+    from jaxschur.tokenizer.fsq import fsq_levels_for, codebook_size
+
+    out = []
+    for cb in spec["codebooks"]:
+        for size in spec["sizes"]:
+            config = {"stage": 2, "size": size, "codebook": cb, "steps": spec["steps"], "batch": spec["batch"],
+                      "lr": spec["lr"], "tokenizer": to_dict(stage1_cells(dict(s1, quantizers=["fsq"], codebooks=[cb]), store)[0][1].train),
+                      "store": str(Path(store).resolve())}  # fmt: skip
+            out.append((f"s2-{size}-{codebook_size(fsq_levels_for(cb))}-{cell_key(config)}", size, cb))
+    return out
+
+
+def run_stage2(name: str, size: str, cb: int, spec: dict, s1: dict, store: str, out_root: Path,
+               evaluator: str | None) -> dict:  # fmt: skip
+    from jaxschur.core.io import atomic_write_text
+    from jaxschur.core.nn import count_params
+    from jaxschur.generate import train as G
+    from jaxschur.generate.pipeline import TextToMotion, train_from_store
+    from jaxschur.generate.transformer import PRESETS as GEN
+    from jaxschur.tokenizer.run import Tokenizer, resolve_precision
+
+    run = out_root / name
+    done = run / "metrics.json"
+    tok_run = fsq_tokenizer_for(cb, s1, store, out_root)
+    if done.exists():
+        metrics = json.loads(done.read_text())
+    else:
+        tok = Tokenizer.load(tok_run)
+        model = dataclasses.replace(get_preset(GEN, size), codebook_size=tok.num_codes,
+                                    compute_dtype=resolve_precision("auto"))
+        steps = int(spec["steps"])
+        optim = dataclasses.replace(G.TrainConfig().optim, lr=float(spec["lr"]), total_steps=steps,
+                                    warmup_steps=min(1000, max(steps // 10, 1)))
+        tcfg = G.TrainConfig(steps=steps, batch=int(spec["batch"]), log_every=max(steps // 10, 1),
+                             eval_every=max(steps // 2, 1), ckpt_every=max(steps // 6, 1), optim=optim, model=model)
+        metrics = dict(train_from_store(tcfg, store, tok_run, run))
+        if evaluator:
+            try:
+                metrics.update(_score_generation(run, evaluator, store, spec))
+            except ValueError as e:  # e.g. an evaluator of another dataset version: keep the loss, say why
+                metrics["not_scored"] = str(e)
+                print(f"{name}: generation not scored: {e}", flush=True)
+        atomic_write_text(done, json.dumps(metrics, indent=2))
+    t2m = TextToMotion.load(run)
+    return {"stage": 2, "name": name, "quantizer": "fsq", "codebook": t2m.tokenizer.num_codes, "size": size,
+            "params": count_params(t2m.params), "run": str(run), "metrics": metrics}
+
+
+def _score_generation(run, evaluator: str, store: str, spec: dict) -> dict:
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.evaluate.cli import generated_set
+    from jaxschur.evaluate.evaluator import Evaluator
+    from jaxschur.evaluate.metrics import evaluate_motions
+    from jaxschur.generate.pipeline import TextToMotion
+
+    ev = Evaluator.load(evaluator)
+    with DatasetStore.open(store) as s:
+        ev.check_dataset(s, force=False)
+        texts, motions, _, real = generated_set(TextToMotion.load(run), ev, s, "test", seconds=float(spec["seconds"]))
+    m = evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]))
+    return {k: m[k] for k in ("fid", "r1", "r2", "r3", "matching", "diversity") if k in m}
+
+
+# ------------------------------------------------------------------------------------------ outputs
+
+
+def write_outputs(doc: dict, out_dir: Path) -> None:
+    from jaxschur.core.io import atomic_write_text
+
+    run = doc["runs"][-1]
+    cells = run["cells"]
+    lines = [f"# Scale sweep ({run['preset']}, {run['device']})", "",
+             "| stage | quantizer | codebook | size | params | metrics |", "|---|---|---|---|---|---|"]
+    for c in sorted(cells, key=lambda c: (c["stage"], c["quantizer"], c["codebook"], str(c["size"]))):
+        m = ", ".join(f"{k} {v:.4g}" for k, v in c["metrics"].items() if isinstance(v, (int, float)))
+        lines.append(f"| {c['stage']} | {c['quantizer']} | {c['codebook']} | {c['size']} | {c['params'] or '-'} | {m} |")
+    if run.get("pending"):
+        lines += ["", f"Pending (rerun to continue): {', '.join(run['pending'])}"]
+    atomic_write_text(out_dir / "table.md", "\n".join(lines) + "\n")
+    _plot_stage1(cells, run, out_dir / "stage1.png")
+    _plot_stage2(cells, run, out_dir / "stage2.png")
+
+
+def _plot_stage1(cells, run, path) -> None:
+    from experiments.tokenizer_sweep import plot_sweep
+
+    rows = [{"quantizer": c["quantizer"], "codebook": c["codebook"], "steps": None, **c["metrics"]}
+            for c in cells if c["stage"] == 1 and {"mpjpe", "mpkpe", "l1", "usage"} <= set(c["metrics"])]
+    if rows:
+        plot_sweep({"runs": [{"device": run["device"], "preset": run["preset"], "rows": rows}]}, path)
+
+
+def _plot_stage2(cells, run, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s2 = [c for c in cells if c["stage"] == 2]
+    if not s2:
+        return
+    keys = [k for k in ("fid", "r1", "r2", "r3") if any(k in c["metrics"] for c in s2)] or ["eval_loss", "eval_accuracy"]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        for cb in sorted({c["codebook"] for c in s2}):
+            pts = sorted((c["params"], c["metrics"][key]) for c in s2 if c["codebook"] == cb and key in c["metrics"])
+            if pts:
+                ax.plot(*zip(*pts), "o-", label=f"{cb} codes")
+        ax.set_xscale("log")
+        ax.set_xlabel("generator parameters")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.suptitle(f"stage 2, {run['device']} ({run['preset']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------ main
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", help="dataset store with robot clips")
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    p.add_argument("--only", choices=["stage1", "stage2"], default=None)
+    p.add_argument("--out", default="runs/scale_sweep", help="run directories, one per cell")
+    p.add_argument("--evaluator", default=None, help="evaluator run for FID / R-precision (default: assets/evaluator if present; '' for none)")
+    p.add_argument("--results-dir", default=None, help="default: results/scale_sweep in the repo")
+    p.add_argument("--time-budget", type=float, default=None, help="seconds; start no new cell after this")
+    p.add_argument("--plot-only", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    out_dir = Path(args.results_dir) if args.results_dir else results.RESULTS_DIR / RESULTS_SUBDIR
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if args.plot_only:
+        write_outputs(json.loads((out_dir / "results.json").read_text()), out_dir)
+        return
+    if not args.data:
+        p.error("--data is required unless --plot-only")
+    evaluator = args.evaluator or None  # "" turns scoring off
+    if args.evaluator is None:
+        from jaxschur.evaluate.cli import DEFAULT_EVALUATOR
+
+        evaluator = str(DEFAULT_EVALUATOR) if (DEFAULT_EVALUATOR / "run.json").exists() else None
+    preset = PRESETS[args.preset]
+    out_root = Path(args.out)
+    t0 = time.perf_counter()
+    cells, pending = [], []
+
+    def over() -> bool:
+        return args.time_budget is not None and time.perf_counter() - t0 > args.time_budget
+
+    if args.only in (None, "stage1"):
+        for name, cell in stage1_cells(preset["stage1"], args.data):
+            if over():
+                pending.append(name)
+                continue
+            cells.append(run_stage1(name, cell, args.data, out_root))
+            print(f"{name}: {cells[-1]['metrics']}", flush=True)
+    if args.only in (None, "stage2"):
+        for name, size, cb in stage2_cells(preset["stage2"], preset["stage1"], args.data, out_root):
+            if over():
+                pending.append(name)
+                continue
+            cells.append(run_stage2(name, size, cb, preset["stage2"], preset["stage1"], args.data, out_root, evaluator))
+            print(f"{name}: {cells[-1]['metrics']}", flush=True)
+    run = results.run_header(preset=args.preset)
+    run.update(cells=cells, pending=pending, store=str(args.data), evaluator=evaluator)
+    path = results.record_run("results.json", run, out_dir)
+    write_outputs(json.loads(path.read_text()), out_dir)
+    print(f"-> {path}" + (f" ({len(pending)} cells pending: rerun to continue)" if pending else ""))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,34 @@
+"""experiments.scale_sweep: the tiny grid end to end on CPU, resumed without redoing cells, outputs
+made from the results file."""
+import copy
+import json
+
+from experiments import scale_sweep
+from tests.test_tokenizer_cli import store_dir  # noqa: F401 -- module fixture reused
+
+
+def test_tiny_grid_runs_resumes_and_plots(store_dir, tmp_path, monkeypatch):  # noqa: F811
+    tiny = copy.deepcopy(scale_sweep.PRESETS["tiny"])
+    tiny["stage1"].update(steps=4, batch=4, window=16)
+    tiny["stage2"].update(steps=4, batch=4, seconds=2.0)
+    monkeypatch.setitem(scale_sweep.PRESETS, "tiny", tiny)
+    res, runs = tmp_path / "res", tmp_path / "runs"
+    argv = ["--data", str(store_dir), "--out", str(runs), "--results-dir", str(res), "--evaluator", ""]
+    scale_sweep.main(argv)
+    doc = json.loads((res / "results.json").read_text())
+    cells = doc["runs"][-1]["cells"]
+    assert [c["stage"] for c in cells] == [1, 2]
+    assert cells[0]["quantizer"] == "fsq" and cells[0]["codebook"] == 240 and 0 < cells[0]["metrics"]["usage"] <= 1
+    assert cells[1]["params"] > 0 and "eval_loss" in cells[1]["metrics"]
+    for f in ("table.md", "stage1.png", "stage2.png"):
+        assert (res / f).stat().st_size > 0
+    # a second run finds every cell done: no checkpoint is rewritten, the same numbers come back
+    stamps = {p: p.stat().st_mtime_ns for p in runs.rglob("*.safetensors")}
+    scale_sweep.main(argv)
+    assert {p: p.stat().st_mtime_ns for p in runs.rglob("*.safetensors")} == stamps
+    again = json.loads((res / "results.json").read_text())["runs"][-1]["cells"]
+    assert [c["metrics"] for c in again] == [c["metrics"] for c in cells]
+    # the outputs are made from the results file alone
+    (res / "table.md").unlink()
+    scale_sweep.main(["--plot-only", "--results-dir", str(res)])
+    assert "| 2 | fsq | 240 | mu |" in (res / "table.md").read_text()
