@@ -1,6 +1,5 @@
 """`python -m jaxschur ...`: the command line of the pipeline.
 
-Verbs of stages that have not landed yet say so and name their issue; every other verb is real.
 Heavy imports happen inside the handlers so `--help` stays fast.
 """
 
@@ -12,12 +11,6 @@ import sys
 from jaxschur.gl import configure_mujoco_gl  # noqa: E402
 
 configure_mujoco_gl()  # before the first `import mujoco`
-
-# verb -> (help, issue that builds it)
-_PLANNED = {
-    "tracker": ("train the MJX whole-body tracker with Brax PPO", 8),
-    "curate": ("replay every clip with the tracker, drop failures", 8),
-}
 
 
 def _motion_import(args) -> int:
@@ -281,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     tokenizer_cli.add_parser(sub)
     sub.choices["tokenizer"].set_defaults(func=tokenizer_cli.run)
+    from jaxschur.tracker import cli as tracker_cli
+
+    tracker_cli.add_parsers(sub)
     from jaxschur.generate import cli as generate_cli
 
     generate_cli.add_parsers(sub)
@@ -289,10 +285,6 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_cli.add_parser(sub)
     sub.choices["evaluate"].set_defaults(func=evaluate_cli.run)
 
-    for verb, (text, issue) in _PLANNED.items():
-        s = sub.add_parser(verb, help=f"{text} [not built yet: issue #{issue}]", add_help=False)
-        s.set_defaults(func=lambda a, v=verb, i=issue: _planned(v, i))
-        s.add_argument("rest", nargs=argparse.REMAINDER)
     return p
 
 
@@ -372,11 +364,6 @@ def _data_retarget(args) -> int:
 
     print(retarget_store(args.dir, _retarget_config(args)))
     return 0
-
-
-def _planned(verb: str, issue: int) -> int:
-    print(f"`{verb}` is not built yet (issue #{issue}).", file=sys.stderr)
-    return 2
 
 
 def main(argv: list[str] | None = None) -> int:

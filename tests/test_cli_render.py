@@ -40,12 +40,6 @@ def test_bad_file_gives_error_exit(tmp_path, capsys):
     assert "missing key" in capsys.readouterr().err
 
 
-def test_planned_verb_says_not_built(capsys):
-    verb, issue = next(iter(cli._PLANNED.items()))
-    assert cli.main([verb, "x"]) == 2
-    assert f"issue #{issue[1]}" in capsys.readouterr().err
-
-
 def _frames(path):
     cap = cv2.VideoCapture(str(path))
     frames = []

@@ -1,0 +1,153 @@
+"""Curation throughput: the MJX rollout (policy + physics) beside bare vmapped `mjx.step` of the same
+model and batch, and beside C MuJoCo running the same policy on all the machine's cores, in one run.
+
+Command:   python -m experiments.bench_curate --preset tiny           (CPU smoke test)
+           python -m experiments.bench_curate --preset h100 [--policy assets/tracker] [--impl warp]
+Runtime:   tiny: ~2 min on the 2-core CPU (two MJX compilations of ~40 s); h100: ~5 min on one H100
+           (not yet run there: compiles ~1-2 min; the C MuJoCo side runs on the host's cores).
+Expected:  the curation rollout at a large share of bare MJX (the policy MLP and the reference
+           lookups are small next to 5 physics steps), bare MJX ~4e5 physics steps/s at 4096 envs
+           on an H100 (DESIGN.md), C MuJoCo ~2.5e5 with 16 threads (policy on the CPU as well);
+           hours_per_10_min = hours of motion the rollout curates in 10 minutes.
+Writes:    results/bench_curate.json: clips, frames, curate_steps_per_s, bare_mjx_steps_per_s,
+           cpu_steps_per_s, cpu_threads, hours_per_10_min (+ control-rate steps/s, success rate,
+           compile seconds, impl, batch).
+
+All speeds are *physics* steps per second (one control step is 5 MJX steps of 0.004 s); only
+frames that a clip really tracks count (padded frames and frames after a failure do not). Without
+`--policy` the policy is the preset's network with a zero output layer (zero residual on the
+reference): throughput does not depend on the weights, only clips that fall end early.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from jaxschur import results
+
+PRESETS = {
+    # clips per rollout, seconds per clip, clips for C MuJoCo, network preset
+    "tiny": {"clips": 4, "seconds": 1.0, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
+    "h100": {"clips": 4096, "seconds": 10.0, "cpu_clips": 256, "bare_steps": 200, "tracker": "h100"},
+}
+
+
+def zero_policy(tracker_preset: str):
+    """The preset's PPO networks with the policy's output layer zeroed (action 0)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.g1.tracking import observation_size
+    from jaxschur.tracker.policy import TrackerPolicy, init_params
+    from jaxschur.tracker.train import get_config
+
+    cfg = get_config(tracker_preset)
+    obs = observation_size(cfg.env)
+    norm, pol, val = init_params(jax.random.PRNGKey(0), obs, 23, cfg.network)
+    last = sorted(pol["params"])[-1]
+    pol = {"params": {**pol["params"], last: jax.tree.map(jnp.zeros_like, pol["params"][last])}}
+    return TrackerPolicy(cfg, (norm, pol, val), obs, 23)
+
+
+def bare_mjx(impl: str, batch: int, steps: int) -> tuple[float, float]:
+    """(physics steps/s, compile s) of `lax.scan` over vmapped `mjx.step` at zero control."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from envs.g1.base import allow_rank_promotion, mj_model, put_model
+    from jaxschur.robot import constants as RC
+
+    model = mj_model()
+    sys = put_model(model, impl)
+    with allow_rank_promotion():
+        d0 = mjx.make_data(sys).replace(qpos=jnp.asarray(RC.stand_qpos()), ctrl=jnp.asarray(RC.STAND_DOF))
+        d0 = mjx.kinematics(sys, d0)
+        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d0)
+
+        @jax.jit
+        def run(d):
+            def body(d, _):
+                return jax.vmap(lambda x: mjx.step(sys, x))(d), None
+
+            return jax.lax.scan(body, d, None, length=steps)[0]
+
+        t = time.perf_counter()
+        jax.block_until_ready(run(batched))
+        compile_s = time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(run(batched))
+    return batch * steps / (time.perf_counter() - t), compile_s
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    p.add_argument("--policy", default=None, help="a saved tracker (assets/tracker); default: zero-residual policy")
+    p.add_argument("--impl", default="jax", help="MJX implementation: jax or warp")
+    p.add_argument("--clips", type=int, default=None)
+    p.add_argument("--seconds", type=float, default=None)
+    p.add_argument("--cpu-clips", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--no-record", action="store_true")
+    args = p.parse_args(argv)
+    pre = dict(PRESETS[args.preset])
+    for k in ("clips", "seconds", "cpu_clips"):
+        if getattr(args, k) is not None:
+            pre[k] = getattr(args, k)
+
+    import jax
+
+    from envs.g1.reference import synthetic_motions
+    from jaxschur.curate.rollout import CurateConfig, rollout_cpu, rollout_motions
+    from jaxschur.tracker.policy import load_policy
+
+    policy = load_policy(args.policy) if args.policy else zero_policy(pre["tracker"])
+    n_sub = int(round(policy.config.env.ctrl_dt / 0.004))
+    motions = synthetic_motions(pre["clips"], seconds=pre["seconds"])
+    cfg = CurateConfig(chunk_clips=pre["clips"], impl=args.impl)
+    n_dev = jax.local_device_count()
+
+    t = time.perf_counter()
+    rollout_motions(policy, motions, cfg)  # compile
+    compile_s = time.perf_counter() - t
+    stats: dict = {}
+    rolled = rollout_motions(policy, motions, cfg, stats=stats)
+    ctrl_steps_per_s = stats["steps"] / stats["seconds"]
+    curate_steps_per_s = ctrl_steps_per_s * n_sub
+    print(f"curate: {stats['steps']} control steps of {len(motions)} clips in {stats['seconds']:.2f} s "
+          f"-> {curate_steps_per_s:,.0f} physics steps/s (compile {compile_s:.0f} s)")  # fmt: skip
+
+    batch = stats["chunk_clips"] // n_dev if n_dev > 1 else stats["chunk_clips"]
+    bare, bare_compile = bare_mjx(args.impl, stats["chunk_clips"], pre["bare_steps"])
+    print(f"bare mjx.step: batch {stats['chunk_clips']} -> {bare:,.0f} physics steps/s (compile {bare_compile:.0f} s)")
+
+    threads = args.threads or os.cpu_count() or 1
+    cpu_motions = motions[: pre["cpu_clips"]]
+    rollout_cpu(policy, cpu_motions, threads=threads)  # compile the CPU-side policy and observation
+    cpu_stats: dict = {}
+    rollout_cpu(policy, cpu_motions, threads=threads, stats=cpu_stats)
+    cpu = cpu_stats["physics_steps"] / cpu_stats["seconds"]
+    print(f"C MuJoCo + policy: {len(cpu_motions)} clips, {threads} threads -> {cpu:,.0f} physics steps/s")
+
+    run = results.run_header(preset=args.preset + ("" if args.impl == "jax" else f"-{args.impl}"))
+    run.update(
+        clips=len(motions), frames=int(stats["steps"]), curate_steps_per_s=curate_steps_per_s,
+        bare_mjx_steps_per_s=bare, cpu_steps_per_s=cpu, cpu_threads=threads,
+        hours_per_10_min=ctrl_steps_per_s * policy.config.env.ctrl_dt * 600 / 3600,
+        curate_ctrl_steps_per_s=ctrl_steps_per_s, curate_success_rate=float(np.mean([r["success"] for r in rolled])),
+        curate_compile_s=compile_s, bare_compile_s=bare_compile, batch=stats["chunk_clips"], per_device_batch=batch,
+        devices=n_dev, impl=args.impl, cpu_clips=len(cpu_motions), policy=args.policy or "zero-residual",
+        seconds_per_clip=pre["seconds"],
+    )  # fmt: skip
+    if not args.no_record:
+        print(f"wrote {results.record_run('bench_curate.json', run)}")
+    print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in run.items() if k not in ("versions",)})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Curation: the tracker rolled out on every clip in MJX (`rollout`), and what is kept (`select`)."""

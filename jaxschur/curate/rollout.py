@@ -1,0 +1,365 @@
+"""Curation: the tracker rolled out on every clip of a dataset at once, in MJX; and the same in C MuJoCo.
+
+`rollout_bank` is one jitted program over a bank of clips (`envs.g1.reference`): each env starts on
+its clip's frame 0 with the reference's velocities and is stepped by the deterministic policy (the
+mean action) until its clip ends or it fails (a fall or a mean keypoint error above 0.5 m: the env's
+own termination). Clips are padded to one length and masked: an env whose clip has ended, or that has
+failed, is frozen (its state no longer changes, its frames are not recorded), and the loop stops when
+no env is still running (`lax.while_loop`, so a chunk of short clips costs only its own length).
+The clip axis is split over all local devices with `shard_map` (each device rolls out its own clips
+on its own share of the bank: nothing is gathered across devices). Datasets larger than
+`chunk_clips` go through in chunks of that many clips (the same compiled shape every time; clips
+are sorted by length so each chunk stops early).
+
+Results per clip (`ClipResult`): success (no termination before the clip's last frame), MPJPE (mean
+distance of the 30 G1 bodies, by our FK) and MPKPE (mean keypoint distance) between the simulated and
+the original motion at the original's frame rate, and the simulated trajectory itself as a `Motion`
+at that rate (root pos, root quat, DoF; keypoints by FK). For a failure the metrics cover the frames
+before the failure.
+
+`evaluate_cpu` is sim-to-sim: the same policy, observations and termination in C MuJoCo (any
+variant: Menagerie's `scene_mjx`, or `scene` with g1.xml's 0.002 s step and kp 500 actuators), the
+physics stepped by `mujoco.rollout` on a thread pool, the policy jitted on the CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+from envs.g1 import constants as EC
+from envs.g1.base import allow_rank_promotion
+from envs.g1.reference import ReferenceClips
+from envs.g1.tracking import (TrackingEnv, eval_config, fallen, frames_ahead, keypoint_error, observe, reset_qvel,
+                              targets)
+from envs.g1.reference import frame as ref_frame
+from jaxschur.robot import constants as RC
+
+CTRL_FPS_ROUND = 50  # pad lengths up to a multiple of this many control frames
+
+
+@dataclasses.dataclass(frozen=True)
+class CurateConfig:
+    chunk_clips: int = 4096  # clips per jit call; lower it when the bank does not fit in memory
+    pad_frames: int | None = None  # control frames per clip in the bank; None: the longest clip, rounded up
+    impl: str | None = None  # MJX impl ("jax", "warp"); None: the one the policy was trained with
+    devices: int | None = None  # None: all local devices
+
+
+@dataclasses.dataclass(eq=False)
+class ClipResult:
+    clip_id: str
+    success: bool
+    mpjpe: float  # m
+    mpkpe: float  # m
+    num_frames: int  # the original's frames
+    tracked_frames: int  # frames of the original covered before a failure (num_frames on success)
+    motion: object | None  # jaxschur.robot.motion.Motion: the simulated trajectory at the original's fps
+
+    def curation(self) -> dict:
+        """JSON-ready fields for `DatasetStore.update_clip(clip_id, curation=...)`."""
+        return {"success": bool(self.success), "mpjpe": float(self.mpjpe), "mpkpe": float(self.mpkpe),
+                "tracked_frames": int(self.tracked_frames), "num_frames": int(self.num_frames)}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the MJX rollout
+
+
+def make_env(policy, impl: str | None = None) -> TrackingEnv:
+    """The policy's task in its evaluation form (frame-0 starts, no noise, pushes or randomised model).
+    Cached per policy, so repeated calls reuse one compiled rollout."""
+    return _make_env(policy, impl)
+
+
+@functools.lru_cache(maxsize=8)
+def _make_env(policy, impl):
+    cfg = eval_config(policy.config.env)
+    if impl is not None:
+        cfg = dataclasses.replace(cfg, impl=impl)
+    return TrackingEnv(None, cfg)
+
+
+def make_mesh(devices: int | None = None) -> Mesh:
+    devs = jax.local_devices()
+    return Mesh(np.asarray(devs[: devices or len(devs)]), ("clips",))
+
+
+def _local_rollout(env: TrackingEnv, policy, params, bank):
+    """One device's clips: bank leaves (C, T, ...). Returns qpos (C, T, 36), success (C,), tracked (C,)."""
+    C, T = bank["qpos"].shape[:2]
+    length = bank["length"]
+    key = jax.random.PRNGKey(0)
+    state = jax.vmap(lambda c: env.init_state(bank, c, 0, key))(jnp.arange(C, dtype=jnp.int32))
+    traj = jnp.zeros((C, T, RC.QPOS_SIZE), jnp.float32).at[:, 0].set(state.pipeline_state.qpos)
+    alive = jnp.ones(C, bool)
+    tracked = jnp.ones(C, jnp.int32)  # control frames reached, frame 0 included
+    step = jax.vmap(lambda s, a: env.step_with(bank, s, a))
+
+    def running(t, alive):
+        return alive & (t + 1 <= length - 1)
+
+    def cond(carry):
+        t, _, alive, _, _ = carry
+        return (t < T - 1) & jnp.any(running(t, alive))
+
+    def body(carry):
+        t, state, alive, traj, tracked = carry
+        action = policy.act(params, state.obs)
+        new = step(state, action)
+        active = running(t, alive)
+        failed = active & (new.info["terminated"] > 0)
+        ok = active & ~failed
+
+        def keep(a, b):
+            return jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a, b)
+
+        state = jax.tree.map(keep, new, state)
+        row = jnp.where(ok[:, None], state.pipeline_state.qpos, 0.0)  # (C, 36): frames after an end stay 0
+        traj = jax.lax.dynamic_update_slice_in_dim(traj, row[:, None], t + 1, axis=1)
+        return t + 1, state, alive & ~failed, traj, tracked + ok.astype(jnp.int32)
+
+    _, _, alive, traj, tracked = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), state, alive, traj, tracked))
+    return {"qpos": traj, "success": alive, "tracked": tracked}
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_rollout(env: TrackingEnv, policy, mesh: Mesh):
+    fn = jax.shard_map(functools.partial(_local_rollout, env, policy), mesh=mesh,
+                       in_specs=(P(), P("clips")), out_specs=P("clips"), check_vma=False)  # fmt: skip
+    return jax.jit(fn)
+
+
+def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh) -> dict:
+    """The jitted, sharded rollout of every clip of `bank` (clip count divisible by the mesh size)."""
+    with allow_rank_promotion():
+        out = _compiled_rollout(env, policy, mesh)(params, bank)
+    return jax.device_get(out)
+
+
+def _chunks(lengths: np.ndarray, chunk: int) -> list[np.ndarray]:
+    order = np.argsort(-lengths, kind="stable")
+    return [order[i : i + chunk] for i in range(0, len(order), chunk)]
+
+
+def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, env=None, mesh=None,
+                    stats: dict | None = None) -> list[dict]:  # fmt: skip
+    """Roll the policy out on every motion. Returns per motion {"qpos" (L, 36) at the control rate,
+    frame 0 included, cut to the frames tracked; "success"; "tracked" (control frames)}.
+    stats (optional dict) receives "seconds", "steps" (env steps of valid frames), "compile_seconds"."""
+    cfg = cfg or CurateConfig()
+    env = env or make_env(policy, cfg.impl)
+    mesh = mesh or make_mesh(cfg.devices)
+    n_dev = mesh.devices.size
+    ctrl_dt = env.dt
+    fps = 1.0 / ctrl_dt
+    lengths = np.array([max(2, int(round((m.num_frames - 1) * fps / m.fps)) + 1) for m in motions])
+    T = cfg.pad_frames or int(math.ceil(lengths.max() / CTRL_FPS_ROUND) * CTRL_FPS_ROUND)
+    C = min(cfg.chunk_clips, len(motions))
+    C = int(math.ceil(C / n_dev) * n_dev)
+    out: list[dict | None] = [None] * len(motions)
+    t_total, steps, first = 0.0, 0, None
+    for idx in _chunks(lengths, C):
+        pad = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))])  # fill the chunk with copies
+        clips = ReferenceClips.from_motions([motions[i] for i in pad], ctrl_dt, pad_to=T)
+        t0 = time.perf_counter()
+        res = rollout_bank(env, policy, policy.params, clips.bank(), mesh)
+        dt = time.perf_counter() - t0
+        if first is None:
+            first = dt
+        t_total += dt
+        for j, i in enumerate(idx):
+            n = int(res["tracked"][j])
+            out[i] = {"qpos": res["qpos"][j, :n], "success": bool(res["success"][j]), "tracked": n,
+                      "length": int(clips.length[j])}  # fmt: skip
+            steps += n - 1
+    if stats is not None:
+        stats.update(seconds=t_total, steps=steps, first_call_seconds=first, chunk_clips=C, pad_frames=T)
+    return out
+
+
+# ----------------------------------------------------------------------------- back to the clip's rate
+
+
+def _resample_to(qpos50: np.ndarray, ctrl_fps: float, fps: float, n_frames: int) -> np.ndarray:
+    """Control-rate qpos (L, 36) -> the original's frames k / fps that it covers (linear, nlerp quats)."""
+    from jaxschur.robot import rotations as R
+
+    L = qpos50.shape[0]
+    span = (L - 1) / ctrl_fps
+    n = min(n_frames, int(math.floor(span * fps + 1e-6)) + 1)
+    t = np.clip(np.arange(n) * ctrl_fps / fps, 0, L - 1)
+    i0 = np.floor(t).astype(int)
+    i1 = np.minimum(i0 + 1, L - 1)
+    w = (t - i0)[:, None]
+    q = qpos50.astype(np.float64).copy()
+    q[:, 3:7] = R.quat_continuous(q[:, 3:7])
+    out = (1 - w) * q[i0] + w * q[i1]
+    out[:, 3:7] /= np.linalg.norm(out[:, 3:7], axis=-1, keepdims=True)
+    return out.astype(np.float32)
+
+
+@functools.cache
+def _bodies_fn():
+    from jaxschur.robot.kinematics import forward_kinematics, g1_tree
+
+    return jax.jit(jax.vmap(lambda q: forward_kinematics(g1_tree(), q)[0][1:]))
+
+
+def body_positions(qpos: np.ndarray) -> np.ndarray:
+    """(T, 36) -> (T, 30, 3) world positions of the G1 bodies (the world body left out)."""
+    from jaxschur.robot.kinematics import map_in_chunks
+
+    return map_in_chunks(_bodies_fn(), np.asarray(qpos, np.float32), 256)
+
+
+def clip_result(clip_id: str, original, qpos50: np.ndarray, success: bool, ctrl_fps: float) -> ClipResult:
+    """Metrics and the simulated Motion of one clip from its control-rate trajectory."""
+    from jaxschur.robot.motion import Motion
+
+    q = _resample_to(qpos50, ctrl_fps, original.fps, original.num_frames)
+    sim = Motion.from_qpos(q, fps=original.fps, text=original.text)
+    n = sim.num_frames
+    if success and n < original.num_frames:  # the control-rate span can fall short by a fraction of a frame
+        q = np.concatenate([q, np.repeat(q[-1:], original.num_frames - n, axis=0)])
+        sim = Motion.from_qpos(q, fps=original.fps, text=original.text)
+        n = sim.num_frames
+    mpjpe = float(np.linalg.norm(body_positions(q) - body_positions(original.qpos[:n]), axis=-1).mean())
+    mpkpe = float(np.linalg.norm(sim.keypoint_pos - original.keypoint_pos[:n], axis=-1).mean())
+    return ClipResult(clip_id, bool(success), mpjpe, mpkpe, original.num_frames, n if not success else original.num_frames,
+                      sim)  # fmt: skip
+
+
+def curate_motions(policy, items: list[tuple[str, object]], cfg: CurateConfig | None = None,
+                   stats: dict | None = None) -> list[ClipResult]:  # fmt: skip
+    """(clip_id, Motion) pairs -> one ClipResult each (in input order), rolled out in MJX."""
+    if not items:
+        return []
+    ids, motions = zip(*items)
+    rolled = rollout_motions(policy, list(motions), cfg, stats=stats)
+    ctrl_fps = 1.0 / policy.config.env.ctrl_dt
+    return [clip_result(i, m, r["qpos"], r["success"], ctrl_fps) for i, m, r in zip(ids, motions, rolled)]
+
+
+# ----------------------------------------------------------------------------- sim-to-sim (C MuJoCo)
+
+
+@functools.cache
+def _cpu_fns(policy, cfg):
+    """Jitted (CPU) pieces of the C MuJoCo loop, batched over clips."""
+    from jaxschur.robot.keypoints import keypoint_fk
+
+    offsets = cfg.future_frames
+
+    def init(bank):
+        def one(c):
+            ref = ref_frame(bank, c, 0, cfg.ctrl_dt)
+            return ref["qpos"], reset_qvel(ref)
+
+        return jax.vmap(one)(jnp.arange(bank["length"].shape[0], dtype=jnp.int32))
+
+    def act(params, bank, qpos, qvel, phase, last_action):
+        def obs_one(c, q, v, a):
+            kpos, _ = keypoint_fk(q)
+            return observe(q, v, kpos, a, frames_ahead(bank, c, phase, offsets, cfg.ctrl_dt))
+
+        clips = jnp.arange(qpos.shape[0], dtype=jnp.int32)
+        obs = jax.vmap(obs_one)(clips, qpos, qvel, last_action)
+        action = policy.act(params, obs)
+        ref = jax.vmap(lambda c: ref_frame(bank, c, phase + 1, cfg.ctrl_dt)["qpos"])(clips)
+        ctrl = jax.vmap(lambda a, r: targets(cfg, a, r[EC.QPOS_DOF:]))(action, ref)
+        return ctrl, action
+
+    def check(bank, qpos, qvel, phase):
+        def one(c, q, v):
+            ref = ref_frame(bank, c, phase, cfg.ctrl_dt)
+            kpos, _ = keypoint_fk(q)
+            finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(v))
+            return ~finite | (keypoint_error(kpos, ref["kpos"]) > cfg.max_keypoint_error) | fallen(cfg, q, ref["qpos"])
+
+        return jax.vmap(one)(jnp.arange(qpos.shape[0], dtype=jnp.int32), qpos, qvel)
+
+    return jax.jit(init), jax.jit(act), jax.jit(check)
+
+
+def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threads: int | None = None,
+                stats: dict | None = None) -> list[dict]:  # fmt: skip
+    """The MJX rollout's twin in C MuJoCo: same outputs as `rollout_motions`."""
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    from envs.g1.base import mj_model, n_substeps
+
+    cfg = eval_config(policy.config.env)
+    model = mj_model(variant)
+    nsub = n_substeps(model, cfg.ctrl_dt)
+    threads = threads or os.cpu_count() or 1
+    cpu = jax.devices("cpu")[0]
+    clips = ReferenceClips.from_motions(motions, cfg.ctrl_dt)
+    B, T = clips.num_clips, clips.max_frames
+    length = clips.length
+    with jax.default_device(cpu), allow_rank_promotion():
+        init, act, check = _cpu_fns(policy, cfg)
+        bank = jax.device_put(clips.bank(), cpu)
+        params = jax.device_put(policy.params, cpu)
+        qpos, qvel = (np.asarray(x, np.float64) for x in init(bank))
+        datas = [mujoco.MjData(model) for _ in range(threads)]
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.zeros((B, mujoco.mj_stateSize(model, spec)))
+        for i in range(B):
+            d = datas[0]
+            d.qpos[:], d.qvel[:] = qpos[i], qvel[i]
+            mujoco.mj_forward(model, d)
+            mujoco.mj_getState(model, d, state[i], spec)
+        nq, nv = model.nq, model.nv
+        traj = np.zeros((B, T, RC.QPOS_SIZE), np.float32)
+        traj[:, 0] = qpos
+        alive = np.ones(B, bool)
+        tracked = np.ones(B, np.int32)
+        last_action = np.zeros((B, EC.NUM_DRIVEN), np.float32)
+        t0, steps = time.perf_counter(), 0
+        with mj_rollout.Rollout(nthread=threads) as pool:
+            for t in range(T - 1):
+                running = alive & (t + 1 <= length - 1)
+                if not running.any():
+                    break
+                ctrl, action = act(params, bank, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32),
+                                   jnp.int32(t), jnp.asarray(last_action))  # fmt: skip
+                ctrl = np.asarray(ctrl, np.float64)
+                ctrl = np.clip(ctrl, model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1])
+                out, _ = pool.rollout(model, datas, state, np.repeat(ctrl[:, None], nsub, axis=1), nstep=nsub)
+                new = out[:, -1]
+                nqpos, nqvel = new[:, 1 : 1 + nq], new[:, 1 + nq : 1 + nq + nv]
+                term = np.asarray(check(bank, jnp.asarray(nqpos, jnp.float32), jnp.asarray(nqvel, jnp.float32), jnp.int32(t + 1)))
+                failed = running & term
+                ok = running & ~failed
+                steps += int(running.sum()) * nsub
+                state[ok], qpos[ok], qvel[ok] = new[ok], nqpos[ok], nqvel[ok]
+                last_action[ok] = np.asarray(action)[ok]
+                traj[ok, t + 1] = qpos[ok]
+                tracked += ok
+                alive &= ~failed
+        seconds = time.perf_counter() - t0
+    if stats is not None:
+        stats.update(seconds=seconds, physics_steps=steps, threads=threads)
+    return [{"qpos": traj[i, : tracked[i]], "success": bool(alive[i]), "tracked": int(tracked[i]), "length": int(length[i])}
+            for i in range(B)]  # fmt: skip
+
+
+def evaluate_cpu(policy, items: list[tuple[str, object]], *, variant: str = EC.SCENE_VARIANT, threads: int | None = None,
+                 stats: dict | None = None) -> list[ClipResult]:  # fmt: skip
+    """Sim-to-sim: ClipResults of the policy run in C MuJoCo on (clip_id, Motion) pairs."""
+    if not items:
+        return []
+    ids, motions = zip(*items)
+    rolled = rollout_cpu(policy, list(motions), variant=variant, threads=threads, stats=stats)
+    ctrl_fps = 1.0 / policy.config.env.ctrl_dt
+    return [clip_result(i, m, r["qpos"], r["success"], ctrl_fps) for i, m, r in zip(ids, motions, rolled)]

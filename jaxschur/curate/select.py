@@ -1,0 +1,114 @@
+"""Which clips the tracker learns from, which it is scored on, and what curation keeps.
+
+- `training_pool`: the tracker's training clips: a store split (train) with a robot stream and no
+  `infeasible` tag (the synthesiser's tag for clips a robot cannot perform), optionally capped.
+- `heldout_clips`: clips it is scored on, from another split (test by default): never in the pool,
+  since splits are disjoint by construction (sha1 of the clip id, `jaxschur.dataset.store`).
+- `curate`: every clip of a store with a robot stream through one MJX rollout (`rollout.py`);
+  failures are dropped, successes keep the tracked physical trajectory in place of the retargeted one.
+  Returns the per-clip results and, with `out_dir`, writes them as `curation.jsonl` plus one motion
+  `.npz` per kept clip (`motions/<n>.npz`, indexed in the jsonl), which the store update reads.
+- `summary`: the `curation.json` numbers (dropped share, recall of infeasible clips, false
+  rejection of clean ones, success rate, mean MPJPE / MPKPE over kept clips).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+INFEASIBLE_TAG = "infeasible"
+
+
+def training_pool(store, split: str = "train", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None,
+                  seed: int = 0) -> list[str]:  # fmt: skip
+    """Clip ids of the tracker's training pool (store order; a seeded sample when capped)."""
+    ids = [r.id for r in store.clips(split=split, stream="robot") if not set(r.tags) & set(exclude_tags)]
+    if max_clips is not None and len(ids) > max_clips:
+        pick = np.sort(np.random.default_rng(seed).choice(len(ids), max_clips, replace=False))
+        ids = [ids[i] for i in pick]
+    return ids
+
+
+def heldout_clips(store, split: str = "test", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None,
+                  seed: int = 0) -> list[str]:  # fmt: skip
+    """Clip ids the tracker is scored on (a split it never trains on), feasible ones by default."""
+    return training_pool(store, split, exclude_tags, max_clips, seed)
+
+
+def load_motions(store, ids) -> list:
+    return [store.load_robot(i) for i in ids]
+
+
+def curate(store, policy, cfg=None, clip_ids=None, out_dir=None, stats: dict | None = None) -> list:
+    """Roll the policy out on every clip with a robot stream (or on `clip_ids`); returns ClipResults,
+    failures with `motion=None` (dropped), successes with their simulated Motion."""
+    from jaxschur.curate.rollout import curate_motions
+
+    ids = list(clip_ids) if clip_ids is not None else [r.id for r in store.clips(stream="robot")]
+    results = curate_motions(policy, [(i, store.load_robot(i)) for i in ids], cfg, stats=stats)
+    for r in results:
+        if not r.success:
+            r.motion = None
+    if out_dir is not None:
+        save_results(results, out_dir)
+    return results
+
+
+def save_results(results, out_dir) -> Path:
+    """curation.jsonl (one line per clip: id, curation fields, motion file or null) + motions/NNNNNN.npz."""
+    from jaxschur.core.io import atomic_write_bytes
+    from jaxschur.robot.motion import save_motion
+
+    out = Path(out_dir)
+    (out / "motions").mkdir(parents=True, exist_ok=True)
+    lines = []
+    for n, r in enumerate(results):
+        rel = None
+        if r.motion is not None:
+            rel = f"motions/{n:06d}.npz"
+            save_motion(out / rel, r.motion)
+        lines.append(json.dumps({"id": r.clip_id, "curation": r.curation(), "motion": rel}))
+    atomic_write_bytes(out / "curation.jsonl", ("\n".join(lines) + "\n").encode())
+    return out / "curation.jsonl"
+
+
+def load_results(out_dir) -> list[tuple[str, dict, object]]:
+    """(clip_id, curation fields, Motion or None) per line of a saved curation.jsonl."""
+    from jaxschur.robot.motion import load_motion
+
+    out = Path(out_dir)
+    rows = []
+    for line in (out / "curation.jsonl").read_text().splitlines():
+        if line.strip():
+            d = json.loads(line)
+            rows.append((d["id"], d["curation"], load_motion(out / d["motion"]) if d["motion"] else None))
+    return rows
+
+
+def store_updates(results) -> tuple[dict[str, dict], list[tuple[str, object]]]:
+    """({clip_id: {"curation": {...}}} for `update_clips`, [(clip_id, tracked Motion)] of the kept clips)."""
+    updates = {r.clip_id: {"curation": r.curation()} for r in results}
+    kept = [(r.clip_id, r.motion) for r in results if r.success and r.motion is not None]
+    return updates, kept
+
+
+def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
+    """curation.json keys. tags: {clip_id: tags} to score the drops against the infeasible tags."""
+    n = len(results)
+    ok = [r for r in results if r.success]
+    out = {
+        "clips": n,
+        "dropped_share": (n - len(ok)) / max(n, 1),
+        "success_rate": len(ok) / max(n, 1),
+        "mpjpe": float(np.mean([r.mpjpe for r in ok])) if ok else float("nan"),
+        "mpkpe": float(np.mean([r.mpkpe for r in ok])) if ok else float("nan"),
+    }
+    if tags is not None:
+        bad = [r for r in results if INFEASIBLE_TAG in tags.get(r.clip_id, ())]
+        clean = [r for r in results if INFEASIBLE_TAG not in tags.get(r.clip_id, ())]
+        out["infeasible_recall"] = float(np.mean([not r.success for r in bad])) if bad else float("nan")
+        out["clean_false_rejection"] = float(np.mean([not r.success for r in clean])) if clean else float("nan")
+    return out

@@ -1,0 +1,95 @@
+"""`python -m jaxschur tracker train|evaluate` and `python -m jaxschur curate DATASET`."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def add_parsers(sub) -> None:
+    t = sub.add_parser("tracker", help="train / evaluate the MJX whole-body tracker (Brax PPO)")
+    tsub = t.add_subparsers(dest="trk_cmd", required=True)
+    tr = tsub.add_parser("train", help="PPO on the store's clean train clips; resumable chunks of <= 9 min")
+    tr.add_argument("--data", required=True, help="dataset store (retargeted)")
+    tr.add_argument("--out", default="runs/tracker")
+    tr.add_argument("--preset", default="mu", help="mu (CPU smoke) | h100 (thousands of envs on a GPU)")
+    tr.add_argument("--chunks", type=int, default=1, help="chunks to run now (0: until the run is done)")
+    tr.add_argument("--export", default=None, help="also write the policy here (e.g. assets/tracker)")
+    ev = tsub.add_parser("evaluate", help="held-out success / MPJPE / MPKPE in MJX, and sim-to-sim in C MuJoCo")
+    ev.add_argument("--policy", default="assets/tracker", help="policy folder (export) or training run")
+    ev.add_argument("--data", required=True)
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--max-clips", type=int, default=None)
+    ev.add_argument("--sim2sim-clips", type=int, default=32)
+    ev.add_argument("--no-record", action="store_true", help="print only; do not write results/tracker.json")
+    t.set_defaults(func=run_tracker)
+
+    c = sub.add_parser("curate", help="replay every clip with the tracker in one MJX rollout, drop failures")
+    c.add_argument("data", help="dataset store (retargeted)")
+    c.add_argument("--policy", default="assets/tracker")
+    c.add_argument("--chunk-clips", type=int, default=4096, help="clips per rollout call (memory)")
+    c.add_argument("--no-record", action="store_true", help="do not write results/curation.json")
+    c.set_defaults(func=run_curate)
+
+
+def run_tracker(args) -> int:
+    import logging
+
+    from jaxschur import results
+    from jaxschur.tracker import train as T
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        if args.trk_cmd == "train":
+            out = T.train_from_store(args.data, T.get_config(args.preset), args.out, chunks=args.chunks or None)
+            print(json.dumps({k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}))
+            if args.export:
+                print(f"wrote {T.export_policy(args.out, args.export)}")
+            return 0
+        from jaxschur.dataset.store import DatasetStore
+        from jaxschur.tracker.evaluate import evaluate
+        from jaxschur.tracker.policy import load_policy
+
+        with DatasetStore.open(args.data) as store:
+            m = evaluate(load_policy(args.policy), store, split=args.split, max_clips=args.max_clips,
+                         sim2sim_clips=args.sim2sim_clips)
+        print(json.dumps(m, indent=2, default=float))
+        if not args.no_record:
+            run = results.run_header(preset=f"{Path(args.policy).name}-{Path(args.data).name}")
+            run.update(m)
+            print(f"-> {results.record_run('tracker.json', run)}")
+        return 0
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+def run_curate(args) -> int:
+    """Curate the store: per-clip results into clips.jsonl (`curation`), kept trajectories as the
+    `curated` stream (the raw `robot` stream stays, for the "without curation" ablation)."""
+    from jaxschur import results
+    from jaxschur.curate.rollout import CurateConfig
+    from jaxschur.curate.select import curate, store_updates, summary
+    from jaxschur.dataset.store import DatasetStore, StoreError, robot_spec
+    from jaxschur.tracker.policy import load_policy
+
+    try:
+        policy = load_policy(args.policy)
+        with DatasetStore.open(args.data, write=True) as store:
+            res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips))
+            updates, kept = store_updates(res)
+            store.update_clips(updates)
+            spec = robot_spec(store.streams["robot"].fps)
+            spec = type(spec)("curated", spec.fields, spec.fps)
+            fields = [f for f, _ in spec.fields]
+            store.add_stream(spec, ((cid, {f: getattr(m, f) for f in fields}) for cid, m in kept))
+            s = summary(res, {r.id: r.tags for r in store.clips()})
+    except (ValueError, FileNotFoundError, StoreError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps(s, indent=2, default=float))
+    if not args.no_record:
+        run = results.run_header(preset=f"{Path(args.policy).name}-{Path(args.data).name}")
+        run.update(s)
+        print(f"-> {results.record_run('curation.json', run)}")
+    return 0

@@ -1,0 +1,43 @@
+"""`tracker evaluate`: the policy on held-out clips in MJX, and a sample of them in C MuJoCo.
+
+The numbers of `results/tracker.json`: success rate, MPJPE and MPKPE on the held-out split (clips
+the training pool never holds: `jaxschur.curate.select.heldout_clips`), and the sim-to-sim success
+rate of the same policy in C MuJoCo on the first `sim2sim_clips` of them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _ppo_sps(history) -> float:
+    sps = [h["training/sps"] for h in history if "training/sps" in h][1:]
+    return float(np.mean(sps)) if sps else float("nan")
+
+
+def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None, sim2sim_clips: int = 32,
+             sim2sim_variant: str = "scene_mjx", cfg=None) -> dict:  # fmt: skip
+    from jaxschur.curate.rollout import curate_motions, evaluate_cpu
+    from jaxschur.curate.select import heldout_clips, load_motions
+
+    ids = heldout_clips(store, split=split, max_clips=max_clips, seed=policy.config.seed)
+    if not ids:
+        raise ValueError(f"no held-out clips in split {split!r} with a robot stream")
+    items = list(zip(ids, load_motions(store, ids)))
+    stats: dict = {}
+    res = curate_motions(policy, items, cfg, stats=stats)
+    out = {
+        "heldout_clips": len(res),
+        "heldout_success_rate": float(np.mean([r.success for r in res])),
+        "heldout_mpjpe": float(np.mean([r.mpjpe for r in res])),
+        "heldout_mpkpe": float(np.mean([r.mpkpe for r in res])),
+        "env_steps": policy.env_steps,
+        "train_seconds": float(policy.meta.get("train_seconds", float("nan"))),
+        "ppo_env_steps_per_s": _ppo_sps(policy.meta.get("history", [])),
+    }
+    if sim2sim_clips > 0:
+        cpu = evaluate_cpu(policy, items[:sim2sim_clips], variant=sim2sim_variant)
+        out["sim2sim_clips"] = len(cpu)
+        out["sim2sim_success_rate"] = float(np.mean([r.success for r in cpu]))
+        out["sim2sim_mpkpe"] = float(np.mean([r.mpkpe for r in cpu]))
+    return out

@@ -1,0 +1,341 @@
+"""Training the tracker with Brax PPO, as resumable chunks of bounded wall-clock time.
+
+Our GPU jobs run at most 10 minutes (DESIGN.md), so a training run is a sequence of chunks: each
+`train` call restores the latest checkpoint under `out_dir`, runs one `brax.training.agents.ppo.train`
+of at most `chunk_steps` env steps, saves a checkpoint after every one of its `epochs_per_chunk`
+epochs (Brax's `policy_params_fn`), and stops after the epoch that would take it past
+`chunk_seconds`. Repeat the call until `total_steps` is reached.
+
+What carries over between chunks: the policy and value networks and the observation normaliser
+(`restore_params`), the env-step count and the chunk index (new env/epoch keys for every chunk:
+ppo's seed is `seed + chunk`). What does not: brax 0.14.2's `ppo.train` has no way to pass the
+optimiser state in (`restore_checkpoint_path` and `restore_params` both restore only normaliser,
+policy and value; `TrainingState.optimizer_state` is always `optimizer.init`ed), so Adam's moments
+restart at every chunk (with a constant learning rate only the first steps of a chunk see it), and
+every env restarts from a fresh reset. Resume is therefore not bit-exact, unlike the tokenizer's.
+
+Domain randomisation draws one model per env slot from `seed` alone (not the chunk), so every
+chunk traces the same program and later chunks hit JAX's persistent compilation cache.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import shutil
+import time
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from envs.g1 import randomize as rnd
+from envs.g1.base import allow_rank_promotion
+from envs.g1.reference import ReferenceClips
+from envs.g1.tracking import TrackingConfig, TrackingEnv, observation_size, wrap_for_training
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.config import from_dict, get_preset
+from jaxschur.tracker.policy import (NetworkConfig, TrackerPolicy, init_params, network_factory, params_from_tree,
+                                     params_to_tree, save_policy)
+
+log = logging.getLogger(__name__)
+
+_clock = time.perf_counter  # wall clock of the chunk budget (tests replace it)
+ASSET_DIR = Path(__file__).resolve().parents[2] / "assets" / "tracker"
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Arguments of `brax.training.agents.ppo.train` (mujoco_playground's G1 settings by default)."""
+
+    num_envs: int = 8192
+    episode_length: int = 1000  # control steps; clips end earlier (truncation)
+    unroll_length: int = 20
+    batch_size: int = 256
+    num_minibatches: int = 32
+    num_updates_per_batch: int = 4
+    learning_rate: float = 3e-4
+    entropy_cost: float = 5e-3
+    discounting: float = 0.97
+    gae_lambda: float = 0.95
+    clipping_epsilon: float = 0.2
+    max_grad_norm: float = 1.0
+    reward_scaling: float = 1.0
+    max_devices: int | None = None  # None: all local devices (pmap)
+    # Brax's training-episode metrics (episode/sum_reward, episode/reward/<term>, ...) come through a
+    # host callback, and XLA programs with host callbacks are never written to JAX's persistent
+    # compilation cache: with them on, every chunk compiles its training program afresh.
+    log_episode_metrics: bool = True
+    num_eval_envs: int = 0  # > 0: Brax's deterministic evaluation after each epoch (eval/episode_reward ...)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    env: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    total_steps: int = 500_000_000
+    chunk_steps: int = 30_000_000  # upper bound per chunk; chunk_seconds usually stops it first
+    epochs_per_chunk: int = 8  # a checkpoint after each
+    chunk_seconds: float = 540.0  # 9 minutes, compile included
+    seed: int = 0
+    max_clips: int | None = None  # training pool cap: the pool is an HLO constant of the training program
+    keep_checkpoints: int = 2
+    # JAX's persistent compilation cache, turned on by `train` unless one is set already: a later
+    # chunk with the same program (and no host callbacks, see PPOConfig.log_episode_metrics) loads
+    # its compiled training step instead of compiling it again. JAXSCHUR_JAX_CACHE overrides.
+    compile_cache: str | None = "~/.cache/jaxschur/jax"
+
+
+def _smoke_env() -> TrackingConfig:
+    # In a few thousand steps PPO can only learn what the reward shows at once: a 10x action-rate
+    # penalty makes smoother actions (lower noise, actions following the last one) the visible gain.
+    env = TrackingConfig()
+    scales = dataclasses.replace(env.reward.scales, action_rate=-0.2)
+    return dataclasses.replace(env, reward=dataclasses.replace(env.reward, scales=scales))
+
+
+PRESETS: dict[str, TrackerConfig] = {
+    # CPU smoke test (tests/test_tracker_train.py): 8192 env steps on 16 envs, tiny networks, no
+    # observation normaliser (its early jumps dominate so short a run), a large learning rate.
+    "mu": TrackerConfig(
+        env=_smoke_env(),
+        ppo=PPOConfig(num_envs=16, episode_length=100, unroll_length=8, batch_size=16, num_minibatches=8,
+                      num_updates_per_batch=4, learning_rate=3e-3, entropy_cost=1e-3),
+        network=NetworkConfig(policy_hidden=(32, 32), value_hidden=(32, 32), normalize_observations=False),
+        total_steps=8192, chunk_steps=8192, epochs_per_chunk=4, chunk_seconds=1e9,
+    ),  # fmt: skip
+    # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Episode metrics off
+    # (host callbacks keep a program out of the compilation cache), Brax's evaluation on instead.
+    # The training pool is an HLO constant: 1024 clips of ~10 s are ~180 MB.
+    "h100": TrackerConfig(ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=512), max_clips=1024),
+}
+
+
+def get_config(name: str) -> TrackerConfig:
+    return get_preset(PRESETS, name)
+
+
+# --------------------------------------------------------------------------------- checkpoints
+
+
+def _save(out_dir: str, cfg: TrackerConfig, params, env_steps: int, chunk: int, obs_size: int, action_size: int,
+          history: list, train_seconds: float = 0.0) -> str:  # fmt: skip
+    path = step_dir(out_dir, env_steps)
+    extra = {"obs_size": obs_size, "action_size": action_size, "chunk": chunk, "kind": "jaxschur-tracker",
+             "train_seconds": float(train_seconds), "history": history[-50:]}  # fmt: skip
+    save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra)
+    done = sorted(p for p in os.listdir(out_dir) if p.startswith("step_"))
+    for old in done[: max(0, len(done) - cfg.keep_checkpoints)]:
+        shutil.rmtree(os.path.join(out_dir, old), ignore_errors=True)
+    return path
+
+
+def load_state(ckpt_dir: str):
+    """(params, env_steps, chunk, history, train_seconds) of a training checkpoint; train_seconds
+    is the wall clock of all chunks so far, compiles included."""
+    tree, meta = load_checkpoint(ckpt_dir)
+    extra = meta["extra"]
+    return (params_from_tree(tree), int(meta["step"]), int(extra.get("chunk", 0)), list(extra.get("history", [])),
+            float(extra.get("train_seconds", 0.0)))  # fmt: skip
+
+
+def load_latest_policy(out_dir: str) -> TrackerPolicy:
+    from jaxschur.tracker.policy import load_policy
+
+    ckpt = latest_checkpoint(out_dir)
+    if ckpt is None:
+        raise FileNotFoundError(f"{out_dir}: no tracker checkpoint (step_XXXXXXXX/config.json)")
+    return load_policy(ckpt)
+
+
+def export_policy(out_dir: str, dest: str | Path = ASSET_DIR) -> Path:
+    """Copy the latest checkpoint's policy and config to `dest` (assets/tracker/ by default)."""
+    policy = load_latest_policy(out_dir)
+    dest = Path(dest)
+    save_policy(dest, policy)
+    return dest
+
+
+# --------------------------------------------------------------------------------- training
+
+
+class _ChunkTimeUp(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def _legacy_pmap():
+    """jax 0.9's default pmap (`jax_pmap_shmap_merge=True`, pmap over jit + shard_map) compiles Brax's
+    pmapped training epoch twice: the first call's outputs come back with other shardings than its
+    inputs had, and the second call misses the in-memory cache (same HLO, a second full compile).
+    The classic pmap path does not; use it where the flag still exists."""
+    name = "jax_pmap_shmap_merge"
+    if name not in getattr(jax.config, "values", {}):
+        yield
+        return
+    old = jax.config.values[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # "deprecated in JAX v0.9.0"
+        jax.config.update(name, False)
+    try:
+        yield
+    finally:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            jax.config.update(name, old)
+
+
+def enable_compile_cache(path: str) -> None:
+    """Turn on JAX's persistent compilation cache at `path` (later chunks of a run then skip compiling
+    when their program is unchanged), even after this process has compiled something."""
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    try:
+        from jax._src import compilation_cache
+
+        compilation_cache.reset_cache()  # the first compile fixes the cache choice; undo that
+    except Exception:  # a jax without this private hook: the setting applies to a fresh process
+        pass
+
+
+def make_env(cfg: TrackerConfig, clips: ReferenceClips) -> TrackingEnv:
+    return TrackingEnv(clips, cfg.env)
+
+
+def _wrap_fn(cfg: TrackerConfig, n_devices: int):
+    """wrap_env_fn for ppo.train: the real-reset wrappers, domain randomisation from cfg.seed alone.
+
+    ppo.train wraps its training env first and its evaluation env second; the evaluation env gets
+    the nominal model (no per-env models: its batch differs)."""
+    per_device = cfg.ppo.num_envs // n_devices
+    calls = []
+
+    def wrap(env, episode_length, action_repeat, randomization_fn=None):
+        del randomization_fn  # ours, below, keyed by cfg.seed only
+        calls.append(1)
+        fn = None
+        if cfg.env.randomize.model and len(calls) == 1:
+            keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 7919), per_device)
+            fn = lambda sys: rnd.randomize_model(sys, keys, cfg.env.randomize)  # noqa: E731
+        return wrap_for_training(env, episode_length, action_repeat, fn)
+
+    return wrap
+
+
+def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: int | None = 1,
+          log_fn: Callable[[int, dict], None] | None = None) -> dict:  # fmt: skip
+    """Run up to `chunks` chunks (None: until total_steps or the time budget) from the latest
+    checkpoint in out_dir. Returns {"env_steps", "chunks_run", "seconds", "history", "checkpoint",
+    "ppo_env_steps_per_s"}; history is a list of {"step", metric: value} from Brax's training metrics
+    (episode/sum_reward, episode/reward_per_step, episode/length, episode/reward/<term>, ...)."""
+    from brax.training.agents.ppo import train as ppo
+
+    os.makedirs(out_dir, exist_ok=True)
+    if cfg.compile_cache and not getattr(jax.config, "jax_compilation_cache_dir", None):
+        enable_compile_cache(os.path.expanduser(os.environ.get("JAXSCHUR_JAX_CACHE", cfg.compile_cache)))
+    log_fn = log_fn or (lambda s, m: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in m.items())))
+    t0 = _clock()
+    env = make_env(cfg, clips)
+    obs_size, action_size = observation_size(cfg.env), env.action_size
+    n_dev = min(jax.local_device_count(), cfg.ppo.max_devices or jax.local_device_count())
+    if cfg.ppo.num_envs % n_dev:
+        raise ValueError(f"num_envs {cfg.ppo.num_envs} must be divisible by the {n_dev} devices")
+
+    ckpt = latest_checkpoint(out_dir)
+    if ckpt is not None:
+        params, env_steps, chunk, history, seconds_before = load_state(ckpt)
+        log.info("resuming from %s (%d env steps, chunk %d)", ckpt, env_steps, chunk)
+    else:
+        params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network)
+        env_steps, chunk, history, seconds_before = 0, 0, [], 0.0
+    chunks_run, last_ckpt, train_seconds, trained, n_hist = 0, ckpt, 0.0, 0, len(history)
+
+    while env_steps < cfg.total_steps and (chunks is None or chunks_run < chunks):
+        if _clock() - t0 > cfg.chunk_seconds:
+            break
+        steps = int(min(cfg.chunk_steps, cfg.total_steps - env_steps))
+        start, state = env_steps, {"params": params, "epoch_t": _clock(), "epoch_s": 0.0, "steps": 0}
+        t_chunk, timed_out, spent_before = _clock(), False, seconds_before + train_seconds
+
+        def progress(step, metrics, start=start):
+            m = {k: float(np.asarray(v)) for k, v in metrics.items() if np.size(v) == 1}
+            m = {"step": start + int(step), **m}
+            history.append(m)
+            log_fn(start + int(step), {k: v for k, v in m.items() if k != "step"})
+
+        def on_params(step, make_policy, p, start=start, chunk=chunk, state=state, t_chunk=t_chunk, spent_before=spent_before):
+            if step == 0:
+                state["epoch_t"] = _clock()
+                return
+            now = _clock()
+            state["epoch_s"], state["epoch_t"] = now - state["epoch_t"], now
+            state["params"], state["steps"], state["epochs"] = p, int(step), state.get("epochs", 0) + 1
+            nonlocal last_ckpt
+            spent = spent_before + (now - t_chunk)
+            last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent)
+            # the next epoch is expected to take as long as the last one (the first one also compiled)
+            expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
+            if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
+                raise _ChunkTimeUp
+
+        p = cfg.ppo
+        try:
+            with allow_rank_promotion(), _legacy_pmap():
+                _, params_out, _ = ppo.train(
+                    environment=env, num_timesteps=steps, max_devices_per_host=n_dev, wrap_env=True,
+                    wrap_env_fn=_wrap_fn(cfg, n_dev), num_envs=p.num_envs, episode_length=p.episode_length,
+                    learning_rate=p.learning_rate, entropy_cost=p.entropy_cost, discounting=p.discounting,
+                    unroll_length=p.unroll_length, batch_size=p.batch_size, num_minibatches=p.num_minibatches,
+                    num_updates_per_batch=p.num_updates_per_batch, normalize_observations=cfg.network.normalize_observations,
+                    normalize_observations_std_eps=cfg.network.obs_std_eps,
+                    reward_scaling=p.reward_scaling, clipping_epsilon=p.clipping_epsilon, gae_lambda=p.gae_lambda,
+                    max_grad_norm=p.max_grad_norm, network_factory=network_factory(cfg.network),
+                    seed=cfg.seed + chunk, num_evals=cfg.epochs_per_chunk + 1, run_evals=p.num_eval_envs > 0,
+                    num_eval_envs=max(p.num_eval_envs, 1), deterministic_eval=True,
+                    log_training_metrics=p.log_episode_metrics,
+                    training_metrics_steps=max(1, steps // (4 * cfg.epochs_per_chunk)),
+                    progress_fn=progress, policy_params_fn=on_params, restore_params=params,
+                )  # fmt: skip
+        except _ChunkTimeUp:
+            params_out, timed_out = state["params"], True
+        train_seconds += _clock() - t_chunk
+        params, env_steps, chunk = params_out, start + state["steps"], chunk + 1
+        trained += state["steps"]
+        chunks_run += 1
+        if timed_out:  # no time for another chunk (each one starts with a compile)
+            break
+    sps = [h["training/sps"] for h in history[n_hist:] if "training/sps" in h][1:]  # after the compiling epoch
+    return {
+        "env_steps": env_steps, "chunks_run": chunks_run, "seconds": _clock() - t0,
+        "train_seconds": seconds_before + train_seconds,  # all chunks so far (tracker.json's train_seconds)
+        "ppo_env_steps_per_s": float(np.mean(sps)) if sps else trained / max(train_seconds, 1e-9),
+        "history": history, "checkpoint": last_ckpt, "done": env_steps >= cfg.total_steps,
+    }  # fmt: skip
+
+
+def config_from_checkpoint(ckpt_dir: str) -> TrackerConfig:
+    _, meta = load_checkpoint(ckpt_dir)
+    return from_dict(TrackerConfig, meta["config"])
+
+
+def train_from_store(store_dir, cfg: TrackerConfig, out_dir: str, *, split: str = "train", chunks: int | None = 1,
+                     log_fn=None) -> dict:  # fmt: skip
+    """`tracker train`: the training pool of a dataset store (its `split` clips with a robot stream and
+    no infeasible tag, at most cfg.max_clips), then `train`."""
+    from jaxschur.curate.select import load_motions, training_pool
+    from jaxschur.dataset.store import DatasetStore
+
+    store = DatasetStore.open(store_dir)
+    ids = training_pool(store, split=split, max_clips=cfg.max_clips, seed=cfg.seed)
+    if not ids:
+        raise ValueError(f"{store_dir}: no clips for the tracker's training pool "
+                         f"(split {split!r}, robot stream, no 'infeasible' tag)")
+    clips = ReferenceClips.from_motions(load_motions(store, ids), cfg.env.ctrl_dt)
+    out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn)
+    out["pool_clips"] = len(ids)
+    return out

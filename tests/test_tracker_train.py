@@ -1,0 +1,127 @@
+"""Tracker training (jaxschur/tracker): a tiny real Brax PPO run on the MJX tracking env whose reward
+rises, the checkpoint and exported policy round trip, and chunked resume (with ppo.train stubbed,
+so the chunk logic is tested without a second compilation)."""
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from envs.g1.reference import ReferenceClips, synthetic_motions
+from jaxschur.tracker import train as T
+from jaxschur.tracker.policy import load_policy, params_to_tree
+from tests.test_envs_g1 import _compile_cache  # noqa: F401  (module fixture: persistent cache)
+
+STEPS = 8192
+
+
+def _cfg(**kw):
+    cfg = T.get_config("mu")
+    assert cfg.total_steps == STEPS
+    return dataclasses.replace(cfg, **kw)
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
+
+
+@pytest.fixture(scope="module")
+def trained(clips, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("tracker"))
+    logs = []
+    summary = T.train(_cfg(), clips, out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
+    return out, summary, logs
+
+
+def _curve(history, key="episode/reward_per_step"):
+    return [h[key] for h in history if key in h]
+
+
+def test_ppo_reward_rises(trained):
+    _, summary, logs = trained
+    assert summary["env_steps"] >= STEPS and summary["done"] and summary["chunks_run"] == 1
+    curve = _curve(summary["history"])
+    assert len(curve) >= 6 and logs
+    first, last = max(curve[:2]), float(np.mean(curve[-2:]))
+    assert last > first + 0.1, f"per-step reward did not rise: {curve}"
+    rate = _curve(summary["history"], "episode/reward/action_rate")  # summed over episodes: per step below
+    length = _curve(summary["history"], "episode/length")
+    assert rate[-1] / length[-1] < rate[0] / length[0], "actions should get smoother"
+    assert np.isfinite(_curve(summary["history"], "episode/sum_reward")).all()
+
+
+def test_checkpoint_and_exported_policy(trained, tmp_path):
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    out, summary, _ = trained
+    policy = T.load_latest_policy(out)
+    assert policy.env_steps == summary["env_steps"] and policy.action_size == 23
+    dest = T.export_policy(out, tmp_path / "tracker")
+    back = load_policy(dest)
+    a, b = params_to_tree(policy.params), params_to_tree(back.params)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert back.config == policy.config
+    obs = np.random.default_rng(0).normal(size=(4, policy.obs_size)).astype(np.float32)
+    brax_policy = ppo_networks.make_inference_fn(back.networks)(back.params, deterministic=True)
+    np.testing.assert_allclose(np.asarray(back.act(back.params, obs)), np.asarray(brax_policy(obs, jax.random.PRNGKey(1))[0]),
+                               atol=1e-6)  # fmt: skip
+    total = sum(p.stat().st_size for p in dest.iterdir())
+    assert total < 1e6  # the "mu" networks; the H100 preset's are a few MB
+
+
+def test_finished_run_does_nothing(trained, clips):
+    out, summary, _ = trained
+    again = T.train(_cfg(), clips, out, chunks=1)
+    assert again["chunks_run"] == 0 and again["env_steps"] == summary["env_steps"]
+
+
+def test_chunks_resume_from_the_last_checkpoint(clips, tmp_path, monkeypatch):
+    """ppo.train stubbed: each chunk restores the previous chunk's params, gets a new seed, and stops
+    after the epoch that would overrun chunk_seconds."""
+    from brax.training.agents.ppo import train as ppo
+
+    calls = []
+
+    def fake_train(**kw):
+        calls.append(kw)
+        norm, pol, val = kw["restore_params"]
+        kw["policy_params_fn"](0, None, kw["restore_params"])
+        per_epoch = kw["num_timesteps"] // (kw["num_evals"] - 1)
+        for e in range(1, kw["num_evals"]):
+            pol = jax.tree.map(lambda x: x + 1.0, pol)  # "training"
+            kw["progress_fn"](e * per_epoch, {"episode/reward_per_step": float(e)})
+            kw["policy_params_fn"](e * per_epoch, None, (norm, pol, val))
+        return None, (norm, pol, val), {}
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    cfg = _cfg(total_steps=3 * 1024, chunk_steps=1024, epochs_per_chunk=4)
+    assert cfg.chunk_seconds > 100
+    out = str(tmp_path / "run")
+    s1 = T.train(cfg, clips, out, chunks=1)
+    s2 = T.train(cfg, clips, out, chunks=1)
+    assert s1["env_steps"] == 1024 and s2["env_steps"] == 2048 and not s2["done"]
+    assert [c["seed"] for c in calls] == [cfg.seed, cfg.seed + 1]
+    bias = lambda p: np.asarray(jax.tree.leaves(p[1])[0])  # noqa: E731
+    np.testing.assert_allclose(bias(calls[1]["restore_params"]), bias(calls[0]["restore_params"]) + 4.0)  # 4 epochs
+    assert T.load_state(s2["checkpoint"])[1:3] == (2048, 2)
+    assert s2["train_seconds"] >= s1["train_seconds"] > 0
+    # the time budget: a fake clock, 10 s an epoch; with 25 s the chunk stops after its second epoch
+    # (the first epoch also compiles, so it does not predict the next one)
+    clock = {"t": 0.0}
+    monkeypatch.setattr(T, "_clock", lambda: clock["t"])
+    real_fake = fake_train
+
+    def slow_train(**kw):
+        fn = kw["policy_params_fn"]
+
+        def timed(step, mp, p):
+            clock["t"] += 10.0 if step else 0.0
+            fn(step, mp, p)
+
+        return real_fake(**{**kw, "policy_params_fn": timed})
+
+    monkeypatch.setattr(ppo, "train", slow_train)
+    s3 = T.train(dataclasses.replace(cfg, chunk_seconds=25.0), clips, out, chunks=None)
+    assert s3["env_steps"] == 2048 + 2 * 256 and s3["chunks_run"] == 1 and not s3["done"]
