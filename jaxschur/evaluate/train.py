@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict, to_dict
-from jaxschur.core.io import atomic_write, atomic_write_text
+from jaxschur.core.io import atomic_write_text
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.evaluate.evaluator import (
     VARIANTS, Evaluator, EvaluatorConfig, contrastive_loss, dataset_fingerprint, jitted_encoders,
@@ -165,12 +165,7 @@ def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer
             raise ValueError(f"{out} was trained on another dataset version ({old['dataset']['fingerprint'][:12]}, "
                              f"now {meta['dataset']['fingerprint'][:12]}); use a new --out")  # fmt: skip
         return
-
-    def write_norm(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **normalizer.to_arrays())
-
-    atomic_write(out / NORMALIZER_FILE, write_norm)
+    normalizer.save(out / NORMALIZER_FILE)
     atomic_write_text(run_file, json.dumps(meta, indent=2))
 
 
@@ -191,8 +186,7 @@ def load_run(run_or_ckpt, text_encoder=None, step: int | None = None) -> Evaluat
     cfg = from_dict(TrainConfig, meta["train"])
     like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), cfg.model))
     params, info = load_checkpoint(str(ckpt), like=like)
-    with np.load(run_dir / NORMALIZER_FILE) as z:
-        normalizer = Normalizer.from_arrays({k: z[k] for k in z.files})
+    normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
     enc = text_encoder if text_encoder is not None else load_text_encoder(cfg.text)
     want = meta["text_encoder"]["fingerprint"]
     if enc.fingerprint != want:

@@ -139,3 +139,18 @@ class Normalizer:
     @classmethod
     def from_arrays(cls, d) -> Normalizer:
         return cls(np.asarray(d["mean"], np.float32), np.asarray(d["std"], np.float32))
+
+    def save(self, path):
+        """Atomically write mean and std as one .npz."""
+        from jaxschur.core.io import atomic_write
+
+        def write(tmp):
+            with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a path
+                np.savez(f, **self.to_arrays())
+
+        return atomic_write(path, write)
+
+    @classmethod
+    def load(cls, path) -> Normalizer:
+        with np.load(path, allow_pickle=False) as z:
+            return cls.from_arrays({k: z[k] for k in z.files})

@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxschur.core.config import from_dict, to_dict
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
-from jaxschur.core.io import atomic_write, atomic_write_text
+from jaxschur.core.io import atomic_write_text
 from jaxschur.robot.representation import FrameLayout, Normalizer, unpack
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer import metrics as M
@@ -74,8 +74,7 @@ class Tokenizer:
         tcfg = from_dict(TrainConfig, meta["train"])
         model = tcfg.model if precision is None else dataclasses.replace(tcfg.model, compute_dtype=resolve_precision(precision))
         params, qstate = load_tokenizer(str(ckpt), model)
-        with np.load(run_dir / NORMALIZER_FILE) as z:
-            normalizer = Normalizer.from_arrays({k: z[k] for k in z.files})
+        normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
         _, info = load_checkpoint(str(ckpt))
         return cls(model, jax.device_put(params), jax.device_put(qstate), normalizer, as_layout(meta["layout"]),
                    int(info["step"]), str(ckpt))
@@ -215,10 +214,7 @@ def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) ->
         if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
             raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
         return
-    def write_norm(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **normalizer.to_arrays())
-    atomic_write(out / NORMALIZER_FILE, write_norm)
+    normalizer.save(out / NORMALIZER_FILE)
     atomic_write_text(run_file, json.dumps(meta, indent=2))
 
 
