@@ -22,6 +22,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 DEFAULT_EVALUATOR = Path(__file__).resolve().parents[2] / "assets" / "evaluator"
 
 
@@ -98,6 +100,15 @@ def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
         raise FileNotFoundError(f"{path}: no motion .npz files")
 
     def read(f):
+        with np.load(f, allow_pickle=False) as z:
+            human = "joints" in z.files  # a human clip (skeleton.save_clip): the human route
+        if human:
+            from jaxschur.human.skeleton import load_clip
+
+            c = load_clip(f)
+            if not c.captions:
+                raise ValueError(f"{f}: no caption in the clip's `captions`; the metrics pair each motion with its text")
+            return c.captions[0], c
         m = load_motion(f)
         if not m.text:
             raise ValueError(f"{f}: no caption in the motion's `text`; the metrics pair each motion with its text")

@@ -24,12 +24,20 @@ from jaxschur.robot.representation import FrameLayout, Normalizer, canonicalize,
 from jaxschur.text.vocab import DEFAULT_BUCKET, bucket_len
 
 
+HUMAN_ROUTE_RETARGET = None  # RetargetConfig for the human route (None: one lane, the default IK)
+
+
 def human_route_frames(clip, layout: FrameLayout, max_len: int) -> np.ndarray:
-    """Hook for the human route (issue #9): a motion generated in human space is retargeted to the G1
-    (jaxschur.retarget.pipeline.retarget_clips) before the robot evaluator sees it. Not wired yet."""
-    raise NotImplementedError(
-        "human-route evaluation is not wired yet: retarget the human clips first "
-        "(`python -m jaxschur retarget CLIPS --out DIR`) and evaluate the robot motion files")
+    """The human route (Table II's "Human Motion" column): a motion generated in human space (a
+    `HumanClip`) is retargeted to the G1 by #5's IK (calibrated from the clip itself, smoothed,
+    height-corrected) and its first max_len frames packed like any robot motion."""
+    from jaxschur.human.skeleton import HumanClip
+    from jaxschur.retarget.pipeline import RetargetConfig, retarget_clip
+
+    clip = clip if isinstance(clip, HumanClip) else HumanClip(joints=np.asarray(clip.joints, np.float32))
+    clip = HumanClip(joints=np.asarray(clip.joints[:max_len], np.float32), fps=clip.fps, captions=clip.captions)
+    motion = retarget_clip(clip, HUMAN_ROUTE_RETARGET or RetargetConfig(lanes=1)).motion
+    return as_frames(motion, layout, max_len)
 
 
 def as_frames(motion, layout: FrameLayout, max_len: int) -> np.ndarray:
