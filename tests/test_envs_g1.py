@@ -21,15 +21,27 @@ from jaxschur.robot.motion import Motion
 B, STEPS = 8, 45
 
 
+_SESSION_CACHE: list[str] = []
+
+
 def compile_cache_dir() -> str:
-    return os.environ.get("JAXSCHUR_JAX_CACHE", os.path.join(tempfile.gettempdir(), "jaxschur-jax-cache"))
+    """$JAXSCHUR_JAX_CACHE, else one fresh folder for this test session: the MJX test modules share
+    their compilations, and nothing compiled by an earlier run (another process) is ever loaded."""
+    if "JAXSCHUR_JAX_CACHE" in os.environ:
+        return os.environ["JAXSCHUR_JAX_CACHE"]
+    if not _SESSION_CACHE:
+        _SESSION_CACHE.append(tempfile.mkdtemp(prefix="jaxschur-jax-cache-"))
+    return _SESSION_CACHE[0]
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _compile_cache():
-    from jaxschur.tracker.train import enable_compile_cache
+    """The persistent compilation cache for the MJX modules only: on for the module, off after it."""
+    from jaxschur.tracker.train import disable_compile_cache, enable_compile_cache
 
     enable_compile_cache(compile_cache_dir())
+    yield
+    disable_compile_cache()
 
 
 def flying_motion(frames: int = 30, fps: float = 30.0) -> Motion:

@@ -203,6 +203,17 @@ def enable_compile_cache(path: str) -> None:
         pass
 
 
+def disable_compile_cache() -> None:
+    """Turn JAX's persistent compilation cache off again (after `enable_compile_cache`)."""
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        from jax._src import compilation_cache
+
+        compilation_cache.reset_cache()
+    except Exception:  # see enable_compile_cache
+        pass
+
+
 def make_env(cfg: TrackerConfig, clips: ReferenceClips) -> TrackingEnv:
     return TrackingEnv(clips, cfg.env)
 
