@@ -15,6 +15,12 @@ def add_parsers(sub) -> None:
     tr.add_argument("--preset", default="mu", help="mu (CPU smoke) | h100 (thousands of envs on a GPU)")
     tr.add_argument("--chunks", type=int, default=1, help="chunks to run now (0: until the run is done)")
     tr.add_argument("--export", default=None, help="also write the policy here (e.g. assets/tracker)")
+    tr.add_argument("--chunk-seconds", type=float, default=None,
+                    help="wall-clock budget of this call, compile included (default: the preset's, 540 s for h100)")
+    tr.add_argument("--total-steps", type=int, default=None, help="env steps of the whole run (default: the preset's)")
+    ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG)")
+    ex.add_argument("--run", required=True, help="training run (tracker train --out)")
+    ex.add_argument("--out", default="assets/tracker")
     ev = tsub.add_parser("evaluate", help="held-out success / MPJPE / MPKPE in MJX, and sim-to-sim in C MuJoCo")
     ev.add_argument("--policy", default="assets/tracker", help="policy folder (export) or training run")
     ev.add_argument("--data", required=True)
@@ -41,10 +47,19 @@ def run_tracker(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         if args.trk_cmd == "train":
-            out = T.train_from_store(args.data, T.get_config(args.preset), args.out, chunks=args.chunks or None)
+            import dataclasses
+
+            cfg = T.get_config(args.preset)
+            over = {k: v for k, v in (("chunk_seconds", args.chunk_seconds), ("total_steps", args.total_steps)) if v is not None}
+            cfg = dataclasses.replace(cfg, **over)
+            out = T.train_from_store(args.data, cfg, args.out, chunks=args.chunks or None)
             print(json.dumps({k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}))
             if args.export:
                 print(f"wrote {T.export_policy(args.out, args.export)}")
+            return 0
+        if args.trk_cmd == "export":
+            dest = T.export_policy(args.run, args.out)
+            print(f"wrote {dest} (policy, config.json, curve.png)")
             return 0
         from jaxschur.dataset.store import DatasetStore
         from jaxschur.tracker.evaluate import evaluate

@@ -124,10 +124,10 @@ def get_config(name: str) -> TrackerConfig:
 
 
 def _save(out_dir: str, cfg: TrackerConfig, params, env_steps: int, chunk: int, obs_size: int, action_size: int,
-          history: list, train_seconds: float = 0.0) -> str:  # fmt: skip
+          history: list, train_seconds: float = 0.0, data: dict | None = None) -> str:  # fmt: skip
     path = step_dir(out_dir, env_steps)
     extra = {"obs_size": obs_size, "action_size": action_size, "chunk": chunk, "kind": "jaxschur-tracker",
-             "train_seconds": float(train_seconds), "history": history[-50:]}  # fmt: skip
+             "train_seconds": float(train_seconds), "history": history[-200:], "data": data or {}}  # fmt: skip
     save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra)
     done = sorted(p for p in os.listdir(out_dir) if p.startswith("step_"))
     for old in done[: max(0, len(done) - cfg.keep_checkpoints)]:
@@ -158,7 +158,37 @@ def export_policy(out_dir: str, dest: str | Path = ASSET_DIR) -> Path:
     policy = load_latest_policy(out_dir)
     dest = Path(dest)
     save_policy(dest, policy)
+    plot_curve(policy.meta.get("history", []), dest / "curve.png", title=f"tracker: {policy.env_steps:,} env steps")
     return dest
+
+
+CURVE_KEYS = ("eval/episode_reward", "episode/sum_reward", "eval/episode_length", "episode/length")
+
+
+def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
+    """Reward and episode length against env steps (whichever of Brax's metrics the run logged)."""
+    keys = [k for k in CURVE_KEYS if any(k in h for h in history)]
+    if not keys:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3), squeeze=False)
+    for ax, k in zip(axes[0], keys):
+        pts = sorted((h["step"], h[k]) for h in history if k in h)
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3)
+        ax.set_xlabel("env steps")
+        ax.set_title(k, fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    tmp = Path(path).with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return Path(path)
 
 
 # --------------------------------------------------------------------------------- training
@@ -239,11 +269,12 @@ def _wrap_fn(cfg: TrackerConfig, n_devices: int):
 
 
 def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: int | None = 1,
-          log_fn: Callable[[int, dict], None] | None = None) -> dict:  # fmt: skip
+          log_fn: Callable[[int, dict], None] | None = None, data: dict | None = None) -> dict:  # fmt: skip
     """Run up to `chunks` chunks (None: until total_steps or the time budget) from the latest
     checkpoint in out_dir. Returns {"env_steps", "chunks_run", "seconds", "history", "checkpoint",
     "ppo_env_steps_per_s"}; history is a list of {"step", metric: value} from Brax's training metrics
-    (episode/sum_reward, episode/reward_per_step, episode/length, episode/reward/<term>, ...)."""
+    (episode/sum_reward, episode/reward_per_step, episode/length, episode/reward/<term>, ...).
+    `data` (what the pool is: store, split, clip count) is written into every checkpoint."""
     from brax.training.agents.ppo import train as ppo
 
     os.makedirs(out_dir, exist_ok=True)
@@ -288,7 +319,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             state["params"], state["steps"], state["epochs"] = p, int(step), state.get("epochs", 0) + 1
             nonlocal last_ckpt
             spent = spent_before + (now - t_chunk)
-            last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent)
+            last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data)
             # the next epoch is expected to take as long as the last one (the first one also compiled)
             expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
             if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
@@ -346,7 +377,11 @@ def train_from_store(store_dir, cfg: TrackerConfig, out_dir: str, *, split: str 
     if not ids:
         raise ValueError(f"{store_dir}: no clips for the tracker's training pool "
                          f"(split {split!r}, robot stream, no 'infeasible' tag)")
-    clips = ReferenceClips.from_motions(load_motions(store, ids), cfg.env.ctrl_dt)
-    out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn)
+    motions = load_motions(store, ids)
+    clips = ReferenceClips.from_motions(motions, cfg.env.ctrl_dt)
+    data = {"store": os.path.basename(os.path.normpath(str(store_dir))), "split": split, "pool_clips": len(ids),
+            "pool_hours": round(sum(m.duration for m in motions) / 3600, 3),
+            "rule": "clips of the split with a robot stream and no 'infeasible' tag"}  # fmt: skip
+    out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn, data=data)
     out["pool_clips"] = len(ids)
     return out
