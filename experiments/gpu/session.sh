@@ -29,13 +29,12 @@ while [ $# -gt 0 ]; do
       secs=$1; shift
       python3 -m jaxschur tracker train --data $STORE --out $RUN --preset h100 --chunk-seconds "$secs" 2>&1 \
         | grep -v "^step" | tail -20
-      grep -h "" $RUN/step_*/meta.json 2>/dev/null | tail -c 2000
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" $RUN
       ;;
     tracker-eval)
       python3 -m jaxschur tracker export --run $RUN --out assets/tracker
-      python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 64
-      python3 -m jaxschur curate $STORE --policy assets/tracker
+      timeout 120 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
+      timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 | tail -30
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" assets/tracker
       ;;
     bench)

@@ -220,6 +220,26 @@ def _legacy_pmap():
             jax.config.update(name, old)
 
 
+def _device_put_replicated(value, devices):
+    """`jax.device_put_replicated` as JAX's pmap migration guide replaces it: stack one copy per
+    device and shard the stack's leading axis over them (each shard (1, ...), as pmap's outputs)."""
+    import jax.numpy as jnp
+
+    devices = list(devices)
+    mesh = jax.sharding.Mesh(np.array(devices), ("i",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("i"))
+    return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), value)
+
+
+def _ensure_device_put_replicated() -> None:
+    """brax 0.14.2 calls `jax.device_put_replicated`, which newer JAX (0.11 on our GPU image)
+    removed; put the documented replacement in its place where it is gone."""
+    try:
+        jax.device_put_replicated  # noqa: B018
+    except AttributeError:
+        jax.device_put_replicated = _device_put_replicated
+
+
 def enable_compile_cache(path: str) -> None:
     """Turn on JAX's persistent compilation cache at `path` (later chunks of a run then skip compiling
     when their program is unchanged), even after this process has compiled something."""
@@ -277,6 +297,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     `data` (what the pool is: store, split, clip count) is written into every checkpoint."""
     from brax.training.agents.ppo import train as ppo
 
+    _ensure_device_put_replicated()
     os.makedirs(out_dir, exist_ok=True)
     if cfg.compile_cache and not getattr(jax.config, "jax_compilation_cache_dir", None):
         enable_compile_cache(os.path.expanduser(os.environ.get("JAXSCHUR_JAX_CACHE", cfg.compile_cache)))
