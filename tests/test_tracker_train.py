@@ -125,3 +125,18 @@ def test_chunks_resume_from_the_last_checkpoint(clips, tmp_path, monkeypatch):
     monkeypatch.setattr(ppo, "train", slow_train)
     s3 = T.train(dataclasses.replace(cfg, chunk_seconds=25.0), clips, out, chunks=None)
     assert s3["env_steps"] == 2048 + 2 * 256 and s3["chunks_run"] == 1 and not s3["done"]
+
+
+def test_device_put_replicated_replacement_matches_jax():
+    """The stand-in for jax.device_put_replicated (gone in JAX 0.11) gives what brax's _unpmap reads:
+    one copy per device, stacked, each shard of leading size 1, equal to the original."""
+    from jaxschur.tracker.train import _device_put_replicated
+
+    devices = jax.local_devices()
+    value = {"w": np.arange(6.0, dtype=np.float32).reshape(2, 3), "n": np.float32(3.0)}
+    out = _device_put_replicated(value, devices)
+    assert out["w"].shape == (len(devices), 2, 3) and out["n"].shape == (len(devices),)
+    for leaf, ref in ((out["w"], value["w"]), (out["n"], value["n"])):
+        shard = leaf.addressable_shards[0].data
+        assert shard.shape[0] == 1
+        np.testing.assert_array_equal(np.asarray(shard)[0], ref)

@@ -10,15 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def _ppo_sps(history) -> float:
-    sps = [h["training/sps"] for h in history if "training/sps" in h][1:]
-    return float(np.mean(sps)) if sps else float("nan")
-
-
 def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None, sim2sim_clips: int = 32,
              sim2sim_variant: str = "scene_mjx", cfg=None) -> dict:  # fmt: skip
     from jaxschur.curate.rollout import curate_motions, evaluate_cpu
     from jaxschur.curate.select import heldout_clips, load_motions
+    from jaxschur.tracker.train import steady_env_steps_per_s
 
     ids = heldout_clips(store, split=split, max_clips=max_clips, seed=policy.config.seed)
     if not ids:
@@ -32,8 +28,8 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         "heldout_mpjpe": float(np.mean([r.mpjpe for r in res])),
         "heldout_mpkpe": float(np.mean([r.mpkpe for r in res])),
         "env_steps": policy.env_steps,
-        "train_seconds": float(policy.meta.get("train_seconds", float("nan"))),
-        "ppo_env_steps_per_s": _ppo_sps(policy.meta.get("history", [])),
+        "train_seconds": policy.meta.get("train_seconds"),  # None (JSON null) where the checkpoint has none
+        "ppo_env_steps_per_s": steady_env_steps_per_s(policy.meta.get("history", [])),
     }
     if sim2sim_clips > 0:
         cpu = evaluate_cpu(policy, items[:sim2sim_clips], variant=sim2sim_variant)

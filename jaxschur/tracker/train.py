@@ -109,10 +109,13 @@ PRESETS: dict[str, TrackerConfig] = {
         network=NetworkConfig(policy_hidden=(32, 32), value_hidden=(32, 32), normalize_observations=False),
         total_steps=8192, chunk_steps=8192, epochs_per_chunk=4, chunk_seconds=1e9,
     ),  # fmt: skip
-    # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Episode metrics off
-    # (host callbacks keep a program out of the compilation cache), Brax's evaluation on instead.
+    # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Training-episode
+    # metrics on, Brax's separate evaluation off: on the first H100 run its 512 envs x 1000 sequential
+    # steps (and their compile) took 130 s of a 6-minute chunk, more than a training epoch. The
+    # metrics' host callback keeps the program out of the persistent compilation cache, which only
+    # later chunks on the same machine could use. 16 epochs per chunk: a checkpoint every ~2M steps.
     # The training pool is an HLO constant: 1024 clips of ~10 s are ~180 MB.
-    "h100": TrackerConfig(ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=512), max_clips=1024),
+    "h100": TrackerConfig(ppo=PPOConfig(log_episode_metrics=True, num_eval_envs=0), max_clips=1024, epochs_per_chunk=16),
 }
 
 
@@ -234,10 +237,12 @@ def _device_put_replicated(value, devices):
 def _ensure_device_put_replicated() -> None:
     """brax 0.14.2 calls `jax.device_put_replicated`, which newer JAX (0.11 on our GPU image)
     removed; put the documented replacement in its place where it is gone."""
-    try:
-        jax.device_put_replicated  # noqa: B018
-    except AttributeError:
-        jax.device_put_replicated = _device_put_replicated
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # 0.9: still there, deprecated
+        try:
+            jax.device_put_replicated  # noqa: B018
+        except AttributeError:
+            jax.device_put_replicated = _device_put_replicated
 
 
 def enable_compile_cache(path: str) -> None:
@@ -337,6 +342,11 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                 return
             now = _clock()
             state["epoch_s"], state["epoch_t"] = now - state["epoch_t"], now
+            # our own throughput record (Brax's training/sps needs its episode metrics on): the
+            # first epoch of a chunk includes compiling the training step
+            history.append({"step": start + int(step), "train/epoch_seconds": state["epoch_s"],
+                            "train/env_steps_per_s": (int(step) - state["steps"]) / max(state["epoch_s"], 1e-9),
+                            "train/compiled_in_epoch": float(state.get("epochs", 0) == 0)})  # fmt: skip
             state["params"], state["steps"], state["epochs"] = p, int(step), state.get("epochs", 0) + 1
             nonlocal last_ckpt
             spent = spent_before + (now - t_chunk)
@@ -372,13 +382,23 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         chunks_run += 1
         if timed_out:  # no time for another chunk (each one starts with a compile)
             break
-    sps = [h["training/sps"] for h in history[n_hist:] if "training/sps" in h][1:]  # after the compiling epoch
+    sps = steady_env_steps_per_s(history[n_hist:])
     return {
         "env_steps": env_steps, "chunks_run": chunks_run, "seconds": _clock() - t0,
         "train_seconds": seconds_before + train_seconds,  # all chunks so far (tracker.json's train_seconds)
-        "ppo_env_steps_per_s": float(np.mean(sps)) if sps else trained / max(train_seconds, 1e-9),
+        "ppo_env_steps_per_s": sps if sps is not None else trained / max(train_seconds, 1e-9),
         "history": history, "checkpoint": last_ckpt, "done": env_steps >= cfg.total_steps,
     }  # fmt: skip
+
+
+def steady_env_steps_per_s(history: list) -> float | None:
+    """Mean PPO env steps/s over the epochs that did not compile: Brax's training/sps where it was
+    logged, else our per-epoch record; None when every epoch compiled (or none ran)."""
+    sps = [h["training/sps"] for h in history if "training/sps" in h][1:]  # after the compiling epoch
+    if not sps:
+        sps = [h["train/env_steps_per_s"] for h in history
+               if "train/env_steps_per_s" in h and not h.get("train/compiled_in_epoch")]  # fmt: skip
+    return float(np.mean(sps)) if sps else None
 
 
 def config_from_checkpoint(ckpt_dir: str) -> TrackerConfig:
