@@ -151,25 +151,10 @@ def run_cell(cell: Cell, store: str, out_root) -> dict:
 
 
 def _run_human(cell: Cell, store: str, out, data: dict) -> dict:
-    from jaxschur.tokenizer.human import evaluate_human_route, human_frameset
-    from jaxschur.tokenizer.metrics import l1
-    from jaxschur.tokenizer.run import reconstruct_windows, train_run
-    from jaxschur.tokenizer.data import eval_windows
+    from jaxschur.tokenizer.human import train_human_run
 
-    train = human_frameset(store, "train", cell.fraction)
-    test = human_frameset(store, "test", normalizer=train.normalizer)
-    robot_norm = framesets(store, "full", None)[0].normalizer
-    model, window = cell.train.model, cell.train.window
-    final_windows = cell.row.get("human_eval_windows")
-
-    def score(params, qstate, max_windows):
-        if max_windows is not None:  # periodic: the human-frame L1, cheap
-            w, _ = eval_windows(test, window)
-            w = w[:max_windows]
-            return {"human_l1": l1(w, reconstruct_windows(model, params, qstate, w)[0])}
-        return evaluate_human_route(model, params, qstate, test, robot_norm, window, max_windows=final_windows)
-
-    return train_run(cell.train, train, out, test, data=data, score=score)
+    return train_human_run(cell.train, store, out, cell.fraction, data=data,
+                           final_windows=cell.row.get("human_eval_windows"))
 
 
 def row(cell: Cell, metrics: dict, keys) -> dict:

@@ -54,3 +54,47 @@ def test_evaluate_scores_a_generator_run(store_dir, run_dir, tmp_path):  # noqa:
     rows = {r["setting"]: r for r in json.loads((res / "generation_eval.json").read_text())["runs"][0]["rows"]}
     assert set(rows) == {"real", "ours"}
     assert rows["ours"]["fid"] > 0 and 0 <= rows["ours"]["r1"] <= 1 and rows["ours"]["multimodality"] is not None
+
+
+def test_human_route_generator_and_data_views(store_dir, tmp_path, capsys):  # noqa: F811
+    """The human route end to end: a tokenizer on human joints, a generator on its tokens (on half
+    the train clips), motions decoded as HumanClips and retargeted to the G1; and the data views."""
+    import json
+
+    from jaxschur.dataset import DatasetStore
+    from jaxschur.generate.pipeline import TextToMotion, token_sets
+    from jaxschur.human.skeleton import HumanClip
+    from jaxschur.text import build_text_cache
+    from jaxschur.tokenizer.cli import load_tokens
+    from tests.test_tokenizer_cli import TRAIN
+
+    tok, gen = tmp_path / "htok", tmp_path / "hgen"
+    assert main(["tokenizer", "train", "--data", str(store_dir), "--out", str(tok), "--layout", "human", *TRAIN]) == 0
+    assert json.loads((tok / "run.json").read_text())["layout"] == "human"
+    metrics = json.loads((tok / "metrics.json").read_text())
+    assert metrics["mpjpe"] > 0 and metrics["mpkpe"] > 0  # scored on the robot, after retargeting both sides
+    args = ["generator", "train", "--data", str(store_dir), "--tokenizer", str(tok), "--out", str(gen),
+            "--steps", "2", "--batch", "4", "--fraction", "0.5"]
+    assert main(args) == 0
+    tokens = load_tokens(gen / "tokens.npz")
+    assert tokens["stream"] == "robot"
+    assert all(len(t) > 0 for t in tokens["clips"].values())
+    t2m = TextToMotion.load(gen)
+    assert t2m.human
+    toks = t2m.tokens(["a person walks"], seconds=2)[0]
+    clip = t2m.motion(toks, ("a person walks",), retarget=False)
+    assert isinstance(clip, HumanClip) and clip.joints.shape == (len(toks) * t2m.tokenizer.stride, 22, 3)
+    m = t2m.motion(toks, ("a person walks",))  # retargeted
+    assert m.num_frames == clip.num_frames and m.limit_violations() == 0
+    # the 20%-style view keeps the nested train subset, test untouched; another view is another run
+    with DatasetStore.open(store_dir) as store:
+        cache = build_text_cache(store, t2m.encoder)
+        full = token_sets(store, tokens, cache, t2m.cfg.pad_id, 64)
+        half = token_sets(store, tokens, cache, t2m.cfg.pad_id, 64, fraction=0.5)
+        n_half = len(store.clips(fraction=0.5))
+    assert 0 < len(half["train"]) < len(full["train"]) and len(half["test"]) == len(full["test"])
+    assert len(half["train"]) >= n_half  # one example per caption of each kept clip
+    assert main(args[:-2] + ["--fraction", "0.2"]) == 1
+    assert "different config, tokenizer or data" in capsys.readouterr().err
+    assert main(args[:-2] + ["--stream", "curated", "--out", str(tmp_path / "g2")]) == 1
+    assert "run `python -m jaxschur curate` first" in capsys.readouterr().err

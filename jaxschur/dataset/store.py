@@ -224,6 +224,23 @@ def _read_log(path: Path, nbytes: int) -> list[dict]:
     return [json.loads(line) for line in data.decode("utf-8").splitlines() if line.strip()]
 
 
+_MANIFEST_KEYS = ("schema_version", "fps", "streams", "sources", "clips_bytes", "rejected_bytes")
+
+
+def _read_manifest(path: Path) -> dict:
+    """The parsed manifest, or a StoreError naming what is wrong with it (damaged JSON, missing keys)."""
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise StoreError(f"{path}: not valid JSON ({type(e).__name__}: {e}); the store is damaged, "
+                         "restore its manifest or rebuild it with `python -m jaxschur data build`") from e  # fmt: skip
+    missing = [k for k in _MANIFEST_KEYS if k not in manifest] if isinstance(manifest, dict) else list(_MANIFEST_KEYS)
+    if missing:
+        raise StoreError(f"{path}: not a store manifest (missing {missing}); the store is damaged, "
+                         "restore its manifest or rebuild it with `python -m jaxschur data build`")  # fmt: skip
+    return manifest
+
+
 def _stats_json(frames: int, s: np.ndarray, ss: np.ndarray) -> dict:
     mean = s / max(frames, 1)
     std = np.sqrt(np.maximum(ss / max(frames, 1) - mean**2, 0.0))
@@ -295,7 +312,7 @@ class DatasetStore:
                 if not create:
                     raise StoreError(f"{root}: not a dataset store (no {MANIFEST}); build one with `python -m jaxschur data build`")
                 _save_text(path, json.dumps(_empty_manifest(fps), indent=1))
-            manifest = json.loads(path.read_text())
+            manifest = _read_manifest(path)
             if manifest.get("schema_version") != SCHEMA_VERSION:
                 raise StoreError(f"{path}: schema version {manifest.get('schema_version')}, this code reads {SCHEMA_VERSION}")
             if write:
@@ -395,12 +412,13 @@ class DatasetStore:
         for r in self.clips(split=split, fraction=fraction, source=source):
             yield self.load_human(r.id)
 
-    def load_robot(self, clip_id: str):
-        """The clip's robot stream as a `jaxschur.robot.motion.Motion` (captions as its text)."""
+    def load_robot(self, clip_id: str, stream: str = "robot"):
+        """The clip's robot stream as a `jaxschur.robot.motion.Motion` (captions as its text);
+        stream="curated" reads the tracker's physical replay of it instead (`curate`)."""
         from jaxschur.robot.motion import Motion
 
-        f = self.load_stream(clip_id, "robot")
-        return Motion(fps=self.streams["robot"].fps, text=self.record(clip_id).captions,
+        f = self.load_stream(clip_id, stream)
+        return Motion(fps=self.streams[stream].fps, text=self.record(clip_id).captions,
                       **{k: np.array(v) for k, v in f.items()})  # fmt: skip
 
     def stats(self, stream: str = "human") -> tuple[np.ndarray, np.ndarray]:

@@ -128,11 +128,17 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
     (texts, frames, {caption: samples}, real frames).
 
     One motion per clip from its first caption, decoded by the generator's tokenizer (frames straight
-    from the decoder; the evaluator reads frames, so no IK pass is needed)."""
+    from the decoder; the evaluator reads frames, so no IK pass is needed). A human-route generator
+    gives HumanClips, which the scoring retargets (`evaluate.data.human_route_frames`)."""
     from jaxschur.evaluate.metrics import real_set
 
-    if t2m.tokenizer.layout.name != ev.layout.name:
+    human = t2m.tokenizer.layout.name == "human"  # the human route: HumanClips, retargeted by as_frames
+    if not human and t2m.tokenizer.layout.name != ev.layout.name:
         raise ValueError(f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}")
+
+    def decode(toks, text):
+        return t2m.motion(toks, (text,), retarget=False) if human else t2m.tokenizer.decode_frames(toks)
+
     captions, real, _ = real_set(store, split, ev.layout, ev.cfg.max_len)
     prompts = [c[0] for c in captions]
     opts = dict(seconds=seconds, cfg_scale=cfg_scale)
@@ -142,13 +148,13 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
             empty += 1
             continue
         texts.append(prompt)
-        motions.append(t2m.tokenizer.decode_frames(toks))
+        motions.append(decode(toks, prompt))
     if empty:
         print(f"{empty} of {len(prompts)} captions gave no motion tokens (END first); scored without them", file=sys.stderr)
     mm = {}
     for i, prompt in enumerate(prompts[:mm_texts]):
         toks = t2m.tokens([prompt] * mm_samples, seed=10_000 * (i + 1) + seed, **opts)
-        mm[prompt] = [t2m.tokenizer.decode_frames(t) for t in toks if len(t)]
+        mm[prompt] = [decode(t, prompt) for t in toks if len(t)]
     mm = {k: v for k, v in mm.items() if len(v) >= 2}
     return texts, motions, mm, real
 

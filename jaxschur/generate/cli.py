@@ -20,6 +20,9 @@ def add_parsers(sub) -> None:
     t.add_argument("--lr", type=float, default=None)
     t.add_argument("--precision", default="auto", help="auto (bf16 on GPU) | fp32 | bf16")
     t.add_argument("--fsdp", action="store_true", help="shard parameters and optimiser state over the devices")
+    t.add_argument("--fraction", type=float, default=None, help="train on the nested train subset of this share (e.g. 0.2)")
+    t.add_argument("--stream", default="robot", choices=["robot", "curated"],
+                   help="robot: the retargeted clips; curated: the tracker's replays of the clips `curate` kept")
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.n_layers=4")
     g.set_defaults(func=run_generator)
 
@@ -67,7 +70,7 @@ def run_generator(args) -> int:
         cfg = train_config_from_args(args)
         print(f"generator: {args.preset}, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch "
               f"{cfg.batch}, {cfg.model.compute_dtype}")
-        metrics = train_from_store(cfg, args.data, args.tokenizer, args.out)
+        metrics = train_from_store(cfg, args.data, args.tokenizer, args.out, fraction=args.fraction, stream=args.stream)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

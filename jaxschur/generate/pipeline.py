@@ -34,34 +34,48 @@ TOKENS_FILE = "tokens.npz"
 # ------------------------------------------------------------------------------------ data
 
 
-def tokenize_store(tokenizer, store, out_path) -> dict:
-    """Every robot clip of the store -> token file (reused when it exists and matches the tokenizer)."""
+def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
+    """Every robot clip of the store -> token file (reused when it exists and matches the tokenizer).
+    A human-motion tokenizer encodes the same clips' canonical human joints instead."""
     from jaxschur.tokenizer.cli import load_tokens, save_tokens
 
     out_path = Path(out_path)
     if out_path.exists():
         tf = load_tokens(out_path)
-        if tf["codebook"] == tokenizer.num_codes and tf["run"] == str(tokenizer.path):
+        if tf["codebook"] == tokenizer.num_codes and tf["run"] == str(tokenizer.path) and tf.get("stream", "robot") == stream:
             return tf
+    human = tokenizer.layout.name == "human"  # the human route: canonical joints of the same clips
+    if human:
+        from jaxschur.tokenizer.human import human_frames_of
     ids, toks, splits = [], [], []
-    for r in store.clips(stream="robot"):
+    if stream not in store.streams:
+        raise ValueError(f"{store.root}: no {stream!r} stream (streams: {sorted(store.streams)}); "
+                         + ("run `python -m jaxschur curate` first" if stream == "curated" else "retarget the store first"))
+    for r in store.clips(stream=stream):
         try:
-            toks.append(tokenizer.encode_motion(store.load_robot(r.id)))
+            if human:
+                toks.append(tokenizer.encode_frames(human_frames_of(store, r.id)))
+            else:
+                toks.append(tokenizer.encode_motion(store.load_robot(r.id, stream)))
         except Exception as e:  # noqa: BLE001 -- a bad clip is reported and skipped
             log.warning("skipped %s: %s", r.id, e)
             continue
         ids.append(r.id)
         splits.append(r.split)
-    save_tokens(out_path, ids, toks, splits, tokenizer.num_codes, tokenizer.stride, str(tokenizer.path))
+    save_tokens(out_path, ids, toks, splits, tokenizer.num_codes, tokenizer.stride, str(tokenizer.path), stream=stream)
     return load_tokens(out_path)
 
 
-def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int) -> dict:
-    """{"train": TokenSet, "test": TokenSet | None}: one example per (caption, clip)."""
+def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: float | None = None) -> dict:
+    """{"train": TokenSet, "test": TokenSet | None}: one example per (caption, clip); `fraction`
+    keeps the store's nested train subset of that size (the 20%-data ablation), test untouched."""
     from jaxschur.generate.train import TokenSet
 
+    keep = {r.id for r in store.clips(fraction=fraction)} if fraction is not None else None
     by_split: dict[str, tuple[list, list]] = {}
     for cid, split in zip(tokens["ids"], tokens["splits"]):
+        if keep is not None and split == "train" and cid not in keep:
+            continue
         for row in cache.rows(cid):
             rows, seqs = by_split.setdefault(split, ([], []))
             rows.append(row)
@@ -85,14 +99,23 @@ def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
     path = out / RUN_FILE
     if path.exists():
         old = json.loads(path.read_text())
-        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("tokenizer") != meta["tokenizer"]:
-            raise ValueError(f"{out} holds a generator run with a different config or tokenizer; use a new --out")
+
+        def view(d):  # which clips the run trains on (runs written before these fields: all, robot)
+            return d.get("fraction"), d.get("stream", "robot")
+
+        same_data = view(old.get("data", {})) == view(data)
+        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("tokenizer") != meta["tokenizer"] or not same_data:
+            raise ValueError(f"{out} holds a generator run with a different config, tokenizer or data; use a new --out")
         return
     atomic_write_text(path, json.dumps(meta, indent=2))
 
 
-def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max_tokens: int | None = None) -> dict:
-    """Tokenise the store, cache its text states, train the generator (resumable). Returns test metrics."""
+def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max_tokens: int | None = None,
+                     fraction: float | None = None, stream: str = "robot") -> dict:  # fmt: skip
+    """Tokenise the store, cache its text states, train the generator (resumable). Returns test metrics.
+
+    fraction: train on the nested train subset of that share (Table II's 20% data); stream: "robot"
+    (the retargeted clips) or "curated" (the tracker's replays of the clips it kept, `curate`)."""
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.generate import train as G
     from jaxschur.text import TextEncoderConfig, build_text_cache, load_text_encoder
@@ -103,13 +126,14 @@ def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max
     if tok.num_codes != tcfg.model.codebook_size:
         raise ValueError(f"the tokenizer has {tok.num_codes} codes but the generator's codebook_size is "
                          f"{tcfg.model.codebook_size}")
-    write_run(out_dir, tcfg, tokenizer_run, text_cfg, {"store": str(Path(store_dir).resolve())})
+    data = {"store": str(Path(store_dir).resolve()), "fraction": fraction, "stream": stream}
+    write_run(out_dir, tcfg, tokenizer_run, text_cfg, data)
     with DatasetStore.open(store_dir) as store:
-        tokens = tokenize_store(tok, store, Path(out_dir) / TOKENS_FILE)
+        tokens = tokenize_store(tok, store, Path(out_dir) / TOKENS_FILE, stream=stream)
         enc = load_text_encoder(text_cfg)
         cache = build_text_cache(store, enc)
         longest = max((len(t) for t in tokens["clips"].values()), default=1)
-        sets = token_sets(store, tokens, cache, tcfg.model.pad_id, max_tokens or longest)
+        sets = token_sets(store, tokens, cache, tcfg.model.pad_id, max_tokens or longest, fraction=fraction)
     if sets["train"] is None or len(sets["train"]) == 0:
         raise ValueError(f"{store_dir}: no captioned train clips with robot motion")
     log.info("generator data: %d train examples, %s test; %d tokens max", len(sets["train"]),
@@ -172,11 +196,24 @@ class TextToMotion:
             out.append(t[t < self.tokenizer.num_codes].astype(np.int32))
         return out
 
-    def motion(self, tokens, text=(), fps: float = 30.0, consistent: bool = True):
-        """Tokens -> robot Motion; consistent=True re-solves root + DoF against the decoded keypoints."""
+    @property
+    def human(self) -> bool:
+        """True for the human route: the tokens decode to human joints, retargeted afterwards."""
+        return self.tokenizer.layout.name == "human"
+
+    def motion(self, tokens, text=(), fps: float = 30.0, consistent: bool = True, retarget: bool = True):
+        """Tokens -> robot Motion; consistent=True re-solves root + DoF against the decoded keypoints.
+        The human route decodes a HumanClip, retargeted to the G1 by #5's IK (retarget=False: the
+        HumanClip itself)."""
         if len(tokens) == 0:
             raise ValueError("the generator produced no motion tokens (END came first); try another seed")
         frames = self.tokenizer.decode_frames(tokens)
+        if self.human:
+            from jaxschur.retarget.pipeline import RetargetConfig, retarget_clip
+            from jaxschur.tokenizer.human import frames_to_human_clip
+
+            clip = frames_to_human_clip(frames, fps, text)
+            return retarget_clip(clip, RetargetConfig(lanes=1)).motion if retarget else clip
         if consistent and self.tokenizer.layout.keypoints:
             return consistent_motion(frames, self.tokenizer.layout, fps, text)
         from jaxschur.tokenizer.run import frames_to_motion

@@ -32,7 +32,8 @@ def add_parser(sub) -> None:
     t.add_argument("--codebook", type=int, default=None, help="codebook size (FSQ picks the listed levels nearest it)")
     t.add_argument("--levels", default=None, help="FSQ levels, e.g. 8,5,5,5 (overrides --codebook for FSQ)")
     t.add_argument("--bound", choices=["tanh", "sigmoid"], default=None, help="FSQ bound (tanh: reference; sigmoid: paper)")
-    t.add_argument("--layout", choices=["full", "naive"], default="full", help="137-d frames or root + DoF (35-d)")
+    t.add_argument("--layout", choices=["full", "naive", "human"], default="full",
+                   help="137-d frames, root + DoF (35-d), or the 22 human joints (66-d: the human route)")
     t.add_argument("--fraction", type=float, default=None, help="train on this nested share of the train split")
     t.add_argument("--steps", type=int, default=None)
     t.add_argument("--batch", type=int, default=None)
@@ -87,10 +88,10 @@ def train_config_from_args(args):
     from jaxschur.tokenizer.run import resolve_precision
     from jaxschur.tokenizer.train import TrainConfig
 
-    from jaxschur.robot.representation import LAYOUTS
+    from jaxschur.tokenizer.data import as_layout
 
     model = get_preset(PRESETS, args.preset)
-    changes = {"quantizer": args.quantizer, "in_dim": LAYOUTS[args.layout].dim,
+    changes = {"quantizer": args.quantizer, "in_dim": as_layout(args.layout).dim,
                "compute_dtype": resolve_precision(args.precision)}
     if args.codebook is not None:
         changes["codebook_size"] = args.codebook
@@ -117,11 +118,21 @@ def _train(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = train_config_from_args(args)
+    data = {"store": str(Path(args.data).resolve()), "fraction": args.fraction}
+    if args.layout == "human":
+        from jaxschur.tokenizer.human import train_human_run
+
+        print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes on human joints; "
+              f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
+        metrics = train_human_run(cfg, args.data, args.out, args.fraction, data=data, resume=not args.no_resume)
+        print(json.dumps({k: metrics[k] for k in ("mpjpe", "mpkpe", "l1") if k in metrics}))
+        print(f"wrote {args.out}")
+        return 0
     train, test = framesets_from_store(args.data, args.layout, args.fraction)
     print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
           f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
           f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
-    data = {"store": str(Path(args.data).resolve()), "fraction": args.fraction, "train_clips": train.num_clips}
+    data["train_clips"] = train.num_clips
     metrics = train_run(cfg, train, args.out, test, data=data, resume=not args.no_resume)
     if metrics:
         print(json.dumps({k: metrics[k] for k in ("mpjpe", "mpkpe", "l1", "usage")}, indent=None))
@@ -158,14 +169,14 @@ def _eval(args) -> int:
 # --------------------------------------------------------------------------------------- encode / decode
 
 
-def save_tokens(path, ids, token_lists, splits, codebook: int, stride: int, run: str) -> None:
+def save_tokens(path, ids, token_lists, splits, codebook: int, stride: int, run: str, stream: str = "robot") -> None:
     from jaxschur.core.io import atomic_write
 
     lengths = [len(t) for t in token_lists]
     arrays = dict(ids=np.array(ids, dtype=str), offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
                   tokens=(np.concatenate(token_lists) if token_lists else np.zeros(0)).astype(np.int32),
                   splits=np.array(splits, dtype=str), codebook=np.int64(codebook), stride=np.int64(stride),
-                  run=np.array(str(run)))
+                  run=np.array(str(run)), stream=np.array(str(stream)))
 
     def write(tmp):
         with open(tmp, "wb") as f:
@@ -175,16 +186,28 @@ def save_tokens(path, ids, token_lists, splits, codebook: int, stride: int, run:
 
 def load_tokens(path) -> dict:
     """Token file -> {"ids", "splits", "codebook", "stride", "run", "clips": {id: (S,) int32}}."""
-    with np.load(path, allow_pickle=False) as z:
-        d = {k: z[k] for k in z.files}
-    missing = {"ids", "offsets", "tokens"} - set(d)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # zipfile.BadZipFile, EOFError, npy format errors, pickled objects
+        raise ValueError(f"{path}: not a readable token file ({type(e).__name__}: {' '.join(str(e).split())}); "
+                         "write it again with `tokenizer encode`") from e  # fmt: skip
+    missing = {"ids", "offsets", "tokens", "splits", "codebook", "stride", "run"} - set(d)
     if missing:
         raise ValueError(f"{path}: not a token file (missing {sorted(missing)})")
+    off, n = d["offsets"].reshape(-1), d["ids"].size
+    if not np.issubdtype(off.dtype, np.integer) or off.shape != (n + 1,) or np.any(np.diff(off) < 0) or off[-1] > d["tokens"].size:
+        raise ValueError(f"{path}: offsets {off.shape} do not index {n} clips into {d['tokens'].size} tokens; "
+                         "write it again with `tokenizer encode`")  # fmt: skip
     ids = [str(i) for i in d["ids"].reshape(-1)]
-    off = d["offsets"]
-    return {"ids": ids, "splits": [str(s) for s in d["splits"].reshape(-1)], "codebook": int(d["codebook"]),
-            "stride": int(d["stride"]), "run": str(d["run"]),
-            "clips": {i: d["tokens"][off[c]:off[c + 1]] for c, i in enumerate(ids)}}
+    try:
+        return {"ids": ids, "splits": [str(s) for s in d["splits"].reshape(-1)], "codebook": int(d["codebook"]),
+                "stride": int(d["stride"]), "run": str(d["run"]), "stream": str(d["stream"]) if "stream" in d else "robot",
+                "clips": {i: d["tokens"][off[c]:off[c + 1]] for c, i in enumerate(ids)}}
+    except (TypeError, ValueError) as e:  # codebook / stride not one integer
+        raise ValueError(f"{path}: codebook and stride must be single integers ({e}); write it again with `tokenizer encode`") from e
 
 
 def _encode(args) -> int:

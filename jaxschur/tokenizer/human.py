@@ -106,3 +106,43 @@ def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: 
     l1 = M.l1(robot_normalizer.normalize(orig), robot_normalizer.normalize(dec))
     return {"mpjpe": float(mpjpe.mean()), "mpkpe": float(mpkpe.mean()), "l1": l1,
             "usage": M.usage(indices, conv.num_codes(cfg)), "windows": int(N), "frames": int(N * window)}
+
+
+def train_human_run(tcfg, store, out_dir, fraction: float | None = None, data: dict | None = None,
+                    final_windows: int | None = None, resume: bool = True) -> dict:  # fmt: skip
+    """Train a tokenizer on the store's human joints (`human_frameset`) into a run directory.
+
+    Periodic evaluation: the human-frame L1 on the test windows (cheap). Final metrics: the robot-side
+    scores of `evaluate_human_route` (every window retargeted twice; `final_windows` caps them)."""
+    from jaxschur.tokenizer.data import eval_windows
+    from jaxschur.tokenizer.metrics import l1
+    from jaxschur.tokenizer.run import framesets_from_store, reconstruct_windows, train_run
+
+    train = human_frameset(store, "train", fraction)
+    test = human_frameset(store, "test", normalizer=train.normalizer)
+    robot_norm = framesets_from_store(store, "full", None)[0].normalizer
+    model, window = tcfg.model, tcfg.window
+    if model.in_dim != HUMAN.dim:
+        raise ValueError(f"a human-motion tokenizer reads {HUMAN.dim}-d frames; its model has in_dim {model.in_dim}")
+
+    def score(params, qstate, max_windows):
+        if max_windows is not None:  # periodic: the human-frame L1, cheap
+            w, _ = eval_windows(test, window)
+            w = w[:max_windows]
+            return {"human_l1": l1(w, reconstruct_windows(model, params, qstate, w)[0])}
+        return evaluate_human_route(model, params, qstate, test, robot_norm, window, max_windows=final_windows)
+
+    return train_run(tcfg, train, out_dir, test, data=data, score=score, resume=resume)
+
+
+def human_frames_of(store, clip_id: str) -> np.ndarray:
+    """One clip's canonical human frames (T, 66), what a human-motion tokenizer encodes."""
+    return canonical_joints(store.load_human(clip_id).joints).reshape(-1, HUMAN.dim)
+
+
+def frames_to_human_clip(frames, fps: float = 30.0, text=()):
+    """Decoded human frames (T, 66) -> a `HumanClip` (the human route's generated motion)."""
+    from jaxschur.human.skeleton import HumanClip
+
+    joints = np.asarray(frames, np.float32).reshape(-1, NUM_JOINTS, 3)
+    return HumanClip(joints=joints, fps=fps, captions=tuple(text) if not isinstance(text, str) else (text,))

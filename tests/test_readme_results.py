@@ -1,0 +1,28 @@
+"""The README's results block is generated from results/*.json and kept current."""
+from experiments import readme_results as RR
+
+
+def test_readme_results_block_is_current():
+    assert RR.main(["--check"]) == 0, "run `python -m experiments.readme_results` after changing results/"
+
+
+def test_block_changes_with_the_results(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    res = tmp_path / "results"
+    shutil.copytree(RR.RESULTS, res)
+    monkeypatch.setattr(RR, "RESULTS", res)
+    before = RR.render()
+    doc = json.loads((res / "bench_tokenizer.json").read_text())
+    doc["runs"][0]["ratio"] = 1.2  # below the 1.5x target
+    (res / "bench_tokenizer.json").write_text(json.dumps(doc))
+    after = RR.render()
+    assert before != after and "1.2x (target 1.5x): not met" in after
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{RR.BEGIN}\nold\n{RR.END}\nrest\n")
+    monkeypatch.setattr(RR, "README", readme)
+    assert RR.main(["--check"]) == 1
+    assert RR.main([]) == 0 and RR.main(["--check"]) == 0
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("rest\n") and "old" not in text
