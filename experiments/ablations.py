@@ -35,11 +35,11 @@ from jaxschur.core.config import get_preset, to_dict
 PRESETS = {
     "tiny": {"tokenizer": {"preset": "mu", "steps": 200, "batch": 16, "window": 32, "lr": 1e-3, "codebook": 256},
              "generator": {"size": "mu", "steps": 300, "batch": 16, "lr": 1e-3},
-             "mdm": {"preset": "mu", "steps": 300, "batch": 16},
+             "mdm": {"preset": "mu", "steps": 1500, "batch": 16, "guidance": 2.5},
              "fraction": 0.2, "seconds": 4.0, "repeats": 5},
     "small": {"tokenizer": {"preset": "small", "steps": 3000, "batch": 256, "window": 64, "lr": 2e-4, "codebook": 15360},
               "generator": {"size": "44M", "steps": 5000, "batch": 128, "lr": 2e-4},
-              "mdm": {"preset": "small", "steps": 5000, "batch": 64},
+              "mdm": {"preset": "small", "steps": 20000, "batch": 64, "guidance": 2.5},
               "fraction": 0.2, "seconds": 10.0, "repeats": 20},
 }
 SETTINGS = ("ours", "human_route", "data_20", "mdm")
@@ -126,8 +126,7 @@ def train_mdm(spec: dict, store: str, out_root: Path) -> Path:
     from jaxschur.baselines import mdm
 
     m = spec["mdm"]
-    cfg = mdm.get_config(m["preset"])
-    cfg = dataclasses.replace(cfg, steps=int(m["steps"]), batch=int(m["batch"]))
+    cfg = mdm.train_config(m["preset"], steps=int(m["steps"]), batch=int(m["batch"]))
     run = out_root / f"mdm-{_key({'cfg': to_dict(cfg), 'store': str(Path(store).resolve())})}"
     mdm.train_from_store(store, cfg, run)
     return run
@@ -147,12 +146,15 @@ def load_model(spec: dict, setting: str, store: str, out_root: Path):
 # ------------------------------------------------------------------------------------------ scoring
 
 
-def score_setting(model, ev, store, spec: dict, seed: int = 0) -> dict:
-    """FID / R-precision / matching / diversity of a model's motions for the test captions."""
+def score_setting(model, ev, store, spec: dict, setting: str, seed: int = 0) -> dict:
+    """FID / R-precision / matching / diversity of a model's motions for the test captions. The token
+    generators sample without guidance (scale 1, as every row so far); MDM at its published scale."""
     from jaxschur.evaluate.cli import generated_set
     from jaxschur.evaluate.metrics import evaluate_motions
 
-    texts, motions, _, real = generated_set(model, ev, store, "test", seconds=float(spec["seconds"]), seed=seed)
+    scale = float(spec["mdm"]["guidance"]) if setting == "mdm" else 1.0
+    texts, motions, _, real = generated_set(model, ev, store, "test", seconds=float(spec["seconds"]), seed=seed,
+                                            cfg_scale=scale)  # fmt: skip
     return evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]), seed=seed)
 
 
@@ -190,7 +192,7 @@ def main(argv=None) -> None:
                 pending.append(setting)
                 continue
             model = load_model(spec, setting, args.data, out_root)
-            row = report.make_row(setting, score_setting(model, ev, store, spec))
+            row = report.make_row(setting, score_setting(model, ev, store, spec, setting))
             _, md, merged = report.record([row], preset=preset, evaluator=ev, results_dir=args.results_dir)
             print(f"{setting}: R@1 {row['r1']:.3f}  FID {row['fid']:.3f}", flush=True)
     print(report.markdown_table(merged))

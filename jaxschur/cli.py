@@ -51,11 +51,23 @@ def _motion_info(args) -> int:
 
 
 def _render(args) -> int:
-    from jaxschur.render import render_motion
+    from jaxschur.render import contact_sheet, render_motion
     from jaxschur.robot.motion import load_motion
 
-    used = render_motion(load_motion(args.motion), args.out, width=args.width, height=args.height, backend=args.backend)
-    print(f"wrote {args.out} ({used} renderer)")
+    if args.out is None and args.contact_sheet is None:
+        print("error: give --out VIDEO.mp4 and/or --contact-sheet SHEET.png", file=sys.stderr)
+        return 2
+    if args.frames < 1:
+        print(f"error: --frames must be at least 1, got {args.frames}", file=sys.stderr)
+        return 2
+    motion = load_motion(args.motion)
+    if args.out is not None:
+        used = render_motion(motion, args.out, width=args.width or 640, height=args.height or 480, backend=args.backend)
+        print(f"wrote {args.out} ({used} renderer)")
+    if args.contact_sheet is not None:
+        used = contact_sheet(motion, args.contact_sheet, frames=args.frames, size=(args.width or 320, args.height or 240),
+                             backend=args.backend)  # fmt: skip
+        print(f"wrote {args.contact_sheet} ({min(args.frames, motion.num_frames)} frames, {used} renderer)")
     return 0
 
 
@@ -208,12 +220,15 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("file")
     info.set_defaults(func=_motion_info)
 
-    r = sub.add_parser("render", help="motion .npz -> mp4 (MuJoCo offscreen, or a stick figure without GL)")
+    r = sub.add_parser("render", help="motion .npz -> mp4 and/or a contact-sheet PNG (MuJoCo offscreen, or a stick figure without GL)")
     r.add_argument("motion")
-    r.add_argument("--out", required=True)
+    r.add_argument("--out", default=None, help="VIDEO.mp4")
+    r.add_argument("--contact-sheet", default=None, metavar="SHEET.png",
+                   help="a PNG grid of --frames stills evenly spaced over the clip, labelled with their times, captioned")  # fmt: skip
+    r.add_argument("--frames", type=int, default=8, help="stills on the contact sheet (default 8)")
     r.add_argument("--backend", default="auto", choices=("auto", "mujoco", "stick"))
-    r.add_argument("--width", type=int, default=640)
-    r.add_argument("--height", type=int, default=480)
+    r.add_argument("--width", type=int, default=None, help="video width (default 640), or one still's (default 320)")
+    r.add_argument("--height", type=int, default=None, help="video height (default 480), or one still's (default 240)")
     r.set_defaults(func=_render)
 
     d = sub.add_parser("demo", help="the README demo: data, retargeting, tiny tokenizer + generator, three prompts rendered")
@@ -283,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
     from jaxschur.evaluate import cli as evaluate_cli
 
     evaluate_cli.add_parser(sub)
+
+    from jaxschur.baselines import cli as baselines_cli
+
+    baselines_cli.add_parser(sub)
     sub.choices["evaluate"].set_defaults(func=evaluate_cli.run)
 
     return p
@@ -367,6 +386,9 @@ def _data_retarget(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from jaxschur.core.parallel import initialize
+
+    initialize()  # jax.distributed, when the environment asks for it (docs/multihost.md); else a no-op
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -1,10 +1,12 @@
-"""Render a robot-motion file to mp4: MuJoCo's offscreen renderer, or an opencv stick figure.
+"""Render a robot-motion file to mp4 or a contact sheet: MuJoCo's offscreen renderer, or an opencv stick figure.
 
 The MuJoCo route draws Menagerie's `scene.xml` (the G1 meshes on a floor) with a camera that follows
 the pelvis; it needs an OpenGL context (`MUJOCO_GL=egl` through Mesa, or `osmesa`). Where none can be
 made, the stick-figure route projects the 17 virtual keypoints with a pinhole camera and draws them
 with opencv, so a video always comes out. Frames are written by opencv's `mp4v` writer to a temporary
-file that replaces the target only when complete.
+file that replaces the target only when complete. `contact_sheet` is one PNG of N stills evenly
+spaced over the clip (a grid of at most `SHEET_COLUMNS` a row), each labelled with its time, under
+the clip's caption as a title; it is written atomically too.
 """
 
 from __future__ import annotations
@@ -171,4 +173,88 @@ def before_after(human, motion: Motion, out, *, frames: int = 4, size: tuple[int
            for t in ts]  # fmt: skip
     grid = np.concatenate([np.concatenate(top, axis=1), np.concatenate(robot, axis=1)], axis=0)
     atomic_write(out, lambda tmp: cv2.imwrite(tmp, np.ascontiguousarray(grid[..., ::-1])), suffix=".png")
+    return used
+
+
+SHEET_COLUMNS = 4
+_TITLE_SCALE, _TITLE_LINE, _TITLE_PAD = 0.7, 28, 10  # caption font scale, line height and margin (px)
+
+
+def _stills(motion: Motion, ts: np.ndarray, width: int, height: int, backend: str) -> tuple[list[np.ndarray], str]:
+    """Unlabelled RGB stills (H, W, 3) of frames `ts`, by the same backend choice as `render_motion`."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown render backend {backend!r}; choose from {BACKENDS}")
+    if backend in ("auto", "mujoco"):
+        sub = Motion(motion.fps, motion.root_pos[ts], motion.root_quat[ts], motion.dof_pos[ts],
+                     motion.keypoint_pos[ts], motion.keypoint_quat[ts], motion.text)  # fmt: skip
+        try:
+            return [np.array(f) for f in _mujoco_frames(sub, width, height)], "mujoco"
+        except Exception as e:  # no GL context: EGL/OSMesa missing, no display
+            if backend == "mujoco":
+                raise RuntimeError(f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
+                                   "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
+    from jaxschur.robot.keypoints import KEYPOINT_NAMES
+
+    stills = [draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height) for t in ts]
+    return stills, "stick"
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    """White text on a dark box at the top left: readable on MuJoCo's sky and the stick figure's grey."""
+    import cv2
+
+    img = np.ascontiguousarray(img)
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)
+    cv2.rectangle(img, (4, 4), (12 + tw, 12 + th + base), (40, 40, 40), -1)
+    cv2.putText(img, text, (8, 8 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    """Greedy word wrap of `text` to lines that fit `width` pixels in the title font."""
+    import cv2
+
+    lines: list[str] = []
+    for word in text.split():
+        cand = f"{lines[-1]} {word}" if lines else word
+        fits = cv2.getTextSize(cand, cv2.FONT_HERSHEY_SIMPLEX, _TITLE_SCALE, 1)[0][0] <= width - 2 * _TITLE_PAD
+        if lines and fits:
+            lines[-1] = cand
+        else:
+            lines.append(word)
+    return lines
+
+
+def contact_sheet(motion: Motion, out, *, frames: int = 8, size: tuple[int, int] = (320, 240),
+                  backend: str = "auto") -> str:  # fmt: skip
+    """A PNG grid of `frames` stills evenly spaced over the clip (first and last frame included),
+    `SHEET_COLUMNS` a row, each labelled with its time, under the caption (`motion.text[0]`) as a
+    title when the motion has one. size: (width, height) of one still. A clip shorter than `frames`
+    gives one still per frame. Returns the renderer used ("mujoco" or "stick")."""
+    import cv2
+
+    if frames < 1:
+        raise ValueError(f"a contact sheet needs at least one frame, got frames={frames}")
+    w, h = size
+    n = min(int(frames), motion.num_frames)
+    ts = np.linspace(0, motion.num_frames - 1, n).round().astype(int)
+    stills, used = _stills(motion, ts, w, h, backend)
+    tiles = [_label(img, f"{t / motion.fps:.2f} s  (frame {t})") for img, t in zip(stills, ts)]
+    cols = min(n, SHEET_COLUMNS)
+    rows = -(-n // cols)
+    tiles += [np.full((h, w, 3), 255, np.uint8)] * (rows * cols - n)
+    grid = np.concatenate([np.concatenate(tiles[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0)
+    if motion.text:
+        lines = _wrap(motion.text[0], grid.shape[1])
+        band = np.full((len(lines) * _TITLE_LINE + _TITLE_PAD, grid.shape[1], 3), 255, np.uint8)
+        for i, line in enumerate(lines):
+            cv2.putText(band, line, (_TITLE_PAD, (i + 1) * _TITLE_LINE - 4), cv2.FONT_HERSHEY_SIMPLEX, _TITLE_SCALE,
+                        (20, 20, 20), 1, cv2.LINE_AA)  # fmt: skip
+        grid = np.concatenate([band, grid], axis=0)
+
+    def write(tmp: str) -> None:
+        if not cv2.imwrite(tmp, np.ascontiguousarray(grid[..., ::-1])):  # RGB -> BGR
+            raise RuntimeError(f"opencv could not write a PNG for {out}")
+
+    atomic_write(out, write, suffix=".png")
     return used

@@ -114,11 +114,17 @@ def _save_arrays(path: str, tree) -> None:
 
 
 def _load_arrays(path: str) -> dict[str, np.ndarray]:
-    with safe_open(path, framework="np") as f:
-        metadata = f.metadata() or {}
-    flat = load_file(path)
-    for k, name in json.loads(metadata.get(_DTYPES_KEY, "{}")).items():
-        flat[k] = flat[k].view(np.dtype(getattr(ml_dtypes, name)))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file (an incomplete checkpoint?)")
+    try:
+        with safe_open(path, framework="np") as f:
+            metadata = f.metadata() or {}
+        flat = load_file(path)
+        for k, name in json.loads(metadata.get(_DTYPES_KEY, "{}")).items():
+            flat[k] = flat[k].view(np.dtype(getattr(ml_dtypes, name)))
+    except Exception as e:  # SafetensorError (truncated / corrupt header), bad dtype metadata
+        raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {' '.join(str(e).split())}); "
+                         "the checkpoint is damaged, save or copy it again") from e  # fmt: skip
     return flat
 
 
@@ -177,7 +183,11 @@ def save_checkpoint(ckpt_dir: str, params, *, config, step: int, rng=None, opt_s
     extra_state: JSON-ready metadata such as the data position, returned as meta["extra"].
     Re-saving into an existing directory first removes its config.json, so until the new one
     lands the directory reads as incomplete rather than as a mix of old and new files.
+    Multi-process runs: only process 0 writes (the others return at once); pass host (numpy) copies,
+    e.g. `jaxschur.core.parallel.to_host`, which every process calls.
     """
+    if jax.process_index() != 0:  # one writer on a shared filesystem (docs/multihost.md)
+        return ckpt_dir
     os.makedirs(ckpt_dir, exist_ok=True)
     meta_path = os.path.join(ckpt_dir, META_FILE)
     if os.path.exists(meta_path):
@@ -224,8 +234,14 @@ def load_checkpoint(ckpt_dir: str, like=None, *, opt_like=None):
     meta_path = os.path.join(ckpt_dir, META_FILE)
     if not os.path.exists(meta_path):
         raise FileNotFoundError(f"{ckpt_dir} has no {META_FILE}: not a checkpoint, or an incomplete one")
-    with open(meta_path) as f:
-        meta = json.load(f)
+    try:
+        with open(meta_path, encoding="utf-8") as f:
+            meta = json.load(f)
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{meta_path}: not valid JSON ({type(e).__name__}: {e}); the checkpoint is damaged, "
+                         "save or copy it again") from e  # fmt: skip
+    if not isinstance(meta, dict) or not isinstance(meta.get("step"), int):
+        raise ValueError(f"{meta_path}: not a checkpoint's config.json (no integer 'step'); save or copy it again")
 
     def read(name, template):
         flat = _load_arrays(os.path.join(ckpt_dir, name))

@@ -221,7 +221,15 @@ def _read_log(path: Path, nbytes: int) -> list[dict]:
         raise StoreError(f"{path}: shorter than the {nbytes} committed bytes the manifest records (store damaged)")
     with open(path, "rb") as f:
         data = f.read(nbytes)
-    return [json.loads(line) for line in data.decode("utf-8").splitlines() if line.strip()]
+    try:
+        lines = [json.loads(line) for line in data.decode("utf-8").splitlines() if line.strip()]
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise StoreError(f"{path}: a committed line is not valid JSON ({type(e).__name__}: {e}); the store is damaged, "
+                         "restore the file or rebuild the store with `python -m jaxschur data build`") from e  # fmt: skip
+    if not all(isinstance(d, dict) for d in lines):
+        raise StoreError(f"{path}: a committed line is not a JSON object; the store is damaged, "
+                         "restore the file or rebuild the store with `python -m jaxschur data build`")  # fmt: skip
+    return lines
 
 
 _MANIFEST_KEYS = ("schema_version", "fps", "streams", "sources", "clips_bytes", "rejected_bytes")
@@ -280,10 +288,14 @@ class DatasetStore:
         self._mmaps: OrderedDict[str, np.ndarray] = OrderedDict()
         self._records: dict[str, ClipRecord] = {}
         for d in _read_log(root / CLIPS, manifest["clips_bytes"]):
-            if "update" in d:
-                self._records[d["id"]] = ClipRecord.from_json(_merge(self._records[d["id"]].to_json(), d["update"]))
-            else:
-                self._records[d["id"]] = ClipRecord.from_json(d)
+            try:
+                if "update" in d:
+                    self._records[d["id"]] = ClipRecord.from_json(_merge(self._records[d["id"]].to_json(), d["update"]))
+                else:
+                    self._records[d["id"]] = ClipRecord.from_json(d)
+            except (KeyError, TypeError, ValueError, AttributeError) as e:  # a damaged line
+                raise StoreError(f"{root / CLIPS}: bad record for clip {d.get('id')!r} ({type(e).__name__}: {e}); "
+                                 "the store is damaged, rebuild it with `python -m jaxschur data build`") from e  # fmt: skip
         self._rejected = _read_log(root / REJECTED, manifest["rejected_bytes"])
 
     # ------------------------------------------------------------------ opening

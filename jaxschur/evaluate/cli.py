@@ -124,7 +124,8 @@ def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
 
 def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0, cfg_scale: float = 1.0, seed: int = 0,
                   mm_texts: int = 0, mm_samples: int = 30):  # fmt: skip
-    """Motions of a generator (`generate.pipeline.TextToMotion`) for the split's captions:
+    """Motions of a generator (`generate.pipeline.TextToMotion`, or a frame-space model such as
+    `baselines.mdm.MDM`) for the split's captions:
     (texts, frames, {caption: samples}, real frames).
 
     One motion per clip from its first caption, decoded by the generator's tokenizer (frames straight
@@ -132,6 +133,10 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
     gives HumanClips, which the scoring retargets (`evaluate.data.human_route_frames`)."""
     from jaxschur.evaluate.metrics import real_set
 
+    captions, real, _ = real_set(store, split, ev.layout, ev.cfg.max_len)
+    prompts = [c[0] for c in captions]
+    if hasattr(t2m, "frames"):  # a frame-space model (the MDM baseline): no tokens, no END
+        return _frame_model_set(t2m, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples)
     human = t2m.tokenizer.layout.name == "human"  # the human route: HumanClips, retargeted by as_frames
     if not human and t2m.tokenizer.layout.name != ev.layout.name:
         raise ValueError(f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}")
@@ -139,8 +144,6 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
     def decode(toks, text):
         return t2m.motion(toks, (text,), retarget=False) if human else t2m.tokenizer.decode_frames(toks)
 
-    captions, real, _ = real_set(store, split, ev.layout, ev.cfg.max_len)
-    prompts = [c[0] for c in captions]
     opts = dict(seconds=seconds, cfg_scale=cfg_scale)
     texts, motions, empty = [], [], 0
     for prompt, toks in zip(prompts, t2m.tokens(prompts, seed=seed, **opts)):
@@ -157,6 +160,19 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
         mm[prompt] = [decode(t, prompt) for t in toks if len(t)]
     mm = {k: v for k, v in mm.items() if len(v) >= 2}
     return texts, motions, mm, real
+
+
+def _frame_model_set(model, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples):
+    """generated_set for a model that samples frames of a given length (MDM): each caption gets its
+    clip's ground-truth length, capped at `seconds` (MDM's protocol; token models stop at END)."""
+    if model.layout.name != ev.layout.name:
+        raise ValueError(f"the model writes {model.layout.name} frames, the evaluator reads {ev.layout.name}")
+    secs = [min(len(r) / model.fps, seconds) for r in real]
+    motions = model.frames(prompts, seconds=secs, seed=seed, cfg_scale=cfg_scale)
+    mm = {}
+    for i, (prompt, s) in enumerate(zip(prompts[:mm_texts], secs)):
+        mm[prompt] = model.frames([prompt] * mm_samples, seconds=s, seed=10_000 * (i + 1) + seed, cfg_scale=cfg_scale)
+    return prompts, motions, mm, real
 
 
 def _score(args) -> int:

@@ -71,8 +71,17 @@ def record(rows: list[dict], *, preset: str, evaluator=None, results_dir=None, o
                             "dataset_version": evaluator.dataset_version, "config": evaluator.meta.get("train", {}).get("model")}  # fmt: skip
     results.record_run(RESULTS_NAME, run, rdir)
     md = Path(out_md) if out_md else rdir / "generation_eval.md"
-    title = (f"# Generation metrics ({preset})\n\n{header['device']}, {header['date']}, commit {header['git_commit']}. "
-             f"Guo et al. protocol: R-precision over batches of 32, Euclidean distance in the evaluator's latent; "
-             f"mean ± 95% interval over {max((r.get('repeats') or 0) for r in merged)} repetitions.\n\n")  # fmt: skip
-    atomic_write_text(md, title + markdown_table(merged) + "\n")
+    atomic_write_text(md, markdown_file(json.loads(path.read_text())["runs"]))
     return path, md, merged
+
+
+def markdown_file(runs: list[dict]) -> str:
+    """generation_eval.md: one table per run (device + preset) of generation_eval.json."""
+    parts = ["# Generation metrics", "",
+             "Guo et al. protocol: R-precision over batches of 32, Euclidean distance in the evaluator's latent; "
+             "mean ± 95% interval over the repetitions named.", ""]  # fmt: skip
+    for run in runs:
+        reps = max((r.get("repeats") or 0) for r in run["rows"]) if run["rows"] else 0
+        parts += [f"## {run['preset']}", "", f"{run['device']}, {run['date']}, commit {run['git_commit']}, {reps} repetitions.",
+                  "", markdown_table(run["rows"]), ""]  # fmt: skip
+    return "\n".join(parts)

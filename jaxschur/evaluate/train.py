@@ -3,9 +3,9 @@
 MotionStreamer's recipe (TMR's contrastive objective): symmetric InfoNCE at temperature 0.1 with
 near-duplicate negatives masked, AdamW at 1e-4 (PyTorch's defaults otherwise: betas 0.9/0.999,
 weight decay 0.01; a constant rate after a short warmup), batch 256, on the train split.
-The step is the tokenizer's pattern (jaxschur.tokenizer.train): a 1-D "data" mesh over the local
-devices, state replicated, batch sharded, state donated; the batch of step s is
-`PairSampler.batch_at(s)`, so a run resumed from a checkpoint continues exactly.
+The step is the tokenizer's pattern (jaxschur.tokenizer.train): a 1-D "data" mesh over all devices
+(every process's; docs/multihost.md), state replicated, batch sharded, state donated; the batch of
+step s is `PairSampler.batch_at(s)`, so a run resumed from a checkpoint continues exactly.
 
 Run directory (what `python -m jaxschur evaluate train --out RUN` writes):
   RUN/run.json          {"train": TrainConfig, "layout", "dataset": {"fingerprint", "text_key", "store",
@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict, to_dict
 from jaxschur.core.io import atomic_write_text
@@ -170,7 +171,8 @@ def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer
 
 
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int, dataset: dict) -> str:
-    host = jax.device_get(state)
+    """Checkpoint `state` at `step`: call on every process, process 0 writes (core.ckpt)."""
+    host = parallel.to_host(state)
     return save_checkpoint(step_dir(out_dir, step), host["params"], config=cfg, step=step, opt_state=host["opt"],
                            extra_state={"data_step": int(step), "dataset": dataset})  # fmt: skip
 
@@ -265,6 +267,8 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
     log_path = Path(out_dir) / LOG_FILE
 
     def write_log(step, m):
+        if not parallel.is_main():  # one writer of log.jsonl
+            return
         with open(log_path, "a") as f:
             f.write(json.dumps({"step": step, **m}) + "\n")
         (log_fn or (lambda s, mm: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in mm.items()))))(step, m)
@@ -294,4 +298,5 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
             last_saved = done
     if (last_saved != cfg.steps and cfg.steps > start) or latest_checkpoint(str(out_dir)) is None:
         save_state(str(out_dir), cfg, state, max(cfg.steps, start), dataset)
+    parallel.barrier("evaluate.train: final checkpoint written")  # every process loads it next
     return load_run(out_dir, text_encoder=enc)

@@ -10,7 +10,8 @@ those target tokens of the whole batch; text slots and PAD slots carry no loss. 
 cfg_dropout a row's text is dropped (every text slot masked: START alone is the null prefix), the
 classifier-free guidance recipe of T2M-GPT / ScaMo (10%).
 
-Parallelism: one 1-D mesh "data" over the local devices. Batches are sharded along the batch axis.
+Parallelism: one 1-D mesh "data" over all devices (every process's; docs/multihost.md). Batches are
+sharded along the batch axis.
 Params and optimiser state are replicated by default; with TrainConfig.fsdp they are sharded instead
 (ZeRO-3 / FSDP style): every array with ndim >= 2 is split over "data" along its first axis (after
 the layer axis, for the stacked layer params) whose size the device count divides, and each layer
@@ -37,6 +38,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxschur.core import parallel
 from jaxschur.core.ckpt import META_FILE, latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict
 from jaxschur.core.optim import OptimConfig, make_optimizer
@@ -217,8 +219,8 @@ def place_state(state: dict, mesh: Mesh, fsdp: bool) -> dict:
     """Put the state on the mesh (replicated, or sharded for FSDP); host copies first (donation)."""
     if not fsdp:
         return replicate(state, mesh)
-    host = jax.tree.map(lambda a: np.array(a, copy=True), jax.device_get(state))
-    return jax.device_put(host, state_shardings(host, mesh, True))
+    host = jax.tree.map(lambda a: np.array(a, copy=True), parallel.to_host(state))
+    return jax.tree.map(parallel.global_array, host, state_shardings(host, mesh, True))
 
 
 def make_train_step(cfg: TrainConfig, mesh: Mesh | None = None) -> Callable:
@@ -283,7 +285,8 @@ def evaluate(cfg: TrainConfig, params, test_set: TokenSet, max_examples: int = 4
 
 
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int) -> str:
-    host = jax.device_get(state)
+    """Checkpoint `state` at `step`: call on every process (FSDP shards are all-gathered), process 0 writes."""
+    host = parallel.to_host(state)
     return save_checkpoint(step_dir(out_dir, step), host["params"], config=cfg, step=step, opt_state=host["opt"],
                            extra_state={"data_step": int(step)})
 
@@ -346,4 +349,5 @@ def train(cfg: TrainConfig, train_set: TokenSet, out_dir: str, test_set: TokenSe
             last_saved = done
     if last_saved != cfg.steps and cfg.steps > start:
         save_state(out_dir, cfg, state, cfg.steps)
+    parallel.barrier("generate.train: final checkpoint written")
     return state

@@ -210,20 +210,30 @@ IMPORT_FORMATS = ("qpos", "g1csv", "beyondmimic")
 
 def _read_table(path: Path) -> np.ndarray:
     suffix = path.suffix.lower()
-    if suffix == ".npy":
-        return np.load(path, allow_pickle=False)
-    if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            if "qpos" in z.files:
-                return z["qpos"]
-            if len(z.files) == 1:
-                return z[z.files[0]]
-            raise MotionFileError(f"{path}: .npz holds {z.files}; name the array 'qpos'")
+    if suffix in (".npy", ".npz"):
+        try:
+            return _read_array_file(path, suffix)
+        except MotionFileError:
+            raise
+        except Exception as e:  # truncated / corrupt npy or zip, pickled objects
+            raise MotionFileError(f"{path}: not a readable {suffix} ({type(e).__name__}: {' '.join(str(e).split())}); "
+                                  "write it with numpy.save / numpy.savez") from e  # fmt: skip
     delim = "," if suffix == ".csv" else None
     try:
         return np.loadtxt(path, delimiter=delim, dtype=np.float64, ndmin=2)
     except ValueError as e:
-        raise MotionFileError(f"{path}: not a numeric table ({e})") from e
+        raise MotionFileError(f"{path}: not a numeric table ({' '.join(str(e).split())})") from e
+
+
+def _read_array_file(path: Path, suffix: str) -> np.ndarray:
+    if suffix == ".npy":
+        return np.load(path, allow_pickle=False)
+    with np.load(path, allow_pickle=False) as z:
+        if "qpos" in z.files:
+            return z["qpos"]
+        if len(z.files) == 1:
+            return z[z.files[0]]
+        raise MotionFileError(f"{path}: .npz holds {z.files}; name the array 'qpos'")
 
 
 def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
@@ -242,7 +252,9 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
         from jaxschur.robot.export import import_beyondmimic
 
         return import_beyondmimic(path, text=text)
-    table = np.asarray(_read_table(path), np.float64)
+    raw = _read_table(path)
+    _check(np.issubdtype(raw.dtype, np.number), f"{path}: the table is not numeric (dtype {raw.dtype}); give (T, {C.QPOS_SIZE}) numbers")
+    table = np.asarray(raw, np.float64)
     _check(table.ndim == 2 and table.shape[1] == C.QPOS_SIZE,
            f"{path}: expected a (T, {C.QPOS_SIZE}) table for format {fmt!r}, got shape {table.shape}")  # fmt: skip
     if fmt == "g1csv":

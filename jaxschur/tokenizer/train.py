@@ -1,10 +1,12 @@
 """Training loop of the motion tokenizer: jitted data-parallel step, resumable Python loop.
 
-State is a dict pytree {"params", "qstate", "opt"}. One code path for 1 CPU or N devices: a 1-D mesh
-over the local devices with axis "data"; batches are sharded along their batch axis
+State is a dict pytree {"params", "qstate", "opt"}. One code path for 1 CPU, N devices or N hosts:
+a 1-D mesh over all (global) devices with axis "data"; batches are sharded along their batch axis
 (NamedSharding(mesh, P("data"))), the state is replicated (P()), and XLA inserts the gradient
 all-reduce. Per-step randomness is jax.random.fold_in(train_key, step), and the data of step s is
-WindowSampler.batch_at(s), so a run resumed from a checkpoint at step s continues exactly.
+WindowSampler.batch_at(s), so a run resumed from a checkpoint at step s continues exactly. Across
+processes (jaxschur.core.parallel, docs/multihost.md) every process draws the same global batch and
+places only its own devices' rows; process 0 alone writes checkpoints and calls log_fn.
 
 Checkpoint layout (jaxschur.core.ckpt, one directory per step, out_dir/step_XXXXXXXX):
   params.safetensors    {"params": model params, "qstate": quantiser state} -- qstate is {} for FSQ
@@ -26,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig, init_tokenizer, tokenizer_loss
@@ -59,24 +62,29 @@ def root_keys(seed: int) -> tuple[jax.Array, jax.Array]:
 
 
 def make_mesh(devices=None) -> Mesh:
-    """1-D mesh with axis "data" over `devices` (default: all local devices)."""
-    devices = jax.local_devices() if devices is None else list(devices)
+    """1-D mesh with axis "data" over `devices` (default: jax.devices(), every process's devices;
+    the local ones on a one-process run)."""
+    devices = jax.devices() if devices is None else list(devices)
     return Mesh(np.asarray(devices), ("data",))
 
 
 def replicate(tree, mesh: Mesh):
-    """Place every leaf, replicated, on the mesh. Leaves go through distinct host copies first: the
-    state is donated to the step, and a tree with two leaves sharing one buffer (vq.init_vq_state's
-    embed_sum is its codebook) would be donated twice (an error on 1 device, a crash on several)."""
-    host = jax.tree_util.tree_map(lambda a: np.array(a, copy=True), jax.device_get(tree))
-    return jax.device_put(host, NamedSharding(mesh, P()))
+    """Place every leaf, replicated, on the mesh (every process must pass the same values: the same
+    seed, or the same checkpoint). Leaves go through distinct host copies first: the state is donated
+    to the step, and a tree with two leaves sharing one buffer (vq.init_vq_state's embed_sum is its
+    codebook) would be donated twice (an error on 1 device, a crash on several)."""
+    host = jax.tree_util.tree_map(lambda a: np.array(a, copy=True), parallel.to_host(tree))
+    sharding = NamedSharding(mesh, P())
+    return jax.tree_util.tree_map(lambda a: parallel.global_array(a, sharding), host)
 
 
 def shard_batch(x, mesh: Mesh) -> jax.Array:
+    """The global batch `x` (B, ...) (the same on every process) split along B over the mesh; each
+    process places only its own devices' rows."""
     n = mesh.devices.size
     assert x.shape[0] % n == 0, (f"batch size {x.shape[0]} must be divisible by the number of devices "
                                  f"in the mesh ({n})")
-    return jax.device_put(x, NamedSharding(mesh, P("data")))
+    return parallel.global_array(x, NamedSharding(mesh, P("data")))
 
 
 # --------------------------------------------------------------------------------- state, step
@@ -137,7 +145,8 @@ def evaluate(cfg: TrainConfig, state: dict, test_set: FrameSet, eval_fn=None, ma
 
 
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int) -> str:
-    host = jax.device_get(state)
+    """Checkpoint `state` at `step`: call on every process, process 0 writes (core.ckpt)."""
+    host = parallel.to_host(state)
     return save_checkpoint(step_dir(out_dir, step), {"params": host["params"], "qstate": host["qstate"]},
                            config=cfg, step=step, opt_state=host["opt"], extra_state={"data_step": int(step)})
 
@@ -167,10 +176,12 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     """Train to cfg.steps; returns the final state (replicated device arrays).
 
     resume: continue from latest_checkpoint(out_dir) if there is one (params, qstate, opt, step;
-    the data position is the step). mesh: defaults to make_mesh() over all local devices.
+    the data position is the step). mesh: defaults to make_mesh() over all devices.
     log_fn(step, metrics dict of floats) is called every log_every steps and after each eval
-    (default: logging.info). eval_fn(state) -> metrics dict runs every eval_every steps (default
-    with a test_set: the loss terms of `evaluate`; run.train_run passes MPJPE/MPKPE/L1/usage).
+    (default: logging.info), on process 0 only. eval_fn(state) -> metrics dict runs every eval_every
+    steps on every process (its jitted work spans the global state; default with a test_set: the
+    loss terms of `evaluate`; run.train_run passes MPJPE/MPKPE/L1/usage). Multi-process: every
+    process calls train with the same arguments; it returns once the final checkpoint is on disk.
     """
     mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
@@ -190,21 +201,24 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     if eval_fn is None and test_set is not None:
         loss_eval = make_eval_fn(cfg)
         eval_fn = lambda st: evaluate(cfg, st, test_set, loss_eval)  # noqa: E731
-    t0, last_saved = time.perf_counter(), start
+    t0, last_saved, main = time.perf_counter(), start, parallel.is_main()
     for step in range(start, cfg.steps):
         batch = shard_batch(sampler.batch_at(step), mesh)
         key = jax.random.fold_in(k_train, step)
         state, metrics = step_fn(state, batch, key)
         done = step + 1
-        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps) and main:
+            m = {k: float(v) for k, v in parallel.to_host(metrics).items()}
             m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
             log_fn(done, m)
         if eval_fn is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
-            log_fn(done, eval_fn(state))
+            m = eval_fn(state)
+            if main:
+                log_fn(done, m)
         if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
             save_state(out_dir, cfg, state, done)
             last_saved = done
     if last_saved != cfg.steps and cfg.steps > start:
         save_state(out_dir, cfg, state, cfg.steps)
+    parallel.barrier("tokenizer.train: final checkpoint written")
     return state

@@ -1,4 +1,4 @@
-"""`python -m jaxschur tracker train|evaluate` and `python -m jaxschur curate DATASET`."""
+"""`python -m jaxschur tracker train|export|evaluate` and `python -m jaxschur curate DATASET`."""
 from __future__ import annotations
 
 import json
@@ -18,9 +18,15 @@ def add_parsers(sub) -> None:
     tr.add_argument("--chunk-seconds", type=float, default=None,
                     help="wall-clock budget of this call, compile included (default: the preset's, 540 s for h100)")
     tr.add_argument("--total-steps", type=int, default=None, help="env steps of the whole run (default: the preset's)")
-    ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG)")
-    ex.add_argument("--run", required=True, help="training run (tracker train --out)")
-    ex.add_argument("--out", default="assets/tracker")
+    ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG), "
+                                        "or (--format deploy) plain weights + layout a stack loads without JAX")
+    src = ex.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", help="training run (tracker train --out)")
+    src.add_argument("--policy", help="an exported policy folder (e.g. assets/tracker)")
+    ex.add_argument("--out", default=None, help="destination folder (default assets/tracker; required with --format deploy)")
+    ex.add_argument("--format", default="jaxschur", choices=("jaxschur", "deploy"),
+                    help="jaxschur: our checkpoint (config.json + params.safetensors, curve.png); "
+                         "deploy: policy.npz + policy.json (numpy-only, jaxschur/tracker/deploy.py)")
     ev = tsub.add_parser("evaluate", help="held-out success / MPJPE / MPKPE in MJX, and sim-to-sim in C MuJoCo")
     ev.add_argument("--policy", default="assets/tracker", help="policy folder (export) or training run")
     ev.add_argument("--data", required=True)
@@ -58,9 +64,7 @@ def run_tracker(args) -> int:
                 print(f"wrote {T.export_policy(args.out, args.export)}")
             return 0
         if args.trk_cmd == "export":
-            dest = T.export_policy(args.run, args.out)
-            print(f"wrote {dest} (policy, config.json, curve.png)")
-            return 0
+            return _export(args, T)
         from jaxschur.dataset.store import DatasetStore
         from jaxschur.tracker.evaluate import evaluate
         from jaxschur.tracker.policy import load_policy
@@ -77,6 +81,31 @@ def run_tracker(args) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+
+
+def _export(args, T) -> int:
+    from jaxschur.tracker.policy import load_policy, save_policy
+
+    if args.format == "deploy":
+        if args.out is None:
+            print("error: --format deploy needs --out DIR", file=sys.stderr)
+            return 2
+        from jaxschur.tracker.deploy import export_deploy
+
+        policy = load_policy(args.policy) if args.policy else T.load_latest_policy(args.run)
+        dest = export_deploy(policy, args.out)
+        print(f"wrote {dest} (policy.npz, policy.json: obs {policy.obs_size}, action {policy.action_size})")
+        return 0
+    out = args.out or "assets/tracker"
+    if args.run:
+        dest = T.export_policy(args.run, out)
+    else:
+        policy = load_policy(args.policy)
+        dest = Path(out)
+        save_policy(dest, policy)
+        T.plot_curve(policy.meta.get("history", []), dest / "curve.png", title=f"tracker: {policy.env_steps:,} env steps")
+    print(f"wrote {dest} (policy, config.json, curve.png)")
+    return 0
 
 
 def run_curate(args) -> int:

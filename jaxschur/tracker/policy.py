@@ -129,10 +129,16 @@ def load_policy(path) -> TrackerPolicy:
     from jaxschur.tracker.train import TrackerConfig
 
     tree, meta = load_checkpoint(str(path))
-    cfg = from_dict(TrackerConfig, meta["config"])
-    extra = meta["extra"]
-    return TrackerPolicy(cfg, params_from_tree(tree), int(extra["obs_size"]), int(extra["action_size"]), int(meta["step"]),
-                         dict(extra))  # fmt: skip
+    try:
+        cfg = from_dict(TrackerConfig, meta["config"])
+        extra = meta["extra"]
+        sizes = int(extra["obs_size"]), int(extra["action_size"])
+        params = params_from_tree(tree)
+    except (KeyError, TypeError, ValueError) as e:  # ConfigError is a ValueError
+        what = f"missing {e}" if isinstance(e, KeyError) else " ".join(str(e).split())
+        raise ValueError(f"{path}: not a tracker policy ({type(e).__name__}: {what}); export it again with "
+                         "`python -m jaxschur tracker export`") from e  # fmt: skip
+    return TrackerPolicy(cfg, params, *sizes, int(meta["step"]), dict(extra))
 
 
 def config_dict(policy: TrackerPolicy) -> dict:
