@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 
 def add_parser(sub) -> None:
@@ -61,15 +60,9 @@ def run_train(args) -> int:
     return 0
 
 
-def _numbered(path: str | None, i: int, n: int) -> str | None:
-    if path is None or n == 1:
-        return path
-    p = Path(path)
-    return str(p.with_name(f"{p.stem}_{i}{p.suffix}"))
-
-
 def run_generate(args) -> int:
     from jaxschur.baselines import mdm
+    from jaxschur.generate.cli import _numbered
     from jaxschur.robot.motion import save_motion
 
     try:

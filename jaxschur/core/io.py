@@ -62,3 +62,17 @@ def atomic_write_bytes(path, data: bytes) -> Path:
 
 def atomic_write_text(path, text: str) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def read_npz(path, what: str, fix: str) -> dict:
+    """Every array of an .npz (no pickles), or a ValueError naming the file, what it should have been
+    and `fix` (how to make it again); a missing file stays FileNotFoundError."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # zipfile.BadZipFile, EOFError, npy format errors, pickled objects
+        raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}: {' '.join(str(e).split())}); {fix}") from e

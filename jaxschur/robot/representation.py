@@ -152,14 +152,9 @@ class Normalizer:
 
     @classmethod
     def load(cls, path) -> Normalizer:
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise
-        except Exception as e:  # zipfile.BadZipFile, EOFError, npy format errors, pickled objects
-            raise ValueError(f"{path}: not a readable normaliser .npz ({type(e).__name__}: {' '.join(str(e).split())}); "
-                             "save it again with Normalizer.save") from e  # fmt: skip
+        from jaxschur.core.io import read_npz
+
+        d = read_npz(path, "normaliser .npz", "save it again with Normalizer.save")
         if not {"mean", "std"} <= set(d) or d["mean"].shape != d["std"].shape or d["mean"].ndim != 1:
             raise ValueError(f"{path}: a normaliser .npz holds 1-d 'mean' and 'std' of one shape, got "
                              f"{ {k: v.shape for k, v in d.items()} }; save it again with Normalizer.save")  # fmt: skip

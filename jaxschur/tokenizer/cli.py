@@ -186,14 +186,9 @@ def save_tokens(path, ids, token_lists, splits, codebook: int, stride: int, run:
 
 def load_tokens(path) -> dict:
     """Token file -> {"ids", "splits", "codebook", "stride", "run", "clips": {id: (S,) int32}}."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # zipfile.BadZipFile, EOFError, npy format errors, pickled objects
-        raise ValueError(f"{path}: not a readable token file ({type(e).__name__}: {' '.join(str(e).split())}); "
-                         "write it again with `tokenizer encode`") from e  # fmt: skip
+    from jaxschur.core.io import read_npz
+
+    d = read_npz(path, "token file", "write it again with `tokenizer encode`")
     missing = {"ids", "offsets", "tokens", "splits", "codebook", "stride", "run"} - set(d)
     if missing:
         raise ValueError(f"{path}: not a token file (missing {sorted(missing)})")
