@@ -3,8 +3,10 @@
 Command:   python -m experiments.bench_retarget [--clips 64] [--mink-frames 600] [--lanes 64]
            (mink comes from `pip install mink`; without it only our side runs)
 Runtime:   ~2 min on the 2-core CPU (compile ~40 s); ~3 min on one H100 with --clips 4096 --lanes 4096.
-Expected:  similar keypoint error (ours a few mm, limits never violated), ours several times mink's
-           frames/s on the CPU and over 1e6 frames/s on one H100 at thousands of lanes.
+Expected:  similar keypoint error (ours a few mm, limits never violated), ours >= 30x mink's
+           frames/s on the CPU and over 1e6 frames/s on one H100 at thousands of lanes. Measured on the
+           2-core CPU (2026-12-13, arrow-structured solve, lanes split over 2 CPU devices): 106K frames/s
+           against mink's 902 (117x), 2.30 mm against 2.55 mm; before the arrow solve 13K (17.5x).
 Writes:    results/bench_retarget.json (frames, ours/mink frames/s, mean error, limit violations,
            plus foot penetration and jerk).
 
@@ -19,8 +21,10 @@ measured on the raw IK output (before smoothing / height correction), by the sam
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
+import jax
 import numpy as np
 
 from jaxschur import results
@@ -106,7 +110,10 @@ def main(argv=None) -> None:
     p.add_argument("--w-smooth", type=float, default=ik.IKConfig.w_smooth)
     p.add_argument("--preset", default=None)
     p.add_argument("--metric-clips", type=int, default=None, help="measure errors on the first N clips only (default all)")
+    p.add_argument("--cpu-devices", type=int, default=len(os.sched_getaffinity(0)),
+                   help="CPU host devices the lanes are split over (default: one per core; 1 = one device, XLA's own threads)")  # fmt: skip
     args = p.parse_args(argv)
+    jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before any computation; no effect on a GPU
     targets = human_targets(args.clips)
     cfg = pipeline.RetargetConfig(ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window)
     ours_fps, _ = pipeline.throughput(targets, cfg)
@@ -114,7 +121,8 @@ def main(argv=None) -> None:
     frames = sum(len(t["kpos"]) for t in targets)
     run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
     run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window,
-               iters=args.iters, w_smooth=args.w_smooth)  # fmt: skip
+               iters=args.iters, w_smooth=args.w_smooth,
+               lane_devices=len(jax.local_devices()) if pipeline.lane_sharding(min(args.lanes, len(targets))) else 1)  # fmt: skip
     k = len(targets) if args.metric_clips is None else args.metric_clips
     ours_m = metrics(ours_q[:k], targets[:k])
     try:

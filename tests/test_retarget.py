@@ -42,6 +42,52 @@ def test_closed_form_jacobian_equals_autodiff():
     np.testing.assert_allclose(j1, j2, atol=1e-5)
 
 
+def _frame_problem(rot_keypoints):
+    """One frame's x, smoothness anchor and targets (a zero and a half keypoint weight among them)."""
+    q = spinning_qpos(10)
+    tgt = jax.tree.map(lambda a: jnp.asarray(a[3]), robot_targets(q))
+    n = len(rot_keypoints)  # ALL_ROT_KEYPOINTS starts with HUMAN_ROT_KEYPOINTS
+    tgt = {**tgt, "kaxes": tgt["kaxes"][:n], "rot_weight": tgt["rot_weight"][:n]}
+    tgt["kweight"] = tgt["kweight"].at[4].set(0.5).at[9].set(0.0)
+    x = (jnp.asarray(q[3, :3]), jnp.asarray(q[3, 3:7]), jnp.asarray(q[3, 7:]) + 0.1)
+    x_prev = (x[0] + 0.01, x[1], x[2] - 0.05)
+    return x, x_prev, tgt
+
+
+@pytest.mark.parametrize("rot_keypoints", [ik.HUMAN_ROT_KEYPOINTS, ik.ALL_ROT_KEYPOINTS])
+def test_arrow_normal_equations_equal_dense(rot_keypoints):
+    cfg = ik.IKConfig(rot_keypoints=rot_keypoints)
+    x, x_prev, tgt = _frame_problem(rot_keypoints)
+    H, g = ik._normal_equations(cfg, *ik.residual_and_jacobian(cfg, x, x_prev, tgt, full=False))
+    hub, branch = ik._arrow_system(cfg, x, x_prev, tgt)
+    a = ik._arrow(rot_keypoints)
+    h = np.r_[0:6, 6 + a["shared"]]
+    nb = branch.shape[1]
+    np.testing.assert_allclose(hub, np.c_[H[np.ix_(h, h)], g[h]], atol=2e-6)
+    for b, (dof, valid) in enumerate(zip(a["branch_dof"], a["branch_valid"])):
+        cols, n = 6 + dof[valid > 0], int(valid.sum())
+        np.testing.assert_allclose(branch[b, :n, :n], H[np.ix_(cols, cols)], atol=2e-6)
+        np.testing.assert_allclose(branch[b, :n, nb : nb + len(h)], H[np.ix_(cols, h)], atol=2e-6)
+        np.testing.assert_allclose(branch[b, :n, -1], g[cols], atol=2e-6)
+    # every column of H is in the hub or in exactly one branch, and branches never couple
+    blocks = [h] + [6 + d[v > 0] for d, v in zip(a["branch_dof"], a["branch_valid"])]
+    assert sorted(np.concatenate(blocks)) == list(range(ik.NX))
+    for i in range(1, len(blocks)):
+        for j in range(i + 1, len(blocks)):
+            assert np.abs(H[np.ix_(blocks[i], blocks[j])]).max() == 0.0
+
+
+@pytest.mark.parametrize("lam", [1e-2, 1.0])
+def test_arrow_step_equals_dense_damped_solve(lam):
+    cfg = ik.IKConfig(rot_keypoints=ik.ALL_ROT_KEYPOINTS)
+    x, x_prev, tgt = _frame_problem(cfg.rot_keypoints)
+    H, g = ik._normal_equations(cfg, *ik.residual_and_jacobian(cfg, x, x_prev, tgt, full=False))
+    A = np.asarray(H + lam * jnp.diag(jnp.diag(H) + 1e-6), np.float64)
+    d_dense = -np.linalg.solve(A, np.asarray(g, np.float64))
+    d = jax.jit(lambda x, xp, t: ik._arrow_step(cfg, x, xp, t, lam))(x, x_prev, tgt)
+    np.testing.assert_allclose(d, d_dense, atol=2e-5 * np.abs(d_dense).max())
+
+
 def test_fk_targets_are_reached_and_angles_recovered(fk_solution):
     q, qs, err = fk_solution
     assert err.mean() < 1e-3 and err.max() < 3e-3  # mean keypoint error under 1 mm
@@ -64,6 +110,13 @@ def test_batch_equals_per_frame_loop(fk_solution):
         carry, (qt, _) = step(carry, inp)
         loop.append(np.asarray(qt))
     np.testing.assert_allclose(np.stack(loop), qs, atol=2e-4)
+
+
+def test_window_errors_are_the_frames_keypoint_errors(fk_solution):
+    # solve_window computes the errors after its scan, batched; they must still belong to their frames
+    q, qs, err = fk_solution
+    tgt = {k: jnp.asarray(v) for k, v in robot_targets(q).items()}
+    np.testing.assert_allclose(err, jax.jit(jax.vmap(ik.keypoint_error))(jnp.asarray(qs), tgt), atol=1e-6)
 
 
 def test_limits_hold_and_unreachable_targets_are_flagged():

@@ -5,7 +5,7 @@ placed, longest first, on the least loaded of B "lanes", each lane a stream of c
 with a reset flag at each clip start, and the lanes run through `ik.solve_window` W frames at a time,
 carrying the last two solutions between windows. Two compiled shapes serve a whole dataset of any
 clip lengths, padding is at most one window per lane, and B can be made large enough (thousands) to
-fill a GPU.
+fill a GPU. With several local devices (GPUs, or CPU host devices) the lanes are split over them.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxschur.human.skeleton import HumanClip
 from jaxschur.retarget import calibrate, ik, postprocess
@@ -65,7 +66,7 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np
     q0 = np.zeros((n, 36), np.float32)
     for i in range(0, n, cfg.first_chunk):
         chunk = {k: _pad_rows(v[i : i + cfg.first_chunk], cfg.first_chunk) for k, v in firsts.items()}
-        q, _ = solve_first(icfg, chunk)
+        q, _ = solve_first(icfg, chunk, sharding=lane_sharding(cfg.first_chunk))
         q0[i : i + cfg.first_chunk] = np.asarray(q)[: min(cfg.first_chunk, n - i)]
     # 2) Pack clips onto lanes, longest first onto the least loaded lane.
     B, W = min(cfg.lanes, n), cfg.window
@@ -97,13 +98,15 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np
         for k in keys:  # padding copies the last valid target so padded frames stay well posed
             if 0 < t < total:
                 streams[k][lane, t:] = streams[k][lane, t - 1]
-    # 3) Run the lanes window by window.
-    carry = (jnp.asarray(q0[[p[0] for p in plan]]), jnp.asarray(q0[[p[0] for p in plan]]))
+    # 3) Run the lanes window by window, split over the local devices where they divide evenly.
+    sharding = lane_sharding(B)
+    carry = tuple(_put(q0[[p[0] for p in plan]], sharding) for _ in range(2))
     qpos = np.zeros((B, total, 36), np.float32)
     err = np.zeros((B, total), np.float32)
     for s in range(0, total, W):
         sl = np.s_[:, s : s + W]
-        carry, (q, e) = solve_window(icfg, carry, {k: v[sl] for k, v in streams.items()}, reset[sl], valid[sl], q_first[sl])
+        carry, (q, e) = solve_window(icfg, carry, {k: v[sl] for k, v in streams.items()}, reset[sl], valid[sl], q_first[sl],
+                                     sharding=sharding)  # fmt: skip
         qpos[sl], err[sl] = np.asarray(q), np.asarray(e)
     out = []
     for c in range(n):
@@ -113,13 +116,28 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np
     return out
 
 
-def solve_first(icfg, chunk):
-    return ik.solve_first(icfg, {k: jnp.asarray(v) for k, v in chunk.items()})
+def lane_sharding(lanes: int):
+    """Lanes split evenly over the local devices (several GPUs, or CPU host devices when JAX is
+    started with `jax_num_cpu_devices` > 1), or None for one device. Lanes are independent, so each
+    device runs its share with no communication; on a CPU, one single-threaded program per core
+    beats one program whose small loops XLA splits over the cores."""
+    devices = jax.local_devices()
+    if len(devices) < 2 or lanes % len(devices):
+        return None
+    return NamedSharding(Mesh(np.array(devices), ("lanes",)), PartitionSpec("lanes"))
 
 
-def solve_window(icfg, carry, tgt, reset, valid, q_first):
-    return ik.solve_window(icfg, carry, {k: jnp.asarray(v) for k, v in tgt.items()},
-                           jnp.asarray(reset), jnp.asarray(valid), jnp.asarray(q_first))  # fmt: skip
+def _put(x, sharding):
+    return jnp.asarray(x) if sharding is None else jax.device_put(x, sharding)
+
+
+def solve_first(icfg, chunk, sharding=None):
+    return ik.solve_first(icfg, {k: _put(v, sharding) for k, v in chunk.items()})
+
+
+def solve_window(icfg, carry, tgt, reset, valid, q_first, sharding=None):
+    return ik.solve_window(icfg, carry, {k: _put(v, sharding) for k, v in tgt.items()},
+                           _put(reset, sharding), _put(valid, sharding), _put(q_first, sharding))  # fmt: skip
 
 
 def finish(clip: HumanClip, qpos: np.ndarray, err: np.ndarray, calib, cfg: RetargetConfig) -> RetargetResult:

@@ -4,8 +4,10 @@ Follows MuJoCo's `mj_kinematics` (engine_core_smooth.c): each body's frame is it
 composed with `(body_pos, body_quat)`; then each of its joints rotates (hinge) or translates (slide)
 the frame about the joint anchor, using `qpos - qpos0`; a free joint sets the frame directly from
 `qpos`; a ball joint applies its quaternion. The tree is read once into numpy (`KinematicTree`) and
-the walk over bodies is unrolled at trace time, so the function is jittable, vmappable and
-differentiable (the retargeting IK takes its Jacobian). Written for one configuration: vmap it.
+the walk is unrolled at trace time, one step per tree depth with the bodies of that depth batched
+(MuJoCo walks body by body; the per-body arithmetic is the same), so the function is jittable,
+vmappable and differentiable (the retargeting IK takes its Jacobian). Written for one
+configuration: vmap it.
 """
 
 from __future__ import annotations
@@ -79,6 +81,42 @@ def g1_tree() -> KinematicTree:
     return tree_from_mujoco(g1.load_model("g1"))
 
 
+@functools.cache
+def _levels(tree: KinematicTree):
+    """Bodies grouped by depth and joint signature, as static index arrays, for `forward_kinematics`.
+
+    Bodies at one depth only need their parents (one level up), so each group is computed at once
+    with batched quaternion ops: the walk has as many steps as the tree is deep (11 for the G1, not
+    30 bodies), which is what XLA's op count and a GPU's kernel count follow.
+    """
+    depth = np.zeros(tree.nbody, int)
+    for b in range(1, tree.nbody):
+        depth[b] = depth[tree.parent[b]] + 1 if tree.parent[b] > 0 else 1
+    slot = {0: (0, 0)}  # body -> (level, index in that level's arrays); level 0 is the world
+    levels = []
+    for d in range(1, depth.max() + 1 if tree.nbody > 1 else 1):
+        bodies = [b for b in range(1, tree.nbody) if depth[b] == d]
+        sigs = sorted({tuple(j[0] for j in tree.joints[b]) for b in bodies})
+        groups = []
+        for sig in sigs:
+            bs = [b for b in bodies if tuple(j[0] for j in tree.joints[b]) == sig]
+            groups.append({
+                "bodies": bs,
+                "parent": np.array([slot[tree.parent[b]][1] for b in bs]),
+                "pos": tree.body_pos[bs], "quat": tree.body_quat[bs],
+                "joints": [(t, np.array([tree.joints[b][i][1] for b in bs]), np.stack([tree.joints[b][i][2] for b in bs]),
+                            np.stack([tree.joints[b][i][3] for b in bs]), np.array([tree.joints[b][i][4] for b in bs]))
+                           for i, t in enumerate(sig)],
+            })  # fmt: skip
+        order = [b for g in groups for b in g["bodies"]]
+        for i, b in enumerate(order):
+            slot[b] = (d, i)
+        levels.append(groups)
+    flat = [(0, 0)] + [slot[b] for b in range(1, tree.nbody)]
+    offsets = np.cumsum([0, 1] + [sum(len(g["bodies"]) for g in gs) for gs in levels])
+    return levels, np.array([offsets[lv] + i for lv, i in flat])  # (nbody,) into the levels' concatenation
+
+
 def forward_kinematics(tree: KinematicTree, qpos):
     """World positions and rotations of every body for one configuration.
 
@@ -91,32 +129,42 @@ def forward_kinematics(tree: KinematicTree, qpos):
     assert qpos.shape == (tree.nq,), f"qpos must be ({tree.nq},), got {qpos.shape}"
     dtype = qpos.dtype if jnp.issubdtype(qpos.dtype, jnp.floating) else jnp.float32
     qpos = qpos.astype(dtype)
-    xpos = [jnp.zeros(3, dtype)]
-    xquat = [jnp.array([1.0, 0.0, 0.0, 0.0], dtype)]
-    for b in range(1, tree.nbody):
-        p = tree.parent[b]
-        pos = xpos[p] + R.quat_rotate(xquat[p], jnp.asarray(tree.body_pos[b], dtype))
-        quat = R.quat_mul(xquat[p], jnp.asarray(tree.body_quat[b], dtype))
-        for jtype, adr, axis, anchor, qpos0 in tree.joints[b]:
-            if jtype == _FREE:
-                pos = qpos[adr : adr + 3]
-                quat = R.quat_normalize(qpos[adr + 3 : adr + 7])
-                continue
-            axis = jnp.asarray(axis, dtype)
-            anchor = jnp.asarray(anchor, dtype)
-            xanchor = pos + R.quat_rotate(quat, anchor)
-            if jtype == _SLIDE:
-                pos = pos + R.quat_rotate(quat, axis) * (qpos[adr] - qpos0)
-                continue
-            if jtype == _HINGE:
-                dq = R.quat_from_axis_angle(axis, qpos[adr] - qpos0)
-            else:  # ball
-                dq = R.quat_normalize(qpos[adr : adr + 4])
-            quat = R.quat_normalize(R.quat_mul(quat, dq))
-            pos = xanchor - R.quat_rotate(quat, anchor)
-        xpos.append(pos)
-        xquat.append(quat)
-    return jnp.stack(xpos), jnp.stack(xquat)
+    levels, body_order = _levels(tree)
+    xpos = [jnp.zeros((1, 3), dtype)]
+    xquat = [jnp.array([[1.0, 0.0, 0.0, 0.0]], dtype)]
+    for groups in levels:
+        ppos_all, pquat_all = xpos[-1], xquat[-1]
+        level_pos, level_quat = [], []
+        for g in groups:  # bodies of one depth with the same joint types, each op batched over them
+            ppos, pquat = ppos_all[g["parent"]], pquat_all[g["parent"]]  # (k, 3), (k, 4)
+            # Terms that are exactly zero (a zero offset or anchor, an identity rotation) are skipped:
+            # adding them changes no bit of the result, and most G1 joints have them.
+            pos = ppos if not g["pos"].any() else ppos + R.quat_rotate(pquat, jnp.asarray(g["pos"], dtype))
+            quat = pquat if (g["quat"] == [1, 0, 0, 0]).all() else R.quat_mul(pquat, jnp.asarray(g["quat"], dtype))
+            for jtype, adr, axis, anchor, qpos0 in g["joints"]:
+                if jtype == _FREE:
+                    pos = qpos[adr[:, None] + np.arange(3)]
+                    quat = R.quat_normalize(qpos[adr[:, None] + 3 + np.arange(4)])
+                    continue
+                has_anchor = anchor.any()
+                axis = jnp.asarray(axis, dtype)
+                anchor = jnp.asarray(anchor, dtype)
+                xanchor = pos + R.quat_rotate(quat, anchor) if has_anchor else pos
+                if jtype == _SLIDE:
+                    pos = pos + R.quat_rotate(quat, axis) * (qpos[adr] - jnp.asarray(qpos0, dtype))[:, None]
+                    continue
+                if jtype == _HINGE:
+                    dq = R.quat_from_axis_angle(axis, qpos[adr] - jnp.asarray(qpos0, dtype))
+                else:  # ball
+                    dq = R.quat_normalize(qpos[adr[:, None] + np.arange(4)])
+                quat = R.quat_normalize(R.quat_mul(quat, dq))
+                pos = xanchor - R.quat_rotate(quat, anchor) if has_anchor else xanchor
+            level_pos.append(pos)
+            level_quat.append(quat)
+        xpos.append(jnp.concatenate(level_pos) if len(level_pos) > 1 else level_pos[0])
+        xquat.append(jnp.concatenate(level_quat) if len(level_quat) > 1 else level_quat[0])
+    order = jnp.asarray(body_order)
+    return jnp.concatenate(xpos)[order], jnp.concatenate(xquat)[order]
 
 
 def qpos_from_parts(root_pos, root_quat, dof):
