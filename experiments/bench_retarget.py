@@ -34,11 +34,14 @@ from jaxschur.robot.keypoints import KEYPOINT_NAMES, load_keypoints
 from jaxschur.robot.motion import keypoints_for
 
 
-def human_targets(n_clips: int, seed: int = 0) -> list[dict]:
+def human_targets(n_clips: int, seed: int = 0, unique: int | None = None) -> list[dict]:
+    """n_clips synthetic clips' targets; with `unique` only that many are synthesised and repeated
+    (the synthesiser, not the IK, is the slow part at tens of thousands of clips)."""
     from jaxschur.human import synth
 
     cfg = synth.SynthConfig(seed=seed, infeasible_share=0.0)
-    return [calibrate.make_targets(c.joints) for c in synth.iter_clips(cfg, 0, n_clips)]
+    made = [calibrate.make_targets(c.joints) for c in synth.iter_clips(cfg, 0, min(n_clips, unique or n_clips))]
+    return [made[i % len(made)] for i in range(n_clips)]
 
 
 def metrics(qpos_list: list[np.ndarray], targets: list[dict], fps: float = 30.0) -> dict:
@@ -109,19 +112,20 @@ def main(argv=None) -> None:
     p.add_argument("--iters", type=int, default=ik.IKConfig.iters)
     p.add_argument("--w-smooth", type=float, default=ik.IKConfig.w_smooth)
     p.add_argument("--preset", default=None)
+    p.add_argument("--unique-clips", type=int, default=None, help="synthesise only N clips and repeat them up to --clips")
     p.add_argument("--metric-clips", type=int, default=None, help="measure errors on the first N clips only (default all)")
     p.add_argument("--cpu-devices", type=int, default=len(os.sched_getaffinity(0)),
                    help="CPU host devices the lanes are split over (default: one per core; 1 = one device, XLA's own threads)")  # fmt: skip
     args = p.parse_args(argv)
-    jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before any computation; no effect on a GPU
-    targets = human_targets(args.clips)
+    pipeline.use_cpu_devices(args.cpu_devices)  # before any computation; no effect on a GPU
+    targets = human_targets(args.clips, unique=args.unique_clips)
     cfg = pipeline.RetargetConfig(ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window)
     ours_fps, _ = pipeline.throughput(targets, cfg)
     ours_q = [q for q, _ in pipeline.solve_targets(targets, cfg)]
     frames = sum(len(t["kpos"]) for t in targets)
     run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
     run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window,
-               iters=args.iters, w_smooth=args.w_smooth,
+               iters=args.iters, w_smooth=args.w_smooth, unique_clips=args.unique_clips or args.clips,
                lane_devices=len(jax.local_devices()) if pipeline.lane_sharding(min(args.lanes, len(targets))) else 1)  # fmt: skip
     k = len(targets) if args.metric_clips is None else args.metric_clips
     ours_m = metrics(ours_q[:k], targets[:k])

@@ -311,12 +311,15 @@ def _ik_args(p) -> None:
     p.add_argument("--lanes", type=int, default=64, help="clips solved side by side (GPU: thousands)")
     p.add_argument("--window", type=int, default=64, help="frames per compiled call")
     p.add_argument("--iters", type=int, default=2, help="LM iterations per frame")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="on a CPU, split the lanes over this many host devices (default: one per core)")  # fmt: skip
 
 
 def _retarget_config(args):
     from jaxschur.retarget.ik import IKConfig
-    from jaxschur.retarget.pipeline import RetargetConfig
+    from jaxschur.retarget.pipeline import RetargetConfig, use_cpu_devices
 
+    use_cpu_devices(args.cpu_devices)
     return RetargetConfig(ik=IKConfig(iters=args.iters), lanes=args.lanes, window=args.window)
 
 

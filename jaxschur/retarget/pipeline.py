@@ -116,6 +116,18 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np
     return out
 
 
+def use_cpu_devices(n: int | None = None) -> None:
+    """Ask for n CPU host devices (default: one per core) so `lane_sharding` can split the lanes
+    over the cores. Only possible before JAX starts its backends; later (or off a CPU) a no-op."""
+    import os
+
+    n = n or len(os.sched_getaffinity(0))
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # a backend is already up: keep its devices
+        pass
+
+
 def lane_sharding(lanes: int):
     """Lanes split evenly over the local devices (several GPUs, or CPU host devices when JAX is
     started with `jax_num_cpu_devices` > 1), or None for one device. Lanes are independent, so each
