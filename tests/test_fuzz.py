@@ -23,7 +23,7 @@ from jaxschur.core.ckpt import load_checkpoint, save_checkpoint
 from jaxschur.dataset import DatasetStore, build
 from jaxschur.dataset.store import StoreError
 from jaxschur.human import formats as F
-from jaxschur.human.skeleton import HumanClip, Rejected
+from jaxschur.human.skeleton import HumanClip, Rejected, load_clip, save_clip
 from jaxschur.robot.export import export_beyondmimic, export_g1csv
 from jaxschur.robot.motion import Motion, import_motion, load_motion, save_motion
 from jaxschur.robot.representation import Normalizer
@@ -55,6 +55,7 @@ def real(tmp_path_factory) -> Path:
     export_g1csv(m, r / "motion.csv")
     export_beyondmimic(m, r / "bm.npz")
     np.save(r / "qpos.npy", m.qpos)
+    save_clip(r / "human.npz", HumanClip(walk(20, 30.0).astype(np.float32), 30.0, ("walks",), clip_id="walk"))
     write_bvh(r / "walk.bvh", LAFAN1, _bvh_motion(LAFAN1, 40, 30.0), 30.0)
     (r / "hml" / "new_joints").mkdir(parents=True)
     (r / "hml" / "texts").mkdir()
@@ -114,6 +115,7 @@ FILES = {  # name: (real file, loader)
     "beyondmimic npz": ("bm.npz", lambda p: import_motion(p, "beyondmimic")),
     "token file": ("tokens.npz", load_tokens),
     "normalizer": ("norm.npz", Normalizer.load),
+    "human clip npz": ("human.npz", load_clip),
 }
 
 

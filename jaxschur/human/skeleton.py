@@ -154,8 +154,14 @@ def save_clip(path, clip: HumanClip) -> Path:
 
 
 def load_clip(path) -> HumanClip:
-    with np.load(path, allow_pickle=False) as z:
-        return clip_from_arrays({k: z[k] for k in z.files})
+    """Our human clip .npz (`data export`, `video`); a damaged file is a ValueError naming it."""
+    from jaxschur.core.io import read_npz
+
+    d = read_npz(path, "human clip .npz", "export it again with `python -m jaxschur data export` or `video`")
+    try:
+        return clip_from_arrays(d)
+    except KeyError as e:
+        raise ValueError(f"{path}: not a human clip .npz (no {e.args[0]!r} array)") from e
 
 
 @dataclasses.dataclass(frozen=True)
