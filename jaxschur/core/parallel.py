@@ -8,7 +8,9 @@ CPU) between processes, and each process can read and write only its own (addres
 Our loops draw the *global* batch deterministically from (seed, step) on every process, so
 `global_array` builds the global array with `jax.make_array_from_callback`: each process cuts the
 rows of its own devices out of the same host batch (the same call places replicated state). On one
-process that is a plain `device_put`. `to_host` reads a pytree back to numpy: fully replicated arrays
+process that is a plain `device_put`. A `HostBatch` stands for that host batch without holding it:
+the callback asks it for the process's own rows only, so a process never gathers (or pages in from
+a streamed dataset) the rows of another. `to_host` reads a pytree back to numpy: fully replicated arrays
 from the process's own shard (no communication), arrays split across processes by
 `multihost_utils.process_allgather` (a collective: call it on every process). Checkpoints and log
 files are written by process 0 only (`is_main`); docs/multihost.md has the launch recipes.
@@ -123,13 +125,47 @@ def is_main() -> bool:
     return jax.process_index() == 0
 
 
+class HostBatch:
+    """A global host batch (B, ...) read by rows on demand: fetch(rows (n,) int64 in [0, B)) -> (n, ...)
+    those rows (a pure function of the rows, the same on every process). `global_array` fetches only
+    the rows of this process's devices; indexing and `np.asarray` fetch what they select."""
+
+    def __init__(self, shape, dtype, fetch):
+        import numpy as np
+
+        self.shape, self.dtype, self.fetch = tuple(int(n) for n in shape), np.dtype(dtype), fetch
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index):
+        import numpy as np
+
+        index = index if isinstance(index, tuple) else (index,)
+        rows = np.arange(self.shape[0])[index[0]]
+        out = np.asarray(self.fetch(np.atleast_1d(rows)), self.dtype)
+        assert out.shape == (np.atleast_1d(rows).size,) + self.shape[1:], (out.shape, self.shape)
+        return out[(0,) + index[1:]] if rows.ndim == 0 else out[(slice(None),) + index[1:]]
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+
 def global_array(x, sharding):
     """The global jax.Array with `sharding` whose value is the host array `x` (the same on every
     process): each process supplies only its addressable shards. A jax array is moved by device_put,
-    unless it is process-local and `sharding` spans other processes: then it goes through the host."""
+    unless it is process-local and `sharding` spans other processes: then it goes through the host.
+    A `HostBatch` is asked for the rows of this process's devices alone."""
     import jax
     import numpy as np
 
+    if isinstance(x, HostBatch):
+        return jax.make_array_from_callback(x.shape, sharding, x.__getitem__)
     if isinstance(x, jax.Array):
         if sharding.is_fully_addressable or not x.is_fully_addressable:
             return jax.device_put(x, sharding)

@@ -1,6 +1,7 @@
 """`python -m jaxschur generator train ...` and `python -m jaxschur generate --text ...`."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import sys
@@ -24,6 +25,8 @@ def add_parsers(sub) -> None:
     t.add_argument("--stream", default="robot", choices=["robot", "curated"],
                    help="robot: the retargeted clips; curated: the tracker's replays of the clips `curate` kept")
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.n_layers=4")
+    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="read text states from the memory-mapped cache per batch (default: when they exceed a quarter of RAM)")
     g.set_defaults(func=run_generator)
 
     p = sub.add_parser("generate", help="text -> motion tokens -> G1 motion file (and mp4)")
@@ -70,7 +73,8 @@ def run_generator(args) -> int:
         cfg = train_config_from_args(args)
         print(f"generator: {args.preset}, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch "
               f"{cfg.batch}, {cfg.model.compute_dtype}")
-        metrics = train_from_store(cfg, args.data, args.tokenizer, args.out, fraction=args.fraction, stream=args.stream)
+        metrics = train_from_store(cfg, args.data, args.tokenizer, args.out, fraction=args.fraction, stream=args.stream,
+                                   stream_data=args.stream_data)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -66,10 +66,14 @@ def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
     return load_tokens(out_path)
 
 
-def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: float | None = None) -> dict:
+def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: float | None = None,
+               stream: bool | None = None) -> dict:  # fmt: skip
     """{"train": TokenSet, "test": TokenSet | None}: one example per (caption, clip); `fraction`
-    keeps the store's nested train subset of that size (the 20%-data ablation), test untouched."""
-    from jaxschur.generate.train import TokenSet
+    keeps the store's nested train subset of that size (the 20%-data ablation), test untouched.
+    stream: keep the text states in the memory-mapped text cache and gather them per batch
+    (`CachedText`; None: when a split's padded states would exceed `shards.memory_budget()`)."""
+    from jaxschur.generate.train import CachedText, TokenSet
+    from jaxschur.tokenizer.shards import want_stream
 
     keep = {r.id for r in store.clips(fraction=fraction)} if fraction is not None else None
     by_split: dict[str, tuple[list, list]] = {}
@@ -86,6 +90,10 @@ def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: 
             out[split] = None
             continue
         rows, seqs = by_split[split]
+        states = CachedText(cache, rows, "states")
+        if want_stream(stream, 4 * int(np.prod(states.shape))):
+            out[split] = TokenSet.from_sequences(states, CachedText(cache, rows, "mask", states.pad_to), seqs, pad_id, max_len)
+            continue
         states, mask = cache.batch(rows)
         out[split] = TokenSet.from_sequences(states.astype(np.float32), mask, seqs, pad_id, max_len)
     return out
@@ -111,11 +119,12 @@ def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
 
 
 def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max_tokens: int | None = None,
-                     fraction: float | None = None, stream: str = "robot") -> dict:  # fmt: skip
+                     fraction: float | None = None, stream: str = "robot", stream_data: bool | None = None) -> dict:  # fmt: skip
     """Tokenise the store, cache its text states, train the generator (resumable). Returns test metrics.
 
     fraction: train on the nested train subset of that share (Table II's 20% data); stream: "robot"
-    (the retargeted clips) or "curated" (the tracker's replays of the clips it kept, `curate`)."""
+    (the retargeted clips) or "curated" (the tracker's replays of the clips it kept, `curate`);
+    stream_data: read text states from the cache per batch (None: when too big for memory)."""
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.generate import train as G
     from jaxschur.text import TextEncoderConfig, build_text_cache, load_text_encoder
@@ -133,7 +142,8 @@ def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max
         enc = load_text_encoder(text_cfg)
         cache = build_text_cache(store, enc)
         longest = max((len(t) for t in tokens["clips"].values()), default=1)
-        sets = token_sets(store, tokens, cache, tcfg.model.pad_id, max_tokens or longest, fraction=fraction)
+        sets = token_sets(store, tokens, cache, tcfg.model.pad_id, max_tokens or longest, fraction=fraction,
+                          stream=stream_data)
     if sets["train"] is None or len(sets["train"]) == 0:
         raise ValueError(f"{store_dir}: no captioned train clips with robot motion")
     log.info("generator data: %d train examples, %s test; %d tokens max", len(sets["train"]),

@@ -3,7 +3,10 @@ exact resume. The loop follows `jaxschur.tokenizer.train` (and reuses its mesh h
 
 Data: a `TokenSet` holds, per example, cached frozen text-encoder states and mask and one tokenised
 clip. `batch_at(step, batch, seed)` is a pure function of its arguments (examples in a fresh
-permutation each epoch), so a resumed run sees exactly the batches it would have seen.
+permutation each epoch), so a resumed run sees exactly the batches it would have seen. Streaming
+(issue #11): the text states, the bulk of the data, may instead stay in the memory-mapped text cache
+(`CachedText`, gathered per batch with the same padding, so the batches are identical), and the loop
+feeds each process only its own devices' rows (`lazy_batch_at`, `core.parallel.HostBatch`).
 
 Loss: cross-entropy at START and the motion slots only (targets m_0 .. m_{len-1}, END), averaged over
 those target tokens of the whole batch; text slots and PAD slots carry no loss. With probability
@@ -47,7 +50,7 @@ from jaxschur.tokenizer.train import make_mesh, replicate, root_keys, shard_batc
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TokenSet", "TrainConfig", "generator_loss", "init_state", "state_shardings", "place_state",
+__all__ = ["CachedText", "TokenSet", "TrainConfig", "generator_loss", "init_state", "state_shardings", "place_state",
            "make_train_step", "jit_train_step", "evaluate", "save_state", "load_state", "load_generator", "train",
            "make_mesh", "latest_checkpoint"]
 
@@ -55,10 +58,42 @@ __all__ = ["TokenSet", "TrainConfig", "generator_loss", "init_state", "state_sha
 # ------------------------------------------------------------------------------------------ data
 
 
+class CachedText:
+    """The (N, S, D) float32 states (part="states") or (N, S) bool mask (part="mask") that
+    `cache.batch(rows, pad_to=S)` would give, read from the memory-mapped text cache on indexing.
+    S defaults to the padded length of the whole `cache.batch(rows)` (that of its longest row)."""
+
+    def __init__(self, cache, rows, part: str, pad_to: int | None = None):
+        assert part in ("states", "mask"), part
+        self.cache, self.rows, self.part = cache, np.asarray(rows, np.int64), part
+        if pad_to is None:  # the padding rule is the cache's: ask it with the longest row alone
+            longest = self.rows[np.argmax(cache.lengths[self.rows])] if self.rows.size else 0
+            pad_to = cache.batch([int(longest)])[1].shape[1] if self.rows.size else 1
+        self.pad_to = int(pad_to)
+        n = self.rows.shape[0]
+        self.shape = (n, self.pad_to, cache.dim) if part == "states" else (n, self.pad_to)
+        self.dtype = np.dtype(np.float32 if part == "states" else bool)
+        self.ndim = len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx) -> np.ndarray:
+        rows = self.rows[idx]
+        states, mask = self.cache.batch(np.atleast_1d(rows).tolist(), pad_to=self.pad_to)  # (n, S, D), (n, S)
+        out = states if self.part == "states" else mask
+        return out[0] if np.ndim(rows) == 0 else out
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class TokenSet:
-    """In-memory training pairs. text_states (N, S, d_text) float16/32, text_mask (N, S) bool,
-    tokens (N, T_max) int32 (entries at or after lengths are ignored), lengths (N,) int32 in [0, T_max]."""
+    """Training pairs. text_states (N, S, d_text) float16/32, text_mask (N, S) bool (numpy arrays, or
+    `CachedText` read from the text cache per batch: streaming), tokens (N, T_max) int32 (entries at
+    or after lengths are ignored), lengths (N,) int32 in [0, T_max]."""
     text_states: np.ndarray
     text_mask: np.ndarray
     tokens: np.ndarray
@@ -81,10 +116,17 @@ class TokenSet:
         for i, seq in enumerate(sequences):
             seq = np.asarray(seq, np.int32)[:max_len]
             tokens[i, :seq.size], lengths[i] = seq, seq.size
-        return cls(np.asarray(text_states), np.asarray(text_mask, bool), tokens, lengths)
+        if not isinstance(text_states, CachedText):
+            text_states, text_mask = np.asarray(text_states), np.asarray(text_mask, bool)
+        return cls(text_states, text_mask, tokens, lengths)
 
     def __len__(self) -> int:
         return int(self.tokens.shape[0])
+
+    @property
+    def streaming(self) -> bool:
+        """Whether the text states are read from the text cache per batch (`CachedText`)."""
+        return isinstance(self.text_states, CachedText)
 
     def indices_at(self, step: int, batch: int, seed: int) -> np.ndarray:
         """Example indices (batch,) of training step `step`: positions step*batch ... in a sequence of
@@ -106,7 +148,20 @@ class TokenSet:
         """{"text_states" (B, S, d_text), "text_mask" (B, S), "tokens" (B, T_max), "lengths" (B,)}."""
         return self.take(self.indices_at(step, batch, seed))
 
+    def lazy_batch_at(self, step: int, batch: int, seed: int) -> dict[str, parallel.HostBatch]:
+        """`batch_at` as `HostBatch`es: a field's rows are gathered only when asked for (each process
+        of a multi-process run reads its own devices' rows)."""
+        idx = self.indices_at(step, batch, seed)
+        fields = {"text_states": self.text_states, "text_mask": self.text_mask, "tokens": self.tokens,
+                  "lengths": self.lengths}
+
+        def lazy(a):
+            return parallel.HostBatch((batch,) + tuple(a.shape[1:]), a.dtype, lambda rows: a[idx[rows]])
+
+        return {k: lazy(a) for k, a in fields.items()}
+
     def save(self, path: str) -> None:
+        """One .npz (a streaming set's text states are read into it in full)."""
         np.savez(path, text_states=self.text_states, text_mask=self.text_mask, tokens=self.tokens, lengths=self.lengths)
 
     @classmethod
@@ -335,7 +390,7 @@ def train(cfg: TrainConfig, train_set: TokenSet, out_dir: str, test_set: TokenSe
     step_fn = jit_train_step(cfg, mesh)
     t0, last_saved = time.perf_counter(), start
     for step in range(start, cfg.steps):
-        batch = jax.tree.map(lambda x: shard_batch(x, mesh), train_set.batch_at(step, cfg.batch, cfg.seed))
+        batch = {k: shard_batch(x, mesh) for k, x in train_set.lazy_batch_at(step, cfg.batch, cfg.seed).items()}
         state, metrics = step_fn(state, batch, jax.random.fold_in(k_train, step))
         done = step + 1
         if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):

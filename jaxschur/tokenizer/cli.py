@@ -45,6 +45,8 @@ def add_parser(sub) -> None:
     t.add_argument("--precision", default="auto", help="auto (bf16 on GPU, fp32 on CPU) | fp32 | bf16")
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=256")
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has checkpoints")
+    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
 
     e = tsub.add_parser("eval", help="reconstruction metrics of a run on a split")
     e.add_argument("run", help="run directory or one of its step_XXXXXXXX checkpoints")
@@ -128,7 +130,7 @@ def _train(args) -> int:
         print(json.dumps({k: metrics[k] for k in ("mpjpe", "mpkpe", "l1") if k in metrics}))
         print(f"wrote {args.out}")
         return 0
-    train, test = framesets_from_store(args.data, args.layout, args.fraction)
+    train, test = framesets_from_store(args.data, args.layout, args.fraction, stream=args.stream_data)
     print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
           f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
           f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")

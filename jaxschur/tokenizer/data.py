@@ -8,16 +8,25 @@ over the valid start positions of clips at least `window` frames long (T2M-GPT-s
 `WindowSampler.batch_at(step)` depends only on (seed, step), so a resumed run sees exactly the batches
 an uninterrupted one would. Evaluation uses every non-overlapping window (`eval_windows`).
 Departure: windows never cross clip boundaries, and shorter clips are skipped (counted), not padded.
+
+Streaming (issue #11): above `shards.memory_budget()`, or with `stream=True` (`--stream-data`),
+`FrameSet.from_store` keeps its frames in the sharded, memory-mapped on-disk cache of
+`jaxschur.tokenizer.shards` (built once per dataset version) instead of RAM. The sampling API and
+the batches are the same for a seed (windows are gathered, then normalised: the same elementwise
+float32 ops), so training is bit-identical either way; `WindowSampler.lazy_batch_at` lets each
+process of a multi-process run read only its own devices' rows (`core.parallel.HostBatch`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 from pathlib import Path
 
 import numpy as np
 
+from jaxschur.core import parallel
 from jaxschur.core.io import atomic_write
 from jaxschur.robot.representation import FULL, LAYOUTS, FrameLayout, Normalizer, canonicalize, pack
 
@@ -70,11 +79,12 @@ def motion_frames(motion, layout=FULL) -> np.ndarray:
 class FrameSet:
     """All clips of a split as one array.
 
-    frames (F, E) float32, un-normalised; clip c is frames[offsets[c]:offsets[c + 1]].
+    frames (F, E) float32, un-normalised; clip c is frames[offsets[c]:offsets[c + 1]]: a numpy array,
+    or (streaming) a lazy `shards.FrameShards` whose rows are read from memory-mapped shards.
     offsets (C + 1,) int64; clip_ids (C,) str; normalizer holds the (train) mean/std.
     """
 
-    frames: np.ndarray  # (F, E)
+    frames: np.ndarray  # (F, E), or shards.FrameShards
     offsets: np.ndarray  # (C + 1,)
     clip_ids: tuple[str, ...]
     layout: FrameLayout
@@ -118,13 +128,17 @@ class FrameSet:
 
     @classmethod
     def from_store(cls, store, split: str = "train", fraction: float | None = None, layout=FULL,
-                   normalizer: Normalizer | None = None) -> FrameSet:  # fmt: skip
+                   normalizer: Normalizer | None = None, stream: bool | None = None, cache_dir=None) -> FrameSet:  # fmt: skip
         """Clips of a `DatasetStore` (or its folder) that have a robot stream.
 
         `fraction` selects the nested train subset (the data-fraction ablation; its normaliser is fit
         on that subset, the data the model sees). The normaliser is fit here only for the train split; test/val must be given the train one, so metrics use train stats.
+        stream: None streams from `shards` (the on-disk cache, in `cache_dir`, default
+        `<store>/frame_cache`) when the frames and their normalised copy would exceed
+        `shards.memory_budget()`; True / False force it. Either way the set holds the same values.
         """
         from jaxschur.dataset.store import DatasetStore
+        from jaxschur.tokenizer import shards as SH
 
         if normalizer is None and split != "train":
             raise ValueError(f"split {split!r} needs the train split's normalizer (FrameSet.from_store(..., normalizer=train.normalizer))")
@@ -134,6 +148,14 @@ class FrameSet:
             records = store.clips(split=split, fraction=fraction, stream="robot")
             if not records:
                 raise ValueError(f"{store.root}: no clips with a robot stream in split {split!r} (fraction {fraction})")
+            layout = as_layout(layout)
+            frames = sum(r.streams["robot"]["stop"] - r.streams["robot"]["start"] for r in records)
+            if SH.want_stream(stream, 2 * 4 * layout.dim * frames):  # frames + normalized(), float32
+                fs = SH.build_frame_shards(store, split, fraction, layout, cache_dir=cache_dir)
+                logging.getLogger(__name__).info("%s split: %d frames streamed from %s", split, fs.shape[0], fs.folder)
+                if normalizer is None:
+                    normalizer = SH.fit_normalizer(fs)
+                return cls(fs, fs.offsets, fs.clip_ids, layout, normalizer, split)
             motions = (store.load_robot(r.id) for r in records)
             return cls.from_motions(motions, [r.id for r in records], layout, normalizer, split)
         finally:
@@ -141,6 +163,11 @@ class FrameSet:
                 store.close()
 
     # ------------------------------------------------------------------ views
+
+    @property
+    def streaming(self) -> bool:
+        """Whether the frames are read from on-disk shards (`from_store(stream=...)`)."""
+        return not isinstance(self.frames, np.ndarray)
 
     @property
     def num_clips(self) -> int:
@@ -160,19 +187,26 @@ class FrameSet:
         return self.frames[self.offsets[c] : self.offsets[c + 1]]
 
     def normalized(self) -> np.ndarray:
-        """All frames standardised (F, E) float32, computed once."""
+        """All frames standardised (F, E) float32, computed once (streaming: reads every shard)."""
         cached = self.__dict__.get("_normalized")
         if cached is None:
-            cached = np.asarray(self.normalizer.normalize(self.frames), np.float32)
+            cached = np.asarray(self.normalizer.normalize(np.asarray(self.frames)), np.float32)
             object.__setattr__(self, "_normalized", cached)
         return cached
+
+    def normalized_rows(self, idx) -> np.ndarray:
+        """Standardised frames at global frame indices idx (any int shape) -> (*idx.shape, E) float32.
+        In memory: rows of `normalized()`; streaming: the rows gathered, then normalised (same values)."""
+        if not self.streaming:
+            return self.normalized()[idx]
+        return np.asarray(self.normalizer.normalize(self.frames.take(idx)), np.float32)
 
     # ------------------------------------------------------------------ files
 
     def save(self, path) -> Path:
         """One `.npz` (numpy alone reads it): frames, offsets, mean, std, layout, clip_ids, split."""
         arrays = dict(
-            format_version=np.int32(FORMAT_VERSION), frames=self.frames.astype(np.float32),
+            format_version=np.int32(FORMAT_VERSION), frames=np.asarray(self.frames, np.float32),
             offsets=self.offsets.astype(np.int64), layout=np.array(self.layout.name), clip_ids=np.array(self.clip_ids, dtype=str),
             split=np.array(self.split), **{k: v.astype(np.float32) for k, v in self.normalizer.to_arrays().items()},
         )  # fmt: skip
@@ -224,11 +258,22 @@ class WindowSampler:
         k = np.searchsorted(self._cum, u, side="right") - 1  # (B,) position among usable clips
         return self.clips[k], u - self._cum[k]
 
+    def _windows(self, first: np.ndarray) -> np.ndarray:
+        """Global first frames (n,) -> normalised windows (n, window, E) float32."""
+        return self.frameset.normalized_rows(first[:, None] + np.arange(self.window)[None, :])  # (n, window, E)
+
     def batch_at(self, step: int) -> np.ndarray:
         """Normalised windows (B, window, E) float32 for training step `step`."""
         clip, start = self.starts_at(step)
+        return self._windows(self.frameset.offsets[clip] + start)  # (B, window, E)
+
+    def lazy_batch_at(self, step: int) -> parallel.HostBatch:
+        """`batch_at(step)` as a `HostBatch`: the windows are gathered only for the rows asked for
+        (`core.parallel.global_array` asks for this process's devices' rows)."""
+        clip, start = self.starts_at(step)
         first = self.frameset.offsets[clip] + start  # (B,) global frame index
-        return self.frameset.normalized()[first[:, None] + np.arange(self.window)[None, :]]  # (B, window, E)
+        E = self.frameset.layout.dim
+        return parallel.HostBatch((self.batch, self.window, E), np.float32, lambda rows: self._windows(first[rows]))
 
     def __iter__(self):
         step = 0
@@ -237,17 +282,19 @@ class WindowSampler:
             step += 1
 
 
-def eval_windows(frameset: FrameSet, window: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Every non-overlapping window of the split, in clip order (a clip's trailing remainder is dropped).
+def eval_windows(frameset: FrameSet, window: int = 64, max_windows: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Every non-overlapping window of the split, in clip order (a clip's trailing remainder is dropped),
+    or the first `max_windows` of them (only those are gathered).
 
     Returns windows (M, window, E) normalised float32 and their clip ids (M,) str.
     """
-    normed = frameset.normalized()
     firsts, ids = [], []
     for c, L in enumerate(frameset.lengths):
         n = int(L) // window
         firsts.append(frameset.offsets[c] + window * np.arange(n, dtype=np.int64))
         ids += [frameset.clip_ids[c]] * n
     first = np.concatenate(firsts) if firsts else np.zeros(0, np.int64)
-    windows = normed[first[:, None] + np.arange(window)[None, :]]  # (M, window, E)
+    if max_windows is not None:
+        first, ids = first[:max_windows], ids[:max_windows]
+    windows = frameset.normalized_rows(first[:, None] + np.arange(window)[None, :])  # (M, window, E)
     return windows.astype(np.float32), np.array(ids, dtype=str)

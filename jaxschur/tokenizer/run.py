@@ -187,9 +187,7 @@ def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, ba
     Returns {"mpjpe", "mpkpe" (m), "l1", "usage" (share of the real code count), "perplexity",
     "windows", "frames"}.
     """
-    windows, _ = eval_windows(frameset, window)
-    if max_windows is not None:
-        windows = windows[:max_windows]
+    windows, _ = eval_windows(frameset, window, max_windows)
     if windows.shape[0] == 0:
         raise ValueError(f"split {frameset.split!r} has no clip of at least {window} frames")
     recon, indices = reconstruct_windows(cfg, params, qstate, windows, batch)
@@ -254,12 +252,14 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
     return metrics
 
 
-def framesets_from_store(store, layout="full", fraction: float | None = None, test_split: str = "test"
-                         ) -> tuple[FrameSet, FrameSet | None]:
-    """(train, test) FrameSets of a store's robot stream; test uses the train normaliser (None if empty)."""
-    train = FrameSet.from_store(store, "train", fraction=fraction, layout=layout)
+def framesets_from_store(store, layout="full", fraction: float | None = None, test_split: str = "test",
+                         stream: bool | None = None) -> tuple[FrameSet, FrameSet | None]:
+    """(train, test) FrameSets of a store's robot stream; test uses the train normaliser (None if empty).
+    stream: read frames from the on-disk shard cache (None: when a split is too big for memory;
+    `FrameSet.from_store`); the batches are the same either way."""
+    train = FrameSet.from_store(store, "train", fraction=fraction, layout=layout, stream=stream)
     try:
-        test = FrameSet.from_store(store, test_split, layout=layout, normalizer=train.normalizer)
+        test = FrameSet.from_store(store, test_split, layout=layout, normalizer=train.normalizer, stream=stream)
     except ValueError as e:
         log.warning("no %s split to evaluate on: %s", test_split, e)
         test = None

@@ -5,8 +5,9 @@ a 1-D mesh over all (global) devices with axis "data"; batches are sharded along
 (NamedSharding(mesh, P("data"))), the state is replicated (P()), and XLA inserts the gradient
 all-reduce. Per-step randomness is jax.random.fold_in(train_key, step), and the data of step s is
 WindowSampler.batch_at(s), so a run resumed from a checkpoint at step s continues exactly. Across
-processes (jaxschur.core.parallel, docs/multihost.md) every process draws the same global batch and
-places only its own devices' rows; process 0 alone writes checkpoints and calls log_fn.
+processes (jaxschur.core.parallel, docs/multihost.md) every process draws the same global batch's
+window starts and gathers only its own devices' rows (`WindowSampler.lazy_batch_at`, which matters
+when the frames stream from disk); process 0 alone writes checkpoints and calls log_fn.
 
 Checkpoint layout (jaxschur.core.ckpt, one directory per step, out_dir/step_XXXXXXXX):
   params.safetensors    {"params": model params, "qstate": quantiser state} -- qstate is {} for FSQ
@@ -79,8 +80,8 @@ def replicate(tree, mesh: Mesh):
 
 
 def shard_batch(x, mesh: Mesh) -> jax.Array:
-    """The global batch `x` (B, ...) (the same on every process) split along B over the mesh; each
-    process places only its own devices' rows."""
+    """The global batch `x` (B, ...) (the same on every process; an array or a `parallel.HostBatch`)
+    split along B over the mesh; each process places (a HostBatch: reads) only its own devices' rows."""
     n = mesh.devices.size
     assert x.shape[0] % n == 0, (f"batch size {x.shape[0]} must be divisible by the number of devices "
                                  f"in the mesh ({n})")
@@ -127,8 +128,7 @@ def make_eval_fn(cfg: TrainConfig) -> Callable:
 def evaluate(cfg: TrainConfig, state: dict, test_set: FrameSet, eval_fn=None, max_windows: int = 4096) -> dict:
     """Mean eval metrics over the test set's non-overlapping windows (weighted by window count)."""
     eval_fn = eval_fn or make_eval_fn(cfg)
-    windows, _ = eval_windows(test_set, cfg.window)
-    windows = windows[:max_windows]
+    windows, _ = eval_windows(test_set, cfg.window, max_windows)
     if windows.shape[0] == 0:
         return {}
     sums, n = {}, 0
@@ -203,7 +203,7 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
         eval_fn = lambda st: evaluate(cfg, st, test_set, loss_eval)  # noqa: E731
     t0, last_saved, main = time.perf_counter(), start, parallel.is_main()
     for step in range(start, cfg.steps):
-        batch = shard_batch(sampler.batch_at(step), mesh)
+        batch = shard_batch(sampler.lazy_batch_at(step), mesh)
         key = jax.random.fold_in(k_train, step)
         state, metrics = step_fn(state, batch, key)
         done = step + 1
