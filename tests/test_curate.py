@@ -1,10 +1,14 @@
 """Curation rollout (jaxschur/curate): padded frames are never read, finished and failed clips are
-frozen, success and metrics per clip, the store round trip, and sim-to-sim in C MuJoCo.
+frozen, one device rolls out like two, success and metrics per clip, the store round trip, sim-to-sim
+in C MuJoCo, and the curate CLI, in this process and as two jax.distributed processes.
 
 The policy is Brax's PPO network with its output layer zeroed, so the action is 0: the robot follows
 the reference through its position actuators alone, which keeps a standing clip up and cannot
-follow a flying one. Every MJX rollout here has the same shape (2 clips, 100 padded frames: one per
-host device), so the module compiles the rollout once."""
+follow a flying one. The MJX rollouts in this process compile three times: 2 clips x 100 padded
+frames over the 2 host devices (one clip each), the same on one device, and the CLI's (its policy
+read from disk, 50 frames). The CLI's two worker processes (one CPU device each, gloo collectives,
+a coordinator on localhost: tests/test_multihost.py's launch) compile once each; they start with the
+module's first test, so they compile side by side with this process; this file is their worker."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,6 +73,19 @@ def test_finished_and_failed_clips_are_frozen(rolled):
         assert np.all(a["qpos"][i, n:] == 0), "no frame is recorded after a clip ends or fails"
         assert np.isfinite(a["qpos"][i, :n]).all()
     np.testing.assert_allclose(a["qpos"][:, 0], clips.qpos[:, 0], atol=1e-6)  # starts on frame 0
+
+
+def test_one_device_rolls_out_like_two(policy, rolled):
+    """The `rolled` bank split over the 2 host devices (one clip each) == both clips on one device.
+    Not bit for bit: XLA vectorises a batch of 2 unlike a batch of 1, and contacts grow those ulps to
+    ~3e-5 over the clip; a clip rolled out on the wrong device's share would be metres off."""
+    clips, a, _ = rolled
+    mesh = make_mesh(1)
+    assert mesh.devices.size == 1 and make_mesh().devices.size == 2
+    one = rollout_bank(make_env(policy), policy, policy.params, clips.bank(), mesh)
+    np.testing.assert_array_equal(one["success"], a["success"])
+    np.testing.assert_array_equal(one["tracked"], a["tracked"])
+    np.testing.assert_allclose(one["qpos"], a["qpos"], atol=2e-4)
 
 
 def test_curate_motions_results(policy, motions):
@@ -149,20 +166,185 @@ def test_result_fields_are_json(policy, motions):
     assert set(json.loads(json.dumps(r.curation()))) == {"success", "mpjpe", "mpkpe", "tracked_frames", "num_frames"}
 
 
-def test_curate_cli_writes_the_store(policy, motions, tmp_path, capsys):
+def _worker(out_dir: str, store: str, policy: str) -> None:
+    """One process of the curate CLI (chunks of 2 clips) on `store`, run as `python tests/test_curate.py
+    OUT_DIR STORE POLICY` (distributed when JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID
+    are set, as tests/test_multihost.py launches it). Writes result_<process>.json: what this process
+    wrote, the shards it placed, and which clips it sees curated when the command returns."""
+    import json
+    import time
+    from pathlib import Path
+
+    from jaxschur import results
+    from jaxschur.core import parallel
+
+    jax.config.update("jax_numpy_rank_promotion", "raise")
+    multi = parallel.initialize()  # the CLI calls it again (idempotent)
     from jaxschur.cli import main
-    from jaxschur.dataset import DatasetStore
+    from jaxschur.dataset.store import DatasetStore
+
+    writes, placed = [], []
+    real_open, real_commit, real_record = DatasetStore.open.__func__, DatasetStore._commit, results.record_run
+    real_global = parallel.global_array
+
+    def spy_open(cls, directory, **kw):
+        if kw.get("write"):
+            writes.append("open(write=True)")
+        return real_open(cls, directory, **kw)
+
+    def spy_commit(self, *a, **kw):
+        writes.append("store commit")
+        return real_commit(self, *a, **kw)
+
+    def spy_record(name, *a, **kw):
+        writes.append(name)
+        return real_record(name, *a, **kw)
+
+    def spy_global(x, sharding):
+        g = real_global(x, sharding)
+        placed.append([list(g.shape), [list(s.data.shape) for s in g.addressable_shards]])
+        return g
+
+    DatasetStore.open, DatasetStore._commit = classmethod(spy_open), spy_commit
+    results.record_run, parallel.global_array = spy_record, spy_global
+    results.RESULTS_DIR = Path(out_dir) / "results"  # not the repository's results/
+    t0 = time.perf_counter()
+    code = main(["curate", store, "--policy", policy, "--chunk-clips", "2"])
+    seconds = time.perf_counter() - t0
+    with real_open(DatasetStore, store) as s:
+        curated_after = sorted(r.id for r in s.clips() if r.has("curated"))
+    info = {"multi": multi, "process_count": jax.process_count(), "device_count": jax.device_count(),
+            "local_device_count": jax.local_device_count(), "is_main": parallel.is_main(), "code": code,
+            "writes": writes, "placed": placed, "curated_after": curated_after, "seconds": seconds}  # fmt: skip
+    (Path(out_dir) / f"result_{jax.process_index()}.json").write_text(json.dumps(info))
+
+
+@pytest.fixture(scope="module")
+def cli_inputs(policy, motions, tmp_path_factory):
+    """The 4-clip store (left untouched: each CLI run curates a copy) and the policy folder."""
     from jaxschur.tracker.policy import save_policy
 
-    path, _ = _store(tmp_path, motions)
-    pol = tmp_path / "policy"
-    save_policy(pol, policy)
-    assert main(["curate", str(path), "--policy", str(pol), "--chunk-clips", "2", "--no-record"]) == 0
-    out = capsys.readouterr().out
-    assert '"clips": 4' in out
+    tmp = tmp_path_factory.mktemp("curate_cli")
+    path, _ = _store(tmp, motions)
+    save_policy(tmp / "policy", policy)
+    return tmp, path, tmp / "policy"
+
+
+@pytest.fixture(scope="module")
+def dist_workers(cli_inputs):
+    """The curate CLI (chunks of 2 clips) on a copy of the store as 2 jax.distributed processes of one
+    CPU device each (this file as the worker, recording into its own results dir), left running:
+    the test that compares them waits for them, and none outlives the module."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.test_multihost import _env, _free_port
+
+    tmp, path, pol = cli_inputs
+    dist, out = tmp / "dist", tmp / "out"
+    shutil.copytree(path, dist)
+    out.mkdir()
+    root = Path(__file__).resolve().parents[1]
+    port, procs, logs = _free_port(), [], []
+    for pid in range(2):
+        env = _env(1, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid),
+                   PYTHONPATH=str(root))  # fmt: skip
+        logs.append(tmp / f"dist_{pid}.log")
+        with open(logs[-1], "w") as log:  # the worker keeps its own copy of the descriptor
+            procs.append(subprocess.Popen([sys.executable, __file__, str(out), str(dist), str(pol)], env=env, cwd=root,
+                                          stdout=log, stderr=subprocess.STDOUT))  # fmt: skip
+    try:
+        yield {"dist": dist, "out": out, "procs": procs, "logs": logs}
+    finally:
+        for p in procs:  # a failed comparison leaves no worker behind
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _start_workers_first(request):
+    """Start the workers with the module's first test when their test is selected: their compilations
+    then share the 2 CPU cores with this process's (which leave one mostly idle), not follow them."""
+    if any(item.name == "test_two_processes_curate_like_one" for item in request.session.items):
+        request.getfixturevalue("dist_workers")
+
+
+@pytest.fixture(scope="module")
+def curated_cli(cli_inputs):
+    """The curate CLI (chunks of 2 clips, --no-record) on a copy of the store in this process (2 devices)."""
+    import contextlib
+    import io
+    import shutil
+
+    from jaxschur.cli import main
+
+    tmp, path, pol = cli_inputs
+    ref = tmp / "ref"
+    shutil.copytree(path, ref)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["curate", str(ref), "--policy", str(pol), "--chunk-clips", "2", "--no-record"])
+    return {"store": ref, "code": code, "stdout": buf.getvalue()}
+
+
+def test_curate_cli_writes_the_store(curated_cli, tmp_path):
+    from jaxschur.cli import main
+    from jaxschur.dataset import DatasetStore
+
+    path = curated_cli["store"]
+    assert curated_cli["code"] == 0 and '"clips": 4' in curated_cli["stdout"]
     store = DatasetStore.open(path)
     recs = {r.id: r for r in store.clips()}
     assert all(r.curation is not None for r in recs.values())
     assert recs["clip-003"].curation["success"] is False and not recs["clip-003"].has("curated")  # dropped
     assert recs["clip-000"].has("curated") and recs["clip-000"].has("robot")  # raw stream kept beside it
     assert main(["curate", str(path), "--policy", str(tmp_path / "nope")]) == 1
+
+
+def _contents(path) -> dict:
+    """{clip_id: (curation fields, {field: curated array} or None)} of a store."""
+    from jaxschur.dataset import DatasetStore
+
+    store = DatasetStore.open(path)
+    return {r.id: (r.curation, {k: np.asarray(v) for k, v in store.load_stream(r.id, "curated").items()}
+                   if r.has("curated") else None) for r in store.clips()}  # fmt: skip
+
+
+def test_two_processes_curate_like_one(dist_workers, curated_cli):
+    """jax.distributed, 2 processes x 1 CPU device == 1 process x 2 devices, bit for bit (each device
+    rolls out one clip of a chunk either way): the same curation fields and curated trajectories in
+    the store. Each process placed only its own clip of a chunk; process 0 alone opened the store for
+    writing, committed and recorded results/curation.json; process 1 returned only after that."""
+    import json
+
+    from tests.test_multihost import _wait
+
+    _wait(dist_workers["procs"], dist_workers["logs"], timeout=400)
+    out = dist_workers["out"]
+    info = [json.loads((out / f"result_{pid}.json").read_text()) for pid in range(2)]
+    topology = [(i["multi"], i["process_count"], i["device_count"], i["local_device_count"], i["code"]) for i in info]
+    assert topology == [(True, 2, 2, 1, 0)] * 2, topology
+    for i in info:  # the (2, T, 36) qpos bank of each of the 2 chunks, as one (1, T, 36) shard here
+        banks = [p for p in i["placed"] if len(p[0]) == 3 and p[0][0] == 2 and p[0][2] == 36]
+        assert len(banks) == 2 and all(p[1] == [[1, *p[0][1:]]] for p in banks), i["placed"]
+    assert info[0]["writes"][0] == "open(write=True)" and info[0]["writes"].count("curation.json") == 1
+    assert info[0]["writes"].count("store commit") >= 2 and info[1]["writes"] == [], info
+    assert json.loads((out / "results" / "curation.json").read_text())["runs"][0]["clips"] == 4
+    a, b = _contents(dist_workers["dist"]), _contents(curated_cli["store"])
+    kept = sorted(k for k, (_, m) in b.items() if m is not None)
+    assert kept == ["clip-000", "clip-001", "clip-002"] and info[1]["curated_after"] == kept
+    assert sorted(a) == sorted(b) == ["clip-000", "clip-001", "clip-002", "clip-003"]
+    for cid, (cur, motion) in b.items():
+        assert a[cid][0] == cur, cid  # success, tracked frames, MPJPE, MPKPE
+        assert (a[cid][1] is None) == (motion is None), cid
+        for k in motion or {}:
+            np.testing.assert_array_equal(a[cid][1][k], motion[k], err_msg=f"{cid}/{k}")
+
+
+if __name__ == "__main__":
+    import sys
+
+    _worker(*sys.argv[1:4])

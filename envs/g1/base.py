@@ -5,6 +5,9 @@ Menagerie's `scene_mjx.xml` (floor, 49 explicit contact pairs with the feet as M
 `mjx.put_model(..., impl=...)`; `impl` is "jax" (default) or "warp" where the installed MJX has
 the MuJoCo-Warp backend. One control step is `N_SUBSTEPS` physics steps under `lax.scan`.
 
+The model and the data template go on `jax.local_devices()[0]`, not MJX's default `jax.devices()[0]`:
+under jax.distributed that is process 0's device, which no other process can address.
+
 MJX's own code is not written for `jax_numpy_rank_promotion="raise"` (the test suite's setting), so
 every call into it runs under `_mjx_ok()`, which allows rank promotion for that trace only.
 """
@@ -46,8 +49,9 @@ def warp_available() -> bool:
     return True
 
 
-def put_model(model, impl: str = "jax"):
-    """`mjx.put_model` with a clear error for an impl this install lacks."""
+def put_model(model, impl: str = "jax", device=None):
+    """`mjx.put_model` on `device` (None: this process's first device) with a clear error for an impl
+    this install lacks."""
     from mujoco import mjx
 
     if impl not in IMPLS:
@@ -55,7 +59,7 @@ def put_model(model, impl: str = "jax"):
     if impl == "warp" and not warp_available():
         raise RuntimeError("impl='warp' needs MuJoCo Warp (`pip install warp-lang mujoco-warp`) and a CUDA GPU")
     with _mjx_ok():
-        return mjx.put_model(model, impl=impl)
+        return mjx.put_model(model, device=device or jax.local_devices()[0], impl=impl)
 
 
 def n_substeps(model, ctrl_dt: float) -> int:
@@ -80,7 +84,7 @@ class G1Env(Env):
         self._ctrl_dt = float(ctrl_dt)
         self._n_substeps = n_substeps(self._mj_model, ctrl_dt)
         with _mjx_ok():
-            self._data0 = mjx.make_data(self.sys)  # template, never stepped
+            self._data0 = mjx.make_data(self.sys, device=jax.local_devices()[0])  # template, never stepped
         self._ctrl_lo = jnp.asarray(self._mj_model.actuator_ctrlrange[:, 0], jnp.float32)
         self._ctrl_hi = jnp.asarray(self._mj_model.actuator_ctrlrange[:, 1], jnp.float32)
         # actuator i drives hinge i (Menagerie order), checked once here

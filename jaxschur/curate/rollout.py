@@ -6,10 +6,14 @@ mean action) until its clip ends or it fails (a fall or a mean keypoint error ab
 own termination). Clips are padded to one length and masked: an env whose clip has ended, or that has
 failed, is frozen (its state no longer changes, its frames are not recorded), and the loop stops when
 no env is still running (`lax.while_loop`, so a chunk of short clips costs only its own length).
-The clip axis is split over all local devices with `shard_map` (each device rolls out its own clips
-on its own share of the bank: nothing is gathered across devices). Datasets larger than
-`chunk_clips` go through in chunks of that many clips (the same compiled shape every time; clips
-are sorted by length so each chunk stops early).
+The clip axis is split with `shard_map` over `jax.devices()`: every device of every process under
+jax.distributed (`jaxschur.core.parallel`, docs/multihost.md), the local ones otherwise. Each device
+rolls out its own clips on its own share of the bank (no collective inside the loop); every process
+builds the same host bank and places only its devices' rows (`parallel.global_array`), and the
+results come back to every process with `parallel.to_host` (an all-gather across processes).
+Datasets larger than `chunk_clips` go through in chunks of that many clips, rounded up to a multiple
+of the global device count (the same compiled shape every time; clips are sorted by length so each
+chunk stops early, by a stable sort: every process sees the same order).
 
 Results per clip (`ClipResult`): success (no termination before the clip's last frame), MPJPE (mean
 distance of the 30 G1 bodies, by our FK) and MPKPE (mean keypoint distance) between the simulated and
@@ -33,7 +37,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from envs.g1 import constants as EC
@@ -42,6 +46,7 @@ from envs.g1.reference import ReferenceClips
 from envs.g1.tracking import (TrackingEnv, eval_config, fallen, frames_ahead, keypoint_error, observe, reset_qvel,
                               targets)
 from envs.g1.reference import frame as ref_frame
+from jaxschur.core import parallel
 from jaxschur.robot import constants as RC
 
 CTRL_FPS_ROUND = 50  # pad lengths up to a multiple of this many control frames
@@ -52,7 +57,7 @@ class CurateConfig:
     chunk_clips: int = 4096  # clips per jit call; lower it when the bank does not fit in memory
     pad_frames: int | None = None  # control frames per clip in the bank; None: the longest clip, rounded up
     impl: str | None = None  # MJX impl ("jax", "warp"); None: the one the policy was trained with
-    devices: int | None = None  # None: all local devices
+    devices: int | None = None  # devices of each process; None: all (every process's, under jax.distributed)
 
 
 @dataclasses.dataclass(eq=False)
@@ -89,8 +94,14 @@ def _make_env(policy, impl):
 
 
 def make_mesh(devices: int | None = None) -> Mesh:
-    devs = jax.local_devices()
-    return Mesh(np.asarray(devs[: devices or len(devs)]), ("clips",))
+    """1-D mesh "clips" over `jax.devices()` (every process's devices; one process: its own), keeping
+    the first `devices` of each process (None: all), so every process keeps a share of the clips."""
+    devs, taken = [], {}
+    for d in jax.devices():
+        taken[d.process_index] = taken.get(d.process_index, 0) + 1
+        if devices is None or taken[d.process_index] <= devices:
+            devs.append(d)
+    return Mesh(np.asarray(devs), ("clips",))
 
 
 def _local_rollout(env: TrackingEnv, policy, params, bank):
@@ -139,10 +150,18 @@ def _compiled_rollout(env: TrackingEnv, policy, mesh: Mesh):
 
 
 def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh) -> dict:
-    """The jitted, sharded rollout of every clip of `bank` (clip count divisible by the mesh size)."""
+    """The jitted, sharded rollout of every clip of `bank` (clip count divisible by the mesh size).
+
+    bank: leaves (C, T, ...), host or jax arrays with the same value on every process; params likewise
+    (replicated). Returns numpy qpos (C, T, 36), success (C,), tracked (C,) on every process (a
+    collective under jax.distributed: every process calls it with the same bank)."""
+    rows, rep = NamedSharding(mesh, P("clips")), NamedSharding(mesh, P())
+    assert bank["length"].shape[0] % mesh.devices.size == 0, (bank["length"].shape, mesh.devices.size)
+    bank = jax.tree.map(lambda x: parallel.global_array(x, rows), bank)  # this process's rows only
+    params = jax.tree.map(lambda x: parallel.global_array(x, rep), params)  # a no-op once placed
     with allow_rank_promotion():
         out = _compiled_rollout(env, policy, mesh)(params, bank)
-    return jax.device_get(out)
+    return parallel.to_host(out)
 
 
 def _chunks(lengths: np.ndarray, chunk: int) -> list[np.ndarray]:
@@ -153,7 +172,8 @@ def _chunks(lengths: np.ndarray, chunk: int) -> list[np.ndarray]:
 def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, env=None, mesh=None,
                     stats: dict | None = None) -> list[dict]:  # fmt: skip
     """Roll the policy out on every motion. Returns per motion {"qpos" (L, 36) at the control rate,
-    frame 0 included, cut to the frames tracked; "success"; "tracked" (control frames)}.
+    frame 0 included, cut to the frames tracked; "success"; "tracked" (control frames)}. Under
+    jax.distributed every process passes the same motions in the same order and gets every result.
     stats (optional dict) receives "seconds", "steps" (env steps of valid frames), "compile_seconds"."""
     cfg = cfg or CurateConfig()
     env = env or make_env(policy, cfg.impl)
@@ -165,13 +185,14 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
     T = cfg.pad_frames or int(math.ceil(lengths.max() / CTRL_FPS_ROUND) * CTRL_FPS_ROUND)
     C = min(cfg.chunk_clips, len(motions))
     C = int(math.ceil(C / n_dev) * n_dev)
+    params = jax.tree.map(lambda x: parallel.global_array(x, NamedSharding(mesh, P())), policy.params)
     out: list[dict | None] = [None] * len(motions)
     t_total, steps, first = 0.0, 0, None
     for idx in _chunks(lengths, C):
         pad = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))])  # fill the chunk with copies
         clips = ReferenceClips.from_motions([motions[i] for i in pad], ctrl_dt, pad_to=T)
         t0 = time.perf_counter()
-        res = rollout_bank(env, policy, policy.params, clips.bank(), mesh)
+        res = rollout_bank(env, policy, params, clips.bank(), mesh)
         dt = time.perf_counter() - t0
         if first is None:
             first = dt

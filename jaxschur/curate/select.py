@@ -8,6 +8,7 @@
   failures are dropped, successes keep the tracked physical trajectory in place of the retargeted one.
   Returns the per-clip results and, with `out_dir`, writes them as `curation.jsonl` plus one motion
   `.npz` per kept clip (`motions/<n>.npz`, indexed in the jsonl), which the store update reads.
+  Under jax.distributed every process gets every result and process 0 alone writes `out_dir`.
 - `summary`: the `curation.json` numbers (dropped share, recall of infeasible clips, false
   rejection of clean ones, success rate, mean MPJPE / MPKPE over kept clips).
 """
@@ -45,16 +46,34 @@ def load_motions(store, ids) -> list:
 def curate(store, policy, cfg=None, clip_ids=None, out_dir=None, stats: dict | None = None) -> list:
     """Roll the policy out on every clip with a robot stream (or on `clip_ids`); returns ClipResults,
     failures with `motion=None` (dropped), successes with their simulated Motion."""
+    from jaxschur.core import parallel
     from jaxschur.curate.rollout import curate_motions
 
     ids = list(clip_ids) if clip_ids is not None else [r.id for r in store.clips(stream="robot")]
+    _assert_same_clips(ids)
     results = curate_motions(policy, [(i, store.load_robot(i)) for i in ids], cfg, stats=stats)
     for r in results:
         if not r.success:
             r.motion = None
     if out_dir is not None:
-        save_results(results, out_dir)
+        if parallel.is_main():
+            save_results(results, out_dir)
+        parallel.barrier("curate: results written")  # the others may read them next
     return results
+
+
+def _assert_same_clips(ids: list[str]) -> None:
+    """Under jax.distributed every process must roll out the same clips in the same order: each
+    places only its own devices' rows of one bank, so a mismatch would mix clips up silently."""
+    import jax
+
+    if jax.process_count() > 1:
+        import zlib
+
+        from jax.experimental import multihost_utils
+
+        digest = np.uint32(zlib.crc32("\n".join(ids).encode()))
+        multihost_utils.assert_equal(digest, "curate: the processes read different clip lists (store written meanwhile?)")
 
 
 def save_results(results, out_dir) -> Path:

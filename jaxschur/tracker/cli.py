@@ -110,30 +110,39 @@ def _export(args, T) -> int:
 
 def run_curate(args) -> int:
     """Curate the store: per-clip results into clips.jsonl (`curation`), kept trajectories as the
-    `curated` stream (the raw `robot` stream stays, for the "without curation" ablation)."""
+    `curated` stream (the raw `robot` stream stays, for the "without curation" ablation).
+
+    Under jax.distributed (docs/multihost.md) every process runs this on the same store: all of them
+    roll out their share of the clips, process 0 alone opens the store for writing and writes it and
+    results/curation.json, and the others wait at a barrier until it is done."""
     from jaxschur import results
+    from jaxschur.core import parallel
     from jaxschur.curate.rollout import CurateConfig
     from jaxschur.curate.select import curate, store_updates, summary
     from jaxschur.dataset.store import DatasetStore, StoreError, robot_spec
     from jaxschur.tracker.policy import load_policy
 
+    main = parallel.is_main()
     try:
         policy = load_policy(args.policy)
-        with DatasetStore.open(args.data, write=True) as store:
+        with DatasetStore.open(args.data, write=main) as store:  # one writer holds the store's lock
             res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips))
-            updates, kept = store_updates(res)
-            store.update_clips(updates)
-            spec = robot_spec(store.streams["robot"].fps)
-            spec = type(spec)("curated", spec.fields, spec.fps)
-            fields = [f for f, _ in spec.fields]
-            store.add_stream(spec, ((cid, {f: getattr(m, f) for f in fields}) for cid, m in kept))
-            s = summary(res, {r.id: r.tags for r in store.clips()})
+            if main:
+                updates, kept = store_updates(res)
+                store.update_clips(updates)
+                spec = robot_spec(store.streams["robot"].fps)
+                spec = type(spec)("curated", spec.fields, spec.fps)
+                fields = [f for f, _ in spec.fields]
+                store.add_stream(spec, ((cid, {f: getattr(m, f) for f in fields}) for cid, m in kept))
+                s = summary(res, {r.id: r.tags for r in store.clips()})
     except (ValueError, FileNotFoundError, StoreError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
-    print(json.dumps(s, indent=2, default=float))
-    if not args.no_record:
-        run = results.run_header(preset=f"{Path(args.policy).name}-{Path(args.data).name}")
-        run.update(s)
-        print(f"-> {results.record_run('curation.json', run)}")
+        return 1  # no barrier: a process that fails alone ends the job (JAX's coordination service)
+    if main:
+        print(json.dumps(s, indent=2, default=float))
+        if not args.no_record:
+            run = results.run_header(preset=f"{Path(args.policy).name}-{Path(args.data).name}")
+            run.update(s)
+            print(f"-> {results.record_run('curation.json', run)}")
+    parallel.barrier("curate: store and results written")  # no process exits before process 0 wrote
     return 0
