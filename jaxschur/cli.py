@@ -50,19 +50,92 @@ def _motion_info(args) -> int:
     return 0
 
 
+def _render_human(path, fmt, joint_map):
+    """The human clip of `render --human`: our clip .npz (a `data export` file too), or the first usable
+    clip the --format loader reads from PATH. A ValueError says why there is none."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from jaxschur.human import skeleton as S
+
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    if fmt is None:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+            if "human_joint_names" in d:  # a `data export` file: its fps and joint_names are the robot's
+                d.update(joint_names=d["human_joint_names"], fps=d.get("human_fps", d.get("fps")))
+            return S.clip_from_arrays(d)
+        except Exception as e:  # zip/format errors, missing joints, other skeletons
+            raise ValueError(f"{path}: not a readable human clip .npz ({type(e).__name__}: {e}); "
+                             "for other files give --format humanml3d|bvh|joints") from e  # fmt: skip
+    from jaxschur.human.formats import iter_source
+
+    first = None
+    for item in iter_source(fmt, path, **({"joint_map": joint_map} if joint_map else {})):
+        if isinstance(item, S.HumanClip):
+            return item
+        first = first or item
+    raise ValueError(f"{path}: no usable {fmt} clip ({first.reason})" if first else f"{path}: no {fmt} clip in it")
+
+
 def _render(args) -> int:
-    from jaxschur.render import contact_sheet, render_motion
-    from jaxschur.robot.motion import load_motion
+    from jaxschur.render import contact_sheet, render_motion, side_by_side
+    from jaxschur.robot.motion import load_motion, resample
+
+    def fail(message, code: int = 1) -> int:
+        print(f"error: {message}", file=sys.stderr)
+        return code
 
     if args.out is None and args.contact_sheet is None:
-        print("error: give --out VIDEO.mp4 and/or --contact-sheet SHEET.png", file=sys.stderr)
-        return 2
+        return fail("give --out VIDEO.mp4 and/or --contact-sheet SHEET.png", 2)
     if args.frames < 1:
-        print(f"error: --frames must be at least 1, got {args.frames}", file=sys.stderr)
-        return 2
-    motion = load_motion(args.motion)
-    if args.out is not None:
-        used = render_motion(motion, args.out, width=args.width or 640, height=args.height or 480, backend=args.backend)
+        return fail(f"--frames must be at least 1, got {args.frames}", 2)
+    if (args.motion is None) == (args.store is None) or (args.store is None) != (args.clip is None):
+        return fail("give a MOTION.npz, or --store DIR with --clip ID", 2)
+    if args.human is not None and (args.store is not None or args.side_by_side is False):
+        return fail("--human goes with a MOTION.npz and a side-by-side video (a store clip brings its own)", 2)
+    if (args.format or args.joint_map) and args.human is None:
+        return fail("--format and --joint-map say how to read --human HUMAN_FILE; give one", 2)
+    if args.fps is not None and not args.fps > 0:
+        return fail(f"--fps must be positive, got {args.fps}", 2)
+    human = None
+    if args.store is not None:
+        from jaxschur.dataset import DatasetStore, StoreError
+
+        try:
+            with DatasetStore.open(args.store) as store:
+                rec = store.record(args.clip)
+                if not rec.has("robot"):
+                    return fail(f"clip {args.clip!r} in {args.store} has no robot motion yet; "
+                                f"run `python -m jaxschur data retarget {args.store}` first")  # fmt: skip
+                motion = store.load_robot(args.clip)
+                if args.side_by_side is not False and rec.has("human"):  # side by side by default
+                    human = store.load_human(args.clip)
+        except (StoreError, KeyError) as e:
+            return fail(e.args[0] if isinstance(e, KeyError) else e)
+    else:
+        motion = load_motion(args.motion)
+        if args.human is not None:
+            try:
+                human = _render_human(args.human, args.format, args.joint_map)
+            except (ValueError, TypeError, FileNotFoundError) as e:
+                return fail(e)
+    if args.side_by_side and human is None:
+        return fail("--side-by-side needs a human source: --human HUMAN_FILE, or --store DIR --clip ID", 2)
+    if args.out is not None and human is not None:
+        size = (args.width or 480, args.height or 480)
+        try:
+            used = side_by_side(human, motion, args.out, fps=args.fps, size=size, backend=args.backend)
+        except ValueError as e:
+            return fail(e)
+        print(f"wrote {args.out} (human | G1 side by side, {max(human.duration, motion.duration):.2f} s, {used} renderer)")
+    elif args.out is not None:
+        video = resample(motion, args.fps) if args.fps else motion
+        used = render_motion(video, args.out, width=args.width or 640, height=args.height or 480, backend=args.backend)
         print(f"wrote {args.out} ({used} renderer)")
     if args.contact_sheet is not None:
         used = contact_sheet(motion, args.contact_sheet, frames=args.frames, size=(args.width or 320, args.height or 240),
@@ -220,14 +293,26 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("file")
     info.set_defaults(func=_motion_info)
 
-    r = sub.add_parser("render", help="motion .npz -> mp4 and/or a contact-sheet PNG (MuJoCo offscreen, or a stick figure without GL)")
-    r.add_argument("motion")
+    r = sub.add_parser("render", help="motion .npz or store clip -> mp4 (beside its human source) and/or a contact-sheet PNG"
+                       " (MuJoCo offscreen, or a stick figure without GL)")  # fmt: skip
+    r.add_argument("motion", nargs="?", default=None, help="MOTION.npz (or give --store DIR --clip ID)")
     r.add_argument("--out", default=None, help="VIDEO.mp4")
+    r.add_argument("--human", default=None, metavar="HUMAN_FILE",
+                   help="the human source of MOTION: a video of it (left) beside the G1 (right), time-aligned by each clip's fps")  # fmt: skip
+    r.add_argument("--format", default=None, choices=("humanml3d", "bvh", "joints"),
+                   help="read HUMAN_FILE with this loader (default: our human clip .npz, or a `data export` file)")  # fmt: skip
+    r.add_argument("--joint-map", default=None, help="joints/bvh: JSON joint map or a ready-made map name")
+    r.add_argument("--store", default=None, metavar="DIR", help="a dataset store: render its clip --clip ID")
+    r.add_argument("--clip", default=None, metavar="ID", help="with --store: the clip id")
+    r.add_argument("--side-by-side", action=argparse.BooleanOptionalAction, default=None,
+                   help="human | G1 in one video (default: on whenever there is a human source, so for every store clip)")  # fmt: skip
+    r.add_argument("--fps", type=float, default=None, help="video frame rate (default: the robot motion's)")
     r.add_argument("--contact-sheet", default=None, metavar="SHEET.png",
                    help="a PNG grid of --frames stills evenly spaced over the clip, labelled with their times, captioned")  # fmt: skip
     r.add_argument("--frames", type=int, default=8, help="stills on the contact sheet (default 8)")
     r.add_argument("--backend", default="auto", choices=("auto", "mujoco", "stick"))
-    r.add_argument("--width", type=int, default=None, help="video width (default 640), or one still's (default 320)")
+    r.add_argument("--width", type=int, default=None, help="video width (default 640; side by side one panel's, default 480),"
+                   " or one still's (default 320)")  # fmt: skip
     r.add_argument("--height", type=int, default=None, help="video height (default 480), or one still's (default 240)")
     r.set_defaults(func=_render)
 

@@ -6,7 +6,10 @@ made, the stick-figure route projects the 17 virtual keypoints with a pinhole ca
 with opencv, so a video always comes out. Frames are written by opencv's `mp4v` writer to a temporary
 file that replaces the target only when complete. `contact_sheet` is one PNG of N stills evenly
 spaced over the clip (a grid of at most `SHEET_COLUMNS` a row), each labelled with its time, under
-the clip's caption as a title; it is written atomically too.
+the clip's caption as a title; it is written atomically too. `side_by_side` is one mp4 of the human
+source (left, a stick figure of the 22 joints) beside the G1 (right, either renderer), both sampled
+at the output frame times by each clip's own fps, as a video editor conforms two clips to one
+timeline: linear between frames, the shorter clip holding its last frame to the longer's end.
 """
 
 from __future__ import annotations
@@ -129,10 +132,18 @@ def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, b
                                    "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
     if frames is None:
         frames = _stick_frames(motion, width, height)
+    _write_mp4(out, frames, motion.fps, (width, height))
+    return used
+
+
+def _write_mp4(out, frames, fps: float, size: tuple[int, int]) -> None:
+    """RGB frames (H, W, 3), size (W, H), to an mp4 at `fps` by opencv's mp4v writer: a temp file beside
+    `out`, renamed onto it only when every frame is in."""
+
     def write(tmp: str) -> None:
         import cv2
 
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(motion.fps), (width, height))
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), tuple(size))
         if not writer.isOpened():
             raise RuntimeError("opencv could not open an mp4 writer (mp4v); is opencv built with video I/O?")
         try:
@@ -142,6 +153,98 @@ def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, b
             writer.release()
 
     atomic_write(out, write, suffix=".mp4")
+
+
+def _robot_frames(motion: Motion, width: int, height: int, backend: str):
+    """Unlabelled RGB frames (H, W, 3) of every frame of `motion`, by the same backend choice as
+    `render_motion`; returns (frame iterator, renderer used)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown render backend {backend!r}; choose from {BACKENDS}")
+    if backend in ("auto", "mujoco"):
+        try:
+            return _mujoco_frames(motion, width, height), "mujoco"
+        except Exception as e:  # no GL context: EGL/OSMesa missing, no display
+            if backend == "mujoco":
+                raise RuntimeError(f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
+                                   "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
+    from jaxschur.robot.keypoints import KEYPOINT_NAMES
+
+    frames = (draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height)
+              for t in range(motion.num_frames))  # fmt: skip
+    return frames, "stick"
+
+
+def _at_times(num_frames: int, fps: float, out_fps: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source frames i0, i1 (n,) and the weight w (n,) of i1 at the output times k / out_fps, k < n;
+    past the clip's last frame it holds (i0 = i1 = T - 1)."""
+    s = np.round(np.arange(n) * (fps / out_fps), 9)  # in source frames, rounded so 3 * 20/30 is frame 2, not 1.999
+    s = np.clip(s, 0, num_frames - 1)
+    i0 = np.floor(s).astype(int)
+    return i0, np.minimum(i0 + 1, num_frames - 1), (s - i0).astype(np.float32)
+
+
+def _motion_at(motion: Motion, out_fps: float, n: int) -> Motion:
+    """`motion` at n output frames of `out_fps`: positions and angles linear, the root quaternion by
+    sign-aligned nlerp, keypoint positions linear (what both renderers read), keypoint rotations nearest."""
+    i0, i1, w = _at_times(motion.num_frames, motion.fps, out_fps, n)
+    w1 = w[:, None]  # (n, 1)
+
+    def lerp(x: np.ndarray) -> np.ndarray:
+        wx = w1.reshape((n,) + (1,) * (x.ndim - 1))
+        return ((1 - wx) * x[i0] + wx * x[i1]).astype(np.float32)
+
+    q0, q1 = motion.root_quat[i0], motion.root_quat[i1]  # (n, 4)
+    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+    quat = (1 - w1) * q0 + w1 * q1
+    quat = (quat / np.linalg.norm(quat, axis=-1, keepdims=True)).astype(np.float32)
+    near = np.where(w < 0.5, i0, i1)
+    return Motion(float(out_fps), lerp(motion.root_pos), quat, lerp(motion.dof_pos), lerp(motion.keypoint_pos),
+                  motion.keypoint_quat[near], motion.text)  # fmt: skip
+
+
+def side_by_side(human, motion: Motion, out, *, fps: float | None = None, size: tuple[int, int] = (480, 480),
+                 backend: str = "auto") -> str:  # fmt: skip
+    """An mp4 of the human source clip (left, stick figure) beside the G1 motion (right), on one clock.
+
+    human: a `HumanClip`, joints (T_h, 22, 3) at `human.fps`; motion: (T_r frames) at `motion.fps`.
+    fps: the video's (default the motion's). Both clips are sampled at the times k / fps, linearly
+    between their own frames, for round(max(duration_h, duration_r) * fps) frames; the shorter holds
+    its last frame (labelled "ended"). size: (width, height) of one panel, the video is 2 * width
+    wide. Both cameras follow the root from the same angle; the human's aims at the same fraction
+    of its height as the robot's. Each panel carries its name and the time, the caption runs along
+    the bottom. Returns the robot renderer used ("mujoco" or "stick").
+    """
+    from jaxschur.human import skeleton as S
+
+    joints = np.asarray(human.joints, np.float32)
+    if joints.ndim != 3 or joints.shape[1:] != (S.NUM_JOINTS, 3) or joints.shape[0] < 1:
+        raise ValueError(f"human joints must be (T, {S.NUM_JOINTS}, 3) with T >= 1, got {joints.shape}")
+    if not np.isfinite(joints).all():
+        raise ValueError(f"the human clip has {int((~np.isfinite(joints)).sum())} non-finite joint values")
+    fps = float(motion.fps if fps is None else fps)
+    if not (fps > 0 and human.fps > 0):
+        raise ValueError(f"frame rates must be positive, got video {fps}, human clip {human.fps}")
+    w, h = size
+    Th = joints.shape[0]
+    n = max(1, round(max(Th / human.fps, motion.duration) * fps))
+    robot, used = _robot_frames(_motion_at(motion, fps, n), w, h, backend)
+    i0, i1, wt = _at_times(Th, human.fps, fps, n)
+    wt = wt[:, None, None]  # (n, 1, 1)
+    pose = (1 - wt) * joints[i0] + wt * joints[i1]  # (n, 22, 3)
+    look_z = 0.75 / 1.3 * S.estimate_height(joints)  # as `before_after`: the robot's 0.75 m of its 1.3 m
+    caption = (tuple(human.captions) or motion.text or ("",))[0]
+
+    def frames():
+        for k, right in enumerate(robot):
+            t = k / fps
+            left = draw_stick(pose[k], S.BONES, S.JOINT_NAMES, pose[k, 0], w, h, look_z=look_z)
+            left = _label(left, f"human  {t:.2f} s" + ("  ended" if t >= Th / human.fps else ""))
+            right = _label(right, f"G1  {t:.2f} s" + ("  ended" if t >= motion.duration else ""))
+            frame = np.concatenate([left, right], axis=1)  # (H, 2W, 3)
+            frame[:, w - 1 : w + 1] = 90  # the seam
+            yield _label(frame, caption, bottom=True) if caption else frame
+
+    _write_mp4(out, frames(), fps, (2 * w, h))
     return used
 
 
@@ -199,14 +302,20 @@ def _stills(motion: Motion, ts: np.ndarray, width: int, height: int, backend: st
     return stills, "stick"
 
 
-def _label(img: np.ndarray, text: str) -> np.ndarray:
-    """White text on a dark box at the top left: readable on MuJoCo's sky and the stick figure's grey."""
+def _label(img: np.ndarray, text: str, bottom: bool = False) -> np.ndarray:
+    """White text on a dark box at the top (or bottom) left: readable on MuJoCo's sky and the stick
+    figure's grey. Text wider than the image is cut at a word."""
     import cv2
 
     img = np.ascontiguousarray(img)
+    words = text.split(" ")
+    while len(words) > 1 and cv2.getTextSize(" ".join(words), cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)[0][0] > img.shape[1] - 16:
+        words = words[:-1]
+    text = " ".join(words)
     (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)
-    cv2.rectangle(img, (4, 4), (12 + tw, 12 + th + base), (40, 40, 40), -1)
-    cv2.putText(img, text, (8, 8 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    y0 = img.shape[0] - 12 - th - base if bottom else 4
+    cv2.rectangle(img, (4, y0), (12 + tw, y0 + 8 + th + base), (40, 40, 40), -1)
+    cv2.putText(img, text, (8, y0 + 4 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
