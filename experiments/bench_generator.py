@@ -13,6 +13,10 @@ Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Meas
                    faster than the batch-1 gemv path), 86K sampled tok/s at batch 256.
            So 343M misses both targets (33% MFU, 92 ms); 44M meets the latency one. XLA command buffers
            for the while loop (--xla_gpu_enable_command_buffer=...,WHILE) made sampling slower.
+           experiments/gen_probe.py on one H200 (2026-12-13, results/gen_probe.json): batch 1 89 ms, CFG
+           72 ms; 3 or 5 tokens per loop iteration (SampleConfig.tokens_per_iter) or a fixed-count loop
+           (early_exit=False): 88.6-91.0 ms. The loop's per-token host sync is not the bottleneck; the
+           ~13 kernels per layer per token are (~40 us per layer at any width).
 Writes:    results/bench_generator.json, preset = size, keys: size, params, mfu, train_tokens_per_s,
            latency_75_tokens_ms, sample_tokens_per_s_b256 (+ train_motion_tokens_per_s, step_ms,
            latency_75_tokens_cfg_ms, shapes, compile seconds).
@@ -88,13 +92,28 @@ def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int,
     return {"state": state, "step_s": dt, "compile_s": compile_s, "loss": float(metrics["loss"]), "devices": mesh.size}
 
 
+def model_config(size: str, codebook: int, d_text: int, dtype: str = "auto", attention: str = "auto",
+                 remat: str = "dots") -> G.GeneratorConfig:
+    """The benchmarked model: preset `size` with the given codebook, text width and kernels."""
+    return dataclasses.replace(get_preset(G.PRESETS, size), codebook_size=codebook, d_text=d_text,
+                               compute_dtype=dtype, attention_impl=attention, remat=remat)
+
+
+def peak_flops(peak_tflops: float | None) -> float | None:
+    """Per-device peak FLOP/s: the given TFLOP/s, else the H100 bf16 peak on GPU, else None (no MFU)."""
+    if peak_tflops:
+        return peak_tflops * 1e12
+    return H100_BF16_PEAK if jax.default_backend() == "gpu" else None
+
+
 def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
-                 repeats: int) -> tuple[float, float]:
-    """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens."""
+                 repeats: int, **sample_kw) -> tuple[float, float]:
+    """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens.
+    sample_kw: further SampleConfig fields (tokens_per_iter, early_exit)."""
     rng = np.random.default_rng(1)
     states = jnp.asarray(rng.normal(size=(batch, text_len, cfg.d_text)).astype(np.float32))
     mask = jnp.ones((batch, text_len), bool)
-    sc = S.SampleConfig(max_len=n_tokens, min_len=n_tokens, temperature=1.0, cfg_scale=cfg_scale)
+    sc = S.SampleConfig(max_len=n_tokens, min_len=n_tokens, temperature=1.0, cfg_scale=cfg_scale, **sample_kw)
     t = time.perf_counter()
     toks, lens = S.sample(jax.random.key(0), params, cfg, states, mask, sc)
     np.asarray(toks)
@@ -110,15 +129,14 @@ def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_to
 
 
 def run_size(size: str, args) -> dict:
-    model = dataclasses.replace(get_preset(G.PRESETS, size), codebook_size=args.codebook, d_text=args.d_text,
-                                compute_dtype=args.dtype, attention_impl=args.attention, remat=args.remat)
+    model = model_config(size, args.codebook, args.d_text, args.dtype, args.attention, args.remat)
     attention = G.resolve_attention(model)
     cfg = TR.TrainConfig(batch=args.batch, fsdp=args.fsdp, model=model)
     n_params = count_params(jax.eval_shape(lambda: G.init_generator(jax.random.key(0), model)))
     tr = bench_train(cfg, args.text_len, args.motion_len, args.steps, args.warmup)
     t_all = args.text_len + 1 + args.motion_len
     flops = G.train_flops(model, args.batch, args.text_len, args.motion_len)
-    peak = args.peak_tflops * 1e12 if args.peak_tflops else (H100_BF16_PEAK if jax.default_backend() == "gpu" else None)
+    peak = peak_flops(args.peak_tflops)
     mfu = flops / tr["step_s"] / (peak * tr["devices"]) if peak else None
     params = tr.pop("state")["params"]
     lat, lat_compile = bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats)
@@ -159,8 +177,9 @@ def main(argv=None) -> None:
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"])
     p.add_argument("--attention", default="auto", choices=["auto", "xla", "cudnn"],
                    help="training attention; auto = cudnn on GPU in bf16, else xla")
-    p.add_argument("--remat", default="dots", choices=["none", "dots", "full"],
-                   help="dots: keep matmul outputs, recompute the rest (fastest measured at 343M)")
+    p.add_argument("--remat", default="dots", choices=["none", "dots", "dots_attn", "full"],
+                   help="dots: keep matmul outputs, recompute the rest (fastest measured at 343M); "
+                        "dots_attn: also keep the cuDNN attention forward")
     p.add_argument("--fsdp", action="store_true")
     p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak (default: 989 on GPU)")
     p.add_argument("--no-record", action="store_true", help="print only, do not write results/")

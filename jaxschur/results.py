@@ -55,9 +55,11 @@ def invocation() -> str:
     return " ".join([prog, *sys.argv[1:]])
 
 
-def run_header(preset: str, command: str | None = None) -> dict:
+def run_header(preset: str, command: str | None = None, device: str | None = None) -> dict:
+    """device: default `device_name()`; pass it from a process that measured on it when this one
+    must not initialise jax (a parent that leaves the accelerator to its subprocesses)."""
     return {
-        "device": device_name(),
+        "device": device or device_name(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "git_commit": git_commit(),
         "versions": versions(),

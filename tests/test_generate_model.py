@@ -210,6 +210,28 @@ def test_sampling_stops_and_pads():
     np.testing.assert_array_equal(toks, again)
 
 
+
+@pytest.mark.parametrize("temperature", [0.0, 1.0])
+def test_tokens_per_iter_and_fixed_trip_count_give_the_same_tokens(temperature):
+    params = _params()
+    states, mask = _text()
+    base = S.SampleConfig(max_len=11, min_len=1, temperature=temperature)  # 11 = 3 * 4 - 1: a tail step
+    # END's head column = 1.05 x the column of row 0's first greedy token, so rows end at different steps
+    first = int(S.generate_tokens(params, MU, states, mask, key=0, sample_cfg=base)[0][0, 0])
+    w = params["head"]["w"]
+    params = dict(params, head={"w": w.at[:, MU.end_id].set(1.05 * w[:, first])})
+    lengths = []
+    for seed in (0, 1):
+        ref_toks, ref_lens = S.generate_tokens(params, MU, states, mask, key=seed, sample_cfg=base)
+        lengths.append(ref_lens)
+        for k, early_exit in ((3, True), (3, False), (1, False)):
+            sc = dataclasses.replace(base, tokens_per_iter=k, early_exit=early_exit)
+            toks, lens = S.generate_tokens(params, MU, states, mask, key=seed, sample_cfg=sc)
+            np.testing.assert_array_equal(lens, ref_lens, err_msg=f"k={k} early_exit={early_exit}")
+            np.testing.assert_array_equal(toks, ref_toks, err_msg=f"k={k} early_exit={early_exit}")
+    lengths = np.concatenate(lengths)
+    assert (lengths < 11).any() and len(set(lengths.tolist())) > 1, lengths  # the per-row END logic was exercised
+
 def test_long_horizon_parts_are_concatenated():
     params = _params()
     parts = [_text(seed=i) for i in range(3)]
@@ -252,6 +274,7 @@ def test_bfloat16_and_remat_paths():
     # rematerialisation changes memory, not values
     loss = lambda p, c: jnp.mean(G.apply(p, c, states, mask, tokens) ** 2)  # noqa: E731
     g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, MU)
-    g_full = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, remat="full"))
-    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_full), strict=True):
-        np.testing.assert_allclose(a, b, atol=1e-6)
+    for remat in ("full", "dots_attn"):  # dots_attn == dots under XLA attention (no cuDNN call to save)
+        g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, remat=remat))
+        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-6)

@@ -7,6 +7,14 @@ once (`transformer.prefill`), then a `lax.while_loop` appends one token per row 
 not bound by Python dispatch. Row b's next token at step t uses the key fold_in(key, t) (categorical
 over the batch), so results depend on the key, not on how many rows finished early.
 
+Loop shape (`SampleConfig.tokens_per_iter` k, `early_exit`; outputs are identical for every setting):
+on GPU each while_loop iteration ends with its stop test copied to the host, which waits for the
+device, so the next iteration's kernels are launched only after the previous ones ran. k > 1 unrolls
+k decode steps per iteration (the stop test every k tokens; steps past max_len in the last iteration
+are computed and thrown away, steps after every row ended emit PAD). early_exit=False runs a fixed
+ceil(max_len / k) iterations with no stop test at all (a loop of known trip count, which XLA runs
+without the per-iteration host copy), at the cost of decoding to max_len even when every row ended.
+
 Classifier-free guidance (Ho & Salimans 2022, as T2M-GPT / ScaMo apply it to logits): the batch is
 doubled, the second half with every text slot masked (only START remains, the "null prefix" the
 model was trained on 10% of the time), and logits = uncond + scale * (cond - uncond); both halves are
@@ -49,6 +57,8 @@ class SampleConfig:
     top_p: float = 1.0         # 1 -> off
     cfg_scale: float = 1.0     # classifier-free guidance; 1 -> conditional only
     window: int = 32           # long horizon: context = the last `window` tokens so far (0: parts independent)
+    tokens_per_iter: int = 1   # decode steps unrolled per while_loop iteration (stop test every k tokens)
+    early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -97,25 +107,42 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         cond, uncond = lg[:b], lg[b:]
         return uncond + cfg_scale * (cond - uncond)
 
-    def cond_fn(carry):
-        t, _, _, done, _, _ = carry
-        return (t < sc.max_len) & ~jnp.all(done)
+    k = sc.tokens_per_iter
+    if k < 1:
+        raise ValueError(f"tokens_per_iter must be >= 1, got {k}")
+    n_iter = -(-sc.max_len // k)
+    cols = n_iter * k  # out gets the unrolled tail's columns too, sliced off at the end
 
-    def body(carry):
+    def token(carry):
         t, lg, cache, done, out, lengths = carry
         tok = _choose(jax.random.fold_in(key, t), filter_logits(guide(lg), sc, t, cfg), sc)  # (B,)
         is_end = (tok == cfg.end_id) & ~done
+        if cols > sc.max_len:  # steps past max_len (the last iteration's tail) must not end a row
+            is_end = is_end & (t < sc.max_len)
         lengths = jnp.where(is_end, t, lengths)
         tok = jnp.where(done | is_end, cfg.pad_id, tok)
         done = done | is_end
         out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
         feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
-        lg, cache = decode_step(params, cfg, cache, feed)
+        lg, cache = decode_step(params, cfg, cache, feed)  # past the cache end: clamped writes, results unused
         return t + 1, lg, cache, done, out, lengths
 
+    def body(carry):
+        for _ in range(k):
+            carry = token(carry)
+        return carry
+
+    def cond_fn(carry):
+        t, _, _, done, _, _ = carry
+        return (t < sc.max_len) & ~jnp.all(done)
+
     init = (jnp.zeros((), jnp.int32), logits, cache, jnp.zeros((b,), jnp.bool_),
-            jnp.full((b, sc.max_len), cfg.pad_id, jnp.int32), jnp.full((b,), sc.max_len, jnp.int32))
-    _, _, _, _, out, lengths = jax.lax.while_loop(cond_fn, body, init)
+            jnp.full((b, cols), cfg.pad_id, jnp.int32), jnp.full((b,), sc.max_len, jnp.int32))
+    if sc.early_exit:
+        carry = jax.lax.while_loop(cond_fn, body, init)
+    else:
+        carry = jax.lax.fori_loop(0, n_iter, lambda i, c: body(c), init)
+    out, lengths = carry[4][:, :sc.max_len], carry[5]
     return out, lengths
 
 

@@ -34,7 +34,9 @@ at the default 1000 codes: 28.5M, 86.8M, 311M, 735M, 1.36B; "mu" (2/4/64, F 256)
 Precision and kernels: params stay float32; matmuls run in `compute_dtype(cfg)` ("auto": bfloat16 on
 GPU, float32 elsewhere); norms, softmax, logits and losses are float32. Training attention is
 `jax.nn.dot_product_attention` with the boolean mask ("auto": cuDNN's fused kernel on GPU in bf16);
-sampling uses its XLA path. cfg.remat "dots" (save matmul outputs only) was the fastest at 343M.
+sampling uses its XLA path. cfg.remat "dots" (save matmul outputs only) was the fastest at 343M;
+"dots_attn" also saves the cuDNN attention forward's outputs (its output and softmax statistics,
+(B, S, H, K) + (B, H, S)), so the backward pass does not re-run the flash-attention forward.
 
 Shapes: text_states (B, S, d_text), text_mask (B, S) bool, tokens (B, T) int32, lengths (B,) int32;
 logits (B, T + 1, V) float32 (row j predicts motion token j, or END at j == length).
@@ -70,7 +72,7 @@ class GeneratorConfig:
     rope_base: float = 10000.0
     compute_dtype: str = "auto"   # "auto" (bfloat16 on GPU, else float32) | "float32" | "bfloat16"
     attention_impl: str = "auto"  # training attention (`jax.nn.dot_product_attention`): "auto" | "xla" | "cudnn"
-    remat: str = "none"           # rematerialise the layer body: "none" | "dots" (keep matmuls) | "full"
+    remat: str = "none"           # rematerialise the layer body: "none" | "dots" (keep matmuls) | "dots_attn" | "full"
 
     @property
     def vocab(self) -> int:
@@ -201,14 +203,26 @@ def _head(cfg: GeneratorConfig, params: Params, h):
     return jnp.einsum("...d,dv->...v", h, params["head"]["w"], preferred_element_type=jnp.float32)
 
 
+def _dots_and_fused_attention_saveable(prim, *args, **params) -> bool:
+    """Remat policy: matmuls without batch dims (as "dots") and the fused attention forward's outputs.
+    The cuDNN forward is a custom_vjp whose forward rule binds `dot_product_attention_fwd_wrapper`;
+    saving its outputs (attention output, softmax statistics) keeps the backward from re-running it.
+    Matched by name, since the primitive is private to jax; with XLA attention this equals "dots"."""
+    if prim.name.startswith("dot_product_attention_fwd"):
+        return True
+    return jax.checkpoint_policies.dots_with_no_batch_dims_saveable(prim, *args, **params)
+
+
 def _remat(cfg: GeneratorConfig, fn):
     if cfg.remat == "none":
         return fn
     if cfg.remat == "dots":
         return jax.checkpoint(fn, prevent_cse=False, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)
+    if cfg.remat == "dots_attn":
+        return jax.checkpoint(fn, prevent_cse=False, policy=_dots_and_fused_attention_saveable)
     if cfg.remat == "full":
         return jax.checkpoint(fn, prevent_cse=False)
-    raise ValueError(f"remat must be 'none', 'dots' or 'full', got {cfg.remat!r}")
+    raise ValueError(f"remat must be 'none', 'dots', 'dots_attn' or 'full', got {cfg.remat!r}")
 
 
 def embed_sequence(params: Params, cfg: GeneratorConfig, text_states, text_mask, tokens, token_valid):
