@@ -12,7 +12,8 @@ cd "$(dirname "$0")/../.."
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/site:$PWD JAXSCHUR_G1_DIR=/tmp/g1/unitree_g1
 STORE=runs/gpu/synth5h
 RUN=runs/gpu/tracker
-collect() { [ -n "${OUT:-}" ] && mkdir -p "$OUT/results" && cp -r results/*.json "$OUT/results/" 2>/dev/null; true; }
+STAMP=$(mktemp); touch "$STAMP"  # only results written by this call come back ($OUT holds 8 files)
+collect() { [ -n "${OUT:-}" ] && mkdir -p "$OUT/results" && find results -name '*.json' -newer "$STAMP" -exec cp {} "$OUT/results/" \; ; true; }
 while [ $# -gt 0 ]; do
   step=$1; shift
   echo "=== $step $(date +%T)"
@@ -37,10 +38,13 @@ while [ $# -gt 0 ]; do
       timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 | tail -30
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" assets/tracker
       ;;
+    bench-retarget)
+      timeout 150 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
+      ;;
     bench)
       timeout 150 python3 -m experiments.bench_tokenizer
       timeout 200 python3 -m experiments.bench_generator
-      timeout 120 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --window 64 --mink-frames 0 --preset gpu-clips32768-lanes32768
+      timeout 150 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
       timeout 200 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
       ;;
     *) echo "unknown step $step"; exit 2;;
