@@ -5,6 +5,7 @@
 #   bash experiments/gpu/session.sh tracker SECONDS  one PPO chunk (h100 preset) of at most SECONDS
 #   bash experiments/gpu/session.sh tracker-eval     export the policy, held-out evaluation, curation
 #   bash experiments/gpu/session.sh bench            tokenizer / generator / retarget / curation benchmarks
+#   bash experiments/gpu/session.sh bench-curate | bench-retarget   one benchmark (bench_curate needs ~5-7 min)
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
 # Anything written under results/ is copied to $OUT (when set) after each step.
 set -u
@@ -34,9 +35,12 @@ while [ $# -gt 0 ]; do
       ;;
     tracker-eval)
       python3 -m jaxschur tracker export --run $RUN --out assets/tracker
-      timeout 120 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
+      timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
       timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 | tail -30
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" assets/tracker
+      ;;
+    bench-curate)
+      timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
       ;;
     bench-retarget)
       timeout 150 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
@@ -45,7 +49,7 @@ while [ $# -gt 0 ]; do
       timeout 150 python3 -m experiments.bench_tokenizer
       timeout 200 python3 -m experiments.bench_generator
       timeout 150 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
-      timeout 200 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
+      timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
       ;;
     *) echo "unknown step $step"; exit 2;;
   esac
