@@ -316,6 +316,33 @@ def _fake_motion_fields(T: int) -> dict:
             "keypoint_pos": np.ones((T, 17, 3)), "keypoint_quat": kq}  # fmt: skip
 
 
+def test_drop_stream_replaces_a_derived_stream(tmp_path):
+    # re-curating with another policy must not keep the old policy's clips in the curated stream
+    from jaxschur.dataset import robot_spec
+
+    d = tmp_path / "ds"
+    build(d, fake_source(6), shard_frames=200)
+    spec = StreamSpec("curated", robot_spec().fields, robot_spec().fps)
+    with DatasetStore.open(d, write=True) as store:
+        ids = [r.id for r in store.clips()]
+        store.add_stream(spec, ((i, _fake_motion_fields(store.record(i).num_frames)) for i in ids[:4]), shard_frames=100)
+        old_files = sorted(p.name for p in (d / "shards").glob("curated-*"))
+        assert old_files
+        with pytest.raises(ValueError):
+            store.drop_stream("robot")
+        assert store.drop_stream("curated") == 4
+        assert store.drop_stream("curated") == 0  # already gone
+        assert not any(store.record(i).has("curated") for i in ids) and "curated" not in store.streams
+        assert not list((d / "shards").glob("curated-*"))
+        moved = _fake_motion_fields(store.record(ids[5]).num_frames)
+        moved["root_pos"] = moved["root_pos"] + [1.0, 0, 0]
+        assert store.add_stream(spec, [(ids[5], moved)]) == 1  # the new policy keeps another clip
+    store = DatasetStore.open(d)  # the drop is committed: a reopened store agrees
+    assert [i for i in ids if store.record(i).has("curated")] == [ids[5]]
+    np.testing.assert_allclose(store.load_stream(ids[5], "curated")["root_pos"], moved["root_pos"])
+    assert store.info()["streams"]["curated"]["clips"] == 1
+
+
 def test_robot_stream_update_and_export(tmp_path):
     d = tmp_path / "ds"
     build(d, fake_source(6), shard_frames=200)

@@ -196,10 +196,14 @@ class ClipRecord:
 
 
 def _merge(base: dict, patch: dict) -> dict:
-    """Recursive dict merge: a patch's dict values update nested dicts, other values replace."""
+    """Recursive dict merge: a patch's dict values update nested dicts, None removes the key, other
+    values replace."""
     out = dict(base)
     for k, v in patch.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        if v is None:
+            out.pop(k, None)
+        else:
+            out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -634,6 +638,26 @@ class DatasetStore:
                 flush()
         flush()
         return added
+
+    def drop_stream(self, name: str) -> int:
+        """Remove a derived stream (e.g. `curated`, before curating again with another policy): the
+        stream and every clip's pointer to it go in one commit, then its shard files are deleted.
+        The human and robot streams are the dataset itself and cannot be dropped. Returns the number
+        of clips that had the stream."""
+        self._need_write()
+        if name in ("human", "robot"):
+            raise ValueError(f"stream {name!r} cannot be dropped (only derived streams such as 'curated')")
+        if name not in self.manifest["streams"]:
+            return 0
+        m = self._manifest_copy()
+        shards = [sh["name"] for sh in m["streams"].pop(name)["shards"]]
+        ids = [r.id for r in self._records.values() if r.has(name)]
+        self._commit(m, [{"id": i, "update": {"streams": {name: None}}} for i in ids], [])
+        for sh in shards:  # nothing refers to them any more
+            self._mmaps.pop(sh, None)
+            for suffix in (".npy", ".index.json"):
+                (self.root / SHARDS / f"{sh}{suffix}").unlink(missing_ok=True)
+        return len(ids)
 
     def add_robot(self, items: Iterable[tuple[str, object]], shard_frames: int = DEFAULT_SHARD_FRAMES) -> int:
         """`add_stream` for retargeted robot motions: items are (clip_id, robot Motion); every motion

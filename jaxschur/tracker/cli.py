@@ -130,6 +130,7 @@ def run_curate(args) -> int:
             if main:
                 updates, kept = store_updates(res)
                 store.update_clips(updates)
+                store.drop_stream("curated")  # a stream from an earlier policy (or a killed run) is replaced whole
                 spec = robot_spec(store.streams["robot"].fps)
                 spec = type(spec)("curated", spec.fields, spec.fps)
                 fields = [f for f, _ in spec.fields]
