@@ -18,3 +18,16 @@ def spinning_qpos(T: int, turns: float = 1.5) -> np.ndarray:
     q[:, ls] = -1.0 * np.sin(6 * np.pi * t)
     q[:, lk] = 0.6 * (1 - np.cos(4 * np.pi * t))
     return q.astype(np.float32)
+
+
+def video_frames(path) -> list[np.ndarray]:
+    """Every frame of a video file as float32 (H, W, 3) BGR arrays, read with OpenCV."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            return frames
+        frames.append(f.astype(np.float32))

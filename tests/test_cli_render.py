@@ -1,5 +1,4 @@
 """The command line end to end: help, motion import/info, render, and the demo's scripted motion."""
-import cv2
 import numpy as np
 import pytest
 
@@ -9,7 +8,7 @@ from jaxschur.render import render_motion
 from jaxschur.robot import constants as C
 from jaxschur.robot.keypoints import KEYPOINT_NAMES
 from jaxschur.robot.motion import Motion, keypoints_for, load_motion
-from tests.helpers import spinning_qpos
+from tests.helpers import spinning_qpos, video_frames
 
 
 def test_help_lists_subcommands(capsys):
@@ -40,14 +39,6 @@ def test_bad_file_gives_error_exit(tmp_path, capsys):
     assert "missing key" in capsys.readouterr().err
 
 
-def _frames(path):
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            return frames
-        frames.append(f)
 
 
 @pytest.mark.parametrize("backend", ["stick", "auto"])
@@ -56,7 +47,7 @@ def test_render_writes_playable_mp4(tmp_path, backend):
     out = tmp_path / "clip.mp4"
     used = render_motion(m, out, width=160, height=120, backend=backend)
     assert used in ("mujoco", "stick")
-    frames = _frames(out)
+    frames = video_frames(out)
     assert len(frames) == 8 and frames[0].shape == (120, 160, 3)
     assert np.std(frames[0]) > 5  # something was drawn
     assert [p.name for p in tmp_path.iterdir()] == ["clip.mp4"]  # no temp files left

@@ -3,7 +3,6 @@ frame count from the longer duration and the output fps, width of two panels, ea
 exactly while its clip does (so the clips are on one clock), atomic writes and one-line errors."""
 import itertools
 
-import cv2
 import numpy as np
 import pytest
 
@@ -11,7 +10,7 @@ from jaxschur import cli
 from jaxschur.human import skeleton as S
 from jaxschur.render import side_by_side
 from jaxschur.robot.motion import Motion, save_motion
-from tests.helpers import spinning_qpos
+from tests.helpers import spinning_qpos, video_frames
 from tests.test_dataset_store import fake_source, standing_joints
 
 W, H = 128, 128  # one panel
@@ -31,14 +30,6 @@ def waving_joints(T: int) -> np.ndarray:
     return joints.astype(np.float32)
 
 
-def _frames(path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            return frames
-        frames.append(f.astype(np.float32))
 
 
 def _change(frames, cols: slice) -> np.ndarray:
@@ -59,7 +50,7 @@ def test_panels_on_one_clock(tmp_path, robot, moving):
     human = S.HumanClip(joints, fps=10.0)
     out = tmp_path / "sbs.mp4"
     assert side_by_side(human, robot, out, fps=20.0, size=(W, H), backend="stick") == "stick"
-    frames = _frames(out)
+    frames = video_frames(out)
     assert len(frames) == 30  # 1.5 s (the longer clip) at 20 fps
     assert frames[0].shape == (H, 2 * W, 3)
     assert [p.name for p in tmp_path.iterdir()] == ["sbs.mp4"]  # no temp file left
@@ -85,7 +76,7 @@ def test_cli_human_file_via_loader(tmp_path, robot):
     argv = ["render", str(tmp_path / "m.npz"), "--human", str(tmp_path / "hml" / "new_joints" / "000001.npy"),
             "--format", "humanml3d", "--backend", "stick", "--width", str(W), "--height", str(H), "--out", str(out)]  # fmt: skip
     assert cli.main(argv) == 0
-    frames = _frames(out)
+    frames = video_frames(out)
     assert len(frames) == 59 and frames[0].shape == (H, 2 * W, 3)  # the loader's 59 frames at 30 fps (1.97 s)
     assert _change(frames, slice(0, W - 2)).min() > 20
 
@@ -113,11 +104,11 @@ def test_cli_store_clip(tmp_path, capsys):
     size = ["--backend", "stick", "--width", str(W), "--height", str(H)]
     out = tmp_path / "clip.mp4"
     assert cli.main(["render", "--store", str(d), "--clip", "fake-00000", *size, "--out", str(out)]) == 0
-    frames = _frames(out)
+    frames = video_frames(out)
     assert len(frames) == rec.num_frames and frames[0].shape == (H, 2 * W, 3)  # side by side by default
     assert "side by side" in capsys.readouterr().out
     assert cli.main(["render", "--store", str(d), "--clip", "fake-00000", "--no-side-by-side", *size, "--out", str(out)]) == 0
-    assert _frames(out)[0].shape == (H, W, 3)
+    assert video_frames(out)[0].shape == (H, W, 3)
     capsys.readouterr()
     assert cli.main(["render", "--store", str(d), "--clip", "nope", "--out", str(out)]) == 1
     assert "no clip 'nope'" in capsys.readouterr().err

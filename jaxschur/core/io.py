@@ -76,3 +76,23 @@ def read_npz(path, what: str, fix: str) -> dict:
         raise
     except Exception as e:  # zipfile.BadZipFile, EOFError, npy format errors, pickled objects
         raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}: {' '.join(str(e).split())}); {fix}") from e
+
+
+class MemmapCache(dict):
+    """Read-only `.npy` memory maps by key, at most `limit` open (each holds a file descriptor), the
+    least recently used dropped first. `load(key, path)` maps the file on the first use of `key`."""
+
+    def __init__(self, limit: int = 256):
+        super().__init__()
+        self.limit = limit
+
+    def load(self, key, path):
+        import numpy as np
+
+        arr = self.pop(key, None)  # re-inserted below: dicts keep insertion order, so this is the LRU
+        if arr is None:
+            arr = np.load(path, mmap_mode="r")
+        self[key] = arr
+        while len(self) > self.limit:
+            del self[next(iter(self))]
+        return arr

@@ -36,13 +36,13 @@ import io
 import itertools
 import json
 import os
-from collections import Counter, OrderedDict
+from collections import Counter
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from jaxschur.core.io import atomic_write
+from jaxschur.core.io import MemmapCache, atomic_write
 from jaxschur.human import skeleton as S
 
 SCHEMA_VERSION = 1
@@ -289,7 +289,7 @@ class DatasetStore:
         self.manifest = manifest
         self.writable = write
         self._lock_fd = lock_fd
-        self._mmaps: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._mmaps = MemmapCache(_MAX_OPEN_SHARDS)
         self._records: dict[str, ClipRecord] = {}
         for d in _read_log(root / CLIPS, manifest["clips_bytes"]):
             try:
@@ -398,15 +398,7 @@ class DatasetStore:
         return out
 
     def _shard(self, name: str) -> np.ndarray:
-        arr = self._mmaps.get(name)
-        if arr is None:
-            arr = np.load(self.root / SHARDS / f"{name}.npy", mmap_mode="r")
-            self._mmaps[name] = arr
-            if len(self._mmaps) > _MAX_OPEN_SHARDS:
-                self._mmaps.popitem(last=False)
-        else:
-            self._mmaps.move_to_end(name)
-        return arr
+        return self._mmaps.load(name, self.root / SHARDS / f"{name}.npy")
 
     def load_frames(self, clip_id: str, stream: str = "human") -> np.ndarray:
         """(T, D) read-only float32 view into the memory-mapped shard."""

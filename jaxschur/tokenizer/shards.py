@@ -36,13 +36,12 @@ import hashlib
 import json
 import logging
 import os
-from collections import OrderedDict
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from jaxschur.core.io import atomic_write, atomic_write_text
+from jaxschur.core.io import MemmapCache, atomic_write, atomic_write_text
 from jaxschur.robot.representation import FULL, Normalizer
 
 log = logging.getLogger(__name__)
@@ -95,7 +94,7 @@ class FrameShards:
         self.offsets = np.asarray(index["offsets"], np.int64)  # (C + 1,)
         self.clip_ids = tuple(str(i) for i in index["clip_ids"])
         self._names = [s["name"] for s in index["shards"]]
-        self._mmaps: OrderedDict[int, np.memmap] = OrderedDict()
+        self._mmaps = MemmapCache(_MAX_OPEN_SHARDS)
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -110,15 +109,7 @@ class FrameShards:
         return tuple(self._mmaps)
 
     def _shard(self, k: int) -> np.memmap:
-        arr = self._mmaps.get(k)
-        if arr is None:
-            arr = np.load(self.folder / f"{self._names[k]}.npy", mmap_mode="r")
-            self._mmaps[k] = arr
-            if len(self._mmaps) > _MAX_OPEN_SHARDS:
-                self._mmaps.popitem(last=False)
-        else:
-            self._mmaps.move_to_end(k)
-        return arr
+        return self._mmaps.load(k, self.folder / f"{self._names[k]}.npy")
 
     def take(self, idx) -> np.ndarray:
         """Rows at global frame indices idx (any shape, int) -> (*idx.shape, E) float32 (a copy)."""
