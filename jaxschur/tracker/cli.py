@@ -58,10 +58,15 @@ def run_tracker(args) -> int:
             cfg = T.get_config(args.preset)
             over = {k: v for k, v in (("chunk_seconds", args.chunk_seconds), ("total_steps", args.total_steps)) if v is not None}
             cfg = dataclasses.replace(cfg, **over)
+            from jaxschur.core import parallel
+
+            # under jax.distributed every process trains (docs/multihost.md); process 0 alone writes
             out = T.train_from_store(args.data, cfg, args.out, chunks=args.chunks or None)
-            print(json.dumps({k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}))
-            if args.export:
-                print(f"wrote {T.export_policy(args.out, args.export)}")
+            if parallel.is_main():
+                print(json.dumps({k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}))
+                if args.export:
+                    print(f"wrote {T.export_policy(args.out, args.export)}")
+            parallel.barrier("tracker train: exported")  # no process ends before process 0 wrote
             return 0
         if args.trk_cmd == "export":
             return _export(args, T)

@@ -16,6 +16,14 @@ every env restarts from a fresh reset. Resume is therefore not bit-exact, unlike
 
 Domain randomisation draws one model per env slot from `seed` alone (not the chunk), so every
 chunk traces the same program and later chunks hit JAX's persistent compilation cache.
+
+Several JAX processes (jax.distributed, docs/multihost.md): `ppo.train` splits `num_envs` over
+local devices x processes and pmeans the gradients over all of them; it calls `policy_params_fn`
+and `progress_fn` after an epoch on process 0 only. So process 0 alone saves checkpoints (the
+others read the latest one of the shared `out_dir` when a call starts), and the time budget, a
+per-process clock, is process 0's decision broadcast to all: the stop after an epoch is taken at
+the start of the next one, the one point of ppo's loop that every process passes (a hook on brax's
+`_strip_weak_type`), so that no process enters an epoch's collectives alone.
 """
 
 from __future__ import annotations
@@ -275,6 +283,8 @@ def make_env(cfg: TrackerConfig, clips: ReferenceClips) -> TrackingEnv:
 
 def _wrap_fn(cfg: TrackerConfig, n_devices: int):
     """wrap_env_fn for ppo.train: the real-reset wrappers, domain randomisation from cfg.seed alone.
+    `n_devices` is ppo's device count, local devices x processes (its envs per device are
+    num_envs // that); every process draws the same per-device models.
 
     ppo.train wraps its training env first and its evaluation env second; the evaluation env gets
     the nominal model (no per-env models: its batch differs)."""
@@ -293,14 +303,55 @@ def _wrap_fn(cfg: TrackerConfig, n_devices: int):
     return wrap
 
 
+def _from_main(value):
+    """Process 0's `value` (a number or bool) on every process: a collective, so every process calls it
+    at the same point. The value itself on one process."""
+    if jax.process_count() == 1:
+        return value
+    from jax.experimental import multihost_utils
+
+    out = multihost_utils.broadcast_one_to_all(np.asarray(value, np.int32))  # bools and step counts < 2**31
+    return type(value)(np.asarray(out).item())
+
+
+@contextlib.contextmanager
+def _before_epoch(fn):
+    """Call fn(training_state) on every process at the start of each of ppo.train's training epochs.
+
+    brax 0.14.2 gives no such callback (`policy_params_fn` runs on process 0 only); its epoch begins
+    with `_strip_weak_type((training_state, env_state))` on every process, so that call is wrapped
+    (its other call, on the epoch's result, is a 3-tuple)."""
+    from brax.training.agents.ppo import train as ppo
+
+    real = getattr(ppo, "_strip_weak_type", None)
+    if real is None:
+        raise RuntimeError("brax's ppo.train has no _strip_weak_type: multi-process tracker training needs "
+                           "another per-epoch hook for this brax version")  # fmt: skip
+
+    def strip(tree):
+        if isinstance(tree, tuple) and len(tree) == 2:
+            fn(tree[0])
+        return real(tree)
+
+    ppo._strip_weak_type = strip
+    try:
+        yield
+    finally:
+        ppo._strip_weak_type = real
+
+
 def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: int | None = 1,
           log_fn: Callable[[int, dict], None] | None = None, data: dict | None = None) -> dict:  # fmt: skip
     """Run up to `chunks` chunks (None: until total_steps or the time budget) from the latest
     checkpoint in out_dir. Returns {"env_steps", "chunks_run", "seconds", "history", "checkpoint",
-    "ppo_env_steps_per_s"}; history is a list of {"step", metric: value} from Brax's training metrics
+    "ppo_env_steps_per_s", "params"}; params are the final (normaliser, policy, value); history is a list of {"step", metric: value} from Brax's training metrics
     (episode/sum_reward, episode/reward_per_step, episode/length, episode/reward/<term>, ...).
-    `data` (what the pool is: store, split, clip count) is written into every checkpoint."""
+    `data` (what the pool is: store, split, clip count) is written into every checkpoint.
+    Under jax.distributed every process calls it alike (see the module docstring); history is
+    process 0's, and only process 0 writes."""
     from brax.training.agents.ppo import train as ppo
+
+    from jaxschur.core import parallel
 
     _ensure_device_put_replicated()
     os.makedirs(out_dir, exist_ok=True)
@@ -310,9 +361,11 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     t0 = _clock()
     env = make_env(cfg, clips)
     obs_size, action_size = observation_size(cfg.env), env.action_size
-    n_dev = min(jax.local_device_count(), cfg.ppo.max_devices or jax.local_device_count())
-    if cfg.ppo.num_envs % n_dev:
-        raise ValueError(f"num_envs {cfg.ppo.num_envs} must be divisible by the {n_dev} devices")
+    n_dev = min(jax.local_device_count(), cfg.ppo.max_devices or jax.local_device_count())  # per process
+    n_proc, main = jax.process_count(), jax.process_index() == 0
+    if cfg.ppo.num_envs % (n_dev * n_proc):
+        raise ValueError(f"num_envs {cfg.ppo.num_envs} must be divisible by the {n_dev * n_proc} devices "
+                         f"({n_dev} per process x {n_proc} processes)")  # fmt: skip
 
     ckpt = latest_checkpoint(out_dir)
     if ckpt is not None:
@@ -324,10 +377,11 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     chunks_run, last_ckpt, train_seconds, trained, n_hist = 0, ckpt, 0.0, 0, len(history)
 
     while env_steps < cfg.total_steps and (chunks is None or chunks_run < chunks):
-        if _clock() - t0 > cfg.chunk_seconds:
+        if _from_main(bool(_clock() - t0 > cfg.chunk_seconds)):  # process 0's clock decides for all
             break
         steps = int(min(cfg.chunk_steps, cfg.total_steps - env_steps))
-        start, state = env_steps, {"params": params, "epoch_t": _clock(), "epoch_s": 0.0, "steps": 0}
+        start, state = env_steps, {"params": params, "epoch_t": _clock(), "epoch_s": 0.0, "steps": 0, "stop": False,
+                                   "epochs_begun": 0}  # fmt: skip
         t_chunk, timed_out, spent_before = _clock(), False, seconds_before + train_seconds
 
         def progress(step, metrics, start=start):
@@ -350,18 +404,32 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             state["params"], state["steps"], state["epochs"] = p, int(step), state.get("epochs", 0) + 1
             nonlocal last_ckpt
             spent = spent_before + (now - t_chunk)
-            last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data)
+            if main:  # with several processes this runs on process 0 only (ppo.train), as it should
+                last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data)
             # the next epoch is expected to take as long as the last one (the first one also compiled)
             expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
             if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
-                raise _ChunkTimeUp
+                if n_proc == 1:
+                    raise _ChunkTimeUp
+                state["stop"] = True  # taken by every process at the next epoch's start (before_epoch)
+
+        def before_epoch(ts, state=state):
+            # every process, before each epoch: after the first, process 0's stop decision for all;
+            # a stopping process takes params and steps from ppo's state, the same on every process
+            state["epochs_begun"] += 1
+            if state["epochs_begun"] == 1 or not _from_main(bool(state["stop"])):
+                return
+            state["params"] = ppo._unpmap((ts.normalizer_params, ts.params.policy, ts.params.value))
+            state["steps"] = int(ppo._unpmap(ts.env_steps))
+            raise _ChunkTimeUp
 
         p = cfg.ppo
+        hook = _before_epoch(before_epoch) if n_proc > 1 else contextlib.nullcontext()
         try:
-            with allow_rank_promotion(), _legacy_pmap():
+            with allow_rank_promotion(), _legacy_pmap(), hook:
                 _, params_out, _ = ppo.train(
                     environment=env, num_timesteps=steps, max_devices_per_host=n_dev, wrap_env=True,
-                    wrap_env_fn=_wrap_fn(cfg, n_dev), num_envs=p.num_envs, episode_length=p.episode_length,
+                    wrap_env_fn=_wrap_fn(cfg, n_dev * n_proc), num_envs=p.num_envs, episode_length=p.episode_length,
                     learning_rate=p.learning_rate, entropy_cost=p.entropy_cost, discounting=p.discounting,
                     unroll_length=p.unroll_length, batch_size=p.batch_size, num_minibatches=p.num_minibatches,
                     num_updates_per_batch=p.num_updates_per_batch, normalize_observations=cfg.network.normalize_observations,
@@ -374,20 +442,25 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                     training_metrics_steps=max(1, steps // (4 * cfg.epochs_per_chunk)),
                     progress_fn=progress, policy_params_fn=on_params, restore_params=params,
                 )  # fmt: skip
+            state["steps"] = _from_main(state["steps"])  # only process 0 saw the epochs end (on_params)
         except _ChunkTimeUp:
             params_out, timed_out = state["params"], True
+        if not main and state["steps"]:
+            last_ckpt = step_dir(out_dir, start + state["steps"])  # process 0 saved it
         train_seconds += _clock() - t_chunk
         params, env_steps, chunk = params_out, start + state["steps"], chunk + 1
         trained += state["steps"]
         chunks_run += 1
         if timed_out:  # no time for another chunk (each one starts with a compile)
             break
+    parallel.barrier("tracker train: checkpoints saved")  # on return, every process sees process 0's files
     sps = steady_env_steps_per_s(history[n_hist:])
     return {
         "env_steps": env_steps, "chunks_run": chunks_run, "seconds": _clock() - t0,
         "train_seconds": seconds_before + train_seconds,  # all chunks so far (tracker.json's train_seconds)
         "ppo_env_steps_per_s": sps if sps is not None else trained / max(train_seconds, 1e-9),
         "history": history, "checkpoint": last_ckpt, "done": env_steps >= cfg.total_steps,
+        "params": params,  # (normaliser, policy, value), the same on every process
     }  # fmt: skip
 
 
