@@ -194,3 +194,103 @@ def test_host_batch_indexing():
     np.testing.assert_array_equal(hb[1:4, 2], full[1:4, 2])
     x = parallel.global_array(hb, jax.sharding.NamedSharding(make_mesh(), jax.sharding.PartitionSpec("data")))
     np.testing.assert_array_equal(np.asarray(x), full)
+
+
+@pytest.fixture(scope="module")
+def text_cache(store_dir):
+    from jaxschur.text import build_text_cache
+    from tests.test_text_encoder import _HashEncoder
+
+    with DatasetStore.open(store_dir) as store:
+        return build_text_cache(store, _HashEncoder(), store_dir.parent / "pairs-text.safetensors")
+
+
+def _robot_clips(store_dir, split, stream, cache=None):
+    from jaxschur.evaluate.data import RobotClips
+
+    with DatasetStore.open(store_dir) as store:
+        return RobotClips.from_store(store, split, stream=stream, cache_dir=cache)
+
+
+def test_evaluator_pairs_stream(store_dir, memory, text_cache, tmp_path, small_shards):
+    from jaxschur.evaluate.data import PairSampler
+    from jaxschur.robot.representation import FULL
+
+    mem, st = _robot_clips(store_dir, "train", False), _robot_clips(store_dir, "train", True, tmp_path)
+    assert st.streaming and not mem.streaming and st.frames.layout == "raw" and st.frames.num_shards >= 3
+    assert st.frames.shape == mem.frames.shape and st.clip_ids == mem.clip_ids
+    np.testing.assert_array_equal(st.offsets, mem.offsets)
+    np.testing.assert_array_equal(np.asarray(st.frames), mem.frames)
+    packed = _streamed(store_dir, tmp_path)  # the packed frames' folder is another one, beside it
+    assert packed.frames.folder != st.frames.folder and packed.frames.key != st.frames.key
+    make = lambda clips: PairSampler(clips, memory[0].normalizer, FULL, text_cache, batch=6, max_len=32, seed=2)
+    a, b = make(mem), make(st)
+    assert a.text_len == b.text_len and a.skipped == b.skipped
+    for step in (0, 4):
+        x, y = a.batch_at(step), b.batch_at(step)
+        for k in x:
+            assert x[k].dtype == y[k].dtype, k
+            np.testing.assert_array_equal(x[k], y[k])
+
+
+def test_mdm_batches_stream(store_dir, memory, text_cache, tmp_path, small_shards):
+    from jaxschur.baselines import mdm
+
+    cfg = mdm.train_config("mu", batch=4)
+    with DatasetStore.open(store_dir) as store:
+        mem = mdm._samplers(store, cfg, text_cache, memory[0].normalizer, stream=False)
+        st = mdm._samplers(store, cfg, text_cache, memory[0].normalizer, stream=True)
+    assert st[0].clips.streaming and st[1].clips.streaming and not mem[0].clips.streaming
+    assert st[0].window == mem[0].window and st[0].fields == mem[0].fields
+    for step in (0, 3):
+        x, y = mem[0].batch_at(step), st[0].batch_at(step)
+        for k in x:
+            assert x[k].dtype == y[k].dtype, k
+            np.testing.assert_array_equal(x[k], y[k])
+    for x, y in zip(mem[1].fixed_batches(2), st[1].fixed_batches(2)):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    lazy = st[0].lazy_batch_at(1)
+    assert isinstance(lazy["raw"], parallel.HostBatch)
+    placed = {k: np.asarray(shard_batch(v, make_mesh())) for k, v in lazy.items()}
+    for k, v in mem[0].batch_at(1).items():
+        np.testing.assert_array_equal(placed[k], v)
+
+
+def test_chunked_test_evaluation_equals_all_at_once(store_dir, memory, tmp_path, small_shards):
+    import dataclasses
+
+    from jaxschur.tokenizer import metrics as M
+    from jaxschur.tokenizer.conv import PRESETS, num_codes
+    from jaxschur.tokenizer.run import evaluate_split, reconstruct_windows
+    from jaxschur.tokenizer.train import TrainConfig, init_state
+
+    cfg = dataclasses.replace(PRESETS["mu"], in_dim=memory[1].layout.dim)
+    state = init_state(TrainConfig(steps=1, batch=4, window=16, model=cfg))
+    p, q = state["params"], state["qstate"]
+    test = memory[0]  # the train split: more windows than the tiny test split
+    windows, _ = eval_windows(test, 16)
+    assert windows.shape[0] > 8  # several chunks of 4, the last one partial
+    recon, idx = reconstruct_windows(cfg, p, q, windows, 4)
+    want = M.evaluate_reconstruction(windows, recon, test.normalizer, test.layout)  # every window at once
+    n = num_codes(cfg)
+    want.update(usage=M.usage(idx, n), perplexity=M.perplexity(idx, n), codebook=n, windows=int(windows.shape[0]),
+                frames=int(windows.shape[0] * 16))  # fmt: skip
+    streamed = _streamed(store_dir, tmp_path)
+    for fs, chunk in ((test, 4), (test, 7), (streamed, 4), (test, 1 << 20)):
+        got = evaluate_split(cfg, p, q, fs, 16, batch=4, chunk=chunk)
+        assert got.keys() == want.keys()
+        for k in ("usage", "perplexity", "codebook", "windows", "frames"):
+            assert got[k] == want[k], k
+        for k in ("mpjpe", "mpkpe", "l1"):
+            np.testing.assert_allclose(got[k], want[k], rtol=1e-6, err_msg=k)
+
+
+def test_sentence_embeddings_in_chunks(text_cache):
+    from jaxschur.evaluate.data import sentence_embeddings
+
+    states = np.asarray(text_cache.states, np.float32)  # every word state at once: the reference
+    mean = np.add.reduceat(states, text_cache.offsets[:-1], axis=0) / np.maximum(text_cache.lengths, 1)[:, None]
+    want = (mean / np.maximum(np.linalg.norm(mean, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
+    for chunk in (1, 3, 1 << 14):
+        np.testing.assert_array_equal(sentence_embeddings(text_cache, chunk), want)

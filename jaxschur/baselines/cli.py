@@ -7,6 +7,7 @@ Register it with `baselines_cli.add_parser(sub)` in jaxschur/cli.py; heavy impor
 """
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -24,6 +25,8 @@ def add_parser(sub) -> None:
     t.add_argument("--lr", type=float, default=None)
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="any MDMTrainConfig field, e.g. max_frames=120 model.n_layers=4")  # fmt: skip
+    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
     t.set_defaults(func=run_train)
 
     g = msub.add_parser("generate", help="text -> MDM sample (DDIM, classifier-free guidance) -> G1 motion file")
@@ -51,7 +54,7 @@ def run_train(args) -> int:
         m = cfg.model
         print(f"mdm: {args.preset}, {m.n_layers} layers x {m.d_model} wide, {m.n_heads} heads; {cfg.steps} steps of "
               f"batch {cfg.batch}, windows of {cfg.max_frames} frames")  # fmt: skip
-        summary = mdm.train_from_store(args.data, cfg, args.out)
+        summary = mdm.train_from_store(args.data, cfg, args.out, stream=args.stream_data)
     except (ValueError, FileNotFoundError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

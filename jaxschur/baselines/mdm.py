@@ -42,7 +42,9 @@ Departures from MDM, and why:
     are random crops of at most max_frames frames, each canonicalised on its own (first frame at the
     origin facing +x, as `evaluate.data.RobotClips.windows`, but on the device inside the jitted step:
     `prepare_frames`), shorter clips padded and masked. At the store's 30 fps, so the default window
-    of 196 frames (MDM's HumanML3D maximum, 9.8 s at 20 fps) is 6.5 s.
+    of 196 frames (MDM's HumanML3D maximum, 9.8 s at 20 fps) is 6.5 s. A split too big for memory
+    streams its robot rows from the store's frame cache (`train_from_store(stream=...)`,
+    `evaluate.data.RobotClips.from_store`); the batches are the same.
   * Optimiser: the repo's AdamW with warmup then cosine (`core.optim`); the "paper" preset holds the
     rate constant after a 1000-step warmup (final_lr_frac 1.0) and does not clip, like MDM.
 
@@ -459,22 +461,41 @@ class MotionTextSampler:
     def __len__(self) -> int:
         return int(self.items.size)
 
-    def _take(self, clip: np.ndarray, start: np.ndarray, cap: np.ndarray) -> dict[str, np.ndarray]:
+    def _rows(self, clip: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(global robot-stream rows (B, W) of each window, mask (B, W))."""
         W = self.window
         take = np.minimum(self.clips.lengths[clip] - start, W)  # (B,)
         first = self.clips.offsets[clip] + start  # (B,)
         rows = first[:, None] + np.minimum(np.arange(W)[None, :], take[:, None] - 1)  # (B, W)
-        return {"raw": np.asarray(self.clips.frames[rows], np.float32), "mask": np.arange(W)[None, :] < take[:, None],
-                "text": self.text_emb[cap]}  # fmt: skip
+        return rows, np.arange(W)[None, :] < take[:, None]
 
-    def batch_at(self, step: int) -> dict[str, np.ndarray]:
-        """{"raw" (B, W, R) robot-stream rows, "mask" (B, W) bool, "text" (B, d_text)} of training step `step`."""
+    def _take(self, clip: np.ndarray, start: np.ndarray, cap: np.ndarray) -> dict[str, np.ndarray]:
+        rows, mask = self._rows(clip, start)
+        return {"raw": np.asarray(self.clips.frames[rows], np.float32), "mask": mask, "text": self.text_emb[cap]}
+
+    def _draw(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(clip (B,), start (B,), caption row (B,)) of training step `step`."""
         rng = np.random.default_rng([self.seed, int(step)])
         n, B, W = self.items.size, self.batch, self.window
         clip = self.items[rng.choice(n, size=B, replace=n < B)]  # (B,)
         start = rng.integers(0, np.maximum(self.clips.lengths[clip] - W, 0) + 1)  # (B,)
         cap = np.array([self.rows[c][rng.integers(self.rows[c].size)] for c in clip], np.int64)  # (B,)
-        return self._take(clip, start, cap)
+        return clip, start, cap
+
+    def batch_at(self, step: int) -> dict[str, np.ndarray]:
+        """{"raw" (B, W, R) robot-stream rows, "mask" (B, W) bool, "text" (B, d_text)} of training step `step`."""
+        return self._take(*self._draw(step))
+
+    def lazy_batch_at(self, step: int) -> dict:
+        """`batch_at(step)` with "raw" a `core.parallel.HostBatch`: each process gathers only its own
+        devices' windows (a streaming set reads only those rows from disk); the same values."""
+        from jaxschur.core import parallel
+
+        clip, start, cap = self._draw(step)
+        rows, mask = self._rows(clip, start)
+        raw = parallel.HostBatch(rows.shape + (self.clips.spec.dim,), np.float32,
+                                 lambda r: np.asarray(self.clips.frames[rows[r]], np.float32))  # fmt: skip
+        return {"raw": raw, "mask": mask, "text": self.text_emb[cap]}
 
     def fixed_batches(self, n_batches: int) -> list[dict[str, np.ndarray]]:
         """Evaluation batches: the captioned clips in order from frame 0 with their first caption, in
@@ -601,7 +622,7 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
     step_fn = jit_train_step(cfg, sampler.fields, as_layout(cfg.layout))
     t0, last_saved = time.perf_counter(), start
     for step in range(start, cfg.steps):
-        batch = jax.tree.map(lambda x: shard_batch(x, mesh), sampler.batch_at(step))
+        batch = {k: shard_batch(x, mesh) for k, x in sampler.lazy_batch_at(step).items()}
         state, metrics = step_fn(state, batch, jax.random.fold_in(k_train, step), stats)
         done = step + 1
         if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
@@ -618,18 +639,19 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
     return state
 
 
-def _samplers(store, cfg: MDMTrainConfig, cache, normalizer):
-    """(train sampler, test sampler or None) over the store's captioned robot clips."""
+def _samplers(store, cfg: MDMTrainConfig, cache, normalizer, stream: bool | None = None):
+    """(train sampler, test sampler or None) over the store's captioned robot clips; stream: as
+    `evaluate.data.RobotClips.from_store` (None: on-disk shards when a split is too big for memory)."""
     from jaxschur.evaluate.data import RobotClips, sentence_embeddings
 
     emb = sentence_embeddings(cache)  # (N_rows, d_text)
-    train_clips = RobotClips.from_store(store, "train")
+    train_clips = RobotClips.from_store(store, "train", stream=stream)
     train_rows = [cache.rows(c) for c in train_clips.clip_ids]
     longest = max((int(n) for n, r in zip(train_clips.lengths, train_rows) if r), default=1)
     window = min(cfg.max_frames, longest)  # no window wider than every clip: no compute on padding alone
     train_s = MotionTextSampler(train_clips, emb, train_rows, normalizer, batch=cfg.batch, window=window, seed=cfg.seed)
     try:
-        test_clips = RobotClips.from_store(store, "test")
+        test_clips = RobotClips.from_store(store, "test", stream=stream)
         test_s = MotionTextSampler(test_clips, emb, [cache.rows(c) for c in test_clips.clip_ids], normalizer,
                                    batch=cfg.batch, window=window, seed=cfg.seed)  # fmt: skip
     except ValueError:  # no test clip, or none with a caption
@@ -638,9 +660,11 @@ def _samplers(store, cfg: MDMTrainConfig, cache, normalizer):
 
 
 def train_from_store(store_dir, cfg: MDMTrainConfig, out_dir, *, resume: bool = True, text_encoder=None, mesh=None,
-                     log_fn: Callable[[int, dict], None] | None = None) -> dict:  # fmt: skip
+                     log_fn: Callable[[int, dict], None] | None = None, stream: bool | None = None) -> dict:  # fmt: skip
     """Train MDM on a store's captioned robot clips (train split; the test split is evaluated) into the run
     directory `out_dir` (module docstring), resuming from its latest checkpoint. Logs to RUN/log.jsonl.
+    stream: read the robot rows from the store's on-disk frame cache (None: when a split is too big for
+    memory; `evaluate.data.RobotClips.from_store`); the batches, and so the run, are the same either way.
 
     Returns {"run", "step", "loss" (last logged), "eval_loss" (final, if a test split), "train_clips",
     "train_captions", "window", "params"}.
@@ -670,13 +694,13 @@ def train_from_store(store_dir, cfg: MDMTrainConfig, out_dir, *, resume: bool = 
         if (out / RUN_FILE).exists() and (out / NORMALIZER_FILE).exists():  # resuming: its own statistics
             normalizer = Normalizer.load(out / NORMALIZER_FILE)
         else:
-            normalizer = FrameSet.from_store(store, "train", layout=layout).normalizer
+            normalizer = FrameSet.from_store(store, "train", layout=layout, stream=stream).normalizer
         data = {"store": str(Path(store.root).resolve()), "fps": float(store.fps), "dataset_key": key,
                 "text_encoder": {"name": enc.name, "max_len": int(enc.max_len), "fingerprint": enc.fingerprint,
                                  "dtype": cache.dtype}}  # fmt: skip
         write_run_file(out, cfg, layout, data, normalizer)
         normalizer = Normalizer.load(out / NORMALIZER_FILE)  # float32 as saved, resumed or not
-        train_s, test_s = _samplers(store, cfg, cache, normalizer)
+        train_s, test_s = _samplers(store, cfg, cache, normalizer, stream)
     if train_s.skipped:
         log.warning("%d train clips have no caption; skipped", train_s.skipped)
     last: dict = {}

@@ -62,6 +62,8 @@ def add_parser(sub) -> None:
     t.add_argument("--ckpt-every", type=int, default=None)
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=128")
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has checkpoints")
+    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="train: read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
 
 
 def run(args) -> int:
@@ -252,7 +254,8 @@ def _train(args) -> int:
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, text_dim=enc.dim))
     print(f"evaluator: size {args.size}, latent {cfg.model.latent}, {cfg.steps} steps of batch {cfg.batch}, "
           f"max_len {cfg.model.max_len} frames, text encoder {enc.name}")  # fmt: skip
-    ev = T.train(cfg, args.data, args.out, resume=not args.no_resume, text_encoder=enc, preset=args.preset)
+    ev = T.train(cfg, args.data, args.out, resume=not args.no_resume, text_encoder=enc, preset=args.preset,
+                 stream=args.stream_data)
     with DatasetStore.open(args.data) as store:
         if not any(r.captions for r in store.clips(split="test", stream="robot")):
             print(f"wrote {args.out} (no captioned robot clip in the test split to score)")

@@ -12,6 +12,9 @@ of its clip's captions at random, and `neg_mask` marks the negatives TMR filters
 captions' sentence embeddings are near-identical ((cos + 1) / 2 > threshold), or the same clip.
 Sentence embeddings are MiniLM's own (the mean of a caption's word states, as `minilm.mean_pool`),
 read from the text cache, where TMR uses a separate MPNet.
+A split too big for memory streams (issue #11): `RobotClips.from_store(stream=...)` keeps the robot
+stream's rows in `tokenizer.shards`' frame cache (layout "raw") and a batch gathers only its windows'
+rows, so batches are the in-memory ones exactly.
 """
 from __future__ import annotations
 
@@ -98,18 +101,28 @@ class RobotClips:
     Windows are packed from these rather than cut from whole-clip frames: re-canonicalising packed
     frames cannot reproduce the roll/yaw split of keypoints near pitch +-90 degrees (gimbal lock),
     while canonicalising the window's own quaternions is exactly what packing that motion gives.
+    frames is a numpy array, or (streaming) a lazy `tokenizer.shards.FrameShards` of the same rows.
     """
 
-    frames: np.ndarray  # (F, D) the store's robot stream rows
+    frames: np.ndarray  # (F, D) the store's robot stream rows, or shards.FrameShards
     offsets: np.ndarray  # (C + 1,)
     clip_ids: tuple[str, ...]
     spec: object  # jaxschur.dataset.store.StreamSpec of the robot stream
 
     @classmethod
-    def from_store(cls, store, split: str) -> RobotClips:
+    def from_store(cls, store, split: str, stream: bool | None = None, cache_dir=None) -> RobotClips:
+        """stream: None reads the rows from `tokenizer.shards`' frame cache (in `cache_dir`, default
+        `<store>/frame_cache`) when they would exceed `shards.memory_budget()`; True / False force it."""
+        from jaxschur.tokenizer import shards as SH
+
         records = store.clips(split=split, stream="robot")
         if not records:
             raise ValueError(f"{store.root}: no clips with a robot stream in split {split!r}")
+        spec = store.streams["robot"]
+        rows = sum(r.streams["robot"]["stop"] - r.streams["robot"]["start"] for r in records)
+        if SH.want_stream(stream, 4 * spec.dim * rows):
+            fs = SH.build_frame_shards(store, split, None, SH.raw_layout(store), cache_dir=cache_dir)
+            return cls(fs, fs.offsets, fs.clip_ids, spec)
         parts = [np.asarray(store.load_frames(r.id, "robot"), np.float32) for r in records]
         offsets = np.concatenate([[0], np.cumsum([p.shape[0] for p in parts])]).astype(np.int64)
         return cls(np.concatenate(parts), offsets, tuple(r.id for r in records), store.streams["robot"])
@@ -130,6 +143,11 @@ class RobotClips:
         return len(self.clip_ids)
 
     @property
+    def streaming(self) -> bool:
+        """Whether the rows are read from on-disk shards (`from_store(stream=...)`)."""
+        return not isinstance(self.frames, np.ndarray)
+
+    @property
     def lengths(self) -> np.ndarray:
         return np.diff(self.offsets)
 
@@ -144,19 +162,29 @@ class RobotClips:
         first = self.offsets[clip] + start  # (B,) global row of each window's first frame
         rows = first[:, None] + np.minimum(np.arange(max_len)[None, :], take[:, None] - 1)  # (B, L)
         b = clip.size
-        raw = self.frames[rows.reshape(-1)]  # (B * L, D)
+        raw = np.asarray(self.frames[rows.reshape(-1)], np.float32)  # (B * L, D)
         parts = {k: v.reshape((b, max_len) + v.shape[1:]) for k, v in self.spec.unpack(raw).items()}  # (B, L, ...)
         frames = _windows_fn(layout)(parts["root_pos"], parts["root_quat"], parts["dof_pos"], parts["keypoint_pos"],
                                      parts["keypoint_quat"])  # fmt: skip
         return np.asarray(frames, np.float32), np.arange(max_len)[None, :] < take[:, None]
 
 
-def sentence_embeddings(cache) -> np.ndarray:
-    """(N_rows, D) float32 unit vectors: the mean of each cached caption's word states (MiniLM's pooling)."""
-    states = np.asarray(cache.states, np.float32)  # (N_tokens, D)
-    lengths = np.maximum(cache.lengths, 1)
-    sums = np.add.reduceat(states, cache.offsets[:-1], axis=0) if len(cache) else np.zeros((0, cache.dim), np.float32)
-    mean = sums / lengths[:, None]
+def sentence_embeddings(cache, chunk: int = 1 << 14) -> np.ndarray:
+    """(N_rows, D) float32 unit vectors: the mean of each cached caption's word states (MiniLM's pooling).
+
+    Read `chunk` captions at a time from the memory-mapped cache, never all its word states at once (a
+    caption's sum does not depend on the others, so the values are the whole-array ones); a caption
+    without word states gets the zero vector."""
+    lengths = np.asarray(cache.lengths, np.int64)
+    sums = np.zeros((len(lengths), cache.dim), np.float32)  # (N_rows, D)
+    for i in range(0, len(lengths), chunk):
+        j = min(i + chunk, len(lengths))
+        a, b = int(cache.offsets[i]), int(cache.offsets[j])
+        full = np.flatnonzero(lengths[i:j] > 0)  # reduceat needs non-empty segments
+        if full.size:
+            states = np.asarray(cache.states[a:b], np.float32)  # (n_tokens, D)
+            sums[i + full] = np.add.reduceat(states, cache.offsets[i + full] - a, axis=0)
+    mean = sums / np.maximum(lengths, 1)[:, None]
     return (mean / np.maximum(np.linalg.norm(mean, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
 
 

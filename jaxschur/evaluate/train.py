@@ -220,12 +220,15 @@ def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
 
 
 def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder=None, preset: str | None = None,
-          mesh=None, log_fn: Callable[[int, dict], None] | None = None, val_split: str = "val") -> Evaluator:  # fmt: skip
+          mesh=None, log_fn: Callable[[int, dict], None] | None = None, val_split: str = "val",
+          stream: bool | None = None) -> Evaluator:  # fmt: skip
     """Train on `store`'s train split (a DatasetStore or its folder) to cfg.steps; returns the Evaluator.
 
     Writes the run directory (module docstring), validates every eval_every steps on `val_split`
     (the test split if val has no captioned robot clip), logs to log.jsonl. preset: the dataset's
-    name in results files (default the store folder's name).
+    name in results files (default the store folder's name). stream: read the splits' frames from the
+    store's on-disk frame cache (`RobotClips.from_store`, `FrameSet.from_store`; None: when a split is
+    too big for memory); the batches, and so the run, are the same either way.
     """
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.data import PairSampler, RobotClips
@@ -241,13 +244,13 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
         if enc.dim != cfg.model.text_dim:
             raise ValueError(f"model.text_dim={cfg.model.text_dim} but the text encoder {enc.name} is {enc.dim} wide")
         cache = build_text_cache(store, enc)
-        train_fs = FrameSet.from_store(store, "train", layout=cfg.layout)  # whole clips: the normaliser
+        train_fs = FrameSet.from_store(store, "train", layout=cfg.layout, stream=stream)  # whole clips: the normaliser
         normalizer, layout, n_train = train_fs.normalizer, train_fs.layout, train_fs.num_clips
         del train_fs
         val_fs = None
         for split in dict.fromkeys((val_split, "test")):
             if any(r.captions for r in store.clips(split=split, stream="robot")):
-                val_fs = FrameSet.from_store(store, split, layout=layout, normalizer=normalizer)
+                val_fs = FrameSet.from_store(store, split, layout=layout, normalizer=normalizer, stream=stream)
                 break
         dataset = {"fingerprint": dataset_fingerprint(store), "text_key": cache.dataset_key,
                    "store": str(Path(store.root).resolve()), "preset": preset or Path(store.root).resolve().name,
@@ -255,7 +258,7 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
         text_meta = {"name": enc.name, "max_len": int(enc.max_len), "fingerprint": enc.fingerprint, "dtype": cache.dtype}
         meta = {"layout": layout.name, "dataset": dataset, "text_encoder": text_meta}
         write_run_file(out_dir, cfg, meta, normalizer)
-        sampler = PairSampler(RobotClips.from_store(store, "train"), normalizer, layout, cache, batch=cfg.batch,
+        sampler = PairSampler(RobotClips.from_store(store, "train", stream=stream), normalizer, layout, cache, batch=cfg.batch,
                               max_len=cfg.model.max_len, seed=cfg.seed, neg_threshold=cfg.neg_threshold)  # fmt: skip
         score = make_scorer(cfg, cache, val_fs, normalizer, cfg.eval_repeats) if val_fs is not None else None
     finally:

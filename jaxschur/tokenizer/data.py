@@ -288,6 +288,12 @@ def eval_windows(frameset: FrameSet, window: int = 64, max_windows: int | None =
 
     Returns windows (M, window, E) normalised float32 and their clip ids (M,) str.
     """
+    first, ids = eval_window_starts(frameset, window, max_windows)
+    return eval_windows_at(frameset, first, window), ids
+
+
+def eval_window_starts(frameset: FrameSet, window: int = 64, max_windows: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`eval_windows`' windows as global first frames (M,) int64 and clip ids (M,) str, nothing gathered."""
     firsts, ids = [], []
     for c, L in enumerate(frameset.lengths):
         n = int(L) // window
@@ -296,5 +302,9 @@ def eval_windows(frameset: FrameSet, window: int = 64, max_windows: int | None =
     first = np.concatenate(firsts) if firsts else np.zeros(0, np.int64)
     if max_windows is not None:
         first, ids = first[:max_windows], ids[:max_windows]
-    windows = frameset.normalized_rows(first[:, None] + np.arange(window)[None, :])  # (M, window, E)
-    return windows.astype(np.float32), np.array(ids, dtype=str)
+    return first, np.array(ids, dtype=str)
+
+
+def eval_windows_at(frameset: FrameSet, first: np.ndarray, window: int = 64) -> np.ndarray:
+    """Normalised windows (n, window, E) float32 starting at global frames first (n,)."""
+    return frameset.normalized_rows(first[:, None] + np.arange(window)[None, :]).astype(np.float32)  # (n, window, E)

@@ -29,7 +29,7 @@ from jaxschur.core.io import atomic_write_text
 from jaxschur.robot.representation import FrameLayout, Normalizer, unpack
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer import metrics as M
-from jaxschur.tokenizer.data import FrameSet, as_layout, eval_windows, motion_frames
+from jaxschur.tokenizer.data import FrameSet, as_layout, eval_window_starts, eval_windows_at, motion_frames
 
 log = logging.getLogger(__name__)
 
@@ -180,22 +180,41 @@ def reconstruct_windows(cfg, params, qstate, windows, batch: int = 64) -> tuple[
     return np.concatenate(recons), np.concatenate(idx)
 
 
+EVAL_WINDOWS = 2048  # windows `evaluate_split` holds in RAM at once (72 MB of 64-frame 137-d windows)
+
+
 def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, batch: int = 64,
-                   max_windows: int | None = None) -> dict:
+                   max_windows: int | None = None, chunk: int = EVAL_WINDOWS) -> dict:
     """Paper Sec. V-B metrics over the split's non-overlapping windows.
 
+    The windows are gathered, reconstructed and scored `chunk` at a time (rounded down to a multiple
+    of `batch`, so the reconstruction batches are the all-at-once ones), so a split bigger than memory
+    is scored too: MPJPE / MPKPE are means of the same per-frame errors, the code statistics count the
+    same indices, and L1 is summed in float64 (equal to `metrics.l1` of all windows up to rounding).
     Returns {"mpjpe", "mpkpe" (m), "l1", "usage" (share of the real code count), "perplexity",
     "windows", "frames"}.
     """
-    windows, _ = eval_windows(frameset, window, max_windows)
-    if windows.shape[0] == 0:
+    first, _ = eval_window_starts(frameset, window, max_windows)
+    if first.size == 0:
         raise ValueError(f"split {frameset.split!r} has no clip of at least {window} frames")
-    recon, indices = reconstruct_windows(cfg, params, qstate, windows, batch)
-    out = M.evaluate_reconstruction(windows, recon, frameset.normalizer, frameset.layout)
+    step = max(batch, int(chunk) // batch * batch)
+    joint, key, indices, abs_sum = [], [], [], 0.0
+    for a in range(0, first.size, step):
+        windows = eval_windows_at(frameset, first[a : a + step], window)  # (n, T, E)
+        recon, idx = reconstruct_windows(cfg, params, qstate, windows, batch)
+        n, T, E = windows.shape
+        o, r = (np.asarray(frameset.normalizer.denormalize(x.reshape(n * T, E)), np.float32) for x in (windows, recon))  # (n T, E)
+        j, k = M.per_frame_errors(o, r, frameset.layout)  # (n T,) each
+        joint.append(j)
+        key.append(k)
+        indices.append(idx)
+        abs_sum += float(np.abs(windows - np.asarray(recon, np.float32)).sum(dtype=np.float64))
+    N = int(first.size)
+    indices = np.concatenate(indices)
     n = conv.num_codes(cfg)
-    out.update(usage=M.usage(indices, n), perplexity=M.perplexity(indices, n), codebook=n,
-               windows=int(windows.shape[0]), frames=int(windows.shape[0] * window))
-    return out
+    return {"mpjpe": float(np.concatenate(joint).mean()), "mpkpe": float(np.concatenate(key).mean()),
+            "l1": abs_sum / (N * window * frameset.layout.dim), "usage": M.usage(indices, n),
+            "perplexity": M.perplexity(indices, n), "codebook": n, "windows": N, "frames": N * window}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ training

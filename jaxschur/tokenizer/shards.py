@@ -7,8 +7,10 @@ gathers only its windows' rows, so the OS pages in what is sampled. One folder p
 
     <split>[-f<fraction>]-<layout>-<key[:16]>/
       frames-NNNNN.npy   (R, E) float32 canonicalised, packed, *un-normalised* frames (`motion_frames`)
-                         of the split's clips concatenated in store order; shard k holds the global
-                         rows [k R, (k + 1) R) (the last one fewer), so a clip may span two shards
+                         of the split's clips concatenated in store order (layout "raw": the robot
+                         stream's rows as stored, which `evaluate.data.RobotClips` windows for the
+                         evaluator and MDM); shard k holds the global rows [k R, (k + 1) R) (the
+                         last one fewer), so a clip may span two shards
       index.json         format, key, layout, rows per shard, shard names and byte sizes, clip ids
                          and (C + 1) frame offsets: written after every shard, it is the commit
       normalizer.npz     mean/std fit on these frames (`fit_normalizer`, train split), made once
@@ -31,6 +33,7 @@ build resumes. Folders of older versions are left alone (a running job may still
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -55,6 +58,20 @@ SHARD_ROWS = 1 << 18  # 262144 frames = 2.4 h at 30 fps, 143 MB of 137-d frames
 STREAM_ENV = "JAXSCHUR_STREAM_BYTES"  # overrides memory_budget()
 _MAX_OPEN_SHARDS = 256  # each memory map holds a file descriptor (the store's limit too)
 _FIT_ROWS = 1 << 16  # rows per chunk of the normaliser fit (float64: 72 MB at E = 137)
+
+
+@dataclasses.dataclass(frozen=True)
+class RawLayout:
+    """The layout key of the robot stream's own rows (`DatasetStore.load_frames(id, "robot")`, D columns),
+    cached as they are: the evaluator and MDM canonicalise and pack each training window themselves."""
+
+    dim: int
+    name: str = "raw"
+
+
+def raw_layout(store) -> RawLayout:
+    """The `RawLayout` of an open store's robot stream."""
+    return RawLayout(store.streams["robot"].dim)
 
 
 # ----------------------------------------------------------------------------- when to stream
@@ -269,7 +286,10 @@ def _build(store, records, layout, key: str, folder: Path, shard_rows: int) -> N
     def frames_of(c: int) -> np.ndarray:
         if c not in memo:
             memo.clear()
-            f = motion_frames(store.load_robot(records[c].id), layout)  # (T_c, E)
+            if isinstance(layout, RawLayout):
+                f = np.asarray(store.load_frames(records[c].id, "robot"), np.float32)  # (T_c, D)
+            else:
+                f = motion_frames(store.load_robot(records[c].id), layout)  # (T_c, E)
             assert f.shape == (lengths[c], E), (records[c].id, f.shape, lengths[c])
             memo[c] = f
         return memo[c]
@@ -300,13 +320,14 @@ def build_frame_shards(store, split: str = "train", fraction: float | None = Non
                        cache_dir=None, shard_rows: int | None = None) -> FrameShards:  # fmt: skip
     """The split's robot clips as `FrameShards`, built (or resumed) unless this version is on disk.
 
-    store: an open `DatasetStore`; cache_dir defaults to `<store>/frame_cache`; shard_rows to
+    store: an open `DatasetStore`; layout: a frame layout, or `raw_layout(store)` for the robot
+    stream's rows; cache_dir defaults to `<store>/frame_cache`; shard_rows to
     SHARD_ROWS (a new size only applies to a new build). Every process of a job
     may call this: one builds under the folder's lock, the others wait and open the result.
     """
     from jaxschur.tokenizer.data import as_layout
 
-    layout = as_layout(layout)
+    layout = layout if isinstance(layout, RawLayout) else as_layout(layout)
     records = store.clips(split=split, fraction=fraction, stream="robot")
     if not records:
         raise ValueError(f"{store.root}: no clips with a robot stream in split {split!r} (fraction {fraction})")
