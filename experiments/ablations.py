@@ -53,6 +53,14 @@ def _key(config: dict) -> str:
     return hashlib.sha1(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+def _stream_state(store: str, stream: str) -> dict | None:
+    """The store manifest's entry for `stream` (its shards and running sums): changes whenever the
+    stream is written again."""
+    from jaxschur.dataset.store import DatasetStore
+
+    return DatasetStore.open(store).manifest["streams"].get(stream)
+
+
 def _fraction(spec: dict, setting: str) -> float | None:
     return spec["fraction"] if VIEWS[setting][1] == "fraction" else None
 
@@ -111,7 +119,10 @@ def train_generator(spec: dict, setting: str, store: str, out_root: Path) -> Pat
     tcfg = G.TrainConfig(steps=steps, batch=int(g["batch"]), log_every=max(steps // 10, 1), eval_every=max(steps // 2, 1),
                          ckpt_every=max(steps // 4, 1), optim=optim, model=model)  # fmt: skip
     stream = VIEWS[setting][2]
-    key = _key({"cfg": to_dict(tcfg), "tokenizer": str(tok_run), "fraction": fraction, "stream": stream})
+    ident = {"cfg": to_dict(tcfg), "tokenizer": str(tok_run), "fraction": fraction, "stream": stream}
+    if stream != "robot":  # a derived stream (curated) is rewritten whole by each `curate`: key its state too
+        ident["stream_state"] = _stream_state(store, stream)
+    key = _key(ident)
     run = out_root / f"gen-{setting}-{key}"
     done = run / "metrics.json"
     if not done.exists():

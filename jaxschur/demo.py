@@ -4,7 +4,8 @@ Grows with the pipeline (issue #11). Today: (1) the standing pose and a short sc
 (squat, arm wave, a half turn; feet kept on the floor with FK), written in our motion format with
 keypoints checked against FK, and rendered; (2) a small synthetic human dataset built into a store;
 (3) its clips retargeted to the G1 in one batched IK call, stored as the robot stream, one rendered
-and shown beside its human source; (4) a "mu" FSQ tokenizer and (5) a "mu" generator trained on it
+beside its human source (mp4 and stills), then curated by the committed tracker (`assets/tracker`,
+MJX on the CPU) into the store's `curated` stream; (4) a "mu" FSQ tokenizer and (5) a "mu" generator trained on it
 for a few hundred CPU steps (through the same CLI verbs a user runs); (6) three prompts generated,
 written as motion files and rendered. The tiny models only show the path end to end: their motion
 is not good, and the README says how to train real ones.
@@ -81,7 +82,7 @@ def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: flo
 def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
     from jaxschur.dataset.build import build
     from jaxschur.dataset.store import DatasetStore
-    from jaxschur.render import before_after, render_motion
+    from jaxschur.render import before_after, side_by_side
     from jaxschur.retarget.pipeline import RetargetConfig, retarget_store
 
     data = out_dir / "data"
@@ -95,9 +96,13 @@ def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
     rec = store.clips(stream="robot")[0]
     human, motion = store.load_human(rec.id), store.load_robot(rec.id)
     video, figure = out_dir / "retargeted.mp4", out_dir / "retargeted.png"
-    render_motion(motion, video, backend=backend)
+    side_by_side(human, motion, video, backend=backend)
     before_after(human, motion, figure, backend=backend)
-    print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video}, {figure}")
+    print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video} (human | G1), {figure}")
+    t = time.time()
+    policy = Path(__file__).resolve().parents[1] / "assets" / "tracker"
+    _run_cli(["curate", str(data), "--policy", str(policy), "--no-record"])
+    print(f"  curated   clips the tracker replays to the end -> the store's 'curated' stream  [{time.time() - t:.1f} s]")
     return {"retargeted": video, "figure": figure}
 
 
