@@ -120,18 +120,7 @@ def _stick_frames(motion: Motion, width: int, height: int):
 
 def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, backend: str = "auto") -> str:
     """Write `motion` as an mp4 at its own fps. Returns the backend used ("mujoco" or "stick")."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown render backend {backend!r}; choose from {BACKENDS}")
-    frames, used = None, "stick"
-    if backend in ("auto", "mujoco"):
-        try:
-            frames, used = _mujoco_frames(motion, width, height), "mujoco"
-        except Exception as e:  # no GL context: EGL/OSMesa missing, no display
-            if backend == "mujoco":
-                raise RuntimeError(f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
-                                   "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
-    if frames is None:
-        frames = _stick_frames(motion, width, height)
+    frames, used = _robot_frames(motion, width, height, backend, stick=_stick_frames)
     _write_mp4(out, frames, motion.fps, (width, height))
     return used
 
@@ -155,9 +144,10 @@ def _write_mp4(out, frames, fps: float, size: tuple[int, int]) -> None:
     atomic_write(out, write, suffix=".mp4")
 
 
-def _robot_frames(motion: Motion, width: int, height: int, backend: str):
-    """Unlabelled RGB frames (H, W, 3) of every frame of `motion`, by the same backend choice as
-    `render_motion`; returns (frame iterator, renderer used)."""
+def _robot_frames(motion: Motion, width: int, height: int, backend: str, stick=None):
+    """RGB frames (H, W, 3) of every frame of `motion`: MuJoCo offscreen for "auto" where a GL context
+    exists (required for "mujoco"), else `stick(motion, width, height)` (default: unlabelled stick
+    figures). Returns (frame iterator, renderer used)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown render backend {backend!r}; choose from {BACKENDS}")
     if backend in ("auto", "mujoco"):
@@ -167,6 +157,8 @@ def _robot_frames(motion: Motion, width: int, height: int, backend: str):
             if backend == "mujoco":
                 raise RuntimeError(f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
                                    "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
+    if stick is not None:
+        return stick(motion, width, height), "stick"
     from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
     frames = (draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height)

@@ -58,7 +58,7 @@ __all__ = ["CachedText", "TokenSet", "TrainConfig", "generator_loss", "init_stat
 # ------------------------------------------------------------------------------------------ data
 
 
-class CachedText:
+class CachedText(parallel.HostBatch):
     """The (N, S, D) float32 states (part="states") or (N, S) bool mask (part="mask") that
     `cache.batch(rows, pad_to=S)` would give, read from the memory-mapped text cache on indexing.
     S defaults to the padded length of the whole `cache.batch(rows)` (that of its longest row)."""
@@ -71,22 +71,13 @@ class CachedText:
             pad_to = cache.batch([int(longest)])[1].shape[1] if self.rows.size else 1
         self.pad_to = int(pad_to)
         n = self.rows.shape[0]
-        self.shape = (n, self.pad_to, cache.dim) if part == "states" else (n, self.pad_to)
-        self.dtype = np.dtype(np.float32 if part == "states" else bool)
-        self.ndim = len(self.shape)
+        shape = (n, self.pad_to, cache.dim) if part == "states" else (n, self.pad_to)
 
-    def __len__(self) -> int:
-        return self.shape[0]
+        def fetch(idx):  # positions in `rows` -> their states or mask
+            states, mask = cache.batch(self.rows[idx].tolist(), pad_to=self.pad_to)
+            return states if part == "states" else mask
 
-    def __getitem__(self, idx) -> np.ndarray:
-        rows = self.rows[idx]
-        states, mask = self.cache.batch(np.atleast_1d(rows).tolist(), pad_to=self.pad_to)  # (n, S, D), (n, S)
-        out = states if self.part == "states" else mask
-        return out[0] if np.ndim(rows) == 0 else out
-
-    def __array__(self, dtype=None, copy=None):
-        out = self[:]
-        return out if dtype is None else out.astype(dtype)
+        super().__init__(shape, np.float32 if part == "states" else bool, fetch)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -48,7 +48,7 @@ import numpy as np
 
 from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
-from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS, load_keypoints
+from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS, keypoints_from_bodies, load_keypoints
 from jaxschur.robot.kinematics import forward_kinematics, g1_tree
 
 NX = 6 + C.NUM_DOF  # 35 update variables
@@ -125,15 +125,11 @@ def _skew_cols(v):
 def _kinematics(x, frames: tuple[int, ...] = ()):
     """x = (root_pos (3,), root_quat (4,), dof (29,)) -> keypoint positions (N, 3), the x and z axes
     (F, 2, 3) of the keypoints in `frames` (the only keypoint rotations the residual reads), and
-    the world joint axes and anchors (29, 3). As `keypoints_from_bodies`, restricted to what is used."""
+    the world joint axes and anchors (29, 3)."""
     s = _statics()
-    kps = load_keypoints()
     root_pos, root_quat, dof = x
     xpos, xquat = forward_kinematics(g1_tree(), jnp.concatenate([root_pos, root_quat, dof]))
-    dt = xpos.dtype
-    kpos = xpos[kps.body_index] + R.quat_rotate(xquat[kps.body_index], jnp.asarray(kps.pos, dt))
-    f = np.array(frames, int)
-    kquat = R.quat_normalize(R.quat_mul(xquat[kps.body_index[f]], jnp.asarray(kps.quat[f], dt)))
+    kpos, kquat = keypoints_from_bodies(load_keypoints(), xpos, xquat, rot=frames)
     bq = xquat[s["jbody"]]  # (29, 4)
     axes = R.quat_rotate(bq, jnp.asarray(s["jaxis"]))  # (29, 3)
     anchors = xpos[s["jbody"]]

@@ -154,12 +154,14 @@ def load_keypoints(path: str | None = None) -> KeypointSet:
     )
 
 
-def keypoints_from_bodies(kps: KeypointSet, xpos, xquat):
-    """Body poses (nbody, 3), (nbody, 4) -> keypoint positions (N, 3) and rotations (N, 4)."""
+def keypoints_from_bodies(kps: KeypointSet, xpos, xquat, rot=None):
+    """Body poses (nbody, 3), (nbody, 4) -> keypoint positions (N, 3) and rotations (N, 4), or the
+    rotations of the keypoints `rot` (a static index sequence) only, (len(rot), 4)."""
     bpos = xpos[kps.body_index]  # (N, 3)
     bquat = xquat[kps.body_index]  # (N, 4)
     kpos = bpos + R.quat_rotate(bquat, jnp.asarray(kps.pos, xpos.dtype))
-    kquat = R.quat_normalize(R.quat_mul(bquat, jnp.asarray(kps.quat, xquat.dtype)))
+    r = slice(None) if rot is None else np.asarray(rot, int)
+    kquat = R.quat_normalize(R.quat_mul(bquat[r], jnp.asarray(kps.quat[r], xquat.dtype)))
     return kpos, kquat
 
 
