@@ -8,7 +8,10 @@ Expected:  similar keypoint error (ours a few mm, limits never violated), ours >
            2-core CPU (2026-12-13, arrow-structured solve, lanes split over 2 CPU devices): 106K frames/s
            against mink's 902 (117x), 2.30 mm against 2.55 mm; before the arrow solve 13K (17.5x).
 Writes:    results/bench_retarget.json (frames, ours/mink frames/s, mean error, limit violations,
-           plus foot penetration and jerk).
+           plus foot penetration and jerk; phase_s: wall seconds of the timed run's phases, first
+           frames / host packing / windows (transfers included) / unpacking; device_window_s: one
+           window's solve on inputs already on the device, and device_only_frames_per_s = lanes x
+           window / that, the solve's ceiling without host work).
 
 Targets: synthetic human clips (`human/synth.py`, feasible only) through `retarget/calibrate.py`,
 so both solvers see identical keypoint targets. mink: one FrameTask per keypoint (a site at the
@@ -103,6 +106,26 @@ def run_mink(targets: list[dict], max_frames: int, iters: int = 3) -> tuple[list
     return out, frames / (time.perf_counter() - t0), used
 
 
+def device_window_seconds(targets: list[dict], cfg: pipeline.RetargetConfig, repeats: int = 3) -> float:
+    """Median seconds of one `ik.solve_window` call on inputs already on the device (lane i runs
+    clip i's first W frames): the solve alone, without host packing or transfers."""
+    B, W = min(cfg.lanes, len(targets)), cfg.window
+    win = {k: np.stack([t[k][np.minimum(np.arange(W), len(t[k]) - 1)] for t in targets[:B]]) for k in targets[0]}
+    sh = pipeline.lane_sharding(B)
+    q0, _ = pipeline.solve_first(cfg.ik, {k: v[:, 0] for k, v in win.items()}, sharding=sh)
+    put = lambda x: pipeline._put(x, sh)  # noqa: E731
+    args = ({k: put(v) for k, v in win.items()}, put(np.arange(W)[None].repeat(B, 0) == 0), put(np.ones((B, W), bool)),
+            put(np.arange(B, dtype=np.int32)[:, None].repeat(W, 1)), q0)  # fmt: skip
+    times = []
+    for _ in range(repeats + 1):  # the first call compiles (or hits the cache)
+        carry = (q0 + 0, q0 + 0)
+        jax.block_until_ready(carry)
+        t0 = time.perf_counter()
+        jax.block_until_ready(ik.solve_window(cfg.ik, carry, *args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:]))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--clips", type=int, default=64)
@@ -120,13 +143,17 @@ def main(argv=None) -> None:
     pipeline.use_cpu_devices(args.cpu_devices)  # before any computation; no effect on a GPU
     targets = human_targets(args.clips, unique=args.unique_clips)
     cfg = pipeline.RetargetConfig(ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window)
-    ours_fps, _ = pipeline.throughput(targets, cfg)
-    ours_q = [q for q, _ in pipeline.solve_targets(targets, cfg)]
+    phases: dict = {}
+    ours_fps, _, solved = pipeline.throughput(targets, cfg, phases)
+    ours_q = [q for q, _ in solved]
+    win_s = device_window_seconds(targets, cfg)
     frames = sum(len(t["kpos"]) for t in targets)
     run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
     run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window,
                iters=args.iters, w_smooth=args.w_smooth, unique_clips=args.unique_clips or args.clips,
-               lane_devices=len(jax.local_devices()) if pipeline.lane_sharding(min(args.lanes, len(targets))) else 1)  # fmt: skip
+               lane_devices=len(jax.local_devices()) if pipeline.lane_sharding(min(args.lanes, len(targets))) else 1,
+               phase_s={k: round(v, 3) for k, v in phases.items()}, device_window_s=round(win_s, 4),
+               device_only_frames_per_s=round(min(args.lanes, len(targets)) * args.window / win_s))  # fmt: skip
     k = len(targets) if args.metric_clips is None else args.metric_clips
     ours_m = metrics(ours_q[:k], targets[:k])
     try:

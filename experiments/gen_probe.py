@@ -30,7 +30,8 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
                    outputs, so the backward does not re-run flash attention) | full, cuDNN attention
                    ("auto" = cuDNN on GPU in bf16, XLA on CPU), batch 256 / 512 x 128 slots (divided by
                    --batch-div); --steps (5) timed steps after --warmup (1); OOM is reported as "oom".
-  sample/FLAGS/ITEM  ITEM = b1 (batch 1) or cfg (CFG scale 3: batch 2 inside), _while (early exit,
+  sample/FLAGS/ITEM  ITEM = b1 (batch 1), cfg (CFG scale 3: batch 2 inside) or b2 (batch 2 without CFG:
+                   the H200 ran cfg faster than b1, so is batch 1 itself slow?), _while (early exit,
                    the default sampler) or _fixed (SampleConfig.early_exit=False: a loop of known trip
                    count, which XLA's WhileThunk runs without copying the stop test to the host each
                    iteration), _kK (SampleConfig.tokens_per_iter: K decode steps per loop iteration,
@@ -42,7 +43,8 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          triton_gemm_off (cuBLAS gemv instead of Triton for the batch-1 matmuls). Extras, run only when
          --only or --all names them: cmdbuf_while (WHILE without unrolling, the earlier slower
          setting), cmdbuf_excl (min1 + --xla_gpu_require_exclusive_lock, cheaper graph updates),
-         double_buffer (XLA unrolls a known-trip-count loop by 2), cublaslt, default_k5, and
+         double_buffer (XLA unrolls a known-trip-count loop by 2), cublaslt, default_k5, dump_hlo (XLA's
+         optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs), and
          train/full/b256, train/dots_attn/b512.
 """
 from __future__ import annotations
@@ -78,7 +80,7 @@ class Train:
 
 @dataclasses.dataclass(frozen=True)
 class Sample:
-    rows: str = "b1"  # "b1": batch 1; "cfg": batch 1 with CFG scale 3 (batch 2 inside)
+    rows: str = "b1"  # "b1": batch 1; "cfg": batch 1 with CFG scale 3 (batch 2 inside); "b2": batch 2
     tokens_per_iter: int = 1
     early_exit: bool = True
 
@@ -110,7 +112,7 @@ B1_FIXED, CFG_FIXED = Sample("b1", early_exit=False), Sample("cfg", early_exit=F
 # Priority order: the budget cuts from the end. Estimates: ~9 s start-up (jax, CUDA, params), ~8 s per
 # k=1 sampler compile, ~16 s per k=3, ~10 s per training compile (bench_generator's measurements).
 GROUPS = (
-    Group("sample/default", (B1, CFG, Sample("b1", 3), B1_FIXED, CFG_FIXED, Sample("b1", 3, False)), 73, 180),
+    Group("sample/default", (B1, CFG, Sample("b2"), B1_FIXED, CFG_FIXED), 70, 180),
     _train("dots", 256),
     _train("none", 256),
     _train("dots_attn", 256),
@@ -133,6 +135,8 @@ GROUPS = (
           "--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_DOUBLE_BUFFER", default=False),
     Group("sample/cublaslt", (B1, CFG), 25, 100, "--xla_gpu_enable_cublaslt=true", default=False),
     Group("sample/default_k5", (Sample("b1", 5), Sample("b1", 5, False)), 60, 180, default=False),
+    Group("sample/dump_hlo", (B1,), 25, 100, "--xla_dump_to=/tmp/gen_probe_hlo --xla_dump_hlo_module_re=_sample_jit",
+          default=False),
     _train("full", 256, default=False),
     _train("dots_attn", 512, est=26, default=False),
 )
@@ -219,7 +223,7 @@ def worker(spec: dict) -> None:
         row = {"name": name, "kind": "sample", **common, "rows": item["rows"],
                "tokens_per_iter": item["tokens_per_iter"], "early_exit": item["early_exit"]}
         try:
-            med, compile_s = BG.bench_sample(params, model, 1, a["text_len"], a["sample_len"],
+            med, compile_s = BG.bench_sample(params, model, 2 if item["rows"] == "b2" else 1, a["text_len"], a["sample_len"],
                                              3.0 if item["rows"] == "cfg" else 1.0, a["repeats"],
                                              tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"])
         except Exception as err:  # noqa: BLE001

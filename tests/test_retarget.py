@@ -112,6 +112,19 @@ def test_batch_equals_per_frame_loop(fk_solution):
     np.testing.assert_allclose(np.stack(loop), qs, atol=2e-4)
 
 
+def test_clips_packed_on_lanes_equal_each_clip_alone():
+    # 5 clips on 2 lanes: clips start mid-window and restart from their own first frame (read from
+    # the first-frame table), windows are pipelined; each result must be that clip's solve alone
+    q = spinning_qpos(70)
+    clips = [robot_targets(q[a:b]) for a, b in ((0, 23), (5, 40), (30, 37), (10, 70), (50, 61))]
+    packed = pipeline.solve_targets(clips, EXACT)
+    for tgt, (qs, err) in zip(clips, packed, strict=True):
+        (alone, err_alone), = pipeline.solve_targets([tgt], EXACT)
+        assert qs.shape == (len(tgt["kpos"]), 36)
+        np.testing.assert_allclose(qs, alone, atol=2e-5)
+        np.testing.assert_allclose(err, err_alone, atol=2e-6)
+
+
 def test_window_errors_are_the_frames_keypoint_errors(fk_solution):
     # solve_window computes the errors after its scan, batched; they must still belong to their frames
     q, qs, err = fk_solution

@@ -43,12 +43,12 @@ while [ $# -gt 0 ]; do
       timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
       ;;
     bench-retarget)
-      timeout 150 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
+      timeout 240 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
       ;;
     bench)
       timeout 150 python3 -m experiments.bench_tokenizer
       timeout 200 python3 -m experiments.bench_generator
-      timeout 150 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
+      timeout 240 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
       timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
       ;;
     *) echo "unknown step $step"; exit 2;;

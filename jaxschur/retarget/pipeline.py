@@ -55,21 +55,41 @@ def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
 
 
-def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np.ndarray, np.ndarray]]:
-    """IK for a list of per-clip targets (leaves (T_i, ...)). Returns [(qpos (T_i, 36), err (T_i,))]."""
+def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """IK for a list of per-clip targets (leaves (T_i, ...)). Returns [(qpos (T_i, 36), err (T_i,))].
+
+    `timings`, when given, receives the wall seconds of each phase: "first" (first frames), "pack"
+    (lane plan and streams on the host), "windows" (the lanes, transfers included), "unpack".
+    Windows are pipelined: window s+1's inputs go to the device and window s-1's results come back
+    while window s runs, so host work and transfers overlap the solve.
+    """
     n = len(targets)
     if n == 0:
         return []
     icfg = cfg.ik
-    # 1) First frames, in fixed chunks.
-    firsts = _stack([{k: v[0] for k, v in t.items()} for t in targets])
-    q0 = np.zeros((n, 36), np.float32)
-    for i in range(0, n, cfg.first_chunk):
-        chunk = {k: _pad_rows(v[i : i + cfg.first_chunk], cfg.first_chunk) for k, v in firsts.items()}
-        q, _ = solve_first(icfg, chunk, sharding=lane_sharding(cfg.first_chunk))
-        q0[i : i + cfg.first_chunk] = np.asarray(q)[: min(cfg.first_chunk, n - i)]
-    # 2) Pack clips onto lanes, longest first onto the least loaded lane.
+    clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        if timings is not None:
+            now = time.perf_counter()
+            timings[name] = timings.get(name, 0.0) + now - clock
+            clock = now
+
     B, W = min(cfg.lanes, n), cfg.window
+    # 1) First frames, in fixed chunks (at least one lane count, so a GPU solves them in one call).
+    chunk_n = max(cfg.first_chunk, B)
+    firsts = _stack([{k: v[0] for k, v in t.items()} for t in targets])
+    n_chunks = -(-n // chunk_n)
+    # the table the windows read is padded to chunk_n x a power of two rows: few compiled shapes
+    q0 = np.zeros((chunk_n * (1 << (n_chunks - 1).bit_length()), 36), np.float32)
+    for i in range(0, n, chunk_n):
+        chunk = {k: _pad_rows(v[i : i + chunk_n], chunk_n) for k, v in firsts.items()}
+        q, _ = solve_first(icfg, chunk, sharding=lane_sharding(chunk_n))
+        m = min(chunk_n, n - i)
+        q0[i : i + m] = np.asarray(q)[:m]
+    lap("first")
+    # 2) Pack clips onto lanes, longest first onto the least loaded lane.
     lengths = np.array([len(t["kpos"]) for t in targets])
     load = np.zeros(B, int)
     plan: list[list[int]] = [[] for _ in range(B)]
@@ -82,7 +102,7 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np
     streams = {k: np.zeros((B, total) + targets[0][k].shape[1:], np.float32) for k in keys}
     reset = np.zeros((B, total), bool)
     valid = np.zeros((B, total), bool)
-    q_first = np.zeros((B, total, 36), np.float32)
+    first_idx = np.zeros((B, total), np.int32)  # at a clip's first frame: the clip's row of q0
     where = {}  # clip -> (lane, start)
     for lane, clips in enumerate(plan):
         t = 0
@@ -92,27 +112,44 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig) -> list[tuple[np
                 streams[k][lane, t : t + T] = targets[c][k]
             reset[lane, t] = True
             valid[lane, t : t + T] = True
-            q_first[lane, t] = q0[c]
+            first_idx[lane, t] = c
             where[c] = (lane, t)
             t += T
         for k in keys:  # padding copies the last valid target so padded frames stay well posed
             if 0 < t < total:
                 streams[k][lane, t:] = streams[k][lane, t - 1]
+    lap("pack")
     # 3) Run the lanes window by window, split over the local devices where they divide evenly.
     sharding = lane_sharding(B)
+    q0_dev = _put(q0, _replicated(sharding))
     carry = tuple(_put(q0[[p[0] for p in plan]], sharding) for _ in range(2))
     qpos = np.zeros((B, total, 36), np.float32)
     err = np.zeros((B, total), np.float32)
-    for s in range(0, total, W):
+
+    def inputs(s):
         sl = np.s_[:, s : s + W]
-        carry, (q, e) = solve_window(icfg, carry, {k: v[sl] for k, v in streams.items()}, reset[sl], valid[sl], q_first[sl],
-                                     sharding=sharding)  # fmt: skip
-        qpos[sl], err[sl] = np.asarray(q), np.asarray(e)
+        return ({k: _put(v[sl], sharding) for k, v in streams.items()},
+                _put(reset[sl], sharding), _put(valid[sl], sharding), _put(first_idx[sl], sharding))  # fmt: skip
+
+    def fetch(s, out):
+        qpos[:, s : s + W], err[:, s : s + W] = np.asarray(out[0]), np.asarray(out[1])
+
+    nxt, pending = inputs(0), None
+    for s in range(0, total, W):
+        carry, out = ik.solve_window(icfg, carry, *nxt, q0_dev)  # dispatched; runs while the host goes on
+        if s + W < total:
+            nxt = inputs(s + W)
+        if pending is not None:
+            fetch(*pending)
+        pending = (s, out)
+    fetch(*pending)
+    lap("windows")
     out = []
     for c in range(n):
         lane, t = where[c]
         T = lengths[c]
         out.append((qpos[lane, t : t + T], err[lane, t : t + T]))
+    lap("unpack")
     return out
 
 
@@ -139,17 +176,17 @@ def lane_sharding(lanes: int):
     return NamedSharding(Mesh(np.array(devices), ("lanes",)), PartitionSpec("lanes"))
 
 
+def _replicated(sharding):
+    """A copy on every device of `sharding`'s mesh (None stays None: one device)."""
+    return None if sharding is None else NamedSharding(sharding.mesh, PartitionSpec())
+
+
 def _put(x, sharding):
     return jnp.asarray(x) if sharding is None else jax.device_put(x, sharding)
 
 
 def solve_first(icfg, chunk, sharding=None):
     return ik.solve_first(icfg, {k: _put(v, sharding) for k, v in chunk.items()})
-
-
-def solve_window(icfg, carry, tgt, reset, valid, q_first, sharding=None):
-    return ik.solve_window(icfg, carry, {k: _put(v, sharding) for k, v in tgt.items()},
-                           _put(reset, sharding), _put(valid, sharding), _put(q_first, sharding))  # fmt: skip
 
 
 def finish(clip: HumanClip, qpos: np.ndarray, err: np.ndarray, calib, cfg: RetargetConfig) -> RetargetResult:
@@ -180,14 +217,16 @@ def retarget_clip(clip: HumanClip, cfg: RetargetConfig | None = None) -> Retarge
     return retarget_clips([clip], cfg)[0]
 
 
-def throughput(targets: Sequence[dict], cfg: RetargetConfig) -> tuple[float, float]:
-    """(frames/s of the IK after compilation, seconds) for a list of targets: runs twice, times the second."""
+def throughput(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None) -> tuple[float, float, list]:
+    """(frames/s of the IK after compilation, seconds, the solutions) for a list of targets: compiles
+    on the first lanes' worth of clips, then times the whole list (phase times go to `timings`, see
+    `solve_targets`)."""
     solve_targets(targets[: max(1, cfg.lanes)], cfg)  # compile both shapes
     frames = sum(len(t["kpos"]) for t in targets)
     t0 = time.perf_counter()
-    jax.block_until_ready(solve_targets(targets, cfg)[-1][0])
+    out = solve_targets(targets, cfg, timings)
     dt = time.perf_counter() - t0
-    return frames / dt, dt
+    return frames / dt, dt, out
 
 
 def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 512, progress: bool = True) -> dict:
