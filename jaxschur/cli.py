@@ -239,7 +239,7 @@ def _data_info(args) -> int:
     print("  sources  " + ("  ".join(f"{k} {v['clips']} ({v['hours']:.3f} h)" for k, v in info["sources"].items()) or "-"))
     tags = sorted(info["tags"].items(), key=lambda kv: -kv[1])
     print("  tags     " + (", ".join(f"{k} {v}" for k, v in tags[:20]) + (f", ... ({len(tags)} tags)" if len(tags) > 20 else "") or "-"))
-    print("  streams  " + "  ".join(f"{k} {v['clips']}" for k, v in info["streams"].items()) + f"  curated {info['curated']}")
+    print("  streams  " + "  ".join(f"{k} {v['clips']}" for k, v in info["streams"].items()) + f"  (curation verdicts on {info['curated']} clips)")
     by = ", ".join(f"{k} {v}" for k, v in info["rejected_by_source"].items())
     print(f"  rejected {info['rejected']}" + (f" ({by})" if by else ""))
     return 0
