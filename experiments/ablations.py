@@ -84,13 +84,26 @@ def tokenizer_config(spec: dict, layout: str):
     return dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr=t["lr"], total_steps=t["steps"]))
 
 
+def _data_ident(store: str, stream: str) -> dict:
+    """What a run trained on `stream` of `store` depends on: the store's path and the stream's state,
+    so re-retargeting, re-curating or extending the store makes a new run rather than reusing one."""
+    return {"store": str(Path(store).resolve()), "stream_state": _stream_state(store, stream)}
+
+
+def tokenizer_run_dir(spec: dict, setting: str, store: str, out_root: Path) -> Path:
+    layout, fraction = VIEWS[setting][0], _fraction(spec, setting)
+    cfg = tokenizer_config(spec, layout)
+    data = _data_ident(store, "human" if layout == "human" else "robot")
+    return out_root / f"tok-{layout}-{fraction or 1}-{_key({'cfg': to_dict(cfg), **data, 'fraction': fraction})}"
+
+
 def train_tokenizer(spec: dict, setting: str, store: str, out_root: Path) -> Path:
     from jaxschur.tokenizer.human import train_human_run
     from jaxschur.tokenizer.run import METRICS_FILE, framesets_from_store, train_run
 
     layout, fraction = VIEWS[setting][0], _fraction(spec, setting)
     cfg = tokenizer_config(spec, layout)
-    run = out_root / f"tok-{layout}-{fraction or 1}-{_key({'cfg': to_dict(cfg), 'store': str(Path(store).resolve()), 'fraction': fraction})}"
+    run = tokenizer_run_dir(spec, setting, store, out_root)
     if (run / METRICS_FILE).exists():
         return run
     data = {"store": str(Path(store).resolve()), "fraction": fraction}
@@ -119,9 +132,10 @@ def train_generator(spec: dict, setting: str, store: str, out_root: Path) -> Pat
     tcfg = G.TrainConfig(steps=steps, batch=int(g["batch"]), log_every=max(steps // 10, 1), eval_every=max(steps // 2, 1),
                          ckpt_every=max(steps // 4, 1), optim=optim, model=model)  # fmt: skip
     stream = VIEWS[setting][2]
-    ident = {"cfg": to_dict(tcfg), "tokenizer": str(tok_run), "fraction": fraction, "stream": stream}
-    if stream != "robot":  # a derived stream (curated) is rewritten whole by each `curate`: key its state too
-        ident["stream_state"] = _stream_state(store, stream)
+    # the tokenizer run's name carries its data; the generator's own stream (curated: rewritten whole
+    # by each `curate`) is keyed by its state
+    ident = {"cfg": to_dict(tcfg), "tokenizer": str(tok_run), "fraction": fraction, "stream": stream,
+             "stream_state": _stream_state(store, stream)}
     key = _key(ident)
     run = out_root / f"gen-{setting}-{key}"
     done = run / "metrics.json"
@@ -133,13 +147,22 @@ def train_generator(spec: dict, setting: str, store: str, out_root: Path) -> Pat
     return run
 
 
-def train_mdm(spec: dict, store: str, out_root: Path) -> Path:
+def mdm_config(spec: dict):
     from jaxschur.baselines import mdm
 
     m = spec["mdm"]
-    cfg = mdm.train_config(m["preset"], steps=int(m["steps"]), batch=int(m["batch"]))
-    run = out_root / f"mdm-{_key({'cfg': to_dict(cfg), 'store': str(Path(store).resolve())})}"
-    mdm.train_from_store(store, cfg, run)
+    return mdm.train_config(m["preset"], steps=int(m["steps"]), batch=int(m["batch"]))
+
+
+def mdm_run_dir(spec: dict, store: str, out_root: Path) -> Path:
+    return out_root / f"mdm-{_key({'cfg': to_dict(mdm_config(spec)), **_data_ident(store, 'robot')})}"
+
+
+def train_mdm(spec: dict, store: str, out_root: Path) -> Path:
+    from jaxschur.baselines import mdm
+
+    run = mdm_run_dir(spec, store, out_root)
+    mdm.train_from_store(store, mdm_config(spec), run)
     return run
 
 
