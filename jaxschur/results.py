@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime
 import json
 import platform
+import os
 import subprocess
 import sys
 from importlib import metadata
@@ -41,6 +42,10 @@ def versions() -> dict[str, str]:
 
 
 def git_commit() -> str:
+    """The checkout's short commit; JAXSCHUR_GIT_COMMIT overrides it (a copy of the tree sent to
+    another machine carries no, or a stale, .git: say there what was sent)."""
+    if os.environ.get("JAXSCHUR_GIT_COMMIT"):
+        return os.environ["JAXSCHUR_GIT_COMMIT"]
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                               cwd=RESULTS_DIR.parent, check=True).stdout.strip()  # fmt: skip

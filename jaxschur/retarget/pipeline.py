@@ -11,6 +11,8 @@ fill a GPU. With several local devices (GPUs, or CPU host devices) the lanes are
 from __future__ import annotations
 
 import dataclasses
+import functools
+import heapq
 import time
 from typing import Callable, Sequence
 
@@ -55,13 +57,25 @@ def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
 
 
+def _bucket(n: int) -> int:
+    """n rounded up to 3 significant bits (8, 9, ..., 15 x a power of two): the frame tables' sizes
+    take few distinct values, so a stream of batches compiles a handful of shapes, padding < 12.5%."""
+    if n <= 8:
+        return 8
+    shift = n.bit_length() - 4
+    return -(-n >> shift) << shift
+
+
 def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """IK for a list of per-clip targets (leaves (T_i, ...)). Returns [(qpos (T_i, 36), err (T_i,))].
 
+    The clips' frames go to the device once, concatenated (one table per target leaf); each window
+    sends only its (lanes, W) frame indices and validity, gathers its targets on the device and
+    scatters its solutions into one device table in clip order, which comes back in one transfer.
+    Dispatch is asynchronous, so the host prepares window w + 1 while window w runs.
+
     `timings`, when given, receives the wall seconds of each phase: "first" (first frames), "pack"
-    (lane plan and streams on the host), "windows" (the lanes, transfers included), "unpack".
-    Windows are pipelined: window s+1's inputs go to the device and window s-1's results come back
-    while window s runs, so host work and transfers overlap the solve.
+    (lane plan, frame tables to the device), "windows" (the lanes), "unpack" (the solutions back).
     """
     n = len(targets)
     if n == 0:
@@ -79,78 +93,81 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
     B, W = min(cfg.lanes, n), cfg.window
     # 1) First frames, in fixed chunks (at least one lane count, so a GPU solves them in one call).
     chunk_n = max(cfg.first_chunk, B)
-    firsts = _stack([{k: v[0] for k, v in t.items()} for t in targets])
     n_chunks = -(-n // chunk_n)
     # the table the windows read is padded to chunk_n x a power of two rows: few compiled shapes
     q0 = np.zeros((chunk_n * (1 << (n_chunks - 1).bit_length()), 36), np.float32)
+    firsts = _stack([{k: v[0] for k, v in t.items()} for t in targets])
     for i in range(0, n, chunk_n):
         chunk = {k: _pad_rows(v[i : i + chunk_n], chunk_n) for k, v in firsts.items()}
         q, _ = solve_first(icfg, chunk, sharding=lane_sharding(chunk_n))
         m = min(chunk_n, n - i)
         q0[i : i + m] = np.asarray(q)[:m]
     lap("first")
-    # 2) Pack clips onto lanes, longest first onto the least loaded lane.
+    # 2) Pack clips onto lanes, longest first onto the least loaded lane (ties: the lowest lane).
     lengths = np.array([len(t["kpos"]) for t in targets])
-    load = np.zeros(B, int)
-    plan: list[list[int]] = [[] for _ in range(B)]
+    lane_of, start_of = np.zeros(n, int), np.zeros(n, int)
+    heap = [(0, lane) for lane in range(B)]
     for c in np.argsort(-lengths, kind="stable"):
-        lane = int(np.argmin(load))
-        plan[lane].append(int(c))
-        load[lane] += lengths[c]
+        done, lane = heapq.heappop(heap)
+        lane_of[c], start_of[c] = lane, done
+        heapq.heappush(heap, (done + int(lengths[c]), lane))
+    load = np.zeros(B, int)
+    for done, lane in heap:
+        load[lane] = done
     total = int(np.ceil(load.max() / W) * W)
-    keys = list(targets[0])
-    streams = {k: np.zeros((B, total) + targets[0][k].shape[1:], np.float32) for k in keys}
-    reset = np.zeros((B, total), bool)
-    valid = np.zeros((B, total), bool)
-    first_idx = np.zeros((B, total), np.int32)  # at a clip's first frame: the clip's row of q0
-    where = {}  # clip -> (lane, start)
-    for lane, clips in enumerate(plan):
-        t = 0
-        for c in clips:
-            T = lengths[c]
-            for k in keys:
-                streams[k][lane, t : t + T] = targets[c][k]
-            reset[lane, t] = True
-            valid[lane, t : t + T] = True
-            first_idx[lane, t] = c
-            where[c] = (lane, t)
-            t += T
-        for k in keys:  # padding copies the last valid target so padded frames stay well posed
-            if 0 < t < total:
-                streams[k][lane, t:] = streams[k][lane, t - 1]
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    F = int(offsets[-1])
+    # src[lane, t]: the frame (index into the concatenated clips) that lane solves at step t; past
+    # its last clip a lane repeats its last frame, marked invalid (it keeps its pose, writes nothing)
+    by_lane = np.lexsort((start_of, lane_of))  # clips in (lane, start) order
+    src = np.empty((B, total), np.int32)
+    lane_frames = np.concatenate([np.arange(offsets[c], offsets[c + 1]) for c in by_lane])  # (F,) in lane order
+    pos = np.concatenate([[0], np.cumsum(load)])
+    step = np.arange(total)[None, :]
+    valid = step < load[:, None]  # (B, total)
+    src[:] = lane_frames[np.minimum(pos[:-1, None] + step, pos[1:, None] - 1)]
+    Fb = _bucket(F)
+    is_first = np.zeros(Fb, bool)
+    is_first[offsets[:-1]] = True
+    clip_of = np.zeros(Fb, np.int32)
+    clip_of[:F] = np.repeat(np.arange(n, dtype=np.int32), lengths)
+    sharding = lane_sharding(B)
+    rep = _replicated(sharding)
+    tables = {}
+    for k in targets[0]:
+        table = np.empty((Fb,) + targets[0][k].shape[1:], np.float32)
+        np.concatenate([t[k] for t in targets], out=table[:F], casting="same_kind")
+        table[F:] = table[F - 1]
+        tables[k] = _put(table, rep)
+    frames = (tables, _put(is_first, rep), _put(clip_of, rep), _put(q0, rep))
+    q_out = _put(np.zeros((Fb, 36), np.float32), rep)
+    e_out = _put(np.zeros(Fb, np.float32), rep)
+    first_of_lane = np.zeros(B, int)
+    heads = start_of == 0
+    first_of_lane[lane_of[heads]] = np.flatnonzero(heads)
+    carry = tuple(_put(q0[first_of_lane], sharding) for _ in range(2))
     lap("pack")
     # 3) Run the lanes window by window, split over the local devices where they divide evenly.
-    sharding = lane_sharding(B)
-    q0_dev = _put(q0, _replicated(sharding))
-    carry = tuple(_put(q0[[p[0] for p in plan]], sharding) for _ in range(2))
-    qpos = np.zeros((B, total, 36), np.float32)
-    err = np.zeros((B, total), np.float32)
-
-    def inputs(s):
-        sl = np.s_[:, s : s + W]
-        return ({k: _put(v[sl], sharding) for k, v in streams.items()},
-                _put(reset[sl], sharding), _put(valid[sl], sharding), _put(first_idx[sl], sharding))  # fmt: skip
-
-    def fetch(s, out):
-        qpos[:, s : s + W], err[:, s : s + W] = np.asarray(out[0]), np.asarray(out[1])
-
-    nxt, pending = inputs(0), None
     for s in range(0, total, W):
-        carry, out = ik.solve_window(icfg, carry, *nxt, q0_dev)  # dispatched; runs while the host goes on
-        if s + W < total:
-            nxt = inputs(s + W)
-        if pending is not None:
-            fetch(*pending)
-        pending = (s, out)
-    fetch(*pending)
+        carry, q_out, e_out = _window(icfg, carry, q_out, e_out, frames, _put(src[:, s : s + W], sharding),
+                                      _put(valid[:, s : s + W], sharding))  # fmt: skip
+    jax.block_until_ready(q_out)
     lap("windows")
-    out = []
-    for c in range(n):
-        lane, t = where[c]
-        T = lengths[c]
-        out.append((qpos[lane, t : t + T], err[lane, t : t + T]))
+    q_all, e_all = np.asarray(q_out)[:F], np.asarray(e_out)[:F]
+    out = [(q_all[offsets[c] : offsets[c + 1]], e_all[offsets[c] : offsets[c + 1]]) for c in range(n)]
     lap("unpack")
     return out
+
+
+@functools.partial(jax.jit, static_argnums=0, donate_argnums=(1, 2, 3))
+def _window(icfg, carry, q_out, e_out, frames, src, valid):
+    """One window on the device: gather the lanes' targets from the frame tables by src (B, W),
+    solve, scatter the valid frames' solutions into q_out (F, 36) / e_out (F,) at their frames."""
+    tables, is_first, clip_of, q0 = frames
+    tgt = {k: v[src] for k, v in tables.items()}
+    carry, (q, e) = ik.solve_window(icfg, carry, tgt, is_first[src] & valid, valid, clip_of[src], q0)
+    rows = jnp.where(valid, src, q_out.shape[0])  # invalid -> out of range, dropped
+    return carry, q_out.at[rows].set(q, mode="drop"), e_out.at[rows].set(e, mode="drop")
 
 
 def use_cpu_devices(n: int | None = None) -> None:
@@ -218,10 +235,11 @@ def retarget_clip(clip: HumanClip, cfg: RetargetConfig | None = None) -> Retarge
 
 
 def throughput(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None) -> tuple[float, float, list]:
-    """(frames/s of the IK after compilation, seconds, the solutions) for a list of targets: compiles
-    on the first lanes' worth of clips, then times the whole list (phase times go to `timings`, see
-    `solve_targets`)."""
-    solve_targets(targets[: max(1, cfg.lanes)], cfg)  # compile both shapes
+    """(frames/s of the IK after compilation, seconds, the solutions) for a list of targets: solves
+    the whole list twice and times the second run (phase times go to `timings`, see
+    `solve_targets`); the first compiles every shape the second uses (the frame tables' sizes
+    depend on the total frame count)."""
+    solve_targets(targets, cfg)
     frames = sum(len(t["kpos"]) for t in targets)
     t0 = time.perf_counter()
     out = solve_targets(targets, cfg, timings)
