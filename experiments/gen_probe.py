@@ -225,7 +225,8 @@ def worker(spec: dict) -> None:
         try:
             med, compile_s = BG.bench_sample(params, model, 2 if item["rows"] == "b2" else 1, a["text_len"], a["sample_len"],
                                              3.0 if item["rows"] == "cfg" else 1.0, a["repeats"],
-                                             tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"])
+                                             tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"],
+                                             min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
         except Exception as err:  # noqa: BLE001
             _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:]})
             continue

@@ -232,6 +232,23 @@ def test_tokens_per_iter_and_fixed_trip_count_give_the_same_tokens(temperature):
     lengths = np.concatenate(lengths)
     assert (lengths < 11).any() and len(set(lengths.tolist())) > 1, lengths  # the per-row END logic was exercised
 
+def test_padding_rows_change_no_row():
+    # batch 1 padded to 2 or 4 rows (the GPU default pads to 2), and one row sampled beside others:
+    # each row draws with its own index's key, so its tokens are those it gets alone
+    params = _params()
+    states, mask = _text()
+    sc = S.SampleConfig(max_len=12, min_len=1, temperature=1.0, min_rows=1)
+    full, full_lens = S.generate_tokens(params, MU, states, mask, key=5, sample_cfg=sc)
+    for rows in (2, 4):
+        padded = dataclasses.replace(sc, min_rows=rows)
+        toks, lens = S.generate_tokens(params, MU, states[:1], mask[:1], key=5, sample_cfg=padded)
+        assert toks.shape == (1, 12) and lens.shape == (1,)
+        np.testing.assert_array_equal(toks[0], full[0])
+        assert lens[0] == full_lens[0]
+    other, _ = S.generate_tokens(params, MU, states, mask, key=6, sample_cfg=sc)
+    assert (other != full).any()  # the key matters: the comparison above could fail
+
+
 def test_long_horizon_parts_are_concatenated():
     params = _params()
     parts = [_text(seed=i) for i in range(3)]

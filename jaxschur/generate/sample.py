@@ -59,6 +59,8 @@ class SampleConfig:
     window: int = 32           # long horizon: context = the last `window` tokens so far (0: parts independent)
     tokens_per_iter: int = 1   # decode steps unrolled per while_loop iteration (stop test every k tokens)
     early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
+    min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 2 on GPU, else 1):
+                               # on an H100, 343M decodes 2 rows in 77 ms and 1 row in 93 ms (gen_probe)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -84,13 +86,21 @@ def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
 
 
 def _choose(key, logits, sc: SampleConfig):
+    """One token per row; row i draws with fold_in(key, i), so a row's token does not depend on how
+    many rows are sampled beside it (padding rows change nothing)."""
     if sc.temperature == 0:
         return jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
+    keys = jax.vmap(jax.random.fold_in, (None, 0))(key, jnp.arange(logits.shape[0]))
+    return jax.vmap(jax.random.categorical)(keys, logits).astype(jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided"))
-def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg_scale, *, cfg, sc, guided):
+@functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows"))
+def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg_scale, *, cfg, sc, guided,
+                pad_rows=0):
+    b_out = text_states.shape[0]
+    if pad_rows:  # copies of row 0, done from the start (they never hold the loop), sliced off at the end
+        rep = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad_rows, axis=0)], axis=0)  # noqa: E731
+        text_states, text_mask, context, context_valid = map(rep, (text_states, text_mask, context, context_valid))
     b, s, _ = text_states.shape
     c = context.shape[1]
     if guided:
@@ -136,13 +146,13 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         t, _, _, done, _, _ = carry
         return (t < sc.max_len) & ~jnp.all(done)
 
-    init = (jnp.zeros((), jnp.int32), logits, cache, jnp.zeros((b,), jnp.bool_),
+    init = (jnp.zeros((), jnp.int32), logits, cache, jnp.arange(b) >= b_out,
             jnp.full((b, cols), cfg.pad_id, jnp.int32), jnp.full((b,), sc.max_len, jnp.int32))
     if sc.early_exit:
         carry = jax.lax.while_loop(cond_fn, body, init)
     else:
         carry = jax.lax.fori_loop(0, n_iter, lambda i, c: body(c), init)
-    out, lengths = carry[4][:, :sc.max_len], carry[5]
+    out, lengths = carry[4][:b_out, :sc.max_len], carry[5][:b_out]
     return out, lengths
 
 
@@ -169,9 +179,11 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     lengths = jnp.full((b,), c, jnp.int32) if context_lengths is None else jnp.asarray(context_lengths, jnp.int32)
     context_valid = jnp.arange(c)[None, :] < lengths[:, None]  # (B, C)
     guided = sc.cfg_scale != 1.0 if guided is None else bool(guided)
-    static = dataclasses.replace(sc, cfg_scale=1.0, window=0)  # the scale is traced: no recompile per scale
+    static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0)  # the scale is traced: no recompile per scale
+    min_rows = sc.min_rows or (2 if jax.default_backend() == "gpu" else 1)
+    pad_rows = 0 if guided else max(0, min_rows - b)
     return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
-                       jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided)
+                       jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
 
 
 def generate_tokens(params, cfg: GeneratorConfig, text_states, text_mask, *, key,
