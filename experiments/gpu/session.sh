@@ -7,7 +7,9 @@
 #   bash experiments/gpu/session.sh bench            tokenizer / generator / retarget / curation benchmarks
 #   bash experiments/gpu/session.sh bench-curate | bench-retarget   one benchmark (bench_curate needs ~5-7 min)
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
-# Anything written under results/ is copied to $OUT (when set) after each step.
+# Anything written under results/ is copied to $OUT (when set) after each step. The copy sent to the GPU
+# host has no (or a stale) .git: prefix the command with `export JAXSCHUR_GIT_COMMIT=<commit sent>;`
+# so the rows name the tree that ran.
 set -u
 cd "$(dirname "$0")/../.."
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/site:$PWD JAXSCHUR_G1_DIR=/tmp/g1/unitree_g1
