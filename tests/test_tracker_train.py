@@ -10,15 +10,17 @@ import pytest
 from envs.g1.reference import ReferenceClips, synthetic_motions
 from jaxschur.tracker import train as T
 from jaxschur.tracker.policy import load_policy, params_to_tree
-from tests.test_envs_g1 import _compile_cache  # noqa: F401  (module fixture: persistent cache)
 
 STEPS = 8192
 
 
 def _cfg(**kw):
+    """The mu preset without the persistent compilation cache: this module compiles its PPO program
+    once, so the cache saves nothing here, and late in the full CPU suite (jax 0.9.2) writing Brax's
+    pmap executable to it segfaulted in `put_executable_and_time`, twice in a row."""
     cfg = T.get_config("mu")
     assert cfg.total_steps == STEPS
-    return dataclasses.replace(cfg, **kw)
+    return dataclasses.replace(cfg, compile_cache=None, **kw)
 
 
 @pytest.fixture(scope="module")
