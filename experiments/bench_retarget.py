@@ -115,7 +115,7 @@ def device_window_seconds(targets: list[dict], cfg: pipeline.RetargetConfig, rep
     q0, _ = pipeline.solve_first(cfg.ik, {k: v[:, 0] for k, v in win.items()}, sharding=sh)
     put = lambda x: pipeline._put(x, sh)  # noqa: E731
     args = ({k: put(v) for k, v in win.items()}, put(np.arange(W)[None].repeat(B, 0) == 0), put(np.ones((B, W), bool)),
-            put(np.arange(B, dtype=np.int32)[:, None].repeat(W, 1)), q0)  # fmt: skip
+            put(np.repeat(np.asarray(q0)[:, None], W, axis=1)))  # fmt: skip
     times = []
     for _ in range(repeats + 1):  # the first call compiles (or hits the cache)
         carry = (q0 + 0, q0 + 0)

@@ -544,16 +544,14 @@ def stream_step(cfg: IKConfig, carry, inputs, with_err: bool = True):
 
 
 @functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
-def solve_window(cfg: IKConfig, carry, tgt, reset, valid, first_idx, q0):
+def solve_window(cfg: IKConfig, carry, tgt, reset, valid, q_first):
     """W frames of B lanes: carry (B, 36) x 2; tgt leaves (B, W, ...); reset, valid (B, W);
-    first_idx (B, W) int, at each reset frame the row of q0 (C, 36), the clips' solved first frames,
-    that the lane restarts from (read only where reset). Returns carry, qpos (B, W, 36), err (B, W).
+    q_first (B, W, 36), at each reset frame the clip's solved first frame the lane restarts from
+    (read only where reset). Returns carry, qpos (B, W, 36), err (B, W). Compiled once per (B, W).
 
-    The first frames travel once as the table q0 rather than as a (B, W, 36) stream per window.
     The errors need one more FK per frame; it runs after the scan, batched over all B x W frames,
     not inside the frame recurrence.
     """
-    q_first = q0[first_idx]  # (B, W, 36)
 
     def lane(c, t, r, v, qf):
         c, (q, _) = jax.lax.scan(functools.partial(stream_step, cfg, with_err=False), c, (t, r, v, qf))

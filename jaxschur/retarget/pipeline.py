@@ -159,15 +159,26 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
     return out
 
 
-@functools.partial(jax.jit, static_argnums=0, donate_argnums=(1, 2, 3))
 def _window(icfg, carry, q_out, e_out, frames, src, valid):
     """One window on the device: gather the lanes' targets from the frame tables by src (B, W),
-    solve, scatter the valid frames' solutions into q_out (F, 36) / e_out (F,) at their frames."""
+    solve, scatter the valid frames' solutions into q_out (F, 36) / e_out (F,) at their frames.
+    The gather and scatter compile per table size; the solve only once per (B, W)."""
+    tgt, reset, q_first = _gather(frames, src, valid)
+    carry, (q, e) = ik.solve_window(icfg, carry, tgt, reset, valid, q_first)
+    q_out, e_out = _scatter(q_out, e_out, src, valid, q, e)
+    return carry, q_out, e_out
+
+
+@jax.jit
+def _gather(frames, src, valid):
     tables, is_first, clip_of, q0 = frames
-    tgt = {k: v[src] for k, v in tables.items()}
-    carry, (q, e) = ik.solve_window(icfg, carry, tgt, is_first[src] & valid, valid, clip_of[src], q0)
+    return {k: v[src] for k, v in tables.items()}, is_first[src] & valid, q0[clip_of[src]]
+
+
+@functools.partial(jax.jit, donate_argnums=(0, 1))
+def _scatter(q_out, e_out, src, valid, q, e):
     rows = jnp.where(valid, src, q_out.shape[0])  # invalid -> out of range, dropped
-    return carry, q_out.at[rows].set(q, mode="drop"), e_out.at[rows].set(e, mode="drop")
+    return q_out.at[rows].set(q, mode="drop"), e_out.at[rows].set(e, mode="drop")
 
 
 def use_cpu_devices(n: int | None = None) -> None:
