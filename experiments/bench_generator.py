@@ -107,8 +107,9 @@ def peak_flops(peak_tflops: float | None) -> float | None:
 
 
 def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
-                 repeats: int, **sample_kw) -> tuple[float, float]:
+                 repeats: int, trace_dir: str | None = None, **sample_kw) -> tuple[float, float]:
     """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens.
+    trace_dir: one more call after the timed ones, under `jax.profiler.trace` (perfetto trace kept).
     sample_kw: further SampleConfig fields (tokens_per_iter, early_exit)."""
     rng = np.random.default_rng(1)
     states = jnp.asarray(rng.normal(size=(batch, text_len, cfg.d_text)).astype(np.float32))
@@ -125,6 +126,9 @@ def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_to
         toks, _ = S.sample(jax.random.key(i + 1), params, cfg, states, mask, sc)
         np.asarray(toks)
         times.append(time.perf_counter() - t)
+    if trace_dir:
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            np.asarray(S.sample(jax.random.key(repeats + 1), params, cfg, states, mask, sc)[0])
     return statistics.median(times), compile_s
 
 

@@ -43,7 +43,9 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          triton_gemm_off (cuBLAS gemv instead of Triton for the batch-1 matmuls). Extras, run only when
          --only or --all names them: cmdbuf_while (WHILE without unrolling, the earlier slower
          setting), cmdbuf_excl (min1 + --xla_gpu_require_exclusive_lock, cheaper graph updates),
-         double_buffer (XLA unrolls a known-trip-count loop by 2), cublaslt, default_k5, dump_hlo (XLA's
+         double_buffer (XLA unrolls a known-trip-count loop by 2), cublaslt, default_k5, profile (b2 and
+         b1 with `_prof`: one more call traced, its device time summarised by experiments.trace_summary:
+         busy vs idle, the largest kernels), dump_hlo (XLA's
          optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs), and
          train/full/b256, train/dots_attn/b512.
 """
@@ -54,9 +56,11 @@ import dataclasses
 import fnmatch
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -83,9 +87,11 @@ class Sample:
     rows: str = "b1"  # "b1": batch 1; "cfg": batch 1 with CFG scale 3 (batch 2 inside); "b2": batch 2
     tokens_per_iter: int = 1
     early_exit: bool = True
+    profile: bool = False  # one more call under jax.profiler.trace, summarised (experiments.trace_summary)
 
     def name(self, div: int = 1) -> str:
-        return f"{self.rows}_{'while' if self.early_exit else 'fixed'}_k{self.tokens_per_iter}"
+        prof = "_prof" if self.profile else ""
+        return f"{self.rows}_{'while' if self.early_exit else 'fixed'}_k{self.tokens_per_iter}{prof}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +141,7 @@ GROUPS = (
           "--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_DOUBLE_BUFFER", default=False),
     Group("sample/cublaslt", (B1, CFG), 25, 100, "--xla_gpu_enable_cublaslt=true", default=False),
     Group("sample/default_k5", (Sample("b1", 5), Sample("b1", 5, False)), 60, 180, default=False),
+    Group("sample/profile", (Sample("b2", profile=True), Sample("b1", profile=True)), 40, 150, default=False),
     Group("sample/dump_hlo", (B1,), 25, 100, "--xla_dump_to=/tmp/gen_probe_hlo --xla_dump_hlo_module_re=_sample_jit",
           default=False),
     _train("full", 256, default=False),
@@ -186,6 +193,7 @@ def worker(spec: dict) -> None:
     import jax
 
     from experiments import bench_generator as BG
+    from experiments import trace_summary as TS
     from jaxschur.generate import train as TR
     from jaxschur.generate import transformer as G
 
@@ -222,17 +230,24 @@ def worker(spec: dict) -> None:
     for name, item in zip(spec["names"], spec["items"], strict=True):
         row = {"name": name, "kind": "sample", **common, "rows": item["rows"],
                "tokens_per_iter": item["tokens_per_iter"], "early_exit": item["early_exit"]}
+        trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
         try:
             med, compile_s = BG.bench_sample(params, model, 2 if item["rows"] == "b2" else 1, a["text_len"], a["sample_len"],
-                                             3.0 if item["rows"] == "cfg" else 1.0, a["repeats"],
+                                             3.0 if item["rows"] == "cfg" else 1.0, a["repeats"], trace_dir=trace_dir,
                                              tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"],
                                              min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
+            prof = {}
+            if trace_dir:  # the device's processes on GPU; the host's where there is no GPU (CPU smoke)
+                prof = {"profile": TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")}
         except Exception as err:  # noqa: BLE001
             _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:]})
             continue
+        finally:
+            if trace_dir:
+                shutil.rmtree(trace_dir, ignore_errors=True)
         _emit({**row, "status": "ok", "latency_ms": round(med * 1e3, 2),
                "per_token_ms": round(med * 1e3 / a["sample_len"], 3), "compile_s": round(compile_s, 1),
-               "sample_len": a["sample_len"]})
+               "sample_len": a["sample_len"], **prof})
 
 
 # ---------------------------------------------------------------------------------------- parent

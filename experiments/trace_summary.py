@@ -1,0 +1,93 @@
+"""Where a device's time goes in one profiled call: a summary of a `jax.profiler.trace` directory.
+
+Command:   python -m experiments.trace_summary LOG_DIR [--device /device:GPU] [--top 30]
+Writes:    nothing; prints the summary as JSON. `summarise` is what the benchmarks call (gen_probe's
+           `_prof` variants put it in their result row).
+
+A trace written with `create_perfetto_trace=True` holds `perfetto_trace.json.gz`: complete events
+("ph": "X") on threads of processes named like "/device:GPU:0" (a GPU's streams) or "/host:CPU".
+Summarised per process whose name contains --device: the span from the first event's start to the
+last one's end, the busy time (the union of the events' intervals, so overlapping streams count
+once), the idle rest (launch gaps, host round trips), the event count, and the events grouped by
+name (kernel name, or the XLA op in `args.hlo_op` where the trace records one), largest total first.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import gzip
+import json
+from pathlib import Path
+
+
+def latest_trace(log_dir) -> Path:
+    """The newest perfetto_trace.json.gz under log_dir (jax writes plugins/profile/<timestamp>/)."""
+    found = sorted(Path(log_dir).rglob("perfetto_trace.json.gz"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise FileNotFoundError(f"no perfetto_trace.json.gz under {log_dir} (trace with create_perfetto_trace=True)")
+    return found[-1]
+
+
+def _busy_us(intervals: list[tuple[float, float]]) -> float:
+    """Length of the union of [start, end) intervals."""
+    total, cur_s, cur_e = 0.0, None, None
+    for s, e in sorted(intervals):
+        if cur_e is None or s > cur_e:
+            if cur_e is not None:
+                total += cur_e - cur_s
+            cur_s, cur_e = s, e
+        else:
+            cur_e = max(cur_e, e)
+    if cur_e is not None:
+        total += cur_e - cur_s
+    return total
+
+
+def summarise_events(events: list[dict], device: str = "/device:GPU", top: int = 30) -> dict:
+    """{process name: summary} for the processes whose name contains `device` (see the module doc)."""
+    names = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name" and "pid" in e}
+    by_pid = collections.defaultdict(list)
+    for e in events:
+        if e.get("ph") == "X" and device in names.get(e.get("pid"), ""):
+            by_pid[e["pid"]].append(e)
+    out = {}
+    for pid, evs in sorted(by_pid.items()):
+        spans = [(float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))) for e in evs]
+        start, end = min(s for s, _ in spans), max(e for _, e in spans)
+        busy = _busy_us(spans)
+        groups = collections.defaultdict(lambda: [0, 0.0])
+        for e in evs:
+            key = (e.get("args") or {}).get("hlo_op") or e.get("name", "?")
+            groups[key][0] += 1
+            groups[key][1] += float(e.get("dur", 0.0))
+        ranked = sorted(groups.items(), key=lambda kv: -kv[1][1])
+        out[names[pid]] = {
+            "span_us": round(end - start, 1), "busy_us": round(busy, 1), "idle_us": round(end - start - busy, 1),
+            "busy_frac": round(busy / (end - start), 4) if end > start else None, "events": len(evs),
+            "mean_event_us": round(sum(float(e.get("dur", 0.0)) for e in evs) / len(evs), 2),
+            "top": [{"name": k[:160], "count": c, "total_us": round(t, 1), "mean_us": round(t / c, 2)}
+                    for k, (c, t) in ranked[:top]],
+        }
+    return out
+
+
+def summarise(log_dir, device: str = "/device:GPU", top: int = 30) -> dict:
+    """summarise_events of the newest trace under log_dir."""
+    with gzip.open(latest_trace(log_dir), "rt") as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    return summarise_events(events, device, top)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("log_dir")
+    p.add_argument("--device", default="/device:GPU", help="substring of the process names to summarise")
+    p.add_argument("--top", type=int, default=30)
+    args = p.parse_args(argv)
+    print(json.dumps(summarise(args.log_dir, args.device, args.top), indent=1))
+
+
+if __name__ == "__main__":
+    main()
