@@ -9,7 +9,8 @@ A trace written with `create_perfetto_trace=True` holds `perfetto_trace.json.gz`
 Summarised per process whose name contains --device: the span from the first event's start to the
 last one's end, the busy time (the union of the events' intervals, so overlapping streams count
 once), the idle rest (launch gaps, host round trips), the event count, and the events grouped by
-name (kernel name, or the XLA op in `args.hlo_op` where the trace records one), largest total first.
+kernel name ("top") and by the XLA op in `args.hlo_op` where the trace records one ("top_ops"; the
+kernels of one command buffer share its name there), largest total first.
 """
 from __future__ import annotations
 
@@ -56,20 +57,27 @@ def summarise_events(events: list[dict], device: str = "/device:GPU", top: int =
         spans = [(float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))) for e in evs]
         start, end = min(s for s, _ in spans), max(e for _, e in spans)
         busy = _busy_us(spans)
-        groups = collections.defaultdict(lambda: [0, 0.0])
-        for e in evs:
-            key = (e.get("args") or {}).get("hlo_op") or e.get("name", "?")
-            groups[key][0] += 1
-            groups[key][1] += float(e.get("dur", 0.0))
-        ranked = sorted(groups.items(), key=lambda kv: -kv[1][1])
         out[names[pid]] = {
             "span_us": round(end - start, 1), "busy_us": round(busy, 1), "idle_us": round(end - start - busy, 1),
             "busy_frac": round(busy / (end - start), 4) if end > start else None, "events": len(evs),
             "mean_event_us": round(sum(float(e.get("dur", 0.0)) for e in evs) / len(evs), 2),
-            "top": [{"name": k[:160], "count": c, "total_us": round(t, 1), "mean_us": round(t / c, 2)}
-                    for k, (c, t) in ranked[:top]],
+            "top": _ranked(evs, lambda e: e.get("name", "?"), top),  # kernels
+            # the XLA op each kernel ran for (a command buffer's kernels share its name)
+            "top_ops": _ranked(evs, lambda e: (e.get("args") or {}).get("hlo_op") or e.get("name", "?"), top),
         }
     return out
+
+
+def _ranked(evs: list[dict], key, top: int) -> list[dict]:
+    """Events grouped by key(event): count, total and mean duration, largest total first."""
+    groups = collections.defaultdict(lambda: [0, 0.0])
+    for e in evs:
+        g = groups[key(e)]
+        g[0] += 1
+        g[1] += float(e.get("dur", 0.0))
+    ranked = sorted(groups.items(), key=lambda kv: -kv[1][1])
+    return [{"name": k[:160], "count": c, "total_us": round(t, 1), "mean_us": round(t / c, 2)}
+            for k, (c, t) in ranked[:top]]
 
 
 def summarise(log_dir, device: str = "/device:GPU", top: int = 30) -> dict:

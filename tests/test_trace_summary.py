@@ -20,7 +20,8 @@ def test_busy_is_the_union_of_overlapping_events():
     assert list(out) == ["/device:GPU:0"]
     s = out["/device:GPU:0"]
     assert s["span_us"] == 40.0 and s["busy_us"] == 25.0 and s["idle_us"] == 15.0 and s["events"] == 3
-    assert [(t["name"], t["count"], t["total_us"]) for t in s["top"]] == [("gemv", 2, 20.0), ("add.3", 1, 10.0)]
+    assert [(t["name"], t["count"], t["total_us"]) for t in s["top"]] == [("gemv", 2, 20.0), ("fusion", 1, 10.0)]
+    assert [(t["name"], t["count"]) for t in s["top_ops"]] == [("gemv", 2), ("add.3", 1)]
 
 
 def test_reads_a_real_trace(tmp_path):
