@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxschur.core.nn import count_params
+from jaxschur.generate import kernels as K
 from jaxschur.generate import sample as S
 from jaxschur.generate import transformer as G
 
@@ -231,6 +232,31 @@ def test_tokens_per_iter_and_fixed_trip_count_give_the_same_tokens(temperature):
             np.testing.assert_array_equal(toks, ref_toks, err_msg=f"k={k} early_exit={early_exit}")
     lengths = np.concatenate(lengths)
     assert (lengths < 11).any() and len(set(lengths.tolist())) > 1, lengths  # the per-row END logic was exercised
+
+def test_pallas_decode_attention_matches_xla():
+    # the fused cache-write + attention kernel (Pallas' interpreter on CPU) against the XLA path:
+    # the op itself on a masked cache, then whole sampled sequences (its cache is rounded up to 2^k)
+    rng = np.random.default_rng(3)
+    q, kn, vn = (jnp.asarray(rng.normal(size=(2, 4, 16)), jnp.float32) for _ in range(3))
+    ck, cv = (jnp.asarray(rng.normal(size=(2, 16, 4, 16)), jnp.float32) for _ in range(2))
+    valid = jnp.asarray(rng.random((2, 16)) < 0.6).at[:, 9].set(True)
+    ref = K.decode_attention("xla", q, kn, vn, ck, cv, valid, jnp.int32(9))
+    got = K.decode_attention("pallas", q, kn, vn, ck, cv, valid, jnp.int32(9))
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-5)
+    for g, r, new in ((got[1], ref[1], kn), (got[2], ref[2], vn)):
+        np.testing.assert_array_equal(g, r)
+        np.testing.assert_array_equal(g[:, 9], new)  # the new row is written, the others kept
+    with pytest.raises(ValueError, match="power-of-two"):
+        K.decode_attention("pallas", q, kn, vn, ck[:, :12], cv[:, :12], valid[:, :12], jnp.int32(3))
+    params = _params()
+    states, mask = _text()
+    for sc in (GREEDY, S.SampleConfig(max_len=9, temperature=1.0, cfg_scale=2.0)):
+        ref_toks, ref_lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=sc)
+        toks, lens = S.generate_tokens(params, MU, states, mask, key=2,
+                                       sample_cfg=dataclasses.replace(sc, attention="pallas"))
+        np.testing.assert_array_equal(lens, ref_lens)
+        np.testing.assert_array_equal(toks, ref_toks)
+
 
 def test_padding_rows_change_no_row():
     # batch 1 padded to 2 or 4 rows (the GPU default pads to 2), and one row sampled beside others:

@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.generate import kernels
 from jaxschur.generate.transformer import GeneratorConfig, decode_step, prefill, prepare_decode
 
 
@@ -61,6 +62,8 @@ class SampleConfig:
     early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
     min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 2 on GPU, else 1):
                                # on an H100, 343M decodes 2 rows in 77 ms and 1 row in 93 ms (gen_probe)
+    attention: str = "xla"     # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
+                               # kernel per layer and token; interpreted, so slow, off GPU) | "auto"
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -108,7 +111,11 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         text_mask = jnp.concatenate([text_mask, jnp.zeros_like(text_mask)], axis=0)
         context = jnp.concatenate([context, context], axis=0)
         context_valid = jnp.concatenate([context_valid, context_valid], axis=0)
-    logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, s + 1 + c + sc.max_len)
+    cache_len = s + 1 + c + sc.max_len
+    attention = kernels.resolve(sc.attention)
+    if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
+        cache_len = 1 << (cache_len - 1).bit_length()
+    logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, cache_len)
     params = prepare_decode(params, cfg)  # split and cast once, outside the loop
 
     def guide(lg):
@@ -134,7 +141,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         done = done | is_end
         out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
         feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
-        lg, cache = decode_step(params, cfg, cache, feed)  # past the cache end: clamped writes, results unused
+        lg, cache = decode_step(params, cfg, cache, feed, attention)  # past the cache end: clamped writes, results unused
         return t + 1, lg, cache, done, out, lengths
 
     def body(carry):

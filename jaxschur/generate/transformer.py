@@ -53,6 +53,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxschur.core import nn
+from jaxschur.generate import kernels
 
 Params = dict
 
@@ -360,13 +361,16 @@ def _stacked(layers):
     return layers
 
 
-def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens) -> tuple[jax.Array, dict]:
+def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, attention: str = "xla"
+                ) -> tuple[jax.Array, dict]:
     """Append one motion token per row at slot cache["index"]. tokens (B,) int.
     Returns (logits (B, V) float32 for the following token, updated cache).
 
-    The L layers are unrolled (per-layer caches, updated in place with dynamic_update_slice), which
-    inside a while_loop lets XLA schedule one token's whole stack without a nested loop; pass params
-    through `prepare_decode` once beforehand (else every call slices and casts all weights).
+    The L layers are unrolled (per-layer caches, updated in place), which inside a while_loop lets
+    XLA schedule one token's whole stack without a nested loop; pass params through `prepare_decode`
+    once beforehand (else every call slices and casts all weights). attention: the cache write and
+    attention of each layer, `kernels.decode_attention` ("xla", "pallas": one fused kernel per layer
+    and token, which needs a power-of-two cache length, or "auto").
     """
     params = split_layers(params)
     b = tokens.shape[0]
@@ -375,15 +379,13 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens) -> tu
     zero = jnp.zeros((), jnp.int32)
     h = nn.embedding(params["embed"], tokens).astype(dt)[:, None, :]  # (B, 1, D)
     valid = jax.lax.dynamic_update_slice(cache["valid"], jnp.ones((b, 1), jnp.bool_), (zero, idx))  # (B, S_cache)
-    mask = valid[:, None, None, :]  # (B, 1, 1, S_cache)
     cos, sin = nn.rope_tables(pos[:, None], cfg.head_dim, base=cfg.rope_base)  # (B, 1, K/2)
     ks, vs = [], []
     for lp, ck, cv in zip(params["layers"], cache["k"], cache["v"], strict=True):
         lp = _cast(lp, dt)
         q, k, v = _qkv(cfg, lp, h, cos, sin)  # (B, 1, H, K)
-        ck = jax.lax.dynamic_update_slice(ck, k, (zero, idx, zero, zero))  # (B, S_cache, H, K)
-        cv = jax.lax.dynamic_update_slice(cv, v, (zero, idx, zero, zero))
-        h = _finish(cfg, lp, h, _attend("xla", q, ck, cv, mask))
+        attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], v[:, 0], ck, cv, valid, idx)
+        h = _finish(cfg, lp, h, attn[:, None])
         ks.append(ck)
         vs.append(cv)
     logits = _head(cfg, _cast(_top(params), dt), h[:, 0])  # (B, V)
