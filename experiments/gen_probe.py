@@ -36,8 +36,10 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
                    count, which XLA's WhileThunk runs without copying the stop test to the host each
                    iteration), _kK (SampleConfig.tokens_per_iter: K decode steps per loop iteration,
                    so the host round trip happens every K tokens), _pallas (SampleConfig.attention
-                   "pallas": each layer's cache write and attention as one fused kernel,
-                   jaxschur/generate/kernels.py; sample/pallas runs b2 with XLA's attention beside it),
+                   "pallas": each layer's cache write and attention as one fused kernel), _mvpallas
+                   (SampleConfig.matvec "pallas": norms, SwiGLU and residuals fused into the layer's
+                   four matrix-vector kernels; both in jaxschur/generate/kernels.py; sample/pallas
+                   runs b2 with XLA's kernels beside them),
                    _prof (see profile below). 75 tokens, median of --repeats calls.
   FLAGS: default (none); cmdbuf_off (no command buffers: do the default CUDA graphs help?);
          cmdbuf_min1 (the default command types, graphs of any size); cmdbuf_while_unroll (+ WHILE and
@@ -92,11 +94,13 @@ class Sample:
     early_exit: bool = True
     profile: bool = False  # one more call under jax.profiler.trace, summarised (experiments.trace_summary)
     attention: str = "xla"  # SampleConfig.attention: "pallas" = the fused decode-attention kernel
+    matvec: str = "xla"  # SampleConfig.matvec: "pallas" = fused norm / SwiGLU / residual matrix-vector kernels
 
     def name(self, div: int = 1) -> str:
         prof = "_prof" if self.profile else ""
         attn = "" if self.attention == "xla" else f"_{self.attention}"
-        return f"{self.rows}_{'while' if self.early_exit else 'fixed'}_k{self.tokens_per_iter}{attn}{prof}"
+        mv = "" if self.matvec == "xla" else f"_mv{self.matvec}"
+        return f"{self.rows}_{'while' if self.early_exit else 'fixed'}_k{self.tokens_per_iter}{attn}{mv}{prof}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,9 +128,11 @@ B1_FIXED, CFG_FIXED = Sample("b1", early_exit=False), Sample("cfg", early_exit=F
 # k=1 sampler compile, ~16 s per k=3, ~10 s per training compile (bench_generator's measurements).
 GROUPS = (
     Group("sample/default", (B1, CFG, Sample("b2"), B1_FIXED, CFG_FIXED), 70, 180),
-    Group("sample/pallas", (Sample("b1", attention="pallas"), Sample("b2", attention="pallas"),
-                            Sample("cfg", attention="pallas"), Sample("b2"),
-                            Sample("b2", attention="pallas", profile=True)), 60, 180),
+    Group("sample/pallas", (Sample("b2"), Sample("b2", attention="pallas"),
+                            Sample("b2", attention="pallas", matvec="pallas"),
+                            Sample("b1", attention="pallas", matvec="pallas"),
+                            Sample("cfg", attention="pallas", matvec="pallas"),
+                            Sample("b2", attention="pallas", matvec="pallas", profile=True)), 70, 180),
     _train("dots", 256),
     _train("none", 256),
     _train("dots_attn", 256),
@@ -237,13 +243,14 @@ def worker(spec: dict) -> None:
     params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), model)
     for name, item in zip(spec["names"], spec["items"], strict=True):
         row = {"name": name, "kind": "sample", **common, "rows": item["rows"], "attention": item["attention"],
+               "matvec": item["matvec"],
                "tokens_per_iter": item["tokens_per_iter"], "early_exit": item["early_exit"]}
         trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
         try:
             med, compile_s = BG.bench_sample(params, model, 2 if item["rows"] == "b2" else 1, a["text_len"], a["sample_len"],
                                              3.0 if item["rows"] == "cfg" else 1.0, a["repeats"], trace_dir=trace_dir,
                                              tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"],
-                                             attention=item["attention"], min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
+                                             attention=item["attention"], matvec=item["matvec"], min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
             prof = {}
             if trace_dir:  # the device's processes on GPU; the host's where there is no GPU (CPU smoke)
                 prof = {"profile": TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")}

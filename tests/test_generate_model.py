@@ -252,10 +252,34 @@ def test_pallas_decode_attention_matches_xla():
     states, mask = _text()
     for sc in (GREEDY, S.SampleConfig(max_len=9, temperature=1.0, cfg_scale=2.0)):
         ref_toks, ref_lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=sc)
-        toks, lens = S.generate_tokens(params, MU, states, mask, key=2,
-                                       sample_cfg=dataclasses.replace(sc, attention="pallas"))
-        np.testing.assert_array_equal(lens, ref_lens)
-        np.testing.assert_array_equal(toks, ref_toks)
+        for kw in ({"attention": "pallas"}, {"attention": "pallas", "matvec": "pallas"}):
+            toks, lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=dataclasses.replace(sc, **kw))
+            np.testing.assert_array_equal(lens, ref_lens, err_msg=str(kw))
+            np.testing.assert_array_equal(toks, ref_toks, err_msg=str(kw))
+
+
+@pytest.mark.parametrize("prologue", ["none", "rmsnorm", "swiglu"])
+@pytest.mark.parametrize("rows", [1, 3])
+def test_pallas_matvec_matches_xla(prologue, rows):
+    # prologue(x) @ w_t.T + residual, the kernel (interpreted) against jnp; N = 96 needs BN = 32 /
+    # fewer than 128 programs, D = 48 a 16-wide chunk loop of 3
+    rng = np.random.default_rng(rows)
+    d, n = 48, 96
+    x = jnp.asarray(rng.normal(size=(rows, 2 * d if prologue == "swiglu" else d)), jnp.float32)
+    w_t = jnp.asarray(rng.normal(size=(n, d)), jnp.float32)
+    res = jnp.asarray(rng.normal(size=(rows, n)), jnp.float32)
+    kw = {"norm": jnp.asarray(rng.normal(size=(d,)), jnp.float32)} if prologue == "rmsnorm" else {}
+    kw["swiglu"] = prologue == "swiglu"
+    for residual in (None, res):
+        ref = K.matvec("xla", x, w_t, residual=residual, **kw)
+        got = K.matvec("pallas", x, w_t, residual=residual, **kw)
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+    h = x.astype(jnp.float32)
+    if prologue == "swiglu":
+        h = jax.nn.silu(h[:, :d]) * h[:, d:]
+    elif prologue == "rmsnorm":
+        h = h / jnp.sqrt(jnp.mean(h * h, axis=-1, keepdims=True) + 1e-5) * kw["norm"][None, :]
+    np.testing.assert_allclose(K.matvec("xla", x, w_t, **kw), h @ w_t.T, rtol=1e-5, atol=1e-4)  # the reference itself
 
 
 def test_padding_rows_change_no_row():

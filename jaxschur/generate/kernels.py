@@ -1,4 +1,17 @@
-"""Decode-time attention for one new query per row: the KV-cache write and the attention in one op.
+"""Decode-time kernels: a few rows through the model, one token at a time, fused to cut launches.
+
+On an H100 the 343M sampler's token is ~15 kernels per layer, the small ones ~1.5-2 us each and the
+matrix-vector products at 1.1-1.7 TB/s (experiments/gen_probe profile rows), so fewer, fused kernels
+are what moves its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on
+GPU; Pallas' interpreter elsewhere, which is how the CPU tests check one against the other):
+
+`matvec(x, w_t, ...)`: y = prologue(x) @ w_t.T (+ residual), for a handful of rows. w_t (N, D) is
+the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows of
+it; programs own BN output columns, loop over D in chunks of BK and keep the rows' float32 sums in
+registers. Prologue: "rmsnorm" (scale (D,), eps; the statistic is taken in the same kernel) or
+"swiglu" (x (R, 2F) gate|up -> silu(gate) * up); epilogue: + residual (R, N).
+
+Decode-time attention for one new query per row: the KV-cache write and the attention in one op.
 
 `decode_attention(impl, q, k_new, v_new, ck, cv, bias, idx)` writes k_new / v_new into the caches at
 slot idx and attends q over the updated caches. Two implementations with one contract:
@@ -91,3 +104,114 @@ def _pallas(q, k_new, v_new, ck, cv, bias, idx, *, interpret: bool):
         interpret=interpret,
         name="decode_attention",
     )(idx, q, k_new.astype(ck.dtype), v_new.astype(cv.dtype), bias, ck, cv)
+
+
+# ------------------------------------------------------------------------------------ matvec
+
+MATVEC_ROWS = 8  # more rows than this: XLA's gemm (the product is no longer a stream of the weights)
+
+
+def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None):
+    """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in w_t's dtype. The prologue is
+    rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up] (R, 2D) with swiglu."""
+    impl = resolve(impl)
+    if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and _matvec_blocks(w_t.shape) is not None:
+        return _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, interpret=jax.default_backend() != "gpu")
+    return _matvec_xla(x, w_t, norm, residual, eps=eps, swiglu=swiglu)
+
+
+def _prologue(x, norm, eps, swiglu):
+    h = x.astype(jnp.float32)
+    if swiglu:
+        gate, up = jnp.split(h, 2, axis=-1)
+        return gate * jax.nn.sigmoid(gate) * up
+    if norm is not None:
+        h = h * jax.lax.rsqrt(jnp.mean(h * h, axis=-1, keepdims=True) + eps) * norm.astype(jnp.float32)[None, :]
+    return h
+
+
+def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
+    h = _prologue(x, norm, eps, swiglu).astype(w_t.dtype)
+    y = jnp.einsum("rd,nd->rn", h, w_t, preferred_element_type=jnp.float32)
+    if residual is not None:
+        y = y + residual.astype(jnp.float32)
+    return y.astype(w_t.dtype)
+
+
+def _matvec_blocks(shape) -> tuple[int, int] | None:
+    """(BN, BK) for w_t (N, D): BK a power of two dividing D (<= 256), BN a power of two dividing N
+    that leaves >= 128 programs where it can (the H100's 132 SMs each stream a slice); None if none."""
+    n, d = shape
+    bk = next((b for b in (256, 128, 64, 32, 16) if d % b == 0), None)
+    bn = next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None)
+    bn = bn or next((b for b in (4, 2, 1) if n % b == 0), None)
+    return None if bk is None or bn is None else (bn, bk)
+
+
+def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
+    it = iter(refs)
+    x_ref = next(it)
+    g_ref = next(it) if has_norm else None
+    w_ref = next(it)
+    r_ref = next(it) if has_res else None
+    o_ref = next(it)
+    n_chunks = d // bk
+    f32 = jnp.float32
+
+    def x_chunk(r, k0):
+        if swiglu:
+            gate = x_ref[r, pl.ds(k0, bk)].astype(f32)
+            return gate * jax.nn.sigmoid(gate) * x_ref[r, pl.ds(d + k0, bk)].astype(f32)
+        return x_ref[r, pl.ds(k0, bk)].astype(f32)
+
+    scale = [None] * rows
+    if has_norm:
+        def sumsq(i, acc):
+            k0 = pl.multiple_of(i * bk, bk)
+            return tuple(a + jnp.sum(jnp.square(x_chunk(r, k0))) for r, a in enumerate(acc))
+
+        ss = jax.lax.fori_loop(0, n_chunks, sumsq, tuple(jnp.zeros((), f32) for _ in range(rows)))
+        scale = [jax.lax.rsqrt(v / d + eps) for v in ss]
+
+    def body(i, acc):
+        k0 = pl.multiple_of(i * bk, bk)
+        w = w_ref[:, pl.ds(k0, bk)].astype(f32)  # (BN, BK), read once for every row
+        g = g_ref[pl.ds(k0, bk)].astype(f32) if has_norm else None
+        out = []
+        for r, a in enumerate(acc):
+            h = x_chunk(r, k0)
+            if has_norm:
+                h = h * scale[r] * g
+            out.append(a + jnp.sum(w * h[None, :], axis=1))
+        return tuple(out)
+
+    bn = w_ref.shape[0]
+    acc = jax.lax.fori_loop(0, n_chunks, body, tuple(jnp.zeros((bn,), f32) for _ in range(rows)))
+    for r, a in enumerate(acc):
+        if has_res:
+            a = a + r_ref[r, :].astype(f32)
+        o_ref[r, :] = a.astype(o_ref.dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "interpret"))
+def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, interpret):
+    rows = x.shape[0]
+    n, d = w_t.shape
+    assert x.shape[1] == (2 * d if swiglu else d), (x.shape, w_t.shape, swiglu)
+    bn, bk = _matvec_blocks(w_t.shape)
+    operands = [x]
+    specs = [pl.BlockSpec(x.shape, lambda j: (0, 0))]
+    if norm is not None:
+        operands.append(norm)
+        specs.append(pl.BlockSpec((d,), lambda j: (0,)))
+    operands.append(w_t)
+    specs.append(pl.BlockSpec((bn, d), lambda j: (j, 0)))
+    if residual is not None:
+        operands.append(residual)
+        specs.append(pl.BlockSpec((rows, bn), lambda j: (0, j)))
+    kernel = functools.partial(_matvec_kernel, rows=rows, d=d, bk=bk, eps=eps, has_norm=norm is not None,
+                               swiglu=swiglu, has_res=residual is not None)
+    return pl.pallas_call(
+        kernel, grid=(n // bn,), in_specs=specs, out_specs=pl.BlockSpec((rows, bn), lambda j: (0, j)),
+        out_shape=jax.ShapeDtypeStruct((rows, n), w_t.dtype), interpret=interpret, name="decode_matvec",
+    )(*operands)

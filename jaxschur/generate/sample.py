@@ -64,6 +64,8 @@ class SampleConfig:
                                # on an H100, 343M decodes 2 rows in 77 ms and 1 row in 93 ms (gen_probe)
     attention: str = "xla"     # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
                                # kernel per layer and token; interpreted, so slow, off GPU) | "auto"
+    matvec: str = "xla"        # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
+                               # residuals fused into each layer's four matrix-vector kernels) | "auto"
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -116,7 +118,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
     logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, cache_len)
-    params = prepare_decode(params, cfg)  # split and cast once, outside the loop
+    params = prepare_decode(params, cfg, sc.matvec)  # split, cast (and transpose) once, outside the loop
 
     def guide(lg):
         if not guided:
@@ -141,7 +143,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         done = done | is_end
         out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
         feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
-        lg, cache = decode_step(params, cfg, cache, feed, attention)  # past the cache end: clamped writes, results unused
+        lg, cache = decode_step(params, cfg, cache, feed, attention, sc.matvec)  # past the cache end: clamped writes, results unused
         return t + 1, lg, cache, done, out, lengths
 
     def body(carry):

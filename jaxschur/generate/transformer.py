@@ -319,10 +319,40 @@ def split_layers(params: Params) -> Params:
     return dict(params, layers=tuple(jax.tree.map(lambda a, i=i: a[i], layers) for i in range(n)))
 
 
-def prepare_decode(params: Params, cfg: GeneratorConfig) -> Params:
+def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla") -> Params:
     """`split_layers` and the matmul weights cast to the compute dtype: call once before a decoding
-    loop so that each step reads the weights as they are, with no per-token slice or cast."""
-    return _cast(split_layers(params), compute_dtype(cfg))
+    loop so that each step reads the weights as they are, with no per-token slice or cast. matvec
+    "pallas" (see `decode_step`): each layer's four matrices as the transposed (N, D) weights
+    `kernels.matvec` reads ("wqkv_t", "wo_t", "w_in_t", "w_out_t"), in place of the originals."""
+    params = _cast(split_layers(params), compute_dtype(cfg))
+    if kernels.resolve(matvec) == "pallas":
+        params = dict(params, layers=tuple(_transposed(lp) for lp in params["layers"]))
+    return params
+
+
+def _transposed(lp: Params) -> Params:
+    if "wqkv_t" in lp:
+        return lp
+    d = lp["wqkv"].shape[0]
+    rest = {k: v for k, v in lp.items() if k not in ("wqkv", "wo", "w_in", "w_out")}
+    return dict(rest, wqkv_t=lp["wqkv"].reshape(d, -1).T, wo_t=lp["wo"].reshape(-1, d).T,
+                w_in_t=lp["w_in"].reshape(d, -1).T, w_out_t=lp["w_out"].T)
+
+
+def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, valid, idx, attention: str):
+    """One layer for one token with `kernels.matvec` (norms, SwiGLU and residuals fused into the four
+    products) and `kernels.decode_attention`. h (B, 1, D) -> (B, 1, D), updated caches."""
+    lp = _transposed(lp)
+    b, eps = h.shape[0], cfg.norm_eps
+    x = h[:, 0]
+    qkv = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps)
+    qkv = qkv.reshape(b, 1, 3, cfg.n_heads, cfg.head_dim)
+    q, k = nn.apply_rope(qkv[:, :, 0], cos, sin), nn.apply_rope(qkv[:, :, 1], cos, sin)
+    attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], qkv[:, 0, 2], ck, cv, valid, idx)
+    x = kernels.matvec("pallas", attn.reshape(b, -1), lp["wo_t"], residual=x)
+    gu = kernels.matvec("pallas", x, lp["w_in_t"], norm=lp["mlp_norm"]["scale"], eps=eps)  # (B, 2F) gate | up
+    x = kernels.matvec("pallas", gu, lp["w_out_t"], swiglu=True, residual=x)
+    return x[:, None], ck, cv
 
 
 def prefill(params: Params, cfg: GeneratorConfig, text_states, text_mask, context, context_valid,
@@ -361,8 +391,8 @@ def _stacked(layers):
     return layers
 
 
-def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, attention: str = "xla"
-                ) -> tuple[jax.Array, dict]:
+def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, attention: str = "xla",
+                matvec: str = "xla") -> tuple[jax.Array, dict]:
     """Append one motion token per row at slot cache["index"]. tokens (B,) int.
     Returns (logits (B, V) float32 for the following token, updated cache).
 
@@ -370,8 +400,11 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     XLA schedule one token's whole stack without a nested loop; pass params through `prepare_decode`
     once beforehand (else every call slices and casts all weights). attention: the cache write and
     attention of each layer, `kernels.decode_attention` ("xla", "pallas": one fused kernel per layer
-    and token, which needs a power-of-two cache length, or "auto").
+    and token, which needs a power-of-two cache length, or "auto"). matvec "pallas": each layer's
+    products as `kernels.matvec` with the norms, SwiGLU and residual adds fused in (pass params
+    through `prepare_decode(..., matvec="pallas")`, which stores the transposed weights it reads).
     """
+    fused = kernels.resolve(matvec) == "pallas"
     params = split_layers(params)
     b = tokens.shape[0]
     dt = compute_dtype(cfg)
@@ -383,6 +416,11 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     ks, vs = [], []
     for lp, ck, cv in zip(params["layers"], cache["k"], cache["v"], strict=True):
         lp = _cast(lp, dt)
+        if fused:
+            h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention)
+            ks.append(ck)
+            vs.append(cv)
+            continue
         q, k, v = _qkv(cfg, lp, h, cos, sin)  # (B, 1, H, K)
         attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], v[:, 0], ck, cv, valid, idx)
         h = _finish(cfg, lp, h, attn[:, None])
