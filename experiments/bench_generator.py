@@ -71,7 +71,10 @@ def random_batch(cfg: G.GeneratorConfig, batch: int, text_len: int, motion_len: 
             "lengths": np.full((batch,), motion_len, np.int32)}
 
 
-def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int, warmup: int) -> dict:
+def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int, warmup: int,
+                trace_dir: str | None = None) -> dict:
+    """Seconds per training step (mean of `steps` after `warmup`), compile seconds, the last loss.
+    trace_dir: one more step after the timed ones, under `jax.profiler.trace` (perfetto trace kept)."""
     mesh = TR.make_mesh()
     state = TR.place_state(TR.init_state(cfg), mesh, cfg.fsdp)
     step = TR.jit_train_step(cfg, mesh)
@@ -89,6 +92,10 @@ def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int,
         state, metrics = step(state, batch, jax.random.fold_in(key, i))
     jax.block_until_ready(metrics["loss"])
     dt = (time.perf_counter() - t) / steps
+    if trace_dir:
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            state, metrics = step(state, batch, jax.random.fold_in(key, steps))
+            jax.block_until_ready(metrics["loss"])
     return {"state": state, "step_s": dt, "compile_s": compile_s, "loss": float(metrics["loss"]), "devices": mesh.size}
 
 

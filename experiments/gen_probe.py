@@ -52,7 +52,8 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          b1 with `_prof`: one more call traced, its device time summarised by experiments.trace_summary:
          busy vs idle, the largest kernels), dump_hlo (XLA's
          optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs), and
-         train/full/b256, train/dots_attn/b512.
+         train/full/b256, train/dots_attn/b512, train/dots/b256_prof (one more step traced and
+         summarised, as profile does for sampling).
 """
 from __future__ import annotations
 
@@ -82,9 +83,10 @@ class Train:
     remat: str
     batch: int  # before --batch-div
     attention: str = "auto"
+    profile: bool = False  # one more step under jax.profiler.trace, summarised (experiments.trace_summary)
 
     def name(self, div: int) -> str:
-        return f"{self.remat}/b{self.batch // div}"
+        return f"{self.remat}/b{self.batch // div}{'_prof' if self.profile else ''}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,8 +119,8 @@ class Group:
         return "train" if isinstance(self.items[0], Train) else "sample"
 
 
-def _train(remat: str, batch: int, est: float = 23, default: bool = True) -> Group:
-    return Group("train", (Train(remat, batch),), est, 120, default=default)
+def _train(remat: str, batch: int, est: float = 23, default: bool = True, profile: bool = False) -> Group:
+    return Group("train", (Train(remat, batch, profile=profile),), est, 120, default=default)
 
 
 B1, CFG = Sample("b1"), Sample("cfg")
@@ -159,6 +161,7 @@ GROUPS = (
     Group("sample/dump_hlo", (B1,), 25, 100, "--xla_dump_to=/tmp/gen_probe_hlo --xla_dump_hlo_module_re=_sample_jit",
           default=False),
     _train("full", 256, default=False),
+    _train("dots", 256, est=30, default=False, profile=True),
     _train("dots_attn", 512, est=26, default=False),
 )
 
@@ -222,12 +225,18 @@ def worker(spec: dict) -> None:
             cfg = TR.TrainConfig(batch=batch, model=model)
             row = {"name": name, "kind": "train", **common, "remat": item["remat"], "batch": batch,
                    "attention": G.resolve_attention(model)}
+            trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
             try:
-                tr = BG.bench_train(cfg, a["text_len"], a["motion_len"], a["steps"], a["warmup"])
+                tr = BG.bench_train(cfg, a["text_len"], a["motion_len"], a["steps"], a["warmup"], trace_dir=trace_dir)
+                if trace_dir:
+                    row["profile"] = TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")
             except Exception as err:  # noqa: BLE001 - an OOM or a compile failure is a result here
                 _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:],
                        "peak_gb": _peak_gb()})
                 continue
+            finally:
+                if trace_dir:
+                    shutil.rmtree(trace_dir, ignore_errors=True)
             del tr["state"]
             flops = G.train_flops(model, batch, a["text_len"], a["motion_len"])
             peak = BG.peak_flops(a["peak_tflops"])
