@@ -205,6 +205,32 @@ def _peak_gb():
     return None if peak is None else round(peak / 2**30, 2)
 
 
+def _decode_diff(params, model, attention: str, matvec: str, text_len: int) -> float:
+    """max |logits - XLA's| / max |XLA's| of one decode step after a prefill (batch 2, random text),
+    with the given decode kernels: the GPU check that the fused kernels compute what XLA does."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxschur.generate import transformer as G
+
+    rng = np.random.default_rng(2)
+    states = jnp.asarray(rng.normal(size=(2, text_len, model.d_text)).astype(np.float32))
+    mask = jnp.ones((2, text_len), bool)
+    cache_len = 1 << (text_len + 8 - 1).bit_length()
+
+    @jax.jit
+    def run(params):
+        logits, cache = G.prefill(params, model, states, mask, jnp.zeros((2, 0), jnp.int32), jnp.zeros((2, 0), bool),
+                                  cache_len)
+        tok = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        ref, _ = G.decode_step(G.prepare_decode(params, model), model, cache, tok)
+        got, _ = G.decode_step(G.prepare_decode(params, model, matvec), model, cache, tok, attention, matvec)
+        return jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))
+
+    return float(run(params))
+
+
 def worker(spec: dict) -> None:
     """Run one group (spec from the parent) and emit one result line per item."""
     import jax
@@ -261,8 +287,10 @@ def worker(spec: dict) -> None:
                                              tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"],
                                              attention=item["attention"], matvec=item["matvec"], min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
             prof = {}
+            if item["attention"] != "xla" or item["matvec"] != "xla":
+                prof["logits_rel_diff"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"])
             if trace_dir:  # the device's processes on GPU; the host's where there is no GPU (CPU smoke)
-                prof = {"profile": TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")}
+                prof["profile"] = TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")
         except Exception as err:  # noqa: BLE001
             _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:]})
             continue

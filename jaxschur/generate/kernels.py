@@ -7,8 +7,8 @@ GPU; Pallas' interpreter elsewhere, which is how the CPU tests check one against
 
 `matvec(x, w_t, ...)`: y = prologue(x) @ w_t.T (+ residual), for a handful of rows. w_t (N, D) is
 the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows of
-it; programs own BN output columns, loop over D in chunks of BK and keep the rows' float32 sums in
-registers. Prologue: "rmsnorm" (scale (D,), eps; the statistic is taken in the same kernel) or
+it; programs own BN output columns, loop over D in chunks of BK and keep one (BN, BK) float32 tile
+of partial sums per row, reduced once at the end. Prologue: "rmsnorm" (scale (D,), eps; the statistic is taken in the same kernel) or
 "swiglu" (x (R, 2F) gate|up -> silu(gate) * up); epilogue: + residual (R, N).
 
 Decode-time attention for one new query per row: the KV-cache write and the attention in one op.
@@ -139,13 +139,16 @@ def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
 
 
 def _matvec_blocks(shape) -> tuple[int, int] | None:
-    """(BN, BK) for w_t (N, D): BK a power of two dividing D (<= 256), BN a power of two dividing N
-    that leaves >= 128 programs where it can (the H100's 132 SMs each stream a slice); None if none."""
+    """(BN, BK) for w_t (N, D): BN a power of two dividing N that leaves >= 128 programs where it can
+    (the H100's 132 SMs each stream a slice), BK a power of two dividing D with a (BN, BK) tile of
+    ~4K elements (each program keeps one float32 tile of partial sums per row); None if none."""
     n, d = shape
-    bk = next((b for b in (256, 128, 64, 32, 16) if d % b == 0), None)
     bn = next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None)
     bn = bn or next((b for b in (4, 2, 1) if n % b == 0), None)
-    return None if bk is None or bn is None else (bn, bk)
+    if bn is None:
+        return None
+    bk = next((b for b in (1024, 512, 256, 128, 64, 32, 16) if d % b == 0 and b * bn <= 4096), None)
+    return None if bk is None else (bn, bk)
 
 
 def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
@@ -168,10 +171,10 @@ def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
     if has_norm:
         def sumsq(i, acc):
             k0 = pl.multiple_of(i * bk, bk)
-            return tuple(a + jnp.sum(jnp.square(x_chunk(r, k0))) for r, a in enumerate(acc))
+            return tuple(a + jnp.square(x_chunk(r, k0)) for r, a in enumerate(acc))
 
-        ss = jax.lax.fori_loop(0, n_chunks, sumsq, tuple(jnp.zeros((), f32) for _ in range(rows)))
-        scale = [jax.lax.rsqrt(v / d + eps) for v in ss]
+        ss = jax.lax.fori_loop(0, n_chunks, sumsq, tuple(jnp.zeros((bk,), f32) for _ in range(rows)))
+        scale = [jax.lax.rsqrt(jnp.sum(v) / d + eps) for v in ss]
 
     def body(i, acc):
         k0 = pl.multiple_of(i * bk, bk)
@@ -182,15 +185,16 @@ def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
             h = x_chunk(r, k0)
             if has_norm:
                 h = h * scale[r] * g
-            out.append(a + jnp.sum(w * h[None, :], axis=1))
+            out.append(a + w * h[None, :])  # elementwise partial sums: one reduction at the end
         return tuple(out)
 
     bn = w_ref.shape[0]
-    acc = jax.lax.fori_loop(0, n_chunks, body, tuple(jnp.zeros((bn,), f32) for _ in range(rows)))
+    acc = jax.lax.fori_loop(0, n_chunks, body, tuple(jnp.zeros((bn, bk), f32) for _ in range(rows)))
     for r, a in enumerate(acc):
+        y = jnp.sum(a, axis=1)
         if has_res:
-            a = a + r_ref[r, :].astype(f32)
-        o_ref[r, :] = a.astype(o_ref.dtype)
+            y = y + r_ref[r, :].astype(f32)
+        o_ref[r, :] = y.astype(o_ref.dtype)
 
 
 @functools.partial(jax.jit, static_argnames=("eps", "swiglu", "interpret"))
