@@ -95,7 +95,8 @@ class Sample:
     tokens_per_iter: int = 1
     early_exit: bool = True
     profile: bool = False  # one more call under jax.profiler.trace, summarised (experiments.trace_summary)
-    attention: str = "xla"  # SampleConfig.attention: "pallas" = the fused decode-attention kernel
+    attention: str = "xla"  # SampleConfig.attention: "pallas" = the fused decode-attention kernel (its
+    #                         default is "auto", pallas on GPU; the probe's baseline variants stay on XLA's)
     matvec: str = "xla"  # SampleConfig.matvec: "pallas" = fused norm / SwiGLU / residual matrix-vector kernels
 
     def name(self, div: int = 1) -> str:
@@ -130,7 +131,7 @@ B1_FIXED, CFG_FIXED = Sample("b1", early_exit=False), Sample("cfg", early_exit=F
 # k=1 sampler compile, ~16 s per k=3, ~10 s per training compile (bench_generator's measurements).
 GROUPS = (
     Group("sample/default", (B1, CFG, Sample("b2"), B1_FIXED, CFG_FIXED), 70, 180),
-    Group("sample/pallas", (Sample("b2"), Sample("b2", attention="pallas"),
+    Group("sample/pallas", (Sample("b2", attention="xla"), Sample("b2", attention="pallas"),
                             Sample("b2", attention="pallas", matvec="pallas"),
                             Sample("b1", attention="pallas", matvec="pallas"),
                             Sample("cfg", attention="pallas", matvec="pallas"),
@@ -205,9 +206,13 @@ def _peak_gb():
     return None if peak is None else round(peak / 2**30, 2)
 
 
-def _decode_diff(params, model, attention: str, matvec: str, text_len: int) -> float:
-    """max |logits - XLA's| / max |XLA's| of one decode step after a prefill (batch 2, random text),
-    with the given decode kernels: the GPU check that the fused kernels compute what XLA does."""
+def _decode_diff(params, model, attention: str, matvec: str, text_len: int) -> dict:
+    """One decode step after a prefill (batch 2, random text) with XLA's kernels and with the given
+    ones, each against a float32 run of the same step: the GPU check that the fused kernels compute
+    what XLA does, to within the compute dtype's rounding. Values are max |logits - f32| / max |f32|
+    ("xla_err", "fused_err") and between the two ("fused_vs_xla")."""
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -218,17 +223,21 @@ def _decode_diff(params, model, attention: str, matvec: str, text_len: int) -> f
     states = jnp.asarray(rng.normal(size=(2, text_len, model.d_text)).astype(np.float32))
     mask = jnp.ones((2, text_len), bool)
     cache_len = 1 << (text_len + 8 - 1).bit_length()
+    f32 = dataclasses.replace(model, compute_dtype="float32")
 
-    @jax.jit
-    def run(params):
-        logits, cache = G.prefill(params, model, states, mask, jnp.zeros((2, 0), jnp.int32), jnp.zeros((2, 0), bool),
+    def step(m, att, mv):
+        logits, cache = G.prefill(params, m, states, mask, jnp.zeros((2, 0), jnp.int32), jnp.zeros((2, 0), bool),
                                   cache_len)
         tok = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-        ref, _ = G.decode_step(G.prepare_decode(params, model), model, cache, tok)
-        got, _ = G.decode_step(G.prepare_decode(params, model, matvec), model, cache, tok, attention, matvec)
-        return jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))
+        return G.decode_step(G.prepare_decode(params, m, mv), m, cache, tok, att, mv)[0]
 
-    return float(run(params))
+    @jax.jit
+    def run():
+        ref, xla, got = step(f32, "xla", "xla"), step(model, "xla", "xla"), step(model, attention, matvec)
+        rel = lambda a, b: jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))  # noqa: E731
+        return {"xla_err": rel(xla, ref), "fused_err": rel(got, ref), "fused_vs_xla": rel(got, xla)}
+
+    return {k: round(float(v), 5) for k, v in run().items()}
 
 
 def worker(spec: dict) -> None:
@@ -288,7 +297,7 @@ def worker(spec: dict) -> None:
                                              attention=item["attention"], matvec=item["matvec"], min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
             prof = {}
             if item["attention"] != "xla" or item["matvec"] != "xla":
-                prof["logits_rel_diff"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"])
+                prof["logits_rel"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"])
             if trace_dir:  # the device's processes on GPU; the host's where there is no GPU (CPU smoke)
                 prof["profile"] = TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")
         except Exception as err:  # noqa: BLE001

@@ -61,11 +61,14 @@ class SampleConfig:
     tokens_per_iter: int = 1   # decode steps unrolled per while_loop iteration (stop test every k tokens)
     early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
     min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 2 on GPU, else 1):
-                               # on an H100, 343M decodes 2 rows in 77 ms and 1 row in 93 ms (gen_probe)
-    attention: str = "xla"     # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
-                               # kernel per layer and token; interpreted, so slow, off GPU) | "auto"
+                               # on an H100, 343M decodes 2 rows in 74 ms and 1 row in 87-93 ms with XLA's
+                               # kernels (gen_probe)
+    attention: str = "auto"    # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
+                               # kernel per layer and token; 343M on an H100: 67.6 vs 73.9 ms at batch 2;
+                               # interpreted, so slow, off GPU) | "auto" (pallas on GPU, else xla)
     matvec: str = "xla"        # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
-                               # residuals fused into each layer's four matrix-vector kernels) | "auto"
+                               # residuals fused into each layer's four matrix-vector kernels; with
+                               # min_rows=1, 343M batch 1 on an H100 in 64.0 ms; slower at batch 2) | "auto"
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
