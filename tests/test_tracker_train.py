@@ -2,6 +2,11 @@
 rises, the checkpoint and exported policy round trip, and chunked resume (with ppo.train stubbed,
 so the chunk logic is tested without a second compilation)."""
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -12,6 +17,7 @@ from jaxschur.tracker import train as T
 from jaxschur.tracker.policy import load_policy, params_to_tree
 
 STEPS = 8192
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cfg(**kw):
@@ -28,12 +34,34 @@ def clips():
     return ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
 
 
+_TRAIN = """
+import json, sys
+import jax
+jax.config.update("jax_numpy_rank_promotion", "raise")  # as tests/conftest.py sets it
+from envs.g1.reference import ReferenceClips, synthetic_motions
+from jaxschur.tracker import train as T
+from tests.test_tracker_train import _cfg
+out = sys.argv[1]
+logs = []
+clips = ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
+summary = T.train(_cfg(), clips, out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
+with open(out + "/summary.json", "w") as f:
+    keep = {k: summary[k] for k in ("env_steps", "done", "chunks_run", "history")}  # not the params
+    json.dump({"summary": keep, "logs": logs}, f, default=float)
+"""
+
+
 @pytest.fixture(scope="module")
-def trained(clips, tmp_path_factory):
+def trained(tmp_path_factory):
+    """The real PPO run, in a fresh process (it inherits conftest's environment): compiling Brax's
+    PPO program late in the full CPU suite, in a process that had compiled everything before it,
+    segfaulted inside XLA's CPU compiler (jax 0.9.2) on three fresh-clone runs; alone it never did."""
     out = str(tmp_path_factory.mktemp("tracker"))
-    logs = []
-    summary = T.train(_cfg(), clips, out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
-    return out, summary, logs
+    proc = subprocess.run([sys.executable, "-c", _TRAIN, out], cwd=ROOT, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    with open(os.path.join(out, "summary.json")) as f:
+        got = json.load(f)
+    return out, got["summary"], got["logs"]
 
 
 def _curve(history, key="episode/reward_per_step"):
