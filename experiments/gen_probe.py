@@ -206,6 +206,14 @@ def _peak_gb():
     return None if peak is None else round(peak / 2**30, 2)
 
 
+def _trace_summary(trace_dir: str, backend: str) -> dict:
+    """experiments.trace_summary of a traced call: the GPU's processes, or the host's where there is
+    no GPU (the CPU smoke run)."""
+    from experiments import trace_summary as TS
+
+    return TS.summarise(trace_dir, "/device:GPU" if backend == "gpu" else "/host:CPU")
+
+
 def _decode_diff(params, model, attention: str, matvec: str, text_len: int) -> dict:
     """One decode step after a prefill (batch 2, random text) with XLA's kernels and with the given
     ones, each against a float32 run of the same step: the GPU check that the fused kernels compute
@@ -245,7 +253,6 @@ def worker(spec: dict) -> None:
     import jax
 
     from experiments import bench_generator as BG
-    from experiments import trace_summary as TS
     from jaxschur.generate import train as TR
     from jaxschur.generate import transformer as G
 
@@ -264,7 +271,7 @@ def worker(spec: dict) -> None:
             try:
                 tr = BG.bench_train(cfg, a["text_len"], a["motion_len"], a["steps"], a["warmup"], trace_dir=trace_dir)
                 if trace_dir:
-                    row["profile"] = TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")
+                    row["profile"] = _trace_summary(trace_dir, common["backend"])
             except Exception as err:  # noqa: BLE001 - an OOM or a compile failure is a result here
                 _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:],
                        "peak_gb": _peak_gb()})
@@ -298,8 +305,8 @@ def worker(spec: dict) -> None:
             prof = {}
             if item["attention"] != "xla" or item["matvec"] != "xla":
                 prof["logits_rel"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"])
-            if trace_dir:  # the device's processes on GPU; the host's where there is no GPU (CPU smoke)
-                prof["profile"] = TS.summarise(trace_dir, "/device:GPU" if common["backend"] == "gpu" else "/host:CPU")
+            if trace_dir:
+                prof["profile"] = _trace_summary(trace_dir, common["backend"])
         except Exception as err:  # noqa: BLE001
             _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:]})
             continue

@@ -29,22 +29,24 @@ def _cfg(**kw):
     return dataclasses.replace(cfg, compile_cache=None, **kw)
 
 
+def _clips():
+    return ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
+
+
 @pytest.fixture(scope="module")
 def clips():
-    return ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
+    return _clips()
 
 
 _TRAIN = """
 import json, sys
 import jax
 jax.config.update("jax_numpy_rank_promotion", "raise")  # as tests/conftest.py sets it
-from envs.g1.reference import ReferenceClips, synthetic_motions
 from jaxschur.tracker import train as T
-from tests.test_tracker_train import _cfg
+from tests.test_tracker_train import _cfg, _clips
 out = sys.argv[1]
 logs = []
-clips = ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
-summary = T.train(_cfg(), clips, out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
+summary = T.train(_cfg(), _clips(), out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
 with open(out + "/summary.json", "w") as f:
     keep = {k: summary[k] for k in ("env_steps", "done", "chunks_run", "history")}  # not the params
     json.dump({"summary": keep, "logs": logs}, f, default=float)

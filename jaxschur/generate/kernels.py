@@ -5,28 +5,28 @@ matrix-vector products at 1.1-1.7 TB/s (experiments/gen_probe profile rows), so 
 are what moves its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on
 GPU; Pallas' interpreter elsewhere, which is how the CPU tests check one against the other):
 
-`matvec(x, w_t, ...)`: y = prologue(x) @ w_t.T (+ residual), for a handful of rows. w_t (N, D) is
-the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows of
-it; programs own BN output columns, loop over D in chunks of BK and keep one (BN, BK) float32 tile
-of partial sums per row, reduced once at the end. Prologue: "rmsnorm" (scale (D,), eps; the statistic is taken in the same kernel) or
-"swiglu" (x (R, 2F) gate|up -> silu(gate) * up); epilogue: + residual (R, N).
-
-Decode-time attention for one new query per row: the KV-cache write and the attention in one op.
-
-`decode_attention(impl, q, k_new, v_new, ck, cv, bias, idx)` writes k_new / v_new into the caches at
-slot idx and attends q over the updated caches. Two implementations with one contract:
+`decode_attention(impl, q, k_new, v_new, ck, cv, valid, idx)` writes k_new / v_new into the caches
+at slot idx and attends q over the updated caches:
   * "xla": two dynamic_update_slices and `jax.nn.dot_product_attention`'s XLA path (float32 softmax);
     XLA fuses what it can, several kernels per layer and token on a GPU.
-  * "pallas": one Pallas kernel (Triton on GPU) per layer and token. Each program owns one (row,
-    head): it stores the new key and value row in place (the caches are aliased to the outputs, so
-    nothing else is copied), reads that head's cache column (S, K), and computes the scores, the
-    softmax and the weighted sum in float32 registers with elementwise products and reductions (a
-    single query row is too small for a matrix unit). Off GPU it runs in Pallas' interpreter, which
-    is how the CPU tests check it against "xla"; that is slow, so "auto" picks it only on GPU.
+  * "pallas": one kernel per layer and token. Each program owns one (row, head): it stores the new
+    key and value row in place (the caches are aliased to the outputs, so nothing else is copied),
+    reads that head's cache column (S, K), and computes the scores, the softmax and the weighted sum
+    in float32 registers with elementwise products and reductions (a single query row is too small
+    for a matrix unit).
+  Shapes: q, k_new, v_new (B, H, K); ck, cv (B, S, H, K) (the cache layout of `transformer.prefill`);
+  valid (B, S) bool, the slots a row may attend to (slot idx included); idx scalar int32. Returns
+  (out (B, H, K) in q's dtype, ck, cv). "pallas" needs S and K to be powers of two (Triton's block
+  shapes); the sampler rounds its cache length up.
 
-Shapes: q, k_new, v_new (B, H, K); ck, cv (B, S, H, K) (the cache layout of `transformer.prefill`);
-valid (B, S) bool, the slots a row may attend to (slot idx included); idx scalar int32. Returns (out (B, H, K) in q's dtype, ck, cv). "pallas" needs S
-and K to be powers of two (Triton's block shapes); the sampler rounds its cache length up.
+`matvec(impl, x, w_t, ...)`: y = prologue(x) @ w_t.T (+ residual), for a handful of rows. w_t (N, D)
+is the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows
+of it; programs own BN output columns, loop over D in chunks of BK and keep one (BN, BK) float32
+tile of partial sums per row, reduced once at the end. Prologue: "rmsnorm" (scale (D,), eps; the
+statistic is taken in the same kernel) or "swiglu" (x (R, 2F) gate | up -> silu(gate) * up);
+epilogue: + residual (R, N).
+
+The interpreter is slow, so "auto" picks "pallas" only on GPU.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflow
 
 def resolve(impl: str) -> str:
     if impl not in IMPLS:
-        raise ValueError(f"decode attention must be one of {IMPLS}, got {impl!r}")
+        raise ValueError(f"decode kernels must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
         return "pallas" if jax.default_backend() == "gpu" else "xla"
     return impl

@@ -418,12 +418,10 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
         lp = _cast(lp, dt)
         if fused:
             h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention)
-            ks.append(ck)
-            vs.append(cv)
-            continue
-        q, k, v = _qkv(cfg, lp, h, cos, sin)  # (B, 1, H, K)
-        attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], v[:, 0], ck, cv, valid, idx)
-        h = _finish(cfg, lp, h, attn[:, None])
+        else:
+            q, k, v = _qkv(cfg, lp, h, cos, sin)  # (B, 1, H, K)
+            attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], v[:, 0], ck, cv, valid, idx)
+            h = _finish(cfg, lp, h, attn[:, None])
         ks.append(ck)
         vs.append(cv)
     logits = _head(cfg, _cast(_top(params), dt), h[:, 0])  # (B, V)
