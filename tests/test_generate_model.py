@@ -270,10 +270,15 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     res = jnp.asarray(rng.normal(size=(rows, n)), jnp.float32)
     kw = {"norm": jnp.asarray(rng.normal(size=(d,)), jnp.float32)} if prologue == "rmsnorm" else {}
     kw["swiglu"] = prologue == "swiglu"
+    # the default tiling, then per-chunk reduction unrolled and a looped one with wide tiles
+    tilings = (None, K.Tiling(8, 16, reduce="chunk", unroll=True), K.Tiling(4, 16, reduce="chunk"))
     for residual in (None, res):
         ref = K.matvec("xla", x, w_t, residual=residual, **kw)
-        got = K.matvec("pallas", x, w_t, residual=residual, **kw)
-        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+        for tiling in tilings:
+            got = K.matvec("pallas", x, w_t, residual=residual, tiling=tiling, **kw)
+            np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4, err_msg=str(tiling))
+    with pytest.raises(ValueError, match="does not divide"):
+        K.matvec("pallas", x, w_t, tiling=K.Tiling(64, 16), **kw)
     h = x.astype(jnp.float32)
     if prologue == "swiglu":
         h = jax.nn.silu(h[:, :d]) * h[:, d:]

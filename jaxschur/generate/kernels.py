@@ -31,6 +31,7 @@ The interpreter is slow, so "auto" picks "pallas" only on GPU.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -111,12 +112,39 @@ def _pallas(q, k_new, v_new, ck, cv, bias, idx, *, interpret: bool):
 MATVEC_ROWS = 8  # more rows than this: XLA's gemm (the product is no longer a stream of the weights)
 
 
-def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None):
+@dataclasses.dataclass(frozen=True)
+class Tiling:
+    """How `matvec`'s kernel walks w_t (N, D): programs own bn output rows of w_t and step over D in
+    chunks of bk. reduce "end": one float32 (bn, bk) tile of partial sums per input row, reduced once
+    at the end; "chunk": each chunk reduced to (bn,) at once (small register footprint, so larger
+    tiles fit). unroll: the chunk loop as straight-line code (every chunk's load can be issued
+    before the first product) instead of a loop. num_warps / num_stages: Triton's (None: its
+    defaults)."""
+
+    bn: int
+    bk: int
+    reduce: str = "end"
+    unroll: bool = False
+    num_warps: int | None = None
+    num_stages: int | None = None
+
+    def fits(self, shape) -> bool:
+        n, d = shape
+        return n % self.bn == 0 and d % self.bk == 0 and self.reduce in ("end", "chunk")
+
+
+def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None,
+           tiling: Tiling | None = None):
     """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in w_t's dtype. The prologue is
-    rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up] (R, 2D) with swiglu."""
+    rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up] (R, 2D) with swiglu.
+    tiling: the kernel's `Tiling` (default `default_tiling(w_t.shape)`)."""
     impl = resolve(impl)
-    if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and _matvec_blocks(w_t.shape) is not None:
-        return _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, interpret=jax.default_backend() != "gpu")
+    tiling = tiling or default_tiling(w_t.shape)
+    if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and tiling is not None:
+        if not tiling.fits(w_t.shape):
+            raise ValueError(f"tiling {tiling} does not divide w_t {w_t.shape}")
+        return _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, tiling=tiling,
+                              interpret=jax.default_backend() != "gpu")
     return _matvec_xla(x, w_t, norm, residual, eps=eps, swiglu=swiglu)
 
 
@@ -138,28 +166,38 @@ def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
     return y.astype(w_t.dtype)
 
 
-def _matvec_blocks(shape) -> tuple[int, int] | None:
-    """(BN, BK) for w_t (N, D): BN a power of two dividing N that leaves >= 128 programs where it can
-    (the H100's 132 SMs each stream a slice), BK a power of two dividing D with a (BN, BK) tile of
-    ~4K elements (each program keeps one float32 tile of partial sums per row); None if none."""
+def default_tiling(shape) -> Tiling | None:
+    """The `Tiling` for w_t (N, D): bn a power of two dividing N that leaves >= 128 programs where it
+    can (the H100's 132 SMs each stream a slice), bk a power of two dividing D with a (bn, bk) tile
+    of ~4K elements; None if none divides."""
     n, d = shape
     bn = next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None)
     bn = bn or next((b for b in (4, 2, 1) if n % b == 0), None)
     if bn is None:
         return None
     bk = next((b for b in (1024, 512, 256, 128, 64, 32, 16) if d % b == 0 and b * bn <= 4096), None)
-    return None if bk is None else (bn, bk)
+    return None if bk is None else Tiling(bn, bk)
 
 
-def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
+def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res):
     it = iter(refs)
     x_ref = next(it)
     g_ref = next(it) if has_norm else None
     w_ref = next(it)
     r_ref = next(it) if has_res else None
     o_ref = next(it)
+    bk = tiling.bk
     n_chunks = d // bk
+    bn = w_ref.shape[0]
     f32 = jnp.float32
+
+    def chunks(fn, init):  # acc = fn(k0, acc) over the chunk starts k0, as a loop or unrolled
+        if tiling.unroll:
+            acc = init
+            for i in range(n_chunks):
+                acc = fn(i * bk, acc)
+            return acc
+        return jax.lax.fori_loop(0, n_chunks, lambda i, acc: fn(pl.multiple_of(i * bk, bk), acc), init)
 
     def x_chunk(r, k0):
         if swiglu:
@@ -169,15 +207,12 @@ def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
 
     scale = [None] * rows
     if has_norm:
-        def sumsq(i, acc):
-            k0 = pl.multiple_of(i * bk, bk)
-            return tuple(a + jnp.square(x_chunk(r, k0)) for r, a in enumerate(acc))
-
-        ss = jax.lax.fori_loop(0, n_chunks, sumsq, tuple(jnp.zeros((bk,), f32) for _ in range(rows)))
+        ss = chunks(lambda k0, acc: tuple(a + jnp.square(x_chunk(r, k0)) for r, a in enumerate(acc)),
+                    tuple(jnp.zeros((bk,), f32) for _ in range(rows)))
         scale = [jax.lax.rsqrt(jnp.sum(v) / d + eps) for v in ss]
+    per_chunk = tiling.reduce == "chunk"
 
-    def body(i, acc):
-        k0 = pl.multiple_of(i * bk, bk)
+    def body(k0, acc):
         w = w_ref[:, pl.ds(k0, bk)].astype(f32)  # (BN, BK), read once for every row
         g = g_ref[pl.ds(k0, bk)].astype(f32) if has_norm else None
         out = []
@@ -185,24 +220,25 @@ def _matvec_kernel(*refs, rows, d, bk, eps, has_norm, swiglu, has_res):
             h = x_chunk(r, k0)
             if has_norm:
                 h = h * scale[r] * g
-            out.append(a + w * h[None, :])  # elementwise partial sums: one reduction at the end
+            p = w * h[None, :]
+            out.append(a + (jnp.sum(p, axis=1) if per_chunk else p))
         return tuple(out)
 
-    bn = w_ref.shape[0]
-    acc = jax.lax.fori_loop(0, n_chunks, body, tuple(jnp.zeros((bn, bk), f32) for _ in range(rows)))
+    shape = (bn,) if per_chunk else (bn, bk)
+    acc = chunks(body, tuple(jnp.zeros(shape, f32) for _ in range(rows)))
     for r, a in enumerate(acc):
-        y = jnp.sum(a, axis=1)
+        y = a if per_chunk else jnp.sum(a, axis=1)
         if has_res:
             y = y + r_ref[r, :].astype(f32)
         o_ref[r, :] = y.astype(o_ref.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "interpret"))
-def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, interpret):
+@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "tiling", "interpret"))
+def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, interpret):
     rows = x.shape[0]
     n, d = w_t.shape
     assert x.shape[1] == (2 * d if swiglu else d), (x.shape, w_t.shape, swiglu)
-    bn, bk = _matvec_blocks(w_t.shape)
+    bn = tiling.bn
     operands = [x]
     specs = [pl.BlockSpec(x.shape, lambda j: (0, 0))]
     if norm is not None:
@@ -213,9 +249,14 @@ def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, interpret):
     if residual is not None:
         operands.append(residual)
         specs.append(pl.BlockSpec((rows, bn), lambda j: (0, j)))
-    kernel = functools.partial(_matvec_kernel, rows=rows, d=d, bk=bk, eps=eps, has_norm=norm is not None,
+    kernel = functools.partial(_matvec_kernel, rows=rows, d=d, tiling=tiling, eps=eps, has_norm=norm is not None,
                                swiglu=swiglu, has_res=residual is not None)
+    params = {}
+    if not interpret and (tiling.num_warps or tiling.num_stages):
+        from jax.experimental.pallas import triton as pltriton
+
+        params["compiler_params"] = pltriton.CompilerParams(num_warps=tiling.num_warps, num_stages=tiling.num_stages)
     return pl.pallas_call(
         kernel, grid=(n // bn,), in_specs=specs, out_specs=pl.BlockSpec((rows, bn), lambda j: (0, j)),
-        out_shape=jax.ShapeDtypeStruct((rows, n), w_t.dtype), interpret=interpret, name="decode_matvec",
+        out_shape=jax.ShapeDtypeStruct((rows, n), w_t.dtype), interpret=interpret, name="decode_matvec", **params,
     )(*operands)
