@@ -51,7 +51,8 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          double_buffer (XLA unrolls a known-trip-count loop by 2), cublaslt, default_k5, profile (b2 and
          b1 with `_prof`: one more call traced, its device time summarised by experiments.trace_summary:
          busy vs idle, the largest kernels), dump_hlo (XLA's
-         optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs), and
+         optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs),
+         train_dump_hlo (the same for the 343M training step, to /tmp/gen_probe_hlo_train), and
          train/full/b256, train/dots_attn/b512, train/dots/b256_prof (one more step traced and
          summarised, as profile does for sampling).
 """
@@ -161,6 +162,8 @@ GROUPS = (
     Group("sample/profile", (Sample("b2", profile=True), Sample("b1", profile=True)), 40, 150, default=False),
     Group("sample/dump_hlo", (B1,), 25, 100, "--xla_dump_to=/tmp/gen_probe_hlo --xla_dump_hlo_module_re=_sample_jit",
           default=False),
+    Group("train_dump_hlo", (Train("dots", 256),), 25, 120,
+          "--xla_dump_to=/tmp/gen_probe_hlo_train --xla_dump_hlo_module_re=step_fn", default=False),
     _train("full", 256, default=False),
     _train("dots", 256, est=30, default=False, profile=True),
     _train("dots_attn", 512, est=26, default=False),
