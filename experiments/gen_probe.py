@@ -53,7 +53,9 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          busy vs idle, the largest kernels), dump_hlo (XLA's
          optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs),
          train_dump_hlo (the same for the 343M training step, to /tmp/gen_probe_hlo_train), and
-         train/full/b256, train/dots_attn/b512, train/dots/b256_prof (one more step traced and
+         train/dots/b256_u24 and _u2 (GeneratorConfig.scan_unroll: the layer loop unrolled, so saved
+         activations and weights are not sliced out of stacked buffers), train_dsfusion (cuBLAS reading
+         dynamic slices in place), train/full/b256, train/dots_attn/b512, train/dots/b256_prof (one more step traced and
          summarised, as profile does for sampling).
 """
 from __future__ import annotations
@@ -85,9 +87,11 @@ class Train:
     batch: int  # before --batch-div
     attention: str = "auto"
     profile: bool = False  # one more step under jax.profiler.trace, summarised (experiments.trace_summary)
+    unroll: int = 1  # GeneratorConfig.scan_unroll
 
     def name(self, div: int) -> str:
-        return f"{self.remat}/b{self.batch // div}{'_prof' if self.profile else ''}"
+        u = f"_u{self.unroll}" if self.unroll != 1 else ""
+        return f"{self.remat}/b{self.batch // div}{u}{'_prof' if self.profile else ''}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,8 +125,9 @@ class Group:
         return "train" if isinstance(self.items[0], Train) else "sample"
 
 
-def _train(remat: str, batch: int, est: float = 23, default: bool = True, profile: bool = False) -> Group:
-    return Group("train", (Train(remat, batch, profile=profile),), est, 120, default=default)
+def _train(remat: str, batch: int, est: float = 23, default: bool = True, profile: bool = False, unroll: int = 1,
+           xla_flags: str = "", name: str = "train") -> Group:
+    return Group(name, (Train(remat, batch, profile=profile, unroll=unroll),), est, 120, xla_flags, default=default)
 
 
 B1, CFG = Sample("b1"), Sample("cfg")
@@ -164,6 +169,9 @@ GROUPS = (
           default=False),
     Group("train_dump_hlo", (Train("dots", 256),), 25, 120,
           "--xla_dump_to=/tmp/gen_probe_hlo_train --xla_dump_hlo_module_re=step_fn", default=False),
+    _train("dots", 256, est=40, unroll=24, default=False),
+    _train("dots", 256, est=30, unroll=2, default=False),
+    _train("dots", 256, default=False, name="train_dsfusion", xla_flags="--xla_gpu_enable_dynamic_slice_fusion=true"),
     _train("full", 256, default=False),
     _train("dots", 256, est=30, default=False, profile=True),
     _train("dots_attn", 512, est=26, default=False),
@@ -264,11 +272,12 @@ def worker(spec: dict) -> None:
     common = {"device": device, "xla_flags": spec["xla_flags"], "backend": jax.default_backend()}
     if spec["kind"] == "train":
         for name, item in zip(spec["names"], spec["items"], strict=True):
-            model = BG.model_config(a["size"], a["codebook"], a["d_text"], attention=item["attention"],
-                                    remat=item["remat"])
+            model = dataclasses.replace(BG.model_config(a["size"], a["codebook"], a["d_text"],
+                                                        attention=item["attention"], remat=item["remat"]),
+                                        scan_unroll=item["unroll"])
             batch = item["batch"] // a["batch_div"]
             cfg = TR.TrainConfig(batch=batch, model=model)
-            row = {"name": name, "kind": "train", **common, "remat": item["remat"], "batch": batch,
+            row = {"name": name, "kind": "train", **common, "remat": item["remat"], "unroll": item["unroll"], "batch": batch,
                    "attention": G.resolve_attention(model)}
             trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
             try:

@@ -74,6 +74,7 @@ class GeneratorConfig:
     compute_dtype: str = "auto"   # "auto" (bfloat16 on GPU, else float32) | "float32" | "bfloat16"
     attention_impl: str = "auto"  # training attention (`jax.nn.dot_product_attention`): "auto" | "xla" | "cudnn"
     remat: str = "none"           # rematerialise the layer body: "none" | "dots" (keep matmuls) | "dots_attn" | "full"
+    scan_unroll: int = 1          # layers per iteration of the layer scan (n_layers: straight-line code, no loop)
 
     @property
     def vocab(self) -> int:
@@ -282,7 +283,7 @@ def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
         h = _finish(cfg, lp, h, _attend(impl, q, k, v, mask))
         return h, ((k, v) if return_kv else None)
 
-    h, kv = jax.lax.scan(_remat(cfg, body), x.astype(dt), _cast(params["layers"], dt))
+    h, kv = jax.lax.scan(_remat(cfg, body), x.astype(dt), _cast(params["layers"], dt), unroll=cfg.scan_unroll)
     return h, kv
 
 
