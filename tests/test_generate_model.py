@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxschur.core import nn
 from jaxschur.core.nn import count_params
 from jaxschur.generate import kernels as K
 from jaxschur.generate import sample as S
@@ -234,20 +235,27 @@ def test_tokens_per_iter_and_fixed_trip_count_give_the_same_tokens(temperature):
     assert (lengths < 11).any() and len(set(lengths.tolist())) > 1, lengths  # the per-row END logic was exercised
 
 def test_pallas_decode_attention_matches_xla():
-    # the fused cache-write + attention kernel (Pallas' interpreter on CPU) against the XLA path:
-    # the op itself on a masked cache, then whole sampled sequences (its cache is rounded up to 2^k)
+    # the fused RoPE + cache-write + attention kernel (Pallas' interpreter on CPU) against the XLA
+    # path: the op itself on a masked cache, with and without RoPE, then whole sampled sequences (its
+    # cache is rounded up to 2^k)
     rng = np.random.default_rng(3)
-    q, kn, vn = (jnp.asarray(rng.normal(size=(2, 4, 16)), jnp.float32) for _ in range(3))
+    qkv = jnp.asarray(rng.normal(size=(2, 3, 4, 16)), jnp.float32)
     ck, cv = (jnp.asarray(rng.normal(size=(2, 16, 4, 16)), jnp.float32) for _ in range(2))
     valid = jnp.asarray(rng.random((2, 16)) < 0.6).at[:, 9].set(True)
-    ref = K.decode_attention("xla", q, kn, vn, ck, cv, valid, jnp.int32(9))
-    got = K.decode_attention("pallas", q, kn, vn, ck, cv, valid, jnp.int32(9))
-    np.testing.assert_allclose(got[0], ref[0], atol=1e-5)
-    for g, r, new in ((got[1], ref[1], kn), (got[2], ref[2], vn)):
-        np.testing.assert_array_equal(g, r)
-        np.testing.assert_array_equal(g[:, 9], new)  # the new row is written, the others kept
+    cos, sin = nn.rope_tables(jnp.asarray([5, 11]), 16)  # (2, 8): each row its own position
+    for rope in (None, (cos, sin)):
+        ref = K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope)
+        got = K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope)
+        np.testing.assert_allclose(got[0], ref[0], atol=1e-5)
+        k_new = qkv[:, 1] if rope is None else nn.apply_rope(qkv[:, None, 1], cos[:, None], sin[:, None])[:, 0]
+        keep = np.arange(16) != 9
+        for g, r, new, before in ((got[1], ref[1], k_new, ck), (got[2], ref[2], qkv[:, 2], cv)):
+            np.testing.assert_allclose(g, r, atol=1e-6)
+            np.testing.assert_allclose(g[:, 9], new, atol=1e-6)  # the new (rotated) row is written
+            np.testing.assert_array_equal(np.asarray(g)[:, keep], np.asarray(before)[:, keep])  # the others kept
+    assert not np.allclose(got[0], K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9))[0], atol=1e-3)  # RoPE matters
     with pytest.raises(ValueError, match="power-of-two"):
-        K.decode_attention("pallas", q, kn, vn, ck[:, :12], cv[:, :12], valid[:, :12], jnp.int32(3))
+        K.decode_attention("pallas", qkv, ck[:, :12], cv[:, :12], valid[:, :12], jnp.int32(3))
     params = _params()
     states, mask = _text()
     for sc in (GREEDY, S.SampleConfig(max_len=9, temperature=1.0, cfg_scale=2.0)):

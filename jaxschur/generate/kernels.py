@@ -2,22 +2,24 @@
 
 On an H100 the 343M sampler's token is ~15 kernels per layer, the small ones ~1.5-2 us each and the
 matrix-vector products at 1.1-1.7 TB/s (experiments/gen_probe profile rows), so fewer, fused kernels
-are what moves its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on
+and faster weight streams are what move its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on
 GPU; Pallas' interpreter elsewhere, which is how the CPU tests check one against the other):
 
-`decode_attention(impl, q, k_new, v_new, ck, cv, valid, idx)` writes k_new / v_new into the caches
-at slot idx and attends q over the updated caches:
-  * "xla": two dynamic_update_slices and `jax.nn.dot_product_attention`'s XLA path (float32 softmax);
-    XLA fuses what it can, several kernels per layer and token on a GPU.
-  * "pallas": one kernel per layer and token. Each program owns one (row, head): it stores the new
-    key and value row in place (the caches are aliased to the outputs, so nothing else is copied),
-    reads that head's cache column (S, K), and computes the scores, the softmax and the weighted sum
-    in float32 registers with elementwise products and reductions (a single query row is too small
-    for a matrix unit).
-  Shapes: q, k_new, v_new (B, H, K); ck, cv (B, S, H, K) (the cache layout of `transformer.prefill`);
-  valid (B, S) bool, the slots a row may attend to (slot idx included); idx scalar int32. Returns
-  (out (B, H, K) in q's dtype, ck, cv). "pallas" needs S and K to be powers of two (Triton's block
-  shapes); the sampler rounds its cache length up.
+`decode_attention(impl, qkv, ck, cv, valid, idx, rope=None)` rotates q and the new key by RoPE
+(rope = (cos, sin), each (B, K/2), from `nn.rope_tables`; None: no rotation), writes the new key and
+value into the caches at slot idx and attends q over the updated caches:
+  * "xla": `nn.apply_rope`, two dynamic_update_slices and `jax.nn.dot_product_attention`'s XLA path
+    (float32 softmax); XLA fuses what it can, several kernels per layer and token on a GPU.
+  * "pallas": one kernel per layer and token, slicing, RoPE and cache write included. Each program
+    owns one (row, head): it reads its q, k, v rows straight out of the fused projection's output,
+    rotates q and k, stores the new key and value row in place (the caches are aliased to the
+    outputs, so nothing else is copied), reads that head's cache column (S, K), and computes the
+    scores, the softmax and the weighted sum in float32 registers with elementwise products and
+    reductions (a single query row is too small for a matrix unit).
+  Shapes: qkv (B, 3, H, K) (q | k | v of the fused projection); ck, cv (B, S, H, K) (the cache layout
+  of `transformer.prefill`); valid (B, S) bool, the slots a row may attend to (slot idx included);
+  idx scalar int32. Returns (out (B, H, K) in qkv's dtype, ck, cv). "pallas" needs S and K to be
+  powers of two (Triton's block shapes); the sampler rounds its cache length up.
 
 `matvec(impl, x, w_t, ...)`: y = prologue(x) @ w_t.T (+ residual), for a handful of rows. w_t (N, D)
 is the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows
@@ -38,6 +40,8 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
+from jaxschur.core import nn
+
 IMPLS = ("auto", "xla", "pallas")
 MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflows to exactly 0
 
@@ -50,16 +54,29 @@ def resolve(impl: str) -> str:
     return impl
 
 
-def decode_attention(impl: str, q, k_new, v_new, ck, cv, valid, idx):
+def decode_attention(impl: str, qkv, ck, cv, valid, idx, rope=None):
     impl = resolve(impl)
+    b, three, h, k = qkv.shape
+    assert three == 3 and ck.shape[0] == b and ck.shape[2:] == (h, k), (qkv.shape, ck.shape)
+    if rope is not None:
+        cos, sin = rope
+        assert cos.shape == sin.shape == (b, k // 2), (cos.shape, qkv.shape)
     if impl == "xla":
-        return _xla(q, k_new, v_new, ck, cv, valid, idx)
+        return _xla(qkv, ck, cv, valid, idx, rope)
     bias = jnp.where(valid, 0.0, MASKED).astype(jnp.float32)
-    return _pallas(q, k_new, v_new, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1),
+    return _pallas(qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope,
                    interpret=jax.default_backend() != "gpu")
 
 
-def _xla(q, k_new, v_new, ck, cv, valid, idx):
+def _rotate(x, cos, sin):
+    """nn.apply_rope for one row per batch entry: x (B, H, K), cos / sin (B, K/2); x's dtype out."""
+    return nn.apply_rope(x[:, None], cos[:, None], sin[:, None])[:, 0]
+
+
+def _xla(qkv, ck, cv, valid, idx, rope):
+    q, k_new, v_new = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+    if rope is not None:
+        q, k_new = _rotate(q, *rope), _rotate(k_new, *rope)
     zero = jnp.zeros((), jnp.int32)
     ck = jax.lax.dynamic_update_slice(ck, k_new[:, None].astype(ck.dtype), (zero, idx, zero, zero))
     cv = jax.lax.dynamic_update_slice(cv, v_new[:, None].astype(cv.dtype), (zero, idx, zero, zero))
@@ -71,40 +88,68 @@ def _is_pow2(n: int) -> bool:
     return n > 0 and n & (n - 1) == 0
 
 
-def _kernel(idx_ref, q_ref, kn_ref, vn_ref, bias_ref, ck_ref, cv_ref, o_ref, ck_out, cv_out, *, scale):
+def _kernel(*refs, scale, has_rope):
+    """One (row, head). Works on the two halves of the head dim separately (RoPE's rotated pairs are
+    (j, j + K/2), and Triton cannot slice a loaded block), so each half is its own load and store."""
+    it = iter(refs)
+    idx_ref, qkv_ref, bias_ref = next(it), next(it), next(it)
+    cos_ref, sin_ref = (next(it), next(it)) if has_rope else (None, None)
+    ck_ref, cv_ref, o_ref, ck_out, cv_out = it
     i = idx_ref[0]
-    kn, vn = kn_ref[...], vn_ref[...]  # (K,)
-    s_len = ck_ref.shape[0]
-    new_row = (jax.lax.broadcasted_iota(jnp.int32, (s_len, 1), 0) == i)  # (S, 1)
-    k = jnp.where(new_row, kn[None, :], ck_ref[...]).astype(jnp.float32)  # (S, K): the cache after the write
-    v = jnp.where(new_row, vn[None, :], cv_ref[...]).astype(jnp.float32)
-    ck_out[pl.ds(i, 1), :] = kn[None, :].astype(ck_out.dtype)  # in place: the outputs alias the caches
-    cv_out[pl.ds(i, 1), :] = vn[None, :].astype(cv_out.dtype)
-    s = jnp.sum(k * q_ref[...].astype(jnp.float32)[None, :], axis=1) * scale + bias_ref[...]  # (S,)
-    p = jnp.exp(s - jnp.max(s))
-    o_ref[...] = (jnp.sum(p[:, None] * v, axis=0) / jnp.sum(p)).astype(o_ref.dtype)
+    s_len, k_dim = ck_ref.shape
+    half = k_dim // 2
+    lo, hi = pl.ds(0, half), pl.ds(half, half)
+    f32 = jnp.float32
+
+    def load(part):  # (K/2,) x 2 of q, k_new or v_new, float32, rotated for q and k
+        a, b = qkv_ref[part, lo].astype(f32), qkv_ref[part, hi].astype(f32)
+        if has_rope and part < 2:
+            c, s = cos_ref[...], sin_ref[...]
+            a, b = a * c - b * s, b * c + a * s
+        return a.astype(qkv_ref.dtype).astype(f32), b.astype(qkv_ref.dtype).astype(f32)  # as XLA rounds it
+
+    (q1, q2), (k1, k2), (v1, v2) = load(0), load(1), load(2)
+    new_row = jax.lax.broadcasted_iota(jnp.int32, (s_len, 1), 0) == i  # (S, 1)
+
+    def column(ref, new, part):  # (S, K/2) of the cache after the write, float32
+        return jnp.where(new_row, new.astype(ref.dtype)[None, :], ref[:, part]).astype(f32)
+
+    ck1, ck2, cv1, cv2 = column(ck_ref, k1, lo), column(ck_ref, k2, hi), column(cv_ref, v1, lo), column(cv_ref, v2, hi)
+    for out, part, val in ((ck_out, lo, k1), (ck_out, hi, k2), (cv_out, lo, v1), (cv_out, hi, v2)):
+        out[pl.ds(i, 1), part] = val[None, :].astype(out.dtype)  # in place: the outputs alias the caches
+    sc = (jnp.sum(ck1 * q1[None, :], axis=1) + jnp.sum(ck2 * q2[None, :], axis=1)) * scale + bias_ref[...]  # (S,)
+    p = jnp.exp(sc - jnp.max(sc))
+    norm = jnp.sum(p)
+    o_ref[lo] = (jnp.sum(p[:, None] * cv1, axis=0) / norm).astype(o_ref.dtype)
+    o_ref[hi] = (jnp.sum(p[:, None] * cv2, axis=0) / norm).astype(o_ref.dtype)
 
 
 @functools.partial(jax.jit, static_argnames=("interpret",))
-def _pallas(q, k_new, v_new, ck, cv, bias, idx, *, interpret: bool):
+def _pallas(qkv, ck, cv, bias, idx, rope, *, interpret: bool):
     b, s, h, k = ck.shape
-    if not (_is_pow2(s) and _is_pow2(k)):
+    if not (_is_pow2(s) and _is_pow2(k) and k >= 2):
         raise ValueError(f"pallas decode attention needs power-of-two cache length and head dim, got S={s}, K={k}")
     sq = pl.squeezed
-    vec = pl.BlockSpec((sq, sq, k), lambda i, j: (i, j, 0))  # one (row, head) vector of (B, H, K)
     col = pl.BlockSpec((sq, s, sq, k), lambda i, j: (i, 0, j, 0))  # one (row, head) column of a cache
+    operands = [idx, qkv.astype(ck.dtype), bias]
+    specs = [pl.BlockSpec((1,), lambda i, j: (0,)), pl.BlockSpec((sq, 3, sq, k), lambda i, j: (i, 0, j, 0)),
+             pl.BlockSpec((sq, s), lambda i, j: (i, 0))]
+    if rope is not None:
+        operands += [r.astype(jnp.float32) for r in rope]
+        specs += [pl.BlockSpec((sq, k // 2), lambda i, j: (i, 0))] * 2
+    n_in = len(operands)
+    vec = pl.BlockSpec((sq, sq, k), lambda i, j: (i, j, 0))  # one (row, head) vector of (B, H, K)
     return pl.pallas_call(
-        functools.partial(_kernel, scale=1.0 / float(k) ** 0.5),
+        functools.partial(_kernel, scale=1.0 / float(k) ** 0.5, has_rope=rope is not None),
         grid=(b, h),
-        in_specs=[pl.BlockSpec((1,), lambda i, j: (0,)), vec, vec, vec,
-                  pl.BlockSpec((sq, s), lambda i, j: (i, 0)), col, col],
+        in_specs=specs + [col, col],
         out_specs=[vec, col, col],
-        out_shape=[jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct(ck.shape, ck.dtype),
+        out_shape=[jax.ShapeDtypeStruct((b, h, k), qkv.dtype), jax.ShapeDtypeStruct(ck.shape, ck.dtype),
                    jax.ShapeDtypeStruct(cv.shape, cv.dtype)],
-        input_output_aliases={5: 1, 6: 2},
+        input_output_aliases={n_in: 1, n_in + 1: 2},
         interpret=interpret,
         name="decode_attention",
-    )(idx, q, k_new.astype(ck.dtype), v_new.astype(cv.dtype), bias, ck, cv)
+    )(*operands, ck, cv)
 
 
 # ------------------------------------------------------------------------------------ matvec

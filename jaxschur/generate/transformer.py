@@ -347,9 +347,8 @@ def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, v
     b, eps = h.shape[0], cfg.norm_eps
     x = h[:, 0]
     qkv = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps)
-    qkv = qkv.reshape(b, 1, 3, cfg.n_heads, cfg.head_dim)
-    q, k = nn.apply_rope(qkv[:, :, 0], cos, sin), nn.apply_rope(qkv[:, :, 1], cos, sin)
-    attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], qkv[:, 0, 2], ck, cv, valid, idx)
+    qkv = qkv.reshape(b, 3, cfg.n_heads, cfg.head_dim)
+    attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
     x = kernels.matvec("pallas", attn.reshape(b, -1), lp["wo_t"], residual=x)
     gu = kernels.matvec("pallas", x, lp["w_in_t"], norm=lp["mlp_norm"]["scale"], eps=eps)  # (B, 2F) gate | up
     x = kernels.matvec("pallas", gu, lp["w_out_t"], swiglu=True, residual=x)
@@ -420,8 +419,9 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
         if fused:
             h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention)
         else:
-            q, k, v = _qkv(cfg, lp, h, cos, sin)  # (B, 1, H, K)
-            attn, ck, cv = kernels.decode_attention(attention, q[:, 0], k[:, 0], v[:, 0], ck, cv, valid, idx)
+            hn = nn.rmsnorm(lp["attn_norm"], h[:, 0], eps=cfg.norm_eps)
+            qkv = jnp.einsum("bd,dchk->bchk", hn, lp["wqkv"])  # (B, 3, H, K), RoPE inside the attention
+            attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
             h = _finish(cfg, lp, h, attn[:, None])
         ks.append(ck)
         vs.append(cv)
