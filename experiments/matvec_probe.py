@@ -5,6 +5,7 @@ Writes:    --out (default results/matvec_probe.json) through `jaxschur.results.r
            of one decoder layer (wqkv with the attention RMSNorm, wo with the residual, w_in with the
            MLP RMSNorm, w_out with SwiGLU and the residual) and per variant ("xla", then
            `kernels.Tiling`s), microseconds per call and the weight bytes streamed per second.
+           --tilings-out FILE: the fastest tiling per product, for $JAXSCHUR_MATVEC_TILINGS (kernels.py).
 
 Each variant is one jitted program of L independent calls, each over its own weight copy (at least
 200 MB of weights in all, so the L2 cache holds none of them between calls, as in a real decoding
@@ -17,7 +18,9 @@ how likely a variant is to win and taken round-robin over the products. On CPU (
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
+import json
 import math
 import statistics
 import sys
@@ -115,6 +118,8 @@ def main(argv=None) -> None:
     p.add_argument("--budget-s", type=float, default=120.0)
     p.add_argument("--smoke", action="store_true", help="CPU: two tilings, 2 copies, 1 call")
     p.add_argument("--out", default=str(results.RESULTS_DIR / "matvec_probe.json"))
+    p.add_argument("--tilings-out", default=None,
+                   help="write the fastest tiling of each product (first --rows) as kernels.TILINGS_ENV's JSON file")
     args = p.parse_args(argv)
 
     import jax
@@ -135,7 +140,7 @@ def main(argv=None) -> None:
         itemsize = 2 if jax.default_backend() == "gpu" else 4
         copies = 2 if args.smoke else max(8, math.ceil(args.min_bytes / (spec["n"] * spec["d"] * itemsize)))
         row = {"product": name, "rows": rows, "variant": _name(tiling), "n": spec["n"], "d": spec["d"],
-               "copies": copies}
+               "copies": copies, "tiling": None if tiling is None else dataclasses.asdict(tiling)}
         try:
             row.update(measure(spec, rows, tiling, copies, 1 if args.smoke else args.calls,
                                1 if args.smoke else args.repeats), status="ok")
@@ -151,6 +156,16 @@ def main(argv=None) -> None:
             key = f"{r['product']}/r{r['rows']}"
             if key not in best or r["us_per_call"] < best[key]["us_per_call"]:
                 best[key] = {"variant": r["variant"], "us_per_call": r["us_per_call"]}
+    if args.tilings_out:
+        fastest = {}  # the fastest kernel tiling per product (even where XLA's product is faster)
+        for r in rows_out:
+            if r["rows"] == args.rows[0] and r["status"] == "ok" and r["tiling"] and r["rel_err"] < 2e-2:
+                key = f"{r['n']}x{r['d']}"
+                if key not in fastest or r["us_per_call"] < fastest[key]["us_per_call"]:
+                    fastest[key] = r
+        chosen = {key: r["tiling"] for key, r in fastest.items()}
+        Path(args.tilings_out).write_text(json.dumps(chosen, indent=1))
+        print(f"wrote {args.tilings_out}: {chosen}", file=sys.stderr)
     run = results.run_header(preset=f"{args.size} rows={','.join(map(str, args.rows))}" + (" smoke" if args.smoke else ""),
                              device=results.device_name())
     run.update(size=args.size, variants=rows_out, best=best, wall_s=round(time.perf_counter() - start, 1),

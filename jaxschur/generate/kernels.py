@@ -211,11 +211,28 @@ def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
     return y.astype(w_t.dtype)
 
 
+TILINGS_ENV = "JAXSCHUR_MATVEC_TILINGS"  # a JSON file {"NxD": {Tiling's fields}} (experiments.matvec_probe)
+
+
+@functools.lru_cache(maxsize=None)
+def _tuned(path: str) -> dict:
+    import json
+
+    with open(path) as f:
+        return {tuple(int(v) for v in key.split("x")): Tiling(**t) for key, t in json.load(f).items()}
+
+
 def default_tiling(shape) -> Tiling | None:
-    """The `Tiling` for w_t (N, D): bn a power of two dividing N that leaves >= 128 programs where it
-    can (the H100's 132 SMs each stream a slice), bk a power of two dividing D with a (bn, bk) tile
-    of ~4K elements; None if none divides."""
+    """The `Tiling` for w_t (N, D): the file named by $JAXSCHUR_MATVEC_TILINGS where it lists the
+    shape (`experiments.matvec_probe --tilings-out` measures one for a GPU), else bn a power of two
+    dividing N that leaves >= 128 programs where it can (the H100's 132 SMs each stream a slice),
+    bk a power of two dividing D with a (bn, bk) tile of ~4K elements; None if none divides."""
+    import os
+
     n, d = shape
+    path = os.environ.get(TILINGS_ENV)
+    if path and (n, d) in _tuned(path):
+        return _tuned(path)[(n, d)]
     bn = next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None)
     bn = bn or next((b for b in (4, 2, 1) if n % b == 0), None)
     if bn is None:
