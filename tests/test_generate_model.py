@@ -351,10 +351,12 @@ def test_bfloat16_and_remat_paths():
     bf16 = _apply(params, dataclasses.replace(MU, compute_dtype="bfloat16"), states, mask, tokens)
     assert bf16.dtype == jnp.float32  # logits (and the loss) stay float32
     assert float(jnp.max(jnp.abs(bf16 - ref))) < 0.1
-    # rematerialisation changes memory, not values
+    # rematerialisation and unrolling the layer scan change memory and schedule, not values
     loss = lambda p, c: jnp.mean(G.apply(p, c, states, mask, tokens) ** 2)  # noqa: E731
     g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, MU)
-    for remat in ("full", "dots_attn"):  # dots_attn == dots under XLA attention (no cuDNN call to save)
-        g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, remat=remat))
+    variants = ({"remat": "full"}, {"remat": "dots_attn"},  # dots_attn == dots under XLA attention
+                {"remat": "dots", "scan_unroll": MU.n_layers})
+    for kw in variants:
+        g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, **kw))
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
             np.testing.assert_allclose(a, b, atol=1e-6)
