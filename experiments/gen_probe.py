@@ -54,7 +54,8 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs),
          train_dump_hlo (the same for the 343M training step, to /tmp/gen_probe_hlo_train), and
          train/dots/b256_u24 and _u2 (GeneratorConfig.scan_unroll: the layer loop unrolled, so saved
-         activations and weights are not sliced out of stacked buffers), train_dsfusion (cuBLAS reading
+         activations and weights are not sliced out of stacked buffers), _split (split_products: no
+         activation-sized pad + add in the backward of the fused q/k/v and gate/up products), train_dsfusion (cuBLAS reading
          dynamic slices in place), train/full/b256, train/dots_attn/b512, train/dots/b256_prof (one more step traced and
          summarised, as profile does for sampling).
 """
@@ -88,9 +89,10 @@ class Train:
     attention: str = "auto"
     profile: bool = False  # one more step under jax.profiler.trace, summarised (experiments.trace_summary)
     unroll: int = 1  # GeneratorConfig.scan_unroll
+    split: bool = False  # GeneratorConfig.split_products
 
     def name(self, div: int) -> str:
-        u = f"_u{self.unroll}" if self.unroll != 1 else ""
+        u = (f"_u{self.unroll}" if self.unroll != 1 else "") + ("_split" if self.split else "")
         return f"{self.remat}/b{self.batch // div}{u}{'_prof' if self.profile else ''}"
 
 
@@ -126,8 +128,9 @@ class Group:
 
 
 def _train(remat: str, batch: int, est: float = 23, default: bool = True, profile: bool = False, unroll: int = 1,
-           xla_flags: str = "", name: str = "train") -> Group:
-    return Group(name, (Train(remat, batch, profile=profile, unroll=unroll),), est, 120, xla_flags, default=default)
+           split: bool = False, xla_flags: str = "", name: str = "train") -> Group:
+    return Group(name, (Train(remat, batch, profile=profile, unroll=unroll, split=split),), est, 120, xla_flags,
+                 default=default)
 
 
 B1, CFG = Sample("b1"), Sample("cfg")
@@ -169,7 +172,9 @@ GROUPS = (
           default=False),
     Group("train_dump_hlo", (Train("dots", 256),), 25, 120,
           "--xla_dump_to=/tmp/gen_probe_hlo_train --xla_dump_hlo_module_re=step_fn", default=False),
+    _train("dots", 256, split=True, default=False),
     _train("dots", 256, est=40, unroll=24, default=False),
+    _train("dots", 256, est=40, unroll=24, split=True, default=False),
     _train("dots", 256, est=30, unroll=2, default=False),
     _train("dots", 256, default=False, name="train_dsfusion", xla_flags="--xla_gpu_enable_dynamic_slice_fusion=true"),
     _train("full", 256, default=False),
@@ -274,10 +279,11 @@ def worker(spec: dict) -> None:
         for name, item in zip(spec["names"], spec["items"], strict=True):
             model = dataclasses.replace(BG.model_config(a["size"], a["codebook"], a["d_text"],
                                                         attention=item["attention"], remat=item["remat"]),
-                                        scan_unroll=item["unroll"])
+                                        scan_unroll=item["unroll"], split_products=item["split"])
             batch = item["batch"] // a["batch_div"]
             cfg = TR.TrainConfig(batch=batch, model=model)
-            row = {"name": name, "kind": "train", **common, "remat": item["remat"], "unroll": item["unroll"], "batch": batch,
+            row = {"name": name, "kind": "train", **common, "remat": item["remat"], "unroll": item["unroll"],
+                   "split": item["split"], "batch": batch,
                    "attention": G.resolve_attention(model)}
             trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
             try:

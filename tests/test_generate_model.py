@@ -355,7 +355,7 @@ def test_bfloat16_and_remat_paths():
     loss = lambda p, c: jnp.mean(G.apply(p, c, states, mask, tokens) ** 2)  # noqa: E731
     g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, MU)
     variants = ({"remat": "full"}, {"remat": "dots_attn"},  # dots_attn == dots under XLA attention
-                {"remat": "dots", "scan_unroll": MU.n_layers})
+                {"remat": "dots", "scan_unroll": MU.n_layers}, {"split_products": True})
     for kw in variants:
         g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, **kw))
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):

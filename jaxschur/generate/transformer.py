@@ -75,6 +75,9 @@ class GeneratorConfig:
     attention_impl: str = "auto"  # training attention (`jax.nn.dot_product_attention`): "auto" | "xla" | "cudnn"
     remat: str = "none"           # rematerialise the layer body: "none" | "dots" (keep matmuls) | "dots_attn" | "full"
     scan_unroll: int = 1          # layers per iteration of the layer scan (n_layers: straight-line code, no loop)
+    split_products: bool = False  # q / k / v and gate / up as one matmul each (weight slices) instead of one
+    #                               fused matmul whose output is sliced: the backward then has no (B, S, 2F)
+    #                               pad + add of the sliced activations' gradients
 
     @property
     def vocab(self) -> int:
@@ -177,8 +180,11 @@ def _identity(tree):
 def _qkv(cfg: GeneratorConfig, lp: Params, x, cos, sin):
     """Pre-norm, fused q/k/v projection and RoPE. x (B, S, D) -> q, k, v each (B, S, H, K)."""
     h = nn.rmsnorm(lp["attn_norm"], x, eps=cfg.norm_eps)
-    qkv = jnp.einsum("bsd,dchk->bschk", h, lp["wqkv"])  # (B, S, 3, H, K)
-    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    if cfg.split_products:
+        q, k, v = (jnp.einsum("bsd,dhk->bshk", h, lp["wqkv"][:, c]) for c in range(3))
+    else:
+        qkv = jnp.einsum("bsd,dchk->bschk", h, lp["wqkv"])  # (B, S, 3, H, K)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
     return nn.apply_rope(q, cos, sin), nn.apply_rope(k, cos, sin), v
 
 
@@ -195,8 +201,12 @@ def _finish(cfg: GeneratorConfig, lp: Params, x, attn):
     """Attention output projection + residual, then the SwiGLU MLP + residual. (B, S, D) -> (B, S, D)."""
     x = x + jnp.einsum("bshk,hkd->bsd", attn, lp["wo"])
     h = nn.rmsnorm(lp["mlp_norm"], x, eps=cfg.norm_eps)
-    gu = jnp.einsum("bsd,dcf->bscf", h, lp["w_in"])  # (B, S, 2, F)
-    return x + jnp.einsum("bsf,fd->bsd", nn.silu(gu[:, :, 0]) * gu[:, :, 1], lp["w_out"])
+    if cfg.split_products:
+        gate, up = (jnp.einsum("bsd,df->bsf", h, lp["w_in"][:, c]) for c in range(2))
+    else:
+        gu = jnp.einsum("bsd,dcf->bscf", h, lp["w_in"])  # (B, S, 2, F)
+        gate, up = gu[:, :, 0], gu[:, :, 1]
+    return x + jnp.einsum("bsf,fd->bsd", nn.silu(gate) * up, lp["w_out"])
 
 
 def _head(cfg: GeneratorConfig, params: Params, h):
