@@ -108,7 +108,8 @@ PRESETS: dict[str, GeneratorConfig] = {
     "mu": GeneratorConfig(d_model=64, n_layers=2, n_heads=4),
     "44M": GeneratorConfig(d_model=512, n_layers=8, n_heads=8),
     "111M": GeneratorConfig(d_model=768, n_layers=12, n_heads=12),
-    "343M": GeneratorConfig(d_model=1024, n_layers=24, n_heads=16),
+    # the layer loop unrolled: 40.5% MFU against 33.5% with the scan on one H100 (gen_probe, batch 256)
+    "343M": GeneratorConfig(d_model=1024, n_layers=24, n_heads=16, scan_unroll=24),
     "775M": GeneratorConfig(d_model=1280, n_layers=36, n_heads=20),
     "1B": GeneratorConfig(d_model=1536, n_layers=48, n_heads=24),
 }
