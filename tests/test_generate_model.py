@@ -360,3 +360,22 @@ def test_bfloat16_and_remat_paths():
         g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, **kw))
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
             np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_kernel_check_falls_back_with_a_warning(monkeypatch):
+    # "auto" on a GPU runs each Pallas kernel once on a small case before using it; here (Pallas'
+    # interpreter) both pass, also when asked while a jit traces, and a kernel that fails to lower
+    # makes the check say no, with a warning naming why, instead of failing the sampler
+    check = K.kernel_works.__wrapped__  # uncached
+    assert check("attention") and check("matvec")
+    assert jax.jit(lambda x: x + check("attention"))(1.0) == 2.0
+    assert K.resolve("auto") == "xla" and K.resolve("pallas") == "pallas"  # no GPU here: no check
+
+    def broken(*a, **k):
+        raise RuntimeError("Triton refused the block shape")
+
+    monkeypatch.setattr(K, "_pallas", broken)
+    with pytest.warns(UserWarning, match="attention kernel does not work here.*Triton refused"):
+        assert not check("attention")
+    with pytest.raises(ValueError, match="unknown decode kernel"):
+        check("softmax")

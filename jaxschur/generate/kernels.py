@@ -28,7 +28,8 @@ tile of partial sums per row, reduced once at the end. Prologue: "rmsnorm" (scal
 statistic is taken in the same kernel) or "swiglu" (x (R, 2F) gate | up -> silu(gate) * up);
 epilogue: + residual (R, N).
 
-The interpreter is slow, so "auto" picks "pallas" only on GPU.
+The interpreter is slow, so "auto" picks "pallas" only on GPU, and there only where `kernel_works`
+(a small case, once per process) says Triton takes the kernel.
 """
 
 from __future__ import annotations
@@ -46,12 +47,63 @@ IMPLS = ("auto", "xla", "pallas")
 MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflows to exactly 0
 
 
-def resolve(impl: str) -> str:
+def resolve(impl: str, op: str = "attention") -> str:
+    """impl for `op` ("attention" or "matvec"): "auto" is "pallas" on a GPU where `kernel_works(op)`,
+    else "xla"."""
     if impl not in IMPLS:
         raise ValueError(f"decode kernels must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
-        return "pallas" if jax.default_backend() == "gpu" else "xla"
+        return "pallas" if jax.default_backend() == "gpu" and kernel_works(op) else "xla"
     return impl
+
+
+@functools.lru_cache(maxsize=None)
+def kernel_works(op: str) -> bool:
+    """Whether the Pallas kernel of `op` compiles and matches XLA's path here, on a small bfloat16 case
+    (once per process). Triton is hardware- and version-specific: where it refuses a kernel, "auto"
+    falls back to XLA with a warning instead of failing. The check runs in a thread of its own, whose
+    JAX trace state is clean, so it executes even when called while a jit traces."""
+    import threading
+    import warnings
+
+    if op not in ("attention", "matvec"):
+        raise ValueError(f"unknown decode kernel {op!r}")
+    outcome: list = []
+
+    def check():
+        try:
+            outcome.append(_smoke_error(op))
+        except Exception as e:  # noqa: BLE001 - a Triton lowering or compile error of any kind
+            outcome.append(f"{type(e).__name__}: {str(e)[:300]}")
+
+    worker = threading.Thread(target=check, name=f"jaxschur-{op}-check")
+    worker.start()
+    worker.join()
+    if outcome and outcome[0] is None:
+        return True
+    warnings.warn(f"the Pallas {op} kernel does not work here ({outcome[0] if outcome else 'no result'}); "
+                  "using XLA's", stacklevel=2)
+    return False
+
+
+def _smoke_error(op: str) -> str | None:
+    """None if the kernel agrees with XLA's path on a small case (bfloat16, the 343M head width), else why not."""
+    bf16 = jnp.bfloat16
+    keys = jax.random.split(jax.random.key(0), 4)
+    if op == "attention":
+        qkv = jax.random.normal(keys[0], (2, 3, 2, 64), bf16)
+        ck, cv = (jax.random.normal(k, (2, 16, 2, 64), bf16) for k in keys[1:3])
+        valid = jnp.arange(16)[None, :] < jnp.asarray([[5], [16]])
+        rope = nn.rope_tables(jnp.asarray([4, 7]), 64)
+        got, ref = (decode_attention(i, qkv, ck, cv, valid, jnp.int32(4), rope=rope)[0] for i in ("pallas", "xla"))
+    else:
+        x = jax.random.normal(keys[0], (2, 256), bf16)
+        w_t = jax.random.normal(keys[1], (128, 256), bf16)
+        norm = jax.random.normal(keys[2], (256,), jnp.float32)
+        got, ref = (matvec(i, x, w_t, norm=norm, residual=w_t[:2, :128]) for i in ("pallas", "xla"))
+    got, ref = got.astype(jnp.float32), ref.astype(jnp.float32)
+    err = float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref)))
+    return None if err < 2e-2 else f"differs from XLA's path by {err:.3g} of its largest value"
 
 
 def decode_attention(impl: str, qkv, ck, cv, valid, idx, rope=None):
@@ -92,7 +144,8 @@ def _kernel(*refs, scale, has_rope):
     """One (row, head). Works on the two halves of the head dim separately (RoPE's rotated pairs are
     (j, j + K/2), and Triton cannot slice a loaded block), so each half is its own load and store."""
     it = iter(refs)
-    idx_ref, qkv_ref, bias_ref = next(it), next(it), next(it)
+    idx_ref, bias_ref = next(it), next(it)
+    parts = (next(it), next(it), next(it))  # this (row, head)'s q, k, v: (K,) views of the one qkv buffer
     cos_ref, sin_ref = (next(it), next(it)) if has_rope else (None, None)
     ck_ref, cv_ref, o_ref, ck_out, cv_out = it
     i = idx_ref[0]
@@ -102,11 +155,12 @@ def _kernel(*refs, scale, has_rope):
     f32 = jnp.float32
 
     def load(part):  # (K/2,) x 2 of q, k_new or v_new, float32, rotated for q and k
-        a, b = qkv_ref[part, lo].astype(f32), qkv_ref[part, hi].astype(f32)
+        ref = parts[part]
+        a, b = ref[lo].astype(f32), ref[hi].astype(f32)
         if has_rope and part < 2:
             c, s = cos_ref[...], sin_ref[...]
             a, b = a * c - b * s, b * c + a * s
-        return a.astype(qkv_ref.dtype).astype(f32), b.astype(qkv_ref.dtype).astype(f32)  # as XLA rounds it
+        return a.astype(ref.dtype).astype(f32), b.astype(ref.dtype).astype(f32)  # rounded as XLA's path rounds it
 
     (q1, q2), (k1, k2), (v1, v2) = load(0), load(1), load(2)
     new_row = jax.lax.broadcasted_iota(jnp.int32, (s_len, 1), 0) == i  # (S, 1)
@@ -131,9 +185,13 @@ def _pallas(qkv, ck, cv, bias, idx, rope, *, interpret: bool):
         raise ValueError(f"pallas decode attention needs power-of-two cache length and head dim, got S={s}, K={k}")
     sq = pl.squeezed
     col = pl.BlockSpec((sq, s, sq, k), lambda i, j: (i, 0, j, 0))  # one (row, head) column of a cache
-    operands = [idx, qkv.astype(ck.dtype), bias]
-    specs = [pl.BlockSpec((1,), lambda i, j: (0,)), pl.BlockSpec((sq, 3, sq, k), lambda i, j: (i, 0, j, 0)),
-             pl.BlockSpec((sq, s), lambda i, j: (i, 0))]
+    qkv = qkv.astype(ck.dtype)
+    # qkv passed three times, one (K,) block of part c each: the same buffer (no copy), and every
+    # block shape a power of two, as Triton's tensors must be (a (3, K) block would not be)
+    part = lambda c: pl.BlockSpec((sq, sq, sq, k), lambda i, j: (i, c, j, 0))  # noqa: E731
+    operands = [idx, bias, qkv, qkv, qkv]
+    specs = [pl.BlockSpec((1,), lambda i, j: (0,)), pl.BlockSpec((sq, s), lambda i, j: (i, 0)),
+             part(0), part(1), part(2)]
     if rope is not None:
         operands += [r.astype(jnp.float32) for r in rope]
         specs += [pl.BlockSpec((sq, k // 2), lambda i, j: (i, 0))] * 2
@@ -183,7 +241,7 @@ def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = Fa
     """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in w_t's dtype. The prologue is
     rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up] (R, 2D) with swiglu.
     tiling: the kernel's `Tiling` (default `default_tiling(w_t.shape)`)."""
-    impl = resolve(impl)
+    impl = resolve(impl, "matvec")
     tiling = tiling or default_tiling(w_t.shape)
     if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and tiling is not None:
         if not tiling.fits(w_t.shape):

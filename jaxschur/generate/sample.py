@@ -65,7 +65,8 @@ class SampleConfig:
                                # kernels (gen_probe)
     attention: str = "auto"    # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
                                # kernel per layer and token; 343M on an H100: 67.6 vs 73.9 ms at batch 2;
-                               # interpreted, so slow, off GPU) | "auto" (pallas on GPU, else xla)
+                               # interpreted, so slow, off GPU) | "auto" (pallas on a GPU where
+                               # kernels.kernel_works checks it once per process, else xla)
     matvec: str = "xla"        # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
                                # residuals fused into each layer's four matrix-vector kernels; with
                                # min_rows=1, 343M batch 1 on an H100 in 64.0 ms; slower at batch 2) | "auto"
@@ -191,7 +192,8 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     lengths = jnp.full((b,), c, jnp.int32) if context_lengths is None else jnp.asarray(context_lengths, jnp.int32)
     context_valid = jnp.arange(c)[None, :] < lengths[:, None]  # (B, C)
     guided = sc.cfg_scale != 1.0 if guided is None else bool(guided)
-    static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0)  # the scale is traced: no recompile per scale
+    static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
+                                 attention=kernels.resolve(sc.attention), matvec=kernels.resolve(sc.matvec, "matvec"))
     min_rows = sc.min_rows or (2 if jax.default_backend() == "gpu" else 1)
     pad_rows = 0 if guided else max(0, min_rows - b)
     return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,

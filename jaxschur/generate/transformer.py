@@ -337,7 +337,7 @@ def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla") ->
     "pallas" (see `decode_step`): each layer's four matrices as the transposed (N, D) weights
     `kernels.matvec` reads ("wqkv_t", "wo_t", "w_in_t", "w_out_t"), in place of the originals."""
     params = _cast(split_layers(params), compute_dtype(cfg))
-    if kernels.resolve(matvec) == "pallas":
+    if kernels.resolve(matvec, "matvec") == "pallas":
         params = dict(params, layers=tuple(_transposed(lp) for lp in params["layers"]))
     return params
 
@@ -415,7 +415,7 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     products as `kernels.matvec` with the norms, SwiGLU and residual adds fused in (pass params
     through `prepare_decode(..., matvec="pallas")`, which stores the transposed weights it reads).
     """
-    fused = kernels.resolve(matvec) == "pallas"
+    fused = kernels.resolve(matvec, "matvec") == "pallas"
     params = split_layers(params)
     b = tokens.shape[0]
     dt = compute_dtype(cfg)
