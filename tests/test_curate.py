@@ -159,6 +159,21 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
     assert s["clean_false_rejection"] == 0.0 and s["mpkpe"] == pytest.approx(res[0].mpkpe)
 
 
+def test_tracker_evaluate_reports_how_far_clips_get(policy, motions, tmp_path):
+    from jaxschur.dataset import DatasetStore
+    from jaxschur.tracker import evaluate as E
+
+    path, _ = _store(tmp_path, motions)
+    m = E.evaluate(policy, DatasetStore.open(path), split="test", sim2sim_clips=0, cfg=CFG)
+    assert m["heldout_clips"] == 1 and m["heldout_success_rate"] == 1.0  # clip-000 stands and is tracked
+    assert m["heldout_tracked_fraction"] == 1.0 and m["heldout_failure_s_median"] is None
+    items = [("ok", motions[0]), ("fly", motions[1])]
+    res = curate_motions(policy, items, CFG)
+    assert [r.success for r in res] == [True, False]
+    assert E._median_failure_s(res, items) == pytest.approx(res[1].tracked_frames / motions[1].fps)
+    assert 0 < res[1].tracked_frames < res[1].num_frames
+
+
 def test_result_fields_are_json(policy, motions):
     import json
 

@@ -27,6 +27,10 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         "heldout_success_rate": float(np.mean([r.success for r in res])),
         "heldout_mpjpe": float(np.mean([r.mpjpe for r in res])),
         "heldout_mpkpe": float(np.mean([r.mpkpe for r in res])),
+        # how far the policy gets: the mean share of each clip's frames tracked, and when failures
+        # happen (seconds into the clip; null when none fails)
+        "heldout_tracked_fraction": float(np.mean([r.tracked_frames / max(r.num_frames, 1) for r in res])),
+        "heldout_failure_s_median": _median_failure_s(res, items),
         "env_steps": policy.env_steps,
         "train_seconds": policy.meta.get("train_seconds"),  # None (JSON null) where the checkpoint has none
         "ppo_env_steps_per_s": steady_env_steps_per_s(policy.meta.get("history", [])),
@@ -37,3 +41,8 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         out["sim2sim_success_rate"] = float(np.mean([r.success for r in cpu]))
         out["sim2sim_mpkpe"] = float(np.mean([r.mpkpe for r in cpu]))
     return out
+
+
+def _median_failure_s(res, items) -> float | None:
+    times = [r.tracked_frames / m.fps for r, (_, m) in zip(res, items, strict=True) if not r.success]
+    return float(np.median(times)) if times else None
