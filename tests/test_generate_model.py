@@ -379,3 +379,16 @@ def test_kernel_check_falls_back_with_a_warning(monkeypatch):
         assert not check("attention")
     with pytest.raises(ValueError, match="unknown decode kernel"):
         check("softmax")
+
+
+def test_auto_decode_products(monkeypatch):
+    # "auto" products: the fused kernels only for a one-row decode on a GPU whose check passed (where
+    # they were measured faster), XLA's for more rows, for CFG's doubled batch, and off the GPU
+    assert S.decode_matvec(S.SampleConfig(), 1) == "xla"  # CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(K, "kernel_works", lambda op: True)
+    assert S.decode_matvec(S.SampleConfig(), 1) == "pallas"
+    assert S.decode_matvec(S.SampleConfig(), 2) == "xla"
+    assert S.decode_matvec(S.SampleConfig(matvec="pallas"), 4) == "pallas"
+    monkeypatch.setattr(K, "kernel_works", lambda op: False)
+    assert S.decode_matvec(S.SampleConfig(), 1) == "xla"

@@ -60,16 +60,18 @@ class SampleConfig:
     window: int = 32           # long horizon: context = the last `window` tokens so far (0: parts independent)
     tokens_per_iter: int = 1   # decode steps unrolled per while_loop iteration (stop test every k tokens)
     early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
-    min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 2 on GPU, else 1):
-                               # on an H100, 343M decodes 2 rows in 74 ms and 1 row in 87-93 ms with XLA's
-                               # kernels (gen_probe)
+    min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 1 where the decode
+                               # runs the fused matvec kernels, else 2 on GPU and 1 elsewhere): on an H100,
+                               # 343M decodes 2 rows in 74 ms and 1 row in 87-93 ms with XLA's kernels (gen_probe)
     attention: str = "auto"    # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
                                # kernel per layer and token; 343M on an H100: 67.6 vs 73.9 ms at batch 2;
                                # interpreted, so slow, off GPU) | "auto" (pallas on a GPU where
                                # kernels.kernel_works checks it once per process, else xla)
-    matvec: str = "xla"        # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
-                               # residuals fused into each layer's four matrix-vector kernels; with
-                               # min_rows=1, 343M batch 1 on an H100 in 64.0 ms; slower at batch 2) | "auto"
+    matvec: str = "auto"       # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
+                               # residuals fused into each layer's four matrix-vector kernels; 343M batch 1
+                               # unpadded on an H100 in 64.0 ms against 67.6 ms padded to 2 rows with
+                               # XLA's, but slower at 2 rows: 76.2 ms) | "auto" (pallas for a one-row
+                               # decode on a GPU where kernels.kernel_works checks it, else xla)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -169,6 +171,14 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
     return out, lengths
 
 
+def decode_matvec(sc: SampleConfig, rows: int) -> str:
+    """The decode products' implementation for a decode of `rows` rows: sc.matvec, where "auto" is the
+    fused kernels for one row (the case they were measured faster in) and XLA's otherwise."""
+    if sc.matvec == "auto" and rows != 1:
+        return "xla"
+    return kernels.resolve(sc.matvec, "matvec")
+
+
 def _as_key(key):
     return jax.random.key(key) if isinstance(key, int) else key
 
@@ -192,10 +202,11 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     lengths = jnp.full((b,), c, jnp.int32) if context_lengths is None else jnp.asarray(context_lengths, jnp.int32)
     context_valid = jnp.arange(c)[None, :] < lengths[:, None]  # (B, C)
     guided = sc.cfg_scale != 1.0 if guided is None else bool(guided)
-    static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
-                                 attention=kernels.resolve(sc.attention), matvec=kernels.resolve(sc.matvec, "matvec"))
-    min_rows = sc.min_rows or (2 if jax.default_backend() == "gpu" else 1)
+    matvec = decode_matvec(sc, b * 2 if guided else max(b, sc.min_rows))
+    min_rows = sc.min_rows or (1 if matvec == "pallas" or jax.default_backend() != "gpu" else 2)
     pad_rows = 0 if guided else max(0, min_rows - b)
+    static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
+                                 attention=kernels.resolve(sc.attention), matvec=matvec)
     return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
                        jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
 
