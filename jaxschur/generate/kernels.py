@@ -1,8 +1,9 @@
 """Decode-time kernels: a few rows through the model, one token at a time, fused to cut launches.
 
-On an H100 the 343M sampler's token is ~15 kernels per layer, the small ones ~1.5-2 us each and the
-matrix-vector products at 1.1-1.7 TB/s (experiments/gen_probe profile rows), so fewer, fused kernels
-and faster weight streams are what move its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on
+On an H100 the 343M sampler's token is ~15 kernels per layer with XLA's, the small ones ~1.5-2 us
+each and the matrix-vector products at 1.1-1.7 TB/s (experiments/gen_probe profile rows); a 2-11 MB
+product costs ~5 us per launch whatever streams it (experiments/matvec_probe), so fewer, fused kernels
+are what move its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on a
 GPU; Pallas' interpreter elsewhere, which is how the CPU tests check one against the other):
 
 `decode_attention(impl, qkv, ck, cv, valid, idx, rope=None)` rotates q and the new key by RoPE
@@ -23,10 +24,11 @@ value into the caches at slot idx and attends q over the updated caches:
 
 `matvec(impl, x, w_t, ...)`: y = prologue(x) @ w_t.T (+ residual), for a handful of rows. w_t (N, D)
 is the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows
-of it; programs own BN output columns, loop over D in chunks of BK and keep one (BN, BK) float32
-tile of partial sums per row, reduced once at the end. Prologue: "rmsnorm" (scale (D,), eps; the
-statistic is taken in the same kernel) or "swiglu" (x (R, 2F) gate | up -> silu(gate) * up);
-epilogue: + residual (R, N).
+of it; programs own bn output columns and step over D in chunks of bk (`Tiling`: partial sums kept
+as a (bn, bk) float32 tile reduced at the end, or reduced chunk by chunk; the chunks as a loop or
+unrolled; Triton's warps and stages), chosen by `default_tiling` or a measured table
+($JAXSCHUR_MATVEC_TILINGS). Prologue: "rmsnorm" (scale (D,), eps; the statistic is taken in the same
+kernel) or "swiglu" (x (R, 2F) gate | up -> silu(gate) * up); epilogue: + residual (R, N).
 
 The interpreter is slow, so "auto" picks "pallas" only on GPU, and there only where `kernel_works`
 (a small case, once per process) says Triton takes the kernel.
