@@ -1,0 +1,27 @@
+"""experiments.matvec_probe on the CPU (interpreted kernels, --smoke): every product gets XLA's row
+and kernel rows that agree with it, and the tilings table it writes is what kernels.py then uses."""
+
+import json
+
+from experiments import matvec_probe as MP
+from jaxschur.generate import kernels as K
+
+
+def test_smoke_rows_and_tilings_table(tmp_path, monkeypatch):
+    out, table = tmp_path / "m.json", tmp_path / "t.json"
+    MP.main(["--size", "mu", "--smoke", "--out", str(out), "--tilings-out", str(table)])
+    run = json.loads(out.read_text())["runs"][0]
+    prods = MP.products("mu")
+    assert set(prods) == {"wqkv", "wo", "w_in", "w_out"}
+    for name, spec in prods.items():
+        rows = [r for r in run["variants"] if r["product"] == name]
+        assert rows[0]["variant"] == "xla" and len(rows) == 1 + len(MP.tilings(spec["n"], spec["d"], smoke=True))
+        for r in rows:
+            assert r["status"] == "ok" and r["us_per_call"] > 0 and r["rel_err"] < 1e-4, r
+    chosen = json.loads(table.read_text())
+    assert set(chosen) == {f"{s['n']}x{s['d']}" for s in prods.values()}
+    monkeypatch.setenv(K.TILINGS_ENV, str(table))
+    for key, fields in chosen.items():
+        n, d = map(int, key.split("x"))
+        assert K.default_tiling((n, d)) == K.Tiling(**fields)  # the table overrides the heuristic
+    assert K.default_tiling((96, 48)) == K.Tiling(4, 16)  # shapes it does not list keep the heuristic
