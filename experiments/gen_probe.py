@@ -55,9 +55,10 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          train_dump_hlo (the same for the 343M training step, to /tmp/gen_probe_hlo_train), and
          train/dots/b256_u24 and _u2 (GeneratorConfig.scan_unroll: the layer loop unrolled, so saved
          activations and weights are not sliced out of stacked buffers), _split (split_products: no
-         activation-sized pad + add in the backward of the fused q/k/v and gate/up products), train_dsfusion (cuBLAS reading
-         dynamic slices in place), train/full/b256, train/dots_attn/b512, train/dots/b256_prof (one more step traced and
-         summarised, as profile does for sampling).
+         activation-sized pad + add in the backward of the fused q/k/v and gate/up products),
+         train_dsfusion (cuBLAS reading dynamic slices in place), train/full/b256,
+         train/dots_attn/b512, train/dots/b256_prof (one more step traced and summarised, as profile
+         does for sampling).
 """
 from __future__ import annotations
 

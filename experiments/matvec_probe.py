@@ -12,7 +12,8 @@ Each variant is one jitted program of L independent calls, each over its own wei
 step); the program runs --calls times back to back and the wall time is divided by calls x L, so
 the figure is the kernel plus its share of launch gaps. The kernel's output is checked against the
 XLA product on the first copy. The budget cuts from the end of the variant list, which is ordered by
-how likely a variant is to win and taken round-robin over the products. On CPU (interpreted kernels) it runs only as a smoke test (--smoke).
+how likely a variant is to win and taken round-robin over the products. On CPU (interpreted
+kernels) it runs only as a smoke test (--smoke).
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ def _name(tiling) -> str:
             f"_w{tiling.num_warps or 'd'}_s{tiling.num_stages or 'd'}")
 
 
+def _dtype():
+    """The decode's weight dtype: bfloat16 on a GPU, float32 elsewhere (the interpreted smoke run)."""
+    import jax
+    import jax.numpy as jnp
+
+    return jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32
+
+
 def measure(spec: dict, rows: int, tiling, copies: int, calls: int, repeats: int, seed: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
@@ -75,7 +84,7 @@ def measure(spec: dict, rows: int, tiling, copies: int, calls: int, repeats: int
     from jaxschur.generate import kernels as K
 
     n, d = spec["n"], spec["d"]
-    dt = jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32
+    dt = _dtype()
     keys = jax.random.split(jax.random.key(seed), copies + 3)
     ws = [jax.random.normal(k, (n, d), dt) * d**-0.5 for k in keys[:copies]]
     x = jax.random.normal(keys[-1], (rows, 2 * d if spec.get("swiglu") else d), dt)
@@ -122,7 +131,7 @@ def main(argv=None) -> None:
                    help="write the fastest tiling of each product (first --rows) as kernels.TILINGS_ENV's JSON file")
     args = p.parse_args(argv)
 
-    import jax
+    import numpy as np
 
     start = time.perf_counter()
     prods = products(args.size)
@@ -137,7 +146,7 @@ def main(argv=None) -> None:
             rows_out.append({"product": name, "rows": rows, "variant": _name(tiling), "status": "skipped (budget)"})
             continue
         spec = prods[name]
-        itemsize = 2 if jax.default_backend() == "gpu" else 4
+        itemsize = np.dtype(_dtype()).itemsize
         copies = 2 if args.smoke else max(8, math.ceil(args.min_bytes / (spec["n"] * spec["d"] * itemsize)))
         row = {"product": name, "rows": rows, "variant": _name(tiling), "n": spec["n"], "d": spec["d"],
                "copies": copies, "tiling": None if tiling is None else dataclasses.asdict(tiling)}

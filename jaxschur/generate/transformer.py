@@ -178,13 +178,19 @@ def _identity(tree):
     return tree
 
 
-def _qkv(cfg: GeneratorConfig, lp: Params, x, cos, sin):
-    """Pre-norm, fused q/k/v projection and RoPE. x (B, S, D) -> q, k, v each (B, S, H, K)."""
+def _project_qkv(cfg: GeneratorConfig, lp: Params, x):
+    """Pre-norm and the fused q/k/v projection. x (..., D) -> (..., 3, H, K)."""
     h = nn.rmsnorm(lp["attn_norm"], x, eps=cfg.norm_eps)
+    return jnp.einsum("...d,dchk->...chk", h, lp["wqkv"])
+
+
+def _qkv(cfg: GeneratorConfig, lp: Params, x, cos, sin):
+    """Pre-norm, q/k/v projection and RoPE. x (B, S, D) -> q, k, v each (B, S, H, K)."""
     if cfg.split_products:
+        h = nn.rmsnorm(lp["attn_norm"], x, eps=cfg.norm_eps)
         q, k, v = (jnp.einsum("bsd,dhk->bshk", h, lp["wqkv"][:, c]) for c in range(3))
     else:
-        qkv = jnp.einsum("bsd,dchk->bschk", h, lp["wqkv"])  # (B, S, 3, H, K)
+        qkv = _project_qkv(cfg, lp, x)  # (B, S, 3, H, K)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
     return nn.apply_rope(q, cos, sin), nn.apply_rope(k, cos, sin), v
 
@@ -430,8 +436,7 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
         if fused:
             h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention)
         else:
-            hn = nn.rmsnorm(lp["attn_norm"], h[:, 0], eps=cfg.norm_eps)
-            qkv = jnp.einsum("bd,dchk->bchk", hn, lp["wqkv"])  # (B, 3, H, K), RoPE inside the attention
+            qkv = _project_qkv(cfg, lp, h[:, 0])  # (B, 3, H, K), RoPE inside the attention
             attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
             h = _finish(cfg, lp, h, attn[:, None])
         ks.append(ck)
