@@ -25,3 +25,15 @@ def test_smoke_rows_and_tilings_table(tmp_path, monkeypatch):
         n, d = map(int, key.split("x"))
         assert K.default_tiling((n, d)) == K.Tiling(**fields)  # the table overrides the heuristic
     assert K.default_tiling((96, 48)) == K.Tiling(4, 16)  # shapes it does not list keep the heuristic
+
+
+def test_measured_tilings_fit_the_343M_products(monkeypatch):
+    from jaxschur.generate.transformer import PRESETS
+
+    monkeypatch.delenv(K.TILINGS_ENV, raising=False)
+    m = PRESETS["343M"]
+    hk = m.n_heads * m.head_dim
+    shapes = {(3 * hk, m.d_model), (m.d_model, hk), (2 * m.ffn_dim, m.d_model), (m.d_model, m.ffn_dim)}
+    assert shapes == set(K.MEASURED_TILINGS)  # the table follows the preset's shapes
+    for shape, t in K.MEASURED_TILINGS.items():
+        assert t.fits(shape) and K.default_tiling(shape) == t

@@ -282,17 +282,30 @@ def _tuned(path: str) -> dict:
         return {tuple(int(v) for v in key.split("x")): Tiling(**t) for key, t in json.load(f).items()}
 
 
+# The 343M preset's four products, the fastest tilings `experiments.matvec_probe` measured on one
+# H100 (results/matvec_probe.json, 2026-12-13): 6.7, 6.1, 8.1 and 8.8 us per call, one row, bf16.
+MEASURED_TILINGS = {
+    (3072, 1024): Tiling(4, 512, "chunk", True, 4),  # wqkv
+    (1024, 1024): Tiling(8, 256, "chunk", True, 8),  # wo
+    (5632, 1024): Tiling(64, 256, "chunk", True, 8),  # w_in (gate | up)
+    (1024, 2816): Tiling(16, 256, "chunk", True, 8),  # w_out
+}
+
+
 def default_tiling(shape) -> Tiling | None:
     """The `Tiling` for w_t (N, D): the file named by $JAXSCHUR_MATVEC_TILINGS where it lists the
-    shape (`experiments.matvec_probe --tilings-out` measures one for a GPU), else bn a power of two
-    dividing N that leaves >= 128 programs where it can (the H100's 132 SMs each stream a slice),
-    bk a power of two dividing D with a (bn, bk) tile of ~4K elements; None if none divides."""
+    shape (`experiments.matvec_probe --tilings-out` measures one for a GPU), else MEASURED_TILINGS',
+    else bn a power of two dividing N that leaves >= 128 programs where it can (the H100's 132 SMs
+    each stream a slice), bk a power of two dividing D with a (bn, bk) tile of ~4K elements; None if
+    none divides."""
     import os
 
     n, d = shape
     path = os.environ.get(TILINGS_ENV)
     if path and (n, d) in _tuned(path):
         return _tuned(path)[(n, d)]
+    if (n, d) in MEASURED_TILINGS:
+        return MEASURED_TILINGS[(n, d)]
     bn = next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None)
     bn = bn or next((b for b in (4, 2, 1) if n % b == 0), None)
     if bn is None:
