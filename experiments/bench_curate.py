@@ -103,17 +103,21 @@ def main(argv=None) -> None:
     import jax
 
     from envs.g1.reference import synthetic_motions
-    from jaxschur.curate.rollout import CurateConfig, rollout_cpu, rollout_motions
+    from jaxschur.curate.rollout import CTRL_FPS_ROUND, CurateConfig, rollout_cpu, rollout_motions
+    from jaxschur.robot import constants as RC
     from jaxschur.tracker.policy import load_policy
 
     policy = load_policy(args.policy) if args.policy else zero_policy(pre["tracker"])
     n_sub = int(round(policy.config.env.ctrl_dt / 0.004))
     motions = synthetic_motions(pre["clips"], seconds=pre["seconds"])
-    cfg = CurateConfig(chunk_clips=pre["clips"], impl=args.impl)
+    fps = 1.0 / policy.config.env.ctrl_dt
+    longest = max(int(round((m.num_frames - 1) * fps / m.fps)) + 1 for m in motions)
+    pad = int(np.ceil(longest / CTRL_FPS_ROUND) * CTRL_FPS_ROUND)
+    cfg = CurateConfig(chunk_clips=pre["clips"], impl=args.impl, pad_frames=pad)
     n_dev = jax.local_device_count()
 
-    t = time.perf_counter()
-    rollout_motions(policy, motions, cfg)  # compile
+    t = time.perf_counter()  # compile: the same shapes (clips x pad frames) on 2-frame clips, one step each
+    rollout_motions(policy, synthetic_motions(pre["clips"], seconds=2 / RC.DEFAULT_FPS), cfg)
     compile_s = time.perf_counter() - t
     stats: dict = {}
     rolled = rollout_motions(policy, motions, cfg, stats=stats)

@@ -3,7 +3,8 @@
 #   bash experiments/gpu/session.sh setup            wheels (.whl/, carried) and the G1 files (.g1/)
 #   bash experiments/gpu/session.sh data             5 h synthetic store under runs/gpu/synth5h, retargeted
 #   bash experiments/gpu/session.sh tracker SECONDS  one PPO chunk (h100 preset) of at most SECONDS
-#   bash experiments/gpu/session.sh tracker-eval     export the policy, held-out evaluation, curation
+#   bash experiments/gpu/session.sh tracker-eval     export the policy, curation, held-out evaluation
+#   bash experiments/gpu/session.sh tracker-heldout  export the policy, held-out evaluation (curate: the curation alone)
 #   bash experiments/gpu/session.sh bench            tokenizer / generator / retarget / curation benchmarks
 #   bash experiments/gpu/session.sh bench-curate | bench-retarget   one benchmark (bench_curate needs ~5-7 min)
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
@@ -37,11 +38,14 @@ while [ $# -gt 0 ]; do
         | grep -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" $RUN
       ;;
-    tracker-eval)
+    tracker-eval|tracker-heldout)  # tracker-heldout: export and held-out evaluation only (no curate)
       python3 -m jaxschur tracker export --run $RUN --out assets/tracker
-      timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
+      [ "$step" = tracker-eval ] && timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
       timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 | tail -30
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" assets/tracker
+      ;;
+    curate)
+      timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
       ;;
     bench-curate)
       timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
