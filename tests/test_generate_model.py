@@ -260,7 +260,8 @@ def test_pallas_decode_attention_matches_xla():
     states, mask = _text()
     for sc in (GREEDY, S.SampleConfig(max_len=9, temperature=1.0, cfg_scale=2.0)):
         ref_toks, ref_lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=sc)
-        for kw in ({"attention": "pallas"}, {"attention": "pallas", "matvec": "pallas"}):
+        for kw in ({"attention": "pallas"}, {"attention": "pallas", "matvec": "pallas"},
+                   {"attention": "pallas", "matvec": "pallas", "mlp": "pallas"}):
             toks, lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=dataclasses.replace(sc, **kw))
             np.testing.assert_array_equal(lens, ref_lens, err_msg=str(kw))
             np.testing.assert_array_equal(toks, ref_toks, err_msg=str(kw))
@@ -293,6 +294,35 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     elif prologue == "rmsnorm":
         h = h / jnp.sqrt(jnp.mean(h * h, axis=-1, keepdims=True) + 1e-5) * kw["norm"][None, :]
     np.testing.assert_allclose(K.matvec("xla", x, w_t, **kw), h @ w_t.T, rtol=1e-5, atol=1e-4)  # the reference itself
+
+
+@pytest.mark.parametrize("rows", [1, 3])
+def test_pallas_decode_mlp_matches_xla(rows):
+    # acc + swiglu(rmsnorm(x) * norm @ w_in_t.T) @ w_out: the one-kernel MLP (hidden units split over
+    # programs adding into acc by atomics, interpreted here) against the two-product path and against
+    # the formula; F = 96 splits into programs of 4 hidden units (< 128 programs), D = 48 into chunks of 16
+    rng = np.random.default_rng(10 + rows)
+    d, f = 48, 96
+    x = jnp.asarray(rng.normal(size=(rows, d)), jnp.float32)
+    w_in_t = jnp.asarray(rng.normal(size=(2 * f, d)) * 0.3, jnp.float32)
+    w_out = jnp.asarray(rng.normal(size=(f, d)) * 0.3, jnp.float32)
+    norm = jnp.asarray(rng.normal(size=(d,)), jnp.float32)
+    acc = jnp.asarray(rng.normal(size=(rows, d)), jnp.float32)
+    h = x / jnp.sqrt(jnp.mean(x * x, axis=-1, keepdims=True) + 1e-5) * norm[None, :]
+    gu = h @ w_in_t.T
+    want = acc + (jax.nn.silu(gu[:, :f]) * gu[:, f:]) @ w_out
+    for tiling in (None, K.MlpTiling(8, 16, 48), K.MlpTiling(32, 48, 16)):
+        got = K.decode_mlp("pallas", x, w_in_t, w_out, norm, acc=acc, tiling=tiling)
+        assert got.dtype == jnp.float32 and got.shape == (rows, d)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(tiling))
+    np.testing.assert_allclose(K.decode_mlp("xla", x, w_in_t, w_out, norm, acc=acc), want, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(K.decode_mlp("pallas", x, w_in_t, w_out, norm), want - acc + x, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="does not divide"):
+        K.decode_mlp("pallas", x, w_in_t, w_out, norm, tiling=K.MlpTiling(64, 16, 16))
+    # the accumulator matvec writes beside its output: two equal buffers from one kernel
+    y, y2 = K.matvec("pallas", x, w_in_t, norm=norm, out_dtype=jnp.float32, copies=2)
+    np.testing.assert_array_equal(y, y2)
+    np.testing.assert_allclose(y, h @ w_in_t.T, rtol=1e-5, atol=1e-4)
 
 
 def test_padding_rows_change_no_row():
@@ -367,7 +397,7 @@ def test_kernel_check_falls_back_with_a_warning(monkeypatch):
     # interpreter) both pass, also when asked while a jit traces, and a kernel that fails to lower
     # makes the check say no, with a warning naming why, instead of failing the sampler
     check = K.kernel_works.__wrapped__  # uncached
-    assert check("attention") and check("matvec")
+    assert check("attention") and check("matvec") and check("mlp")
     assert jax.jit(lambda x: x + check("attention"))(1.0) == 2.0
     assert K.resolve("auto") == "xla" and K.resolve("pallas") == "pallas"  # no GPU here: no check
 

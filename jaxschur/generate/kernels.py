@@ -42,6 +42,7 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
 
 from jaxschur.core import nn
 
@@ -50,8 +51,8 @@ MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflow
 
 
 def resolve(impl: str, op: str = "attention") -> str:
-    """impl for `op` ("attention" or "matvec"): "auto" is "pallas" on a GPU where `kernel_works(op)`,
-    else "xla"."""
+    """impl for `op` ("attention", "matvec" or "mlp"): "auto" is "pallas" on a GPU where
+    `kernel_works(op)`, else "xla"."""
     if impl not in IMPLS:
         raise ValueError(f"decode kernels must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
@@ -68,7 +69,7 @@ def kernel_works(op: str) -> bool:
     import threading
     import warnings
 
-    if op not in ("attention", "matvec"):
+    if op not in ("attention", "matvec", "mlp"):
         raise ValueError(f"unknown decode kernel {op!r}")
     outcome: list = []
 
@@ -98,11 +99,17 @@ def _smoke_error(op: str) -> str | None:
         valid = jnp.arange(16)[None, :] < jnp.asarray([[5], [16]])
         rope = nn.rope_tables(jnp.asarray([4, 7]), 64)
         got, ref = (decode_attention(i, qkv, ck, cv, valid, jnp.int32(4), rope=rope)[0] for i in ("pallas", "xla"))
-    else:
+    elif op == "matvec":
         x = jax.random.normal(keys[0], (2, 256), bf16)
         w_t = jax.random.normal(keys[1], (128, 256), bf16)
         norm = jax.random.normal(keys[2], (256,), jnp.float32)
         got, ref = (matvec(i, x, w_t, norm=norm, residual=w_t[:2, :128]) for i in ("pallas", "xla"))
+    else:
+        x = jax.random.normal(keys[0], (2, 256), bf16)
+        w_in_t = jax.random.normal(keys[1], (2 * 512, 256), bf16) * 0.1
+        w_out = jax.random.normal(keys[2], (512, 256), bf16) * 0.1
+        norm = jax.random.normal(keys[3], (256,), jnp.float32)
+        got, ref = (decode_mlp(i, x, w_in_t, w_out, norm, acc=x.astype(jnp.float32)) for i in ("pallas", "xla"))
     got, ref = got.astype(jnp.float32), ref.astype(jnp.float32)
     err = float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref)))
     return None if err < 2e-2 else f"differs from XLA's path by {err:.3g} of its largest value"
@@ -239,18 +246,23 @@ class Tiling:
 
 
 def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None,
-           tiling: Tiling | None = None):
-    """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in w_t's dtype. The prologue is
-    rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up] (R, 2D) with swiglu.
-    tiling: the kernel's `Tiling` (default `default_tiling(w_t.shape)`)."""
+           tiling: Tiling | None = None, out_dtype=None, copies: int = 1):
+    """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in out_dtype (default w_t's).
+    The prologue is rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up]
+    (R, 2D) with swiglu. tiling: the kernel's `Tiling` (default `default_tiling(w_t.shape)`).
+    copies > 1: a tuple of that many equal outputs, separate buffers that one kernel writes (the
+    second is the accumulator `decode_mlp` adds into in place, while it reads the first)."""
     impl = resolve(impl, "matvec")
     tiling = tiling or default_tiling(w_t.shape)
+    out_dtype = jnp.dtype(out_dtype or w_t.dtype)
     if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and tiling is not None:
         if not tiling.fits(w_t.shape):
             raise ValueError(f"tiling {tiling} does not divide w_t {w_t.shape}")
-        return _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, tiling=tiling,
-                              interpret=jax.default_backend() != "gpu")
-    return _matvec_xla(x, w_t, norm, residual, eps=eps, swiglu=swiglu)
+        out = _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, tiling=tiling, out_dtype=out_dtype,
+                             copies=copies, interpret=jax.default_backend() != "gpu")
+        return out[0] if copies == 1 else tuple(out)
+    y = _matvec_xla(x, w_t, norm, residual, eps=eps, swiglu=swiglu).astype(out_dtype)
+    return y if copies == 1 else (y,) + tuple(jnp.copy(y) for _ in range(copies - 1))
 
 
 def _prologue(x, norm, eps, swiglu):
@@ -264,11 +276,12 @@ def _prologue(x, norm, eps, swiglu):
 
 
 def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
+    """float32 out (`matvec` rounds it to its out_dtype)."""
     h = _prologue(x, norm, eps, swiglu).astype(w_t.dtype)
     y = jnp.einsum("rd,nd->rn", h, w_t, preferred_element_type=jnp.float32)
     if residual is not None:
         y = y + residual.astype(jnp.float32)
-    return y.astype(w_t.dtype)
+    return y
 
 
 TILINGS_ENV = "JAXSCHUR_MATVEC_TILINGS"  # a JSON file {"NxD": {Tiling's fields}} (experiments.matvec_probe)
@@ -320,7 +333,7 @@ def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res):
     g_ref = next(it) if has_norm else None
     w_ref = next(it)
     r_ref = next(it) if has_res else None
-    o_ref = next(it)
+    o_refs = tuple(it)
     bk = tiling.bk
     n_chunks = d // bk
     bn = w_ref.shape[0]
@@ -365,11 +378,18 @@ def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res):
         y = a if per_chunk else jnp.sum(a, axis=1)
         if has_res:
             y = y + r_ref[r, :].astype(f32)
-        o_ref[r, :] = y.astype(o_ref.dtype)
+        for o_ref in o_refs:
+            o_ref[r, :] = y.astype(o_ref.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "tiling", "interpret"))
-def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, interpret):
+def _compiler_params(tiling, interpret: bool) -> dict:
+    if interpret or not (tiling.num_warps or tiling.num_stages):
+        return {}
+    return {"compiler_params": pltriton.CompilerParams(num_warps=tiling.num_warps, num_stages=tiling.num_stages)}
+
+
+@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "tiling", "out_dtype", "copies", "interpret"))
+def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, out_dtype, copies, interpret):
     rows = x.shape[0]
     n, d = w_t.shape
     assert x.shape[1] == (2 * d if swiglu else d), (x.shape, w_t.shape, swiglu)
@@ -386,12 +406,111 @@ def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, interpret):
         specs.append(pl.BlockSpec((rows, bn), lambda j: (0, j)))
     kernel = functools.partial(_matvec_kernel, rows=rows, d=d, tiling=tiling, eps=eps, has_norm=norm is not None,
                                swiglu=swiglu, has_res=residual is not None)
-    params = {}
-    if not interpret and (tiling.num_warps or tiling.num_stages):
-        from jax.experimental.pallas import triton as pltriton
-
-        params["compiler_params"] = pltriton.CompilerParams(num_warps=tiling.num_warps, num_stages=tiling.num_stages)
+    out = pl.BlockSpec((rows, bn), lambda j: (0, j))
     return pl.pallas_call(
-        kernel, grid=(n // bn,), in_specs=specs, out_specs=pl.BlockSpec((rows, bn), lambda j: (0, j)),
-        out_shape=jax.ShapeDtypeStruct((rows, n), w_t.dtype), interpret=interpret, name="decode_matvec", **params,
+        kernel, grid=(n // bn,), in_specs=specs, out_specs=[out] * copies,
+        out_shape=[jax.ShapeDtypeStruct((rows, n), out_dtype)] * copies, interpret=interpret, name="decode_matvec",
+        **_compiler_params(tiling, interpret),
     )(*operands)
+
+
+# ------------------------------------------------------------------------------ decode MLP
+
+
+@dataclasses.dataclass(frozen=True)
+class MlpTiling:
+    """How `decode_mlp`'s kernel splits the layer's MLP: each program owns bf of the F hidden units
+    (their gate and up rows of w_in_t, their rows of w_out), steps over D in chunks of bk for the
+    gate / up sums and in chunks of bd for its share of the output, which it adds into the
+    accumulator by atomics. num_warps / num_stages: Triton's (None: its defaults)."""
+
+    bf: int
+    bk: int
+    bd: int
+    num_warps: int | None = None
+    num_stages: int | None = None
+
+    def fits(self, f: int, d: int) -> bool:
+        return f % self.bf == 0 and d % self.bk == 0 and d % self.bd == 0
+
+
+def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:
+    """bf a power of two dividing F with >= 128 programs where it can (16 for the 343M's F = 2816:
+    176 programs), bk = bd a power of two dividing D with a (bf, bk) tile of <= 4K elements."""
+    bf = next((b for b in (32, 16, 8, 4) if f % b == 0 and f // b >= 128), None)
+    bf = bf or next((b for b in (4, 2, 1) if f % b == 0), None)
+    if bf is None:
+        return None
+    bk = next((b for b in (512, 256, 128, 64, 32, 16) if d % b == 0 and b * bf <= 4096), None)
+    return None if bk is None else MlpTiling(bf, bk, bk, num_warps=4)
+
+
+def decode_mlp(impl: str, x, w_in_t, w_out, norm, *, eps: float = 1e-5, acc=None, tiling: MlpTiling | None = None):
+    """A LLaMA MLP with its residual for a few rows, float32 out (R, D):
+    acc + (silu(g) * u) @ w_out, [g | u] = (rmsnorm(x) * norm) @ w_in_t.T, with w_in_t (2F, D) (gate
+    rows, then up rows: `transformer.prepare_decode`'s), w_out (F, D) (its own layout), norm (D,),
+    acc (R, D) the residual (default x).
+
+    "pallas": one kernel instead of two products. Program j computes its bf hidden units' gate and up
+    (rounded to the weights' dtype, as the two-kernel path rounds them), their SwiGLU, and their share
+    of the output, which it adds into acc with atomics: acc is updated in place (aliased to the
+    output), so pass a buffer nothing else reads meanwhile, e.g. `matvec(..., copies=2)`'s second.
+    The sum order of the atomics varies from run to run, so the last bits of the output do too."""
+    impl = resolve(impl, "mlp")
+    r, d = x.shape
+    f = w_out.shape[0]
+    assert w_in_t.shape == (2 * f, d) and w_out.shape == (f, d) and norm.shape == (d,), (w_in_t.shape, w_out.shape)
+    acc = x if acc is None else acc
+    tiling = tiling or default_mlp_tiling(f, d)
+    if impl == "pallas" and r <= MATVEC_ROWS and tiling is not None:
+        if not tiling.fits(f, d):
+            raise ValueError(f"tiling {tiling} does not divide F={f}, D={d}")
+        return _mlp_pallas(x, w_in_t, w_out, norm, acc.astype(jnp.float32), eps=eps, tiling=tiling,
+                           interpret=jax.default_backend() != "gpu")
+    gu = _matvec_xla(x, w_in_t, norm, None, eps=eps, swiglu=False).astype(w_in_t.dtype)
+    return _matvec_xla(gu, w_out.T, None, acc, eps=eps, swiglu=True)
+
+
+def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows, d, tiling, eps):
+    f32 = jnp.float32
+    bk, bd = tiling.bk, tiling.bd
+    dt = wg_ref.dtype
+    xs = [[x_ref[r, pl.ds(k0, bk)].astype(f32) for k0 in range(0, d, bk)] for r in range(rows)]
+    gs = [g_ref[pl.ds(k0, bk)].astype(f32) for k0 in range(0, d, bk)]
+    hs = []
+    for r in range(rows):
+        scale = jax.lax.rsqrt(sum(jnp.sum(c * c) for c in xs[r]) / d + eps)
+        hs.append([(c * scale * g).astype(dt).astype(f32) for c, g in zip(xs[r], gs)])  # rounded as matvec's input
+    gate = [jnp.zeros((wg_ref.shape[0],), f32) for _ in range(rows)]
+    up = [jnp.zeros((wg_ref.shape[0],), f32) for _ in range(rows)]
+    for i, k0 in enumerate(range(0, d, bk)):
+        wg, wu = wg_ref[:, pl.ds(k0, bk)].astype(f32), wu_ref[:, pl.ds(k0, bk)].astype(f32)  # (BF, BK)
+        for r in range(rows):
+            gate[r] = gate[r] + jnp.sum(wg * hs[r][i][None, :], axis=1)
+            up[r] = up[r] + jnp.sum(wu * hs[r][i][None, :], axis=1)
+    act = []
+    for r in range(rows):
+        g, u = gate[r].astype(dt).astype(f32), up[r].astype(dt).astype(f32)
+        act.append((g * jax.nn.sigmoid(g) * u).astype(dt).astype(f32))  # (BF,)
+    for c0 in range(0, d, bd):
+        w = wo_ref[:, pl.ds(c0, bd)].astype(f32)  # (BF, BD)
+        for r in range(rows):
+            pltriton.atomic_add(acc_ref, (r, pl.ds(c0, bd)), jnp.sum(w * act[r][:, None], axis=0))
+
+
+@functools.partial(jax.jit, static_argnames=("eps", "tiling", "interpret"))
+def _mlp_pallas(x, w_in_t, w_out, norm, acc, *, eps, tiling, interpret):
+    rows, d = x.shape
+    f = w_out.shape[0]
+    bf = tiling.bf
+    nb = f // bf
+    whole = pl.BlockSpec((rows, d), lambda j: (0, 0))
+    specs = [whole, pl.BlockSpec((d,), lambda j: (0,)),
+             pl.BlockSpec((bf, d), lambda j: (j, 0)),  # gate rows of w_in_t
+             pl.BlockSpec((bf, d), lambda j: (j + nb, 0)),  # up rows: the same buffer, F rows on
+             pl.BlockSpec((bf, d), lambda j: (j, 0)), whole]
+    kernel = functools.partial(_mlp_kernel, rows=rows, d=d, tiling=tiling, eps=eps)
+    return pl.pallas_call(
+        kernel, grid=(nb,), in_specs=specs, out_specs=whole, out_shape=jax.ShapeDtypeStruct((rows, d), jnp.float32),
+        input_output_aliases={5: 0}, interpret=interpret, name="decode_mlp", **_compiler_params(tiling, interpret),
+    )(x, norm, w_in_t, w_in_t, w_out, acc)

@@ -72,6 +72,10 @@ class SampleConfig:
                                # unpadded on an H100 in 64.0 ms against 67.6 ms padded to 2 rows with
                                # XLA's, but slower at 2 rows: 76.2 ms) | "auto" (pallas for a one-row
                                # decode on a GPU where kernels.kernel_works checks it, else xla)
+    mlp: str = "xla"           # with the fused products: each layer's MLP as two kernels ("xla") or one
+                               # ("pallas": kernels.decode_mlp, the hidden units split over programs that
+                               # add their shares of the output by atomics) | "auto" (pallas where
+                               # kernels.kernel_works checks it)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -124,7 +128,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
     logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, cache_len)
-    params = prepare_decode(params, cfg, sc.matvec)  # split, cast (and transpose) once, outside the loop
+    params = prepare_decode(params, cfg, sc.matvec, sc.mlp)  # split, cast (and transpose) once, outside the loop
 
     def guide(lg):
         if not guided:
@@ -149,7 +153,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         done = done | is_end
         out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
         feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
-        lg, cache = decode_step(params, cfg, cache, feed, attention, sc.matvec)  # past the cache end: clamped writes, results unused
+        lg, cache = decode_step(params, cfg, cache, feed, attention, sc.matvec, sc.mlp)  # past the cache end: clamped writes, results unused
         return t + 1, lg, cache, done, out, lengths
 
     def body(carry):
@@ -206,7 +210,8 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     min_rows = sc.min_rows or (1 if matvec == "pallas" or jax.default_backend() != "gpu" else 2)
     pad_rows = 0 if guided else max(0, min_rows - b)
     static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
-                                 attention=kernels.resolve(sc.attention), matvec=matvec)
+                                 attention=kernels.resolve(sc.attention), matvec=matvec,
+                                 mlp=kernels.resolve(sc.mlp, "mlp") if matvec == "pallas" else "xla")
     return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
                        jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
 

@@ -337,35 +337,46 @@ def split_layers(params: Params) -> Params:
     return dict(params, layers=tuple(jax.tree.map(lambda a, i=i: a[i], layers) for i in range(n)))
 
 
-def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla") -> Params:
+def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", mlp: str = "xla") -> Params:
     """`split_layers` and the matmul weights cast to the compute dtype: call once before a decoding
     loop so that each step reads the weights as they are, with no per-token slice or cast. matvec
-    "pallas" (see `decode_step`): each layer's four matrices as the transposed (N, D) weights
-    `kernels.matvec` reads ("wqkv_t", "wo_t", "w_in_t", "w_out_t"), in place of the originals."""
+    "pallas" (see `decode_step`): each layer's matrices as the transposed (N, D) weights
+    `kernels.matvec` reads ("wqkv_t", "wo_t", "w_in_t", "w_out_t"), in place of the originals; with
+    mlp "pallas" too, w_out stays (F, D), the layout `kernels.decode_mlp` reads."""
     params = _cast(split_layers(params), compute_dtype(cfg))
     if kernels.resolve(matvec, "matvec") == "pallas":
-        params = dict(params, layers=tuple(_transposed(lp) for lp in params["layers"]))
+        keep = kernels.resolve(mlp, "mlp") == "pallas"
+        params = dict(params, layers=tuple(_transposed(lp, keep) for lp in params["layers"]))
     return params
 
 
-def _transposed(lp: Params) -> Params:
+def _transposed(lp: Params, keep_w_out: bool = False) -> Params:
     if "wqkv_t" in lp:
         return lp
     d = lp["wqkv"].shape[0]
     rest = {k: v for k, v in lp.items() if k not in ("wqkv", "wo", "w_in", "w_out")}
+    out = {"w_out": lp["w_out"]} if keep_w_out else {"w_out_t": lp["w_out"].T}
     return dict(rest, wqkv_t=lp["wqkv"].reshape(d, -1).T, wo_t=lp["wo"].reshape(-1, d).T,
-                w_in_t=lp["w_in"].reshape(d, -1).T, w_out_t=lp["w_out"].T)
+                w_in_t=lp["w_in"].reshape(d, -1).T, **out)
 
 
-def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, valid, idx, attention: str):
+def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, valid, idx, attention: str,
+                        mlp: str = "xla"):
     """One layer for one token with `kernels.matvec` (norms, SwiGLU and residuals fused into the four
-    products) and `kernels.decode_attention`. h (B, 1, D) -> (B, 1, D), updated caches."""
-    lp = _transposed(lp)
+    products) and `kernels.decode_attention`; mlp "pallas": the MLP's two products as one
+    `kernels.decode_mlp` kernel, so the residual stream leaves the layer in float32. h (B, 1, D) ->
+    (B, 1, D), updated caches."""
+    one = kernels.resolve(mlp, "mlp") == "pallas"
+    lp = _transposed(lp, one)
     b, eps = h.shape[0], cfg.norm_eps
     x = h[:, 0]
     qkv = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps)
     qkv = qkv.reshape(b, 3, cfg.n_heads, cfg.head_dim)
     attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
+    if one:  # the attention block's output twice: the MLP reads one and adds into the other
+        x, acc = kernels.matvec("pallas", attn.reshape(b, -1), lp["wo_t"], residual=x, out_dtype=jnp.float32, copies=2)
+        x = kernels.decode_mlp("pallas", x, lp["w_in_t"], lp["w_out"], lp["mlp_norm"]["scale"], eps=eps, acc=acc)
+        return x[:, None], ck, cv
     x = kernels.matvec("pallas", attn.reshape(b, -1), lp["wo_t"], residual=x)
     gu = kernels.matvec("pallas", x, lp["w_in_t"], norm=lp["mlp_norm"]["scale"], eps=eps)  # (B, 2F) gate | up
     x = kernels.matvec("pallas", gu, lp["w_out_t"], swiglu=True, residual=x)
@@ -409,7 +420,7 @@ def _stacked(layers):
 
 
 def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, attention: str = "xla",
-                matvec: str = "xla") -> tuple[jax.Array, dict]:
+                matvec: str = "xla", mlp: str = "xla") -> tuple[jax.Array, dict]:
     """Append one motion token per row at slot cache["index"]. tokens (B,) int.
     Returns (logits (B, V) float32 for the following token, updated cache).
 
@@ -419,7 +430,9 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     attention of each layer, `kernels.decode_attention` ("xla", "pallas": one fused kernel per layer
     and token, which needs a power-of-two cache length, or "auto"). matvec "pallas": each layer's
     products as `kernels.matvec` with the norms, SwiGLU and residual adds fused in (pass params
-    through `prepare_decode(..., matvec="pallas")`, which stores the transposed weights it reads).
+    through `prepare_decode(..., matvec="pallas")`, which stores the transposed weights it reads);
+    with mlp "pallas" as well, each layer's MLP is one `kernels.decode_mlp` kernel (prepare_decode
+    with the same mlp).
     """
     fused = kernels.resolve(matvec, "matvec") == "pallas"
     params = split_layers(params)
@@ -434,14 +447,14 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     for lp, ck, cv in zip(params["layers"], cache["k"], cache["v"], strict=True):
         lp = _cast(lp, dt)
         if fused:
-            h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention)
+            h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention, mlp)
         else:
             qkv = _project_qkv(cfg, lp, h[:, 0])  # (B, 3, H, K), RoPE inside the attention
             attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
             h = _finish(cfg, lp, h, attn[:, None])
         ks.append(ck)
         vs.append(cv)
-    logits = _head(cfg, _cast(_top(params), dt), h[:, 0])  # (B, V)
+    logits = _head(cfg, _cast(_top(params), dt), h[:, 0].astype(dt))  # (B, V); the fused MLP's h is float32
     return logits, {"k": tuple(ks), "v": tuple(vs), "valid": valid, "pos": pos + 1, "index": idx + 1}
 
 
