@@ -107,13 +107,15 @@ class Sample:
     #                         default is "auto", pallas on GPU; the probe's baseline variants stay on XLA's)
     matvec: str = "xla"  # SampleConfig.matvec: "pallas" = fused norm / SwiGLU / residual matrix-vector kernels
     mlp: str = "xla"  # SampleConfig.mlp: "pallas" = each layer's MLP as one kernel (with matvec "pallas")
+    attention_out: str = "xla"  # SampleConfig.attention_out: "pallas" = wo inside the attention kernel (with mlp too)
 
     def name(self, div: int = 1) -> str:
         prof = "_prof" if self.profile else ""
         attn = "" if self.attention == "xla" else f"_{self.attention}"
         mv = "" if self.matvec == "xla" else f"_mv{self.matvec}"
         mlp = "" if self.mlp == "xla" else f"_mlp{self.mlp}"
-        return f"{self.rows}_{'while' if self.early_exit else 'fixed'}_k{self.tokens_per_iter}{attn}{mv}{mlp}{prof}"
+        ao = "" if self.attention_out == "xla" else f"_ao{self.attention_out}"
+        return f"{self.rows}_{'while' if self.early_exit else 'fixed'}_k{self.tokens_per_iter}{attn}{mv}{mlp}{ao}{prof}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,16 +141,17 @@ def _train(remat: str, batch: int, est: float = 23, default: bool = True, profil
 B1, CFG = Sample("b1"), Sample("cfg")
 B1_FIXED, CFG_FIXED = Sample("b1", early_exit=False), Sample("cfg", early_exit=False)
 
+# the decode kernels per layer (transformer.decode_fusion): 5, 4 (one MLP kernel), 3 (wo inside the attention)
+FUSED5 = Sample("b1", attention="pallas", matvec="pallas")
+FUSED4 = dataclasses.replace(FUSED5, mlp="pallas")
+FUSED3 = dataclasses.replace(FUSED4, attention_out="pallas")
 # Priority order: the budget cuts from the end. Estimates: ~9 s start-up (jax, CUDA, params), ~8 s per
 # k=1 sampler compile, ~16 s per k=3, ~10 s per training compile (bench_generator's measurements).
 GROUPS = (
     Group("sample/default", (B1, CFG, Sample("b2"), B1_FIXED, CFG_FIXED), 70, 180),
-    Group("sample/pallas", (Sample("b1", attention="pallas", matvec="pallas"),
-                            Sample("b1", attention="pallas", matvec="pallas", mlp="pallas"),
-                            Sample("b2", attention="xla"), Sample("b2", attention="pallas"),
-                            Sample("cfg", attention="pallas", matvec="pallas"),
-                            Sample("cfg", attention="pallas", matvec="pallas", mlp="pallas"),
-                            Sample("b1", attention="pallas", matvec="pallas", mlp="pallas", profile=True)), 80, 200),
+    Group("sample/pallas", (FUSED5, FUSED4, FUSED3, Sample("b2", attention="xla"),
+                            dataclasses.replace(FUSED5, rows="cfg"), dataclasses.replace(FUSED3, rows="cfg"),
+                            dataclasses.replace(FUSED3, profile=True)), 90, 220),
     _train("dots", 256),
     _train("none", 256),
     _train("dots_attn", 256),
@@ -234,7 +237,8 @@ def _trace_summary(trace_dir: str, backend: str) -> dict:
     return TS.summarise(trace_dir, "/device:GPU" if backend == "gpu" else "/host:CPU")
 
 
-def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp: str = "xla") -> dict:
+def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp: str = "xla",
+                 attention_out: str = "xla") -> dict:
     """One decode step after a prefill (batch 2, random text) with XLA's kernels and with the given
     ones, each against a float32 run of the same step: the GPU check that the fused kernels compute
     what XLA does, to within the compute dtype's rounding. Values are max |logits - f32| / max |f32|
@@ -253,15 +257,15 @@ def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp:
     cache_len = 1 << (text_len + 8 - 1).bit_length()
     f32 = dataclasses.replace(model, compute_dtype="float32")
 
-    def step(m, att, mv, mlp="xla"):
+    def step(m, att, mv, mlp="xla", ao="xla"):
         logits, cache = G.prefill(params, m, states, mask, jnp.zeros((2, 0), jnp.int32), jnp.zeros((2, 0), bool),
                                   cache_len)
         tok = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-        return G.decode_step(G.prepare_decode(params, m, mv, mlp), m, cache, tok, att, mv, mlp)[0]
+        return G.decode_step(G.prepare_decode(params, m, mv, mlp, ao), m, cache, tok, att, mv, mlp, ao)[0]
 
     @jax.jit
     def run():
-        ref, xla, got = step(f32, "xla", "xla"), step(model, "xla", "xla"), step(model, attention, matvec, mlp)
+        ref, xla, got = step(f32, "xla", "xla"), step(model, "xla", "xla"), step(model, attention, matvec, mlp, attention_out)
         rel = lambda a, b: jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))  # noqa: E731
         return {"xla_err": rel(xla, ref), "fused_err": rel(got, ref), "fused_vs_xla": rel(got, xla)}
 
@@ -316,7 +320,7 @@ def worker(spec: dict) -> None:
     params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), model)
     for name, item in zip(spec["names"], spec["items"], strict=True):
         row = {"name": name, "kind": "sample", **common, "rows": item["rows"], "attention": item["attention"],
-               "matvec": item["matvec"], "mlp": item["mlp"],
+               "matvec": item["matvec"], "mlp": item["mlp"], "attention_out": item["attention_out"],
                "tokens_per_iter": item["tokens_per_iter"], "early_exit": item["early_exit"]}
         trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
         try:
@@ -324,11 +328,11 @@ def worker(spec: dict) -> None:
                                              3.0 if item["rows"] == "cfg" else 1.0, a["repeats"], trace_dir=trace_dir,
                                              tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"],
                                              attention=item["attention"], matvec=item["matvec"], mlp=item["mlp"],
-                                             min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
+                                             attention_out=item["attention_out"], min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
             prof = {}
             if item["attention"] != "xla" or item["matvec"] != "xla":
                 prof["logits_rel"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"],
-                                                  item["mlp"])
+                                                  item["mlp"], item["attention_out"])
             if trace_dir:
                 prof["profile"] = _trace_summary(trace_dir, common["backend"])
         except Exception as err:  # noqa: BLE001

@@ -51,8 +51,8 @@ MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflow
 
 
 def resolve(impl: str, op: str = "attention") -> str:
-    """impl for `op` ("attention", "matvec" or "mlp"): "auto" is "pallas" on a GPU where
-    `kernel_works(op)`, else "xla"."""
+    """impl for `op` ("attention", "attention_out", "matvec" or "mlp"): "auto" is "pallas" on a GPU
+    where `kernel_works(op)`, else "xla"."""
     if impl not in IMPLS:
         raise ValueError(f"decode kernels must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
@@ -69,7 +69,7 @@ def kernel_works(op: str) -> bool:
     import threading
     import warnings
 
-    if op not in ("attention", "matvec", "mlp"):
+    if op not in ("attention", "attention_out", "matvec", "mlp"):
         raise ValueError(f"unknown decode kernel {op!r}")
     outcome: list = []
 
@@ -93,12 +93,15 @@ def _smoke_error(op: str) -> str | None:
     """None if the kernel agrees with XLA's path on a small case (bfloat16, the 343M head width), else why not."""
     bf16 = jnp.bfloat16
     keys = jax.random.split(jax.random.key(0), 4)
-    if op == "attention":
+    if op in ("attention", "attention_out"):
         qkv = jax.random.normal(keys[0], (2, 3, 2, 64), bf16)
         ck, cv = (jax.random.normal(k, (2, 16, 2, 64), bf16) for k in keys[1:3])
         valid = jnp.arange(16)[None, :] < jnp.asarray([[5], [16]])
         rope = nn.rope_tables(jnp.asarray([4, 7]), 64)
-        got, ref = (decode_attention(i, qkv, ck, cv, valid, jnp.int32(4), rope=rope)[0] for i in ("pallas", "xla"))
+        kw = {}
+        if op == "attention_out":
+            kw = {"wo": jax.random.normal(keys[3], (128, 256), bf16), "acc": jnp.ones((2, 256), jnp.float32), "split": 4}
+        got, ref = (decode_attention(i, qkv, ck, cv, valid, jnp.int32(4), rope=rope, **kw)[0] for i in ("pallas", "xla"))
     elif op == "matvec":
         x = jax.random.normal(keys[0], (2, 256), bf16)
         w_t = jax.random.normal(keys[1], (128, 256), bf16)
@@ -115,18 +118,41 @@ def _smoke_error(op: str) -> str | None:
     return None if err < 2e-2 else f"differs from XLA's path by {err:.3g} of its largest value"
 
 
-def decode_attention(impl: str, qkv, ck, cv, valid, idx, rope=None):
-    impl = resolve(impl)
+def decode_attention(impl: str, qkv, ck, cv, valid, idx, rope=None, *, wo=None, acc=None, split: int | None = None):
+    """See the module docstring. With wo (H*K, D) (the output projection, rows head by head) and acc
+    (B, D) float32: the first output is acc + attention @ wo (float32) instead of the attention;
+    the pallas kernel then runs one program per (row, head, column block of D) (split blocks,
+    default `attention_out_split`), each recomputing its head and adding its block's share into acc
+    by atomics, in place (pass a buffer nothing else reads meanwhile)."""
+    impl = resolve(impl, "attention_out" if wo is not None else "attention")
     b, three, h, k = qkv.shape
     assert three == 3 and ck.shape[0] == b and ck.shape[2:] == (h, k), (qkv.shape, ck.shape)
     if rope is not None:
         cos, sin = rope
         assert cos.shape == sin.shape == (b, k // 2), (cos.shape, qkv.shape)
+    if wo is not None:
+        assert wo.shape[0] == h * k and acc is not None and acc.shape == (b, wo.shape[1]), (wo.shape, qkv.shape)
+        split = split or attention_out_split(h, wo.shape[1])
+        if impl == "pallas" and split is not None and wo.shape[1] % split == 0 and _is_pow2(wo.shape[1] // split):
+            bias = jnp.where(valid, 0.0, MASKED).astype(jnp.float32)
+            return _pallas(qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope, wo, acc.astype(jnp.float32),
+                           interpret=jax.default_backend() != "gpu", split=split)
+        attn, ck, cv = _xla(qkv, ck, cv, valid, idx, rope)
+        out = jnp.einsum("bn,nd->bd", attn.reshape(b, -1).astype(wo.dtype), wo, preferred_element_type=jnp.float32)
+        return acc.astype(jnp.float32) + out, ck, cv
     if impl == "xla":
         return _xla(qkv, ck, cv, valid, idx, rope)
     bias = jnp.where(valid, 0.0, MASKED).astype(jnp.float32)
     return _pallas(qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope,
                    interpret=jax.default_backend() != "gpu")
+
+
+def attention_out_split(heads: int, d: int) -> int | None:
+    """Column blocks of the output projection per head: a power of two that gives >= 128 programs
+    per row where D allows (8 for the 343M's 16 heads: blocks of 128 columns) with blocks of >= 32
+    columns, None if none divides."""
+    ok = [c for c in (1, 2, 4, 8, 16, 32, 64) if d % c == 0 and _is_pow2(d // c) and d // c >= min(32, d)]
+    return next((c for c in ok if heads * c >= 128), ok[-1] if ok else None)
 
 
 def _rotate(x, cos, sin):
@@ -149,14 +175,20 @@ def _is_pow2(n: int) -> bool:
     return n > 0 and n & (n - 1) == 0
 
 
-def _kernel(*refs, scale, has_rope):
-    """One (row, head). Works on the two halves of the head dim separately (RoPE's rotated pairs are
-    (j, j + K/2), and Triton cannot slice a loaded block), so each half is its own load and store."""
+def _kernel(*refs, scale, has_rope, out_proj=False):
+    """One (row, head), or with out_proj one (row, head, column block of the output projection).
+    Works on the two halves of the head dim separately (RoPE's rotated pairs are (j, j + K/2), and
+    Triton cannot slice a loaded block), so each half is its own load and store."""
     it = iter(refs)
     idx_ref, bias_ref = next(it), next(it)
     parts = (next(it), next(it), next(it))  # this (row, head)'s q, k, v: (K,) views of the one qkv buffer
     cos_ref, sin_ref = (next(it), next(it)) if has_rope else (None, None)
-    ck_ref, cv_ref, o_ref, ck_out, cv_out = it
+    ck_ref, cv_ref = next(it), next(it)
+    if out_proj:
+        wo_ref, _acc_in = next(it), next(it)
+        acc_ref, ck_out, cv_out = it
+    else:
+        o_ref, ck_out, cv_out = it
     i = idx_ref[0]
     s_len, k_dim = ck_ref.shape
     half = k_dim // 2
@@ -178,45 +210,69 @@ def _kernel(*refs, scale, has_rope):
         return jnp.where(new_row, new.astype(ref.dtype)[None, :], ref[:, part]).astype(f32)
 
     ck1, ck2, cv1, cv2 = column(ck_ref, k1, lo), column(ck_ref, k2, hi), column(cv_ref, v1, lo), column(cv_ref, v2, hi)
-    for out, part, val in ((ck_out, lo, k1), (ck_out, hi, k2), (cv_out, lo, v1), (cv_out, hi, v2)):
-        out[pl.ds(i, 1), part] = val[None, :].astype(out.dtype)  # in place: the outputs alias the caches
+
+    def write():
+        for out, part, val in ((ck_out, lo, k1), (ck_out, hi, k2), (cv_out, lo, v1), (cv_out, hi, v2)):
+            out[pl.ds(i, 1), part] = val[None, :].astype(out.dtype)  # in place: the outputs alias the caches
+
+    if out_proj:  # every column block recomputes the head (its cache column is a few KB); one writes
+        pl.when(pl.program_id(2) == 0)(write)
+    else:
+        write()
     sc = (jnp.sum(ck1 * q1[None, :], axis=1) + jnp.sum(ck2 * q2[None, :], axis=1)) * scale + bias_ref[...]  # (S,)
     p = jnp.exp(sc - jnp.max(sc))
     norm = jnp.sum(p)
-    o_ref[lo] = (jnp.sum(p[:, None] * cv1, axis=0) / norm).astype(o_ref.dtype)
-    o_ref[hi] = (jnp.sum(p[:, None] * cv2, axis=0) / norm).astype(o_ref.dtype)
+    o1, o2 = jnp.sum(p[:, None] * cv1, axis=0) / norm, jnp.sum(p[:, None] * cv2, axis=0) / norm
+    if not out_proj:
+        o_ref[lo] = o1.astype(o_ref.dtype)
+        o_ref[hi] = o2.astype(o_ref.dtype)
+        return
+    dt = parts[0].dtype  # the attention output rounded as XLA's path returns it
+    o1, o2 = o1.astype(dt).astype(f32), o2.astype(dt).astype(f32)
+    bd = wo_ref.shape[1]
+    share = (jnp.sum(wo_ref[lo, :].astype(f32) * o1[:, None], axis=0)
+             + jnp.sum(wo_ref[hi, :].astype(f32) * o2[:, None], axis=0))  # (BD,): this head's part of the block
+    start = pl.multiple_of(pl.program_id(2) * bd, bd)
+    pltriton.atomic_add(acc_ref, (pl.program_id(0), pl.ds(start, bd)), share)
 
 
-@functools.partial(jax.jit, static_argnames=("interpret",))
-def _pallas(qkv, ck, cv, bias, idx, rope, *, interpret: bool):
+@functools.partial(jax.jit, static_argnames=("interpret", "split"))
+def _pallas(qkv, ck, cv, bias, idx, rope, wo=None, acc=None, *, interpret: bool, split: int = 1):
     b, s, h, k = ck.shape
     if not (_is_pow2(s) and _is_pow2(k) and k >= 2):
         raise ValueError(f"pallas decode attention needs power-of-two cache length and head dim, got S={s}, K={k}")
     sq = pl.squeezed
-    col = pl.BlockSpec((sq, s, sq, k), lambda i, j: (i, 0, j, 0))  # one (row, head) column of a cache
+    col = pl.BlockSpec((sq, s, sq, k), lambda i, j, *_: (i, 0, j, 0))  # one (row, head) column of a cache
     qkv = qkv.astype(ck.dtype)
     # qkv passed three times, one (K,) block of part c each: the same buffer (no copy), and every
     # block shape a power of two, as Triton's tensors must be (a (3, K) block would not be)
-    part = lambda c: pl.BlockSpec((sq, sq, sq, k), lambda i, j: (i, c, j, 0))  # noqa: E731
+    part = lambda c: pl.BlockSpec((sq, sq, sq, k), lambda i, j, *_: (i, c, j, 0))  # noqa: E731
     operands = [idx, bias, qkv, qkv, qkv]
-    specs = [pl.BlockSpec((1,), lambda i, j: (0,)), pl.BlockSpec((sq, s), lambda i, j: (i, 0)),
+    specs = [pl.BlockSpec((1,), lambda *_: (0,)), pl.BlockSpec((sq, s), lambda i, *_: (i, 0)),
              part(0), part(1), part(2)]
     if rope is not None:
         operands += [r.astype(jnp.float32) for r in rope]
-        specs += [pl.BlockSpec((sq, k // 2), lambda i, j: (i, 0))] * 2
-    n_in = len(operands)
-    vec = pl.BlockSpec((sq, sq, k), lambda i, j: (i, j, 0))  # one (row, head) vector of (B, H, K)
+        specs += [pl.BlockSpec((sq, k // 2), lambda i, *_: (i, 0))] * 2
+    operands += [ck, cv]
+    specs += [col, col]
+    caches = [jax.ShapeDtypeStruct(ck.shape, ck.dtype), jax.ShapeDtypeStruct(cv.shape, cv.dtype)]
+    n = len(operands)
+    kernel = functools.partial(_kernel, scale=1.0 / float(k) ** 0.5, has_rope=rope is not None, out_proj=wo is not None)
+    if wo is None:
+        vec = pl.BlockSpec((sq, sq, k), lambda i, j: (i, j, 0))  # one (row, head) vector of (B, H, K)
+        return pl.pallas_call(
+            kernel, grid=(b, h), in_specs=specs, out_specs=[vec, col, col],
+            out_shape=[jax.ShapeDtypeStruct((b, h, k), qkv.dtype)] + caches,
+            input_output_aliases={n - 2: 1, n - 1: 2}, interpret=interpret, name="decode_attention",
+        )(*operands)
+    d = wo.shape[1]
+    bd = d // split
+    whole = pl.BlockSpec((b, d), lambda *_: (0, 0))
     return pl.pallas_call(
-        functools.partial(_kernel, scale=1.0 / float(k) ** 0.5, has_rope=rope is not None),
-        grid=(b, h),
-        in_specs=specs + [col, col],
-        out_specs=[vec, col, col],
-        out_shape=[jax.ShapeDtypeStruct((b, h, k), qkv.dtype), jax.ShapeDtypeStruct(ck.shape, ck.dtype),
-                   jax.ShapeDtypeStruct(cv.shape, cv.dtype)],
-        input_output_aliases={n_in: 1, n_in + 1: 2},
-        interpret=interpret,
-        name="decode_attention",
-    )(*operands, ck, cv)
+        kernel, grid=(b, h, split), in_specs=specs + [pl.BlockSpec((k, bd), lambda i, j, c: (j, c)), whole],
+        out_specs=[whole, col, col], out_shape=[jax.ShapeDtypeStruct((b, d), jnp.float32)] + caches,
+        input_output_aliases={n + 1: 0, n - 2: 1, n - 1: 2}, interpret=interpret, name="decode_attention_out",
+    )(*operands, wo, acc)
 
 
 # ------------------------------------------------------------------------------------ matvec
@@ -246,12 +302,14 @@ class Tiling:
 
 
 def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None,
-           tiling: Tiling | None = None, out_dtype=None, copies: int = 1):
+           tiling: Tiling | None = None, out_dtype=None, copies: int = 1, side: tuple[str, ...] = ()):
     """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in out_dtype (default w_t's).
     The prologue is rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up]
     (R, 2D) with swiglu. tiling: the kernel's `Tiling` (default `default_tiling(w_t.shape)`).
     copies > 1: a tuple of that many equal outputs, separate buffers that one kernel writes (the
-    second is the accumulator `decode_mlp` adds into in place, while it reads the first)."""
+    second is the accumulator `decode_mlp` adds into in place, while it reads the first).
+    side: more (R, D_in) float32 outputs after those, "x" (x itself) or "zeros", written by the
+    kernel's first program: the accumulators of the fused kernels that follow in a layer."""
     impl = resolve(impl, "matvec")
     tiling = tiling or default_tiling(w_t.shape)
     out_dtype = jnp.dtype(out_dtype or w_t.dtype)
@@ -259,10 +317,17 @@ def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = Fa
         if not tiling.fits(w_t.shape):
             raise ValueError(f"tiling {tiling} does not divide w_t {w_t.shape}")
         out = _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, tiling=tiling, out_dtype=out_dtype,
-                             copies=copies, interpret=jax.default_backend() != "gpu")
-        return out[0] if copies == 1 else tuple(out)
+                             copies=copies, side=tuple(side), interpret=jax.default_backend() != "gpu")
+        return out[0] if len(out) == 1 else tuple(out)
     y = _matvec_xla(x, w_t, norm, residual, eps=eps, swiglu=swiglu).astype(out_dtype)
-    return y if copies == 1 else (y,) + tuple(jnp.copy(y) for _ in range(copies - 1))
+    extra = tuple(jnp.copy(y) for _ in range(copies - 1)) + tuple(_side(x, kind) for kind in side)
+    return (y,) + extra if extra else y
+
+
+def _side(x, kind: str):
+    if kind not in ("x", "zeros"):
+        raise ValueError(f"side outputs are 'x' or 'zeros', got {kind!r}")
+    return x.astype(jnp.float32) if kind == "x" else jnp.zeros(x.shape, jnp.float32)
 
 
 def _prologue(x, norm, eps, swiglu):
@@ -327,13 +392,20 @@ def default_tiling(shape) -> Tiling | None:
     return None if bk is None else Tiling(bn, bk)
 
 
-def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res):
+def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=()):
     it = iter(refs)
     x_ref = next(it)
     g_ref = next(it) if has_norm else None
     w_ref = next(it)
     r_ref = next(it) if has_res else None
     o_refs = tuple(it)
+    if side:
+        o_refs, side_refs = o_refs[: -len(side)], o_refs[-len(side):]
+
+        @pl.when(pl.program_id(0) == 0)
+        def _():
+            for kind, ref in zip(side, side_refs):
+                ref[...] = x_ref[...].astype(ref.dtype) if kind == "x" else jnp.zeros(ref.shape, ref.dtype)
     bk = tiling.bk
     n_chunks = d // bk
     bn = w_ref.shape[0]
@@ -388,8 +460,10 @@ def _compiler_params(tiling, interpret: bool) -> dict:
     return {"compiler_params": pltriton.CompilerParams(num_warps=tiling.num_warps, num_stages=tiling.num_stages)}
 
 
-@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "tiling", "out_dtype", "copies", "interpret"))
-def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, out_dtype, copies, interpret):
+@functools.partial(jax.jit, static_argnames=("eps", "swiglu", "tiling", "out_dtype", "copies", "side", "interpret"))
+def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, out_dtype, copies, side, interpret):
+    for kind in side:
+        _side(x, kind)  # checks the kind
     rows = x.shape[0]
     n, d = w_t.shape
     assert x.shape[1] == (2 * d if swiglu else d), (x.shape, w_t.shape, swiglu)
@@ -405,12 +479,14 @@ def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, out_dtype, co
         operands.append(residual)
         specs.append(pl.BlockSpec((rows, bn), lambda j: (0, j)))
     kernel = functools.partial(_matvec_kernel, rows=rows, d=d, tiling=tiling, eps=eps, has_norm=norm is not None,
-                               swiglu=swiglu, has_res=residual is not None)
+                               swiglu=swiglu, has_res=residual is not None, side=side)
     out = pl.BlockSpec((rows, bn), lambda j: (0, j))
+    whole = pl.BlockSpec(x.shape, lambda j: (0, 0))
     return pl.pallas_call(
-        kernel, grid=(n // bn,), in_specs=specs, out_specs=[out] * copies,
-        out_shape=[jax.ShapeDtypeStruct((rows, n), out_dtype)] * copies, interpret=interpret, name="decode_matvec",
-        **_compiler_params(tiling, interpret),
+        kernel, grid=(n // bn,), in_specs=specs, out_specs=[out] * copies + [whole] * len(side),
+        out_shape=[jax.ShapeDtypeStruct((rows, n), out_dtype)] * copies
+        + [jax.ShapeDtypeStruct(x.shape, jnp.float32)] * len(side),
+        interpret=interpret, name="decode_matvec", **_compiler_params(tiling, interpret),
     )(*operands)
 
 
@@ -445,11 +521,13 @@ def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:
     return None if bk is None else MlpTiling(bf, bk, bk, num_warps=4)
 
 
-def decode_mlp(impl: str, x, w_in_t, w_out, norm, *, eps: float = 1e-5, acc=None, tiling: MlpTiling | None = None):
+def decode_mlp(impl: str, x, w_in_t, w_out, norm, *, eps: float = 1e-5, acc=None, add_input: bool = False,
+               tiling: MlpTiling | None = None):
     """A LLaMA MLP with its residual for a few rows, float32 out (R, D):
     acc + (silu(g) * u) @ w_out, [g | u] = (rmsnorm(x) * norm) @ w_in_t.T, with w_in_t (2F, D) (gate
     rows, then up rows: `transformer.prepare_decode`'s), w_out (F, D) (its own layout), norm (D,),
-    acc (R, D) the residual (default x).
+    acc (R, D) the residual (default x); add_input: acc + x + ... (for a zeroed acc: the kernel's first
+    program adds x with its share).
 
     "pallas": one kernel instead of two products. Program j computes its bf hidden units' gate and up
     (rounded to the weights' dtype, as the two-kernel path rounds them), their SwiGLU, and their share
@@ -466,12 +544,13 @@ def decode_mlp(impl: str, x, w_in_t, w_out, norm, *, eps: float = 1e-5, acc=None
         if not tiling.fits(f, d):
             raise ValueError(f"tiling {tiling} does not divide F={f}, D={d}")
         return _mlp_pallas(x, w_in_t, w_out, norm, acc.astype(jnp.float32), eps=eps, tiling=tiling,
-                           interpret=jax.default_backend() != "gpu")
+                           add_input=add_input, interpret=jax.default_backend() != "gpu")
     gu = _matvec_xla(x, w_in_t, norm, None, eps=eps, swiglu=False).astype(w_in_t.dtype)
-    return _matvec_xla(gu, w_out.T, None, acc, eps=eps, swiglu=True)
+    out = _matvec_xla(gu, w_out.T, None, acc, eps=eps, swiglu=True)
+    return out + x.astype(jnp.float32) if add_input else out
 
 
-def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows, d, tiling, eps):
+def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows, d, tiling, eps, add_input):
     f32 = jnp.float32
     bk, bd = tiling.bk, tiling.bd
     dt = wg_ref.dtype
@@ -492,14 +571,18 @@ def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows,
     for r in range(rows):
         g, u = gate[r].astype(dt).astype(f32), up[r].astype(dt).astype(f32)
         act.append((g * jax.nn.sigmoid(g) * u).astype(dt).astype(f32))  # (BF,)
+    first = (pl.program_id(0) == 0).astype(f32)
     for c0 in range(0, d, bd):
         w = wo_ref[:, pl.ds(c0, bd)].astype(f32)  # (BF, BD)
         for r in range(rows):
-            pltriton.atomic_add(acc_ref, (r, pl.ds(c0, bd)), jnp.sum(w * act[r][:, None], axis=0))
+            share = jnp.sum(w * act[r][:, None], axis=0)
+            if add_input:
+                share = share + first * x_ref[r, pl.ds(c0, bd)].astype(f32)
+            pltriton.atomic_add(acc_ref, (r, pl.ds(c0, bd)), share)
 
 
-@functools.partial(jax.jit, static_argnames=("eps", "tiling", "interpret"))
-def _mlp_pallas(x, w_in_t, w_out, norm, acc, *, eps, tiling, interpret):
+@functools.partial(jax.jit, static_argnames=("eps", "tiling", "add_input", "interpret"))
+def _mlp_pallas(x, w_in_t, w_out, norm, acc, *, eps, tiling, add_input, interpret):
     rows, d = x.shape
     f = w_out.shape[0]
     bf = tiling.bf
@@ -509,7 +592,7 @@ def _mlp_pallas(x, w_in_t, w_out, norm, acc, *, eps, tiling, interpret):
              pl.BlockSpec((bf, d), lambda j: (j, 0)),  # gate rows of w_in_t
              pl.BlockSpec((bf, d), lambda j: (j + nb, 0)),  # up rows: the same buffer, F rows on
              pl.BlockSpec((bf, d), lambda j: (j, 0)), whole]
-    kernel = functools.partial(_mlp_kernel, rows=rows, d=d, tiling=tiling, eps=eps)
+    kernel = functools.partial(_mlp_kernel, rows=rows, d=d, tiling=tiling, eps=eps, add_input=add_input)
     return pl.pallas_call(
         kernel, grid=(nb,), in_specs=specs, out_specs=whole, out_shape=jax.ShapeDtypeStruct((rows, d), jnp.float32),
         input_output_aliases={5: 0}, interpret=interpret, name="decode_mlp", **_compiler_params(tiling, interpret),

@@ -76,6 +76,9 @@ class SampleConfig:
                                # ("pallas": kernels.decode_mlp, the hidden units split over programs that
                                # add their shares of the output by atomics) | "auto" (pallas where
                                # kernels.kernel_works checks it)
+    attention_out: str = "xla" # with the fused MLP too: the output projection inside the attention kernel
+                               # ("pallas": each (row, head, column block) program adds its share by
+                               # atomics; three kernels per layer) | "xla" | "auto"
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -128,7 +131,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
     logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, cache_len)
-    params = prepare_decode(params, cfg, sc.matvec, sc.mlp)  # split, cast (and transpose) once, outside the loop
+    params = prepare_decode(params, cfg, sc.matvec, sc.mlp, sc.attention_out)  # split, cast (and transpose) once, outside the loop
 
     def guide(lg):
         if not guided:
@@ -153,7 +156,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
         done = done | is_end
         out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
         feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
-        lg, cache = decode_step(params, cfg, cache, feed, attention, sc.matvec, sc.mlp)  # past the cache end: clamped writes, results unused
+        lg, cache = decode_step(params, cfg, cache, feed, attention, sc.matvec, sc.mlp, sc.attention_out)  # past the cache end: clamped writes, results unused
         return t + 1, lg, cache, done, out, lengths
 
     def body(carry):
@@ -211,7 +214,9 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     pad_rows = 0 if guided else max(0, min_rows - b)
     static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
                                  attention=kernels.resolve(sc.attention), matvec=matvec,
-                                 mlp=kernels.resolve(sc.mlp, "mlp") if matvec == "pallas" else "xla")
+                                 mlp=kernels.resolve(sc.mlp, "mlp") if matvec == "pallas" else "xla",
+                                 attention_out=kernels.resolve(sc.attention_out, "attention_out")
+                                 if matvec == "pallas" else "xla")
     return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
                        jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
 

@@ -337,43 +337,65 @@ def split_layers(params: Params) -> Params:
     return dict(params, layers=tuple(jax.tree.map(lambda a, i=i: a[i], layers) for i in range(n)))
 
 
-def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", mlp: str = "xla") -> Params:
+def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", mlp: str = "xla",
+                   attention_out: str = "xla") -> Params:
     """`split_layers` and the matmul weights cast to the compute dtype: call once before a decoding
     loop so that each step reads the weights as they are, with no per-token slice or cast. matvec
     "pallas" (see `decode_step`): each layer's matrices as the transposed (N, D) weights
     `kernels.matvec` reads ("wqkv_t", "wo_t", "w_in_t", "w_out_t"), in place of the originals; with
-    mlp "pallas" too, w_out stays (F, D), the layout `kernels.decode_mlp` reads."""
+    mlp "pallas" too, w_out stays (F, D), the layout `kernels.decode_mlp` reads; with attention_out
+    "pallas" as well, wo is kept as (H*K, D) ("wo") for the attention kernel's output projection."""
     params = _cast(split_layers(params), compute_dtype(cfg))
-    if kernels.resolve(matvec, "matvec") == "pallas":
-        keep = kernels.resolve(mlp, "mlp") == "pallas"
-        params = dict(params, layers=tuple(_transposed(lp, keep) for lp in params["layers"]))
+    fusion = decode_fusion(matvec, mlp, attention_out)
+    if fusion:
+        params = dict(params, layers=tuple(_transposed(lp, fusion) for lp in params["layers"]))
     return params
 
 
-def _transposed(lp: Params, keep_w_out: bool = False) -> Params:
+def decode_fusion(matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla") -> int:
+    """How many kernels fuse a layer's decode step: 0 (XLA's products), 5 (`kernels.matvec` x 4 and
+    the attention), 4 (the MLP as one `kernels.decode_mlp`), 3 (also the output projection inside the
+    attention kernel). Each level needs the ones before it."""
+    if kernels.resolve(matvec, "matvec") != "pallas":
+        return 0
+    if kernels.resolve(mlp, "mlp") != "pallas":
+        return 5
+    return 3 if kernels.resolve(attention_out, "attention_out") == "pallas" else 4
+
+
+def _transposed(lp: Params, fusion: int = 5) -> Params:
     if "wqkv_t" in lp:
         return lp
     d = lp["wqkv"].shape[0]
     rest = {k: v for k, v in lp.items() if k not in ("wqkv", "wo", "w_in", "w_out")}
-    out = {"w_out": lp["w_out"]} if keep_w_out else {"w_out_t": lp["w_out"].T}
-    return dict(rest, wqkv_t=lp["wqkv"].reshape(d, -1).T, wo_t=lp["wo"].reshape(-1, d).T,
-                w_in_t=lp["w_in"].reshape(d, -1).T, **out)
+    out = {"w_out_t": lp["w_out"].T} if fusion == 5 else {"w_out": lp["w_out"]}
+    out.update({"wo": lp["wo"].reshape(-1, d)} if fusion == 3 else {"wo_t": lp["wo"].reshape(-1, d).T})
+    return dict(rest, wqkv_t=lp["wqkv"].reshape(d, -1).T, w_in_t=lp["w_in"].reshape(d, -1).T, **out)
 
 
 def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, valid, idx, attention: str,
-                        mlp: str = "xla"):
-    """One layer for one token with `kernels.matvec` (norms, SwiGLU and residuals fused into the four
-    products) and `kernels.decode_attention`; mlp "pallas": the MLP's two products as one
-    `kernels.decode_mlp` kernel, so the residual stream leaves the layer in float32. h (B, 1, D) ->
-    (B, 1, D), updated caches."""
-    one = kernels.resolve(mlp, "mlp") == "pallas"
-    lp = _transposed(lp, one)
+                        fusion: int = 5):
+    """One layer for one token in `fusion` kernels (`decode_fusion`): 5, `kernels.matvec` (norms,
+    SwiGLU and residuals fused into the four products) and `kernels.decode_attention`; 4, the MLP's
+    two products as one `kernels.decode_mlp`; 3, also the output projection inside the attention
+    kernel. Below 5 the fused kernels add into float32 accumulators, so the residual stream leaves
+    the layer in float32. h (B, 1, D) -> (B, 1, D), updated caches."""
+    lp = _transposed(lp, fusion)
     b, eps = h.shape[0], cfg.norm_eps
     x = h[:, 0]
+    rope = (cos[:, 0], sin[:, 0])
+    if fusion == 3:  # the qkv kernel also writes the two accumulators: x for the attention, zeros for the MLP
+        qkv, acc, acc2 = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps,
+                                        side=("x", "zeros"))
+        qkv = qkv.reshape(b, 3, cfg.n_heads, cfg.head_dim)
+        x, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=rope, wo=lp["wo"], acc=acc)
+        x = kernels.decode_mlp("pallas", x, lp["w_in_t"], lp["w_out"], lp["mlp_norm"]["scale"], eps=eps, acc=acc2,
+                               add_input=True)
+        return x[:, None], ck, cv
     qkv = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps)
     qkv = qkv.reshape(b, 3, cfg.n_heads, cfg.head_dim)
-    attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
-    if one:  # the attention block's output twice: the MLP reads one and adds into the other
+    attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=rope)
+    if fusion == 4:  # the attention block's output twice: the MLP reads one and adds into the other
         x, acc = kernels.matvec("pallas", attn.reshape(b, -1), lp["wo_t"], residual=x, out_dtype=jnp.float32, copies=2)
         x = kernels.decode_mlp("pallas", x, lp["w_in_t"], lp["w_out"], lp["mlp_norm"]["scale"], eps=eps, acc=acc)
         return x[:, None], ck, cv
@@ -420,7 +442,7 @@ def _stacked(layers):
 
 
 def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, attention: str = "xla",
-                matvec: str = "xla", mlp: str = "xla") -> tuple[jax.Array, dict]:
+                matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla") -> tuple[jax.Array, dict]:
     """Append one motion token per row at slot cache["index"]. tokens (B,) int.
     Returns (logits (B, V) float32 for the following token, updated cache).
 
@@ -431,10 +453,11 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     and token, which needs a power-of-two cache length, or "auto"). matvec "pallas": each layer's
     products as `kernels.matvec` with the norms, SwiGLU and residual adds fused in (pass params
     through `prepare_decode(..., matvec="pallas")`, which stores the transposed weights it reads);
-    with mlp "pallas" as well, each layer's MLP is one `kernels.decode_mlp` kernel (prepare_decode
-    with the same mlp).
+    with mlp "pallas" as well, each layer's MLP is one `kernels.decode_mlp` kernel, and with
+    attention_out "pallas" too the attention kernel applies the output projection (`decode_fusion`;
+    prepare_decode with the same three).
     """
-    fused = kernels.resolve(matvec, "matvec") == "pallas"
+    fusion = decode_fusion(matvec, mlp, attention_out)
     params = split_layers(params)
     b = tokens.shape[0]
     dt = compute_dtype(cfg)
@@ -446,8 +469,8 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     ks, vs = [], []
     for lp, ck, cv in zip(params["layers"], cache["k"], cache["v"], strict=True):
         lp = _cast(lp, dt)
-        if fused:
-            h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention, mlp)
+        if fusion:
+            h, ck, cv = _decode_layer_fused(cfg, lp, h, cos, sin, ck, cv, valid, idx, attention, fusion)
         else:
             qkv = _project_qkv(cfg, lp, h[:, 0])  # (B, 3, H, K), RoPE inside the attention
             attn, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=(cos[:, 0], sin[:, 0]))
