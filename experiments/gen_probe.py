@@ -238,8 +238,8 @@ def _trace_summary(trace_dir: str, backend: str) -> dict:
 
 
 def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp: str = "xla",
-                 attention_out: str = "xla") -> dict:
-    """One decode step after a prefill (batch 2, random text) with XLA's kernels and with the given
+                 attention_out: str = "xla", rows: int = 2) -> dict:
+    """One decode step after a prefill (`rows` rows, random text) with XLA's kernels and with the given
     ones, each against a float32 run of the same step: the GPU check that the fused kernels compute
     what XLA does, to within the compute dtype's rounding. Values are max |logits - f32| / max |f32|
     ("xla_err", "fused_err") and between the two ("fused_vs_xla")."""
@@ -252,14 +252,14 @@ def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp:
     from jaxschur.generate import transformer as G
 
     rng = np.random.default_rng(2)
-    states = jnp.asarray(rng.normal(size=(2, text_len, model.d_text)).astype(np.float32))
-    mask = jnp.ones((2, text_len), bool)
+    states = jnp.asarray(rng.normal(size=(rows, text_len, model.d_text)).astype(np.float32))
+    mask = jnp.ones((rows, text_len), bool)
     cache_len = 1 << (text_len + 8 - 1).bit_length()
     f32 = dataclasses.replace(model, compute_dtype="float32")
 
     def step(m, att, mv, mlp="xla", ao="xla"):
-        logits, cache = G.prefill(params, m, states, mask, jnp.zeros((2, 0), jnp.int32), jnp.zeros((2, 0), bool),
-                                  cache_len)
+        logits, cache = G.prefill(params, m, states, mask, jnp.zeros((rows, 0), jnp.int32),
+                                  jnp.zeros((rows, 0), bool), cache_len)
         tok = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         return G.decode_step(G.prepare_decode(params, m, mv, mlp, ao), m, cache, tok, att, mv, mlp, ao)[0]
 
@@ -273,6 +273,11 @@ def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp:
 
 
 def worker(spec: dict) -> None:
+    import faulthandler
+
+    # a variant that hangs (a Triton compile, a deadlock) shows its Python stacks in the parent's
+    # stderr_tail: the parent kills the group at its timeout, which prints nothing by itself
+    faulthandler.dump_traceback_later(60, repeat=True, file=sys.stderr)
     """Run one group (spec from the parent) and emit one result line per item."""
     import jax
 
@@ -332,7 +337,7 @@ def worker(spec: dict) -> None:
             prof = {}
             if item["attention"] != "xla" or item["matvec"] != "xla":
                 prof["logits_rel"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"],
-                                                  item["mlp"], item["attention_out"])
+                                                  item["mlp"], item["attention_out"], 1 if item["rows"] == "b1" else 2)
             if trace_dir:
                 prof["profile"] = _trace_summary(trace_dir, common["backend"])
         except Exception as err:  # noqa: BLE001

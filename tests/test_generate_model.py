@@ -261,7 +261,8 @@ def test_pallas_decode_attention_matches_xla():
     for sc in (GREEDY, S.SampleConfig(max_len=9, temperature=1.0, cfg_scale=2.0)):
         ref_toks, ref_lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=sc)
         for kw in ({"attention": "pallas"}, {"attention": "pallas", "matvec": "pallas"},
-                   {"attention": "pallas", "matvec": "pallas", "mlp": "pallas"}):
+                   {"attention": "pallas", "matvec": "pallas", "mlp": "pallas"},
+                   {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"}):
             toks, lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=dataclasses.replace(sc, **kw))
             np.testing.assert_array_equal(lens, ref_lens, err_msg=str(kw))
             np.testing.assert_array_equal(toks, ref_toks, err_msg=str(kw))
@@ -296,6 +297,41 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     np.testing.assert_allclose(K.matvec("xla", x, w_t, **kw), h @ w_t.T, rtol=1e-5, atol=1e-4)  # the reference itself
 
 
+def test_pallas_attention_with_output_projection():
+    # acc + attention @ wo from the (row, head, column block) kernel that adds by atomics (interpreted),
+    # against XLA's attention then product; the caches are written once whatever the split
+    rng = np.random.default_rng(4)
+    b, s, h, k, d = 2, 16, 4, 16, 64
+    qkv = jnp.asarray(rng.normal(size=(b, 3, h, k)), jnp.float32)
+    ck, cv = (jnp.asarray(rng.normal(size=(b, s, h, k)), jnp.float32) for _ in range(2))
+    valid = jnp.asarray(rng.random((b, s)) < 0.6).at[:, 9].set(True)
+    rope = nn.rope_tables(jnp.asarray([5, 11]), k)
+    wo = jnp.asarray(rng.normal(size=(h * k, d)), jnp.float32)
+    acc = jnp.asarray(rng.normal(size=(b, d)), jnp.float32)
+    attn, ref_k, ref_v = K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope)
+    want = acc + attn.reshape(b, -1) @ wo
+    assert K.attention_out_split(h, d) == 2 and K.attention_out_split(16, 1024) == 8  # >= 32 columns per block
+    for split in (None, 1, 2):
+        got, got_k, got_v = K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc,
+                                               split=split)
+        assert got.dtype == jnp.float32
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(split))
+        np.testing.assert_allclose(got_k, ref_k, atol=1e-6)
+        np.testing.assert_allclose(got_v, ref_v, atol=1e-6)
+    np.testing.assert_allclose(K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc)[0],
+                               want, rtol=1e-5, atol=1e-4)
+    # the qkv kernel's side outputs: the attention's accumulator (x) and the MLP's (zeros)
+    x = jnp.asarray(rng.normal(size=(b, 48)), jnp.float32)
+    w_t = jnp.asarray(rng.normal(size=(96, 48)), jnp.float32)
+    for impl in ("pallas", "xla"):
+        y, xs, zs = K.matvec(impl, x, w_t, side=("x", "zeros"))
+        np.testing.assert_allclose(y, x @ w_t.T, rtol=1e-5, atol=1e-4)
+        np.testing.assert_array_equal(xs, x)
+        assert zs.shape == x.shape and not np.asarray(zs).any()
+    with pytest.raises(ValueError, match="side outputs"):
+        K.matvec("xla", x, w_t, side=("ones",))
+
+
 @pytest.mark.parametrize("rows", [1, 3])
 def test_pallas_decode_mlp_matches_xla(rows):
     # acc + swiglu(rmsnorm(x) * norm @ w_in_t.T) @ w_out: the one-kernel MLP (hidden units split over
@@ -317,6 +353,9 @@ def test_pallas_decode_mlp_matches_xla(rows):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(tiling))
     np.testing.assert_allclose(K.decode_mlp("xla", x, w_in_t, w_out, norm, acc=acc), want, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(K.decode_mlp("pallas", x, w_in_t, w_out, norm), want - acc + x, rtol=1e-5, atol=1e-4)
+    for impl in ("pallas", "xla"):  # a zeroed accumulator, the input added by the kernel (program 0)
+        got = K.decode_mlp(impl, x, w_in_t, w_out, norm, acc=jnp.zeros_like(acc), add_input=True)
+        np.testing.assert_allclose(got, want - acc + x, rtol=1e-5, atol=1e-4, err_msg=impl)
     with pytest.raises(ValueError, match="does not divide"):
         K.decode_mlp("pallas", x, w_in_t, w_out, norm, tiling=K.MlpTiling(64, 16, 16))
     # the accumulator matvec writes beside its output: two equal buffers from one kernel
@@ -397,7 +436,7 @@ def test_kernel_check_falls_back_with_a_warning(monkeypatch):
     # interpreter) both pass, also when asked while a jit traces, and a kernel that fails to lower
     # makes the check say no, with a warning naming why, instead of failing the sampler
     check = K.kernel_works.__wrapped__  # uncached
-    assert check("attention") and check("matvec") and check("mlp")
+    assert check("attention") and check("matvec") and check("mlp") and check("attention_out")
     assert jax.jit(lambda x: x + check("attention"))(1.0) == 2.0
     assert K.resolve("auto") == "xla" and K.resolve("pallas") == "pallas"  # no GPU here: no check
 
@@ -414,10 +453,18 @@ def test_kernel_check_falls_back_with_a_warning(monkeypatch):
 def test_auto_decode_products(monkeypatch):
     # "auto" products: the fused kernels only for a one-row decode on a GPU whose check passed (where
     # they were measured faster), XLA's for more rows, for CFG's doubled batch, and off the GPU
+    from jaxschur.generate.transformer import decode_fusion
+
     assert S.decode_matvec(S.SampleConfig(), 1) == "xla"  # CPU
+    assert decode_fusion("pallas", "auto", "auto") == 5 and decode_fusion("xla", "pallas", "pallas") == 0
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(K, "kernel_works", lambda op: True)
     assert S.decode_matvec(S.SampleConfig(), 1) == "pallas"
+    sc = S.SampleConfig()  # a layer's token in 3 kernels where every check passes, fewer levels where one fails
+    assert decode_fusion(S.decode_matvec(sc, 1), sc.mlp, sc.attention_out) == 3
+    monkeypatch.setattr(K, "kernel_works", lambda op: op != "attention_out")
+    assert decode_fusion(S.decode_matvec(sc, 1), sc.mlp, sc.attention_out) == 4
+    monkeypatch.setattr(K, "kernel_works", lambda op: True)
     assert S.decode_matvec(S.SampleConfig(), 2) == "xla"
     assert S.decode_matvec(S.SampleConfig(matvec="pallas"), 4) == "pallas"
     monkeypatch.setattr(K, "kernel_works", lambda op: False)

@@ -48,6 +48,7 @@ from jaxschur.core import nn
 
 IMPLS = ("auto", "xla", "pallas")
 MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflows to exactly 0
+CHECK_TIMEOUT_S = 180.0  # a kernel check that has not finished by then counts as failed (a Triton compile that hangs)
 
 
 def resolve(impl: str, op: str = "attention") -> str:
@@ -79,14 +80,15 @@ def kernel_works(op: str) -> bool:
         except Exception as e:  # noqa: BLE001 - a Triton lowering or compile error of any kind
             outcome.append(f"{type(e).__name__}: {str(e)[:300]}")
 
-    worker = threading.Thread(target=check, name=f"jaxschur-{op}-check")
+    worker = threading.Thread(target=check, name=f"jaxschur-{op}-check", daemon=True)
     worker.start()
-    worker.join()
+    worker.join(CHECK_TIMEOUT_S)
     if outcome and outcome[0] is None:
         return True
-    warnings.warn(f"the Pallas {op} kernel does not work here ({outcome[0] if outcome else 'no result'}); "
-                  "using XLA's", stacklevel=2)
+    why = outcome[0] if outcome else f"no result in {CHECK_TIMEOUT_S:.0f} s"
+    warnings.warn(f"the Pallas {op} kernel does not work here ({why}); using XLA's", stacklevel=2)
     return False
+
 
 
 def _smoke_error(op: str) -> str | None:

@@ -72,13 +72,14 @@ class SampleConfig:
                                # unpadded on an H100 in 64.0 ms against 67.6 ms padded to 2 rows with
                                # XLA's, but slower at 2 rows: 76.2 ms) | "auto" (pallas for a one-row
                                # decode on a GPU where kernels.kernel_works checks it, else xla)
-    mlp: str = "xla"           # with the fused products: each layer's MLP as two kernels ("xla") or one
+    mlp: str = "auto"          # with the fused products: each layer's MLP as two kernels ("xla") or one
                                # ("pallas": kernels.decode_mlp, the hidden units split over programs that
                                # add their shares of the output by atomics) | "auto" (pallas where
-                               # kernels.kernel_works checks it)
-    attention_out: str = "xla" # with the fused MLP too: the output projection inside the attention kernel
-                               # ("pallas": each (row, head, column block) program adds its share by
-                               # atomics; three kernels per layer) | "xla" | "auto"
+                               # kernels.kernel_works checks it). 343M batch 1 on an H200: 58.6 -> 55.9 ms
+    attention_out: str = "auto"  # with the fused MLP too: the output projection inside the attention
+                               # kernel ("pallas": each (row, head, column block) program adds its share by
+                               # atomics; three kernels per layer; 54.7 ms) | "xla" | "auto"
+                               # (results/decode_fusion.json)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
