@@ -19,7 +19,9 @@ Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Meas
            ~13 kernels per layer per token are (~40 us per layer at any width).
            gen_probe on one H100 (2026-12-13, tree bd7d9ef): 343M training at 40.5% MFU (160.4 ms/step)
            with the layer loop unrolled (model.scan_unroll=24, now the 343M preset's), 33.5% with the
-           scan, in one run; this script's own 343M row predates that preset.
+           scan, in one run. This script on one H200 (2026-12-13, tree 0084b84): 343M 41.3% MFU (157.2
+           ms/step), batch 1 59.6 ms (the 5-kernel decode default of that tree; 3 kernels per layer,
+           now the default, 54.7 ms in experiments/decode_fusion.py the same session).
 Writes:    results/bench_generator.json, preset = size, keys: size, params, mfu, train_tokens_per_s,
            latency_75_tokens_ms, sample_tokens_per_s_b256 (+ train_motion_tokens_per_s, step_ms,
            latency_75_tokens_cfg_ms, shapes, compile seconds).
