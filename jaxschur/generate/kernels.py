@@ -90,7 +90,6 @@ def kernel_works(op: str) -> bool:
     return False
 
 
-
 def _smoke_error(op: str) -> str | None:
     """None if the kernel agrees with XLA's path on a small case (bfloat16, the 343M head width), else why not."""
     bf16 = jnp.bfloat16
@@ -313,6 +312,8 @@ def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = Fa
     side: more (R, D_in) float32 outputs after those, "x" (x itself) or "zeros", written by the
     kernel's first program: the accumulators of the fused kernels that follow in a layer."""
     impl = resolve(impl, "matvec")
+    if any(kind not in SIDE_KINDS for kind in side):
+        raise ValueError(f"side outputs are one of {SIDE_KINDS}, got {side!r}")
     tiling = tiling or default_tiling(w_t.shape)
     out_dtype = jnp.dtype(out_dtype or w_t.dtype)
     if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and tiling is not None:
@@ -326,9 +327,10 @@ def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = Fa
     return (y,) + extra if extra else y
 
 
+SIDE_KINDS = ("x", "zeros")
+
+
 def _side(x, kind: str):
-    if kind not in ("x", "zeros"):
-        raise ValueError(f"side outputs are 'x' or 'zeros', got {kind!r}")
     return x.astype(jnp.float32) if kind == "x" else jnp.zeros(x.shape, jnp.float32)
 
 
@@ -386,12 +388,18 @@ def default_tiling(shape) -> Tiling | None:
         return _tuned(path)[(n, d)]
     if (n, d) in MEASURED_TILINGS:
         return MEASURED_TILINGS[(n, d)]
-    bn = next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None)
-    bn = bn or next((b for b in (4, 2, 1) if n % b == 0), None)
+    bn = _rows_per_program(n)
     if bn is None:
         return None
     bk = next((b for b in (1024, 512, 256, 128, 64, 32, 16) if d % b == 0 and b * bn <= 4096), None)
     return None if bk is None else Tiling(bn, bk)
+
+
+def _rows_per_program(n: int) -> int | None:
+    """A power of two dividing n that leaves >= 128 programs where it can (the H100's 132 SMs each
+    stream a slice), else the largest of 4, 2, 1 that divides; None if none does."""
+    return next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None) or next(
+        (b for b in (4, 2, 1) if n % b == 0), None)
 
 
 def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=()):
@@ -464,8 +472,6 @@ def _compiler_params(tiling, interpret: bool) -> dict:
 
 @functools.partial(jax.jit, static_argnames=("eps", "swiglu", "tiling", "out_dtype", "copies", "side", "interpret"))
 def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, out_dtype, copies, side, interpret):
-    for kind in side:
-        _side(x, kind)  # checks the kind
     rows = x.shape[0]
     n, d = w_t.shape
     assert x.shape[1] == (2 * d if swiglu else d), (x.shape, w_t.shape, swiglu)
@@ -515,8 +521,7 @@ class MlpTiling:
 def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:
     """bf a power of two dividing F with >= 128 programs where it can (16 for the 343M's F = 2816:
     176 programs), bk = bd a power of two dividing D with a (bf, bk) tile of <= 4K elements."""
-    bf = next((b for b in (32, 16, 8, 4) if f % b == 0 and f // b >= 128), None)
-    bf = bf or next((b for b in (4, 2, 1) if f % b == 0), None)
+    bf = _rows_per_program(f)
     if bf is None:
         return None
     bk = next((b for b in (512, 256, 128, 64, 32, 16) if d % b == 0 and b * bf <= 4096), None)

@@ -213,11 +213,12 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     matvec = decode_matvec(sc, b * 2 if guided else max(b, sc.min_rows))
     min_rows = sc.min_rows or (1 if matvec == "pallas" or jax.default_backend() != "gpu" else 2)
     pad_rows = 0 if guided else max(0, min_rows - b)
+    # each fusion level needs the one before (transformer.decode_fusion): check only the kernels that can run
+    mlp = kernels.resolve(sc.mlp, "mlp") if matvec == "pallas" else "xla"
+    attention_out = kernels.resolve(sc.attention_out, "attention_out") if mlp == "pallas" else "xla"
     static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
-                                 attention=kernels.resolve(sc.attention), matvec=matvec,
-                                 mlp=kernels.resolve(sc.mlp, "mlp") if matvec == "pallas" else "xla",
-                                 attention_out=kernels.resolve(sc.attention_out, "attention_out")
-                                 if matvec == "pallas" else "xla")
+                                 attention=kernels.resolve(sc.attention), matvec=matvec, mlp=mlp,
+                                 attention_out=attention_out)
     return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
                        jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
 
