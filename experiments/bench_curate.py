@@ -103,16 +103,14 @@ def main(argv=None) -> None:
     import jax
 
     from envs.g1.reference import synthetic_motions
-    from jaxschur.curate.rollout import CTRL_FPS_ROUND, CurateConfig, rollout_cpu, rollout_motions
+    from jaxschur.curate.rollout import CurateConfig, control_lengths, pad_frames, rollout_cpu, rollout_motions
     from jaxschur.robot import constants as RC
     from jaxschur.tracker.policy import load_policy
 
     policy = load_policy(args.policy) if args.policy else zero_policy(pre["tracker"])
     n_sub = int(round(policy.config.env.ctrl_dt / 0.004))
     motions = synthetic_motions(pre["clips"], seconds=pre["seconds"])
-    fps = 1.0 / policy.config.env.ctrl_dt
-    longest = max(int(round((m.num_frames - 1) * fps / m.fps)) + 1 for m in motions)
-    pad = int(np.ceil(longest / CTRL_FPS_ROUND) * CTRL_FPS_ROUND)
+    pad = pad_frames(control_lengths(motions, policy.config.env.ctrl_dt))
     cfg = CurateConfig(chunk_clips=pre["clips"], impl=args.impl, pad_frames=pad)
     n_dev = jax.local_device_count()
 

@@ -164,6 +164,17 @@ def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh) -> di
     return parallel.to_host(out)
 
 
+def control_lengths(motions: list, ctrl_dt: float) -> np.ndarray:
+    """Each motion's length in control frames (>= 2), frame 0 included."""
+    fps = 1.0 / ctrl_dt
+    return np.array([max(2, int(round((m.num_frames - 1) * fps / m.fps)) + 1) for m in motions])
+
+
+def pad_frames(lengths: np.ndarray) -> int:
+    """The bank's frames per clip for these control lengths: the longest, rounded up to CTRL_FPS_ROUND."""
+    return int(math.ceil(int(np.max(lengths)) / CTRL_FPS_ROUND) * CTRL_FPS_ROUND)
+
+
 def _chunks(lengths: np.ndarray, chunk: int) -> list[np.ndarray]:
     order = np.argsort(-lengths, kind="stable")
     return [order[i : i + chunk] for i in range(0, len(order), chunk)]
@@ -180,9 +191,8 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
     mesh = mesh or make_mesh(cfg.devices)
     n_dev = mesh.devices.size
     ctrl_dt = env.dt
-    fps = 1.0 / ctrl_dt
-    lengths = np.array([max(2, int(round((m.num_frames - 1) * fps / m.fps)) + 1) for m in motions])
-    T = cfg.pad_frames or int(math.ceil(lengths.max() / CTRL_FPS_ROUND) * CTRL_FPS_ROUND)
+    lengths = control_lengths(motions, ctrl_dt)
+    T = cfg.pad_frames or pad_frames(lengths)
     C = min(cfg.chunk_clips, len(motions))
     C = int(math.ceil(C / n_dev) * n_dev)
     params = jax.tree.map(lambda x: parallel.global_array(x, NamedSharding(mesh, P())), policy.params)
