@@ -17,7 +17,9 @@ Writes:    results/decode_fusion.json (preset = size): rows [{variant, layers, l
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import tempfile
 import time
 
 from jaxschur import results
@@ -29,7 +31,38 @@ LEVELS = {
     "fused3": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
 }
 MLP_TILINGS = ((16, 256, 256, 4), (16, 256, 256, 8), (32, 128, 128, 4), (32, 128, 128, 8), (8, 512, 512, 4),
-               (64, 64, 64, 8))
+               (64, 64, 64, 8), (16, 256, 256, 4, None, True), (16, 256, 256, 8, None, True),
+               (32, 128, 128, 8, None, True))  # MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch])
+QKV_TILINGS = ((4, 512, "chunk", True, 4), (8, 256, "chunk", True, 8), (8, 512, "chunk", True, 4),
+               (16, 256, "chunk", True, 8), (2, 1024, "chunk", True, 4), (4, 1024, "chunk", True, 8))  # Tiling's
+SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
+LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
+         "fixed_k5": {"early_exit": False, "tokens_per_iter": 5}}  # the sampler's loop (SampleConfig)
+
+
+@contextlib.contextmanager
+def patched(obj, name: str, value):
+    """obj.name = value for the block, with JAX's caches cleared on the way in and out (the sampler's
+    jit would otherwise reuse the program traced before)."""
+    import jax
+
+    old = getattr(obj, name)
+    setattr(obj, name, value)
+    jax.clear_caches()
+    try:
+        yield
+    finally:
+        setattr(obj, name, old)
+        jax.clear_caches()
+
+
+def _profile_row(summary: dict, top: int = 12) -> dict:
+    """The device part of a trace summary, trimmed for the results file."""
+    out = {}
+    for dev, s in summary.items():
+        out[dev] = {k: s[k] for k in ("span_us", "busy_us", "idle_us", "busy_frac", "events", "gaps") if k in s}
+        out[dev]["top"] = s["top"][:top]
+    return out
 
 
 def main(argv=None) -> dict:
@@ -41,48 +74,79 @@ def main(argv=None) -> dict:
     p.add_argument("--sample-len", type=int, default=75)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--layers", type=int, nargs="*", default=[1, 12], help="fewer layers, same width (fused3, fused5)")
-    p.add_argument("--no-tilings", action="store_true")
+    p.add_argument("--no-tilings", action="store_true", help="skip the MLP / qkv tilings and the attention splits")
+    p.add_argument("--no-loops", action="store_true", help="skip the sampler-loop variants (tokens per iteration)")
+    p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
+                                                          "and keep experiments.trace_summary's summary in the row")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
 
     import jax
 
     import experiments.bench_generator as BG
+    from experiments import trace_summary as TS
     from jaxschur.generate import kernels as K
     from jaxschur.generate import transformer as G
 
     start = time.perf_counter()
     rows = []
 
-    def bench(model, params, variant, **extra):
-        med, compile_s = BG.bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats,
-                                         min_rows=1, **LEVELS[variant.split("/")[0]])
-        row = {"variant": variant, "layers": model.n_layers, "latency_ms": round(med * 1e3, 2),
-               "compile_s": round(compile_s, 1), **extra}
-        print(row, flush=True)
+    def bench(model, params, variant, sample_kw=None, trace=False, **extra):
+        try:
+            _bench(model, params, variant, sample_kw, trace, **extra)
+        except Exception as e:  # noqa: BLE001 - a tiling Triton refuses: recorded, the sweep goes on
+            row = {"variant": variant, "layers": model.n_layers, "error": f"{type(e).__name__}: {str(e)[:300]}", **extra}
+            print(row, flush=True)
+            rows.append(row)
+
+    def _bench(model, params, variant, sample_kw, trace, **extra):
+        with tempfile.TemporaryDirectory() as trace_dir:
+            med, compile_s = BG.bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats,
+                                             trace_dir=trace_dir if trace else None, min_rows=1,
+                                             **LEVELS[variant.split("/")[0]], **(sample_kw or {}))
+            row = {"variant": variant, "layers": model.n_layers, "latency_ms": round(med * 1e3, 2),
+                   "compile_s": round(compile_s, 1), **extra}
+            if trace:
+                row["profile"] = _profile_row(TS.summarise(trace_dir, "/device:GPU" if jax.default_backend() == "gpu"
+                                                           else "/host:CPU"))
+        print({k: v for k, v in row.items() if k != "profile"}, flush=True)
         rows.append(row)
 
     model = BG.model_config(args.size, args.codebook, args.d_text)
     params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), model)
     for level in LEVELS:
         bench(model, params, level)
+    if args.profile:
+        bench(model, params, "fused3/profile", trace=True)
+    if not args.no_loops:
+        for name, kw in LOOPS.items():
+            bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
     if not args.no_tilings:
-        default = K.default_mlp_tiling
-        try:
-            for t in MLP_TILINGS:
-                if not K.MlpTiling(*t).fits(model.ffn_dim, model.d_model):
-                    continue
-                K.default_mlp_tiling = lambda f, d, t=t: K.MlpTiling(*t)
-                jax.clear_caches()  # the sampler's jit would otherwise reuse the program traced with the last tiling
-                bench(model, params, f"fused3/mlp_bf{t[0]}_bk{t[1]}_bd{t[2]}_w{t[3]}", mlp_tiling=list(t))
-        finally:
-            K.default_mlp_tiling = default
-            jax.clear_caches()
-    for n in args.layers:
+        for t in MLP_TILINGS:
+            tiling = K.MlpTiling(*t)
+            if tiling.fits(model.ffn_dim, model.d_model):
+                with patched(K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling):
+                    name = f"bf{t[0]}_bk{t[1]}_bd{t[2]}_w{t[3]}" + ("_pre" if tiling.prefetch else "")
+                    bench(model, params, f"fused3/mlp_{name}", mlp_tiling=list(t))
+        qkv = (3 * model.n_heads * model.head_dim, model.d_model)
+        for t in QKV_TILINGS:
+            tiling = K.Tiling(*t)
+            if tiling.fits(qkv):
+                with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, qkv: tiling}):
+                    bench(model, params, f"fused3/qkv_bn{t[0]}_bk{t[1]}_w{t[4]}", qkv_tiling=list(t))
+        for split in SPLITS:
+            if model.d_model % split == 0 and K._is_pow2(model.d_model // split):
+                with patched(K, "attention_out_split", lambda h, d, split=split: split):
+                    bench(model, params, f"fused3/split{split}", split=split)
+        with patched(K, "ATTENTION_OUT_PREFETCH", False):
+            bench(model, params, "fused3/no_wo_prefetch", wo_prefetch=False)
+    for i, n in enumerate(args.layers):
         small = dataclasses.replace(model, n_layers=n, scan_unroll=1)
         small_params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), small)
         for level in ("fused3", "fused5"):
             bench(small, small_params, level)
+        if args.profile and i == 0:
+            bench(small, small_params, "fused3/profile", trace=True)
 
     run = results.run_header(preset=args.size, device=results.device_name())
     run.update(size=args.size, sample_len=args.sample_len, repeats=args.repeats, rows=rows,

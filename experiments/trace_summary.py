@@ -44,6 +44,26 @@ def _busy_us(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
+GAP_BINS_US = (2.0, 10.0, 100.0)
+
+
+def _gaps_us(intervals: list[tuple[float, float]]) -> dict:
+    """The idle gaps between the union of [start, end) intervals, binned by length:
+    {"<2us": {"count", "total_us"}, "2-10us", "10-100us", ">100us"}."""
+    labels = [f"<{GAP_BINS_US[0]:g}us"] + [f"{a:g}-{b:g}us" for a, b in zip(GAP_BINS_US, GAP_BINS_US[1:])] + [
+        f">{GAP_BINS_US[-1]:g}us"]
+    out = {k: {"count": 0, "total_us": 0.0} for k in labels}
+    cur_e = None
+    for s, e in sorted(intervals):
+        if cur_e is not None and s > cur_e:
+            gap = s - cur_e
+            b = out[labels[sum(gap >= t for t in GAP_BINS_US)]]
+            b["count"] += 1
+            b["total_us"] = round(b["total_us"] + gap, 1)
+        cur_e = e if cur_e is None else max(cur_e, e)
+    return out
+
+
 def summarise_events(events: list[dict], device: str = "/device:GPU", top: int = 30) -> dict:
     """{process name: summary} for the processes whose name contains `device` (see the module doc)."""
     names = {e["pid"]: e["args"]["name"] for e in events
@@ -57,10 +77,12 @@ def summarise_events(events: list[dict], device: str = "/device:GPU", top: int =
         spans = [(float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))) for e in evs]
         start, end = min(s for s, _ in spans), max(e for _, e in spans)
         busy = _busy_us(spans)
+        gaps = _gaps_us(spans)
         out[names[pid]] = {
             "span_us": round(end - start, 1), "busy_us": round(busy, 1), "idle_us": round(end - start - busy, 1),
             "busy_frac": round(busy / (end - start), 4) if end > start else None, "events": len(evs),
             "mean_event_us": round(sum(float(e.get("dur", 0.0)) for e in evs) / len(evs), 2),
+            "gaps": gaps,  # the idle time by gap length: in-graph launch gaps vs host round trips
             "top": _ranked(evs, lambda e: e.get("name", "?"), top),  # kernels
             # the XLA op each kernel ran for (a command buffer's kernels share its name)
             "top_ops": _ranked(evs, lambda e: (e.get("args") or {}).get("hlo_op") or e.get("name", "?"), top),

@@ -6,11 +6,17 @@ from experiments import decode_fusion as DF
 
 def test_decode_fusion_smoke():
     run = DF.main(["--size", "mu", "--codebook", "200", "--layers", "1", "--sample-len", "3", "--repeats", "1",
-                   "--no-record"])
+                   "--no-record", "--profile"])
     rows = run["rows"]
     full = [r for r in rows if r["layers"] == 2]
     assert [r["variant"] for r in full[:4]] == list(DF.LEVELS)
-    assert {(r["variant"], r["layers"]) for r in rows if r["layers"] == 1} == {("fused3", 1), ("fused5", 1)}
-    tilings = [r for r in full if "/" in r["variant"]]
+    assert {(r["variant"], r["layers"]) for r in rows if r["layers"] == 1} == {("fused3", 1), ("fused5", 1),
+                                                                             ("fused3/profile", 1)}
+    tilings = [r for r in full if "mlp_tiling" in r]
     assert tilings and all(r["mlp_tiling"][1] <= 64 and r["mlp_tiling"][2] <= 64 for r in tilings)  # D = 64 only
-    assert all(r["latency_ms"] > 0 for r in rows)
+    assert {r["variant"] for r in full if "loop" in r} == {f"fused3/{k}" for k in DF.LOOPS}
+    assert all(64 % r["split"] == 0 for r in full if "split" in r) and any("split" in r for r in full)
+    assert not any("error" in r for r in rows) and all(r["latency_ms"] > 0 for r in rows)
+    profiled = [r for r in rows if r["variant"] == "fused3/profile"]
+    assert [r["layers"] for r in profiled] == [2, 1]  # full depth and the first --layers
+    assert all(0 < s["busy_us"] <= s["span_us"] and s["top"] for r in profiled for s in r["profile"].values())

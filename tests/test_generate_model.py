@@ -297,7 +297,7 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     np.testing.assert_allclose(K.matvec("xla", x, w_t, **kw), h @ w_t.T, rtol=1e-5, atol=1e-4)  # the reference itself
 
 
-def test_pallas_attention_with_output_projection():
+def test_pallas_attention_with_output_projection(monkeypatch):
     # acc + attention @ wo from the (row, head, column block) kernel that adds by atomics (interpreted),
     # against XLA's attention then product; the caches are written once whatever the split
     rng = np.random.default_rng(4)
@@ -311,7 +311,8 @@ def test_pallas_attention_with_output_projection():
     attn, ref_k, ref_v = K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope)
     want = acc + attn.reshape(b, -1) @ wo
     assert K.attention_out_split(h, d) == 2 and K.attention_out_split(16, 1024) == 8  # >= 32 columns per block
-    for split in (None, 1, 2):
+    for split, prefetch in ((None, True), (1, True), (2, True), (2, False)):  # w_o loaded before / after attending
+        monkeypatch.setattr(K, "ATTENTION_OUT_PREFETCH", prefetch)
         got, got_k, got_v = K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc,
                                                split=split)
         assert got.dtype == jnp.float32
@@ -347,7 +348,7 @@ def test_pallas_decode_mlp_matches_xla(rows):
     h = x / jnp.sqrt(jnp.mean(x * x, axis=-1, keepdims=True) + 1e-5) * norm[None, :]
     gu = h @ w_in_t.T
     want = acc + (jax.nn.silu(gu[:, :f]) * gu[:, f:]) @ w_out
-    for tiling in (None, K.MlpTiling(8, 16, 48), K.MlpTiling(32, 48, 16)):
+    for tiling in (None, K.MlpTiling(8, 16, 48), K.MlpTiling(32, 48, 16), K.MlpTiling(8, 16, 16, prefetch=True)):
         got = K.decode_mlp("pallas", x, w_in_t, w_out, norm, acc=acc, tiling=tiling)
         assert got.dtype == jnp.float32 and got.shape == (rows, d)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(tiling))

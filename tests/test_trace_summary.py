@@ -22,6 +22,14 @@ def test_busy_is_the_union_of_overlapping_events():
     assert s["span_us"] == 40.0 and s["busy_us"] == 25.0 and s["idle_us"] == 15.0 and s["events"] == 3
     assert [(t["name"], t["count"], t["total_us"]) for t in s["top"]] == [("gemv", 2, 20.0), ("fusion", 1, 10.0)]
     assert [(t["name"], t["count"]) for t in s["top_ops"]] == [("gemv", 2), ("add.3", 1)]
+    assert s["gaps"]["10-100us"] == {"count": 1, "total_us": 15.0}  # 15..30: the one idle gap
+    assert sum(g["count"] for g in s["gaps"].values()) == 1
+
+
+def test_gaps_are_binned_by_length():
+    gaps = TS._gaps_us([(0.0, 1.0), (2.0, 3.0), (8.0, 9.0), (50.0, 60.0), (55.0, 58.0), (400.0, 401.0)])
+    assert gaps == {"<2us": {"count": 1, "total_us": 1.0}, "2-10us": {"count": 1, "total_us": 5.0},
+                    "10-100us": {"count": 1, "total_us": 41.0}, ">100us": {"count": 1, "total_us": 340.0}}
 
 
 def test_reads_a_real_trace(tmp_path):

@@ -47,6 +47,7 @@ from jax.experimental.pallas import triton as pltriton
 from jaxschur.core import nn
 
 IMPLS = ("auto", "xla", "pallas")
+ATTENTION_OUT_PREFETCH = True  # the attention_out kernel loads its w_o block before attending (not after)
 MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflows to exactly 0
 CHECK_TIMEOUT_S = 180.0  # a kernel check that has not finished by then counts as failed (a Triton compile that hangs)
 
@@ -205,6 +206,10 @@ def _kernel(*refs, scale, has_rope, out_proj=False):
         return a.astype(ref.dtype).astype(f32), b.astype(ref.dtype).astype(f32)  # rounded as XLA's path rounds it
 
     (q1, q2), (k1, k2), (v1, v2) = load(0), load(1), load(2)
+    if out_proj and ATTENTION_OUT_PREFETCH:  # the projection's rows in flight while the head attends
+        wo_parts = wo_ref[lo, :], wo_ref[hi, :]
+    elif out_proj:
+        wo_parts = None
     new_row = jax.lax.broadcasted_iota(jnp.int32, (s_len, 1), 0) == i  # (S, 1)
 
     def column(ref, new, part):  # (S, K/2) of the cache after the write, float32
@@ -231,8 +236,9 @@ def _kernel(*refs, scale, has_rope, out_proj=False):
     dt = parts[0].dtype  # the attention output rounded as XLA's path returns it
     o1, o2 = o1.astype(dt).astype(f32), o2.astype(dt).astype(f32)
     bd = wo_ref.shape[1]
-    share = (jnp.sum(wo_ref[lo, :].astype(f32) * o1[:, None], axis=0)
-             + jnp.sum(wo_ref[hi, :].astype(f32) * o2[:, None], axis=0))  # (BD,): this head's part of the block
+    w1, w2 = wo_parts or (wo_ref[lo, :], wo_ref[hi, :])
+    share = (jnp.sum(w1.astype(f32) * o1[:, None], axis=0)
+             + jnp.sum(w2.astype(f32) * o2[:, None], axis=0))  # (BD,): this head's part of the block
     start = pl.multiple_of(pl.program_id(2) * bd, bd)
     pltriton.atomic_add(acc_ref, (pl.program_id(0), pl.ds(start, bd)), share)
 
@@ -506,13 +512,16 @@ class MlpTiling:
     """How `decode_mlp`'s kernel splits the layer's MLP: each program owns bf of the F hidden units
     (their gate and up rows of w_in_t, their rows of w_out), steps over D in chunks of bk for the
     gate / up sums and in chunks of bd for its share of the output, which it adds into the
-    accumulator by atomics. num_warps / num_stages: Triton's (None: its defaults)."""
+    accumulator by atomics. num_warps / num_stages: Triton's (None: its defaults). prefetch: load
+    the program's w_out rows before the gate / up sums, so both weight streams are in flight at once
+    (instead of w_out's loads waiting for the SwiGLU)."""
 
     bf: int
     bk: int
     bd: int
     num_warps: int | None = None
     num_stages: int | None = None
+    prefetch: bool = False
 
     def fits(self, f: int, d: int) -> bool:
         return f % self.bf == 0 and d % self.bk == 0 and d % self.bd == 0
@@ -563,6 +572,7 @@ def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows,
     dt = wg_ref.dtype
     xs = [[x_ref[r, pl.ds(k0, bk)].astype(f32) for k0 in range(0, d, bk)] for r in range(rows)]
     gs = [g_ref[pl.ds(k0, bk)].astype(f32) for k0 in range(0, d, bk)]
+    wos = [wo_ref[:, pl.ds(c0, bd)] for c0 in range(0, d, bd)] if tiling.prefetch else None  # (BF, BD) each
     hs = []
     for r in range(rows):
         scale = jax.lax.rsqrt(sum(jnp.sum(c * c) for c in xs[r]) / d + eps)
@@ -579,8 +589,8 @@ def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows,
         g, u = gate[r].astype(dt).astype(f32), up[r].astype(dt).astype(f32)
         act.append((g * jax.nn.sigmoid(g) * u).astype(dt).astype(f32))  # (BF,)
     first = (pl.program_id(0) == 0).astype(f32)
-    for c0 in range(0, d, bd):
-        w = wo_ref[:, pl.ds(c0, bd)].astype(f32)  # (BF, BD)
+    for i, c0 in enumerate(range(0, d, bd)):
+        w = (wos[i] if wos else wo_ref[:, pl.ds(c0, bd)]).astype(f32)  # (BF, BD)
         for r in range(rows):
             share = jnp.sum(w * act[r][:, None], axis=0)
             if add_input:
