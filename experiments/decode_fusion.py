@@ -24,17 +24,23 @@ import time
 
 from jaxschur import results
 
-LEVELS = {
-    "xla": {"attention": "xla", "matvec": "xla"},
-    "fused5": {"attention": "pallas", "matvec": "pallas"},
-    "fused4": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas"},
+LEVELS = {  # each level names every switch (SampleConfig's defaults are "auto", i.e. the most fused)
+    "xla": {"attention": "xla", "matvec": "xla", "mlp": "xla", "attention_out": "xla"},
+    "fused5": {"attention": "pallas", "matvec": "pallas", "mlp": "xla", "attention_out": "xla"},
+    "fused4": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "xla"},
     "fused3": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
 }
-MLP_TILINGS = ((16, 256, 256, 4), (16, 256, 256, 8), (32, 128, 128, 4), (32, 128, 128, 8), (8, 512, 512, 4),
-               (64, 64, 64, 8), (16, 256, 256, 4, None, True), (16, 256, 256, 8, None, True),
-               (32, 128, 128, 8, None, True))  # MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch])
-QKV_TILINGS = ((4, 512, "chunk", True, 4), (8, 256, "chunk", True, 8), (8, 512, "chunk", True, 4),
-               (16, 256, "chunk", True, 8), (2, 1024, "chunk", True, 4), (4, 1024, "chunk", True, 8))  # Tiling's
+# MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch, preload])
+MLP_TILINGS = ((16, 256, 256, 4), (8, 512, 512, 4), (8, 512, 512, 4, None, True), (8, 512, 512, 4, None, True, True),
+               (8, 1024, 1024, 4, None, True, True), (8, 512, 512, 8, None, True, True),
+               (4, 1024, 1024, 4, None, True, True), (4, 1024, 1024, 2, None, True, True),
+               (4, 512, 512, 4, None, True, True), (16, 256, 256, 4, None, True, True),
+               (16, 256, 256, 8, None, True, True))
+# Tiling's fields (bn, bk, reduce, unroll, warps[, stages, preload]) for the qkv product
+QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
+               (4, 256, "chunk", True, 4, None, True), (8, 512, "end", True, 8, None, True),
+               (2, 1024, "chunk", True, 2, None, True))
+SWEEPS = ("mlp", "qkv", "split", "loops")
 SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
 LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
          "fixed_k5": {"early_exit": False, "tokens_per_iter": 5}}  # the sampler's loop (SampleConfig)
@@ -56,6 +62,33 @@ def patched(obj, name: str, value):
         jax.clear_caches()
 
 
+def _name(tiling) -> str:
+    """A short variant name from a tiling's fields that differ from the dataclass defaults."""
+    short = {"num_warps": "w", "num_stages": "s", "reduce": "", "unroll": "unroll", "prefetch": "pre", "preload": "all"}
+    parts = []
+    for f in dataclasses.fields(tiling):
+        v = getattr(tiling, f.name)
+        if v == f.default:
+            continue
+        key = short.get(f.name, f.name)
+        parts.append(key if v is True else f"{key}{v}")
+    return "_".join(parts)
+
+
+def _with_default(tilings: list, default, **loads) -> list:
+    """tilings, then the model's default tiling as it is and with `loads` set, each once (so a model
+    none of the listed tilings fits still sweeps the load order)."""
+    out = list(tilings)
+    if default is not None:
+        out += [default, dataclasses.replace(default, **loads)]
+    return list(dict.fromkeys(out))
+
+
+def _keep(best: dict, sweep: str, row: dict, patch) -> None:
+    if "latency_ms" in row and (sweep not in best or row["latency_ms"] < best[sweep][0]):
+        best[sweep] = (row["latency_ms"], patch, row)
+
+
 def _profile_row(summary: dict, top: int = 12) -> dict:
     """The device part of a trace summary, trimmed for the results file."""
     out = {}
@@ -74,8 +107,9 @@ def main(argv=None) -> dict:
     p.add_argument("--sample-len", type=int, default=75)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--layers", type=int, nargs="*", default=[1, 12], help="fewer layers, same width (fused3, fused5)")
-    p.add_argument("--no-tilings", action="store_true", help="skip the MLP / qkv tilings and the attention splits")
-    p.add_argument("--no-loops", action="store_true", help="skip the sampler-loop variants (tokens per iteration)")
+    p.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=SWEEPS,
+                   help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the attention_out splits "
+                        "(and w_o prefetch), the sampler's loop shapes; after mlp / qkv, both fastest together")
     p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
                                                           "and keep experiments.trace_summary's summary in the row")
     p.add_argument("--no-record", action="store_true")
@@ -118,22 +152,35 @@ def main(argv=None) -> dict:
         bench(model, params, level)
     if args.profile:
         bench(model, params, "fused3/profile", trace=True)
-    if not args.no_loops:
+    if "loops" in args.sweeps:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
-    if not args.no_tilings:
-        for t in MLP_TILINGS:
-            tiling = K.MlpTiling(*t)
+    best = {}  # sweep -> (latency, patch) of its fastest tiling
+    if "mlp" in args.sweeps:
+        for tiling in _with_default([K.MlpTiling(*t) for t in MLP_TILINGS],
+                                    K.default_mlp_tiling(model.ffn_dim, model.d_model), prefetch=True, preload=True):
+            t = dataclasses.astuple(tiling)
             if tiling.fits(model.ffn_dim, model.d_model):
-                with patched(K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling):
-                    name = f"bf{t[0]}_bk{t[1]}_bd{t[2]}_w{t[3]}" + ("_pre" if tiling.prefetch else "")
-                    bench(model, params, f"fused3/mlp_{name}", mlp_tiling=list(t))
-        qkv = (3 * model.n_heads * model.head_dim, model.d_model)
-        for t in QKV_TILINGS:
-            tiling = K.Tiling(*t)
+                patch = (K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling)
+                with patched(*patch):
+                    bench(model, params, f"fused3/mlp_{_name(tiling)}", mlp_tiling=list(t))
+                _keep(best, "mlp", rows[-1], patch)
+    qkv = (3 * model.n_heads * model.head_dim, model.d_model)
+    if "qkv" in args.sweeps:
+        for tiling in _with_default([K.Tiling(*t) for t in QKV_TILINGS], K.default_tiling(qkv), unroll=True,
+                                    preload=True):
+            t = dataclasses.astuple(tiling)
             if tiling.fits(qkv):
-                with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, qkv: tiling}):
-                    bench(model, params, f"fused3/qkv_bn{t[0]}_bk{t[1]}_w{t[4]}", qkv_tiling=list(t))
+                patch = (K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, qkv: tiling})
+                with patched(*patch):
+                    bench(model, params, f"fused3/qkv_{_name(tiling)}", qkv_tiling=list(t))
+                _keep(best, "qkv", rows[-1], patch)
+    if len(best) == 2:  # the two fastest together (the patches touch different names)
+        (_, p1, mlp_row), (_, p2, qkv_row) = best["mlp"], best["qkv"]
+        with patched(*p1), patched(*p2):
+            bench(model, params, "fused3/best", trace=args.profile, mlp_tiling=mlp_row["mlp_tiling"],
+                  qkv_tiling=qkv_row["qkv_tiling"])
+    if "split" in args.sweeps:
         for split in SPLITS:
             if model.d_model % split == 0 and K._is_pow2(model.d_model // split):
                 with patched(K, "attention_out_split", lambda h, d, split=split: split):

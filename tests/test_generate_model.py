@@ -280,8 +280,10 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     res = jnp.asarray(rng.normal(size=(rows, n)), jnp.float32)
     kw = {"norm": jnp.asarray(rng.normal(size=(d,)), jnp.float32)} if prologue == "rmsnorm" else {}
     kw["swiglu"] = prologue == "swiglu"
-    # the default tiling, then per-chunk reduction unrolled and a looped one with wide tiles
-    tilings = (None, K.Tiling(8, 16, reduce="chunk", unroll=True), K.Tiling(4, 16, reduce="chunk"))
+    # the default tiling, then per-chunk reduction unrolled (weights loaded as used, or all first) and a
+    # looped one with wide tiles
+    tilings = (None, K.Tiling(8, 16, reduce="chunk", unroll=True), K.Tiling(8, 16, "chunk", True, preload=True),
+               K.Tiling(4, 16, reduce="chunk"))
     for residual in (None, res):
         ref = K.matvec("xla", x, w_t, residual=residual, **kw)
         for tiling in tilings:
@@ -348,7 +350,8 @@ def test_pallas_decode_mlp_matches_xla(rows):
     h = x / jnp.sqrt(jnp.mean(x * x, axis=-1, keepdims=True) + 1e-5) * norm[None, :]
     gu = h @ w_in_t.T
     want = acc + (jax.nn.silu(gu[:, :f]) * gu[:, f:]) @ w_out
-    for tiling in (None, K.MlpTiling(8, 16, 48), K.MlpTiling(32, 48, 16), K.MlpTiling(8, 16, 16, prefetch=True)):
+    for tiling in (None, K.MlpTiling(8, 16, 48), K.MlpTiling(32, 48, 16), K.MlpTiling(8, 16, 16, prefetch=True),
+                   K.MlpTiling(8, 16, 16, prefetch=True, preload=True)):
         got = K.decode_mlp("pallas", x, w_in_t, w_out, norm, acc=acc, tiling=tiling)
         assert got.dtype == jnp.float32 and got.shape == (rows, d)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(tiling))

@@ -294,7 +294,9 @@ class Tiling:
     at the end; "chunk": each chunk reduced to (bn,) at once (small register footprint, so larger
     tiles fit). unroll: the chunk loop as straight-line code (every chunk's load can be issued
     before the first product) instead of a loop. num_warps / num_stages: Triton's (None: its
-    defaults)."""
+    defaults). preload (with unroll): every chunk of the program's weights is loaded first, before
+    the norm's statistic and the first product, so the whole tile is in flight at once (a reduction
+    is a barrier the compiler does not move later loads across)."""
 
     bn: int
     bk: int
@@ -302,10 +304,12 @@ class Tiling:
     unroll: bool = False
     num_warps: int | None = None
     num_stages: int | None = None
+    preload: bool = False
 
     def fits(self, shape) -> bool:
         n, d = shape
-        return n % self.bn == 0 and d % self.bk == 0 and self.reduce in ("end", "chunk")
+        return (n % self.bn == 0 and d % self.bk == 0 and self.reduce in ("end", "chunk")
+                and (self.unroll or not self.preload))
 
 
 def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None,
@@ -426,6 +430,7 @@ def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=
     n_chunks = d // bk
     bn = w_ref.shape[0]
     f32 = jnp.float32
+    preloaded = [w_ref[:, pl.ds(k0, bk)] for k0 in range(0, d, bk)] if tiling.preload else None  # (BN, BK) each
 
     def chunks(fn, init):  # acc = fn(k0, acc) over the chunk starts k0, as a loop or unrolled
         if tiling.unroll:
@@ -449,7 +454,7 @@ def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=
     per_chunk = tiling.reduce == "chunk"
 
     def body(k0, acc):
-        w = w_ref[:, pl.ds(k0, bk)].astype(f32)  # (BN, BK), read once for every row
+        w = (preloaded[k0 // bk] if preloaded else w_ref[:, pl.ds(k0, bk)]).astype(f32)  # (BN, BK), read once for every row
         g = g_ref[pl.ds(k0, bk)].astype(f32) if has_norm else None
         out = []
         for r, a in enumerate(acc):
@@ -514,7 +519,9 @@ class MlpTiling:
     gate / up sums and in chunks of bd for its share of the output, which it adds into the
     accumulator by atomics. num_warps / num_stages: Triton's (None: its defaults). prefetch: load
     the program's w_out rows before the gate / up sums, so both weight streams are in flight at once
-    (instead of w_out's loads waiting for the SwiGLU)."""
+    (instead of w_out's loads waiting for the SwiGLU). preload: the gate / up rows too are loaded
+    first, before the norm's statistic, so with prefetch the program's whole weight slice is one
+    round trip (each reduction is a barrier the compiler does not move later loads across)."""
 
     bf: int
     bk: int
@@ -522,6 +529,7 @@ class MlpTiling:
     num_warps: int | None = None
     num_stages: int | None = None
     prefetch: bool = False
+    preload: bool = False
 
     def fits(self, f: int, d: int) -> bool:
         return f % self.bf == 0 and d % self.bk == 0 and d % self.bd == 0
@@ -570,9 +578,10 @@ def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows,
     f32 = jnp.float32
     bk, bd = tiling.bk, tiling.bd
     dt = wg_ref.dtype
+    w_in = [(wg_ref[:, pl.ds(k0, bk)], wu_ref[:, pl.ds(k0, bk)]) for k0 in range(0, d, bk)] if tiling.preload else None
+    wos = [wo_ref[:, pl.ds(c0, bd)] for c0 in range(0, d, bd)] if tiling.prefetch else None  # (BF, BD) each
     xs = [[x_ref[r, pl.ds(k0, bk)].astype(f32) for k0 in range(0, d, bk)] for r in range(rows)]
     gs = [g_ref[pl.ds(k0, bk)].astype(f32) for k0 in range(0, d, bk)]
-    wos = [wo_ref[:, pl.ds(c0, bd)] for c0 in range(0, d, bd)] if tiling.prefetch else None  # (BF, BD) each
     hs = []
     for r in range(rows):
         scale = jax.lax.rsqrt(sum(jnp.sum(c * c) for c in xs[r]) / d + eps)
@@ -580,7 +589,8 @@ def _mlp_kernel(x_ref, g_ref, wg_ref, wu_ref, wo_ref, _acc_in, acc_ref, *, rows,
     gate = [jnp.zeros((wg_ref.shape[0],), f32) for _ in range(rows)]
     up = [jnp.zeros((wg_ref.shape[0],), f32) for _ in range(rows)]
     for i, k0 in enumerate(range(0, d, bk)):
-        wg, wu = wg_ref[:, pl.ds(k0, bk)].astype(f32), wu_ref[:, pl.ds(k0, bk)].astype(f32)  # (BF, BK)
+        wg, wu = w_in[i] if w_in else (wg_ref[:, pl.ds(k0, bk)], wu_ref[:, pl.ds(k0, bk)])
+        wg, wu = wg.astype(f32), wu.astype(f32)  # (BF, BK)
         for r in range(rows):
             gate[r] = gate[r] + jnp.sum(wg * hs[r][i][None, :], axis=1)
             up[r] = up[r] + jnp.sum(wu * hs[r][i][None, :], axis=1)
