@@ -138,6 +138,18 @@ def test_chunks_resume_from_the_last_checkpoint(clips, tmp_path, monkeypatch):
     bias = lambda p: np.asarray(jax.tree.leaves(p[1])[0])  # noqa: E731
     np.testing.assert_allclose(bias(calls[1]["restore_params"]), bias(calls[0]["restore_params"]) + 4.0)  # 4 epochs
     assert T.load_state(s2["checkpoint"])[1:3] == (2048, 2)
+    # a new run dir continued from the exported policy (init): the same params, steps and chunk go on
+    shipped = T.export_policy(out, tmp_path / "shipped")
+    s_init = T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init=str(shipped))
+    assert s_init["env_steps"] == 3072 and calls[-1]["seed"] == cfg.seed + 2
+    np.testing.assert_allclose(bias(calls[-1]["restore_params"]), bias(calls[1]["restore_params"]) + 4.0)
+    assert T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init="/nonexistent")["chunks_run"] == 0  # own ckpt first
+    with pytest.raises(ValueError, match="observations"):
+        T._checked_init(str(shipped), 1, 23)
+    calls.clear()
+    s1 = T.train(cfg, clips, str(tmp_path / "again"), chunks=1)  # the rest as before, on a fresh run
+    s2 = T.train(cfg, clips, str(tmp_path / "again"), chunks=1)
+    out = str(tmp_path / "again")
     assert s2["train_seconds"] >= s1["train_seconds"] > 0
     # the time budget: a fake clock, 10 s an epoch; with 25 s the chunk stops after its second epoch
     # (the first epoch also compiles, so it does not predict the next one)

@@ -18,6 +18,8 @@ def add_parsers(sub) -> None:
     tr.add_argument("--chunk-seconds", type=float, default=None,
                     help="wall-clock budget of this call, compile included (default: the preset's, 540 s for h100)")
     tr.add_argument("--total-steps", type=int, default=None, help="env steps of the whole run (default: the preset's)")
+    tr.add_argument("--init", default=None, help="where --out holds no checkpoint yet: continue from this exported "
+                                                 "policy or checkpoint (e.g. assets/tracker) instead of from scratch")
     ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG), "
                                         "or (--format deploy) plain weights + layout a stack loads without JAX")
     src = ex.add_mutually_exclusive_group(required=True)
@@ -61,7 +63,7 @@ def run_tracker(args) -> int:
             from jaxschur.core import parallel
 
             # under jax.distributed every process trains (docs/multihost.md); process 0 alone writes
-            out = T.train_from_store(args.data, cfg, args.out, chunks=args.chunks or None)
+            out = T.train_from_store(args.data, cfg, args.out, chunks=args.chunks or None, init=args.init)
             if parallel.is_main():
                 print(json.dumps({k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}))
                 if args.export:

@@ -341,9 +341,12 @@ def _before_epoch(fn):
 
 
 def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: int | None = 1,
-          log_fn: Callable[[int, dict], None] | None = None, data: dict | None = None) -> dict:  # fmt: skip
+          log_fn: Callable[[int, dict], None] | None = None, data: dict | None = None,
+          init: str | None = None) -> dict:  # fmt: skip
     """Run up to `chunks` chunks (None: until total_steps or the time budget) from the latest
-    checkpoint in out_dir. Returns {"env_steps", "chunks_run", "seconds", "history", "checkpoint",
+    checkpoint in out_dir; where out_dir has none and `init` names a checkpoint or an exported policy
+    folder (`export_policy`'s, e.g. assets/tracker), from that one: its networks, normaliser, env-step
+    count, chunk index and history go on in out_dir (a lost run continued from its shipped policy). Returns {"env_steps", "chunks_run", "seconds", "history", "checkpoint",
     "ppo_env_steps_per_s", "params"}; params are the final (normaliser, policy, value); history is a list of {"step", metric: value} from Brax's training metrics
     (episode/sum_reward, episode/reward_per_step, episode/length, episode/reward/<term>, ...).
     `data` (what the pool is: store, split, clip count) is written into every checkpoint.
@@ -368,6 +371,8 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                          f"({n_dev} per process x {n_proc} processes)")  # fmt: skip
 
     ckpt = latest_checkpoint(out_dir)
+    if ckpt is None and init is not None:
+        ckpt = _checked_init(init, obs_size, action_size)
     if ckpt is not None:
         params, env_steps, chunk, history, seconds_before = load_state(ckpt)
         log.info("resuming from %s (%d env steps, chunk %d)", ckpt, env_steps, chunk)
@@ -464,6 +469,17 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     }  # fmt: skip
 
 
+def _checked_init(path: str, obs_size: int, action_size: int) -> str:
+    """path (a checkpoint or exported policy folder) if its networks fit this env, else a clear error."""
+    from jaxschur.tracker.policy import load_policy
+
+    policy = load_policy(path)
+    if (policy.obs_size, policy.action_size) != (obs_size, action_size):
+        raise ValueError(f"--init {path}: its networks take {policy.obs_size} observations and give "
+                         f"{policy.action_size} actions; this env has {obs_size} and {action_size}")
+    return str(path)
+
+
 def steady_env_steps_per_s(history: list) -> float | None:
     """Mean PPO env steps/s over the epochs that did not compile: Brax's training/sps where it was
     logged, else our per-epoch record; None when every epoch compiled (or none ran)."""
@@ -480,7 +496,7 @@ def config_from_checkpoint(ckpt_dir: str) -> TrackerConfig:
 
 
 def train_from_store(store_dir, cfg: TrackerConfig, out_dir: str, *, split: str = "train", chunks: int | None = 1,
-                     log_fn=None) -> dict:  # fmt: skip
+                     log_fn=None, init: str | None = None) -> dict:  # fmt: skip
     """`tracker train`: the training pool of a dataset store (its `split` clips with a robot stream and
     no infeasible tag, at most cfg.max_clips), then `train`."""
     from jaxschur.curate.select import load_motions, training_pool
@@ -496,6 +512,6 @@ def train_from_store(store_dir, cfg: TrackerConfig, out_dir: str, *, split: str 
     data = {"store": os.path.basename(os.path.normpath(str(store_dir))), "split": split, "pool_clips": len(ids),
             "pool_hours": round(sum(m.duration for m in motions) / 3600, 3),
             "rule": "clips of the split with a robot stream and no 'infeasible' tag"}  # fmt: skip
-    out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn, data=data)
+    out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn, data=data, init=init)
     out["pool_clips"] = len(ids)
     return out
