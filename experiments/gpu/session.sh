@@ -34,7 +34,8 @@ while [ $# -gt 0 ]; do
       ;;
     tracker)
       secs=$1; shift
-      python3 -m jaxschur tracker train --data $STORE --out $RUN --preset h100 --chunk-seconds "$secs" 2>&1 \
+      # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one)
+      python3 -m jaxschur tracker train --data $STORE --out $RUN --preset h100 --chunk-seconds "$secs" --init assets/tracker 2>&1 \
         | grep -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" $RUN
       ;;
