@@ -40,7 +40,10 @@ MLP_TILINGS = ((16, 256, 256, 4), (8, 512, 512, 4), (8, 512, 512, 4, None, True)
 QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
                (4, 256, "chunk", True, 4, None, True), (8, 512, "end", True, 8, None, True),
                (2, 1024, "chunk", True, 2, None, True))
-SWEEPS = ("mlp", "qkv", "split", "loops")
+SWEEPS = ("mlp", "qkv", "head", "split", "loops")
+# ... and for the head (final norm fused in; the vocabulary padded to transformer.HEAD_ROWS)
+HEAD_TILINGS = ((16, 256, "chunk", True, 8, None, True), (8, 512, "chunk", True, 4, None, True),
+                (32, 256, "end", True, 8, None, True), (16, 512, "chunk", True, 8, None, True))
 SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
 LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
          "fixed_k5": {"early_exit": False, "tokens_per_iter": 5}}  # the sampler's loop (SampleConfig)
@@ -84,9 +87,9 @@ def _with_default(tilings: list, default, **loads) -> list:
     return list(dict.fromkeys(out))
 
 
-def _keep(best: dict, sweep: str, row: dict, patch) -> None:
+def _keep(best: dict, sweep: str, row: dict, tiling) -> None:
     if "latency_ms" in row and (sweep not in best or row["latency_ms"] < best[sweep][0]):
-        best[sweep] = (row["latency_ms"], patch, row)
+        best[sweep] = (row["latency_ms"], row, tiling)
 
 
 def _profile_row(summary: dict, top: int = 12) -> dict:
@@ -108,8 +111,8 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--layers", type=int, nargs="*", default=[1, 12], help="fewer layers, same width (fused3, fused5)")
     p.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=SWEEPS,
-                   help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the attention_out splits "
-                        "(and w_o prefetch), the sampler's loop shapes; after mlp / qkv, both fastest together")
+                   help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the head's, the attention_out "
+                        "splits (and w_o prefetch), the sampler's loop shapes; then the fastest of each together")
     p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
                                                           "and keep experiments.trace_summary's summary in the row")
     p.add_argument("--no-record", action="store_true")
@@ -155,31 +158,33 @@ def main(argv=None) -> dict:
     if "loops" in args.sweeps:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
-    best = {}  # sweep -> (latency, patch) of its fastest tiling
+    best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
     if "mlp" in args.sweeps:
         for tiling in _with_default([K.MlpTiling(*t) for t in MLP_TILINGS],
                                     K.default_mlp_tiling(model.ffn_dim, model.d_model), prefetch=True, preload=True):
-            t = dataclasses.astuple(tiling)
             if tiling.fits(model.ffn_dim, model.d_model):
-                patch = (K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling)
-                with patched(*patch):
-                    bench(model, params, f"fused3/mlp_{_name(tiling)}", mlp_tiling=list(t))
-                _keep(best, "mlp", rows[-1], patch)
-    qkv = (3 * model.n_heads * model.head_dim, model.d_model)
-    if "qkv" in args.sweeps:
-        for tiling in _with_default([K.Tiling(*t) for t in QKV_TILINGS], K.default_tiling(qkv), unroll=True,
-                                    preload=True):
-            t = dataclasses.astuple(tiling)
-            if tiling.fits(qkv):
-                patch = (K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, qkv: tiling})
-                with patched(*patch):
-                    bench(model, params, f"fused3/qkv_{_name(tiling)}", qkv_tiling=list(t))
-                _keep(best, "qkv", rows[-1], patch)
-    if len(best) == 2:  # the two fastest together (the patches touch different names)
-        (_, p1, mlp_row), (_, p2, qkv_row) = best["mlp"], best["qkv"]
-        with patched(*p1), patched(*p2):
-            bench(model, params, "fused3/best", trace=args.profile, mlp_tiling=mlp_row["mlp_tiling"],
-                  qkv_tiling=qkv_row["qkv_tiling"])
+                with patched(K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling):
+                    bench(model, params, f"fused3/mlp_{_name(tiling)}", mlp_tiling=list(dataclasses.astuple(tiling)))
+                _keep(best, "mlp", rows[-1], tiling)
+    shapes = {"qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec products a fused3 token runs
+              "head": (model.vocab + -model.vocab % G.HEAD_ROWS, model.d_model)}
+    for sweep, listed in (("qkv", QKV_TILINGS), ("head", HEAD_TILINGS)):
+        if sweep not in args.sweeps:
+            continue
+        shape = shapes[sweep]
+        for tiling in _with_default([K.Tiling(*t) for t in listed], K.default_tiling(shape), unroll=True, preload=True):
+            if tiling.fits(shape):
+                with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, shape: tiling}):
+                    bench(model, params, f"fused3/{sweep}_{_name(tiling)}",
+                          **{f"{sweep}_tiling": list(dataclasses.astuple(tiling))})
+                _keep(best, sweep, rows[-1], tiling)
+    if len(best) > 1:  # every sweep's fastest together
+        table = {**K.MEASURED_TILINGS, **{shapes[k]: t for k, (_, _, t) in best.items() if k in shapes}}
+        mlp = best.get("mlp", (None, None, None))[2]
+        with patched(K, "MEASURED_TILINGS", table), patched(
+                K, "default_mlp_tiling", (lambda f, d: mlp) if mlp else K.default_mlp_tiling):
+            bench(model, params, "fused3/best", trace=args.profile,
+                  **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
     if "split" in args.sweeps:
         for split in SPLITS:
             if model.d_model % split == 0 and K._is_pow2(model.d_model // split):

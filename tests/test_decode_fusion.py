@@ -16,7 +16,8 @@ def test_decode_fusion_smoke():
     assert tilings and all(r["mlp_tiling"][1] <= 64 and r["mlp_tiling"][2] <= 64 for r in tilings)  # D = 64 only
     assert {r["variant"] for r in full if "loop" in r} == {f"fused3/{k}" for k in DF.LOOPS}
     (best,) = [r for r in full if r["variant"] == "fused3/best"]  # the fastest MLP and qkv tilings together
-    assert best["mlp_tiling"] in [r["mlp_tiling"] for r in tilings] and best["qkv_tiling"] and "profile" in best
+    assert best["mlp_tiling"] in [r["mlp_tiling"] for r in tilings] and "profile" in best
+    assert best["qkv_tiling"] in [r.get("qkv_tiling") for r in full] and best["head_tiling"] in [r.get("head_tiling") for r in full]
     assert all(64 % r["split"] == 0 for r in full if "split" in r) and any("split" in r for r in full)
     assert not any("error" in r for r in rows) and all(r["latency_ms"] > 0 for r in rows)
     profiled = [r for r in rows if r["variant"] == "fused3/profile"]

@@ -349,7 +349,19 @@ def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", ml
     fusion = decode_fusion(matvec, mlp, attention_out)
     if fusion:
         params = dict(params, layers=tuple(_transposed(lp, fusion) for lp in params["layers"]))
+        params = {k: v for k, v in params.items() if k != "head"} | {"head_t": _head_t(params["head"]["w"])}
     return params
+
+
+HEAD_ROWS = 64  # the fused decode's head rows are padded to a multiple of this (the vocabulary, 15362
+                # for a 15360-code FSQ, has no other divisor a matvec tiling could split it by)
+
+
+def _head_t(w):
+    """The output head (D, V) as the transposed (V_pad, D) rows `kernels.matvec` reads, zero rows up
+    to a multiple of HEAD_ROWS (their logits are sliced off)."""
+    pad = -w.shape[1] % HEAD_ROWS
+    return jnp.pad(w.T, ((0, pad), (0, 0)))
 
 
 def decode_fusion(matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla") -> int:
@@ -477,7 +489,12 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
             h = _finish(cfg, lp, h, attn[:, None])
         ks.append(ck)
         vs.append(cv)
-    logits = _head(cfg, _cast(_top(params), dt), h[:, 0].astype(dt))  # (B, V); the fused MLP's h is float32
+    top = _cast(_top(params), dt)
+    if fusion:  # the final norm inside the head's matvec kernel
+        logits = kernels.matvec("pallas", h[:, 0], top["head_t"], norm=top["final_norm"]["scale"], eps=cfg.norm_eps,
+                                out_dtype=jnp.float32)[:, : cfg.vocab]
+    else:
+        logits = _head(cfg, top, h[:, 0].astype(dt))  # (B, V)
     return logits, {"k": tuple(ks), "v": tuple(vs), "valid": valid, "pos": pos + 1, "index": idx + 1}
 
 
