@@ -473,3 +473,23 @@ def test_auto_decode_products(monkeypatch):
     assert S.decode_matvec(S.SampleConfig(matvec="pallas"), 4) == "pallas"
     monkeypatch.setattr(K, "kernel_works", lambda op: False)
     assert S.decode_matvec(S.SampleConfig(), 1) == "xla"
+
+
+def test_prepared_decode_params_are_kept_per_parameter_set():
+    # the decode layout is built once per parameter set and reused; another set (or a freed one) is not
+    # confused with it, and sampling with the kept layout gives the same tokens as a fresh build
+    S._prepared_cache.clear()
+    params = _params()
+    sc = dataclasses.replace(GREEDY, matvec="xla", mlp="xla", attention_out="xla", attention="xla")
+    a = S.prepared(params, MU, sc)
+    assert S.prepared(params, MU, sc) is a and len(S._prepared_cache) == 1
+    other = jax.tree.map(lambda x: x + 0, params)  # equal values, new arrays
+    assert S.prepared(other, MU, sc) is not a and len(S._prepared_cache) == 2
+    S.prepared(jax.tree.map(lambda x: x * 1, params), MU, sc)
+    assert len(S._prepared_cache) == S.PREPARED_CACHE  # the oldest dropped
+    states, mask = _text()
+    first = S.generate_tokens(params, MU, states, mask, key=0, sample_cfg=GREEDY)
+    S._prepared_cache.clear()
+    np.testing.assert_array_equal(S.generate_tokens(params, MU, states, mask, key=0, sample_cfg=GREEDY)[0], first[0])
+    traced = jax.jit(lambda p: jax.tree.leaves(S.prepared(p, MU, sc))[0])(params)  # under a trace: built, not kept
+    assert traced is not None and len(S._prepared_cache) == 1

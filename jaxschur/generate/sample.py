@@ -34,9 +34,11 @@ lengths (B,) int32 = number of motion tokens before END (max_len if END never ca
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import re
+import weakref
 from typing import Sequence
 
 import jax
@@ -113,9 +115,45 @@ def _choose(key, logits, sc: SampleConfig):
     return jax.vmap(jax.random.categorical)(keys, logits).astype(jnp.int32)
 
 
+PREPARED_CACHE = 2  # how many parameter sets keep their decode layout (`prepared`) between sampler calls
+
+
+_prepared_cache: collections.OrderedDict = collections.OrderedDict()
+
+
+def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
+    """`transformer.prepare_decode(params, ...)` for the sampler's resolved settings, computed once per
+    parameter set and kept (the PREPARED_CACHE most recent; a copy of the weights each) instead of
+    re-slicing and re-transposing every weight in every call (~0.7 ms of a 343M call on an H100).
+    Keyed on the identity of the parameter arrays, which jax never changes in place; a set that is
+    freed drops out. Under a trace (params are tracers) nothing is kept."""
+    leaves = jax.tree.leaves(params)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return prepare_decode(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
+    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out)
+    hit = _prepared_cache.get(key)
+    if hit is not None and all(r() is x for r, x in zip(hit[0], leaves)):
+        _prepared_cache.move_to_end(key)
+        return hit[1]
+    out = _prepare_jit(params, cfg=cfg, matvec=sc.matvec, mlp=sc.mlp, attention_out=sc.attention_out)
+    try:
+        refs = [weakref.ref(x) for x in leaves]
+    except TypeError:  # a leaf that cannot be weakly referenced (a Python scalar): not kept
+        return out
+    _prepared_cache[key] = (refs, out)
+    while len(_prepared_cache) > PREPARED_CACHE:
+        _prepared_cache.popitem(last=False)
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "matvec", "mlp", "attention_out"))
+def _prepare_jit(params, *, cfg, matvec, mlp, attention_out):
+    return prepare_decode(params, cfg, matvec, mlp, attention_out)
+
+
 @functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows"))
-def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg_scale, *, cfg, sc, guided,
-                pad_rows=0):
+def _sample_jit(key, params, decode_params, text_states, text_mask, context, context_valid, cfg_scale, *, cfg, sc,
+                guided, pad_rows=0):
     b_out = text_states.shape[0]
     if pad_rows:  # copies of row 0, done from the start (they never hold the loop), sliced off at the end
         rep = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad_rows, axis=0)], axis=0)  # noqa: E731
@@ -132,7 +170,7 @@ def _sample_jit(key, params, text_states, text_mask, context, context_valid, cfg
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
     logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, cache_len)
-    params = prepare_decode(params, cfg, sc.matvec, sc.mlp, sc.attention_out)  # split, cast (and transpose) once, outside the loop
+    params = decode_params  # `prepared`: split, cast (and transposed) once, outside the loop and this call
 
     def guide(lg):
         if not guided:
@@ -219,7 +257,7 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
                                  attention=kernels.resolve(sc.attention), matvec=matvec, mlp=mlp,
                                  attention_out=attention_out)
-    return _sample_jit(_as_key(key), params, text_states, text_mask, context, context_valid,
+    return _sample_jit(_as_key(key), params, prepared(params, cfg, static), text_states, text_mask, context, context_valid,
                        jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
 
 
