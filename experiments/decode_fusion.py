@@ -31,19 +31,16 @@ LEVELS = {  # each level names every switch (SampleConfig's defaults are "auto",
     "fused3": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
 }
 # MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch, preload])
-MLP_TILINGS = ((16, 256, 256, 4), (8, 512, 512, 4), (8, 512, 512, 4, None, True), (8, 512, 512, 4, None, True, True),
-               (8, 1024, 1024, 4, None, True, True), (8, 512, 512, 8, None, True, True),
-               (4, 1024, 1024, 4, None, True, True), (4, 1024, 1024, 2, None, True, True),
-               (4, 512, 512, 4, None, True, True), (16, 256, 256, 4, None, True, True),
-               (16, 256, 256, 8, None, True, True))
+MLP_TILINGS = ((16, 256, 256, 4), (8, 512, 512, 4), (8, 512, 512, 4, None, True, True),
+               (8, 1024, 1024, 4, None, True, True), (4, 1024, 1024, 4, None, True, True),
+               (8, 512, 512, 8, None, True, True), (16, 256, 256, 4, None, True, True))
 # Tiling's fields (bn, bk, reduce, unroll, warps[, stages, preload]) for the qkv product
 QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
-               (4, 256, "chunk", True, 4, None, True), (8, 512, "end", True, 8, None, True),
                (2, 1024, "chunk", True, 2, None, True))
 SWEEPS = ("mlp", "qkv", "head", "split", "loops")
 # ... and for the head (final norm fused in; the vocabulary padded to transformer.HEAD_ROWS)
 HEAD_TILINGS = ((16, 256, "chunk", True, 8, None, True), (8, 512, "chunk", True, 4, None, True),
-                (32, 256, "end", True, 8, None, True), (16, 512, "chunk", True, 8, None, True))
+                (32, 256, "end", True, 8, None, True))
 SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
 LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
          "fixed_k5": {"early_exit": False, "tokens_per_iter": 5}}  # the sampler's loop (SampleConfig)
@@ -115,6 +112,8 @@ def main(argv=None) -> dict:
                         "splits (and w_o prefetch), the sampler's loop shapes; then the fastest of each together")
     p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
                                                           "and keep experiments.trace_summary's summary in the row")
+    p.add_argument("--tilings-out", default=None, help="write every sweep's fastest tiling as the JSON file "
+                                                       "$JAXSCHUR_MATVEC_TILINGS names (kernels.TILINGS_ENV)")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
 
@@ -185,6 +184,13 @@ def main(argv=None) -> dict:
                 K, "default_mlp_tiling", (lambda f, d: mlp) if mlp else K.default_mlp_tiling):
             bench(model, params, "fused3/best", trace=args.profile,
                   **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
+    if args.tilings_out and best:
+        import json
+
+        chosen = {(shapes[k] if k in shapes else ("mlp", model.ffn_dim, model.d_model)): t for k, (_, _, t) in best.items()}
+        with open(args.tilings_out, "w") as f:
+            json.dump(K.tilings_json(chosen), f, indent=1)
+        print(f"wrote {args.tilings_out}")
     if "split" in args.sweeps:
         for split in SPLITS:
             if model.d_model % split == 0 and K._is_pow2(model.d_model // split):

@@ -1,12 +1,15 @@
 """experiments/decode_fusion.py's CPU smoke run: every fusion level samples (Pallas' interpreter), at the
 model's depth and at fewer layers, and the MLP tilings that do not fit the model's shapes are skipped."""
 
+import experiments.bench_generator as BG
 from experiments import decode_fusion as DF
+from jaxschur.generate import kernels as K
 
 
-def test_decode_fusion_smoke():
+def test_decode_fusion_smoke(tmp_path, monkeypatch):
+    table = tmp_path / "tilings.json"
     run = DF.main(["--size", "mu", "--codebook", "200", "--layers", "1", "--sample-len", "3", "--repeats", "1",
-                   "--no-record", "--profile"])
+                   "--no-record", "--profile", "--tilings-out", str(table)])
     rows = run["rows"]
     full = [r for r in rows if r["layers"] == 2]
     assert [r["variant"] for r in full[:4]] == list(DF.LEVELS)
@@ -23,3 +26,9 @@ def test_decode_fusion_smoke():
     profiled = [r for r in rows if r["variant"] == "fused3/profile"]
     assert [r["layers"] for r in profiled] == [2, 1]  # full depth and the first --layers
     assert all(0 < s["busy_us"] <= s["span_us"] and s["top"] for r in profiled for s in r["profile"].values())
+    # the fastest tilings, as the file kernels.TILINGS_ENV names: the kernels' defaults follow it
+    monkeypatch.setenv(K.TILINGS_ENV, str(table))
+    model = BG.model_config("mu", 200, 384)
+    assert list(K.default_mlp_tiling(model.ffn_dim, model.d_model).__dict__.values()) == best["mlp_tiling"]
+    qkv = (3 * model.n_heads * model.head_dim, model.d_model)
+    assert list(K.default_tiling(qkv).__dict__.values()) == best["qkv_tiling"]

@@ -363,15 +363,36 @@ def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
     return y
 
 
-TILINGS_ENV = "JAXSCHUR_MATVEC_TILINGS"  # a JSON file {"NxD": {Tiling's fields}} (experiments.matvec_probe)
+# a JSON file {"NxD": {Tiling's fields}, "mlp:FxD": {MlpTiling's fields}} (experiments.matvec_probe,
+# experiments.decode_fusion --tilings-out)
+TILINGS_ENV = "JAXSCHUR_MATVEC_TILINGS"
 
 
 @functools.lru_cache(maxsize=None)
 def _tuned(path: str) -> dict:
+    """{(N, D): Tiling, ("mlp", F, D): MlpTiling} of a TILINGS_ENV file."""
     import json
 
+    out = {}
     with open(path) as f:
-        return {tuple(int(v) for v in key.split("x")): Tiling(**t) for key, t in json.load(f).items()}
+        for key, t in json.load(f).items():
+            kind, _, shape = key.rpartition(":")
+            dims = tuple(int(v) for v in shape.split("x"))
+            out[(kind, *dims) if kind else dims] = MlpTiling(**t) if kind == "mlp" else Tiling(**t)
+    return out
+
+
+def tilings_json(tilings: dict) -> dict:
+    """The TILINGS_ENV file's content for {(N, D): Tiling, ("mlp", F, D): MlpTiling}."""
+    return {(f"{k[0]}:" + "x".join(map(str, k[1:])) if isinstance(k[0], str) else "x".join(map(str, k))):
+            dataclasses.asdict(t) for k, t in tilings.items()}
+
+
+def _env_tiling(key):
+    import os
+
+    path = os.environ.get(TILINGS_ENV)
+    return _tuned(path).get(key) if path else None
 
 
 # The 343M preset's four products, the fastest tilings `experiments.matvec_probe` measured on one
@@ -390,12 +411,9 @@ def default_tiling(shape) -> Tiling | None:
     else bn a power of two dividing N that leaves >= 128 programs where it can (the H100's 132 SMs
     each stream a slice), bk a power of two dividing D with a (bn, bk) tile of ~4K elements; None if
     none divides."""
-    import os
-
     n, d = shape
-    path = os.environ.get(TILINGS_ENV)
-    if path and (n, d) in _tuned(path):
-        return _tuned(path)[(n, d)]
+    if _env_tiling((n, d)) is not None:
+        return _env_tiling((n, d))
     if (n, d) in MEASURED_TILINGS:
         return MEASURED_TILINGS[(n, d)]
     bn = _rows_per_program(n)
@@ -535,9 +553,18 @@ class MlpTiling:
         return f % self.bf == 0 and d % self.bk == 0 and d % self.bd == 0
 
 
+MEASURED_MLP_TILINGS: dict = {}  # (F, D) -> MlpTiling, as MEASURED_TILINGS for the MLP kernel
+
+
 def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:
-    """bf a power of two dividing F with >= 128 programs where it can (16 for the 343M's F = 2816:
-    176 programs), bk = bd a power of two dividing D with a (bf, bk) tile of <= 4K elements."""
+    """The file named by $JAXSCHUR_MATVEC_TILINGS where it lists ("mlp:FxD"), else
+    MEASURED_MLP_TILINGS', else bf a power of two dividing F with >= 128 programs where it can (16 for
+    the 343M's F = 2816: 176 programs), bk = bd a power of two dividing D with a (bf, bk) tile of <= 4K
+    elements."""
+    if _env_tiling(("mlp", f, d)) is not None:
+        return _env_tiling(("mlp", f, d))
+    if (f, d) in MEASURED_MLP_TILINGS:
+        return MEASURED_MLP_TILINGS[(f, d)]
     bf = _rows_per_program(f)
     if bf is None:
         return None
