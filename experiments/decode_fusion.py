@@ -177,6 +177,9 @@ def main(argv=None) -> dict:
                     bench(model, params, f"fused3/{sweep}_{_name(tiling)}",
                           **{f"{sweep}_tiling": list(dataclasses.astuple(tiling))})
                 _keep(best, sweep, rows[-1], tiling)
+    if "head" in args.sweeps:  # XLA's norm + gemm for the head, the layers fused
+        with patched(G, "FUSED_HEAD", False):
+            bench(model, params, "fused3/xla_head", head="xla")
     if len(best) > 1:  # every sweep's fastest together
         table = {**K.MEASURED_TILINGS, **{shapes[k]: t for k, (_, _, t) in best.items() if k in shapes}}
         mlp = best.get("mlp", (None, None, None))[2]

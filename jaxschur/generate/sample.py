@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.generate import kernels
+from jaxschur.generate import kernels, transformer
 from jaxschur.generate.transformer import GeneratorConfig, decode_step, prefill, prepare_decode
 
 
@@ -130,7 +130,7 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     leaves = jax.tree.leaves(params)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return prepare_decode(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
-    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out)
+    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD)
     hit = _prepared_cache.get(key)
     if hit is not None and all(r() is x for r, x in zip(hit[0], leaves)):
         _prepared_cache.move_to_end(key)

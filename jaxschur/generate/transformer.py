@@ -349,8 +349,12 @@ def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", ml
     fusion = decode_fusion(matvec, mlp, attention_out)
     if fusion:
         params = dict(params, layers=tuple(_transposed(lp, fusion) for lp in params["layers"]))
-        params = {k: v for k, v in params.items() if k != "head"} | {"head_t": _head_t(params["head"]["w"])}
+        if FUSED_HEAD:
+            params = {k: v for k, v in params.items() if k != "head"} | {"head_t": _head_t(params["head"]["w"])}
     return params
+
+
+FUSED_HEAD = True  # with the fused layers, the final norm + head as one `kernels.matvec` ("head_t") too
 
 
 HEAD_ROWS = 64  # the fused decode's head rows are padded to a multiple of this (the vocabulary, 15362
@@ -490,7 +494,7 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
         ks.append(ck)
         vs.append(cv)
     top = _cast(_top(params), dt)
-    if fusion:  # the final norm inside the head's matvec kernel
+    if "head_t" in top:  # the final norm inside the head's matvec kernel (FUSED_HEAD)
         logits = kernels.matvec("pallas", h[:, 0], top["head_t"], norm=top["final_norm"]["scale"], eps=cfg.norm_eps,
                                 out_dtype=jnp.float32)[:, : cfg.vocab]
     else:
