@@ -31,9 +31,8 @@ LEVELS = {  # each level names every switch (SampleConfig's defaults are "auto",
     "fused3": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
 }
 # MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch, preload])
-MLP_TILINGS = ((16, 256, 256, 4), (8, 512, 512, 4), (8, 512, 512, 4, None, True, True),
-               (8, 1024, 1024, 4, None, True, True), (4, 1024, 1024, 4, None, True, True),
-               (8, 512, 512, 8, None, True, True), (16, 256, 256, 4, None, True, True))
+MLP_TILINGS = ((8, 512, 512, 4), (8, 512, 512, 4, None, True, True), (4, 1024, 1024, 4, None, True, True),
+               (8, 1024, 1024, 4, None, True, True), (8, 512, 512, 8, None, True, True), (16, 256, 256, 4))
 # Tiling's fields (bn, bk, reduce, unroll, warps[, stages, preload]) for the qkv product
 QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
                (2, 1024, "chunk", True, 2, None, True))
@@ -112,6 +111,8 @@ def main(argv=None) -> dict:
                         "splits (and w_o prefetch), the sampler's loop shapes; then the fastest of each together")
     p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
                                                           "and keep experiments.trace_summary's summary in the row")
+    p.add_argument("--levels", nargs="*", default=list(LEVELS), choices=list(LEVELS), help="fusion levels to time")
+    p.add_argument("--max-tilings", type=int, default=None, help="only the first N listed tilings of each sweep")
     p.add_argument("--tilings-out", default=None, help="write every sweep's fastest tiling as the JSON file "
                                                        "$JAXSCHUR_MATVEC_TILINGS names (kernels.TILINGS_ENV)")
     p.add_argument("--no-record", action="store_true")
@@ -150,8 +151,9 @@ def main(argv=None) -> dict:
 
     model = BG.model_config(args.size, args.codebook, args.d_text)
     params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), model)
-    for level in LEVELS:
+    for level in args.levels:
         bench(model, params, level)
+    listed = lambda table: table[: args.max_tilings]  # noqa: E731
     if args.profile:
         bench(model, params, "fused3/profile", trace=True)
     if "loops" in args.sweeps:
@@ -159,7 +161,7 @@ def main(argv=None) -> dict:
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
     best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
     if "mlp" in args.sweeps:
-        for tiling in _with_default([K.MlpTiling(*t) for t in MLP_TILINGS],
+        for tiling in _with_default([K.MlpTiling(*t) for t in listed(MLP_TILINGS)],
                                     K.default_mlp_tiling(model.ffn_dim, model.d_model), prefetch=True, preload=True):
             if tiling.fits(model.ffn_dim, model.d_model):
                 with patched(K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling):
@@ -167,11 +169,12 @@ def main(argv=None) -> dict:
                 _keep(best, "mlp", rows[-1], tiling)
     shapes = {"qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec products a fused3 token runs
               "head": (model.vocab + -model.vocab % G.HEAD_ROWS, model.d_model)}
-    for sweep, listed in (("qkv", QKV_TILINGS), ("head", HEAD_TILINGS)):
+    for sweep, table in (("qkv", QKV_TILINGS), ("head", HEAD_TILINGS)):
         if sweep not in args.sweeps:
             continue
         shape = shapes[sweep]
-        for tiling in _with_default([K.Tiling(*t) for t in listed], K.default_tiling(shape), unroll=True, preload=True):
+        for tiling in _with_default([K.Tiling(*t) for t in listed(table)], K.default_tiling(shape), unroll=True,
+                                    preload=True):
             if tiling.fits(shape):
                 with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, shape: tiling}):
                     bench(model, params, f"fused3/{sweep}_{_name(tiling)}",
