@@ -1,17 +1,22 @@
 """Batch-1 decode latency by how many kernels a layer's token takes (`transformer.decode_fusion`), in one
 process side by side: XLA's products, 5 (fused matvecs + attention), 4 (one MLP kernel), 3 (also the
-output projection inside the attention kernel); then the MLP kernel's tilings at 3 kernels, and the
-same width at fewer layers, which splits the latency into a per-layer part and a fixed part
-(prefill, head, sampling).
+output projection inside the attention kernel); then, at 3 kernels, sweeps of the MLP kernel's tilings,
+the qkv and head products' tilings (each also with the whole weight slice preloaded), XLA's head beside
+the fused one, the attention_out splits and the sampler's loop shapes, every sweep's fastest together
+(`--tilings-out` writes them as the file $JAXSCHUR_MATVEC_TILINGS names), and the same width at fewer
+layers, which splits the latency into a per-layer part and a fixed part. `--profile` traces fused3 (and
+the best) and keeps experiments.trace_summary's summary, idle time binned by gap length.
 
-Command:   python -m experiments.decode_fusion                        (one GPU, ~1.5 min)
-           python -m experiments.decode_fusion --size mu --layers 1 2 --sample-len 6 --repeats 2   (CPU smoke)
-Expected:  one H200 (2026-12-13, tree 0084b84, the same calls run inline): XLA 92.3 ms, 5 kernels 58.6,
-           4 kernels 55.9, 3 kernels 54.7 ms for 75 tokens; 3 kernels at 1 / 12 / 24 layers 9.8 / 32.1 /
-           53-54.7 ms, so ~27 us per layer and token and ~8 ms fixed. The MLP tilings have not been
-           measured (that inline run reused one compiled program for all of them; this script clears
-           JAX's caches between tilings).
-Writes:    results/decode_fusion.json (preset = size): rows [{variant, layers, latency_75_tokens_ms}].
+Command:   python -m experiments.decode_fusion --profile                 (one GPU, ~4-5 min)
+           python -m experiments.decode_fusion --profile --levels fused3 --sweeps mlp head --max-tilings 3 --layers
+                                                                          (a short slot, ~2 min)
+           python -m experiments.decode_fusion --size mu --layers 1 --sample-len 3 --repeats 1 --no-record  (CPU smoke)
+Expected:  one H100 (2026-12-13, tree 5601e5d): XLA 92.8 ms, 3 kernels 54.4 ms for 75 tokens; traced, the
+           device is busy 49.7 ms, half of it in the MLP kernel (14.7 us a layer, 1.2 TB/s); 8 hidden
+           units a program 52.3 ms (now the default, kernels.MEASURED_MLP_TILINGS), 32 67 ms, 64 105 ms;
+           the qkv tilings, attention_out splits and loop shapes within +-1 ms (the same program
+           compiled twice timed 54.4 and 55.9 ms). Not yet run: the preloaded tilings and the fused head.
+Writes:    results/decode_fusion.json (preset = size): rows [{variant, layers, latency_ms, ...}].
 """
 
 from __future__ import annotations

@@ -493,3 +493,20 @@ def test_prepared_decode_params_are_kept_per_parameter_set():
     np.testing.assert_array_equal(S.generate_tokens(params, MU, states, mask, key=0, sample_cfg=GREEDY)[0], first[0])
     traced = jax.jit(lambda p: jax.tree.leaves(S.prepared(p, MU, sc))[0])(params)  # under a trace: built, not kept
     assert traced is not None and len(S._prepared_cache) == 1
+
+
+def test_fused_head_matches_xla_head(monkeypatch):
+    # the final norm + head as one matvec kernel (vocabulary rows zero-padded to a multiple of
+    # HEAD_ROWS, logits sliced back): same tokens as XLA's head, and the padded rows are zero
+    params = _params()
+    states, mask = _text()
+    sc = dataclasses.replace(GREEDY, attention="pallas", matvec="pallas", mlp="pallas", attention_out="pallas")
+    monkeypatch.setattr(G, "FUSED_HEAD", False)
+    want = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
+    monkeypatch.setattr(G, "FUSED_HEAD", True)
+    prep = G.prepare_decode(params, MU, "pallas", "pallas", "pallas")
+    assert "head" not in prep and prep["head_t"].shape == (MU.vocab + -MU.vocab % G.HEAD_ROWS, MU.d_model)
+    assert prep["head_t"].shape[0] % G.HEAD_ROWS == 0 and not np.asarray(prep["head_t"][MU.vocab:]).any()
+    got = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])

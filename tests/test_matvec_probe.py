@@ -37,3 +37,6 @@ def test_measured_tilings_fit_the_343M_products(monkeypatch):
     assert shapes == set(K.MEASURED_TILINGS)  # the table follows the preset's shapes
     for shape, t in K.MEASURED_TILINGS.items():
         assert t.fits(shape) and K.default_tiling(shape) == t
+    mlp = K.MEASURED_MLP_TILINGS[(m.ffn_dim, m.d_model)]  # the MLP kernel's measured tiling, the default for it
+    assert set(K.MEASURED_MLP_TILINGS) == {(m.ffn_dim, m.d_model)} and mlp.fits(m.ffn_dim, m.d_model)
+    assert K.default_mlp_tiling(m.ffn_dim, m.d_model) == mlp

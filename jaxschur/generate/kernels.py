@@ -26,9 +26,13 @@ value into the caches at slot idx and attends q over the updated caches:
 is the weight transposed (`transformer.prepare_decode`), so each program reads whole contiguous rows
 of it; programs own bn output columns and step over D in chunks of bk (`Tiling`: partial sums kept
 as a (bn, bk) float32 tile reduced at the end, or reduced chunk by chunk; the chunks as a loop or
-unrolled; Triton's warps and stages), chosen by `default_tiling` or a measured table
-($JAXSCHUR_MATVEC_TILINGS). Prologue: "rmsnorm" (scale (D,), eps; the statistic is taken in the same
-kernel) or "swiglu" (x (R, 2F) gate | up -> silu(gate) * up); epilogue: + residual (R, N).
+unrolled, optionally all loaded before the first reduction; Triton's warps and stages), chosen by
+`default_tiling` or a measured table ($JAXSCHUR_MATVEC_TILINGS). Prologue: "rmsnorm" (scale (D,),
+eps; the statistic is taken in the same kernel) or "swiglu" (x (R, 2F) gate | up -> silu(gate) * up);
+epilogue: + residual (R, N).
+
+`decode_mlp(impl, x, w_in_t, w_out, norm, ...)`: a layer's MLP with its residual in one kernel (the
+hidden units split over programs that add their shares of the output by atomics; `MlpTiling`).
 
 The interpreter is slow, so "auto" picks "pallas" only on GPU, and there only where `kernel_works`
 (a small case, once per process) says Triton takes the kernel.
@@ -553,7 +557,10 @@ class MlpTiling:
         return f % self.bf == 0 and d % self.bk == 0 and d % self.bd == 0
 
 
-MEASURED_MLP_TILINGS: dict = {}  # (F, D) -> MlpTiling, as MEASURED_TILINGS for the MLP kernel
+# (F, D) -> MlpTiling, as MEASURED_TILINGS for the MLP kernel: the 343M's, on one H100 (decode_fusion,
+# results/decode_fusion.json, tree 5601e5d): 8 hidden units a program (352 programs) decoded 75 tokens
+# in 52.3 ms against 54.4 ms for the heuristic's 16 (176 programs), 67 ms for 32 and 105 ms for 64
+MEASURED_MLP_TILINGS = {(2816, 1024): MlpTiling(8, 512, 512, 4)}
 
 
 def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:

@@ -354,7 +354,10 @@ def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", ml
     return params
 
 
-FUSED_HEAD = True  # with the fused layers, the final norm + head as one `kernels.matvec` ("head_t") too
+# with the fused layers, also the final norm + head as one `kernels.matvec` ("head_t") in place of XLA's
+# norm + gemm (19.2 us a token for the 343M's on an H100). Off: not yet timed on a GPU
+# (`python -m experiments.decode_fusion --sweeps head` compares both)
+FUSED_HEAD = False
 
 
 HEAD_ROWS = 64  # the fused decode's head rows are padded to a multiple of this (the vocabulary, 15362
