@@ -493,6 +493,9 @@ def test_prepared_decode_params_are_kept_per_parameter_set():
     np.testing.assert_array_equal(S.generate_tokens(params, MU, states, mask, key=0, sample_cfg=GREEDY)[0], first[0])
     traced = jax.jit(lambda p: jax.tree.leaves(S.prepared(p, MU, sc))[0])(params)  # under a trace: built, not kept
     assert traced is not None and len(S._prepared_cache) == 1
+    S.prepared(jax.tree.map(lambda x: x * 1, params), MU, sc)  # a set freed right away ...
+    S.prepared(params, MU, sc)
+    assert len(S._prepared_cache) == 1  # ... drops out on the next call
 
 
 def test_fused_head_matches_xla_head(monkeypatch):

@@ -130,6 +130,8 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     leaves = jax.tree.leaves(params)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return prepare_decode(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
+    for k in [k for k, (refs, _) in _prepared_cache.items() if any(r() is None for r in refs)]:
+        del _prepared_cache[k]  # a freed parameter set's layout goes with it
     key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD)
     hit = _prepared_cache.get(key)
     if hit is not None and all(r() is x for r, x in zip(hit[0], leaves)):
