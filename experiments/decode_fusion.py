@@ -165,15 +165,17 @@ def main(argv=None) -> dict:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
     best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
+    mlp_patch = lambda tiling: patched(K, "default_mlp_tiling", lambda f, d: tiling)  # noqa: E731
     if "mlp" in args.sweeps:
         for tiling in _with_default([K.MlpTiling(*t) for t in listed(MLP_TILINGS)],
                                     K.default_mlp_tiling(model.ffn_dim, model.d_model), prefetch=True, preload=True):
             if tiling.fits(model.ffn_dim, model.d_model):
-                with patched(K, "default_mlp_tiling", lambda f, d, tiling=tiling: tiling):
+                with mlp_patch(tiling):
                     bench(model, params, f"fused3/mlp_{_name(tiling)}", mlp_tiling=list(dataclasses.astuple(tiling)))
                 _keep(best, "mlp", rows[-1], tiling)
     shapes = {"qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec products a fused3 token runs
-              "head": (model.vocab + -model.vocab % G.HEAD_ROWS, model.d_model)}
+              "head": (G.head_rows(model.vocab), model.d_model),
+              "mlp": ("mlp", model.ffn_dim, model.d_model)}  # the tilings file's keys (kernels._tuned)
     for sweep, table in (("qkv", QKV_TILINGS), ("head", HEAD_TILINGS)):
         if sweep not in args.sweeps:
             continue
@@ -188,17 +190,16 @@ def main(argv=None) -> dict:
     if "head" in args.sweeps:  # XLA's norm + gemm for the head, the layers fused
         with patched(G, "FUSED_HEAD", False):
             bench(model, params, "fused3/xla_head", head="xla")
+    chosen = {shapes[k]: t for k, (_, _, t) in best.items()}
     if len(best) > 1:  # every sweep's fastest together
-        table = {**K.MEASURED_TILINGS, **{shapes[k]: t for k, (_, _, t) in best.items() if k in shapes}}
-        mlp = best.get("mlp", (None, None, None))[2]
-        with patched(K, "MEASURED_TILINGS", table), patched(
-                K, "default_mlp_tiling", (lambda f, d: mlp) if mlp else K.default_mlp_tiling):
+        table = {**K.MEASURED_TILINGS, **{k: t for k, t in chosen.items() if k[0] != "mlp"}}
+        mlp = mlp_patch(best["mlp"][2]) if "mlp" in best else contextlib.nullcontext()
+        with patched(K, "MEASURED_TILINGS", table), mlp:
             bench(model, params, "fused3/best", trace=args.profile,
                   **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
     if args.tilings_out and best:
         import json
 
-        chosen = {(shapes[k] if k in shapes else ("mlp", model.ffn_dim, model.d_model)): t for k, (_, _, t) in best.items()}
         with open(args.tilings_out, "w") as f:
             json.dump(K.tilings_json(chosen), f, indent=1)
         print(f"wrote {args.tilings_out}")

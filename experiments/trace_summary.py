@@ -29,19 +29,20 @@ def latest_trace(log_dir) -> Path:
     return found[-1]
 
 
+def _merged(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The union of [start, end) intervals as disjoint spans, in order."""
+    out: list[list[float]] = []
+    for s, e in sorted(intervals):
+        if out and s <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], e)
+        else:
+            out.append([s, e])
+    return [(s, e) for s, e in out]
+
+
 def _busy_us(intervals: list[tuple[float, float]]) -> float:
     """Length of the union of [start, end) intervals."""
-    total, cur_s, cur_e = 0.0, None, None
-    for s, e in sorted(intervals):
-        if cur_e is None or s > cur_e:
-            if cur_e is not None:
-                total += cur_e - cur_s
-            cur_s, cur_e = s, e
-        else:
-            cur_e = max(cur_e, e)
-    if cur_e is not None:
-        total += cur_e - cur_s
-    return total
+    return sum(e - s for s, e in _merged(intervals))
 
 
 GAP_BINS_US = (2.0, 10.0, 100.0)
@@ -53,14 +54,12 @@ def _gaps_us(intervals: list[tuple[float, float]]) -> dict:
     labels = [f"<{GAP_BINS_US[0]:g}us"] + [f"{a:g}-{b:g}us" for a, b in zip(GAP_BINS_US, GAP_BINS_US[1:])] + [
         f">{GAP_BINS_US[-1]:g}us"]
     out = {k: {"count": 0, "total_us": 0.0} for k in labels}
-    cur_e = None
-    for s, e in sorted(intervals):
-        if cur_e is not None and s > cur_e:
-            gap = s - cur_e
-            b = out[labels[sum(gap >= t for t in GAP_BINS_US)]]
-            b["count"] += 1
-            b["total_us"] = round(b["total_us"] + gap, 1)
-        cur_e = e if cur_e is None else max(cur_e, e)
+    spans = _merged(intervals)
+    for (_, prev_end), (s, _) in zip(spans, spans[1:]):
+        gap = s - prev_end
+        b = out[labels[sum(gap >= t for t in GAP_BINS_US)]]
+        b["count"] += 1
+        b["total_us"] = round(b["total_us"] + gap, 1)
     return out
 
 

@@ -508,7 +508,7 @@ def test_fused_head_matches_xla_head(monkeypatch):
     want = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
     monkeypatch.setattr(G, "FUSED_HEAD", True)
     prep = G.prepare_decode(params, MU, "pallas", "pallas", "pallas")
-    assert "head" not in prep and prep["head_t"].shape == (MU.vocab + -MU.vocab % G.HEAD_ROWS, MU.d_model)
+    assert "head" not in prep and prep["head_t"].shape == (G.head_rows(MU.vocab), MU.d_model)
     assert prep["head_t"].shape[0] % G.HEAD_ROWS == 0 and not np.asarray(prep["head_t"][MU.vocab:]).any()
     got = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
     np.testing.assert_array_equal(got[0], want[0])

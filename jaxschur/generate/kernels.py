@@ -416,10 +416,9 @@ def default_tiling(shape) -> Tiling | None:
     each stream a slice), bk a power of two dividing D with a (bn, bk) tile of ~4K elements; None if
     none divides."""
     n, d = shape
-    if _env_tiling((n, d)) is not None:
-        return _env_tiling((n, d))
-    if (n, d) in MEASURED_TILINGS:
-        return MEASURED_TILINGS[(n, d)]
+    known = _env_tiling((n, d)) or MEASURED_TILINGS.get((n, d))
+    if known is not None:
+        return known
     bn = _rows_per_program(n)
     if bn is None:
         return None
@@ -568,10 +567,9 @@ def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:
     MEASURED_MLP_TILINGS', else bf a power of two dividing F with >= 128 programs where it can (16 for
     the 343M's F = 2816: 176 programs), bk = bd a power of two dividing D with a (bf, bk) tile of <= 4K
     elements."""
-    if _env_tiling(("mlp", f, d)) is not None:
-        return _env_tiling(("mlp", f, d))
-    if (f, d) in MEASURED_MLP_TILINGS:
-        return MEASURED_MLP_TILINGS[(f, d)]
+    known = _env_tiling(("mlp", f, d)) or MEASURED_MLP_TILINGS.get((f, d))
+    if known is not None:
+        return known
     bf = _rows_per_program(f)
     if bf is None:
         return None

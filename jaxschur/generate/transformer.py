@@ -364,11 +364,15 @@ HEAD_ROWS = 64  # the fused decode's head rows are padded to a multiple of this 
                 # for a 15360-code FSQ, has no other divisor a matvec tiling could split it by)
 
 
+def head_rows(vocab: int) -> int:
+    """The fused head's row count: vocab rounded up to a multiple of HEAD_ROWS."""
+    return vocab + -vocab % HEAD_ROWS
+
+
 def _head_t(w):
     """The output head (D, V) as the transposed (V_pad, D) rows `kernels.matvec` reads, zero rows up
-    to a multiple of HEAD_ROWS (their logits are sliced off)."""
-    pad = -w.shape[1] % HEAD_ROWS
-    return jnp.pad(w.T, ((0, pad), (0, 0)))
+    to `head_rows(V)` (their logits are sliced off)."""
+    return jnp.pad(w.T, ((0, head_rows(w.shape[1]) - w.shape[1]), (0, 0)))
 
 
 def decode_fusion(matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla") -> int:
