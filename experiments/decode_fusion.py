@@ -5,7 +5,9 @@ the qkv and head products' tilings (each also with the whole weight slice preloa
 the fused one, the attention_out splits and the sampler's loop shapes, every sweep's fastest together
 (`--tilings-out` writes them as the file $JAXSCHUR_MATVEC_TILINGS names), and the same width at fewer
 layers, which splits the latency into a per-layer part and a fixed part. `--profile` traces fused3 (and
-the best) and keeps experiments.trace_summary's summary, idle time binned by gap length.
+the best) and keeps experiments.trace_summary's summary, idle time binned by gap length. `--lens` times
+fused3 at fewer tokens (what a call costs beyond its tokens: the prefill, transfers); `--tag` names a run
+under other XLA_FLAGS (its preset is "SIZE TAG", the flags kept in the run).
 
 Command:   python -m experiments.decode_fusion --profile                 (one GPU, ~4-5 min)
            python -m experiments.decode_fusion --profile --levels fused3 --sweeps mlp head --max-tilings 3 --layers
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import os
 import tempfile
 import time
 
@@ -36,8 +39,9 @@ LEVELS = {  # each level names every switch (SampleConfig's defaults are "auto",
     "fused3": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
 }
 # MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch, preload])
-MLP_TILINGS = ((8, 512, 512, 4), (8, 512, 512, 4, None, True, True), (4, 1024, 1024, 4, None, True, True),
-               (8, 1024, 1024, 4, None, True, True), (8, 512, 512, 8, None, True, True), (16, 256, 256, 4))
+MLP_TILINGS = ((8, 512, 512, 4), (8, 512, 512, 4, None, True, True), (4, 1024, 1024, 4), (4, 512, 512, 4),
+               (4, 1024, 1024, 4, None, True, True), (4, 512, 512, 2), (8, 1024, 1024, 4, None, True, True),
+               (8, 512, 512, 8, None, True, True), (16, 256, 256, 4))
 # Tiling's fields (bn, bk, reduce, unroll, warps[, stages, preload]) for the qkv product
 QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
                (2, 1024, "chunk", True, 2, None, True))
@@ -46,6 +50,7 @@ SWEEPS = ("mlp", "qkv", "head", "split", "loops")
 HEAD_TILINGS = ((16, 256, "chunk", True, 8, None, True), (8, 512, "chunk", True, 4, None, True),
                 (32, 256, "end", True, 8, None, True))
 SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
+LENS = (1, 25)  # fused3 at fewer tokens: the per-call part (prefill, transfers) apart from the per-token part
 LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
          "fixed_k5": {"early_exit": False, "tokens_per_iter": 5}}  # the sampler's loop (SampleConfig)
 
@@ -120,6 +125,9 @@ def main(argv=None) -> dict:
     p.add_argument("--max-tilings", type=int, default=None, help="only the first N listed tilings of each sweep")
     p.add_argument("--tilings-out", default=None, help="write every sweep's fastest tiling as the JSON file "
                                                        "$JAXSCHUR_MATVEC_TILINGS names (kernels.TILINGS_ENV)")
+    p.add_argument("--lens", type=int, nargs="*", default=list(LENS),
+                   help="also fused3 at these token counts (the per-call part of the latency)")
+    p.add_argument("--tag", default="", help="appended to the results preset (a run under other XLA_FLAGS)")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
 
@@ -141,9 +149,10 @@ def main(argv=None) -> dict:
             print(row, flush=True)
             rows.append(row)
 
-    def _bench(model, params, variant, sample_kw, trace, **extra):
+    def _bench(model, params, variant, sample_kw, trace, n_tokens=None, **extra):
         with tempfile.TemporaryDirectory() as trace_dir:
-            med, compile_s = BG.bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats,
+            med, compile_s = BG.bench_sample(params, model, 1, args.text_len, n_tokens or args.sample_len, 1.0,
+                                             args.repeats,
                                              trace_dir=trace_dir if trace else None, min_rows=1,
                                              **LEVELS[variant.split("/")[0]], **(sample_kw or {}))
             row = {"variant": variant, "layers": model.n_layers, "latency_ms": round(med * 1e3, 2),
@@ -183,19 +192,25 @@ def main(argv=None) -> dict:
         for tiling in _with_default([K.Tiling(*t) for t in listed(table)], K.default_tiling(shape), unroll=True,
                                     preload=True):
             if tiling.fits(shape):
-                with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, shape: tiling}):
+                head = patched(G, "FUSED_HEAD", True) if sweep == "head" else contextlib.nullcontext()
+                with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, shape: tiling}), head:
                     bench(model, params, f"fused3/{sweep}_{_name(tiling)}",
                           **{f"{sweep}_tiling": list(dataclasses.astuple(tiling))})
                 _keep(best, sweep, rows[-1], tiling)
+    fused_head = G.FUSED_HEAD
     if "head" in args.sweeps:  # XLA's norm + gemm for the head, the layers fused
         with patched(G, "FUSED_HEAD", False):
             bench(model, params, "fused3/xla_head", head="xla")
+        if "head" in best and "latency_ms" in rows[-1]:  # the fused head only where it beat XLA's
+            fused_head = best["head"][0] < rows[-1]["latency_ms"]
+            if not fused_head:
+                del best["head"]
     chosen = {shapes[k]: t for k, (_, _, t) in best.items()}
     if len(best) > 1:  # every sweep's fastest together
         table = {**K.MEASURED_TILINGS, **{k: t for k, t in chosen.items() if k[0] != "mlp"}}
         mlp = mlp_patch(best["mlp"][2]) if "mlp" in best else contextlib.nullcontext()
-        with patched(K, "MEASURED_TILINGS", table), mlp:
-            bench(model, params, "fused3/best", trace=args.profile,
+        with patched(K, "MEASURED_TILINGS", table), mlp, patched(G, "FUSED_HEAD", fused_head):
+            bench(model, params, "fused3/best", trace=args.profile, fused_head=fused_head,
                   **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
     if args.tilings_out and best:
         import json
@@ -210,6 +225,8 @@ def main(argv=None) -> dict:
                     bench(model, params, f"fused3/split{split}", split=split)
         with patched(K, "ATTENTION_OUT_PREFETCH", False):
             bench(model, params, "fused3/no_wo_prefetch", wo_prefetch=False)
+    for n in args.lens:
+        bench(model, params, f"fused3/len{n}", n_tokens=n, tokens=n)
     for i, n in enumerate(args.layers):
         small = dataclasses.replace(model, n_layers=n, scan_unroll=1)
         small_params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), small)
@@ -218,8 +235,8 @@ def main(argv=None) -> dict:
         if args.profile and i == 0:
             bench(small, small_params, "fused3/profile", trace=True)
 
-    run = results.run_header(preset=args.size, device=results.device_name())
-    run.update(size=args.size, sample_len=args.sample_len, repeats=args.repeats, rows=rows,
+    run = results.run_header(preset=f"{args.size} {args.tag}".strip(), device=results.device_name())
+    run.update(size=args.size, xla_flags=os.environ.get("XLA_FLAGS", ""), sample_len=args.sample_len, repeats=args.repeats, rows=rows,
                wall_s=round(time.perf_counter() - start, 1))
     if not args.no_record:
         print(f"wrote {results.record_run('decode_fusion.json', run)}")
