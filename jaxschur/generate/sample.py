@@ -122,14 +122,16 @@ _prepared_cache: collections.OrderedDict = collections.OrderedDict()
 
 
 def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
-    """`transformer.prepare_decode(params, ...)` for the sampler's resolved settings, computed once per
-    parameter set and kept (the PREPARED_CACHE most recent; a copy of the weights each) instead of
-    re-slicing and re-transposing every weight in every call (~0.7 ms of a 343M call on an H100).
+    """(`transformer.prepare_decode(params, ...)` for the sampler's resolved settings, the stacked layer
+    weights cast to the compute dtype for the prefill), computed once per parameter set and kept (the
+    PREPARED_CACHE most recent; two copies of the weights each) instead of re-slicing, re-transposing
+    and re-casting every weight in every call (an H100 spent ~0.7 ms of a 343M call transposing and
+    ~0.6 ms casting the float32 layers for the prefill).
     Keyed on the identity of the parameter arrays, which jax never changes in place; a set that is
     freed drops out. Under a trace (params are tracers) nothing is kept."""
     leaves = jax.tree.leaves(params)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return prepare_decode(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
+        return _prepare(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
     for k in [k for k, (refs, _) in _prepared_cache.items() if any(r() is None for r in refs)]:
         del _prepared_cache[k]  # a freed parameter set's layout goes with it
     key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD)
@@ -150,12 +152,24 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "matvec", "mlp", "attention_out"))
 def _prepare_jit(params, *, cfg, matvec, mlp, attention_out):
-    return prepare_decode(params, cfg, matvec, mlp, attention_out)
+    return _prepare(params, cfg, matvec, mlp, attention_out)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows"))
-def _sample_jit(key, params, decode_params, text_states, text_mask, context, context_valid, cfg_scale, *, cfg, sc,
-                guided, pad_rows=0):
+def _prepare(params, cfg, matvec, mlp, attention_out):
+    layers = transformer._cast(transformer._stacked(params["layers"]), transformer.compute_dtype(cfg))
+    return prepare_decode(params, cfg, matvec, mlp, attention_out), layers
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows", "seeded"))
+def _sample_jit(key, params, prep, text_states, text_mask, context, context_lengths, cfg_scale, *, cfg, sc,
+                guided, pad_rows=0, seeded=False):
+    # everything a call needs is made here, in one program: an eager op before it costs a dispatch each
+    key = jax.random.key(key) if seeded else key
+    decode_params, prefill_layers = prep
+    text_states = jnp.asarray(text_states)
+    text_mask = jnp.asarray(text_mask).astype(jnp.bool_)
+    context = jnp.asarray(context).astype(jnp.int32)
+    context_valid = jnp.arange(context.shape[1])[None, :] < jnp.asarray(context_lengths)[:, None]  # (B, C)
     b_out = text_states.shape[0]
     if pad_rows:  # copies of row 0, done from the start (they never hold the loop), sliced off at the end
         rep = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad_rows, axis=0)], axis=0)  # noqa: E731
@@ -171,7 +185,8 @@ def _sample_jit(key, params, decode_params, text_states, text_mask, context, con
     attention = kernels.resolve(sc.attention)
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
-    logits, cache = prefill(params, cfg, text_states, text_mask, context, context_valid, cache_len)
+    logits, cache = prefill(dict(params, layers=prefill_layers), cfg, text_states, text_mask, context, context_valid,
+                            cache_len)
     params = decode_params  # `prepared`: split, cast (and transposed) once, outside the loop and this call
 
     def guide(lg):
@@ -239,16 +254,14 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     from (right-padded), context_lengths (B,) (default C). guided: run the unconditional half
     (default: only when sc.cfg_scale != 1). Returns (tokens (B, sc.max_len) int32, lengths (B,) int32).
     """
-    text_states = jnp.asarray(text_states)
+    # inputs go to the jitted program as they are (numpy or device arrays): no eager op per call
+    text_states, text_mask = _array(text_states), _array(text_mask)
     b = text_states.shape[0]
-    text_mask = jnp.asarray(text_mask, jnp.bool_)
     assert text_mask.shape == text_states.shape[:2], (text_mask.shape, text_states.shape)
-    if context is None:
-        context = jnp.zeros((b, 0), jnp.int32)
-    context = jnp.asarray(context, jnp.int32)
+    context = np.zeros((b, 0), np.int32) if context is None else _array(context)
+    assert context.ndim == 2 and context.shape[0] == b, (context.shape, b)
     c = context.shape[1]
-    lengths = jnp.full((b,), c, jnp.int32) if context_lengths is None else jnp.asarray(context_lengths, jnp.int32)
-    context_valid = jnp.arange(c)[None, :] < lengths[:, None]  # (B, C)
+    lengths = np.full((b,), c, np.int32) if context_lengths is None else _array(context_lengths)
     guided = sc.cfg_scale != 1.0 if guided is None else bool(guided)
     matvec = decode_matvec(sc, b * 2 if guided else max(b, sc.min_rows))
     min_rows = sc.min_rows or (1 if matvec == "pallas" or jax.default_backend() != "gpu" else 2)
@@ -259,8 +272,15 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
                                  attention=kernels.resolve(sc.attention), matvec=matvec, mlp=mlp,
                                  attention_out=attention_out)
-    return _sample_jit(_as_key(key), params, prepared(params, cfg, static), text_states, text_mask, context, context_valid,
-                       jnp.asarray(sc.cfg_scale, jnp.float32), cfg=cfg, sc=static, guided=guided, pad_rows=pad_rows)
+    seeded = isinstance(key, (int, np.integer)) and 0 <= key < 2 ** 31  # the key made inside (jax.random.key's own)
+    return _sample_jit(np.int32(key) if seeded else _as_key(key), params, prepared(params, cfg, static), text_states,
+                       text_mask, context, lengths, np.float32(sc.cfg_scale), cfg=cfg, sc=static, guided=guided,
+                       pad_rows=pad_rows, seeded=seeded)
+
+
+def _array(x):
+    """x as it is where it is an array (numpy or jax), else as numpy (a list)."""
+    return x if isinstance(x, (np.ndarray, jax.Array)) else np.asarray(x)
 
 
 def generate_tokens(params, cfg: GeneratorConfig, text_states, text_mask, *, key,
