@@ -43,8 +43,10 @@ def _k(v: float) -> str:
     return f"{v:.3g}"
 
 
-def _target(ok: bool, text: str) -> str:
-    return f"{text}: {'met' if ok else 'not met'}"
+def _target(ok: bool, text: str, run: dict | None = None) -> str:
+    """run: a row whose target is set on one H100; another device's row says so."""
+    where = "" if run is None or "H100" in run.get("device", "") else " on this device (the target is an H100's)"
+    return f"{text}: {'met' if ok else 'not met'}{where}"
 
 
 def _table(head: list[str], rows: list[list[str]]) -> list[str]:
@@ -78,9 +80,9 @@ def benchmarks() -> list[str]:
         mfu = "-" if r.get("mfu") is None else f"{100 * r['mfu']:.1f}% MFU"
         t = []
         if r["size"] == "343M" and r.get("mfu") is not None:
-            t.append(_target(r["mfu"] >= 0.4, "40% MFU"))
+            t.append(_target(r["mfu"] >= 0.4, "40% MFU", r))
         if r["size"] == "343M":
-            t.append(_target(r["latency_75_tokens_ms"] < 50, "< 50 ms"))
+            t.append(_target(r["latency_75_tokens_ms"] < 50, "< 50 ms", r))
         rows.append([f"generator {r['size']} ({r['params'] / 1e6:.0f}M params), train batch {r['batch']}; sample 75 tokens", _dev(r),
                      f"{mfu}, {_k(r['train_tokens_per_s'])} tokens/s; {r['latency_75_tokens_ms']:.1f} ms at batch 1, "
                      f"{_k(r['sample_tokens_per_s_b256'])} tokens/s at batch 256", "-", "; ".join(t) or "-", "bench_generator.json"])  # fmt: skip
