@@ -13,11 +13,11 @@ Command:   python -m experiments.decode_fusion --profile                 (one GP
            python -m experiments.decode_fusion --profile --levels fused3 --sweeps mlp head --max-tilings 3 --layers
                                                                           (a short slot, ~2 min)
            python -m experiments.decode_fusion --size mu --layers 1 --sample-len 3 --repeats 1 --no-record  (CPU smoke)
-Expected:  one H100 (2026-12-13, tree 5601e5d): XLA 92.8 ms, 3 kernels 54.4 ms for 75 tokens; traced, the
-           device is busy 49.7 ms, half of it in the MLP kernel (14.7 us a layer, 1.2 TB/s); 8 hidden
-           units a program 52.3 ms (now the default, kernels.MEASURED_MLP_TILINGS), 32 67 ms, 64 105 ms;
-           the qkv tilings, attention_out splits and loop shapes within +-1 ms (the same program
-           compiled twice timed 54.4 and 55.9 ms). Not yet run: the preloaded tilings and the fused head.
+Expected:  one H100 (2026-12-13, tree 8a37d62): XLA 91.9 ms, 3 kernels 53.1 ms for 75 tokens (the traced
+           device is busy ~50 ms, half of it in the MLP kernel, ~14.7 us a layer); every tiling,
+           preload, fused head and split within 51.3-54.5 ms (noise), 4 hidden units a program 62-74;
+           fused3 at 1 / 25 tokens 7.0 / 21.5 ms: ~0.61 ms a token, ~6.4 ms a call. The one-program
+           call (tree dfc1416) on an H200: 1 token 6.27 -> 4.08 ms, 75 tokens 49.06 -> 46.55 ms.
 Writes:    results/decode_fusion.json (preset = size): rows [{variant, layers, latency_ms, ...}].
 """
 
