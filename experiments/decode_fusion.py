@@ -174,7 +174,10 @@ def main(argv=None) -> dict:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
     best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
+    # the swept tiling replaces the default itself, so a $JAXSCHUR_MATVEC_TILINGS file does not shadow it
     mlp_patch = lambda tiling: patched(K, "default_mlp_tiling", lambda f, d: tiling)  # noqa: E731
+    default = K.default_tiling
+    tiling_patch = lambda table: patched(K, "default_tiling", lambda shape: table.get(tuple(shape)) or default(shape))  # noqa: E731
     if "mlp" in args.sweeps:
         for tiling in _with_default([K.MlpTiling(*t) for t in listed(MLP_TILINGS)],
                                     K.default_mlp_tiling(model.ffn_dim, model.d_model), prefetch=True, preload=True):
@@ -193,7 +196,7 @@ def main(argv=None) -> dict:
                                     preload=True):
             if tiling.fits(shape):
                 head = patched(G, "FUSED_HEAD", True) if sweep == "head" else contextlib.nullcontext()
-                with patched(K, "MEASURED_TILINGS", {**K.MEASURED_TILINGS, shape: tiling}), head:
+                with tiling_patch({shape: tiling}), head:
                     bench(model, params, f"fused3/{sweep}_{_name(tiling)}",
                           **{f"{sweep}_tiling": list(dataclasses.astuple(tiling))})
                 _keep(best, sweep, rows[-1], tiling)
@@ -207,9 +210,8 @@ def main(argv=None) -> dict:
                 del best["head"]
     chosen = {shapes[k]: t for k, (_, _, t) in best.items()}
     if len(best) > 1:  # every sweep's fastest together
-        table = {**K.MEASURED_TILINGS, **{k: t for k, t in chosen.items() if k[0] != "mlp"}}
         mlp = mlp_patch(best["mlp"][2]) if "mlp" in best else contextlib.nullcontext()
-        with patched(K, "MEASURED_TILINGS", table), mlp, patched(G, "FUSED_HEAD", fused_head):
+        with tiling_patch({k: t for k, t in chosen.items() if k[0] != "mlp"}), mlp, patched(G, "FUSED_HEAD", fused_head):
             bench(model, params, "fused3/best", trace=args.profile, fused_head=fused_head,
                   **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
     if args.tilings_out and best:

@@ -1,6 +1,9 @@
 """experiments/decode_fusion.py's CPU smoke run: every fusion level samples (Pallas' interpreter), at the
 model's depth and at fewer layers, and the MLP tilings that do not fit the model's shapes are skipped."""
 
+import json
+import os
+
 import experiments.bench_generator as BG
 from experiments import decode_fusion as DF
 from jaxschur.generate import kernels as K
@@ -9,7 +12,7 @@ from jaxschur.generate import kernels as K
 def test_decode_fusion_smoke(tmp_path, monkeypatch):
     table = tmp_path / "tilings.json"
     run = DF.main(["--size", "mu", "--codebook", "200", "--layers", "1", "--sample-len", "3", "--repeats", "1",
-                   "--no-record", "--profile", "--tilings-out", str(table)])
+                   "--no-record", "--profile", "--tilings-out", str(table), "--lens", "1"])
     rows = run["rows"]
     full = [r for r in rows if r["layers"] == 2]
     assert [r["variant"] for r in full[:4]] == list(DF.LEVELS)
@@ -20,7 +23,13 @@ def test_decode_fusion_smoke(tmp_path, monkeypatch):
     assert {r["variant"] for r in full if "loop" in r} == {f"fused3/{k}" for k in DF.LOOPS}
     (best,) = [r for r in full if r["variant"] == "fused3/best"]  # the fastest MLP and qkv tilings together
     assert best["mlp_tiling"] in [r["mlp_tiling"] for r in tilings] and "profile" in best
-    assert best["qkv_tiling"] in [r.get("qkv_tiling") for r in full] and best["head_tiling"] in [r.get("head_tiling") for r in full]
+    assert best["qkv_tiling"] in [r.get("qkv_tiling") for r in full]
+    # the fused head is kept only where its fastest tiling beat XLA's head (the sweep times the fused one)
+    heads = [r for r in full if "head_tiling" in r and r["variant"] != "fused3/best"]
+    (xla_head,) = [r for r in full if r["variant"] == "fused3/xla_head"]
+    assert heads and best["fused_head"] == (min(r["latency_ms"] for r in heads) < xla_head["latency_ms"])
+    assert ("head_tiling" in best) == best["fused_head"]
+    assert [(r["variant"], r["tokens"]) for r in full if "tokens" in r] == [("fused3/len1", 1)]
     assert all(64 % r["split"] == 0 for r in full if "split" in r) and any("split" in r for r in full)
     assert not any("error" in r for r in rows) and all(r["latency_ms"] > 0 for r in rows)
     profiled = [r for r in rows if r["variant"] == "fused3/profile"]
@@ -32,3 +41,9 @@ def test_decode_fusion_smoke(tmp_path, monkeypatch):
     assert list(K.default_mlp_tiling(model.ffn_dim, model.d_model).__dict__.values()) == best["mlp_tiling"]
     qkv = (3 * model.n_heads * model.head_dim, model.d_model)
     assert list(K.default_tiling(qkv).__dict__.values()) == best["qkv_tiling"]
+    # a rewritten file is read again (the parsed table is cached per modification time)
+    other = K.MlpTiling(2, 32, 32, 2)
+    table.write_text(json.dumps(K.tilings_json({("mlp", model.ffn_dim, model.d_model): other})))
+    st = os.stat(table)
+    os.utime(table, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    assert K.default_mlp_tiling(model.ffn_dim, model.d_model) == other

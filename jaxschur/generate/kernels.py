@@ -373,8 +373,9 @@ TILINGS_ENV = "JAXSCHUR_MATVEC_TILINGS"
 
 
 @functools.lru_cache(maxsize=None)
-def _tuned(path: str) -> dict:
-    """{(N, D): Tiling, ("mlp", F, D): MlpTiling} of a TILINGS_ENV file."""
+def _tuned(path: str, mtime_ns: int = 0) -> dict:
+    """{(N, D): Tiling, ("mlp", F, D): MlpTiling} of a TILINGS_ENV file (cached per modification time:
+    a rewritten file is read again)."""
     import json
 
     out = {}
@@ -396,7 +397,7 @@ def _env_tiling(key):
     import os
 
     path = os.environ.get(TILINGS_ENV)
-    return _tuned(path).get(key) if path else None
+    return _tuned(path, os.stat(path).st_mtime_ns).get(key) if path else None
 
 
 # The 343M preset's four products, the fastest tilings `experiments.matvec_probe` measured on one
