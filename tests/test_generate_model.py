@@ -513,3 +513,15 @@ def test_fused_head_matches_xla_head(monkeypatch):
     got = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_decode_step_refuses_params_prepared_for_another_fusion_level():
+    # weights laid out for 4 kernels a layer cannot run a 3-kernel step (or XLA's): a clear error, not a KeyError
+    params = _params()
+    states, mask = _text()
+    _, cache = _prefill(params, MU, states, mask, jnp.zeros((3, 0), jnp.int32), jnp.zeros((3, 0), bool), 8)
+    prep = G.prepare_decode(params, MU, "pallas", "pallas", "xla")
+    tokens = jnp.zeros((3,), jnp.int32)
+    for levels in (("pallas", "pallas", "pallas"), ("xla", "xla", "xla")):
+        with pytest.raises(ValueError, match="prepared for 4 kernels"):
+            G.decode_step(prep, MU, cache, tokens, "xla", *levels)

@@ -355,7 +355,8 @@ def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", ml
 
 
 # with the fused layers, also the final norm + head as one `kernels.matvec` ("head_t") in place of XLA's
-# norm + gemm (19.2 us a token for the 343M's on an H100). Off: not yet timed on a GPU
+# norm + gemm (19.2 us a token for the 343M's on an H100). Off: on an H100 (tree 8a37d62) its tilings
+# ran 51.6-52.3 ms against 52.5 ms for XLA's head, within the noise between compiles
 # (`python -m experiments.decode_fusion --sweeps head` compares both)
 FUSED_HEAD = False
 
@@ -386,8 +387,23 @@ def decode_fusion(matvec: str = "xla", mlp: str = "xla", attention_out: str = "x
     return 3 if kernels.resolve(attention_out, "attention_out") == "pallas" else 4
 
 
+def _layout_fusion(lp: Params) -> int:
+    """The fusion level a layer's weights were prepared for (`prepare_decode`): 0 for the originals."""
+    if "wqkv_t" not in lp:
+        return 0
+    return 5 if "w_out_t" in lp else 3 if "wo" in lp else 4
+
+
+def _check_layout(lp: Params, fusion: int) -> None:
+    have = _layout_fusion(lp)
+    if have and have != fusion:
+        raise ValueError(f"decode params were prepared for {have} kernels a layer, but this step runs {fusion}: "
+                         "call prepare_decode with the same matvec / mlp / attention_out as decode_step")
+
+
 def _transposed(lp: Params, fusion: int = 5) -> Params:
     if "wqkv_t" in lp:
+        _check_layout(lp, fusion)
         return lp
     d = lp["wqkv"].shape[0]
     rest = {k: v for k, v in lp.items() if k not in ("wqkv", "wo", "w_in", "w_out")}
@@ -489,6 +505,7 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
     h = nn.embedding(params["embed"], tokens).astype(dt)[:, None, :]  # (B, 1, D)
     valid = jax.lax.dynamic_update_slice(cache["valid"], jnp.ones((b, 1), jnp.bool_), (zero, idx))  # (B, S_cache)
     cos, sin = nn.rope_tables(pos[:, None], cfg.head_dim, base=cfg.rope_base)  # (B, 1, K/2)
+    _check_layout(params["layers"][0], fusion)
     ks, vs = [], []
     for lp, ck, cv in zip(params["layers"], cache["k"], cache["v"], strict=True):
         lp = _cast(lp, dt)
