@@ -323,6 +323,8 @@ def test_pallas_attention_with_output_projection(monkeypatch):
         np.testing.assert_allclose(got_v, ref_v, atol=1e-6)
     np.testing.assert_allclose(K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc)[0],
                                want, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="split 3"):  # a split asked for that does not divide D: an error, not XLA's path
+        K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc, split=3)
     # the qkv kernel's side outputs: the attention's accumulator (x) and the MLP's (zeros)
     x = jnp.asarray(rng.normal(size=(b, 48)), jnp.float32)
     w_t = jnp.asarray(rng.normal(size=(96, 48)), jnp.float32)

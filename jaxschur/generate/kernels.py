@@ -138,8 +138,11 @@ def decode_attention(impl: str, qkv, ck, cv, valid, idx, rope=None, *, wo=None, 
         assert cos.shape == sin.shape == (b, k // 2), (cos.shape, qkv.shape)
     if wo is not None:
         assert wo.shape[0] == h * k and acc is not None and acc.shape == (b, wo.shape[1]), (wo.shape, qkv.shape)
+        fits = lambda c: c is not None and wo.shape[1] % c == 0 and _is_pow2(wo.shape[1] // c)  # noqa: E731
+        if split is not None and impl == "pallas" and not fits(split):  # asked for: not dropped silently
+            raise ValueError(f"split {split} must divide D={wo.shape[1]} into power-of-two column blocks")
         split = split or attention_out_split(h, wo.shape[1])
-        if impl == "pallas" and split is not None and wo.shape[1] % split == 0 and _is_pow2(wo.shape[1] // split):
+        if impl == "pallas" and fits(split):
             bias = jnp.where(valid, 0.0, MASKED).astype(jnp.float32)
             return _pallas(qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope, wo, acc.astype(jnp.float32),
                            interpret=jax.default_backend() != "gpu", split=split)
