@@ -2,7 +2,8 @@
 process side by side: XLA's products, 5 (fused matvecs + attention), 4 (one MLP kernel), 3 (also the
 output projection inside the attention kernel); then, at 3 kernels, sweeps of the MLP kernel's tilings,
 the qkv and head products' tilings (each also with the whole weight slice preloaded), XLA's head beside
-the fused one, the attention_out splits and the sampler's loop shapes, every sweep's fastest together
+the fused one, the attention_out splits and the sampler's loop shapes (and the prefill's layers as a
+loop where the model unrolls them), every sweep's fastest together
 (`--tilings-out` writes them as the file $JAXSCHUR_MATVEC_TILINGS names), and the same width at fewer
 layers, which splits the latency into a per-layer part and a fixed part. `--profile` traces fused3 (and
 the best) and keeps experiments.trace_summary's summary, idle time binned by gap length. `--lens` times
@@ -173,6 +174,8 @@ def main(argv=None) -> dict:
     if "loops" in args.sweeps:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
+        if model.scan_unroll != 1:  # the prefill's layers as a loop (one small graph) instead of straight-line code
+            bench(dataclasses.replace(model, scan_unroll=1), params, "fused3/prefill_scan", prefill_unroll=1)
     best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
     # the swept tiling replaces the default itself, so a $JAXSCHUR_MATVEC_TILINGS file does not shadow it
     mlp_patch = lambda tiling: patched(K, "default_mlp_tiling", lambda f, d: tiling)  # noqa: E731

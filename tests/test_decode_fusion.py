@@ -1,6 +1,7 @@
 """experiments/decode_fusion.py's CPU smoke run: every fusion level samples (Pallas' interpreter), at the
 model's depth and at fewer layers, and the MLP tilings that do not fit the model's shapes are skipped."""
 
+import dataclasses
 import json
 import os
 
@@ -11,6 +12,8 @@ from jaxschur.generate import kernels as K
 
 def test_decode_fusion_smoke(tmp_path, monkeypatch):
     table = tmp_path / "tilings.json"
+    config = BG.model_config  # the layers unrolled, as the 343M preset has them: the prefill-as-a-loop row runs too
+    monkeypatch.setattr(BG, "model_config", lambda *a, **k: dataclasses.replace(config(*a, **k), scan_unroll=2))
     run = DF.main(["--size", "mu", "--codebook", "200", "--layers", "1", "--sample-len", "3", "--repeats", "1",
                    "--no-record", "--profile", "--tilings-out", str(table), "--lens", "1"])
     rows = run["rows"]
@@ -21,6 +24,7 @@ def test_decode_fusion_smoke(tmp_path, monkeypatch):
     tilings = [r for r in full if "mlp_tiling" in r]
     assert tilings and all(r["mlp_tiling"][1] <= 64 and r["mlp_tiling"][2] <= 64 for r in tilings)  # D = 64 only
     assert {r["variant"] for r in full if "loop" in r} == {f"fused3/{k}" for k in DF.LOOPS}
+    assert [r["variant"] for r in full if "prefill_unroll" in r] == ["fused3/prefill_scan"]
     (best,) = [r for r in full if r["variant"] == "fused3/best"]  # the fastest MLP and qkv tilings together
     assert best["mlp_tiling"] in [r["mlp_tiling"] for r in tilings] and "profile" in best
     assert best["qkv_tiling"] in [r.get("qkv_tiling") for r in full]
