@@ -166,10 +166,9 @@ def _sample_jit(key, params, prep, text_states, text_mask, context, context_leng
     # everything a call needs is made here, in one program: an eager op before it costs a dispatch each
     key = jax.random.key(key) if seeded else key
     decode_params, prefill_layers = prep
-    text_states = jnp.asarray(text_states)
-    text_mask = jnp.asarray(text_mask).astype(jnp.bool_)
-    context = jnp.asarray(context).astype(jnp.int32)
-    context_valid = jnp.arange(context.shape[1])[None, :] < jnp.asarray(context_lengths)[:, None]  # (B, C)
+    text_mask = text_mask.astype(jnp.bool_)
+    context = context.astype(jnp.int32)
+    context_valid = jnp.arange(context.shape[1])[None, :] < context_lengths[:, None]  # (B, C)
     b_out = text_states.shape[0]
     if pad_rows:  # copies of row 0, done from the start (they never hold the loop), sliced off at the end
         rep = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad_rows, axis=0)], axis=0)  # noqa: E731

@@ -402,8 +402,7 @@ def _check_layout(lp: Params, fusion: int) -> None:
 
 
 def _transposed(lp: Params, fusion: int = 5) -> Params:
-    if "wqkv_t" in lp:
-        _check_layout(lp, fusion)
+    if "wqkv_t" in lp:  # prepared already (decode_step checked it was for this fusion level)
         return lp
     d = lp["wqkv"].shape[0]
     rest = {k: v for k, v in lp.items() if k not in ("wqkv", "wo", "w_in", "w_out")}
