@@ -128,7 +128,8 @@ def unrolled(env):
         def body(s, k):
             a = 0.3 * jax.random.normal(k, (B, env.action_size))
             s = wenv.step(s, a)
-            info = {n: s.info[n] for n in ("clip", "phase", "since_reset", "terminated", "time_out", "truncation")}
+            info = {n: s.info[n] for n in ("clip", "phase", "since_reset", "terminated", "time_out", "truncation",
+                                           "episode_metrics", "episode_totals")}  # fmt: skip
             return s, {"obs": s.obs, "reward": s.reward, "done": s.done, **info,
                        "qpos": s.pipeline_state.qpos, "metrics": s.metrics}  # fmt: skip
 
@@ -193,6 +194,32 @@ def test_clip_end_is_truncation_failure_is_termination(env, unrolled):
     assert at_end.any() and (trunc[at_end]).all(), "a clip's end is a time-out"
     assert (~trunc[~at_end]).all(), "ending early is a failure"
     assert (~at_end[clip == 2]).all() and (clip == 2).any(), "the flying reference ends by termination"
+
+
+def test_episode_totals_add_up_finished_episodes(unrolled):
+    """The on-device totals the trainer reads between epochs equal Brax's logger's per-episode
+    bookkeeping: the sums of the finished episodes' metrics (per-step ones over their length)."""
+    from jaxschur.tracker.train import episode_means
+
+    _, out = unrolled
+    done = out["done"] > 0
+    em, totals = out["episode_metrics"], out["episode_totals"]
+    np.testing.assert_array_equal(totals["episodes"][-1], done.sum(0))
+    for k in ("sum_reward", "length", "reward/keypoint", "reward_per_step"):
+        per_episode = em[k] / em["length"] if k.endswith("_per_step") else em[k]
+        np.testing.assert_allclose(totals[k][-1], (per_episode * done).sum(0), rtol=1e-5, atol=1e-5)
+    lengths = em["length"][done]
+    assert lengths.min() >= 1 and np.isclose(lengths.sum(), totals["length"][-1].sum())
+    t = STEPS // 2  # the means over the episodes finished between two readings
+    before = {k: float(v[t].sum()) for k, v in totals.items()}
+    after = {k: float(v[-1].sum()) for k, v in totals.items()}
+    means = episode_means(before, after)
+    late = done[t + 1 :]
+    assert means["episode/count"] == late.sum() > 0
+    np.testing.assert_allclose(means["episode/length"], em["length"][t + 1 :][late].mean(), rtol=1e-5)
+    np.testing.assert_allclose(means["episode/reward_per_step"],
+                               (em["sum_reward"] / em["length"])[t + 1 :][late].mean(), rtol=1e-4)  # fmt: skip
+    assert episode_means(after, after) == {}
 
 
 def test_reward_terms_have_methods_and_scales():

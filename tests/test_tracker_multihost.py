@@ -167,7 +167,7 @@ def test_device_count_spans_processes(monkeypatch, tmp_path):
 
 def test_decisions_follow_process_0(monkeypatch):
     """`_from_main` is the value itself on one process and process 0's broadcast on several; the
-    epoch hook calls its function at each epoch's start only (not on the epoch's 3-tuple result)."""
+    epoch hooks call `start` at each epoch's start and `end` on the epoch's 3-tuple result."""
     import jax
     from brax.training.agents.ppo import train as ppo
     from jax.experimental import multihost_utils
@@ -181,12 +181,12 @@ def test_decisions_follow_process_0(monkeypatch):
     assert T._from_main(True) is False and T._from_main(5) == 0  # process 0 said 0
     assert [np.asarray(s).dtype for s in sent] == [np.int32, np.int32]
 
-    starts = []
+    starts, ends = [], []
     real = ppo._strip_weak_type
-    with T._before_epoch(starts.append):
+    with T._epoch_hooks(start=starts.append, end=lambda ts, env_state: ends.append((ts, env_state))):
         ppo._strip_weak_type((np.float32(1), np.float32(2)))
         ppo._strip_weak_type((np.float32(3), np.float32(4), {}))
-    assert starts == [1.0] and ppo._strip_weak_type is real
+    assert starts == [1.0] and ends == [(3.0, 4.0)] and ppo._strip_weak_type is real
 
 
 if __name__ == "__main__":

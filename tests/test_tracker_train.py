@@ -184,3 +184,37 @@ def test_device_put_replicated_replacement_matches_jax():
         shard = leaf.addressable_shards[0].data
         assert shard.shape[0] == 1
         np.testing.assert_array_equal(np.asarray(shard)[0], ref)
+
+
+def test_episode_curve_without_host_callback(clips, tmp_path, monkeypatch):
+    """With Brax's logger off (the h100 preset), each epoch's end reads the env state's on-device
+    episode totals (ppo.train stubbed; its epoch ends in `_strip_weak_type` of a 3-tuple) and the
+    history gets that epoch's episode means at the epoch's step."""
+    import collections
+
+    from brax.training.agents.ppo import train as ppo
+
+    calls, env_state = [], collections.namedtuple("EnvState", "info")
+
+    def fake_train(**kw):
+        calls.append(kw)
+        kw["policy_params_fn"](0, None, kw["restore_params"])
+        per_epoch = kw["num_timesteps"] // (kw["num_evals"] - 1)
+        for e in range(1, kw["num_evals"]):  # epoch e: e more episodes, each 10 steps long, reward 2e
+            done = np.full(2, 0.5 * e * (e + 1))
+            totals = {"episodes": done, "length": 10 * done, "sum_reward": np.full(2, 10.0 * e * (e + 1) * (2 * e + 1) / 6)}
+            ppo._strip_weak_type((np.float32(e), env_state({"episode_totals": totals}), {}))
+            kw["policy_params_fn"](e * per_epoch, None, kw["restore_params"])
+        return None, kw["restore_params"], {}
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    cfg = _cfg(total_steps=1024, chunk_steps=1024, epochs_per_chunk=4)
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, log_episode_metrics=False))
+    out = T.train(cfg, clips, str(tmp_path / "run"), chunks=1)
+    assert calls[0]["log_training_metrics"] is False
+    curve = [h for h in out["history"] if "episode/sum_reward" in h]
+    assert [h["step"] for h in curve] == [256, 512, 768, 1024]
+    assert [h["episode/count"] for h in curve] == [2, 4, 6, 8]  # e episodes in each of 2 envs
+    np.testing.assert_allclose([h["episode/length"] for h in curve], 10.0)
+    np.testing.assert_allclose([h["episode/sum_reward"] for h in curve], [10, 20, 30, 40])  # 10 steps x 2e / 2
+    assert T.plot_curve(out["history"], tmp_path / "c.png") is not None

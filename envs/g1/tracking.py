@@ -386,7 +386,12 @@ class TrackingEnv(G1Env):
 
 class TrackingEpisodeWrapper(Wrapper):
     """Brax's EpisodeWrapper (step count, episode metrics), plus the clip's end as truncation:
-    `truncation` is 1 when the episode ends by the step limit or the clip's end, not by a failure."""
+    `truncation` is 1 when the episode ends by the step limit or the clip's end, not by a failure.
+
+    `info["episode_totals"]` adds up, per env, the metrics of the episodes it has finished since the
+    last reset (brax's EpisodeMetricsLogger's means, `_per_step` metrics divided by the length, and
+    "episodes", their count): the trainer reads them between epochs, so the training curve needs no
+    host callback in the training program (`tracker.train.episode_means`)."""
 
     def __init__(self, env, episode_length: int, action_repeat: int = 1):
         super().__init__(env)
@@ -401,6 +406,7 @@ class TrackingEpisodeWrapper(Wrapper):
         state.info["truncation"] = zeros
         state.info["episode_done"] = zeros
         state.info["episode_metrics"] = {"sum_reward": zeros, "length": zeros, **{k: zeros for k in state.metrics}}
+        state.info["episode_totals"] = {"episodes": zeros, **{k: zeros for k in state.info["episode_metrics"]}}
         return state
 
     def step(self, state: State, action) -> State:
@@ -419,6 +425,11 @@ class TrackingEpisodeWrapper(Wrapper):
             em[k] = em[k] * (1 - prev_done) + v
         state.info["episode_metrics"] = em
         state.info["episode_done"] = done
+        totals = dict(state.info["episode_totals"])
+        totals["episodes"] = totals["episodes"] + done
+        for k, v in em.items():
+            totals[k] = totals[k] + done * (v / em["length"] if k.endswith("_per_step") else v)
+        state.info["episode_totals"] = totals
         return state.replace(done=done)
 
 

@@ -75,8 +75,10 @@ class PPOConfig:
     reward_scaling: float = 1.0
     max_devices: int | None = None  # None: all local devices (pmap)
     # Brax's training-episode metrics (episode/sum_reward, episode/reward/<term>, ...) come through a
-    # host callback, and XLA programs with host callbacks are never written to JAX's persistent
-    # compilation cache: with them on, every chunk compiles its training program afresh.
+    # host callback (every unroll's per-env metrics copied to the host), and XLA programs with host
+    # callbacks are never written to JAX's persistent compilation cache: with them on, every chunk
+    # compiles its training program afresh. Off, the same metrics come once per epoch from the
+    # episode wrapper's on-device totals (TrackingEpisodeWrapper), with no callback.
     log_episode_metrics: bool = True
     num_eval_envs: int = 0  # > 0: Brax's deterministic evaluation after each epoch (eval/episode_reward ...)
 
@@ -117,13 +119,14 @@ PRESETS: dict[str, TrackerConfig] = {
         network=NetworkConfig(policy_hidden=(32, 32), value_hidden=(32, 32), normalize_observations=False),
         total_steps=8192, chunk_steps=8192, epochs_per_chunk=4, chunk_seconds=1e9,
     ),  # fmt: skip
-    # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Training-episode
-    # metrics on, Brax's separate evaluation off: on the first H100 run its 512 envs x 1000 sequential
-    # steps (and their compile) took 130 s of a 6-minute chunk, more than a training epoch. The
-    # metrics' host callback keeps the program out of the persistent compilation cache, which only
-    # later chunks on the same machine could use. 16 epochs per chunk: a checkpoint every ~2M steps.
+    # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Brax's separate
+    # evaluation off: on the first H100 run its 512 envs x 1000 sequential steps (and their compile)
+    # took 130 s of a 6-minute chunk, more than a training epoch. Training-episode metrics from the
+    # on-device totals (log_episode_metrics off): no host callback, so a later chunk on the same
+    # machine loads the training program from the persistent compilation cache instead of spending
+    # 1-3 minutes compiling it. 16 epochs per chunk: a checkpoint every ~2M steps.
     # The training pool is an HLO constant: 1024 clips of ~10 s are ~180 MB.
-    "h100": TrackerConfig(ppo=PPOConfig(log_episode_metrics=True, num_eval_envs=0), max_clips=1024, epochs_per_chunk=16),
+    "h100": TrackerConfig(ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=0), max_clips=1024, epochs_per_chunk=16),
 }
 
 
@@ -315,29 +318,60 @@ def _from_main(value):
 
 
 @contextlib.contextmanager
-def _before_epoch(fn):
-    """Call fn(training_state) on every process at the start of each of ppo.train's training epochs.
+def _epoch_hooks(start=None, end=None):
+    """Call start(training_state) on every process at the start of each of ppo.train's training
+    epochs, and end(training_state, env_state) at each one's end (before ppo's progress_fn and
+    policy_params_fn see it).
 
-    brax 0.14.2 gives no such callback (`policy_params_fn` runs on process 0 only); its epoch begins
-    with `_strip_weak_type((training_state, env_state))` on every process, so that call is wrapped
-    (its other call, on the epoch's result, is a 3-tuple)."""
+    brax 0.14.2 gives no such callbacks (`policy_params_fn` runs on process 0 only, without the env
+    state); its epoch begins with `_strip_weak_type((training_state, env_state))` on every process and
+    ends with `_strip_weak_type((training_state, env_state, metrics))`, so that function is wrapped."""
     from brax.training.agents.ppo import train as ppo
 
     real = getattr(ppo, "_strip_weak_type", None)
     if real is None:
-        raise RuntimeError("brax's ppo.train has no _strip_weak_type: multi-process tracker training needs "
-                           "another per-epoch hook for this brax version")  # fmt: skip
+        raise RuntimeError("brax's ppo.train has no _strip_weak_type: the tracker's per-epoch hooks need "
+                           "another place for this brax version")  # fmt: skip
 
     def strip(tree):
-        if isinstance(tree, tuple) and len(tree) == 2:
-            fn(tree[0])
-        return real(tree)
+        out = real(tree)
+        if isinstance(out, tuple) and len(out) == 2 and start is not None:
+            start(out[0])
+        if isinstance(out, tuple) and len(out) == 3 and end is not None:
+            end(out[0], out[1])
+        return out
 
     ppo._strip_weak_type = strip
     try:
         yield
     finally:
         ppo._strip_weak_type = real
+
+
+def _local_sum(x) -> float:
+    """The sum of a (pmapped) array over the shards this process holds."""
+    shards = getattr(x, "addressable_shards", None)
+    if shards is None:
+        return float(np.sum(np.asarray(x, np.float64)))
+    return float(sum(np.sum(np.asarray(s.data, np.float64)) for s in shards))
+
+
+def episode_totals(env_state) -> dict[str, float] | None:
+    """The env state's `episode_totals` (TrackingEpisodeWrapper) summed over this process's envs."""
+    totals = getattr(env_state, "info", {}).get("episode_totals")
+    return None if totals is None else {k: _local_sum(v) for k, v in totals.items()}
+
+
+def episode_means(before: dict | None, after: dict) -> dict[str, float]:
+    """Brax's "episode/<metric>" means over the episodes finished between two `episode_totals`
+    readings ({} when none finished); "episode/count" is how many."""
+    before = before or {k: 0.0 for k in after}
+    n = after["episodes"] - before["episodes"]
+    if n < 0.5:
+        return {}
+    out = {f"episode/{k}": (after[k] - before[k]) / n for k in after if k != "episodes"}
+    out["episode/count"] = n
+    return out
 
 
 def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: int | None = 1,
@@ -407,6 +441,10 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                             "train/env_steps_per_s": (int(step) - state["steps"]) / max(state["epoch_s"], 1e-9),
                             "train/compiled_in_epoch": float(state.get("epochs", 0) == 0)})  # fmt: skip
             state["params"], state["steps"], state["epochs"] = p, int(step), state.get("epochs", 0) + 1
+            if state.get("episode"):  # this epoch's episodes (after_epoch), where Brax's logger is off
+                episode = state.pop("episode")
+                history.append({"step": start + int(step), **episode})
+                log_fn(start + int(step), episode)
             nonlocal last_ckpt
             spent = spent_before + (now - t_chunk)
             if main:  # with several processes this runs on process 0 only (ppo.train), as it should
@@ -429,7 +467,13 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             raise _ChunkTimeUp
 
         p = cfg.ppo
-        hook = _before_epoch(before_epoch) if n_proc > 1 else contextlib.nullcontext()
+        def after_epoch(ts, env_state, state=state):
+            # the training curve without Brax's host callback: episodes finished during this epoch
+            totals = None if cfg.ppo.log_episode_metrics else episode_totals(env_state)
+            if totals is not None:
+                state["episode"], state["totals"] = episode_means(state.get("totals"), totals), totals
+
+        hook = _epoch_hooks(start=before_epoch if n_proc > 1 else None, end=after_epoch)
         try:
             with allow_rank_promotion(), _legacy_pmap(), hook:
                 _, params_out, _ = ppo.train(
