@@ -14,6 +14,8 @@
 set -u
 cd "$(dirname "$0")/../.."
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/site:$PWD JAXSCHUR_G1_DIR=/tmp/g1/unitree_g1
+# the compilation cache under runs/ (kept by a warm machine between calls): a later tracker chunk loads its program
+export JAXSCHUR_JAX_CACHE=${JAXSCHUR_JAX_CACHE:-$PWD/runs/gpu/jax_cache}
 STORE=runs/gpu/synth5h
 RUN=runs/gpu/tracker
 STAMP=$(mktemp); touch "$STAMP"  # only results written by this call come back ($OUT holds 8 files)
