@@ -122,25 +122,26 @@ def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_to
                  repeats: int, trace_dir: str | None = None, **sample_kw) -> tuple[float, float]:
     """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens.
     trace_dir: one more call after the timed ones, under `jax.profiler.trace` (perfetto trace kept).
-    sample_kw: further SampleConfig fields (tokens_per_iter, early_exit)."""
+    sample_kw: further SampleConfig fields (tokens_per_iter, early_exit). Each call gets an int seed,
+    as `generate` passes one (the key is made inside the sampler's program, not by an eager op)."""
     rng = np.random.default_rng(1)
     states = jnp.asarray(rng.normal(size=(batch, text_len, cfg.d_text)).astype(np.float32))
     mask = jnp.ones((batch, text_len), bool)
     sc = S.SampleConfig(max_len=n_tokens, min_len=n_tokens, temperature=1.0, cfg_scale=cfg_scale, **sample_kw)
     t = time.perf_counter()
-    toks, lens = S.sample(jax.random.key(0), params, cfg, states, mask, sc)
+    toks, lens = S.sample(0, params, cfg, states, mask, sc)
     np.asarray(toks)
     compile_s = time.perf_counter() - t
     assert int(np.min(np.asarray(lens))) == n_tokens
     times = []
     for i in range(repeats):
         t = time.perf_counter()
-        toks, _ = S.sample(jax.random.key(i + 1), params, cfg, states, mask, sc)
+        toks, _ = S.sample(i + 1, params, cfg, states, mask, sc)
         np.asarray(toks)
         times.append(time.perf_counter() - t)
     if trace_dir:
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-            np.asarray(S.sample(jax.random.key(repeats + 1), params, cfg, states, mask, sc)[0])
+            np.asarray(S.sample(repeats + 1, params, cfg, states, mask, sc)[0])
     return statistics.median(times), compile_s
 
 
