@@ -1,5 +1,7 @@
 """Curation throughput: the MJX rollout (policy + physics) beside bare vmapped `mjx.step` of the same
 model and batch, and beside C MuJoCo running the same policy on all the machine's cores, in one run.
+The batch is the rollout's envs stepping at once (`lanes` per device; each env takes the next clip
+when its clip ends or fails), over more clips than envs, as `curate` runs a dataset.
 
 Command:   python -m experiments.bench_curate --preset tiny           (CPU smoke test)
            python -m experiments.bench_curate --preset h100 [--policy assets/tracker] [--impl warp]
@@ -16,7 +18,8 @@ Writes:    results/bench_curate.json: clips, frames, curate_steps_per_s, bare_mj
 All speeds are *physics* steps per second (one control step is 5 MJX steps of 0.004 s); only
 frames that a clip really tracks count (padded frames and frames after a failure do not). Without
 `--policy` the policy is the preset's network with a zero output layer (zero residual on the
-reference): throughput does not depend on the weights, only clips that fall end early.
+reference): throughput hardly depends on the weights (a clip that falls ends early and frees its
+env for the next one; only the last clips of a chunk leave envs idle).
 """
 
 from __future__ import annotations
@@ -30,9 +33,10 @@ import numpy as np
 from jaxschur import results
 
 PRESETS = {
-    # clips per rollout, seconds per clip, clips for C MuJoCo, network preset
-    "tiny": {"clips": 4, "seconds": 1.0, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
-    "h100": {"clips": 4096, "seconds": 10.0, "cpu_clips": 256, "bare_steps": 200, "tracker": "h100"},
+    # clips per rollout, envs stepping at once per device (bare mjx.step runs that batch), seconds per
+    # clip, clips for C MuJoCo, network preset
+    "tiny": {"clips": 4, "lanes": 2, "seconds": 1.0, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
+    "h100": {"clips": 8192, "lanes": 4096, "seconds": 10.0, "cpu_clips": 256, "bare_steps": 200, "tracker": "h100"},
 }
 
 
@@ -90,13 +94,14 @@ def main(argv=None) -> None:
     p.add_argument("--policy", default=None, help="a saved tracker (assets/tracker); default: zero-residual policy")
     p.add_argument("--impl", default="jax", help="MJX implementation: jax or warp")
     p.add_argument("--clips", type=int, default=None)
+    p.add_argument("--lanes", type=int, default=None, help="envs per device (0: one per clip)")
     p.add_argument("--seconds", type=float, default=None)
     p.add_argument("--cpu-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
     pre = dict(PRESETS[args.preset])
-    for k in ("clips", "seconds", "cpu_clips"):
+    for k in ("clips", "lanes", "seconds", "cpu_clips"):
         if getattr(args, k) is not None:
             pre[k] = getattr(args, k)
 
@@ -111,8 +116,9 @@ def main(argv=None) -> None:
     n_sub = int(round(policy.config.env.ctrl_dt / 0.004))
     motions = synthetic_motions(pre["clips"], seconds=pre["seconds"])
     pad = pad_frames(control_lengths(motions, policy.config.env.ctrl_dt))
-    cfg = CurateConfig(chunk_clips=pre["clips"], impl=args.impl, pad_frames=pad)
     n_dev = jax.local_device_count()
+    lanes = min(pre["lanes"] or pre["clips"], -(-pre["clips"] // n_dev))  # per device
+    cfg = CurateConfig(chunk_clips=pre["clips"], lanes=lanes, impl=args.impl, pad_frames=pad)
 
     t = time.perf_counter()  # compile: the same shapes (clips x pad frames) on 2-frame clips, one step each
     rollout_motions(policy, synthetic_motions(pre["clips"], seconds=2 / RC.DEFAULT_FPS), cfg)
@@ -124,9 +130,9 @@ def main(argv=None) -> None:
     print(f"curate: {stats['steps']} control steps of {len(motions)} clips in {stats['seconds']:.2f} s "
           f"-> {curate_steps_per_s:,.0f} physics steps/s (compile {compile_s:.0f} s)")  # fmt: skip
 
-    batch = stats["chunk_clips"] // n_dev if n_dev > 1 else stats["chunk_clips"]
-    bare, bare_compile = bare_mjx(args.impl, stats["chunk_clips"], pre["bare_steps"])
-    print(f"bare mjx.step: batch {stats['chunk_clips']} -> {bare:,.0f} physics steps/s (compile {bare_compile:.0f} s)")
+    batch = lanes * n_dev  # the envs stepping at once
+    bare, bare_compile = bare_mjx(args.impl, batch, pre["bare_steps"])
+    print(f"bare mjx.step: batch {batch} -> {bare:,.0f} physics steps/s (compile {bare_compile:.0f} s)")
 
     threads = args.threads or os.cpu_count() or 1
     cpu_motions = motions[: pre["cpu_clips"]]
@@ -142,7 +148,8 @@ def main(argv=None) -> None:
         bare_mjx_steps_per_s=bare, cpu_steps_per_s=cpu, cpu_threads=threads,
         hours_per_10_min=ctrl_steps_per_s * policy.config.env.ctrl_dt * 600 / 3600,
         curate_ctrl_steps_per_s=ctrl_steps_per_s, curate_success_rate=float(np.mean([r["success"] for r in rolled])),
-        curate_compile_s=compile_s, bare_compile_s=bare_compile, batch=stats["chunk_clips"], per_device_batch=batch,
+        curate_compile_s=compile_s, bare_compile_s=bare_compile, batch=batch, per_device_batch=lanes,
+        chunk_clips=stats["chunk_clips"],
         devices=n_dev, impl=args.impl, cpu_clips=len(cpu_motions), policy=args.policy or "zero-residual",
         seconds_per_clip=pre["seconds"],
     )  # fmt: skip

@@ -1,5 +1,5 @@
 """Curation rollout (jaxschur/curate): padded frames are never read, finished and failed clips are
-frozen, one device rolls out like two, success and metrics per clip, the store round trip, sim-to-sim
+frozen, one env on one device rolls out like an env per clip on two, success and metrics per clip, the store round trip, sim-to-sim
 in C MuJoCo, and the curate CLI, in this process and as two jax.distributed processes.
 
 The policy is Brax's PPO network with its output layer zeroed, so the action is 0: the robot follows
@@ -75,17 +75,19 @@ def test_finished_and_failed_clips_are_frozen(rolled):
     np.testing.assert_allclose(a["qpos"][:, 0], clips.qpos[:, 0], atol=1e-6)  # starts on frame 0
 
 
-def test_one_device_rolls_out_like_two(policy, rolled):
-    """The `rolled` bank split over the 2 host devices (one clip each) == both clips on one device.
-    Not bit for bit: XLA vectorises a batch of 2 unlike a batch of 1, and contacts grow those ulps to
-    ~3e-5 over the clip; a clip rolled out on the wrong device's share would be metres off."""
+def test_one_lane_on_one_device_rolls_out_like_two_devices(policy, motions, rolled):
+    """The `rolled` bank split over the 2 host devices (one clip each) == both clips on one device
+    through a single env (lanes=1): the flying clip first, and when it fails the env takes the
+    standing clip from its frame 0. Not bit for bit (XLA vectorises batches differently, contacts
+    grow the ulps to ~3e-5 over a clip); a clip on the wrong device's share, or a refilled env that
+    kept the failed clip's state, would be metres off."""
     clips, a, _ = rolled
     mesh = make_mesh(1)
     assert mesh.devices.size == 1 and make_mesh().devices.size == 2
-    one = rollout_bank(make_env(policy), policy, policy.params, clips.bank(), mesh)
-    np.testing.assert_array_equal(one["success"], a["success"])
-    np.testing.assert_array_equal(one["tracked"], a["tracked"])
-    np.testing.assert_allclose(one["qpos"], a["qpos"], atol=2e-4)
+    rev = ReferenceClips.from_motions(motions[::-1], pad_to=CFG.pad_frames).bank()  # fly, then stand
+    one = rollout_bank(make_env(policy), policy, policy.params, rev, mesh, lanes=1)
+    for k, tol in (("success", 0), ("tracked", 0), ("qpos", 2e-4)):
+        np.testing.assert_allclose(one[k][::-1], a[k], atol=tol, err_msg=k)
 
 
 def test_curate_motions_results(policy, motions):

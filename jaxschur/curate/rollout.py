@@ -1,19 +1,22 @@
 """Curation: the tracker rolled out on every clip of a dataset at once, in MJX; and the same in C MuJoCo.
 
-`rollout_bank` is one jitted program over a bank of clips (`envs.g1.reference`): each env starts on
-its clip's frame 0 with the reference's velocities and is stepped by the deterministic policy (the
-mean action) until its clip ends or it fails (a fall or a mean keypoint error above 0.5 m: the env's
-own termination). Clips are padded to one length and masked: an env whose clip has ended, or that has
-failed, is frozen (its state no longer changes, its frames are not recorded), and the loop stops when
-no env is still running (`lax.while_loop`, so a chunk of short clips costs only its own length).
+`rollout_bank` is one jitted program over a bank of clips (`envs.g1.reference`): each clip starts on
+its frame 0 with the reference's velocities and is stepped by the deterministic policy (the mean
+action) until it ends or fails (a fall or a mean keypoint error above 0.5 m: the env's own
+termination). Clips are padded to one length and masked: a clip that has ended or failed records no
+more frames, an env with no clip left is frozen, and the loop stops when no env is still running
+(`lax.while_loop`, so a chunk of short clips costs only its own length).
 The clip axis is split with `shard_map` over `jax.devices()`: every device of every process under
 jax.distributed (`jaxschur.core.parallel`, docs/multihost.md), the local ones otherwise. Each device
 rolls out its own clips on its own share of the bank (no collective inside the loop); every process
 builds the same host bank and places only its devices' rows (`parallel.global_array`), and the
 results come back to every process with `parallel.to_host` (an all-gather across processes).
-Datasets larger than `chunk_clips` go through in chunks of that many clips, rounded up to a multiple
-of the global device count (the same compiled shape every time; clips are sorted by length so each
-chunk stops early, by a stable sort: every process sees the same order).
+Each device steps `lanes` envs at once over its clips: an env whose clip ends or fails takes the
+next clip not yet started, so the batch stays full until the clips run out (a fixed batch of one env
+per clip would idle every failed env until the longest clip ends). Datasets larger than
+`chunk_clips` go through in chunks of that many clips, rounded up to a multiple of the global device
+count (the same compiled shape every time; clips are sorted by length, longest first, by a stable
+sort: every process sees the same order, and the short clips come last, where envs run out of work).
 
 Results per clip (`ClipResult`): success (no termination before the clip's last frame), MPJPE (mean
 distance of the 30 G1 bodies, by our FK) and MPKPE (mean keypoint distance) between the simulated and
@@ -54,7 +57,9 @@ CTRL_FPS_ROUND = 50  # pad lengths up to a multiple of this many control frames
 
 @dataclasses.dataclass(frozen=True)
 class CurateConfig:
-    chunk_clips: int = 4096  # clips per jit call; lower it when the bank does not fit in memory
+    chunk_clips: int = 8192  # clips per jit call; lower it when the bank does not fit in memory
+    lanes: int | None = 4096  # envs stepping at once per device (None: one per clip); an env whose clip
+    # ends or fails takes the chunk's next clip, so failures do not idle envs to the end of the loop
     pad_frames: int | None = None  # control frames per clip in the bank; None: the longest clip, rounded up
     impl: str | None = None  # MJX impl ("jax", "warp"); None: the one the policy was trained with
     devices: int | None = None  # devices of each process; None: all (every process's, under jax.distributed)
@@ -104,53 +109,64 @@ def make_mesh(devices: int | None = None) -> Mesh:
     return Mesh(np.asarray(devs), ("clips",))
 
 
-def _local_rollout(env: TrackingEnv, policy, params, bank):
-    """One device's clips: bank leaves (C, T, ...). Returns qpos (C, T, 36), success (C,), tracked (C,)."""
+def _local_rollout(env: TrackingEnv, policy, lanes: int | None, params, bank):
+    """One device's clips: bank leaves (C, T, ...). Returns qpos (C, T, 36), success (C,), tracked (C,).
+
+    `lanes` envs step at once (None: one per clip). Lane i starts on clip i; a lane whose clip ends
+    or fails takes the next clip not yet started (the bank's order), placed on its frame 0, so a
+    failure frees its env for another clip instead of idling it to the end of the loop."""
     C, T = bank["qpos"].shape[:2]
+    L = min(lanes or C, C)
     length = bank["length"]
     key = jax.random.PRNGKey(0)
-    state = jax.vmap(lambda c: env.init_state(bank, c, 0, key))(jnp.arange(C, dtype=jnp.int32))
-    traj = jnp.zeros((C, T, RC.QPOS_SIZE), jnp.float32).at[:, 0].set(state.pipeline_state.qpos)
-    alive = jnp.ones(C, bool)
-    tracked = jnp.ones(C, jnp.int32)  # control frames reached, frame 0 included
+    place = jax.vmap(lambda c: env.init_state(bank, c, 0, key))
     step = jax.vmap(lambda s, a: env.step_with(bank, s, a))
+    state = place(jnp.arange(L, dtype=jnp.int32))
+    traj = jnp.zeros((C, T, RC.QPOS_SIZE), jnp.float32).at[:L, 0].set(state.pipeline_state.qpos)
+    tracked = jnp.ones(C, jnp.int32)  # control frames reached, frame 0 included
+    success = jnp.zeros(C, bool)
+    active = jnp.ones(L, bool)  # lanes holding a clip
 
-    def running(t, alive):
-        return alive & (t + 1 <= length - 1)
-
-    def cond(carry):
-        t, _, alive, _, _ = carry
-        return (t < T - 1) & jnp.any(running(t, alive))
+    def where(mask, a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
 
     def body(carry):
-        t, state, alive, traj, tracked = carry
-        action = policy.act(params, state.obs)
-        new = step(state, action)
-        active = running(t, alive)
+        nxt, state, active, traj, tracked, success = carry
+        clip = state.info["clip"]
+        new = step(state, policy.act(params, state.obs))
         failed = active & (new.info["terminated"] > 0)
         ok = active & ~failed
+        phase = new.info["phase"]  # the frame this step reached
+        row = jnp.where(ok, clip, C)  # C: out of range, dropped
+        traj = traj.at[row, phase].set(new.pipeline_state.qpos, mode="drop")
+        tracked = tracked.at[row].add(1, mode="drop")
+        reached = ok & (phase >= length[clip] - 1)
+        success = success.at[jnp.where(reached, clip, C)].set(True, mode="drop")
+        state = jax.tree.map(functools.partial(where, ok), new, state)  # ended lanes stay frozen
+        done = failed | reached
+        take = nxt + jnp.cumsum(done) - 1  # the next clips, one per freed lane in lane order
+        refill = done & (take < C)
+        fresh = place(jnp.where(refill, take, 0).astype(jnp.int32))
+        state = jax.tree.map(functools.partial(where, refill), fresh, state)
+        traj = traj.at[jnp.where(refill, take, C), 0].set(fresh.pipeline_state.qpos, mode="drop")
+        active = (active & ~done) | refill
+        return nxt + jnp.sum(done, dtype=jnp.int32), state, active, traj, tracked, success
 
-        def keep(a, b):
-            return jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a, b)
-
-        state = jax.tree.map(keep, new, state)
-        row = jnp.where(ok[:, None], state.pipeline_state.qpos, 0.0)  # (C, 36): frames after an end stay 0
-        traj = jax.lax.dynamic_update_slice_in_dim(traj, row[:, None], t + 1, axis=1)
-        return t + 1, state, alive & ~failed, traj, tracked + ok.astype(jnp.int32)
-
-    _, _, alive, traj, tracked = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), state, alive, traj, tracked))
-    return {"qpos": traj, "success": alive, "tracked": tracked}
+    carry = (jnp.asarray(L, jnp.int32), state, active, traj, tracked, success)
+    _, _, _, traj, tracked, success = jax.lax.while_loop(lambda c: jnp.any(c[2]), body, carry)
+    return {"qpos": traj, "success": success, "tracked": tracked}
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_rollout(env: TrackingEnv, policy, mesh: Mesh):
-    fn = jax.shard_map(functools.partial(_local_rollout, env, policy), mesh=mesh,
+def _compiled_rollout(env: TrackingEnv, policy, mesh: Mesh, lanes: int | None = None):
+    fn = jax.shard_map(functools.partial(_local_rollout, env, policy, lanes), mesh=mesh,
                        in_specs=(P(), P("clips")), out_specs=P("clips"), check_vma=False)  # fmt: skip
     return jax.jit(fn)
 
 
-def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh) -> dict:
-    """The jitted, sharded rollout of every clip of `bank` (clip count divisible by the mesh size).
+def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh, lanes: int | None = None) -> dict:
+    """The jitted, sharded rollout of every clip of `bank` (clip count divisible by the mesh size),
+    `lanes` envs per device at once (None: all of its clips; fewer: each freed env takes the next clip).
 
     bank: leaves (C, T, ...), host or jax arrays with the same value on every process; params likewise
     (replicated). Returns numpy qpos (C, T, 36), success (C,), tracked (C,) on every process (a
@@ -160,7 +176,7 @@ def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh) -> di
     bank = jax.tree.map(lambda x: parallel.global_array(x, rows), bank)  # this process's rows only
     params = jax.tree.map(lambda x: parallel.global_array(x, rep), params)  # a no-op once placed
     with allow_rank_promotion():
-        out = _compiled_rollout(env, policy, mesh)(params, bank)
+        out = _compiled_rollout(env, policy, mesh, lanes)(params, bank)
     return parallel.to_host(out)
 
 
@@ -202,7 +218,7 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
         pad = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))])  # fill the chunk with copies
         clips = ReferenceClips.from_motions([motions[i] for i in pad], ctrl_dt, pad_to=T)
         t0 = time.perf_counter()
-        res = rollout_bank(env, policy, params, clips.bank(), mesh)
+        res = rollout_bank(env, policy, params, clips.bank(), mesh, cfg.lanes)
         dt = time.perf_counter() - t0
         if first is None:
             first = dt

@@ -41,7 +41,9 @@ def add_parsers(sub) -> None:
     c = sub.add_parser("curate", help="replay every clip with the tracker in one MJX rollout, drop failures")
     c.add_argument("data", help="dataset store (retargeted)")
     c.add_argument("--policy", default="assets/tracker")
-    c.add_argument("--chunk-clips", type=int, default=4096, help="clips per rollout call (memory)")
+    c.add_argument("--chunk-clips", type=int, default=8192, help="clips per rollout call (memory)")
+    c.add_argument("--lanes", type=int, default=4096,
+                   help="envs stepping at once per device; a freed env takes the next clip (0: one env per clip)")
     c.add_argument("--no-record", action="store_true", help="do not write results/curation.json")
     c.set_defaults(func=run_curate)
 
@@ -133,7 +135,7 @@ def run_curate(args) -> int:
     try:
         policy = load_policy(args.policy)
         with DatasetStore.open(args.data, write=main) as store:  # one writer holds the store's lock
-            res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips))
+            res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips, lanes=args.lanes or None))
             if main:
                 updates, kept = store_updates(res)
                 store.update_clips(updates)
