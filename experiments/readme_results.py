@@ -87,9 +87,16 @@ def benchmarks() -> list[str]:
                      f"{mfu}, {_k(r['train_tokens_per_s'])} tokens/s; {r['latency_75_tokens_ms']:.1f} ms at batch 1, "
                      f"{_k(r['sample_tokens_per_s_b256'])} tokens/s at batch 256", "-", "; ".join(t) or "-", "bench_generator.json"])  # fmt: skip
     for r in _runs("bench_curate.json"):
-        rows.append([f"curation rollout, {r['clips']} clips", _dev(r), f"{_k(r['curate_steps_per_s'])} physics steps/s, "
-                     f"{r['hours_per_10_min']:.3g} h per 10 min", f"bare MJX {_k(r['bare_mjx_steps_per_s'])}; C MuJoCo "
-                     f"{r['cpu_threads']} threads {_k(r['cpu_steps_per_s'])}", "-", "bench_curate.json"])  # fmt: skip
+        share = r["curate_steps_per_s"] / r["bare_mjx_steps_per_s"]
+        t = "-"
+        if r["device"] != "cpu-2core":  # the targets are set for a GPU run (one H100)
+            t = "; ".join([_target(share >= 0.85, f"{100 * share:.0f}% of bare MJX (target 85%)", r),
+                           _target(r["curate_steps_per_s"] > r["cpu_steps_per_s"], "faster than C MuJoCo", r),
+                           _target(r["hours_per_10_min"] >= 260, "260 h in < 10 min", r)])  # fmt: skip
+        rows.append([f"curation rollout, {r['clips']} clips, {r.get('batch', r['clips'])} envs", _dev(r),
+                     f"{_k(r['curate_steps_per_s'])} physics steps/s, {r['hours_per_10_min']:.3g} h per 10 min",
+                     f"bare MJX {_k(r['bare_mjx_steps_per_s'])}; C MuJoCo {r['cpu_threads']} threads "
+                     f"{_k(r['cpu_steps_per_s'])}", t, "bench_curate.json"])  # fmt: skip
     for r in _runs("text_encoder_parity.json"):
         rows.append([f"text encoder vs `transformers.BertModel`, {r['sentences']} sentences", _dev(r),
                      f"max abs diff {r['max_abs_diff']:.2g}", "-", _target(r["max_abs_diff"] <= 1e-4, "target 1e-4"),
