@@ -35,8 +35,11 @@ from jaxschur import results
 PRESETS = {
     # clips per rollout, envs stepping at once per device (bare mjx.step runs that batch), seconds per
     # clip, clips for C MuJoCo, network preset
-    "tiny": {"clips": 4, "lanes": 2, "seconds": 1.0, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
-    "h100": {"clips": 8192, "lanes": 4096, "seconds": 10.0, "cpu_clips": 256, "bare_steps": 200, "tracker": "h100"},
+    # clip, clips for C MuJoCo, network preset; unique: distinct synthetic clips, repeated to `clips`
+    # (synthesising and resampling tens of thousands would take minutes of host time)
+    "tiny": {"clips": 4, "lanes": 2, "seconds": 1.0, "unique": 4, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
+    "h100": {"clips": 32768, "lanes": 16384, "seconds": 4.0, "unique": 512, "cpu_clips": 256, "bare_steps": 200,
+             "tracker": "h100"},
 }
 
 
@@ -95,13 +98,14 @@ def main(argv=None) -> None:
     p.add_argument("--impl", default="jax", help="MJX implementation: jax or warp")
     p.add_argument("--clips", type=int, default=None)
     p.add_argument("--lanes", type=int, default=None, help="envs per device (0: one per clip)")
+    p.add_argument("--unique", type=int, default=None, help="distinct synthetic clips, repeated to --clips")
     p.add_argument("--seconds", type=float, default=None)
     p.add_argument("--cpu-clips", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
     pre = dict(PRESETS[args.preset])
-    for k in ("clips", "lanes", "seconds", "cpu_clips"):
+    for k in ("clips", "lanes", "seconds", "unique", "cpu_clips"):
         if getattr(args, k) is not None:
             pre[k] = getattr(args, k)
 
@@ -114,14 +118,16 @@ def main(argv=None) -> None:
 
     policy = load_policy(args.policy) if args.policy else zero_policy(pre["tracker"])
     n_sub = int(round(policy.config.env.ctrl_dt / 0.004))
-    motions = synthetic_motions(pre["clips"], seconds=pre["seconds"])
+    unique = synthetic_motions(min(pre["unique"] or pre["clips"], pre["clips"]), seconds=pre["seconds"])
+    motions = [unique[i % len(unique)] for i in range(pre["clips"])]
     pad = pad_frames(control_lengths(motions, policy.config.env.ctrl_dt))
     n_dev = jax.local_device_count()
     lanes = min(pre["lanes"] or pre["clips"], -(-pre["clips"] // n_dev))  # per device
     cfg = CurateConfig(chunk_clips=pre["clips"], lanes=lanes, impl=args.impl, pad_frames=pad)
 
     t = time.perf_counter()  # compile: the same shapes (clips x pad frames) on 2-frame clips, one step each
-    rollout_motions(policy, synthetic_motions(pre["clips"], seconds=2 / RC.DEFAULT_FPS), cfg)
+    short = synthetic_motions(len(unique), seconds=2 / RC.DEFAULT_FPS)
+    rollout_motions(policy, [short[i % len(short)] for i in range(pre["clips"])], cfg)
     compile_s = time.perf_counter() - t
     stats: dict = {}
     rolled = rollout_motions(policy, motions, cfg, stats=stats)
@@ -149,7 +155,7 @@ def main(argv=None) -> None:
         hours_per_10_min=ctrl_steps_per_s * policy.config.env.ctrl_dt * 600 / 3600,
         curate_ctrl_steps_per_s=ctrl_steps_per_s, curate_success_rate=float(np.mean([r["success"] for r in rolled])),
         curate_compile_s=compile_s, bare_compile_s=bare_compile, batch=batch, per_device_batch=lanes,
-        chunk_clips=stats["chunk_clips"],
+        chunk_clips=stats["chunk_clips"], unique_clips=len(unique),
         devices=n_dev, impl=args.impl, cpu_clips=len(cpu_motions), policy=args.policy or "zero-residual",
         seconds_per_clip=pre["seconds"],
     )  # fmt: skip

@@ -58,7 +58,8 @@ class ReferenceClips:
         from jaxschur.robot.motion import resample
 
         fps = 1.0 / ctrl_dt
-        res = [resample(m, fps) for m in motions]
+        done: dict[int, object] = {}  # a motion listed several times (a padded chunk, a benchmark) is resampled once
+        res = [done[id(m)] if id(m) in done else done.setdefault(id(m), resample(m, fps)) for m in motions]
         if not res:
             raise ValueError("no motions to build a reference bank from")
         T = int(pad_to or max(m.num_frames for m in res))
