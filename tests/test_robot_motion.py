@@ -106,3 +106,35 @@ def test_resample_keeps_duration_and_endpoints(motion):
     assert r.fps == 60.0 and r.num_frames == 2 * (motion.num_frames - 1) + 1
     np.testing.assert_allclose(r.dof_pos[::2], motion.dof_pos, atol=1e-5)
     assert r.fk_error()[0] < 1e-5
+
+
+def _continuous_loop(q):
+    """quat_continuous's definition, frame by frame: flip frame t where its dot with frame t-1 (as
+    already flipped) is negative."""
+    q = np.array(q, copy=True)
+    for t in range(1, q.shape[0]):
+        flip = np.sum(q[t] * q[t - 1], axis=-1, keepdims=True) < 0
+        q[t] = np.where(flip, -q[t], q[t])
+    return q
+
+
+def test_quat_continuous_equals_the_frame_by_frame_rule():
+    from jaxschur.robot.rotations import quat_continuous
+
+    rng = np.random.default_rng(0)
+    smooth = np.cumsum(rng.normal(scale=0.1, size=(200, 3, 4)), axis=0) + [1.0, 0, 0, 0]
+    smooth /= np.linalg.norm(smooth, axis=-1, keepdims=True)
+    q = smooth * rng.choice([-1.0, 1.0], size=(200, 3, 1))  # random sign flips to undo
+    q[50, 0] = [0.0, 1.0, 0.0, 0.0]  # orthogonal to its neighbours: a dot of 0 (no flip, sign afresh)
+    q[49, 0], q[51, 0] = [1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0]
+    q[120, 1] = np.nan  # NaN dots: no flip either
+    for dtype in (np.float32, np.float64):
+        x = q.astype(dtype)
+        got = quat_continuous(x)
+        assert got.dtype == dtype
+        np.testing.assert_array_equal(got, _continuous_loop(x))
+        np.testing.assert_array_equal(quat_continuous(np.moveaxis(x, 0, 1), axis=1), np.moveaxis(got, 0, 1))
+    ok = np.isfinite(got).all(-1)
+    dots = np.sum(got[1:] * got[:-1], axis=-1)
+    assert (dots[ok[1:] & ok[:-1]] >= 0).all() and (dots < 0).sum() == 0
+    assert quat_continuous(q[:1]).shape == (1, 3, 4)

@@ -142,7 +142,15 @@ def quat_continuous(q, axis: int = 0):
     """Flip quaternion signs along time so consecutive ones lie in the same hemisphere (numpy)."""
     q = np.array(q, dtype=np.float64 if np.asarray(q).dtype == np.float64 else np.float32, copy=True)
     q = np.moveaxis(q, axis, 0)
-    for t in range(1, q.shape[0]):
-        flip = np.sum(q[t] * q[t - 1], axis=-1, keepdims=True) < 0
-        q[t] = np.where(flip, -q[t], q[t])
+    if q.shape[0] < 2:
+        return np.moveaxis(q, 0, axis)
+    # Frame t is flipped when its dot with the (already flipped) frame t-1 is negative: the sign of
+    # frame t is the previous sign, negated where the raw dot d_t is negative, and +1 afresh where d_t
+    # is neither negative nor positive (0 or NaN: nothing to compare, no flip). So the sign is -1 to the
+    # number of negative dots since the last such frame.
+    d = np.sum(q[1:] * q[:-1], axis=-1)  # (T-1, ...)
+    neg = np.cumsum(d < 0, axis=0)
+    since = np.maximum.accumulate(np.where(~(d < 0) & ~(d > 0), neg, 0), axis=0)
+    sign = np.where((neg - since) % 2 == 1, -1, 1).astype(q.dtype)
+    q[1:] *= sign[..., None]
     return np.moveaxis(q, 0, axis)
