@@ -100,9 +100,16 @@ def test_curate_motions_results(policy, motions):
     assert ok.mpkpe < 0.08 and ok.mpjpe < 0.08
     assert 0 < bad.tracked_frames < motions[1].num_frames and bad.motion.num_frames == bad.tracked_frames
     assert stats["steps"] > 0 and stats["chunk_clips"] == 2
-    # the ordering of inputs does not matter (clips are sorted by length inside)
-    rev = curate_motions(policy, [("fly", motions[1]), ("stand", motions[0])], CFG)
-    assert [r.clip_id for r in rev] == ["fly", "stand"] and rev[1].mpkpe == pytest.approx(ok.mpkpe, abs=1e-6)
+    # the ordering of inputs does not matter (clips are sorted by length inside); three clips are two
+    # chunks of 2, the second filled up by a copy whose results are dropped
+    rev = curate_motions(policy, [("fly", motions[1]), ("stand", motions[0]), ("again", motions[0])], CFG,
+                         stats=(more := {}))  # fmt: skip
+    assert [r.clip_id for r in rev] == ["fly", "stand", "again"] and rev[1].mpkpe == pytest.approx(ok.mpkpe, abs=1e-6)
+    assert rev[2].success and rev[2].mpkpe == pytest.approx(ok.mpkpe, abs=1e-4)
+    from jaxschur.curate.rollout import control_lengths
+
+    again = control_lengths([motions[0]], policy.config.env.ctrl_dt)[0] - 1  # its control steps, all tracked
+    assert more["steps"] == stats["steps"] + again, "the filler copy's step is not counted"
 
 
 def test_sim2sim_matches_mjx(policy, motions):

@@ -16,7 +16,9 @@ next clip not yet started, so the batch stays full until the clips run out (a fi
 per clip would idle every failed env until the longest clip ends). Datasets larger than
 `chunk_clips` go through in chunks of that many clips, rounded up to a multiple of the global device
 count (the same compiled shape every time; clips are sorted by length, longest first, by a stable
-sort: every process sees the same order, and the short clips come last, where envs run out of work).
+sort: every process sees the same order, and the short clips come last, where envs run out of work;
+a chunk's clips are dealt round-robin over the devices, and the host builds the next chunk's bank
+while the devices roll out this one).
 
 Results per clip (`ClipResult`): success (no termination before the clip's last frame), MPJPE (mean
 distance of the 30 G1 bodies, by our FK) and MPKPE (mean keypoint distance) between the simulated and
@@ -31,6 +33,7 @@ physics stepped by `mujoco.rollout` on a thread pool, the policy jitted on the C
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -214,20 +217,35 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
     params = jax.tree.map(lambda x: parallel.global_array(x, NamedSharding(mesh, P())), policy.params)
     out: list[dict | None] = [None] * len(motions)
     t_total, steps, first = 0.0, 0, None
-    for idx in _chunks(lengths, C):
-        pad = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))])  # fill the chunk with copies
-        clips = ReferenceClips.from_motions([motions[i] for i in pad], ctrl_dt, pad_to=T)
-        t0 = time.perf_counter()
-        res = rollout_bank(env, policy, params, clips.bank(), mesh, cfg.lanes)
-        dt = time.perf_counter() - t0
-        if first is None:
-            first = dt
-        t_total += dt
-        for j, i in enumerate(idx):
-            n = int(res["tracked"][j])
-            out[i] = {"qpos": res["qpos"][j, :n], "success": bool(res["success"][j]), "tracked": n,
-                      "length": int(clips.length[j])}  # fmt: skip
-            steps += n - 1
+
+    def build(idx):
+        """A chunk's bank: its clips dealt round-robin over the devices (the mesh gives device d the
+        d-th block of rows), so each device gets long and short clips alike and keeps them longest
+        first; the rows that fill the chunk up are copies cut to one frame (one step, results unused)."""
+        rows = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))]).reshape(-1, n_dev).T.reshape(-1)
+        real = np.concatenate([np.ones(len(idx), bool), np.zeros(C - len(idx), bool)]).reshape(-1, n_dev).T.reshape(-1)
+        clips = ReferenceClips.from_motions([motions[i] for i in rows], ctrl_dt, pad_to=T)
+        clips.length[~real] = 1
+        return rows, real, clips
+
+    chunks = _chunks(lengths, C)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:  # the next bank is built meanwhile
+        pending = pool.submit(build, chunks[0])
+        for k in range(len(chunks)):
+            rows, real, clips = pending.result()
+            if k + 1 < len(chunks):
+                pending = pool.submit(build, chunks[k + 1])
+            t0 = time.perf_counter()
+            res = rollout_bank(env, policy, params, clips.bank(), mesh, cfg.lanes)
+            dt = time.perf_counter() - t0
+            if first is None:
+                first = dt
+            t_total += dt
+            for j in np.flatnonzero(real):
+                n = int(res["tracked"][j])
+                out[rows[j]] = {"qpos": res["qpos"][j, :n], "success": bool(res["success"][j]), "tracked": n,
+                                "length": int(clips.length[j])}  # fmt: skip
+                steps += n - 1
     if stats is not None:
         stats.update(seconds=t_total, steps=steps, first_call_seconds=first, chunk_clips=C, pad_frames=T)
     return out
