@@ -148,7 +148,9 @@ def main(argv=None) -> None:
     cpu = cpu_stats["physics_steps"] / cpu_stats["seconds"]
     print(f"C MuJoCo + policy: {len(cpu_motions)} clips, {threads} threads -> {cpu:,.0f} physics steps/s")
 
-    run = results.run_header(preset=args.preset + ("" if args.impl == "jax" else f"-{args.impl}"))
+    changed = "".join(f"-{k}{getattr(args, k):g}" for k in ("clips", "lanes", "seconds", "unique", "cpu_clips")
+                      if getattr(args, k) is not None)  # a preset run with other sizes says so in its name
+    run = results.run_header(preset=args.preset + changed + ("" if args.impl == "jax" else f"-{args.impl}"))
     run.update(
         clips=len(motions), frames=int(stats["steps"]), curate_steps_per_s=curate_steps_per_s,
         bare_mjx_steps_per_s=bare, cpu_steps_per_s=cpu, cpu_threads=threads,
