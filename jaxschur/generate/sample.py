@@ -185,7 +185,7 @@ def _sample_jit(key, params, prep, text_states, text_mask, context, context_leng
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
     logits, cache = prefill(dict(params, layers=prefill_layers), cfg, text_states, text_mask, context, context_valid,
-                            cache_len)
+                            cache_len, head=decode_params if "head" in decode_params else None)  # cast once
     params = decode_params  # `prepared`: split, cast (and transposed) once, outside the loop and this call
 
     def guide(lg):

@@ -444,11 +444,13 @@ def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, v
 
 
 def prefill(params: Params, cfg: GeneratorConfig, text_states, text_mask, context, context_valid,
-            cache_len: int) -> tuple[jax.Array, dict]:
+            cache_len: int, head: Params | None = None) -> tuple[jax.Array, dict]:
     """Run the prefix [text | START | context] once and build the KV cache.
 
     context (B, C) int motion tokens already generated (C may be 0), context_valid (B, C) bool (any
-    padding is skipped by the mask and the positions). cache_len >= S + 1 + C slots.
+    padding is skipped by the mask and the positions). cache_len >= S + 1 + C slots. head: params
+    whose "final_norm" and "head" are cast to the compute dtype already (`prepare_decode`'s), so the
+    call does not cast the float32 head again (None: cast params' own).
     Returns (logits (B, V) float32 predicting the next token after each row's last valid slot, cache).
     """
     b, s, _ = text_states.shape
@@ -459,7 +461,8 @@ def prefill(params: Params, cfg: GeneratorConfig, text_states, text_mask, contex
                         return_kv=True, attention_impl="xla")  # k, v (L, B, P, H, K)
     last = p - 1 - jnp.argmax(valid[:, ::-1], axis=1)  # (B,) last valid slot
     h_last = jnp.take_along_axis(h, last[:, None, None], axis=1)[:, 0]  # (B, D)
-    logits = _head(cfg, _cast(_top(params), compute_dtype(cfg)), h_last)  # (B, V)
+    top = _cast({"final_norm": params["final_norm"], "head": params["head"]}, compute_dtype(cfg)) if head is None else head
+    logits = _head(cfg, top, h_last)  # (B, V)
     pad4 = ((0, 0), (0, cache_len - p), (0, 0), (0, 0))
     cache = {"k": tuple(jnp.pad(k[i], pad4) for i in range(cfg.n_layers)),
              "v": tuple(jnp.pad(v[i], pad4) for i in range(cfg.n_layers)),
