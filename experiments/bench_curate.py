@@ -34,9 +34,9 @@ from jaxschur import results
 
 PRESETS = {
     # clips per rollout, envs stepping at once per device (bare mjx.step runs that batch), seconds per
-    # clip, clips for C MuJoCo, network preset
-    # clip, clips for C MuJoCo, network preset; unique: distinct synthetic clips, repeated to `clips`
-    # (synthesising and resampling tens of thousands would take minutes of host time)
+    # clip (clip i of n lasts seconds * (1 + i / n)), clips for C MuJoCo, network preset; unique:
+    # distinct synthetic clips, repeated to `clips` (synthesising and resampling tens of thousands
+    # would take minutes of host time)
     "tiny": {"clips": 4, "lanes": 2, "seconds": 1.0, "unique": 4, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
     "h100": {"clips": 32768, "lanes": 16384, "seconds": 4.0, "unique": 512, "cpu_clips": 256, "bare_steps": 200,
              "tracker": "h100"},
@@ -122,7 +122,7 @@ def main(argv=None) -> None:
     motions = [unique[i % len(unique)] for i in range(pre["clips"])]
     pad = pad_frames(control_lengths(motions, policy.config.env.ctrl_dt))
     n_dev = jax.local_device_count()
-    lanes = min(pre["lanes"] or pre["clips"], -(-pre["clips"] // n_dev))  # per device
+    lanes = min(pre["lanes"] or pre["clips"], -(-pre["clips"] // n_dev))  # per device (0: one env per clip)
     cfg = CurateConfig(chunk_clips=pre["clips"], lanes=lanes, impl=args.impl, pad_frames=pad)
 
     t = time.perf_counter()  # compile: the same shapes (clips x pad frames) on 2-frame clips, one step each
@@ -148,7 +148,7 @@ def main(argv=None) -> None:
     cpu = cpu_stats["physics_steps"] / cpu_stats["seconds"]
     print(f"C MuJoCo + policy: {len(cpu_motions)} clips, {threads} threads -> {cpu:,.0f} physics steps/s")
 
-    changed = "".join(f"-{k}{getattr(args, k):g}" for k in ("clips", "lanes", "seconds", "unique", "cpu_clips")
+    changed = "".join(f"-{k}{getattr(args, k)}" for k in ("clips", "lanes", "seconds", "unique", "cpu_clips")
                       if getattr(args, k) is not None)  # a preset run with other sizes says so in its name
     run = results.run_header(preset=args.preset + changed + ("" if args.impl == "jax" else f"-{args.impl}"))
     run.update(

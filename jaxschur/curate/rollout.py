@@ -17,8 +17,8 @@ per clip would idle every failed env until the longest clip ends). Datasets larg
 `chunk_clips` go through in chunks of that many clips, rounded up to a multiple of the global device
 count (the same compiled shape every time; clips are sorted by length, longest first, by a stable
 sort: every process sees the same order, and the short clips come last, where envs run out of work;
-a chunk's clips are dealt round-robin over the devices, and the host builds the next chunk's bank
-while the devices roll out this one).
+a chunk's clips are dealt round-robin over the devices, and the host builds and uploads the next
+chunk's bank while the devices roll out this one).
 
 Results per clip (`ClipResult`): success (no termination before the clip's last frame), MPJPE (mean
 distance of the 30 G1 bodies, by our FK) and MPKPE (mean keypoint distance) between the simulated and
@@ -61,8 +61,9 @@ CTRL_FPS_ROUND = 50  # pad lengths up to a multiple of this many control frames
 @dataclasses.dataclass(frozen=True)
 class CurateConfig:
     chunk_clips: int = 8192  # clips per jit call; lower it when the bank does not fit in memory
-    lanes: int | None = 4096  # envs stepping at once per device (None: one per clip); an env whose clip
-    # ends or fails takes the chunk's next clip, so failures do not idle envs to the end of the loop
+    lanes: int | None = None  # envs stepping at once per device; an env whose clip ends or fails takes the
+    # chunk's next clip, so failures do not idle envs to the end of the loop. None: half of a device's
+    # share of the chunk (4096 for the default chunk on one device); 0: one env per clip
     pad_frames: int | None = None  # control frames per clip in the bank; None: the longest clip, rounded up
     impl: str | None = None  # MJX impl ("jax", "warp"); None: the one the policy was trained with
     devices: int | None = None  # devices of each process; None: all (every process's, under jax.distributed)
@@ -112,14 +113,21 @@ def make_mesh(devices: int | None = None) -> Mesh:
     return Mesh(np.asarray(devs), ("clips",))
 
 
+REFILLS_PER_STEP = 16  # at most lanes / this many envs take a new clip in one step (the rest wait a step)
+
+
 def _local_rollout(env: TrackingEnv, policy, lanes: int | None, params, bank):
     """One device's clips: bank leaves (C, T, ...). Returns qpos (C, T, 36), success (C,), tracked (C,).
 
     `lanes` envs step at once (None: one per clip). Lane i starts on clip i; a lane whose clip ends
     or fails takes the next clip not yet started (the bank's order), placed on its frame 0, so a
-    failure frees its env for another clip instead of idling it to the end of the loop."""
+    failure frees its env for another clip instead of idling it to the end of the loop. At most
+    ceil(lanes / REFILLS_PER_STEP) lanes are placed per step (placing costs kinematics and
+    observations for every lane it covers); a lane freed beyond that waits for the next step. A
+    one-frame clip is not stepped: it succeeds with its frame 0 alone."""
     C, T = bank["qpos"].shape[:2]
     L = min(lanes or C, C)
+    K = -(-L // REFILLS_PER_STEP)
     length = bank["length"]
     key = jax.random.PRNGKey(0)
     place = jax.vmap(lambda c: env.init_state(bank, c, 0, key))
@@ -137,26 +145,32 @@ def _local_rollout(env: TrackingEnv, policy, lanes: int | None, params, bank):
         nxt, state, active, traj, tracked, success = carry
         clip = state.info["clip"]
         new = step(state, policy.act(params, state.obs))
-        failed = active & (new.info["terminated"] > 0)
-        ok = active & ~failed
+        instant = active & (length[clip] <= 1)  # nothing to track past frame 0
+        failed = active & ~instant & (new.info["terminated"] > 0)
+        ok = active & ~instant & ~failed
         phase = new.info["phase"]  # the frame this step reached
         row = jnp.where(ok, clip, C)  # C: out of range, dropped
         traj = traj.at[row, phase].set(new.pipeline_state.qpos, mode="drop")
         tracked = tracked.at[row].add(1, mode="drop")
-        reached = ok & (phase >= length[clip] - 1)
+        reached = (ok & (phase >= length[clip] - 1)) | instant
         success = success.at[jnp.where(reached, clip, C)].set(True, mode="drop")
         state = jax.tree.map(functools.partial(where, ok), new, state)  # ended lanes stay frozen
-        done = failed | reached
-        take = nxt + jnp.cumsum(done) - 1  # the next clips, one per freed lane in lane order
-        refill = done & (take < C)
-        fresh = place(jnp.where(refill, take, 0).astype(jnp.int32))
-        state = jax.tree.map(functools.partial(where, refill), fresh, state)
-        traj = traj.at[jnp.where(refill, take, C), 0].set(fresh.pipeline_state.qpos, mode="drop")
-        active = (active & ~done) | refill
-        return nxt + jnp.sum(done, dtype=jnp.int32), state, active, traj, tracked, success
+        active = active & ~(failed | reached)
+        # the first K free lanes (lane order) take the next clips, rank r -> clip nxt + r
+        free = ~active
+        rank = jnp.cumsum(free) - 1
+        take = free & (rank < K) & (nxt + rank < C)
+        n = jnp.sum(take, dtype=jnp.int32)
+        lane = jnp.nonzero(take, size=K, fill_value=L)[0]  # (K,), L: none (dropped)
+        new_clip = nxt + jnp.arange(K, dtype=jnp.int32)
+        fresh = place(jnp.where(jnp.arange(K) < n, new_clip, 0))
+        state = jax.tree.map(lambda s, f: s.at[lane].set(f, mode="drop"), state, fresh)
+        traj = traj.at[jnp.where(jnp.arange(K) < n, new_clip, C), 0].set(fresh.pipeline_state.qpos, mode="drop")
+        active = active.at[lane].set(True, mode="drop")
+        return nxt + n, state, active, traj, tracked, success
 
     carry = (jnp.asarray(L, jnp.int32), state, active, traj, tracked, success)
-    _, _, _, traj, tracked, success = jax.lax.while_loop(lambda c: jnp.any(c[2]), body, carry)
+    _, _, _, traj, tracked, success = jax.lax.while_loop(lambda c: jnp.any(c[2]) | (c[0] < C), body, carry)
     return {"qpos": traj, "success": success, "tracked": tracked}
 
 
@@ -176,7 +190,8 @@ def rollout_bank(env: TrackingEnv, policy, params, bank: dict, mesh: Mesh, lanes
     collective under jax.distributed: every process calls it with the same bank)."""
     rows, rep = NamedSharding(mesh, P("clips")), NamedSharding(mesh, P())
     assert bank["length"].shape[0] % mesh.devices.size == 0, (bank["length"].shape, mesh.devices.size)
-    bank = jax.tree.map(lambda x: parallel.global_array(x, rows), bank)  # this process's rows only
+    placed = lambda x: isinstance(x, jax.Array) and x.sharding == rows  # noqa: E731  (rollout_motions placed it)
+    bank = jax.tree.map(lambda x: x if placed(x) else parallel.global_array(x, rows), bank)  # this process's rows only
     params = jax.tree.map(lambda x: parallel.global_array(x, rep), params)  # a no-op once placed
     with allow_rank_promotion():
         out = _compiled_rollout(env, policy, mesh, lanes)(params, bank)
@@ -214,29 +229,32 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
     T = cfg.pad_frames or pad_frames(lengths)
     C = min(cfg.chunk_clips, len(motions))
     C = int(math.ceil(C / n_dev) * n_dev)
+    lanes = max(1, C // n_dev // 2) if cfg.lanes is None else (cfg.lanes or None)  # per device; None: one per clip
     params = jax.tree.map(lambda x: parallel.global_array(x, NamedSharding(mesh, P())), policy.params)
     out: list[dict | None] = [None] * len(motions)
     t_total, steps, first = 0.0, 0, None
+    rows_sharding = NamedSharding(mesh, P("clips"))
 
     def build(idx):
-        """A chunk's bank: its clips dealt round-robin over the devices (the mesh gives device d the
-        d-th block of rows), so each device gets long and short clips alike and keeps them longest
-        first; the rows that fill the chunk up are copies cut to one frame (one step, results unused)."""
+        """A chunk's bank, on the devices: its clips dealt round-robin over them (the mesh gives device d
+        the d-th block of rows), so each device gets long and short clips alike and keeps them longest
+        first; the rows that fill the chunk up are copies cut to one frame (not stepped, results unused)."""
         rows = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))]).reshape(-1, n_dev).T.reshape(-1)
         real = np.concatenate([np.ones(len(idx), bool), np.zeros(C - len(idx), bool)]).reshape(-1, n_dev).T.reshape(-1)
         clips = ReferenceClips.from_motions([motions[i] for i in rows], ctrl_dt, pad_to=T)
         clips.length[~real] = 1
-        return rows, real, clips
+        host = {"qpos": clips.qpos, "kpos": clips.kpos, "length": clips.length}
+        return rows, real, clips.length, {k: parallel.global_array(v, rows_sharding) for k, v in host.items()}
 
     chunks = _chunks(lengths, C)
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:  # the next bank is built meanwhile
         pending = pool.submit(build, chunks[0])
         for k in range(len(chunks)):
-            rows, real, clips = pending.result()
+            rows, real, length, bank = pending.result()
             if k + 1 < len(chunks):
                 pending = pool.submit(build, chunks[k + 1])
             t0 = time.perf_counter()
-            res = rollout_bank(env, policy, params, clips.bank(), mesh, cfg.lanes)
+            res = rollout_bank(env, policy, params, bank, mesh, lanes)
             dt = time.perf_counter() - t0
             if first is None:
                 first = dt
@@ -244,10 +262,11 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
             for j in np.flatnonzero(real):
                 n = int(res["tracked"][j])
                 out[rows[j]] = {"qpos": res["qpos"][j, :n], "success": bool(res["success"][j]), "tracked": n,
-                                "length": int(clips.length[j])}  # fmt: skip
+                                "length": int(length[j])}  # fmt: skip
                 steps += n - 1
     if stats is not None:
-        stats.update(seconds=t_total, steps=steps, first_call_seconds=first, chunk_clips=C, pad_frames=T)
+        stats.update(seconds=t_total, steps=steps, first_call_seconds=first, chunk_clips=C, pad_frames=T,
+                     lanes=lanes or C // n_dev)  # fmt: skip
     return out
 
 

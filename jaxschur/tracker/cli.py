@@ -42,8 +42,9 @@ def add_parsers(sub) -> None:
     c.add_argument("data", help="dataset store (retargeted)")
     c.add_argument("--policy", default="assets/tracker")
     c.add_argument("--chunk-clips", type=int, default=8192, help="clips per rollout call (memory)")
-    c.add_argument("--lanes", type=int, default=4096,
-                   help="envs stepping at once per device; a freed env takes the next clip (0: one env per clip)")
+    c.add_argument("--lanes", type=int, default=None,
+                   help="envs stepping at once per device; a freed env takes the next clip (default: half of a "
+                        "device's share of the chunk; 0: one env per clip)")
     c.add_argument("--no-record", action="store_true", help="do not write results/curation.json")
     c.set_defaults(func=run_curate)
 
@@ -135,7 +136,7 @@ def run_curate(args) -> int:
     try:
         policy = load_policy(args.policy)
         with DatasetStore.open(args.data, write=main) as store:  # one writer holds the store's lock
-            res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips, lanes=args.lanes or None))
+            res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips, lanes=args.lanes))
             if main:
                 updates, kept = store_updates(res)
                 store.update_clips(updates)

@@ -473,7 +473,8 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             if totals is not None:
                 state["episode"], state["totals"] = episode_means(state.get("totals"), totals), totals
 
-        hook = _epoch_hooks(start=before_epoch if n_proc > 1 else None, end=after_epoch)
+        hooked = n_proc > 1 or not p.log_episode_metrics  # brax's loop untouched where neither hook is needed
+        hook = _epoch_hooks(start=before_epoch if n_proc > 1 else None, end=after_epoch) if hooked else contextlib.nullcontext()
         try:
             with allow_rank_promotion(), _legacy_pmap(), hook:
                 _, params_out, _ = ppo.train(
