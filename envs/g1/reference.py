@@ -59,7 +59,10 @@ class ReferenceClips:
 
         fps = 1.0 / ctrl_dt
         done: dict[int, object] = {}  # a motion listed several times (a padded chunk, a benchmark) is resampled once
-        res = [done[id(m)] if id(m) in done else done.setdefault(id(m), resample(m, fps)) for m in motions]
+        for m in motions:
+            if id(m) not in done:
+                done[id(m)] = resample(m, fps)
+        res = [done[id(m)] for m in motions]
         if not res:
             raise ValueError("no motions to build a reference bank from")
         T = int(pad_to or max(m.num_frames for m in res))

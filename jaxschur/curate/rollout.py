@@ -239,8 +239,9 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
         """A chunk's bank, on the devices: its clips dealt round-robin over them (the mesh gives device d
         the d-th block of rows), so each device gets long and short clips alike and keeps them longest
         first; the rows that fill the chunk up are copies cut to one frame (not stepped, results unused)."""
-        rows = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))]).reshape(-1, n_dev).T.reshape(-1)
-        real = np.concatenate([np.ones(len(idx), bool), np.zeros(C - len(idx), bool)]).reshape(-1, n_dev).T.reshape(-1)
+        deal = np.arange(C).reshape(-1, n_dev).T.reshape(-1)  # row -> position in the chunk's order
+        rows = np.concatenate([idx, np.repeat(idx[-1:], C - len(idx))])[deal]
+        real = deal < len(idx)
         clips = ReferenceClips.from_motions([motions[i] for i in rows], ctrl_dt, pad_to=T)
         clips.length[~real] = 1
         host = {"qpos": clips.qpos, "kpos": clips.kpos, "length": clips.length}

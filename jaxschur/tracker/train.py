@@ -469,12 +469,12 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         p = cfg.ppo
         def after_epoch(ts, env_state, state=state):
             # the training curve without Brax's host callback: episodes finished during this epoch
-            totals = None if cfg.ppo.log_episode_metrics else episode_totals(env_state)
+            totals = episode_totals(env_state)
             if totals is not None:
                 state["episode"], state["totals"] = episode_means(state.get("totals"), totals), totals
 
-        hooked = n_proc > 1 or not p.log_episode_metrics  # brax's loop untouched where neither hook is needed
-        hook = _epoch_hooks(start=before_epoch if n_proc > 1 else None, end=after_epoch) if hooked else contextlib.nullcontext()
+        start_fn, end_fn = before_epoch if n_proc > 1 else None, None if p.log_episode_metrics else after_epoch
+        hook = _epoch_hooks(start_fn, end_fn) if start_fn or end_fn else contextlib.nullcontext()  # brax untouched else
         try:
             with allow_rank_promotion(), _legacy_pmap(), hook:
                 _, params_out, _ = ppo.train(
