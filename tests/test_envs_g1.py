@@ -129,7 +129,7 @@ def unrolled(env):
             a = 0.3 * jax.random.normal(k, (B, env.action_size))
             s = wenv.step(s, a)
             info = {n: s.info[n] for n in ("clip", "phase", "since_reset", "terminated", "time_out", "truncation",
-                                           "episode_metrics", "episode_totals")}  # fmt: skip
+                                           "episode_metrics", "episode_totals", "clip_stats")}  # fmt: skip
             return s, {"obs": s.obs, "reward": s.reward, "done": s.done, **info,
                        "qpos": s.pipeline_state.qpos, "metrics": s.metrics}  # fmt: skip
 
@@ -193,7 +193,11 @@ def test_clip_end_is_truncation_failure_is_termination(env, unrolled):
     trunc = out["truncation"][t, b] == 1
     assert at_end.any() and (trunc[at_end]).all(), "a clip's end is a time-out"
     assert (~trunc[~at_end]).all(), "ending early is a failure"
-    assert (~at_end[clip == 2]).all() and (clip == 2).any(), "the flying reference ends by termination"
+    # the flying reference (launched upwards at 3 m/s) ends by termination, unless the episode started
+    # too close to its end to fall 0.3 m behind (failure sampling draws it often enough to see that)
+    started = phase - 1 - out["since_reset"][t - 1, b]
+    early = (clip == 2) & (started <= lengths[2] - 1 - 20)
+    assert early.any() and (~at_end[early]).all(), "the flying reference ends by termination"
 
 
 def test_episode_totals_add_up_finished_episodes(unrolled):
@@ -220,6 +224,40 @@ def test_episode_totals_add_up_finished_episodes(unrolled):
     np.testing.assert_allclose(means["episode/reward_per_step"],
                                (em["sum_reward"] / em["length"])[t + 1 :][late].mean(), rtol=1e-4)  # fmt: skip
     assert episode_means(after, after) == {}
+
+
+def test_failure_sampling_counts_the_episodes_that_end(env, unrolled):
+    """The default failure-weighted resets count every finished episode on the clip it ran
+    (decayed per step), a failure where it ended without truncation; the flying clip, which always
+    fails, is the most failed one."""
+    s0, out = unrolled
+    assert env.config.sampling.mode == "failure"
+    decay = env.config.sampling.decay
+    done = out["done"] > 0
+    fail = done & (out["truncation"] == 0)
+    ran = np.concatenate([s0.info["clip"][None], out["clip"][:-1]])  # the clip each step's episode ran
+    tries, fails = np.zeros(3), np.zeros(3)
+    for t in range(STEPS):
+        tries = decay * tries + np.bincount(ran[t][done[t]], minlength=3)
+        fails = decay * fails + np.bincount(ran[t][fail[t]], minlength=3)
+    np.testing.assert_allclose(out["clip_stats"]["tries"][-1], tries, rtol=1e-5)
+    np.testing.assert_allclose(out["clip_stats"]["fails"][-1], fails, rtol=1e-5)
+    assert fails[2] > 0 and np.argmax(fails) == 2
+
+
+def test_draw_clips_follows_failure_rates():
+    from envs.g1.tracking import SamplingConfig, draw_clips
+
+    cfg = SamplingConfig(uniform=0.2, prior=2.0)
+    stats = {"tries": jnp.array([100.0, 100.0, 0.0, 100.0]), "fails": jnp.array([0.0, 50.0, 0.0, 100.0])}
+    rate = (np.asarray(stats["fails"]) + 1.0) / (np.asarray(stats["tries"]) + 2.0)  # unseen clip 2: 0.5
+    expect = 0.8 * rate / rate.sum() + 0.05
+    keys = jax.random.split(jax.random.PRNGKey(0), 200_000)
+    clips = np.asarray(jax.jit(lambda k: draw_clips(stats, cfg, k))(keys))
+    assert clips.min() >= 0 and clips.max() <= 3
+    np.testing.assert_allclose(np.bincount(clips, minlength=4) / clips.size, expect, atol=0.005)
+    uniform = np.asarray(draw_clips(stats, SamplingConfig(uniform=1.0), keys[:40_000]))
+    np.testing.assert_allclose(np.bincount(uniform, minlength=4) / uniform.size, 0.25, atol=0.01)
 
 
 def test_reward_terms_have_methods_and_scales():

@@ -75,6 +75,23 @@ class RewardConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """How the training resets pick clips (`FullResetWrapper`).
+
+    "uniform": every clip alike. "failure": in proportion to each clip's recent failure rate, so the
+    clips the policy cannot yet track come up more often (PHC's hard-negative mining, BeyondMimic's
+    adaptive sampling), mixed with a `uniform` share of uniform draws so mastered clips stay in the
+    mix. Each clip's rate is (fails + prior/2) / (tries + prior) over the episodes that started on it
+    and ended, counted per device and decaying by `decay` per control step (a memory of about
+    1/(1-decay) steps); the counts start afresh with each `ppo.train` call (a training chunk)."""
+
+    mode: str = "failure"  # "failure" | "uniform"
+    uniform: float = 0.2  # share of uniform draws in "failure" mode
+    decay: float = 0.999  # per control step: ~1000 steps (20 s) of memory
+    prior: float = 2.0  # pseudo-episodes at failure rate 0.5 for a clip not yet seen
+
+
+@dataclasses.dataclass(frozen=True)
 class TrackingConfig:
     impl: str = "jax"  # mjx.put_model(..., impl=): "jax" or "warp"
     variant: str = C.SCENE_VARIANT
@@ -90,6 +107,7 @@ class TrackingConfig:
     min_upright: float = 0.3  # pelvis z-axis . world z below this while the reference's is above 0.7
     reward: RewardConfig = dataclasses.field(default_factory=RewardConfig)
     randomize: randomize.RandomizeConfig = dataclasses.field(default_factory=randomize.RandomizeConfig)
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)  # training resets only
 
 
 def default_config() -> TrackingConfig:
@@ -241,8 +259,8 @@ class TrackingEnv(G1Env):
 
     # -------------------------------------------------------------- Brax interface (closed-over bank)
 
-    def reset(self, rng) -> State:
-        return self.reset_with(self._closed_bank(), rng)
+    def reset(self, rng, clip=None) -> State:
+        return self.reset_with(self._closed_bank(), rng, clip)
 
     def step(self, state: State, action) -> State:
         return self.step_with(self._closed_bank(), state, action)
@@ -254,11 +272,14 @@ class TrackingEnv(G1Env):
 
     # -------------------------------------------------------------- bank as an argument
 
-    def reset_with(self, bank, rng) -> State:
-        """A random clip of `bank` at a random phase (frame 0 when `random_start` is off)."""
+    def reset_with(self, bank, rng, clip=None) -> State:
+        """A random clip of `bank` (or clip index `clip`) at a random phase (frame 0 when
+        `random_start` is off)."""
         k_clip, k_phase, k_init = jax.random.split(rng, 3)
         n_clips = bank["length"].shape[0]
-        clip = jax.random.randint(k_clip, (), 0, n_clips)
+        if clip is None:
+            clip = jax.random.randint(k_clip, (), 0, n_clips)
+        clip = jnp.asarray(clip, jnp.int32)
         if self._config.random_start:
             span = jnp.maximum(bank["length"][clip] - self._config.min_start_frames, 1)
             phase = jax.random.randint(k_phase, (), 0, 1 << 30) % span
@@ -438,22 +459,47 @@ class FullResetWrapper(Wrapper):
     and phase in `info`, new physics), with a key from its own `info["rng"]`. The episode wrapper's
     own keys (steps, episode metrics) carry on as in Brax's AutoResetWrapper.
 
+    With `config.sampling.mode == "failure"` the fresh clips are drawn by recent failure rate
+    (`SamplingConfig`); the per-clip counts sit in `info["clip_stats"]` (`tries`, `fails`: (n_clips,)
+    per device, not per env), updated with every episode that ends.
+
     `self.env` is a TrackingEpisodeWrapper around a (domain-randomising) vmap wrapper; the fresh
     states come from the latter, so the episode bookkeeping is not reset with them."""
 
+    def __init__(self, env):
+        super().__init__(env)
+        self._sampling = env.unwrapped.config.sampling
+        if self._sampling.mode not in ("uniform", "failure"):
+            raise ValueError(f"sampling.mode must be 'uniform' or 'failure', got {self._sampling.mode!r}")
+
+    @property
+    def adaptive(self) -> bool:
+        return self._sampling.mode == "failure"
+
     def reset(self, rng) -> State:
-        return self.env.reset(rng)
+        state = self.env.reset(rng)
+        if self.adaptive:
+            n_clips = self.env.unwrapped.clips.num_clips
+            state.info["clip_stats"] = {"tries": jnp.zeros(n_clips), "fails": jnp.zeros(n_clips)}
+        return state
 
     def step(self, state: State, action) -> State:
         if "steps" in state.info:
             state.info["steps"] = jnp.where(state.done > 0, 0.0, state.info["steps"])
         state = state.replace(done=jnp.zeros_like(state.done))
-        state = self.env.step(state, action)
+        info = dict(state.info)
+        stats = info.pop("clip_stats", None)  # per device, not per env: kept out of the vmapped step
+        state = self.env.step(state.replace(info=info), action)
+        if self.adaptive:
+            state.info["clip_stats"] = stats = self._count(stats, state)
         vmapped = self.env.env  # the vmap layer under the episode wrapper
 
         def fresh(state):
             keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(state.info["rng"])
-            new = vmapped.reset(keys)
+            if self.adaptive:
+                new = vmapped.reset(keys, draw_clips(stats, self._sampling, keys))
+            else:
+                new = vmapped.reset(keys)
             done = state.done > 0
 
             def where(a, b):
@@ -467,11 +513,54 @@ class FullResetWrapper(Wrapper):
 
         return jax.lax.cond(jnp.any(state.done > 0), fresh, lambda s: s, state)
 
+    def _count(self, stats, state):
+        """The counts decayed one step, plus the episodes that ended this step on their clips."""
+        n_clips = stats["tries"].shape[-1]
+        clip, done = state.info["clip"], state.done
+        fail = done * state.info["terminated"]
+        decay = self._sampling.decay
+        return {"tries": decay * stats["tries"] + jax.ops.segment_sum(done, clip, n_clips),
+                "fails": decay * stats["fails"] + jax.ops.segment_sum(fail, clip, n_clips)}  # fmt: skip
+
+
+def draw_clips(stats, cfg: SamplingConfig, keys):
+    """Clip indices (B,), one per key, drawn by `SamplingConfig`'s failure weighting from
+    `stats` (tries, fails: (n_clips,)). Inverse-CDF draws: one uniform per env, not one per clip."""
+    rate = (stats["fails"] + 0.5 * cfg.prior) / (stats["tries"] + cfg.prior)
+    n_clips = rate.shape[-1]
+    p = (1.0 - cfg.uniform) * rate / jnp.sum(rate) + cfg.uniform / n_clips
+    cdf = jnp.cumsum(p)
+    u = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 2)))(keys) * cdf[-1]
+    return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), n_clips - 1).astype(jnp.int32)
+
+
+class _VmapWrapper(VmapWrapper):
+    """Brax's VmapWrapper whose reset can be told each env's clip."""
+
+    def reset(self, rng, clip=None) -> State:
+        if clip is None:
+            return jax.vmap(self.env.reset)(rng)
+        return jax.vmap(self.env.reset)(rng, clip)
+
+
+class _DomainRandomizationVmapWrapper(DomainRandomizationVmapWrapper):
+    """Brax's DomainRandomizationVmapWrapper (one model per env) whose reset can be told each env's clip."""
+
+    def reset(self, rng, clip=None) -> State:
+        if clip is None:
+            return super().reset(rng)
+
+        def reset(sys, rng, clip):
+            with self.v_env_fn(sys) as v_env:
+                return v_env.reset(rng, clip)
+
+        return jax.vmap(reset, in_axes=[self._in_axes, 0, 0])(self._sys_v, rng, clip)
+
 
 def wrap_for_training(env: TrackingEnv, episode_length: int = 1000, action_repeat: int = 1, randomization_fn=None):
     """Brax's `envs.training.wrap` with the real reset: pass as ppo.train(wrap_env_fn=...)."""
     if randomization_fn is None:
-        inner = VmapWrapper(env)
+        inner = _VmapWrapper(env)
     else:
-        inner = DomainRandomizationVmapWrapper(env, randomization_fn)
+        inner = _DomainRandomizationVmapWrapper(env, randomization_fn)
     return FullResetWrapper(TrackingEpisodeWrapper(inner, episode_length, action_repeat))
