@@ -23,10 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def _cfg(**kw):
     """The mu preset without the persistent compilation cache: this module compiles its PPO program
     once, so the cache saves nothing here, and late in the full CPU suite (jax 0.9.2) writing Brax's
-    pmap executable to it segfaulted in `put_executable_and_time`, twice in a row."""
+    pmap executable to it segfaulted in `put_executable_and_time`, twice in a row.
+    Uniform clip sampling: the failure-weighted default shifts the episode mix toward the clip the
+    policy fails on, so the logged per-step reward would not measure learning alone (the
+    two-process test in test_tracker_multihost trains with the default)."""
     cfg = T.get_config("mu")
-    assert cfg.total_steps == STEPS
-    return dataclasses.replace(cfg, compile_cache=None, **kw)
+    assert cfg.total_steps == STEPS and cfg.env.sampling.mode == "failure"
+    env = dataclasses.replace(cfg.env, sampling=dataclasses.replace(cfg.env.sampling, mode="uniform"))
+    return dataclasses.replace(cfg, compile_cache=None, env=env, **kw)
 
 
 def _clips():
