@@ -5,15 +5,22 @@ when its clip ends or fails), over more clips than envs, as `curate` runs a data
 
 Command:   python -m experiments.bench_curate --preset tiny           (CPU smoke test)
            python -m experiments.bench_curate --preset h100 [--policy assets/tracker] [--impl warp]
-Runtime:   tiny: ~2 min on the 2-core CPU (two MJX compilations of ~40 s); h100: ~5 min on one H100
-           (not yet run there: compiles ~1-2 min; the C MuJoCo side runs on the host's cores).
-Expected:  the curation rollout at a large share of bare MJX (the policy MLP and the reference
-           lookups are small next to 5 physics steps), bare MJX ~4e5 physics steps/s at 4096 envs
-           on an H100 (DESIGN.md), C MuJoCo ~2.5e5 with 16 threads (policy on the CPU as well);
-           hours_per_10_min = hours of motion the rollout curates in 10 minutes.
+Runtime:   tiny: ~2.5 min on the 2-core CPU (three MJX compilations of ~30-50 s); h100: ~5.5 min on
+           one H100 (compiles 79 s rollout + 46 s each bare run; the C MuJoCo side runs on the host's
+           16 cores).
+Measured:  one H100 (2026-12-14, tree 80ac58e, jax 0.11.2, the committed policy, 32768 clips of
+           4 s, 16384 lanes): curation 411K physics steps/s (82K control steps/s, 274 h of motion
+           per 10 min), bare mjx.step of 16384 copies of the standing robot 638K (so 64% of it),
+           C MuJoCo with the policy on 16 threads 61K. The bare baseline flatters MJX: its
+           constraint solver stops when every env of the batch has converged, which copies of one
+           robot at rest do at once. On the 2-core CPU (batch 256) the same mjx.step from 256
+           diverse tracking states took 74.6 ms a step against 51.3 ms for identical standing ones
+           (69%), about the rollout's share on the H100. So `bare_mjx_clip_states_steps_per_s` (the
+           same batch stepped from random frames of the clips, the reference DoF as control) is
+           measured beside it; that row has not been run on a GPU yet.
 Writes:    results/bench_curate.json: clips, frames, curate_steps_per_s, bare_mjx_steps_per_s,
-           cpu_steps_per_s, cpu_threads, hours_per_10_min (+ control-rate steps/s, success rate,
-           compile seconds, impl, batch).
+           bare_mjx_clip_states_steps_per_s, cpu_steps_per_s, cpu_threads, hours_per_10_min
+           (+ control-rate steps/s, success rate, compile seconds, impl, batch).
 
 All speeds are *physics* steps per second (one control step is 5 MJX steps of 0.004 s); only
 frames that a clip really tracks count (padded frames and frames after a failure do not). Without
@@ -60,8 +67,11 @@ def zero_policy(tracker_preset: str):
     return TrackerPolicy(cfg, (norm, pol, val), obs, 23)
 
 
-def bare_mjx(impl: str, batch: int, steps: int) -> tuple[float, float]:
-    """(physics steps/s, compile s) of `lax.scan` over vmapped `mjx.step` at zero control."""
+def bare_mjx(impl: str, batch: int, steps: int, start=None) -> tuple[float, float]:
+    """(physics steps/s, compile s) of `lax.scan` over vmapped `mjx.step` with the control held.
+
+    start: a batched `mjx.Data` (batch,) to step from; None: `batch` copies of the G1 standing at
+    its stand pose with the stand pose as control, as DESIGN.md's bare numbers were measured."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -69,12 +79,12 @@ def bare_mjx(impl: str, batch: int, steps: int) -> tuple[float, float]:
     from envs.g1.base import allow_rank_promotion, mj_model, put_model
     from jaxschur.robot import constants as RC
 
-    model = mj_model()
-    sys = put_model(model, impl)
+    sys = put_model(mj_model(), impl)
     with allow_rank_promotion():
-        d0 = mjx.make_data(sys).replace(qpos=jnp.asarray(RC.stand_qpos()), ctrl=jnp.asarray(RC.STAND_DOF))
-        d0 = mjx.kinematics(sys, d0)
-        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d0)
+        if start is None:
+            d0 = mjx.make_data(sys).replace(qpos=jnp.asarray(RC.stand_qpos()), ctrl=jnp.asarray(RC.STAND_DOF))
+            d0 = mjx.kinematics(sys, d0)
+            start = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d0)
 
         @jax.jit
         def run(d):
@@ -84,11 +94,36 @@ def bare_mjx(impl: str, batch: int, steps: int) -> tuple[float, float]:
             return jax.lax.scan(body, d, None, length=steps)[0]
 
         t = time.perf_counter()
-        jax.block_until_ready(run(batched))
+        jax.block_until_ready(run(start))
         compile_s = time.perf_counter() - t
         t = time.perf_counter()
-        jax.block_until_ready(run(batched))
+        jax.block_until_ready(run(start))
     return batch * steps / (time.perf_counter() - t), compile_s
+
+
+def clip_states(policy, motions, batch: int, impl: str, seed: int = 0):
+    """`batch` envs placed on random frames of random clips of `motions` (the reference's pose and
+    velocities, the reference DoF as control): the diverse, moving states the rollout steps, where
+    MJX's constraint solver runs more of its iterations than for copies of one robot at rest (its
+    loop stops when every env of the batch has converged)."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from envs.g1.base import allow_rank_promotion
+    from envs.g1.reference import ReferenceClips
+    from envs.g1.tracking import TrackingEnv, eval_config
+
+    env = TrackingEnv(None, dataclasses.replace(eval_config(policy.config.env), impl=impl))
+    clips = ReferenceClips.from_motions(motions, ctrl_dt=env.dt)
+    bank = clips.bank()
+    rng = np.random.default_rng(seed)
+    clip = rng.integers(0, clips.num_clips, batch)
+    phase = (rng.random(batch) * np.asarray(clips.length)[clip]).astype(np.int32)
+    with allow_rank_promotion():
+        init = jax.jit(jax.vmap(lambda c, t, k: env.init_state(bank, c, t, k).pipeline_state, (0, 0, 0)))
+        return init(jnp.asarray(clip, jnp.int32), jnp.asarray(phase), jax.random.split(jax.random.PRNGKey(seed), batch))
 
 
 def main(argv=None) -> None:
@@ -139,6 +174,8 @@ def main(argv=None) -> None:
     batch = lanes * n_dev  # the envs stepping at once
     bare, bare_compile = bare_mjx(args.impl, batch, pre["bare_steps"])
     print(f"bare mjx.step: batch {batch} -> {bare:,.0f} physics steps/s (compile {bare_compile:.0f} s)")
+    moving, _ = bare_mjx(args.impl, batch, pre["bare_steps"], clip_states(policy, unique, batch, args.impl))
+    print(f"bare mjx.step from the clips' frames: batch {batch} -> {moving:,.0f} physics steps/s")
 
     threads = args.threads or os.cpu_count() or 1
     cpu_motions = motions[: pre["cpu_clips"]]
@@ -153,7 +190,7 @@ def main(argv=None) -> None:
     run = results.run_header(preset=args.preset + changed + ("" if args.impl == "jax" else f"-{args.impl}"))
     run.update(
         clips=len(motions), frames=int(stats["steps"]), curate_steps_per_s=curate_steps_per_s,
-        bare_mjx_steps_per_s=bare, cpu_steps_per_s=cpu, cpu_threads=threads,
+        bare_mjx_steps_per_s=bare, bare_mjx_clip_states_steps_per_s=moving, cpu_steps_per_s=cpu, cpu_threads=threads,
         hours_per_10_min=ctrl_steps_per_s * policy.config.env.ctrl_dt * 600 / 3600,
         curate_ctrl_steps_per_s=ctrl_steps_per_s, curate_success_rate=float(np.mean([r["success"] for r in rolled])),
         curate_compile_s=compile_s, bare_compile_s=bare_compile, batch=batch, per_device_batch=lanes,

@@ -93,10 +93,13 @@ def benchmarks() -> list[str]:
             t = "; ".join([_target(share >= 0.85, f"{100 * share:.0f}% of bare MJX (target 85%)", r),
                            _target(r["curate_steps_per_s"] > r["cpu_steps_per_s"], "faster than C MuJoCo", r),
                            _target(r["hours_per_10_min"] >= 260, "260 h in < 10 min", r)])  # fmt: skip
+        moving = r.get("bare_mjx_clip_states_steps_per_s")  # the same batch stepped from the clips' frames
+        if moving:
+            t += f"; {100 * r['curate_steps_per_s'] / moving:.0f}% of bare MJX from the clips' frames"
         rows.append([f"curation rollout, {r['clips']} clips, {r.get('batch', r['clips'])} envs", _dev(r),
                      f"{_k(r['curate_steps_per_s'])} physics steps/s, {r['hours_per_10_min']:.3g} h per 10 min",
-                     f"bare MJX {_k(r['bare_mjx_steps_per_s'])}; C MuJoCo {r['cpu_threads']} threads "
-                     f"{_k(r['cpu_steps_per_s'])}", t, "bench_curate.json"])  # fmt: skip
+                     f"bare MJX {_k(r['bare_mjx_steps_per_s'])}" + (f" (from the clips' frames {_k(moving)})" if moving else "")
+                     + f"; C MuJoCo {r['cpu_threads']} threads {_k(r['cpu_steps_per_s'])}", t, "bench_curate.json"])  # fmt: skip
     for r in _runs("text_encoder_parity.json"):
         rows.append([f"text encoder vs `transformers.BertModel`, {r['sentences']} sentences", _dev(r),
                      f"max abs diff {r['max_abs_diff']:.2g}", "-", _target(r["max_abs_diff"] <= 1e-4, "target 1e-4"),
