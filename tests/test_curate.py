@@ -173,8 +173,13 @@ def test_tracker_evaluate_reports_how_far_clips_get(policy, motions, tmp_path):
     from jaxschur.tracker import evaluate as E
 
     path, _ = _store(tmp_path, motions)
-    m = E.evaluate(policy, DatasetStore.open(path), split="test", sim2sim_clips=0, cfg=CFG)
+    rows: list = []
+    store = DatasetStore.open(path)
+    m = E.evaluate(policy, store, split="test", sim2sim_clips=0, cfg=CFG, per_clip=rows)
     assert m["heldout_clips"] == 1 and m["heldout_success_rate"] == 1.0  # clip-000 stands and is tracked
+    [row] = rows
+    assert row["id"] == "clip-000" and row["success"] and row["caption"] == store.record("clip-000").captions[0]
+    assert row["tracked_seconds"] == row["seconds"] > 0 and row["mpkpe"] == pytest.approx(m["heldout_mpkpe"])
     assert m["heldout_tracked_fraction"] == 1.0 and m["heldout_failure_s_median"] is None
     items = [("ok", motions[0]), ("fly", motions[1])]
     res = curate_motions(policy, items, CFG)
@@ -372,3 +377,22 @@ if __name__ == "__main__":
     import sys
 
     _worker(*sys.argv[1:4])
+
+
+def test_tracker_evaluate_cli_writes_per_clip_rows(policy, motions, tmp_path, monkeypatch):
+    import functools
+    import json
+
+    from jaxschur.cli import main
+    from jaxschur.tracker import evaluate as E
+    from jaxschur.tracker.policy import save_policy
+
+    path, _ = _store(tmp_path, motions)
+    save_policy(tmp_path / "policy", policy)
+    monkeypatch.setattr(E, "evaluate", functools.partial(E.evaluate, cfg=CFG))  # the module's rollout shapes
+    out = tmp_path / "heldout.jsonl"
+    assert main(["tracker", "evaluate", "--policy", str(tmp_path / "policy"), "--data", str(path),
+                 "--sim2sim-clips", "0", "--no-record", "--per-clip", str(out)]) == 0  # fmt: skip
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["id"] for r in rows] == ["clip-000"] and rows[0]["caption"] == "clip clip-000"
+    assert rows[0]["success"] and rows[0]["tags"] == [] and rows[0]["tracked_seconds"] == rows[0]["seconds"]

@@ -44,7 +44,8 @@ while [ $# -gt 0 ]; do
     tracker-eval|tracker-heldout)  # tracker-heldout: export and held-out evaluation only (no curate)
       python3 -m jaxschur tracker export --run $RUN --out assets/tracker
       [ "$step" = tracker-eval ] && timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
-      timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 | tail -30
+      timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 \
+        --per-clip "${OUT:-runs/gpu}/heldout_clips.jsonl" | tail -30
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" assets/tracker
       ;;
     curate)

@@ -36,6 +36,9 @@ def add_parsers(sub) -> None:
     ev.add_argument("--max-clips", type=int, default=None)
     ev.add_argument("--sim2sim-clips", type=int, default=32)
     ev.add_argument("--no-record", action="store_true", help="print only; do not write results/tracker.json")
+    ev.add_argument("--per-clip", default=None, metavar="FILE.jsonl",
+                    help="also write one line per held-out clip (id, caption, tags, success, MPJPE, MPKPE, "
+                         "seconds, tracked_seconds)")
     t.set_defaults(func=run_tracker)
 
     c = sub.add_parser("curate", help="replay every clip with the tracker in one MJX rollout, drop failures")
@@ -79,10 +82,16 @@ def run_tracker(args) -> int:
         from jaxschur.tracker.evaluate import evaluate
         from jaxschur.tracker.policy import load_policy
 
+        rows: list = []
         with DatasetStore.open(args.data) as store:
             m = evaluate(load_policy(args.policy), store, split=args.split, max_clips=args.max_clips,
-                         sim2sim_clips=args.sim2sim_clips)
+                         sim2sim_clips=args.sim2sim_clips, per_clip=rows)
         print(json.dumps(m, indent=2, default=float))
+        if args.per_clip:
+            from jaxschur.core.io import atomic_write_text
+
+            atomic_write_text(args.per_clip, "".join(json.dumps(r) + "\n" for r in rows))
+            print(f"-> {args.per_clip} ({len(rows)} clips)")
         if not args.no_record:
             run = results.run_header(preset=f"{Path(args.policy).name}-{Path(args.data).name}")
             run.update(m)

@@ -11,7 +11,9 @@ import numpy as np
 
 
 def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None, sim2sim_clips: int = 32,
-             sim2sim_variant: str = "scene_mjx", cfg=None) -> dict:  # fmt: skip
+             sim2sim_variant: str = "scene_mjx", cfg=None, per_clip: list | None = None) -> dict:  # fmt: skip
+    """The held-out metrics (a dict for results/tracker.json). per_clip: a list that gets one row per
+    held-out clip (`clip_rows`), to see which motions fail and where."""
     from jaxschur.curate.rollout import curate_motions, evaluate_cpu
     from jaxschur.curate.select import heldout_clips, load_motions
     from jaxschur.tracker.train import steady_env_steps_per_s
@@ -22,6 +24,8 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
     items = list(zip(ids, load_motions(store, ids)))
     stats: dict = {}
     res = curate_motions(policy, items, cfg, stats=stats)
+    if per_clip is not None:
+        per_clip.extend(clip_rows(store, res, items))
     out = {
         "heldout_clips": len(res),
         "heldout_success_rate": float(np.mean([r.success for r in res])),
@@ -41,6 +45,18 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         out["sim2sim_success_rate"] = float(np.mean([r.success for r in cpu]))
         out["sim2sim_mpkpe"] = float(np.mean([r.mpkpe for r in cpu]))
     return out
+
+
+def clip_rows(store, res, items) -> list[dict]:
+    """One JSON-ready row per rolled-out clip: id, caption, tags, success, MPJPE / MPKPE (m), the
+    clip's seconds and the seconds tracked before a failure (all of them on success)."""
+    rows = []
+    for r, (clip_id, m) in zip(res, items, strict=True):
+        rec = store.record(clip_id)
+        rows.append({"id": clip_id, "caption": rec.captions[0] if rec.captions else "", "tags": list(rec.tags),
+                     "success": bool(r.success), "mpjpe": float(r.mpjpe), "mpkpe": float(r.mpkpe),
+                     "seconds": r.num_frames / m.fps, "tracked_seconds": r.tracked_frames / m.fps})  # fmt: skip
+    return rows
 
 
 def _median_failure_s(res, items) -> float | None:
