@@ -115,6 +115,9 @@ def test_batch_equals_per_frame_loop(fk_solution):
 def test_clips_packed_on_lanes_equal_each_clip_alone():
     # 5 clips on 2 lanes: clips start mid-window and restart from their own first frame (read from
     # the first-frame table), windows are pipelined; each result must be that clip's solve alone
+    # The 2 lanes are split over the suite's 2 CPU devices (each writes its own output slice), the
+    # single clips run on one device: the split matches the unsplit solve.
+    assert pipeline.lane_sharding(EXACT.lanes) is not None and pipeline.lane_sharding(1) is None
     q = spinning_qpos(70)
     clips = [robot_targets(q[a:b]) for a, b in ((0, 23), (5, 40), (30, 37), (10, 70), (50, 61))]
     packed = pipeline.solve_targets(clips, EXACT)

@@ -140,8 +140,10 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
         table[F:] = table[F - 1]
         tables[k] = _put(table, rep)
     frames = (tables, _put(is_first, rep), _put(clip_of, rep), _put(q0, rep))
-    q_out = _put(np.zeros((Fb, 36), np.float32), rep)
-    e_out = _put(np.zeros(Fb, np.float32), rep)
+    split = () if sharding is None else (sharding.mesh.size,)  # one output slice per device, added up at the end
+    q_out = _put(np.zeros(split + (Fb, 36), np.float32), sharding)
+    e_out = _put(np.zeros(split + (Fb,), np.float32), sharding)
+    scatter = _scatter if sharding is None else _scatter_per_device(sharding.mesh)
     first_of_lane = np.zeros(B, int)
     heads = start_of == 0
     first_of_lane[lane_of[heads]] = np.flatnonzero(heads)
@@ -150,22 +152,26 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
     # 3) Run the lanes window by window, split over the local devices where they divide evenly.
     for s in range(0, total, W):
         carry, q_out, e_out = _window(icfg, carry, q_out, e_out, frames, _put(src[:, s : s + W], sharding),
-                                      _put(valid[:, s : s + W], sharding))  # fmt: skip
+                                      _put(valid[:, s : s + W], sharding), scatter)  # fmt: skip
     jax.block_until_ready(q_out)
     lap("windows")
-    q_all, e_all = np.asarray(q_out)[:F], np.asarray(e_out)[:F]
+    q_all, e_all = np.asarray(q_out), np.asarray(e_out)
+    if split:
+        q_all, e_all = q_all.sum(0), e_all.sum(0)
+    q_all, e_all = q_all[:F], e_all[:F]
     out = [(q_all[offsets[c] : offsets[c + 1]], e_all[offsets[c] : offsets[c + 1]]) for c in range(n)]
     lap("unpack")
     return out
 
 
-def _window(icfg, carry, q_out, e_out, frames, src, valid):
+def _window(icfg, carry, q_out, e_out, frames, src, valid, scatter):
     """One window on the device: gather the lanes' targets from the frame tables by src (B, W),
-    solve, scatter the valid frames' solutions into q_out (F, 36) / e_out (F,) at their frames.
-    The gather and scatter compile per table size; the solve only once per (B, W)."""
+    solve, scatter the valid frames' solutions into q_out (F, 36) / e_out (F,) at their frames (with
+    the lanes split over devices: (D, F, ...), one slice per device, `_scatter_per_device`). The
+    gather and scatter compile per table size; the solve only once per (B, W)."""
     tgt, reset, q_first = _gather(frames, src, valid)
     carry, (q, e) = ik.solve_window(icfg, carry, tgt, reset, valid, q_first)
-    q_out, e_out = _scatter(q_out, e_out, src, valid, q, e)
+    q_out, e_out = scatter(q_out, e_out, src, valid, q, e)
     return carry, q_out, e_out
 
 
@@ -175,10 +181,29 @@ def _gather(frames, src, valid):
     return {k: v[src] for k, v in tables.items()}, is_first[src] & valid, q0[clip_of[src]]
 
 
-@functools.partial(jax.jit, donate_argnums=(0, 1))
-def _scatter(q_out, e_out, src, valid, q, e):
+def _scatter_rows(q_out, e_out, src, valid, q, e):
     rows = jnp.where(valid, src, q_out.shape[0])  # invalid -> out of range, dropped
     return q_out.at[rows].set(q, mode="drop"), e_out.at[rows].set(e, mode="drop")
+
+
+_scatter = jax.jit(_scatter_rows, donate_argnums=(0, 1))
+
+
+@functools.lru_cache(maxsize=None)
+def _scatter_per_device(mesh):
+    """`_scatter` for lanes split over `mesh`: each device writes its own lanes' solutions into its own
+    (1, F, ...) slice of q_out / e_out (n_devices, F, ...), with no collective; a frame belongs to one
+    lane, so the slices add up to the solution. A replicated q_out would need the lanes' solutions
+    all-gathered in every window: on a CPU, host devices share a small thread pool, and that
+    collective waited past XLA's 40 s rendezvous timeout and aborted the process (2 cores, 1328 clips)."""
+    spec = PartitionSpec("lanes")
+
+    def local(q_out, e_out, src, valid, q, e):
+        q_o, e_o = _scatter_rows(q_out[0], e_out[0], src, valid, q, e)
+        return q_o[None], e_o[None]
+
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec,) * 6, out_specs=(spec, spec)),
+                   donate_argnums=(0, 1))
 
 
 def use_cpu_devices(n: int | None = None) -> None:
