@@ -122,7 +122,7 @@ def clip_states(policy, motions, batch: int, impl: str, seed: int = 0):
     clip = rng.integers(0, clips.num_clips, batch)
     phase = (rng.random(batch) * np.asarray(clips.length)[clip]).astype(np.int32)
     with allow_rank_promotion():
-        init = jax.jit(jax.vmap(lambda c, t, k: env.init_state(bank, c, t, k).pipeline_state, (0, 0, 0)))
+        init = jax.jit(jax.vmap(lambda c, t, k: env.init_state(bank, c, t, k).pipeline_state))
         return init(jnp.asarray(clip, jnp.int32), jnp.asarray(phase), jax.random.split(jax.random.PRNGKey(seed), batch))
 
 

@@ -279,7 +279,6 @@ class TrackingEnv(G1Env):
         n_clips = bank["length"].shape[0]
         if clip is None:
             clip = jax.random.randint(k_clip, (), 0, n_clips)
-        clip = jnp.asarray(clip, jnp.int32)
         if self._config.random_start:
             span = jnp.maximum(bank["length"][clip] - self._config.min_start_frames, 1)
             phase = jax.random.randint(k_phase, (), 0, 1 << 30) % span
@@ -539,7 +538,7 @@ class _VmapWrapper(VmapWrapper):
 
     def reset(self, rng, clip=None) -> State:
         if clip is None:
-            return jax.vmap(self.env.reset)(rng)
+            return super().reset(rng)
         return jax.vmap(self.env.reset)(rng, clip)
 
 
