@@ -99,6 +99,9 @@ def test_curate_motions_results(policy, motions):
     assert ok.motion.fk_error()[0] < 1e-5  # keypoints by FK of the simulated root + DoF
     assert ok.mpkpe < 0.08 and ok.mpjpe < 0.08
     assert 0 < bad.tracked_frames < motions[1].num_frames and bad.motion.num_frames == bad.tracked_frames
+    assert ok.failure is None and "failure" not in ok.curation()
+    # the flying reference leaves the robot on the floor: "fell" by the pelvis' drop below the reference
+    assert bad.failure["mode"] == "fell" and bad.failure["drop_m"] > 0.15 and bad.curation()["failure"] == "fell"
     assert stats["steps"] > 0 and stats["chunk_clips"] == 2
     # the ordering of inputs does not matter (clips are sorted by length inside); three clips are two
     # chunks of 2, the second filled up by a copy whose results are dropped
@@ -181,11 +184,37 @@ def test_tracker_evaluate_reports_how_far_clips_get(policy, motions, tmp_path):
     assert row["id"] == "clip-000" and row["success"] and row["caption"] == store.record("clip-000").captions[0]
     assert row["tracked_seconds"] == row["seconds"] > 0 and row["mpkpe"] == pytest.approx(m["heldout_mpkpe"])
     assert m["heldout_tracked_fraction"] == 1.0 and m["heldout_failure_s_median"] is None
+    assert m["heldout_failures"] == {"fell": 0, "drifted": 0} and row["failure"] is None
     items = [("ok", motions[0]), ("fly", motions[1])]
     res = curate_motions(policy, items, CFG)
     assert [r.success for r in res] == [True, False]
     assert E._median_failure_s(res, items) == pytest.approx(res[1].tracked_frames / motions[1].fps)
     assert 0 < res[1].tracked_frames < res[1].num_frames
+    assert E.failure_counts(res) == {"fell": 1, "drifted": 0}
+
+
+def test_failure_mode_tells_a_fall_from_a_drift():
+    from jaxschur.curate.rollout import failure_mode
+    from jaxschur.robot import constants as RC
+    from jaxschur.robot.motion import Motion
+
+    q = np.tile(RC.stand_qpos(), (10, 1))
+    ref = Motion.from_qpos(q, fps=30.0)
+    slid = q.copy()
+    slid[:, 0] += 0.6  # upright at the reference's height, 0.6 m to the side
+    f = failure_mode(ref, Motion.from_qpos(slid, fps=30.0))
+    assert f["mode"] == "drifted" and f["root_xy_m"] == pytest.approx(0.6, abs=1e-5) and f["upright"] > 0.99
+    assert f["keypoint_m"] == pytest.approx(0.6, abs=1e-4) and abs(f["drop_m"]) < 1e-5
+    tipped = q[:6].copy()
+    tipped[-1, 3:7] = [np.cos(0.5), np.sin(0.5), 0.0, 0.0]  # last tracked frame rolled 1 rad about x
+    f = failure_mode(ref, Motion.from_qpos(tipped, fps=30.0))  # cut to the 6 frames tracked
+    assert f["mode"] == "fell" and f["upright"] == pytest.approx(np.cos(1.0), abs=1e-5) and f["drop_m"] == pytest.approx(0, abs=1e-5)
+    sunk = q[:4].copy()
+    sunk[:, 2] -= 0.3
+    assert failure_mode(ref, Motion.from_qpos(sunk, fps=30.0))["mode"] == "fell"
+    lying = np.tile(RC.stand_qpos(), (10, 1))
+    lying[:, 3:7] = [np.cos(0.75), np.sin(0.75), 0.0, 0.0]  # a reference lying down (1.5 rad): tipping is no fall
+    assert failure_mode(Motion.from_qpos(lying, fps=30.0), Motion.from_qpos(lying, fps=30.0))["mode"] == "drifted"
 
 
 def test_result_fields_are_json(policy, motions):

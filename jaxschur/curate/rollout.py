@@ -24,7 +24,8 @@ Results per clip (`ClipResult`): success (no termination before the clip's last 
 distance of the 30 G1 bodies, by our FK) and MPKPE (mean keypoint distance) between the simulated and
 the original motion at the original's frame rate, and the simulated trajectory itself as a `Motion`
 at that rate (root pos, root quat, DoF; keypoints by FK). For a failure the metrics cover the frames
-before the failure.
+before the failure, and `failure` says how it ended (`failure_mode`: the robot fell, or drifted away
+upright), read off the last tracked frame, so the jitted rollout carries nothing extra.
 
 `evaluate_cpu` is sim-to-sim: the same policy, observations and termination in C MuJoCo (any
 variant: Menagerie's `scene_mjx`, or `scene` with g1.xml's 0.002 s step and kp 500 actuators), the
@@ -78,11 +79,42 @@ class ClipResult:
     num_frames: int  # the original's frames
     tracked_frames: int  # frames of the original covered before a failure (num_frames on success)
     motion: object | None  # jaxschur.robot.motion.Motion: the simulated trajectory at the original's fps
+    failure: dict | None = None  # how a failure ended (`failure_mode`); None on success
 
     def curation(self) -> dict:
         """JSON-ready fields for `DatasetStore.update_clip(clip_id, curation=...)`."""
-        return {"success": bool(self.success), "mpjpe": float(self.mpjpe), "mpkpe": float(self.mpkpe),
-                "tracked_frames": int(self.tracked_frames), "num_frames": int(self.num_frames)}  # fmt: skip
+        out = {"success": bool(self.success), "mpjpe": float(self.mpjpe), "mpkpe": float(self.mpkpe),
+               "tracked_frames": int(self.tracked_frames), "num_frames": int(self.num_frames)}  # fmt: skip
+        if self.failure is not None:
+            out["failure"] = self.failure["mode"]
+        return out
+
+
+# A failed clip "fell" when, at its last tracked frame, the pelvis was tipping (its z axis' world-z
+# component below FELL_UPRIGHT while the reference's is above it) or sinking (FELL_DROP below the
+# reference's pelvis); otherwise it "drifted": upright at the reference's height, its keypoints off
+# because the robot as a whole is elsewhere (the root's horizontal offset tells how far).
+FELL_UPRIGHT = 0.8
+FELL_DROP = 0.15  # m
+
+
+def _upright_np(quat: np.ndarray) -> np.ndarray:
+    """wxyz (..., 4) -> the body z axis' world-z component (1 upright, 0 lying)."""
+    q = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    return 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+
+
+def failure_mode(original, sim) -> dict:
+    """How a failed rollout ended, from the last frame it tracked (the step after it terminated):
+    {"mode": "fell" | "drifted", "upright", "drop_m", "root_xy_m", "keypoint_m"} (sim against the
+    original at that frame). `sim`: the simulated Motion, cut to the frames tracked."""
+    t = sim.num_frames - 1
+    up, ref_up = float(_upright_np(sim.root_quat[t])), float(_upright_np(original.root_quat[t]))
+    drop = float(original.root_pos[t, 2] - sim.root_pos[t, 2])
+    fell = (up < FELL_UPRIGHT <= ref_up) or drop > FELL_DROP
+    return {"mode": "fell" if fell else "drifted", "upright": up, "drop_m": drop,
+            "root_xy_m": float(np.linalg.norm(sim.root_pos[t, :2] - original.root_pos[t, :2])),
+            "keypoint_m": float(np.linalg.norm(sim.keypoint_pos[t] - original.keypoint_pos[t], axis=-1).mean())}
 
 
 # ----------------------------------------------------------------------------- the MJX rollout
@@ -320,7 +352,7 @@ def clip_result(clip_id: str, original, qpos50: np.ndarray, success: bool, ctrl_
     mpjpe = float(np.linalg.norm(body_positions(q) - body_positions(original.qpos[:n]), axis=-1).mean())
     mpkpe = float(np.linalg.norm(sim.keypoint_pos - original.keypoint_pos[:n], axis=-1).mean())
     return ClipResult(clip_id, bool(success), mpjpe, mpkpe, original.num_frames, n if not success else original.num_frames,
-                      sim)  # fmt: skip
+                      sim, None if success else failure_mode(original, sim))  # fmt: skip
 
 
 def curate_motions(policy, items: list[tuple[str, object]], cfg: CurateConfig | None = None,

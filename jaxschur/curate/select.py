@@ -124,6 +124,9 @@ def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
         "success_rate": len(ok) / max(n, 1),
         "mpjpe": float(np.mean([r.mpjpe for r in ok])) if ok else float("nan"),
         "mpkpe": float(np.mean([r.mpkpe for r in ok])) if ok else float("nan"),
+        # how the dropped clips failed (ClipResult.failure): the robot fell, or drifted away upright
+        "dropped_fell": sum(1 for r in results if r.failure is not None and r.failure["mode"] == "fell"),
+        "dropped_drifted": sum(1 for r in results if r.failure is not None and r.failure["mode"] == "drifted"),
     }
     if tags is not None:
         bad = [r for r in results if INFEASIBLE_TAG in tags.get(r.clip_id, ())]

@@ -38,7 +38,7 @@ def add_parsers(sub) -> None:
     ev.add_argument("--no-record", action="store_true", help="print only; do not write results/tracker.json")
     ev.add_argument("--per-clip", default=None, metavar="FILE.jsonl",
                     help="also write one line per held-out clip (id, caption, tags, success, MPJPE, MPKPE, "
-                         "seconds, tracked_seconds)")
+                         "seconds, tracked_seconds; for a failure how it ended: fell or drifted)")
     t.set_defaults(func=run_tracker)
 
     c = sub.add_parser("curate", help="replay every clip with the tracker in one MJX rollout, drop failures")

@@ -35,6 +35,8 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         # happen (seconds into the clip; null when none fails)
         "heldout_tracked_fraction": float(np.mean([r.tracked_frames / max(r.num_frames, 1) for r in res])),
         "heldout_failure_s_median": _median_failure_s(res, items),
+        # how the failures ended (`jaxschur.curate.rollout.failure_mode`): fell, or drifted away upright
+        "heldout_failures": failure_counts(res),
         "env_steps": policy.env_steps,
         "train_seconds": policy.meta.get("train_seconds"),  # None (JSON null) where the checkpoint has none
         "ppo_env_steps_per_s": steady_env_steps_per_s(policy.meta.get("history", [])),
@@ -44,19 +46,31 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         out["sim2sim_clips"] = len(cpu)
         out["sim2sim_success_rate"] = float(np.mean([r.success for r in cpu]))
         out["sim2sim_mpkpe"] = float(np.mean([r.mpkpe for r in cpu]))
+        out["sim2sim_failures"] = failure_counts(cpu)
     return out
 
 
 def clip_rows(store, res, items) -> list[dict]:
     """One JSON-ready row per rolled-out clip: id, caption, tags, success, MPJPE / MPKPE (m), the
-    clip's seconds and the seconds tracked before a failure (all of them on success)."""
+    clip's seconds and the seconds tracked before a failure (all of them on success), and for a
+    failure how it ended ("failure": fell | drifted, with the pelvis' uprightness, its drop below the
+    reference's and the root's horizontal offset at the last tracked frame; null on success)."""
     rows = []
     for r, (clip_id, m) in zip(res, items, strict=True):
         rec = store.record(clip_id)
+        f = r.failure or {}
         rows.append({"id": clip_id, "caption": rec.captions[0] if rec.captions else "", "tags": list(rec.tags),
                      "success": bool(r.success), "mpjpe": float(r.mpjpe), "mpkpe": float(r.mpkpe),
-                     "seconds": r.num_frames / m.fps, "tracked_seconds": r.tracked_frames / m.fps})  # fmt: skip
+                     "seconds": r.num_frames / m.fps, "tracked_seconds": r.tracked_frames / m.fps,
+                     "failure": f.get("mode"), "failure_upright": f.get("upright"), "failure_drop_m": f.get("drop_m"),
+                     "failure_root_xy_m": f.get("root_xy_m")})  # fmt: skip
     return rows
+
+
+def failure_counts(res) -> dict:
+    """{"fell": n, "drifted": n} over the failed results."""
+    modes = [r.failure["mode"] for r in res if not r.success and r.failure is not None]
+    return {m: modes.count(m) for m in ("fell", "drifted")}
 
 
 def _median_failure_s(res, items) -> float | None:
