@@ -178,8 +178,9 @@ def test_tracker_evaluate_reports_how_far_clips_get(policy, motions, tmp_path):
     path, _ = _store(tmp_path, motions)
     rows: list = []
     store = DatasetStore.open(path)
-    m = E.evaluate(policy, store, split="test", sim2sim_clips=0, cfg=CFG, per_clip=rows)
+    m = E.evaluate(policy, store, split="test", sim2sim_clips=1, cfg=CFG, per_clip=rows)
     assert m["heldout_clips"] == 1 and m["heldout_success_rate"] == 1.0  # clip-000 stands and is tracked
+    assert m["sim2sim_clips"] == 1 and m["sim2sim_success_rate"] == m["sim2sim_mjx_success_rate"] == 1.0
     [row] = rows
     assert row["id"] == "clip-000" and row["success"] and row["caption"] == store.record("clip-000").captions[0]
     assert row["tracked_seconds"] == row["seconds"] > 0 and row["mpkpe"] == pytest.approx(m["heldout_mpkpe"])
@@ -215,6 +216,14 @@ def test_failure_mode_tells_a_fall_from_a_drift():
     lying = np.tile(RC.stand_qpos(), (10, 1))
     lying[:, 3:7] = [np.cos(0.75), np.sin(0.75), 0.0, 0.0]  # a reference lying down (1.5 rad): tipping is no fall
     assert failure_mode(Motion.from_qpos(lying, fps=30.0), Motion.from_qpos(lying, fps=30.0))["mode"] == "drifted"
+
+
+def test_sim2sim_sample_spreads_over_the_list():
+    from jaxschur.tracker.evaluate import sim2sim_sample
+
+    pick = sim2sim_sample(168, 16)
+    assert len(set(pick)) == 16 and pick[0] == 0 and pick[-1] == 167 and max(pick[:8]) < 84 < min(pick[8:])
+    assert sim2sim_sample(3, 5) == [0, 1, 2] and sim2sim_sample(10, 1) == [0]
 
 
 def test_result_fields_are_json(policy, motions):

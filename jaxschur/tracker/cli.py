@@ -34,7 +34,8 @@ def add_parsers(sub) -> None:
     ev.add_argument("--data", required=True)
     ev.add_argument("--split", default="test")
     ev.add_argument("--max-clips", type=int, default=None)
-    ev.add_argument("--sim2sim-clips", type=int, default=32)
+    ev.add_argument("--sim2sim-clips", type=int, default=32,
+                    help="held-out clips (spread over the list) also run in C MuJoCo; 0: none")
     ev.add_argument("--no-record", action="store_true", help="print only; do not write results/tracker.json")
     ev.add_argument("--per-clip", default=None, metavar="FILE.jsonl",
                     help="also write one line per held-out clip (id, caption, tags, success, MPJPE, MPKPE, "

@@ -2,7 +2,8 @@
 
 The numbers of `results/tracker.json`: success rate, MPJPE and MPKPE on the held-out split (clips
 the training pool never holds: `jaxschur.curate.select.heldout_clips`), and the sim-to-sim success
-rate of the same policy in C MuJoCo on the first `sim2sim_clips` of them.
+rate of the same policy in C MuJoCo on `sim2sim_clips` of them spread over the list, beside the MJX
+success on those same clips (the held-out rate covers all of them, so only these two compare).
 """
 
 from __future__ import annotations
@@ -42,12 +43,23 @@ def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None
         "ppo_env_steps_per_s": steady_env_steps_per_s(policy.meta.get("history", [])),
     }
     if sim2sim_clips > 0:
-        cpu = evaluate_cpu(policy, items[:sim2sim_clips], variant=sim2sim_variant)
+        pick = sim2sim_sample(len(items), sim2sim_clips)
+        cpu = evaluate_cpu(policy, [items[i] for i in pick], variant=sim2sim_variant)
         out["sim2sim_clips"] = len(cpu)
         out["sim2sim_success_rate"] = float(np.mean([r.success for r in cpu]))
+        # the MJX rollout's success on the same clips: the sim-to-sim gap is the difference
+        out["sim2sim_mjx_success_rate"] = float(np.mean([res[i].success for i in pick]))
         out["sim2sim_mpkpe"] = float(np.mean([r.mpkpe for r in cpu]))
         out["sim2sim_failures"] = failure_counts(cpu)
     return out
+
+
+def sim2sim_sample(n: int, k: int) -> list[int]:
+    """k of n held-out clips spread evenly over the list (all of them when k >= n): the list is in
+    store order, so its first clips alone need not be typical."""
+    if k >= n:
+        return list(range(n))
+    return sorted({int(round(i)) for i in np.linspace(0, n - 1, k)})
 
 
 def clip_rows(store, res, items) -> list[dict]:
