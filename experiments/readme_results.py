@@ -116,9 +116,10 @@ def tracker() -> list[str]:
         sps = "-" if r.get("ppo_env_steps_per_s") is None else f"{_k(r['ppo_env_steps_per_s'])}"
         rows.append([r["preset"], _dev(r), f"{r['env_steps']:,}", "-" if r.get("train_seconds") is None else f"{r['train_seconds']:.0f}", sps,
                      f"{r['heldout_success_rate']:.3f} ({r['heldout_clips']} clips)", f"{r['heldout_mpjpe']:.3f}",
-                     f"{r['heldout_mpkpe']:.3f}", f"{r['sim2sim_success_rate']:.3f} ({r['sim2sim_clips']})"])  # fmt: skip
+                     f"{r['heldout_mpkpe']:.3f}", f"{r['sim2sim_success_rate']:.3f} ({r['sim2sim_clips']})"
+                     + (f"; MJX {r['sim2sim_mjx_success_rate']:.3f}" if "sim2sim_mjx_success_rate" in r else "")])  # fmt: skip
     out = _table(["policy on store", "device", "PPO env steps", "train s", "env steps/s", "held-out success", "MPJPE m",
-                  "MPKPE m", "sim-to-sim success"], rows) if rows else []  # fmt: skip
+                  "MPKPE m", "sim-to-sim success (clips; MJX on them)"], rows) if rows else []  # fmt: skip
     cur = [[r["preset"], _dev(r), str(r["clips"]), f"{r['success_rate']:.3f}", f"{r['dropped_share']:.3f}", f"{r['infeasible_recall']:.3f}",
             f"{r['clean_false_rejection']:.3f}", f"{r['mpjpe']:.3f}"] for r in _runs("curation.json")]  # fmt: skip
     if cur:
