@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxschur import results
+from jaxschur.tracker import ASSET_DIR
 
 RESULTS_NAME = "tracker_table.json"
 SETTINGS = ("dataset", "human_route", "raw_data", "ours")
@@ -100,7 +101,7 @@ def main(argv=None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="dataset store (retargeted, with human clips)")
-    p.add_argument("--policy", default="assets/tracker", help="tracker policy folder")
+    p.add_argument("--policy", default=str(ASSET_DIR), help="tracker policy folder (default: the shipped one)")
     p.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
     p.add_argument("--only", nargs="+", choices=SETTINGS, default=list(SETTINGS))
     p.add_argument("--max-clips", type=int, default=64, help="test clips / captions per row")

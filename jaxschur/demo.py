@@ -100,8 +100,7 @@ def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
     before_after(human, motion, figure, backend=backend)
     print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video} (human | G1), {figure}")
     t = time.time()
-    policy = Path(__file__).resolve().parents[1] / "assets" / "tracker"
-    _run_cli(["curate", str(data), "--policy", str(policy), "--no-record"])
+    _run_cli(["curate", str(data), "--no-record"])  # the shipped policy (jaxschur.tracker.ASSET_DIR)
     print(f"  curated   clips the tracker replays to the end -> the store's 'curated' stream  [{time.time() - t:.1f} s]")
     return {"retargeted": video, "figure": figure}
 

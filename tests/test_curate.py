@@ -434,3 +434,17 @@ def test_tracker_evaluate_cli_writes_per_clip_rows(policy, motions, tmp_path, mo
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["id"] for r in rows] == ["clip-000"] and rows[0]["caption"] == "clip clip-000"
     assert rows[0]["success"] and rows[0]["tags"] == [] and rows[0]["tracked_seconds"] == rows[0]["seconds"]
+
+
+def test_evaluate_and_curate_find_the_shipped_policy_from_any_directory(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from jaxschur.cli import build_parser
+    from jaxschur.tracker.policy import load_policy
+
+    monkeypatch.chdir(tmp_path)  # not the checkout: a relative default would point at tmp_path/assets
+    parser = build_parser()
+    ev = parser.parse_args(["tracker", "evaluate", "--data", "store"]).policy
+    cu = parser.parse_args(["curate", "store"]).policy
+    assert ev == cu and Path(ev).is_absolute()
+    assert load_policy(ev).env_steps > 0  # the committed policy loads from here

@@ -5,6 +5,8 @@ import json
 import sys
 from pathlib import Path
 
+from jaxschur.tracker import ASSET_DIR
+
 
 def add_parsers(sub) -> None:
     t = sub.add_parser("tracker", help="train / evaluate the MJX whole-body tracker (Brax PPO)")
@@ -25,12 +27,13 @@ def add_parsers(sub) -> None:
     src = ex.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", help="training run (tracker train --out)")
     src.add_argument("--policy", help="an exported policy folder (e.g. assets/tracker)")
-    ex.add_argument("--out", default=None, help="destination folder (default assets/tracker; required with --format deploy)")
+    ex.add_argument("--out", default=None, help="destination folder (default: this checkout's assets/tracker; required with --format deploy)")
     ex.add_argument("--format", default="jaxschur", choices=("jaxschur", "deploy"),
                     help="jaxschur: our checkpoint (config.json + params.safetensors, curve.png); "
                          "deploy: policy.npz + policy.json (numpy-only, jaxschur/tracker/deploy.py)")
     ev = tsub.add_parser("evaluate", help="held-out success / MPJPE / MPKPE in MJX, and sim-to-sim in C MuJoCo")
-    ev.add_argument("--policy", default="assets/tracker", help="policy folder (export) or training run")
+    ev.add_argument("--policy", default=str(ASSET_DIR), help="policy folder (export) or training run (default: the shipped "
+                    "assets/tracker)")
     ev.add_argument("--data", required=True)
     ev.add_argument("--split", default="test")
     ev.add_argument("--max-clips", type=int, default=None)
@@ -44,7 +47,7 @@ def add_parsers(sub) -> None:
 
     c = sub.add_parser("curate", help="replay every clip with the tracker in one MJX rollout, drop failures")
     c.add_argument("data", help="dataset store (retargeted)")
-    c.add_argument("--policy", default="assets/tracker")
+    c.add_argument("--policy", default=str(ASSET_DIR), help="default: the shipped assets/tracker")
     c.add_argument("--chunk-clips", type=int, default=8192, help="clips per rollout call (memory)")
     c.add_argument("--lanes", type=int, default=None,
                    help="envs stepping at once per device; a freed env takes the next clip (default: half of a "
@@ -116,7 +119,7 @@ def _export(args, T) -> int:
         dest = export_deploy(policy, args.out)
         print(f"wrote {dest} (policy.npz, policy.json: obs {policy.obs_size}, action {policy.action_size})")
         return 0
-    out = args.out or "assets/tracker"
+    out = args.out or ASSET_DIR
     if args.run:
         dest = T.export_policy(args.run, out)
     else:

@@ -47,13 +47,13 @@ from envs.g1.reference import ReferenceClips
 from envs.g1.tracking import TrackingConfig, TrackingEnv, observation_size, wrap_for_training
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict, get_preset
+from jaxschur.tracker import ASSET_DIR
 from jaxschur.tracker.policy import (NetworkConfig, TrackerPolicy, init_params, network_factory, params_from_tree,
                                      params_to_tree, save_policy)
 
 log = logging.getLogger(__name__)
 
 _clock = time.perf_counter  # wall clock of the chunk budget (tests replace it)
-ASSET_DIR = Path(__file__).resolve().parents[2] / "assets" / "tracker"
 
 
 @dataclasses.dataclass(frozen=True)
