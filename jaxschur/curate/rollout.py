@@ -105,7 +105,8 @@ def _upright_np(quat: np.ndarray) -> np.ndarray:
 
 
 def failure_mode(original, sim) -> dict:
-    """How a failed rollout ended, from the last frame it tracked (the step after it terminated):
+    """How a failed rollout ended, from the last frame it tracked (at the original's rate, within a
+    frame of the control step that terminated):
     {"mode": "fell" | "drifted", "upright", "drop_m", "root_xy_m", "keypoint_m"} (sim against the
     original at that frame). `sim`: the simulated Motion, cut to the frames tracked."""
     t = sim.num_frames - 1
