@@ -114,6 +114,12 @@ def store_updates(results) -> tuple[dict[str, dict], list[tuple[str, object]]]:
     return updates, kept
 
 
+def failure_counts(results) -> dict:
+    """{"fell": n, "drifted": n} over the failed ClipResults (`rollout.failure_mode`)."""
+    modes = [r.failure["mode"] for r in results if not r.success and r.failure is not None]
+    return {m: modes.count(m) for m in ("fell", "drifted")}
+
+
 def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
     """curation.json keys. tags: {clip_id: tags} to score the drops against the infeasible tags."""
     n = len(results)
@@ -125,8 +131,7 @@ def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
         "mpjpe": float(np.mean([r.mpjpe for r in ok])) if ok else float("nan"),
         "mpkpe": float(np.mean([r.mpkpe for r in ok])) if ok else float("nan"),
         # how the dropped clips failed (ClipResult.failure): the robot fell, or drifted away upright
-        "dropped_fell": sum(1 for r in results if r.failure is not None and r.failure["mode"] == "fell"),
-        "dropped_drifted": sum(1 for r in results if r.failure is not None and r.failure["mode"] == "drifted"),
+        **{f"dropped_{mode}": k for mode, k in failure_counts(results).items()},
     }
     if tags is not None:
         bad = [r for r in results if INFEASIBLE_TAG in tags.get(r.clip_id, ())]

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxschur.curate.select import failure_counts
+
 
 def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None, sim2sim_clips: int = 32,
              sim2sim_variant: str = "scene_mjx", cfg=None, per_clip: list | None = None) -> dict:  # fmt: skip
@@ -77,12 +79,6 @@ def clip_rows(store, res, items) -> list[dict]:
                      "failure": f.get("mode"), "failure_upright": f.get("upright"), "failure_drop_m": f.get("drop_m"),
                      "failure_root_xy_m": f.get("root_xy_m")})  # fmt: skip
     return rows
-
-
-def failure_counts(res) -> dict:
-    """{"fell": n, "drifted": n} over the failed results."""
-    modes = [r.failure["mode"] for r in res if not r.success and r.failure is not None]
-    return {m: modes.count(m) for m in ("fell", "drifted")}
 
 
 def _median_failure_s(res, items) -> float | None:
