@@ -22,7 +22,7 @@ Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Meas
            scan, in one run. This script on one H200 (2026-12-13, tree 0084b84): 343M 41.3% MFU (157.2
            ms/step), batch 1 59.6 ms (the 5-kernel decode default of that tree; 3 kernels per layer,
            now the default, 54.7 ms in experiments/decode_fusion.py the same session).
-Writes:    results/bench_generator.json, preset = size, keys: size, params, mfu, train_tokens_per_s,
+Writes:    results/bench_generator.json, preset = size (or "SIZE TAG" with --tag), keys: size, params, mfu, train_tokens_per_s,
            latency_75_tokens_ms, sample_tokens_per_s_b256 (+ train_motion_tokens_per_s, step_ms,
            latency_75_tokens_cfg_ms, shapes, compile seconds).
 
@@ -160,7 +160,7 @@ def run_size(size: str, args) -> dict:
     lat_cfg, _ = bench_sample(params, model, 1, args.text_len, args.sample_len, 3.0, args.repeats)
     thr, thr_compile = bench_sample(params, model, args.sample_batch, args.text_len, args.sample_len, 1.0,
                                     max(2, args.repeats // 2))
-    run = results.run_header(preset=size)
+    run = results.run_header(preset=f"{size} {args.tag}".strip())
     run.update(
         size=size, params=n_params, mfu=None if mfu is None else round(mfu, 4),
         train_tokens_per_s=round(args.batch * t_all / tr["step_s"]),
@@ -199,6 +199,8 @@ def main(argv=None) -> None:
                         "dots_attn: also keep the cuDNN attention forward")
     p.add_argument("--fsdp", action="store_true")
     p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak (default: 989 on GPU)")
+    p.add_argument("--tag", default="", help="appended to the results preset (SIZE TAG), so a run at other settings "
+                                             "(another --batch) is kept beside the default one")
     p.add_argument("--no-record", action="store_true", help="print only, do not write results/")
     args = p.parse_args(argv)
     for size in args.size:

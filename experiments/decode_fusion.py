@@ -137,6 +137,7 @@ def main(argv=None) -> dict:
     import experiments.bench_generator as BG
     from experiments import trace_summary as TS
     from jaxschur.generate import kernels as K
+    from jaxschur.generate import sample as S
     from jaxschur.generate import transformer as G
 
     start = time.perf_counter()
@@ -174,8 +175,11 @@ def main(argv=None) -> dict:
     if "loops" in args.sweeps:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
-        if model.scan_unroll != 1:  # the prefill's layers as a loop (one small graph) instead of straight-line code
-            bench(dataclasses.replace(model, scan_unroll=1), params, "fused3/prefill_scan", prefill_unroll=1)
+        with patched(S, "PREFILL_SPLIT", False):  # the prefill's layers sliced out of one stack, unrolled
+            bench(model, params, "fused3/prefill_stacked", prefill_split=False)
+            if model.scan_unroll != 1:  # ... or as a loop (one small graph) instead of straight-line code
+                bench(dataclasses.replace(model, scan_unroll=1), params, "fused3/prefill_scan", prefill_split=False,
+                      prefill_unroll=1)
     best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
     # the swept tiling replaces the default itself, so a $JAXSCHUR_MATVEC_TILINGS file does not shadow it
     mlp_patch = lambda tiling: patched(K, "default_mlp_tiling", lambda f, d: tiling)  # noqa: E731
@@ -232,6 +236,11 @@ def main(argv=None) -> dict:
             bench(model, params, "fused3/no_wo_prefetch", wo_prefetch=False)
     for n in args.lens:
         bench(model, params, f"fused3/len{n}", n_tokens=n, tokens=n)
+        if args.profile and n == min(args.lens):  # where a call's fixed part goes
+            bench(model, params, f"fused3/len{n}/profile", trace=True, n_tokens=n, tokens=n)
+        if "loops" in args.sweeps:  # the prefill layout's share of the fixed part
+            with patched(S, "PREFILL_SPLIT", False):
+                bench(model, params, f"fused3/prefill_stacked/len{n}", n_tokens=n, tokens=n, prefill_split=False)
     for i, n in enumerate(args.layers):
         small = dataclasses.replace(model, n_layers=n, scan_unroll=1)
         small_params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), small)

@@ -146,6 +146,25 @@ def test_kv_cache_matches_full_recomputation():
     np.testing.assert_array_equal(toks, ref_toks)
 
 
+def test_prefill_reads_per_layer_weights_as_the_stack():
+    """The sampler's prefill layout (a tuple of per-layer dicts, run as straight-line code) gives the
+    stacked scan's logits and cache."""
+    params = _params()
+    states, mask = _text()
+    ctx = _tokens(seed=5, t=4)
+    ctx_valid = jnp.arange(4)[None, :] < jnp.asarray([4, 2, 0])[:, None]
+    ref_logits, ref_cache = _prefill(params, MU, states, mask, ctx, ctx_valid, 16)
+    split = G.split_layers(params)
+    assert isinstance(split["layers"], tuple) and len(split["layers"]) == MU.n_layers
+    logits, cache = _prefill(split, MU, states, mask, ctx, ctx_valid, 16)
+    np.testing.assert_allclose(logits, ref_logits, atol=1e-5)
+    for name in ("k", "v"):
+        assert len(cache[name]) == MU.n_layers
+        for got, want in zip(cache[name], ref_cache[name]):
+            np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_array_equal(cache["valid"], ref_cache["valid"])
+
+
 def test_prefill_with_padded_context_continues_the_sequence():
     params = _params()
     states, mask = _text()

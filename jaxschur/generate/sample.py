@@ -134,7 +134,7 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
         return _prepare(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
     for k in [k for k, (refs, _) in _prepared_cache.items() if any(r() is None for r in refs)]:
         del _prepared_cache[k]  # a freed parameter set's layout goes with it
-    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD)
+    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD, PREFILL_SPLIT)
     hit = _prepared_cache.get(key)
     if hit is not None and all(r() is x for r, x in zip(hit[0], leaves)):
         _prepared_cache.move_to_end(key)
@@ -156,8 +156,17 @@ def _prepare_jit(params, *, cfg, matvec, mlp, attention_out):
 
 
 def _prepare(params, cfg, matvec, mlp, attention_out):
-    layers = transformer._cast(transformer._stacked(params["layers"]), transformer.compute_dtype(cfg))
+    dt = transformer.compute_dtype(cfg)
+    if PREFILL_SPLIT:  # per-layer dicts: the prefill reads each layer's weights where they are
+        layers = transformer._cast(transformer.split_layers(params)["layers"], dt)
+    else:  # the stack the prefill's layer scan slices
+        layers = transformer._cast(transformer._stacked(params["layers"]), dt)
     return prepare_decode(params, cfg, matvec, mlp, attention_out), layers
+
+
+# the prefill's layer weights kept as L per-layer arrays (True) or one stacked (L, ...) array per weight
+# (False), the layout `prepared` builds once; `python -m experiments.decode_fusion --sweeps loops` times both
+PREFILL_SPLIT = True
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows", "seeded"))

@@ -285,8 +285,10 @@ def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
     prefix_len: the first prefix_len slots attend bidirectionally among themselves.
     gather: applied to each layer's params inside the scan (FSDP: a sharding constraint to
     replicated, which all-gathers the layer just before use). attention_impl: default
-    `resolve_attention(cfg)`. Returns (h (B, S, D) before the final norm, (k, v) each (L, B, S, H, K) if
-    return_kv else None).
+    `resolve_attention(cfg)`. params["layers"]: stacked (L, ...) arrays, run as a `lax.scan` (cfg.scan_unroll
+    layers an iteration), or a tuple of L per-layer dicts, run as straight-line code (the sampler's prefill:
+    the unrolled scan would slice every layer out of the stack). Returns (h (B, S, D) before the final norm,
+    (k, v) each (L, B, S, H, K), or tuples of L (B, S, H, K) for per-layer dicts, if return_kv else None).
     """
     gather = gather or _identity
     dt = compute_dtype(cfg)
@@ -300,7 +302,14 @@ def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
         h = _finish(cfg, lp, h, _attend(impl, q, k, v, mask))
         return h, ((k, v) if return_kv else None)
 
-    h, kv = jax.lax.scan(_remat(cfg, body), x.astype(dt), _cast(params["layers"], dt), unroll=cfg.scan_unroll)
+    layers = params["layers"]
+    if isinstance(layers, (list, tuple)):  # per-layer dicts: straight-line code that reads each layer as it is
+        h, kvs, fn = x.astype(dt), [], _remat(cfg, body)
+        for lp in layers:
+            h, kv = fn(h, _cast(lp, dt))
+            kvs.append(kv)
+        return h, (tuple(k for k, _ in kvs), tuple(v for _, v in kvs)) if return_kv else None
+    h, kv = jax.lax.scan(_remat(cfg, body), x.astype(dt), _cast(layers, dt), unroll=cfg.scan_unroll)
     return h, kv
 
 
@@ -457,8 +466,7 @@ def prefill(params: Params, cfg: GeneratorConfig, text_states, text_mask, contex
     x, valid = embed_sequence(params, cfg, text_states, text_mask, context, context_valid)
     p = x.shape[1]
     assert cache_len >= p, (cache_len, p)
-    h, (k, v) = forward(dict(params, layers=_stacked(params["layers"])), cfg, x, valid, s + 1,
-                        return_kv=True, attention_impl="xla")  # k, v (L, B, P, H, K)
+    h, (k, v) = forward(params, cfg, x, valid, s + 1, return_kv=True, attention_impl="xla")  # k[i], v[i] (B, P, H, K)
     last = p - 1 - jnp.argmax(valid[:, ::-1], axis=1)  # (B,) last valid slot
     h_last = jnp.take_along_axis(h, last[:, None, None], axis=1)[:, 0]  # (B, D)
     top = _cast({"final_norm": params["final_norm"], "head": params["head"]}, compute_dtype(cfg)) if head is None else head
