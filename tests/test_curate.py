@@ -448,3 +448,20 @@ def test_evaluate_and_curate_find_the_shipped_policy_from_any_directory(tmp_path
     cu = parser.parse_args(["curate", "store"]).policy
     assert ev == cu and Path(ev).is_absolute()
     assert load_policy(ev).env_steps > 0  # the committed policy loads from here
+
+
+def test_tracker_train_set_overrides_reach_the_config(monkeypatch):
+    """`tracker train --set` changes the trained config (an A/B of a reward kernel is one flag), and an
+    unknown field is refused before any training starts."""
+    from jaxschur.cli import main
+    from jaxschur.tracker import train as T
+
+    seen = {}
+    monkeypatch.setattr(T, "train_from_store", lambda data, cfg, out, **kw: seen.setdefault("cfg", cfg) and {"env_steps": 0})
+    assert main(["tracker", "train", "--data", "store", "--preset", "h100",
+                 "--set", "env.reward.keypoint_sigma=0.09", "ppo.learning_rate=1e-4"]) == 0  # fmt: skip
+    cfg = seen["cfg"]
+    assert cfg.env.reward.keypoint_sigma == 0.09 and cfg.ppo.learning_rate == 1e-4
+    assert cfg.env.reward.root_pos_sigma == T.get_config("h100").env.reward.root_pos_sigma
+    assert main(["tracker", "train", "--data", "store", "--set", "env.reward.nope=1"]) != 0
+    assert "cfg" in seen and len(seen) == 1

@@ -17,7 +17,8 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/si
 # the compilation cache under runs/ (kept by a warm machine between calls): a later tracker chunk loads its program
 export JAXSCHUR_JAX_CACHE=${JAXSCHUR_JAX_CACHE:-$PWD/runs/gpu/jax_cache}
 STORE=runs/gpu/synth5h
-RUN=runs/gpu/tracker
+RUN=${TRACKER_RUN:-runs/gpu/tracker}  # another run dir for an A/B arm, e.g. TRACKER_RUN=runs/gpu/tracker_wide
+TRACKER_SET=${TRACKER_SET:-}  # tracker train --set overrides for the chunk, e.g. "env.reward.keypoint_sigma=0.09"
 STAMP=$(mktemp); touch "$STAMP"  # only results written by this call come back ($OUT holds 8 files)
 collect() { [ -n "${OUT:-}" ] && mkdir -p "$OUT/results" && find results -name '*.json' -newer "$STAMP" -exec cp {} "$OUT/results/" \; ; true; }
 while [ $# -gt 0 ]; do
@@ -37,7 +38,8 @@ while [ $# -gt 0 ]; do
     tracker)
       secs=$1; shift
       # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one)
-      python3 -m jaxschur tracker train --data $STORE --out $RUN --preset h100 --chunk-seconds "$secs" --init assets/tracker 2>&1 \
+      python3 -m jaxschur tracker train --data $STORE --out $RUN --preset h100 --chunk-seconds "$secs" --init assets/tracker \
+        ${TRACKER_SET:+--set $TRACKER_SET} 2>&1 \
         | grep -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" $RUN
       ;;

@@ -20,6 +20,9 @@ def add_parsers(sub) -> None:
     tr.add_argument("--chunk-seconds", type=float, default=None,
                     help="wall-clock budget of this call, compile included (default: the preset's, 540 s for h100)")
     tr.add_argument("--total-steps", type=int, default=None, help="env steps of the whole run (default: the preset's)")
+    tr.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="any TrackerConfig field, e.g. env.reward.keypoint_sigma=0.09 (pass the same on every chunk "
+                         "of a run: a chunk trains with the config of its own command)")
     tr.add_argument("--init", default=None, help="where --out holds no checkpoint yet: continue from this exported "
                                                  "policy or checkpoint (e.g. assets/tracker) instead of from scratch")
     ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG), "
@@ -67,9 +70,11 @@ def run_tracker(args) -> int:
         if args.trk_cmd == "train":
             import dataclasses
 
+            from jaxschur.core.config import apply_overrides
+
             cfg = T.get_config(args.preset)
             over = {k: v for k, v in (("chunk_seconds", args.chunk_seconds), ("total_steps", args.total_steps)) if v is not None}
-            cfg = dataclasses.replace(cfg, **over)
+            cfg = apply_overrides(dataclasses.replace(cfg, **over), args.set)
             from jaxschur.core import parallel
 
             # under jax.distributed every process trains (docs/multihost.md); process 0 alone writes
