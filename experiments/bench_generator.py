@@ -105,10 +105,11 @@ def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int,
 
 
 def model_config(size: str, codebook: int, d_text: int, dtype: str = "auto", attention: str = "auto",
-                 remat: str = "dots") -> G.GeneratorConfig:
-    """The benchmarked model: preset `size` with the given codebook, text width and kernels."""
+                 remat: str = "dots", **fields) -> G.GeneratorConfig:
+    """The benchmarked model: preset `size` with the given codebook, text width and kernels (and any
+    further GeneratorConfig fields)."""
     return dataclasses.replace(get_preset(G.PRESETS, size), codebook_size=codebook, d_text=d_text,
-                               compute_dtype=dtype, attention_impl=attention, remat=remat)
+                               compute_dtype=dtype, attention_impl=attention, remat=remat, **fields)
 
 
 def peak_flops(peak_tflops: float | None) -> float | None:
@@ -146,7 +147,8 @@ def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_to
 
 
 def run_size(size: str, args) -> dict:
-    model = model_config(size, args.codebook, args.d_text, args.dtype, args.attention, args.remat)
+    head = {k: v for k, v in (("head_pad", args.head_pad), ("head_grad", args.head_grad)) if v is not None}
+    model = model_config(size, args.codebook, args.d_text, args.dtype, args.attention, args.remat, **head)
     attention = G.resolve_attention(model)
     cfg = TR.TrainConfig(batch=args.batch, fsdp=args.fsdp, model=model)
     n_params = count_params(jax.eval_shape(lambda: G.init_generator(jax.random.key(0), model)))
@@ -171,6 +173,7 @@ def run_size(size: str, args) -> dict:
         devices=tr["devices"], batch=args.batch, text_len=args.text_len, motion_len=args.motion_len,
         sample_len=args.sample_len, sample_batch=args.sample_batch, codebook=args.codebook,
         compute_dtype=str(jnp.dtype(G.compute_dtype(model))), attention=attention, remat=args.remat,
+        head_pad=model.head_pad, head_grad=model.head_grad,
         fsdp=args.fsdp, compile_s={"train": round(tr["compile_s"], 1), "sample_b1": round(lat_compile, 1),
                                    "sample_batch": round(thr_compile, 1)},
         final_loss=round(tr["loss"], 4),
@@ -197,6 +200,9 @@ def main(argv=None) -> None:
     p.add_argument("--remat", default="dots", choices=["none", "dots", "dots_attn", "full"],
                    help="dots: keep matmul outputs, recompute the rest (fastest measured at 343M); "
                         "dots_attn: also keep the cuDNN attention forward")
+    p.add_argument("--head-pad", type=int, default=None, help="GeneratorConfig.head_pad (default: the model's, 128; 0: off)")
+    p.add_argument("--head-grad", default=None, choices=["compute", "autodiff"],
+                   help="GeneratorConfig.head_grad (default: the model's, compute)")
     p.add_argument("--fsdp", action="store_true")
     p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak (default: 989 on GPU)")
     p.add_argument("--tag", default="", help="appended to the results preset (SIZE TAG), so a run at other settings "

@@ -449,11 +449,33 @@ def test_bfloat16_and_remat_paths():
     loss = lambda p, c: jnp.mean(G.apply(p, c, states, mask, tokens) ** 2)  # noqa: E731
     g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, MU)
     variants = ({"remat": "full"}, {"remat": "dots_attn"},  # dots_attn == dots under XLA attention
-                {"remat": "dots", "scan_unroll": MU.n_layers}, {"split_products": True})
+                {"remat": "dots", "scan_unroll": MU.n_layers}, {"split_products": True},
+                {"head_pad": 0}, {"head_grad": "autodiff"}, {"head_pad": 0, "head_grad": "autodiff"})
     for kw in variants:
         g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, **kw))
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
             np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_training_head_in_bfloat16():
+    """The padded head gives the unpadded head's logits, and its bf16 backward (the cotangent cast to
+    bf16 before both products) the gradients of jax's float32-product transpose, to bf16 rounding."""
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    bf = dataclasses.replace(MU, compute_dtype="bfloat16")
+    assert MU.vocab % bf.head_pad  # the padding is exercised
+    plain = dataclasses.replace(bf, head_pad=0, head_grad="autodiff")
+    np.testing.assert_array_equal(_apply(params, bf, states, mask, tokens), _apply(params, plain, states, mask, tokens))
+    loss = lambda p, c: jnp.mean(jax.nn.logsumexp(G.apply(p, c, states, mask, tokens), axis=-1))  # noqa: E731
+    grad = jax.jit(jax.grad(loss), static_argnums=1)
+    g_ref, g = grad(params, plain), grad(params, bf)
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
+        assert a.dtype == b.dtype == jnp.float32
+        scale = float(jnp.max(jnp.abs(a))) + 1e-12
+        assert float(jnp.max(jnp.abs(a - b))) < 0.02 * scale
+    with pytest.raises(ValueError, match="head_grad"):
+        _apply(params, dataclasses.replace(MU, head_grad="f32"), states, mask, tokens)
 
 
 def test_kernel_check_falls_back_with_a_warning(monkeypatch):

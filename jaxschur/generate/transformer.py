@@ -78,6 +78,12 @@ class GeneratorConfig:
     split_products: bool = False  # q / k / v and gate / up as one matmul each (weight slices) instead of one
     #                               fused matmul whose output is sliced: the backward then has no (B, S, 2F)
     #                               pad + add of the sliced activations' gradients
+    head_pad: int = 128           # training head (`apply`): the vocabulary's columns padded with zeros to a
+    #                               multiple of this for the matmul, logits sliced back (0: off). V = 15362 rows
+    #                               of 2 bytes are not 16-byte aligned, which sends cuBLAS to its slow kernels
+    head_grad: str = "compute"    # the training head's backward: "compute" (the float32 logits' cotangent cast
+    #                               to the compute dtype, both products bf16 x bf16 like every other layer's)
+    #                               | "autodiff" (jax's transpose: float32 x bf16, run as float32 gemms)
 
     @property
     def vocab(self) -> int:
@@ -222,6 +228,48 @@ def _head(cfg: GeneratorConfig, params: Params, h):
     return jnp.einsum("...d,dv->...v", h, params["head"]["w"], preferred_element_type=jnp.float32)
 
 
+@jax.custom_vjp
+def head_logits(h, w):
+    """h (..., D) @ w (D, V) -> float32 logits, accumulated in float32. Its backward casts the float32
+    cotangent to h's dtype before both products, so in bf16 training they run as bf16 gemms (jax's own
+    transpose multiplies the float32 cotangent by the bf16 operand: float32 gemms). Equal to autodiff
+    where h and w are float32."""
+    return jnp.einsum("...d,dv->...v", h, w, preferred_element_type=jnp.float32)
+
+
+def _head_logits_fwd(h, w):
+    return head_logits(h, w), (h, w)
+
+
+def _head_logits_bwd(res, g):
+    h, w = res
+    g = g.astype(h.dtype)
+    dh = jnp.einsum("...v,dv->...d", g, w, preferred_element_type=jnp.float32).astype(h.dtype)
+    dw = jnp.einsum("...d,...v->dv", h, g, preferred_element_type=jnp.float32).astype(w.dtype)
+    return dh, dw
+
+
+head_logits.defvjp(_head_logits_fwd, _head_logits_bwd)
+
+
+def _train_head(cfg: GeneratorConfig, params: Params, h):
+    """`_head` for teacher-forced logits (training, evaluation), with cfg.head_pad and cfg.head_grad;
+    the same values. h (B, T, D) -> (B, T, V) float32."""
+    if cfg.head_grad not in ("compute", "autodiff"):
+        raise ValueError(f"head_grad must be 'compute' or 'autodiff', got {cfg.head_grad!r}")
+    h = nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps)
+    w = params["head"]["w"]
+    v = w.shape[1]
+    pad = -v % cfg.head_pad if cfg.head_pad else 0
+    if pad:
+        w = jnp.pad(w, ((0, 0), (0, pad)))
+    if cfg.head_grad == "compute":
+        logits = head_logits(h.astype(w.dtype), w)
+    else:
+        logits = jnp.einsum("...d,dv->...v", h, w, preferred_element_type=jnp.float32)
+    return logits[..., :v] if pad else logits
+
+
 def _dots_and_fused_attention_saveable(prim, *args, **params) -> bool:
     """Remat policy: matmuls without batch dims (as "dots") and the fused attention forward's outputs.
     The cuDNN forward is a custom_vjp whose forward rule binds `dot_product_attention_fwd_wrapper`;
@@ -329,7 +377,7 @@ def apply(params: Params, cfg: GeneratorConfig, text_states, text_mask, tokens, 
     x, valid = embed_sequence(top, cfg, text_states, text_mask, tokens, token_valid)
     h, _ = forward(params, cfg, x, valid, s + 1, gather=gather)
     top = _cast(top, compute_dtype(cfg))
-    return _head(cfg, top, h[:, s:])  # (B, T + 1, V)
+    return _train_head(cfg, top, h[:, s:])  # (B, T + 1, V)
 
 
 # -------------------------------------------------------------------------------------- KV cache
