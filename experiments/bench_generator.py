@@ -158,6 +158,10 @@ def run_size(size: str, args) -> dict:
     peak = peak_flops(args.peak_tflops)
     mfu = flops / tr["step_s"] / (peak * tr["devices"]) if peak else None
     params = tr.pop("state")["params"]
+    if args.train_only:
+        return {"size": size, "params": n_params, "mfu": None if mfu is None else round(mfu, 4),
+                "step_ms": round(tr["step_s"] * 1e3, 2), "train_tokens_per_s": round(args.batch * t_all / tr["step_s"]),
+                "batch": args.batch, "head_pad": model.head_pad, "head_grad": model.head_grad}
     lat, lat_compile = bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats)
     lat_cfg, _ = bench_sample(params, model, 1, args.text_len, args.sample_len, 3.0, args.repeats)
     thr, thr_compile = bench_sample(params, model, args.sample_batch, args.text_len, args.sample_len, 1.0,
@@ -207,10 +211,14 @@ def main(argv=None) -> None:
     p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak (default: 989 on GPU)")
     p.add_argument("--tag", default="", help="appended to the results preset (SIZE TAG), so a run at other settings "
                                              "(another --batch) is kept beside the default one")
+    p.add_argument("--train-only", action="store_true", help="time training only and print it (never recorded)")
     p.add_argument("--no-record", action="store_true", help="print only, do not write results/")
     args = p.parse_args(argv)
     for size in args.size:
         run = run_size(size, args)
+        if args.train_only:
+            print(run, flush=True)
+            continue
         path = None if args.no_record else results.record_run("bench_generator.json", run)
         mfu = "n/a" if run["mfu"] is None else f"{100 * run['mfu']:.1f}%"
         print(f"{size}: {run['params'] / 1e6:.1f}M params  train {run['train_tokens_per_s']:,} tok/s "
