@@ -160,8 +160,10 @@ def main(argv=None) -> dict:
             row = {"variant": variant, "layers": model.n_layers, "latency_ms": round(med * 1e3, 2),
                    "compile_s": round(compile_s, 1), **extra}
             if trace:
-                row["profile"] = _profile_row(TS.summarise(trace_dir, "/device:GPU" if jax.default_backend() == "gpu"
-                                                           else "/host:CPU"))
+                on_gpu = jax.default_backend() == "gpu"
+                row["profile"] = _profile_row(TS.summarise(trace_dir, "/device:GPU" if on_gpu else "/host:CPU"))
+                if on_gpu and n_tokens:  # a short call: where the host's part of it goes as well
+                    row["host_profile"] = _profile_row(TS.summarise(trace_dir, "/host:CPU"), top=20)
         print({k: v for k, v in row.items() if k != "profile"}, flush=True)
         rows.append(row)
 
