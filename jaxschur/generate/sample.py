@@ -131,7 +131,7 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     freed drops out. Under a trace (params are tracers) nothing is kept."""
     leaves = jax.tree.leaves(params)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return _prepare(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
+        return _prepare(params, cfg, sc.matvec, sc.mlp, sc.attention_out, PREFILL_SPLIT)
     for k in [k for k, (refs, _) in _prepared_cache.items() if any(r() is None for r in refs)]:
         del _prepared_cache[k]  # a freed parameter set's layout goes with it
     key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD, PREFILL_SPLIT)
@@ -139,7 +139,8 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     if hit is not None and all(r() is x for r, x in zip(hit[0], leaves)):
         _prepared_cache.move_to_end(key)
         return hit[1]
-    out = _prepare_jit(params, cfg=cfg, matvec=sc.matvec, mlp=sc.mlp, attention_out=sc.attention_out)
+    out = _prepare_jit(params, cfg=cfg, matvec=sc.matvec, mlp=sc.mlp, attention_out=sc.attention_out,
+                       prefill_split=PREFILL_SPLIT)
     try:
         refs = [weakref.ref(x) for x in leaves]
     except TypeError:  # a leaf that cannot be weakly referenced (a Python scalar): not kept
@@ -150,14 +151,14 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "matvec", "mlp", "attention_out"))
-def _prepare_jit(params, *, cfg, matvec, mlp, attention_out):
-    return _prepare(params, cfg, matvec, mlp, attention_out)
+@functools.partial(jax.jit, static_argnames=("cfg", "matvec", "mlp", "attention_out", "prefill_split"))
+def _prepare_jit(params, *, cfg, matvec, mlp, attention_out, prefill_split):
+    return _prepare(params, cfg, matvec, mlp, attention_out, prefill_split)
 
 
-def _prepare(params, cfg, matvec, mlp, attention_out):
+def _prepare(params, cfg, matvec, mlp, attention_out, prefill_split):
     dt = transformer.compute_dtype(cfg)
-    if PREFILL_SPLIT:  # per-layer dicts: the prefill reads each layer's weights where they are
+    if prefill_split:  # per-layer dicts: the prefill reads each layer's weights where they are
         layers = transformer._cast(transformer.split_layers(params)["layers"], dt)
     else:  # the stack the prefill's layer scan slices
         layers = transformer._cast(transformer._stacked(params["layers"]), dt)
