@@ -122,8 +122,8 @@ _prepared_cache: collections.OrderedDict = collections.OrderedDict()
 
 
 def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
-    """(`transformer.prepare_decode(params, ...)` for the sampler's resolved settings, the stacked layer
-    weights cast to the compute dtype for the prefill), computed once per parameter set and kept (the
+    """(`transformer.prepare_decode(params, ...)` for the sampler's resolved settings, the layer weights
+    cast to the compute dtype for the prefill, per layer or stacked as PREFILL_SPLIT says), computed once per parameter set and kept (the
     PREPARED_CACHE most recent; two copies of the weights each) instead of re-slicing, re-transposing
     and re-casting every weight in every call (an H100 spent ~0.7 ms of a 343M call transposing and
     ~0.6 ms casting the float32 layers for the prefill).
