@@ -456,12 +456,12 @@ def test_tracker_train_set_overrides_reach_the_config(monkeypatch):
     from jaxschur.cli import main
     from jaxschur.tracker import train as T
 
-    seen = {}
-    monkeypatch.setattr(T, "train_from_store", lambda data, cfg, out, **kw: seen.setdefault("cfg", cfg) and {"env_steps": 0})
+    calls = []
+    monkeypatch.setattr(T, "train_from_store", lambda data, cfg, out, **kw: calls.append(cfg) or {"env_steps": 0})
     assert main(["tracker", "train", "--data", "store", "--preset", "h100",
                  "--set", "env.reward.keypoint_sigma=0.09", "ppo.learning_rate=1e-4"]) == 0  # fmt: skip
-    cfg = seen["cfg"]
+    (cfg,) = calls
     assert cfg.env.reward.keypoint_sigma == 0.09 and cfg.ppo.learning_rate == 1e-4
     assert cfg.env.reward.root_pos_sigma == T.get_config("h100").env.reward.root_pos_sigma
     assert main(["tracker", "train", "--data", "store", "--set", "env.reward.nope=1"]) != 0
-    assert "cfg" in seen and len(seen) == 1
+    assert len(calls) == 1  # the refused override never reached training

@@ -474,8 +474,52 @@ def test_training_head_in_bfloat16():
         assert a.dtype == b.dtype == jnp.float32
         scale = float(jnp.max(jnp.abs(a))) + 1e-12
         assert float(jnp.max(jnp.abs(a - b))) < 0.02 * scale
+    # the products over the padded vocabulary: all bf16 x bf16 with the compute-dtype backward; jax's
+    # transpose (autodiff) multiplies a float32 cotangent
+    padded = MU.vocab + -MU.vocab % bf.head_pad
+
+    def vocab_dot_dtypes(c):
+        found = []
+
+        def walk(jaxpr):
+            for eqn in jaxpr.eqns:
+                if eqn.primitive.name == "dot_general" and any(padded in v.aval.shape for v in eqn.invars):
+                    found.append(tuple(str(v.aval.dtype) for v in eqn.invars))
+                for p in eqn.params.values():
+                    for sub in p if isinstance(p, (tuple, list)) else (p,):
+                        if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                            walk(sub.jaxpr)
+                        elif isinstance(sub, jax.extend.core.Jaxpr):
+                            walk(sub)
+
+        walk(jax.make_jaxpr(jax.grad(loss), static_argnums=1)(params, c).jaxpr)
+        return found
+
+    fast = vocab_dot_dtypes(bf)
+    assert len(fast) >= 3 and all(d == ("bfloat16", "bfloat16") for d in fast), fast  # forward + two backward
+    slow = vocab_dot_dtypes(dataclasses.replace(bf, head_grad="autodiff"))
+    assert any("float32" in d for d in slow), slow
     with pytest.raises(ValueError, match="head_grad"):
         _apply(params, dataclasses.replace(MU, head_grad="f32"), states, mask, tokens)
+    with pytest.raises(ValueError, match="head_pad"):
+        _apply(params, dataclasses.replace(MU, head_pad=-1), states, mask, tokens)
+
+
+def test_prepared_prefill_layout_follows_the_flag(monkeypatch):
+    """An unrolled model's prefill weights are per layer (PREFILL_SPLIT) or one stack, as the flag says at
+    the call, with no cache to clear in between; a model with a rolled layer scan keeps the stack."""
+    params = _params()
+    sc = S.SampleConfig(attention="xla", matvec="xla", mlp="xla", attention_out="xla")
+    unrolled = dataclasses.replace(MU, scan_unroll=MU.n_layers)
+    for split in (True, False, True):
+        monkeypatch.setattr(S, "PREFILL_SPLIT", split)
+        layers = S.prepared(params, unrolled, sc)[1]
+        if split:
+            assert isinstance(layers, tuple) and len(layers) == MU.n_layers
+        else:
+            assert isinstance(layers, dict) and layers["wqkv"].shape[0] == MU.n_layers
+        rolled = S.prepared(params, dataclasses.replace(MU, scan_unroll=1), sc)[1]
+        assert isinstance(rolled, dict) and rolled["wqkv"].shape[0] == MU.n_layers
 
 
 def test_kernel_check_falls_back_with_a_warning(monkeypatch):

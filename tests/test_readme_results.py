@@ -26,3 +26,22 @@ def test_block_changes_with_the_results(tmp_path, monkeypatch):
     assert RR.main([]) == 0 and RR.main(["--check"]) == 0
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("rest\n") and "old" not in text
+
+
+def test_tagged_generator_rows_are_named_and_not_judged(tmp_path, monkeypatch):
+    """A `bench_generator --tag` row (a side-by-side arm, e.g. the old head) is listed under its tag and
+    gets no target verdict; the untagged 343M row keeps its verdicts."""
+    import json
+    import shutil
+
+    res = tmp_path / "results"
+    shutil.copytree(RR.RESULTS, res)
+    monkeypatch.setattr(RR, "RESULTS", res)
+    doc = json.loads((res / "bench_generator.json").read_text())
+    base = next(r for r in doc["runs"] if r["preset"] == "343M")
+    doc["runs"].append(dict(base, preset="343M oldhead", mfu=0.2))
+    (res / "bench_generator.json").write_text(json.dumps(doc))
+    lines = [ln for ln in RR.render().splitlines() if "generator 343M" in ln]
+    (tagged,) = [ln for ln in lines if "[oldhead]" in ln]
+    assert "20.0% MFU" in tagged and "met" not in tagged
+    assert any("40% MFU:" in ln for ln in lines if "[oldhead]" not in ln)

@@ -8,6 +8,8 @@
 #   bash experiments/gpu/session.sh bench            tokenizer / generator / retarget / curation benchmarks
 #   bash experiments/gpu/session.sh bench-curate | bench-retarget   one benchmark (bench_curate needs ~5-7 min)
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
+# An A/B arm of the tracker: its own run dir and overrides, exported beside (not into) assets/tracker:
+#   TRACKER_RUN=runs/gpu/tracker_wide TRACKER_SET="env.reward.keypoint_sigma=0.09" bash ... tracker 400 tracker-heldout
 # Anything written under results/ is copied to $OUT (when set) after each step. The copy sent to the GPU
 # host has no (or a stale) .git: prefix the command with `export JAXSCHUR_GIT_COMMIT=<commit sent>;`
 # so the rows name the tree that ran.
@@ -18,7 +20,12 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/si
 export JAXSCHUR_JAX_CACHE=${JAXSCHUR_JAX_CACHE:-$PWD/runs/gpu/jax_cache}
 STORE=runs/gpu/synth5h
 RUN=${TRACKER_RUN:-runs/gpu/tracker}  # another run dir for an A/B arm, e.g. TRACKER_RUN=runs/gpu/tracker_wide
-TRACKER_SET=${TRACKER_SET:-}  # tracker train --set overrides for the chunk, e.g. "env.reward.keypoint_sigma=0.09"
+# where tracker-eval / tracker-heldout export the policy: the shipped assets/tracker for the default run, a
+# folder of its own for an arm (so no arm replaces the policy the next arm's --init starts from, and its
+# results row is named after it: policy_tracker_wide-synth5h)
+POLICY=assets/tracker; [ -n "${TRACKER_RUN:-}" ] && POLICY=runs/gpu/policy_$(basename "$RUN")
+# tracker train --set overrides for the chunk, space-separated KEY=VALUE items, e.g. "env.reward.keypoint_sigma=0.09"
+read -r -a SETS <<< "${TRACKER_SET:-}"
 STAMP=$(mktemp); touch "$STAMP"  # only results written by this call come back ($OUT holds 8 files)
 collect() { [ -n "${OUT:-}" ] && mkdir -p "$OUT/results" && find results -name '*.json' -newer "$STAMP" -exec cp {} "$OUT/results/" \; ; true; }
 while [ $# -gt 0 ]; do
@@ -38,17 +45,17 @@ while [ $# -gt 0 ]; do
     tracker)
       secs=$1; shift
       # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one)
-      python3 -m jaxschur tracker train --data $STORE --out $RUN --preset h100 --chunk-seconds "$secs" --init assets/tracker \
-        ${TRACKER_SET:+--set $TRACKER_SET} 2>&1 \
+      python3 -m jaxschur tracker train --data $STORE --out "$RUN" --preset h100 --chunk-seconds "$secs" --init assets/tracker \
+        ${SETS[@]+--set "${SETS[@]}"} 2>&1 \
         | grep -v "^step" | tail -20
-      [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" $RUN
+      [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" "$RUN"
       ;;
     tracker-eval|tracker-heldout)  # tracker-heldout: export and held-out evaluation only (no curate)
-      python3 -m jaxschur tracker export --run $RUN --out assets/tracker
-      [ "$step" = tracker-eval ] && timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
-      timeout 120 python3 -m jaxschur tracker evaluate --policy assets/tracker --data $STORE --split test --sim2sim-clips 16 \
+      python3 -m jaxschur tracker export --run "$RUN" --out "$POLICY"
+      [ "$step" = tracker-eval ] && timeout 300 python3 -m jaxschur curate $STORE --policy "$POLICY" | tail -30
+      timeout 120 python3 -m jaxschur tracker evaluate --policy "$POLICY" --data $STORE --split test --sim2sim-clips 16 \
         --per-clip "${OUT:-runs/gpu}/heldout_clips.jsonl" | tail -30
-      [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" assets/tracker
+      [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" "$POLICY"
       ;;
     curate)
       timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30

@@ -158,15 +158,18 @@ def _prepare_jit(params, *, cfg, matvec, mlp, attention_out, prefill_split):
 
 def _prepare(params, cfg, matvec, mlp, attention_out, prefill_split):
     dt = transformer.compute_dtype(cfg)
-    if prefill_split:  # per-layer dicts: the prefill reads each layer's weights where they are
+    if prefill_split and cfg.scan_unroll >= cfg.n_layers:  # the model unrolls its layers anyway: per-layer
+        # dicts, so the prefill reads each layer's weights where they are (a rolled scan stays a scan)
         layers = transformer._cast(transformer.split_layers(params)["layers"], dt)
     else:  # the stack the prefill's layer scan slices
         layers = transformer._cast(transformer._stacked(params["layers"]), dt)
     return prepare_decode(params, cfg, matvec, mlp, attention_out), layers
 
 
-# the prefill's layer weights kept as L per-layer arrays (True) or one stacked (L, ...) array per weight
-# (False), the layout `prepared` builds once; `python -m experiments.decode_fusion --sweeps loops` times both
+# for a model whose layers are unrolled (scan_unroll >= n_layers, as the 343M preset's), the prefill's layer
+# weights kept as L per-layer arrays (True) or one stacked (L, ...) array per weight (False), the layout
+# `prepared` builds once; `python -m experiments.decode_fusion --sweeps loops` times both. Models with a
+# rolled layer scan keep the stack either way (their prefill compiles as one loop)
 PREFILL_SPLIT = True
 
 

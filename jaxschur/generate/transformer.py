@@ -79,8 +79,8 @@ class GeneratorConfig:
     #                               fused matmul whose output is sliced: the backward then has no (B, S, 2F)
     #                               pad + add of the sliced activations' gradients
     head_pad: int = 128           # training head (`apply`): the vocabulary's columns padded with zeros to a
-    #                               multiple of this for the matmul, logits sliced back (0: off). V = 15362 rows
-    #                               of 2 bytes are not 16-byte aligned, which sends cuBLAS to its slow kernels
+    #                               multiple of this for the matmul, logits sliced back (0: off). A row of V =
+    #                               15362 bf16 columns is not 16-byte aligned, which sends cuBLAS to slow kernels
     head_grad: str = "compute"    # the training head's backward: "compute" (the float32 logits' cotangent cast
     #                               to the compute dtype, both products bf16 x bf16 like every other layer's)
     #                               | "autodiff" (jax's transpose: float32 x bf16, run as float32 gemms)
@@ -257,6 +257,8 @@ def _train_head(cfg: GeneratorConfig, params: Params, h):
     the same values. h (B, T, D) -> (B, T, V) float32."""
     if cfg.head_grad not in ("compute", "autodiff"):
         raise ValueError(f"head_grad must be 'compute' or 'autodiff', got {cfg.head_grad!r}")
+    if cfg.head_pad < 0:
+        raise ValueError(f"head_pad must be >= 0 (0: off), got {cfg.head_pad}")
     h = nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps)
     w = params["head"]["w"]
     v = w.shape[1]
@@ -335,7 +337,8 @@ def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
     replicated, which all-gathers the layer just before use). attention_impl: default
     `resolve_attention(cfg)`. params["layers"]: stacked (L, ...) arrays, run as a `lax.scan` (cfg.scan_unroll
     layers an iteration), or a tuple of L per-layer dicts, run as straight-line code (the sampler's prefill:
-    the unrolled scan would slice every layer out of the stack). Returns (h (B, S, D) before the final norm,
+    the unrolled scan would slice every layer out of the stack; not rematerialised, so meant for inference).
+    Returns (h (B, S, D) before the final norm,
     (k, v) each (L, B, S, H, K), or tuples of L (B, S, H, K) for per-layer dicts, if return_kv else None).
     """
     gather = gather or _identity
@@ -352,9 +355,9 @@ def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
 
     layers = params["layers"]
     if isinstance(layers, (list, tuple)):  # per-layer dicts: straight-line code that reads each layer as it is
-        h, kvs, fn = x.astype(dt), [], _remat(cfg, body)
+        h, kvs = x.astype(dt), []  # no remat: this layout is the sampler's (nothing is differentiated)
         for lp in layers:
-            h, kv = fn(h, _cast(lp, dt))
+            h, kv = body(h, _cast(lp, dt))
             kvs.append(kv)
         return h, (tuple(k for k, _ in kvs), tuple(v for _, v in kvs)) if return_kv else None
     h, kv = jax.lax.scan(_remat(cfg, body), x.astype(dt), _cast(layers, dt), unroll=cfg.scan_unroll)
