@@ -158,26 +158,25 @@ def run_size(size: str, args) -> dict:
     peak = peak_flops(args.peak_tflops)
     mfu = flops / tr["step_s"] / (peak * tr["devices"]) if peak else None
     params = tr.pop("state")["params"]
+    train = dict(size=size, params=n_params, mfu=None if mfu is None else round(mfu, 4),
+                 train_tokens_per_s=round(args.batch * t_all / tr["step_s"]), step_ms=round(tr["step_s"] * 1e3, 2),
+                 batch=args.batch, head_pad=model.head_pad, head_grad=model.head_grad)
     if args.train_only:
-        return {"size": size, "params": n_params, "mfu": None if mfu is None else round(mfu, 4),
-                "step_ms": round(tr["step_s"] * 1e3, 2), "train_tokens_per_s": round(args.batch * t_all / tr["step_s"]),
-                "batch": args.batch, "head_pad": model.head_pad, "head_grad": model.head_grad}
+        return train
     lat, lat_compile = bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats)
     lat_cfg, _ = bench_sample(params, model, 1, args.text_len, args.sample_len, 3.0, args.repeats)
     thr, thr_compile = bench_sample(params, model, args.sample_batch, args.text_len, args.sample_len, 1.0,
                                     max(2, args.repeats // 2))
     run = results.run_header(preset=f"{size} {args.tag}".strip())
     run.update(
-        size=size, params=n_params, mfu=None if mfu is None else round(mfu, 4),
-        train_tokens_per_s=round(args.batch * t_all / tr["step_s"]),
+        **train,
         train_motion_tokens_per_s=round(args.batch * (args.motion_len + 1) / tr["step_s"]),
         latency_75_tokens_ms=round(lat * 1e3, 2), latency_75_tokens_cfg_ms=round(lat_cfg * 1e3, 2),
         sample_tokens_per_s_b256=round(args.sample_batch * args.sample_len / thr),
-        step_ms=round(tr["step_s"] * 1e3, 2), train_tflops_per_s=round(flops / tr["step_s"] / 1e12, 2),
-        devices=tr["devices"], batch=args.batch, text_len=args.text_len, motion_len=args.motion_len,
+        train_tflops_per_s=round(flops / tr["step_s"] / 1e12, 2),
+        devices=tr["devices"], text_len=args.text_len, motion_len=args.motion_len,
         sample_len=args.sample_len, sample_batch=args.sample_batch, codebook=args.codebook,
         compute_dtype=str(jnp.dtype(G.compute_dtype(model))), attention=attention, remat=args.remat,
-        head_pad=model.head_pad, head_grad=model.head_grad,
         fsdp=args.fsdp, compile_s={"train": round(tr["compile_s"], 1), "sample_b1": round(lat_compile, 1),
                                    "sample_batch": round(thr_compile, 1)},
         final_loss=round(tr["loss"], 4),

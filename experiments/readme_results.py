@@ -79,12 +79,12 @@ def benchmarks() -> list[str]:
     for r in _runs("bench_generator.json"):
         mfu = "-" if r.get("mfu") is None else f"{100 * r['mfu']:.1f}% MFU"
         t = []
-        judged = r["size"] == "343M" and r.get("preset", r["size"]) == r["size"]  # a --tag run is a side-by-side arm
+        tag = r.get("preset", r["size"])[len(r["size"]):].strip()
+        judged = r["size"] == "343M" and not tag  # a --tag run is a side-by-side arm
         if judged and r.get("mfu") is not None:
             t.append(_target(r["mfu"] >= 0.4, "40% MFU", r))
         if judged:
             t.append(_target(r["latency_75_tokens_ms"] < 50, "< 50 ms", r))
-        tag = r.get("preset", r["size"])[len(r["size"]):].strip()
         rows.append([f"generator {r['size']} ({r['params'] / 1e6:.0f}M params){f' [{tag}]' if tag else ''}, "
                      f"train batch {r['batch']}; sample 75 tokens", _dev(r),
                      f"{mfu}, {_k(r['train_tokens_per_s'])} tokens/s; {r['latency_75_tokens_ms']:.1f} ms at batch 1, "

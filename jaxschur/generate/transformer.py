@@ -224,17 +224,20 @@ def _finish(cfg: GeneratorConfig, lp: Params, x, attn):
 
 def _head(cfg: GeneratorConfig, params: Params, h):
     """Final RMSNorm and the output head, float32 logits. h (..., D) -> (..., V)."""
-    h = nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps)
-    return jnp.einsum("...d,dv->...v", h, params["head"]["w"], preferred_element_type=jnp.float32)
+    return _logits(nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps), params["head"]["w"])
+
+
+def _logits(h, w):
+    """h (..., D) @ w (D, V) -> float32 logits, accumulated in float32 (jax's own backward)."""
+    return jnp.einsum("...d,dv->...v", h, w, preferred_element_type=jnp.float32)
 
 
 @jax.custom_vjp
 def head_logits(h, w):
-    """h (..., D) @ w (D, V) -> float32 logits, accumulated in float32. Its backward casts the float32
-    cotangent to h's dtype before both products, so in bf16 training they run as bf16 gemms (jax's own
-    transpose multiplies the float32 cotangent by the bf16 operand: float32 gemms). Equal to autodiff
-    where h and w are float32."""
-    return jnp.einsum("...d,dv->...v", h, w, preferred_element_type=jnp.float32)
+    """`_logits`, whose backward casts the float32 cotangent to h's dtype before both products, so in
+    bf16 training they run as bf16 gemms (jax's own transpose multiplies the float32 cotangent by the
+    bf16 operand: float32 gemms). Equal to autodiff where h and w are float32."""
+    return _logits(h, w)
 
 
 def _head_logits_fwd(h, w):
@@ -265,10 +268,7 @@ def _train_head(cfg: GeneratorConfig, params: Params, h):
     pad = -v % cfg.head_pad if cfg.head_pad else 0
     if pad:
         w = jnp.pad(w, ((0, 0), (0, pad)))
-    if cfg.head_grad == "compute":
-        logits = head_logits(h.astype(w.dtype), w)
-    else:
-        logits = jnp.einsum("...d,dv->...v", h, w, preferred_element_type=jnp.float32)
+    logits = (head_logits if cfg.head_grad == "compute" else _logits)(h, w)
     return logits[..., :v] if pad else logits
 
 
