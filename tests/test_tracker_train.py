@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -105,6 +106,17 @@ def test_checkpoint_and_exported_policy(trained, tmp_path):
                                atol=1e-6)  # fmt: skip
     total = sum(p.stat().st_size for p in dest.iterdir())
     assert total < 1e6  # the "mu" networks; the H100 preset's are a few MB
+    # the checkpoint keeps brax's Adam state (what the next chunk starts from): its step count is the
+    # number of minibatch updates the run made, its moments those of the policy and value networks
+    cfg = _cfg().ppo
+    updates = summary["env_steps"] // (cfg.batch_size * cfg.num_minibatches * cfg.unroll_length) \
+        * cfg.num_minibatches * cfg.num_updates_per_batch
+    leaves = T.load_optimizer_state(T.latest_checkpoint(out))
+    counts = [x for x in leaves if x.ndim == 0]
+    assert counts and all(int(c) == updates for c in counts), (counts, updates)
+    n_params = sum(x.size for x in jax.tree.leaves((policy.params[1], policy.params[2])))
+    assert sum(x.size for x in leaves if x.ndim) == 2 * n_params  # Adam's mu and nu
+    assert not (tmp_path / "tracker" / "opt_state.safetensors").exists()  # the exported policy has none
 
 
 def test_finished_run_does_nothing(trained, clips):
@@ -175,6 +187,68 @@ def test_chunks_resume_from_the_last_checkpoint(clips, tmp_path, monkeypatch):
     assert s3["env_steps"] == 2048 + 2 * 256 and s3["chunks_run"] == 1 and not s3["done"]
 
 
+class _TS(NamedTuple):
+    """The part of brax's ppo TrainingState the per-epoch hooks read (a pytree with .replace)."""
+
+    optimizer_state: Any
+
+    def replace(self, **kw):
+        return self._replace(**kw)
+
+
+def _adam_like(count, mu):
+    return _TS(T._device_put_replicated((np.int32(count), {"mu": np.full(3, mu, np.float32)}), jax.local_devices()[:1]))
+
+
+def test_adam_state_carries_over_chunks(clips, tmp_path, monkeypatch):
+    """ppo.train stubbed as brax runs its epochs (each begins and ends in `_strip_weak_type`, and
+    starts from a fresh optimizer.init): every chunk after the first starts its first epoch from the
+    optimiser state the last checkpoint saved; a fresh run, an exported policy (--init) and
+    resume_optimizer=False start from the fresh one."""
+    from brax.training.agents.ppo import train as ppo
+
+    seen = []
+
+    def fake_train(**kw):
+        kw["policy_params_fn"](0, None, kw["restore_params"])
+        ts, per_epoch = _adam_like(0, 0.0), kw["num_timesteps"] // (kw["num_evals"] - 1)
+        for e in range(1, kw["num_evals"]):
+            ts, _ = ppo._strip_weak_type((ts, None))
+            count, mu = ppo._unpmap(ts.optimizer_state)
+            seen.append(int(count))
+            ts = _adam_like(int(count) + 1, float(mu["mu"][0]) + 0.5)  # "one update"
+            ppo._strip_weak_type((ts, env_state({}), {}))
+            kw["policy_params_fn"](e * per_epoch, None, kw["restore_params"])
+        return None, kw["restore_params"], {}
+
+    import collections
+
+    env_state = collections.namedtuple("EnvState", "info")
+    monkeypatch.setattr(ppo, "train", fake_train)
+    cfg = _cfg(total_steps=3 * 1024, chunk_steps=1024, epochs_per_chunk=4)
+    out = str(tmp_path / "run")
+    T.train(cfg, clips, out, chunks=1)
+    s2 = T.train(cfg, clips, out, chunks=1)
+    assert seen == list(range(8))
+    count, mu = T.load_optimizer_state(s2["checkpoint"])
+    assert int(count) == 8 and np.allclose(mu, 4.0)
+    seen.clear()  # a new run dir from the exported policy: params go on, Adam starts afresh
+    T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init=str(T.export_policy(out, tmp_path / "shipped")))
+    assert seen == [0, 1, 2, 3]
+    seen.clear()
+    off = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, resume_optimizer=False))
+    s = T.train(off, clips, str(tmp_path / "off"), chunks=2)
+    assert seen == [0, 1, 2, 3] * 2 and T.load_optimizer_state(s["checkpoint"]) is None
+    # a saved state that does not fit this optimiser (another network): a fresh Adam, not an error
+    ts = _adam_like(0, 0.0)
+    assert T._with_optimizer_state(ts, [np.int32(5), np.zeros(4, np.float32)]) is None
+    assert T._with_optimizer_state(ts, None) is None
+    put = T._with_optimizer_state(ts, [np.int32(5), np.ones(3, np.float32)])
+    count, mu = ppo._unpmap(put.optimizer_state)
+    assert int(count) == 5 and count.dtype == np.int32 and np.allclose(mu["mu"], 1.0)
+    assert put.optimizer_state[0].sharding == ts.optimizer_state[0].sharding
+
+
 def test_device_put_replicated_replacement_matches_jax():
     """The stand-in for jax.device_put_replicated (gone in JAX 0.11) gives what brax's _unpmap reads:
     one copy per device, stacked, each shard of leading size 1, equal to the original."""
@@ -207,7 +281,7 @@ def test_episode_curve_without_host_callback(clips, tmp_path, monkeypatch):
         for e in range(1, kw["num_evals"]):  # epoch e: e more episodes, each 10 steps long, reward 2e
             done = np.full(2, 0.5 * e * (e + 1))
             totals = {"episodes": done, "length": 10 * done, "sum_reward": np.full(2, 10.0 * e * (e + 1) * (2 * e + 1) / 6)}
-            ppo._strip_weak_type((np.float32(e), env_state({"episode_totals": totals}), {}))
+            ppo._strip_weak_type((_adam_like(e, 0.0), env_state({"episode_totals": totals}), {}))
             kw["policy_params_fn"](e * per_epoch, None, kw["restore_params"])
         return None, kw["restore_params"], {}
 

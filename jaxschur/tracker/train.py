@@ -7,12 +7,16 @@ epochs (Brax's `policy_params_fn`), and stops after the epoch that would take it
 `chunk_seconds`. Repeat the call until `total_steps` is reached.
 
 What carries over between chunks: the policy and value networks and the observation normaliser
-(`restore_params`), the env-step count and the chunk index (new env/epoch keys for every chunk:
-ppo's seed is `seed + chunk`). What does not: brax 0.14.2's `ppo.train` has no way to pass the
-optimiser state in (`restore_checkpoint_path` and `restore_params` both restore only normaliser,
-policy and value; `TrainingState.optimizer_state` is always `optimizer.init`ed), so Adam's moments
-restart at every chunk (with a constant learning rate only the first steps of a chunk see it), and
-every env restarts from a fresh reset. Resume is therefore not bit-exact, unlike the tokenizer's.
+(`restore_params`), Adam's moments and step count (`PPOConfig.resume_optimizer`), the env-step count
+and the chunk index (new env/epoch keys for every chunk: ppo's seed is `seed + chunk`). brax 0.14.2's
+`ppo.train` has no way to pass the optimiser state in (`restore_checkpoint_path` and
+`restore_params` restore only normaliser, policy and value; `TrainingState.optimizer_state` is always
+`optimizer.init`ed), so every epoch's end copies the optimiser state to the host for the checkpoint,
+and the next chunk's first epoch gets it back through the per-epoch hook (`_epoch_hooks`). Without
+that, each chunk's first updates ran with Adam's second moments at zero: bias-corrected steps of
+about the learning rate in every parameter at once. What does not carry over: every env restarts
+from a fresh reset, so resume is not bit-exact, unlike the tokenizer's, and a chunk's first episode
+means count only the episodes short enough to end early.
 
 Domain randomisation draws one model per env slot from `seed` alone (not the chunk), so every
 chunk traces the same program and later chunks hit JAX's persistent compilation cache.
@@ -81,6 +85,9 @@ class PPOConfig:
     # episode wrapper's on-device totals (TrackingEpisodeWrapper), with no callback.
     log_episode_metrics: bool = True
     num_eval_envs: int = 0  # > 0: Brax's deterministic evaluation after each epoch (eval/episode_reward ...)
+    # Adam's moments and step count saved in every checkpoint and put back at the next chunk's first
+    # epoch (ppo.train itself always starts from optimizer.init); False: a fresh Adam every chunk
+    resume_optimizer: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,11 +145,13 @@ def get_config(name: str) -> TrackerConfig:
 
 
 def _save(out_dir: str, cfg: TrackerConfig, params, env_steps: int, chunk: int, obs_size: int, action_size: int,
-          history: list, train_seconds: float = 0.0, data: dict | None = None) -> str:  # fmt: skip
+          history: list, train_seconds: float = 0.0, data: dict | None = None,
+          opt_state: list | None = None) -> str:  # fmt: skip
+    """opt_state: the optimiser state's leaves (host arrays, jax.tree.leaves order), or None."""
     path = step_dir(out_dir, env_steps)
     extra = {"obs_size": obs_size, "action_size": action_size, "chunk": chunk, "kind": "jaxschur-tracker",
              "train_seconds": float(train_seconds), "history": history[-200:], "data": data or {}}  # fmt: skip
-    save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra)
+    save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra, opt_state=opt_state)
     done = sorted(p for p in os.listdir(out_dir) if p.startswith("step_"))
     for old in done[: max(0, len(done) - cfg.keep_checkpoints)]:
         shutil.rmtree(os.path.join(out_dir, old), ignore_errors=True)
@@ -156,6 +165,31 @@ def load_state(ckpt_dir: str):
     extra = meta["extra"]
     return (params_from_tree(tree), int(meta["step"]), int(extra.get("chunk", 0)), list(extra.get("history", [])),
             float(extra.get("train_seconds", 0.0)))  # fmt: skip
+
+
+def load_optimizer_state(ckpt_dir: str) -> list[np.ndarray] | None:
+    """The optimiser state's leaves a training checkpoint saved (jax.tree.leaves order), or None (an
+    exported policy, or a checkpoint from before they were saved)."""
+    _, meta = load_checkpoint(ckpt_dir)
+    flat = meta["opt_state"]
+    return None if flat is None else [np.asarray(flat[str(i)]) for i in range(len(flat))]
+
+
+def _with_optimizer_state(ts, leaves: list[np.ndarray] | None):
+    """ppo's (replicated) training state with its optimizer_state's leaves set to `leaves`, each on
+    the devices and sharding of the leaf it replaces; None where there is nothing to restore or the
+    saved state does not fit this optimiser (another network or optimiser: a warning, a fresh Adam)."""
+    if leaves is None:
+        return None
+    old, treedef = jax.tree.flatten(ts.optimizer_state)
+    fits = len(old) == len(leaves) and all(tuple(o.shape[1:]) == tuple(n.shape) for o, n in zip(old, leaves))
+    if not fits:
+        log.warning("the checkpoint's optimiser state (%d arrays) does not fit this optimiser (%d); Adam starts "
+                    "afresh", len(leaves), len(old))  # fmt: skip
+        return None
+    new = [jax.device_put(np.ascontiguousarray(np.broadcast_to(n.astype(o.dtype), o.shape)), o.sharding)
+           for o, n in zip(old, leaves)]  # fmt: skip
+    return ts.replace(optimizer_state=jax.tree.unflatten(treedef, new))
 
 
 def load_latest_policy(out_dir: str) -> TrackerPolicy:
@@ -320,8 +354,8 @@ def _from_main(value):
 @contextlib.contextmanager
 def _epoch_hooks(start=None, end=None):
     """Call start(training_state) on every process at the start of each of ppo.train's training
-    epochs, and end(training_state, env_state) at each one's end (before ppo's progress_fn and
-    policy_params_fn see it).
+    epochs (a training state it returns replaces ppo's for that epoch), and end(training_state,
+    env_state) at each one's end (before ppo's progress_fn and policy_params_fn see it).
 
     brax 0.14.2 gives no such callbacks (`policy_params_fn` runs on process 0 only, without the env
     state); its epoch begins with `_strip_weak_type((training_state, env_state))` on every process and
@@ -336,7 +370,9 @@ def _epoch_hooks(start=None, end=None):
     def strip(tree):
         out = real(tree)
         if isinstance(out, tuple) and len(out) == 2 and start is not None:
-            start(out[0])
+            ts = start(out[0])
+            if ts is not None:  # start may hand back a replacement training state
+                out = (ts, out[1])
         if isinstance(out, tuple) and len(out) == 3 and end is not None:
             end(out[0], out[1])
         return out
@@ -409,10 +445,12 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         ckpt = _checked_init(init, obs_size, action_size)
     if ckpt is not None:
         params, env_steps, chunk, history, seconds_before = load_state(ckpt)
-        log.info("resuming from %s (%d env steps, chunk %d)", ckpt, env_steps, chunk)
+        opt_leaves = load_optimizer_state(ckpt) if cfg.ppo.resume_optimizer else None
+        log.info("resuming from %s (%d env steps, chunk %d, %s)", ckpt, env_steps, chunk,
+                 "its Adam state" if opt_leaves is not None else "a fresh Adam")  # fmt: skip
     else:
         params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network)
-        env_steps, chunk, history, seconds_before = 0, 0, [], 0.0
+        env_steps, chunk, history, seconds_before, opt_leaves = 0, 0, [], 0.0, None
     chunks_run, last_ckpt, train_seconds, trained, n_hist = 0, ckpt, 0.0, 0, len(history)
 
     while env_steps < cfg.total_steps and (chunks is None or chunks_run < chunks):
@@ -420,7 +458,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             break
         steps = int(min(cfg.chunk_steps, cfg.total_steps - env_steps))
         start, state = env_steps, {"params": params, "epoch_t": _clock(), "epoch_s": 0.0, "steps": 0, "stop": False,
-                                   "epochs_begun": 0}  # fmt: skip
+                                   "epochs_begun": 0, "opt": opt_leaves}  # fmt: skip
         t_chunk, timed_out, spent_before = _clock(), False, seconds_before + train_seconds
 
         def progress(step, metrics, start=start):
@@ -448,7 +486,8 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             nonlocal last_ckpt
             spent = spent_before + (now - t_chunk)
             if main:  # with several processes this runs on process 0 only (ppo.train), as it should
-                last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data)
+                last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data,
+                                  opt_state=state["opt"] if cfg.ppo.resume_optimizer else None)  # fmt: skip
             # the next epoch is expected to take as long as the last one (the first one also compiled)
             expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
             if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
@@ -457,23 +496,31 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                 state["stop"] = True  # taken by every process at the next epoch's start (before_epoch)
 
         def before_epoch(ts, state=state):
-            # every process, before each epoch: after the first, process 0's stop decision for all;
-            # a stopping process takes params and steps from ppo's state, the same on every process
+            # every process, before each epoch: the first one gets the last chunk's Adam state; after
+            # it, process 0's stop decision for all (several processes); a stopping process takes
+            # params and steps from ppo's state, the same on every process
             state["epochs_begun"] += 1
-            if state["epochs_begun"] == 1 or not _from_main(bool(state["stop"])):
-                return
+            if state["epochs_begun"] == 1:
+                return _with_optimizer_state(ts, state["opt"])
+            if n_proc == 1 or not _from_main(bool(state["stop"])):
+                return None
             state["params"] = ppo._unpmap((ts.normalizer_params, ts.params.policy, ts.params.value))
             state["steps"] = int(ppo._unpmap(ts.env_steps))
             raise _ChunkTimeUp
 
         p = cfg.ppo
         def after_epoch(ts, env_state, state=state):
+            if p.resume_optimizer:  # for the checkpoint policy_params_fn saves next
+                state["opt"] = [np.asarray(x) for x in jax.tree.leaves(ppo._unpmap(ts.optimizer_state))]
+            if p.log_episode_metrics:
+                return
             # the training curve without Brax's host callback: episodes finished during this epoch
             totals = episode_totals(env_state)
             if totals is not None:
                 state["episode"], state["totals"] = episode_means(state.get("totals"), totals), totals
 
-        start_fn, end_fn = before_epoch if n_proc > 1 else None, None if p.log_episode_metrics else after_epoch
+        start_fn = before_epoch if n_proc > 1 or p.resume_optimizer else None
+        end_fn = after_epoch if p.resume_optimizer or not p.log_episode_metrics else None
         hook = _epoch_hooks(start_fn, end_fn) if start_fn or end_fn else contextlib.nullcontext()  # brax untouched else
         try:
             with allow_rank_promotion(), _legacy_pmap(), hook:
@@ -498,7 +545,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         if not main and state["steps"]:
             last_ckpt = step_dir(out_dir, start + state["steps"])  # process 0 saved it
         train_seconds += _clock() - t_chunk
-        params, env_steps, chunk = params_out, start + state["steps"], chunk + 1
+        params, env_steps, chunk, opt_leaves = params_out, start + state["steps"], chunk + 1, state["opt"]
         trained += state["steps"]
         chunks_run += 1
         if timed_out:  # no time for another chunk (each one starts with a compile)
