@@ -5,9 +5,9 @@ when its clip ends or fails), over more clips than envs, as `curate` runs a data
 
 Command:   python -m experiments.bench_curate --preset tiny           (CPU smoke test)
            python -m experiments.bench_curate --preset h100 [--policy assets/tracker] [--impl warp]
-Runtime:   tiny: ~2.5 min on the 2-core CPU (three MJX compilations of ~30-50 s); h100: ~5.5 min on
-           one H100 (compiles 79 s rollout + 46 s each bare run; the C MuJoCo side runs on the host's
-           16 cores).
+Runtime:   tiny: ~2.5 min on the 2-core CPU (MJX compilations of ~30-50 s); h100: ~5.5 min on one
+           H100 (compiles 79 s rollout + 46 s bare; the two bare runs share one program; the C
+           MuJoCo side runs on the host's 16 cores).
 Measured:  one H100 (2026-12-14, tree 80ac58e, jax 0.11.2, the committed policy, 32768 clips of
            4 s, 16384 lanes): curation 411K physics steps/s (82K control steps/s, 274 h of motion
            per 10 min), bare mjx.step of 16384 copies of the standing robot 638K (so 64% of it),
@@ -67,11 +67,12 @@ def zero_policy(tracker_preset: str):
     return TrackerPolicy(cfg, (norm, pol, val), obs, 23)
 
 
-def bare_mjx(impl: str, batch: int, steps: int, start=None) -> tuple[float, float]:
-    """(physics steps/s, compile s) of `lax.scan` over vmapped `mjx.step` with the control held.
+def bare_mjx(impl: str, batch: int, steps: int, starts=(None,)) -> tuple[list[float], float]:
+    """([physics steps/s per start], compile s) of `lax.scan` over vmapped `mjx.step` with the control
+    held, one compiled program stepping from each start in turn (the starts share their shapes).
 
-    start: a batched `mjx.Data` (batch,) to step from; None: `batch` copies of the G1 standing at
-    its stand pose with the stand pose as control, as DESIGN.md's bare numbers were measured."""
+    starts: batched `mjx.Data` (batch,) to step from; None: `batch` copies of the G1 standing at its
+    stand pose with the stand pose as control, as DESIGN.md's bare numbers were measured."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -80,11 +81,8 @@ def bare_mjx(impl: str, batch: int, steps: int, start=None) -> tuple[float, floa
     from jaxschur.robot import constants as RC
 
     sys = put_model(mj_model(), impl)
+    rates, compile_s = [], 0.0
     with allow_rank_promotion():
-        if start is None:
-            d0 = mjx.make_data(sys).replace(qpos=jnp.asarray(RC.stand_qpos()), ctrl=jnp.asarray(RC.STAND_DOF))
-            d0 = mjx.kinematics(sys, d0)
-            start = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d0)
 
         @jax.jit
         def run(d):
@@ -93,12 +91,21 @@ def bare_mjx(impl: str, batch: int, steps: int, start=None) -> tuple[float, floa
 
             return jax.lax.scan(body, d, None, length=steps)[0]
 
-        t = time.perf_counter()
-        jax.block_until_ready(run(start))
-        compile_s = time.perf_counter() - t
-        t = time.perf_counter()
-        jax.block_until_ready(run(start))
-    return batch * steps / (time.perf_counter() - t), compile_s
+        for start in starts:
+            if start is None:
+                d0 = mjx.make_data(sys).replace(qpos=jnp.asarray(RC.stand_qpos()), ctrl=jnp.asarray(RC.STAND_DOF))
+                d0 = mjx.kinematics(sys, d0)
+                start = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d0)
+            # every leaf committed to one device: a start mixing committed and uncommitted leaves is
+            # another jit cache entry (a second full compile) for the same shapes
+            start = jax.device_put(start, jax.devices()[0])
+            t = time.perf_counter()
+            jax.block_until_ready(run(start))  # the first start compiles (a later one of other shapes would too)
+            compile_s = max(compile_s, time.perf_counter() - t)
+            t = time.perf_counter()
+            jax.block_until_ready(run(start))
+            rates.append(batch * steps / (time.perf_counter() - t))
+    return rates, compile_s
 
 
 def clip_states(policy, motions, batch: int, impl: str, seed: int = 0):
@@ -172,9 +179,9 @@ def main(argv=None) -> None:
           f"-> {curate_steps_per_s:,.0f} physics steps/s (compile {compile_s:.0f} s)")  # fmt: skip
 
     batch = lanes * n_dev  # the envs stepping at once
-    bare, bare_compile = bare_mjx(args.impl, batch, pre["bare_steps"])
+    (bare, moving), bare_compile = bare_mjx(args.impl, batch, pre["bare_steps"],
+                                            (None, clip_states(policy, unique, batch, args.impl)))  # fmt: skip
     print(f"bare mjx.step: batch {batch} -> {bare:,.0f} physics steps/s (compile {bare_compile:.0f} s)")
-    moving, _ = bare_mjx(args.impl, batch, pre["bare_steps"], clip_states(policy, unique, batch, args.impl))
     print(f"bare mjx.step from the clips' frames: batch {batch} -> {moving:,.0f} physics steps/s")
 
     threads = args.threads or os.cpu_count() or 1
