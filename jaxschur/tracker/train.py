@@ -487,7 +487,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             spent = spent_before + (now - t_chunk)
             if main:  # with several processes this runs on process 0 only (ppo.train), as it should
                 last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data,
-                                  opt_state=state["opt"] if cfg.ppo.resume_optimizer else None)  # fmt: skip
+                                  opt_state=state["opt"])  # None unless resume_optimizer  # fmt: skip
             # the next epoch is expected to take as long as the last one (the first one also compiled)
             expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
             if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
