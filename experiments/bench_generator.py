@@ -22,6 +22,8 @@ Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Meas
            scan, in one run. This script on one H200 (2026-12-13, tree 0084b84): 343M 41.3% MFU (157.2
            ms/step), batch 1 59.6 ms (the 5-kernel decode default of that tree; 3 kernels per layer,
            now the default, 54.7 ms in experiments/decode_fusion.py the same session).
+           This script on one H100 (2026-12-21, tree 060e848): 343M 43.5% MFU (149.2 ms/step), batch 1
+           49.2 ms (CFG 67.3 ms); with the old head (--head-pad 0 --head-grad autodiff) 40.6% (159.9 ms/step).
 Writes:    results/bench_generator.json, preset = size (or "SIZE TAG" with --tag), keys: size, params, mfu, train_tokens_per_s,
            latency_75_tokens_ms, sample_tokens_per_s_b256 (+ train_motion_tokens_per_s, step_ms,
            latency_75_tokens_cfg_ms, shapes, compile seconds).
@@ -119,30 +121,43 @@ def peak_flops(peak_tflops: float | None) -> float | None:
     return H100_BF16_PEAK if jax.default_backend() == "gpu" else None
 
 
-def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
-                 repeats: int, trace_dir: str | None = None, **sample_kw) -> tuple[float, float]:
-    """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens.
-    trace_dir: one more call after the timed ones, under `jax.profiler.trace` (perfetto trace kept).
-    sample_kw: further SampleConfig fields (tokens_per_iter, early_exit). Each call gets an int seed,
-    as `generate` passes one (the key is made inside the sampler's program, not by an eager op)."""
+def sample_call(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
+                **sample_kw):
+    """(call, compile seconds): call(seed) samples `batch` rows of exactly n_tokens tokens and waits for
+    them, with the program already compiled. sample_kw: further SampleConfig fields (tokens_per_iter,
+    early_exit). Each call gets an int seed, as `generate` passes one (the key is made inside the
+    sampler's program, not by an eager op)."""
     rng = np.random.default_rng(1)
     states = jnp.asarray(rng.normal(size=(batch, text_len, cfg.d_text)).astype(np.float32))
     mask = jnp.ones((batch, text_len), bool)
     sc = S.SampleConfig(max_len=n_tokens, min_len=n_tokens, temperature=1.0, cfg_scale=cfg_scale, **sample_kw)
+
+    def call(seed: int):
+        toks, lens = S.sample(seed, params, cfg, states, mask, sc)
+        np.asarray(toks)
+        return lens
+
     t = time.perf_counter()
-    toks, lens = S.sample(0, params, cfg, states, mask, sc)
-    np.asarray(toks)
+    lens = call(0)
     compile_s = time.perf_counter() - t
     assert int(np.min(np.asarray(lens))) == n_tokens
+    return call, compile_s
+
+
+def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
+                 repeats: int, trace_dir: str | None = None, **sample_kw) -> tuple[float, float]:
+    """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens
+    (`sample_call`). trace_dir: one more call after the timed ones, under `jax.profiler.trace` (perfetto
+    trace kept)."""
+    call, compile_s = sample_call(params, cfg, batch, text_len, n_tokens, cfg_scale, **sample_kw)
     times = []
     for i in range(repeats):
         t = time.perf_counter()
-        toks, _ = S.sample(i + 1, params, cfg, states, mask, sc)
-        np.asarray(toks)
+        call(i + 1)
         times.append(time.perf_counter() - t)
     if trace_dir:
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-            np.asarray(S.sample(repeats + 1, params, cfg, states, mask, sc)[0])
+            call(repeats + 1)
     return statistics.median(times), compile_s
 
 

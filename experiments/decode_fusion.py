@@ -19,6 +19,9 @@ Expected:  one H100 (2026-12-13, tree 8a37d62): XLA 91.9 ms, 3 kernels 53.1 ms f
            preload, fused head and split within 51.3-54.5 ms (noise), 4 hidden units a program 62-74;
            fused3 at 1 / 25 tokens 7.0 / 21.5 ms: ~0.61 ms a token, ~6.4 ms a call. The one-program
            call (tree dfc1416) on an H200: 1 token 6.27 -> 4.08 ms, 75 tokens 49.06 -> 46.55 ms.
+           `--sweeps loops --interleave 30` adds the loop shapes timed round-robin beside the default
+           (rows fused3/interleaved/NAME with the median per-round ratio to the default). One H100
+           (2026-12-21, 40 rounds): default 49.5 ms; k3 0.976, k5 0.970, fixed_k1 and fixed_k5 0.960.
 Writes:    results/decode_fusion.json (preset = size): rows [{variant, layers, latency_ms, ...}].
 """
 
@@ -99,6 +102,38 @@ def _keep(best: dict, sweep: str, row: dict, tiling) -> None:
         best[sweep] = (row["latency_ms"], row, tiling)
 
 
+def _interleaved(model, params, variants: dict, rounds: int, args) -> list[dict]:
+    """fused3 with each variant's SampleConfig fields, all compiled first, then one call of each per
+    round (the order rotated every round): per variant the median latency and the median of its
+    per-round ratio to the first variant's (paired, so clock and thermal drift cancel)."""
+    import statistics
+
+    import experiments.bench_generator as BG
+
+    calls, compile_s = {}, {}
+    for name, kw in variants.items():
+        calls[name], compile_s[name] = BG.sample_call(params, model, 1, args.text_len, args.sample_len, 1.0,
+                                                      **LEVELS["fused3"], **kw)
+    names = list(variants)
+    times = {n: [] for n in names}
+    for r in range(rounds):
+        for n in names[r % len(names):] + names[: r % len(names)]:
+            t = time.perf_counter()
+            calls[n](r + 1)
+            times[n].append(time.perf_counter() - t)
+    base = times[names[0]]
+    out = []
+    for n in names:
+        row = {"variant": f"fused3/interleaved/{n}", "layers": model.n_layers, "loop": variants[n],
+               "latency_ms": round(statistics.median(times[n]) * 1e3, 2),
+               "min_ms": round(min(times[n]) * 1e3, 2), "rounds": rounds,
+               f"ratio_to_{names[0]}": round(statistics.median(t / b for t, b in zip(times[n], base)), 4),
+               "compile_s": round(compile_s[n], 1)}
+        print(row, flush=True)
+        out.append(row)
+    return out
+
+
 def _profile_row(summary: dict, top: int = 12) -> dict:
     """The device part of a trace summary, trimmed for the results file."""
     out = {}
@@ -129,6 +164,9 @@ def main(argv=None) -> dict:
     p.add_argument("--lens", type=int, nargs="*", default=list(LENS),
                    help="also fused3 at these token counts (the per-call part of the latency)")
     p.add_argument("--tag", default="", help="appended to the results preset (a run under other XLA_FLAGS)")
+    p.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
+                   help="with --sweeps loops: also time the default loop and every loop shape round-robin, one "
+                        "call of each per round for ROUNDS rounds (order rotated), so drift hits all alike")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
 
@@ -177,6 +215,8 @@ def main(argv=None) -> dict:
     if "loops" in args.sweeps:
         for name, kw in LOOPS.items():
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
+        if args.interleave:
+            rows.extend(_interleaved(model, params, {"default": {}, **LOOPS}, args.interleave, args))
         with patched(S, "PREFILL_SPLIT", False):  # the prefill's layers sliced out of one stack, unrolled
             bench(model, params, "fused3/prefill_stacked", prefill_split=False)
             if model.scan_unroll != 1:  # ... or as a loop (one small graph) instead of straight-line code
