@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU runs behind results/*.json, as steps one machine runs in turn (each <= 9 minutes).
 #   bash experiments/gpu/session.sh setup            wheels (.whl/, carried) and the G1 files (.g1/)
+#     (made here first: ../shared/tools/gpu-wheels.sh .whl; bash experiments/gpu/pack_g1.sh; carry both)
 #   bash experiments/gpu/session.sh data             5 h synthetic store under runs/gpu/synth5h, retargeted
 #   bash experiments/gpu/session.sh tracker SECONDS  one PPO chunk (h100 preset) of at most SECONDS
 #   bash experiments/gpu/session.sh tracker-eval     export the policy, curation, held-out evaluation
