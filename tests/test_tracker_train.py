@@ -249,6 +249,48 @@ def test_adam_state_carries_over_chunks(clips, tmp_path, monkeypatch):
     assert put.optimizer_state[0].sharding == ts.optimizer_state[0].sharding
 
 
+def test_adaptive_kl_schedule_reaches_brax_and_its_rate_carries_over(clips, tmp_path, monkeypatch):
+    """ppo.learning_rate_schedule=adaptive_kl is passed to brax's ppo.train with its bounds; an unknown
+    name is refused before training; and the adapted rate, a leaf of the optimiser state (optax's
+    inject_hyperparams, as brax builds it), goes back with Adam's moments at the next chunk."""
+    import optax
+    from brax.training.agents.ppo import optimizer as ppo_optimizer
+    from brax.training.agents.ppo import train as ppo
+
+    got = []
+
+    def fake_train(**kw):
+        got.append({k: kw[k] for k in ("learning_rate_schedule", "desired_kl", "learning_rate_schedule_min_lr",
+                                       "learning_rate_schedule_max_lr")})  # fmt: skip
+        kw["policy_params_fn"](0, None, kw["restore_params"])
+        return None, kw["restore_params"], {}
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    cfg = _cfg(total_steps=1024, chunk_steps=1024, epochs_per_chunk=1)
+    T.train(cfg, clips, str(tmp_path / "none"), chunks=1)
+    kl = dataclasses.replace(cfg.ppo, learning_rate_schedule="adaptive_kl", desired_kl=0.02, lr_min=1e-6, lr_max=1e-3)
+    T.train(dataclasses.replace(cfg, ppo=kl), clips, str(tmp_path / "kl"), chunks=1)
+    assert got == [{"learning_rate_schedule": ppo_optimizer.LRSchedule.NONE, "desired_kl": 0.01,
+                    "learning_rate_schedule_min_lr": 1e-5, "learning_rate_schedule_max_lr": 1e-2},
+                   {"learning_rate_schedule": ppo_optimizer.LRSchedule.ADAPTIVE_KL, "desired_kl": 0.02,
+                    "learning_rate_schedule_min_lr": 1e-6, "learning_rate_schedule_max_lr": 1e-3}]  # fmt: skip
+    bad = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, learning_rate_schedule="cosine"))
+    with pytest.raises(ValueError, match="learning_rate_schedule 'cosine'"):
+        T.train(bad, clips, str(tmp_path / "bad"), chunks=1)
+    assert len(got) == 2 and not (tmp_path / "bad" / "step_00001024").exists()
+    # brax's optimiser under the schedule; one minibatch far above the KL target: the rate / 1.5
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.inject_hyperparams(optax.adam)(learning_rate=3e-4))
+    adapted, lr = ppo_optimizer.adaptive_kl_learning_rate(opt.init({"w": np.ones(3, np.float32)}), 1.0, 0.01)
+    saved = [np.asarray(x) for x in jax.tree.leaves(adapted)]  # what after_epoch writes to the checkpoint
+    fresh = _TS(T._device_put_replicated(opt.init({"w": np.ones(3, np.float32)}), jax.local_devices()[:1]))
+    put = T._with_optimizer_state(fresh, saved)
+    restored = ppo._unpmap(put.optimizer_state)[-1].hyperparams["learning_rate"]
+    assert np.isclose(float(restored), 2e-4) and np.isclose(float(lr), 2e-4)
+    # a checkpoint from the other schedule does not fit: a fresh optimiser, not an error
+    plain = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(3e-4)).init({"w": np.ones(3, np.float32)})
+    assert T._with_optimizer_state(fresh, [np.asarray(x) for x in jax.tree.leaves(plain)]) is None
+
+
 def test_device_put_replicated_replacement_matches_jax():
     """The stand-in for jax.device_put_replicated (gone in JAX 0.11) gives what brax's _unpmap reads:
     one copy per device, stacked, each shard of leading size 1, equal to the original."""

@@ -88,6 +88,14 @@ class PPOConfig:
     # Adam's moments and step count saved in every checkpoint and put back at the next chunk's first
     # epoch (ppo.train itself always starts from optimizer.init); False: a fresh Adam every chunk
     resume_optimizer: bool = True
+    # "adaptive_kl": brax's KL-adaptive learning rate (rsl_rl's "adaptive" schedule): after
+    # each minibatch the rate is divided by 1.5 while the policy's KL exceeds 2 desired_kl and multiplied
+    # by 1.5 below desired_kl / 2, within [lr_min, lr_max]. The rate lives in the optimiser state, so it
+    # carries over chunks with Adam's moments (resume_optimizer). "none": learning_rate throughout.
+    learning_rate_schedule: str = "none"
+    desired_kl: float = 0.01
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -436,6 +444,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     obs_size, action_size = observation_size(cfg.env), env.action_size
     n_dev = min(jax.local_device_count(), cfg.ppo.max_devices or jax.local_device_count())  # per process
     n_proc, main = jax.process_count(), jax.process_index() == 0
+    lr_schedule = _lr_schedule(cfg.ppo.learning_rate_schedule)
     if cfg.ppo.num_envs % (n_dev * n_proc):
         raise ValueError(f"num_envs {cfg.ppo.num_envs} must be divisible by the {n_dev * n_proc} devices "
                          f"({n_dev} per process x {n_proc} processes)")  # fmt: skip
@@ -527,7 +536,9 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                 _, params_out, _ = ppo.train(
                     environment=env, num_timesteps=steps, max_devices_per_host=n_dev, wrap_env=True,
                     wrap_env_fn=_wrap_fn(cfg, n_dev * n_proc), num_envs=p.num_envs, episode_length=p.episode_length,
-                    learning_rate=p.learning_rate, entropy_cost=p.entropy_cost, discounting=p.discounting,
+                    learning_rate=p.learning_rate, learning_rate_schedule=lr_schedule, desired_kl=p.desired_kl,
+                    learning_rate_schedule_min_lr=p.lr_min, learning_rate_schedule_max_lr=p.lr_max,
+                    entropy_cost=p.entropy_cost, discounting=p.discounting,
                     unroll_length=p.unroll_length, batch_size=p.batch_size, num_minibatches=p.num_minibatches,
                     num_updates_per_batch=p.num_updates_per_batch, normalize_observations=cfg.network.normalize_observations,
                     normalize_observations_std_eps=cfg.network.obs_std_eps,
@@ -559,6 +570,16 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         "history": history, "checkpoint": last_ckpt, "done": env_steps >= cfg.total_steps,
         "params": params,  # (normaliser, policy, value), the same on every process
     }  # fmt: skip
+
+
+def _lr_schedule(name: str):
+    """PPOConfig.learning_rate_schedule as brax's LRSchedule, with a clear error for another name."""
+    from brax.training.agents.ppo import optimizer as ppo_optimizer
+
+    names = {s.value.lower(): s for s in ppo_optimizer.LRSchedule}
+    if name.lower() not in names:
+        raise ValueError(f"ppo.learning_rate_schedule {name!r}: choose from {sorted(names)}")
+    return names[name.lower()]
 
 
 def _checked_init(path: str, obs_size: int, action_size: int) -> str:
