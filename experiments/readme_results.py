@@ -128,6 +128,19 @@ def tracker() -> list[str]:
     if cur:
         out += ["", *_table(["curation (`curate`)", "device", "clips", "success", "dropped", "infeasible-tag recall",
                              "clean clips dropped", "MPJPE m"], cur)]  # fmt: skip
+    skills = []
+    for r in _runs("tracker_skills.json"):
+        cats = {c["category"]: c for c in r["per_category"]}
+        weak = sorted((a for a in r["per_action"] if a["success_rate"] < 0.5), key=lambda a: (a["success_rate"], a["tracked_fraction"]))
+        skills.append([r["preset"], _dev(r), f"{r['env_steps']:,}" if "env_steps" in r else "-", r["engine"],
+                       f"{r['overall']['success_rate']:.3f} ({r['overall']['clips']})",
+                       *(f"{cats[c]['success_rate']:.3f}" if c in cats else "-" for c in ("locomotion", "whole_body", "arms")),
+                       ", ".join(f"{a['action']} {a['success_rate']:.2f}" for a in weak) or "-"])  # fmt: skip
+    if skills:
+        out += ["", "Single-action probe (`python -m experiments.tracker_skills`, `results/tracker_skills.json`; "
+                "success per category, and every action tracked to the end in under half its clips):", "",
+                *_table(["policy", "device", "PPO env steps", "engine", "success (clips)", "locomotion", "whole body", "arms",
+                         "actions under 0.5 (success)"], skills)]  # fmt: skip
     tab = []
     for run in _runs("tracker_table.json"):
         for r in run["rows"]:

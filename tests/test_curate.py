@@ -9,6 +9,8 @@ frames over the 2 host devices (one clip each), the same on one device, and the 
 read from disk, 50 frames). The CLI's two worker processes (one CPU device each, gloo collectives,
 a coordinator on localhost: tests/test_multihost.py's launch) compile once each; they start with the
 module's first test, so they compile side by side with this process; this file is their worker."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,7 +20,7 @@ from envs.g1.reference import ReferenceClips, synthetic_motions
 from envs.g1.tracking import observation_size
 from jaxschur.curate import select
 from jaxschur.curate.rollout import (CurateConfig, curate_motions, evaluate_cpu, make_env, make_mesh, rollout_bank,
-                                     rollout_motions)
+                                     rollout_cpu, rollout_motions)
 from jaxschur.tracker.policy import TrackerPolicy, init_params
 from jaxschur.tracker.train import PRESETS
 from tests.test_envs_g1 import _compile_cache, flying_motion  # noqa: F401  (module fixture: persistent cache)
@@ -127,6 +129,24 @@ def test_sim2sim_matches_mjx(policy, motions):
     q_cpu = rollout_cpu(policy, motions, threads=1)[0]["qpos"]
     assert q_cpu.shape == q_mjx.shape
     assert np.abs(q_cpu - q_mjx).max() < 5e-3, "C MuJoCo and MJX agree on the same model and policy"
+
+
+def test_sim2sim_matches_mjx_with_root_velocity(motions):
+    """A policy that observes its own root velocity (observe_root_lin_vel) and acts on it: MJX and
+    C MuJoCo build the same observation (else their actions, and so their trajectories, part)."""
+    base = PRESETS["mu"]
+    cfg = dataclasses.replace(base, env=dataclasses.replace(base.env, observe_root_lin_vel=True))
+    obs = observation_size(cfg.env)
+    assert obs == observation_size(base.env) + 3
+    norm, pol, val = init_params(jax.random.PRNGKey(1), obs, 23, cfg.network)
+    last = sorted(pol["params"])[-1]
+    pol = {"params": {**pol["params"], last: jax.tree.map(lambda x: 0.3 * x, pol["params"][last])}}
+    policy = TrackerPolicy(cfg, (norm, pol, val), obs, 23)
+    moving = motions[:1]
+    q_mjx = rollout_motions(policy, moving, CFG)[0]["qpos"]
+    q_cpu = rollout_cpu(policy, moving, threads=1)[0]["qpos"]
+    assert q_cpu.shape == q_mjx.shape
+    assert np.abs(q_cpu - q_mjx).max() < 5e-3
 
 
 def _store(tmp_path, motions):

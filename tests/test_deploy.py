@@ -92,11 +92,13 @@ def test_layout_sizes_and_offsets(tmp_path):
     assert len(layout["actuators"]["kp"]) == len(layout["actuators"]["ctrl_range"]) == RC.NUM_DOF
 
 
-def test_layout_matches_the_env_observation():
+@pytest.mark.parametrize("root_lin_vel", [False, True])
+def test_layout_matches_the_env_observation(root_lin_vel):
     """Each named piece of the layout holds what `tracking.observe` puts there."""
+    from jaxschur.robot import rotations as R
     from jaxschur.tracker.deploy import observation_layout
 
-    cfg = tracking.TrackingConfig()
+    cfg = tracking.TrackingConfig(observe_root_lin_vel=root_lin_vel)
     layout = {p["name"]: p for p in observation_layout(cfg)}
     K = len(cfg.future_frames)
     rng = np.random.default_rng(0)
@@ -112,8 +114,9 @@ def test_layout_matches_the_env_observation():
     refs["qpos"][:, 2] = [0.7, 0.75, 0.8]
     refs["qpos"][:, 7:] += rng.normal(0, 0.1, (K, RC.NUM_DOF)).astype(np.float32)
     obs = np.asarray(tracking.observe(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(kpos), jnp.asarray(last),
-                                      {k: jnp.asarray(v) for k, v in refs.items()}))  # fmt: skip
-    assert obs.shape == (sum(p["size"] for p in layout.values()),)
+                                      {k: jnp.asarray(v) for k, v in refs.items()}, root_lin_vel))  # fmt: skip
+    assert obs.shape == (sum(p["size"] for p in layout.values()),) == (tracking.observation_size(cfg),)
+    assert ("base_lin_vel" in layout) == root_lin_vel
 
     def piece(name):
         p = layout[name]
@@ -122,6 +125,17 @@ def test_layout_matches_the_env_observation():
     np.testing.assert_allclose(piece("dof_pos"), qpos[7:] - RC.STAND_DOF, atol=1e-6)
     np.testing.assert_allclose(piece("dof_vel"), 0.05 * qvel[6:], atol=1e-6)
     np.testing.assert_allclose(piece("base_ang_vel"), 0.25 * qvel[3:6], atol=1e-6)
+    if root_lin_vel:  # the robot faces +x: its heading frame is the world's
+        np.testing.assert_allclose(piece("base_lin_vel"), qvel[:3], atol=1e-6)
+        # turned by 90 degrees about z, a world velocity along +y is +x in its heading frame
+        turned = qpos.copy()
+        turned[3:7] = np.asarray(R.yaw_quat(jnp.float32(np.pi / 2)))
+        v = qvel.copy()
+        v[:3] = [0.0, 0.7, 0.2]
+        o2 = np.asarray(tracking.observe(jnp.asarray(turned), jnp.asarray(v), jnp.asarray(kpos), jnp.asarray(last),
+                                         {k: jnp.asarray(x) for k, x in refs.items()}, True))  # fmt: skip
+        p = layout["base_lin_vel"]
+        np.testing.assert_allclose(o2[p["offset"] : p["offset"] + 3], [0.7, 0.0, 0.2], atol=1e-5)
     np.testing.assert_allclose(piece("gravity"), [0, 0, -1], atol=1e-6)  # stand pose: upright
     np.testing.assert_allclose(piece("last_action"), last, atol=1e-6)
     for k, o in enumerate(cfg.future_frames):

@@ -67,9 +67,10 @@ def test_reference_bank_pads_and_differentiates():
     np.testing.assert_allclose(np.asarray(mid["dof_vel"]), fd, atol=1e-4)
 
 
-def test_observation_is_heading_invariant():
-    """Turning and moving the robot and its reference together leaves the observation unchanged;
-    moving the robot alone changes it."""
+@pytest.mark.parametrize("root_lin_vel", [False, True])
+def test_observation_is_heading_invariant(root_lin_vel):
+    """Turning and moving the robot and its reference together leaves the observation unchanged
+    (with or without the robot's own linear velocity); moving the robot alone changes it."""
     from envs.g1.tracking import frames_ahead
     from jaxschur.robot.keypoints import keypoint_fk
 
@@ -99,11 +100,12 @@ def test_observation_is_heading_invariant():
         q = move_q(qpos)
         v = qvel.at[:3].set(rot(qvel[:3]))  # world-frame linear velocity turns; the angular part is local
         kpos, _ = keypoint_fk(q)
-        return observe(q, v, kpos, jnp.zeros(C.NUM_DRIVEN), refs)
+        return observe(q, v, kpos, jnp.zeros(C.NUM_DRIVEN), refs, root_lin_vel)
 
     shift = jnp.array([1.5, -2.0, 0.0], jnp.float32)
     base = obs(jnp.float32(0.0), jnp.zeros(3), True)
-    assert base.shape == (observation_size(dataclasses.replace(default_config(), future_frames=offsets)),)
+    cfg = dataclasses.replace(default_config(), future_frames=offsets, observe_root_lin_vel=root_lin_vel)
+    assert base.shape == (observation_size(cfg),)
     np.testing.assert_allclose(np.asarray(obs(jnp.float32(1.2), shift, True)), np.asarray(base), atol=2e-4)
     assert np.abs(np.asarray(obs(jnp.float32(1.2), shift, False)) - np.asarray(base)).max() > 0.5
 
@@ -265,6 +267,7 @@ def test_reward_terms_have_methods_and_scales():
     names = [f.name for f in dataclasses.fields(cfg.reward.scales)]
     assert set(names) >= {"keypoint", "joint", "root_pos", "root_rot", "feet_contact", "action_rate", "torque"}
     assert observation_size(cfg) == 87 + 90 * len(cfg.future_frames)
+    assert observation_size(dataclasses.replace(cfg, observe_root_lin_vel=True)) == 90 + 90 * len(cfg.future_frames)
 
 
 def test_randomize_model_draws_per_env():

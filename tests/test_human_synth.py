@@ -222,3 +222,19 @@ def test_other_frame_rates():
         a = labels.flat_contact[1:, 0] & labels.flat_contact[:-1, 0]
         v = np.linalg.norm(np.diff(clip.joints[:, J["l_ankle"], :2].astype(np.float64), axis=0), axis=-1) * 20
         assert (v[a] < 0.05).all()
+
+
+def test_make_action_clip_forces_the_actions_and_no_defect():
+    cfg = synth.SynthConfig(seed=3, infeasible_share=1.0)  # every drawn clip would carry a defect
+    clip, labels = synth.make_action_clip(cfg, 5, ("jog", "wave"))
+    assert [s.name for s in labels.segments] == ["jog", "wave"]
+    assert labels.defect == "" and clip.tags == ()
+    assert skeleton.check_clip(clip.joints, clip.fps) == []
+    again, _ = synth.make_action_clip(cfg, 5, ("jog", "wave"))
+    np.testing.assert_array_equal(clip.joints, again.joints)
+    other, _ = synth.make_action_clip(cfg, 6, ("jog", "wave"))
+    assert other.joints.shape != clip.joints.shape or not np.array_equal(other.joints, clip.joints)
+    with pytest.raises(ValueError, match="unknown"):
+        synth.make_action_clip(cfg, 5, ("moonwalk",))
+    with pytest.raises(ValueError, match="non-empty"):
+        synth.make_action_clip(cfg, 5, ())

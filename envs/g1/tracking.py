@@ -7,7 +7,8 @@ track the clip from there while the 6 wrists are held at the reference by their 
 Action (23,) in [-1, 1] -> position targets `ref_dof[t+1] + action_scale * a` on the driven joints
 (a residual on the reference, as most trackers use; `residual_action=False` gives the default pose
 as the base instead). Observation: proprioception (29 joint positions about the stand pose, 29 joint
-velocities, base angular velocity, gravity in the base frame, last action) and, for each offset in
+velocities, base angular velocity, with `observe_root_lin_vel` the base linear velocity in the
+heading frame, gravity in the base frame, last action) and, for each offset in
 `future_frames`, the reference's frame: keypoint positions relative to the robot's own keypoints,
 in the robot's heading frame (PHC's local diff), root linear velocity and yaw rate in that frame,
 heading relative to the robot (cos, sin), root height, the reference's gravity in its base frame, and
@@ -99,6 +100,11 @@ class TrackingConfig:
     action_scale: float = 0.5  # rad per unit action
     residual_action: bool = True
     future_frames: tuple[int, ...] = (1, 5, 10)  # reference frames ahead, in control steps
+    # the robot's own pelvis linear velocity (heading frame) in the proprioception, as BeyondMimic's
+    # actor observes it (a state estimator's output on the robot); off, the policy reads its speed
+    # only off joint velocities and the keypoint offsets. Off by default: the policies trained
+    # without it (the shipped one) keep their observation layout
+    observe_root_lin_vel: bool = False
     random_start: bool = True  # False: every reset starts at the clip's frame 0
     min_start_frames: int = 10  # a random start leaves at least this many frames to track
     init_noise: float = 0.02  # rad, uniform on the DoF at reset
@@ -120,12 +126,12 @@ def eval_config(cfg: TrackingConfig) -> TrackingConfig:
     return dataclasses.replace(cfg, random_start=False, init_noise=0.0, randomize=rnd)
 
 
-PROPRIO_SIZE = 2 * RC.NUM_DOF + 3 + 3 + C.NUM_DRIVEN  # 87
+PROPRIO_SIZE = 2 * RC.NUM_DOF + 3 + 3 + C.NUM_DRIVEN  # 87 (+3 with observe_root_lin_vel)
 FRAME_OBS_SIZE = 3 * NUM_KEYPOINTS + 3 + 1 + 2 + 1 + 3 + RC.NUM_DOF  # 90
 
 
 def observation_size(cfg: TrackingConfig) -> int:
-    return PROPRIO_SIZE + FRAME_OBS_SIZE * len(cfg.future_frames)
+    return PROPRIO_SIZE + 3 * bool(cfg.observe_root_lin_vel) + FRAME_OBS_SIZE * len(cfg.future_frames)
 
 
 # ----------------------------------------------------------------------------- pure per-env pieces
@@ -146,14 +152,16 @@ def _feet_contact(kpos):
     return (z < C.FOOT_CONTACT_HEIGHT).astype(kpos.dtype)
 
 
-def observe(qpos, qvel, kpos, last_action, refs: dict):
+def observe(qpos, qvel, kpos, last_action, refs: dict, root_lin_vel: bool = False):
     """One env's observation.
 
     Args:
       qpos (36,), qvel (35,), kpos (N, 3) the robot's keypoints (world), last_action (23,);
       refs: reference frames ahead, each leaf stacked (K, ...): qpos (K, 36), kpos (K, N, 3),
-        root_lin_vel (K, 3), root_ang_vel (K, 3).
-    Returns (PROPRIO_SIZE + K * FRAME_OBS_SIZE,).
+        root_lin_vel (K, 3), root_ang_vel (K, 3);
+      root_lin_vel: `TrackingConfig.observe_root_lin_vel` (the robot's pelvis velocity after its
+        angular velocity, in its heading frame as the reference's velocities are).
+    Returns (observation_size(cfg),): PROPRIO_SIZE (+3) + K * FRAME_OBS_SIZE.
     """
     assert qpos.shape == (RC.QPOS_SIZE,) and kpos.shape == (NUM_KEYPOINTS, 3), (qpos.shape, kpos.shape)
     quat = R.quat_normalize(qpos[3:7])
@@ -163,6 +171,7 @@ def observe(qpos, qvel, kpos, last_action, refs: dict):
         qpos[C.QPOS_DOF:] - jnp.asarray(RC.STAND_DOF),
         0.05 * qvel[C.QVEL_DOF:],
         0.25 * qvel[3:6],  # a free joint's angular velocity is in the body frame
+        *([R.quat_rotate(inv_yaw, qvel[:3])] if root_lin_vel else []),  # its linear velocity is in the world
         gravity,
         last_action,
     ]
@@ -302,7 +311,8 @@ class TrackingEnv(G1Env):
         data = self.pipeline_init(qpos, reset_qvel(ref), ref["qpos"][C.QPOS_DOF:])
         last_action = jnp.zeros(C.NUM_DRIVEN, jnp.float32)
         kpos, _ = keypoints_from_bodies(self._kps, data.xpos, data.xquat)
-        obs = observe(data.qpos, data.qvel, kpos, last_action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt))
+        obs = observe(data.qpos, data.qvel, kpos, last_action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
+                      cfg.observe_root_lin_vel)
         zero = jnp.zeros((), jnp.float32)
         info = {
             "rng": k_next,
@@ -343,7 +353,8 @@ class TrackingEnv(G1Env):
         reward = sum(getattr(cfg.reward.scales, n) * terms[n] for n in self._reward_names)
         reward = jnp.where(finite, reward, cfg.reward.scales.termination).astype(jnp.float32)
 
-        obs = observe(qpos, qvel, kpos, action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt))
+        obs = observe(qpos, qvel, kpos, action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
+                      cfg.observe_root_lin_vel)
         obs = jnp.where(finite, jnp.nan_to_num(obs), 0.0)
         new_info = {
             **info,

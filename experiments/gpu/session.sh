@@ -11,6 +11,8 @@
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
 # An A/B arm of the tracker: its own run dir and overrides, exported beside (not into) assets/tracker:
 #   TRACKER_RUN=runs/gpu/tracker_wide TRACKER_SET="env.reward.keypoint_sigma=0.09" bash ... tracker 400 tracker-heldout
+# From scratch (the arm's networks differ from the shipped policy's): TRACKER_INIT= TRACKER_RUN=runs/gpu/tracker_vel
+#   TRACKER_SET="env.observe_root_lin_vel=true" bash ... tracker 540 tracker-heldout
 # Anything written under results/ is copied to $OUT (when set) after each step. The copy sent to the GPU
 # host has no (or a stale) .git: prefix the command with `export JAXSCHUR_GIT_COMMIT=<commit sent>;`
 # so the rows name the tree that ran.
@@ -45,8 +47,10 @@ while [ $# -gt 0 ]; do
       ;;
     tracker)
       secs=$1; shift
-      # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one)
-      python3 -m jaxschur tracker train --data $STORE --out "$RUN" --preset h100 --chunk-seconds "$secs" --init assets/tracker \
+      # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one);
+      # TRACKER_INIT= (empty) starts from scratch, as an arm whose observation differs must
+      INIT=${TRACKER_INIT-assets/tracker}
+      python3 -m jaxschur tracker train --data $STORE --out "$RUN" --preset h100 --chunk-seconds "$secs" ${INIT:+--init "$INIT"} \
         ${SETS[@]+--set "${SETS[@]}"} 2>&1 \
         | grep -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" "$RUN"

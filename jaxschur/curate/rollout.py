@@ -387,7 +387,7 @@ def _cpu_fns(policy, cfg):
     def act(params, bank, qpos, qvel, phase, last_action):
         def obs_one(c, q, v, a):
             kpos, _ = keypoint_fk(q)
-            return observe(q, v, kpos, a, frames_ahead(bank, c, phase, offsets, cfg.ctrl_dt))
+            return observe(q, v, kpos, a, frames_ahead(bank, c, phase, offsets, cfg.ctrl_dt), cfg.observe_root_lin_vel)
 
         clips = jnp.arange(qpos.shape[0], dtype=jnp.int32)
         obs = jax.vmap(obs_one)(clips, qpos, qvel, last_action)

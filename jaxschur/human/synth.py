@@ -1615,6 +1615,17 @@ def make_clip_with_labels(cfg: SynthConfig, index: int) -> tuple[HumanClip, Clip
     return clip, labels
 
 
+def make_action_clip(cfg: SynthConfig, index: int, actions: tuple[str, ...]) -> tuple[HumanClip, ClipLabels]:
+    """Clip `index` with its actions forced to `actions` (names of `ACTIONS`, in order) and no defect;
+    the body and each action's parameters are still drawn from (cfg.seed, index). For probing a model
+    one motion kind at a time (`experiments.tracker_skills`)."""
+    unknown = [a for a in actions if a not in ACTIONS]
+    if not actions or unknown:
+        raise ValueError(f"actions must be a non-empty list of ACTIONS names; unknown: {unknown}")
+    clip, labels, _ = _build(cfg, index, actions=tuple(actions), defect="")
+    return clip, labels
+
+
 def make_clip(cfg: SynthConfig, index: int) -> HumanClip:
     return _build(cfg, index)[0]
 

@@ -152,6 +152,10 @@ def observation_layout(env_cfg) -> list[dict]:
         ("dof_pos", (D,), "joint positions minus the stand pose (rad), Menagerie order: qpos[7:] - stand_dof"),
         ("dof_vel", (D,), "0.05 * joint velocities (rad/s), Menagerie order: 0.05 * qvel[6:]"),
         ("base_ang_vel", (3,), "0.25 * pelvis angular velocity in the pelvis frame (rad/s): 0.25 * qvel[3:6] of the free joint"),
+        *([("base_lin_vel", (3,), "pelvis linear velocity (m/s): qvel[0:3] of the free joint (world) rotated by minus "
+                                  "the robot's heading (yaw-only) into its heading frame; a state estimator's output on the "
+                                  "robot (present when tracking_config.observe_root_lin_vel)")]
+          if env_cfg.observe_root_lin_vel else []),
         ("gravity", (3,), "unit gravity (0, 0, -1) in the pelvis frame: R(root_quat)^T @ (0, 0, -1)"),
         ("last_action", (A,), "the previous control step's action (driven-joint order); zeros at the start"),
     ]  # fmt: skip
