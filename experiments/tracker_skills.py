@@ -19,7 +19,7 @@ drawn from (seed, index), no defect, starting from the standing blend as every s
 does; the clips are retargeted by #5's IK in one batch (`retarget.pipeline.retarget_clips`) and
 rolled out from frame 0 with the evaluation settings (no noise, no pushes, nominal model), exactly
 as `tracker evaluate` rolls out the held-out clips. Indices are disjoint per action
-(action k uses seed's indices 10^6 + k * clips_per_action + i), far above the dataset stores'
+(action k of `synth.ACTION_NAMES` uses indices 10^6 + k * clips_per_action + i), far above the dataset stores'
 (index < 10^6 for any store under ~2,700 h), so no clip is one the policy trained on.
 """
 from __future__ import annotations
@@ -43,7 +43,8 @@ def make_clips(actions, clips_per_action: int, seed: int):
 
     cfg = synth.SynthConfig(seed=seed)
     out = []
-    for k, name in enumerate(actions):
+    for name in actions:
+        k = synth.ACTION_NAMES.index(name)  # an action's clips do not depend on which others are probed
         for i in range(clips_per_action):
             clip, _ = synth.make_action_clip(cfg, FIRST_INDEX + k * clips_per_action + i, (name,))
             out.append((name, clip))

@@ -4,9 +4,9 @@ in C MuJoCo, and the curate CLI, in this process and as two jax.distributed proc
 
 The policy is Brax's PPO network with its output layer zeroed, so the action is 0: the robot follows
 the reference through its position actuators alone, which keeps a standing clip up and cannot
-follow a flying one. The MJX rollouts in this process compile three times: 2 clips x 100 padded
-frames over the 2 host devices (one clip each), the same on one device, and the CLI's (its policy
-read from disk, 50 frames). The CLI's two worker processes (one CPU device each, gloo collectives,
+follow a flying one. The MJX rollouts in this process compile four times: 2 clips x 100 padded
+frames over the 2 host devices (one clip each), the same on one device, the CLI's (its policy
+read from disk, 50 frames), and one clip for a policy that observes its root velocity. The CLI's two worker processes (one CPU device each, gloo collectives,
 a coordinator on localhost: tests/test_multihost.py's launch) compile once each; they start with the
 module's first test, so they compile side by side with this process; this file is their worker."""
 import dataclasses

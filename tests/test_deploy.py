@@ -25,12 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 ASSET = ROOT / "assets" / "tracker"
 
 
-def _mu_policy(normalize: bool = False, seed: int = 0) -> TrackerPolicy:
+def _mu_policy(normalize: bool = False, seed: int = 0, privileged: bool = False) -> TrackerPolicy:
     cfg = T.get_config("mu")
     if normalize:  # the "mu" preset has no normaliser; give one non-trivial statistics
         cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, normalize_observations=True))
+    if privileged:
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, privileged_critic=True))
     O, A = tracking.observation_size(cfg.env), RC.NUM_DOF - len(RC.WRIST_JOINTS)
-    norm, pol, val = init_params(jax.random.PRNGKey(seed), O, A, cfg.network)
+    actor = tracking.actor_observation_size(cfg.env) if privileged else None
+    norm, pol, val = init_params(jax.random.PRNGKey(seed), O, A, cfg.network, actor)
     if normalize:
         rng = np.random.default_rng(seed)
         norm = norm.replace(mean=jnp.asarray(rng.normal(0, 0.5, O), jnp.float32),
@@ -48,6 +51,28 @@ def _typical_obs(dep: DeployPolicy, n: int = 64, seed: int = 1) -> np.ndarray:
     z = np.random.default_rng(seed).standard_normal((n, dep.obs_size)).astype(np.float32)
     z[:4] *= 10.0
     return dep.obs_mean + dep.obs_std * z
+
+
+def test_privileged_critic_policy_exports_its_actor_part(tmp_path):
+    """With a privileged critic and a non-trivial normaliser, the policy normalises the whole vector
+    and reads its actor part: the export carries that part of the statistics and acts alike, the
+    critic's extras change nothing, and params built without actor_size are refused."""
+    policy = _mu_policy(normalize=True, privileged=True)
+    n = tracking.actor_observation_size(policy.config.env)
+    assert policy.actor_size == n and policy.obs_size == n + tracking.PRIVILEGED_SIZE
+    export_deploy(policy, tmp_path)  # checks DeployPolicy.act against TrackerPolicy.act itself
+    dep = DeployPolicy.load(tmp_path)
+    assert dep.obs_size == n == json.loads((tmp_path / LAYOUT_FILE).read_text())["obs_size"]
+    np.testing.assert_array_equal(dep.obs_mean, np.asarray(policy.params[0].mean)[:n])
+    obs = _typical_obs(dep)
+    full = np.concatenate([obs, np.random.default_rng(2).normal(0, 3, (len(obs), policy.obs_size - n))], 1)
+    want = _jax_act(policy, full.astype(np.float32))
+    np.testing.assert_allclose(_jax_act(policy, obs), want, atol=1e-6)
+    np.testing.assert_allclose(dep.act(obs), want, atol=1e-4)
+    norm, _, val = policy.params
+    _, wrong, _ = init_params(jax.random.PRNGKey(0), policy.obs_size, policy.action_size, policy.config.network)
+    with pytest.raises(ValueError, match="actor_size"):
+        TrackerPolicy(policy.config, (norm, wrong, val), policy.obs_size, policy.action_size)
 
 
 @pytest.mark.parametrize("normalize", [False, True])

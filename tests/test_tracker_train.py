@@ -38,6 +38,15 @@ def _clips():
     return ReferenceClips.from_motions(synthetic_motions(2, seconds=1.0))
 
 
+PRIV_STEPS = 4096
+
+
+def _privileged_cfg():
+    """The mu run with an asymmetric actor-critic and the robot's own velocity in the actor's view."""
+    cfg = _cfg(total_steps=PRIV_STEPS, chunk_steps=PRIV_STEPS)
+    return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, privileged_critic=True, observe_root_lin_vel=True))
+
+
 @pytest.fixture(scope="module")
 def clips():
     return _clips()
@@ -48,14 +57,24 @@ import json, sys
 import jax
 jax.config.update("jax_numpy_rank_promotion", "raise")  # as tests/conftest.py sets it
 from jaxschur.tracker import train as T
-from tests.test_tracker_train import _cfg, _clips
+from tests.test_tracker_train import _cfg, _clips, _privileged_cfg
 out = sys.argv[1]
 logs = []
-summary = T.train(_cfg(), _clips(), out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
+cfg = _cfg() if len(sys.argv) < 3 else _privileged_cfg()
+summary = T.train(cfg, _clips(), out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
 with open(out + "/summary.json", "w") as f:
     keep = {k: summary[k] for k in ("env_steps", "done", "chunks_run", "history")}  # not the params
     json.dump({"summary": keep, "logs": logs}, f, default=float)
 """
+
+
+def _train_in_subprocess(out: str, *extra: str):
+    proc = subprocess.run([sys.executable, "-c", _TRAIN, out, *extra], cwd=ROOT, capture_output=True, text=True,
+                          timeout=1200)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    with open(os.path.join(out, "summary.json")) as f:
+        got = json.load(f)
+    return out, got["summary"], got["logs"]
 
 
 @pytest.fixture(scope="module")
@@ -63,12 +82,46 @@ def trained(tmp_path_factory):
     """The real PPO run, in a fresh process (it inherits conftest's environment): compiling Brax's
     PPO program late in the full CPU suite, in a process that had compiled everything before it,
     segfaulted inside XLA's CPU compiler (jax 0.9.2) on three fresh-clone runs; alone it never did."""
-    out = str(tmp_path_factory.mktemp("tracker"))
-    proc = subprocess.run([sys.executable, "-c", _TRAIN, out], cwd=ROOT, capture_output=True, text=True, timeout=1200)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    with open(os.path.join(out, "summary.json")) as f:
-        got = json.load(f)
-    return out, got["summary"], got["logs"]
+    return _train_in_subprocess(str(tmp_path_factory.mktemp("tracker")))
+
+
+def test_privileged_critic_trains_and_its_actor_reads_only_its_part(tmp_path):
+    """A real PPO run with TrackingConfig.privileged_critic: the value network reads the whole
+    observation, the policy network only the actor's part (extras changed or dropped, same action),
+    the export for deployment carries the actor's part, and the env puts `privileged` after it."""
+    from envs.g1 import tracking
+    from jaxschur.tracker.deploy import DeployPolicy, export_deploy, observation_layout
+
+    out, summary, _ = _train_in_subprocess(str(tmp_path / "run"), "privileged")
+    assert summary["env_steps"] >= PRIV_STEPS and summary["done"]
+    assert np.isfinite(_curve(summary["history"], "episode/sum_reward")).all()
+    policy = T.load_latest_policy(out)
+    n = tracking.actor_observation_size(policy.config.env)
+    assert policy.actor_size == n == tracking.actor_observation_size(tracking.TrackingConfig()) + 3
+    assert policy.obs_size == n + tracking.PRIVILEGED_SIZE == tracking.observation_size(policy.config.env)
+    norm, pol, val = policy.params
+    assert pol["params"]["hidden_0"]["kernel"].shape[0] == n
+    assert val["params"]["hidden_0"]["kernel"].shape[0] == policy.obs_size
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(4, policy.obs_size)).astype(np.float32)
+    other = obs.copy()
+    other[:, n:] = 5.0 * rng.normal(size=(4, policy.obs_size - n))
+    a = np.asarray(policy.act(policy.params, obs))
+    np.testing.assert_allclose(np.asarray(policy.act(policy.params, other)), a, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(policy.act(policy.params, obs[:, :n])), a, atol=1e-6)
+    value = policy.networks.value_network.apply
+    with jax.numpy_rank_promotion("allow"):
+        assert np.abs(np.asarray(value(norm, val, obs)) - np.asarray(value(norm, val, other))).max() > 1e-4
+    deployed = DeployPolicy.load(export_deploy(policy, tmp_path / "deploy"))
+    assert deployed.obs_size == n
+    np.testing.assert_allclose(deployed.act(obs[:, :n]), a, atol=1e-4)
+    env = tracking.TrackingEnv(_clips(), policy.config.env)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    o, q = np.asarray(state.obs), np.asarray(state.pipeline_state.qpos)
+    assert o.shape == (policy.obs_size,) and np.isfinite(o).all()
+    assert o[n + 3] == pytest.approx(q[2])  # the privileged pelvis height, after the actor's part
+    lin = {p["name"]: p for p in observation_layout(policy.config.env)}["base_lin_vel"]["offset"]
+    np.testing.assert_allclose(o[n : n + 3], o[lin : lin + 3], atol=1e-6)  # both: the robot's own velocity
 
 
 def _curve(history, key="episode/reward_per_step"):
@@ -117,6 +170,14 @@ def test_checkpoint_and_exported_policy(trained, tmp_path):
     n_params = sum(x.size for x in jax.tree.leaves((policy.params[1], policy.params[2])))
     assert sum(x.size for x in leaves if x.ndim) == 2 * n_params  # Adam's mu and nu
     assert not (tmp_path / "tracker" / "opt_state.safetensors").exists()  # the exported policy has none
+
+
+def test_resuming_with_another_observation_is_refused(trained, clips):
+    """A run dir's checkpoint whose networks do not fit the env (other --set env.* flags) is a clear
+    error before any training, not a shape error inside Brax."""
+    out, _, _ = trained
+    with pytest.raises(ValueError, match="its networks take .* from scratch"):
+        T.train(_privileged_cfg(), clips, out, chunks=1)
 
 
 def test_finished_run_does_nothing(trained, clips):

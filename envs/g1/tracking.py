@@ -12,7 +12,8 @@ heading frame, gravity in the base frame, last action) and, for each offset in
 `future_frames`, the reference's frame: keypoint positions relative to the robot's own keypoints,
 in the robot's heading frame (PHC's local diff), root linear velocity and yaw rate in that frame,
 heading relative to the robot (cos, sin), root height, the reference's gravity in its base frame, and
-the target DoF. Rewards are `_reward_<name>` methods weighted by `config.reward.scales.<name>`
+the target DoF; with `privileged_critic` the critic's extras (`privileged`) follow, which only the value
+network reads. Rewards are `_reward_<name>` methods weighted by `config.reward.scales.<name>`
 and logged as `reward/<name>`. Termination: the robot fell (pelvis more than `fall_drop` below
 the reference's, or tipped over while the reference is upright), the mean keypoint distance
 exceeds 0.5 m (PHC), or the physics went non-finite. Reaching the clip's last frame ends the
@@ -105,6 +106,11 @@ class TrackingConfig:
     # only off joint velocities and the keypoint offsets. Off by default: the policies trained
     # without it (the shipped one) keep their observation layout
     observe_root_lin_vel: bool = False
+    # an asymmetric actor-critic: the value network also reads `privileged()` (the robot's true
+    # velocity, height, foot contacts and heights, keypoint error, actuator forces), appended after
+    # the actor's observation; the policy network reads only the actor's part
+    # (jaxschur.tracker.policy), so the deployed actor needs nothing a robot cannot measure
+    privileged_critic: bool = False
     random_start: bool = True  # False: every reset starts at the clip's frame 0
     min_start_frames: int = 10  # a random start leaves at least this many frames to track
     init_noise: float = 0.02  # rad, uniform on the DoF at reset
@@ -130,8 +136,17 @@ PROPRIO_SIZE = 2 * RC.NUM_DOF + 3 + 3 + C.NUM_DRIVEN  # 87 (+3 with observe_root
 FRAME_OBS_SIZE = 3 * NUM_KEYPOINTS + 3 + 1 + 2 + 1 + 3 + RC.NUM_DOF  # 90
 
 
-def observation_size(cfg: TrackingConfig) -> int:
+PRIVILEGED_SIZE = 3 + 1 + 2 + 2 + 1 + RC.NUM_DOF  # 38: `privileged`
+
+
+def actor_observation_size(cfg: TrackingConfig) -> int:
+    """What the policy reads (`observe`)."""
     return PROPRIO_SIZE + 3 * bool(cfg.observe_root_lin_vel) + FRAME_OBS_SIZE * len(cfg.future_frames)
+
+
+def observation_size(cfg: TrackingConfig) -> int:
+    """The env's observation: the actor's, plus `privileged` for the critic with privileged_critic."""
+    return actor_observation_size(cfg) + PRIVILEGED_SIZE * bool(cfg.privileged_critic)
 
 
 # ----------------------------------------------------------------------------- pure per-env pieces
@@ -161,7 +176,7 @@ def observe(qpos, qvel, kpos, last_action, refs: dict, root_lin_vel: bool = Fals
         root_lin_vel (K, 3), root_ang_vel (K, 3);
       root_lin_vel: `TrackingConfig.observe_root_lin_vel` (the robot's pelvis velocity after its
         angular velocity, in its heading frame as the reference's velocities are).
-    Returns (observation_size(cfg),): PROPRIO_SIZE (+3) + K * FRAME_OBS_SIZE.
+    Returns (actor_observation_size(cfg),): PROPRIO_SIZE (+3) + K * FRAME_OBS_SIZE.
     """
     assert qpos.shape == (RC.QPOS_SIZE,) and kpos.shape == (NUM_KEYPOINTS, 3), (qpos.shape, kpos.shape)
     quat = R.quat_normalize(qpos[3:7])
@@ -195,6 +210,19 @@ def observe(qpos, qvel, kpos, last_action, refs: dict, root_lin_vel: bool = Fals
         axis=-1,
     )  # (K, FRAME_OBS_SIZE)
     return jnp.concatenate(proprio + [per_frame.reshape(-1)])
+
+
+def privileged(qpos, qvel, kpos, force, ref_kpos):
+    """The critic's extras (PRIVILEGED_SIZE,): the pelvis linear velocity in the robot's heading
+    frame (3), pelvis height (1), foot contacts and ankle-keypoint heights (2 + 2, left, right), the
+    mean keypoint error (1) and 0.01 x the 29 actuator forces (N m; zeros in a reset state, which
+    `mjx.kinematics` fills without computing forces)."""
+    quat = R.quat_normalize(qpos[3:7])
+    feet = kpos[jnp.array([C.LEFT_ANKLE_KEYPOINT, C.RIGHT_ANKLE_KEYPOINT]), 2]
+    return jnp.concatenate([
+        R.quat_rotate(_heading_inv(quat), qvel[:3]), qpos[2:3], _feet_contact(kpos), feet,
+        keypoint_error(kpos, ref_kpos)[None], 0.01 * force,
+    ]).astype(jnp.float32)  # fmt: skip
 
 
 def frames_ahead(bank, clip, phase, offsets, dt) -> dict:
@@ -313,6 +341,8 @@ class TrackingEnv(G1Env):
         kpos, _ = keypoints_from_bodies(self._kps, data.xpos, data.xquat)
         obs = observe(data.qpos, data.qvel, kpos, last_action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
                       cfg.observe_root_lin_vel)
+        if cfg.privileged_critic:
+            obs = jnp.concatenate([obs, privileged(data.qpos, data.qvel, kpos, data.actuator_force, ref["kpos"])])
         zero = jnp.zeros((), jnp.float32)
         info = {
             "rng": k_next,
@@ -355,6 +385,8 @@ class TrackingEnv(G1Env):
 
         obs = observe(qpos, qvel, kpos, action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
                       cfg.observe_root_lin_vel)
+        if cfg.privileged_critic:
+            obs = jnp.concatenate([obs, privileged(qpos, qvel, kpos, data.actuator_force, ref["kpos"])])
         obs = jnp.where(finite, jnp.nan_to_num(obs), 0.0)
         new_info = {
             **info,

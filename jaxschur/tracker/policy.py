@@ -9,6 +9,12 @@ used: they need the network factory to be code-identical to read back.
 
 Curation and evaluation act with the mean action (`deterministic=True`: tanh of the Gaussian mean,
 Brax's `mode`), training samples.
+
+An asymmetric actor-critic (`TrackingConfig.privileged_critic`) keeps one flat observation: the
+actor's part first, the critic's privileged extras after it (`envs.g1.tracking.observation_size`
+counts both, `actor_observation_size` the first part). Both networks share Brax's normaliser over
+the whole vector; the policy MLP reads the normalised first `actor_size` entries, the value MLP
+all of them, so a deployed actor needs nothing the robot cannot measure.
 """
 
 from __future__ import annotations
@@ -34,33 +40,56 @@ class NetworkConfig:
     obs_std_eps: float = 1e-4
 
 
-def make_networks(obs_size: int, action_size: int, net: NetworkConfig):
-    """Brax `PPONetworks` for flat observations of `obs_size`."""
+def make_networks(obs_size: int, action_size: int, net: NetworkConfig, actor_size: int | None = None):
+    """Brax `PPONetworks` for flat observations of `obs_size`; with `actor_size` < obs_size the
+    policy reads only the first actor_size entries (an asymmetric critic, see the module docstring)."""
     from brax.training.acme import running_statistics
-    from brax.training.agents.ppo import networks as ppo_networks
     from brax.training import types
 
     pre = running_statistics.normalize if net.normalize_observations else types.identity_observation_preprocessor
-    return ppo_networks.make_ppo_networks(
-        obs_size, action_size, preprocess_observations_fn=pre,
-        policy_hidden_layer_sizes=tuple(net.policy_hidden), value_hidden_layer_sizes=tuple(net.value_hidden),
-    )  # fmt: skip
+    return network_factory(net, actor_size)(obs_size, action_size, preprocess_observations_fn=pre)
 
 
-def network_factory(net: NetworkConfig):
+def _asymmetric_networks(obs_size, action_size, preprocess_observations_fn, *, actor_size: int, net: NetworkConfig):
+    """make_ppo_networks's networks (same MLPs, activation, init and tanh-normal head) with the
+    policy on the first actor_size normalised entries and the value on all obs_size."""
+    from brax.training import distribution
+    from brax.training import networks
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    if not isinstance(obs_size, int):  # ppo.train passes the observation's shape, (O,)
+        obs_size = int(obs_size[-1])
+    if not 0 < actor_size <= obs_size:
+        raise ValueError(f"actor_size {actor_size} must be in (0, obs_size {obs_size}]")
+    dist = distribution.NormalTanhDistribution(event_size=action_size)
+
+    def actor_pre(obs, params):
+        return preprocess_observations_fn(obs, params)[..., :actor_size]
+
+    act = jax.nn.silu  # make_ppo_networks's default (swish); make_*_network's own default is relu
+    policy = networks.make_policy_network(dist.param_size, actor_size, preprocess_observations_fn=actor_pre,
+                                          hidden_layer_sizes=tuple(net.policy_hidden), activation=act)  # fmt: skip
+    value = networks.make_value_network(obs_size, preprocess_observations_fn=preprocess_observations_fn,
+                                        hidden_layer_sizes=tuple(net.value_hidden), activation=act)  # fmt: skip
+    return ppo_networks.PPONetworks(policy_network=policy, value_network=value, parametric_action_distribution=dist)
+
+
+def network_factory(net: NetworkConfig, actor_size: int | None = None):
     """For `ppo.train(network_factory=...)`: (obs_size, action_size, preprocess_observations_fn) -> networks."""
     from brax.training.agents.ppo import networks as ppo_networks
 
+    if actor_size is not None:
+        return functools.partial(_asymmetric_networks, actor_size=int(actor_size), net=net)
     return functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=tuple(net.policy_hidden),
                              value_hidden_layer_sizes=tuple(net.value_hidden))  # fmt: skip
 
 
-def init_params(key, obs_size: int, action_size: int, net: NetworkConfig):
+def init_params(key, obs_size: int, action_size: int, net: NetworkConfig, actor_size: int | None = None):
     """Fresh (normalizer, policy, value) params, as Brax's PPO initialises them."""
     from brax.training.acme import running_statistics
     from brax.training.acme import specs
 
-    nets = make_networks(obs_size, action_size, net)
+    nets = make_networks(obs_size, action_size, net, actor_size)
     k_pol, k_val = jax.random.split(key)
     norm = running_statistics.init_state(specs.Array((obs_size,), jnp.dtype("float32")), std_eps=net.obs_std_eps)
     return norm, nets.policy_network.init(k_pol), nets.value_network.init(k_val)
@@ -105,14 +134,37 @@ class TrackerPolicy:
     env_steps: int = 0
     meta: dict = dataclasses.field(default_factory=dict)  # checkpoint extras: train_seconds, chunk, history
 
+    def __post_init__(self):
+        try:
+            width = int(self.params[1]["params"]["hidden_0"]["kernel"].shape[0])
+        except (KeyError, TypeError, IndexError, AttributeError):  # not Brax MLP params: nothing to check
+            return
+        want = self.actor_size or self.obs_size
+        if width != want:
+            raise ValueError(f"the policy network reads {width} observations but its config gives {want} "
+                             "(init_params needs actor_size where env.privileged_critic is on)")  # fmt: skip
+
+    @property
+    def actor_size(self) -> int | None:
+        """Observations the policy network reads: None when it reads all obs_size (no privileged critic)."""
+        from envs.g1.tracking import actor_observation_size
+
+        env = getattr(self.config, "env", None)
+        return actor_observation_size(env) if getattr(env, "privileged_critic", False) else None
+
     @functools.cached_property
     def networks(self):
-        return make_networks(self.obs_size, self.action_size, self.config.network)
+        return make_networks(self.obs_size, self.action_size, self.config.network, self.actor_size)
 
     def act(self, params, obs):
-        """Deterministic action (B, A) for observations (B, O); jittable, params traced."""
+        """Deterministic action (B, A) for observations (B, O), or for the actor's part alone (B,
+        actor_size) where the critic is privileged (its extras are zero-filled: the policy never reads
+        them); jittable, params traced."""
         from brax.training.agents.ppo import networks as ppo_networks
 
+        n = self.actor_size
+        if n is not None and obs.shape[-1] == n < self.obs_size:
+            obs = jnp.concatenate([obs, jnp.zeros(obs.shape[:-1] + (self.obs_size - n,), obs.dtype)], axis=-1)
         policy = ppo_networks.make_inference_fn(self.networks)(params, deterministic=True)
         action, _ = policy(obs, jax.random.PRNGKey(0))
         return action

@@ -48,7 +48,7 @@ import numpy as np
 from envs.g1 import randomize as rnd
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
-from envs.g1.tracking import TrackingConfig, TrackingEnv, observation_size, wrap_for_training
+from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_observation_size, observation_size, wrap_for_training
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.tracker import ASSET_DIR
@@ -451,14 +451,15 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
 
     ckpt = latest_checkpoint(out_dir)
     if ckpt is None and init is not None:
-        ckpt = _checked_init(init, obs_size, action_size)
-    if ckpt is not None:
+        ckpt = init
+    if ckpt is not None:  # the run's own checkpoint or --init: either must fit this env (say, the same --set env.*)
+        ckpt = _checked_init(ckpt, obs_size, action_size)
         params, env_steps, chunk, history, seconds_before = load_state(ckpt)
         opt_leaves = load_optimizer_state(ckpt) if cfg.ppo.resume_optimizer else None
         log.info("resuming from %s (%d env steps, chunk %d, %s)", ckpt, env_steps, chunk,
                  "its Adam state" if opt_leaves is not None else "a fresh Adam")  # fmt: skip
     else:
-        params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network)
+        params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network, _actor_size(cfg))
         env_steps, chunk, history, seconds_before, opt_leaves = 0, 0, [], 0.0, None
     chunks_run, last_ckpt, train_seconds, trained, n_hist = 0, ckpt, 0.0, 0, len(history)
 
@@ -543,7 +544,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                     num_updates_per_batch=p.num_updates_per_batch, normalize_observations=cfg.network.normalize_observations,
                     normalize_observations_std_eps=cfg.network.obs_std_eps,
                     reward_scaling=p.reward_scaling, clipping_epsilon=p.clipping_epsilon, gae_lambda=p.gae_lambda,
-                    max_grad_norm=p.max_grad_norm, network_factory=network_factory(cfg.network),
+                    max_grad_norm=p.max_grad_norm, network_factory=network_factory(cfg.network, _actor_size(cfg)),
                     seed=cfg.seed + chunk, num_evals=cfg.epochs_per_chunk + 1, run_evals=p.num_eval_envs > 0,
                     num_eval_envs=max(p.num_eval_envs, 1), deterministic_eval=True,
                     log_training_metrics=p.log_episode_metrics,
@@ -582,14 +583,22 @@ def _lr_schedule(name: str):
     return names[name.lower()]
 
 
+def _actor_size(cfg: TrackerConfig) -> int | None:
+    """The policy network's share of the observation (None: all of it; see TrackingConfig.privileged_critic)."""
+    return actor_observation_size(cfg.env) if cfg.env.privileged_critic else None
+
+
 def _checked_init(path: str, obs_size: int, action_size: int) -> str:
-    """path (a checkpoint or exported policy folder) if its networks fit this env, else a clear error."""
+    """path (a checkpoint or exported policy folder: --init, or the run dir's latest) if its networks
+    fit this env, else a clear error."""
     from jaxschur.tracker.policy import load_policy
 
     policy = load_policy(path)
     if (policy.obs_size, policy.action_size) != (obs_size, action_size):
-        raise ValueError(f"--init {path}: its networks take {policy.obs_size} observations and give "
-                         f"{policy.action_size} actions; this env has {obs_size} and {action_size}")
+        raise ValueError(f"{path}: its networks take {policy.obs_size} observations and give "
+                         f"{policy.action_size} actions; this env has {obs_size} and {action_size} (a run whose "
+                         "observation differs, e.g. env.observe_root_lin_vel or env.privileged_critic, starts "
+                         "from scratch, in a run dir of its own and without --init)")  # fmt: skip
     return str(path)
 
 
