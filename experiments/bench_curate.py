@@ -55,13 +55,13 @@ def zero_policy(tracker_preset: str):
     import jax
     import jax.numpy as jnp
 
-    from envs.g1.tracking import observation_size
+    from envs.g1.tracking import actor_share, observation_size
     from jaxschur.tracker.policy import TrackerPolicy, init_params
-    from jaxschur.tracker.train import _actor_size, get_config
+    from jaxschur.tracker.train import get_config
 
     cfg = get_config(tracker_preset)
     obs = observation_size(cfg.env)
-    norm, pol, val = init_params(jax.random.PRNGKey(0), obs, 23, cfg.network, _actor_size(cfg))
+    norm, pol, val = init_params(jax.random.PRNGKey(0), obs, 23, cfg.network, actor_share(cfg.env))
     last = sorted(pol["params"])[-1]
     pol = {"params": {**pol["params"], last: jax.tree.map(jnp.zeros_like, pol["params"][last])}}
     return TrackerPolicy(cfg, (norm, pol, val), obs, 23)

@@ -32,8 +32,7 @@ def _mu_policy(normalize: bool = False, seed: int = 0, privileged: bool = False)
     if privileged:
         cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, privileged_critic=True))
     O, A = tracking.observation_size(cfg.env), RC.NUM_DOF - len(RC.WRIST_JOINTS)
-    actor = tracking.actor_observation_size(cfg.env) if privileged else None
-    norm, pol, val = init_params(jax.random.PRNGKey(seed), O, A, cfg.network, actor)
+    norm, pol, val = init_params(jax.random.PRNGKey(seed), O, A, cfg.network, tracking.actor_share(cfg.env))
     if normalize:
         rng = np.random.default_rng(seed)
         norm = norm.replace(mean=jnp.asarray(rng.normal(0, 0.5, O), jnp.float32),

@@ -149,6 +149,12 @@ def observation_size(cfg: TrackingConfig) -> int:
     return actor_observation_size(cfg) + PRIVILEGED_SIZE * bool(cfg.privileged_critic)
 
 
+def actor_share(cfg: TrackingConfig) -> int | None:
+    """The policy network's share of the observation where the critic is privileged; None where
+    both networks read all of it (`jaxschur.tracker.policy`'s actor_size)."""
+    return actor_observation_size(cfg) if cfg.privileged_critic else None
+
+
 # ----------------------------------------------------------------------------- pure per-env pieces
 
 
@@ -212,16 +218,17 @@ def observe(qpos, qvel, kpos, last_action, refs: dict, root_lin_vel: bool = Fals
     return jnp.concatenate(proprio + [per_frame.reshape(-1)])
 
 
-def privileged(qpos, qvel, kpos, force, ref_kpos):
+def privileged(qpos, qvel, kpos, force, kp_err):
     """The critic's extras (PRIVILEGED_SIZE,): the pelvis linear velocity in the robot's heading
     frame (3), pelvis height (1), foot contacts and ankle-keypoint heights (2 + 2, left, right), the
-    mean keypoint error (1) and 0.01 x the 29 actuator forces (N m; zeros in a reset state, which
-    `mjx.kinematics` fills without computing forces)."""
+    mean keypoint error `kp_err` (1, `keypoint_error`, which the step computes anyway) and 0.01 x the
+    29 actuator forces (N m; zeros in a reset state, which `mjx.kinematics` fills without computing
+    forces)."""
     quat = R.quat_normalize(qpos[3:7])
     feet = kpos[jnp.array([C.LEFT_ANKLE_KEYPOINT, C.RIGHT_ANKLE_KEYPOINT]), 2]
     return jnp.concatenate([
         R.quat_rotate(_heading_inv(quat), qvel[:3]), qpos[2:3], _feet_contact(kpos), feet,
-        keypoint_error(kpos, ref_kpos)[None], 0.01 * force,
+        jnp.reshape(kp_err, (1,)), 0.01 * force,
     ]).astype(jnp.float32)  # fmt: skip
 
 
@@ -339,10 +346,11 @@ class TrackingEnv(G1Env):
         data = self.pipeline_init(qpos, reset_qvel(ref), ref["qpos"][C.QPOS_DOF:])
         last_action = jnp.zeros(C.NUM_DRIVEN, jnp.float32)
         kpos, _ = keypoints_from_bodies(self._kps, data.xpos, data.xquat)
+        kp_err = keypoint_error(kpos, ref["kpos"])
         obs = observe(data.qpos, data.qvel, kpos, last_action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
                       cfg.observe_root_lin_vel)
         if cfg.privileged_critic:
-            obs = jnp.concatenate([obs, privileged(data.qpos, data.qvel, kpos, data.actuator_force, ref["kpos"])])
+            obs = jnp.concatenate([obs, privileged(data.qpos, data.qvel, kpos, data.actuator_force, kp_err)])
         zero = jnp.zeros((), jnp.float32)
         info = {
             "rng": k_next,
@@ -352,7 +360,7 @@ class TrackingEnv(G1Env):
             "last_action": last_action,
             "time_out": zero,
             "terminated": zero,
-            "keypoint_error": keypoint_error(kpos, ref["kpos"]),
+            "keypoint_error": kp_err,
         }
         metrics = {f"reward/{n}": zero for n in self._reward_names}
         metrics.update(keypoint_error=zero, reward_per_step=zero)
@@ -386,7 +394,7 @@ class TrackingEnv(G1Env):
         obs = observe(qpos, qvel, kpos, action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
                       cfg.observe_root_lin_vel)
         if cfg.privileged_critic:
-            obs = jnp.concatenate([obs, privileged(qpos, qvel, kpos, data.actuator_force, ref["kpos"])])
+            obs = jnp.concatenate([obs, privileged(qpos, qvel, kpos, data.actuator_force, kp_err)])
         obs = jnp.where(finite, jnp.nan_to_num(obs), 0.0)
         new_info = {
             **info,

@@ -122,7 +122,7 @@ def _export(args, T) -> int:
 
         policy = load_policy(args.policy) if args.policy else T.load_latest_policy(args.run)
         dest = export_deploy(policy, args.out)
-        print(f"wrote {dest} (policy.npz, policy.json: obs {policy.actor_size or policy.obs_size}, "
+        print(f"wrote {dest} (policy.npz, policy.json: obs {policy.policy_obs_size}, "
               f"action {policy.action_size})")  # fmt: skip
         return 0
     out = args.out or ASSET_DIR

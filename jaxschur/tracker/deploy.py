@@ -201,7 +201,7 @@ def _policy_arrays(policy) -> dict[str, np.ndarray]:
     import jax
 
     norm, pol, _ = jax.device_get(policy.params)
-    O, A = _actor_obs(policy), policy.action_size
+    O, A = policy.policy_obs_size, policy.action_size
     if policy.config.network.normalize_observations:  # the actor's part (a privileged critic reads more)
         mean, std = np.asarray(norm.mean, np.float32)[:O], np.asarray(norm.std, np.float32)[:O]
     else:  # make_networks used Brax's identity preprocessor
@@ -222,11 +222,6 @@ def _policy_arrays(policy) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _actor_obs(policy) -> int:
-    """What the deployed policy reads: the actor's observation (without a privileged critic's extras)."""
-    return policy.actor_size or policy.obs_size
-
-
 def deploy_layout(policy) -> dict:
     """policy.json's content for a `TrackerPolicy` (sizes checked against the env's actor observation)."""
     from envs.g1.tracking import actor_observation_size
@@ -236,9 +231,9 @@ def deploy_layout(policy) -> dict:
     env = policy.config.env
     obs = observation_layout(env)
     total = sum(p["size"] for p in obs)
-    if total != actor_observation_size(env) or total != _actor_obs(policy):
+    if total != actor_observation_size(env) or total != policy.policy_obs_size:
         raise ValueError(f"observation layout sums to {total}, but the env's actor observation size is "
-                         f"{actor_observation_size(env)} and the policy's {_actor_obs(policy)}")  # fmt: skip
+                         f"{actor_observation_size(env)} and the policy's {policy.policy_obs_size}")  # fmt: skip
     if policy.action_size != len(RC.DRIVEN_JOINTS):
         raise ValueError(f"policy action size {policy.action_size} != {len(RC.DRIVEN_JOINTS)} driven joints")
     net = policy.config.network
@@ -258,7 +253,7 @@ def deploy_layout(policy) -> dict:
     }
     return {
         "format": FORMAT,
-        "obs_size": _actor_obs(policy),
+        "obs_size": policy.policy_obs_size,
         "action_size": policy.action_size,
         "num_layers": len(net.policy_hidden) + 1,
         "hidden": list(net.policy_hidden),
@@ -306,7 +301,7 @@ def _check_against_jax(policy, deployed: DeployPolicy, n: int = 64, tol: float =
     import jax
 
     rng = np.random.default_rng(0)
-    z = rng.standard_normal((n, _actor_obs(policy))).astype(np.float32)
+    z = rng.standard_normal((n, policy.policy_obs_size)).astype(np.float32)
     obs = deployed.obs_mean + deployed.obs_std * z  # typical inputs: unit normal after normalising
     with jax.numpy_rank_promotion("allow"):  # Brax's normaliser broadcasts (B, O) against (O,)
         want = np.asarray(jax.jit(policy.act)(policy.params, obs))

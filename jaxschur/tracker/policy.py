@@ -139,7 +139,7 @@ class TrackerPolicy:
             width = int(self.params[1]["params"]["hidden_0"]["kernel"].shape[0])
         except (KeyError, TypeError, IndexError, AttributeError):  # not Brax MLP params: nothing to check
             return
-        want = self.actor_size or self.obs_size
+        want = self.policy_obs_size
         if width != want:
             raise ValueError(f"the policy network reads {width} observations but its config gives {want} "
                              "(init_params needs actor_size where env.privileged_critic is on)")  # fmt: skip
@@ -147,10 +147,15 @@ class TrackerPolicy:
     @property
     def actor_size(self) -> int | None:
         """Observations the policy network reads: None when it reads all obs_size (no privileged critic)."""
-        from envs.g1.tracking import actor_observation_size
+        from envs.g1.tracking import actor_share
 
         env = getattr(self.config, "env", None)
-        return actor_observation_size(env) if getattr(env, "privileged_critic", False) else None
+        return actor_share(env) if env is not None else None
+
+    @property
+    def policy_obs_size(self) -> int:
+        """The policy network's input width: what a deployed policy is fed."""
+        return self.actor_size or self.obs_size
 
     @functools.cached_property
     def networks(self):

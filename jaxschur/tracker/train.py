@@ -48,7 +48,7 @@ import numpy as np
 from envs.g1 import randomize as rnd
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
-from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_observation_size, observation_size, wrap_for_training
+from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.tracker import ASSET_DIR
@@ -459,7 +459,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         log.info("resuming from %s (%d env steps, chunk %d, %s)", ckpt, env_steps, chunk,
                  "its Adam state" if opt_leaves is not None else "a fresh Adam")  # fmt: skip
     else:
-        params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network, _actor_size(cfg))
+        params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network, actor_share(cfg.env))
         env_steps, chunk, history, seconds_before, opt_leaves = 0, 0, [], 0.0, None
     chunks_run, last_ckpt, train_seconds, trained, n_hist = 0, ckpt, 0.0, 0, len(history)
 
@@ -544,7 +544,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                     num_updates_per_batch=p.num_updates_per_batch, normalize_observations=cfg.network.normalize_observations,
                     normalize_observations_std_eps=cfg.network.obs_std_eps,
                     reward_scaling=p.reward_scaling, clipping_epsilon=p.clipping_epsilon, gae_lambda=p.gae_lambda,
-                    max_grad_norm=p.max_grad_norm, network_factory=network_factory(cfg.network, _actor_size(cfg)),
+                    max_grad_norm=p.max_grad_norm, network_factory=network_factory(cfg.network, actor_share(cfg.env)),
                     seed=cfg.seed + chunk, num_evals=cfg.epochs_per_chunk + 1, run_evals=p.num_eval_envs > 0,
                     num_eval_envs=max(p.num_eval_envs, 1), deterministic_eval=True,
                     log_training_metrics=p.log_episode_metrics,
@@ -581,11 +581,6 @@ def _lr_schedule(name: str):
     if name.lower() not in names:
         raise ValueError(f"ppo.learning_rate_schedule {name!r}: choose from {sorted(names)}")
     return names[name.lower()]
-
-
-def _actor_size(cfg: TrackerConfig) -> int | None:
-    """The policy network's share of the observation (None: all of it; see TrackingConfig.privileged_critic)."""
-    return actor_observation_size(cfg.env) if cfg.env.privileged_critic else None
 
 
 def _checked_init(path: str, obs_size: int, action_size: int) -> str:
