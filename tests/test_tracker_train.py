@@ -180,6 +180,60 @@ def test_resuming_with_another_observation_is_refused(trained, clips):
         T.train(_privileged_cfg(), clips, out, chunks=1)
 
 
+def test_init_with_fewer_inputs_is_widened(trained, clips, tmp_path, monkeypatch):
+    """--init from a policy trained without the velocity input and the privileged critic, into a run
+    with both (ppo.train stubbed): the networks Brax starts from take the new observation and give
+    exactly the old actions and values whatever the new inputs hold; env steps go on; the new inputs'
+    normaliser entries start at mean 0, std 1. An --init whose observation lacks one of the old
+    pieces is refused."""
+    from brax.training.agents.ppo import train as ppo
+    from envs.g1 import tracking
+
+    run, summary, _ = trained
+    out = T.latest_checkpoint(run)  # --init takes a checkpoint or an exported policy
+    old = T.load_latest_policy(run)
+    seen = []
+
+    def fake_train(**kw):
+        seen.append(kw["restore_params"])
+        kw["policy_params_fn"](0, None, kw["restore_params"])
+        kw["policy_params_fn"](kw["num_timesteps"], None, kw["restore_params"])
+        return None, kw["restore_params"], {}
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    cfg = dataclasses.replace(_privileged_cfg(), total_steps=summary["env_steps"] + 1024, chunk_steps=1024)
+    s = T.train(cfg, clips, str(tmp_path / "wide"), chunks=1, init=out)
+    assert s["env_steps"] == summary["env_steps"] + 1024
+    new = T.load_latest_policy(str(tmp_path / "wide"))
+    assert new.obs_size == tracking.observation_size(cfg.env) == old.obs_size + 3 + tracking.PRIVILEGED_SIZE
+    assert new.meta["data"]["init_widened"]["gained"] == ["base_lin_vel", "privileged"]
+    norm, pol, val = seen[0]
+    rows = T.observation_rows(cfg.env)
+    lin, priv = slice(rows["base_lin_vel"][0], rows["base_lin_vel"][0] + 3), slice(rows["privileged"][0], None)
+    np.testing.assert_array_equal(np.asarray(norm.mean)[lin], 0.0)
+    np.testing.assert_array_equal(np.asarray(norm.std)[priv], 1.0)
+    rng = np.random.default_rng(1)
+    wide = rng.normal(size=(6, new.obs_size)).astype(np.float32)
+    narrow = np.delete(wide, np.r_[lin.start : lin.stop, priv.start : new.obs_size], axis=1)
+    assert narrow.shape[1] == old.obs_size
+    np.testing.assert_allclose(np.asarray(new.act(new.params, wide)), np.asarray(old.act(old.params, narrow)),
+                               atol=1e-5)  # fmt: skip
+    value = lambda p, o: np.asarray(p.networks.value_network.apply(p.params[0], p.params[2], o))  # noqa: E731
+    with jax.numpy_rank_promotion("allow"):
+        np.testing.assert_allclose(value(new, wide), value(old, narrow), atol=1e-4)
+        assert np.abs(value(new, wide)).max() > 1e-3  # a real value network, not zeros
+    # the rows really are the old ones moved, not zeros everywhere: a changed old input changes the action
+    moved = wide.copy()
+    moved[:, 0] += 3.0
+    assert np.abs(np.asarray(new.act(new.params, moved)) - np.asarray(new.act(new.params, wide))).max() > 1e-4
+    # losing a piece (one future frame fewer) cannot be widened: the fit check's error, before training
+    fewer = dataclasses.replace(cfg.env, future_frames=cfg.env.future_frames[:-1])
+    with pytest.raises(ValueError, match="its networks take"):
+        T.train(dataclasses.replace(cfg, env=fewer), clips, str(tmp_path / "fewer"), chunks=1, init=out)
+    with pytest.raises(ValueError, match="lacks or resizes"):
+        T._source_rows(old.config.env, fewer)
+
+
 def test_finished_run_does_nothing(trained, clips):
     out, summary, _ = trained
     again = T.train(_cfg(), clips, out, chunks=1)
@@ -221,6 +275,10 @@ def test_chunks_resume_from_the_last_checkpoint(clips, tmp_path, monkeypatch):
     assert s_init["env_steps"] == 3072 and calls[-1]["seed"] == cfg.seed + 2
     np.testing.assert_allclose(bias(calls[-1]["restore_params"]), bias(calls[1]["restore_params"]) + 4.0)
     assert T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init="/nonexistent")["chunks_run"] == 0  # own ckpt first
+    # --init a training run dir: its latest checkpoint (the 3072-step one of "continued")
+    T.train(dataclasses.replace(cfg, total_steps=4096), clips, str(tmp_path / "from_run"), chunks=1,
+            init=str(tmp_path / "continued"))  # fmt: skip
+    np.testing.assert_allclose(bias(calls[-1]["restore_params"]), bias(calls[2]["restore_params"]) + 4.0)
     with pytest.raises(ValueError, match="observations"):
         T._checked_init(str(shipped), 1, 23)
     calls.clear()

@@ -11,8 +11,9 @@
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
 # An A/B arm of the tracker: its own run dir and overrides, exported beside (not into) assets/tracker:
 #   TRACKER_RUN=runs/gpu/tracker_wide TRACKER_SET="env.reward.keypoint_sigma=0.09" bash ... tracker 400 tracker-heldout
-# From scratch (the arm's networks differ from the shipped policy's): TRACKER_INIT= TRACKER_RUN=runs/gpu/tracker_vel
-#   TRACKER_SET="env.observe_root_lin_vel=true" bash ... tracker 540 tracker-heldout
+# An arm with more inputs (TRACKER_SET="env.observe_root_lin_vel=true env.privileged_critic=true"): its own
+# TRACKER_RUN; the shipped policy is widened to them (zero weights on the new inputs), or TRACKER_INIT= (empty)
+# trains from scratch
 # Anything written under results/ is copied to $OUT (when set) after each step. The copy sent to the GPU
 # host has no (or a stale) .git: prefix the command with `export JAXSCHUR_GIT_COMMIT=<commit sent>;`
 # so the rows name the tree that ran.
@@ -48,7 +49,7 @@ while [ $# -gt 0 ]; do
     tracker)
       secs=$1; shift
       # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one);
-      # TRACKER_INIT= (empty) starts from scratch, as an arm whose observation differs must
+      # an arm with more inputs widens it; TRACKER_INIT= (empty) starts from scratch
       INIT=${TRACKER_INIT-assets/tracker}
       python3 -m jaxschur tracker train --data $STORE --out "$RUN" --preset h100 --chunk-seconds "$secs" ${INIT:+--init "$INIT"} \
         ${SETS[@]+--set "${SETS[@]}"} 2>&1 \

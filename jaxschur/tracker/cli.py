@@ -24,7 +24,10 @@ def add_parsers(sub) -> None:
                     help="any TrackerConfig field, e.g. env.reward.keypoint_sigma=0.09 (pass the same on every chunk "
                          "of a run: a chunk trains with the config of its own command)")
     tr.add_argument("--init", default=None, help="where --out holds no checkpoint yet: continue from this exported "
-                                                 "policy or checkpoint (e.g. assets/tracker) instead of from scratch")
+                                                 "policy, checkpoint or run dir (its latest checkpoint), e.g. "
+                                                 "assets/tracker, instead of from scratch; one trained without "
+                                                 "inputs this env adds (env.observe_root_lin_vel, "
+                                                 "env.privileged_critic) is widened, the new inputs at zero weight")
     ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG), "
                                         "or (--format deploy) plain weights + layout a stack loads without JAX")
     src = ex.add_mutually_exclusive_group(required=True)

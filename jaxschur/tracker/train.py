@@ -43,17 +43,18 @@ from pathlib import Path
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from envs.g1 import randomize as rnd
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
 from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
-from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.ckpt import META_FILE, latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.tracker import ASSET_DIR
-from jaxschur.tracker.policy import (NetworkConfig, TrackerPolicy, init_params, network_factory, params_from_tree,
-                                     params_to_tree, save_policy)
+from jaxschur.tracker.policy import (NetworkConfig, TrackerPolicy, init_params, load_policy, network_factory,
+                                     params_from_tree, params_to_tree, save_policy)
 
 log = logging.getLogger(__name__)
 
@@ -201,8 +202,6 @@ def _with_optimizer_state(ts, leaves: list[np.ndarray] | None):
 
 
 def load_latest_policy(out_dir: str) -> TrackerPolicy:
-    from jaxschur.tracker.policy import load_policy
-
     ckpt = latest_checkpoint(out_dir)
     if ckpt is None:
         raise FileNotFoundError(f"{out_dir}: no tracker checkpoint (step_XXXXXXXX/config.json)")
@@ -279,8 +278,6 @@ def _legacy_pmap():
 def _device_put_replicated(value, devices):
     """`jax.device_put_replicated` as JAX's pmap migration guide replaces it: stack one copy per
     device and shard the stack's leading axis over them (each shard (1, ...), as pmap's outputs)."""
-    import jax.numpy as jnp
-
     devices = list(devices)
     mesh = jax.sharding.Mesh(np.array(devices), ("i",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("i"))
@@ -450,9 +447,19 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
                          f"({n_dev} per process x {n_proc} processes)")  # fmt: skip
 
     ckpt = latest_checkpoint(out_dir)
+    if init is not None and not os.path.isfile(os.path.join(init, META_FILE)):
+        init = latest_checkpoint(init) or init  # a training run dir: its latest checkpoint
+    old_env = _init_to_widen(init, cfg, obs_size, action_size) if ckpt is None and init is not None else None
     if ckpt is None and init is not None:
         ckpt = init
-    if ckpt is not None:  # the run's own checkpoint or --init: either must fit this env (say, the same --set env.*)
+    if old_env is not None:  # --init reads a subset of this env's observation: the new inputs start with zero weights
+        params, env_steps, chunk, history, seconds_before = load_state(ckpt)
+        params, gained = widen_params(params, old_env, cfg.env)
+        opt_leaves = None  # Adam's moments have the old shapes
+        data = {**(data or {}), "init_widened": {"from": str(ckpt), "env_steps": env_steps, "gained": gained}}
+        log.info("continuing from %s (%d env steps, chunk %d) with new inputs %s at zero weight, a fresh Adam",
+                 ckpt, env_steps, chunk, ", ".join(gained))  # fmt: skip
+    elif ckpt is not None:  # the run's own checkpoint or --init: either must fit this env (say, the same --set env.*)
         ckpt = _checked_init(ckpt, obs_size, action_size)
         params, env_steps, chunk, history, seconds_before = load_state(ckpt)
         opt_leaves = load_optimizer_state(ckpt) if cfg.ppo.resume_optimizer else None
@@ -586,15 +593,88 @@ def _lr_schedule(name: str):
 def _checked_init(path: str, obs_size: int, action_size: int) -> str:
     """path (a checkpoint or exported policy folder: --init, or the run dir's latest) if its networks
     fit this env, else a clear error."""
-    from jaxschur.tracker.policy import load_policy
-
     policy = load_policy(path)
     if (policy.obs_size, policy.action_size) != (obs_size, action_size):
         raise ValueError(f"{path}: its networks take {policy.obs_size} observations and give "
-                         f"{policy.action_size} actions; this env has {obs_size} and {action_size} (a run whose "
-                         "observation differs, e.g. env.observe_root_lin_vel or env.privileged_critic, starts "
-                         "from scratch, in a run dir of its own and without --init)")  # fmt: skip
+                         f"{policy.action_size} actions; this env has {obs_size} and {action_size} (a run dir's own "
+                         "checkpoint must fit its env; an --init whose observation is a subset of this env's, e.g. "
+                         "without env.observe_root_lin_vel or env.privileged_critic, is widened; any other change "
+                         "starts from scratch, in a run dir of its own and without --init)")  # fmt: skip
     return str(path)
+
+
+def _init_to_widen(path: str, cfg: TrackerConfig, obs_size: int, action_size: int) -> TrackingConfig | None:
+    """The env config of --init `path` where it is to be widened to this env: its observation differs
+    from this env's but each of its pieces is one of this env's, with the same actions and hidden
+    layers (else None, and `_checked_init` says what does not fit)."""
+    policy = load_policy(path)
+    if policy.obs_size == obs_size or policy.action_size != action_size:
+        return None
+    old_net = getattr(policy.config, "network", None)
+    if old_net is None or (tuple(old_net.policy_hidden), tuple(old_net.value_hidden)) != (
+            tuple(cfg.network.policy_hidden), tuple(cfg.network.value_hidden)):  # fmt: skip
+        return None
+    try:
+        _source_rows(policy.config.env, cfg.env)
+    except ValueError:
+        return None
+    return policy.config.env
+
+
+def observation_rows(env_cfg: TrackingConfig) -> dict[str, tuple[int, int]]:
+    """Each named piece of the env's full observation (the actor's `observation_layout`, then the
+    critic's `privileged` block where env.privileged_critic): name -> (offset, size)."""
+    from envs.g1.tracking import PRIVILEGED_SIZE, actor_observation_size
+    from jaxschur.tracker.deploy import observation_layout
+
+    rows = {p["name"]: (p["offset"], p["size"]) for p in observation_layout(env_cfg)}
+    actor = actor_observation_size(env_cfg)
+    if sum(size for _, size in rows.values()) != actor:
+        raise AssertionError(f"observation_layout covers {sum(s for _, s in rows.values())} of {actor} entries")
+    if env_cfg.privileged_critic:
+        rows["privileged"] = (actor, PRIVILEGED_SIZE)
+    return rows
+
+
+def _source_rows(old_env: TrackingConfig, new_env: TrackingConfig) -> tuple[np.ndarray, list[str]]:
+    """For each entry of new_env's full observation, the entry of old_env's it copies (-1: new), and
+    the names of the new pieces; a ValueError where an old piece is missing or resized."""
+    old, new = observation_rows(old_env), observation_rows(new_env)
+    lost = [n for n in old if n not in new or new[n][1] != old[n][1]]
+    if lost:
+        raise ValueError(f"the new observation lacks or resizes {lost}: an --init can only gain inputs")
+    src = np.full(sum(size for _, size in new.values()), -1, np.int64)
+    for name, (off, size) in new.items():
+        if name in old:
+            src[off : off + size] = np.arange(old[name][0], old[name][0] + size)
+    return src, [n for n in new if n not in old]
+
+
+def widen_params(params, old_env: TrackingConfig, new_env: TrackingConfig):
+    """(normalizer, policy, value) of a policy trained on old_env's observation, for new_env's, which
+    holds each of old_env's pieces and more: the new entries get zero input weights in both networks
+    (so policy and value compute exactly what they did), normaliser mean 0 and std 1 (their summed
+    variance is the count, so the running statistics treat the prior as `count` samples of unit
+    variance); every other weight and statistic is copied. Returns (params, the new pieces' names)."""
+    from envs.g1.tracking import actor_observation_size
+
+    norm, pol, val = params
+    src, gained = _source_rows(old_env, new_env)
+    have = src >= 0
+    take = lambda x, fill: np.where(have, np.asarray(x)[np.maximum(src, 0)], fill).astype(np.asarray(x).dtype)
+    count = float(np.asarray(norm.count.hi)) * 2.0**32 + float(np.asarray(norm.count.lo))
+    norm = norm.replace(mean=jnp.asarray(take(norm.mean, 0.0)), std=jnp.asarray(take(norm.std, 1.0)),
+                        summed_variance=jnp.asarray(take(norm.summed_variance, max(count, 1.0))))  # fmt: skip
+
+    def first_layer(net, rows):  # the kernel's input rows, in order: new zero rows where rows < 0
+        net = jax.tree.map(np.asarray, net)
+        k = net["params"]["hidden_0"]["kernel"]
+        kept = np.where((rows >= 0)[:, None], k[np.maximum(rows, 0)], 0)
+        net["params"]["hidden_0"]["kernel"] = kept.astype(k.dtype)
+        return jax.tree.map(jnp.asarray, net)
+
+    actor_src = src[: actor_observation_size(new_env)]  # old actor rows only: `privileged` is never an actor input
+    return (norm, first_layer(pol, actor_src), first_layer(val, src)), gained
 
 
 def steady_env_steps_per_s(history: list) -> float | None:
