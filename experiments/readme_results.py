@@ -141,6 +141,15 @@ def tracker() -> list[str]:
                 "success per category, and every action tracked to the end in under half its clips):", "",
                 *_table(["policy", "device", "PPO env steps", "engine", "success (clips)", "locomotion", "whole body", "arms",
                          "actions under 0.5 (success)"], skills)]  # fmt: skip
+    from experiments.tracker_skills import band_names
+
+    speed = [[r["preset"], _dev(r), *(f"{b['success_rate']:.3f} ({b['clips']})" if b else "-" for b in
+              ({b["band"]: b for b in r["per_speed"]}.get(band) for band in band_names()))]
+             for r in _runs("tracker_skills.json") if r.get("per_speed")]  # fmt: skip
+    if speed:
+        out += ["", "The same probe by how fast a clip travels (`per_speed`: median speed over the ground of its "
+                "moving 1 s windows; clips that stay in place are left out), success (clips):", "",
+                *_table(["policy", "device", *(f"{b} m/s" for b in band_names())], speed)]  # fmt: skip
     tab = []
     for run in _runs("tracker_table.json"):
         for r in run["rows"]:

@@ -11,7 +11,10 @@ Expected:  a policy that has learned whole-body tracking does every action; one 
            motion kinds hold it down.
 Writes:    results/tracker_skills.json: the policy's env steps; per action {action, category, clips, success_rate,
            tracked_fraction (mean share of each clip's frames tracked before a failure),
-           failure_s_median, fell, drifted}, and per category the same totals.
+           failure_s_median, fell, drifted}, per category the same totals, and per ground-speed band
+           (`per_speed`: the clips that travel, by `ground_speed`, the median speed over the
+           ground of their moving 1 s windows, in `SPEED_BANDS` m/s) the same totals again. The per-clip rows (`--per-clip`)
+           carry each clip's `ground_speed`.
 
 Each clip is `synth.make_action_clip(cfg, index, (action,))`: a body and the action's parameters
 drawn from (seed, index), no defect, starting from the standing blend as every synthetic clip
@@ -34,6 +37,13 @@ from jaxschur.tracker import ASSET_DIR
 
 RESULTS_NAME = "tracker_skills.json"
 FIRST_INDEX = 1_000_000
+MOVING = 0.1  # m/s: a 1 s window whose root travels faster than this over the ground is moving
+SPEED_BANDS = (0.1, 0.5, 0.8, 1.1)  # m/s: band edges of `per_speed` (the last band is open)
+
+
+def band_names(bands=SPEED_BANDS) -> list[str]:
+    """The `band` names of `by_speed`'s rows: "lo-hi" m/s, the last ">=lo"."""
+    return [f"{lo:g}-{hi:g}" for lo, hi in zip(bands, bands[1:])] + [f">={bands[-1]:g}"]
 
 
 def make_clips(actions, clips_per_action: int, seed: int):
@@ -47,6 +57,31 @@ def make_clips(actions, clips_per_action: int, seed: int):
         for i in range(clips_per_action):
             clip, _ = synth.make_action_clip(cfg, FIRST_INDEX + k * clips_per_action + i, (name,))
             out.append((name, clip))
+    return out
+
+
+def ground_speed(root_pos: np.ndarray, fps: float, window_s: float = 1.0) -> float:
+    """How fast a clip travels (m/s): the median, over its 1 s windows that move faster than MOVING,
+    of the root's horizontal displacement across the window. Sway, bobbing and stepping in place
+    average out over a window; 0 where no window moves (a clip under 1 s is one window)."""
+    xy = np.asarray(root_pos, np.float64)[:, :2]
+    if len(xy) < 2:
+        return 0.0
+    w = int(min(max(1, round(window_s * fps)), len(xy) - 1))
+    v = np.linalg.norm(xy[w:] - xy[:-w], axis=1) * fps / w
+    moving = v[v > MOVING]
+    return float(np.median(moving)) if moving.size else 0.0
+
+
+def by_speed(per_clip: list[dict], bands=SPEED_BANDS) -> list[dict]:
+    """Per-clip rows (with "ground_speed") of the clips that move -> totals per speed band
+    [bands[i], bands[i+1]) m/s, the last band open-ended; bands with no clip are left out."""
+    out = []
+    for lo, hi, name in zip(bands, (*bands[1:], None), band_names(bands)):
+        rs = [r for r in per_clip if r["ground_speed"] >= lo and (hi is None or r["ground_speed"] < hi)]
+        if rs:
+            out.append({"band": name, "min_mps": lo, "max_mps": hi,
+                        "actions": sorted({r["action"] for r in rs}), **summarise(rs)})  # fmt: skip
     return out
 
 
@@ -98,10 +133,11 @@ def run(policy_dir: str, actions, clips_per_action: int, seed: int, engine: str,
             "caption": clip.captions[0] if clip.captions else "", "success": bool(cr.success),
             "tracked_fraction": cr.tracked_frames / max(cr.num_frames, 1), "failure_s": cr.tracked_frames / fps,
             "failure": None if cr.failure is None else cr.failure["mode"], "mpkpe": float(cr.mpkpe),
-            "unreachable": bool(rr.unreachable),
+            "unreachable": bool(rr.unreachable), "ground_speed": ground_speed(rr.motion.root_pos, fps),
         })  # fmt: skip
     by_action, by_cat = skills(per_clip)
-    return {"per_action": by_action, "per_category": by_cat, "overall": summarise(per_clip), "per_clip": per_clip,
+    return {"per_action": by_action, "per_category": by_cat, "per_speed": by_speed(per_clip),
+            "overall": summarise(per_clip), "per_clip": per_clip,
             "env_steps": int(policy.env_steps)}
 
 
@@ -131,7 +167,7 @@ def main(argv=None) -> int:
     preset = args.preset or f"{Path(args.policy).name}-{args.engine}"
     header = results.run_header(preset)
     row = {**header, "policy": args.policy, "env_steps": out["env_steps"], "engine": args.engine, "seed": args.seed,
-           "clips_per_action": args.clips_per_action, **{k: out[k] for k in ("overall", "per_category", "per_action")}}  # fmt: skip
+           "clips_per_action": args.clips_per_action, **{k: out[k] for k in ("overall", "per_category", "per_action", "per_speed")}}  # fmt: skip
     path = results.record_run(RESULTS_NAME, row, Path(args.results_dir) if args.results_dir else None)
     if args.per_clip:
         from jaxschur.core.io import atomic_write_text
@@ -142,6 +178,9 @@ def main(argv=None) -> int:
               f"fell {r['fell']} drifted {r['drifted']}")  # fmt: skip
     for r in out["per_category"]:
         print(f"[{r['category']}] {r['clips']} clips: success {r['success_rate']:.3f}, tracked {r['tracked_fraction']:.3f}")
+    for r in out["per_speed"]:
+        print(f"[{r['band']} m/s] {r['clips']} moving clips: success {r['success_rate']:.3f}, "
+              f"tracked {r['tracked_fraction']:.3f} ({', '.join(r['actions'])})")  # fmt: skip
     print(f"-> {path}")
     return 0
 

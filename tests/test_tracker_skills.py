@@ -34,3 +34,35 @@ def test_probe_clips_are_single_actions_on_disjoint_indices():
     ids = [c.clip_id for _, c in made]
     assert len(set(ids)) == 4 and all(int(i.rsplit("-", 1)[1]) >= TS.FIRST_INDEX for i in ids)
     assert made[0][1].tags == () and "walk" in made[0][1].captions[0].lower()
+
+
+def test_ground_speed_counts_moving_frames_only():
+    import numpy as np
+
+    fps = 30.0
+    t = np.arange(90) / fps
+    x = np.where(t < 1.0, 0.0, 0.9 * (t - 1.0))  # stands 1 s, then walks at 0.9 m/s
+    root = np.stack([x, np.zeros_like(x), np.full_like(x, 0.8)], axis=1)
+    assert TS.ground_speed(root, fps) == pytest.approx(0.9, abs=0.02)
+    assert TS.ground_speed(root[:, [1, 0, 2]], fps) == pytest.approx(0.9, abs=0.02)  # along y too
+    root[:, 2] += np.sin(6 * t)  # vertical motion is not ground speed
+    assert TS.ground_speed(root, fps) == pytest.approx(0.9, abs=0.02)
+    sway = np.stack([0.1 * np.sin(2 * np.pi * t), 0.05 * np.cos(2 * np.pi * t), np.full_like(t, 0.8)], axis=1)
+    assert TS.ground_speed(sway, fps) == 0.0  # swaying in place (0.6 m/s at its fastest) travels nowhere
+    assert TS.ground_speed(np.zeros((40, 3)), fps) == 0.0 and TS.ground_speed(np.zeros((1, 3)), fps) == 0.0
+
+
+def test_totals_per_speed_band():
+    rows = [
+        {**_row("walk_backwards", "locomotion", True, 1.0), "ground_speed": 0.3},
+        {**_row("walk", "locomotion", True, 1.0), "ground_speed": 0.7},
+        {**_row("walk", "locomotion", False, 0.4, 2.0, "fell"), "ground_speed": 0.8},  # a band's lower edge is in it
+        {**_row("jog", "locomotion", False, 0.2, 1.0, "drifted"), "ground_speed": 1.4},
+        {**_row("wave", "arms", True, 1.0), "ground_speed": 0.0},  # does not move: in no band
+    ]
+    bands = TS.by_speed(rows)
+    assert [b["band"] for b in bands] == ["0.1-0.5", "0.5-0.8", "0.8-1.1", ">=1.1"]
+    assert [b["clips"] for b in bands] == [1, 1, 1, 1]
+    assert [b["success_rate"] for b in bands] == [1.0, 1.0, 0.0, 0.0]
+    assert bands[3]["max_mps"] is None and bands[3]["actions"] == ["jog"] and bands[3]["drifted"] == 1
+    assert [b["band"] for b in TS.by_speed(rows[:2])] == ["0.1-0.5", "0.5-0.8"]  # empty bands are left out
