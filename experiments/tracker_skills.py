@@ -2,7 +2,7 @@
 
 Command:   python -m experiments.tracker_skills [--policy assets/tracker] [--clips-per-action 4]
            [--actions walk jog ...] [--engine cpu|mjx] [--seed 7] [--preset NAME] [--per-clip FILE]
-Runtime:   78 s on the 2-core CPU (idle) for all 45 actions x 4 clips with the C MuJoCo engine, ~40 s
+Runtime:   85 s on the 2-core CPU (idle) for all 45 actions x 4 clips with the C MuJoCo engine, ~40 s
            of it retargeting's compile; --engine mjx compiles the MJX rollout instead (~1 min on CPU).
 Expected:  a policy that has learned whole-body tracking does every action; one short of training
            does the arm gestures and the calm whole-body actions first and the dynamic locomotion

@@ -149,6 +149,55 @@ def test_sim2sim_matches_mjx_with_root_velocity(motions):
     assert np.abs(q_cpu - q_mjx).max() < 5e-3
 
 
+def test_cpu_rollout_of_a_clip_does_not_depend_on_its_batch(motions, monkeypatch):
+    """The C MuJoCo loop calls its jitted pieces on fixed blocks of CPU_BLOCK clips (2 here, so
+    three clips take two blocks, the second filled up with clip 0): a clip rolled out alone and
+    beside others, in another row and with a bank of another shape, follows the same trajectory
+    bit for bit under a policy whose actions are not zero."""
+    from jaxschur.curate import rollout as R
+
+    base = PRESETS["mu"]
+    obs = observation_size(base.env)
+    norm, pol, val = init_params(jax.random.PRNGKey(2), obs, 23, base.network)
+    last = sorted(pol["params"])[-1]
+    pol = {"params": {**pol["params"], last: jax.tree.map(lambda x: 0.3 * x, pol["params"][last])}}
+    policy = TrackerPolicy(base, (norm, pol, val), obs, 23)
+    seen = []
+    blocks = R._in_blocks
+
+    def spy(fn, n, *args, rows=()):
+        seen.append(n)
+        return blocks(fn, n, *args, rows=rows)
+
+    monkeypatch.setattr(R, "CPU_BLOCK", 2)
+    monkeypatch.setattr(R, "_in_blocks", spy)
+    alone = R.rollout_cpu(policy, motions[:1], threads=1)[0]
+    beside = R.rollout_cpu(policy, [motions[1], motions[0], motions[0]], threads=2)
+    assert set(seen) == {1, 3}
+    assert alone["success"] and beside[1]["success"] and not beside[0]["success"]
+    assert np.abs(np.diff(alone["qpos"][:, 7:], axis=0)).max() > 1e-3  # it moves: the actions are not zero
+    np.testing.assert_array_equal(beside[1]["qpos"], alone["qpos"])
+    np.testing.assert_array_equal(beside[2]["qpos"], alone["qpos"])
+
+
+def test_blocks_are_fixed_size_and_cut_back(monkeypatch):
+    from jaxschur.curate import rollout as R
+
+    calls = []
+
+    def fn(scale, clips, x):
+        calls.append((np.asarray(clips).tolist(), np.asarray(x).shape))
+        return clips * scale, x.sum(axis=1)
+
+    x = np.arange(5 * 3, dtype=np.float32).reshape(5, 3)
+    monkeypatch.setattr(R, "CPU_BLOCK", 2)
+    a, b = R._in_blocks(fn, 5, 10, rows=(x,))
+    assert calls == [([0, 1], (2, 3)), ([2, 3], (2, 3)), ([4, 0], (2, 3))]  # the last block filled up with clip 0
+    np.testing.assert_array_equal(a, [0, 10, 20, 30, 40])
+    np.testing.assert_array_equal(b, x.sum(axis=1))
+    assert R._in_blocks(lambda clips: clips + 1, 3).tolist() == [1, 2, 3]  # one output: an array, not a tuple
+
+
 def _store(tmp_path, motions):
     from jaxschur.dataset import DatasetStore, Source, build
     from jaxschur.human import skeleton as S

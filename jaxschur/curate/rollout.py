@@ -370,42 +370,63 @@ def curate_motions(policy, items: list[tuple[str, object]], cfg: CurateConfig | 
 # ----------------------------------------------------------------------------- sim-to-sim (C MuJoCo)
 
 
+CPU_BLOCK = 64  # clips per call of the C MuJoCo loop's jitted pieces (see `_cpu_fns`)
+
+
 @functools.cache
 def _cpu_fns(policy, cfg):
-    """Jitted (CPU) pieces of the C MuJoCo loop, batched over clips."""
+    """Jitted (CPU) pieces of the C MuJoCo loop, each called on CPU_BLOCK clips at a time (`clips`:
+    their rows in the bank). A fixed block keeps a clip's outcome independent of how many clips run
+    beside it: a batched matmul rounds differently per batch size (the policy's actions differ by
+    ~3e-6 between batches of 12 and 120), and a rollout at the edge of what the policy can do
+    amplifies that into success or failure."""
     from jaxschur.robot.keypoints import keypoint_fk
 
     offsets = cfg.future_frames
 
-    def init(bank):
+    def init(bank, clips):
         def one(c):
             ref = ref_frame(bank, c, 0, cfg.ctrl_dt)
             return ref["qpos"], reset_qvel(ref)
 
-        return jax.vmap(one)(jnp.arange(bank["length"].shape[0], dtype=jnp.int32))
+        return jax.vmap(one)(clips)
 
-    def act(params, bank, qpos, qvel, phase, last_action):
+    def act(params, bank, phase, clips, qpos, qvel, last_action):
         def obs_one(c, q, v, a):
             kpos, _ = keypoint_fk(q)
             return observe(q, v, kpos, a, frames_ahead(bank, c, phase, offsets, cfg.ctrl_dt), cfg.observe_root_lin_vel)
 
-        clips = jnp.arange(qpos.shape[0], dtype=jnp.int32)
         obs = jax.vmap(obs_one)(clips, qpos, qvel, last_action)
         action = policy.act(params, obs)
         ref = jax.vmap(lambda c: ref_frame(bank, c, phase + 1, cfg.ctrl_dt)["qpos"])(clips)
         ctrl = jax.vmap(lambda a, r: targets(cfg, a, r[EC.QPOS_DOF:]))(action, ref)
         return ctrl, action
 
-    def check(bank, qpos, qvel, phase):
+    def check(bank, phase, clips, qpos, qvel):
         def one(c, q, v):
             ref = ref_frame(bank, c, phase, cfg.ctrl_dt)
             kpos, _ = keypoint_fk(q)
             finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(v))
             return ~finite | (keypoint_error(kpos, ref["kpos"]) > cfg.max_keypoint_error) | fallen(cfg, q, ref["qpos"])
 
-        return jax.vmap(one)(jnp.arange(qpos.shape[0], dtype=jnp.int32), qpos, qvel)
+        return jax.vmap(one)(clips, qpos, qvel)
 
     return jax.jit(init), jax.jit(act), jax.jit(check)
+
+
+def _in_blocks(fn, n: int, *args, rows=()):
+    """fn(*args, block, *(a[block] for a in rows)) for each block of CPU_BLOCK of the n clips (block:
+    their indices; the last one filled up with clip 0, whose extra results are cut off): host arrays
+    over the n clips, one per output of fn."""
+    idx = np.arange(-(-n // CPU_BLOCK) * CPU_BLOCK)
+    idx[n:] = 0
+    outs = []
+    for i in range(0, len(idx), CPU_BLOCK):
+        b = idx[i : i + CPU_BLOCK]
+        out = fn(*args, jnp.asarray(b, jnp.int32), *(jnp.asarray(np.asarray(a)[b]) for a in rows))
+        outs.append(out if isinstance(out, tuple) else (out,))
+    res = tuple(np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(len(outs[0])))
+    return res if len(res) > 1 else res[0]
 
 
 def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threads: int | None = None,
@@ -428,7 +449,7 @@ def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threa
         init, act, check = _cpu_fns(policy, cfg)
         bank = jax.device_put(clips.bank(), cpu)
         params = jax.device_put(policy.params, cpu)
-        qpos, qvel = (np.asarray(x, np.float64) for x in init(bank))
+        qpos, qvel = (np.asarray(x, np.float64) for x in _in_blocks(init, B, bank))
         datas = [mujoco.MjData(model) for _ in range(threads)]
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         state = np.zeros((B, mujoco.mj_stateSize(model, spec)))
@@ -449,19 +470,19 @@ def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threa
                 running = alive & (t + 1 <= length - 1)
                 if not running.any():
                     break
-                ctrl, action = act(params, bank, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32),
-                                   jnp.int32(t), jnp.asarray(last_action))  # fmt: skip
-                ctrl = np.asarray(ctrl, np.float64)
+                ctrl, action = _in_blocks(act, B, params, bank, jnp.int32(t), rows=(
+                    qpos.astype(np.float32), qvel.astype(np.float32), last_action))  # fmt: skip
+                ctrl = ctrl.astype(np.float64)
                 ctrl = np.clip(ctrl, model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1])
                 out, _ = pool.rollout(model, datas, state, np.repeat(ctrl[:, None], nsub, axis=1), nstep=nsub)
                 new = out[:, -1]
                 nqpos, nqvel = new[:, 1 : 1 + nq], new[:, 1 + nq : 1 + nq + nv]
-                term = np.asarray(check(bank, jnp.asarray(nqpos, jnp.float32), jnp.asarray(nqvel, jnp.float32), jnp.int32(t + 1)))
+                term = _in_blocks(check, B, bank, jnp.int32(t + 1), rows=(nqpos.astype(np.float32), nqvel.astype(np.float32)))
                 failed = running & term
                 ok = running & ~failed
                 steps += int(running.sum()) * nsub
                 state[ok], qpos[ok], qvel[ok] = new[ok], nqpos[ok], nqvel[ok]
-                last_action[ok] = np.asarray(action)[ok]
+                last_action[ok] = action[ok]
                 traj[ok, t + 1] = qpos[ok]
                 tracked += ok
                 alive &= ~failed
