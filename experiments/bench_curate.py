@@ -27,6 +27,9 @@ frames that a clip really tracks count (padded frames and frames after a failure
 `--policy` the policy is the preset's network with a zero output layer (zero residual on the
 reference): throughput hardly depends on the weights (a clip that falls ends early and frees its
 env for the next one; only the last clips of a chunk leave envs idle).
+The C MuJoCo side calls its jitted policy on blocks of `curate.rollout.CPU_BLOCK` (64) clips, one
+call per block per control step (from tree 8ecd806; the rows above ran it as one call per step), so
+its 256 clips take four small calls where they took one.
 """
 
 from __future__ import annotations
