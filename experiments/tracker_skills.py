@@ -12,8 +12,8 @@ Expected:  a policy that has learned whole-body tracking does every action; one 
 Writes:    results/tracker_skills.json: the policy's env steps; per action {action, category, clips, success_rate,
            tracked_fraction (mean share of each clip's frames tracked before a failure),
            failure_s_median, fell, drifted}, per category the same totals, and per ground-speed band
-           (`per_speed`: the clips that travel, by `ground_speed`, the median speed over the
-           ground of their moving 1 s windows, in `SPEED_BANDS` m/s) the same totals again. The per-clip rows (`--per-clip`)
+           (`per_speed`: the clips that travel, by `jaxschur.tracker.evaluate.ground_speed`, the
+           median speed over the ground of their moving 1 s windows, in `SPEED_BANDS` m/s) the same totals again. The per-clip rows (`--per-clip`)
            carry each clip's `ground_speed`.
 
 Each clip is `synth.make_action_clip(cfg, index, (action,))`: a body and the action's parameters
@@ -34,10 +34,10 @@ import numpy as np
 
 from jaxschur import results
 from jaxschur.tracker import ASSET_DIR
+from jaxschur.tracker.evaluate import ground_speed
 
 RESULTS_NAME = "tracker_skills.json"
 FIRST_INDEX = 1_000_000
-MOVING = 0.1  # m/s: a 1 s window whose root travels faster than this over the ground is moving
 SPEED_BANDS = (0.1, 0.5, 0.8, 1.1)  # m/s: band edges of `per_speed` (the last band is open)
 
 
@@ -58,19 +58,6 @@ def make_clips(actions, clips_per_action: int, seed: int):
             clip, _ = synth.make_action_clip(cfg, FIRST_INDEX + k * clips_per_action + i, (name,))
             out.append((name, clip))
     return out
-
-
-def ground_speed(root_pos: np.ndarray, fps: float, window_s: float = 1.0) -> float:
-    """How fast a clip travels (m/s): the median, over its 1 s windows that move faster than MOVING,
-    of the root's horizontal displacement across the window. Sway, bobbing and stepping in place
-    average out over a window; 0 where no window moves (a clip under 1 s is one window)."""
-    xy = np.asarray(root_pos, np.float64)[:, :2]
-    if len(xy) < 2:
-        return 0.0
-    w = int(min(max(1, round(window_s * fps)), len(xy) - 1))
-    v = np.linalg.norm(xy[w:] - xy[:-w], axis=1) * fps / w
-    moving = v[v > MOVING]
-    return float(np.median(moving)) if moving.size else 0.0
 
 
 def by_speed(per_clip: list[dict], bands=SPEED_BANDS) -> list[dict]:

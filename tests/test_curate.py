@@ -503,6 +503,9 @@ def test_tracker_evaluate_cli_writes_per_clip_rows(policy, motions, tmp_path, mo
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["id"] for r in rows] == ["clip-000"] and rows[0]["caption"] == "clip clip-000"
     assert rows[0]["success"] and rows[0]["tags"] == [] and rows[0]["tracked_seconds"] == rows[0]["seconds"]
+    m = motions[0]  # clip-000's robot stream: how fast its reference travels
+    assert rows[0]["top_speed"] == pytest.approx(E.top_speed(m.root_pos, m.fps), abs=1e-4)
+    assert rows[0]["ground_speed"] == pytest.approx(E.ground_speed(m.root_pos, m.fps), abs=1e-4)
 
 
 def test_evaluate_and_curate_find_the_shipped_policy_from_any_directory(tmp_path, monkeypatch):

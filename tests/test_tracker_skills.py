@@ -1,7 +1,9 @@
-"""experiments.tracker_skills: the per-action and per-category totals, and the probe clips."""
+"""experiments.tracker_skills: the per-action, per-category and per-speed totals and the probe clips; the
+speed measures of jaxschur.tracker.evaluate they use, which `tracker evaluate --per-clip` rows carry too."""
 import pytest
 
 from experiments import tracker_skills as TS
+from jaxschur.tracker import evaluate as E
 
 
 def _row(action, category, success, frac, failure_s=1.0, failure=None):
@@ -43,13 +45,18 @@ def test_ground_speed_counts_moving_frames_only():
     t = np.arange(90) / fps
     x = np.where(t < 1.0, 0.0, 0.9 * (t - 1.0))  # stands 1 s, then walks at 0.9 m/s
     root = np.stack([x, np.zeros_like(x), np.full_like(x, 0.8)], axis=1)
-    assert TS.ground_speed(root, fps) == pytest.approx(0.9, abs=0.02)
-    assert TS.ground_speed(root[:, [1, 0, 2]], fps) == pytest.approx(0.9, abs=0.02)  # along y too
+    assert E.ground_speed(root, fps) == pytest.approx(0.9, abs=0.02)
+    assert E.ground_speed(root[:, [1, 0, 2]], fps) == pytest.approx(0.9, abs=0.02)  # along y too
     root[:, 2] += np.sin(6 * t)  # vertical motion is not ground speed
-    assert TS.ground_speed(root, fps) == pytest.approx(0.9, abs=0.02)
+    assert E.ground_speed(root, fps) == pytest.approx(0.9, abs=0.02)
     sway = np.stack([0.1 * np.sin(2 * np.pi * t), 0.05 * np.cos(2 * np.pi * t), np.full_like(t, 0.8)], axis=1)
-    assert TS.ground_speed(sway, fps) == 0.0  # swaying in place (0.6 m/s at its fastest) travels nowhere
-    assert TS.ground_speed(np.zeros((40, 3)), fps) == 0.0 and TS.ground_speed(np.zeros((1, 3)), fps) == 0.0
+    assert E.ground_speed(sway, fps) == 0.0  # swaying in place (0.6 m/s at its fastest) travels nowhere
+    assert E.top_speed(sway, fps) < 0.05 and E.top_speed(np.zeros((1, 3)), fps) == 0.0
+    tb = np.arange(135) / fps  # 0.3 m/s for 3 s, then 1.2 m/s for 1.5 s
+    burst = np.stack([np.where(tb < 3.0, 0.3 * tb, 0.9 + 1.2 * (tb - 3.0)), np.zeros_like(tb), np.zeros_like(tb)], axis=1)
+    assert E.ground_speed(burst, fps) == pytest.approx(0.3, abs=0.02)
+    assert E.top_speed(burst, fps) == pytest.approx(1.2, abs=0.02)
+    assert E.ground_speed(np.zeros((40, 3)), fps) == 0.0 and E.ground_speed(np.zeros((1, 3)), fps) == 0.0
 
 
 def test_totals_per_speed_band():
@@ -66,3 +73,25 @@ def test_totals_per_speed_band():
     assert [b["success_rate"] for b in bands] == [1.0, 1.0, 0.0, 0.0]
     assert bands[3]["max_mps"] is None and bands[3]["actions"] == ["jog"] and bands[3]["drifted"] == 1
     assert [b["band"] for b in TS.by_speed(rows[:2])] == ["0.1-0.5", "0.5-0.8"]  # empty bands are left out
+
+
+def test_heldout_rows_say_how_fast_the_reference_travels():
+    """`tracker evaluate --per-clip` rows (`clip_rows`) carry the reference's ground and top speed."""
+    import types
+
+    import numpy as np
+
+    from jaxschur.curate.rollout import ClipResult
+    from jaxschur.robot.constants import stand_qpos
+    from jaxschur.robot.motion import Motion
+
+    fps = 30.0
+    q = np.repeat(stand_qpos()[None].astype(np.float32), 120, axis=0)
+    t = np.arange(120) / fps
+    q[:, 0] = np.where(t < 2.0, 0.0, 0.8 * (t - 2.0))  # stands 2 s, then walks at 0.8 m/s
+    m = Motion.from_qpos(q, fps=fps)
+    store = types.SimpleNamespace(record=lambda cid: types.SimpleNamespace(captions=("walks",), tags=()))
+    res = [ClipResult("a", False, 0.1, 0.2, 120, 60, None, {"mode": "fell", "upright": 0.2, "drop_m": 0.3, "root_xy_m": 0.1})]
+    (row,) = E.clip_rows(store, res, [("a", m)])
+    assert row["ground_speed"] == pytest.approx(0.8, abs=0.02) and row["top_speed"] == pytest.approx(0.8, abs=0.02)
+    assert row["failure"] == "fell" and row["tracked_seconds"] == pytest.approx(2.0)

@@ -12,6 +12,8 @@ import numpy as np
 
 from jaxschur.curate.select import failure_counts
 
+MOVING = 0.1  # m/s: a 1 s window whose root travels faster than this over the ground is moving
+
 
 def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None, sim2sim_clips: int = 32,
              sim2sim_variant: str = "scene_mjx", cfg=None, per_clip: list | None = None) -> dict:  # fmt: skip
@@ -64,10 +66,36 @@ def sim2sim_sample(n: int, k: int) -> list[int]:
     return sorted({int(round(i)) for i in np.linspace(0, n - 1, k)})
 
 
+def travel_speeds(root_pos, fps: float, window_s: float = 1.0) -> np.ndarray:
+    """The root's horizontal displacement across each 1 s window of a clip, over the window (m/s):
+    sway, bobbing and stepping in place average out, travel does not (a clip under 1 s is one
+    window; a single frame none)."""
+    xy = np.asarray(root_pos, np.float64)[:, :2]
+    if len(xy) < 2:
+        return np.zeros(0)
+    w = int(min(max(1, round(window_s * fps)), len(xy) - 1))
+    return np.linalg.norm(xy[w:] - xy[:-w], axis=1) * fps / w
+
+
+def ground_speed(root_pos, fps: float) -> float:
+    """How fast a clip travels (m/s): the median of its moving `travel_speeds` (> MOVING); 0 where
+    no window moves."""
+    v = travel_speeds(root_pos, fps)
+    moving = v[v > MOVING]
+    return float(np.median(moving)) if moving.size else 0.0
+
+
+def top_speed(root_pos, fps: float) -> float:
+    """The fastest 1 s of a clip's travel (m/s; 0 for a single frame): where a clip of several
+    actions speeds up, which `ground_speed`'s median can miss."""
+    v = travel_speeds(root_pos, fps)
+    return float(v.max()) if v.size else 0.0
+
+
 def clip_rows(store, res, items) -> list[dict]:
     """One JSON-ready row per rolled-out clip: id, caption, tags, success, MPJPE / MPKPE (m), the
-    clip's seconds and the seconds tracked before a failure (all of them on success), and for a
-    failure how it ended ("failure": fell | drifted, with the pelvis' uprightness, its drop below the
+    clip's seconds and the seconds tracked before a failure (all of them on success), how fast the
+    reference travels (`ground_speed`, `top_speed`, m/s), and for a failure how it ended ("failure": fell | drifted, with the pelvis' uprightness, its drop below the
     reference's and the root's horizontal offset at the last tracked frame; null on success)."""
     rows = []
     for r, (clip_id, m) in zip(res, items, strict=True):
@@ -76,6 +104,7 @@ def clip_rows(store, res, items) -> list[dict]:
         rows.append({"id": clip_id, "caption": rec.captions[0] if rec.captions else "", "tags": list(rec.tags),
                      "success": bool(r.success), "mpjpe": float(r.mpjpe), "mpkpe": float(r.mpkpe),
                      "seconds": r.num_frames / m.fps, "tracked_seconds": r.tracked_frames / m.fps,
+                     "ground_speed": ground_speed(m.root_pos, m.fps), "top_speed": top_speed(m.root_pos, m.fps),
                      "failure": f.get("mode"), "failure_upright": f.get("upright"), "failure_drop_m": f.get("drop_m"),
                      "failure_root_xy_m": f.get("root_xy_m")})  # fmt: skip
     return rows
