@@ -13,8 +13,8 @@ Writes:    results/tracker_skills.json: the policy's env steps; per action {acti
            tracked_fraction (mean share of each clip's frames tracked before a failure),
            failure_s_median, fell, drifted}, per category the same totals, and per ground-speed band
            (`per_speed`: the clips that travel, by `jaxschur.tracker.evaluate.ground_speed`, the
-           median speed over the ground of their moving 1 s windows, in `SPEED_BANDS` m/s) the same totals again. The per-clip rows (`--per-clip`)
-           carry each clip's `ground_speed`.
+           median speed over the ground of their moving 1 s windows, in `SPEED_BANDS` m/s) the same
+           totals again. The per-clip rows (`--per-clip`) carry each clip's `ground_speed`.
 
 Each clip is `synth.make_action_clip(cfg, index, (action,))`: a body and the action's parameters
 drawn from (seed, index), no defect, starting from the standing blend as every synthetic clip

@@ -95,8 +95,9 @@ def top_speed(root_pos, fps: float) -> float:
 def clip_rows(store, res, items) -> list[dict]:
     """One JSON-ready row per rolled-out clip: id, caption, tags, success, MPJPE / MPKPE (m), the
     clip's seconds and the seconds tracked before a failure (all of them on success), how fast the
-    reference travels (`ground_speed`, `top_speed`, m/s), and for a failure how it ended ("failure": fell | drifted, with the pelvis' uprightness, its drop below the
-    reference's and the root's horizontal offset at the last tracked frame; null on success)."""
+    reference travels (`ground_speed`, `top_speed`, m/s), and for a failure how it ended ("failure":
+    fell | drifted, with the pelvis' uprightness, its drop below the reference's and the root's
+    horizontal offset at the last tracked frame; null on success)."""
     rows = []
     for r, (clip_id, m) in zip(res, items, strict=True):
         rec = store.record(clip_id)
