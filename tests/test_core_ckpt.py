@@ -133,3 +133,19 @@ def test_atomic_writes_and_latest(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="config.json"):
         ckpt.load_checkpoint(ckpt.step_dir(root, 30))
     assert ckpt.latest_checkpoint(str(tmp_path / "nothing")) is None
+
+
+def test_pruning_keeps_the_highest_steps_past_eight_digits(tmp_path):
+    # step_dir pads to 8 digits: step_114360320 sorts before step_98631680 as a string. The tracker
+    # once pruned by name there and deleted every new checkpoint past 1e8 env steps.
+    root = str(tmp_path)
+    steps = (96_665_600, 98_631_680, 114_360_320, 126_156_800)
+    for step in steps:
+        ckpt.save_checkpoint(ckpt.step_dir(root, step), {"w": jnp.ones(2)}, config={}, step=step)
+    os.makedirs(os.path.join(root, "step_5"))  # unpadded and incomplete: still counted, by its number
+    assert ckpt.checkpoint_steps(root) == [5, *steps]
+    gone = ckpt.prune_checkpoints(root, keep=2)
+    assert sorted(gone) == sorted(os.path.join(root, n) for n in ("step_5", "step_96665600", "step_98631680"))
+    assert ckpt.checkpoint_steps(root) == [114_360_320, 126_156_800]
+    assert ckpt.latest_checkpoint(root) == ckpt.step_dir(root, 126_156_800)
+    assert ckpt.prune_checkpoints(root, keep=2) == [] and ckpt.checkpoint_steps(str(tmp_path / "none")) == []

@@ -12,7 +12,8 @@ from jaxschur.cli import main
 from jaxschur.robot.motion import Motion, load_motion, save_motion
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer.cli import load_tokens
-from jaxschur.tokenizer.run import Tokenizer, checkpoint_steps
+from jaxschur.core.ckpt import checkpoint_steps
+from jaxschur.tokenizer.run import Tokenizer
 from tests.test_tokenizer_data_metrics import smooth_qpos
 
 TRAIN = ["--preset", "mu", "--steps", "4", "--batch", "4", "--window", "16", "--ckpt-every", "2", "--eval-every", "2"]

@@ -19,6 +19,7 @@ import dataclasses
 import json
 import os
 import re
+import shutil
 from typing import Any
 
 import jax
@@ -256,6 +257,28 @@ def load_checkpoint(ckpt_dir: str, like=None, *, opt_like=None):
             rng = jax.random.wrap_key_data(rng, impl=meta["rng_impl"])
     return params, {"step": meta["step"], "config": meta.get("config", {}), "rng": rng,
                     "extra": meta.get("extra", {}), "opt_state": opt_state, "path": ckpt_dir}
+
+
+def _step_dirs(root: str) -> list[tuple[int, str]]:
+    """(step, name) of root's step_N directories, complete or not, in numeric order (names are padded to
+    8 digits, so past 99,999,999 steps their string order is not their step order)."""
+    if not os.path.isdir(root):
+        return []
+    return sorted((int(m.group(1)), m.group(0)) for m in map(_STEP_DIR.match, os.listdir(root)) if m)
+
+
+def checkpoint_steps(root: str) -> list[int]:
+    """The steps of root's step_N directories, complete or not, in numeric order."""
+    return [step for step, _ in _step_dirs(root)]
+
+
+def prune_checkpoints(root: str, keep: int) -> list[str]:
+    """Delete all but the `keep` highest-step step_N directories of root; returns the deleted paths."""
+    dirs = _step_dirs(root)
+    gone = [os.path.join(root, name) for _, name in dirs[: max(0, len(dirs) - keep)]]
+    for path in gone:
+        shutil.rmtree(path, ignore_errors=True)
+    return gone
 
 
 def latest_checkpoint(root: str) -> str | None:

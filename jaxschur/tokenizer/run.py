@@ -285,5 +285,3 @@ def framesets_from_store(store, layout="full", fraction: float | None = None, te
     return train, test
 
 
-def checkpoint_steps(run_dir) -> list[int]:
-    return sorted(int(n[5:]) for n in os.listdir(run_dir) if n.startswith("step_") and n[5:].isdigit())

@@ -36,7 +36,6 @@ import contextlib
 import dataclasses
 import logging
 import os
-import shutil
 import time
 import warnings
 from pathlib import Path
@@ -50,7 +49,8 @@ from envs.g1 import randomize as rnd
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
 from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
-from jaxschur.core.ckpt import META_FILE, latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.ckpt import (META_FILE, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint,
+                                step_dir)
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.tracker import ASSET_DIR
 from jaxschur.tracker.policy import (NetworkConfig, TrackerPolicy, init_params, load_policy, network_factory,
@@ -161,9 +161,7 @@ def _save(out_dir: str, cfg: TrackerConfig, params, env_steps: int, chunk: int, 
     extra = {"obs_size": obs_size, "action_size": action_size, "chunk": chunk, "kind": "jaxschur-tracker",
              "train_seconds": float(train_seconds), "history": history[-200:], "data": data or {}}  # fmt: skip
     save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra, opt_state=opt_state)
-    done = sorted(p for p in os.listdir(out_dir) if p.startswith("step_"))
-    for old in done[: max(0, len(done) - cfg.keep_checkpoints)]:
-        shutil.rmtree(os.path.join(out_dir, old), ignore_errors=True)
+    prune_checkpoints(out_dir, cfg.keep_checkpoints)  # by step: past 1e8 steps the names' order is not
     return path
 
 
