@@ -103,7 +103,9 @@ def test_layout_sizes_and_offsets(tmp_path):
     export_deploy(policy, tmp_path, check=False)
     layout = json.loads((tmp_path / LAYOUT_FILE).read_text())
     pieces = layout["observation"]
-    assert sum(p["size"] for p in pieces) == layout["obs_size"] == policy.obs_size
+    # the actor's part only: the shipped policy's critic also reads privileged inputs the robot lacks
+    assert sum(p["size"] for p in pieces) == layout["obs_size"] == policy.policy_obs_size
+    assert policy.obs_size - policy.policy_obs_size == tracking.PRIVILEGED_SIZE * policy.config.env.privileged_critic
     offsets = np.cumsum([0] + [p["size"] for p in pieces[:-1]])
     assert [p["offset"] for p in pieces] == offsets.tolist()
     assert all(int(np.prod(p["shape"])) == p["size"] and p["meaning"] for p in pieces)

@@ -11,9 +11,9 @@
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
 # An A/B arm of the tracker: its own run dir and overrides, exported beside (not into) assets/tracker:
 #   TRACKER_RUN=runs/gpu/tracker_wide TRACKER_SET="env.reward.keypoint_sigma=0.09" bash ... tracker 400 tracker-heldout
-# An arm with more inputs (TRACKER_SET="env.observe_root_lin_vel=true env.privileged_critic=true"): its own
-# TRACKER_RUN; the shipped policy is widened to them (zero weights on the new inputs), or TRACKER_INIT= (empty)
-# trains from scratch
+# The h100 preset (and the shipped policy, since 2026-12-22) has env.observe_root_lin_vel and
+# env.privileged_critic on. An arm with inputs the --init policy lacks: its own TRACKER_RUN; the --init
+# policy is widened to them (zero weights on the new inputs), or TRACKER_INIT= (empty) trains from scratch
 # Anything written under results/ is copied to $OUT (when set) after each step. The copy sent to the GPU
 # host has no (or a stale) .git: prefix the command with `export JAXSCHUR_GIT_COMMIT=<commit sent>;`
 # so the rows name the tree that ran.

@@ -142,7 +142,11 @@ PRESETS: dict[str, TrackerConfig] = {
     # machine loads the training program from the persistent compilation cache instead of spending
     # 1-3 minutes compiling it. 16 epochs per chunk: a checkpoint every ~2M steps.
     # The training pool is an HLO constant: 1024 clips of ~10 s are ~180 MB.
-    "h100": TrackerConfig(ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=0), max_clips=1024, epochs_per_chunk=16),
+    # The actor sees its own pelvis velocity and the critic the privileged extras: the shipped policy's
+    # layout since 2026-12-22 (held-out 50.0% -> 62.5-65.5% in 27.5M more steps, clips faster than
+    # 0.8 m/s 0 -> 6-8 of 26), so a chunk --init from assets/tracker fits without --set.
+    "h100": TrackerConfig(env=TrackingConfig(observe_root_lin_vel=True, privileged_critic=True),
+                          ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=0), max_clips=1024, epochs_per_chunk=16),
 }
 
 
