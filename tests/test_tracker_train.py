@@ -207,6 +207,12 @@ def test_init_with_fewer_inputs_is_widened(trained, clips, tmp_path, monkeypatch
     new = T.load_latest_policy(str(tmp_path / "wide"))
     assert new.obs_size == tracking.observation_size(cfg.env) == old.obs_size + 3 + tracking.PRIVILEGED_SIZE
     assert new.meta["data"]["init_widened"]["gained"] == ["base_lin_vel", "privileged"]
+    # a later chunk of the run resumes its own checkpoint and still records where the run came from
+    more = T.train(dataclasses.replace(cfg, total_steps=cfg.total_steps + 1024), clips, str(tmp_path / "wide"),
+                   chunks=1, data={"store": "s"})  # fmt: skip
+    assert more["env_steps"] == s["env_steps"] + 1024
+    again = T.load_latest_policy(str(tmp_path / "wide")).meta["data"]
+    assert again["store"] == "s" and again["init_widened"] == new.meta["data"]["init_widened"]
     norm, pol, val = seen[0]
     rows = T.observation_rows(cfg.env)
     lin, priv = slice(rows["base_lin_vel"][0], rows["base_lin_vel"][0] + 3), slice(rows["privileged"][0], None)

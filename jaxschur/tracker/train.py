@@ -178,6 +178,18 @@ def load_state(ckpt_dir: str):
             float(extra.get("train_seconds", 0.0)))  # fmt: skip
 
 
+LINEAGE_KEYS = ("init_widened",)  # where a run came from: kept in `data` by every chunk after the one that set it
+
+
+def _with_lineage(data: dict | None, ckpt_dir: str) -> dict | None:
+    """`data` (this chunk's training-pool record) with the lineage entries of the checkpoint it
+    resumes, which the chunk that set them alone knew."""
+    _, meta = load_checkpoint(ckpt_dir)
+    old = (meta.get("extra") or {}).get("data") or {}
+    kept = {k: old[k] for k in LINEAGE_KEYS if k in old and k not in (data or {})}
+    return {**(data or {}), **kept} if kept else data
+
+
 def load_optimizer_state(ckpt_dir: str) -> list[np.ndarray] | None:
     """The optimiser state's leaves a training checkpoint saved (jax.tree.leaves order), or None (an
     exported policy, or a checkpoint from before they were saved)."""
@@ -465,6 +477,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         ckpt = _checked_init(ckpt, obs_size, action_size)
         params, env_steps, chunk, history, seconds_before = load_state(ckpt)
         opt_leaves = load_optimizer_state(ckpt) if cfg.ppo.resume_optimizer else None
+        data = _with_lineage(data, ckpt)
         log.info("resuming from %s (%d env steps, chunk %d, %s)", ckpt, env_steps, chunk,
                  "its Adam state" if opt_leaves is not None else "a fresh Adam")  # fmt: skip
     else:
