@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from jaxschur.cli import main
+from jaxschur.core.ckpt import checkpoint_steps
 from jaxschur.robot.motion import Motion, load_motion, save_motion
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer.cli import load_tokens
-from jaxschur.core.ckpt import checkpoint_steps
 from jaxschur.tokenizer.run import Tokenizer
 from tests.test_tokenizer_data_metrics import smooth_qpos
 

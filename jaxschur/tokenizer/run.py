@@ -16,7 +16,6 @@ import dataclasses
 import functools
 import json
 import logging
-import os
 from pathlib import Path
 
 import jax
@@ -283,5 +282,3 @@ def framesets_from_store(store, layout="full", fraction: float | None = None, te
         log.warning("no %s split to evaluate on: %s", test_split, e)
         test = None
     return train, test
-
-
