@@ -223,15 +223,9 @@ def save_checkpoint(ckpt_dir: str, params, *, config, step: int, rng=None, opt_s
     return ckpt_dir
 
 
-def load_checkpoint(ckpt_dir: str, like=None, *, opt_like=None):
-    """Read a checkpoint. Returns (params, meta); arrays are numpy.
-
-    like / opt_like: template pytrees (arrays or jax.ShapeDtypeStruct leaves); when given, the file
-    must have exactly the template's keys, shapes and dtypes (else CheckpointMismatchError) and the
-    result takes the template's structure (lists, tuples). Without one, nested dicts.
-    meta: {"step", "config" (dict; rebuild with config.from_dict), "rng" (restored key or None),
-    "extra", "opt_state" (pytree or None), "path"}.
-    """
+def load_meta(ckpt_dir: str) -> dict:
+    """A checkpoint's config.json as saved ({"step", "config", "extra", "files", ...}), without reading
+    its arrays; a missing, damaged or foreign file is refused with what to do."""
     meta_path = os.path.join(ckpt_dir, META_FILE)
     if not os.path.exists(meta_path):
         raise FileNotFoundError(f"{ckpt_dir} has no {META_FILE}: not a checkpoint, or an incomplete one")
@@ -243,6 +237,19 @@ def load_checkpoint(ckpt_dir: str, like=None, *, opt_like=None):
                          "save or copy it again") from e  # fmt: skip
     if not isinstance(meta, dict) or not isinstance(meta.get("step"), int):
         raise ValueError(f"{meta_path}: not a checkpoint's config.json (no integer 'step'); save or copy it again")
+    return meta
+
+
+def load_checkpoint(ckpt_dir: str, like=None, *, opt_like=None):
+    """Read a checkpoint. Returns (params, meta); arrays are numpy.
+
+    like / opt_like: template pytrees (arrays or jax.ShapeDtypeStruct leaves); when given, the file
+    must have exactly the template's keys, shapes and dtypes (else CheckpointMismatchError) and the
+    result takes the template's structure (lists, tuples). Without one, nested dicts.
+    meta: {"step", "config" (dict; rebuild with config.from_dict), "rng" (restored key or None),
+    "extra", "opt_state" (pytree or None), "path"}.
+    """
+    meta = load_meta(ckpt_dir)
 
     def read(name, template):
         flat = _load_arrays(os.path.join(ckpt_dir, name))

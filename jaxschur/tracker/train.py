@@ -49,8 +49,8 @@ from envs.g1 import randomize as rnd
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
 from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
-from jaxschur.core.ckpt import (META_FILE, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint,
-                                step_dir)
+from jaxschur.core.ckpt import (META_FILE, latest_checkpoint, load_checkpoint, load_meta, prune_checkpoints,
+                                save_checkpoint, step_dir)
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.tracker import ASSET_DIR
 from jaxschur.tracker.policy import (NetworkConfig, TrackerPolicy, init_params, load_policy, network_factory,
@@ -184,8 +184,7 @@ LINEAGE_KEYS = ("init_widened",)  # where a run came from: kept in `data` by eve
 def _with_lineage(data: dict | None, ckpt_dir: str) -> dict | None:
     """`data` (this chunk's training-pool record) with the lineage entries of the checkpoint it
     resumes, which the chunk that set them alone knew."""
-    _, meta = load_checkpoint(ckpt_dir)
-    old = (meta.get("extra") or {}).get("data") or {}
+    old = (load_meta(ckpt_dir).get("extra") or {}).get("data") or {}  # config.json alone, not the arrays
     kept = {k: old[k] for k in LINEAGE_KEYS if k in old and k not in (data or {})}
     return {**(data or {}), **kept} if kept else data
 
