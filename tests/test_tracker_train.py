@@ -463,3 +463,18 @@ def test_episode_curve_without_host_callback(clips, tmp_path, monkeypatch):
     np.testing.assert_allclose([h["episode/length"] for h in curve], 10.0)
     np.testing.assert_allclose([h["episode/sum_reward"] for h in curve], [10, 20, 30, 40])  # 10 steps x 2e / 2
     assert T.plot_curve(out["history"], tmp_path / "c.png") is not None
+
+
+def test_thin_history_spans_the_whole_run_and_keeps_the_newest_rows():
+    kinds = ("training/sps", "episode/length", "train/epoch_seconds")  # one row of each per epoch, as ppo logs
+    rows = [{"step": e * 1000, k: float(e)} for e in range(1000) for k in kinds]
+    kept: list = []
+    for chunk in range(10):  # each chunk's checkpoint thins what the last one kept plus its own 100 epochs
+        kept = T.thin_history(kept + rows[chunk * 300 : (chunk + 1) * 300], 300)
+        assert len(kept) <= 300
+    assert kept[-60:] == rows[-60:]  # the newest rows in full
+    for k in kinds:
+        steps = [r["step"] for r in kept if k in r]
+        assert steps[0] == 0 and steps[-1] == 999_000  # each curve still starts at the run's first epoch
+        assert len(steps) >= 50 and steps == sorted(steps)
+    assert T.thin_history(rows[:90], 300) == rows[:90]  # short histories untouched

@@ -163,10 +163,33 @@ def _save(out_dir: str, cfg: TrackerConfig, params, env_steps: int, chunk: int, 
     """opt_state: the optimiser state's leaves (host arrays, jax.tree.leaves order), or None."""
     path = step_dir(out_dir, env_steps)
     extra = {"obs_size": obs_size, "action_size": action_size, "chunk": chunk, "kind": "jaxschur-tracker",
-             "train_seconds": float(train_seconds), "history": history[-200:], "data": data or {}}  # fmt: skip
+             "train_seconds": float(train_seconds), "history": thin_history(history), "data": data or {}}  # fmt: skip
     save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra, opt_state=opt_state)
     prune_checkpoints(out_dir, cfg.keep_checkpoints)  # by step: past 1e8 steps the names' order is not
     return path
+
+
+HISTORY_LIMIT = 300  # metric rows a checkpoint keeps (~0.6 KB each): the curve of a run of any length
+
+
+def thin_history(history: list, limit: int = HISTORY_LIMIT) -> list:
+    """`history` cut to at most `limit` rows so that it still spans the whole run: while it is too
+    long, every other row of each kind (its first metric key) in the older half is dropped, so the
+    newest rows stay in full and older ones grow sparser, the first row of each kind kept."""
+    rows = list(history)
+    while len(rows) > limit:
+        half = len(rows) // 2
+        seen: dict = {}
+        old = []
+        for r in rows[:half]:
+            kind = min((k for k in r if k != "step"), default="")
+            seen[kind] = seen.get(kind, -1) + 1
+            if seen[kind] % 2 == 0:
+                old.append(r)
+        if len(old) == half:  # nothing to drop (one row per kind): keep the newest
+            return rows[-limit:]
+        rows = old + rows[half:]
+    return rows
 
 
 def load_state(ckpt_dir: str):
