@@ -238,6 +238,11 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
     s = select.summary(res, tags)
     assert s["clips"] == 2 and s["dropped_share"] == 0.5 and s["infeasible_recall"] == 1.0
     assert s["clean_false_rejection"] == 0.0 and s["mpkpe"] == pytest.approx(res[0].mpkpe)
+    assert s["infeasible_recall_by_kind"] == {"floating": {"clips": 1, "recall": 1.0}}
+    kept_bad = select.summary(res, {"clip-000": ("infeasible", "jitter"), "clip-003": ("infeasible",)})
+    assert kept_bad["infeasible_recall_by_kind"] == {"jitter": {"clips": 1, "recall": 0.0},
+                                                     "unspecified": {"clips": 1, "recall": 1.0}}  # fmt: skip
+    assert "infeasible_recall_by_kind" not in select.summary(res, {})  # no tagged clip: no breakdown
 
 
 def test_tracker_evaluate_reports_how_far_clips_get(policy, motions, tmp_path):

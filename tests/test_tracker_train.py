@@ -478,3 +478,13 @@ def test_thin_history_spans_the_whole_run_and_keeps_the_newest_rows():
         assert steps[0] == 0 and steps[-1] == 999_000  # each curve still starts at the run's first epoch
         assert len(steps) >= 50 and steps == sorted(steps)
     assert T.thin_history(rows[:90], 300) == rows[:90]  # short histories untouched
+
+
+def test_steady_rate_leaves_out_the_first_epoch_of_every_chunk():
+    epoch = lambda step, sps, first: [{"step": step, "training/sps": sps},  # noqa: E731
+                                      {"step": step, "train/env_steps_per_s": sps, "train/compiled_in_epoch": float(first)}]
+    two_chunks = epoch(1, 18e3, True) + epoch(2, 73e3, False) + epoch(3, 19e3, True) + epoch(4, 75e3, False)
+    assert T.steady_env_steps_per_s(two_chunks) == pytest.approx(74e3)
+    brax_only = [h for h in two_chunks if "training/sps" in h]  # a history from before our record
+    assert T.steady_env_steps_per_s(brax_only) == pytest.approx((73e3 + 19e3 + 75e3) / 3)
+    assert T.steady_env_steps_per_s(epoch(1, 18e3, True)[1:]) is None

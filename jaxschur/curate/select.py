@@ -138,4 +138,13 @@ def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
         clean = [r for r in results if INFEASIBLE_TAG not in tags.get(r.clip_id, ())]
         out["infeasible_recall"] = float(np.mean([not r.success for r in bad])) if bad else float("nan")
         out["clean_false_rejection"] = float(np.mean([not r.success for r in clean])) if clean else float("nan")
+        # which defects the tracker rejects: a clip's kind is the tag after "infeasible" (synth.INFEASIBLE_KINDS)
+        by_kind: dict[str, list[bool]] = {}
+        for r in bad:
+            t = tags[r.clip_id]
+            i = t.index(INFEASIBLE_TAG)
+            by_kind.setdefault(t[i + 1] if i + 1 < len(t) else "unspecified", []).append(not r.success)
+        if by_kind:
+            out["infeasible_recall_by_kind"] = {k: {"clips": len(v), "recall": float(np.mean(v))}
+                                                for k, v in sorted(by_kind.items())}  # fmt: skip
     return out

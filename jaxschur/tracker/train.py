@@ -715,12 +715,13 @@ def widen_params(params, old_env: TrackingConfig, new_env: TrackingConfig):
 
 
 def steady_env_steps_per_s(history: list) -> float | None:
-    """Mean PPO env steps/s over the epochs that did not compile: Brax's training/sps where it was
-    logged, else our per-epoch record; None when every epoch compiled (or none ran)."""
-    sps = [h["training/sps"] for h in history if "training/sps" in h][1:]  # after the compiling epoch
+    """Mean PPO env steps/s over the epochs that did not compile: our per-epoch record, which marks
+    the first epoch of every chunk (it compiles, or loads its program); else, for histories from
+    before that record, Brax's training/sps after the first; None when every epoch compiled."""
+    sps = [h["train/env_steps_per_s"] for h in history
+           if "train/env_steps_per_s" in h and not h.get("train/compiled_in_epoch")]  # fmt: skip
     if not sps:
-        sps = [h["train/env_steps_per_s"] for h in history
-               if "train/env_steps_per_s" in h and not h.get("train/compiled_in_epoch")]  # fmt: skip
+        sps = [h["training/sps"] for h in history if "training/sps" in h][1:]  # after the compiling epoch
     return float(np.mean(sps)) if sps else None
 
 
