@@ -398,6 +398,9 @@ def _ik_args(p) -> None:
     p.add_argument("--iters", type=int, default=2, help="LM iterations per frame")
     p.add_argument("--cpu-devices", type=int, default=None,
                    help="on a CPU, split the lanes over this many host devices (default: one per core)")  # fmt: skip
+    p.add_argument("--foot-lateral", default="bone", choices=("bone", "hip"),
+                   help="feet across the hips: bone (every bone the human's direction, default) or hip (by hip "
+                        "width: a pelvis over the stance foot stays over it; see retarget/calibrate.py)")  # fmt: skip
 
 
 def _retarget_config(args):
@@ -405,7 +408,8 @@ def _retarget_config(args):
     from jaxschur.retarget.pipeline import RetargetConfig, use_cpu_devices
 
     use_cpu_devices(args.cpu_devices)
-    return RetargetConfig(ik=IKConfig(iters=args.iters), lanes=args.lanes, window=args.window)
+    return RetargetConfig(ik=IKConfig(iters=args.iters), lanes=args.lanes, window=args.window,
+                          foot_lateral=args.foot_lateral)  # fmt: skip
 
 
 def _read_human(args):

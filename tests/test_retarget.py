@@ -160,3 +160,48 @@ def test_calibration_makes_tall_and_short_humans_step_alike():
         assert r.motion.fk_error()[0] < 1e-5
         low = pipeline.postprocess.lowest_foot_point(r.motion.qpos)
         assert low.min() > -1e-3  # no penetration
+
+
+def test_hip_foot_lateral_keeps_the_pelvis_over_the_stance_ankle():
+    from jaxschur.human import synth
+
+    clip, _ = synth.make_action_clip(synth.SynthConfig(seed=0), 3, ("balance",))
+    calib = calibrate.calibrate(clip.joints)
+    bone = calibrate.make_targets(clip.joints, calib)["kpos"]
+    hip = calibrate.make_targets(clip.joints, calib, foot_lateral="hip")["kpos"]
+    KP = calibrate.KP
+    hk = calibrate.human_keypoints(clip.joints)
+    y = hk[:, KP["left_hip"]] - hk[:, KP["right_hip"]]
+    y[:, 2] = 0
+    y /= np.linalg.norm(y, axis=-1, keepdims=True)
+    lat = lambda k, a: np.sum((k[:, KP[a]] - k[:, KP["pelvis"]]) * y, axis=-1)  # noqa: E731
+    ankles = ("left_ankle", "right_ankle")
+    lift = hk[:, KP["left_ankle"], 2] - hk[:, KP["right_ankle"], 2]
+    t = int(np.argmax(np.abs(lift)))  # mid-hold: one foot at its highest
+    stance = ankles[1] if lift[t] > 0 else ankles[0]
+    assert abs(lat(hk, stance)[t]) < 0.02  # the human's pelvis is over its stance ankle
+    assert abs(lat(bone, stance)[t]) > 0.03  # bone directions kept: the robot's ankle ends up inside
+    assert abs(lat(hip, stance)[t]) < 0.03  # by hip width: still over it
+    for a in ankles:  # across the hips the ankle is the human's times the hip bones' factor, at every frame
+        s_hip = calib.bone_scale[calibrate.BONES.index((KP["pelvis"], KP[a.replace("ankle", "hip")]))]
+        np.testing.assert_allclose(lat(hip, a), s_hip * lat(hk, a), atol=1e-5)
+    moved = hip - bone
+    np.testing.assert_allclose(np.sum(moved * y[:, None], axis=-1)[:, :, None] * y[:, None], moved, atol=1e-6)  # sideways only
+    legs = [KP[n] for n in ("left_ankle", "right_ankle", "left_knee", "right_knee")]
+    np.testing.assert_array_equal(np.delete(moved, legs, axis=1), 0.0)  # the rest of the body is untouched
+    with pytest.raises(ValueError, match="foot_lateral"):
+        calibrate.make_targets(clip.joints, calib, foot_lateral="wide")
+
+
+def test_store_refuses_to_resume_with_another_foot_lateral(tmp_path):
+    from jaxschur.dataset import DatasetStore, build
+    from tests.test_dataset_store import fake_source
+
+    build(tmp_path / "ds", fake_source(2))
+    pipeline.retarget_store(tmp_path / "ds", CFG, progress=False)
+    rec = next(iter(DatasetStore.open(tmp_path / "ds").clips()))
+    assert rec.extra["retarget"]["foot_lateral"] == "bone"
+    with pytest.raises(ValueError, match="foot_lateral"):
+        pipeline.retarget_store(tmp_path / "ds", pipeline.RetargetConfig(lanes=2, window=16, first_chunk=4, foot_lateral="hip"),
+                                progress=False)  # fmt: skip
+    assert pipeline.retarget_store(tmp_path / "ds", CFG, progress=False)["already_done"] == 2  # same setting: resumes

@@ -22,7 +22,8 @@ cd "$(dirname "$0")/../.."
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/site:$PWD JAXSCHUR_G1_DIR=/tmp/g1/unitree_g1
 # the compilation cache under runs/ (kept by a warm machine between calls): a later tracker chunk loads its program
 export JAXSCHUR_JAX_CACHE=${JAXSCHUR_JAX_CACHE:-$PWD/runs/gpu/jax_cache}
-STORE=runs/gpu/synth5h
+STORE=${TRACKER_STORE:-runs/gpu/synth5h}  # another store for references made otherwise, e.g. with
+# TRACKER_STORE=runs/gpu/synth5h_hip RETARGET_ARGS="--foot-lateral hip" (the data step builds it)
 RUN=${TRACKER_RUN:-runs/gpu/tracker}  # another run dir for an A/B arm, e.g. TRACKER_RUN=runs/gpu/tracker_wide
 # where tracker-eval / tracker-heldout export the policy: the shipped assets/tracker for the default run, a
 # folder of its own for an arm (so no arm replaces the policy the next arm's --init starts from, and its
@@ -43,7 +44,7 @@ while [ $# -gt 0 ]; do
     data)  # skipped when this machine already built it (a warm machine keeps runs/ between calls)
       if [ -f $STORE/.session_data_done ]; then echo "$STORE already built"; else
         python3 -m jaxschur data build $STORE --source synth --hours 5 --quiet
-        python3 -m jaxschur data retarget $STORE 2>&1 | tail -2 && touch $STORE/.session_data_done
+        python3 -m jaxschur data retarget $STORE ${RETARGET_ARGS:-} 2>&1 | tail -2 && touch $STORE/.session_data_done
       fi
       ;;
     tracker)

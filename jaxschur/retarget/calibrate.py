@@ -107,10 +107,40 @@ def _frame_axes(y_dir, z_dir):
     return np.stack([x, z], axis=1)
 
 
-def make_targets(joints: np.ndarray, calib: Calibration | None = None) -> dict:
-    """Human joints (T, 22, 3) -> IK targets (see `ik.py`) with leading T axis, as numpy float32."""
+FOOT_LATERAL = ("bone", "hip")
+
+
+def place_feet_by_hip_width(tgt: np.ndarray, hk: np.ndarray, calib: Calibration) -> np.ndarray:
+    """Ankle (and knee) targets moved sideways so that each ankle's offset from the pelvis across
+    the hips is the human's scaled by that hip bone's factor, as a fraction of hip width rather
+    than of leg length. With bone directions kept (`make_targets`' chain), a human standing on one
+    leg, pelvis over the stance ankle, gives a robot whose hips are relatively wider and legs
+    shorter (G1: hip bones x1.3, leg bones x0.7) an ankle target ~5 cm inside its pelvis, and a
+    centre of mass outside its sole. Only the across-hips component changes; the knee moves half
+    as far, so the leg stays straight where it was. tgt, hk: (T, N, 3); returns a new array."""
+    out = tgt.copy()
+    y = hk[:, KP["left_hip"]] - hk[:, KP["right_hip"]]
+    y[:, 2] = 0.0
+    y = _unit(y)  # (T, 3): the pelvis' left on the ground
+    for side in ("left", "right"):
+        s_hip = calib.bone_scale[BONES.index((KP["pelvis"], KP[f"{side}_hip"]))]
+        a, k = KP[f"{side}_ankle"], KP[f"{side}_knee"]
+        want = s_hip * np.sum((hk[:, a] - hk[:, KP["pelvis"]]) * y, axis=-1)
+        have = np.sum((tgt[:, a] - tgt[:, KP["pelvis"]]) * y, axis=-1)
+        d = (want - have)[:, None] * y
+        out[:, a] += d
+        out[:, k] += 0.5 * d
+    return out
+
+
+def make_targets(joints: np.ndarray, calib: Calibration | None = None, foot_lateral: str = "bone") -> dict:
+    """Human joints (T, 22, 3) -> IK targets (see `ik.py`) with leading T axis, as numpy float32.
+    foot_lateral: "bone" (every bone the human's direction at the robot's length) or "hip" (the
+    feet then placed across the hips by hip width: `place_feet_by_hip_width`)."""
     from jaxschur.retarget.ik import HUMAN_ROT_KEYPOINTS
 
+    if foot_lateral not in FOOT_LATERAL:
+        raise ValueError(f"foot_lateral {foot_lateral!r}: one of {FOOT_LATERAL}")
     calib = calib or calibrate(joints)
     hk = human_keypoints(joints)  # (T, N, 3)
     T = joints.shape[0]
@@ -118,6 +148,8 @@ def make_targets(joints: np.ndarray, calib: Calibration | None = None) -> dict:
     tgt[:, KP["pelvis"]] = calib.root_scale * hk[:, KP["pelvis"]]
     for b, (p, c) in enumerate(BONES):  # BONES is ordered parents-first from the pelvis
         tgt[:, c] = tgt[:, p] + calib.bone_scale[b] * (hk[:, c] - hk[:, p])
+    if foot_lateral == "hip":
+        tgt = place_feet_by_hip_width(tgt, hk, calib)
     pelvis_axes = _frame_axes(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["spine1"]] - joints[:, J["pelvis"]])
     torso_axes = _frame_axes(joints[:, J["l_shoulder"]] - joints[:, J["r_shoulder"]], joints[:, J["neck"]] - joints[:, J["spine3"]])
     assert HUMAN_ROT_KEYPOINTS == ("pelvis", "thorax")

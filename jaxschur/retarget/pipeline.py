@@ -34,6 +34,7 @@ class RetargetConfig:
     first_chunk: int = 256  # first frames per compiled call
     smooth_sigma: float = 1.0  # frames; 0 disables
     height_correction: bool = True
+    foot_lateral: str = "bone"  # "hip": feet placed across the hips by hip width (calibrate.make_targets)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -256,7 +257,7 @@ def retarget_clips(clips: Sequence[HumanClip], cfg: RetargetConfig | None = None
     """Human clips (any lengths, 30 fps) -> robot motions, in one batched IK pass."""
     cfg = cfg or RetargetConfig()
     calibs = [calibrate.calibrate(c.joints) for c in clips]
-    targets = [calibrate.make_targets(c.joints, k) for c, k in zip(clips, calibs)]
+    targets = [calibrate.make_targets(c.joints, k, cfg.foot_lateral) for c, k in zip(clips, calibs)]
     solved = solve_targets(targets, cfg)
     results = []
     for clip, (q, e), k in zip(clips, solved, calibs):
@@ -287,7 +288,8 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 5
     """Retarget every clip of a dataset store that has no robot stream yet, and store the motions.
 
     Committed batch by batch (`DatasetStore.add_robot`), so a killed run resumes where it stopped.
-    Each clip's record gets `retarget = {mean_err_m, unreachable}` for curation and filtering.
+    Each clip's record gets `retarget = {mean_err_m, unreachable, foot_lateral}` for curation and
+    filtering (foot_lateral: the `RetargetConfig` setting that made its robot stream).
     """
     from tqdm import tqdm
 
@@ -295,7 +297,13 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 5
 
     cfg = cfg or RetargetConfig()
     store = DatasetStore.open(root, write=True)
-    done = {r.id for r in store.clips(stream="robot")}
+    done_recs = list(store.clips(stream="robot"))
+    made = {(r.extra.get("retarget") or {}).get("foot_lateral", "bone") for r in done_recs}  # older records: "bone"
+    if made - {cfg.foot_lateral}:
+        store.close()
+        raise ValueError(f"{root}: its robot stream was made with foot_lateral={sorted(made)}, not "
+                         f"{cfg.foot_lateral!r}: resume with the same setting, or retarget into a new store")  # fmt: skip
+    done = {r.id for r in done_recs}
     todo = [r.id for r in store.clips() if r.id not in done]
     bar = tqdm(total=len(todo), desc="retarget", unit="clip", disable=not progress)
     n_unreachable = 0
@@ -304,7 +312,8 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 5
             ids = todo[i : i + batch_clips]
             res = retarget_clips([store.load_human(c) for c in ids], cfg, progress=bar.update)
             store.add_robot([(r.clip_id, r.motion) for r in res])
-            store.update_clips({r.clip_id: {"retarget": {"mean_err_m": round(r.mean_error, 5), "unreachable": r.unreachable}} for r in res})
+            store.update_clips({r.clip_id: {"retarget": {"mean_err_m": round(r.mean_error, 5), "unreachable": r.unreachable,
+                                                          "foot_lateral": cfg.foot_lateral}} for r in res})
             n_unreachable += sum(r.unreachable for r in res)
     finally:
         bar.close()
