@@ -473,7 +473,11 @@ def _retarget(args) -> int:
 def _data_retarget(args) -> int:
     from jaxschur.retarget.pipeline import retarget_store
 
-    print(retarget_store(args.dir, _retarget_config(args)))
+    try:
+        print(retarget_store(args.dir, _retarget_config(args)))
+    except ValueError as e:  # e.g. resuming a store with another --foot-lateral
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -193,7 +193,7 @@ def test_hip_foot_lateral_keeps_the_pelvis_over_the_stance_ankle():
         calibrate.make_targets(clip.joints, calib, foot_lateral="wide")
 
 
-def test_store_refuses_to_resume_with_another_foot_lateral(tmp_path):
+def test_store_refuses_to_resume_with_another_foot_lateral(tmp_path, capsys):
     from jaxschur.dataset import DatasetStore, build
     from tests.test_dataset_store import fake_source
 
@@ -205,3 +205,7 @@ def test_store_refuses_to_resume_with_another_foot_lateral(tmp_path):
         pipeline.retarget_store(tmp_path / "ds", pipeline.RetargetConfig(lanes=2, window=16, first_chunk=4, foot_lateral="hip"),
                                 progress=False)  # fmt: skip
     assert pipeline.retarget_store(tmp_path / "ds", CFG, progress=False)["already_done"] == 2  # same setting: resumes
+    from jaxschur import cli
+
+    assert cli.main(["data", "retarget", str(tmp_path / "ds"), "--foot-lateral", "hip"]) == 1
+    assert "foot_lateral=['bone']" in capsys.readouterr().err  # a clear error from the CLI, no traceback
