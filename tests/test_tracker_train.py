@@ -478,6 +478,10 @@ def test_thin_history_spans_the_whole_run_and_keeps_the_newest_rows():
         assert steps[0] == 0 and steps[-1] == 999_000  # each curve still starts at the run's first epoch
         assert len(steps) >= 50 and steps == sorted(steps)
     assert T.thin_history(rows[:90], 300) == rows[:90]  # short histories untouched
+    marks = [{"step": e * 1000, "train/env_steps_per_s": 7e4, "train/compiled_in_epoch": float(e % 100 == 1)}
+             for e in range(1000)]  # chunks of 100 epochs: the one at 1 of every 100 compiled
+    thinned = T.thin_history(marks, 200)
+    assert len(thinned) <= 200 and T.chunk_starts(thinned) == T.chunk_starts(marks) == [e * 1000 for e in range(1, 1000, 100)]
 
 
 def test_steady_rate_leaves_out_the_first_epoch_of_every_chunk():
@@ -488,3 +492,19 @@ def test_steady_rate_leaves_out_the_first_epoch_of_every_chunk():
     brax_only = [h for h in two_chunks if "training/sps" in h]  # a history from before our record
     assert T.steady_env_steps_per_s(brax_only) == pytest.approx((73e3 + 19e3 + 75e3) / 3)
     assert T.steady_env_steps_per_s(epoch(1, 18e3, True)[1:]) is None
+
+
+def test_curve_leaves_out_episode_totals_of_each_chunks_first_epochs(tmp_path):
+    # two chunks of three epochs; a chunk's first epochs see only the short episodes begun at its restart
+    epoch = lambda step, length, first: [{"step": step, "episode/length": length, "training/entropy_loss": 0.1},  # noqa: E731
+                                         {"step": step, "train/env_steps_per_s": 7e4, "train/compiled_in_epoch": float(first)}]
+    lengths = {10: 90.0, 20: 220.0, 30: 290.0, 40: 100.0, 50: 230.0, 60: 300.0}
+    history = [r for s, v in lengths.items() for r in epoch(s, v, s in (10, 40))]
+    assert T.chunk_starts(history) == [10, 40] and T.CURVE_SKIP_EPOCHS == 2
+    assert T.curve_points(history, "episode/length") == [(30, 290.0), (60, 300.0)]
+    assert [s for s, _ in T.curve_points(history, "training/entropy_loss")] == list(lengths)  # losses are kept
+    legacy = [h for h in history if "episode/length" in h]  # no per-epoch record and no rates: nothing to leave out
+    assert [s for s, _ in T.curve_points(legacy, "episode/length")] == list(lengths)
+    brax = [{**h, "training/sps": 2e4 if h["step"] in (10, 40) else 7e4} for h in legacy]  # the compiling epochs are slow
+    assert T.curve_points(brax, "episode/length") == [(30, 290.0), (60, 300.0)]
+    assert T.plot_curve(history, tmp_path / "c.png").is_file()

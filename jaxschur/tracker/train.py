@@ -32,6 +32,7 @@ the start of the next one, the one point of ppo's loop that every process passes
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import dataclasses
 import logging
@@ -175,7 +176,8 @@ HISTORY_LIMIT = 300  # metric rows a checkpoint keeps (~0.6 KB each): the curve 
 def thin_history(history: list, limit: int = HISTORY_LIMIT) -> list:
     """`history` cut to at most `limit` rows so that it still spans the whole run: while it is too
     long, every other row of each kind (its first metric key) in the older half is dropped, so the
-    newest rows stay in full and older ones grow sparser, the first row of each kind kept."""
+    newest rows stay in full and older ones grow sparser, the first row of each kind kept, and every
+    row that marks a chunk's first epoch kept."""
     rows = list(history)
     while len(rows) > limit:
         half = len(rows) // 2
@@ -184,7 +186,7 @@ def thin_history(history: list, limit: int = HISTORY_LIMIT) -> list:
         for r in rows[:half]:
             kind = min((k for k in r if k != "step"), default="")
             seen[kind] = seen.get(kind, -1) + 1
-            if seen[kind] % 2 == 0:
+            if seen[kind] % 2 == 0 or r.get("train/compiled_in_epoch"):  # a chunk start stays (`chunk_starts`)
                 old.append(r)
         if len(old) == half:  # nothing to drop (one row per kind): keep the newest
             return rows[-limit:]
@@ -256,8 +258,36 @@ def export_policy(out_dir: str, dest: str | Path = ASSET_DIR) -> Path:
 CURVE_KEYS = ("eval/episode_reward", "episode/sum_reward", "eval/episode_length", "episode/length")
 
 
+def chunk_starts(history: list) -> list[int]:
+    """The env step at the end of each chunk's first epoch: where our per-epoch record marks one, or
+    where Brax's training/sps of the epoch is under 3/4 of the run's median (that epoch compiled or
+    loaded its program: histories from before the record, or whose marking row was thinned out)."""
+    marked = {int(h["step"]) for h in history if h.get("train/compiled_in_epoch")}
+    sps = [(int(h["step"]), float(h["training/sps"])) for h in history if "training/sps" in h]
+    slow = {s for s, v in sps if v < 0.75 * float(np.median([v for _, v in sps]))} if sps else set()
+    return sorted(marked | slow)
+
+
+CURVE_SKIP_EPOCHS = 2  # episode totals left out at each chunk start (an epoch is ~240 control steps an env)
+
+
+def curve_points(history: list, key: str) -> list[tuple[int, float]]:
+    """(step, value) of `key`, in step order. The `episode/*` totals of a chunk's first
+    CURVE_SKIP_EPOCHS epochs are left out: every env restarts with the chunk, so those epochs count
+    only episodes shorter than the time since the restart (the first a third of the curve, the
+    second three quarters), not what the policy can do."""
+    pts = sorted((int(h["step"]), float(h[key])) for h in history if key in h)
+    if not key.startswith("episode/"):
+        return pts
+    steps = [s for s, _ in pts]
+    skip = {steps[i] for c in chunk_starts(history)
+            for i in range(bisect.bisect_left(steps, c), min(bisect.bisect_left(steps, c) + CURVE_SKIP_EPOCHS, len(steps)))}
+    return [p for p in pts if p[0] not in skip]
+
+
 def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
-    """Reward and episode length against env steps (whichever of Brax's metrics the run logged)."""
+    """Reward and episode length against env steps (whichever of Brax's metrics the run logged),
+    with the chunk starts dotted."""
     keys = [k for k in CURVE_KEYS if any(k in h for h in history)]
     if not keys:
         return None
@@ -267,12 +297,17 @@ def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3), squeeze=False)
+    starts = chunk_starts(history)
     for ax, k in zip(axes[0], keys):
-        pts = sorted((h["step"], h[k]) for h in history if k in h)
+        pts = curve_points(history, k)
+        for s in starts:
+            ax.axvline(s, color="0.8", lw=0.6, ls=":", zorder=0)
         ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3)
         ax.set_xlabel("env steps")
         ax.set_title(k, fontsize=9)
         ax.grid(alpha=0.3)
+    if starts:
+        title += f" (dotted: chunk starts; episode totals of a chunk's first {CURVE_SKIP_EPOCHS} epochs left out)"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     tmp = Path(path).with_suffix(".tmp.png")
