@@ -60,7 +60,7 @@ while [ $# -gt 0 ]; do
     tracker-eval|tracker-heldout)  # tracker-heldout: export and held-out evaluation only (no curate)
       python3 -m jaxschur tracker export --run "$RUN" --out "$POLICY"
       [ "$step" = tracker-eval ] && timeout 300 python3 -m jaxschur curate $STORE --policy "$POLICY" | tail -30
-      timeout 120 python3 -m jaxschur tracker evaluate --policy "$POLICY" --data $STORE --split test --sim2sim-clips 16 \
+      timeout 240 python3 -m jaxschur tracker evaluate --policy "$POLICY" --data $STORE --split test --sim2sim-clips 16 \
         --per-clip "${OUT:-runs/gpu}/heldout_clips.jsonl" | tail -30
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_policy.tgz" "$POLICY"
       ;;
