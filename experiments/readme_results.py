@@ -119,7 +119,8 @@ def tracker() -> list[str]:
         sps = "-" if r.get("ppo_env_steps_per_s") is None else f"{_k(r['ppo_env_steps_per_s'])}"
         rows.append([r["preset"], _dev(r), f"{r['env_steps']:,}", "-" if r.get("train_seconds") is None else f"{r['train_seconds']:.0f}", sps,
                      f"{r['heldout_success_rate']:.3f} ({r['heldout_clips']} clips)", f"{r['heldout_mpjpe']:.3f}",
-                     f"{r['heldout_mpkpe']:.3f}", f"{r['sim2sim_success_rate']:.3f} ({r['sim2sim_clips']})"
+                     f"{r['heldout_mpkpe']:.3f}", "-" if r.get("sim2sim_success_rate") is None else
+                     f"{r['sim2sim_success_rate']:.3f} ({r['sim2sim_clips']})"
                      + (f"; MJX {r['sim2sim_mjx_success_rate']:.3f}" if "sim2sim_mjx_success_rate" in r else "")])  # fmt: skip
     out = _table(["policy on store", "device", "PPO env steps", "train s", "env steps/s", "held-out success", "MPJPE m",
                   "MPKPE m", "sim-to-sim success (clips; MJX on them)"], rows) if rows else []  # fmt: skip
