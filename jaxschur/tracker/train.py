@@ -271,17 +271,19 @@ def chunk_starts(history: list) -> list[int]:
 CURVE_SKIP_EPOCHS = 2  # episode totals left out at each chunk start (an epoch is ~240 control steps an env)
 
 
-def curve_points(history: list, key: str) -> list[tuple[int, float]]:
+def curve_points(history: list, key: str, starts: list[int] | None = None) -> list[tuple[int, float]]:
     """(step, value) of `key`, in step order. The `episode/*` totals of a chunk's first
     CURVE_SKIP_EPOCHS epochs are left out: every env restarts with the chunk, so those epochs count
     only episodes shorter than the time since the restart (the first a third of the curve, the
-    second three quarters), not what the policy can do."""
+    second three quarters), not what the policy can do. starts: `chunk_starts(history)`, if known."""
     pts = sorted((int(h["step"]), float(h[key])) for h in history if key in h)
     if not key.startswith("episode/"):
         return pts
     steps = [s for s, _ in pts]
-    skip = {steps[i] for c in chunk_starts(history)
-            for i in range(bisect.bisect_left(steps, c), min(bisect.bisect_left(steps, c) + CURVE_SKIP_EPOCHS, len(steps)))}
+    skip: set[int] = set()
+    for c in chunk_starts(history) if starts is None else starts:
+        i = bisect.bisect_left(steps, c)
+        skip.update(steps[i : i + CURVE_SKIP_EPOCHS])
     return [p for p in pts if p[0] not in skip]
 
 
@@ -299,7 +301,7 @@ def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3), squeeze=False)
     starts = chunk_starts(history)
     for ax, k in zip(axes[0], keys):
-        pts = curve_points(history, k)
+        pts = curve_points(history, k, starts)
         for s in starts:
             ax.axvline(s, color="0.8", lw=0.6, ls=":", zorder=0)
         ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3)
