@@ -1,12 +1,17 @@
 """Tokenizer training throughput: ours (JAX) against the same architecture in PyTorch, side by side.
 
 Command:   python -m experiments.bench_tokenizer [--preset t2m] [--batch 256] [--window 64] [--steps 50]
-           [--precision bf16] [--no-torch] [--no-compile]
+           [--precision bf16] [--no-torch] [--no-compile] [--data STORE [--data-steps 400]]
 Runtime:   ~3 min on one H100 (JAX compile ~30 s, torch.compile ~1 min); CPU smoke:
            `--preset mu --batch 8 --steps 5 --no-torch` in ~20 s.
 Expected:  the target is ours >= 1.5x PyTorch's frames/s at the same batch, window and precision.
+           --data: ~1 min more on one H100 for a 50 h store (building its frames ~30 s).
 Writes:    results/bench_tokenizer.json (keys: ours_frames_per_s, torch_frames_per_s, batch, precision;
-           plus torch_eager_frames_per_s, torch_compiled_frames_per_s, ratio).
+           plus torch_eager_frames_per_s, torch_compiled_frames_per_s, ratio; with --data the real-data
+           rates of `tokenizer.train.train` on the store's train split in the same run:
+           store_device_frames_per_s (frames on the devices), store_host_frames_per_s (windows gathered
+           on the host each step), store_frames, and store_device_vs_ours = store_device / ours).
+Expected (--data): store_device_vs_ours >= 0.9 (the input pipeline costs under 10%).
 
 Both sides train the same network from the same config for the same number of steps on the same
 random normalised windows: T2M-GPT's conv encoder/decoder (conv.py), the FSQ bottleneck (tanh bound,
@@ -56,6 +61,33 @@ def bench_ours(model: TokenizerConfig, data: np.ndarray, steps: int) -> float:
         state, m = step_fn(state, xs[i % len(xs)], jax.random.fold_in(key, i))
     jax.block_until_ready(m)
     return steps * data.shape[1] * data.shape[2] / (time.perf_counter() - t)
+
+
+def bench_store(model: TokenizerConfig, store: str, batch: int, window: int, steps: int) -> dict:
+    """Frames/s of the product training loop (`train`) on the store's train split, with the frames on
+    the devices and with host-gathered windows, timed from the first logged step to the last (the
+    compile and the first steps excluded; each log syncs on the step's metrics)."""
+    import tempfile
+
+    from jaxschur.tokenizer.data import FrameSet
+    from jaxschur.tokenizer.train import train
+
+    fs = FrameSet.from_store(store, "train", stream=False)
+    fs.normalized()  # built once, outside the timing
+    warm = max(steps // 4, 5)
+    out = {"store_frames": fs.num_frames}
+    for name, device_data in (("device", True), ("host", False)):
+        stamps = []
+        cfg = TrainConfig(steps=warm + steps, batch=batch, window=window, model=model, log_every=warm,
+                          eval_every=0, ckpt_every=0)  # fmt: skip
+        with tempfile.TemporaryDirectory() as tmp:
+            train(cfg, fs, tmp, resume=False, device_data=device_data,
+                  log_fn=lambda s, m: stamps.append((s, time.perf_counter())))
+        (s0, t0), (s1, t1) = stamps[0], stamps[-1]
+        out[f"store_{name}_frames_per_s"] = round((s1 - s0) * batch * window / (t1 - t0))
+        print(f"store ({name} data) {out[f'store_{name}_frames_per_s']:,} frames/s, {fs.num_frames:,} train frames",
+              flush=True)  # fmt: skip
+    return out
 
 
 def torch_model(model: TokenizerConfig):
@@ -160,6 +192,8 @@ def main(argv=None) -> None:
     p.add_argument("--precision", default="auto", help="auto (bf16 on GPU) | fp32 | bf16")
     p.add_argument("--no-torch", action="store_true")
     p.add_argument("--no-compile", action="store_true", help="skip torch.compile (eager only)")
+    p.add_argument("--data", default=None, help="also time the training loop on this retargeted store's train split")
+    p.add_argument("--data-steps", type=int, default=400, help="timed steps of each --data arm")
     args = p.parse_args(argv)
     precision = resolve_precision(args.precision)
     model = dataclasses.replace(get_preset(PRESETS, args.preset), compute_dtype=precision)
@@ -169,6 +203,9 @@ def main(argv=None) -> None:
     run = results.run_header(preset=f"{args.preset}-b{args.batch}-{precision}")
     run.update(ours_frames_per_s=round(ours), batch=args.batch, window=args.window, precision=precision,
                steps=args.steps, devices=jax.device_count())
+    if args.data:
+        run.update(bench_store(model, args.data, args.batch, args.window, args.data_steps))
+        run["store_device_vs_ours"] = round(run["store_device_frames_per_s"] / ours, 3)
     if not args.no_torch:
         import torch
 

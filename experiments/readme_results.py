@@ -72,10 +72,17 @@ def benchmarks() -> list[str]:
         rows.append([f"synthesiser: {r['hours']:.0f} h of motion ({r['clips']:,} clips)", _dev(r) + f", {r.get('workers', 1)} workers",
                      f"{r['seconds']:.0f} s", "-", _target(r["seconds"] < 900, "target < 15 min"), "bench_data.json"])
     for r in _runs("bench_tokenizer.json"):
-        rows.append([f"tokenizer training, batch {r['batch']} x {r['window']} frames, {r['precision']}", _dev(r),
-                     f"{_k(r['ours_frames_per_s'])} frames/s", f"PyTorch {r.get('torch_version', '')} (best of eager / compile): "
-                     f"{_k(r['torch_frames_per_s'])} frames/s", _target(r["ratio"] >= 1.5, f"{r['ratio']:.3g}x (target 1.5x)"),
-                     "bench_tokenizer.json"])  # fmt: skip
+        what = f"tokenizer training, batch {r['batch']} x {r['window']} frames, {r['precision']}"
+        if r.get("torch_frames_per_s"):
+            rows.append([what, _dev(r), f"{_k(r['ours_frames_per_s'])} frames/s", f"PyTorch {r.get('torch_version', '')} (best "
+                         f"of eager / compile): {_k(r['torch_frames_per_s'])} frames/s",
+                         _target(r["ratio"] >= 1.5, f"{r['ratio']:.3g}x (target 1.5x)"), "bench_tokenizer.json"])  # fmt: skip
+        if r.get("store_device_frames_per_s"):
+            rows.append([f"{what}: `tokenizer train` on a store's {_k(r['store_frames'])} train frames", _dev(r),
+                         f"{_k(r['store_device_frames_per_s'])} frames/s (frames on the device; host windows "
+                         f"{_k(r['store_host_frames_per_s'])})", f"device-resident random batches: {_k(r['ours_frames_per_s'])} frames/s",
+                         _target(r["store_device_vs_ours"] >= 0.9, f"{r['store_device_vs_ours']:.3g}x (target 0.9x)"),
+                         "bench_tokenizer.json"])  # fmt: skip
     for r in _runs("bench_generator.json"):
         mfu = "-" if r.get("mfu") is None else f"{100 * r['mfu']:.1f}% MFU"
         t = []
@@ -165,6 +172,14 @@ def tracker() -> list[str]:
 
 def tokenizer() -> list[str]:
     out = []
+    for r in _runs("tokenizer_runs.json"):
+        body = [[x["name"], str(x["frame_format"]), x["preset"], str(x["codebook"]), str(x["steps"]), x["split"],
+                 f"{x['mpjpe']:.4f}", f"{x['mpkpe']:.4f}", "-" if x.get("mpjpe_aligned") is None else f"{x['mpjpe_aligned']:.4f}",
+                 f"{x['l1']:.4f}", f"{x['usage']:.3f}"] for x in r["rows"]]  # fmt: skip
+        out += [f"Trained tokenizers ({r['preset']}, {_dev(r)}, {r['store']['hours']:.1f} h store, `results/tokenizer_runs.json`; "
+                f"targets MPJPE <= 0.03 m, MPKPE <= 0.035 m on test):", "",
+                *_table(["run", "frame format", "preset", "codes", "steps", "split", "MPJPE m", "MPKPE m", "aligned MPJPE m",
+                         "L1", "usage"], body), ""]  # fmt: skip
     for r in _runs("tokenizer_sweep.json"):
         rows = sorted(r["rows"], key=lambda x: (x["quantizer"], x["codebook"]))
         body = [[x["quantizer"], str(x["codebook"]), f"{x['mpjpe']:.3f}", f"{x['mpkpe']:.3f}", f"{x['l1']:.3f}", f"{x['usage']:.3f}"]

@@ -1,4 +1,4 @@
-"""Tokenizer data and metrics: canonical frames round trip, FrameSet offsets / save / train-only
+"""Tokenizer data and metrics: frames round trip to the canonical clip, FrameSet offsets / save / train-only
 normaliser, deterministic resumable windows that never cross clips, MPJPE / MPKPE / L1 / usage."""
 import jax
 import jax.numpy as jnp
@@ -51,10 +51,9 @@ def test_motion_frames_round_trip():
             np.testing.assert_allclose(out["kpos"], kp, atol=1e-5)
             assert float(R.quat_angle(out["kquat"], kq).max()) < 1e-3
     frames = motion_frames(m)
-    np.testing.assert_allclose(frames[0, :2], 0.0, atol=1e-6)  # canonical: origin, facing +x
+    np.testing.assert_allclose(frames[0, :2], 0.0, atol=1e-6)  # a clip starts still: no step, no turn
     assert abs(float(frames[0, 5])) < 1e-5
-    assert np.abs(np.diff(frames[:, 5])).max() < 0.5  # yaw unwrapped over 1.5 turns
-    assert frames[:, 5].max() - frames[:, 5].min() > 2 * np.pi
+    assert np.abs(frames[:, 5]).max() < 0.5 and frames[:, 5].sum() > 2 * np.pi  # heading rate over 1.5 turns
 
 
 def test_frameset_offsets_normalizer_save_load(motions, tmp_path):
@@ -183,7 +182,24 @@ def test_root_height_shift_is_ten_centimetres(windows, name):
     recon = fs.normalizer.normalize(raw)
     res = M.evaluate_reconstruction(win, recon, fs.normalizer, layout, chunk=256)
     assert abs(res["mpjpe"] - 0.1) < 1e-3 and abs(res["mpkpe"] - 0.1) < 1e-3
+    assert res["mpjpe_aligned"] < 1e-5  # every body rises with the pelvis: no pose error
     assert res["l1"] > 0
+
+
+def test_root_drift_counts_in_mpjpe_not_in_aligned(windows):
+    """A decoded window whose root steps 1 cm a frame too far forward drifts: MPJPE grows along the
+    window from zero at its first frame, while the pelvis-aligned MPJPE stays zero."""
+    fs, win = windows["full"]
+    raw = fs.normalizer.denormalize(win).copy()  # (N, T, E)
+    raw[:, 1:, 0] += 0.01
+    res = M.evaluate_reconstruction(win, fs.normalizer.normalize(raw), fs.normalizer, "full", chunk=256)
+    joint, _, aligned = M.per_frame_errors(fs.normalizer.denormalize(win), raw, "full", chunk=256)
+    T = win.shape[1]
+    joint, aligned = joint.reshape(-1, T), aligned.reshape(-1, T)
+    assert np.all(joint[:, 0] < 1e-5) and np.all(joint[:, -1] > joint[:, T // 2])  # grows from the window start
+    drift = 0.01 * (T - 1)  # the extra steps add up to this along a straight path, a little less as the root turns
+    assert np.all(joint[:, -1] > 0.8 * drift) and np.all(joint[:, -1] < drift + 1e-4)
+    assert res["mpjpe"] > 0.1 and res["mpjpe_aligned"] < 1e-5 and res["mpkpe"] > 0.1
 
 
 def test_naive_keypoints_come_from_fk(motions):
@@ -195,15 +211,16 @@ def test_naive_keypoints_come_from_fk(motions):
     err = {}
     for layout in (REP.FULL, REP.NAIVE):
         err[layout.name] = M.per_frame_errors(motion_frames(m, layout), motion_frames(bent, layout), layout, chunk=256)
-    for f, n in zip(err["full"], err["naive"]):
+    for f, n in zip(err["full"][:2], err["naive"][:2]):
         assert f.mean() > 1e-3
         np.testing.assert_allclose(n, f, atol=1e-4)
     # the full layout reads keypoints from the frame: bending only the DoF leaves MPKPE at zero
     frames = motion_frames(m)
     dof_only = frames.copy()
     dof_only[:, 6 + C.JOINT_NAMES.index("left_elbow_joint")] += 0.5
-    joint, key = M.per_frame_errors(frames, dof_only, REP.FULL, chunk=256)
+    joint, key, aligned = M.per_frame_errors(frames, dof_only, REP.FULL, chunk=256)
     assert joint.mean() > 1e-3 and key.max() < 1e-6
+    np.testing.assert_allclose(aligned, joint, atol=1e-6)  # an elbow moves no pelvis
 
 
 def test_usage_and_perplexity():

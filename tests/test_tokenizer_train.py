@@ -1,4 +1,5 @@
-"""Tokenizer training loop: resume exactness, sharded == single-device step, loss goes down."""
+"""Tokenizer training loop: resume exactness, frames on the devices == windows from the host, sharded ==
+single-device step, loss goes down."""
 import dataclasses
 
 import jax
@@ -8,8 +9,9 @@ import pytest
 from jaxschur.core.optim import OptimConfig
 from jaxschur.tokenizer.conv import PRESETS
 from jaxschur.tokenizer.data import FrameSet, WindowSampler
-from jaxschur.tokenizer.train import (TrainConfig, evaluate, init_state, latest_checkpoint, load_tokenizer, make_mesh,
-                                      make_train_step, replicate, root_keys, shard_batch, train)
+from jaxschur.tokenizer.train import (TrainConfig, evaluate, gather_windows, init_state, latest_checkpoint,
+                                      load_tokenizer, make_mesh, make_train_step, replicate, root_keys, shard_batch,
+                                      train)
 
 E = 137
 
@@ -62,6 +64,24 @@ def test_resume_is_exact(fs, tmp_path, quantizer):
     for a, b in zip(_flat((params, qstate)), _flat((resumed["params"], resumed["qstate"]))):
         np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), atol=1e-6)
     assert (qstate == {}) == (quantizer == "fsq")
+
+
+def test_device_data_trains_the_same_parameters(fs, tmp_path):
+    """Frames on the devices (windows gathered in the step) and windows gathered on the host give
+    the same parameters, on the 2-device mesh, and a run may resume with the other placement."""
+    cfg = _cfg(4)
+    host = train(cfg, fs, str(tmp_path / "host"), resume=False, device_data=False)
+    dev = train(cfg, fs, str(tmp_path / "dev"), resume=False, device_data=True)
+    part = str(tmp_path / "part")
+    train(_cfg(2), fs, part, device_data=False)
+    resumed = train(cfg, fs, part, device_data=True)
+    for a, b, c in zip(_flat(host), _flat(dev), _flat(resumed)):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    x = WindowSampler(fs, cfg.window, cfg.batch, cfg.seed)
+    np.testing.assert_array_equal(np.asarray(gather_windows(jax.numpy.asarray(fs.normalized()),
+                                                            jax.numpy.asarray(x.firsts_at(3)), cfg.window)),
+                                  x.batch_at(3))  # fmt: skip
 
 
 def test_sharded_step_matches_single_device(fs):

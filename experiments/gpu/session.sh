@@ -8,6 +8,13 @@
 #   bash experiments/gpu/session.sh tracker-heldout  export the policy, held-out evaluation (curate: the curation alone)
 #   bash experiments/gpu/session.sh bench            tokenizer / generator / retarget / curation benchmarks
 #   bash experiments/gpu/session.sh bench-curate | bench-retarget   one benchmark (bench_curate needs ~5-7 min)
+#   bash experiments/gpu/session.sh tokdata          TOK_HOURS (50) h store under runs/gpu/synth${TOK_HOURS}h, built, retargeted, timed
+#   bash experiments/gpu/session.sh tokbench         bench_tokenizer with the store's real-data rates (device / host data)
+#   bash experiments/gpu/session.sh tok NAME STEPS   tokenizer train (t2m preset, FSQ 64000, batch 256; TOK_ARGS adds or
+#     overrides flags) into runs/gpu/tok_NAME, resumed when there, then scored on val; NAME=old* runs the tree
+#     in .ab_old/ (e.g. `git archive HEAD~1 jaxschur assets/keypoints.json | tar -x -C .ab_old`: an A/B arm)
+#   bash experiments/gpu/session.sh tokexport NAME   bf16 export of runs/gpu/tok_NAME into assets/tokenizer, scored on test
+#   Every tok* step leaves runs/gpu/tok_*/{run,metrics,val}.json and log.jsonl in $OUT/tok.tgz.
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
 # An A/B arm of the tracker: its own run dir and overrides, exported beside (not into) assets/tracker:
 #   TRACKER_RUN=runs/gpu/tracker_wide TRACKER_SET="env.reward.keypoint_sigma=0.09" bash ... tracker 400 tracker-heldout
@@ -31,6 +38,9 @@ RUN=${TRACKER_RUN:-runs/gpu/tracker}  # another run dir for an A/B arm, e.g. TRA
 POLICY=assets/tracker; [ -n "${TRACKER_RUN:-}" ] && POLICY=runs/gpu/policy_$(basename "$RUN")
 # tracker train --set overrides for the chunk, space-separated KEY=VALUE items, e.g. "env.reward.keypoint_sigma=0.09"
 read -r -a SETS <<< "${TRACKER_SET:-}"
+TOK_HOURS=${TOK_HOURS:-50}; TSTORE=runs/gpu/synth${TOK_HOURS}h
+tokpack() { [ -n "${OUT:-}" ] && tar -czf "$OUT/tok.tgz" $(ls runs/gpu/tok_*/{run,metrics,val}.json runs/gpu/tok_*/log.jsonl \
+  runs/gpu/*.txt assets/tokenizer 2>/dev/null); true; }
 STAMP=$(mktemp); touch "$STAMP"  # only results written by this call come back ($OUT holds 8 files)
 collect() { [ -n "${OUT:-}" ] && mkdir -p "$OUT/results" && find results -name '*.json' -newer "$STAMP" -exec cp {} "$OUT/results/" \; ; true; }
 while [ $# -gt 0 ]; do
@@ -46,6 +56,32 @@ while [ $# -gt 0 ]; do
         python3 -m jaxschur data build $STORE --source synth --hours 5 --quiet
         python3 -m jaxschur data retarget $STORE ${RETARGET_ARGS:-} 2>&1 | tail -2 && touch $STORE/.session_data_done
       fi
+      ;;
+    tokdata)  # skipped when this machine already built it
+      if [ -f $TSTORE/.session_data_done ]; then echo "$TSTORE already built"; else
+        { /usr/bin/time -f "build %e s" python3 -m jaxschur data build $TSTORE --source synth --hours $TOK_HOURS --quiet
+          /usr/bin/time -f "retarget %e s" python3 -m jaxschur data retarget $TSTORE ${RETARGET_ARGS:-} 2>&1 | tail -3
+        } 2>&1 | tee runs/gpu/tokdata_${TOK_HOURS}h.txt && touch $TSTORE/.session_data_done
+      fi
+      ;;
+    tokbench)
+      timeout 400 python3 -m experiments.bench_tokenizer --no-torch --data $TSTORE 2>&1 | grep -v "^step"
+      ;;
+    tok)
+      name=$1 steps=$2; shift 2
+      dir=$PWD/runs/gpu/tok_$name; read -r -a TARGS <<< "${TOK_ARGS:-}"
+      root=$PWD; [[ $name == old* ]] && root=$PWD/.ab_old
+      ( cd "$root" && PYTHONPATH=/tmp/site:$root timeout ${TOK_TIMEOUT:-560} python3 -m jaxschur tokenizer train --data "$OLDPWD/$TSTORE" \
+          --out "$dir" --preset t2m --codebook 64000 --batch 256 --steps "$steps" --eval-every 5000 --ckpt-every 2000 \
+          ${TARGS[@]+"${TARGS[@]}"} 2>&1 | grep -v "^step" | tail -4
+        PYTHONPATH=/tmp/site:$root timeout 200 python3 -m jaxschur tokenizer eval "$dir" --split val --out "$dir/val.json" | tail -3 )
+      tokpack
+      ;;
+    tokexport)
+      name=$1; shift
+      python3 -m jaxschur tokenizer export runs/gpu/tok_$name --out assets/tokenizer && \
+        timeout 200 python3 -m jaxschur tokenizer eval assets/tokenizer --split test --out assets/tokenizer/test.json | tail -3
+      tokpack
       ;;
     tracker)
       secs=$1; shift

@@ -90,6 +90,7 @@ import numpy as np
 from jaxschur.core import nn
 from jaxschur.core.config import ConfigError, apply_overrides, from_dict, get_preset
 from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.robot.representation import check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig
 
 log = logging.getLogger(__name__)
@@ -757,6 +758,7 @@ class MDM:
 
         run_dir, ckpt = locate_run(Path(run_or_ckpt), step, RUN_FILE, "an MDM run")
         meta = json.loads((run_dir / RUN_FILE).read_text())
+        check_frame_format(meta, run_dir)
         try:
             tcfg = from_dict(MDMTrainConfig, meta["train"])
         except (ConfigError, KeyError) as e:

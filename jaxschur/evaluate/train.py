@@ -38,7 +38,7 @@ from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.evaluate.evaluator import (
     VARIANTS, Evaluator, EvaluatorConfig, contrastive_loss, dataset_fingerprint, jitted_encoders,
 )  # fmt: skip
-from jaxschur.robot.representation import Normalizer
+from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig
 
 log = logging.getLogger(__name__)
@@ -160,6 +160,7 @@ def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer
     run_file = out / RUN_FILE
     if run_file.exists():
         old = json.loads(run_file.read_text())
+        check_frame_format(old, out)
         if old.get("train") != meta["train"] or old.get("layout") != meta["layout"]:
             raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
         if old.get("dataset", {}).get("fingerprint") != meta["dataset"]["fingerprint"]:
@@ -185,6 +186,7 @@ def load_run(run_or_ckpt, text_encoder=None, step: int | None = None) -> Evaluat
 
     run_dir, ckpt = _locate(Path(run_or_ckpt), step)
     meta = json.loads((run_dir / RUN_FILE).read_text())
+    check_frame_format(meta, run_dir)
     cfg = from_dict(TrainConfig, meta["train"])
     like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), cfg.model))
     params, info = load_checkpoint(str(ckpt), like=like)
@@ -256,7 +258,7 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
                    "store": str(Path(store.root).resolve()), "preset": preset or Path(store.root).resolve().name,
                    "train_clips": int(n_train)}  # fmt: skip
         text_meta = {"name": enc.name, "max_len": int(enc.max_len), "fingerprint": enc.fingerprint, "dtype": cache.dtype}
-        meta = {"layout": layout.name, "dataset": dataset, "text_encoder": text_meta}
+        meta = {"layout": layout.name, "dataset": dataset, "text_encoder": text_meta, "frame_format": FRAME_FORMAT}
         write_run_file(out_dir, cfg, meta, normalizer)
         sampler = PairSampler(RobotClips.from_store(store, "train", stream=stream), normalizer, layout, cache, batch=cfg.batch,
                               max_len=cfg.model.max_len, seed=cfg.seed, neg_threshold=cfg.neg_threshold)  # fmt: skip

@@ -7,13 +7,16 @@ import json
 import sys
 from pathlib import Path
 
+DEFAULT_TOKENIZER = Path(__file__).resolve().parents[2] / "assets" / "tokenizer"  # the shipped FSQ tokenizer
+
 
 def add_parsers(sub) -> None:
     g = sub.add_parser("generator", help="train the text-prefix motion-token generator")
     gsub = g.add_subparsers(dest="gen_cmd", required=True)
     t = gsub.add_parser("train", help="train on a store's captioned robot clips, tokenised by a tokenizer run (resumes)")
     t.add_argument("--data", required=True, help="dataset store (retargeted)")
-    t.add_argument("--tokenizer", required=True, help="tokenizer run directory (`tokenizer train --out`)")
+    t.add_argument("--tokenizer", default=str(DEFAULT_TOKENIZER),
+                   help="tokenizer run directory (`tokenizer train --out`; default: the shipped assets/tokenizer)")
     t.add_argument("--out", required=True, help="generator run directory")
     t.add_argument("--preset", default="mu", help="model size: mu | 44M | 111M | 343M | 775M | 1B (default mu)")
     t.add_argument("--steps", type=int, default=None)

@@ -1,13 +1,28 @@
 """The per-frame motion representation of SCHUR (paper Sec. IV-B) and its naive ablation.
 
-    e = concat(root_pos 3, root_rpy 3, dof 29, kpos 17x3, krpy 17x3)  -> E = 137
-    naive = concat(root_pos 3, root_rpy 3, dof 29)                     -> E = 35
+    e = concat(root 6, dof 29, kpos 17x3, krpy 17x3)  -> E = 137
+    naive = concat(root 6, dof 29)                     -> E = 35
 
-Angles are ZYX roll-pitch-yaw (`rotations.quat_to_rpy`), unwrapped over time so that a turning clip
-has no 2*pi jumps for the tokenizer to learn. Keypoint positions and rotations are in the world
-frame of the (canonicalised) clip: `canonicalize` moves the first frame's root to the xy origin and
-turns it to face +x, as HumanML3D-style pipelines do. `Normalizer` holds dataset mean/std.
-Functions take one clip (T, ...) and are written in jnp, so they jit; vmap over padded batches.
+The paper's frame holds the root's position and roll-pitch-yaw and the keypoints' poses in the world
+frame. Ours keeps the 137 numbers and their meaning per frame, but writes what depends on where the
+robot stands and which way it faces relative to the root's heading, as HumanML3D's representation
+does (Guo et al. 2022), so every frame is invariant to a shift and a turn of the clip:
+
+    root  = (dx, dy, z, roll, pitch, dyaw): the root's ground displacement since the previous frame in
+            that frame's heading frame, its height, its roll and pitch (ZYX, relative to the heading
+            by construction) and its heading change since the previous frame (0 at a clip's first
+            frame);
+    kpos  = keypoint positions relative to the root's ground point, in the root's heading frame
+            (heights kept);
+    krpy  = keypoint roll-pitch-yaw relative to the root's heading, unwrapped over time.
+
+Departure, and why: with world positions a convolutional tokenizer must spend its codes on where
+the robot is (a clip's root spans metres, so a small normalised error is centimetres, and a model
+applied to a sequence longer than its windows meets positions it never saw). `unpack` integrates
+the heading changes and displacements from the first frame of whatever it is given, so a clip or a
+window comes back canonical (`canonicalize`: first frame's root at the xy origin, facing +x), the
+frame the metrics compare in. Functions take one clip (T, ...) in jnp, so they jit; vmap over
+padded batches. `Normalizer` holds dataset mean/std.
 """
 
 from __future__ import annotations
@@ -37,7 +52,8 @@ class FrameLayout:
 
     @property
     def slices(self) -> dict[str, slice]:
-        s = {"root_pos": slice(0, 3), "root_rpy": slice(3, 6), "dof": slice(6, 6 + NUM_DOF)}
+        """root (dx, dy, z, roll, pitch, dyaw), dof, and with keypoints kpos, krpy (heading frame)."""
+        s = {"root": slice(0, 6), "dof": slice(6, 6 + NUM_DOF)}
         if self.keypoints:
             k0 = 6 + NUM_DOF
             s["kpos"] = slice(k0, k0 + 3 * N)
@@ -49,10 +65,27 @@ FULL = FrameLayout("full", keypoints=True)  # 137
 NAIVE = FrameLayout("naive", keypoints=False)  # 35
 LAYOUTS = {"full": FULL, "naive": NAIVE}
 FRAME_DIM = FULL.dim
+FRAME_FORMAT = 2  # what run.json files record; 1 was the world-frame root and keypoints, before the heading frame
+
+
+def check_frame_format(meta: dict, where) -> None:
+    """Refuse a run (its run.json `meta`) trained on frames of another format than `pack` makes."""
+    found = int(meta.get("frame_format", 1))
+    if found != FRAME_FORMAT:
+        raise ValueError(f"{where} was trained on motion frames of format {found}; this version packs format "
+                         f"{FRAME_FORMAT} (root and keypoints in the heading frame, representation.py), so its "
+                         f"inputs would mean something else: train it again")  # fmt: skip
+
+
+def _turn(yaw, v):
+    """Rotate ground vectors v (..., 2) by yaw (...) about +z."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
 
 
 def pack(root_pos, root_quat, dof, kpos=None, kquat=None, layout: FrameLayout = FULL):
-    """One clip's parts -> frames (T, E).
+    """One clip's world-frame parts -> frames (T, E) (module docstring). Any shift or turn of the
+    whole clip gives the same frames.
 
     Args:
       root_pos (T, 3), root_quat (T, 4 wxyz), dof (T, 29), kpos (T, N, 3), kquat (T, N, 4).
@@ -60,26 +93,48 @@ def pack(root_pos, root_quat, dof, kpos=None, kquat=None, layout: FrameLayout = 
     T = root_pos.shape[0]
     assert root_pos.shape == (T, 3) and root_quat.shape == (T, 4) and dof.shape == (T, NUM_DOF), (
         root_pos.shape, root_quat.shape, dof.shape)  # fmt: skip
-    parts = [root_pos, R.unwrap(R.quat_to_rpy(root_quat), axis=0), dof]
+    root_pos = jnp.asarray(root_pos, jnp.float32)
+    rpy = R.unwrap(R.quat_to_rpy(jnp.asarray(root_quat, jnp.float32)), axis=0)  # (T, 3)
+    yaw = rpy[:, 2]  # (T,)
+    step = _turn(-yaw[:-1], root_pos[1:, :2] - root_pos[:-1, :2])  # (T - 1, 2) in the previous heading frame
+    zero = jnp.zeros((1,), jnp.float32)
+    d = jnp.concatenate([jnp.zeros((1, 2), jnp.float32), step], axis=0)  # (T, 2)
+    dyaw = jnp.concatenate([zero, jnp.diff(yaw)])  # (T,)
+    root = jnp.concatenate([d, root_pos[:, 2:3], rpy[:, :2], dyaw[:, None]], axis=-1)  # (T, 6)
+    parts = [root, jnp.asarray(dof, jnp.float32)]
     if layout.keypoints:
         assert kpos.shape == (T, N, 3) and kquat.shape == (T, N, 4), (kpos.shape, kquat.shape)
-        parts += [kpos.reshape(T, 3 * N), R.unwrap(R.quat_to_rpy(kquat), axis=0).reshape(T, 3 * N)]  # (T, 3N)
-    return jnp.concatenate([jnp.asarray(p, jnp.float32) for p in parts], axis=-1)
+        kpos = jnp.asarray(kpos, jnp.float32)
+        rel = _turn(-yaw[:, None], kpos[..., :2] - root_pos[:, None, :2])  # (T, N, 2)
+        local_pos = jnp.concatenate([rel, kpos[..., 2:]], axis=-1)  # (T, N, 3)
+        unturn = jnp.broadcast_to(R.yaw_quat(-yaw)[:, None], (T, N, 4))
+        local_rpy = R.unwrap(R.quat_to_rpy(R.quat_mul(unturn, jnp.asarray(kquat, jnp.float32))), axis=0)  # (T, N, 3)
+        parts += [local_pos.reshape(T, 3 * N), local_rpy.reshape(T, 3 * N)]  # (T, 3N) each
+    return jnp.concatenate(parts, axis=-1)
 
 
 def unpack(frames, layout: FrameLayout = FULL) -> dict:
-    """Frames (T, E) -> dict of root_pos (T,3), root_quat (T,4), dof (T,29)[, kpos (T,N,3), kquat (T,N,4)]."""
+    """Frames (T, E) -> the canonical motion they describe, integrated from frames[0] (its root at
+    the xy origin facing +x; frames[0]'s dx, dy and dyaw are not used): root_pos (T,3), root_quat
+    (T,4), dof (T,29)[, kpos (T,N,3), kquat (T,N,4)], all in that world frame."""
     T, E = frames.shape
     assert E == layout.dim, f"{layout.name} frames have {layout.dim} features, got {E}"
     s = layout.slices
+    root = frames[:, s["root"]]  # (T, 6)
+    yaw = jnp.concatenate([jnp.zeros((1,), frames.dtype), jnp.cumsum(root[1:, 5])])  # (T,)
+    step = _turn(yaw[:-1], root[1:, :2])  # (T - 1, 2) world ground displacements
+    xy = jnp.concatenate([jnp.zeros((1, 2), frames.dtype), jnp.cumsum(step, axis=0)], axis=0)  # (T, 2)
     out = {
-        "root_pos": frames[:, s["root_pos"]],
-        "root_quat": R.rpy_to_quat(frames[:, s["root_rpy"]]),
+        "root_pos": jnp.concatenate([xy, root[:, 2:3]], axis=-1),
+        "root_quat": R.rpy_to_quat(jnp.concatenate([root[:, 3:5], yaw[:, None]], axis=-1)),
         "dof": frames[:, s["dof"]],
     }
     if layout.keypoints:
-        out["kpos"] = frames[:, s["kpos"]].reshape(T, N, 3)  # (T, N, 3)
-        out["kquat"] = R.rpy_to_quat(frames[:, s["krpy"]].reshape(T, N, 3))  # (T, N, 4)
+        local = frames[:, s["kpos"]].reshape(T, N, 3)  # (T, N, 3)
+        ground = _turn(yaw[:, None], local[..., :2]) + xy[:, None]  # (T, N, 2)
+        out["kpos"] = jnp.concatenate([ground, local[..., 2:]], axis=-1)  # (T, N, 3)
+        turn = jnp.broadcast_to(R.yaw_quat(yaw)[:, None], (T, N, 4))
+        out["kquat"] = R.quat_mul(turn, R.rpy_to_quat(frames[:, s["krpy"]].reshape(T, N, 3)))  # (T, N, 4)
     return out
 
 

@@ -47,6 +47,14 @@ def add_parser(sub) -> None:
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has checkpoints")
     t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
                    help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
+    t.add_argument("--device-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep the training frames on the devices and gather windows there (default: when they "
+                        "fit a quarter of device memory and are not streamed)")
+
+    x = tsub.add_parser("export", help="one checkpoint of a run as a small bfloat16 run directory (e.g. assets/tokenizer)")
+    x.add_argument("run", help="run directory or one of its step_XXXXXXXX checkpoints")
+    x.add_argument("--out", required=True)
+    x.add_argument("--step", type=int, default=None)
 
     e = tsub.add_parser("eval", help="reconstruction metrics of a run on a split")
     e.add_argument("run", help="run directory or one of its step_XXXXXXXX checkpoints")
@@ -71,9 +79,18 @@ def add_parser(sub) -> None:
     d.add_argument("--video", default=None, help="also render an mp4 here")
 
 
+def _export(args) -> int:
+    from jaxschur.tokenizer.run import export_run
+
+    out = export_run(args.run, args.out, args.step)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(f"exported {args.run} -> {out} ({size / 1e6:.1f} MB, bfloat16)")
+    return 0
+
+
 def run(args) -> int:
     try:
-        return {"train": _train, "eval": _eval, "encode": _encode, "decode": _decode}[args.tok_cmd](args)
+        return {"train": _train, "eval": _eval, "encode": _encode, "decode": _decode, "export": _export}[args.tok_cmd](args)
     except (ValueError, FileNotFoundError) as e:  # bad input: one clear line, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -135,7 +152,7 @@ def _train(args) -> int:
           f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
           f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
     data["train_clips"] = train.num_clips
-    metrics = train_run(cfg, train, args.out, test, data=data, resume=not args.no_resume)
+    metrics = train_run(cfg, train, args.out, test, data=data, resume=not args.no_resume, device_data=args.device_data)
     if metrics:
         print(json.dumps({k: metrics[k] for k in ("mpjpe", "mpkpe", "l1", "usage")}, indent=None))
     print(f"wrote {args.out}")

@@ -61,6 +61,7 @@ class TokenizerConfig:
 PRESETS: dict[str, TokenizerConfig] = {
     "mu": TokenizerConfig(width=32, depth=1, code_dim=16, levels=(8, 5, 5, 5), codebook_size=64),
     "small": TokenizerConfig(width=128, depth=2, code_dim=128),
+    "2M": TokenizerConfig(width=160, depth=3, code_dim=160),  # 2.0M params: 3.9 MB in bf16 (assets/tokenizer)
     "t2m": TokenizerConfig(width=512, depth=3, code_dim=512, codebook_size=512),
 }
 

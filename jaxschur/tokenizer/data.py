@@ -9,6 +9,11 @@ over the valid start positions of clips at least `window` frames long (T2M-GPT-s
 an uninterrupted one would. Evaluation uses every non-overlapping window (`eval_windows`).
 Departure: windows never cross clip boundaries, and shorter clips are skipped (counted), not padded.
 
+On the device (`tokenizer.train`): when a split's normalised frames fit `device_budget()`, they are
+placed on every device once and each step sends only its window starts (`WindowSampler.firsts_at`),
+gathered inside the jitted step: the same float32 values as the host batches, without a host gather
+and a host-to-device copy of every batch.
+
 Streaming (issue #11): above `shards.memory_budget()`, or with `stream=True` (`--stream-data`),
 `FrameSet.from_store` keeps its frames in the sharded, memory-mapped on-disk cache of
 `jaxschur.tokenizer.shards` (built once per dataset version) instead of RAM. The sampling API and
@@ -30,7 +35,7 @@ from jaxschur.core import parallel
 from jaxschur.core.io import atomic_write
 from jaxschur.robot.representation import FULL, LAYOUTS, FrameLayout, Normalizer, canonicalize, pack
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the heading-frame root and keypoints of representation.py
 
 
 def as_layout(layout) -> FrameLayout:
@@ -262,16 +267,19 @@ class WindowSampler:
         """Global first frames (n,) -> normalised windows (n, window, E) float32."""
         return self.frameset.normalized_rows(first[:, None] + np.arange(self.window)[None, :])  # (n, window, E)
 
+    def firsts_at(self, step: int) -> np.ndarray:
+        """Global first frames (B,) int64 of batch `step`'s windows (rows of `FrameSet.frames`)."""
+        clip, start = self.starts_at(step)
+        return self.frameset.offsets[clip] + start
+
     def batch_at(self, step: int) -> np.ndarray:
         """Normalised windows (B, window, E) float32 for training step `step`."""
-        clip, start = self.starts_at(step)
-        return self._windows(self.frameset.offsets[clip] + start)  # (B, window, E)
+        return self._windows(self.firsts_at(step))  # (B, window, E)
 
     def lazy_batch_at(self, step: int) -> parallel.HostBatch:
         """`batch_at(step)` as a `HostBatch`: the windows are gathered only for the rows asked for
         (`core.parallel.global_array` asks for this process's devices' rows)."""
-        clip, start = self.starts_at(step)
-        first = self.frameset.offsets[clip] + start  # (B,) global frame index
+        first = self.firsts_at(step)  # (B,) global frame index
         E = self.frameset.layout.dim
         return parallel.HostBatch((self.batch, self.window, E), np.float32, lambda rows: self._windows(first[rows]))
 
@@ -280,6 +288,34 @@ class WindowSampler:
         while True:
             yield self.batch_at(step)
             step += 1
+
+
+DEVICE_ENV = "JAXSCHUR_DEVICE_DATA_BYTES"
+
+
+def device_budget() -> int:
+    """Bytes of normalised training frames placed on each device: $JAXSCHUR_DEVICE_DATA_BYTES, else a
+    quarter of the smallest local device's memory where the backend reports it (GPU, TPU), else a
+    quarter of `shards.memory_budget()` (CPU devices share the host's memory)."""
+    import os
+
+    import jax
+
+    if os.environ.get(DEVICE_ENV, "").strip():
+        return int(float(os.environ[DEVICE_ENV]))
+    limits = []
+    for d in jax.local_devices():
+        try:
+            stats = d.memory_stats() or {}
+        except Exception:  # backends without memory stats  # noqa: BLE001
+            stats = {}
+        if stats.get("bytes_limit"):
+            limits.append(int(stats["bytes_limit"]))
+    if limits:
+        return min(limits) // 4
+    from jaxschur.tokenizer.shards import memory_budget
+
+    return memory_budget() // 4
 
 
 def eval_windows(frameset: FrameSet, window: int = 64, max_windows: int | None = None) -> tuple[np.ndarray, np.ndarray]:

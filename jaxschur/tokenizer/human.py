@@ -102,7 +102,7 @@ def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: 
     motions = [r.motion for r in retarget_clips(clips, rcfg)]
     orig = np.stack([_robot_frames(m) for m in motions[:N]])  # (N, W, 137)
     dec = np.stack([_robot_frames(m) for m in motions[N:]])
-    mpjpe, mpkpe = M.per_frame_errors(orig.reshape(-1, FULL.dim), dec.reshape(-1, FULL.dim), FULL)
+    mpjpe, mpkpe, _ = M.per_frame_errors(orig, dec, FULL)
     l1 = M.l1(robot_normalizer.normalize(orig), robot_normalizer.normalize(dec))
     return {"mpjpe": float(mpjpe.mean()), "mpkpe": float(mpkpe.mean()), "l1": l1,
             "usage": M.usage(indices, conv.num_codes(cfg)), "windows": int(N), "frames": int(N * window)}

@@ -2,16 +2,19 @@
 
     MPJPE   mean distance (m) between the G1 body positions (every body but the world) of the
             decoded and the original root + DoF, by our forward kinematics;
+    aligned MPJPE  the same with each frame's pelvis moved to the origin in both (global drift of the
+            root taken out, the pose error left);
     MPKPE   mean distance (m) between decoded and original keypoint positions: read from the frame
             for the 137-d layout; for the 35-d naive layout both come from FK of root + DoF (as the
             paper does, since the naive frame holds no keypoints);
     L1      mean absolute error on the normalised representation;
     usage   share of the codebook's real code count used on the split.
 
-Frames are denormalised, unpacked (root rpy -> quaternion per frame; unpack needs no unwrapping) and
-put through a jitted, vmapped per-frame core in fixed chunks (`map_in_chunks`), so every split and
-window count reuses one compiled shape. Positions stay in each window's canonical frame, which the
-original and the decoded window share.
+Errors are per window: each window (original and decoded alike) is denormalised and integrated from
+its own first frame (`representation.unpack`: that frame's root at the xy origin facing +x), so the
+decoded window's drift in position and heading counts from where the window starts. Every frame of
+every window counts once. Windows go through a jitted, vmapped core in fixed chunks
+(`map_in_chunks`), so every split and window count reuses one compiled shape per window length.
 """
 
 from __future__ import annotations
@@ -33,52 +36,61 @@ def _layout(layout):
     return as_layout(layout)
 
 
-def frame_positions(frame, layout=FULL):
-    """One denormalised frame (E,) -> body positions (nbody - 1, 3) and keypoint positions (N, 3).
+def window_positions(frames, layout=FULL):
+    """One denormalised window (T, E) -> body positions (T, nbody - 1, 3) and keypoint positions
+    (T, N, 3), in the window's canonical frame.
 
     Keypoints are the frame's own for layouts that carry them, else FK of its root + DoF.
     """
     from jaxschur.robot.keypoints import keypoints_from_bodies, load_keypoints
     from jaxschur.robot.kinematics import forward_kinematics, g1_tree, qpos_from_parts
 
-    assert frame.shape == (layout.dim,), (frame.shape, layout.dim)
-    parts = unpack(frame[None], layout)  # (1, ...) each
-    qpos = qpos_from_parts(parts["root_pos"][0], parts["root_quat"][0], parts["dof"][0])  # (36,)
-    xpos, xquat = forward_kinematics(g1_tree(), qpos)  # (nbody, 3), (nbody, 4)
+    assert frames.ndim == 2 and frames.shape[1] == layout.dim, (frames.shape, layout.dim)
+    parts = unpack(frames, layout)  # (T, ...) each
+    qpos = jax.vmap(qpos_from_parts)(parts["root_pos"], parts["root_quat"], parts["dof"])  # (T, 36)
+    xpos, xquat = jax.vmap(functools.partial(forward_kinematics, g1_tree()))(qpos)  # (T, nbody, 3), (T, nbody, 4)
     if layout.keypoints:
-        kpos = parts["kpos"][0]  # (N, 3)
+        kpos = parts["kpos"]  # (T, N, 3)
     else:
-        kpos, _ = keypoints_from_bodies(load_keypoints(), xpos, xquat)  # (N, 3)
-    return xpos[1:], kpos
+        kpos, _ = jax.vmap(functools.partial(keypoints_from_bodies, load_keypoints()))(xpos, xquat)  # (T, N, 3)
+    return xpos[:, 1:], kpos
 
 
-def frame_errors(orig, recon, layout=FULL):
-    """Denormalised frames (E,), (E,) -> (mean body distance, mean keypoint distance), metres."""
-    body, key = jax.vmap(functools.partial(frame_positions, layout=layout))(jnp.stack([orig, recon]))  # one FK trace for both
-    return jnp.linalg.norm(body[1] - body[0], axis=-1).mean(), jnp.linalg.norm(key[1] - key[0], axis=-1).mean()
+def window_errors(orig, recon, layout=FULL):
+    """Denormalised windows (T, E), (T, E) -> per-frame (T, 3): MPJPE, MPKPE, pelvis-aligned MPJPE (m).
+    Body 0 of `window_positions` (body 1 of the model, after the world) is the pelvis."""
+    body, key = jax.vmap(functools.partial(window_positions, layout=layout))(jnp.stack([orig, recon]))  # one FK trace for both
+    joint = jnp.linalg.norm(body[1] - body[0], axis=-1).mean(-1)  # (T,)
+    aligned = body - body[:, :, :1]  # (2, T, nbody - 1, 3) pelvis at the origin
+    joint_aligned = jnp.linalg.norm(aligned[1] - aligned[0], axis=-1).mean(-1)  # (T,)
+    return jnp.stack([joint, jnp.linalg.norm(key[1] - key[0], axis=-1).mean(-1), joint_aligned], axis=-1)
 
 
 @functools.cache
 def _errors_batch(layout):
-    def errors(pair):  # (M, 2, E) -> (M, 2)
-        joint, key = jax.vmap(functools.partial(frame_errors, layout=layout))(pair[:, 0], pair[:, 1])
-        return jnp.stack([joint, key], axis=-1)
+    def errors(pair):  # (M, 2, T, E) -> (M, T, 3)
+        return jax.vmap(functools.partial(window_errors, layout=layout))(pair[:, 0], pair[:, 1])
 
     return jax.jit(errors)
 
 
-def per_frame_errors(orig, recon, layout=FULL, chunk: int = EVAL_CHUNK) -> tuple[np.ndarray, np.ndarray]:
-    """Denormalised frames (M, E) each -> per-frame MPJPE (M,) and MPKPE (M,), metres."""
+def per_frame_errors(orig, recon, layout=FULL, chunk: int = EVAL_CHUNK) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Denormalised windows (M, T, E) each (or one clip (T, E), one window) -> per-frame MPJPE,
+    MPKPE and pelvis-aligned MPJPE, each (M * T,) in metres, window by window."""
     layout = _layout(layout)
     orig, recon = np.asarray(orig, np.float32), np.asarray(recon, np.float32)
-    assert orig.shape == recon.shape and orig.ndim == 2 and orig.shape[1] == layout.dim, (orig.shape, recon.shape)
-    if orig.shape[0] == 0:
-        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    if orig.ndim == 2:
+        orig, recon = orig[None], recon[None]
+    assert orig.shape == recon.shape and orig.ndim == 3 and orig.shape[2] == layout.dim, (orig.shape, recon.shape)
+    M_, T = orig.shape[:2]
+    if M_ * T == 0:
+        z = np.zeros(0, np.float32)
+        return z, z, z
     from jaxschur.robot.kinematics import map_in_chunks
 
-    pair = np.stack([orig, recon], axis=1)  # (M, 2, E)
-    err = map_in_chunks(_errors_batch(layout), pair, chunk)  # (M, 2)
-    return err[:, 0], err[:, 1]
+    pair = np.stack([orig, recon], axis=1)  # (M, 2, T, E)
+    err = map_in_chunks(_errors_batch(layout), pair, max(1, chunk // T)).reshape(M_ * T, 3)  # (M T, 3)
+    return err[:, 0], err[:, 1], err[:, 2]
 
 
 def l1(orig, recon) -> float:
@@ -89,18 +101,18 @@ def l1(orig, recon) -> float:
 
 
 def evaluate_reconstruction(orig, recon, normalizer: Normalizer, layout=FULL, chunk: int = EVAL_CHUNK) -> dict[str, float]:
-    """Normalised windows (N, T, E): original and decoded -> {"mpjpe", "mpkpe" (metres), "l1"}.
-
-    Every frame counts once (windows are equal length), so these are means over all N * T frames.
+    """Normalised windows (N, T, E): original and decoded -> {"mpjpe", "mpkpe", "mpjpe_aligned"
+    (metres), "l1"}. Every frame counts once (windows are equal length): means over all N * T frames.
     """
     layout = _layout(layout)
     orig, recon = np.asarray(orig, np.float32), np.asarray(recon, np.float32)
     N, T, E = orig.shape
     assert recon.shape == (N, T, E) and E == layout.dim, (orig.shape, recon.shape, layout.dim)
-    flat_o = np.asarray(normalizer.denormalize(orig.reshape(N * T, E)), np.float32)  # (N*T, E)
-    flat_r = np.asarray(normalizer.denormalize(recon.reshape(N * T, E)), np.float32)  # (N*T, E)
-    joint, key = per_frame_errors(flat_o, flat_r, layout, chunk)
-    return {"mpjpe": float(joint.mean()), "mpkpe": float(key.mean()), "l1": l1(orig, recon)}
+    raw_o = np.asarray(normalizer.denormalize(orig), np.float32)  # (N, T, E)
+    raw_r = np.asarray(normalizer.denormalize(recon), np.float32)
+    joint, key, aligned = per_frame_errors(raw_o, raw_r, layout, chunk)
+    return {"mpjpe": float(joint.mean()), "mpkpe": float(key.mean()), "mpjpe_aligned": float(aligned.mean()),
+            "l1": l1(orig, recon)}
 
 
 def usage(indices, num_codes: int) -> float:
@@ -110,6 +122,11 @@ def usage(indices, num_codes: int) -> float:
     if idx.size and (idx.min() < 0 or idx.max() >= num_codes):
         raise ValueError(f"code indices span [{idx.min()}, {idx.max()}], outside [0, {num_codes})")
     return float(np.unique(idx).size / num_codes)
+
+
+def dead_codes(indices, num_codes: int) -> int:
+    """Codes of the codebook that `indices` never use."""
+    return int(num_codes - np.unique(np.asarray(indices).reshape(-1)).size)
 
 
 def perplexity(indices, num_codes: int) -> float:

@@ -6,6 +6,8 @@ Layout of a run directory (what `python -m jaxschur tokenizer train --out RUN` w
   RUN/step_XXXXXXXX/      checkpoints (train.py); the highest complete one is used by default
   RUN/log.jsonl           one JSON object per logged step / eval
   RUN/metrics.json        test-split metrics of the final checkpoint
+`export_run(RUN, OUT)` writes the same layout with one checkpoint, its float arrays in bfloat16 and
+no optimiser state (run.json says "params_dtype": "bfloat16"): what assets/tokenizer ships.
 
 `Tokenizer.load(RUN)` gives the model and the frame conventions together, so encode/decode need no
 other arguments: motion (T frames, any length) -> S = ceil(T / stride) token indices, and back.
@@ -25,7 +27,7 @@ import numpy as np
 from jaxschur.core.config import from_dict, to_dict
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
 from jaxschur.core.io import atomic_write_text
-from jaxschur.robot.representation import FrameLayout, Normalizer, unpack
+from jaxschur.robot.representation import FRAME_FORMAT, FrameLayout, Normalizer, check_frame_format, unpack
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer import metrics as M
 from jaxschur.tokenizer.data import FrameSet, as_layout, eval_window_starts, eval_windows_at, motion_frames
@@ -70,9 +72,10 @@ class Tokenizer:
 
         run_dir, ckpt = _locate(Path(run_or_ckpt), step)
         meta = json.loads((run_dir / RUN_FILE).read_text())
+        check_frame_format(meta, run_dir)
         tcfg = from_dict(TrainConfig, meta["train"])
         model = tcfg.model if precision is None else dataclasses.replace(tcfg.model, compute_dtype=resolve_precision(precision))
-        params, qstate = load_tokenizer(str(ckpt), model)
+        params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
         normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
         _, info = load_checkpoint(str(ckpt))
         return cls(model, jax.device_put(params), jax.device_put(qstate), normalizer, as_layout(meta["layout"]),
@@ -160,6 +163,43 @@ def _locate(path, step: int | None) -> tuple[Path, Path]:
     return locate_run(path, step, RUN_FILE, "a tokenizer run")
 
 
+def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16") -> Path:
+    """A run's checkpoint (latest, or `step`) -> a loadable run directory `out` holding only it, its
+    float arrays cast to `dtype` (no optimiser state), with run.json ("params_dtype", "source"),
+    normalizer.npz and the run's metrics.json. Written beside `out` first, then moved into place."""
+    import shutil
+    import tempfile
+
+    from jaxschur.core.ckpt import save_checkpoint, step_dir
+    from jaxschur.core.config import from_dict as _from_dict
+    from jaxschur.tokenizer.train import TrainConfig, load_tokenizer
+
+    run_dir, ckpt = _locate(Path(run_or_ckpt), step)
+    meta = json.loads((run_dir / RUN_FILE).read_text())
+    tcfg = _from_dict(TrainConfig, meta["train"])
+    params, qstate = load_tokenizer(str(ckpt), tcfg.model, meta.get("params_dtype", "float32"))
+    cast = jax.tree.map(lambda x: np.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x,
+                        {"params": params, "qstate": qstate})  # fmt: skip
+    _, info = load_checkpoint(str(ckpt))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        save_checkpoint(step_dir(str(tmp), int(info["step"])), cast, config=tcfg, step=int(info["step"]))
+        shutil.copy(run_dir / NORMALIZER_FILE, tmp / NORMALIZER_FILE)
+        if (run_dir / METRICS_FILE).exists():
+            shutil.copy(run_dir / METRICS_FILE, tmp / METRICS_FILE)
+        meta.update(params_dtype=dtype, source={"run": str(run_dir), "step": int(info["step"])})
+        atomic_write_text(tmp / RUN_FILE, json.dumps(meta, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out
+
+
 # ------------------------------------------------------------------------------------ evaluation
 
 
@@ -190,30 +230,30 @@ def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, ba
     of `batch`, so the reconstruction batches are the all-at-once ones), so a split bigger than memory
     is scored too: MPJPE / MPKPE are means of the same per-frame errors, the code statistics count the
     same indices, and L1 is summed in float64 (equal to `metrics.l1` of all windows up to rounding).
-    Returns {"mpjpe", "mpkpe" (m), "l1", "usage" (share of the real code count), "perplexity",
+    Returns {"mpjpe", "mpkpe", "mpjpe_aligned" (m, per window: `metrics`), "l1", "usage" (share of
+    the real code count), "perplexity", "dead_codes" (codes never used on the split), "codebook",
     "windows", "frames"}.
     """
     first, _ = eval_window_starts(frameset, window, max_windows)
     if first.size == 0:
         raise ValueError(f"split {frameset.split!r} has no clip of at least {window} frames")
     step = max(batch, int(chunk) // batch * batch)
-    joint, key, indices, abs_sum = [], [], [], 0.0
+    errors, indices, abs_sum = [], [], 0.0
     for a in range(0, first.size, step):
         windows = eval_windows_at(frameset, first[a : a + step], window)  # (n, T, E)
         recon, idx = reconstruct_windows(cfg, params, qstate, windows, batch)
-        n, T, E = windows.shape
-        o, r = (np.asarray(frameset.normalizer.denormalize(x.reshape(n * T, E)), np.float32) for x in (windows, recon))  # (n T, E)
-        j, k = M.per_frame_errors(o, r, frameset.layout)  # (n T,) each
-        joint.append(j)
-        key.append(k)
+        o, r = (np.asarray(frameset.normalizer.denormalize(x), np.float32) for x in (windows, recon))  # (n, T, E)
+        errors.append(np.stack(M.per_frame_errors(o, r, frameset.layout), axis=-1))  # (n T, 3)
         indices.append(idx)
         abs_sum += float(np.abs(windows - np.asarray(recon, np.float32)).sum(dtype=np.float64))
     N = int(first.size)
     indices = np.concatenate(indices)
+    err = np.concatenate(errors).mean(0)  # (3,)
     n = conv.num_codes(cfg)
-    return {"mpjpe": float(np.concatenate(joint).mean()), "mpkpe": float(np.concatenate(key).mean()),
+    return {"mpjpe": float(err[0]), "mpkpe": float(err[1]), "mpjpe_aligned": float(err[2]),
             "l1": abs_sum / (N * window * frameset.layout.dim), "usage": M.usage(indices, n),
-            "perplexity": M.perplexity(indices, n), "codebook": n, "windows": N, "frames": N * window}  # fmt: skip
+            "perplexity": M.perplexity(indices, n), "dead_codes": M.dead_codes(indices, n), "codebook": n,
+            "windows": N, "frames": N * window}
 
 
 # ------------------------------------------------------------------------------------ training
@@ -223,10 +263,11 @@ def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) ->
     """run.json + normalizer.npz; an existing run must have the same config (resume) or it is an error."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"train": to_dict(tcfg), "layout": as_layout(layout).name, "data": data}
+    meta = {"train": to_dict(tcfg), "layout": as_layout(layout).name, "data": data, "frame_format": FRAME_FORMAT}
     run_file = out / RUN_FILE
     if run_file.exists():
         old = json.loads(run_file.read_text())
+        check_frame_format(old, out)
         if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
             raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
         return
@@ -235,9 +276,10 @@ def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) ->
 
 
 def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
-              eval_windows_max: int = 2048, resume: bool = True, score=None) -> dict:
+              eval_windows_max: int = 2048, resume: bool = True, score=None, device_data: bool | None = None) -> dict:
     """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
     and write metrics.json. Returns the final metrics (empty without a test set or `score`).
+    device_data: keep the training frames on the devices (`train.use_device_data`; None: if they fit).
 
     score(params, qstate, max_windows) -> metrics dict; default: `evaluate_split` on test_set (the
     periodic evaluation caps it at eval_windows_max windows, the final one uses every window).
@@ -261,7 +303,8 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
         def eval_fn(state):
             m = score(state["params"], state["qstate"], eval_windows_max)
             return {f"eval_{k}": v for k, v in m.items()}
-    state = T.train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn)
+    state = T.train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn,
+                    device_data=device_data)
     if score is None:
         return {}
     metrics = score(state["params"], state["qstate"], None)

@@ -49,7 +49,7 @@ from jaxschur.robot.representation import FULL, Normalizer
 
 log = logging.getLogger(__name__)
 
-FORMAT = "jaxschur-frame-shards-1"  # bump when motion_frames or this layout changes
+FORMAT = "jaxschur-frame-shards-2"  # bump when motion_frames or this layout changes
 CACHE_DIR = "frame_cache"  # default folder inside the store
 INDEX = "index.json"
 NORMALIZER = "normalizer.npz"

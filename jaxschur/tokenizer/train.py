@@ -117,6 +117,24 @@ def make_train_step(cfg: TrainConfig) -> Callable:
     return step_fn
 
 
+DEVICE_BLOCK = 256  # steps whose window starts go to the devices in one copy (device-resident data)
+
+
+def gather_windows(frames: jax.Array, first: jax.Array, window: int) -> jax.Array:
+    """Device-resident normalised frames (F, E) and window starts (B,) -> windows (B, window, E)."""
+    return frames[first[:, None] + jnp.arange(window, dtype=first.dtype)[None, :]]  # (B, window, E)
+
+
+def use_device_data(train_set: FrameSet, device_data: bool | None) -> bool:
+    """Whether `train` keeps the split's normalised frames on the devices: None decides by size
+    (in memory, not streamed, and within `data.device_budget()`); True / False force it."""
+    if device_data is not None:
+        return bool(device_data)
+    from jaxschur.tokenizer.data import device_budget
+
+    return not train_set.streaming and 4 * train_set.num_frames * train_set.layout.dim <= device_budget()
+
+
 def make_eval_fn(cfg: TrainConfig) -> Callable:
     """eval_fn(params, qstate, x) -> aux of tokenizer_loss with train=False (no EMA update)."""
     def eval_fn(params, qstate, x):
@@ -160,10 +178,14 @@ def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
     return {"params": tree["params"], "qstate": tree["qstate"], "opt": meta["opt_state"]}, int(meta["step"])
 
 
-def load_tokenizer(ckpt_dir: str, cfg: TokenizerConfig) -> tuple[dict, dict]:
-    """(params, qstate) of a training checkpoint, for inference."""
-    like_p, like_q = jax.eval_shape(lambda: init_tokenizer(jax.random.key(0), cfg))
-    tree, _ = load_checkpoint(ckpt_dir, like={"params": like_p, "qstate": like_q})
+def load_tokenizer(ckpt_dir: str, cfg: TokenizerConfig, stored_dtype: str = "float32") -> tuple[dict, dict]:
+    """(params, qstate) of a checkpoint, for inference, as float32. stored_dtype: the dtype its float
+    arrays were written in ("bfloat16" for an export, `run.export_run`)."""
+    like = dict(zip(("params", "qstate"), jax.eval_shape(lambda: init_tokenizer(jax.random.key(0), cfg))))
+    stored = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, stored_dtype if jnp.issubdtype(x.dtype, jnp.floating)
+                                                         else x.dtype), like)  # fmt: skip
+    tree, _ = load_checkpoint(ckpt_dir, like=stored)
+    tree = jax.tree.map(lambda x, want: np.asarray(x, want.dtype), tree, like)
     return tree["params"], tree["qstate"]
 
 
@@ -172,8 +194,13 @@ def load_tokenizer(ckpt_dir: str, cfg: TokenizerConfig) -> tuple[dict, dict]:
 
 def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSet | None = None,
           resume: bool = True, *, mesh: Mesh | None = None, log_fn: Callable[[int, dict], None] | None = None,
-          eval_fn: Callable[[dict], dict] | None = None) -> dict:
+          eval_fn: Callable[[dict], dict] | None = None, device_data: bool | None = None) -> dict:
     """Train to cfg.steps; returns the final state (replicated device arrays).
+
+    device_data (`use_device_data`): the normalised frames are replicated on the mesh once and each
+    step sends its window starts (B,) only, gathered inside the jitted step; otherwise each step's
+    windows are gathered on the host (from RAM or the streamed shards) and copied over. The batches
+    are the same values either way, so the trained parameters are too.
 
     resume: continue from latest_checkpoint(out_dir) if there is one (params, qstate, opt, step;
     the data position is the step). mesh: defaults to make_mesh() over all devices.
@@ -197,15 +224,33 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
         log.info("resumed from %s at step %d", ckpt, start)
     state = replicate(state, mesh)
 
-    step_fn = jax.jit(make_train_step(cfg), donate_argnums=0)
+    if use_device_data(train_set, device_data):
+        frames = parallel.global_array(train_set.normalized(), NamedSharding(mesh, P()))  # (F, E) on every device
+        inner = make_train_step(cfg)
+
+        def device_step(st, fr, block, i, key, step):  # one dispatch a step: no host gather, no host fold_in
+            return inner(st, gather_windows(fr, block[i], cfg.window), jax.random.fold_in(key, step))
+        gathered = jax.jit(device_step, donate_argnums=0)
+        starts = {}  # the window starts of DEVICE_BLOCK steps, sent at once: {"first": step, "block": (K, B)}
+
+        def step_fn(st, step):
+            b0 = step - step % DEVICE_BLOCK
+            if starts.get("first") != b0:
+                block = np.stack([sampler.firsts_at(s) for s in range(b0, b0 + DEVICE_BLOCK)]).astype(np.int32)  # (K, B)
+                starts.update(first=b0, block=parallel.global_array(block, NamedSharding(mesh, P(None, "data"))))
+            return gathered(st, frames, starts["block"], np.int32(step - b0), k_train, np.int32(step))
+        log.info("training frames on the devices (%d frames, %.0f MB)", train_set.num_frames, frames.nbytes / 1e6)
+    else:
+        jitted = jax.jit(make_train_step(cfg), donate_argnums=0)
+
+        def step_fn(st, step):
+            return jitted(st, shard_batch(sampler.lazy_batch_at(step), mesh), jax.random.fold_in(k_train, step))
     if eval_fn is None and test_set is not None:
         loss_eval = make_eval_fn(cfg)
         eval_fn = lambda st: evaluate(cfg, st, test_set, loss_eval)  # noqa: E731
     t0, last_saved, main = time.perf_counter(), start, parallel.is_main()
     for step in range(start, cfg.steps):
-        batch = shard_batch(sampler.lazy_batch_at(step), mesh)
-        key = jax.random.fold_in(k_train, step)
-        state, metrics = step_fn(state, batch, key)
+        state, metrics = step_fn(state, step)
         done = step + 1
         if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps) and main:
             m = {k: float(v) for k, v in parallel.to_host(metrics).items()}
