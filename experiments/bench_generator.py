@@ -65,7 +65,7 @@ from jaxschur.core.nn import count_params
 from jaxschur.generate import sample as S
 from jaxschur.generate import train as TR
 from jaxschur.generate import transformer as G
-from jaxschur.tokenizer.train import shard_batch
+from jaxschur.core.parallel import shard_batch
 
 H100_BF16_PEAK = 989e12
 

@@ -36,7 +36,8 @@ from jaxschur import results
 from jaxschur.core.config import get_preset
 from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig
 from jaxschur.tokenizer.run import resolve_precision
-from jaxschur.tokenizer.train import TrainConfig, init_state, make_mesh, make_train_step, replicate, shard_batch
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
+from jaxschur.tokenizer.train import TrainConfig, init_state, make_train_step
 
 
 def batches(n: int, batch: int, window: int, dim: int, seed: int = 0) -> np.ndarray:

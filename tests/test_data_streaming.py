@@ -14,7 +14,7 @@ from jaxschur.robot.motion import Motion
 from jaxschur.tokenizer import data as D
 from jaxschur.tokenizer import shards as SH
 from jaxschur.tokenizer.data import FrameSet, WindowSampler, eval_windows
-from jaxschur.tokenizer.train import make_mesh, shard_batch
+from jaxschur.core.parallel import make_mesh, shard_batch
 from tests.helpers import spinning_qpos
 from tests.test_dataset_store import fake_source
 

@@ -12,7 +12,8 @@ from jaxschur.core.optim import OptimConfig
 from jaxschur.generate import sample as S
 from jaxschur.generate import train as TR
 from jaxschur.generate import transformer as G
-from jaxschur.tokenizer.train import root_keys, shard_batch
+from jaxschur.core.loop import root_keys
+from jaxschur.core.parallel import shard_batch
 
 MU = dataclasses.replace(G.PRESETS["mu"], codebook_size=32, d_text=16, compute_dtype="float32")
 

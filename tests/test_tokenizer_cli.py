@@ -125,3 +125,28 @@ def test_bf16_compute_close_to_fp32():
     assert rel > 0  # it did run in lower precision
     with pytest.raises(ValueError, match="compute_dtype"):
         conv.apply(params, qstate, dataclasses.replace(cfg, compute_dtype="float16"), x)
+
+
+def test_export_is_a_small_bf16_run_that_decodes_like_the_original(run_dir, store_dir, tmp_path, capsys):
+    from safetensors.numpy import load_file
+
+    out = tmp_path / "exported"
+    assert main(["tokenizer", "export", str(run_dir), "--out", str(out)]) == 0
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["params_dtype"] == "bfloat16" and meta["source"]["step"] == 4 and meta["frame_format"] == 2
+    assert checkpoint_steps(out) == [4] and not (out / "step_00000004" / "opt_state.safetensors").exists()
+    stored = load_file(str(out / "step_00000004" / "params.safetensors"))
+    assert {a.dtype.itemsize for a in stored.values()} == {2}  # every float array stored in 16 bits
+    orig, small = Tokenizer.load(run_dir), Tokenizer.load(out)
+    frames = np.asarray(small.normalizer.denormalize(np.zeros((32, orig.layout.dim), np.float32)))
+    frames += np.sin(np.arange(32))[:, None].astype(np.float32) * small.normalizer.std
+    a, b = orig.decode_frames(orig.encode_frames(frames)), small.decode_frames(orig.encode_frames(frames))
+    scale = np.abs(a).max()
+    assert np.abs(a - b).max() < 0.05 * scale  # bf16 weights: close to the float32 decoder, not equal
+    # a run of another frame format is refused with a clear error, not misread
+    meta["frame_format"] = 1
+    (out / "run.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="frames of format 1"):
+        Tokenizer.load(out)
+    assert main(["tokenizer", "eval", str(out), "--data", str(store_dir)]) == 1
+    assert "format 1" in capsys.readouterr().err

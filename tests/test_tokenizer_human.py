@@ -53,10 +53,12 @@ def test_identical_decoding_scores_zero(setup, monkeypatch):
     m = human.evaluate_human_route(cfg, params, qstate, fs, robot_norm, window=32, retarget_cfg=CFG)
     assert m["windows"] == 2
     assert m["mpjpe"] < 1e-6 and m["mpkpe"] < 1e-6 and m["l1"] < 1e-6
-    # a decoding that moves every joint by 5 cm shows up on the robot side
+    # a decoding that drifts every joint forward, 0 to 10 cm over the window, shows up on the robot side
+    # (a constant shift would not: each window is scored from its own first frame)
     shift = np.zeros(human.HUMAN.dim, np.float32)
-    shift[0::3] = 0.05 / fs.normalizer.std[0::3]
+    shift[0::3] = 0.1 / fs.normalizer.std[0::3]
     monkeypatch.setattr(run, "reconstruct_windows",
-                        lambda c, p, q, w, batch=64: (w + shift, np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))
+                        lambda c, p, q, w, batch=64: (w + shift * np.linspace(0, 1, w.shape[1], dtype=np.float32)[:, None],
+                                                      np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))  # fmt: skip
     m2 = human.evaluate_human_route(cfg, params, qstate, fs, robot_norm, window=32, retarget_cfg=CFG)
     assert 0.01 < m2["mpjpe"] < 0.2, m2

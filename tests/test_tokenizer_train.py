@@ -9,9 +9,10 @@ import pytest
 from jaxschur.core.optim import OptimConfig
 from jaxschur.tokenizer.conv import PRESETS
 from jaxschur.tokenizer.data import FrameSet, WindowSampler
+from jaxschur.core.loop import root_keys
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.tokenizer.train import (TrainConfig, evaluate, gather_windows, init_state, latest_checkpoint,
-                                      load_tokenizer, make_mesh, make_train_step, replicate, root_keys, shard_batch,
-                                      train)
+                                      load_tokenizer, make_train_step, train)
 
 E = 137
 

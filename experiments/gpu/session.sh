@@ -13,8 +13,10 @@
 #   bash experiments/gpu/session.sh tok NAME STEPS   tokenizer train (t2m preset, FSQ 64000, batch 256; TOK_ARGS adds or
 #     overrides flags) into runs/gpu/tok_NAME, resumed when there, then scored on val; NAME=old* runs the tree
 #     in .ab_old/ (e.g. `git archive HEAD~1 jaxschur assets/keypoints.json | tar -x -C .ab_old`: an A/B arm)
-#   bash experiments/gpu/session.sh tokexport NAME   bf16 export of runs/gpu/tok_NAME into assets/tokenizer, scored on test
-#   Every tok* step leaves runs/gpu/tok_*/{run,metrics,val}.json and log.jsonl in $OUT/tok.tgz.
+#   bash experiments/gpu/session.sh tokexport NAME   bf16 export of runs/gpu/tok_NAME into $OUT/tokenizer (commit it as
+#     assets/tokenizer), scored on test
+#   Every tok* step leaves runs/gpu/tok_*/{run,metrics,val}.json and log.jsonl in $OUT/tok.tgz. A machine is given
+#   back 30 s after a call: chain the steps of one job in one call, and the next call right after.
 # Source it with the steps in one command: `bash experiments/gpu/session.sh setup data tracker 480`.
 # An A/B arm of the tracker: its own run dir and overrides, exported beside (not into) assets/tracker:
 #   TRACKER_RUN=runs/gpu/tracker_wide TRACKER_SET="env.reward.keypoint_sigma=0.09" bash ... tracker 400 tracker-heldout
@@ -40,7 +42,7 @@ POLICY=assets/tracker; [ -n "${TRACKER_RUN:-}" ] && POLICY=runs/gpu/policy_$(bas
 read -r -a SETS <<< "${TRACKER_SET:-}"
 TOK_HOURS=${TOK_HOURS:-50}; TSTORE=runs/gpu/synth${TOK_HOURS}h
 tokpack() { [ -n "${OUT:-}" ] && tar -czf "$OUT/tok.tgz" $(ls runs/gpu/tok_*/{run,metrics,val}.json runs/gpu/tok_*/log.jsonl \
-  runs/gpu/*.txt assets/tokenizer 2>/dev/null); true; }
+  runs/gpu/*.txt 2>/dev/null); true; }
 STAMP=$(mktemp); touch "$STAMP"  # only results written by this call come back ($OUT holds 8 files)
 collect() { [ -n "${OUT:-}" ] && mkdir -p "$OUT/results" && find results -name '*.json' -newer "$STAMP" -exec cp {} "$OUT/results/" \; ; true; }
 while [ $# -gt 0 ]; do
@@ -77,10 +79,10 @@ while [ $# -gt 0 ]; do
         PYTHONPATH=/tmp/site:$root timeout 200 python3 -m jaxschur tokenizer eval "$dir" --split val --out "$dir/val.json" | tail -3 )
       tokpack
       ;;
-    tokexport)
-      name=$1; shift
-      python3 -m jaxschur tokenizer export runs/gpu/tok_$name --out assets/tokenizer && \
-        timeout 200 python3 -m jaxschur tokenizer eval assets/tokenizer --split test --out assets/tokenizer/test.json | tail -3
+    tokexport)  # into $OUT/tokenizer (6 files): the tree here is replaced by the next call's, so assets/ does not keep it
+      name=$1; shift; dest=${OUT:-runs/gpu}/tokenizer
+      python3 -m jaxschur tokenizer export runs/gpu/tok_$name --out "$dest" && \
+        timeout 200 python3 -m jaxschur tokenizer eval "$dest" --split test --out "$dest/test.json" | tail -3
       tokpack
       ;;
     tracker)

@@ -79,7 +79,6 @@ import functools
 import json
 import logging
 import math
-import time
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -526,7 +525,7 @@ def init_state(cfg: MDMTrainConfig) -> dict:
     """Fresh {"params", "opt"} from cfg.seed (the init half of `tokenizer.train.root_keys`). Jitted and
     cached on the sizes alone (dropout, the optimiser's settings and the run length change nothing here):
     each distinct jax.random shape costs a compile, several seconds in all on a CPU."""
-    from jaxschur.tokenizer.train import root_keys
+    from jaxschur.core.loop import root_keys
 
     k_init, _ = root_keys(cfg.seed)
     return _init_fn(dataclasses.replace(cfg.model, dropout=0.0))(k_init)
@@ -593,23 +592,23 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
           resume: bool = True, mesh=None, log_fn: Callable[[int, dict], None] | None = None) -> dict:  # fmt: skip
     """Train to cfg.steps; returns the final state {"params", "opt"}.
 
-    The tokenizer's loop (`tokenizer.train`): a 1-D "data" mesh over the local devices, the state
+    `core.loop.fit`, placed as every model here is: a 1-D "data" mesh over the local devices, the state
     replicated and donated, the batch of step s = sampler.batch_at(s) sharded, the step's key
     fold_in(train_key, s); resumes from latest_checkpoint(out_dir) (unless resume=False), checkpoints
     through `generate.train.save_state` (params, AdamW state, extra {"data_step"}). test_sampler: its
     `fixed_batches(cfg.eval_batches)` are evaluated every eval_every steps.
     """
     from jaxschur.core.ckpt import latest_checkpoint
+    from jaxschur.core.loop import fit, root_keys
+    from jaxschur.core.parallel import make_mesh, replicate, shard_batch
     from jaxschur.generate.train import load_state, save_state
     from jaxschur.tokenizer.data import as_layout
-    from jaxschur.tokenizer.train import make_mesh, replicate, root_keys, shard_batch
 
     out_dir = str(out_dir)
     mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
     assert cfg.batch % n_dev == 0 and sampler.batch == cfg.batch, (
         f"batch {cfg.batch} (sampler {sampler.batch}) must be divisible by the device count {n_dev}")
-    log_fn = log_fn or (lambda s, m: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in m.items())))
     _, k_train = root_keys(cfg.seed)
     eval_batches = test_sampler.fixed_batches(cfg.eval_batches) if test_sampler is not None else []
 
@@ -620,24 +619,16 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
         log.info("resumed from %s at step %d", ckpt, start)
     state = replicate(state, mesh)
     stats = replicate(sampler.stats, mesh)
-    step_fn = jit_train_step(cfg, sampler.fields, as_layout(cfg.layout))
-    t0, last_saved = time.perf_counter(), start
-    for step in range(start, cfg.steps):
+    jitted = jit_train_step(cfg, sampler.fields, as_layout(cfg.layout))
+
+    def step_fn(st, step):
         batch = {k: shard_batch(x, mesh) for k, x in sampler.lazy_batch_at(step).items()}
-        state, metrics = step_fn(state, batch, jax.random.fold_in(k_train, step), stats)
-        done = step + 1
-        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
-            log_fn(done, m)
-        if eval_batches and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
-            log_fn(done, evaluate(cfg, state["params"], test_sampler, eval_batches))
-        if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
-            save_state(out_dir, cfg, state, done)
-            last_saved = done
-    if (last_saved != cfg.steps and cfg.steps > start) or latest_checkpoint(out_dir) is None:
-        save_state(out_dir, cfg, state, max(cfg.steps, start))
-    return state
+        return jitted(st, batch, jax.random.fold_in(k_train, step), stats)
+
+    eval_fn = (lambda st: evaluate(cfg, st["params"], test_sampler, eval_batches)) if eval_batches else None
+    return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
+               log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
+               log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="mdm.train")
 
 
 def _samplers(store, cfg: MDMTrainConfig, cache, normalizer, stream: bool | None = None):

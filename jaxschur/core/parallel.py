@@ -15,6 +15,9 @@ from the process's own shard (no communication), arrays split across processes b
 `multihost_utils.process_allgather` (a collective: call it on every process). Checkpoints and log
 files are written by process 0 only (`is_main`); docs/multihost.md has the launch recipes.
 
+`make_mesh`, `replicate` and `shard_batch` are the data-parallel placement every training loop uses
+(a 1-D "data" mesh, state replicated, batches split along their batch axis).
+
 `initialize()` calls `jax.distributed.initialize()` only when the environment asks for it (the
 rules are in `distributed_args`), so one code path serves a laptop and a SLURM job. jax is imported
 lazily: the CLI calls `initialize()` before any command runs and `--help` stays fast.
@@ -207,3 +210,44 @@ def barrier(name: str) -> None:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
+
+
+# ----------------------------------------------------------------------------- the data mesh
+
+
+def make_mesh(devices=None):
+    """1-D mesh with axis "data" over `devices` (default: jax.devices(), every process's devices;
+    the local ones on a one-process run)."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh
+
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def replicate(tree, mesh):
+    """Place every leaf, replicated, on the mesh (every process must pass the same values: the same
+    seed, or the same checkpoint). Leaves go through distinct host copies first: the state is donated
+    to the step, and a tree with two leaves sharing one buffer (vq.init_vq_state's embed_sum is its
+    codebook) would be donated twice (an error on 1 device, a crash on several)."""
+    import jax
+    import numpy as np
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    host = jax.tree_util.tree_map(lambda a: np.array(a, copy=True), to_host(tree))
+    sharding = NamedSharding(mesh, P())
+    return jax.tree_util.tree_map(lambda a: global_array(a, sharding), host)
+
+
+def shard_batch(x, mesh):
+    """The global batch `x` (B, ...) (the same on every process; an array or a `HostBatch`) split
+    along B over the mesh; each process places (a HostBatch: reads) only its own devices' rows."""
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    n = mesh.devices.size
+    assert x.shape[0] % n == 0, (f"batch size {x.shape[0]} must be divisible by the number of devices "
+                                 f"in the mesh ({n})")  # fmt: skip
+    return global_array(x, NamedSharding(mesh, P("data")))

@@ -22,7 +22,6 @@ import dataclasses
 import functools
 import json
 import logging
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -32,6 +31,7 @@ import numpy as np
 
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.loop import fit, log_info
 from jaxschur.core.config import from_dict, to_dict
 from jaxschur.core.io import atomic_write_text
 from jaxschur.core.optim import OptimConfig, make_optimizer
@@ -237,7 +237,7 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
     from jaxschur.text.cache import build_text_cache
     from jaxschur.text.encoder import load_text_encoder
     from jaxschur.tokenizer.data import FrameSet
-    from jaxschur.tokenizer.train import make_mesh, replicate, shard_batch
+    from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 
     opened = not isinstance(store, DatasetStore)
     store = DatasetStore.open(store) if opened else store
@@ -271,12 +271,10 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
     assert cfg.batch % mesh.devices.size == 0, f"batch {cfg.batch} must be divisible by the device count {mesh.devices.size}"
     log_path = Path(out_dir) / LOG_FILE
 
-    def write_log(step, m):
-        if not parallel.is_main():  # one writer of log.jsonl
-            return
+    def write_log(step, m):  # fit calls it on process 0 only: one writer of log.jsonl
         with open(log_path, "a") as f:
             f.write(json.dumps({"step": step, **m}) + "\n")
-        (log_fn or (lambda s, mm: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in mm.items()))))(step, m)
+        (log_fn or log_info)(step, m)
 
     state, start = init_state(cfg), 0
     ckpt = latest_checkpoint(str(out_dir)) if resume else None
@@ -285,23 +283,17 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
         state, start = {"params": tree, "opt": info["opt_state"]}, int(info["step"])
         log.info("resumed from %s at step %d", ckpt, start)
     state = replicate(state, mesh)
-    step_fn = _jitted_step(cfg.optim, cfg.temperature)
-    t0, last_saved = time.perf_counter(), start
-    for step in range(start, cfg.steps):
-        batch = jax.tree.map(lambda a: shard_batch(a, mesh), sampler.batch_at(step))
-        state, metrics = step_fn(state, batch)
-        done = step + 1
-        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
-            write_log(done, m)
-        if score is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
-            r = score(state["params"])
-            write_log(done, {f"val_{k}": r[k] for k in ("r1", "r2", "r3", "matching", "diversity")})
-        if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
-            save_state(str(out_dir), cfg, state, done, dataset)
-            last_saved = done
-    if (last_saved != cfg.steps and cfg.steps > start) or latest_checkpoint(str(out_dir)) is None:
-        save_state(str(out_dir), cfg, state, max(cfg.steps, start), dataset)
-    parallel.barrier("evaluate.train: final checkpoint written")  # every process loads it next
+    jitted = _jitted_step(cfg.optim, cfg.temperature)
+
+    def step_fn(st, step):
+        return jitted(st, jax.tree.map(lambda a: shard_batch(a, mesh), sampler.batch_at(step)))
+
+    def eval_fn(st):
+        r = score(st["params"])
+        return {f"val_{k}": r[k] for k in ("r1", "r2", "r3", "matching", "diversity")}
+
+    fit(state, step_fn, lambda st, step: save_state(str(out_dir), cfg, st, step, dataset), start=start,
+        steps=cfg.steps, log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every,
+        eval_fn=eval_fn if score is not None else None, log_fn=write_log,
+        has_checkpoint=lambda: latest_checkpoint(str(out_dir)) is not None, name="evaluate.train")  # every process loads it next
     return load_run(out_dir, text_encoder=enc)

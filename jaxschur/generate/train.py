@@ -32,7 +32,6 @@ import functools
 import json
 import logging
 import os
-import time
 from typing import Callable
 
 import jax
@@ -46,7 +45,8 @@ from jaxschur.core.ckpt import META_FILE, latest_checkpoint, load_checkpoint, sa
 from jaxschur.core.config import from_dict
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply, init_generator
-from jaxschur.tokenizer.train import make_mesh, replicate, root_keys, shard_batch
+from jaxschur.core.loop import fit, root_keys
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 
 log = logging.getLogger(__name__)
 
@@ -368,7 +368,6 @@ def train(cfg: TrainConfig, train_set: TokenSet, out_dir: str, test_set: TokenSe
     mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
     assert cfg.batch % n_dev == 0, f"batch {cfg.batch} must be divisible by the device count {n_dev}"
-    log_fn = log_fn or (lambda s, m: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in m.items())))
     _, k_train = root_keys(cfg.seed)
 
     state, start = init_state(cfg), 0
@@ -377,23 +376,13 @@ def train(cfg: TrainConfig, train_set: TokenSet, out_dir: str, test_set: TokenSe
         state, start = load_state(ckpt, state)
         log.info("resumed from %s at step %d", ckpt, start)
     state = place_state(state, mesh, cfg.fsdp)
+    jitted = jit_train_step(cfg, mesh)
 
-    step_fn = jit_train_step(cfg, mesh)
-    t0, last_saved = time.perf_counter(), start
-    for step in range(start, cfg.steps):
+    def step_fn(st, step):
         batch = {k: shard_batch(x, mesh) for k, x in train_set.lazy_batch_at(step, cfg.batch, cfg.seed).items()}
-        state, metrics = step_fn(state, batch, jax.random.fold_in(k_train, step))
-        done = step + 1
-        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
-            log_fn(done, m)
-        if test_set is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
-            log_fn(done, evaluate(cfg, state["params"], test_set))
-        if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
-            save_state(out_dir, cfg, state, done)
-            last_saved = done
-    if last_saved != cfg.steps and cfg.steps > start:
-        save_state(out_dir, cfg, state, cfg.steps)
-    parallel.barrier("generate.train: final checkpoint written")
-    return state
+        return jitted(st, batch, jax.random.fold_in(k_train, step))
+
+    eval_fn = (lambda st: evaluate(cfg, st["params"], test_set)) if test_set is not None else None
+    return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
+               log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
+               log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="generate.train")

@@ -1,4 +1,4 @@
-"""Training loop of the motion tokenizer: jitted data-parallel step, resumable Python loop.
+"""Training of the motion tokenizer: its jitted data-parallel step and data, run by `core.loop.fit`.
 
 State is a dict pytree {"params", "qstate", "opt"}. One code path for 1 CPU, N devices or N hosts:
 a 1-D mesh over all (global) devices with axis "data"; batches are sharded along their batch axis
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 from typing import Callable
 
 import jax
@@ -31,7 +30,9 @@ from jax.sharding import PartitionSpec as P
 
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.loop import fit, root_keys
 from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig, init_tokenizer, tokenizer_loss
 from jaxschur.tokenizer.data import FrameSet, WindowSampler, eval_windows
 
@@ -51,41 +52,6 @@ class TrainConfig:
     ckpt_every: int = 1000
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     model: TokenizerConfig = dataclasses.field(default_factory=lambda: PRESETS["small"])
-
-
-# --------------------------------------------------------------------------------- keys, mesh
-
-
-def root_keys(seed: int) -> tuple[jax.Array, jax.Array]:
-    """(init_key, train_key) derived from the seed; step s uses fold_in(train_key, s)."""
-    k_init, k_train = jax.random.split(jax.random.key(seed))
-    return k_init, k_train
-
-
-def make_mesh(devices=None) -> Mesh:
-    """1-D mesh with axis "data" over `devices` (default: jax.devices(), every process's devices;
-    the local ones on a one-process run)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), ("data",))
-
-
-def replicate(tree, mesh: Mesh):
-    """Place every leaf, replicated, on the mesh (every process must pass the same values: the same
-    seed, or the same checkpoint). Leaves go through distinct host copies first: the state is donated
-    to the step, and a tree with two leaves sharing one buffer (vq.init_vq_state's embed_sum is its
-    codebook) would be donated twice (an error on 1 device, a crash on several)."""
-    host = jax.tree_util.tree_map(lambda a: np.array(a, copy=True), parallel.to_host(tree))
-    sharding = NamedSharding(mesh, P())
-    return jax.tree_util.tree_map(lambda a: parallel.global_array(a, sharding), host)
-
-
-def shard_batch(x, mesh: Mesh) -> jax.Array:
-    """The global batch `x` (B, ...) (the same on every process; an array or a `parallel.HostBatch`)
-    split along B over the mesh; each process places (a HostBatch: reads) only its own devices' rows."""
-    n = mesh.devices.size
-    assert x.shape[0] % n == 0, (f"batch size {x.shape[0]} must be divisible by the number of devices "
-                                 f"in the mesh ({n})")
-    return parallel.global_array(x, NamedSharding(mesh, P("data")))
 
 
 # --------------------------------------------------------------------------------- state, step
@@ -213,7 +179,6 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
     assert cfg.batch % n_dev == 0, f"batch {cfg.batch} must be divisible by the device count {n_dev}"
-    log_fn = log_fn or (lambda s, m: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in m.items())))
     sampler = WindowSampler(train_set, cfg.window, cfg.batch, cfg.seed)
     _, k_train = root_keys(cfg.seed)
 
@@ -230,7 +195,7 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
 
         def device_step(st, fr, block, i, key, step):  # one dispatch a step: no host gather, no host fold_in
             return inner(st, gather_windows(fr, block[i], cfg.window), jax.random.fold_in(key, step))
-        gathered = jax.jit(device_step, donate_argnums=0)
+        gathered = jax.jit(device_step, donate_argnums=0)  # frames passed, not closed over: a closure would be a constant
         starts = {}  # the window starts of DEVICE_BLOCK steps, sent at once: {"first": step, "block": (K, B)}
 
         def step_fn(st, step):
@@ -248,22 +213,6 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     if eval_fn is None and test_set is not None:
         loss_eval = make_eval_fn(cfg)
         eval_fn = lambda st: evaluate(cfg, st, test_set, loss_eval)  # noqa: E731
-    t0, last_saved, main = time.perf_counter(), start, parallel.is_main()
-    for step in range(start, cfg.steps):
-        state, metrics = step_fn(state, step)
-        done = step + 1
-        if cfg.log_every > 0 and (done % cfg.log_every == 0 or done == cfg.steps) and main:
-            m = {k: float(v) for k, v in parallel.to_host(metrics).items()}
-            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
-            log_fn(done, m)
-        if eval_fn is not None and cfg.eval_every > 0 and (done % cfg.eval_every == 0 or done == cfg.steps):
-            m = eval_fn(state)
-            if main:
-                log_fn(done, m)
-        if cfg.ckpt_every > 0 and done % cfg.ckpt_every == 0:
-            save_state(out_dir, cfg, state, done)
-            last_saved = done
-    if last_saved != cfg.steps and cfg.steps > start:
-        save_state(out_dir, cfg, state, cfg.steps)
-    parallel.barrier("tokenizer.train: final checkpoint written")
-    return state
+    return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
+               log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
+               log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="tokenizer.train")

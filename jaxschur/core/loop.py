@@ -1,0 +1,77 @@
+"""The one training loop of every model here (tokenizer, generator, evaluator, MDM): step, log,
+evaluate, checkpoint, final save, barrier.
+
+A model brings its state (already resumed and placed on the mesh: `start` is the step it resumed
+at), `step_fn(state, step) -> (state, metrics)` (it draws step s's batch and key, so a run resumed
+at s continues exactly as an uninterrupted one: the data and the randomness are functions of s),
+and `save_fn(state, step)` (a checkpoint every process calls; process 0 writes). The loop owns the
+schedule, as Brax's and big_vision's loops do:
+
+  - metrics every `log_every` steps and at the last one, with `steps_per_s` since the loop began,
+    passed to `log_fn` on process 0 only;
+  - `eval_fn(state)` every `eval_every` steps and at the last one, on every process (its jitted work
+    spans the global state), its metrics logged on process 0;
+  - a checkpoint every `ckpt_every` steps, and at the end unless the last step was just saved (or
+    the run directory holds none yet: a run resumed past its steps still leaves one);
+  - a barrier at the end, so every process may read the final checkpoint next.
+
+A period <= 0 turns that action off (the final checkpoint is always written).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+import jax
+
+from jaxschur.core import parallel
+
+log = logging.getLogger(__name__)
+
+
+def root_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """(init_key, train_key) of a run's seed; step s uses fold_in(train_key, s)."""
+    k_init, k_train = jax.random.split(jax.random.key(seed))
+    return k_init, k_train
+
+
+def log_info(step: int, metrics: dict) -> None:
+    """The default `log_fn`: one logging line of `key=value` pairs."""
+    log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in metrics.items()))
+
+
+def _due(done: int, every: int, last: int) -> bool:
+    return every > 0 and (done % every == 0 or done == last)
+
+
+def fit(state, step_fn: Callable, save_fn: Callable[[object, int], None], *, start: int, steps: int,
+        log_every: int, eval_every: int, ckpt_every: int, eval_fn: Callable[[object], dict] | None = None,
+        log_fn: Callable[[int, dict], None] | None = None, has_checkpoint: Callable[[], bool] = lambda: True,
+        name: str = "train") -> object:  # fmt: skip
+    """Run steps [start, steps) of `step_fn` (module docstring) and return the final state.
+
+    has_checkpoint() -> whether the run directory holds a checkpoint (asked only when the loop ran
+    no step, e.g. a run resumed at or past `steps`). name: the barrier's name, for hang reports.
+    """
+    log_fn = log_fn or log_info
+    main = parallel.is_main()
+    t0, last_saved = time.perf_counter(), start
+    for step in range(start, steps):
+        state, metrics = step_fn(state, step)
+        done = step + 1
+        if _due(done, log_every, steps) and main:
+            m = {k: float(v) for k, v in parallel.to_host(metrics).items()}
+            m["steps_per_s"] = (done - start) / max(time.perf_counter() - t0, 1e-9)
+            log_fn(done, m)
+        if eval_fn is not None and _due(done, eval_every, steps):
+            m = eval_fn(state)
+            if main and m:
+                log_fn(done, m)
+        if ckpt_every > 0 and done % ckpt_every == 0:
+            save_fn(state, done)
+            last_saved = done
+    if (steps > start and last_saved != steps) or (steps <= start and not has_checkpoint()):
+        save_fn(state, max(steps, start))
+    parallel.barrier(f"{name}: final checkpoint written")
+    return state
