@@ -393,7 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _ik_args(p) -> None:
-    p.add_argument("--lanes", type=int, default=64, help="clips solved side by side (GPU: thousands)")
+    p.add_argument("--lanes", type=int, default=0,
+                   help="clips solved side by side (default 0: by device, 64 on a CPU, 4096 on a GPU)")  # fmt: skip
     p.add_argument("--window", type=int, default=64, help="frames per compiled call")
     p.add_argument("--iters", type=int, default=2, help="LM iterations per frame")
     p.add_argument("--cpu-devices", type=int, default=None,

@@ -209,3 +209,83 @@ def test_store_refuses_to_resume_with_another_foot_lateral(tmp_path, capsys):
 
     assert cli.main(["data", "retarget", str(tmp_path / "ds"), "--foot-lateral", "hip"]) == 1
     assert "foot_lateral=['bone']" in capsys.readouterr().err  # a clear error from the CLI, no traceback
+
+
+def _human_clips():
+    """Short clips of unequal lengths (one of a single frame) from the synthetic walker."""
+    return [HumanClip(standing_joints(T, seed), clip_id=f"c{seed}") for seed, T in enumerate((30, 1, 17, 44))]
+
+
+@pytest.mark.parametrize("foot_lateral", calibrate.FOOT_LATERAL)
+def test_targets_of_clips_back_to_back_equal_each_clip_alone(foot_lateral):
+    # the pipeline calibrates and builds targets for a whole batch in one vectorised pass
+    clips = _human_clips()
+    offsets = np.concatenate([[0], np.cumsum([c.num_frames for c in clips])])
+    joints = np.concatenate([c.joints for c in clips])
+    calibs = calibrate.calibrate_clips(calibrate.human_keypoints(joints), offsets)
+    together = calibrate.make_targets(joints, calibs, foot_lateral, offsets)
+    for i, clip in enumerate(clips):
+        alone = calibrate.calibrate(clip.joints)
+        np.testing.assert_array_equal(calibs[i].bone_scale, alone.bone_scale)
+        assert calibs[i].root_scale == alone.root_scale
+        for k, v in calibrate.make_targets(clip.joints, alone, foot_lateral).items():
+            np.testing.assert_array_equal(together[k][offsets[i] : offsets[i + 1]], v, err_msg=k)
+
+
+def test_postprocessing_with_offsets_treats_each_clip_alone():
+    from jaxschur.retarget import postprocess as P
+
+    rng = np.random.default_rng(0)
+    lengths = (1, 2, 3, 9, 40)
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    F = offsets[-1]
+    q = rng.normal(size=(F, 36)).astype(np.float32)
+    joints = (0.05 * rng.normal(size=(F, 22, 3))).astype(np.float32)
+    low = rng.normal(size=F).astype(np.float32)
+    contact = rng.random(F) < 0.3
+    contact[offsets[3] : offsets[4]] = False  # a clip with no contact: one constant shift
+    smooth, contacts = P.smooth_qpos(q, 1.0, offsets), P.human_contacts(joints, 30.0, offsets)
+    shift = P.height_shift(low, contact, offsets)
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        np.testing.assert_array_equal(smooth[a:b], P.smooth_qpos(q[a:b], 1.0))
+        np.testing.assert_array_equal(contacts[a:b], P.human_contacts(joints[a:b], 30.0))
+        t, c = np.arange(b - a), contact[a:b]
+        ref = np.interp(t, t[c], -low[a:b][c]) if c.any() else np.full(b - a, -low[a:b].min())  # PHC-style shift
+        np.testing.assert_array_equal(shift[a:b], np.maximum(ref, -low[a:b]).astype(np.float32))
+    assert (shift >= -low).all()  # never below the ground
+
+
+def test_retargeting_clips_together_equals_each_alone():
+    # the whole product path (targets, lanes, smoothing, height, one FK pass) is batch invariant
+    clips = _human_clips()
+    together = pipeline.retarget_clips(clips, CFG)
+    for clip, r in zip(clips, together, strict=True):
+        alone = pipeline.retarget_clips([clip], CFG)[0]
+        assert r.clip_id == clip.clip_id and r.motion.num_frames == clip.num_frames
+        np.testing.assert_allclose(r.motion.qpos, alone.motion.qpos, atol=2e-5)
+        np.testing.assert_allclose(r.motion.keypoint_pos, alone.motion.keypoint_pos, atol=5e-5)
+        np.testing.assert_allclose(r.kp_error, alone.kp_error, atol=2e-6)
+        assert r.motion.fk_error()[0] < 1e-5  # the shifted keypoints are the FK of the shifted root
+
+
+def test_default_lanes_fit_the_device():
+    assert pipeline.lanes_of(pipeline.RetargetConfig()) == (64 if jax.default_backend() == "cpu" else 4096)
+    assert pipeline.lanes_of(pipeline.RetargetConfig(lanes=3)) == 3
+
+
+def test_store_batches_by_frames_and_matches_one_batch(tmp_path):
+    from jaxschur.dataset import DatasetStore, build
+    from tests.test_dataset_store import fake_source
+
+    for name in ("one", "many"):
+        build(tmp_path / name, fake_source(4))
+    pipeline.retarget_store(tmp_path / "one", CFG, progress=False)
+    first = DatasetStore.open(tmp_path / "one").clips()
+    two = first[0].num_frames + first[1].num_frames  # two clips a batch: two commits
+    pipeline.retarget_store(tmp_path / "many", CFG, batch_frames=two, progress=False)
+    one, many = DatasetStore.open(tmp_path / "one"), DatasetStore.open(tmp_path / "many")
+    assert len(many.manifest["streams"]["robot"]["shards"]) >= 2
+    for r in one.clips():
+        np.testing.assert_allclose(many.load_robot(r.id).qpos, one.load_robot(r.id).qpos, atol=2e-5)
+        assert many.record(r.id).extra["retarget"]["unreachable"] == r.extra["retarget"]["unreachable"]
+    np.testing.assert_allclose(many.stats("robot")[0], one.stats("robot")[0], atol=1e-5)

@@ -138,3 +138,17 @@ def test_quat_continuous_equals_the_frame_by_frame_rule():
     dots = np.sum(got[1:] * got[:-1], axis=-1)
     assert (dots[ok[1:] & ok[:-1]] >= 0).all() and (dots < 0).sum() == 0
     assert quat_continuous(q[:1]).shape == (1, 3, 4)
+
+
+def test_quat_continuous_with_starts_treats_each_sequence_alone():
+    # several clips back to back (the retargeting batch): no sign carried across a clip start
+    from jaxschur.robot.rotations import quat_continuous
+
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(60, 4)).astype(np.float32)
+    offsets = [0, 1, 7, 30, 60]
+    starts = np.zeros(60, bool)
+    starts[offsets[:-1]] = True
+    got = quat_continuous(q, starts=starts)
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        np.testing.assert_array_equal(got[a:b], quat_continuous(q[a:b]))

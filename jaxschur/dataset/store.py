@@ -517,10 +517,10 @@ class DatasetStore:
         d["shards"].append({"name": name, "clips": len(ids), "frames": int(sum(f.shape[0] for f in frames)), "origin": origin})
         st = d["stats"]
         s, ss, n = np.asarray(st["sum"], np.float64), np.asarray(st["sumsq"], np.float64), st["frames"]
-        for f, is_train in zip(frames, train):
-            if is_train:
-                f64 = f.astype(np.float64)
-                s, ss, n = s + f64.sum(0), ss + (f64 * f64).sum(0), n + f.shape[0]
+        kept = [f for f, is_train in zip(frames, train) if is_train]
+        if kept:  # one pass over the train frames, not one per clip
+            f64 = np.concatenate(kept, axis=0, dtype=np.float64)
+            s, ss, n = s + f64.sum(0), ss + np.einsum("fd,fd->d", f64, f64), n + f64.shape[0]
         d["stats"] = _stats_json(n, s, ss)
 
     def _commit(self, manifest: dict, clip_lines: list[dict], reject_lines: list[dict]) -> None:

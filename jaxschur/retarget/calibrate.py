@@ -57,14 +57,26 @@ W_HUMAN = _correspondence_matrix()  # (N, 22)
 
 
 def human_keypoints(joints: np.ndarray) -> np.ndarray:
-    """(T, 22, 3) human joints -> (T, N, 3) keypoint-topology points."""
-    return np.einsum("nj,tjc->tnc", W_HUMAN, joints)
+    """(T, 22, 3) human joints -> (T, N, 3) keypoint-topology points (a matmul: numpy's einsum
+    without BLAS was most of the target building's time)."""
+    return np.matmul(W_HUMAN, np.asarray(joints, np.float32))
+
+
+_BONE_PARENT = np.array([p for p, _ in BONES])
+_BONE_CHILD = np.array([c for _, c in BONES])
+
+
+def bone_lengths(hk: np.ndarray) -> np.ndarray:
+    """(T, N, 3) keypoint-topology points -> (T, len(BONES)) bone lengths."""
+    return np.linalg.norm(hk[:, _BONE_CHILD] - hk[:, _BONE_PARENT], axis=-1)
 
 
 @functools.cache
 def robot_reference() -> dict:
     """G1 keypoints in the T-pose: bone lengths (in `BONES` order) and the hip-centre height."""
-    kpos = np.asarray(keypoint_fk(jnp.asarray(C.t_pose_qpos()))[0])
+    import jax
+
+    kpos = np.asarray(jax.jit(keypoint_fk)(jnp.asarray(C.t_pose_qpos()))[0])  # jitted: op by op it compiled ~100 tiny programs
     lengths = np.array([np.linalg.norm(kpos[c] - kpos[p]) for p, c in BONES], np.float32)
     leg = 0.5 * sum(
         np.linalg.norm(kpos[KP[f"{s}_hip"]] - kpos[KP[f"{s}_knee"]]) + np.linalg.norm(kpos[KP[f"{s}_knee"]] - kpos[KP[f"{s}_ankle"]])
@@ -84,8 +96,18 @@ class Calibration:
 
 def calibrate(joints: np.ndarray) -> Calibration:
     """Per-limb scale factors from a human clip's median bone lengths. joints: (T, 22, 3)."""
-    hk = human_keypoints(joints)
-    human = np.array([np.median(np.linalg.norm(hk[:, c] - hk[:, p], axis=-1)) for p, c in BONES])
+    return calibrate_clips(human_keypoints(joints), np.array([0, len(joints)]))[0]
+
+
+def calibrate_clips(hk: np.ndarray, offsets: np.ndarray) -> list[Calibration]:
+    """`calibrate` for many clips at once: hk (F, N, 3) the clips' keypoint-topology points
+    (`human_keypoints`) back to back, clip i at frames offsets[i]:offsets[i + 1]."""
+    lengths = bone_lengths(hk)  # (F, len(BONES)), one vectorised pass over every clip
+    return [_calibration(np.median(lengths[a:b], axis=0)) for a, b in zip(offsets[:-1], offsets[1:])]
+
+
+def _calibration(human: np.ndarray) -> Calibration:
+    """Scale factors from the human's median bone lengths (len(BONES),)."""
     ref = robot_reference()
     scale = ref["bone_lengths"] / np.maximum(human, 1e-3)
     # Standing hip height of the human: straight leg plus the ankle-to-sole offset of skeleton.py;
@@ -117,13 +139,14 @@ def place_feet_by_hip_width(tgt: np.ndarray, hk: np.ndarray, calib: Calibration)
     leg, pelvis over the stance ankle, gives a robot whose hips are relatively wider and legs
     shorter (G1: hip bones x1.3, leg bones x0.7) an ankle target ~5 cm inside its pelvis, and a
     centre of mass outside its sole. Only the across-hips component changes; the knee moves half
-    as far, so the leg stays straight where it was. tgt, hk: (T, N, 3); returns a new array."""
+    as far, so the leg stays straight where it was. tgt, hk: (T, N, 3); calib.bone_scale
+    (len(BONES),) or per frame (T, len(BONES)); returns a new array."""
     out = tgt.copy()
     y = hk[:, KP["left_hip"]] - hk[:, KP["right_hip"]]
     y[:, 2] = 0.0
     y = _unit(y)  # (T, 3): the pelvis' left on the ground
     for side in ("left", "right"):
-        s_hip = calib.bone_scale[BONES.index((KP["pelvis"], KP[f"{side}_hip"]))]
+        s_hip = np.asarray(calib.bone_scale)[..., BONES.index((KP["pelvis"], KP[f"{side}_hip"]))]  # () or (T,)
         a, k = KP[f"{side}_ankle"], KP[f"{side}_knee"]
         want = s_hip * np.sum((hk[:, a] - hk[:, KP["pelvis"]]) * y, axis=-1)
         have = np.sum((tgt[:, a] - tgt[:, KP["pelvis"]]) * y, axis=-1)
@@ -133,21 +156,35 @@ def place_feet_by_hip_width(tgt: np.ndarray, hk: np.ndarray, calib: Calibration)
     return out
 
 
-def make_targets(joints: np.ndarray, calib: Calibration | None = None, foot_lateral: str = "bone") -> dict:
+def make_targets(joints: np.ndarray, calib: Calibration | list[Calibration] | None = None, foot_lateral: str = "bone",
+                 offsets: np.ndarray | None = None) -> dict:  # fmt: skip
     """Human joints (T, 22, 3) -> IK targets (see `ik.py`) with leading T axis, as numpy float32.
     foot_lateral: "bone" (every bone the human's direction at the robot's length) or "hip" (the
-    feet then placed across the hips by hip width: `place_feet_by_hip_width`)."""
+    feet then placed across the hips by hip width: `place_feet_by_hip_width`).
+
+    Many clips in one vectorised pass: joints (F, 22, 3) back to back, clip i at frames
+    offsets[i]:offsets[i + 1], and calib one Calibration per clip (default `calibrate_clips`);
+    every target is per frame, so the result is each clip's targets back to back."""
     from jaxschur.retarget.ik import HUMAN_ROT_KEYPOINTS
 
     if foot_lateral not in FOOT_LATERAL:
         raise ValueError(f"foot_lateral {foot_lateral!r}: one of {FOOT_LATERAL}")
-    calib = calib or calibrate(joints)
+    joints = np.asarray(joints, np.float32)
     hk = human_keypoints(joints)  # (T, N, 3)
     T = joints.shape[0]
+    if offsets is None:
+        calib = calib or _calibration(np.median(bone_lengths(hk), axis=0))
+        bone_scale, root_scale = calib.bone_scale, np.float32(calib.root_scale)
+    else:
+        calibs = calib or calibrate_clips(hk, offsets)
+        n_frames = np.diff(offsets)
+        bone_scale = np.repeat(np.stack([c.bone_scale for c in calibs]), n_frames, axis=0)  # (T, len(BONES))
+        root_scale = np.repeat(np.array([c.root_scale for c in calibs], np.float32), n_frames)[:, None]  # (T, 1)
+        calib = Calibration(bone_scale, root_scale)  # per frame, for place_feet_by_hip_width
     tgt = np.zeros_like(hk)
-    tgt[:, KP["pelvis"]] = calib.root_scale * hk[:, KP["pelvis"]]
+    tgt[:, KP["pelvis"]] = root_scale * hk[:, KP["pelvis"]]
     for b, (p, c) in enumerate(BONES):  # BONES is ordered parents-first from the pelvis
-        tgt[:, c] = tgt[:, p] + calib.bone_scale[b] * (hk[:, c] - hk[:, p])
+        tgt[:, c] = tgt[:, p] + bone_scale[..., b, None] * (hk[:, c] - hk[:, p])
     if foot_lateral == "hip":
         tgt = place_feet_by_hip_width(tgt, hk, calib)
     pelvis_axes = _frame_axes(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["spine1"]] - joints[:, J["pelvis"]])

@@ -6,6 +6,12 @@ with a reset flag at each clip start, and the lanes run through `ik.solve_window
 carrying the last two solutions between windows. Two compiled shapes serve a whole dataset of any
 clip lengths, padding is at most one window per lane, and B can be made large enough (thousands) to
 fill a GPU. With several local devices (GPUs, or CPU host devices) the lanes are split over them.
+
+Around the solve everything is vectorised over the batch's frames, back to back, never per clip:
+calibration and targets (`calibrate.make_targets` with offsets), smoothing, contacts and height
+correction (`postprocess` with offsets), and one FK pass that gives both the keypoints and the
+lowest foot point (the height shift moves only the root's z, so the keypoints move with it). On an
+accelerator the solve is fast enough that per-clip host work, not the IK, set the pace.
 """
 
 from __future__ import annotations
@@ -13,7 +19,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import heapq
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import jax
@@ -29,7 +37,7 @@ from jaxschur.robot.motion import Motion
 @dataclasses.dataclass(frozen=True)
 class RetargetConfig:
     ik: ik.IKConfig = dataclasses.field(default_factory=ik.IKConfig)
-    lanes: int = 64  # clips solved side by side (B)
+    lanes: int = 0  # clips solved side by side (B); 0: `default_lanes()` for the default device
     window: int = 64  # frames per compiled call (W)
     first_chunk: int = 256  # first frames per compiled call
     smooth_sigma: float = 1.0  # frames; 0 disables
@@ -48,6 +56,17 @@ class RetargetResult:
     @property
     def mean_error(self) -> float:
         return float(self.kp_error.mean())
+
+
+def default_lanes() -> int:
+    """Lanes that keep the default device busy: 64 on a CPU (split over its host devices), 4096 on
+    an accelerator, where a window of 64 lanes is far too small a program to fill it."""
+    return 64 if jax.default_backend() == "cpu" else 4096
+
+
+def lanes_of(cfg: RetargetConfig) -> int:
+    """cfg.lanes, or `default_lanes()` where it is 0."""
+    return cfg.lanes or default_lanes()
 
 
 def _stack(trees: list[dict]) -> dict:
@@ -91,7 +110,7 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
             timings[name] = timings.get(name, 0.0) + now - clock
             clock = now
 
-    B, W = min(cfg.lanes, n), cfg.window
+    B, W = min(lanes_of(cfg), n), cfg.window
     # 1) First frames, in fixed chunks (at least one lane count, so a GPU solves them in one call).
     chunk_n = max(cfg.first_chunk, B)
     n_chunks = -(-n // chunk_n)
@@ -243,28 +262,55 @@ def solve_first(icfg, chunk, sharding=None):
     return ik.solve_first(icfg, {k: _put(v, sharding) for k, v in chunk.items()})
 
 
-def finish(clip: HumanClip, qpos: np.ndarray, err: np.ndarray, calib, cfg: RetargetConfig) -> RetargetResult:
-    """Post-process one clip's IK solution into a robot Motion."""
-    q = postprocess.smooth_qpos(qpos, cfg.smooth_sigma) if cfg.smooth_sigma > 0 else qpos
+def finish(clips: Sequence[HumanClip], qpos: np.ndarray, err: np.ndarray, offsets: np.ndarray,
+           calibs: Sequence[calibrate.Calibration], cfg: RetargetConfig) -> list[RetargetResult]:  # fmt: skip
+    """Post-process the clips' IK solutions into robot Motions, all frames at once: qpos (F, 36)
+    and err (F,) hold clip i at frames offsets[i]:offsets[i + 1]. Smoothing and height correction
+    work per clip (`postprocess` with offsets); one FK pass over every frame gives the keypoints
+    and the lowest foot point, and the height shift, a root translation along z, moves the
+    keypoints by the same amount (what `Motion.from_qpos` of the shifted qpos would compute)."""
+    q = postprocess.smooth_qpos(qpos, cfg.smooth_sigma, offsets) if cfg.smooth_sigma > 0 else np.asarray(qpos, np.float32)
+    if not np.isfinite(q).all():
+        raise ValueError(f"retargeting gave {int((~np.isfinite(q)).sum())} non-finite qpos values")
+    q = np.concatenate([q[:, :3], q[:, 3:7] / np.linalg.norm(q[:, 3:7], axis=-1, keepdims=True), q[:, 7:]], axis=-1)
+    # FK chunk by device, not by cfg.lanes: one compiled shape, and a few clips pad a CPU chunk little
+    kpos, kquat, low = postprocess.keypoints_and_lowest(q, min(default_lanes(), 1024) * cfg.window)
     if cfg.height_correction:
-        q = postprocess.correct_height(q, postprocess.human_contacts(clip.joints, clip.fps))
-    motion = Motion.from_qpos(q, fps=clip.fps, text=clip.captions)
-    return RetargetResult(clip.clip_id, motion, err, calib, bool(err.mean() > cfg.ik.unreachable_m))
+        fps = np.repeat([c.fps for c in clips], np.diff(offsets))
+        joints = np.concatenate([np.asarray(c.joints, np.float32) for c in clips])
+        shift = postprocess.height_shift(low, postprocess.human_contacts(joints, fps, offsets), offsets)
+        q[:, 2] += shift
+        kpos[..., 2] += shift[:, None]
+    out = []
+    for i, (clip, calib) in enumerate(zip(clips, calibs)):
+        a, b = offsets[i], offsets[i + 1]
+        motion = Motion(float(clip.fps), q[a:b, :3], q[a:b, 3:7], q[a:b, 7:], kpos[a:b], kquat[a:b]).with_text(clip.captions)
+        e = err[a:b]
+        out.append(RetargetResult(clip.clip_id, motion, e, calib, bool(e.mean() > cfg.ik.unreachable_m)))
+    return out
 
 
 def retarget_clips(clips: Sequence[HumanClip], cfg: RetargetConfig | None = None,
                    progress: Callable[[int], None] | None = None) -> list[RetargetResult]:  # fmt: skip
     """Human clips (any lengths, 30 fps) -> robot motions, in one batched IK pass."""
     cfg = cfg or RetargetConfig()
-    calibs = [calibrate.calibrate(c.joints) for c in clips]
-    targets = [calibrate.make_targets(c.joints, k, cfg.foot_lateral) for c, k in zip(clips, calibs)]
-    solved = solve_targets(targets, cfg)
-    results = []
-    for clip, (q, e), k in zip(clips, solved, calibs):
-        results.append(finish(clip, q, e, k, cfg))
-        if progress:
-            progress(1)
+    if not clips:
+        return []
+    results = finish(clips, *_solve_clips(clips, cfg), cfg)
+    if progress:
+        progress(len(results))
     return results
+
+
+def _solve_clips(clips: Sequence[HumanClip], cfg: RetargetConfig):
+    """Calibration, targets and IK of clips back to back: (qpos (F, 36), err (F,), offsets (n + 1,),
+    calibrations), `finish`'s inputs."""
+    offsets = np.concatenate([[0], np.cumsum([c.num_frames for c in clips])])
+    joints = np.concatenate([np.asarray(c.joints, np.float32) for c in clips])  # (F, 22, 3)
+    calibs = calibrate.calibrate_clips(calibrate.human_keypoints(joints), offsets)
+    tall = calibrate.make_targets(joints, calibs, cfg.foot_lateral, offsets)
+    solved = solve_targets([{k: v[a:b] for k, v in tall.items()} for a, b in zip(offsets[:-1], offsets[1:])], cfg)
+    return np.concatenate([q for q, _ in solved]), np.concatenate([e for _, e in solved]), offsets, calibs
 
 
 def retarget_clip(clip: HumanClip, cfg: RetargetConfig | None = None) -> RetargetResult:
@@ -284,16 +330,18 @@ def throughput(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | Non
     return frames / dt, dt, out
 
 
-def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 512, progress: bool = True) -> dict:
+def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | None = None, progress: bool = True) -> dict:
     """Retarget every clip of a dataset store that has no robot stream yet, and store the motions.
 
     Committed batch by batch (`DatasetStore.add_robot`), so a killed run resumes where it stopped.
+    A batch is clips in store order up to `batch_frames` frames (default: 8 windows of every lane,
+    at least one shard's worth), so the lanes stay full and few batch shapes compile.
     Each clip's record gets `retarget = {mean_err_m, unreachable, foot_lateral}` for curation and
     filtering (foot_lateral: the `RetargetConfig` setting that made its robot stream).
     """
     from tqdm import tqdm
 
-    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.dataset.store import DEFAULT_SHARD_FRAMES, DatasetStore
 
     cfg = cfg or RetargetConfig()
     store = DatasetStore.open(root, write=True)
@@ -307,14 +355,40 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_clips: int = 5
     todo = [r.id for r in store.clips() if r.id not in done]
     bar = tqdm(total=len(todo), desc="retarget", unit="clip", disable=not progress)
     n_unreachable = 0
-    try:
-        for i in range(0, len(todo), batch_clips):
-            ids = todo[i : i + batch_clips]
-            res = retarget_clips([store.load_human(c) for c in ids], cfg, progress=bar.update)
+    limit = batch_frames or max(8 * lanes_of(cfg) * cfg.window, DEFAULT_SHARD_FRAMES)
+    batches, frames = [[]], 0
+    for c in todo:
+        if batches[-1] and frames + store.record(c).num_frames > limit:
+            batches.append([])
+            frames = 0
+        batches[-1].append(c)
+        frames += store.record(c).num_frames
+    lock = threading.Lock()  # the store is read (next batch) and written (this one) from two threads
+
+    def finish_and_commit(clips, solved) -> int:
+        res = finish(clips, *solved, cfg)
+        with lock:
             store.add_robot([(r.clip_id, r.motion) for r in res])
             store.update_clips({r.clip_id: {"retarget": {"mean_err_m": round(r.mean_error, 5), "unreachable": r.unreachable,
                                                           "foot_lateral": cfg.foot_lateral}} for r in res})
-            n_unreachable += sum(r.unreachable for r in res)
+        bar.update(len(res))
+        return sum(r.unreachable for r in res)
+
+    try:
+        # One worker post-processes and commits batch k while this thread builds batch k + 1's
+        # targets and runs its IK: host work overlaps the device's. Commits stay in batch order,
+        # one at a time, each atomic as before.
+        with ThreadPoolExecutor(1) as pool:
+            pending = None
+            for ids in (b for b in batches if b):
+                with lock:
+                    clips = [store.load_human(c) for c in ids]
+                solved = _solve_clips(clips, cfg)
+                if pending is not None:
+                    n_unreachable += pending.result()
+                pending = pool.submit(finish_and_commit, clips, solved)
+            if pending is not None:
+                n_unreachable += pending.result()
     finally:
         bar.close()
         store.close()

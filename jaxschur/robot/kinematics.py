@@ -180,10 +180,12 @@ def batched_forward_kinematics(tree: KinematicTree, qpos):
 
 def map_in_chunks(fn, x, chunk: int = 256):
     """Apply a jitted per-batch `fn` to x (T, ...) in fixed chunks (the last one padded by
-    repetition), so inputs of any length reuse one compiled shape. Returns numpy outputs cut to T."""
+    repetition), so inputs of any length reuse one compiled shape. Returns numpy outputs cut to T.
+    Every chunk is dispatched before any result is fetched, so the device runs them back to back
+    (one wait, not one per chunk)."""
     x = np.asarray(x)
     T = x.shape[0]
     pad = (-T) % chunk
     padded = np.concatenate([x, np.repeat(x[-1:], pad, axis=0)], axis=0) if pad else x
-    outs = [jax.device_get(fn(jnp.asarray(padded[i : i + chunk]))) for i in range(0, padded.shape[0], chunk)]
+    outs = jax.device_get([fn(jnp.asarray(padded[i : i + chunk])) for i in range(0, padded.shape[0], chunk)])
     return jax.tree.map(lambda *parts: np.concatenate(parts, axis=0)[:T], *outs)

@@ -138,8 +138,10 @@ def unwrap(angles, axis: int = 0):
     return jnp.concatenate([first, first + jnp.cumsum(d, axis=axis)], axis=axis)
 
 
-def quat_continuous(q, axis: int = 0):
-    """Flip quaternion signs along time so consecutive ones lie in the same hemisphere (numpy)."""
+def quat_continuous(q, axis: int = 0, starts=None):
+    """Flip quaternion signs along time so consecutive ones lie in the same hemisphere (numpy).
+    starts (T,) bool, optional: frames that begin a new sequence (several clips back to back),
+    compared with nothing before them, like the first frame."""
     q = np.array(q, dtype=np.float64 if np.asarray(q).dtype == np.float64 else np.float32, copy=True)
     q = np.moveaxis(q, axis, 0)
     if q.shape[0] < 2:
@@ -149,6 +151,8 @@ def quat_continuous(q, axis: int = 0):
     # is neither negative nor positive (0 or NaN: nothing to compare, no flip). So the sign is -1 to the
     # number of negative dots since the last such frame.
     d = np.sum(q[1:] * q[:-1], axis=-1)  # (T-1, ...)
+    if starts is not None:
+        d[np.asarray(starts)[1:]] = 0.0  # a new sequence: nothing to compare, no flip
     neg = np.cumsum(d < 0, axis=0)
     since = np.maximum.accumulate(np.where(~(d < 0) & ~(d > 0), neg, 0), axis=0)
     sign = np.where((neg - since) % 2 == 1, -1, 1).astype(q.dtype)
