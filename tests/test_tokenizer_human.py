@@ -1,4 +1,4 @@
-"""Human-motion ablation: canonical human frames, and the retarget-then-compare scoring (identical
+"""Human-motion ablation: heading-frame human frames (round trip, placement-free), and the retarget-then-compare scoring (identical
 decoding scores zero; a perturbed decoding scores more)."""
 import jax
 import numpy as np
@@ -31,13 +31,26 @@ def test_canonical_joints_origin_and_heading():
     np.testing.assert_allclose(human.canonical_joints(other), can, atol=1e-4)
 
 
+def test_human_frames_round_trip_and_ignore_placement():
+    """pack_joints is the same wherever the clip is; unpack_joints of a clip or of any window of its
+    frames gives that stretch canonicalised."""
+    moved, _ = _walker()
+    other, _ = _walker(yaw=-2.0, offset=(-5.0, 3.0))
+    frames = human.pack_joints(moved)
+    assert frames.shape == (moved.shape[0], human.HUMAN.dim) == (40, 69)
+    np.testing.assert_allclose(human.pack_joints(other), frames, atol=1e-4)
+    np.testing.assert_allclose(human.unpack_joints(frames), human.canonical_joints(moved), atol=1e-4)
+    np.testing.assert_allclose(human.unpack_joints(frames[11:33]), human.canonical_joints(moved[11:33]), atol=1e-4)
+    assert np.all(frames[0, :3] == 0.0)  # a clip starts with no step and no turn
+
+
 @pytest.fixture(scope="module")
 def setup():
     from jaxschur.robot.representation import Normalizer
     from jaxschur.tokenizer.data import FrameSet
 
     _, joints = _walker(T=64)
-    frames = human.canonical_joints(joints).reshape(64, human.HUMAN.dim)
+    frames = human.pack_joints(joints)
     fs = FrameSet.from_frames([frames], ["a"], human.HUMAN, split="test")
     cfg = conv.PRESETS["mu"]
     cfg = conv.TokenizerConfig(**{**cfg.__dict__, "in_dim": human.HUMAN.dim})
@@ -56,7 +69,7 @@ def test_identical_decoding_scores_zero(setup, monkeypatch):
     # a decoding that drifts every joint forward, 0 to 10 cm over the window, shows up on the robot side
     # (a constant shift would not: each window is scored from its own first frame)
     shift = np.zeros(human.HUMAN.dim, np.float32)
-    shift[0::3] = 0.1 / fs.normalizer.std[0::3]
+    shift[3::3] = 0.1 / fs.normalizer.std[3::3]  # every joint's forward coordinate
     monkeypatch.setattr(run, "reconstruct_windows",
                         lambda c, p, q, w, batch=64: (w + shift * np.linspace(0, 1, w.shape[1], dtype=np.float32)[:, None],
                                                       np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))  # fmt: skip

@@ -33,7 +33,7 @@ def add_parser(sub) -> None:
     t.add_argument("--levels", default=None, help="FSQ levels, e.g. 8,5,5,5 (overrides --codebook for FSQ)")
     t.add_argument("--bound", choices=["tanh", "sigmoid"], default=None, help="FSQ bound (tanh: reference; sigmoid: paper)")
     t.add_argument("--layout", choices=["full", "naive", "human"], default="full",
-                   help="137-d frames, root + DoF (35-d), or the 22 human joints (66-d: the human route)")
+                   help="137-d frames, root + DoF (35-d), or the 22 human joints (69-d: the human route)")
     t.add_argument("--fraction", type=float, default=None, help="train on this nested share of the train split")
     t.add_argument("--steps", type=int, default=None)
     t.add_argument("--batch", type=int, default=None)

@@ -1,13 +1,16 @@
 """Table I's "human motion" ablation: a tokenizer trained on human joints, scored after retargeting.
 
-The human frame is the 22 joint positions (66 numbers), each clip canonicalised like the robot's
-(frame 0's pelvis at the xy origin, facing +x; heights untouched). The tokenizer is the same network
-with in_dim 66. Scoring (paper Sec. V-B, "directly training on human motion and subsequently applying
-retargeting to robot motion for evaluation"): every non-overlapping test window is decoded, and both
-the original and the decoded window go through the same retargeting (#5, calibrated per window);
-MPJPE / MPKPE compare the two robot motions' FK body and keypoint positions, L1 their 137-d frames
-normalised with the robot train statistics. Both sides share the retargeter, so the numbers measure
-what the tokenizer loses, seen through the robot.
+The human frame is written as the robot's is (`robot.representation`): 69 numbers, the pelvis's ground
+step since the previous frame in that frame's heading frame (2), its heading change (1), and the 22
+joint positions relative to the pelvis's ground point in the heading frame (66, heights kept); the
+heading is the direction the hips face. `unpack_joints` integrates from the first frame it is given,
+so a clip or a window comes back canonical (`canonical_joints`: first pelvis at the xy origin,
+facing +x). The tokenizer is the same network with in_dim 69. Scoring (paper Sec. V-B, "directly
+training on human motion and subsequently applying retargeting to robot motion for evaluation"):
+every non-overlapping test window is decoded, and both the original and the decoded window go through
+the same retargeting (#5, calibrated per window); MPJPE / MPKPE compare the two robot motions' FK body
+and keypoint positions per window, L1 their 137-d frames normalised with the robot train statistics.
+Both sides share the retargeter, so the numbers measure what the tokenizer loses, seen through the robot.
 """
 from __future__ import annotations
 
@@ -23,32 +26,66 @@ NUM_JOINTS = 22
 
 @dataclasses.dataclass(frozen=True)
 class JointLayout(FrameLayout):
-    """Frames of J human joint positions, (J * 3,)."""
+    """Frames of the root's step and heading change (3) and J joint positions in the heading frame (J * 3)."""
 
     joints: int = NUM_JOINTS
 
     @property
     def dim(self) -> int:
-        return 3 * self.joints
+        return 3 + 3 * self.joints
 
     @property
     def slices(self) -> dict[str, slice]:
-        return {"joints": slice(0, 3 * self.joints)}
+        return {"root": slice(0, 3), "joints": slice(3, 3 + 3 * self.joints)}
 
 
 HUMAN = JointLayout("human", keypoints=False)
 
 
+def _heading(joints) -> np.ndarray:
+    """(T, J, 3) -> (T,) the yaw the hips face (left hip - right hip points to +y when facing +x)."""
+    across = joints[:, 1, :2] - joints[:, 2, :2]
+    return np.arctan2(-across[:, 0], across[:, 1])
+
+
+def _turn(yaw, v) -> np.ndarray:
+    """Rotate ground vectors v (..., 2) by yaw (broadcast over v's leading axes) about +z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
 def canonical_joints(joints) -> np.ndarray:
     """(T, 22, 3) -> the same clip with frame 0's pelvis at the xy origin, facing +x (yaw from the hips)."""
     j = np.asarray(joints, np.float64)
-    across = j[0, 1, :2] - j[0, 2, :2]  # left hip - right hip: +y when facing +x
-    fwd = np.array([across[1], -across[0]])
-    yaw = np.arctan2(fwd[1], fwd[0])
-    c, s = np.cos(-yaw), np.sin(-yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    origin = np.array([j[0, 0, 0], j[0, 0, 1], 0.0])
-    return ((j - origin) @ rot.T).astype(np.float32)
+    yaw = _heading(j[:1])[0]
+    ground = _turn(-yaw, j[..., :2] - j[0, 0, :2])
+    return np.concatenate([ground, j[..., 2:]], axis=-1).astype(np.float32)
+
+
+def pack_joints(joints) -> np.ndarray:
+    """(T, 22, 3) joints -> (T, 69) frames (module docstring); any shift or turn of the clip gives the same."""
+    j = np.asarray(joints, np.float64)
+    T = j.shape[0]
+    assert j.ndim == 3 and j.shape[1:] == (NUM_JOINTS, 3), j.shape
+    yaw = np.unwrap(_heading(j))  # (T,)
+    step = np.zeros((T, 2))
+    step[1:] = _turn(-yaw[:-1], j[1:, 0, :2] - j[:-1, 0, :2])  # (T - 1, 2) in the previous heading frame
+    dyaw = np.concatenate([[0.0], np.diff(yaw)])
+    local = np.concatenate([_turn(-yaw[:, None], j[..., :2] - j[:, :1, :2]), j[..., 2:]], axis=-1)  # (T, 22, 3)
+    return np.concatenate([step, dyaw[:, None], local.reshape(T, -1)], axis=-1).astype(np.float32)
+
+
+def unpack_joints(frames) -> np.ndarray:
+    """(T, 69) frames -> (T, 22, 3) joints, integrated from frames[0] (its pelvis at the xy origin facing
+    +x; frames[0]'s step and heading change are not used)."""
+    f = np.asarray(frames, np.float64)
+    T = f.shape[0]
+    assert f.ndim == 2 and f.shape[1] == HUMAN.dim, f.shape
+    yaw = np.concatenate([[0.0], np.cumsum(f[1:, 2])])  # (T,)
+    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(_turn(yaw[:-1], f[1:, :2]), axis=0)])  # (T, 2)
+    local = f[:, 3:].reshape(T, NUM_JOINTS, 3)
+    ground = _turn(yaw[:, None], local[..., :2]) + xy[:, None]
+    return np.concatenate([ground, local[..., 2:]], axis=-1).astype(np.float32)
 
 
 def human_frameset(store, split: str = "train", fraction: float | None = None,
@@ -62,7 +99,7 @@ def human_frameset(store, split: str = "train", fraction: float | None = None,
         records = store.clips(split=split, fraction=fraction, stream="robot")
         if not records:
             raise ValueError(f"{store.root}: no retargeted clips in split {split!r}")
-        clips = [canonical_joints(store.load_human(r.id).joints).reshape(-1, HUMAN.dim) for r in records]
+        clips = [pack_joints(store.load_human(r.id).joints) for r in records]
         return FrameSet.from_frames(clips, [r.id for r in records], HUMAN, normalizer, split)
     finally:
         if opened:
@@ -95,8 +132,8 @@ def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: 
         raise ValueError(f"split {test.split!r} has no clip of at least {window} frames")
     recon, indices = reconstruct_windows(cfg, params, qstate, windows)
     N = windows.shape[0]
-    joints = np.asarray(test.normalizer.denormalize(np.concatenate([windows, recon])), np.float32)
-    joints = joints.reshape(2 * N, window, NUM_JOINTS, 3)
+    raw = np.asarray(test.normalizer.denormalize(np.concatenate([windows, recon])), np.float32)  # (2N, W, 69)
+    joints = np.stack([unpack_joints(w) for w in raw])  # (2N, W, 22, 3), each window from its first frame
     clips = [HumanClip(joints=j, clip_id=f"w{i}") for i, j in enumerate(joints)]
     rcfg = retarget_cfg or RetargetConfig(lanes=min(len(clips), 4096))
     motions = [r.motion for r in retarget_clips(clips, rcfg)]
@@ -136,13 +173,13 @@ def train_human_run(tcfg, store, out_dir, fraction: float | None = None, data: d
 
 
 def human_frames_of(store, clip_id: str) -> np.ndarray:
-    """One clip's canonical human frames (T, 66), what a human-motion tokenizer encodes."""
-    return canonical_joints(store.load_human(clip_id).joints).reshape(-1, HUMAN.dim)
+    """One clip's human frames (T, 69), what a human-motion tokenizer encodes."""
+    return pack_joints(store.load_human(clip_id).joints)
 
 
 def frames_to_human_clip(frames, fps: float = 30.0, text=()):
-    """Decoded human frames (T, 66) -> a `HumanClip` (the human route's generated motion)."""
+    """Decoded human frames (T, 69) -> a canonical `HumanClip` (the human route's generated motion)."""
     from jaxschur.human.skeleton import HumanClip
 
-    joints = np.asarray(frames, np.float32).reshape(-1, NUM_JOINTS, 3)
+    joints = unpack_joints(frames)
     return HumanClip(joints=joints, fps=fps, captions=tuple(text) if not isinstance(text, str) else (text,))
