@@ -249,7 +249,10 @@ def test_fsq_model_codes_helpers_and_bounds():
 
 
 def test_presets():
-    assert set(conv.PRESETS) == {"mu", "small", "t2m"}
+    assert set(conv.PRESETS) == {"mu", "small", "2M", "t2m"}
+    small = conv.PRESETS["2M"]  # the shipped size: under 2.5M parameters, 5 MB in bfloat16
+    params, _ = jax.eval_shape(lambda: conv.init_tokenizer(jax.random.key(0), dataclasses.replace(small, levels=(8, 8, 8, 6, 5))))
+    assert sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params)) < 2_500_000
     t2m = conv.PRESETS["t2m"]
     assert (t2m.width, t2m.depth, t2m.down, t2m.dilation_growth, t2m.stride) == (512, 3, 2, 3, 4)
     assert (t2m.commitment, t2m.ema_decay) == (0.02, 0.99)
