@@ -7,6 +7,8 @@ Expected:  similar keypoint error (ours a few mm, limits never violated), ours >
            frames/s on the CPU and over 1e6 frames/s on one H100 at thousands of lanes. Measured on the
            2-core CPU (2026-12-13, arrow-structured solve, lanes split over 2 CPU devices): 106K frames/s
            against mink's 902 (117x), 2.30 mm against 2.55 mm; before the arrow solve 13K (17.5x).
+With --store-hours H the run also builds an H-hour synthetic store and times `data retarget` on it
+(store_frames_per_s, and bench_vs_store: how many times faster the bench's solve is).
 Writes:    results/bench_retarget.json (frames, ours/mink frames/s, mean error, limit violations,
            plus foot penetration and jerk; phase_s: wall seconds of the timed run's phases, first
            frames / host packing / windows (transfers included) / unpacking; device_window_s: one
@@ -126,6 +128,28 @@ def device_window_seconds(targets: list[dict], cfg: pipeline.RetargetConfig, rep
     return float(np.median(times[1:]))
 
 
+def store_retarget(hours: float, bench_fps: float) -> dict:
+    """Build a synthetic store of `hours` in a temporary folder and time `retarget_store` on it with the
+    product defaults (lanes by device): the end-to-end rate beside the bench's, from the same process."""
+    import tempfile
+
+    from jaxschur.dataset import DatasetStore, build
+    from jaxschur.human.synth import SynthConfig
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        build(tmp, "synth", SynthConfig(seed=0), hours=hours)
+        build_s = time.perf_counter() - t0
+        with DatasetStore.open(tmp) as store:
+            frames = sum(r.num_frames for r in store.clips())
+        t0 = time.perf_counter()
+        pipeline.retarget_store(tmp, progress=False)
+        secs = time.perf_counter() - t0
+    return {"store_hours": hours, "store_build_s": round(build_s, 1), "store_retarget_s": round(secs, 1),
+            "store_frames": frames, "store_frames_per_s": round(frames / secs),
+            "bench_vs_store": round(bench_fps / (frames / secs), 2), "store_lanes": pipeline.lanes_of(pipeline.RetargetConfig())}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--clips", type=int, default=64)
@@ -137,6 +161,9 @@ def main(argv=None) -> None:
     p.add_argument("--preset", default=None)
     p.add_argument("--unique-clips", type=int, default=None, help="synthesise only N clips and repeat them up to --clips")
     p.add_argument("--metric-clips", type=int, default=None, help="measure errors on the first N clips only (default all)")
+    p.add_argument("--store-hours", type=float, default=0.0,
+                   help="also time the product path: `data retarget` (retarget_store, default config) of a fresh "
+                        "synthetic store of this many hours, in the same run")  # fmt: skip
     p.add_argument("--cpu-devices", type=int, default=len(os.sched_getaffinity(0)),
                    help="CPU host devices the lanes are split over (default: one per core; 1 = one device, XLA's own threads)")  # fmt: skip
     args = p.parse_args(argv)
@@ -174,6 +201,8 @@ def main(argv=None) -> None:
         run.update(ours_mean_err_m=round(ours_m["mean_err_m"], 5), ours_limit_violations=ours_m["limit_violations"],
                    note=f"ours only: {e}")  # fmt: skip
     run.update(ours_all_clips=ours_m)
+    if args.store_hours > 0:
+        run.update(store_retarget(args.store_hours, ours_fps))
     path = results.record_run("bench_retarget.json", run)
     print({k: v for k, v in run.items() if k not in ("versions",)}, "->", path)
 

@@ -40,7 +40,7 @@ PRESETS = {
                         "quantizers": ["fsq"], "codebooks": [256]},
              "stage2": {"sizes": ["mu"], "codebooks": [256], "steps": 30, "batch": 8, "lr": 1e-3,
                         "seconds": 4.0, "repeats": 2}},
-    "small": {"stage1": {"name": "sweep", "preset": "small", "steps": 2000, "batch": 256, "window": 64, "lr": 2e-4,
+    "small": {"stage1": {"name": "sweep", "preset": "small", "steps": 6000, "batch": 256, "window": 64, "lr": 2e-4,
                          "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
               "stage2": {"sizes": ["mu", "44M", "111M"], "codebooks": [256, 65536], "steps": 3000, "batch": 128,
                          "lr": 2e-4, "seconds": 10.0, "repeats": 20}},
@@ -71,13 +71,13 @@ def stage1_cells(spec: dict, store: str):
 
 
 def run_stage1(name: str, cell, store: str, out_root: Path) -> dict:
-    from experiments.tokenizer_sweep import run_cell
+    from experiments.tokenizer_sweep import SWEEP_KEYS, run_cell
     from jaxschur.tokenizer.conv import num_codes
 
     m = run_cell(dataclasses.replace(cell, name=name), store, out_root)
     return {"stage": 1, "name": name, "quantizer": cell.train.model.quantizer, "codebook": num_codes(cell.train.model),
             "size": cell.train.model.width, "params": None, "run": str(out_root / name),
-            "metrics": {k: m[k] for k in ("mpjpe", "mpkpe", "l1", "usage") if k in m}}
+            "metrics": {k: m[k] for k in SWEEP_KEYS if k in m}}
 
 
 def fsq_tokenizer_for(codebook: int, s1: dict, store: str, out_root: Path) -> str:

@@ -10,7 +10,7 @@ Runtime:   one cell of the default sweep (small preset, 3000 steps of 256 x 64 f
 Expected:  the paper's shape: FSQ's codebook usage stays high as the codebook grows while VQ's
            collapses; FSQ's reconstruction improves with size; the full 137-d representation beats
            root + DoF, and 20% of the data is worse than all of it.
-Writes:    results/tokenizer_sweep.json (rows: quantizer, codebook, mpjpe, mpkpe, l1, usage, steps),
+Writes:    results/tokenizer_sweep.json (rows: quantizer, codebook, steps, SWEEP_KEYS' metrics),
            results/tokenizer_ablation.json (rows: setting, mpjpe, mpkpe, l1), and the plots
            results/tokenizer_sweep.png, results/tokenizer_ablation.png.
 
@@ -39,7 +39,7 @@ from jaxschur.tokenizer.data import as_layout
 SWEEP = {
     "name": "sweep",
     "preset": "small",
-    "steps": 3000,
+    "steps": 6000,
     "batch": 256,
     "window": 64,
     "lr": 2e-4,
@@ -50,7 +50,7 @@ SWEEP = {
 ABLATION = {
     "name": "ablation",
     "preset": "small",
-    "steps": 3000,
+    "steps": 6000,
     "batch": 256,
     "window": 64,
     "lr": 2e-4,
@@ -61,6 +61,11 @@ ABLATION = {
                  "human_motion": ("human", None)},
     "human_eval_windows": 512,  # test windows retargeted twice (original, decoded) for human_motion
 }
+
+
+# metrics of a results row (those a cell's metrics.json has): the test split's, then the train split's codes
+ABLATION_KEYS = ("mpjpe", "mpkpe", "mpjpe_aligned", "l1")
+SWEEP_KEYS = ABLATION_KEYS + ("usage", "usage_ceiling", "perplexity", "dead_codes", "train_usage", "train_usage_ceiling")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +182,14 @@ def plot_sweep(doc: dict, path) -> None:
         for q, style in (("fsq", "o-"), ("vq", "s--")):
             rows = sorted((r for r in run["rows"] if r["quantizer"] == q), key=lambda r: r["codebook"])
             if rows:
-                ax.plot([r["codebook"] for r in rows], [r[key] for r in rows], style, label=q.upper())
+                ax.plot([r["codebook"] for r in rows], [r[key] for r in rows], style, label=f"{q.upper()} test")
+            if key == "usage" and rows and "train_usage" in rows[0]:
+                ax.plot([r["codebook"] for r in rows], [r["train_usage"] for r in rows], style, alpha=0.45,
+                        label=f"{q.upper()} train")
+        if key == "usage" and any("usage_ceiling" in r for r in run["rows"]):
+            pts = sorted({(r["codebook"], r["usage_ceiling"]) for r in run["rows"] if "usage_ceiling" in r})
+            ax.plot(*zip(*pts), "k:", label="uniform-use ceiling (test)")
+            ax.legend(fontsize=7)
         ax.set_xscale("log", base=2)
         ax.set_xlabel("codebook size (codes)")
         ax.set_title(label)
@@ -251,7 +263,8 @@ def main(argv=None) -> None:
                 pending.append(cell.name)
                 continue
             m = run_cell(cell, args.data, args.out)
-            keys = ("mpjpe", "mpkpe", "l1", "usage") if spec["name"] == "sweep" else ("mpjpe", "mpkpe", "l1")
+            keys = SWEEP_KEYS if spec["name"] == "sweep" else ABLATION_KEYS
+            keys = tuple(k for k in keys if k in m)
             rows.append(row(cell, m, keys))
             print(f"{cell.name}: " + " ".join(f"{k}={m[k]:.4g}" for k in keys), flush=True)
         run = results.run_header(preset=f"{spec['preset']}-{spec['steps']}steps")

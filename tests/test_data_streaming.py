@@ -262,7 +262,7 @@ def test_chunked_test_evaluation_equals_all_at_once(store_dir, memory, tmp_path,
 
     from jaxschur.tokenizer import metrics as M
     from jaxschur.tokenizer.conv import PRESETS, num_codes
-    from jaxschur.tokenizer.run import evaluate_split, reconstruct_windows
+    from jaxschur.tokenizer.run import code_statistics, evaluate_split, reconstruct_windows
     from jaxschur.tokenizer.train import TrainConfig, init_state
 
     cfg = dataclasses.replace(PRESETS["mu"], in_dim=memory[1].layout.dim)
@@ -274,16 +274,19 @@ def test_chunked_test_evaluation_equals_all_at_once(store_dir, memory, tmp_path,
     recon, idx = reconstruct_windows(cfg, p, q, windows, 4)
     want = M.evaluate_reconstruction(windows, recon, test.normalizer, test.layout)  # every window at once
     n = num_codes(cfg)
-    want.update(usage=M.usage(idx, n), perplexity=M.perplexity(idx, n), dead_codes=M.dead_codes(idx, n), codebook=n,
-                windows=int(windows.shape[0]), frames=int(windows.shape[0] * 16))  # fmt: skip
+    want.update(usage=M.usage(idx, n), usage_ceiling=M.usage_ceiling(idx.size, n), perplexity=M.perplexity(idx, n),
+                dead_codes=M.dead_codes(idx, n), codebook=n, windows=int(windows.shape[0]), frames=int(windows.shape[0] * 16))
     streamed = _streamed(store_dir, tmp_path)
     for fs, chunk in ((test, 4), (test, 7), (streamed, 4), (test, 1 << 20)):
         got = evaluate_split(cfg, p, q, fs, 16, batch=4, chunk=chunk)
         assert got.keys() == want.keys()
-        for k in ("usage", "perplexity", "dead_codes", "codebook", "windows", "frames"):
+        for k in ("usage", "usage_ceiling", "perplexity", "dead_codes", "codebook", "windows", "frames"):
             assert got[k] == want[k], k
         for k in ("mpjpe", "mpkpe", "mpjpe_aligned", "l1"):
             np.testing.assert_allclose(got[k], want[k], rtol=1e-6, err_msg=k)
+        codes = code_statistics(cfg, p, q, fs, 16, batch=4, chunk=chunk)  # the same counts, no errors
+        assert codes == {**{k: want[k] for k in ("usage", "usage_ceiling", "perplexity", "dead_codes", "codebook")},
+                         "tokens": int(idx.size)}
 
 
 def test_sentence_embeddings_in_chunks(text_cache):

@@ -232,6 +232,15 @@ def test_usage_and_perplexity():
     assert M.perplexity(np.zeros(5, int), 8) == pytest.approx(1.0)
 
 
+def test_usage_ceiling_is_the_expected_usage_of_uniform_codes():
+    rng = np.random.default_rng(0)
+    for tokens, n in ((1000, 240), (100_000, 64_000), (5, 64_000)):
+        draws = [M.usage(rng.integers(0, n, tokens), n) for _ in range(20)]
+        assert M.usage_ceiling(tokens, n) == pytest.approx(np.mean(draws), abs=4 * np.std(draws) + 1e-3)
+    assert M.usage_ceiling(100_000, 64_000) == pytest.approx(0.79, abs=0.01)  # the docstring's example
+    assert M.usage_ceiling(0, 256) == 0.0 and M.usage_ceiling(10**7, 256) == 1.0
+
+
 def test_l1():
     a = np.zeros((2, 3, 4), np.float32)
     assert M.l1(a, a + 0.5) == pytest.approx(0.5)

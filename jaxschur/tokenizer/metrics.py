@@ -8,7 +8,9 @@
             for the 137-d layout; for the 35-d naive layout both come from FK of root + DoF (as the
             paper does, since the naive frame holds no keypoints);
     L1      mean absolute error on the normalised representation;
-    usage   share of the codebook's real code count used on the split.
+    usage   share of the codebook's real code count used on the split; `usage_ceiling` is the share a
+            split of that many tokens would use if every code were equally likely (1 - (1 - 1/n)^N),
+            so usage near the ceiling means the codes are spread as evenly as the split allows.
 
 Errors are per window: each window (original and decoded alike) is denormalised and integrated from
 its own first frame (`representation.unpack`: that frame's root at the xy origin facing +x), so the
@@ -122,6 +124,15 @@ def usage(indices, num_codes: int) -> float:
     if idx.size and (idx.min() < 0 or idx.max() >= num_codes):
         raise ValueError(f"code indices span [{idx.min()}, {idx.max()}], outside [0, {num_codes})")
     return float(np.unique(idx).size / num_codes)
+
+
+def usage_ceiling(tokens: int, num_codes: int) -> float:
+    """Expected `usage` of `tokens` indices drawn uniformly from `num_codes` codes: 1 - (1 - 1/n)^N.
+
+    A split of N tokens cannot use more than N codes, and even perfectly uniform use leaves codes out:
+    100K tokens over 64000 codes use 79% of them on average."""
+    assert num_codes >= 1 and tokens >= 0, (tokens, num_codes)
+    return float(-np.expm1(tokens * np.log1p(-1.0 / num_codes))) if num_codes > 1 else float(tokens > 0)
 
 
 def dead_codes(indices, num_codes: int) -> int:

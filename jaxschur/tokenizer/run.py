@@ -231,8 +231,8 @@ def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, ba
     is scored too: MPJPE / MPKPE are means of the same per-frame errors, the code statistics count the
     same indices, and L1 is summed in float64 (equal to `metrics.l1` of all windows up to rounding).
     Returns {"mpjpe", "mpkpe", "mpjpe_aligned" (m, per window: `metrics`), "l1", "usage" (share of
-    the real code count), "perplexity", "dead_codes" (codes never used on the split), "codebook",
-    "windows", "frames"}.
+    the real code count), "usage_ceiling" (`metrics.usage_ceiling` of the split's token count),
+    "perplexity", "dead_codes" (codes never used on the split), "codebook", "windows", "frames"}.
     """
     first, _ = eval_window_starts(frameset, window, max_windows)
     if first.size == 0:
@@ -251,9 +251,26 @@ def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, ba
     err = np.concatenate(errors).mean(0)  # (3,)
     n = conv.num_codes(cfg)
     return {"mpjpe": float(err[0]), "mpkpe": float(err[1]), "mpjpe_aligned": float(err[2]),
-            "l1": abs_sum / (N * window * frameset.layout.dim), "usage": M.usage(indices, n),
-            "perplexity": M.perplexity(indices, n), "dead_codes": M.dead_codes(indices, n), "codebook": n,
-            "windows": N, "frames": N * window}
+            "l1": abs_sum / (N * window * frameset.layout.dim), **_code_stats(indices, n), "windows": N, "frames": N * window}
+
+
+def _code_stats(indices, n: int) -> dict:
+    return {"usage": M.usage(indices, n), "usage_ceiling": M.usage_ceiling(int(np.size(indices)), n),
+            "perplexity": M.perplexity(indices, n), "dead_codes": M.dead_codes(indices, n), "codebook": n}
+
+
+def code_statistics(cfg, params, qstate, frameset: FrameSet, window: int = 64, batch: int = 64,
+                    max_windows: int | None = None, chunk: int = EVAL_WINDOWS) -> dict:
+    """Codebook statistics of a split's non-overlapping windows (as `evaluate_split` counts them, no
+    errors): {"usage", "usage_ceiling", "perplexity", "dead_codes", "codebook", "tokens"}. On the train
+    split it tells whether codes unused on a small test split are dead or only not drawn there."""
+    first, _ = eval_window_starts(frameset, window, max_windows)
+    if first.size == 0:
+        raise ValueError(f"split {frameset.split!r} has no clip of at least {window} frames")
+    step = max(batch, int(chunk) // batch * batch)
+    indices = np.concatenate([reconstruct_windows(cfg, params, qstate, eval_windows_at(frameset, first[a:a + step], window),
+                                                  batch)[1] for a in range(0, first.size, step)])
+    return {**_code_stats(indices, conv.num_codes(cfg)), "tokens": int(indices.size)}
 
 
 # ------------------------------------------------------------------------------------ training
@@ -278,7 +295,7 @@ def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) ->
 def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
               eval_windows_max: int = 2048, resume: bool = True, score=None, device_data: bool | None = None) -> dict:
     """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
-    and write metrics.json. Returns the final metrics (empty without a test set or `score`).
+    and write metrics.json (with the train split's `code_statistics` as train_usage, ...). Returns the final metrics (empty without a test set or `score`).
     device_data: keep the training frames on the devices (`train.use_device_data`; None: if they fit).
 
     score(params, qstate, max_windows) -> metrics dict; default: `evaluate_split` on test_set (the
@@ -308,6 +325,8 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
     if score is None:
         return {}
     metrics = score(state["params"], state["qstate"], None)
+    train_codes = code_statistics(tcfg.model, state["params"], state["qstate"], train_set, tcfg.window)
+    metrics.update({f"train_{k}": v for k, v in train_codes.items() if k != "codebook"})
     metrics.update(steps=tcfg.steps, train_clips=train_set.num_clips, train_frames=train_set.num_frames)
     atomic_write_text(Path(out_dir) / METRICS_FILE, json.dumps(metrics, indent=2))
     return metrics
