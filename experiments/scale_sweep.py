@@ -5,7 +5,8 @@ Command:   python -m experiments.scale_sweep --data DIR [--preset tiny|small|pap
            [--out runs/scale_sweep] [--evaluator assets/evaluator] [--time-budget 540]
            python -m experiments.scale_sweep --plot-only       (table and plots from the committed JSON)
 Runtime:   tiny: a few minutes on the 2-core CPU (2 cells: one "mu" tokenizer, one "mu" generator);
-           small: sized for about 30 minutes of one H100 (10 tokenizer cells, 2 x 3 generator cells);
+           small: stage 1 is 10 tokenizer cells of ~80 s each on one H100 (6000 steps, scoring included: two
+           10-minute calls on a 50 h store); stage 2 is 2 x 3 generator cells;
            paper: the full grid (codebooks 2^8..2^16, generators mu..1B), for users with the hardware.
 Expected:  stage 1 as the tokenizer sweep (FSQ keeps codebook usage, VQ collapses); stage 2: FID falls
            and R-precision rises with parameters, more so with the large codebook (the paper's finding).
@@ -178,7 +179,8 @@ def write_outputs(doc: dict, out_dir: Path) -> None:
 def _plot_stage1(cells, run, path) -> None:
     from experiments.tokenizer_sweep import plot_sweep
 
-    rows = [{"quantizer": c["quantizer"], "codebook": c["codebook"], "steps": None, **c["metrics"]}
+    steps = PRESETS.get(run["preset"], {}).get("stage1", {}).get("steps")
+    rows = [{"quantizer": c["quantizer"], "codebook": c["codebook"], "steps": steps, **c["metrics"]}
             for c in cells if c["stage"] == 1 and {"mpjpe", "mpkpe", "l1", "usage"} <= set(c["metrics"])]
     if rows:
         plot_sweep({"runs": [{"device": run["device"], "preset": run["preset"], "rows": rows}]}, path)

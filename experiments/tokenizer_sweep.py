@@ -1,10 +1,11 @@
 """Paper Fig. 3 and Table I for the tokenizer: FSQ vs VQ-VAE over codebook sizes, and the ablations.
 
 Command:   python -m experiments.tokenizer_sweep --data STORE --out RUNS [--which sweep|ablation|both]
-           [--preset small] [--steps 3000] [--batch 256] [--time-budget 540] [--set KEY=VALUE ...]
+           [--preset small] [--steps 6000] [--batch 256] [--time-budget 540] [--set KEY=VALUE ...]
            python -m experiments.tokenizer_sweep --plot-only      (PNGs from the committed JSON)
-Runtime:   one cell of the default sweep (small preset, 3000 steps of 256 x 64 frames) takes about a
-           minute on one H100; all 10 sweep cells + 3 ablation cells ~15 min. `--time-budget` stops
+Runtime:   one cell (small preset, 6000 steps of 256 x 64 frames, scored on test and its codes counted on
+           train) takes ~80 s on one H100 on a 50 h store; the human_motion cell's scoring (its test windows
+           retargeted twice) adds minutes. `--time-budget` stops
            starting new cells after that many seconds, so a 10-minute GPU job does what fits and the
            next job goes on (finished cells are skipped, an interrupted one resumes from its checkpoint).
 Expected:  the paper's shape: FSQ's codebook usage stays high as the codebook grows while VQ's
