@@ -1,24 +1,24 @@
-"""Paper Fig. 3 and Table I for the tokenizer: FSQ vs VQ-VAE over codebook sizes, and the ablations.
+"""Paper Table I for the tokenizer (the ablations), and the tokenizer cells of Fig. 3's sweep.
 
-Command:   python -m experiments.tokenizer_sweep --data STORE --out RUNS [--which sweep|ablation|both]
+Command:   python -m experiments.tokenizer_sweep --data STORE --out RUNS [--which ablation]
            [--preset small] [--steps 6000] [--batch 256] [--time-budget 540] [--set KEY=VALUE ...]
-           python -m experiments.tokenizer_sweep --plot-only      (PNGs from the committed JSON)
+           python -m experiments.tokenizer_sweep --plot-only      (the PNG from the committed JSON)
+           Fig. 3 (FSQ vs VQ over codebook sizes) is stage 1 of `python -m experiments.scale_sweep`,
+           built from this module's `cells` and `run_cell`.
 Runtime:   one cell (small preset, 6000 steps of 256 x 64 frames, scored on test and its codes counted on
            train) takes ~80 s on one H100 on a 50 h store; the human_motion cell's scoring (its test windows
-           retargeted twice) adds minutes. `--time-budget` stops
-           starting new cells after that many seconds, so a 10-minute GPU job does what fits and the
-           next job goes on (finished cells are skipped, an interrupted one resumes from its checkpoint).
-Expected:  the paper's shape: FSQ's codebook usage stays high as the codebook grows while VQ's
-           collapses; FSQ's reconstruction improves with size; the full 137-d representation beats
-           root + DoF, and 20% of the data is worse than all of it.
-Writes:    results/tokenizer_sweep.json (rows: quantizer, codebook, steps, SWEEP_KEYS' metrics),
-           results/tokenizer_ablation.json (rows: setting, mpjpe, mpkpe, l1), and the plots
-           results/tokenizer_sweep.png, results/tokenizer_ablation.png.
+           retargeted twice) adds minutes. `--time-budget` stops starting new cells after that many
+           seconds, so a 10-minute GPU job does what fits and the next job goes on (finished cells are
+           skipped, an interrupted one resumes from its checkpoint).
+Expected:  the paper's shape: the full 137-d representation beats root + DoF, 20% of the data is worse
+           than all of it, and training on human motion then retargeting is worse than ours.
+Writes:    results/tokenizer_ablation.json (rows: setting, steps, ABLATION_KEYS' metrics, train frames;
+           pending: cells the time budget left), and results/tokenizer_ablation.png.
 
-The experiment is declared as data (`SWEEP`, `ABLATION`): `cells(spec)` turns a spec into named cells,
-`run_cell` trains and evaluates one (through jaxschur.tokenizer.run, the code `tokenizer train` uses).
-`experiments.scale_sweep` (#10) imports these. Every cell of one spec sees the same data, steps,
-batch and model size; only the quantizer, the codebook or the ablated setting changes.
+The experiment is declared as data (`ABLATION`, and scale_sweep's stage-1 specs of name "sweep"):
+`cells(spec)` turns a spec into named cells, `run_cell` trains and evaluates one (through
+jaxschur.tokenizer.run, the code `tokenizer train` uses). Every cell of one spec sees the same data,
+steps, batch and model size; only the quantizer, the codebook or the ablated setting changes.
 
 Ablation "human_motion" trains the same network on human joints (jaxschur/tokenizer/human.py) and
 scores it after retargeting both the original and the decoded test windows with #5's IK; its periodic
@@ -36,17 +36,6 @@ from pathlib import Path
 from jaxschur import results
 from jaxschur.core.config import apply_overrides, get_preset
 from jaxschur.tokenizer.data import as_layout
-
-SWEEP = {
-    "name": "sweep",
-    "preset": "small",
-    "steps": 6000,
-    "batch": 256,
-    "window": 64,
-    "lr": 2e-4,
-    "quantizers": ["fsq", "vq"],
-    "codebooks": [256, 1024, 4096, 16384, 65536],
-}
 
 ABLATION = {
     "name": "ablation",
@@ -221,10 +210,9 @@ def plot_ablation(doc: dict, path) -> None:
 
 
 def plot_all(results_dir: Path = results.RESULTS_DIR) -> None:
-    for name, fn in (("tokenizer_sweep", plot_sweep), ("tokenizer_ablation", plot_ablation)):
-        f = results_dir / f"{name}.json"
-        if f.exists():
-            fn(json.loads(f.read_text()), results_dir / f"{name}.png")
+    f = results_dir / "tokenizer_ablation.json"
+    if f.exists():
+        plot_ablation(json.loads(f.read_text()), results_dir / "tokenizer_ablation.png")
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -234,11 +222,10 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", help="dataset store with robot clips")
     p.add_argument("--out", default="runs/tokenizer", help="run directories, one per cell")
-    p.add_argument("--which", choices=["sweep", "ablation", "both"], default="both")
+    p.add_argument("--which", choices=["ablation"], default="ablation", help="Fig. 3's sweep: experiments.scale_sweep")
     p.add_argument("--preset", default=None, help="model preset for every cell (default: the spec's)")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--codebooks", default=None, help="comma list, e.g. 256,1024 (sweep only)")
     p.add_argument("--time-budget", type=float, default=None, help="seconds; start no new cell after this")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="TrainConfig overrides for every cell")
     p.add_argument("--plot-only", action="store_true")
@@ -250,29 +237,24 @@ def main(argv=None) -> None:
     if not args.data:
         p.error("--data is required unless --plot-only")
     t0 = time.perf_counter()
-    specs = {"sweep": [SWEEP], "ablation": [ABLATION], "both": [SWEEP, ABLATION]}[args.which]
-    for spec in specs:
+    for spec in [ABLATION]:
         spec = dict(spec)
         for k in ("preset", "steps", "batch"):
             if getattr(args, k) is not None:
                 spec[k] = getattr(args, k)
-        if args.codebooks and spec["name"] == "sweep":
-            spec["codebooks"] = [int(v) for v in args.codebooks.split(",")]
         rows, pending = [], []
         for cell in cells(spec, args.set):
             if args.time_budget is not None and time.perf_counter() - t0 > args.time_budget:
                 pending.append(cell.name)
                 continue
             m = run_cell(cell, args.data, args.out)
-            keys = SWEEP_KEYS if spec["name"] == "sweep" else ABLATION_KEYS
-            keys = tuple(k for k in keys if k in m)
+            keys = tuple(k for k in ABLATION_KEYS if k in m)
             rows.append(row(cell, m, keys))
             print(f"{cell.name}: " + " ".join(f"{k}={m[k]:.4g}" for k in keys), flush=True)
         run = results.run_header(preset=f"{spec['preset']}-{spec['steps']}steps")
         run.update(rows=rows, pending=pending, batch=spec["batch"], window=spec["window"], store=str(args.data))
-        name = "tokenizer_sweep.json" if spec["name"] == "sweep" else "tokenizer_ablation.json"
         if rows:
-            path = results.record_run(name, run)
+            path = results.record_run("tokenizer_ablation.json", run)
             print(f"-> {path}" + (f" ({len(pending)} cells pending: rerun to continue)" if pending else ""))
     plot_all()
 

@@ -1,8 +1,10 @@
-"""The README's results block is generated from results/*.json and kept current."""
+"""docs/results.md's tables and README's headline table are generated from results/*.json and kept current."""
+import pytest
+
 from experiments import readme_results as RR
 
 
-def test_readme_results_block_is_current():
+def test_readme_and_results_doc_are_current():
     assert RR.main(["--check"]) == 0, "run `python -m experiments.readme_results` after changing results/"
 
 
@@ -19,13 +21,21 @@ def test_block_changes_with_the_results(tmp_path, monkeypatch):
     (res / "bench_tokenizer.json").write_text(json.dumps(doc))
     after = RR.render()
     assert before != after and "1.2x (target 1.5x): not met" in after
-    readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{RR.BEGIN}\nold\n{RR.END}\nrest\n")
+    readme, doc = tmp_path / "README.md", tmp_path / "results.md"
+    readme.write_text(f"intro\n{RR.HEAD_BEGIN}\nold\n{RR.HEAD_END}\nrest\n")
+    doc.write_text(f"head\n{RR.BEGIN}\nold\n{RR.END}\ntail\n")
     monkeypatch.setattr(RR, "README", readme)
+    monkeypatch.setattr(RR, "RESULTS_DOC", doc)
     assert RR.main(["--check"]) == 1
     assert RR.main([]) == 0 and RR.main(["--check"]) == 0
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("rest\n") and "old" not in text
+    assert "| tokenizer training" not in text and "shipped tokenizer" in text  # README: the headline table only
+    text = doc.read_text()
+    assert text.startswith("head\n") and text.endswith("tail\n") and "1.2x (target 1.5x): not met" in text
+    doc.write_text("no markers\n")
+    with pytest.raises(SystemExit, match="no markers"):
+        RR.main(["--check"])
 
 
 def test_tagged_generator_rows_are_named_and_not_judged(tmp_path, monkeypatch):
