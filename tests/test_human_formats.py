@@ -384,6 +384,31 @@ def test_bvh_mixamo_and_cmu_names_are_detected(tmp_path):
     np.testing.assert_allclose(j[J["l_collar"]], mid + 0.46 * (REST[J["l_shoulder"]] - mid), atol=TOL)
 
 
+def test_bvh_joint_map_from_a_json_file(tmp_path):
+    """`--joint-map MAP.json` (iter_source's joint_map as a path): renamed joints load as the built-in
+    map's would; a missing file, bad JSON or unknown canonical names are clear errors before any file."""
+    import json
+
+    motion = _bvh_motion(LAFAN1, 31, 30.0)
+    lafan = F.load_bvh(write_bvh(tmp_path / "lafan.bvh", LAFAN1, motion, 30.0))
+    (tmp_path / "x").mkdir()
+    renamed = write_bvh(tmp_path / "x" / "renamed.bvh", LAFAN1, motion, 30.0, rename=lambda n: "J_" + n)
+    mapping = {k: "J_" + v for k, v in F.BVH_MAPS["lafan1"].items()}
+    (tmp_path / "map.json").write_text(json.dumps(mapping))
+    (clip,) = F.iter_source("bvh", renamed.parent, joint_map=tmp_path / "map.json")
+    np.testing.assert_allclose(clip.joints, lafan.joints, atol=1e-6)
+    (clip,) = F.iter_source("bvh", renamed, joint_map=str(tmp_path / "map.json"))
+    assert isinstance(clip, HumanClip)
+    with pytest.raises(ValueError, match="unknown BVH joint map"):
+        F.iter_source("bvh", renamed, joint_map="nosuch.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable JSON joint map"):
+        F.iter_source("bvh", renamed, joint_map=tmp_path / "bad.json")
+    (tmp_path / "odd.json").write_text(json.dumps({"tail": "J_Hips"}))
+    with pytest.raises(ValueError, match="unknown canonical joints"):
+        F.iter_source("bvh", renamed, joint_map=tmp_path / "odd.json")
+
+
 def test_malformed_bvh_files_are_rejected_and_the_rest_still_load(tmp_path):
     good = write_bvh(tmp_path / "a_good.bvh", LAFAN1, _bvh_motion(LAFAN1, 31, 30.0), 30.0).read_text()
     lines = good.splitlines()

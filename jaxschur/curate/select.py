@@ -25,8 +25,10 @@ INFEASIBLE_TAG = "infeasible"
 
 def training_pool(store, split: str = "train", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None,
                   seed: int = 0) -> list[str]:  # fmt: skip
-    """Clip ids of the tracker's training pool (store order; a seeded sample when capped)."""
-    ids = [r.id for r in store.clips(split=split, stream="robot") if not set(r.tags) & set(exclude_tags)]
+    """Clip ids of the tracker's training pool (store order; a seeded sample when capped); split "all":
+    every split (a store that is one evaluation set, e.g. the real-motion set's)."""
+    ids = [r.id for r in store.clips(split=None if split == "all" else split, stream="robot")
+           if not set(r.tags) & set(exclude_tags)]
     if max_clips is not None and len(ids) > max_clips:
         pick = np.sort(np.random.default_rng(seed).choice(len(ids), max_clips, replace=False))
         ids = [ids[i] for i in pick]

@@ -516,6 +516,25 @@ def bvh_positions(bvh: BvhMotion) -> np.ndarray:
     return np.moveaxis(pos, 0, 1)  # (T, K, 3)
 
 
+def read_bvh_joint_map(path) -> dict[str, str]:
+    """A BVH joint map from a JSON file, {canonical name: BVH joint name} (End Sites as `<parent>/End`).
+    A name that is neither a `BVH_MAPS` key nor a readable map file raises ValueError saying so."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"unknown BVH joint map {str(path)!r}: not one of 'auto', {sorted(BVH_MAPS)}, "
+                         "nor a JSON file {canonical joint: BVH joint}")  # fmt: skip
+    try:
+        mapping = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{p}: not a readable JSON joint map ({type(e).__name__}: {e})") from None
+    if not isinstance(mapping, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in mapping.items()):
+        raise ValueError(f"{p}: a BVH joint map is a JSON object of canonical joint name -> BVH joint name")
+    unknown = sorted(set(mapping) - set(JOINT_NAMES))
+    if unknown:
+        raise ValueError(f"{p}: unknown canonical joints {unknown}; they are {list(JOINT_NAMES)}")
+    return mapping
+
+
 def _pick_bvh_map(names: tuple[str, ...], joint_map) -> tuple[str, Mapping[str, str]]:
     if isinstance(joint_map, Mapping):
         return "custom", joint_map
@@ -535,7 +554,7 @@ def load_bvh(path, scale="auto", up: str = "y", joint_map="auto") -> HumanClip |
     scale: metres per unit, a unit name in `UNITS`, or "auto" (the unit whose estimated stature
     is plausible and nearest 1.7 m). up: the file's vertical axis, "y" or "z". joint_map: "auto"
     (best-matching `BVH_MAPS` entry), a key of `BVH_MAPS`, or {canonical name: BVH joint name}
-    (End Sites are `<parent>/End`).
+    (End Sites are `<parent>/End`; `iter_source` also takes the path of a JSON file of one).
     """
     path = Path(path)
     try:
@@ -717,8 +736,8 @@ def iter_source(kind: str, path, **options) -> Iterator[HumanClip | Rejected]:
     if options.get("up") not in (None, *UP_AXES):
         raise ValueError(f"up must be one of {sorted(UP_AXES)}, got {options['up']!r}")
     jm = options.get("joint_map")
-    if kind == "bvh" and isinstance(jm, str) and jm != "auto" and jm not in BVH_MAPS:
-        raise ValueError(f"unknown BVH joint map {jm!r}; choose 'auto', {sorted(BVH_MAPS)} or pass a dict")
+    if kind == "bvh" and isinstance(jm, (str, Path)) and jm != "auto" and jm not in BVH_MAPS:
+        options = {**options, "joint_map": read_bvh_joint_map(jm)}
     if options.get("variant", "new_joints") not in ("new_joints", "joints"):
         raise ValueError(f"HumanML3D variant must be 'new_joints' or 'joints', got {options['variant']!r}")
     path = Path(path)

@@ -41,7 +41,7 @@ def add_parsers(sub) -> None:
     ev.add_argument("--policy", default=str(ASSET_DIR), help="policy folder (export) or training run (default: the shipped "
                     "assets/tracker)")
     ev.add_argument("--data", required=True)
-    ev.add_argument("--split", default="test")
+    ev.add_argument("--split", default="test", help="train|test|val, or all (a store that is one evaluation set)")
     ev.add_argument("--max-clips", type=int, default=None)
     ev.add_argument("--sim2sim-clips", type=int, default=32,
                     help="held-out clips (spread over the list) also run in C MuJoCo; 0: none")
