@@ -230,11 +230,16 @@ def headline() -> list[str]:
     for r in [r for r in _runs("bench_retarget.json") if r.get("store_frames_per_s")][-1:]:
         rows.append([f"`data retarget` of a {r['store_hours']:g} h store", f"{_k(r['store_frames_per_s'])} frames/s "
                      f"({r['bench_vs_store']:.3g}x below the solve of the same run)", _dev(r)])  # fmt: skip
-    tracker = _runs("tracker.json")
+    tracker = [r for r in _runs("tracker.json") if "real_" not in r["preset"]]
     if tracker:
         r = max(tracker, key=lambda r: (r["env_steps"], r["heldout_clips"]))
         rows.append([f"tracker: held-out test clips tracked ({r['env_steps'] / 1e6:.1f}M PPO env steps)",
                      f"{r['heldout_success_rate']:.3f} of {r['heldout_clips']} (MPKPE {100 * r['heldout_mpkpe']:.1f} cm)", _dev(r)])
+    for r in _runs("tracker.json"):
+        if r["preset"].endswith("real_heldout"):  # experiments.real_motion's held-out set
+            rows.append([f"tracker on real people's motion (held-out real set, {r['env_steps'] / 1e6:.1f}M-step policy)",
+                         f"{r['heldout_success_rate']:.3f} of {r['heldout_clips']} clips (median fall after "
+                         f"{r['heldout_failure_s_median']:.1f} s)", _dev(r)])  # fmt: skip
     for r in _runs("tokenizer_runs.json"):
         for x in r["rows"]:
             if x["name"] == "shipped" and x["split"] == "test":
