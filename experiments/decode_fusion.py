@@ -1,9 +1,9 @@
 """Batch-1 decode latency by how many kernels a layer's token takes (`transformer.decode_fusion`), in one
 process side by side: XLA's products, 5 (fused matvecs + attention), 4 (one MLP kernel), 3 (also the
 output projection inside the attention kernel); then, at 3 kernels, sweeps of the MLP kernel's tilings,
-the qkv and head products' tilings (each also with the whole weight slice preloaded), XLA's head beside
-the fused one, the attention_out splits and the sampler's loop shapes (and the prefill's layers as a
-loop where the model unrolls them), every sweep's fastest together
+the qkv product's tilings (each also with the whole weight slice preloaded), the attention_out splits
+and the sampler's loop shapes (and the prefill's layers as a loop where the model unrolls them), every
+sweep's fastest together
 (`--tilings-out` writes them as the file $JAXSCHUR_MATVEC_TILINGS names), and the same width at fewer
 layers, which splits the latency into a per-layer part and a fixed part. `--profile` traces fused3 (and
 the best) and keeps experiments.trace_summary's summary, idle time binned by gap length. `--lens` times
@@ -11,12 +11,12 @@ fused3 at fewer tokens (what a call costs beyond its tokens: the prefill, transf
 under other XLA_FLAGS (its preset is "SIZE TAG", the flags kept in the run).
 
 Command:   python -m experiments.decode_fusion --profile                 (one GPU, ~4-5 min)
-           python -m experiments.decode_fusion --profile --levels fused3 --sweeps mlp head --max-tilings 3 --layers
+           python -m experiments.decode_fusion --profile --levels fused3 --sweeps mlp qkv --max-tilings 3 --layers
                                                                           (a short slot, ~2 min)
            python -m experiments.decode_fusion --size mu --layers 1 --sample-len 3 --repeats 1 --no-record  (CPU smoke)
 Expected:  one H100 (2026-12-13, tree 8a37d62): XLA 91.9 ms, 3 kernels 53.1 ms for 75 tokens (the traced
            device is busy ~50 ms, half of it in the MLP kernel, ~14.7 us a layer); every tiling,
-           preload, fused head and split within 51.3-54.5 ms (noise), 4 hidden units a program 62-74;
+           preload and split within 51.3-54.5 ms (noise), 4 hidden units a program 62-74;
            fused3 at 1 / 25 tokens 7.0 / 21.5 ms: ~0.61 ms a token, ~6.4 ms a call. The one-program
            call (tree dfc1416) on an H200: 1 token 6.27 -> 4.08 ms, 75 tokens 49.06 -> 46.55 ms.
            `--sweeps loops --interleave 30` adds the loop shapes timed round-robin beside the default
@@ -49,10 +49,7 @@ MLP_TILINGS = ((8, 512, 512, 4), (8, 512, 512, 4, None, True, True), (4, 1024, 1
 # Tiling's fields (bn, bk, reduce, unroll, warps[, stages, preload]) for the qkv product
 QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
                (2, 1024, "chunk", True, 2, None, True))
-SWEEPS = ("mlp", "qkv", "head", "split", "loops")
-# ... and for the head (final norm fused in; the vocabulary padded to transformer.HEAD_ROWS)
-HEAD_TILINGS = ((16, 256, "chunk", True, 8, None, True), (8, 512, "chunk", True, 4, None, True),
-                (32, 256, "end", True, 8, None, True))
+SWEEPS = ("mlp", "qkv", "split", "loops")
 SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
 LENS = (1, 25)  # fused3 at fewer tokens: the per-call part (prefill, transfers) apart from the per-token part
 LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
@@ -153,8 +150,8 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--layers", type=int, nargs="*", default=[1, 12], help="fewer layers, same width (fused3, fused5)")
     p.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=SWEEPS,
-                   help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the head's, the attention_out "
-                        "splits (and w_o prefetch), the sampler's loop shapes; then the fastest of each together")
+                   help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the attention_out splits, "
+                        "the sampler's loop shapes; then the fastest of each together")
     p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
                                                           "and keep experiments.trace_summary's summary in the row")
     p.add_argument("--levels", nargs="*", default=list(LEVELS), choices=list(LEVELS), help="fusion levels to time")
@@ -175,7 +172,6 @@ def main(argv=None) -> dict:
     import experiments.bench_generator as BG
     from experiments import trace_summary as TS
     from jaxschur.generate import kernels as K
-    from jaxschur.generate import sample as S
     from jaxschur.generate import transformer as G
 
     start = time.perf_counter()
@@ -217,11 +213,8 @@ def main(argv=None) -> dict:
             bench(model, params, f"fused3/{name}", sample_kw=kw, loop=kw)
         if args.interleave:
             rows.extend(_interleaved(model, params, {"default": {}, **LOOPS}, args.interleave, args))
-        with patched(S, "PREFILL_SPLIT", False):  # the prefill's layers sliced out of one stack, unrolled
-            bench(model, params, "fused3/prefill_stacked", prefill_split=False)
-            if model.scan_unroll != 1:  # ... or as a loop (one small graph) instead of straight-line code
-                bench(dataclasses.replace(model, scan_unroll=1), params, "fused3/prefill_scan", prefill_split=False,
-                      prefill_unroll=1)
+        if model.scan_unroll != 1:  # the prefill's layers as a loop (one small graph) instead of straight-line code
+            bench(dataclasses.replace(model, scan_unroll=1), params, "fused3/prefill_scan", prefill_unroll=1)
     best = {}  # sweep -> (latency, row, tiling) of its fastest tiling
     # the swept tiling replaces the default itself, so a $JAXSCHUR_MATVEC_TILINGS file does not shadow it
     mlp_patch = lambda tiling: patched(K, "default_mlp_tiling", lambda f, d: tiling)  # noqa: E731
@@ -234,34 +227,21 @@ def main(argv=None) -> dict:
                 with mlp_patch(tiling):
                     bench(model, params, f"fused3/mlp_{_name(tiling)}", mlp_tiling=list(dataclasses.astuple(tiling)))
                 _keep(best, "mlp", rows[-1], tiling)
-    shapes = {"qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec products a fused3 token runs
-              "head": (G.head_rows(model.vocab), model.d_model),
+    shapes = {"qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec product a fused3 token runs
               "mlp": ("mlp", model.ffn_dim, model.d_model)}  # the tilings file's keys (kernels._tuned)
-    for sweep, table in (("qkv", QKV_TILINGS), ("head", HEAD_TILINGS)):
-        if sweep not in args.sweeps:
-            continue
-        shape = shapes[sweep]
-        for tiling in _with_default([K.Tiling(*t) for t in listed(table)], K.default_tiling(shape), unroll=True,
+    if "qkv" in args.sweeps:
+        shape = shapes["qkv"]
+        for tiling in _with_default([K.Tiling(*t) for t in listed(QKV_TILINGS)], K.default_tiling(shape), unroll=True,
                                     preload=True):
             if tiling.fits(shape):
-                head = patched(G, "FUSED_HEAD", True) if sweep == "head" else contextlib.nullcontext()
-                with tiling_patch({shape: tiling}), head:
-                    bench(model, params, f"fused3/{sweep}_{_name(tiling)}",
-                          **{f"{sweep}_tiling": list(dataclasses.astuple(tiling))})
-                _keep(best, sweep, rows[-1], tiling)
-    fused_head = G.FUSED_HEAD
-    if "head" in args.sweeps:  # XLA's norm + gemm for the head, the layers fused
-        with patched(G, "FUSED_HEAD", False):
-            bench(model, params, "fused3/xla_head", head="xla")
-        if "head" in best and "latency_ms" in rows[-1]:  # the fused head only where it beat XLA's
-            fused_head = best["head"][0] < rows[-1]["latency_ms"]
-            if not fused_head:
-                del best["head"]
+                with tiling_patch({shape: tiling}):
+                    bench(model, params, f"fused3/qkv_{_name(tiling)}", qkv_tiling=list(dataclasses.astuple(tiling)))
+                _keep(best, "qkv", rows[-1], tiling)
     chosen = {shapes[k]: t for k, (_, _, t) in best.items()}
     if len(best) > 1:  # every sweep's fastest together
         mlp = mlp_patch(best["mlp"][2]) if "mlp" in best else contextlib.nullcontext()
-        with tiling_patch({k: t for k, t in chosen.items() if k[0] != "mlp"}), mlp, patched(G, "FUSED_HEAD", fused_head):
-            bench(model, params, "fused3/best", trace=args.profile, fused_head=fused_head,
+        with tiling_patch({k: t for k, t in chosen.items() if k[0] != "mlp"}), mlp:
+            bench(model, params, "fused3/best", trace=args.profile,
                   **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
     if args.tilings_out and best:
         import json
@@ -274,15 +254,10 @@ def main(argv=None) -> dict:
             if model.d_model % split == 0 and K._is_pow2(model.d_model // split):
                 with patched(K, "attention_out_split", lambda h, d, split=split: split):
                     bench(model, params, f"fused3/split{split}", split=split)
-        with patched(K, "ATTENTION_OUT_PREFETCH", False):
-            bench(model, params, "fused3/no_wo_prefetch", wo_prefetch=False)
     for n in args.lens:
         bench(model, params, f"fused3/len{n}", n_tokens=n, tokens=n)
         if args.profile and n == min(args.lens):  # where a call's fixed part goes
             bench(model, params, f"fused3/len{n}/profile", trace=True, n_tokens=n, tokens=n)
-        if "loops" in args.sweeps:  # the prefill layout's share of the fixed part
-            with patched(S, "PREFILL_SPLIT", False):
-                bench(model, params, f"fused3/prefill_stacked/len{n}", n_tokens=n, tokens=n, prefill_split=False)
     for i, n in enumerate(args.layers):
         small = dataclasses.replace(model, n_layers=n, scan_unroll=1)
         small_params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), small)

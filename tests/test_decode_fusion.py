@@ -31,16 +31,7 @@ def test_decode_fusion_smoke(tmp_path, monkeypatch):
     (best,) = [r for r in full if r["variant"] == "fused3/best"]  # the fastest MLP and qkv tilings together
     assert best["mlp_tiling"] in [r["mlp_tiling"] for r in tilings] and "profile" in best
     assert best["qkv_tiling"] in [r.get("qkv_tiling") for r in full]
-    # the fused head is kept only where its fastest tiling beat XLA's head (the sweep times the fused one)
-    heads = [r for r in full if "head_tiling" in r and r["variant"] != "fused3/best"]
-    (xla_head,) = [r for r in full if r["variant"] == "fused3/xla_head"]
-    assert heads and best["fused_head"] == (min(r["latency_ms"] for r in heads) < xla_head["latency_ms"])
-    assert ("head_tiling" in best) == best["fused_head"]
-    assert [(r["variant"], r["tokens"]) for r in full if "tokens" in r] == [
-        ("fused3/len1", 1), ("fused3/len1/profile", 1), ("fused3/prefill_stacked/len1", 1)]
-    # the prefill's stacked layout beside the default per-layer one, at full length and at one token
-    assert [r["variant"] for r in full if r.get("prefill_split") is False] == [
-        "fused3/prefill_stacked", "fused3/prefill_scan", "fused3/prefill_stacked/len1"]
+    assert [(r["variant"], r["tokens"]) for r in full if "tokens" in r] == [("fused3/len1", 1), ("fused3/len1/profile", 1)]
     assert all(64 % r["split"] == 0 for r in full if "split" in r) and any("split" in r for r in full)
     assert not any("error" in r for r in rows) and all(r["latency_ms"] > 0 for r in rows)
     profiled = [r for r in rows if r["variant"] == "fused3/profile"]

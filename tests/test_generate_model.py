@@ -318,7 +318,7 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     np.testing.assert_allclose(K.matvec("xla", x, w_t, **kw), h @ w_t.T, rtol=1e-5, atol=1e-4)  # the reference itself
 
 
-def test_pallas_attention_with_output_projection(monkeypatch):
+def test_pallas_attention_with_output_projection():
     # acc + attention @ wo from the (row, head, column block) kernel that adds by atomics (interpreted),
     # against XLA's attention then product; the caches are written once whatever the split
     rng = np.random.default_rng(4)
@@ -332,8 +332,7 @@ def test_pallas_attention_with_output_projection(monkeypatch):
     attn, ref_k, ref_v = K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope)
     want = acc + attn.reshape(b, -1) @ wo
     assert K.attention_out_split(h, d) == 2 and K.attention_out_split(16, 1024) == 8  # >= 32 columns per block
-    for split, prefetch in ((None, True), (1, True), (2, True), (2, False)):  # w_o loaded before / after attending
-        monkeypatch.setattr(K, "ATTENTION_OUT_PREFETCH", prefetch)
+    for split in (None, 1, 2):
         got, got_k, got_v = K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc,
                                                split=split)
         assert got.dtype == jnp.float32
@@ -505,21 +504,24 @@ def test_training_head_in_bfloat16():
         _apply(params, dataclasses.replace(MU, head_pad=-1), states, mask, tokens)
 
 
-def test_prepared_prefill_layout_follows_the_flag(monkeypatch):
-    """An unrolled model's prefill weights are per layer (PREFILL_SPLIT) or one stack, as the flag says at
-    the call, with no cache to clear in between; a model with a rolled layer scan keeps the stack."""
+def test_prepared_prefill_layout_follows_the_layer_loop():
+    """An unrolled model's prefill weights are L per-layer dicts (the straight-line prefill reads each
+    where it is); a model with a rolled layer scan keeps the stack its scan slices. Both in the compute
+    dtype, and the two layouts prefill to the same logits."""
     params = _params()
     sc = S.SampleConfig(attention="xla", matvec="xla", mlp="xla", attention_out="xla")
     unrolled = dataclasses.replace(MU, scan_unroll=MU.n_layers)
-    for split in (True, False, True):
-        monkeypatch.setattr(S, "PREFILL_SPLIT", split)
-        layers = S.prepared(params, unrolled, sc)[1]
-        if split:
-            assert isinstance(layers, tuple) and len(layers) == MU.n_layers
-        else:
-            assert isinstance(layers, dict) and layers["wqkv"].shape[0] == MU.n_layers
-        rolled = S.prepared(params, dataclasses.replace(MU, scan_unroll=1), sc)[1]
-        assert isinstance(rolled, dict) and rolled["wqkv"].shape[0] == MU.n_layers
+    rolled = dataclasses.replace(MU, scan_unroll=1)
+    layers = S.prepared(params, unrolled, sc)[1]
+    assert isinstance(layers, tuple) and len(layers) == MU.n_layers
+    assert all(lp["wqkv"].shape == params["layers"]["wqkv"].shape[1:] for lp in layers)
+    stack = S.prepared(params, rolled, sc)[1]
+    assert isinstance(stack, dict) and stack["wqkv"].shape == params["layers"]["wqkv"].shape
+    states, mask = _text()
+    ctx = jnp.zeros((3, 0), jnp.int32), jnp.zeros((3, 0), bool)
+    a = _prefill(dict(params, layers=layers), unrolled, states, mask, *ctx, 8)[0]
+    b = _prefill(dict(params, layers=stack), rolled, states, mask, *ctx, 8)[0]
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
 def test_kernel_check_falls_back_with_a_warning(monkeypatch):
@@ -583,23 +585,6 @@ def test_prepared_decode_params_are_kept_per_parameter_set():
     S.prepared(jax.tree.map(lambda x: x * 1, params), MU, sc)  # a set freed right away ...
     S.prepared(params, MU, sc)
     assert len(S._prepared_cache) == 1  # ... drops out on the next call
-
-
-def test_fused_head_matches_xla_head(monkeypatch):
-    # the final norm + head as one matvec kernel (vocabulary rows zero-padded to a multiple of
-    # HEAD_ROWS, logits sliced back): same tokens as XLA's head, and the padded rows are zero
-    params = _params()
-    states, mask = _text()
-    sc = dataclasses.replace(GREEDY, attention="pallas", matvec="pallas", mlp="pallas", attention_out="pallas")
-    monkeypatch.setattr(G, "FUSED_HEAD", False)
-    want = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
-    monkeypatch.setattr(G, "FUSED_HEAD", True)
-    prep = G.prepare_decode(params, MU, "pallas", "pallas", "pallas")
-    assert "head" not in prep and prep["head_t"].shape == (G.head_rows(MU.vocab), MU.d_model)
-    assert prep["head_t"].shape[0] % G.HEAD_ROWS == 0 and not np.asarray(prep["head_t"][MU.vocab:]).any()
-    got = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
-    np.testing.assert_array_equal(got[0], want[0])
-    np.testing.assert_array_equal(got[1], want[1])
 
 
 def test_decode_step_refuses_params_prepared_for_another_fusion_level():

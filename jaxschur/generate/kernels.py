@@ -1,10 +1,10 @@
 """Decode-time kernels: a few rows through the model, one token at a time, fused to cut launches.
 
-On an H100 the 343M sampler's token is ~15 kernels per layer with XLA's, the small ones ~1.5-2 us
-each and the matrix-vector products at 1.1-1.7 TB/s (experiments/gen_probe profile rows); a 2-11 MB
-product costs ~5 us per launch whatever streams it (experiments/matvec_probe), so fewer, fused kernels
-are what move its latency. Two ops, each with an "xla" reference and a "pallas" kernel (Triton on a
-GPU; Pallas' interpreter elsewhere, which is how the CPU tests check one against the other):
+With XLA's kernels a sampler's token is many small kernels per layer, and a layer's weight product
+costs about the same per launch whatever kernel streams it (experiments/gen_probe's profile rows,
+experiments/matvec_probe; docs/results.md), so fewer, fused kernels are what move its latency. Two
+ops, each with an "xla" reference and a "pallas" kernel (Triton on a GPU; Pallas' interpreter
+elsewhere, which is how the CPU tests check one against the other):
 
 `decode_attention(impl, qkv, ck, cv, valid, idx, rope=None)` rotates q and the new key by RoPE
 (rope = (cos, sin), each (B, K/2), from `nn.rope_tables`; None: no rotation), writes the new key and
@@ -51,7 +51,6 @@ from jax.experimental.pallas import triton as pltriton
 from jaxschur.core import nn
 
 IMPLS = ("auto", "xla", "pallas")
-ATTENTION_OUT_PREFETCH = True  # the attention_out kernel loads its w_o block before attending (not after)
 MASKED = -1e30  # the pallas kernel's score bias of a masked slot; exp underflows to exactly 0
 CHECK_TIMEOUT_S = 180.0  # a kernel check that has not finished by then counts as failed (a Triton compile that hangs)
 
@@ -213,10 +212,8 @@ def _kernel(*refs, scale, has_rope, out_proj=False):
         return a.astype(ref.dtype).astype(f32), b.astype(ref.dtype).astype(f32)  # rounded as XLA's path rounds it
 
     (q1, q2), (k1, k2), (v1, v2) = load(0), load(1), load(2)
-    if out_proj and ATTENTION_OUT_PREFETCH:  # the projection's rows in flight while the head attends
-        wo_parts = wo_ref[lo, :], wo_ref[hi, :]
-    elif out_proj:
-        wo_parts = None
+    if out_proj:  # the projection's rows in flight while the head attends
+        w1, w2 = wo_ref[lo, :], wo_ref[hi, :]
     new_row = jax.lax.broadcasted_iota(jnp.int32, (s_len, 1), 0) == i  # (S, 1)
 
     def column(ref, new, part):  # (S, K/2) of the cache after the write, float32
@@ -243,7 +240,6 @@ def _kernel(*refs, scale, has_rope, out_proj=False):
     dt = parts[0].dtype  # the attention output rounded as XLA's path returns it
     o1, o2 = o1.astype(dt).astype(f32), o2.astype(dt).astype(f32)
     bd = wo_ref.shape[1]
-    w1, w2 = wo_parts or (wo_ref[lo, :], wo_ref[hi, :])
     share = (jnp.sum(w1.astype(f32) * o1[:, None], axis=0)
              + jnp.sum(w2.astype(f32) * o2[:, None], axis=0))  # (BD,): this head's part of the block
     start = pl.multiple_of(pl.program_id(2) * bd, bd)
@@ -403,8 +399,8 @@ def _env_tiling(key):
     return _tuned(path, os.stat(path).st_mtime_ns).get(key) if path else None
 
 
-# The 343M preset's four products, the fastest tilings `experiments.matvec_probe` measured on one
-# H100 (results/matvec_probe.json, 2026-12-13): 6.7, 6.1, 8.1 and 8.8 us per call, one row, bf16.
+# The 343M preset's four products: the fastest tilings `experiments.matvec_probe` measured (one row,
+# bf16; results/matvec_probe.json).
 MEASURED_TILINGS = {
     (3072, 1024): Tiling(4, 512, "chunk", True, 4),  # wqkv
     (1024, 1024): Tiling(8, 256, "chunk", True, 8),  # wo
@@ -560,9 +556,9 @@ class MlpTiling:
         return f % self.bf == 0 and d % self.bk == 0 and d % self.bd == 0
 
 
-# (F, D) -> MlpTiling, as MEASURED_TILINGS for the MLP kernel: the 343M's, on one H100 (decode_fusion,
-# results/decode_fusion.json, tree 5601e5d): 8 hidden units a program (352 programs) decoded 75 tokens
-# in 52.3 ms against 54.4 ms for the heuristic's 16 (176 programs), 67 ms for 32 and 105 ms for 64
+# (F, D) -> MlpTiling, as MEASURED_TILINGS for the MLP kernel: the 343M's, the fastest of
+# `experiments.decode_fusion`'s MLP sweep (results/decode_fusion.json): 8 hidden units a program (352
+# programs), half the heuristic's 16
 MEASURED_MLP_TILINGS = {(2816, 1024): MlpTiling(8, 512, 512, 4)}
 
 

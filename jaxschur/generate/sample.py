@@ -63,25 +63,23 @@ class SampleConfig:
     tokens_per_iter: int = 1   # decode steps unrolled per while_loop iteration (stop test every k tokens)
     early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
     min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 1 where the decode
-                               # runs the fused matvec kernels, else 2 on GPU and 1 elsewhere): on an H100,
-                               # 343M decodes 2 rows in 74 ms and 1 row in 87-93 ms with XLA's kernels (gen_probe)
+                               # runs the fused matvec kernels, else 2 on GPU and 1 elsewhere: with XLA's
+                               # kernels a GPU decodes 2 rows faster than 1)
     attention: str = "auto"    # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
-                               # kernel per layer and token; 343M on an H100: 67.6 vs 73.9 ms at batch 2;
-                               # interpreted, so slow, off GPU) | "auto" (pallas on a GPU where
-                               # kernels.kernel_works checks it once per process, else xla)
+                               # kernel per layer and token; interpreted, so slow, off GPU) | "auto" (pallas
+                               # on a GPU where kernels.kernel_works checks it once per process, else xla)
     matvec: str = "auto"       # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
-                               # residuals fused into each layer's four matrix-vector kernels; 343M batch 1
-                               # unpadded on an H100 in 64.0 ms against 67.6 ms padded to 2 rows with
-                               # XLA's, but slower at 2 rows: 76.2 ms) | "auto" (pallas for a one-row
+                               # residuals fused into each layer's four matrix-vector kernels; faster than
+                               # XLA's for one row, slower for two) | "auto" (pallas for a one-row
                                # decode on a GPU where kernels.kernel_works checks it, else xla)
     mlp: str = "auto"          # with the fused products: each layer's MLP as two kernels ("xla") or one
                                # ("pallas": kernels.decode_mlp, the hidden units split over programs that
                                # add their shares of the output by atomics) | "auto" (pallas where
-                               # kernels.kernel_works checks it). 343M batch 1 on an H200: 58.6 -> 55.9 ms
+                               # kernels.kernel_works checks it)
     attention_out: str = "auto"  # with the fused MLP too: the output projection inside the attention
                                # kernel ("pallas": each (row, head, column block) program adds its share by
-                               # atomics; three kernels per layer; 54.7 ms) | "xla" | "auto"
-                               # (results/decode_fusion.json)
+                               # atomics; three kernels per layer) | "xla" | "auto"
+                               # (timings of each level: results/decode_fusion.json, docs/results.md)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -123,24 +121,24 @@ _prepared_cache: collections.OrderedDict = collections.OrderedDict()
 
 def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     """(`transformer.prepare_decode(params, ...)` for the sampler's resolved settings, the layer weights
-    cast to the compute dtype for the prefill, per layer or stacked as PREFILL_SPLIT says), computed once per parameter set and kept (the
+    cast to the compute dtype for the prefill: L per-layer dicts for a model that unrolls its layers
+    (scan_unroll >= n_layers), so the straight-line prefill reads each layer's weights where they are,
+    else the stack its layer scan slices), computed once per parameter set and kept (the
     PREPARED_CACHE most recent; two copies of the weights each) instead of re-slicing, re-transposing
-    and re-casting every weight in every call (an H100 spent ~0.7 ms of a 343M call transposing and
-    ~0.6 ms casting the float32 layers for the prefill).
+    and re-casting every weight in every call.
     Keyed on the identity of the parameter arrays, which jax never changes in place; a set that is
     freed drops out. Under a trace (params are tracers) nothing is kept."""
     leaves = jax.tree.leaves(params)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return _prepare(params, cfg, sc.matvec, sc.mlp, sc.attention_out, PREFILL_SPLIT)
+        return _prepare(params, cfg, sc.matvec, sc.mlp, sc.attention_out)
     for k in [k for k, (refs, _) in _prepared_cache.items() if any(r() is None for r in refs)]:
         del _prepared_cache[k]  # a freed parameter set's layout goes with it
-    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out, transformer.FUSED_HEAD, PREFILL_SPLIT)
+    key = (tuple(map(id, leaves)), cfg, sc.matvec, sc.mlp, sc.attention_out)
     hit = _prepared_cache.get(key)
     if hit is not None and all(r() is x for r, x in zip(hit[0], leaves)):
         _prepared_cache.move_to_end(key)
         return hit[1]
-    out = _prepare_jit(params, cfg=cfg, matvec=sc.matvec, mlp=sc.mlp, attention_out=sc.attention_out,
-                       prefill_split=PREFILL_SPLIT)
+    out = _prepare_jit(params, cfg=cfg, matvec=sc.matvec, mlp=sc.mlp, attention_out=sc.attention_out)
     try:
         refs = [weakref.ref(x) for x in leaves]
     except TypeError:  # a leaf that cannot be weakly referenced (a Python scalar): not kept
@@ -151,26 +149,19 @@ def prepared(params, cfg: GeneratorConfig, sc: SampleConfig):
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "matvec", "mlp", "attention_out", "prefill_split"))
-def _prepare_jit(params, *, cfg, matvec, mlp, attention_out, prefill_split):
-    return _prepare(params, cfg, matvec, mlp, attention_out, prefill_split)
+@functools.partial(jax.jit, static_argnames=("cfg", "matvec", "mlp", "attention_out"))
+def _prepare_jit(params, *, cfg, matvec, mlp, attention_out):
+    return _prepare(params, cfg, matvec, mlp, attention_out)
 
 
-def _prepare(params, cfg, matvec, mlp, attention_out, prefill_split):
+def _prepare(params, cfg, matvec, mlp, attention_out):
     dt = transformer.compute_dtype(cfg)
-    if prefill_split and cfg.scan_unroll >= cfg.n_layers:  # the model unrolls its layers anyway: per-layer
-        # dicts, so the prefill reads each layer's weights where they are (a rolled scan stays a scan)
+    if cfg.scan_unroll >= cfg.n_layers:  # the model unrolls its layers anyway: per-layer dicts, so the
+        # prefill reads each layer's weights where they are (a rolled scan stays a scan)
         layers = transformer._cast(transformer.split_layers(params)["layers"], dt)
     else:  # the stack the prefill's layer scan slices
         layers = transformer._cast(transformer._stacked(params["layers"]), dt)
     return prepare_decode(params, cfg, matvec, mlp, attention_out), layers
-
-
-# for a model whose layers are unrolled (scan_unroll >= n_layers, as the 343M preset's), the prefill's layer
-# weights kept as L per-layer arrays (True) or one stacked (L, ...) array per weight (False), the layout
-# `prepared` builds once; `python -m experiments.decode_fusion --sweeps loops` times both. Models with a
-# rolled layer scan keep the stack either way (their prefill compiles as one loop)
-PREFILL_SPLIT = True
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows", "seeded"))
@@ -198,7 +189,7 @@ def _sample_jit(key, params, prep, text_states, text_mask, context, context_leng
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
     logits, cache = prefill(dict(params, layers=prefill_layers), cfg, text_states, text_mask, context, context_valid,
-                            cache_len, head=decode_params if "head" in decode_params else None)  # cast once
+                            cache_len, head=decode_params)  # the head cast once, in `prepared`
     params = decode_params  # `prepared`: split, cast (and transposed) once, outside the loop and this call
 
     def guide(lg):

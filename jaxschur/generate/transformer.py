@@ -114,7 +114,7 @@ PRESETS: dict[str, GeneratorConfig] = {
     "mu": GeneratorConfig(d_model=64, n_layers=2, n_heads=4),
     "44M": GeneratorConfig(d_model=512, n_layers=8, n_heads=8),
     "111M": GeneratorConfig(d_model=768, n_layers=12, n_heads=12),
-    # the layer loop unrolled: 40.5% MFU against 33.5% with the scan on one H100 (gen_probe, batch 256)
+    # the layer loop unrolled: faster to train than the scan at this size (gen_probe; docs/results.md)
     "343M": GeneratorConfig(d_model=1024, n_layers=24, n_heads=16, scan_unroll=24),
     "775M": GeneratorConfig(d_model=1280, n_layers=36, n_heads=20),
     "1B": GeneratorConfig(d_model=1536, n_layers=48, n_heads=24),
@@ -132,8 +132,8 @@ def compute_dtype(cfg: GeneratorConfig):
 
 def resolve_attention(cfg: GeneratorConfig) -> str:
     """The training attention: cfg.attention_impl, with "auto" = "cudnn" (fused flash attention, bias
-    from the mask) on GPU in bfloat16 and "xla" otherwise. On one H100 at 343M, cuDNN lifted MFU from
-    28.7% to 33.0% (experiments/bench_generator.py)."""
+    from the mask) on GPU in bfloat16 and "xla" otherwise (cuDNN the faster at 343M:
+    experiments/bench_generator.py)."""
     if cfg.attention_impl == "auto":
         gpu = jax.default_backend() in ("gpu", "cuda", "rocm")
         return "cudnn" if gpu and compute_dtype(cfg) == jnp.bfloat16 else "xla"
@@ -409,31 +409,7 @@ def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", ml
     fusion = decode_fusion(matvec, mlp, attention_out)
     if fusion:
         params = dict(params, layers=tuple(_transposed(lp, fusion) for lp in params["layers"]))
-        if FUSED_HEAD:
-            params = {k: v for k, v in params.items() if k != "head"} | {"head_t": _head_t(params["head"]["w"])}
     return params
-
-
-# with the fused layers, also the final norm + head as one `kernels.matvec` ("head_t") in place of XLA's
-# norm + gemm (19.2 us a token for the 343M's on an H100). Off: on an H100 (tree 8a37d62) its tilings
-# ran 51.6-52.3 ms against 52.5 ms for XLA's head, within the noise between compiles
-# (`python -m experiments.decode_fusion --sweeps head` compares both)
-FUSED_HEAD = False
-
-
-HEAD_ROWS = 64  # the fused decode's head rows are padded to a multiple of this (the vocabulary, 15362
-                # for a 15360-code FSQ, has no other divisor a matvec tiling could split it by)
-
-
-def head_rows(vocab: int) -> int:
-    """The fused head's row count: vocab rounded up to a multiple of HEAD_ROWS."""
-    return vocab + -vocab % HEAD_ROWS
-
-
-def _head_t(w):
-    """The output head (D, V) as the transposed (V_pad, D) rows `kernels.matvec` reads, zero rows up
-    to `head_rows(V)` (their logits are sliced off)."""
-    return jnp.pad(w.T, ((0, head_rows(w.shape[1]) - w.shape[1]), (0, 0)))
 
 
 def decode_fusion(matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla") -> int:
@@ -579,11 +555,7 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
         ks.append(ck)
         vs.append(cv)
     top = _cast(_top(params), dt)
-    if "head_t" in top:  # the final norm inside the head's matvec kernel (FUSED_HEAD)
-        logits = kernels.matvec("pallas", h[:, 0], top["head_t"], norm=top["final_norm"]["scale"], eps=cfg.norm_eps,
-                                out_dtype=jnp.float32)[:, : cfg.vocab]
-    else:
-        logits = _head(cfg, top, h[:, 0].astype(dt))  # (B, V)
+    logits = _head(cfg, top, h[:, 0].astype(dt))  # (B, V)
     return logits, {"k": tuple(ks), "v": tuple(vs), "valid": valid, "pos": pos + 1, "index": idx + 1}
 
 
