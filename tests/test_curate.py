@@ -225,6 +225,8 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
     assert select.training_pool(store) == ["clip-001"]  # train, robot stream, no infeasible tag
     assert select.heldout_clips(store) == ["clip-000"]
     assert select.training_pool(store, exclude_tags=()) == ["clip-001", "clip-003"]
+    every = select.heldout_clips(store, split="all")  # a store that is one evaluation set: every split
+    assert set(every) == {i for s in ("train", "test", "val") for i in select.heldout_clips(store, split=s)} >= {"clip-000", "clip-001"}
     res = select.curate(store, policy, CFG, clip_ids=["clip-000", "clip-003"], out_dir=tmp_path / "cur")
     assert [r.success for r in res] == [True, False] and res[1].motion is None  # failures are dropped
     back = select.load_results(tmp_path / "cur")
