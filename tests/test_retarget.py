@@ -170,7 +170,7 @@ def test_hip_foot_lateral_keeps_the_pelvis_over_the_stance_ankle():
     bone = calibrate.make_targets(clip.joints, calib)["kpos"]
     hip = calibrate.make_targets(clip.joints, calib, foot_lateral="hip")["kpos"]
     KP = calibrate.KP
-    hk = calibrate.human_keypoints(clip.joints)
+    hk = np.asarray(calibrate.human_keypoints(clip.joints))
     y = hk[:, KP["left_hip"]] - hk[:, KP["right_hip"]]
     y[:, 2] = 0
     y /= np.linalg.norm(y, axis=-1, keepdims=True)
@@ -188,7 +188,7 @@ def test_hip_foot_lateral_keeps_the_pelvis_over_the_stance_ankle():
     moved = hip - bone
     np.testing.assert_allclose(np.sum(moved * y[:, None], axis=-1)[:, :, None] * y[:, None], moved, atol=1e-6)  # sideways only
     legs = [KP[n] for n in ("left_ankle", "right_ankle", "left_knee", "right_knee")]
-    np.testing.assert_array_equal(np.delete(moved, legs, axis=1), 0.0)  # the rest of the body is untouched
+    np.testing.assert_allclose(np.delete(moved, legs, axis=1), 0.0, atol=1e-6)  # the rest of the body is untouched (float32 rounding)
     with pytest.raises(ValueError, match="foot_lateral"):
         calibrate.make_targets(clip.joints, calib, foot_lateral="wide")
 
@@ -222,7 +222,7 @@ def test_targets_of_clips_back_to_back_equal_each_clip_alone(foot_lateral):
     clips = _human_clips()
     offsets = np.concatenate([[0], np.cumsum([c.num_frames for c in clips])])
     joints = np.concatenate([c.joints for c in clips])
-    calibs = calibrate.calibrate_clips(calibrate.human_keypoints(joints), offsets)
+    calibs = calibrate.calibrate_clips(joints, offsets)
     together = calibrate.make_targets(joints, calibs, foot_lateral, offsets)
     for i, clip in enumerate(clips):
         alone = calibrate.calibrate(clip.joints)
@@ -234,25 +234,45 @@ def test_targets_of_clips_back_to_back_equal_each_clip_alone(foot_lateral):
 
 def test_postprocessing_with_offsets_treats_each_clip_alone():
     from jaxschur.retarget import postprocess as P
+    from jaxschur.retarget import segments
 
     rng = np.random.default_rng(0)
     lengths = (1, 2, 3, 9, 40)
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-    F = offsets[-1]
-    q = rng.normal(size=(F, 36)).astype(np.float32)
-    joints = (0.05 * rng.normal(size=(F, 22, 3))).astype(np.float32)
-    low = rng.normal(size=F).astype(np.float32)
-    contact = rng.random(F) < 0.3
+    offsets, rows = segments.layout(lengths, multiple=64)  # as the pipeline pads: rows 55:64 one more clip
+    q = rng.normal(size=(rows, 36)).astype(np.float32)
+    joints = (0.05 * rng.normal(size=(rows, 22, 3))).astype(np.float32)
+    low = rng.normal(size=rows).astype(np.float32)
+    contact = rng.random(rows) < 0.3
     contact[offsets[3] : offsets[4]] = False  # a clip with no contact: one constant shift
     smooth, contacts = P.smooth_qpos(q, 1.0, offsets), P.human_contacts(joints, 30.0, offsets)
     shift = P.height_shift(low, contact, offsets)
-    for a, b in zip(offsets[:-1], offsets[1:]):
-        np.testing.assert_array_equal(smooth[a:b], P.smooth_qpos(q[a:b], 1.0))
-        np.testing.assert_array_equal(contacts[a:b], P.human_contacts(joints[a:b], 30.0))
+    for a, b in zip(offsets[: len(lengths)], offsets[1 : len(lengths) + 1]):
+        alone = segments.layout([b - a], multiple=64)[0]  # the same shapes: one compiled program each
+        q1, joints1 = segments.pad_rows(q[a:b], rows), segments.pad_rows(joints[a:b], rows)
+        # float32 on the device: a clip in another place of the program may round otherwise
+        np.testing.assert_allclose(smooth[a:b], P.smooth_qpos(q1, 1.0, alone)[: b - a], atol=1e-6)
+        np.testing.assert_array_equal(contacts[a:b], P.human_contacts(joints1, 30.0, alone)[: b - a])
         t, c = np.arange(b - a), contact[a:b]
         ref = np.interp(t, t[c], -low[a:b][c]) if c.any() else np.full(b - a, -low[a:b].min())  # PHC-style shift
-        np.testing.assert_array_equal(shift[a:b], np.maximum(ref, -low[a:b]).astype(np.float32))
-    assert (shift >= -low).all()  # never below the ground
+        np.testing.assert_allclose(shift[a:b], np.maximum(ref, -low[a:b]), atol=1e-6)
+    assert (np.asarray(shift) >= -low).all()  # never below the ground
+
+
+def test_segments_pad_to_a_clip_of_their_own_and_take_numpys_median():
+    from jaxschur.retarget import segments
+
+    lengths = (1, 2, 5, 8, 0, 3)
+    offsets, rows = segments.layout(lengths, multiple=16)
+    assert rows == 32 and len(offsets) == segments.bucket(len(lengths) + 1) + 1
+    assert offsets[len(lengths)] == sum(lengths) and (offsets[len(lengths) + 1 :] == rows).all()  # rows 19:32 one more clip
+    clip, lo, hi = (np.asarray(a) for a in segments.bounds(offsets, rows))
+    np.testing.assert_array_equal(clip, np.searchsorted(offsets, np.arange(rows), side="right") - 1)
+    x = np.random.default_rng(0).normal(size=(rows, 3)).astype(np.float32)
+    med = np.asarray(segments.median(x, offsets, segments.bounds(offsets, rows)[0]))
+    for i, (a, b) in enumerate(zip(offsets[:-1], offsets[1:])):
+        if b > a:
+            assert (lo[a:b] == a).all() and (hi[a:b] == b).all()
+            np.testing.assert_array_equal(med[i], np.median(x[a:b], axis=0))
 
 
 def test_retargeting_clips_together_equals_each_alone():

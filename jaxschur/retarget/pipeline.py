@@ -7,11 +7,13 @@ carrying the last two solutions between windows. Two compiled shapes serve a who
 clip lengths, padding is at most one window per lane, and B can be made large enough (thousands) to
 fill a GPU. With several local devices (GPUs, or CPU host devices) the lanes are split over them.
 
-Around the solve everything is vectorised over the batch's frames, back to back, never per clip:
-calibration and targets (`calibrate.make_targets` with offsets), smoothing, contacts and height
-correction (`postprocess` with offsets), and one FK pass that gives both the keypoints and the
-lowest foot point (the height shift moves only the root's z, so the keypoints move with it). On an
-accelerator the solve is fast enough that per-clip host work, not the IK, set the pace.
+Around the solve everything runs on the device, over the batch's frames back to back (padded to
+a few shapes, `segments`), never per clip: the human joints go down once, calibration and targets
+(`calibrate.batch_targets`) stay there for the IK, whose solutions stay there for smoothing, one
+FK pass that gives both the keypoints and the lowest foot point, contacts and height correction
+(`postprocess` with offsets; the height shift moves only the root's z, so the keypoints move with
+it); the motions come back in one transfer. The host reads the human stream, plans the lanes and
+writes the robot stream; on an accelerator, where the solve is fast, host work sets the pace.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxschur.human.skeleton import HumanClip
-from jaxschur.retarget import calibrate, ik, postprocess
+from jaxschur.retarget import calibrate, ik, postprocess, segments
 from jaxschur.robot.motion import Motion
 
 
@@ -69,37 +71,42 @@ def lanes_of(cfg: RetargetConfig) -> int:
     return cfg.lanes or default_lanes()
 
 
-def _stack(trees: list[dict]) -> dict:
-    return {k: np.stack([t[k] for t in trees]) for k in trees[0]}
-
-
-def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
-    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
-
-
-def _bucket(n: int) -> int:
-    """n rounded up to 3 significant bits (8, 9, ..., 15 x a power of two): the frame tables' sizes
-    take few distinct values, so a stream of batches compiles a handful of shapes, padding < 12.5%."""
-    if n <= 8:
-        return 8
-    shift = n.bit_length() - 4
-    return -(-n >> shift) << shift
-
-
 def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """IK for a list of per-clip targets (leaves (T_i, ...)). Returns [(qpos (T_i, 36), err (T_i,))].
 
-    The clips' frames go to the device once, concatenated (one table per target leaf); each window
-    sends only its (lanes, W) frame indices and validity, gathers its targets on the device and
-    scatters its solutions into one device table in clip order, which comes back in one transfer.
-    Dispatch is asynchronous, so the host prepares window w + 1 while window w runs.
-
-    `timings`, when given, receives the wall seconds of each phase: "first" (first frames), "pack"
-    (lane plan, frame tables to the device), "windows" (the lanes), "unpack" (the solutions back).
+    The clips' frames are concatenated into one table per target leaf (`solve_tables`), and the
+    solutions come back in one transfer. `timings`, when given, receives the wall seconds of each
+    phase: "first" (first frames), "pack" (tables, lane plan, to the device), "windows" (the lanes),
+    "unpack" (the solutions back).
     """
-    n = len(targets)
-    if n == 0:
+    if not targets:
         return []
+    t0 = time.perf_counter()
+    lengths = [len(t["kpos"]) for t in targets]
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    rows = segments.bucket(int(offsets[-1]))
+    tables = {k: segments.concat_rows([t[k] for t in targets], rows) for k in targets[0]}
+    if timings is not None:
+        timings["pack"] = timings.get("pack", 0.0) + time.perf_counter() - t0
+    q, e = solve_tables(tables, offsets, cfg, timings)
+    t0 = time.perf_counter()
+    q, e = np.asarray(q), np.asarray(e)
+    out = [(q[a:b], e[a:b]) for a, b in zip(offsets[:-1], offsets[1:])]
+    if timings is not None:
+        timings["unpack"] = timings.get("unpack", 0.0) + time.perf_counter() - t0
+    return out
+
+
+def solve_tables(tables: dict, offsets: np.ndarray, cfg: RetargetConfig, timings: dict | None = None):
+    """IK of clips back to back: tables {leaf: (R, ...)} (numpy or on the device), clip i at rows
+    offsets[i]:offsets[i + 1], R >= offsets[-1]. Returns qpos (R, 36) and err (R,) on the device
+    (rows past the clips: zeros).
+
+    The tables go to the device once (if not there already); each window sends only its (lanes, W)
+    row indices and validity, gathers its targets on the device and scatters its solutions into one
+    device table in clip order. Dispatch is asynchronous, so the host prepares window w + 1 while
+    window w runs. `timings`: see `solve_targets`.
+    """
     icfg = cfg.ik
     clock = time.perf_counter()
 
@@ -110,21 +117,24 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
             timings[name] = timings.get(name, 0.0) + now - clock
             clock = now
 
+    lengths = np.diff(offsets)
+    n, F, R = len(lengths), int(offsets[-1]), len(tables["kpos"])
     B, W = min(lanes_of(cfg), n), cfg.window
+    sharding = lane_sharding(B)
+    rep = _replicated(sharding)
+    tables = {k: _put(v, rep) for k, v in tables.items()}
     # 1) First frames, in fixed chunks (at least one lane count, so a GPU solves them in one call).
     chunk_n = max(cfg.first_chunk, B)
     n_chunks = -(-n // chunk_n)
     # the table the windows read is padded to chunk_n x a power of two rows: few compiled shapes
     q0 = np.zeros((chunk_n * (1 << (n_chunks - 1).bit_length()), 36), np.float32)
-    firsts = _stack([{k: v[0] for k, v in t.items()} for t in targets])
     for i in range(0, n, chunk_n):
-        chunk = {k: _pad_rows(v[i : i + chunk_n], chunk_n) for k, v in firsts.items()}
+        chunk = _take(tables, _put(segments.pad_rows(offsets[i : min(i + chunk_n, n)], chunk_n), rep))
         q, _ = solve_first(icfg, chunk, sharding=lane_sharding(chunk_n))
         m = min(chunk_n, n - i)
         q0[i : i + m] = np.asarray(q)[:m]
     lap("first")
     # 2) Pack clips onto lanes, longest first onto the least loaded lane (ties: the lowest lane).
-    lengths = np.array([len(t["kpos"]) for t in targets])
     lane_of, start_of = np.zeros(n, int), np.zeros(n, int)
     heap = [(0, lane) for lane in range(B)]
     for c in np.argsort(-lengths, kind="stable"):
@@ -135,10 +145,8 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
     for done, lane in heap:
         load[lane] = done
     total = int(np.ceil(load.max() / W) * W)
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-    F = int(offsets[-1])
-    # src[lane, t]: the frame (index into the concatenated clips) that lane solves at step t; past
-    # its last clip a lane repeats its last frame, marked invalid (it keeps its pose, writes nothing)
+    # src[lane, t]: the row (into the clips back to back) that lane solves at step t; past its last
+    # clip a lane repeats its last frame, marked invalid (it keeps its pose, writes nothing)
     by_lane = np.lexsort((start_of, lane_of))  # clips in (lane, start) order
     src = np.empty((B, total), np.int32)
     lane_frames = np.concatenate([np.arange(offsets[c], offsets[c + 1]) for c in by_lane])  # (F,) in lane order
@@ -146,23 +154,14 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
     step = np.arange(total)[None, :]
     valid = step < load[:, None]  # (B, total)
     src[:] = lane_frames[np.minimum(pos[:-1, None] + step, pos[1:, None] - 1)]
-    Fb = _bucket(F)
-    is_first = np.zeros(Fb, bool)
+    is_first = np.zeros(R, bool)
     is_first[offsets[:-1]] = True
-    clip_of = np.zeros(Fb, np.int32)
+    clip_of = np.zeros(R, np.int32)
     clip_of[:F] = np.repeat(np.arange(n, dtype=np.int32), lengths)
-    sharding = lane_sharding(B)
-    rep = _replicated(sharding)
-    tables = {}
-    for k in targets[0]:
-        table = np.empty((Fb,) + targets[0][k].shape[1:], np.float32)
-        np.concatenate([t[k] for t in targets], out=table[:F], casting="same_kind")
-        table[F:] = table[F - 1]
-        tables[k] = _put(table, rep)
     frames = (tables, _put(is_first, rep), _put(clip_of, rep), _put(q0, rep))
     split = () if sharding is None else (sharding.mesh.size,)  # one output slice per device, added up at the end
-    q_out = _put(np.zeros(split + (Fb, 36), np.float32), sharding)
-    e_out = _put(np.zeros(split + (Fb,), np.float32), sharding)
+    q_out = _put(np.zeros(split + (R, 36), np.float32), sharding)
+    e_out = _put(np.zeros(split + (R,), np.float32), sharding)
     scatter = _scatter if sharding is None else _scatter_per_device(sharding.mesh)
     first_of_lane = np.zeros(B, int)
     heads = start_of == 0
@@ -175,19 +174,28 @@ def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | 
                                       _put(valid[:, s : s + W], sharding), scatter)  # fmt: skip
     jax.block_until_ready(q_out)
     lap("windows")
-    q_all, e_all = np.asarray(q_out), np.asarray(e_out)
     if split:
-        q_all, e_all = q_all.sum(0), e_all.sum(0)
-    q_all, e_all = q_all[:F], e_all[:F]
-    out = [(q_all[offsets[c] : offsets[c + 1]], e_all[offsets[c] : offsets[c + 1]]) for c in range(n)]
+        q_out, e_out = _add_slices(q_out), _add_slices(e_out)
     lap("unpack")
-    return out
+    return q_out, e_out
+
+
+@jax.jit
+def _take(tables, rows):
+    return {k: v[rows] for k, v in tables.items()}
+
+
+def _add_slices(x):
+    """(D, R, ...) lanes' outputs, one slice per device (`_scatter_per_device`) -> their sum (R, ...)
+    on the first device: a frame belongs to one lane, the other slices hold zeros there."""
+    first = x.sharding.mesh.devices.flat[0]
+    return sum(jax.device_put(s.data, first) for s in x.addressable_shards)[0]
 
 
 def _window(icfg, carry, q_out, e_out, frames, src, valid, scatter):
     """One window on the device: gather the lanes' targets from the frame tables by src (B, W),
-    solve, scatter the valid frames' solutions into q_out (F, 36) / e_out (F,) at their frames (with
-    the lanes split over devices: (D, F, ...), one slice per device, `_scatter_per_device`). The
+    solve, scatter the valid frames' solutions into q_out (R, 36) / e_out (R,) at their rows (with
+    the lanes split over devices: (D, R, ...), one slice per device, `_scatter_per_device`). The
     gather and scatter compile per table size; the solve only once per (B, W)."""
     tgt, reset, q_first = _gather(frames, src, valid)
     carry, (q, e) = ik.solve_window(icfg, carry, tgt, reset, valid, q_first)
@@ -262,25 +270,31 @@ def solve_first(icfg, chunk, sharding=None):
     return ik.solve_first(icfg, {k: _put(v, sharding) for k, v in chunk.items()})
 
 
-def finish(clips: Sequence[HumanClip], qpos: np.ndarray, err: np.ndarray, offsets: np.ndarray,
-           calibs: Sequence[calibrate.Calibration], cfg: RetargetConfig) -> list[RetargetResult]:  # fmt: skip
-    """Post-process the clips' IK solutions into robot Motions, all frames at once: qpos (F, 36)
-    and err (F,) hold clip i at frames offsets[i]:offsets[i + 1]. Smoothing and height correction
-    work per clip (`postprocess` with offsets); one FK pass over every frame gives the keypoints
-    and the lowest foot point, and the height shift, a root translation along z, moves the
-    keypoints by the same amount (what `Motion.from_qpos` of the shifted qpos would compute)."""
-    q = postprocess.smooth_qpos(qpos, cfg.smooth_sigma, offsets) if cfg.smooth_sigma > 0 else np.asarray(qpos, np.float32)
-    if not np.isfinite(q).all():
-        raise ValueError(f"retargeting gave {int((~np.isfinite(q)).sum())} non-finite qpos values")
-    q = np.concatenate([q[:, :3], q[:, 3:7] / np.linalg.norm(q[:, 3:7], axis=-1, keepdims=True), q[:, 7:]], axis=-1)
-    # FK chunk by device, not by cfg.lanes: one compiled shape, and a few clips pad a CPU chunk little
-    kpos, kquat, low = postprocess.keypoints_and_lowest(q, min(default_lanes(), 1024) * cfg.window)
-    if cfg.height_correction:
-        fps = np.repeat([c.fps for c in clips], np.diff(offsets))
-        joints = np.concatenate([np.asarray(c.joints, np.float32) for c in clips])
-        shift = postprocess.height_shift(low, postprocess.human_contacts(joints, fps, offsets), offsets)
-        q[:, 2] += shift
-        kpos[..., 2] += shift[:, None]
+def fk_chunk() -> int:
+    """Frames per FK call of `finish` (one compiled shape; a batch's rows are a multiple of it):
+    4096 on a CPU, 65536 on an accelerator."""
+    return 4096 if jax.default_backend() == "cpu" else 65536
+
+
+def finish(clips: Sequence[HumanClip], qpos, err, joints, offsets: np.ndarray, calibs: Sequence[calibrate.Calibration],
+           cfg: RetargetConfig) -> list[RetargetResult]:  # fmt: skip
+    """Post-process the clips' IK solutions into robot Motions, all frames at once on the device:
+    qpos (R, 36), err (R,) and the human joints (R, 22, 3) hold clip i at rows offsets[i]:offsets[i + 1]
+    (`segments.layout`, R a multiple of `fk_chunk()`). Smoothing and height correction work per clip
+    (`postprocess` with offsets); one FK pass over every frame gives the keypoints and the lowest
+    foot point, and the height shift, a root translation along z, moves the keypoints by the same
+    amount (what `Motion.from_qpos` of the shifted qpos would compute). One transfer brings the
+    motions back."""
+    n = len(clips)
+    fps = np.ones(len(offsets) - 1, np.float32)
+    fps[:n] = [c.fps for c in clips]
+    parts = _smoothed_chunks(qpos, offsets, cfg.smooth_sigma, len(qpos) // fk_chunk())
+    fk = [postprocess.fk_batch()(p) for p in parts]
+    q, kpos, kquat = jax.device_get(_height_corrected(parts, fk, joints, fps, offsets, cfg.height_correction))
+    err = np.asarray(err)
+    F = offsets[n]
+    if not np.isfinite(q[:F]).all():
+        raise ValueError(f"retargeting gave {int((~np.isfinite(q[:F])).sum())} non-finite qpos values")
     out = []
     for i, (clip, calib) in enumerate(zip(clips, calibs)):
         a, b = offsets[i], offsets[i + 1]
@@ -288,6 +302,30 @@ def finish(clips: Sequence[HumanClip], qpos: np.ndarray, err: np.ndarray, offset
         e = err[a:b]
         out.append(RetargetResult(clip.clip_id, motion, e, calib, bool(e.mean() > cfg.ik.unreachable_m)))
     return out
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _smoothed_chunks(qpos, offsets, sigma: float, n_chunks: int):
+    """qpos (R, 36) smoothed (sigma > 0) and its root quaternions normalised, in n_chunks equal parts."""
+    if sigma > 0:
+        q = postprocess.smooth_qpos(qpos, sigma, offsets)
+    else:
+        q = qpos.at[:, 3:7].divide(jnp.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True))
+    return jnp.split(q, n_chunks)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _height_corrected(parts, fk, joints, fps, offsets, height_correction: bool):
+    """qpos (R, 36), keypoints (R, N, 3) and (R, N, 4) from the chunks of qpos and of their FK, with
+    the height shift (`postprocess.height_shift`) added to the root's and the keypoints' z."""
+    q = jnp.concatenate(parts)
+    kpos, kquat, low = (jnp.concatenate(x) for x in zip(*fk))
+    if height_correction:
+        clip, _, _ = segments.bounds(offsets, len(q))
+        shift = postprocess.height_shift(low, postprocess.human_contacts(joints, fps[clip], offsets), offsets)
+        q = q.at[:, 2].add(shift)
+        kpos = kpos.at[..., 2].add(shift[:, None])
+    return q, kpos, kquat
 
 
 def retarget_clips(clips: Sequence[HumanClip], cfg: RetargetConfig | None = None,
@@ -302,15 +340,17 @@ def retarget_clips(clips: Sequence[HumanClip], cfg: RetargetConfig | None = None
     return results
 
 
-def _solve_clips(clips: Sequence[HumanClip], cfg: RetargetConfig):
-    """Calibration, targets and IK of clips back to back: (qpos (F, 36), err (F,), offsets (n + 1,),
-    calibrations), `finish`'s inputs."""
-    offsets = np.concatenate([[0], np.cumsum([c.num_frames for c in clips])])
-    joints = np.concatenate([np.asarray(c.joints, np.float32) for c in clips])  # (F, 22, 3)
-    calibs = calibrate.calibrate_clips(calibrate.human_keypoints(joints), offsets)
-    tall = calibrate.make_targets(joints, calibs, cfg.foot_lateral, offsets)
-    solved = solve_targets([{k: v[a:b] for k, v in tall.items()} for a, b in zip(offsets[:-1], offsets[1:])], cfg)
-    return np.concatenate([q for q, _ in solved]), np.concatenate([e for _, e in solved]), offsets, calibs
+def _solve_clips(clips: Sequence[HumanClip], cfg: RetargetConfig, shape: tuple[int, int] = (0, 0)):
+    """Calibration, targets and IK of clips back to back on the device: (qpos (R, 36), err (R,),
+    joints (R, 22, 3), offsets, calibrations), `finish`'s inputs; the layout is `segments.layout`'s
+    with R a multiple of `fk_chunk()`, at least shape = (rows, clip slots)."""
+    offsets, rows = segments.layout([c.num_frames for c in clips], fk_chunk(), *shape)
+    n = len(clips)
+    joints = jnp.asarray(segments.concat_rows([c.joints for c in clips], rows))
+    tables, scales = calibrate.batch_targets(joints, offsets, cfg.foot_lateral)
+    calibs = calibrate.calibrations(*scales, n)
+    q, e = solve_tables(tables, offsets[: n + 1], cfg)
+    return q, e, joints, offsets, calibs
 
 
 def retarget_clip(clip: HumanClip, cfg: RetargetConfig | None = None) -> RetargetResult:
@@ -335,7 +375,8 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | 
 
     Committed batch by batch (`DatasetStore.add_robot`), so a killed run resumes where it stopped.
     A batch is clips in store order up to `batch_frames` frames (default: 8 windows of every lane,
-    at least one shard's worth), so the lanes stay full and few batch shapes compile.
+    at least one shard's worth), so the lanes stay full, and every batch is padded to the largest
+    one's shape, so each program compiles once.
     Each clip's record gets `retarget = {mean_err_m, unreachable, foot_lateral}` for curation and
     filtering (foot_lateral: the `RetargetConfig` setting that made its robot stream).
     """
@@ -356,13 +397,18 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | 
     bar = tqdm(total=len(todo), desc="retarget", unit="clip", disable=not progress)
     n_unreachable = 0
     limit = batch_frames or max(8 * lanes_of(cfg) * cfg.window, DEFAULT_SHARD_FRAMES)
-    batches, frames = [[]], 0
+    batches, frames = [[]], 0  # [[(clip id, frames)]]
     for c in todo:
-        if batches[-1] and frames + store.record(c).num_frames > limit:
+        T = store.record(c).num_frames
+        if batches[-1] and frames + T > limit:
             batches.append([])
             frames = 0
-        batches[-1].append(c)
-        frames += store.record(c).num_frames
+        batches[-1].append((c, T))
+        frames += T
+    batches = [b for b in batches if b]
+    # every batch laid out as the largest: one compiled shape of each program for the whole store
+    layouts = [segments.layout([t for _, t in b], fk_chunk()) for b in batches]
+    shape = (max((r for _, r in layouts), default=0), max((len(o) - 1 for o, _ in layouts), default=0))
     lock = threading.Lock()  # the store is read (next batch) and written (this one) from two threads
 
     def finish_and_commit(clips, solved) -> int:
@@ -380,10 +426,10 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | 
         # one at a time, each atomic as before.
         with ThreadPoolExecutor(1) as pool:
             pending = None
-            for ids in (b for b in batches if b):
+            for batch in batches:
                 with lock:
-                    clips = [store.load_human(c) for c in ids]
-                solved = _solve_clips(clips, cfg)
+                    clips = [store.load_human(c) for c, _ in batch]
+                solved = _solve_clips(clips, cfg, shape)
                 if pending is not None:
                     n_unreachable += pending.result()
                 pending = pool.submit(finish_and_commit, clips, solved)

@@ -10,66 +10,67 @@ links. In frames where the human has a foot on the ground, the root is shifted s
 z = 0; between contact frames (jumps) the shift is interpolated, so flight keeps its height above
 the take-off; where the clip has no contact at all, one constant shift puts its lowest point on
 the ground. Finally no frame may penetrate the floor.
+
+All of it is jax, for many clips back to back (`segments`: each clip filtered, scanned and
+interpolated on its own), so a batch is post-processed on the device where the IK left it.
 """
 
 from __future__ import annotations
 
 import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.human import skeleton as S
+from jaxschur.retarget import segments
 
 CONTACT_HEIGHT = 0.05  # m above the clip's lowest foot height
 CONTACT_SPEED = 0.4  # m/s, horizontal
 
 
-def _clip_bounds(T: int, offsets) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame (T,) the first and one-past-last frame of its clip; offsets (n + 1,) are the clips'
-    frame offsets when several clips lie back to back (None: one clip)."""
-    offsets = np.array([0, T]) if offsets is None else np.asarray(offsets)
-    n = np.diff(offsets)
-    return np.repeat(offsets[:-1], n), np.repeat(offsets[1:], n)
+def _bounds(T: int, offsets):
+    """`segments.bounds` of offsets (n + 1,), or of one clip (None), and the number of clips n."""
+    offsets = jnp.array([0, T]) if offsets is None else offsets
+    return *segments.bounds(offsets, T), offsets.shape[0] - 1
 
 
-def gaussian_smooth(x: np.ndarray, sigma: float, offsets=None) -> np.ndarray:
-    """Filter (T, ...) along time with a Gaussian of `sigma` frames, edges held (each clip's own
-    edges with `offsets`, see `_clip_bounds`; clips under 3 frames are left as they are)."""
-    if sigma <= 0 or x.shape[0] < 3 and offsets is None:
+def gaussian_smooth(x, sigma: float, lo, hi):
+    """Filter (T, ...) along time with a Gaussian of `sigma` frames, each frame's clip (rows lo:hi,
+    (T,) each) on its own with its edges held; clips under 3 frames are left as they are."""
+    if sigma <= 0:
         return x
     r = int(np.ceil(3 * sigma))
     k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
     k /= k.sum()
-    T = x.shape[0]
-    lo, hi = _clip_bounds(T, offsets)
-    t = np.arange(T)
-    pad = np.concatenate([np.repeat(x[:1], r, 0), x, np.repeat(x[-1:], r, 0)], axis=0)
-    out = np.zeros_like(x, dtype=np.float64)
-    for i, w in enumerate(k):  # contiguous slices over every clip at once ...
-        out += w * pad[i : i + T]
-    edge = np.flatnonzero((t - lo < r) | (hi - 1 - t < r))  # ... then the frames near a clip's edge again,
-    acc = np.zeros((len(edge),) + x.shape[1:], np.float64)  # with the index clamped to the clip (edges held)
-    for i, w in enumerate(k):
-        acc += w * x[np.clip(edge + i - r, lo[edge], hi[edge] - 1)]
-    out[edge] = acc
-    short = hi - lo < 3
-    if short.any():
-        out[short] = x[short]
-    return out.astype(x.dtype)
+    t = jnp.arange(x.shape[0])
+    out = sum(np.float32(w) * x[jnp.clip(t + i - r, lo, hi - 1)] for i, w in enumerate(k))
+    return jnp.where((hi - lo < 3).reshape((-1,) + (1,) * (x.ndim - 1)), x, out)
 
 
-def smooth_qpos(qpos: np.ndarray, sigma: float = 1.0, offsets=None) -> np.ndarray:
-    """(T, 36) -> (T, 36) smoothed root position, root rotation and DoF (per clip with `offsets`)."""
-    from jaxschur.robot.rotations import quat_continuous
+def _quat_continuous(q, starts):
+    """Quaternion signs flipped along time so consecutive ones lie in the same hemisphere, each
+    sequence from a `starts` (T,) frame on its own: `robot.rotations.quat_continuous`'s rule (the
+    sign is -1 to the number of negative dots since the last frame whose dot is neither negative
+    nor positive), as jax."""
+    d = jnp.sum(q[1:] * q[:-1], axis=-1)  # (T-1,)
+    d = jnp.where(starts[1:], 0.0, d)  # a new sequence: nothing to compare, no flip
+    neg = jnp.cumsum(d < 0)
+    since = jax.lax.cummax(jnp.where(~(d < 0) & ~(d > 0), neg, 0))
+    sign = jnp.where((neg - since) % 2 == 1, -1.0, 1.0).astype(q.dtype)
+    return q.at[1:].multiply(sign[:, None])
 
-    q = qpos.astype(np.float64).copy()
-    starts = np.zeros(len(q), bool)
-    if offsets is not None:
-        starts[np.asarray(offsets)[:-1][np.diff(offsets) > 0]] = True
-    q[:, 3:7] = quat_continuous(q[:, 3:7], starts=starts)
-    q = gaussian_smooth(q, sigma, offsets)
-    q[:, 3:7] /= np.linalg.norm(q[:, 3:7], axis=-1, keepdims=True)
-    return q.astype(np.float32)
+
+@functools.partial(jax.jit, static_argnums=1)
+def smooth_qpos(qpos, sigma: float = 1.0, offsets=None):
+    """(T, 36) -> (T, 36) smoothed root position, root rotation and DoF, root quaternions sign-aligned
+    before and normalised after (per clip with `offsets`, (n + 1,))."""
+    q = jnp.asarray(qpos, jnp.float32)
+    _, lo, hi, _ = _bounds(q.shape[0], offsets)
+    q = q.at[:, 3:7].set(_quat_continuous(q[:, 3:7], jnp.arange(q.shape[0]) == lo))
+    q = gaussian_smooth(q, sigma, lo, hi)
+    return q.at[:, 3:7].divide(jnp.linalg.norm(q[:, 3:7], axis=-1, keepdims=True))
 
 
 @functools.cache
@@ -98,17 +99,15 @@ def lowest_foot_point(qpos: np.ndarray) -> np.ndarray:
 
 def keypoints_and_lowest(qpos: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(T, 36) -> keypoint positions (T, N, 3), rotations (T, N, 4) and the lowest foot point (T,),
-    all from one FK pass (the pipeline needs all three; `chunk` frames per compiled call)."""
+    all from one FK pass (`fk_batch`, `chunk` frames per compiled call), as numpy."""
     from jaxschur.robot.kinematics import map_in_chunks
 
-    return map_in_chunks(_fk_batch(), np.asarray(qpos, np.float32), chunk)
+    return map_in_chunks(fk_batch(), np.asarray(qpos, np.float32), chunk)
 
 
 @functools.cache
-def _fk_batch():
-    import jax
-    import jax.numpy as jnp
-
+def fk_batch():
+    """Jitted qpos (B, 36) -> keypoint positions (B, N, 3), rotations (B, N, 4), lowest foot point (B,)."""
     from jaxschur.robot import rotations as R
     from jaxschur.robot.keypoints import keypoints_from_bodies, load_keypoints
     from jaxschur.robot.kinematics import forward_kinematics, g1_tree
@@ -124,43 +123,45 @@ def _fk_batch():
     return jax.jit(jax.vmap(one))
 
 
-def human_contacts(joints: np.ndarray, fps: float, offsets=None) -> np.ndarray:
+@jax.jit
+def human_contacts(joints, fps, offsets=None):
     """(T, 22, 3) -> (T,) bool: some foot is low (for its clip, with `offsets`) and (nearly) still;
     fps a number or (T,) per frame."""
-    feet = joints[:, [S.J["l_ankle"], S.J["l_foot"], S.J["r_ankle"], S.J["r_foot"]]]  # (T, 4, 3)
+    feet = jnp.asarray(joints, jnp.float32)[:, jnp.array([S.J["l_ankle"], S.J["l_foot"], S.J["r_ankle"], S.J["r_foot"]])]  # (T, 4, 3)
     h = feet[..., 2]
-    lo, hi = _clip_bounds(len(h), offsets)
-    first = np.flatnonzero(lo == np.arange(len(h)))  # each clip's first frame
-    low = h < np.minimum.reduceat(h, first, axis=0)[np.searchsorted(first, lo)] + CONTACT_HEIGHT
-    v = np.zeros(h.shape)
-    rate = np.broadcast_to(np.asarray(fps, np.float64), h.shape[:1])[1:, None]  # fps: one, or per frame (T,)
-    v[1:] = np.linalg.norm(np.diff(feet[..., :2], axis=0), axis=-1) * rate
-    v[first] = np.where((hi[first] - lo[first] > 1)[:, None], v[np.minimum(first + 1, len(v) - 1)], 0.0)
-    return np.any(low & (v < CONTACT_SPEED), axis=1)
+    T = h.shape[0]
+    clip, lo, hi, n = _bounds(T, offsets)
+    low = h < jax.ops.segment_min(h, clip, num_segments=n)[clip] + CONTACT_HEIGHT
+    rate = jnp.broadcast_to(jnp.asarray(fps, jnp.float32), (T,))[1:, None]  # fps: one, or per frame (T,)
+    v = jnp.concatenate([jnp.zeros((1, 4)), jnp.linalg.norm(jnp.diff(feet[..., :2], axis=0), axis=-1) * rate])  # (T, 4)
+    t = jnp.arange(T)
+    first = (t == lo)[:, None]  # a clip's first frame takes its second frame's speed
+    v = jnp.where(first, jnp.where((hi - lo > 1)[:, None], v[jnp.minimum(t + 1, T - 1)], 0.0), v)
+    return jnp.any(low & (v < CONTACT_SPEED), axis=1)
 
 
-def height_shift(low: np.ndarray, contact: np.ndarray, offsets=None) -> np.ndarray:
+@jax.jit
+def height_shift(low, contact, offsets=None):
     """(T,) root height shifts: the lowest foot point `low` at z = 0 in contact frames, interpolated
     between them (held before the first and after the last), one constant shift where a clip has no
     contact at all, and never a frame below the ground; each clip on its own with `offsets`."""
-    T = len(low)
-    t = np.arange(T)
-    lo, hi = _clip_bounds(T, offsets)
-    first = np.flatnonzero(lo == t)
-    neg = -low.astype(np.float64)
-    prev = np.maximum.accumulate(np.where(contact, t, -1))  # last contact at or before t
-    nxt = np.minimum.accumulate(np.where(contact, t, T)[::-1])[::-1]  # first contact at or after t
+    T = low.shape[0]
+    t = jnp.arange(T)
+    clip, lo, hi, n_clips = _bounds(T, offsets)
+    neg = -jnp.asarray(low, jnp.float32)
+    prev = jax.lax.cummax(jnp.where(contact, t, -1))  # last contact at or before t
+    nxt = jax.lax.cummin(jnp.where(contact, t, T), reverse=True)  # first contact at or after t
     has_prev, has_next = prev >= lo, nxt < hi
-    p, n = np.where(has_prev, prev, t), np.where(has_next, nxt, t)
-    gap = np.maximum(n - p, 1)
+    p, n = jnp.where(has_prev, prev, t), jnp.where(has_next, nxt, t)
+    gap = jnp.maximum(n - p, 1)
     between = neg[p] + (neg[n] - neg[p]) / gap * (t - p)  # np.interp's slope form
-    none = np.maximum.reduceat(neg, first)[np.searchsorted(first, lo)]  # -min(low) of the clip
-    shift = np.where(has_prev & has_next, between, np.where(has_prev, neg[p], np.where(has_next, neg[n], none)))
-    return np.maximum(shift, neg).astype(np.float32)  # no penetration anywhere
+    none = jax.ops.segment_max(neg, clip, num_segments=n_clips)[clip]  # -min(low) of the clip
+    shift = jnp.where(has_prev & has_next, between, jnp.where(has_prev, neg[p], jnp.where(has_next, neg[n], none)))
+    return jnp.maximum(shift, neg)  # no penetration anywhere
 
 
 def correct_height(qpos: np.ndarray, contact: np.ndarray, offsets=None) -> np.ndarray:
     """Shift the root height so the feet meet the ground in contact frames and never go below it."""
-    out = qpos.copy()
-    out[:, 2] += height_shift(lowest_foot_point(qpos), contact, offsets)
+    out = np.array(qpos, np.float32)
+    out[:, 2] += np.asarray(height_shift(lowest_foot_point(qpos), contact, offsets))
     return out
