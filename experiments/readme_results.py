@@ -291,16 +291,17 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--check", action="store_true", help="exit 1 if the generated tables differ from results/")
     args = p.parse_args(argv)
-    stale = [path for path, (text, new) in targets().items() if new != text]
+    files = targets()
+    stale = [path for path, (text, new) in files.items() if new != text]
     if args.check:
         for path in stale:
             print(f"{path}'s results block is out of date: run `python -m experiments.readme_results`", file=sys.stderr)
         return 1 if stale else 0
     from jaxschur.core.io import atomic_write_text
 
-    for path, (text, new) in targets().items():
-        if new != text:
-            atomic_write_text(path, new)
+    for path in stale:
+        atomic_write_text(path, files[path][1])
+    for path in files:
         print(f"wrote {path}")
     return 0
 
