@@ -6,7 +6,7 @@ Command:   python -m experiments.scale_sweep --data DIR [--preset tiny|small|pap
            python -m experiments.scale_sweep --plot-only       (table and plots from the committed JSON)
 Runtime:   tiny: a few minutes on the 2-core CPU (2 cells: one "mu" tokenizer, one "mu" generator);
            small: stage 1 is 10 tokenizer cells of ~80 s each on one H100 (6000 steps, scoring included: two
-           10-minute calls on a 50 h store); stage 2 is 2 x 3 generator cells;
+           10-minute calls on a 50 h store); stage 2 is 4 sizes x 2 codebooks of generator cells, smallest first;
            paper: the full grid (codebooks 2^8..2^16, generators mu..1B), for users with the hardware.
 Expected:  stage 1 as the tokenizer sweep (FSQ keeps codebook usage, VQ collapses); stage 2: FID falls
            and R-precision rises with parameters, more so with the large codebook (the paper's finding).
@@ -43,7 +43,7 @@ PRESETS = {
                         "seconds": 4.0, "repeats": 2}},
     "small": {"stage1": {"name": "sweep", "preset": "small", "steps": 6000, "batch": 256, "window": 64, "lr": 2e-4,
                          "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
-              "stage2": {"sizes": ["mu", "44M", "111M"], "codebooks": [256, 65536], "steps": 3000, "batch": 128,
+              "stage2": {"sizes": ["mu", "44M", "111M", "343M"], "codebooks": [256, 65536], "steps": 3000, "batch": 128,
                          "lr": 2e-4, "seconds": 10.0, "repeats": 20}},
     "paper": {"stage1": {"name": "sweep", "preset": "t2m", "steps": 20000, "batch": 256, "window": 64, "lr": 2e-4,
                          "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
@@ -95,9 +95,9 @@ def fsq_tokenizer_for(codebook: int, s1: dict, store: str, out_root: Path) -> st
 def stage2_cells(spec: dict, s1: dict, store: str, out_root: Path):
     from jaxschur.tokenizer.fsq import fsq_levels_for, codebook_size
 
-    out = []
-    for cb in spec["codebooks"]:
-        for size in spec["sizes"]:
+    out = []  # smallest model first at every codebook, so a sweep cut short has both lines of Fig. 4
+    for size in spec["sizes"]:
+        for cb in spec["codebooks"]:
             config = {"stage": 2, "size": size, "codebook": cb, "steps": spec["steps"], "batch": spec["batch"],
                       "lr": spec["lr"], "tokenizer": to_dict(stage1_cells(dict(s1, quantizers=["fsq"], codebooks=[cb]), store)[0][1].train),
                       "store": str(Path(store).resolve())}  # fmt: skip

@@ -35,6 +35,16 @@ def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # 
         assert m.num_frames % 4 == 0 and 4 <= m.num_frames <= 60 + 8
         assert m.limit_violations() == 0 and m.fk_error()[0] < 1e-4
     assert load_motion(tmp_path / "m_1.npz").text == ("wave, then jump",)
+    # batched sampling: order kept across part-count groups, a short chunk's padding rows change nothing
+    from jaxschur.generate.pipeline import TextToMotion
+
+    t2m = TextToMotion.load(gen)
+    prompts = ["a person walks", "wave, then jump", "a person runs", "kick, then turn", "a person sits"]
+    got = t2m.tokens(prompts, seconds=2, seed=3, batch=2)
+    again = t2m.tokens(prompts + [prompts[-1]], seconds=2, seed=3, batch=2)  # the pad row made real
+    assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, again))
+    assert all(t.dtype == np.int32 and len(t) <= 15 and (t < t2m.tokenizer.num_codes).all() for t in got)
+    assert all(np.array_equal(a, b) for a, b in zip(got, t2m.tokens(prompts, seconds=2, seed=3, batch=2)))
     # a generator run trained with a different config into the same directory is refused
     assert main(args[:-4] + ["--lr", "0.5"]) == 1
     assert "different config" in capsys.readouterr().err

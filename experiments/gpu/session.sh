@@ -21,6 +21,9 @@
 #     through JAXSCHUR_MINILM_DIR (the same files, so the same encoder fingerprint, as `make setup` installs)
 #   bash experiments/gpu/session.sh fig3 | table1    scale_sweep --preset small --only stage1 / tokenizer_sweep
 #     --which ablation on the TOK_HOURS store (cells resume: rerun the step in the next call; S1_BUDGET seconds)
+#   bash experiments/gpu/session.sh fig4             scale_sweep --preset small --only stage2 on the TOK_HOURS store, scored
+#     with the evaluator step's export (train it first, same machine); its FSQ tokenizers come from fig3's cells or are
+#     trained (S2_BUDGET seconds; rerun to continue)
 #   bash experiments/gpu/session.sh evaluator STEPS  the "small" evaluator trained on the TOK_HOURS store, its
 #     reference row scored on test, the export in $OUT/evaluator.tgz (commit it as assets/evaluator)
 #   bash experiments/gpu/session.sh retarget-rate    bench_retarget at the product's GPU lanes beside `data retarget`
@@ -86,6 +89,11 @@ while [ $# -gt 0 ]; do
     fig3)
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage1 --out runs/gpu/sweep \
         --evaluator "" --time-budget ${S1_BUDGET:-400} 2>&1 | grep -v "^step"
+      ;;
+    fig4)  # stage 2 scored with this machine's evaluator of the store (the evaluator step), else unscored
+      ev=runs/gpu/evaluator_export; [ -f $ev/run.json ] || ev=""
+      timeout ${S2_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage2 --out runs/gpu/sweep \
+        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} 2>&1 | grep -v "^step"
       ;;
     table1)
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.tokenizer_sweep --data $TSTORE --which ablation --out runs/gpu/ablation \

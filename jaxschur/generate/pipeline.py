@@ -20,6 +20,7 @@ import json
 import logging
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxschur.core.config import from_dict, to_dict
@@ -186,24 +187,39 @@ class TextToMotion:
         return cls(params, cfg, tok, enc, ckpt)
 
     def tokens(self, prompts: list[str], *, seconds: float = 10.0, seed: int = 0, temperature: float = 1.0,
-               top_k: int = 0, top_p: float = 1.0, cfg_scale: float = 1.0) -> list[np.ndarray]:
-        """Prompts -> token arrays (END/PAD stripped). A prompt with ", then" is generated part by part."""
+               top_k: int = 0, top_p: float = 1.0, cfg_scale: float = 1.0, batch: int = 64) -> list[np.ndarray]:
+        """Prompts -> token arrays (END/PAD stripped). A prompt with ", then" is generated part by part.
+
+        Prompts with the same number of parts are sampled together, `batch` rows a call (a short last
+        chunk padded with copies of its last prompt, so every call has one shape); rows sample
+        independently, and a prompt's sample depends on `seed` and its position in `prompts`."""
         from jaxschur.generate.sample import SampleConfig, generate_long, generate_tokens, split_horizon
 
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
         max_len = max(1, int(round(seconds * 30.0 / self.tokenizer.stride)))
         sc = SampleConfig(max_len=max_len, temperature=temperature, top_k=top_k, top_p=top_p, cfg_scale=cfg_scale)
-        out = []
-        for i, prompt in enumerate(prompts):
-            parts = split_horizon(prompt)
-            if len(parts) > 1:
-                per = dataclasses.replace(sc, max_len=max(1, max_len // len(parts)))
-                encoded = [self.encoder.encode([p]) for p in parts]
-                toks, lengths = generate_long(self.params, self.cfg, encoded, key=seed + i, sample_cfg=per)
-            else:
-                states, mask = self.encoder.encode([prompt])
-                toks, lengths = generate_tokens(self.params, self.cfg, states, mask, key=seed + i, sample_cfg=sc)
-            t = np.asarray(toks).reshape(-1)[: int(np.asarray(lengths).reshape(-1)[0])]
-            out.append(t[t < self.tokenizer.num_codes].astype(np.int32))
+        parts = [split_horizon(p) or [p] for p in prompts]
+        groups: dict[int, list[int]] = {}
+        for i, ps in enumerate(parts):
+            groups.setdefault(len(ps), []).append(i)
+        out: list[np.ndarray | None] = [None] * len(prompts)
+        for n_parts, rows in sorted(groups.items()):
+            per = dataclasses.replace(sc, max_len=max(1, max_len // n_parts))
+            for start in range(0, len(rows), batch):
+                chunk = rows[start : start + batch]
+                padded = chunk + [chunk[-1]] * (min(batch, len(rows)) - len(chunk))
+                key = jax.random.fold_in(jax.random.PRNGKey(seed), chunk[0])
+                if n_parts > 1:
+                    encoded = [self.encoder.encode([parts[r][k] for r in padded]) for k in range(n_parts)]
+                    toks, lengths = generate_long(self.params, self.cfg, encoded, key=key, sample_cfg=per)
+                else:
+                    states, mask = self.encoder.encode([prompts[r] for r in padded])
+                    toks, lengths = generate_tokens(self.params, self.cfg, states, mask, key=key, sample_cfg=sc)
+                toks, lengths = np.asarray(toks), np.asarray(lengths).reshape(-1)
+                for j, r in enumerate(chunk):
+                    t = toks[j, : int(lengths[j])]
+                    out[r] = t[t < self.tokenizer.num_codes].astype(np.int32)
         return out
 
     @property
