@@ -9,7 +9,8 @@
                  bodies except the world (body 0 = pelvis); velocities are central finite differences.
     npz          our own motion file (robot/motion.py).
 
-Every writer is atomic. `import_beyondmimic` reads the root from body 0 and the joints from joint_pos.
+Every writer is atomic. Reading a BeyondMimic-style file back is `robot.motion.import_motion`'s
+(`import_beyondmimic`): imports live with the file format, so it needs nothing from here.
 """
 from __future__ import annotations
 
@@ -83,40 +84,6 @@ def export_beyondmimic(motion: Motion, path, fps: float = BEYONDMIMIC_FPS) -> Pa
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
     return atomic_write(path, write)
-
-
-def import_beyondmimic(path, text=()) -> Motion:
-    """BeyondMimic-style .npz -> Motion at its own fps (root from body 0, joints from joint_pos)."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except Exception as e:  # OSError, zipfile.BadZipFile, EOFError, npy format errors, pickled objects
-        raise MotionFileError(f"{path}: not a readable .npz ({type(e).__name__}: {' '.join(str(e).split())}); "
-                              "write it with `motion export --format beyondmimic`") from e  # fmt: skip
-    missing = {"fps", "joint_pos", "body_pos_w", "body_quat_w"} - set(d)
-    if missing:
-        raise MotionFileError(f"{path}: a BeyondMimic motion needs {sorted(missing)}")
-    names = np.asarray(d.get("joint_names", C.JOINT_NAMES)).reshape(-1)
-    if [str(n) for n in names] != list(C.JOINT_NAMES):
-        raise MotionFileError(f"{path}: joint order differs from the G1's Menagerie order; reorder joint_pos first")
-    jp, bp, bq = (np.asarray(d[k]) for k in ("joint_pos", "body_pos_w", "body_quat_w"))
-    fps = np.asarray(d["fps"]).reshape(-1)
-    if not all(np.issubdtype(a.dtype, np.number) for a in (jp, bp, bq, fps)):
-        raise MotionFileError(f"{path}: fps, joint_pos, body_pos_w and body_quat_w must be numeric arrays")
-    if jp.ndim != 2 or jp.shape[1] != C.NUM_DOF:
-        raise MotionFileError(f"{path}: joint_pos must be (T, {C.NUM_DOF}), got {jp.shape}")
-    T = jp.shape[0]
-    if bp.ndim != 3 or bp.shape[0] != T or bp.shape[1] < 1 or bp.shape[2] != 3 or bq.shape != bp.shape[:2] + (4,):
-        raise MotionFileError(f"{path}: body_pos_w / body_quat_w must be ({T}, nb, 3) / ({T}, nb, 4), "
-                              f"got {bp.shape} / {bq.shape}")  # fmt: skip
-    if fps.size != 1 or not fps[0] > 0:
-        raise MotionFileError(f"{path}: fps must be one positive number, got {fps.tolist()}")
-    qpos = np.concatenate([bp[:, 0], bq[:, 0], jp], axis=1).astype(np.float64)
-    try:
-        return Motion.from_qpos(qpos, fps=float(fps[0]), text=text)
-    except MotionFileError as e:
-        raise MotionFileError(f"{path}: {e}") from None
 
 
 def export_motion(motion: Motion, fmt: str, path) -> Path:

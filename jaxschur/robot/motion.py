@@ -14,8 +14,9 @@ A motion is an `.npz` anyone can open with numpy alone (`np.load(path)`, no pick
 
 Keypoints always equal our FK of the root and DoF in the same file: constructors recompute them
 (`Motion.from_qpos`), and `fk_error` measures any drift in a file written elsewhere. Imports cover
-a `(T, 36)` MuJoCo qpos array and the CSV of Unitree's retargeted LAFAN1 G1 data (root xyz, root
-quaternion x y z w, 29 DoF, 30 fps, no header).
+a `(T, 36)` MuJoCo qpos array, the CSV of Unitree's retargeted LAFAN1 G1 data (root xyz, root
+quaternion x y z w, 29 DoF, 30 fps, no header) and BeyondMimic-style `.npz` files (the layout
+`robot/export.py` writes, which imports this module and not the other way round).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core.io import atomic_write_bytes
+from jaxschur.core.timeseries import resample_linear
 from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
 from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS
@@ -241,7 +243,7 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
 
     fmt: "qpos" — (T, 36) MuJoCo qpos (root xyz, quat wxyz, 29 DoF) in .npy/.npz/.csv/.txt;
          "g1csv" — Unitree's LAFAN1 G1 CSV (root xyz, quat x y z w, 29 DoF), 30 fps by default;
-         "beyondmimic" — BeyondMimic-style motion .npz (robot/export.py), at the fps it names.
+         "beyondmimic" — BeyondMimic-style motion .npz (as robot/export.py writes it), at the fps it names.
     """
     path = Path(path)
     if fmt not in IMPORT_FORMATS:
@@ -249,8 +251,6 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
     if not path.is_file():
         raise MotionFileError(f"{path}: no such file")
     if fmt == "beyondmimic":  # carries its own fps (50 Hz as exported)
-        from jaxschur.robot.export import import_beyondmimic
-
         return import_beyondmimic(path, text=text)
     raw = _read_table(path)
     _check(np.issubdtype(raw.dtype, np.number), f"{path}: the table is not numeric (dtype {raw.dtype}); give (T, {C.QPOS_SIZE}) numbers")
@@ -269,11 +269,43 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
         raise MotionFileError(f"{path}: {e}") from None
 
 
+def import_beyondmimic(path, text=()) -> Motion:
+    """BeyondMimic-style .npz -> Motion at its own fps (root from body 0, joints from joint_pos)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as e:  # OSError, zipfile.BadZipFile, EOFError, npy format errors, pickled objects
+        raise MotionFileError(f"{path}: not a readable .npz ({type(e).__name__}: {' '.join(str(e).split())}); "
+                              "write it with `motion export --format beyondmimic`") from e  # fmt: skip
+    missing = {"fps", "joint_pos", "body_pos_w", "body_quat_w"} - set(d)
+    if missing:
+        raise MotionFileError(f"{path}: a BeyondMimic motion needs {sorted(missing)}")
+    names = np.asarray(d.get("joint_names", C.JOINT_NAMES)).reshape(-1)
+    if [str(n) for n in names] != list(C.JOINT_NAMES):
+        raise MotionFileError(f"{path}: joint order differs from the G1's Menagerie order; reorder joint_pos first")
+    jp, bp, bq = (np.asarray(d[k]) for k in ("joint_pos", "body_pos_w", "body_quat_w"))
+    fps = np.asarray(d["fps"]).reshape(-1)
+    if not all(np.issubdtype(a.dtype, np.number) for a in (jp, bp, bq, fps)):
+        raise MotionFileError(f"{path}: fps, joint_pos, body_pos_w and body_quat_w must be numeric arrays")
+    if jp.ndim != 2 or jp.shape[1] != C.NUM_DOF:
+        raise MotionFileError(f"{path}: joint_pos must be (T, {C.NUM_DOF}), got {jp.shape}")
+    T = jp.shape[0]
+    if bp.ndim != 3 or bp.shape[0] != T or bp.shape[1] < 1 or bp.shape[2] != 3 or bq.shape != bp.shape[:2] + (4,):
+        raise MotionFileError(f"{path}: body_pos_w / body_quat_w must be ({T}, nb, 3) / ({T}, nb, 4), "
+                              f"got {bp.shape} / {bq.shape}")  # fmt: skip
+    if fps.size != 1 or not fps[0] > 0:
+        raise MotionFileError(f"{path}: fps must be one positive number, got {fps.tolist()}")
+    qpos = np.concatenate([bp[:, 0], bq[:, 0], jp], axis=1).astype(np.float64)
+    try:
+        return Motion.from_qpos(qpos, fps=float(fps[0]), text=text)
+    except MotionFileError as e:
+        raise MotionFileError(f"{path}: {e}") from None
+
+
 def resample(motion: Motion, fps: float) -> Motion:
     """Resample to a new frame rate: linear for positions and angles, normalised lerp (nlerp) on the
     sign-aligned root quaternions, keypoints recomputed by FK."""
-    from jaxschur.core.timeseries import resample_linear
-
     if abs(fps - motion.fps) < 1e-9:
         return motion
     q = motion.qpos.astype(np.float64)
