@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate import report
     from jaxschur.evaluate import train as T
-    from jaxschur.evaluate.evaluator import VARIANTS
+    from jaxschur.evaluate.evaluator import VARIANTS, Evaluator
     from jaxschur.evaluate.metrics import score_real
     from jaxschur.text.encoder import load_text_encoder
 
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_text(Path(args.out) / T.METRICS_FILE, json.dumps({**real, "step": ev.step, "split": "test"}, indent=2))
     if args.export:
         T.export_run(args.out, args.export)
-        ev = T.load_run(args.export, text_encoder=enc)
+        ev = Evaluator.load(args.export, text_encoder=enc)
     path, md, rows = report.record([report.make_row("real", real)], preset=ev.meta["dataset"]["preset"], evaluator=ev,
                                     results_dir=args.results_dir)  # fmt: skip
     print(report.markdown_table(rows))

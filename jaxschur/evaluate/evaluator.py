@@ -14,7 +14,8 @@ Departures from TMR: contrastive only (TMR also trains a VAE motion decoder and 
 evaluator does not need); pre-norm blocks (core.nn layers) instead of PyTorch's post-norm
 `nn.TransformerEncoderLayer`; no dropout. Blocks are stacked and applied with one `lax.scan`.
 
-An `Evaluator` is a trained one loaded from its run directory (see train.py), with its config,
+An `Evaluator` is a trained one loaded from its run directory (written by train.py; read here, so
+loading needs nothing of training), with its config,
 normaliser, frozen text encoder and the *dataset version* it was trained on: `dataset_fingerprint`
 (sha256 over the sorted (clip id, split, captions, robot frame count) of every robot clip, and the
 robot stream's rounded mean/std, which change when clips are re-retargeted). The store's manifest
@@ -31,15 +32,23 @@ import dataclasses
 import functools
 import hashlib
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core import nn
-from jaxschur.robot.representation import FrameLayout, Normalizer
+from jaxschur.core.ckpt import load_checkpoint, locate_run
+from jaxschur.core.config import from_dict
+from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format
+from jaxschur.text.encoder import TextEncoderConfig, load_text_encoder
+from jaxschur.tokenizer.data import as_layout
 
 Params = dict
+
+RUN_FILE = "run.json"  # the run directory's record (train.py's docstring lists the whole directory)
+NORMALIZER_FILE = "normalizer.npz"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,10 +205,25 @@ class Evaluator:
     @classmethod
     def load(cls, run_or_ckpt, text_encoder=None, step: int | None = None) -> Evaluator:
         """From a run directory (its latest checkpoint, or `step`) or one of its step_XXXXXXXX folders.
-        text_encoder: reuse a loaded one (must have the fingerprint the evaluator was trained with)."""
-        from jaxschur.evaluate.train import load_run
-
-        return load_run(run_or_ckpt, text_encoder=text_encoder, step=step)
+        text_encoder: reuse a loaded one (must have the fingerprint the evaluator was trained with).
+        Reads only what the evaluator is made of from run.json's training config: the model and the
+        text encoder's config."""
+        run_dir, ckpt = locate_run(Path(run_or_ckpt), step, RUN_FILE, "an evaluator run")
+        meta = json.loads((run_dir / RUN_FILE).read_text())
+        check_frame_format(meta, run_dir)
+        model = from_dict(EvaluatorConfig, meta["train"]["model"])
+        like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), model))
+        params, info = load_checkpoint(str(ckpt), like=like)
+        normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
+        enc = text_encoder if text_encoder is not None else load_text_encoder(
+            from_dict(TextEncoderConfig, meta["train"].get("text", {})))
+        want = meta["text_encoder"]["fingerprint"]
+        if enc.fingerprint != want:
+            raise ValueError(f"{run_dir}: trained with text encoder {meta['text_encoder']['name']} fingerprint {want[:12]}, "
+                             f"the one loaded is {enc.fingerprint[:12]}; its word states would not be the ones it learned")  # fmt: skip
+        meta = {**meta, "dataset": {**meta["dataset"], **info["extra"].get("dataset", {})}}
+        return cls(model, jax.device_put(params), normalizer, as_layout(meta["layout"]), enc, meta,
+                   int(info["step"]), str(ckpt))  # fmt: skip
 
     # -- dataset version
 

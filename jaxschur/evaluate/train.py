@@ -30,21 +30,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core import parallel
-from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, locate_run, save_checkpoint, step_dir
 from jaxschur.core.loop import fit, log_info
-from jaxschur.core.config import from_dict, to_dict
+from jaxschur.core.config import to_dict
 from jaxschur.core.io import atomic_write_text
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.evaluate.evaluator import (
-    VARIANTS, Evaluator, EvaluatorConfig, contrastive_loss, dataset_fingerprint, jitted_encoders,
+    NORMALIZER_FILE, RUN_FILE, VARIANTS, Evaluator, EvaluatorConfig, contrastive_loss, dataset_fingerprint,
+    init_evaluator, jitted_encoders,
 )  # fmt: skip
 from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig
 
 log = logging.getLogger(__name__)
 
-RUN_FILE = "run.json"
-NORMALIZER_FILE = "normalizer.npz"
 LOG_FILE = "log.jsonl"
 METRICS_FILE = "metrics.json"
 
@@ -74,8 +73,6 @@ class TrainConfig:
 
 def init_state(cfg: TrainConfig) -> dict:
     """Fresh {"params", "opt"} from cfg.seed."""
-    from jaxschur.evaluate.evaluator import init_evaluator
-
     k_init, _ = jax.random.split(jax.random.key(cfg.seed))
     params = init_evaluator(k_init, cfg.model)
     opt_init, _ = make_optimizer(cfg.optim)
@@ -147,8 +144,6 @@ def make_scorer(cfg: TrainConfig, cache, frameset, normalizer: Normalizer, repea
 
 
 def _locate(path, step: int | None) -> tuple[Path, Path]:
-    from jaxschur.core.ckpt import locate_run
-
     return locate_run(path, step, RUN_FILE, "an evaluator run")
 
 
@@ -176,29 +171,6 @@ def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int, dataset: 
     host = parallel.to_host(state)
     return save_checkpoint(step_dir(out_dir, step), host["params"], config=cfg, step=step, opt_state=host["opt"],
                            extra_state={"data_step": int(step), "dataset": dataset})  # fmt: skip
-
-
-def load_run(run_or_ckpt, text_encoder=None, step: int | None = None) -> Evaluator:
-    """An `Evaluator` from a run directory (latest checkpoint, or `step`) or one checkpoint of it."""
-    from jaxschur.evaluate.evaluator import init_evaluator
-    from jaxschur.text.encoder import load_text_encoder
-    from jaxschur.tokenizer.data import as_layout
-
-    run_dir, ckpt = _locate(Path(run_or_ckpt), step)
-    meta = json.loads((run_dir / RUN_FILE).read_text())
-    check_frame_format(meta, run_dir)
-    cfg = from_dict(TrainConfig, meta["train"])
-    like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), cfg.model))
-    params, info = load_checkpoint(str(ckpt), like=like)
-    normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
-    enc = text_encoder if text_encoder is not None else load_text_encoder(cfg.text)
-    want = meta["text_encoder"]["fingerprint"]
-    if enc.fingerprint != want:
-        raise ValueError(f"{run_dir}: trained with text encoder {meta['text_encoder']['name']} fingerprint {want[:12]}, "
-                         f"the one loaded is {enc.fingerprint[:12]}; its word states would not be the ones it learned")  # fmt: skip
-    meta = {**meta, "dataset": {**meta["dataset"], **info["extra"].get("dataset", {})}}
-    return Evaluator(cfg.model, jax.device_put(params), normalizer, as_layout(meta["layout"]), enc, meta,
-                     int(info["step"]), str(ckpt))  # fmt: skip
 
 
 def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
@@ -296,4 +268,4 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
         steps=cfg.steps, log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every,
         eval_fn=eval_fn if score is not None else None, log_fn=write_log,
         has_checkpoint=lambda: latest_checkpoint(str(out_dir)) is not None, name="evaluate.train")  # every process loads it next
-    return load_run(out_dir, text_encoder=enc)
+    return Evaluator.load(out_dir, text_encoder=enc)
