@@ -70,7 +70,7 @@ def _fraction(spec: dict, setting: str) -> float | None:
 
 def tokenizer_config(spec: dict, layout: str):
     from jaxschur.tokenizer.conv import PRESETS as TOK
-    from jaxschur.tokenizer.data import as_layout
+    from jaxschur.tokenizer.layouts import as_layout
     from jaxschur.tokenizer.fsq import fsq_levels_for
     from jaxschur.tokenizer.run import resolve_precision
     from jaxschur.tokenizer.train import TrainConfig
@@ -99,7 +99,8 @@ def tokenizer_run_dir(spec: dict, setting: str, store: str, out_root: Path) -> P
 
 def train_tokenizer(spec: dict, setting: str, store: str, out_root: Path) -> Path:
     from jaxschur.tokenizer.human import train_human_run
-    from jaxschur.tokenizer.run import METRICS_FILE, framesets_from_store, train_run
+    from jaxschur.tokenizer.run import METRICS_FILE
+    from jaxschur.tokenizer.train import framesets_from_store, train_run
 
     layout, fraction = VIEWS[setting][0], _fraction(spec, setting)
     cfg = tokenizer_config(spec, layout)

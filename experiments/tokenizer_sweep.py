@@ -35,7 +35,7 @@ from pathlib import Path
 
 from jaxschur import results
 from jaxschur.core.config import apply_overrides, get_preset
-from jaxschur.tokenizer.data import as_layout
+from jaxschur.tokenizer.layouts import as_layout
 
 ABLATION = {
     "name": "ablation",
@@ -116,7 +116,7 @@ def framesets(store: str, layout: str, fraction: float | None):
     A data fraction uses the full train split's normaliser, so its L1 (on normalised frames) is
     measured in the same units as the other cells'."""
     from jaxschur.tokenizer.data import FrameSet
-    from jaxschur.tokenizer.run import framesets_from_store
+    from jaxschur.tokenizer.train import framesets_from_store
 
     key = (str(store), layout, fraction)
     if key not in _FRAMESETS:
@@ -130,7 +130,8 @@ def framesets(store: str, layout: str, fraction: float | None):
 
 def run_cell(cell: Cell, store: str, out_root) -> dict:
     """Train + evaluate one cell (resumable); the final test metrics (from metrics.json when done)."""
-    from jaxschur.tokenizer.run import METRICS_FILE, train_run
+    from jaxschur.tokenizer.run import METRICS_FILE
+    from jaxschur.tokenizer.train import train_run
 
     out = Path(out_root) / cell.name
     done = out / METRICS_FILE

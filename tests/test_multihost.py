@@ -178,7 +178,7 @@ def test_two_processes_match_one_process_with_two_devices(runs):
         np.testing.assert_allclose(a[0][k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
     # the checkpoint on disk is that state
     from jaxschur.core.ckpt import flatten_pytree
-    from jaxschur.tokenizer.train import load_tokenizer
+    from jaxschur.tokenizer.run import load_tokenizer
 
     params, qstate = load_tokenizer(info[0]["latest"], _cfg(4).model)
     saved = flatten_pytree({"params": params, "qstate": qstate})

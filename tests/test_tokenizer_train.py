@@ -11,8 +11,9 @@ from jaxschur.tokenizer.conv import PRESETS
 from jaxschur.tokenizer.data import FrameSet, WindowSampler
 from jaxschur.core.loop import root_keys
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
+from jaxschur.tokenizer.run import load_tokenizer
 from jaxschur.tokenizer.train import (TrainConfig, evaluate, gather_windows, init_state, latest_checkpoint,
-                                      load_tokenizer, make_train_step, train)
+                                      make_train_step, train)
 
 E = 137
 

@@ -578,7 +578,7 @@ def _eval_fn(model: MDMConfig, fields, layout) -> Callable:
 def evaluate(cfg: MDMTrainConfig, params: Params, sampler: MotionTextSampler, batches: Sequence[dict]) -> dict:
     """{"eval_loss"}: the x0 loss (conditional, no dropout) over fixed batches of `sampler`'s clips with
     fixed t and noise (key fold_in(key(seed + 1), i) for batch i), so evaluations of one run compare."""
-    from jaxschur.tokenizer.data import as_layout
+    from jaxschur.tokenizer.layouts import as_layout
 
     fn, key = _eval_fn(cfg.model, sampler.fields, as_layout(cfg.layout)), jax.random.key(cfg.seed + 1)
     losses = [float(fn(params, b, jax.random.fold_in(key, i), sampler.stats)) for i, b in enumerate(batches)]
@@ -602,7 +602,7 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
     from jaxschur.core.loop import fit, root_keys
     from jaxschur.core.parallel import make_mesh, replicate, shard_batch
     from jaxschur.generate.train import load_state, save_state
-    from jaxschur.tokenizer.data import as_layout
+    from jaxschur.tokenizer.layouts import as_layout
 
     out_dir = str(out_dir)
     mesh = make_mesh() if mesh is None else mesh
@@ -665,8 +665,9 @@ def train_from_store(store_dir, cfg: MDMTrainConfig, out_dir, *, resume: bool = 
     from jaxschur.robot.representation import Normalizer
     from jaxschur.text.cache import build_text_cache, dataset_text_key
     from jaxschur.text.encoder import load_text_encoder
-    from jaxschur.tokenizer.data import FrameSet, as_layout
-    from jaxschur.tokenizer.run import write_run_file
+    from jaxschur.tokenizer.data import FrameSet
+    from jaxschur.tokenizer.layouts import as_layout
+    from jaxschur.tokenizer.train import write_run_file
 
     layout = as_layout(cfg.layout)
     if cfg.model.d_frame != layout.dim:
@@ -745,7 +746,7 @@ class MDM:
         from jaxschur.core.ckpt import load_checkpoint, locate_run
         from jaxschur.robot.representation import Normalizer
         from jaxschur.text.encoder import load_text_encoder
-        from jaxschur.tokenizer.data import as_layout
+        from jaxschur.tokenizer.layouts import as_layout
 
         run_dir, ckpt = locate_run(Path(run_or_ckpt), step, RUN_FILE, "an MDM run")
         meta = json.loads((run_dir / RUN_FILE).read_text())

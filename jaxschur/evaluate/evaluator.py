@@ -43,7 +43,7 @@ from jaxschur.core.ckpt import load_checkpoint, locate_run
 from jaxschur.core.config import from_dict
 from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig, load_text_encoder
-from jaxschur.tokenizer.data import as_layout
+from jaxschur.tokenizer.layouts import as_layout
 
 Params = dict
 

@@ -101,13 +101,11 @@ def run(args) -> int:
 
 def train_config_from_args(args):
     from jaxschur.core.config import apply_overrides, get_preset
-    from jaxschur.core.optim import OptimConfig
     from jaxschur.tokenizer.conv import PRESETS
     from jaxschur.tokenizer.fsq import fsq_levels_for
     from jaxschur.tokenizer.run import resolve_precision
+    from jaxschur.tokenizer.layouts import as_layout
     from jaxschur.tokenizer.train import TrainConfig
-
-    from jaxschur.tokenizer.data import as_layout
 
     model = get_preset(PRESETS, args.preset)
     changes = {"quantizer": args.quantizer, "in_dim": as_layout(args.layout).dim,
@@ -133,7 +131,7 @@ def _train(args) -> int:
     import logging
 
     from jaxschur.tokenizer.conv import num_codes
-    from jaxschur.tokenizer.run import framesets_from_store, train_run
+    from jaxschur.tokenizer.train import framesets_from_store, train_run
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = train_config_from_args(args)

@@ -2,8 +2,8 @@
 
 Follows the SCHUR data path (paper Sec. IV-B / V-A): each clip is canonicalised (frame 0's root at the
 xy origin, facing +x) and packed into the 137-d frame (or the 35-d naive ablation,
-`jaxschur.robot.representation`); a split's clips are concatenated into one (F, E) array with clip
-offsets (`FrameSet`), standardised with train-split statistics. Training windows are drawn uniformly
+`jaxschur.robot.representation`; layouts by name: `tokenizer.layouts`); a split's clips are
+concatenated into one (F, E) array with clip offsets (`FrameSet`), standardised with train-split statistics. Training windows are drawn uniformly
 over the valid start positions of clips at least `window` frames long (T2M-GPT-style random crops);
 `WindowSampler.batch_at(step)` depends only on (seed, step), so a resumed run sees exactly the batches
 an uninterrupted one would. Evaluation uses every non-overlapping window (`eval_windows`).
@@ -33,23 +33,11 @@ import numpy as np
 
 from jaxschur.core import parallel
 from jaxschur.core.io import atomic_write
-from jaxschur.robot.representation import FULL, LAYOUTS, FrameLayout, Normalizer, canonicalize, pack
+from jaxschur.robot.representation import FULL, FrameLayout, Normalizer, canonicalize, pack
+from jaxschur.tokenizer import shards as SH
+from jaxschur.tokenizer.layouts import as_layout
 
 FORMAT_VERSION = 2  # 2: the heading-frame root and keypoints of representation.py
-
-
-def as_layout(layout) -> FrameLayout:
-    """A `FrameLayout` from itself or its name ("full" | "naive" | "human")."""
-    if isinstance(layout, FrameLayout):
-        return layout
-    if layout == "human":  # 22 human joints, the "trained on human motion" ablation
-        from jaxschur.tokenizer.human import HUMAN
-
-        return HUMAN
-    try:
-        return LAYOUTS[layout]
-    except KeyError:
-        raise ValueError(f"unknown frame layout {layout!r}; choose from {sorted(LAYOUTS)}") from None
 
 
 MIN_BUCKET = 256  # clips are padded to a power-of-two length >= this, so a few compiles serve all
@@ -143,7 +131,6 @@ class FrameSet:
         `shards.memory_budget()`; True / False force it. Either way the set holds the same values.
         """
         from jaxschur.dataset.store import DatasetStore
-        from jaxschur.tokenizer import shards as SH
 
         if normalizer is None and split != "train":
             raise ValueError(f"split {split!r} needs the train split's normalizer (FrameSet.from_store(..., normalizer=train.normalizer))")
@@ -156,7 +143,7 @@ class FrameSet:
             layout = as_layout(layout)
             frames = sum(r.streams["robot"]["stop"] - r.streams["robot"]["start"] for r in records)
             if SH.want_stream(stream, 2 * 4 * layout.dim * frames):  # frames + normalized(), float32
-                fs = SH.build_frame_shards(store, split, fraction, layout, cache_dir=cache_dir)
+                fs = SH.build_frame_shards(store, split, fraction, layout, frames_of=motion_frames, cache_dir=cache_dir)
                 logging.getLogger(__name__).info("%s split: %d frames streamed from %s", split, fs.shape[0], fs.folder)
                 if normalizer is None:
                     normalizer = SH.fit_normalizer(fs)
@@ -313,9 +300,7 @@ def device_budget() -> int:
             limits.append(int(stats["bytes_limit"]))
     if limits:
         return min(limits) // 4
-    from jaxschur.tokenizer.shards import memory_budget
-
-    return memory_budget() // 4
+    return SH.memory_budget() // 4
 
 
 def eval_windows(frameset: FrameSet, window: int = 64, max_windows: int | None = None) -> tuple[np.ndarray, np.ndarray]:

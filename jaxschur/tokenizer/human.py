@@ -1,6 +1,7 @@
 """Table I's "human motion" ablation: a tokenizer trained on human joints, scored after retargeting.
 
-The human frame is written as the robot's is (`robot.representation`): 69 numbers, the pelvis's ground
+The human frame is written as the robot's is (`robot.representation`; its layout `HUMAN` is in
+`tokenizer.layouts`, which the frame sets read without this module): 69 numbers, the pelvis's ground
 step since the previous frame in that frame's heading frame (2), its heading change (1), and the 22
 joint positions relative to the pelvis's ground point in the heading frame (66, heights kept); the
 heading is the direction the hips face. `unpack_joints` integrates from the first frame it is given,
@@ -14,33 +15,14 @@ Both sides share the retargeter, so the numbers measure what the tokenizer loses
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
-from jaxschur.robot.representation import FULL, FrameLayout, Normalizer, pack
+from jaxschur.robot.representation import FULL, Normalizer, pack
+from jaxschur.tokenizer import conv, run
+from jaxschur.tokenizer import metrics as M
 from jaxschur.tokenizer.data import FrameSet, eval_windows
-
-NUM_JOINTS = 22
-
-
-@dataclasses.dataclass(frozen=True)
-class JointLayout(FrameLayout):
-    """Frames of the root's step and heading change (3) and J joint positions in the heading frame (J * 3)."""
-
-    joints: int = NUM_JOINTS
-
-    @property
-    def dim(self) -> int:
-        return 3 + 3 * self.joints
-
-    @property
-    def slices(self) -> dict[str, slice]:
-        return {"root": slice(0, 3), "joints": slice(3, 3 + 3 * self.joints)}
-
-
-HUMAN = JointLayout("human", keypoints=False)
-
+from jaxschur.tokenizer.layouts import HUMAN, NUM_JOINTS
+from jaxschur.tokenizer.train import framesets_from_store, train_run
 
 def _heading(joints) -> np.ndarray:
     """(T, J, 3) -> (T,) the yaw the hips face (left hip - right hip points to +y when facing +x)."""
@@ -120,9 +102,6 @@ def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: 
     """
     from jaxschur.human.skeleton import HumanClip
     from jaxschur.retarget.pipeline import RetargetConfig, retarget_clips
-    from jaxschur.tokenizer import conv
-    from jaxschur.tokenizer import metrics as M
-    from jaxschur.tokenizer.run import reconstruct_windows
 
     assert test.layout.dim == HUMAN.dim, test.layout
     windows, ids = eval_windows(test, window)
@@ -130,7 +109,7 @@ def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: 
         windows, ids = windows[:max_windows], ids[:max_windows]
     if windows.shape[0] == 0:
         raise ValueError(f"split {test.split!r} has no clip of at least {window} frames")
-    recon, indices = reconstruct_windows(cfg, params, qstate, windows)
+    recon, indices = run.reconstruct_windows(cfg, params, qstate, windows)
     N = windows.shape[0]
     raw = np.asarray(test.normalizer.denormalize(np.concatenate([windows, recon])), np.float32)  # (2N, W, 69)
     joints = np.stack([unpack_joints(w) for w in raw])  # (2N, W, 22, 3), each window from its first frame
@@ -151,10 +130,6 @@ def train_human_run(tcfg, store, out_dir, fraction: float | None = None, data: d
 
     Periodic evaluation: the human-frame L1 on the test windows (cheap). Final metrics: the robot-side
     scores of `evaluate_human_route` (every window retargeted twice; `final_windows` caps them)."""
-    from jaxschur.tokenizer.data import eval_windows
-    from jaxschur.tokenizer.metrics import l1
-    from jaxschur.tokenizer.run import framesets_from_store, reconstruct_windows, train_run
-
     train = human_frameset(store, "train", fraction)
     test = human_frameset(store, "test", normalizer=train.normalizer)
     robot_norm = framesets_from_store(store, "full", None)[0].normalizer
@@ -166,7 +141,7 @@ def train_human_run(tcfg, store, out_dir, fraction: float | None = None, data: d
         if max_windows is not None:  # periodic: the human-frame L1, cheap
             w, _ = eval_windows(test, window)
             w = w[:max_windows]
-            return {"human_l1": l1(w, reconstruct_windows(model, params, qstate, w)[0])}
+            return {"human_l1": M.l1(w, run.reconstruct_windows(model, params, qstate, w)[0])}
         return evaluate_human_route(model, params, qstate, test, robot_norm, window, max_windows=final_windows)
 
     return train_run(tcfg, train, out_dir, test, data=data, score=score, resume=resume)

@@ -28,14 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.robot.representation import FULL, Normalizer, unpack
+from jaxschur.tokenizer.layouts import as_layout
 
 EVAL_CHUNK = 1024  # frames per compiled FK call
-
-
-def _layout(layout):
-    from jaxschur.tokenizer.data import as_layout
-
-    return as_layout(layout)
 
 
 def window_positions(frames, layout=FULL):
@@ -79,7 +74,7 @@ def _errors_batch(layout):
 def per_frame_errors(orig, recon, layout=FULL, chunk: int = EVAL_CHUNK) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Denormalised windows (M, T, E) each (or one clip (T, E), one window) -> per-frame MPJPE,
     MPKPE and pelvis-aligned MPJPE, each (M * T,) in metres, window by window."""
-    layout = _layout(layout)
+    layout = as_layout(layout)
     orig, recon = np.asarray(orig, np.float32), np.asarray(recon, np.float32)
     if orig.ndim == 2:
         orig, recon = orig[None], recon[None]
@@ -106,7 +101,7 @@ def evaluate_reconstruction(orig, recon, normalizer: Normalizer, layout=FULL, ch
     """Normalised windows (N, T, E): original and decoded -> {"mpjpe", "mpkpe", "mpjpe_aligned"
     (metres), "l1"}. Every frame counts once (windows are equal length): means over all N * T frames.
     """
-    layout = _layout(layout)
+    layout = as_layout(layout)
     orig, recon = np.asarray(orig, np.float32), np.asarray(recon, np.float32)
     N, T, E = orig.shape
     assert recon.shape == (N, T, E) and E == layout.dim, (orig.shape, recon.shape, layout.dim)

@@ -1,6 +1,8 @@
-"""A tokenizer run directory: train from a dataset store, load for inference, evaluate, encode, decode.
+"""A trained tokenizer's run directory: load for inference, evaluate, encode, decode, export.
 
-Layout of a run directory (what `python -m jaxschur tokenizer train --out RUN` writes):
+The artifact side only: training writes the directory (`train.train_run`) and imports this module,
+never the other way round. Layout of a run directory (what `python -m jaxschur tokenizer train
+--out RUN` writes):
   RUN/run.json            {"train": TrainConfig as a dict, "layout": "full"|"naive", "data": {...}}
   RUN/normalizer.npz      mean, std of the training frames (the model sees normalised frames)
   RUN/step_XXXXXXXX/      checkpoints (train.py); the highest complete one is used by default
@@ -24,13 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.core.config import from_dict, to_dict
-from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
+from jaxschur.core.ckpt import load_checkpoint, locate_run, save_checkpoint, step_dir
+from jaxschur.core.config import from_dict
 from jaxschur.core.io import atomic_write_text
-from jaxschur.robot.representation import FRAME_FORMAT, FrameLayout, Normalizer, check_frame_format, unpack
+from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format, unpack
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer import metrics as M
-from jaxschur.tokenizer.data import FrameSet, as_layout, eval_window_starts, eval_windows_at, motion_frames
+from jaxschur.tokenizer.data import FrameSet, eval_window_starts, eval_windows_at, motion_frames
+from jaxschur.tokenizer.layouts import as_layout
 
 log = logging.getLogger(__name__)
 
@@ -67,14 +70,13 @@ class Tokenizer:
 
     @classmethod
     def load(cls, run_or_ckpt, step: int | None = None, precision: str | None = None) -> Tokenizer:
-        """From a run directory (its latest checkpoint, or `step`) or one step_XXXXXXXX directory."""
-        from jaxschur.tokenizer.train import TrainConfig, load_tokenizer
-
+        """From a run directory (its latest checkpoint, or `step`) or one step_XXXXXXXX directory.
+        Of run.json's training config it reads the model's, all a tokenizer is made of."""
         run_dir, ckpt = _locate(Path(run_or_ckpt), step)
         meta = json.loads((run_dir / RUN_FILE).read_text())
         check_frame_format(meta, run_dir)
-        tcfg = from_dict(TrainConfig, meta["train"])
-        model = tcfg.model if precision is None else dataclasses.replace(tcfg.model, compute_dtype=resolve_precision(precision))
+        model = from_dict(conv.TokenizerConfig, meta["train"]["model"])
+        model = model if precision is None else dataclasses.replace(model, compute_dtype=resolve_precision(precision))
         params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
         normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
         _, info = load_checkpoint(str(ckpt))
@@ -158,9 +160,18 @@ def _recon_fn(cfg):
 
 
 def _locate(path, step: int | None) -> tuple[Path, Path]:
-    from jaxschur.core.ckpt import locate_run
-
     return locate_run(path, step, RUN_FILE, "a tokenizer run")
+
+
+def load_tokenizer(ckpt_dir: str, cfg: conv.TokenizerConfig, stored_dtype: str = "float32") -> tuple[dict, dict]:
+    """(params, qstate) of a checkpoint, for inference, as float32. stored_dtype: the dtype its float
+    arrays were written in ("bfloat16" for an export, `export_run`)."""
+    like = dict(zip(("params", "qstate"), jax.eval_shape(lambda: conv.init_tokenizer(jax.random.key(0), cfg))))
+    stored = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, stored_dtype if jnp.issubdtype(x.dtype, jnp.floating)
+                                                         else x.dtype), like)  # fmt: skip
+    tree, _ = load_checkpoint(ckpt_dir, like=stored)
+    tree = jax.tree.map(lambda x, want: np.asarray(x, want.dtype), tree, like)
+    return tree["params"], tree["qstate"]
 
 
 def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16") -> Path:
@@ -170,14 +181,10 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
     import shutil
     import tempfile
 
-    from jaxschur.core.ckpt import save_checkpoint, step_dir
-    from jaxschur.core.config import from_dict as _from_dict
-    from jaxschur.tokenizer.train import TrainConfig, load_tokenizer
-
     run_dir, ckpt = _locate(Path(run_or_ckpt), step)
     meta = json.loads((run_dir / RUN_FILE).read_text())
-    tcfg = _from_dict(TrainConfig, meta["train"])
-    params, qstate = load_tokenizer(str(ckpt), tcfg.model, meta.get("params_dtype", "float32"))
+    model = from_dict(conv.TokenizerConfig, meta["train"]["model"])
+    params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
     cast = jax.tree.map(lambda x: np.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x,
                         {"params": params, "qstate": qstate})  # fmt: skip
     _, info = load_checkpoint(str(ckpt))
@@ -185,7 +192,7 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        save_checkpoint(step_dir(str(tmp), int(info["step"])), cast, config=tcfg, step=int(info["step"]))
+        save_checkpoint(step_dir(str(tmp), int(info["step"])), cast, config=meta["train"], step=int(info["step"]))
         shutil.copy(run_dir / NORMALIZER_FILE, tmp / NORMALIZER_FILE)
         if (run_dir / METRICS_FILE).exists():
             shutil.copy(run_dir / METRICS_FILE, tmp / METRICS_FILE)
@@ -271,76 +278,3 @@ def code_statistics(cfg, params, qstate, frameset: FrameSet, window: int = 64, b
     indices = np.concatenate([reconstruct_windows(cfg, params, qstate, eval_windows_at(frameset, first[a:a + step], window),
                                                   batch)[1] for a in range(0, first.size, step)])
     return {**_code_stats(indices, conv.num_codes(cfg)), "tokens": int(indices.size)}
-
-
-# ------------------------------------------------------------------------------------ training
-
-
-def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) -> None:
-    """run.json + normalizer.npz; an existing run must have the same config (resume) or it is an error."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    meta = {"train": to_dict(tcfg), "layout": as_layout(layout).name, "data": data, "frame_format": FRAME_FORMAT}
-    run_file = out / RUN_FILE
-    if run_file.exists():
-        old = json.loads(run_file.read_text())
-        check_frame_format(old, out)
-        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
-            raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
-        return
-    normalizer.save(out / NORMALIZER_FILE)
-    atomic_write_text(run_file, json.dumps(meta, indent=2))
-
-
-def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
-              eval_windows_max: int = 2048, resume: bool = True, score=None, device_data: bool | None = None) -> dict:
-    """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
-    and write metrics.json (with the train split's `code_statistics` as train_usage, ...). Returns the final metrics (empty without a test set or `score`).
-    device_data: keep the training frames on the devices (`train.use_device_data`; None: if they fit).
-
-    score(params, qstate, max_windows) -> metrics dict; default: `evaluate_split` on test_set (the
-    periodic evaluation caps it at eval_windows_max windows, the final one uses every window).
-    """
-    from jaxschur.tokenizer import train as T
-
-    write_run_file(out_dir, tcfg, train_set.layout, data or {}, train_set.normalizer)
-    log_path = Path(out_dir) / LOG_FILE
-
-    def log_fn(step, m):
-        line = json.dumps({"step": step, **{k: float(v) for k, v in m.items()}})
-        with open(log_path, "a") as f:
-            f.write(line + "\n")
-        log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in m.items()))
-
-    if score is None and test_set is not None:
-        def score(params, qstate, max_windows):
-            return evaluate_split(tcfg.model, params, qstate, test_set, tcfg.window, max_windows=max_windows)
-    eval_fn = None
-    if score is not None:
-        def eval_fn(state):
-            m = score(state["params"], state["qstate"], eval_windows_max)
-            return {f"eval_{k}": v for k, v in m.items()}
-    state = T.train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn,
-                    device_data=device_data)
-    if score is None:
-        return {}
-    metrics = score(state["params"], state["qstate"], None)
-    train_codes = code_statistics(tcfg.model, state["params"], state["qstate"], train_set, tcfg.window)
-    metrics.update({f"train_{k}": v for k, v in train_codes.items() if k != "codebook"})
-    metrics.update(steps=tcfg.steps, train_clips=train_set.num_clips, train_frames=train_set.num_frames)
-    atomic_write_text(Path(out_dir) / METRICS_FILE, json.dumps(metrics, indent=2))
-    return metrics
-
-
-def framesets_from_store(store, layout="full", fraction: float | None = None, test_split: str = "test",
-                         stream: bool | None = None) -> tuple[FrameSet, FrameSet | None]:
-    """(train, test) FrameSets of a store's robot stream; test uses the train normaliser (None if empty).
-    stream: read frames from the on-disk shard cache (None: when a split is too big for memory;
-    `FrameSet.from_store`); the batches are the same either way."""
-    train = FrameSet.from_store(store, "train", fraction=fraction, layout=layout, stream=stream)
-    try:
-        test = FrameSet.from_store(store, test_split, layout=layout, normalizer=train.normalizer, stream=stream)
-    except ValueError as e:
-        log.warning("no %s split to evaluate on: %s", test_split, e)
-        test = None
-    return train, test

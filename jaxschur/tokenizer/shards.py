@@ -46,6 +46,7 @@ import numpy as np
 
 from jaxschur.core.io import MemmapCache, atomic_write, atomic_write_text
 from jaxschur.robot.representation import FULL, Normalizer
+from jaxschur.tokenizer.layouts import as_layout
 
 log = logging.getLogger(__name__)
 
@@ -268,9 +269,7 @@ def _write_npy(path: Path, data: np.ndarray) -> None:
     atomic_write(path, go)
 
 
-def _build(store, records, layout, key: str, folder: Path, shard_rows: int) -> None:
-    from jaxschur.tokenizer.data import motion_frames
-
+def _build(store, records, layout, key: str, folder: Path, shard_rows: int, motion_frames) -> None:
     E, R = layout.dim, int(shard_rows)
     lengths = np.asarray([r.streams["robot"]["stop"] - r.streams["robot"]["start"] for r in records], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)  # (C + 1,)
@@ -317,17 +316,19 @@ def _build(store, records, layout, key: str, folder: Path, shard_rows: int) -> N
 
 
 def build_frame_shards(store, split: str = "train", fraction: float | None = None, layout=FULL, *,
-                       cache_dir=None, shard_rows: int | None = None) -> FrameShards:  # fmt: skip
+                       frames_of=None, cache_dir=None, shard_rows: int | None = None) -> FrameShards:  # fmt: skip
     """The split's robot clips as `FrameShards`, built (or resumed) unless this version is on disk.
 
     store: an open `DatasetStore`; layout: a frame layout, or `raw_layout(store)` for the robot
-    stream's rows; cache_dir defaults to `<store>/frame_cache`; shard_rows to
-    SHARD_ROWS (a new size only applies to a new build). Every process of a job
-    may call this: one builds under the folder's lock, the others wait and open the result.
+    stream's rows; frames_of(motion, layout) -> (T, E): how a clip becomes frames, needed for a frame
+    layout (the frame sets pass `data.motion_frames`, so this cache never imports them); cache_dir
+    defaults to `<store>/frame_cache`; shard_rows to SHARD_ROWS (a new size only applies to a new
+    build). Every process of a job may call this: one builds under the folder's lock, the others wait
+    and open the result.
     """
-    from jaxschur.tokenizer.data import as_layout
-
     layout = layout if isinstance(layout, RawLayout) else as_layout(layout)
+    if frames_of is None and not isinstance(layout, RawLayout):
+        raise ValueError(f"frame layout {layout.name!r}: pass frames_of (e.g. jaxschur.tokenizer.data.motion_frames)")
     records = store.clips(split=split, fraction=fraction, stream="robot")
     if not records:
         raise ValueError(f"{store.root}: no clips with a robot stream in split {split!r} (fraction {fraction})")
@@ -340,7 +341,7 @@ def build_frame_shards(store, split: str = "train", fraction: float | None = Non
     with _locked(folder):
         shards = _open_built(folder, key)  # another process may have built it while we waited
         if shards is None:
-            _build(store, records, layout, key, folder, SHARD_ROWS if shard_rows is None else shard_rows)
+            _build(store, records, layout, key, folder, SHARD_ROWS if shard_rows is None else shard_rows, frames_of)
             shards = _open_built(folder, key)
     assert shards is not None, f"{folder}: the index just written does not match"
     return shards

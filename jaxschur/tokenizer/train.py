@@ -14,12 +14,16 @@ Checkpoint layout (jaxschur.core.ckpt, one directory per step, out_dir/step_XXXX
                         (contributes no keys) and the VQ EMA codebook state for VQ
   opt_state.safetensors the optimiser state (AdamW moments + count)
   config.json           the TrainConfig, step, and extra {"data_step": step}
-Load for inference with `load_tokenizer(ckpt_dir, cfg)` -> (params, qstate).
+`train_run` writes a run directory around it (run.json, normalizer.npz, log.jsonl, metrics.json;
+`tokenizer.run`'s docstring); load for inference with `run.load_tokenizer(ckpt_dir, cfg)` -> (params,
+qstate) or `run.Tokenizer.load(run_dir)`.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+from pathlib import Path
 from typing import Callable
 
 import jax
@@ -30,11 +34,16 @@ from jax.sharding import PartitionSpec as P
 
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.config import to_dict
+from jaxschur.core.io import atomic_write_text
 from jaxschur.core.loop import fit, root_keys
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
+from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
 from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig, init_tokenizer, tokenizer_loss
-from jaxschur.tokenizer.data import FrameSet, WindowSampler, eval_windows
+from jaxschur.tokenizer.data import FrameSet, WindowSampler, device_budget, eval_windows
+from jaxschur.tokenizer.layouts import as_layout
+from jaxschur.tokenizer.run import LOG_FILE, METRICS_FILE, NORMALIZER_FILE, RUN_FILE, code_statistics, evaluate_split
 
 log = logging.getLogger(__name__)
 
@@ -96,8 +105,6 @@ def use_device_data(train_set: FrameSet, device_data: bool | None) -> bool:
     (in memory, not streamed, and within `data.device_budget()`); True / False force it."""
     if device_data is not None:
         return bool(device_data)
-    from jaxschur.tokenizer.data import device_budget
-
     return not train_set.streaming and 4 * train_set.num_frames * train_set.layout.dim <= device_budget()
 
 
@@ -144,17 +151,6 @@ def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
     return {"params": tree["params"], "qstate": tree["qstate"], "opt": meta["opt_state"]}, int(meta["step"])
 
 
-def load_tokenizer(ckpt_dir: str, cfg: TokenizerConfig, stored_dtype: str = "float32") -> tuple[dict, dict]:
-    """(params, qstate) of a checkpoint, for inference, as float32. stored_dtype: the dtype its float
-    arrays were written in ("bfloat16" for an export, `run.export_run`)."""
-    like = dict(zip(("params", "qstate"), jax.eval_shape(lambda: init_tokenizer(jax.random.key(0), cfg))))
-    stored = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, stored_dtype if jnp.issubdtype(x.dtype, jnp.floating)
-                                                         else x.dtype), like)  # fmt: skip
-    tree, _ = load_checkpoint(ckpt_dir, like=stored)
-    tree = jax.tree.map(lambda x, want: np.asarray(x, want.dtype), tree, like)
-    return tree["params"], tree["qstate"]
-
-
 # --------------------------------------------------------------------------------- loop
 
 
@@ -173,7 +169,7 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     log_fn(step, metrics dict of floats) is called every log_every steps and after each eval
     (default: logging.info), on process 0 only. eval_fn(state) -> metrics dict runs every eval_every
     steps on every process (its jitted work spans the global state; default with a test_set: the
-    loss terms of `evaluate`; run.train_run passes MPJPE/MPKPE/L1/usage). Multi-process: every
+    loss terms of `evaluate`; `train_run` passes MPJPE/MPKPE/L1/usage). Multi-process: every
     process calls train with the same arguments; it returns once the final checkpoint is on disk.
     """
     mesh = make_mesh() if mesh is None else mesh
@@ -216,3 +212,74 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
     return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
                log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
                log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="tokenizer.train")
+
+
+# --------------------------------------------------------------------------------- run directory
+
+
+def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) -> None:
+    """run.json + normalizer.npz; an existing run must have the same config (resume) or it is an error."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"train": to_dict(tcfg), "layout": as_layout(layout).name, "data": data, "frame_format": FRAME_FORMAT}
+    run_file = out / RUN_FILE
+    if run_file.exists():
+        old = json.loads(run_file.read_text())
+        check_frame_format(old, out)
+        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
+            raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
+        return
+    normalizer.save(out / NORMALIZER_FILE)
+    atomic_write_text(run_file, json.dumps(meta, indent=2))
+
+
+def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
+              eval_windows_max: int = 2048, resume: bool = True, score=None, device_data: bool | None = None) -> dict:
+    """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
+    and write metrics.json (with the train split's `code_statistics` as train_usage, ...). Returns the final metrics (empty without a test set or `score`).
+    device_data: keep the training frames on the devices (`train.use_device_data`; None: if they fit).
+
+    score(params, qstate, max_windows) -> metrics dict; default: `evaluate_split` on test_set (the
+    periodic evaluation caps it at eval_windows_max windows, the final one uses every window).
+    """
+    write_run_file(out_dir, tcfg, train_set.layout, data or {}, train_set.normalizer)
+    log_path = Path(out_dir) / LOG_FILE
+
+    def log_fn(step, m):
+        line = json.dumps({"step": step, **{k: float(v) for k, v in m.items()}})
+        with open(log_path, "a") as f:
+            f.write(line + "\n")
+        log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in m.items()))
+
+    if score is None and test_set is not None:
+        def score(params, qstate, max_windows):
+            return evaluate_split(tcfg.model, params, qstate, test_set, tcfg.window, max_windows=max_windows)
+    eval_fn = None
+    if score is not None:
+        def eval_fn(state):
+            m = score(state["params"], state["qstate"], eval_windows_max)
+            return {f"eval_{k}": v for k, v in m.items()}
+    state = train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn,
+                    device_data=device_data)
+    if score is None:
+        return {}
+    metrics = score(state["params"], state["qstate"], None)
+    train_codes = code_statistics(tcfg.model, state["params"], state["qstate"], train_set, tcfg.window)
+    metrics.update({f"train_{k}": v for k, v in train_codes.items() if k != "codebook"})
+    metrics.update(steps=tcfg.steps, train_clips=train_set.num_clips, train_frames=train_set.num_frames)
+    atomic_write_text(Path(out_dir) / METRICS_FILE, json.dumps(metrics, indent=2))
+    return metrics
+
+
+def framesets_from_store(store, layout="full", fraction: float | None = None, test_split: str = "test",
+                         stream: bool | None = None) -> tuple[FrameSet, FrameSet | None]:
+    """(train, test) FrameSets of a store's robot stream; test uses the train normaliser (None if empty).
+    stream: read frames from the on-disk shard cache (None: when a split is too big for memory;
+    `FrameSet.from_store`); the batches are the same either way."""
+    train = FrameSet.from_store(store, "train", fraction=fraction, layout=layout, stream=stream)
+    try:
+        test = FrameSet.from_store(store, test_split, layout=layout, normalizer=train.normalizer, stream=stream)
+    except ValueError as e:
+        log.warning("no %s split to evaluate on: %s", test_split, e)
+        test = None
+    return train, test
