@@ -3,9 +3,9 @@
 Brax's PPO returns params as `(normalizer, policy, value)`: a `RunningStatisticsState` (observation
 mean / std and a UInt64 count) and two flax parameter dicts. On disk they are one checkpoint of
 `jaxschur.core.ckpt` (safetensors keyed "normalizer/mean", "policy/params/hidden_0/kernel", ...,
-plus `config.json` holding the `TrackerConfig`, observation and action sizes), readable with numpy
-alone; `load_policy` rebuilds the networks from that config. Brax's own orbax checkpoints are not
-used: they need the network factory to be code-identical to read back.
+plus `config.json` holding the `TrackerConfig` (config.py), observation and action sizes), readable
+with numpy alone; `load_policy` rebuilds the networks from that config. Brax's own orbax checkpoints
+are not used: they need the network factory to be code-identical to read back.
 
 Curation and evaluation act with the mean action (`deterministic=True`: tanh of the Gaussian mean,
 Brax's `mode`), training samples.
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -29,15 +30,8 @@ import numpy as np
 from jaxschur.core.ckpt import load_checkpoint, save_checkpoint
 from jaxschur.core.config import from_dict, to_dict
 
-
-@dataclasses.dataclass(frozen=True)
-class NetworkConfig:
-    policy_hidden: tuple[int, ...] = (512, 256, 128)
-    value_hidden: tuple[int, ...] = (512, 256, 128)
-    normalize_observations: bool = True
-    # Brax divides by sqrt(var + obs_std_eps): without a floor, a feature that barely varies (a held
-    # wrist, a reference's constant height) is divided by ~1e-6 and blows the policy up when it moves.
-    obs_std_eps: float = 1e-4
+if TYPE_CHECKING:
+    from jaxschur.tracker.config import NetworkConfig
 
 
 def make_networks(obs_size: int, action_size: int, net: NetworkConfig, actor_size: int | None = None):
@@ -127,7 +121,7 @@ def params_from_tree(tree: dict):
 class TrackerPolicy:
     """A trained tracker: its full training config (env included) and (normalizer, policy, value)."""
 
-    config: object  # jaxschur.tracker.train.TrackerConfig
+    config: object  # jaxschur.tracker.config.TrackerConfig
     params: tuple
     obs_size: int
     action_size: int
@@ -183,7 +177,7 @@ def save_policy(path, policy: TrackerPolicy) -> str:
 
 
 def load_policy(path) -> TrackerPolicy:
-    from jaxschur.tracker.train import TrackerConfig
+    from jaxschur.tracker.config import TrackerConfig  # the env's config: imports brax and MJX, so not at import time
 
     tree, meta = load_checkpoint(str(path))
     try:
