@@ -6,13 +6,20 @@ keypoints checked against FK, and rendered; (2) a small synthetic human dataset 
 (3) its clips retargeted to the G1 in one batched IK call, stored as the robot stream, one rendered
 beside its human source (mp4 and stills), then curated by the committed tracker (`assets/tracker`,
 MJX on the CPU) into the store's `curated` stream; (4) a "mu" FSQ tokenizer and (5) a "mu" generator trained on it
-for a few hundred CPU steps (through the same CLI verbs a user runs); (6) three prompts generated,
-written as motion files and rendered. The tiny models only show the path end to end: their motion
-is not good, and the README says how to train real ones.
+for a few hundred CPU steps; (6) three prompts generated, written as motion files and rendered. The
+tiny models only show the path end to end: their motion is not good, and the README says how to
+train real ones.
+
+Steps (3)-(5) call the library functions behind the CLI verbs a user runs and print each one's
+command line (`$ python -m jaxschur ...`): `jaxschur.cli` imports this module for `demo`, so the
+demo does not go back through it.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import logging
 import time
 from pathlib import Path
 
@@ -100,33 +107,100 @@ def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
     before_after(human, motion, figure, backend=backend)
     print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video} (human | G1), {figure}")
     t = time.time()
-    _run_cli(["curate", str(data), "--no-record"])  # the shipped policy (jaxschur.tracker.ASSET_DIR)
+    _curate(data)
     print(f"  curated   clips the tracker replays to the end -> the store's 'curated' stream  [{time.time() - t:.1f} s]")
     return {"retargeted": video, "figure": figure}
 
 
-def _run_cli(argv: list[str]) -> None:
-    from jaxschur.cli import main
-
+def _command(argv: list[str]) -> None:
+    """Print the command line that does the step about to run."""
     print("  $ python -m jaxschur " + " ".join(argv), flush=True)
-    rc = main(argv)
-    if rc:
-        raise RuntimeError(f"demo step failed (exit {rc}): python -m jaxschur {' '.join(argv)}")
+
+
+def _curate(data: Path) -> None:
+    """`curate DATA --no-record` (tracker/cli.py's `run_curate`) with the shipped policy
+    (jaxschur.tracker.ASSET_DIR), in one process: the store updated, the summary printed."""
+    from jaxschur.curate.rollout import CurateConfig
+    from jaxschur.curate.select import curate, summary, write_to_store
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.tracker import ASSET_DIR
+    from jaxschur.tracker.policy import load_policy
+
+    _command(["curate", str(data), "--no-record"])
+    policy = load_policy(ASSET_DIR)
+    with DatasetStore.open(data, write=True) as store:
+        res = curate(store, policy, CurateConfig())
+        write_to_store(store, res)
+        s = summary(res, {r.id: r.tags for r in store.clips()})
+    print(json.dumps(s, indent=2, default=float))
+
+
+def _periodic(steps: int) -> dict:
+    """Log three times, evaluate and checkpoint once, at the end (the `--set` of both training steps)."""
+    return {"log_every": max(steps // 3, 1), "eval_every": steps, "ckpt_every": steps}
+
+
+def _train_tokenizer(data: Path, out: Path, steps: int) -> None:
+    """`tokenizer train --preset mu --batch 16` (tokenizer/cli.py's `_train`): FSQ on the 137-d frames."""
+    from jaxschur.core.config import get_preset
+    from jaxschur.robot.representation import FULL
+    from jaxschur.tokenizer.conv import PRESETS, num_codes
+    from jaxschur.tokenizer.run import resolve_precision
+    from jaxschur.tokenizer.train import TrainConfig, framesets_from_store, train_run
+
+    every = _periodic(steps)
+    _command(["tokenizer", "train", "--data", str(data), "--out", str(out), "--preset", "mu", "--steps", str(steps),
+              "--batch", "16", "--set", *(f"{k}={v}" for k, v in every.items())])
+    model = dataclasses.replace(get_preset(PRESETS, "mu"), quantizer="fsq", in_dim=FULL.dim,
+                                compute_dtype=resolve_precision("auto"))  # fmt: skip
+    cfg = TrainConfig(model=model, steps=steps, batch=16, **every)
+    cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, total_steps=cfg.steps))
+    train, test = framesets_from_store(data, "full")
+    print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
+          f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
+          f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
+    run_data = {"store": str(Path(data).resolve()), "fraction": None, "train_clips": train.num_clips}
+    metrics = train_run(cfg, train, out, test, data=run_data)
+    if metrics:
+        print(json.dumps({k: metrics[k] for k in ("mpjpe", "mpkpe", "l1", "usage")}, indent=None))
+    print(f"wrote {out}")
+
+
+def _train_generator(data: Path, tokenizer: Path, out: Path, steps: int) -> None:
+    """`generator train --preset mu --batch 16` (generate/cli.py's `run_generator`) on that tokenizer."""
+    from jaxschur.core.config import get_preset
+    from jaxschur.generate.pipeline import train_from_store
+    from jaxschur.generate.train import TrainConfig
+    from jaxschur.generate.transformer import PRESETS
+    from jaxschur.tokenizer.run import Tokenizer, resolve_precision
+
+    every = _periodic(steps)
+    _command(["generator", "train", "--data", str(data), "--tokenizer", str(tokenizer), "--out", str(out), "--preset",
+              "mu", "--steps", str(steps), "--batch", "16", "--set", *(f"{k}={v}" for k, v in every.items())])
+    model = dataclasses.replace(get_preset(PRESETS, "mu"), codebook_size=Tokenizer.load(str(tokenizer)).num_codes,
+                                compute_dtype=resolve_precision("auto"))  # fmt: skip
+    cfg = TrainConfig(model=model, steps=steps, batch=16, **every)
+    warmup = min(cfg.optim.warmup_steps, max(cfg.steps // 10, 1))
+    cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, total_steps=cfg.steps, warmup_steps=warmup))
+    print(f"generator: mu, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch {cfg.batch}, "
+          f"{cfg.model.compute_dtype}")  # fmt: skip
+    metrics = train_from_store(cfg, str(data), str(tokenizer), str(out))
+    if metrics:
+        print(json.dumps({k: float(v) for k, v in metrics.items()}))
+    print(f"wrote {out}")
 
 
 def _text_to_motion_demo(out_dir: Path, backend: str, steps: int) -> dict[str, Path]:
     from jaxschur.generate.pipeline import TextToMotion
     from jaxschur.render import render_motion
 
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # the training logs, as the CLI shows them
     data, tok, gen = out_dir / "data", out_dir / "tokenizer", out_dir / "generator"
     t = time.time()
-    _run_cli(["tokenizer", "train", "--data", str(data), "--out", str(tok), "--preset", "mu", "--steps", str(steps),
-              "--batch", "16", "--set", f"log_every={max(steps // 3, 1)}", f"eval_every={steps}", f"ckpt_every={steps}"])
+    _train_tokenizer(data, tok, steps)
     print(f"  tokenizer trained  [{time.time() - t:.1f} s]")
     t = time.time()
-    _run_cli(["generator", "train", "--data", str(data), "--tokenizer", str(tok), "--out", str(gen), "--preset", "mu",
-              "--steps", str(steps), "--batch", "16",
-              "--set", f"log_every={max(steps // 3, 1)}", f"eval_every={steps}", f"ckpt_every={steps}"])
+    _train_generator(data, tok, gen, steps)
     print(f"  generator trained  [{time.time() - t:.1f} s]")
     t = time.time()
     t2m = TextToMotion.load(gen)

@@ -9,6 +9,7 @@
   Returns the per-clip results and, with `out_dir`, writes them as `curation.jsonl` plus one motion
   `.npz` per kept clip (`motions/<n>.npz`, indexed in the jsonl), which the store update reads.
   Under jax.distributed every process gets every result and process 0 alone writes `out_dir`.
+- `write_to_store`: a curation into the store (verdicts in clips.jsonl, the `curated` stream).
 - `summary`: the `curation.json` numbers (dropped share, recall of infeasible clips, false
   rejection of clean ones, success rate, mean MPJPE / MPKPE over kept clips).
 """
@@ -114,6 +115,22 @@ def store_updates(results) -> tuple[dict[str, dict], list[tuple[str, object]]]:
     updates = {r.clip_id: {"curation": r.curation()} for r in results}
     kept = [(r.clip_id, r.motion) for r in results if r.success and r.motion is not None]
     return updates, kept
+
+
+def write_to_store(store, results) -> None:
+    """Write a curation into an open, writable `DatasetStore`: every clip's verdict into clips.jsonl
+    (`curation`), the kept clips' tracked trajectories as the `curated` stream, which replaces a stream
+    from an earlier policy (or a killed run) whole. The raw `robot` stream stays (the "without
+    curation" ablation)."""
+    from jaxschur.dataset.store import robot_spec
+
+    updates, kept = store_updates(results)
+    store.update_clips(updates)
+    store.drop_stream("curated")
+    spec = robot_spec(store.streams["robot"].fps)
+    spec = type(spec)("curated", spec.fields, spec.fps)
+    fields = [f for f, _ in spec.fields]
+    store.add_stream(spec, ((cid, {f: getattr(m, f) for f in fields}) for cid, m in kept))
 
 
 def failure_counts(results) -> dict:

@@ -150,8 +150,8 @@ def run_curate(args) -> int:
     from jaxschur import results
     from jaxschur.core import parallel
     from jaxschur.curate.rollout import CurateConfig
-    from jaxschur.curate.select import curate, store_updates, summary
-    from jaxschur.dataset.store import DatasetStore, StoreError, robot_spec
+    from jaxschur.curate.select import curate, summary, write_to_store
+    from jaxschur.dataset.store import DatasetStore, StoreError
     from jaxschur.tracker.policy import load_policy
 
     main = parallel.is_main()
@@ -160,13 +160,7 @@ def run_curate(args) -> int:
         with DatasetStore.open(args.data, write=main) as store:  # one writer holds the store's lock
             res = curate(store, policy, CurateConfig(chunk_clips=args.chunk_clips, lanes=args.lanes))
             if main:
-                updates, kept = store_updates(res)
-                store.update_clips(updates)
-                store.drop_stream("curated")  # a stream from an earlier policy (or a killed run) is replaced whole
-                spec = robot_spec(store.streams["robot"].fps)
-                spec = type(spec)("curated", spec.fields, spec.fps)
-                fields = [f for f, _ in spec.fields]
-                store.add_stream(spec, ((cid, {f: getattr(m, f) for f in fields}) for cid, m in kept))
+                write_to_store(store, res)
                 s = summary(res, {r.id: r.tags for r in store.clips()})
     except (ValueError, FileNotFoundError, StoreError) as e:
         print(f"error: {e}", file=sys.stderr)
