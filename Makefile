@@ -20,7 +20,8 @@ demo: setup
 	$(PY) -m jaxschur demo --out demo_out
 
 test: setup
-	$(PY) -m pytest -q
+	# two workers, a test file each at a time (tests/conftest.py sends the heaviest files first)
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: setup
 	$(PY) -m experiments.bench_kinematics

@@ -465,7 +465,7 @@ def test_two_processes_curate_like_one(dist_workers, curated_cli):
 
     from tests.test_multihost import _wait
 
-    _wait(dist_workers["procs"], dist_workers["logs"], timeout=400)
+    _wait(dist_workers["procs"], dist_workers["logs"], timeout=1200)
     out = dist_workers["out"]
     info = [json.loads((out / f"result_{pid}.json").read_text()) for pid in range(2)]
     topology = [(i["multi"], i["process_count"], i["device_count"], i["local_device_count"], i["code"]) for i in info]

@@ -206,7 +206,7 @@ p = DeployPolicy.load({str(tmp_path / "dep")!r})
 np.save({str(tmp_path / "act.npy")!r}, p.act(np.load({str(tmp_path / "obs.npy")!r})))
 print(sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "flax", "brax") and sys.modules[m] is not None))
 """
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
     np.testing.assert_allclose(np.load(tmp_path / "act.npy"), dep.act(obs), atol=0)

@@ -148,7 +148,7 @@ def runs(tmp_path_factory):
         procs.append(_launch(env, dist, tmp / "dist_run", 2, 4, logs[-1]))
     logs.append(tmp / "ref.log")
     procs.append(_launch(_env(2), ref, tmp / "ref_run", 0, 4, logs[-1]))
-    _wait(procs, logs, timeout=300)
+    _wait(procs, logs, timeout=900)
     info = [json.loads((dist / f"result_{pid}.json").read_text()) for pid in range(2)]
     ref_info = json.loads((ref / "result_0.json").read_text())
     topology = [(i["multi"], i["process_count"], i["device_count"], i["local_device_count"]) for i in info]

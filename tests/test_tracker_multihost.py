@@ -102,7 +102,7 @@ def _run_two(tmp, store, run_dir, total_steps, tag, cache, time_up_after=0):
         with open(logs[-1], "w") as log:
             args = [sys.executable, __file__, str(tmp), str(store), str(run_dir), str(total_steps), tag, str(time_up_after)]
             procs.append(subprocess.Popen(args, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT))
-    _wait(procs, logs, timeout=600)
+    _wait(procs, logs, timeout=1500)
     return [json.loads((tmp / f"{tag}_{pid}.json").read_text()) for pid in range(2)], logs
 
 
