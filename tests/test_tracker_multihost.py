@@ -1,6 +1,6 @@
 """`tracker train` as several JAX processes: two CPU processes (one device each, gloo collectives, a
-coordinator on localhost, launched as tests/test_multihost.py does) run the "mu" Brax PPO on a tiny
-store, resume it in a second call, and must agree on the parameters, with process 0 the only writer.
+coordinator on localhost, launched as tests/test_multihost.py does) run the "mu" Brax PPO with the
+shipped observation layout (privileged critic, root velocity) on a tiny store, resume it in a second call, and must agree on the parameters, with process 0 the only writer.
 Plus the single-process pieces of the multi-process path: ppo's device count, process 0's decisions.
 
 This file is also the worker: `python tests/test_tracker_multihost.py OUT_DIR STORE RUN_DIR TOTAL_STEPS TAG
@@ -23,6 +23,9 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the shipped layout (the h100 preset's): the run is also the real PPO run behind
+# tests/test_tracker_train.py's check_privileged_policy
+PRIVILEGED = ("env.privileged_critic=true", "env.observe_root_lin_vel=true")
 EPOCH = 1024  # env steps of one "mu" PPO epoch of 1 training step: batch 16 x unroll 8 x 8 minibatches
 
 
@@ -68,8 +71,8 @@ def _worker(out_dir: str, store: str, run_dir: str, total_steps: int, tag: str, 
 
     T.save_checkpoint, T.train = spy_save, spy_train
     t0 = time.perf_counter()
-    code = main(["tracker", "train", "--data", store, "--out", run_dir, "--preset", "mu",
-                 "--total-steps", str(total_steps)])  # fmt: skip
+    code = main(["tracker", "train", "--data", store, "--out", run_dir, "--preset", "mu", "--total-steps", str(total_steps),
+                 "--set", *PRIVILEGED])  # fmt: skip
     out = outs[0] if outs else {}
     info = {"multi": multi, "process_count": jax.process_count(), "local_device_count": jax.local_device_count(),
             "code": code, "saves": saves, "env_steps": out.get("env_steps"), "checkpoint": out.get("checkpoint"),
@@ -136,6 +139,10 @@ def test_two_processes_train_and_resume(store, tmp_path):
     assert sorted(os.listdir(run)) == [f"step_{s * EPOCH:08d}" for s in (5, 6)]  # keep_checkpoints=2
     params, steps, chunk, _, _ = load_state(latest_checkpoint(str(run)))
     assert (steps, chunk) == (6 * EPOCH, 2) and _params_hash(params) == second[0]["params"]
+    from jaxschur.tracker.train import load_latest_policy
+    from tests.test_tracker_train import check_privileged_policy
+
+    check_privileged_policy(load_latest_policy(str(run)), tmp_path)
 
 
 # ------------------------------------------------------------------ one process, several pretended

@@ -57,10 +57,10 @@ import json, sys
 import jax
 jax.config.update("jax_numpy_rank_promotion", "raise")  # as tests/conftest.py sets it
 from jaxschur.tracker import train as T
-from tests.test_tracker_train import _cfg, _clips, _privileged_cfg
+from tests.test_tracker_train import _cfg, _clips
 out = sys.argv[1]
 logs = []
-cfg = _cfg() if len(sys.argv) < 3 else _privileged_cfg()
+cfg = _cfg()
 summary = T.train(cfg, _clips(), out, chunks=1, log_fn=lambda s, m: logs.append((s, m)))
 with open(out + "/summary.json", "w") as f:
     keep = {k: summary[k] for k in ("env_steps", "done", "chunks_run", "history")}  # not the params
@@ -68,8 +68,8 @@ with open(out + "/summary.json", "w") as f:
 """
 
 
-def _train_in_subprocess(out: str, *extra: str):
-    proc = subprocess.run([sys.executable, "-c", _TRAIN, out, *extra], cwd=ROOT, capture_output=True, text=True,
+def _train_in_subprocess(out: str):
+    proc = subprocess.run([sys.executable, "-c", _TRAIN, out], cwd=ROOT, capture_output=True, text=True,
                           timeout=1200)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     with open(os.path.join(out, "summary.json")) as f:
@@ -85,17 +85,15 @@ def trained(tmp_path_factory):
     return _train_in_subprocess(str(tmp_path_factory.mktemp("tracker")))
 
 
-def test_privileged_critic_trains_and_its_actor_reads_only_its_part(tmp_path):
-    """A real PPO run with TrackingConfig.privileged_critic: the value network reads the whole
-    observation, the policy network only the actor's part (extras changed or dropped, same action),
-    the export for deployment carries the actor's part, and the env puts `privileged` after it."""
+def check_privileged_policy(policy, tmp_path):
+    """A policy trained with TrackingConfig.privileged_critic and observe_root_lin_vel (the shipped
+    layout): the value network reads the whole observation, the policy network only the actor's part
+    (extras changed or dropped, same action), the export for deployment carries the actor's part,
+    and the env puts `privileged` after it. tests/test_tracker_multihost.py's two-process run is the
+    real PPO run it checks (one PPO compilation for both tests)."""
     from envs.g1 import tracking
     from jaxschur.tracker.deploy import DeployPolicy, export_deploy, observation_layout
 
-    out, summary, _ = _train_in_subprocess(str(tmp_path / "run"), "privileged")
-    assert summary["env_steps"] >= PRIV_STEPS and summary["done"]
-    assert np.isfinite(_curve(summary["history"], "episode/sum_reward")).all()
-    policy = T.load_latest_policy(out)
     n = tracking.actor_observation_size(policy.config.env)
     assert policy.actor_size == n == tracking.actor_observation_size(tracking.TrackingConfig()) + 3
     assert policy.obs_size == n + tracking.PRIVILEGED_SIZE == tracking.observation_size(policy.config.env)
