@@ -20,6 +20,9 @@ demo: setup
 	$(PY) -m jaxschur demo --out demo_out
 
 test: setup
+	# one formatter and linter (ruff, configured in pyproject.toml): `ruff format .` fixes what the check finds
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 	# two workers, a test file each at a time (tests/conftest.py sends the heaviest files first)
 	$(PY) -m pytest -q -n 2 --dist loadfile
 

@@ -20,6 +20,7 @@ Every model is a resumable run directory under --out keyed by a hash of its conf
 a finished one is never retrained and a killed command goes on where it stopped; a setting's row is
 recorded as soon as it is scored (rows of other settings in the same device + preset's run stay).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,20 +34,32 @@ from pathlib import Path
 from jaxschur.core.config import get_preset, to_dict
 
 PRESETS = {
-    "tiny": {"tokenizer": {"preset": "mu", "steps": 200, "batch": 16, "window": 32, "lr": 1e-3, "codebook": 256},
-             "generator": {"size": "mu", "steps": 300, "batch": 16, "lr": 1e-3},
-             "mdm": {"preset": "mu", "steps": 1500, "batch": 16, "guidance": 2.5},
-             "fraction": 0.2, "seconds": 4.0, "repeats": 5},
-    "small": {"tokenizer": {"preset": "small", "steps": 3000, "batch": 256, "window": 64, "lr": 2e-4, "codebook": 15360},
-              "generator": {"size": "44M", "steps": 5000, "batch": 128, "lr": 2e-4},
-              "mdm": {"preset": "small", "steps": 20000, "batch": 64, "guidance": 2.5},
-              "fraction": 0.2, "seconds": 10.0, "repeats": 20},
+    "tiny": {
+        "tokenizer": {"preset": "mu", "steps": 200, "batch": 16, "window": 32, "lr": 1e-3, "codebook": 256},
+        "generator": {"size": "mu", "steps": 300, "batch": 16, "lr": 1e-3},
+        "mdm": {"preset": "mu", "steps": 1500, "batch": 16, "guidance": 2.5},
+        "fraction": 0.2,
+        "seconds": 4.0,
+        "repeats": 5,
+    },
+    "small": {
+        "tokenizer": {"preset": "small", "steps": 3000, "batch": 256, "window": 64, "lr": 2e-4, "codebook": 15360},
+        "generator": {"size": "44M", "steps": 5000, "batch": 128, "lr": 2e-4},
+        "mdm": {"preset": "small", "steps": 20000, "batch": 64, "guidance": 2.5},
+        "fraction": 0.2,
+        "seconds": 10.0,
+        "repeats": 20,
+    },
 }
 SETTINGS = ("ours", "human_route", "data_20", "mdm")
 # setting -> (tokenizer frame layout, train fraction or None, stream the generator learns from);
 # "curated" is Table III's "ours" (experiments.tracker_table): ours, trained on the curated stream
-VIEWS = {"ours": ("full", None, "robot"), "human_route": ("human", None, "robot"), "data_20": ("full", "fraction", "robot"),
-         "curated": ("full", None, "curated")}  # fmt: skip
+VIEWS = {
+    "ours": ("full", None, "robot"),
+    "human_route": ("human", None, "robot"),
+    "data_20": ("full", "fraction", "robot"),
+    "curated": ("full", None, "curated"),
+}
 
 
 def _key(config: dict) -> str:
@@ -70,17 +83,28 @@ def _fraction(spec: dict, setting: str) -> float | None:
 
 def tokenizer_config(spec: dict, layout: str):
     from jaxschur.tokenizer.conv import PRESETS as TOK
-    from jaxschur.tokenizer.layouts import as_layout
     from jaxschur.tokenizer.fsq import fsq_levels_for
+    from jaxschur.tokenizer.layouts import as_layout
     from jaxschur.tokenizer.run import resolve_precision
     from jaxschur.tokenizer.train import TrainConfig
 
     t = spec["tokenizer"]
-    model = dataclasses.replace(get_preset(TOK, t["preset"]), quantizer="fsq", in_dim=as_layout(layout).dim,
-                                codebook_size=t["codebook"], levels=fsq_levels_for(t["codebook"]),
-                                compute_dtype=resolve_precision("auto"))  # fmt: skip
-    cfg = TrainConfig(model=model, steps=t["steps"], batch=t["batch"], window=t["window"],
-                      eval_every=max(t["steps"] // 2, 1), ckpt_every=max(t["steps"] // 4, 1))  # fmt: skip
+    model = dataclasses.replace(
+        get_preset(TOK, t["preset"]),
+        quantizer="fsq",
+        in_dim=as_layout(layout).dim,
+        codebook_size=t["codebook"],
+        levels=fsq_levels_for(t["codebook"]),
+        compute_dtype=resolve_precision("auto"),
+    )
+    cfg = TrainConfig(
+        model=model,
+        steps=t["steps"],
+        batch=t["batch"],
+        window=t["window"],
+        eval_every=max(t["steps"] // 2, 1),
+        ckpt_every=max(t["steps"] // 4, 1),
+    )
     return dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr=t["lr"], total_steps=t["steps"]))
 
 
@@ -125,18 +149,34 @@ def train_generator(spec: dict, setting: str, store: str, out_root: Path) -> Pat
     tok_run = train_tokenizer(spec, setting, store, out_root)
     g = spec["generator"]
     fraction = _fraction(spec, setting)
-    model = dataclasses.replace(get_preset(GEN, g["size"]), codebook_size=Tokenizer.load(tok_run).num_codes,
-                                compute_dtype=resolve_precision("auto"))  # fmt: skip
+    model = dataclasses.replace(
+        get_preset(GEN, g["size"]),
+        codebook_size=Tokenizer.load(tok_run).num_codes,
+        compute_dtype=resolve_precision("auto"),
+    )
     steps = int(g["steps"])
-    optim = dataclasses.replace(G.TrainConfig().optim, lr=float(g["lr"]), total_steps=steps,
-                                warmup_steps=min(1000, max(steps // 10, 1)))  # fmt: skip
-    tcfg = G.TrainConfig(steps=steps, batch=int(g["batch"]), log_every=max(steps // 10, 1), eval_every=max(steps // 2, 1),
-                         ckpt_every=max(steps // 4, 1), optim=optim, model=model)  # fmt: skip
+    optim = dataclasses.replace(
+        G.TrainConfig().optim, lr=float(g["lr"]), total_steps=steps, warmup_steps=min(1000, max(steps // 10, 1))
+    )
+    tcfg = G.TrainConfig(
+        steps=steps,
+        batch=int(g["batch"]),
+        log_every=max(steps // 10, 1),
+        eval_every=max(steps // 2, 1),
+        ckpt_every=max(steps // 4, 1),
+        optim=optim,
+        model=model,
+    )
     stream = VIEWS[setting][2]
     # the tokenizer run's name carries its data; the generator's own stream (curated: rewritten whole
     # by each `curate`) is keyed by its state
-    ident = {"cfg": to_dict(tcfg), "tokenizer": str(tok_run), "fraction": fraction, "stream": stream,
-             "stream_state": _stream_state(store, stream)}
+    ident = {
+        "cfg": to_dict(tcfg),
+        "tokenizer": str(tok_run),
+        "fraction": fraction,
+        "stream": stream,
+        "stream_state": _stream_state(store, stream),
+    }
     key = _key(ident)
     run = out_root / f"gen-{setting}-{key}"
     done = run / "metrics.json"
@@ -188,8 +228,9 @@ def score_setting(model, ev, store, spec: dict, setting: str, seed: int = 0) -> 
     from jaxschur.evaluate.metrics import evaluate_motions
 
     scale = float(spec["mdm"]["guidance"]) if setting == "mdm" else 1.0
-    texts, motions, _, real = generated_set(model, ev, store, "test", seconds=float(spec["seconds"]), seed=seed,
-                                            cfg_scale=scale)  # fmt: skip
+    texts, motions, _, real = generated_set(
+        model, ev, store, "test", seconds=float(spec["seconds"]), seed=seed, cfg_scale=scale
+    )
     return evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]), seed=seed)
 
 

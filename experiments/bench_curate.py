@@ -48,8 +48,15 @@ PRESETS = {
     # distinct synthetic clips, repeated to `clips` (synthesising and resampling tens of thousands
     # would take minutes of host time)
     "tiny": {"clips": 4, "lanes": 2, "seconds": 1.0, "unique": 4, "cpu_clips": 2, "bare_steps": 10, "tracker": "mu"},
-    "h100": {"clips": 32768, "lanes": 16384, "seconds": 4.0, "unique": 512, "cpu_clips": 256, "bare_steps": 200,
-             "tracker": "h100"},
+    "h100": {
+        "clips": 32768,
+        "lanes": 16384,
+        "seconds": 4.0,
+        "unique": 512,
+        "cpu_clips": 256,
+        "bare_steps": 200,
+        "tracker": "h100",
+    },
 }
 
 
@@ -178,12 +185,15 @@ def main(argv=None) -> None:
     rolled = rollout_motions(policy, motions, cfg, stats=stats)
     ctrl_steps_per_s = stats["steps"] / stats["seconds"]
     curate_steps_per_s = ctrl_steps_per_s * n_sub
-    print(f"curate: {stats['steps']} control steps of {len(motions)} clips in {stats['seconds']:.2f} s "
-          f"-> {curate_steps_per_s:,.0f} physics steps/s (compile {compile_s:.0f} s)")  # fmt: skip
+    print(
+        f"curate: {stats['steps']} control steps of {len(motions)} clips in {stats['seconds']:.2f} s "
+        f"-> {curate_steps_per_s:,.0f} physics steps/s (compile {compile_s:.0f} s)"
+    )
 
     batch = lanes * n_dev  # the envs stepping at once
-    (bare, moving), bare_compile = bare_mjx(args.impl, batch, pre["bare_steps"],
-                                            (None, clip_states(policy, unique, batch, args.impl)))  # fmt: skip
+    (bare, moving), bare_compile = bare_mjx(
+        args.impl, batch, pre["bare_steps"], (None, clip_states(policy, unique, batch, args.impl))
+    )
     print(f"bare mjx.step: batch {batch} -> {bare:,.0f} physics steps/s (compile {bare_compile:.0f} s)")
     print(f"bare mjx.step from the clips' frames: batch {batch} -> {moving:,.0f} physics steps/s")
 
@@ -195,19 +205,35 @@ def main(argv=None) -> None:
     cpu = cpu_stats["physics_steps"] / cpu_stats["seconds"]
     print(f"C MuJoCo + policy: {len(cpu_motions)} clips, {threads} threads -> {cpu:,.0f} physics steps/s")
 
-    changed = "".join(f"-{k}{getattr(args, k)}" for k in ("clips", "lanes", "seconds", "unique", "cpu_clips")
-                      if getattr(args, k) is not None)  # a preset run with other sizes says so in its name
+    changed = "".join(
+        f"-{k}{getattr(args, k)}"
+        for k in ("clips", "lanes", "seconds", "unique", "cpu_clips")
+        if getattr(args, k) is not None
+    )  # a preset run with other sizes says so in its name
     run = results.run_header(preset=args.preset + changed + ("" if args.impl == "jax" else f"-{args.impl}"))
     run.update(
-        clips=len(motions), frames=int(stats["steps"]), curate_steps_per_s=curate_steps_per_s,
-        bare_mjx_steps_per_s=bare, bare_mjx_clip_states_steps_per_s=moving, cpu_steps_per_s=cpu, cpu_threads=threads,
+        clips=len(motions),
+        frames=int(stats["steps"]),
+        curate_steps_per_s=curate_steps_per_s,
+        bare_mjx_steps_per_s=bare,
+        bare_mjx_clip_states_steps_per_s=moving,
+        cpu_steps_per_s=cpu,
+        cpu_threads=threads,
         hours_per_10_min=ctrl_steps_per_s * policy.config.env.ctrl_dt * 600 / 3600,
-        curate_ctrl_steps_per_s=ctrl_steps_per_s, curate_success_rate=float(np.mean([r["success"] for r in rolled])),
-        curate_compile_s=compile_s, bare_compile_s=bare_compile, batch=batch, per_device_batch=lanes,
-        chunk_clips=stats["chunk_clips"], unique_clips=len(unique),
-        devices=n_dev, impl=args.impl, cpu_clips=len(cpu_motions), policy=args.policy or "zero-residual",
+        curate_ctrl_steps_per_s=ctrl_steps_per_s,
+        curate_success_rate=float(np.mean([r["success"] for r in rolled])),
+        curate_compile_s=compile_s,
+        bare_compile_s=bare_compile,
+        batch=batch,
+        per_device_batch=lanes,
+        chunk_clips=stats["chunk_clips"],
+        unique_clips=len(unique),
+        devices=n_dev,
+        impl=args.impl,
+        cpu_clips=len(cpu_motions),
+        policy=args.policy or "zero-residual",
         seconds_per_clip=pre["seconds"],
-    )  # fmt: skip
+    )
     if not args.no_record:
         print(f"wrote {results.record_run('bench_curate.json', run)}")
     print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in run.items() if k not in ("versions",)})

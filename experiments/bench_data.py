@@ -69,13 +69,22 @@ def main(argv=None) -> None:
     from jaxschur import results  # imports jax: only after the worker processes are gone
 
     run = results.run_header(preset=f"{args.hours:g}h-{args.workers}workers")
-    run.update(hours=round(frames / cfg.fps / 3600.0, 3), seconds=round(seconds, 1), clips=clips, frames=frames,
-               frames_per_s=round(frames / seconds), workers=args.workers, seed=args.seed,
-               infeasible_share=cfg.infeasible_share,
-               note="clips built in full (joints, captions, tags, labels), then dropped")  # fmt: skip
+    run.update(
+        hours=round(frames / cfg.fps / 3600.0, 3),
+        seconds=round(seconds, 1),
+        clips=clips,
+        frames=frames,
+        frames_per_s=round(frames / seconds),
+        workers=args.workers,
+        seed=args.seed,
+        infeasible_share=cfg.infeasible_share,
+        note="clips built in full (joints, captions, tags, labels), then dropped",
+    )
     path = results.record_run("bench_data.json", run)
-    print(f"{run['hours']:.1f} h = {clips} clips, {frames:,} frames in {seconds:.1f} s "
-          f"({frames / seconds:,.0f} frames/s, {args.workers} workers) -> {path}")  # fmt: skip
+    print(
+        f"{run['hours']:.1f} h = {clips} clips, {frames:,} frames in {seconds:.1f} s "
+        f"({frames / seconds:,.0f} frames/s, {args.workers} workers) -> {path}"
+    )
 
 
 if __name__ == "__main__":

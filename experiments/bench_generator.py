@@ -45,6 +45,7 @@ produces exactly 75 tokens; latency is the median wall time of the whole call (p
 device to host included) at batch 1; throughput = 256 * 75 / median time at batch 256. The CFG
 variant (scale 3) runs the doubled batch.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,24 +63,27 @@ import numpy as np
 from jaxschur import results
 from jaxschur.core.config import get_preset
 from jaxschur.core.nn import count_params
+from jaxschur.core.parallel import shard_batch
 from jaxschur.generate import sample as S
 from jaxschur.generate import train as TR
 from jaxschur.generate import transformer as G
-from jaxschur.core.parallel import shard_batch
 
 H100_BF16_PEAK = 989e12
 
 
 def random_batch(cfg: G.GeneratorConfig, batch: int, text_len: int, motion_len: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    return {"text_states": rng.normal(size=(batch, text_len, cfg.d_text)).astype(np.float32),
-            "text_mask": np.ones((batch, text_len), bool),
-            "tokens": rng.integers(0, cfg.codebook_size, size=(batch, motion_len)).astype(np.int32),
-            "lengths": np.full((batch,), motion_len, np.int32)}
+    return {
+        "text_states": rng.normal(size=(batch, text_len, cfg.d_text)).astype(np.float32),
+        "text_mask": np.ones((batch, text_len), bool),
+        "tokens": rng.integers(0, cfg.codebook_size, size=(batch, motion_len)).astype(np.int32),
+        "lengths": np.full((batch,), motion_len, np.int32),
+    }
 
 
-def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int, warmup: int,
-                trace_dir: str | None = None) -> dict:
+def bench_train(
+    cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int, warmup: int, trace_dir: str | None = None
+) -> dict:
     """Seconds per training step (mean of `steps` after `warmup`), compile seconds, the last loss.
     trace_dir: one more step after the timed ones, under `jax.profiler.trace` (perfetto trace kept)."""
     mesh = TR.make_mesh()
@@ -106,12 +110,20 @@ def bench_train(cfg: TR.TrainConfig, text_len: int, motion_len: int, steps: int,
     return {"state": state, "step_s": dt, "compile_s": compile_s, "loss": float(metrics["loss"]), "devices": mesh.size}
 
 
-def model_config(size: str, codebook: int, d_text: int, dtype: str = "auto", attention: str = "auto",
-                 remat: str = "dots", **fields) -> G.GeneratorConfig:
+def model_config(
+    size: str, codebook: int, d_text: int, dtype: str = "auto", attention: str = "auto", remat: str = "dots", **fields
+) -> G.GeneratorConfig:
     """The benchmarked model: preset `size` with the given codebook, text width and kernels (and any
     further GeneratorConfig fields)."""
-    return dataclasses.replace(get_preset(G.PRESETS, size), codebook_size=codebook, d_text=d_text,
-                               compute_dtype=dtype, attention_impl=attention, remat=remat, **fields)
+    return dataclasses.replace(
+        get_preset(G.PRESETS, size),
+        codebook_size=codebook,
+        d_text=d_text,
+        compute_dtype=dtype,
+        attention_impl=attention,
+        remat=remat,
+        **fields,
+    )
 
 
 def peak_flops(peak_tflops: float | None) -> float | None:
@@ -121,8 +133,9 @@ def peak_flops(peak_tflops: float | None) -> float | None:
     return H100_BF16_PEAK if jax.default_backend() == "gpu" else None
 
 
-def sample_call(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
-                **sample_kw):
+def sample_call(
+    params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float, **sample_kw
+):
     """(call, compile seconds): call(seed) samples `batch` rows of exactly n_tokens tokens and waits for
     them, with the program already compiled. sample_kw: further SampleConfig fields (tokens_per_iter,
     early_exit). Each call gets an int seed, as `generate` passes one (the key is made inside the
@@ -144,8 +157,17 @@ def sample_call(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tok
     return call, compile_s
 
 
-def bench_sample(params, cfg: G.GeneratorConfig, batch: int, text_len: int, n_tokens: int, cfg_scale: float,
-                 repeats: int, trace_dir: str | None = None, **sample_kw) -> tuple[float, float]:
+def bench_sample(
+    params,
+    cfg: G.GeneratorConfig,
+    batch: int,
+    text_len: int,
+    n_tokens: int,
+    cfg_scale: float,
+    repeats: int,
+    trace_dir: str | None = None,
+    **sample_kw,
+) -> tuple[float, float]:
     """(median seconds per call, compile seconds) for `batch` rows of exactly n_tokens tokens
     (`sample_call`). trace_dir: one more call after the timed ones, under `jax.profiler.trace` (perfetto
     trace kept)."""
@@ -173,29 +195,49 @@ def run_size(size: str, args) -> dict:
     peak = peak_flops(args.peak_tflops)
     mfu = flops / tr["step_s"] / (peak * tr["devices"]) if peak else None
     params = tr.pop("state")["params"]
-    train = dict(size=size, params=n_params, mfu=None if mfu is None else round(mfu, 4),
-                 train_tokens_per_s=round(args.batch * t_all / tr["step_s"]), step_ms=round(tr["step_s"] * 1e3, 2),
-                 batch=args.batch, head_pad=model.head_pad, head_grad=model.head_grad)
+    train = dict(
+        size=size,
+        params=n_params,
+        mfu=None if mfu is None else round(mfu, 4),
+        train_tokens_per_s=round(args.batch * t_all / tr["step_s"]),
+        step_ms=round(tr["step_s"] * 1e3, 2),
+        batch=args.batch,
+        head_pad=model.head_pad,
+        head_grad=model.head_grad,
+    )
     if args.train_only:
         return train
     lat, lat_compile = bench_sample(params, model, 1, args.text_len, args.sample_len, 1.0, args.repeats)
     lat_cfg, _ = bench_sample(params, model, 1, args.text_len, args.sample_len, 3.0, args.repeats)
-    thr, thr_compile = bench_sample(params, model, args.sample_batch, args.text_len, args.sample_len, 1.0,
-                                    max(2, args.repeats // 2))
+    thr, thr_compile = bench_sample(
+        params, model, args.sample_batch, args.text_len, args.sample_len, 1.0, max(2, args.repeats // 2)
+    )
     run = results.run_header(preset=f"{size} {args.tag}".strip())
     run.update(
         **train,
         train_motion_tokens_per_s=round(args.batch * (args.motion_len + 1) / tr["step_s"]),
-        latency_75_tokens_ms=round(lat * 1e3, 2), latency_75_tokens_cfg_ms=round(lat_cfg * 1e3, 2),
+        latency_75_tokens_ms=round(lat * 1e3, 2),
+        latency_75_tokens_cfg_ms=round(lat_cfg * 1e3, 2),
         sample_tokens_per_s_b256=round(args.sample_batch * args.sample_len / thr),
         train_tflops_per_s=round(flops / tr["step_s"] / 1e12, 2),
-        devices=tr["devices"], text_len=args.text_len, motion_len=args.motion_len,
-        sample_len=args.sample_len, sample_batch=args.sample_batch, codebook=args.codebook,
-        compute_dtype=str(jnp.dtype(G.compute_dtype(model))), attention=attention, remat=args.remat,
-        fsdp=args.fsdp, compile_s={"train": round(tr["compile_s"], 1), "sample_b1": round(lat_compile, 1),
-                                   "sample_batch": round(thr_compile, 1)},
+        devices=tr["devices"],
+        text_len=args.text_len,
+        motion_len=args.motion_len,
+        sample_len=args.sample_len,
+        sample_batch=args.sample_batch,
+        codebook=args.codebook,
+        compute_dtype=str(jnp.dtype(G.compute_dtype(model))),
+        attention=attention,
+        remat=args.remat,
+        fsdp=args.fsdp,
+        compile_s={
+            "train": round(tr["compile_s"], 1),
+            "sample_b1": round(lat_compile, 1),
+            "sample_batch": round(thr_compile, 1),
+        },
         final_loss=round(tr["loss"], 4),
-        note="mfu: exact matmul FLOPs (transformer.train_flops) over peak; latency: median of whole sampler calls")
+        note="mfu: exact matmul FLOPs (transformer.train_flops) over peak; latency: median of whole sampler calls",
+    )
     return run
 
 
@@ -213,18 +255,36 @@ def main(argv=None) -> None:
     p.add_argument("--sample-batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"])
-    p.add_argument("--attention", default="auto", choices=["auto", "xla", "cudnn"],
-                   help="training attention; auto = cudnn on GPU in bf16, else xla")
-    p.add_argument("--remat", default="dots", choices=["none", "dots", "dots_attn", "full"],
-                   help="dots: keep matmul outputs, recompute the rest (fastest measured at 343M); "
-                        "dots_attn: also keep the cuDNN attention forward")
-    p.add_argument("--head-pad", type=int, default=None, help="GeneratorConfig.head_pad (default: the model's, 128; 0: off)")
-    p.add_argument("--head-grad", default=None, choices=["compute", "autodiff"],
-                   help="GeneratorConfig.head_grad (default: the model's, compute)")
+    p.add_argument(
+        "--attention",
+        default="auto",
+        choices=["auto", "xla", "cudnn"],
+        help="training attention; auto = cudnn on GPU in bf16, else xla",
+    )
+    p.add_argument(
+        "--remat",
+        default="dots",
+        choices=["none", "dots", "dots_attn", "full"],
+        help="dots: keep matmul outputs, recompute the rest (fastest measured at 343M); "
+        "dots_attn: also keep the cuDNN attention forward",
+    )
+    p.add_argument(
+        "--head-pad", type=int, default=None, help="GeneratorConfig.head_pad (default: the model's, 128; 0: off)"
+    )
+    p.add_argument(
+        "--head-grad",
+        default=None,
+        choices=["compute", "autodiff"],
+        help="GeneratorConfig.head_grad (default: the model's, compute)",
+    )
     p.add_argument("--fsdp", action="store_true")
     p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak (default: 989 on GPU)")
-    p.add_argument("--tag", default="", help="appended to the results preset (SIZE TAG), so a run at other settings "
-                                             "(another --batch) is kept beside the default one")
+    p.add_argument(
+        "--tag",
+        default="",
+        help="appended to the results preset (SIZE TAG), so a run at other settings "
+        "(another --batch) is kept beside the default one",
+    )
     p.add_argument("--train-only", action="store_true", help="time training only and print it (never recorded)")
     p.add_argument("--no-record", action="store_true", help="print only, do not write results/")
     args = p.parse_args(argv)
@@ -235,11 +295,14 @@ def main(argv=None) -> None:
             continue
         path = None if args.no_record else results.record_run("bench_generator.json", run)
         mfu = "n/a" if run["mfu"] is None else f"{100 * run['mfu']:.1f}%"
-        print(f"{size}: {run['params'] / 1e6:.1f}M params  train {run['train_tokens_per_s']:,} tok/s "
-              f"({run['step_ms']} ms/step, {run['train_tflops_per_s']} TFLOP/s, MFU {mfu})  "
-              f"75 tokens b1 {run['latency_75_tokens_ms']} ms (cfg {run['latency_75_tokens_cfg_ms']} ms)  "
-              f"b{run['sample_batch']} {run['sample_tokens_per_s_b256']:,} tok/s  compile {run['compile_s']}"
-              + (f"  -> {path}" if path else ""), flush=True)
+        print(
+            f"{size}: {run['params'] / 1e6:.1f}M params  train {run['train_tokens_per_s']:,} tok/s "
+            f"({run['step_ms']} ms/step, {run['train_tflops_per_s']} TFLOP/s, MFU {mfu})  "
+            f"75 tokens b1 {run['latency_75_tokens_ms']} ms (cfg {run['latency_75_tokens_cfg_ms']} ms)  "
+            f"b{run['sample_batch']} {run['sample_tokens_per_s_b256']:,} tok/s  compile {run['compile_s']}"
+            + (f"  -> {path}" if path else ""),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

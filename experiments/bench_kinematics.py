@@ -66,8 +66,13 @@ def main(argv=None) -> None:
     ours = bench_ours(qpos, args.repeats)
     ref = bench_mujoco(qpos)
     run = results.run_header(preset=f"batch{args.batch}")
-    run.update(ours_frames_per_s=round(ours), mujoco_frames_per_s=round(ref), batch=args.batch,
-               ratio=round(ours / ref, 2), note="ours: 31 bodies + 17 keypoints, float32; mujoco: mj_kinematics, one thread")  # fmt: skip
+    run.update(
+        ours_frames_per_s=round(ours),
+        mujoco_frames_per_s=round(ref),
+        batch=args.batch,
+        ratio=round(ours / ref, 2),
+        note="ours: 31 bodies + 17 keypoints, float32; mujoco: mj_kinematics, one thread",
+    )
     path = results.record_run("bench_kinematics.json", run)
     print(f"ours {ours:,.0f} frames/s  mujoco {ref:,.0f} frames/s  ratio {ours / ref:.2f}  -> {path}")
 

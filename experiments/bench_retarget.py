@@ -61,8 +61,12 @@ def metrics(qpos_list: list[np.ndarray], targets: list[dict], fps: float = 30.0)
         pen.append(max(0.0, -float(lowest_foot_point(q).min())))
         if len(q) > 3:
             jerk.append(float(np.abs(np.diff(dof, n=3, axis=0)).mean() * fps**3))
-    return {"mean_err_m": float(np.mean(errs)), "limit_violations": viol,
-            "max_penetration_m": float(np.max(pen)), "mean_dof_jerk": float(np.mean(jerk))}  # fmt: skip
+    return {
+        "mean_err_m": float(np.mean(errs)),
+        "limit_violations": viol,
+        "max_penetration_m": float(np.max(pen)),
+        "mean_dof_jerk": float(np.mean(jerk)),
+    }
 
 
 def run_mink(targets: list[dict], max_frames: int, iters: int = 3) -> tuple[list[np.ndarray], float, list[dict]]:
@@ -78,7 +82,10 @@ def run_mink(targets: list[dict], max_frames: int, iters: int = 3) -> tuple[list
     model = spec.compile()
     config = mink.Configuration(model)
     rot = {"pelvis": 0, "thorax": 1}
-    tasks = [mink.FrameTask(f"kp_{n}", "site", position_cost=1.0, orientation_cost=0.2 if n in rot else 0.0) for n in KEYPOINT_NAMES]
+    tasks = [
+        mink.FrameTask(f"kp_{n}", "site", position_cost=1.0, orientation_cost=0.2 if n in rot else 0.0)
+        for n in KEYPOINT_NAMES
+    ]
     posture = mink.PostureTask(model, cost=0.02)
     limits = [mink.ConfigurationLimit(model)]
     used, frames, out = [], 0, []
@@ -97,7 +104,9 @@ def run_mink(targets: list[dict], max_frames: int, iters: int = 3) -> tuple[list
                 if n in rot:
                     x, z = tgt["kaxes"][t, rot[n]]
                     R = np.stack([x, np.cross(z, x), z], axis=1)
-                tasks[i].set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(R), tgt["kpos"][t, i].astype(float)))
+                tasks[i].set_target(
+                    mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(R), tgt["kpos"][t, i].astype(float))
+                )
             for _ in range(iters if t else 10 * iters):
                 vel = mink.solve_ik(config, [*tasks, posture], 0.02, solver="daqp", damping=1e-3, limits=limits)
                 config.integrate_inplace(vel, 0.02)
@@ -116,8 +125,12 @@ def device_window_seconds(targets: list[dict], cfg: pipeline.RetargetConfig, rep
     sh = pipeline.lane_sharding(B)
     q0, _ = pipeline.solve_first(cfg.ik, {k: v[:, 0] for k, v in win.items()}, sharding=sh)
     put = lambda x: pipeline._put(x, sh)  # noqa: E731
-    args = ({k: put(v) for k, v in win.items()}, put(np.arange(W)[None].repeat(B, 0) == 0), put(np.ones((B, W), bool)),
-            put(np.repeat(np.asarray(q0)[:, None], W, axis=1)))  # fmt: skip
+    args = (
+        {k: put(v) for k, v in win.items()},
+        put(np.arange(W)[None].repeat(B, 0) == 0),
+        put(np.ones((B, W), bool)),
+        put(np.repeat(np.asarray(q0)[:, None], W, axis=1)),
+    )
     times = []
     for _ in range(repeats + 1):  # the first call compiles (or hits the cache)
         carry = (q0 + 0, q0 + 0)
@@ -145,9 +158,15 @@ def store_retarget(hours: float, bench_fps: float) -> dict:
         t0 = time.perf_counter()
         pipeline.retarget_store(tmp, progress=False)
         secs = time.perf_counter() - t0
-    return {"store_hours": hours, "store_build_s": round(build_s, 1), "store_retarget_s": round(secs, 1),
-            "store_frames": frames, "store_frames_per_s": round(frames / secs),
-            "bench_vs_store": round(bench_fps / (frames / secs), 2), "store_lanes": pipeline.lanes_of(pipeline.RetargetConfig())}
+    return {
+        "store_hours": hours,
+        "store_build_s": round(build_s, 1),
+        "store_retarget_s": round(secs, 1),
+        "store_frames": frames,
+        "store_frames_per_s": round(frames / secs),
+        "bench_vs_store": round(bench_fps / (frames / secs), 2),
+        "store_lanes": pipeline.lanes_of(pipeline.RetargetConfig()),
+    }
 
 
 def main(argv=None) -> None:
@@ -159,28 +178,50 @@ def main(argv=None) -> None:
     p.add_argument("--iters", type=int, default=ik.IKConfig.iters)
     p.add_argument("--w-smooth", type=float, default=ik.IKConfig.w_smooth)
     p.add_argument("--preset", default=None)
-    p.add_argument("--unique-clips", type=int, default=None, help="synthesise only N clips and repeat them up to --clips")
-    p.add_argument("--metric-clips", type=int, default=None, help="measure errors on the first N clips only (default all)")
-    p.add_argument("--store-hours", type=float, default=0.0,
-                   help="also time the product path: `data retarget` (retarget_store, default config) of a fresh "
-                        "synthetic store of this many hours, in the same run")  # fmt: skip
-    p.add_argument("--cpu-devices", type=int, default=len(os.sched_getaffinity(0)),
-                   help="CPU host devices the lanes are split over (default: one per core; 1 = one device, XLA's own threads)")  # fmt: skip
+    p.add_argument(
+        "--unique-clips", type=int, default=None, help="synthesise only N clips and repeat them up to --clips"
+    )
+    p.add_argument(
+        "--metric-clips", type=int, default=None, help="measure errors on the first N clips only (default all)"
+    )
+    p.add_argument(
+        "--store-hours",
+        type=float,
+        default=0.0,
+        help="also time the product path: `data retarget` (retarget_store, default config) of a fresh "
+        "synthetic store of this many hours, in the same run",
+    )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=len(os.sched_getaffinity(0)),
+        help="CPU host devices the lanes are split over (default: one per core; 1 = one device, XLA's own threads)",
+    )
     args = p.parse_args(argv)
     pipeline.use_cpu_devices(args.cpu_devices)  # before any computation; no effect on a GPU
     targets = human_targets(args.clips, unique=args.unique_clips)
-    cfg = pipeline.RetargetConfig(ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window)
+    cfg = pipeline.RetargetConfig(
+        ik=ik.IKConfig(iters=args.iters, w_smooth=args.w_smooth), lanes=args.lanes, window=args.window
+    )
     phases: dict = {}
     ours_fps, _, solved = pipeline.throughput(targets, cfg, phases)
     ours_q = [q for q, _ in solved]
     win_s = device_window_seconds(targets, cfg)
     frames = sum(len(t["kpos"]) for t in targets)
     run = results.run_header(preset=args.preset or f"clips{args.clips}-lanes{args.lanes}")
-    run.update(frames=frames, ours_frames_per_s=round(ours_fps), lanes=args.lanes, window=args.window,
-               iters=args.iters, w_smooth=args.w_smooth, unique_clips=args.unique_clips or args.clips,
-               lane_devices=len(jax.local_devices()) if pipeline.lane_sharding(min(args.lanes, len(targets))) else 1,
-               phase_s={k: round(v, 3) for k, v in phases.items()}, device_window_s=round(win_s, 4),
-               device_only_frames_per_s=round(min(args.lanes, len(targets)) * args.window / win_s))  # fmt: skip
+    run.update(
+        frames=frames,
+        ours_frames_per_s=round(ours_fps),
+        lanes=args.lanes,
+        window=args.window,
+        iters=args.iters,
+        w_smooth=args.w_smooth,
+        unique_clips=args.unique_clips or args.clips,
+        lane_devices=len(jax.local_devices()) if pipeline.lane_sharding(min(args.lanes, len(targets))) else 1,
+        phase_s={k: round(v, 3) for k, v in phases.items()},
+        device_window_s=round(win_s, 4),
+        device_only_frames_per_s=round(min(args.lanes, len(targets)) * args.window / win_s),
+    )
     k = len(targets) if args.metric_clips is None else args.metric_clips
     ours_m = metrics(ours_q[:k], targets[:k])
     try:
@@ -190,16 +231,26 @@ def main(argv=None) -> None:
         n = len(used)
         ours_same = metrics(ours_q[:n], used)
         mink_m = metrics(mink_q, used)
-        run.update(mink_frames=sum(len(t["kpos"]) for t in used), mink_frames_per_s=round(mink_fps),
-                   ratio=round(ours_fps / mink_fps, 1),
-                   ours_mean_err_m=round(ours_same["mean_err_m"], 5), mink_mean_err_m=round(mink_m["mean_err_m"], 5),
-                   ours_limit_violations=ours_same["limit_violations"], mink_limit_violations=mink_m["limit_violations"],
-                   ours_max_penetration_m=round(ours_same["max_penetration_m"], 4), mink_max_penetration_m=round(mink_m["max_penetration_m"], 4),
-                   ours_mean_dof_jerk=round(ours_same["mean_dof_jerk"], 1), mink_mean_dof_jerk=round(mink_m["mean_dof_jerk"], 1),
-                   note="errors on the clips both solved; mink single thread, daqp, 3 iterations/frame")  # fmt: skip
+        run.update(
+            mink_frames=sum(len(t["kpos"]) for t in used),
+            mink_frames_per_s=round(mink_fps),
+            ratio=round(ours_fps / mink_fps, 1),
+            ours_mean_err_m=round(ours_same["mean_err_m"], 5),
+            mink_mean_err_m=round(mink_m["mean_err_m"], 5),
+            ours_limit_violations=ours_same["limit_violations"],
+            mink_limit_violations=mink_m["limit_violations"],
+            ours_max_penetration_m=round(ours_same["max_penetration_m"], 4),
+            mink_max_penetration_m=round(mink_m["max_penetration_m"], 4),
+            ours_mean_dof_jerk=round(ours_same["mean_dof_jerk"], 1),
+            mink_mean_dof_jerk=round(mink_m["mean_dof_jerk"], 1),
+            note="errors on the clips both solved; mink single thread, daqp, 3 iterations/frame",
+        )
     except ImportError as e:
-        run.update(ours_mean_err_m=round(ours_m["mean_err_m"], 5), ours_limit_violations=ours_m["limit_violations"],
-                   note=f"ours only: {e}")  # fmt: skip
+        run.update(
+            ours_mean_err_m=round(ours_m["mean_err_m"], 5),
+            ours_limit_violations=ours_m["limit_violations"],
+            note=f"ours only: {e}",
+        )
     run.update(ours_all_clips=ours_m)
     if args.store_hours > 0:
         run.update(store_retarget(args.store_hours, ours_fps))

@@ -22,6 +22,7 @@ PyTorch is measured eager and with torch.compile; `torch_frames_per_s` is the fa
 PyTorch is imported only inside `bench_torch` and is never a dependency of the project: the GPU
 image has it, the project's own environment does not.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,14 +30,13 @@ import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxschur import results
 from jaxschur.core.config import get_preset
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig
 from jaxschur.tokenizer.run import resolve_precision
-from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.tokenizer.train import TrainConfig, init_state, make_train_step
 
 
@@ -79,15 +79,24 @@ def bench_store(model: TokenizerConfig, store: str, batch: int, window: int, ste
     out = {"store_frames": fs.num_frames}
     for name, device_data in (("device", True), ("host", False)):
         stamps = []
-        cfg = TrainConfig(steps=warm + steps, batch=batch, window=window, model=model, log_every=warm,
-                          eval_every=0, ckpt_every=0)  # fmt: skip
+        cfg = TrainConfig(
+            steps=warm + steps, batch=batch, window=window, model=model, log_every=warm, eval_every=0, ckpt_every=0
+        )
         with tempfile.TemporaryDirectory() as tmp:
-            train(cfg, fs, tmp, resume=False, device_data=device_data,
-                  log_fn=lambda s, m: stamps.append((s, time.perf_counter())))
+            train(
+                cfg,
+                fs,
+                tmp,
+                resume=False,
+                device_data=device_data,
+                log_fn=lambda s, m: stamps.append((s, time.perf_counter())),
+            )
         (s0, t0), (s1, t1) = stamps[0], stamps[-1]
         out[f"store_{name}_frames_per_s"] = round((s1 - s0) * batch * window / (t1 - t0))
-        print(f"store ({name} data) {out[f'store_{name}_frames_per_s']:,} frames/s, {fs.num_frames:,} train frames",
-              flush=True)  # fmt: skip
+        print(
+            f"store ({name} data) {out[f'store_{name}_frames_per_s']:,} frames/s, {fs.num_frames:,} train frames",
+            flush=True,
+        )
     return out
 
 
@@ -157,8 +166,7 @@ def bench_torch(model: TokenizerConfig, data: np.ndarray, steps: int, bf16: bool
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False  # fp32 means fp32, as ours
     net = torch_model(model).to(dev)
     net.bf16 = bf16 and dev == "cuda"
-    opt = torch.optim.AdamW(net.parameters(), lr=2e-4, betas=(0.9, 0.95), weight_decay=0.1,
-                            fused=dev == "cuda")
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-4, betas=(0.9, 0.95), weight_decay=0.1, fused=dev == "cuda")
 
     def step(x):
         opt.zero_grad(set_to_none=True)
@@ -202,8 +210,14 @@ def main(argv=None) -> None:
     ours = bench_ours(model, data, args.steps)
     print(f"ours  {ours:,.0f} frames/s ({precision}, batch {args.batch} x {args.window})", flush=True)
     run = results.run_header(preset=f"{args.preset}-b{args.batch}-{precision}")
-    run.update(ours_frames_per_s=round(ours), batch=args.batch, window=args.window, precision=precision,
-               steps=args.steps, devices=jax.device_count())
+    run.update(
+        ours_frames_per_s=round(ours),
+        batch=args.batch,
+        window=args.window,
+        precision=precision,
+        steps=args.steps,
+        devices=jax.device_count(),
+    )
     if args.data:
         run.update(bench_store(model, args.data, args.batch, args.window, args.data_steps))
         run["store_device_vs_ours"] = round(run["store_device_frames_per_s"] / ours, 3)
@@ -220,9 +234,13 @@ def main(argv=None) -> None:
             except Exception as e:  # noqa: BLE001 -- compile failing is a result, not a crash
                 print(f"torch.compile failed: {type(e).__name__}: {e}")
         best = max(eager, compiled or 0.0)
-        run.update(torch_frames_per_s=round(best), torch_eager_frames_per_s=round(eager),
-                   torch_compiled_frames_per_s=None if compiled is None else round(compiled),
-                   torch_version=torch.__version__, ratio=round(ours / best, 3))
+        run.update(
+            torch_frames_per_s=round(best),
+            torch_eager_frames_per_s=round(eager),
+            torch_compiled_frames_per_s=None if compiled is None else round(compiled),
+            torch_version=torch.__version__,
+            ratio=round(ours / best, 3),
+        )
         print(f"ratio ours / torch(best) = {ours / best:.2f}")
     path = results.record_run("bench_tokenizer.json", run)
     print(f"-> {path}")

@@ -43,17 +43,33 @@ LEVELS = {  # each level names every switch (SampleConfig's defaults are "auto",
     "fused3": {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
 }
 # MlpTiling's fields (bf, bk, bd, warps[, stages, prefetch, preload])
-MLP_TILINGS = ((8, 512, 512, 4), (8, 512, 512, 4, None, True, True), (4, 1024, 1024, 4), (4, 512, 512, 4),
-               (4, 1024, 1024, 4, None, True, True), (4, 512, 512, 2), (8, 1024, 1024, 4, None, True, True),
-               (8, 512, 512, 8, None, True, True), (16, 256, 256, 4))
+MLP_TILINGS = (
+    (8, 512, 512, 4),
+    (8, 512, 512, 4, None, True, True),
+    (4, 1024, 1024, 4),
+    (4, 512, 512, 4),
+    (4, 1024, 1024, 4, None, True, True),
+    (4, 512, 512, 2),
+    (8, 1024, 1024, 4, None, True, True),
+    (8, 512, 512, 8, None, True, True),
+    (16, 256, 256, 4),
+)
 # Tiling's fields (bn, bk, reduce, unroll, warps[, stages, preload]) for the qkv product
-QKV_TILINGS = ((4, 512, "chunk", True, 4), (4, 512, "chunk", True, 4, None, True), (8, 256, "chunk", True, 8, None, True),
-               (2, 1024, "chunk", True, 2, None, True))
+QKV_TILINGS = (
+    (4, 512, "chunk", True, 4),
+    (4, 512, "chunk", True, 4, None, True),
+    (8, 256, "chunk", True, 8, None, True),
+    (2, 1024, "chunk", True, 2, None, True),
+)
 SWEEPS = ("mlp", "qkv", "split", "loops")
 SPLITS = (4, 8, 16)  # the attention_out kernel's column blocks per head
 LENS = (1, 25)  # fused3 at fewer tokens: the per-call part (prefill, transfers) apart from the per-token part
-LOOPS = {"k3": {"tokens_per_iter": 3}, "k5": {"tokens_per_iter": 5}, "fixed_k1": {"early_exit": False},
-         "fixed_k5": {"early_exit": False, "tokens_per_iter": 5}}  # the sampler's loop (SampleConfig)
+LOOPS = {
+    "k3": {"tokens_per_iter": 3},
+    "k5": {"tokens_per_iter": 5},
+    "fixed_k1": {"early_exit": False},
+    "fixed_k5": {"early_exit": False, "tokens_per_iter": 5},
+}  # the sampler's loop (SampleConfig)
 
 
 @contextlib.contextmanager
@@ -109,23 +125,29 @@ def _interleaved(model, params, variants: dict, rounds: int, args) -> list[dict]
 
     calls, compile_s = {}, {}
     for name, kw in variants.items():
-        calls[name], compile_s[name] = BG.sample_call(params, model, 1, args.text_len, args.sample_len, 1.0,
-                                                      **LEVELS["fused3"], **kw)
+        calls[name], compile_s[name] = BG.sample_call(
+            params, model, 1, args.text_len, args.sample_len, 1.0, **LEVELS["fused3"], **kw
+        )
     names = list(variants)
     times = {n: [] for n in names}
     for r in range(rounds):
-        for n in names[r % len(names):] + names[: r % len(names)]:
+        for n in names[r % len(names) :] + names[: r % len(names)]:
             t = time.perf_counter()
             calls[n](r + 1)
             times[n].append(time.perf_counter() - t)
     base = times[names[0]]
     out = []
     for n in names:
-        row = {"variant": f"fused3/interleaved/{n}", "layers": model.n_layers, "loop": variants[n],
-               "latency_ms": round(statistics.median(times[n]) * 1e3, 2),
-               "min_ms": round(min(times[n]) * 1e3, 2), "rounds": rounds,
-               f"ratio_to_{names[0]}": round(statistics.median(t / b for t, b in zip(times[n], base)), 4),
-               "compile_s": round(compile_s[n], 1)}
+        row = {
+            "variant": f"fused3/interleaved/{n}",
+            "layers": model.n_layers,
+            "loop": variants[n],
+            "latency_ms": round(statistics.median(times[n]) * 1e3, 2),
+            "min_ms": round(min(times[n]) * 1e3, 2),
+            "rounds": rounds,
+            f"ratio_to_{names[0]}": round(statistics.median(t / b for t, b in zip(times[n], base)), 4),
+            "compile_s": round(compile_s[n], 1),
+        }
         print(row, flush=True)
         out.append(row)
     return out
@@ -149,21 +171,43 @@ def main(argv=None) -> dict:
     p.add_argument("--sample-len", type=int, default=75)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--layers", type=int, nargs="*", default=[1, 12], help="fewer layers, same width (fused3, fused5)")
-    p.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=SWEEPS,
-                   help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the attention_out splits, "
-                        "the sampler's loop shapes; then the fastest of each together")
-    p.add_argument("--profile", action="store_true", help="also trace fused3 (full depth and the first --layers) "
-                                                          "and keep experiments.trace_summary's summary in the row")
+    p.add_argument(
+        "--sweeps",
+        nargs="*",
+        default=list(SWEEPS),
+        choices=SWEEPS,
+        help="at 3 kernels: the MLP kernel's tilings, the qkv product's, the attention_out splits, "
+        "the sampler's loop shapes; then the fastest of each together",
+    )
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="also trace fused3 (full depth and the first --layers) "
+        "and keep experiments.trace_summary's summary in the row",
+    )
     p.add_argument("--levels", nargs="*", default=list(LEVELS), choices=list(LEVELS), help="fusion levels to time")
     p.add_argument("--max-tilings", type=int, default=None, help="only the first N listed tilings of each sweep")
-    p.add_argument("--tilings-out", default=None, help="write every sweep's fastest tiling as the JSON file "
-                                                       "$JAXSCHUR_MATVEC_TILINGS names (kernels.TILINGS_ENV)")
-    p.add_argument("--lens", type=int, nargs="*", default=list(LENS),
-                   help="also fused3 at these token counts (the per-call part of the latency)")
+    p.add_argument(
+        "--tilings-out",
+        default=None,
+        help="write every sweep's fastest tiling as the JSON file $JAXSCHUR_MATVEC_TILINGS names (kernels.TILINGS_ENV)",
+    )
+    p.add_argument(
+        "--lens",
+        type=int,
+        nargs="*",
+        default=list(LENS),
+        help="also fused3 at these token counts (the per-call part of the latency)",
+    )
     p.add_argument("--tag", default="", help="appended to the results preset (a run under other XLA_FLAGS)")
-    p.add_argument("--interleave", type=int, default=0, metavar="ROUNDS",
-                   help="with --sweeps loops: also time the default loop and every loop shape round-robin, one "
-                        "call of each per round for ROUNDS rounds (order rotated), so drift hits all alike")
+    p.add_argument(
+        "--interleave",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="with --sweeps loops: also time the default loop and every loop shape round-robin, one "
+        "call of each per round for ROUNDS rounds (order rotated), so drift hits all alike",
+    )
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
 
@@ -181,18 +225,37 @@ def main(argv=None) -> dict:
         try:
             _bench(model, params, variant, sample_kw, trace, **extra)
         except Exception as e:  # noqa: BLE001 - a tiling Triton refuses: recorded, the sweep goes on
-            row = {"variant": variant, "layers": model.n_layers, "error": f"{type(e).__name__}: {str(e)[:300]}", **extra}
+            row = {
+                "variant": variant,
+                "layers": model.n_layers,
+                "error": f"{type(e).__name__}: {str(e)[:300]}",
+                **extra,
+            }
             print(row, flush=True)
             rows.append(row)
 
     def _bench(model, params, variant, sample_kw, trace, n_tokens=None, **extra):
         with tempfile.TemporaryDirectory() as trace_dir:
-            med, compile_s = BG.bench_sample(params, model, 1, args.text_len, n_tokens or args.sample_len, 1.0,
-                                             args.repeats,
-                                             trace_dir=trace_dir if trace else None, min_rows=1,
-                                             **LEVELS[variant.split("/")[0]], **(sample_kw or {}))
-            row = {"variant": variant, "layers": model.n_layers, "latency_ms": round(med * 1e3, 2),
-                   "compile_s": round(compile_s, 1), **extra}
+            med, compile_s = BG.bench_sample(
+                params,
+                model,
+                1,
+                args.text_len,
+                n_tokens or args.sample_len,
+                1.0,
+                args.repeats,
+                trace_dir=trace_dir if trace else None,
+                min_rows=1,
+                **LEVELS[variant.split("/")[0]],
+                **(sample_kw or {}),
+            )
+            row = {
+                "variant": variant,
+                "layers": model.n_layers,
+                "latency_ms": round(med * 1e3, 2),
+                "compile_s": round(compile_s, 1),
+                **extra,
+            }
             if trace:
                 on_gpu = jax.default_backend() == "gpu"
                 row["profile"] = _profile_row(TS.summarise(trace_dir, "/device:GPU" if on_gpu else "/host:CPU"))
@@ -221,18 +284,25 @@ def main(argv=None) -> dict:
     default = K.default_tiling
     tiling_patch = lambda table: patched(K, "default_tiling", lambda shape: table.get(tuple(shape)) or default(shape))  # noqa: E731
     if "mlp" in args.sweeps:
-        for tiling in _with_default([K.MlpTiling(*t) for t in listed(MLP_TILINGS)],
-                                    K.default_mlp_tiling(model.ffn_dim, model.d_model), prefetch=True, preload=True):
+        for tiling in _with_default(
+            [K.MlpTiling(*t) for t in listed(MLP_TILINGS)],
+            K.default_mlp_tiling(model.ffn_dim, model.d_model),
+            prefetch=True,
+            preload=True,
+        ):
             if tiling.fits(model.ffn_dim, model.d_model):
                 with mlp_patch(tiling):
                     bench(model, params, f"fused3/mlp_{_name(tiling)}", mlp_tiling=list(dataclasses.astuple(tiling)))
                 _keep(best, "mlp", rows[-1], tiling)
-    shapes = {"qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec product a fused3 token runs
-              "mlp": ("mlp", model.ffn_dim, model.d_model)}  # the tilings file's keys (kernels._tuned)
+    shapes = {
+        "qkv": (3 * model.n_heads * model.head_dim, model.d_model),  # the matvec product a fused3 token runs
+        "mlp": ("mlp", model.ffn_dim, model.d_model),
+    }  # the tilings file's keys (kernels._tuned)
     if "qkv" in args.sweeps:
         shape = shapes["qkv"]
-        for tiling in _with_default([K.Tiling(*t) for t in listed(QKV_TILINGS)], K.default_tiling(shape), unroll=True,
-                                    preload=True):
+        for tiling in _with_default(
+            [K.Tiling(*t) for t in listed(QKV_TILINGS)], K.default_tiling(shape), unroll=True, preload=True
+        ):
             if tiling.fits(shape):
                 with tiling_patch({shape: tiling}):
                     bench(model, params, f"fused3/qkv_{_name(tiling)}", qkv_tiling=list(dataclasses.astuple(tiling)))
@@ -241,8 +311,13 @@ def main(argv=None) -> dict:
     if len(best) > 1:  # every sweep's fastest together
         mlp = mlp_patch(best["mlp"][2]) if "mlp" in best else contextlib.nullcontext()
         with tiling_patch({k: t for k, t in chosen.items() if k[0] != "mlp"}), mlp:
-            bench(model, params, "fused3/best", trace=args.profile,
-                  **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()})
+            bench(
+                model,
+                params,
+                "fused3/best",
+                trace=args.profile,
+                **{f"{k}_tiling": list(dataclasses.astuple(t)) for k, (_, _, t) in best.items()},
+            )
     if args.tilings_out and best:
         import json
 
@@ -267,8 +342,14 @@ def main(argv=None) -> dict:
             bench(small, small_params, "fused3/profile", trace=True)
 
     run = results.run_header(preset=f"{args.size} {args.tag}".strip(), device=results.device_name())
-    run.update(size=args.size, xla_flags=os.environ.get("XLA_FLAGS", ""), sample_len=args.sample_len, repeats=args.repeats, rows=rows,
-               wall_s=round(time.perf_counter() - start, 1))
+    run.update(
+        size=args.size,
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        sample_len=args.sample_len,
+        repeats=args.repeats,
+        rows=rows,
+        wall_s=round(time.perf_counter() - start, 1),
+    )
     if not args.no_record:
         print(f"wrote {results.record_run('decode_fusion.json', run)}")
     return run

@@ -49,12 +49,16 @@ def main(argv=None) -> None:
         run["jitter"] = {k: noisy[k] for k in ("jitter_m", "accuracy", "per_action", "precision", "segment_accuracy")}
     path = results.record_run("captioner.json", run)
     worst = sorted(score["per_action"].items(), key=lambda kv: kv[1])[:6]
-    print(f"accuracy {score['accuracy']:.3f} over {len(score['per_action'])} actions "
-          f"({score['true_segments']} segments in {args.clips} clips, {seconds:.1f} s); "
-          f"precision {score['precision']:.3f}; lowest: " + ", ".join(f"{n} {a:.2f}" for n, a in worst))  # fmt: skip
+    print(
+        f"accuracy {score['accuracy']:.3f} over {len(score['per_action'])} actions "
+        f"({score['true_segments']} segments in {args.clips} clips, {seconds:.1f} s); "
+        f"precision {score['precision']:.3f}; lowest: " + ", ".join(f"{n} {a:.2f}" for n, a in worst)
+    )
     if noisy is not None:
-        print(f"with {args.jitter * 100:g} cm joint jitter: accuracy {noisy['accuracy']:.3f}, "
-              f"precision {noisy['precision']:.3f}")  # fmt: skip
+        print(
+            f"with {args.jitter * 100:g} cm joint jitter: accuracy {noisy['accuracy']:.3f}, "
+            f"precision {noisy['precision']:.3f}"
+        )
     print(f"-> {path}")
 
 

@@ -23,8 +23,10 @@ def main(argv=None) -> None:
     clip = synth.make_clip(synth.SynthConfig(seed=0, infeasible_share=0.0), args.index)
     res = retarget_clip(clip, RetargetConfig(lanes=1, window=64, first_chunk=1))
     used = before_after(clip, res.motion, args.out)
-    print(f"{args.out}: '{clip.captions[0]}' ({clip.duration:.1f} s), mean keypoint error "
-          f"{100 * res.mean_error:.1f} cm, robot drawn by {used}")  # fmt: skip
+    print(
+        f"{args.out}: '{clip.captions[0]}' ({clip.duration:.1f} s), mean keypoint error "
+        f"{100 * res.mean_error:.1f} cm, robot drawn by {used}"
+    )
 
 
 if __name__ == "__main__":

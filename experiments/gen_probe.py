@@ -60,6 +60,7 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          train/dots_attn/b512, train/dots/b256_prof (one more step traced and summarised, as profile
          does for sampling).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -122,7 +123,7 @@ class Sample:
 class Group:
     name: str
     items: tuple
-    est_s: float       # one H100, start-up and compiles included
+    est_s: float  # one H100, start-up and compiles included
     timeout_s: float
     xla_flags: str = ""
     default: bool = True
@@ -132,10 +133,20 @@ class Group:
         return "train" if isinstance(self.items[0], Train) else "sample"
 
 
-def _train(remat: str, batch: int, est: float = 23, default: bool = True, profile: bool = False, unroll: int = 1,
-           split: bool = False, xla_flags: str = "", name: str = "train") -> Group:
-    return Group(name, (Train(remat, batch, profile=profile, unroll=unroll, split=split),), est, 120, xla_flags,
-                 default=default)
+def _train(
+    remat: str,
+    batch: int,
+    est: float = 23,
+    default: bool = True,
+    profile: bool = False,
+    unroll: int = 1,
+    split: bool = False,
+    xla_flags: str = "",
+    name: str = "train",
+) -> Group:
+    return Group(
+        name, (Train(remat, batch, profile=profile, unroll=unroll, split=split),), est, 120, xla_flags, default=default
+    )
 
 
 B1, CFG = Sample("b1"), Sample("cfg")
@@ -149,36 +160,87 @@ FUSED3 = dataclasses.replace(FUSED4, attention_out="pallas")
 # k=1 sampler compile, ~16 s per k=3, ~10 s per training compile (bench_generator's measurements).
 GROUPS = (
     Group("sample/default", (B1, CFG, Sample("b2"), B1_FIXED, CFG_FIXED), 70, 180),
-    Group("sample/pallas", (FUSED5, FUSED4, FUSED3, Sample("b2", attention="xla"),
-                            dataclasses.replace(FUSED5, rows="cfg"), dataclasses.replace(FUSED3, rows="cfg"),
-                            dataclasses.replace(FUSED3, profile=True)), 90, 220),
+    Group(
+        "sample/pallas",
+        (
+            FUSED5,
+            FUSED4,
+            FUSED3,
+            Sample("b2", attention="xla"),
+            dataclasses.replace(FUSED5, rows="cfg"),
+            dataclasses.replace(FUSED3, rows="cfg"),
+            dataclasses.replace(FUSED3, profile=True),
+        ),
+        90,
+        220,
+    ),
     _train("dots", 256),
     _train("none", 256),
     _train("dots_attn", 256),
-    Group("sample/cmdbuf_while_unroll", (B1_FIXED, CFG_FIXED), 27, 120,
-          f"--xla_gpu_enable_command_buffer={_CMDBUF},WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1 "
-          "--xla_gpu_command_buffer_unroll_loops=true"),
+    Group(
+        "sample/cmdbuf_while_unroll",
+        (B1_FIXED, CFG_FIXED),
+        27,
+        120,
+        f"--xla_gpu_enable_command_buffer={_CMDBUF},WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1 "
+        "--xla_gpu_command_buffer_unroll_loops=true",
+    ),
     Group("sample/triton_gemm_off", (B1, CFG), 25, 100, "--xla_gpu_enable_triton_gemm=false"),
     _train("dots", 512, est=26),
     Group("sample/cmdbuf_off", (B1, CFG), 25, 100, "--xla_gpu_enable_command_buffer="),
-    Group("sample/cmdbuf_min1", (B1, CFG), 25, 100,
-          f"--xla_gpu_enable_command_buffer={_CMDBUF} --xla_gpu_graph_min_graph_size=1"),
+    Group(
+        "sample/cmdbuf_min1",
+        (B1, CFG),
+        25,
+        100,
+        f"--xla_gpu_enable_command_buffer={_CMDBUF} --xla_gpu_graph_min_graph_size=1",
+    ),
     _train("none", 512, est=26),
     # extras: only with --only / --all
-    Group("sample/cmdbuf_while", (B1, B1_FIXED), 25, 100,
-          f"--xla_gpu_enable_command_buffer={_CMDBUF},WHILE,CONDITIONAL", default=False),
-    Group("sample/cmdbuf_excl", (B1, B1_FIXED), 25, 100,
-          f"--xla_gpu_enable_command_buffer={_CMDBUF} --xla_gpu_graph_min_graph_size=1 "
-          "--xla_gpu_require_exclusive_lock=true", default=False),
-    Group("sample/double_buffer", (B1_FIXED, Sample("b1", 3, False)), 33, 120,
-          "--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_DOUBLE_BUFFER", default=False),
+    Group(
+        "sample/cmdbuf_while",
+        (B1, B1_FIXED),
+        25,
+        100,
+        f"--xla_gpu_enable_command_buffer={_CMDBUF},WHILE,CONDITIONAL",
+        default=False,
+    ),
+    Group(
+        "sample/cmdbuf_excl",
+        (B1, B1_FIXED),
+        25,
+        100,
+        f"--xla_gpu_enable_command_buffer={_CMDBUF} --xla_gpu_graph_min_graph_size=1 "
+        "--xla_gpu_require_exclusive_lock=true",
+        default=False,
+    ),
+    Group(
+        "sample/double_buffer",
+        (B1_FIXED, Sample("b1", 3, False)),
+        33,
+        120,
+        "--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_DOUBLE_BUFFER",
+        default=False,
+    ),
     Group("sample/cublaslt", (B1, CFG), 25, 100, "--xla_gpu_enable_cublaslt=true", default=False),
     Group("sample/default_k5", (Sample("b1", 5), Sample("b1", 5, False)), 60, 180, default=False),
     Group("sample/profile", (Sample("b2", profile=True), Sample("b1", profile=True)), 40, 150, default=False),
-    Group("sample/dump_hlo", (B1,), 25, 100, "--xla_dump_to=/tmp/gen_probe_hlo --xla_dump_hlo_module_re=_sample_jit",
-          default=False),
-    Group("train_dump_hlo", (Train("dots", 256),), 25, 120,
-          "--xla_dump_to=/tmp/gen_probe_hlo_train --xla_dump_hlo_module_re=step_fn", default=False),
+    Group(
+        "sample/dump_hlo",
+        (B1,),
+        25,
+        100,
+        "--xla_dump_to=/tmp/gen_probe_hlo --xla_dump_hlo_module_re=_sample_jit",
+        default=False,
+    ),
+    Group(
+        "train_dump_hlo",
+        (Train("dots", 256),),
+        25,
+        120,
+        "--xla_dump_to=/tmp/gen_probe_hlo_train --xla_dump_hlo_module_re=step_fn",
+        default=False,
+    ),
     _train("dots", 256, split=True, default=False),
     _train("dots", 256, est=40, unroll=24, default=False),
     _train("dots", 256, est=40, unroll=24, split=True, default=False),
@@ -237,8 +299,16 @@ def _trace_summary(trace_dir: str, backend: str) -> dict:
     return TS.summarise(trace_dir, "/device:GPU" if backend == "gpu" else "/host:CPU")
 
 
-def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp: str = "xla",
-                 attention_out: str = "xla", rows: int = 2) -> dict:
+def _decode_diff(
+    params,
+    model,
+    attention: str,
+    matvec: str,
+    text_len: int,
+    mlp: str = "xla",
+    attention_out: str = "xla",
+    rows: int = 2,
+) -> dict:
     """One decode step after a prefill (`rows` rows, random text) with XLA's kernels and with the given
     ones, each against a float32 run of the same step: the GPU check that the fused kernels compute
     what XLA does, to within the compute dtype's rounding. Values are max |logits - f32| / max |f32|
@@ -258,14 +328,19 @@ def _decode_diff(params, model, attention: str, matvec: str, text_len: int, mlp:
     f32 = dataclasses.replace(model, compute_dtype="float32")
 
     def step(m, att, mv, mlp="xla", ao="xla"):
-        logits, cache = G.prefill(params, m, states, mask, jnp.zeros((rows, 0), jnp.int32),
-                                  jnp.zeros((rows, 0), bool), cache_len)
+        logits, cache = G.prefill(
+            params, m, states, mask, jnp.zeros((rows, 0), jnp.int32), jnp.zeros((rows, 0), bool), cache_len
+        )
         tok = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         return G.decode_step(G.prepare_decode(params, m, mv, mlp, ao), m, cache, tok, att, mv, mlp, ao)[0]
 
     @jax.jit
     def run():
-        ref, xla, got = step(f32, "xla", "xla"), step(model, "xla", "xla"), step(model, attention, matvec, mlp, attention_out)
+        ref, xla, got = (
+            step(f32, "xla", "xla"),
+            step(model, "xla", "xla"),
+            step(model, attention, matvec, mlp, attention_out),
+        )
         rel = lambda a, b: jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))  # noqa: E731
         return {"xla_err": rel(xla, ref), "fused_err": rel(got, ref), "fused_vs_xla": rel(got, xla)}
 
@@ -290,22 +365,39 @@ def worker(spec: dict) -> None:
     common = {"device": device, "xla_flags": spec["xla_flags"], "backend": jax.default_backend()}
     if spec["kind"] == "train":
         for name, item in zip(spec["names"], spec["items"], strict=True):
-            model = dataclasses.replace(BG.model_config(a["size"], a["codebook"], a["d_text"],
-                                                        attention=item["attention"], remat=item["remat"]),
-                                        scan_unroll=item["unroll"], split_products=item["split"])
+            model = dataclasses.replace(
+                BG.model_config(
+                    a["size"], a["codebook"], a["d_text"], attention=item["attention"], remat=item["remat"]
+                ),
+                scan_unroll=item["unroll"],
+                split_products=item["split"],
+            )
             batch = item["batch"] // a["batch_div"]
             cfg = TR.TrainConfig(batch=batch, model=model)
-            row = {"name": name, "kind": "train", **common, "remat": item["remat"], "unroll": item["unroll"],
-                   "split": item["split"], "batch": batch,
-                   "attention": G.resolve_attention(model)}
+            row = {
+                "name": name,
+                "kind": "train",
+                **common,
+                "remat": item["remat"],
+                "unroll": item["unroll"],
+                "split": item["split"],
+                "batch": batch,
+                "attention": G.resolve_attention(model),
+            }
             trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
             try:
                 tr = BG.bench_train(cfg, a["text_len"], a["motion_len"], a["steps"], a["warmup"], trace_dir=trace_dir)
                 if trace_dir:
                     row["profile"] = _trace_summary(trace_dir, common["backend"])
             except Exception as err:  # noqa: BLE001 - an OOM or a compile failure is a result here
-                _emit({**row, "status": "oom" if _is_oom(err) else "error", "error": str(err)[-800:],
-                       "peak_gb": _peak_gb()})
+                _emit(
+                    {
+                        **row,
+                        "status": "oom" if _is_oom(err) else "error",
+                        "error": str(err)[-800:],
+                        "peak_gb": _peak_gb(),
+                    }
+                )
                 continue
             finally:
                 if trace_dir:
@@ -314,30 +406,67 @@ def worker(spec: dict) -> None:
             flops = G.train_flops(model, batch, a["text_len"], a["motion_len"])
             peak = BG.peak_flops(a["peak_tflops"])
             mfu = flops / tr["step_s"] / (peak * tr["devices"]) if peak else None
-            _emit({**row, "status": "ok", "mfu": None if mfu is None else round(mfu, 4),
-                   "step_ms": round(tr["step_s"] * 1e3, 2),
-                   "train_tokens_per_s": round(batch * (a["text_len"] + 1 + a["motion_len"]) / tr["step_s"]),
-                   "train_tflops_per_s": round(flops / tr["step_s"] / 1e12, 2),
-                   "compile_s": round(tr["compile_s"], 1), "loss": round(tr["loss"], 4), "peak_gb": _peak_gb(),
-                   "devices": tr["devices"]})
+            _emit(
+                {
+                    **row,
+                    "status": "ok",
+                    "mfu": None if mfu is None else round(mfu, 4),
+                    "step_ms": round(tr["step_s"] * 1e3, 2),
+                    "train_tokens_per_s": round(batch * (a["text_len"] + 1 + a["motion_len"]) / tr["step_s"]),
+                    "train_tflops_per_s": round(flops / tr["step_s"] / 1e12, 2),
+                    "compile_s": round(tr["compile_s"], 1),
+                    "loss": round(tr["loss"], 4),
+                    "peak_gb": _peak_gb(),
+                    "devices": tr["devices"],
+                }
+            )
         return
     model = BG.model_config(a["size"], a["codebook"], a["d_text"])
     params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(0), model)
     for name, item in zip(spec["names"], spec["items"], strict=True):
-        row = {"name": name, "kind": "sample", **common, "rows": item["rows"], "attention": item["attention"],
-               "matvec": item["matvec"], "mlp": item["mlp"], "attention_out": item["attention_out"],
-               "tokens_per_iter": item["tokens_per_iter"], "early_exit": item["early_exit"]}
+        row = {
+            "name": name,
+            "kind": "sample",
+            **common,
+            "rows": item["rows"],
+            "attention": item["attention"],
+            "matvec": item["matvec"],
+            "mlp": item["mlp"],
+            "attention_out": item["attention_out"],
+            "tokens_per_iter": item["tokens_per_iter"],
+            "early_exit": item["early_exit"],
+        }
         trace_dir = tempfile.mkdtemp(prefix="gen_probe_trace_") if item["profile"] else None
         try:
-            med, compile_s = BG.bench_sample(params, model, 2 if item["rows"] == "b2" else 1, a["text_len"], a["sample_len"],
-                                             3.0 if item["rows"] == "cfg" else 1.0, a["repeats"], trace_dir=trace_dir,
-                                             tokens_per_iter=item["tokens_per_iter"], early_exit=item["early_exit"],
-                                             attention=item["attention"], matvec=item["matvec"], mlp=item["mlp"],
-                                             attention_out=item["attention_out"], min_rows=1)  # b1 unpadded (the sampler pads to 2 on GPU by default)
+            med, compile_s = BG.bench_sample(
+                params,
+                model,
+                2 if item["rows"] == "b2" else 1,
+                a["text_len"],
+                a["sample_len"],
+                3.0 if item["rows"] == "cfg" else 1.0,
+                a["repeats"],
+                trace_dir=trace_dir,
+                tokens_per_iter=item["tokens_per_iter"],
+                early_exit=item["early_exit"],
+                attention=item["attention"],
+                matvec=item["matvec"],
+                mlp=item["mlp"],
+                attention_out=item["attention_out"],
+                min_rows=1,
+            )  # b1 unpadded (the sampler pads to 2 on GPU by default)
             prof = {}
             if item["attention"] != "xla" or item["matvec"] != "xla":
-                prof["logits_rel"] = _decode_diff(params, model, item["attention"], item["matvec"], a["text_len"],
-                                                  item["mlp"], item["attention_out"], 1 if item["rows"] == "b1" else 2)
+                prof["logits_rel"] = _decode_diff(
+                    params,
+                    model,
+                    item["attention"],
+                    item["matvec"],
+                    a["text_len"],
+                    item["mlp"],
+                    item["attention_out"],
+                    1 if item["rows"] == "b1" else 2,
+                )
             if trace_dir:
                 prof["profile"] = _trace_summary(trace_dir, common["backend"])
         except Exception as err:  # noqa: BLE001
@@ -346,25 +475,57 @@ def worker(spec: dict) -> None:
         finally:
             if trace_dir:
                 shutil.rmtree(trace_dir, ignore_errors=True)
-        _emit({**row, "status": "ok", "latency_ms": round(med * 1e3, 2),
-               "per_token_ms": round(med * 1e3 / a["sample_len"], 3), "compile_s": round(compile_s, 1),
-               "sample_len": a["sample_len"], **prof})
+        _emit(
+            {
+                **row,
+                "status": "ok",
+                "latency_ms": round(med * 1e3, 2),
+                "per_token_ms": round(med * 1e3 / a["sample_len"], 3),
+                "compile_s": round(compile_s, 1),
+                "sample_len": a["sample_len"],
+                **prof,
+            }
+        )
 
 
 # ---------------------------------------------------------------------------------------- parent
 
 
 def run_group(group: Group, names: list[str], args, timeout: float) -> list[dict]:
-    spec = {"kind": group.kind, "xla_flags": group.xla_flags, "names": names,
-            "items": [dataclasses.asdict(i) for i in group.items],
-            "args": {k: getattr(args, k) for k in ("size", "codebook", "d_text", "text_len", "motion_len", "steps",
-                                                   "warmup", "sample_len", "repeats", "batch_div", "peak_tflops")}}
+    spec = {
+        "kind": group.kind,
+        "xla_flags": group.xla_flags,
+        "names": names,
+        "items": [dataclasses.asdict(i) for i in group.items],
+        "args": {
+            k: getattr(args, k)
+            for k in (
+                "size",
+                "codebook",
+                "d_text",
+                "text_len",
+                "motion_len",
+                "steps",
+                "warmup",
+                "sample_len",
+                "repeats",
+                "batch_div",
+                "peak_tflops",
+            )
+        },
+    }
     env = dict(os.environ)
     env["XLA_FLAGS"] = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), group.xla_flags) if f)
     t = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.gen_probe", "--worker", json.dumps(spec)],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # own process group: a timeout kills its compilers too
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.gen_probe", "--worker", json.dumps(spec)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )  # own process group: a timeout kills its compilers too
     status = None
     try:
         out, err = proc.communicate(timeout=timeout)
@@ -376,7 +537,7 @@ def run_group(group: Group, names: list[str], args, timeout: float) -> list[dict
     done = {}
     for line in out.splitlines():
         if line.startswith(TAG):
-            row = json.loads(line[len(TAG):])
+            row = json.loads(line[len(TAG) :])
             done[row["name"]] = row
     rows = []
     for name in names:
@@ -384,8 +545,17 @@ def run_group(group: Group, names: list[str], args, timeout: float) -> list[dict
             rows.append(done[name])
         else:
             why = status or ("error" if proc.returncode else "missing")
-            rows.append({"name": name, "kind": group.kind, "xla_flags": group.xla_flags, "status": why,
-                         "returncode": proc.returncode, "timeout_s": round(timeout), "stderr_tail": err[-1500:]})
+            rows.append(
+                {
+                    "name": name,
+                    "kind": group.kind,
+                    "xla_flags": group.xla_flags,
+                    "status": why,
+                    "returncode": proc.returncode,
+                    "timeout_s": round(timeout),
+                    "stderr_tail": err[-1500:],
+                }
+            )
     for row in rows:
         row["group_wall_s"] = wall
     return rows
@@ -418,11 +588,15 @@ def main(argv=None) -> None:
     plan = select(GROUPS, args.only, args.all, args.batch_div)
     total = sum(g.est_s for g in plan)
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731 - stdout carries only JSON lines
-    log(f"gen_probe {args.size}: {len(plan)} groups, {sum(len(g.items) for g in plan)} variants, "
-        f"estimated {total:.0f} s on one H100 (budget {args.budget_s:.0f} s)")
+    log(
+        f"gen_probe {args.size}: {len(plan)} groups, {sum(len(g.items) for g in plan)} variants, "
+        f"estimated {total:.0f} s on one H100 (budget {args.budget_s:.0f} s)"
+    )
     for g in plan:
-        log(f"  ~{g.est_s:>3.0f} s  {', '.join(variant_names(g, args.batch_div))}"
-            + (f"   XLA_FLAGS+={g.xla_flags}" if g.xla_flags else ""))
+        log(
+            f"  ~{g.est_s:>3.0f} s  {', '.join(variant_names(g, args.batch_div))}"
+            + (f"   XLA_FLAGS+={g.xla_flags}" if g.xla_flags else "")
+        )
     if args.list or not plan:
         return
 
@@ -432,8 +606,16 @@ def main(argv=None) -> None:
         names = variant_names(g, args.batch_div)
         left = args.budget_s - (time.perf_counter() - start) if args.budget_s > 0 else float("inf")
         if left < 0.6 * g.est_s:
-            group_rows = [{"name": n, "kind": g.kind, "xla_flags": g.xla_flags, "status": "skipped",
-                           "why": f"budget: {max(left, 0):.0f} s left, ~{g.est_s:.0f} s needed"} for n in names]
+            group_rows = [
+                {
+                    "name": n,
+                    "kind": g.kind,
+                    "xla_flags": g.xla_flags,
+                    "status": "skipped",
+                    "why": f"budget: {max(left, 0):.0f} s left, ~{g.est_s:.0f} s needed",
+                }
+                for n in names
+            ]
         else:
             group_rows = run_group(g, names, args, min(g.timeout_s, left + 20))
         for row in group_rows:
@@ -444,11 +626,21 @@ def main(argv=None) -> None:
     device = next((r["device"] for r in rows if r.get("device")), "unknown")
     preset = args.size if not args.only else f"{args.size} only={','.join(args.only)}"
     run = results.run_header(preset=preset, device=device)
-    run.update(size=args.size, variants=rows, wall_s=round(time.perf_counter() - start, 1), budget_s=args.budget_s,
-               batch_div=args.batch_div, text_len=args.text_len, motion_len=args.motion_len,
-               sample_len=args.sample_len, repeats=args.repeats, steps=args.steps, codebook=args.codebook,
-               note="train: bench_generator.bench_train (random data, MFU = exact matmul FLOPs / 989 TFLOP/s); "
-                    "sample: bench_generator.bench_sample (median whole-call latency, exactly sample_len tokens)")
+    run.update(
+        size=args.size,
+        variants=rows,
+        wall_s=round(time.perf_counter() - start, 1),
+        budget_s=args.budget_s,
+        batch_div=args.batch_div,
+        text_len=args.text_len,
+        motion_len=args.motion_len,
+        sample_len=args.sample_len,
+        repeats=args.repeats,
+        steps=args.steps,
+        codebook=args.codebook,
+        note="train: bench_generator.bench_train (random data, MFU = exact matmul FLOPs / 989 TFLOP/s); "
+        "sample: bench_generator.bench_sample (median whole-call latency, exactly sample_len tokens)",
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     path = results.record_run(out.name, run, results_dir=out.parent)

@@ -37,8 +37,12 @@ def products(size: str) -> dict[str, dict]:
 
     cfg = T.PRESETS[size]
     d, hk, f = cfg.d_model, cfg.n_heads * cfg.head_dim, cfg.ffn_dim
-    return {"wqkv": {"n": 3 * hk, "d": d, "norm": True}, "wo": {"n": d, "d": hk, "residual": True},
-            "w_in": {"n": 2 * f, "d": d, "norm": True}, "w_out": {"n": d, "d": f, "swiglu": True, "residual": True}}
+    return {
+        "wqkv": {"n": 3 * hk, "d": d, "norm": True},
+        "wo": {"n": d, "d": hk, "residual": True},
+        "w_in": {"n": 2 * f, "d": d, "norm": True},
+        "w_out": {"n": d, "d": f, "swiglu": True, "residual": True},
+    }
 
 
 def tilings(n: int, d: int, smoke: bool = False) -> list:
@@ -64,8 +68,10 @@ def tilings(n: int, d: int, smoke: bool = False) -> list:
 def _name(tiling) -> str:
     if tiling is None:
         return "xla"
-    return (f"bn{tiling.bn}_bk{tiling.bk}_{tiling.reduce}{'_unroll' if tiling.unroll else ''}"
-            f"_w{tiling.num_warps or 'd'}_s{tiling.num_stages or 'd'}")
+    return (
+        f"bn{tiling.bn}_bk{tiling.bk}_{tiling.reduce}{'_unroll' if tiling.unroll else ''}"
+        f"_w{tiling.num_warps or 'd'}_s{tiling.num_stages or 'd'}"
+    )
 
 
 def _dtype():
@@ -89,8 +95,10 @@ def measure(spec: dict, rows: int, tiling, copies: int, calls: int, repeats: int
     ws = [jax.random.normal(k, (n, d), dt) * d**-0.5 for k in keys[:copies]]
     x = jax.random.normal(keys[-1], (rows, 2 * d if spec.get("swiglu") else d), dt)
     kw = {"swiglu": bool(spec.get("swiglu"))}
-    extra = {"norm": jax.random.normal(keys[-2], (d,), jnp.float32) if spec.get("norm") else None,
-             "residual": jax.random.normal(keys[-3], (rows, n), dt) if spec.get("residual") else None}
+    extra = {
+        "norm": jax.random.normal(keys[-2], (d,), jnp.float32) if spec.get("norm") else None,
+        "residual": jax.random.normal(keys[-3], (rows, n), dt) if spec.get("residual") else None,
+    }
     impl = "xla" if tiling is None else "pallas"
 
     @jax.jit
@@ -101,8 +109,10 @@ def measure(spec: dict, rows: int, tiling, copies: int, calls: int, repeats: int
     out = jax.block_until_ready(run(x, ws, extra))
     compile_s = time.perf_counter() - t0
     ref = K.matvec("xla", x, ws[0], **extra, **kw)
-    err = float(jnp.max(jnp.abs(out[0].astype(jnp.float32) - ref.astype(jnp.float32)))
-                / (jnp.max(jnp.abs(ref.astype(jnp.float32))) + 1e-30))
+    err = float(
+        jnp.max(jnp.abs(out[0].astype(jnp.float32) - ref.astype(jnp.float32)))
+        / (jnp.max(jnp.abs(ref.astype(jnp.float32))) + 1e-30)
+    )
     per_call = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -112,8 +122,12 @@ def measure(spec: dict, rows: int, tiling, copies: int, calls: int, repeats: int
         per_call.append((time.perf_counter() - t) / (calls * copies) * 1e6)
     us = statistics.median(per_call)
     wbytes = n * d * np.dtype(dt).itemsize
-    return {"us_per_call": round(us, 2), "weight_tb_per_s": round(wbytes / (us * 1e-6) / 1e12, 3),
-            "rel_err": round(err, 5), "compile_s": round(compile_s, 2)}
+    return {
+        "us_per_call": round(us, 2),
+        "weight_tb_per_s": round(wbytes / (us * 1e-6) / 1e12, 3),
+        "rel_err": round(err, 5),
+        "compile_s": round(compile_s, 2),
+    }
 
 
 def main(argv=None) -> None:
@@ -127,19 +141,30 @@ def main(argv=None) -> None:
     p.add_argument("--budget-s", type=float, default=120.0)
     p.add_argument("--smoke", action="store_true", help="CPU: two tilings, 2 copies, 1 call")
     p.add_argument("--out", default=str(results.RESULTS_DIR / "matvec_probe.json"))
-    p.add_argument("--tilings-out", default=None,
-                   help="write the fastest tiling of each product (first --rows) as kernels.TILINGS_ENV's JSON file")
+    p.add_argument(
+        "--tilings-out",
+        default=None,
+        help="write the fastest tiling of each product (first --rows) as kernels.TILINGS_ENV's JSON file",
+    )
     args = p.parse_args(argv)
 
     import numpy as np
 
     start = time.perf_counter()
     prods = products(args.size)
-    lists = {(name, rows): [None] + tilings(spec["n"], spec["d"], args.smoke)
-             for rows in args.rows for name, spec in prods.items() if args.only is None or name in args.only}
+    lists = {
+        (name, rows): [None] + tilings(spec["n"], spec["d"], args.smoke)
+        for rows in args.rows
+        for name, spec in prods.items()
+        if args.only is None or name in args.only
+    }
     # round-robin over the products, so that a budget cut leaves each with its likeliest variants
-    todo = [(name, rows, ts[i]) for i in range(max(map(len, lists.values())))
-            for (name, rows), ts in lists.items() if i < len(ts)]
+    todo = [
+        (name, rows, ts[i])
+        for i in range(max(map(len, lists.values())))
+        for (name, rows), ts in lists.items()
+        if i < len(ts)
+    ]
     rows_out = []
     for name, rows, tiling in todo:
         if time.perf_counter() - start > args.budget_s:
@@ -148,17 +173,29 @@ def main(argv=None) -> None:
         spec = prods[name]
         itemsize = np.dtype(_dtype()).itemsize
         copies = 2 if args.smoke else max(8, math.ceil(args.min_bytes / (spec["n"] * spec["d"] * itemsize)))
-        row = {"product": name, "rows": rows, "variant": _name(tiling), "n": spec["n"], "d": spec["d"],
-               "copies": copies, "tiling": None if tiling is None else dataclasses.asdict(tiling)}
+        row = {
+            "product": name,
+            "rows": rows,
+            "variant": _name(tiling),
+            "n": spec["n"],
+            "d": spec["d"],
+            "copies": copies,
+            "tiling": None if tiling is None else dataclasses.asdict(tiling),
+        }
         try:
-            row.update(measure(spec, rows, tiling, copies, 1 if args.smoke else args.calls,
-                               1 if args.smoke else args.repeats), status="ok")
+            row.update(
+                measure(spec, rows, tiling, copies, 1 if args.smoke else args.calls, 1 if args.smoke else args.repeats),
+                status="ok",
+            )
         except Exception as e:  # noqa: BLE001 - a tiling Triton rejects is a result, not a crash
             row.update(status="error", error=f"{type(e).__name__}: {str(e)[:400]}")
         rows_out.append(row)
-        print(f"  {name:6s} r{rows} {row['variant']:34s} {row.get('us_per_call', '-'):>8} us "
-              f"{row.get('weight_tb_per_s', '-'):>6} TB/s err {row.get('rel_err', '-')} {row['status']}",
-              file=sys.stderr, flush=True)
+        print(
+            f"  {name:6s} r{rows} {row['variant']:34s} {row.get('us_per_call', '-'):>8} us "
+            f"{row.get('weight_tb_per_s', '-'):>6} TB/s err {row.get('rel_err', '-')} {row['status']}",
+            file=sys.stderr,
+            flush=True,
+        )
     best = {}
     for r in rows_out:
         if r["status"] == "ok" and r["rel_err"] < 2e-2:
@@ -175,10 +212,18 @@ def main(argv=None) -> None:
         chosen = {key: r["tiling"] for key, r in fastest.items()}
         Path(args.tilings_out).write_text(json.dumps(chosen, indent=1))
         print(f"wrote {args.tilings_out}: {chosen}", file=sys.stderr)
-    run = results.run_header(preset=f"{args.size} rows={','.join(map(str, args.rows))}" + (" smoke" if args.smoke else ""),
-                             device=results.device_name())
-    run.update(size=args.size, variants=rows_out, best=best, wall_s=round(time.perf_counter() - start, 1),
-               calls=args.calls, repeats=args.repeats)
+    run = results.run_header(
+        preset=f"{args.size} rows={','.join(map(str, args.rows))}" + (" smoke" if args.smoke else ""),
+        device=results.device_name(),
+    )
+    run.update(
+        size=args.size,
+        variants=rows_out,
+        best=best,
+        wall_s=round(time.perf_counter() - start, 1),
+        calls=args.calls,
+        repeats=args.repeats,
+    )
     out = Path(args.out)
     path = results.record_run(out.name, run, results_dir=out.parent)
     print(f"wrote {path}; best: {best}", file=sys.stderr)

@@ -27,15 +27,17 @@ from pathlib import Path
 
 MAX_LEN = 128
 
-_LONG = ("the person starts by standing still with both arms relaxed at the sides, then takes a slow step "
-         "forward with the left foot, shifts the weight onto it, lifts the right knee up to the height of the "
-         "hip, holds the pose for about two seconds while stretching both arms out to the sides like wings, "
-         "lowers the leg again, turns around to the right by roughly ninety degrees, walks four or five quick "
-         "steps in a small circle, stops, bends down at the waist to touch the toes with the fingertips, "
-         "straightens up, waves the right hand above the head three times, jumps in place twice with both "
-         "feet together, lands softly, crouches low as if hiding behind something, springs back up, kicks "
-         "forward with the left leg, punches twice with the right fist, and finally bows politely before "
-         "walking backwards out of the scene at a calm and steady pace.")  # fmt: skip
+_LONG = (
+    "the person starts by standing still with both arms relaxed at the sides, then takes a slow step "
+    "forward with the left foot, shifts the weight onto it, lifts the right knee up to the height of the "
+    "hip, holds the pose for about two seconds while stretching both arms out to the sides like wings, "
+    "lowers the leg again, turns around to the right by roughly ninety degrees, walks four or five quick "
+    "steps in a small circle, stops, bends down at the waist to touch the toes with the fingertips, "
+    "straightens up, waves the right hand above the head three times, jumps in place twice with both "
+    "feet together, lands softly, crouches low as if hiding behind something, springs back up, kicks "
+    "forward with the left leg, punches twice with the right fist, and finally bows politely before "
+    "walking backwards out of the scene at a calm and steady pace."
+)
 
 SENTENCES: tuple[str, ...] = (
     "walk",
@@ -85,11 +87,24 @@ def main(argv=None) -> Path:
         m = attn.unsqueeze(-1).to(hidden.dtype)
         mean = (hidden * m).sum(1) / m.sum(1).clamp(min=1e-9)
         sentence = torch.nn.functional.normalize(mean, p=2, dim=1)
-    meta = {"torch": torch.__version__, "transformers": transformers.__version__, "device": args.device,
-            "device_name": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
-            "max_len": MAX_LEN, "model_dir": str(model_dir), "attn_implementation": "eager"}  # fmt: skip
-    out = write_reference(args.out, SENTENCES, batch["input_ids"].numpy(), batch["attention_mask"].numpy(),
-                          hidden.float().cpu().numpy(), sentence.float().cpu().numpy(), meta)  # fmt: skip
+    meta = {
+        "torch": torch.__version__,
+        "transformers": transformers.__version__,
+        "device": args.device,
+        "device_name": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
+        "max_len": MAX_LEN,
+        "model_dir": str(model_dir),
+        "attn_implementation": "eager",
+    }
+    out = write_reference(
+        args.out,
+        SENTENCES,
+        batch["input_ids"].numpy(),
+        batch["attention_mask"].numpy(),
+        hidden.float().cpu().numpy(),
+        sentence.float().cpu().numpy(),
+        meta,
+    )
     lengths = batch["attention_mask"].numpy().sum(1)
     print(f"wrote {out} ({out.stat().st_size / 1e3:.0f} kB): {len(SENTENCES)} sentences, lengths {lengths.tolist()}")
     return out

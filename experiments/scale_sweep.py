@@ -23,6 +23,7 @@ otherwise (or when the evaluator refuses the store's version) stage 2 reports th
 loss and token accuracy only, with the reason in the cell's metrics; delete a cell's metrics.json to
 score it again.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,18 +38,69 @@ from jaxschur import results
 from jaxschur.core.config import get_preset, to_dict
 
 PRESETS = {
-    "tiny": {"stage1": {"name": "sweep", "preset": "mu", "steps": 30, "batch": 8, "window": 32, "lr": 1e-3,
-                        "quantizers": ["fsq"], "codebooks": [256]},
-             "stage2": {"sizes": ["mu"], "codebooks": [256], "steps": 30, "batch": 8, "lr": 1e-3,
-                        "seconds": 4.0, "repeats": 2}},
-    "small": {"stage1": {"name": "sweep", "preset": "small", "steps": 6000, "batch": 256, "window": 64, "lr": 2e-4,
-                         "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
-              "stage2": {"sizes": ["mu", "44M", "111M", "343M"], "codebooks": [256, 65536], "steps": 3000, "batch": 128,
-                         "lr": 2e-4, "seconds": 10.0, "repeats": 20}},
-    "paper": {"stage1": {"name": "sweep", "preset": "t2m", "steps": 20000, "batch": 256, "window": 64, "lr": 2e-4,
-                         "quantizers": ["fsq", "vq"], "codebooks": [256, 1024, 4096, 16384, 65536]},
-              "stage2": {"sizes": ["44M", "111M", "343M", "775M", "1B"], "codebooks": [256, 65536], "steps": 100000,
-                         "batch": 256, "lr": 2e-4, "seconds": 10.0, "repeats": 20}},
+    "tiny": {
+        "stage1": {
+            "name": "sweep",
+            "preset": "mu",
+            "steps": 30,
+            "batch": 8,
+            "window": 32,
+            "lr": 1e-3,
+            "quantizers": ["fsq"],
+            "codebooks": [256],
+        },
+        "stage2": {
+            "sizes": ["mu"],
+            "codebooks": [256],
+            "steps": 30,
+            "batch": 8,
+            "lr": 1e-3,
+            "seconds": 4.0,
+            "repeats": 2,
+        },
+    },
+    "small": {
+        "stage1": {
+            "name": "sweep",
+            "preset": "small",
+            "steps": 6000,
+            "batch": 256,
+            "window": 64,
+            "lr": 2e-4,
+            "quantizers": ["fsq", "vq"],
+            "codebooks": [256, 1024, 4096, 16384, 65536],
+        },
+        "stage2": {
+            "sizes": ["mu", "44M", "111M", "343M"],
+            "codebooks": [256, 65536],
+            "steps": 3000,
+            "batch": 128,
+            "lr": 2e-4,
+            "seconds": 10.0,
+            "repeats": 20,
+        },
+    },
+    "paper": {
+        "stage1": {
+            "name": "sweep",
+            "preset": "t2m",
+            "steps": 20000,
+            "batch": 256,
+            "window": 64,
+            "lr": 2e-4,
+            "quantizers": ["fsq", "vq"],
+            "codebooks": [256, 1024, 4096, 16384, 65536],
+        },
+        "stage2": {
+            "sizes": ["44M", "111M", "343M", "775M", "1B"],
+            "codebooks": [256, 65536],
+            "steps": 100000,
+            "batch": 256,
+            "lr": 2e-4,
+            "seconds": 10.0,
+            "repeats": 20,
+        },
+    },
 }
 
 RESULTS_SUBDIR = "scale_sweep"
@@ -76,15 +128,22 @@ def run_stage1(name: str, cell, store: str, out_root: Path) -> dict:
     from jaxschur.tokenizer.conv import num_codes
 
     m = run_cell(dataclasses.replace(cell, name=name), store, out_root)
-    return {"stage": 1, "name": name, "quantizer": cell.train.model.quantizer, "codebook": num_codes(cell.train.model),
-            "size": cell.train.model.width, "params": None, "run": str(out_root / name),
-            "metrics": {k: m[k] for k in SWEEP_KEYS if k in m}}
+    return {
+        "stage": 1,
+        "name": name,
+        "quantizer": cell.train.model.quantizer,
+        "codebook": num_codes(cell.train.model),
+        "size": cell.train.model.width,
+        "params": None,
+        "run": str(out_root / name),
+        "metrics": {k: m[k] for k in SWEEP_KEYS if k in m},
+    }
 
 
 def fsq_tokenizer_for(codebook: int, s1: dict, store: str, out_root: Path) -> str:
     """Run directory of stage 1's FSQ tokenizer at `codebook` (trained now if absent)."""
     spec = dict(s1, quantizers=["fsq"], codebooks=[codebook])
-    (name, cell), = stage1_cells(spec, store)
+    ((name, cell),) = stage1_cells(spec, store)
     run_stage1(name, cell, store, out_root)
     return str(out_root / name)
 
@@ -93,20 +152,28 @@ def fsq_tokenizer_for(codebook: int, s1: dict, store: str, out_root: Path) -> st
 
 
 def stage2_cells(spec: dict, s1: dict, store: str, out_root: Path):
-    from jaxschur.tokenizer.fsq import fsq_levels_for, codebook_size
+    from jaxschur.tokenizer.fsq import codebook_size, fsq_levels_for
 
     out = []  # smallest model first at every codebook, so a sweep cut short has both lines of Fig. 4
     for size in spec["sizes"]:
         for cb in spec["codebooks"]:
-            config = {"stage": 2, "size": size, "codebook": cb, "steps": spec["steps"], "batch": spec["batch"],
-                      "lr": spec["lr"], "tokenizer": to_dict(stage1_cells(dict(s1, quantizers=["fsq"], codebooks=[cb]), store)[0][1].train),
-                      "store": str(Path(store).resolve())}  # fmt: skip
+            config = {
+                "stage": 2,
+                "size": size,
+                "codebook": cb,
+                "steps": spec["steps"],
+                "batch": spec["batch"],
+                "lr": spec["lr"],
+                "tokenizer": to_dict(stage1_cells(dict(s1, quantizers=["fsq"], codebooks=[cb]), store)[0][1].train),
+                "store": str(Path(store).resolve()),
+            }
             out.append((f"s2-{size}-{codebook_size(fsq_levels_for(cb))}-{cell_key(config)}", size, cb))
     return out
 
 
-def run_stage2(name: str, size: str, cb: int, spec: dict, s1: dict, store: str, out_root: Path,
-               evaluator: str | None) -> dict:  # fmt: skip
+def run_stage2(
+    name: str, size: str, cb: int, spec: dict, s1: dict, store: str, out_root: Path, evaluator: str | None
+) -> dict:
     from jaxschur.core.io import atomic_write_text
     from jaxschur.core.nn import count_params
     from jaxschur.generate import train as G
@@ -121,13 +188,22 @@ def run_stage2(name: str, size: str, cb: int, spec: dict, s1: dict, store: str, 
         metrics = json.loads(done.read_text())
     else:
         tok = Tokenizer.load(tok_run)
-        model = dataclasses.replace(get_preset(GEN, size), codebook_size=tok.num_codes,
-                                    compute_dtype=resolve_precision("auto"))
+        model = dataclasses.replace(
+            get_preset(GEN, size), codebook_size=tok.num_codes, compute_dtype=resolve_precision("auto")
+        )
         steps = int(spec["steps"])
-        optim = dataclasses.replace(G.TrainConfig().optim, lr=float(spec["lr"]), total_steps=steps,
-                                    warmup_steps=min(1000, max(steps // 10, 1)))
-        tcfg = G.TrainConfig(steps=steps, batch=int(spec["batch"]), log_every=max(steps // 10, 1),
-                             eval_every=max(steps // 2, 1), ckpt_every=max(steps // 6, 1), optim=optim, model=model)
+        optim = dataclasses.replace(
+            G.TrainConfig().optim, lr=float(spec["lr"]), total_steps=steps, warmup_steps=min(1000, max(steps // 10, 1))
+        )
+        tcfg = G.TrainConfig(
+            steps=steps,
+            batch=int(spec["batch"]),
+            log_every=max(steps // 10, 1),
+            eval_every=max(steps // 2, 1),
+            ckpt_every=max(steps // 6, 1),
+            optim=optim,
+            model=model,
+        )
         metrics = dict(train_from_store(tcfg, store, tok_run, run))
         if evaluator:
             try:
@@ -137,8 +213,16 @@ def run_stage2(name: str, size: str, cb: int, spec: dict, s1: dict, store: str, 
                 print(f"{name}: generation not scored: {e}", flush=True)
         atomic_write_text(done, json.dumps(metrics, indent=2))
     t2m = TextToMotion.load(run)
-    return {"stage": 2, "name": name, "quantizer": "fsq", "codebook": t2m.tokenizer.num_codes, "size": size,
-            "params": count_params(t2m.params), "run": str(run), "metrics": metrics}
+    return {
+        "stage": 2,
+        "name": name,
+        "quantizer": "fsq",
+        "codebook": t2m.tokenizer.num_codes,
+        "size": size,
+        "params": count_params(t2m.params),
+        "run": str(run),
+        "metrics": metrics,
+    }
 
 
 def _score_generation(run, evaluator: str, store: str, spec: dict) -> dict:
@@ -164,11 +248,17 @@ def write_outputs(doc: dict, out_dir: Path) -> None:
 
     run = doc["runs"][-1]
     cells = run["cells"]
-    lines = [f"# Scale sweep ({run['preset']}, {run['device']})", "",
-             "| stage | quantizer | codebook | size | params | metrics |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"# Scale sweep ({run['preset']}, {run['device']})",
+        "",
+        "| stage | quantizer | codebook | size | params | metrics |",
+        "|---|---|---|---|---|---|",
+    ]
     for c in sorted(cells, key=lambda c: (c["stage"], c["quantizer"], c["codebook"], str(c["size"]))):
         m = ", ".join(f"{k} {v:.4g}" for k, v in c["metrics"].items() if isinstance(v, (int, float)))
-        lines.append(f"| {c['stage']} | {c['quantizer']} | {c['codebook']} | {c['size']} | {c['params'] or '-'} | {m} |")
+        lines.append(
+            f"| {c['stage']} | {c['quantizer']} | {c['codebook']} | {c['size']} | {c['params'] or '-'} | {m} |"
+        )
     if run.get("pending"):
         lines += ["", f"Pending (rerun to continue): {', '.join(run['pending'])}"]
     atomic_write_text(out_dir / "table.md", "\n".join(lines) + "\n")
@@ -180,21 +270,28 @@ def _plot_stage1(cells, run, path) -> None:
     from experiments.tokenizer_sweep import plot_sweep
 
     steps = PRESETS.get(run["preset"], {}).get("stage1", {}).get("steps")
-    rows = [{"quantizer": c["quantizer"], "codebook": c["codebook"], "steps": steps, **c["metrics"]}
-            for c in cells if c["stage"] == 1 and {"mpjpe", "mpkpe", "l1", "usage"} <= set(c["metrics"])]
+    rows = [
+        {"quantizer": c["quantizer"], "codebook": c["codebook"], "steps": steps, **c["metrics"]}
+        for c in cells
+        if c["stage"] == 1 and {"mpjpe", "mpkpe", "l1", "usage"} <= set(c["metrics"])
+    ]
     if rows:
         plot_sweep({"runs": [{"device": run["device"], "preset": run["preset"], "rows": rows}]}, path)
 
 
 def _plot_stage2(cells, run, path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     s2 = [c for c in cells if c["stage"] == 2]
     if not s2:
         return
-    keys = [k for k in ("fid", "r1", "r2", "r3") if any(k in c["metrics"] for c in s2)] or ["eval_loss", "eval_accuracy"]
+    keys = [k for k in ("fid", "r1", "r2", "r3") if any(k in c["metrics"] for c in s2)] or [
+        "eval_loss",
+        "eval_accuracy",
+    ]
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
     for ax, key in zip(axes[0], keys):
         for cb in sorted({c["codebook"] for c in s2}):
@@ -221,7 +318,11 @@ def main(argv=None) -> None:
     p.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
     p.add_argument("--only", choices=["stage1", "stage2"], default=None)
     p.add_argument("--out", default="runs/scale_sweep", help="run directories, one per cell")
-    p.add_argument("--evaluator", default=None, help="evaluator run for FID / R-precision (default: assets/evaluator if present; '' for none)")
+    p.add_argument(
+        "--evaluator",
+        default=None,
+        help="evaluator run for FID / R-precision (default: assets/evaluator if present; '' for none)",
+    )
     p.add_argument("--results-dir", default=None, help="default: results/scale_sweep in the repo")
     p.add_argument("--time-budget", type=float, default=None, help="seconds; start no new cell after this")
     p.add_argument("--plot-only", action="store_true")

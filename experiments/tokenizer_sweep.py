@@ -24,6 +24,7 @@ Ablation "human_motion" trains the same network on human joints (jaxschur/tokeni
 scores it after retargeting both the original and the decoded test windows with #5's IK; its periodic
 evaluation is the human-frame L1 only (retargeting every few steps would dominate the run).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,15 +48,26 @@ ABLATION = {
     "quantizer": "fsq",
     "codebook": 65536,
     # setting -> (frame layout, data fraction); "human" trains on human joints, scored after retargeting
-    "settings": {"ours": ("full", None), "data_20": ("full", 0.2), "naive_repr": ("naive", None),
-                 "human_motion": ("human", None)},
+    "settings": {
+        "ours": ("full", None),
+        "data_20": ("full", 0.2),
+        "naive_repr": ("naive", None),
+        "human_motion": ("human", None),
+    },
     "human_eval_windows": 512,  # test windows retargeted twice (original, decoded) for human_motion
 }
 
 
 # metrics of a results row (those a cell's metrics.json has): the test split's, then the train split's codes
 ABLATION_KEYS = ("mpjpe", "mpkpe", "mpjpe_aligned", "l1")
-SWEEP_KEYS = ABLATION_KEYS + ("usage", "usage_ceiling", "perplexity", "dead_codes", "train_usage", "train_usage_ceiling")
+SWEEP_KEYS = ABLATION_KEYS + (
+    "usage",
+    "usage_ceiling",
+    "perplexity",
+    "dead_codes",
+    "train_usage",
+    "train_usage_ceiling",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,14 +88,25 @@ def _train_config(spec: dict, quantizer: str, codebook: int, layout: str, overri
 
     model = get_preset(PRESETS, spec["preset"])
     model = dataclasses.replace(
-        model, quantizer=quantizer, codebook_size=codebook, in_dim=as_layout(layout).dim,
+        model,
+        quantizer=quantizer,
+        codebook_size=codebook,
+        in_dim=as_layout(layout).dim,
         levels=fsq_levels_for(codebook) if quantizer == "fsq" else model.levels,
-        compute_dtype=resolve_precision(spec.get("precision", "auto")))  # fmt: skip
+        compute_dtype=resolve_precision(spec.get("precision", "auto")),
+    )
     steps = int(spec["steps"])
-    cfg = TrainConfig(steps=steps, batch=int(spec["batch"]), window=int(spec["window"]), seed=int(spec.get("seed", 0)),
-                      log_every=max(steps // 20, 1), eval_every=max(steps // 4, 1), ckpt_every=max(steps // 6, 1),
-                      optim=OptimConfig(lr=float(spec["lr"]), total_steps=steps, warmup_steps=min(200, steps // 10)),
-                      model=model)  # fmt: skip
+    cfg = TrainConfig(
+        steps=steps,
+        batch=int(spec["batch"]),
+        window=int(spec["window"]),
+        seed=int(spec.get("seed", 0)),
+        log_every=max(steps // 20, 1),
+        eval_every=max(steps // 4, 1),
+        ckpt_every=max(steps // 6, 1),
+        optim=OptimConfig(lr=float(spec["lr"]), total_steps=steps, warmup_steps=min(200, steps // 10)),
+        model=model,
+    )
     return apply_overrides(cfg, list(overrides))
 
 
@@ -96,12 +119,18 @@ def cells(spec: dict, overrides=()) -> list[Cell]:
         for q in spec["quantizers"]:
             for cb in spec["codebooks"]:
                 cfg = _train_config(spec, q, cb, "full", overrides)
-                out.append(Cell(f"{q}_{cb}", cfg, row={"quantizer": q, "codebook": num_codes(cfg.model), "steps": cfg.steps}))
+                out.append(
+                    Cell(f"{q}_{cb}", cfg, row={"quantizer": q, "codebook": num_codes(cfg.model), "steps": cfg.steps})
+                )
     elif spec["name"] == "ablation":
         for setting, (layout, fraction) in spec["settings"].items():
             cfg = _train_config(spec, spec["quantizer"], spec["codebook"], layout, overrides)
             extra = {"human_eval_windows": spec.get("human_eval_windows")} if layout == "human" else {}
-            out.append(Cell(f"ablation_{setting}", cfg, layout, fraction, row={"setting": setting, "steps": cfg.steps, **extra}))
+            out.append(
+                Cell(
+                    f"ablation_{setting}", cfg, layout, fraction, row={"setting": setting, "steps": cfg.steps, **extra}
+                )
+            )
     else:
         raise ValueError(f"unknown spec {spec['name']!r}")
     return out
@@ -149,8 +178,9 @@ def run_cell(cell: Cell, store: str, out_root) -> dict:
 def _run_human(cell: Cell, store: str, out, data: dict) -> dict:
     from jaxschur.tokenizer.human import train_human_run
 
-    return train_human_run(cell.train, store, out, cell.fraction, data=data,
-                           final_windows=cell.row.get("human_eval_windows"))
+    return train_human_run(
+        cell.train, store, out, cell.fraction, data=data, final_windows=cell.row.get("human_eval_windows")
+    )
 
 
 def row(cell: Cell, metrics: dict, keys) -> dict:
@@ -163,20 +193,27 @@ def row(cell: Cell, metrics: dict, keys) -> dict:
 
 def plot_sweep(doc: dict, path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     run = doc["runs"][-1]
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
-    for ax, (key, label) in zip(axes, [("mpjpe", "MPJPE (m)"), ("mpkpe", "MPKPE (m)"), ("l1", "L1 (normalised)"),
-                                       ("usage", "codebook usage")]):
+    for ax, (key, label) in zip(
+        axes, [("mpjpe", "MPJPE (m)"), ("mpkpe", "MPKPE (m)"), ("l1", "L1 (normalised)"), ("usage", "codebook usage")]
+    ):
         for q, style in (("fsq", "o-"), ("vq", "s--")):
             rows = sorted((r for r in run["rows"] if r["quantizer"] == q), key=lambda r: r["codebook"])
             if rows:
                 ax.plot([r["codebook"] for r in rows], [r[key] for r in rows], style, label=f"{q.upper()} test")
             if key == "usage" and rows and "train_usage" in rows[0]:
-                ax.plot([r["codebook"] for r in rows], [r["train_usage"] for r in rows], style, alpha=0.45,
-                        label=f"{q.upper()} train")
+                ax.plot(
+                    [r["codebook"] for r in rows],
+                    [r["train_usage"] for r in rows],
+                    style,
+                    alpha=0.45,
+                    label=f"{q.upper()} train",
+                )
         if key == "usage" and any("usage_ceiling" in r for r in run["rows"]):
             pts = sorted({(r["codebook"], r["usage_ceiling"]) for r in run["rows"] if "usage_ceiling" in r})
             ax.plot(*zip(*pts), "k:", label="uniform-use ceiling (test)")
@@ -186,7 +223,9 @@ def plot_sweep(doc: dict, path) -> None:
         ax.set_title(label)
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle(f"tokenizer sweep, {run['device']}, {run['rows'][0]['steps'] if run['rows'] else '?'} steps ({run['preset']})")
+    fig.suptitle(
+        f"tokenizer sweep, {run['device']}, {run['rows'][0]['steps'] if run['rows'] else '?'} steps ({run['preset']})"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -194,6 +233,7 @@ def plot_sweep(doc: dict, path) -> None:
 
 def plot_ablation(doc: dict, path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -12,6 +12,7 @@ once), the idle rest (launch gaps, host round trips), the event count, and the e
 kernel name ("top") and by the XLA op in `args.hlo_op` where the trace records one ("top_ops"; the
 kernels of one command buffer share its name there), largest total first.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,11 @@ GAP_BINS_US = (2.0, 10.0, 100.0)
 def _gaps_us(intervals: list[tuple[float, float]]) -> dict:
     """The idle gaps between the union of [start, end) intervals, binned by length:
     {"<2us": {"count", "total_us"}, "2-10us", "10-100us", ">100us"}."""
-    labels = [f"<{GAP_BINS_US[0]:g}us"] + [f"{a:g}-{b:g}us" for a, b in zip(GAP_BINS_US, GAP_BINS_US[1:])] + [
-        f">{GAP_BINS_US[-1]:g}us"]
+    labels = (
+        [f"<{GAP_BINS_US[0]:g}us"]
+        + [f"{a:g}-{b:g}us" for a, b in zip(GAP_BINS_US, GAP_BINS_US[1:])]
+        + [f">{GAP_BINS_US[-1]:g}us"]
+    )
     out = {k: {"count": 0, "total_us": 0.0} for k in labels}
     spans = _merged(intervals)
     for (_, prev_end), (s, _) in zip(spans, spans[1:]):
@@ -65,8 +69,11 @@ def _gaps_us(intervals: list[tuple[float, float]]) -> dict:
 
 def summarise_events(events: list[dict], device: str = "/device:GPU", top: int = 30) -> dict:
     """{process name: summary} for the processes whose name contains `device` (see the module doc)."""
-    names = {e["pid"]: e["args"]["name"] for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name" and "pid" in e}
+    names = {
+        e["pid"]: e["args"]["name"]
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name" and "pid" in e
+    }
     by_pid = collections.defaultdict(list)
     for e in events:
         if e.get("ph") == "X" and device in names.get(e.get("pid"), ""):
@@ -78,8 +85,11 @@ def summarise_events(events: list[dict], device: str = "/device:GPU", top: int =
         busy = _busy_us(spans)
         gaps = _gaps_us(spans)
         out[names[pid]] = {
-            "span_us": round(end - start, 1), "busy_us": round(busy, 1), "idle_us": round(end - start - busy, 1),
-            "busy_frac": round(busy / (end - start), 4) if end > start else None, "events": len(evs),
+            "span_us": round(end - start, 1),
+            "busy_us": round(busy, 1),
+            "idle_us": round(end - start - busy, 1),
+            "busy_frac": round(busy / (end - start), 4) if end > start else None,
+            "events": len(evs),
             "mean_event_us": round(sum(float(e.get("dur", 0.0)) for e in evs) / len(evs), 2),
             "gaps": gaps,  # the idle time by gap length: in-graph launch gaps vs host round trips
             "top": _ranked(evs, lambda e: e.get("name", "?"), top),  # kernels
@@ -97,8 +107,9 @@ def _ranked(evs: list[dict], key, top: int) -> list[dict]:
         g[0] += 1
         g[1] += float(e.get("dur", 0.0))
     ranked = sorted(groups.items(), key=lambda kv: -kv[1][1])
-    return [{"name": k[:160], "count": c, "total_us": round(t, 1), "mean_us": round(t / c, 2)}
-            for k, (c, t) in ranked[:top]]
+    return [
+        {"name": k[:160], "count": c, "total_us": round(t, 1), "mean_us": round(t / c, 2)} for k, (c, t) in ranked[:top]
+    ]
 
 
 def summarise(log_dir, device: str = "/device:GPU", top: int = 30) -> dict:

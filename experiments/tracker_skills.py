@@ -24,6 +24,7 @@ as `tracker evaluate` rolls out the held-out clips. Indices are disjoint per act
 (action k of `synth.ACTION_NAMES` uses indices 10^6 + k * clips_per_action + i), far above the dataset stores'
 (index < 10^6 for any store under ~2,700 h), so no clip is one the policy trained on.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,8 +68,15 @@ def by_speed(per_clip: list[dict], bands=SPEED_BANDS) -> list[dict]:
     for lo, hi, name in zip(bands, (*bands[1:], None), band_names(bands)):
         rs = [r for r in per_clip if r["ground_speed"] >= lo and (hi is None or r["ground_speed"] < hi)]
         if rs:
-            out.append({"band": name, "min_mps": lo, "max_mps": hi,
-                        "actions": sorted({r["action"] for r in rs}), **summarise(rs)})  # fmt: skip
+            out.append(
+                {
+                    "band": name,
+                    "min_mps": lo,
+                    "max_mps": hi,
+                    "actions": sorted({r["action"] for r in rs}),
+                    **summarise(rs),
+                }
+            )
     return out
 
 
@@ -115,17 +123,31 @@ def run(policy_dir: str, actions, clips_per_action: int, seed: int, engine: str,
     per_clip = []
     for (name, clip), rr, cr in zip(made, retargeted, res):
         fps = rr.motion.fps
-        per_clip.append({
-            "id": cr.clip_id, "action": name, "category": ACTIONS[name].category, "seconds": clip.duration,
-            "caption": clip.captions[0] if clip.captions else "", "success": bool(cr.success),
-            "tracked_fraction": cr.tracked_frames / max(cr.num_frames, 1), "failure_s": cr.tracked_frames / fps,
-            "failure": None if cr.failure is None else cr.failure["mode"], "mpkpe": float(cr.mpkpe),
-            "unreachable": bool(rr.unreachable), "ground_speed": ground_speed(rr.motion.root_pos, fps),
-        })  # fmt: skip
+        per_clip.append(
+            {
+                "id": cr.clip_id,
+                "action": name,
+                "category": ACTIONS[name].category,
+                "seconds": clip.duration,
+                "caption": clip.captions[0] if clip.captions else "",
+                "success": bool(cr.success),
+                "tracked_fraction": cr.tracked_frames / max(cr.num_frames, 1),
+                "failure_s": cr.tracked_frames / fps,
+                "failure": None if cr.failure is None else cr.failure["mode"],
+                "mpkpe": float(cr.mpkpe),
+                "unreachable": bool(rr.unreachable),
+                "ground_speed": ground_speed(rr.motion.root_pos, fps),
+            }
+        )
     by_action, by_cat = skills(per_clip)
-    return {"per_action": by_action, "per_category": by_cat, "per_speed": by_speed(per_clip),
-            "overall": summarise(per_clip), "per_clip": per_clip,
-            "env_steps": int(policy.env_steps)}
+    return {
+        "per_action": by_action,
+        "per_category": by_cat,
+        "per_speed": by_speed(per_clip),
+        "overall": summarise(per_clip),
+        "per_clip": per_clip,
+        "env_steps": int(policy.env_steps),
+    }
 
 
 def main(argv=None) -> int:
@@ -133,16 +155,30 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--policy", default=str(ASSET_DIR), help="tracker policy folder (default: the shipped one)")
-    p.add_argument("--actions", nargs="+", default=list(ACTION_NAMES), choices=list(ACTION_NAMES), metavar="ACTION",
-                   help="synthesiser actions to probe (default: all 45)")
+    p.add_argument(
+        "--actions",
+        nargs="+",
+        default=list(ACTION_NAMES),
+        choices=list(ACTION_NAMES),
+        metavar="ACTION",
+        help="synthesiser actions to probe (default: all 45)",
+    )
     p.add_argument("--clips-per-action", type=int, default=4)
     p.add_argument("--seed", type=int, default=7, help="synthesiser seed of the probe clips")
-    p.add_argument("--engine", choices=("cpu", "mjx"), default="cpu",
-                   help="cpu: C MuJoCo on the host's cores (the sim-to-sim engine); mjx: the curation rollout")
+    p.add_argument(
+        "--engine",
+        choices=("cpu", "mjx"),
+        default="cpu",
+        help="cpu: C MuJoCo on the host's cores (the sim-to-sim engine); mjx: the curation rollout",
+    )
     p.add_argument("--threads", type=int, default=None, help="C MuJoCo threads (default: all cores)")
     p.add_argument("--preset", default=None, help="results row name (default: the policy folder's name + engine)")
-    p.add_argument("--per-clip", default=None, metavar="FILE",
-                   help="also write a JSON line per clip (id, action, caption, seconds, success, tracked share, failure)")
+    p.add_argument(
+        "--per-clip",
+        default=None,
+        metavar="FILE",
+        help="also write a JSON line per clip (id, action, caption, seconds, success, tracked share, failure)",
+    )
     p.add_argument("--results-dir", default=None)
     args = p.parse_args(argv)
     if args.clips_per_action < 1:
@@ -153,21 +189,34 @@ def main(argv=None) -> int:
     out = run(args.policy, args.actions, args.clips_per_action, args.seed, args.engine, args.threads)
     preset = args.preset or f"{Path(args.policy).name}-{args.engine}"
     header = results.run_header(preset)
-    row = {**header, "policy": args.policy, "env_steps": out["env_steps"], "engine": args.engine, "seed": args.seed,
-           "clips_per_action": args.clips_per_action, **{k: out[k] for k in ("overall", "per_category", "per_action", "per_speed")}}  # fmt: skip
+    row = {
+        **header,
+        "policy": args.policy,
+        "env_steps": out["env_steps"],
+        "engine": args.engine,
+        "seed": args.seed,
+        "clips_per_action": args.clips_per_action,
+        **{k: out[k] for k in ("overall", "per_category", "per_action", "per_speed")},
+    }
     path = results.record_run(RESULTS_NAME, row, Path(args.results_dir) if args.results_dir else None)
     if args.per_clip:
         from jaxschur.core.io import atomic_write_text
 
         atomic_write_text(args.per_clip, "".join(json.dumps(r) + "\n" for r in out["per_clip"]))
     for r in sorted(out["per_action"], key=lambda r: (-r["success_rate"], -r["tracked_fraction"])):
-        print(f"{r['action']:16s} {r['category']:11s} {r['success_rate']:.2f} tracked {r['tracked_fraction']:.2f} "
-              f"fell {r['fell']} drifted {r['drifted']}")  # fmt: skip
+        print(
+            f"{r['action']:16s} {r['category']:11s} {r['success_rate']:.2f} tracked {r['tracked_fraction']:.2f} "
+            f"fell {r['fell']} drifted {r['drifted']}"
+        )
     for r in out["per_category"]:
-        print(f"[{r['category']}] {r['clips']} clips: success {r['success_rate']:.3f}, tracked {r['tracked_fraction']:.3f}")
+        print(
+            f"[{r['category']}] {r['clips']} clips: success {r['success_rate']:.3f}, tracked {r['tracked_fraction']:.3f}"
+        )
     for r in out["per_speed"]:
-        print(f"[{r['band']} m/s] {r['clips']} moving clips: success {r['success_rate']:.3f}, "
-              f"tracked {r['tracked_fraction']:.3f} ({', '.join(r['actions'])})")  # fmt: skip
+        print(
+            f"[{r['band']} m/s] {r['clips']} moving clips: success {r['success_rate']:.3f}, "
+            f"tracked {r['tracked_fraction']:.3f} ({', '.join(r['actions'])})"
+        )
     print(f"-> {path}")
     return 0
 

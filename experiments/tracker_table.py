@@ -22,6 +22,7 @@ Generated rows use one motion per test caption (the first caption of each test c
 trained there is reused here. A row that cannot be made (say, curation kept no train clip) is
 recorded with `not_scored` and the reason.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,12 @@ def track(policy, items) -> dict:
     from jaxschur.curate.rollout import curate_motions
 
     res = curate_motions(policy, items)
-    return {"success_rate": float(np.mean([r.success for r in res])), "mpjpe": float(np.mean([r.mpjpe for r in res])),
-            "mpkpe": float(np.mean([r.mpkpe for r in res])), "clips": len(res)}  # fmt: skip
+    return {
+        "success_rate": float(np.mean([r.success for r in res])),
+        "mpjpe": float(np.mean([r.mpjpe for r in res])),
+        "mpkpe": float(np.mean([r.mpkpe for r in res])),
+        "clips": len(res),
+    }
 
 
 def generated_items(model, prompts, seconds: float, seed: int = 0) -> list:
@@ -85,13 +90,21 @@ def record(rows: list[dict], preset: str, results_dir=None) -> Path:
     old.update({r["setting"]: r for r in rows})
     merged = [old[s] for s in SETTINGS if s in old]
     results.record_run(RESULTS_NAME, {**header, "rows": merged}, rdir)
-    lines = [f"# Tracker on generated motion ({preset})", "", f"{header['device']}, {header['date']}, commit {header['git_commit']}.",
-             "", "| Setting | success ↑ | MPJPE (m) ↓ | MPKPE (m) ↓ | clips |", "|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        f"# Tracker on generated motion ({preset})",
+        "",
+        f"{header['device']}, {header['date']}, commit {header['git_commit']}.",
+        "",
+        "| Setting | success ↑ | MPJPE (m) ↓ | MPKPE (m) ↓ | clips |",
+        "|---|---|---|---|---|",
+    ]
     for r in merged:
         if "not_scored" in r:
             lines.append(f"| {r['setting']} | - | - | - | not scored: {r['not_scored']} |")
         else:
-            lines.append(f"| {r['setting']} | {r['success_rate']:.3f} | {r['mpjpe']:.3f} | {r['mpkpe']:.3f} | {r['clips']} |")
+            lines.append(
+                f"| {r['setting']} | {r['success_rate']:.3f} | {r['mpjpe']:.3f} | {r['mpkpe']:.3f} | {r['clips']} |"
+            )
     atomic_write_text(rdir / "tracker_table.md", "\n".join(lines) + "\n")
     return path
 

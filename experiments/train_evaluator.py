@@ -15,6 +15,7 @@ Writes:    the run directory (jaxschur/evaluate/train.py documents it), with --e
 
 Everything is library code: `jaxschur.evaluate.train.train`, `metrics.score_real`, `report.record`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,7 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
     cfg = T.TrainConfig(model=get_preset(VARIANTS, args.size))
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in dict(steps=args.steps, batch=args.batch).items() if v is not None})
+    cfg = dataclasses.replace(
+        cfg, **{k: v for k, v in dict(steps=args.steps, batch=args.batch).items() if v is not None}
+    )
     cfg = apply_overrides(cfg, args.set)
     enc = load_text_encoder(cfg.text)
     ev = T.train(cfg, args.data, args.out, text_encoder=enc, preset=args.preset)
@@ -58,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.export:
         T.export_run(args.out, args.export)
         ev = Evaluator.load(args.export, text_encoder=enc)
-    path, md, rows = report.record([report.make_row("real", real)], preset=ev.meta["dataset"]["preset"], evaluator=ev,
-                                    results_dir=args.results_dir)  # fmt: skip
+    path, md, rows = report.record(
+        [report.make_row("real", real)], preset=ev.meta["dataset"]["preset"], evaluator=ev, results_dir=args.results_dir
+    )
     print(report.markdown_table(rows))
     print(f"wrote {args.out}, {path}, {md}" + (f", {args.export}" if args.export else ""))
     return 0

@@ -23,8 +23,10 @@ def _motion_import(args) -> int:
         motion = resample(motion, args.target_fps)
     save_motion(args.out, motion)
     viol = motion.limit_violations()
-    print(f"wrote {args.out}: {motion.num_frames} frames at {motion.fps:g} fps ({motion.duration:.2f} s)"
-          + (f"; warning: {viol} joint values outside the G1 limits" if viol else ""))  # fmt: skip
+    print(
+        f"wrote {args.out}: {motion.num_frames} frames at {motion.fps:g} fps ({motion.duration:.2f} s)"
+        + (f"; warning: {viol} joint values outside the G1 limits" if viol else "")
+    )
     return 0
 
 
@@ -70,8 +72,10 @@ def _render_human(path, fmt, joint_map):
                 d.update(joint_names=d["human_joint_names"], fps=d.get("human_fps", d.get("fps")))
             return S.clip_from_arrays(d)
         except Exception as e:  # zip/format errors, missing joints, other skeletons
-            raise ValueError(f"{path}: not a readable human clip .npz ({type(e).__name__}: {e}); "
-                             "for other files give --format humanml3d|bvh|joints") from e  # fmt: skip
+            raise ValueError(
+                f"{path}: not a readable human clip .npz ({type(e).__name__}: {e}); "
+                "for other files give --format humanml3d|bvh|joints"
+            ) from e
     from jaxschur.human.formats import iter_source
 
     first = None
@@ -110,8 +114,10 @@ def _render(args) -> int:
             with DatasetStore.open(args.store) as store:
                 rec = store.record(args.clip)
                 if not rec.has("robot"):
-                    return fail(f"clip {args.clip!r} in {args.store} has no robot motion yet; "
-                                f"run `python -m jaxschur data retarget {args.store}` first")  # fmt: skip
+                    return fail(
+                        f"clip {args.clip!r} in {args.store} has no robot motion yet; "
+                        f"run `python -m jaxschur data retarget {args.store}` first"
+                    )
                 motion = store.load_robot(args.clip)
                 if args.side_by_side is not False and rec.has("human"):  # side by side by default
                     human = store.load_human(args.clip)
@@ -132,14 +138,21 @@ def _render(args) -> int:
             used = side_by_side(human, motion, args.out, fps=args.fps, size=size, backend=args.backend)
         except ValueError as e:
             return fail(e)
-        print(f"wrote {args.out} (human | G1 side by side, {max(human.duration, motion.duration):.2f} s, {used} renderer)")
+        print(
+            f"wrote {args.out} (human | G1 side by side, {max(human.duration, motion.duration):.2f} s, {used} renderer)"
+        )
     elif args.out is not None:
         video = resample(motion, args.fps) if args.fps else motion
         used = render_motion(video, args.out, width=args.width or 640, height=args.height or 480, backend=args.backend)
         print(f"wrote {args.out} ({used} renderer)")
     if args.contact_sheet is not None:
-        used = contact_sheet(motion, args.contact_sheet, frames=args.frames, size=(args.width or 320, args.height or 240),
-                             backend=args.backend)  # fmt: skip
+        used = contact_sheet(
+            motion,
+            args.contact_sheet,
+            frames=args.frames,
+            size=(args.width or 320, args.height or 240),
+            backend=args.backend,
+        )
         print(f"wrote {args.contact_sheet} ({min(args.frames, motion.num_frames)} frames, {used} renderer)")
     return 0
 
@@ -174,16 +187,25 @@ def _data_build(args) -> int:
             return 2
         path_or_cfg, options = rest[0], ({"joint_map": args.joint_map} if args.joint_map else {})
     try:
-        rep = build(args.dir, kind, path_or_cfg, hours=args.hours, shard_frames=args.shard_frames,
-                    progress=not args.quiet, **options)  # fmt: skip
+        rep = build(
+            args.dir,
+            kind,
+            path_or_cfg,
+            hours=args.hours,
+            shard_frames=args.shard_frames,
+            progress=not args.quiet,
+            **options,
+        )
         with DatasetStore.open(args.dir) as store:
             info = store.info()
     except (StoreError, ValueError, TypeError, FileNotFoundError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"{args.dir}: added {rep.added} clips ({rep.hours:.3f} h) in {rep.shards} shard(s), {rep.rejected} rejected,"
-          f" {rep.skipped} already present, in {rep.seconds:.1f} s"
-          + ("" if rep.complete else " (source stopped early: see rejected.jsonl)"))  # fmt: skip
+    print(
+        f"{args.dir}: added {rep.added} clips ({rep.hours:.3f} h) in {rep.shards} shard(s), {rep.rejected} rejected,"
+        f" {rep.skipped} already present, in {rep.seconds:.1f} s"
+        + ("" if rep.complete else " (source stopped early: see rejected.jsonl)")
+    )
     print(f"store now: {info['clips']} clips, {info['hours']:.3f} h, {info['rejected']} rejected")
     return 0
 
@@ -214,8 +236,10 @@ def _video(args) -> int:
     for path, vc in zip(paths, clips):
         V.save_video_clip(path, vc)
         cap = vc.clip.captions[0] if vc.clip.captions else "(no caption)"
-        print(f"wrote {path}: {vc.clip.num_frames} frames ({vc.clip.duration:.2f} s), mean visibility "
-              f"{vc.visibility.mean():.2f}: {cap}")  # fmt: skip
+        print(
+            f"wrote {path}: {vc.clip.num_frames} frames ({vc.clip.duration:.2f} s), mean visibility "
+            f"{vc.visibility.mean():.2f}: {cap}"
+        )
     return 0
 
 
@@ -234,12 +258,23 @@ def _data_info(args) -> int:
         print(json.dumps(info, indent=1))
         return 0
     shards = sum(s["shards"] for s in info["streams"].values())
-    print(f"{info['dir']}: {info['clips']} clips, {info['hours']:.3f} h ({info['frames']} frames at {info['fps']:g} fps), {shards} shard(s)")
+    print(
+        f"{info['dir']}: {info['clips']} clips, {info['hours']:.3f} h ({info['frames']} frames at {info['fps']:g} fps), {shards} shard(s)"
+    )
     print("  splits   " + "  ".join(f"{k} {v['clips']} ({v['hours']:.3f} h)" for k, v in info["splits"].items()))
-    print("  sources  " + ("  ".join(f"{k} {v['clips']} ({v['hours']:.3f} h)" for k, v in info["sources"].items()) or "-"))
+    print(
+        "  sources  " + ("  ".join(f"{k} {v['clips']} ({v['hours']:.3f} h)" for k, v in info["sources"].items()) or "-")
+    )
     tags = sorted(info["tags"].items(), key=lambda kv: -kv[1])
-    print("  tags     " + (", ".join(f"{k} {v}" for k, v in tags[:20]) + (f", ... ({len(tags)} tags)" if len(tags) > 20 else "") or "-"))
-    print("  streams  " + "  ".join(f"{k} {v['clips']}" for k, v in info["streams"].items()) + f"  (curation verdicts on {info['curated']} clips)")
+    print(
+        "  tags     "
+        + (", ".join(f"{k} {v}" for k, v in tags[:20]) + (f", ... ({len(tags)} tags)" if len(tags) > 20 else "") or "-")
+    )
+    print(
+        "  streams  "
+        + "  ".join(f"{k} {v['clips']}" for k, v in info["streams"].items())
+        + f"  (curation verdicts on {info['curated']} clips)"
+    )
     by = ", ".join(f"{k} {v}" for k, v in info["rejected_by_source"].items())
     print(f"  rejected {info['rejected']}" + (f" ({by})" if by else ""))
     return 0
@@ -270,15 +305,21 @@ def _data_export(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m jaxschur", description="SCHUR / Humanoid-Union text-to-motion for the Unitree G1, in JAX.")
+    p = argparse.ArgumentParser(
+        prog="python -m jaxschur", description="SCHUR / Humanoid-Union text-to-motion for the Unitree G1, in JAX."
+    )
     sub = p.add_subparsers(dest="verb", metavar="COMMAND")
 
     motion = sub.add_parser("motion", help="robot motion files: import, inspect")
     msub = motion.add_subparsers(dest="motion_verb", metavar="ACTION", required=True)
     imp = msub.add_parser("import", help="bring existing G1 motion into our .npz (keypoints filled by FK)")
     imp.add_argument("file")
-    imp.add_argument("--format", required=True, choices=("qpos", "g1csv", "beyondmimic"),
-                     help="qpos: (T, 36) MuJoCo qpos (.npy/.npz/.csv/.txt); g1csv: Unitree LAFAN1 G1 CSV (root xyz, quat xyzw, 29 DoF)")  # fmt: skip
+    imp.add_argument(
+        "--format",
+        required=True,
+        choices=("qpos", "g1csv", "beyondmimic"),
+        help="qpos: (T, 36) MuJoCo qpos (.npy/.npz/.csv/.txt); g1csv: Unitree LAFAN1 G1 CSV (root xyz, quat xyzw, 29 DoF)",
+    )
     imp.add_argument("--fps", type=float, default=None, help="frame rate of the input (default 30)")
     imp.add_argument("--target-fps", type=float, default=None, help="resample to this frame rate")
     imp.add_argument("--text", action="append", help="caption (repeatable)")
@@ -293,47 +334,85 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("file")
     info.set_defaults(func=_motion_info)
 
-    r = sub.add_parser("render", help="motion .npz or store clip -> mp4 (beside its human source) and/or a contact-sheet PNG"
-                       " (MuJoCo offscreen, or a stick figure without GL)")  # fmt: skip
+    r = sub.add_parser(
+        "render",
+        help="motion .npz or store clip -> mp4 (beside its human source) and/or a contact-sheet PNG"
+        " (MuJoCo offscreen, or a stick figure without GL)",
+    )
     r.add_argument("motion", nargs="?", default=None, help="MOTION.npz (or give --store DIR --clip ID)")
     r.add_argument("--out", default=None, help="VIDEO.mp4")
-    r.add_argument("--human", default=None, metavar="HUMAN_FILE",
-                   help="the human source of MOTION: a video of it (left) beside the G1 (right), time-aligned by each clip's fps")  # fmt: skip
-    r.add_argument("--format", default=None, choices=("humanml3d", "bvh", "joints"),
-                   help="read HUMAN_FILE with this loader (default: our human clip .npz, or a `data export` file)")  # fmt: skip
+    r.add_argument(
+        "--human",
+        default=None,
+        metavar="HUMAN_FILE",
+        help="the human source of MOTION: a video of it (left) beside the G1 (right), time-aligned by each clip's fps",
+    )
+    r.add_argument(
+        "--format",
+        default=None,
+        choices=("humanml3d", "bvh", "joints"),
+        help="read HUMAN_FILE with this loader (default: our human clip .npz, or a `data export` file)",
+    )
     r.add_argument("--joint-map", default=None, help="joints/bvh: JSON joint map or a ready-made map name")
     r.add_argument("--store", default=None, metavar="DIR", help="a dataset store: render its clip --clip ID")
     r.add_argument("--clip", default=None, metavar="ID", help="with --store: the clip id")
-    r.add_argument("--side-by-side", action=argparse.BooleanOptionalAction, default=None,
-                   help="human | G1 in one video (default: on whenever there is a human source, so for every store clip)")  # fmt: skip
+    r.add_argument(
+        "--side-by-side",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="human | G1 in one video (default: on whenever there is a human source, so for every store clip)",
+    )
     r.add_argument("--fps", type=float, default=None, help="video frame rate (default: the robot motion's)")
-    r.add_argument("--contact-sheet", default=None, metavar="SHEET.png",
-                   help="a PNG grid of --frames stills evenly spaced over the clip, labelled with their times, captioned")  # fmt: skip
+    r.add_argument(
+        "--contact-sheet",
+        default=None,
+        metavar="SHEET.png",
+        help="a PNG grid of --frames stills evenly spaced over the clip, labelled with their times, captioned",
+    )
     r.add_argument("--frames", type=int, default=8, help="stills on the contact sheet (default 8)")
     r.add_argument("--backend", default="auto", choices=("auto", "mujoco", "stick"))
-    r.add_argument("--width", type=int, default=None, help="video width (default 640; side by side one panel's, default 480),"
-                   " or one still's (default 320)")  # fmt: skip
+    r.add_argument(
+        "--width",
+        type=int,
+        default=None,
+        help="video width (default 640; side by side one panel's, default 480), or one still's (default 320)",
+    )
     r.add_argument("--height", type=int, default=None, help="video height (default 480), or one still's (default 240)")
     r.set_defaults(func=_render)
 
-    d = sub.add_parser("demo", help="the README demo: data, retargeting, tiny tokenizer + generator, three prompts rendered")
+    d = sub.add_parser(
+        "demo", help="the README demo: data, retargeting, tiny tokenizer + generator, three prompts rendered"
+    )
     d.add_argument("--out", default="demo_out")
     d.add_argument("--backend", default="auto", choices=("auto", "mujoco", "stick"))
     d.add_argument("--hours", type=float, default=0.2, help="synthetic data to build")
-    d.add_argument("--steps", type=int, default=300, help="training steps of the tiny tokenizer and generator (0: skip)")
+    d.add_argument(
+        "--steps", type=int, default=300, help="training steps of the tiny tokenizer and generator (0: skip)"
+    )
     d.set_defaults(func=_demo)
 
     data = sub.add_parser("data", help="build and inspect the dataset store (human sources, shards, splits)")
     dsub = data.add_subparsers(dest="data_verb", metavar="ACTION", required=True)
     b = dsub.add_parser("build", help="add a human source to a store (created if missing; a killed build resumes)")
     b.add_argument("dir")
-    b.add_argument("--source", nargs="+", required=True, metavar=("KIND", "PATH"),
-                   help="synth (with --hours), or humanml3d|bvh|joints|video and a file or folder")  # fmt: skip
-    b.add_argument("--hours", type=float, default=None, help="synth: hours of motion (a larger value extends the same seed)")
+    b.add_argument(
+        "--source",
+        nargs="+",
+        required=True,
+        metavar=("KIND", "PATH"),
+        help="synth (with --hours), or humanml3d|bvh|joints|video and a file or folder",
+    )
+    b.add_argument(
+        "--hours", type=float, default=None, help="synth: hours of motion (a larger value extends the same seed)"
+    )
     b.add_argument("--seed", type=int, default=0, help="synth: seed")
     b.add_argument("--infeasible-share", type=float, default=0.1, help="synth: share of clips the robot cannot perform")
-    b.add_argument("--joint-map", default=None, help="joints/bvh: JSON file mapping your joints to the 22 SMPL joints, or a ready-made map name"
-                        " (joints: SMPL_H_52, SMPL_24; default: <file>.json or joint_map.json beside the arrays)")  # fmt: skip
+    b.add_argument(
+        "--joint-map",
+        default=None,
+        help="joints/bvh: JSON file mapping your joints to the 22 SMPL joints, or a ready-made map name"
+        " (joints: SMPL_H_52, SMPL_24; default: <file>.json or joint_map.json beside the arrays)",
+    )
     b.add_argument("--shard-frames", type=int, default=1 << 16, help="frames per shard (default 65536)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_data_build)
@@ -341,7 +420,9 @@ def build_parser() -> argparse.ArgumentParser:
     di.add_argument("dir")
     di.add_argument("--json", action="store_true", help="print the counts as JSON")
     di.set_defaults(func=_data_info)
-    de = dsub.add_parser("export", help="one clip (or a split) -> .npz: human joints and, once retargeted, robot motion")
+    de = dsub.add_parser(
+        "export", help="one clip (or a split) -> .npz: human joints and, once retargeted, robot motion"
+    )
     de.add_argument("dir")
     de.add_argument("--clip", default=None, help="clip id")
     de.add_argument("--split", default=None, choices=("train", "test", "val"), help="export every clip of a split")
@@ -357,14 +438,20 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("path", help="a video file (any fps, any length)")
     v.add_argument("--out", required=True, help="CLIP.npz (more shots: CLIP_1.npz, ...), or a folder")
     v.add_argument("--focal", type=float, default=1.0, help="assumed focal length in units of the larger image side")
-    v.add_argument("--model-complexity", type=int, default=1,
-                   help="BlazePose model; only 1 (full) ships offline, 0 and 2 need a download and are refused")  # fmt: skip
+    v.add_argument(
+        "--model-complexity",
+        type=int,
+        default=1,
+        help="BlazePose model; only 1 (full) ships offline, 0 and 2 need a download and are refused",
+    )
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_video)
 
     rt = sub.add_parser("retarget", help="human clips -> G1 motion files by batched Levenberg-Marquardt IK")
     rt.add_argument("input", help="a human clip .npz (ours, e.g. from `data export`), or a file/folder of --format")
-    rt.add_argument("--format", default=None, choices=("humanml3d", "bvh", "joints"), help="read INPUT with this loader")
+    rt.add_argument(
+        "--format", default=None, choices=("humanml3d", "bvh", "joints"), help="read INPUT with this loader"
+    )
     rt.add_argument("--joint-map", default=None, help="joints/bvh: JSON joint map or a ready-made map name")
     rt.add_argument("--out", required=True, help="OUT.npz for one clip, or a folder")
     _ik_args(rt)
@@ -393,15 +480,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _ik_args(p) -> None:
-    p.add_argument("--lanes", type=int, default=0,
-                   help="clips solved side by side (default 0: by device, 64 on a CPU, 4096 on a GPU)")  # fmt: skip
+    p.add_argument(
+        "--lanes",
+        type=int,
+        default=0,
+        help="clips solved side by side (default 0: by device, 64 on a CPU, 4096 on a GPU)",
+    )
     p.add_argument("--window", type=int, default=64, help="frames per compiled call")
     p.add_argument("--iters", type=int, default=2, help="LM iterations per frame")
-    p.add_argument("--cpu-devices", type=int, default=None,
-                   help="on a CPU, split the lanes over this many host devices (default: one per core)")  # fmt: skip
-    p.add_argument("--foot-lateral", default="bone", choices=("bone", "hip"),
-                   help="feet across the hips: bone (every bone the human's direction, default) or hip (by hip "
-                        "width: a pelvis over the stance foot stays over it; see retarget/calibrate.py)")  # fmt: skip
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="on a CPU, split the lanes over this many host devices (default: one per core)",
+    )
+    p.add_argument(
+        "--foot-lateral",
+        default="bone",
+        choices=("bone", "hip"),
+        help="feet across the hips: bone (every bone the human's direction, default) or hip (by hip "
+        "width: a pelvis over the stance foot stays over it; see retarget/calibrate.py)",
+    )
 
 
 def _retarget_config(args):
@@ -409,8 +508,9 @@ def _retarget_config(args):
     from jaxschur.retarget.pipeline import RetargetConfig, use_cpu_devices
 
     use_cpu_devices(args.cpu_devices)
-    return RetargetConfig(ik=IKConfig(iters=args.iters), lanes=args.lanes, window=args.window,
-                          foot_lateral=args.foot_lateral)  # fmt: skip
+    return RetargetConfig(
+        ik=IKConfig(iters=args.iters), lanes=args.lanes, window=args.window, foot_lateral=args.foot_lateral
+    )
 
 
 def _read_human(args):

@@ -60,8 +60,9 @@ def scripted_qpos(seconds: float = 4.0, fps: float = C.DEFAULT_FPS) -> np.ndarra
 PROMPTS = ("a person walks forward", "a person waves with the right hand", "a person squats, then jumps")
 
 
-def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: float = 0.2, train_steps: int = 300
-             ) -> dict[str, Path]:  # fmt: skip
+def run_demo(
+    out_dir: str | Path = "demo_out", backend: str = "auto", hours: float = 0.2, train_steps: int = 300
+) -> dict[str, Path]:
     from jaxschur.render import render_motion
 
     out_dir = Path(out_dir)
@@ -76,8 +77,10 @@ def run_demo(out_dir: str | Path = "demo_out", backend: str = "auto", hours: flo
         pos_err, rot_err = motion.fk_error()
         video = out_dir / f"{name}.mp4"
         used = render_motion(motion, video, backend=backend)
-        print(f"  {name:9s} {motion.num_frames:4d} frames  fk err {pos_err:.1e} m / {rot_err:.1e} rad"
-              f"  -> {path}  {video} ({used})")  # fmt: skip
+        print(
+            f"  {name:9s} {motion.num_frames:4d} frames  fk err {pos_err:.1e} m / {rot_err:.1e} rad"
+            f"  -> {path}  {video} ({used})"
+        )
         written[name] = video
     written.update(_dataset_demo(out_dir, backend, hours))
     if train_steps > 0:
@@ -108,7 +111,9 @@ def _dataset_demo(out_dir: Path, backend: str, hours: float) -> dict[str, Path]:
     print(f"  {rec.id}: '{rec.captions[0] if rec.captions else ''}' -> {video} (human | G1), {figure}")
     t = time.time()
     _curate(data)
-    print(f"  curated   clips the tracker replays to the end -> the store's 'curated' stream  [{time.time() - t:.1f} s]")
+    print(
+        f"  curated   clips the tracker replays to the end -> the store's 'curated' stream  [{time.time() - t:.1f} s]"
+    )
     return {"retargeted": video, "figure": figure}
 
 
@@ -149,16 +154,35 @@ def _train_tokenizer(data: Path, out: Path, steps: int) -> None:
     from jaxschur.tokenizer.train import TrainConfig, framesets_from_store, train_run
 
     every = _periodic(steps)
-    _command(["tokenizer", "train", "--data", str(data), "--out", str(out), "--preset", "mu", "--steps", str(steps),
-              "--batch", "16", "--set", *(f"{k}={v}" for k, v in every.items())])
-    model = dataclasses.replace(get_preset(PRESETS, "mu"), quantizer="fsq", in_dim=FULL.dim,
-                                compute_dtype=resolve_precision("auto"))  # fmt: skip
+    _command(
+        [
+            "tokenizer",
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--preset",
+            "mu",
+            "--steps",
+            str(steps),
+            "--batch",
+            "16",
+            "--set",
+            *(f"{k}={v}" for k, v in every.items()),
+        ]
+    )
+    model = dataclasses.replace(
+        get_preset(PRESETS, "mu"), quantizer="fsq", in_dim=FULL.dim, compute_dtype=resolve_precision("auto")
+    )
     cfg = TrainConfig(model=model, steps=steps, batch=16, **every)
     cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, total_steps=cfg.steps))
     train, test = framesets_from_store(data, "full")
-    print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
-          f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
-          f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
+    print(
+        f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
+        f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
+        f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}"
+    )
     run_data = {"store": str(Path(data).resolve()), "fraction": None, "train_clips": train.num_clips}
     metrics = train_run(cfg, train, out, test, data=run_data)
     if metrics:
@@ -175,15 +199,38 @@ def _train_generator(data: Path, tokenizer: Path, out: Path, steps: int) -> None
     from jaxschur.tokenizer.run import Tokenizer, resolve_precision
 
     every = _periodic(steps)
-    _command(["generator", "train", "--data", str(data), "--tokenizer", str(tokenizer), "--out", str(out), "--preset",
-              "mu", "--steps", str(steps), "--batch", "16", "--set", *(f"{k}={v}" for k, v in every.items())])
-    model = dataclasses.replace(get_preset(PRESETS, "mu"), codebook_size=Tokenizer.load(str(tokenizer)).num_codes,
-                                compute_dtype=resolve_precision("auto"))  # fmt: skip
+    _command(
+        [
+            "generator",
+            "train",
+            "--data",
+            str(data),
+            "--tokenizer",
+            str(tokenizer),
+            "--out",
+            str(out),
+            "--preset",
+            "mu",
+            "--steps",
+            str(steps),
+            "--batch",
+            "16",
+            "--set",
+            *(f"{k}={v}" for k, v in every.items()),
+        ]
+    )
+    model = dataclasses.replace(
+        get_preset(PRESETS, "mu"),
+        codebook_size=Tokenizer.load(str(tokenizer)).num_codes,
+        compute_dtype=resolve_precision("auto"),
+    )
     cfg = TrainConfig(model=model, steps=steps, batch=16, **every)
     warmup = min(cfg.optim.warmup_steps, max(cfg.steps // 10, 1))
     cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, total_steps=cfg.steps, warmup_steps=warmup))
-    print(f"generator: mu, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch {cfg.batch}, "
-          f"{cfg.model.compute_dtype}")  # fmt: skip
+    print(
+        f"generator: mu, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch {cfg.batch}, "
+        f"{cfg.model.compute_dtype}"
+    )
     metrics = train_from_store(cfg, str(data), str(tokenizer), str(out))
     if metrics:
         print(json.dumps({k: float(v) for k, v in metrics.items()}))

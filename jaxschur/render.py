@@ -14,7 +14,6 @@ timeline: linear between frames, the shorter clip holding its last frame to the 
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from jaxschur.gl import configure_mujoco_gl  # noqa: E402
@@ -83,8 +82,9 @@ def _camera(root: np.ndarray, look_z: float = 0.75) -> tuple[np.ndarray, np.ndar
     return target + offset, target
 
 
-def draw_stick(points: np.ndarray, bones, names, root: np.ndarray, width: int, height: int, label: str = "",
-               look_z: float = 0.75) -> np.ndarray:  # fmt: skip
+def draw_stick(
+    points: np.ndarray, bones, names, root: np.ndarray, width: int, height: int, label: str = "", look_z: float = 0.75
+) -> np.ndarray:
     """One RGB image of a stick figure (points (M, 3), bones as index pairs) on a floor grid;
     the camera looks at (root x, root y, look_z)."""
     import cv2
@@ -114,8 +114,15 @@ def _stick_frames(motion: Motion, width: int, height: int):
 
     caption = motion.text[0] if motion.text else ""
     for t in range(motion.num_frames):
-        yield draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height,
-                         f"{t / motion.fps:5.2f}s  {caption}")  # fmt: skip
+        yield draw_stick(
+            motion.keypoint_pos[t],
+            BONES,
+            KEYPOINT_NAMES,
+            motion.root_pos[t],
+            width,
+            height,
+            f"{t / motion.fps:5.2f}s  {caption}",
+        )
 
 
 def render_motion(motion: Motion, out, *, width: int = 640, height: int = 480, backend: str = "auto") -> str:
@@ -155,14 +162,18 @@ def _robot_frames(motion: Motion, width: int, height: int, backend: str, stick=N
             return _mujoco_frames(motion, width, height), "mujoco"
         except Exception as e:  # no GL context: EGL/OSMesa missing, no display
             if backend == "mujoco":
-                raise RuntimeError(f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
-                                   "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
+                raise RuntimeError(
+                    f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
+                    "set MUJOCO_GL=egl or osmesa, or use --backend stick"
+                ) from e
     if stick is not None:
         return stick(motion, width, height), "stick"
     from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
-    frames = (draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height)
-              for t in range(motion.num_frames))  # fmt: skip
+    frames = (
+        draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height)
+        for t in range(motion.num_frames)
+    )
     return frames, "stick"
 
 
@@ -190,12 +201,20 @@ def _motion_at(motion: Motion, out_fps: float, n: int) -> Motion:
     quat = (1 - w1) * q0 + w1 * q1
     quat = (quat / np.linalg.norm(quat, axis=-1, keepdims=True)).astype(np.float32)
     near = np.where(w < 0.5, i0, i1)
-    return Motion(float(out_fps), lerp(motion.root_pos), quat, lerp(motion.dof_pos), lerp(motion.keypoint_pos),
-                  motion.keypoint_quat[near], motion.text)  # fmt: skip
+    return Motion(
+        float(out_fps),
+        lerp(motion.root_pos),
+        quat,
+        lerp(motion.dof_pos),
+        lerp(motion.keypoint_pos),
+        motion.keypoint_quat[near],
+        motion.text,
+    )
 
 
-def side_by_side(human, motion: Motion, out, *, fps: float | None = None, size: tuple[int, int] = (480, 480),
-                 backend: str = "auto") -> str:  # fmt: skip
+def side_by_side(
+    human, motion: Motion, out, *, fps: float | None = None, size: tuple[int, int] = (480, 480), backend: str = "auto"
+) -> str:
     """An mp4 of the human source clip (left, stick figure) beside the G1 motion (right), on one clock.
 
     human: a `HumanClip`, joints (T_h, 22, 3) at `human.fps`; motion: (T_r frames) at `motion.fps`.
@@ -240,7 +259,9 @@ def side_by_side(human, motion: Motion, out, *, fps: float | None = None, size: 
     return used
 
 
-def before_after(human, motion: Motion, out, *, frames: int = 4, size: tuple[int, int] = (320, 360), backend: str = "auto") -> str:
+def before_after(
+    human, motion: Motion, out, *, frames: int = 4, size: tuple[int, int] = (320, 360), backend: str = "auto"
+) -> str:
     """A PNG: the human skeleton (top row) above the retargeted G1 (bottom row) at `frames` instants.
 
     human: a `HumanClip` at the motion's frame rate. Returns the robot renderer used.
@@ -251,8 +272,15 @@ def before_after(human, motion: Motion, out, *, frames: int = 4, size: tuple[int
 
     w, h = size
     ts = np.linspace(0, motion.num_frames - 1, frames).round().astype(int)
-    sub = Motion(motion.fps, motion.root_pos[ts], motion.root_quat[ts], motion.dof_pos[ts],
-                 motion.keypoint_pos[ts], motion.keypoint_quat[ts], motion.text)  # fmt: skip
+    sub = Motion(
+        motion.fps,
+        motion.root_pos[ts],
+        motion.root_quat[ts],
+        motion.dof_pos[ts],
+        motion.keypoint_pos[ts],
+        motion.keypoint_quat[ts],
+        motion.text,
+    )
     robot, used = None, "stick"
     if backend in ("auto", "mujoco"):
         try:
@@ -264,8 +292,12 @@ def before_after(human, motion: Motion, out, *, frames: int = 4, size: tuple[int
         robot = list(_stick_frames(sub, w, h))
     # the camera aims at the same fraction of body height as for the robot (0.75 m of a 1.3 m G1)
     look_z = 0.75 / 1.3 * S.estimate_height(human.joints)
-    top = [draw_stick(human.joints[t], S.BONES, S.JOINT_NAMES, human.joints[t, 0], w, h, f"human {t / human.fps:.1f}s", look_z)
-           for t in ts]  # fmt: skip
+    top = [
+        draw_stick(
+            human.joints[t], S.BONES, S.JOINT_NAMES, human.joints[t, 0], w, h, f"human {t / human.fps:.1f}s", look_z
+        )
+        for t in ts
+    ]
     grid = np.concatenate([np.concatenate(top, axis=1), np.concatenate(robot, axis=1)], axis=0)
     atomic_write(out, lambda tmp: cv2.imwrite(tmp, np.ascontiguousarray(grid[..., ::-1])), suffix=".png")
     return used
@@ -280,14 +312,23 @@ def _stills(motion: Motion, ts: np.ndarray, width: int, height: int, backend: st
     if backend not in BACKENDS:
         raise ValueError(f"unknown render backend {backend!r}; choose from {BACKENDS}")
     if backend in ("auto", "mujoco"):
-        sub = Motion(motion.fps, motion.root_pos[ts], motion.root_quat[ts], motion.dof_pos[ts],
-                     motion.keypoint_pos[ts], motion.keypoint_quat[ts], motion.text)  # fmt: skip
+        sub = Motion(
+            motion.fps,
+            motion.root_pos[ts],
+            motion.root_quat[ts],
+            motion.dof_pos[ts],
+            motion.keypoint_pos[ts],
+            motion.keypoint_quat[ts],
+            motion.text,
+        )
         try:
             return [np.array(f) for f in _mujoco_frames(sub, width, height)], "mujoco"
         except Exception as e:  # no GL context: EGL/OSMesa missing, no display
             if backend == "mujoco":
-                raise RuntimeError(f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
-                                   "set MUJOCO_GL=egl or osmesa, or use --backend stick") from e  # fmt: skip
+                raise RuntimeError(
+                    f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
+                    "set MUJOCO_GL=egl or osmesa, or use --backend stick"
+                ) from e
     from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
     stills = [draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height) for t in ts]
@@ -301,7 +342,9 @@ def _label(img: np.ndarray, text: str, bottom: bool = False) -> np.ndarray:
 
     img = np.ascontiguousarray(img)
     words = text.split(" ")
-    while len(words) > 1 and cv2.getTextSize(" ".join(words), cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)[0][0] > img.shape[1] - 16:
+    while (
+        len(words) > 1 and cv2.getTextSize(" ".join(words), cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)[0][0] > img.shape[1] - 16
+    ):
         words = words[:-1]
     text = " ".join(words)
     (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)
@@ -326,8 +369,9 @@ def _wrap(text: str, width: int) -> list[str]:
     return lines
 
 
-def contact_sheet(motion: Motion, out, *, frames: int = 8, size: tuple[int, int] = (320, 240),
-                  backend: str = "auto") -> str:  # fmt: skip
+def contact_sheet(
+    motion: Motion, out, *, frames: int = 8, size: tuple[int, int] = (320, 240), backend: str = "auto"
+) -> str:
     """A PNG grid of `frames` stills evenly spaced over the clip (first and last frame included),
     `SHEET_COLUMNS` a row, each labelled with its time, under the caption (`motion.text[0]`) as a
     title when the motion has one. size: (width, height) of one still. A clip shorter than `frames`
@@ -349,8 +393,16 @@ def contact_sheet(motion: Motion, out, *, frames: int = 8, size: tuple[int, int]
         lines = _wrap(motion.text[0], grid.shape[1])
         band = np.full((len(lines) * _TITLE_LINE + _TITLE_PAD, grid.shape[1], 3), 255, np.uint8)
         for i, line in enumerate(lines):
-            cv2.putText(band, line, (_TITLE_PAD, (i + 1) * _TITLE_LINE - 4), cv2.FONT_HERSHEY_SIMPLEX, _TITLE_SCALE,
-                        (20, 20, 20), 1, cv2.LINE_AA)  # fmt: skip
+            cv2.putText(
+                band,
+                line,
+                (_TITLE_PAD, (i + 1) * _TITLE_LINE - 4),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                _TITLE_SCALE,
+                (20, 20, 20),
+                1,
+                cv2.LINE_AA,
+            )
         grid = np.concatenate([band, grid], axis=0)
 
     def write(tmp: str) -> None:

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import datetime
 import json
-import platform
 import os
+import platform
 import subprocess
 import sys
 from importlib import metadata
@@ -47,8 +47,9 @@ def git_commit() -> str:
     if os.environ.get("JAXSCHUR_GIT_COMMIT"):
         return os.environ["JAXSCHUR_GIT_COMMIT"]
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=RESULTS_DIR.parent, check=True).stdout.strip()  # fmt: skip
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=RESULTS_DIR.parent, check=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 

@@ -1,4 +1,5 @@
 """Small motions for tests, built from closed-form joint trajectories."""
+
 import numpy as np
 
 from jaxschur.robot import constants as C

@@ -1,4 +1,5 @@
 """Table II's run directories: a model is reused only while the data it was trained on is unchanged."""
+
 from experiments import ablations as A
 from jaxschur.dataset import DatasetStore, build
 from jaxschur.robot.motion import Motion
@@ -17,7 +18,8 @@ def test_run_dirs_follow_the_stream_they_train_on(tmp_path):
 
     def dirs():
         return {s: A.tokenizer_run_dir(SPEC, s, str(d), out) for s in ("ours", "human_route", "data_20")} | {
-            "mdm": A.mdm_run_dir(SPEC, str(d), out)}
+            "mdm": A.mdm_run_dir(SPEC, str(d), out)
+        }
 
     before = dirs()
     assert before == dirs()  # deterministic: a finished run is found again

@@ -1,4 +1,5 @@
 """The command line end to end: help, motion import/info, render, and the demo's scripted motion."""
+
 import numpy as np
 import pytest
 
@@ -25,7 +26,12 @@ def test_motion_import_and_info(tmp_path, capsys):
     csv = np.concatenate([q[:, :3], q[:, [4, 5, 6, 3]], q[:, 7:]], axis=1)
     np.savetxt(tmp_path / "clip.csv", csv, delimiter=",")
     out = tmp_path / "clip.npz"
-    assert cli.main(["motion", "import", str(tmp_path / "clip.csv"), "--format", "g1csv", "--text", "turns", "--out", str(out)]) == 0
+    assert (
+        cli.main(
+            ["motion", "import", str(tmp_path / "clip.csv"), "--format", "g1csv", "--text", "turns", "--out", str(out)]
+        )
+        == 0
+    )
     m = load_motion(out)
     assert m.num_frames == 12 and m.text == ("turns",)
     assert cli.main(["motion", "info", str(out)]) == 0
@@ -37,8 +43,6 @@ def test_bad_file_gives_error_exit(tmp_path, capsys):
     np.savez(bad, fps=30.0)
     assert cli.main(["motion", "info", str(bad)]) == 1
     assert "missing key" in capsys.readouterr().err
-
-
 
 
 @pytest.mark.parametrize("backend", ["stick", "auto"])

@@ -68,8 +68,20 @@ def test_short_clip_and_bad_arguments(tmp_path):
 def test_cli_contact_sheet(tmp_path, capsys):
     save_motion(tmp_path / "m.npz", Motion.from_qpos(spinning_qpos(20), text="spins"))
     sheet = tmp_path / "m.png"
-    args = ["render", str(tmp_path / "m.npz"), "--contact-sheet", str(sheet), "--frames", "5",
-            "--width", "100", "--height", "80", "--backend", "stick"]  # fmt: skip
+    args = [
+        "render",
+        str(tmp_path / "m.npz"),
+        "--contact-sheet",
+        str(sheet),
+        "--frames",
+        "5",
+        "--width",
+        "100",
+        "--height",
+        "80",
+        "--backend",
+        "stick",
+    ]
     assert cli.main(args) == 0
     assert "5 frames" in capsys.readouterr().out
     img = cv2.imread(str(sheet))

@@ -1,4 +1,5 @@
 """Tests for jaxschur.core.ckpt: exact round trip, strict template loading, atomic writes, resume lookup."""
+
 import dataclasses
 import json
 import os
@@ -25,9 +26,11 @@ class _Cfg:
 
 def _params():
     k1, k2 = jax.random.split(jax.random.key(0))
-    return {"enc": {"conv0": {"w": jax.random.normal(k1, (3, 4)), "b": jnp.zeros(4)}},
-            "blocks": [{"w": jax.random.normal(k2, (2, 2))}, {"w": jnp.arange(4.0).reshape(2, 2)}],
-            "ids": jnp.arange(5, dtype=jnp.int32)}
+    return {
+        "enc": {"conv0": {"w": jax.random.normal(k1, (3, 4)), "b": jnp.zeros(4)}},
+        "blocks": [{"w": jax.random.normal(k2, (2, 2))}, {"w": jnp.arange(4.0).reshape(2, 2)}],
+        "ids": jnp.arange(5, dtype=jnp.int32),
+    }
 
 
 def _assert_tree_equal(a, b):
@@ -54,8 +57,15 @@ def test_round_trip_exact(tmp_path):
     cfg = config.apply_overrides(_Cfg(), ["model.width=7"])
     opt_state = optim.adamw_init(params)
     rng = jax.random.split(jax.random.key(42))[1]
-    d = ckpt.save_checkpoint(str(tmp_path / "step_00000010"), params, config=cfg, step=10, rng=rng,
-                             opt_state=opt_state, extra_state={"data_pos": np.int64(1234), "epoch": 2})
+    d = ckpt.save_checkpoint(
+        str(tmp_path / "step_00000010"),
+        params,
+        config=cfg,
+        step=10,
+        rng=rng,
+        opt_state=opt_state,
+        extra_state={"data_pos": np.int64(1234), "epoch": 2},
+    )
     assert sorted(os.listdir(d)) == ["config.json", "opt_state.safetensors", "params.safetensors"]
     loaded, meta = ckpt.load_checkpoint(d, like=params, opt_like=opt_state)
     _assert_tree_equal(loaded, params)
@@ -121,6 +131,7 @@ def test_atomic_writes_and_latest(tmp_path, monkeypatch):
     # a crash while writing the arrays leaves no temp file and no config.json -> not complete
     def boom(*args, **kwargs):
         raise OSError("disk full")
+
     monkeypatch.setattr(ckpt, "save_file", boom)
     with pytest.raises(OSError, match="disk full"):
         ckpt.save_checkpoint(ckpt.step_dir(root, 30), params, config={}, step=30)

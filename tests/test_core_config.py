@@ -3,6 +3,7 @@
 `from __future__ import annotations` is on here on purpose: field annotations are strings and must be
 resolved with typing.get_type_hints.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -47,10 +48,23 @@ class Train:
 
 def test_each_type_parses():
     base = Train()
-    cfg = apply_overrides(base, ["--model.width=128", "model.dropout=0.25", "model.use_bias=yes",
-                                 "model.name=big one", "model.levels=8,6,5", "model.scales=[0.5, 3]",
-                                 "model.max_len=512", "model.act=silu", "model.tags=a,b", "seed=7",
-                                 "nested.inner.depth=5", "nested.lr=none"])
+    cfg = apply_overrides(
+        base,
+        [
+            "--model.width=128",
+            "model.dropout=0.25",
+            "model.use_bias=yes",
+            "model.name=big one",
+            "model.levels=8,6,5",
+            "model.scales=[0.5, 3]",
+            "model.max_len=512",
+            "model.act=silu",
+            "model.tags=a,b",
+            "seed=7",
+            "nested.inner.depth=5",
+            "nested.lr=none",
+        ],
+    )
     m = cfg.model
     assert (m.width, m.dropout, m.use_bias, m.name) == (128, 0.25, True, "big one")
     assert m.levels == (8, 6, 5) and isinstance(m.levels, tuple)
@@ -81,14 +95,16 @@ def test_unknown_names_list_valid_ones():
 
 
 def test_bad_values_are_named():
-    cases = [("model.width=abc", "model.width expects int, got 'abc'"),
-             ("model.width=1.5", "model.width expects int, got '1.5'"),
-             ("model.dropout=x", "model.dropout expects float, got 'x'"),
-             ("model.use_bias=maybe", "model.use_bias expects bool, got 'maybe'"),
-             ("model.levels=8,x", "model.levels expects int, got 'x'"),
-             ("model.scales=1,2,3", "model.scales expects 2 values"),
-             ("model.max_len=lots", "model.max_len expects"),
-             ("model.act=relu", "model.act expects one of ['gelu', 'silu'], got 'relu'")]
+    cases = [
+        ("model.width=abc", "model.width expects int, got 'abc'"),
+        ("model.width=1.5", "model.width expects int, got '1.5'"),
+        ("model.dropout=x", "model.dropout expects float, got 'x'"),
+        ("model.use_bias=maybe", "model.use_bias expects bool, got 'maybe'"),
+        ("model.levels=8,x", "model.levels expects int, got 'x'"),
+        ("model.scales=1,2,3", "model.scales expects 2 values"),
+        ("model.max_len=lots", "model.max_len expects"),
+        ("model.act=relu", "model.act expects one of ['gelu', 'silu'], got 'relu'"),
+    ]
     for override, message in cases:
         with pytest.raises(ConfigError) as e:
             apply_overrides(Train(), [override])

@@ -1,5 +1,6 @@
 """The shared training loop: when it logs, evaluates and saves, the final save rule, and that a run
 resumed at step s ends where an uninterrupted one does."""
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -18,9 +19,17 @@ def _run(start, steps, state=0.0, saved=None, has_checkpoint=True, **periods):
         return {"eval_value": float(st)}
 
     kw = dict(log_every=2, eval_every=3, ckpt_every=4) | periods
-    out = fit(state, step_fn, lambda st, s: calls["save"].append((s, float(st))), start=start, steps=steps,
-              eval_fn=eval_fn, log_fn=lambda s, m: calls["log"].append((s, sorted(m))),
-              has_checkpoint=lambda: has_checkpoint, **kw)  # fmt: skip
+    out = fit(
+        state,
+        step_fn,
+        lambda st, s: calls["save"].append((s, float(st))),
+        start=start,
+        steps=steps,
+        eval_fn=eval_fn,
+        log_fn=lambda s, m: calls["log"].append((s, sorted(m))),
+        has_checkpoint=lambda: has_checkpoint,
+        **kw,
+    )
     return out, calls
 
 

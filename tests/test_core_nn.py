@@ -1,4 +1,5 @@
 """Tests for jaxschur.core.nn: numpy references, causality, masking, RoPE invariants, jit agreement."""
+
 import math
 
 import jax
@@ -10,6 +11,7 @@ from jaxschur.core import nn
 
 _attention = jax.jit(nn.attention)  # eager dispatch of every small op is slow on CPU; eager vs jit is tested below
 
+
 def _rand(seed, *shape):
     return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
 
@@ -17,8 +19,9 @@ def _rand(seed, *shape):
 def test_dense_and_count_params():
     p = nn.init_dense(jax.random.key(0), 4, 3)
     x = _rand(1, 2, 5, 4)
-    np.testing.assert_allclose(nn.dense(p, jnp.asarray(x)), x @ np.asarray(p["w"]) + np.asarray(p["b"]), rtol=1e-5,
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        nn.dense(p, jnp.asarray(x)), x @ np.asarray(p["w"]) + np.asarray(p["b"]), rtol=1e-5, atol=1e-5
+    )
     assert "b" not in nn.init_dense(jax.random.key(0), 4, 3, bias=False)
     assert nn.count_params(p) == 4 * 3 + 3
     assert nn.count_params({"a": p, "b": [jnp.zeros((2, 2))]}) == 19
@@ -114,8 +117,9 @@ def test_norms_match_numpy_and_run_in_float32():
     xb = jnp.asarray(x * 1e3, jnp.bfloat16)
     yb = nn.rmsnorm(nn.init_rmsnorm(None, 8), xb)
     assert yb.dtype == jnp.bfloat16 and np.all(np.isfinite(np.asarray(yb, np.float32)))
-    np.testing.assert_allclose(np.asarray(yb, np.float32),
-                               nn.rmsnorm(nn.init_rmsnorm(None, 8), xb.astype(jnp.float32)), atol=2e-2)
+    np.testing.assert_allclose(
+        np.asarray(yb, np.float32), nn.rmsnorm(nn.init_rmsnorm(None, 8), xb.astype(jnp.float32)), atol=2e-2
+    )
     assert nn.layernorm(nn.init_layernorm(None, 8), xb).dtype == jnp.bfloat16
 
 
@@ -123,8 +127,9 @@ def test_activations():
     x = np.linspace(-4, 4, 41).astype(np.float32)
     erf = np.vectorize(math.erf)
     np.testing.assert_allclose(nn.gelu(jnp.asarray(x)), 0.5 * x * (1 + erf(x / math.sqrt(2))), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(nn.gelu(jnp.asarray(x), approximate=True), jax.nn.gelu(x, approximate=True),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        nn.gelu(jnp.asarray(x), approximate=True), jax.nn.gelu(x, approximate=True), rtol=1e-5, atol=1e-6
+    )
     assert not np.allclose(nn.gelu(jnp.asarray(x)), nn.gelu(jnp.asarray(x), approximate=True), atol=1e-5)
     np.testing.assert_allclose(nn.silu(jnp.asarray(x)), x / (1 + np.exp(-x)), rtol=1e-5, atol=1e-6)
 
@@ -229,8 +234,14 @@ def test_rope_attention_cache_matches_full():
     x = jnp.asarray(_rand(0, 2, s, 8))
     pos = jnp.arange(s)
     full = _attention(p, x, nn.causal_mask(s), rope=nn.rope_tables(pos, 4))
-    last = _attention(p, x[:, -1:], jnp.ones((1, s), jnp.bool_), context=x,
-                        rope=nn.rope_tables(pos[-1:], 4), rope_context=nn.rope_tables(pos, 4))
+    last = _attention(
+        p,
+        x[:, -1:],
+        jnp.ones((1, s), jnp.bool_),
+        context=x,
+        rope=nn.rope_tables(pos[-1:], 4),
+        rope_context=nn.rope_tables(pos, 4),
+    )
     np.testing.assert_allclose(last[:, 0], full[:, -1], rtol=1e-4, atol=1e-5)
     # and rope changes the result (so the test above exercises it)
     plain = _attention(p, x, nn.causal_mask(s))
@@ -263,5 +274,6 @@ def test_jit_matches_eager():
     x = jnp.asarray(_rand(1, 2, 6, 8))
     np.testing.assert_allclose(jax.jit(block)(x), block(x), rtol=1e-5, atol=1e-5)
     conv = jax.jit(nn.conv1d, static_argnames=("stride", "dilation", "padding"))
-    np.testing.assert_allclose(conv(pc, x, stride=2, padding="same"), nn.conv1d(pc, x, stride=2, padding="same"),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        conv(pc, x, stride=2, padding="same"), nn.conv1d(pc, x, stride=2, padding="same"), rtol=1e-5, atol=1e-5
+    )

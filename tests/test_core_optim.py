@@ -1,4 +1,5 @@
 """Tests for jaxschur.core.optim: AdamW against a hand-computed numpy step, convergence, clipping, schedule."""
+
 import dataclasses
 
 import jax
@@ -28,21 +29,25 @@ def test_adamw_two_steps_match_closed_form():
     state = optim.adamw_init(params)
     assert set(state) == {"mu", "nu", "count"} and int(state["count"]) == 0
     p_j = jax.tree.map(jnp.asarray, params)
-    ref = {k: (v.astype(np.float64), np.zeros_like(v, np.float64), np.zeros_like(v, np.float64))
-           for k, v in params.items()}
+    ref = {
+        k: (v.astype(np.float64), np.zeros_like(v, np.float64), np.zeros_like(v, np.float64)) for k, v in params.items()
+    }
     for t in (1, 2):
         grads = jax.tree.map(lambda p, y: p - y, p_j, target)
         p_j, state = optim.adamw_update(grads, state, p_j, lr, **hp)
-        ref = {k: _np_adamw(pv, m, v, pv - target[k], t, lr, hp["b1"], hp["b2"], hp["eps"], hp["weight_decay"])
-               for k, (pv, m, v) in ref.items()}
+        ref = {
+            k: _np_adamw(pv, m, v, pv - target[k], t, lr, hp["b1"], hp["b2"], hp["eps"], hp["weight_decay"])
+            for k, (pv, m, v) in ref.items()
+        }
         for k in params:
             np.testing.assert_allclose(p_j[k], ref[k][0], rtol=1e-5, atol=1e-6)
             np.testing.assert_allclose(state["mu"][k], ref[k][1], rtol=1e-5, atol=1e-7)
             np.testing.assert_allclose(state["nu"][k], ref[k][2], rtol=1e-5, atol=1e-8)
     assert int(state["count"]) == 2
     # first step with bias correction moves every coordinate by ~lr (+ decay on the matrix only)
-    p1, _ = optim.adamw_update(jax.tree.map(lambda p, y: p - y, params, target), optim.adamw_init(params), params,
-                               lr, **hp)
+    p1, _ = optim.adamw_update(
+        jax.tree.map(lambda p, y: p - y, params, target), optim.adamw_init(params), params, lr, **hp
+    )
     g = params["b"] - target["b"]
     np.testing.assert_allclose(p1["b"], params["b"] - lr * np.sign(g), rtol=1e-5, atol=1e-6)
     gw = params["w"] - target["w"]
@@ -69,6 +74,7 @@ def test_adamw_minimises_quadratic():
             p, s = carry
             p, s = optim.adamw_update(jax.grad(loss)(p), s, p, 0.05, b2=0.999)
             return (p, s), None
+
         (p, _), _ = jax.lax.scan(step, (params, optim.adamw_init(params)), None, length=600)
         return p
 

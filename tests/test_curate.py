@@ -9,6 +9,7 @@ frames over the 2 host devices (one clip each), the same on one device, the CLI'
 read from disk, 50 frames), and one clip for a policy that observes its root velocity. The CLI's two worker processes (one CPU device each, gloo collectives,
 a coordinator on localhost: tests/test_multihost.py's launch) compile once each; they start with the
 module's first test, so they compile side by side with this process; this file is their worker."""
+
 import dataclasses
 
 import jax
@@ -19,8 +20,16 @@ import pytest
 from envs.g1.reference import ReferenceClips, synthetic_motions
 from envs.g1.tracking import observation_size
 from jaxschur.curate import select
-from jaxschur.curate.rollout import (CurateConfig, curate_motions, evaluate_cpu, make_env, make_mesh, rollout_bank,
-                                     rollout_cpu, rollout_motions)
+from jaxschur.curate.rollout import (
+    CurateConfig,
+    curate_motions,
+    evaluate_cpu,
+    make_env,
+    make_mesh,
+    rollout_bank,
+    rollout_cpu,
+    rollout_motions,
+)
 from jaxschur.tracker.policy import TrackerPolicy, init_params
 from jaxschur.tracker.train import PRESETS
 from tests.test_envs_g1 import _compile_cache, flying_motion  # noqa: F401  (module fixture: persistent cache)
@@ -107,8 +116,9 @@ def test_curate_motions_results(policy, motions):
     assert stats["steps"] > 0 and stats["chunk_clips"] == 2
     # the ordering of inputs does not matter (clips are sorted by length inside); three clips are two
     # chunks of 2, the second filled up by a copy whose results are dropped
-    rev = curate_motions(policy, [("fly", motions[1]), ("stand", motions[0]), ("again", motions[0])], CFG,
-                         stats=(more := {}))  # fmt: skip
+    rev = curate_motions(
+        policy, [("fly", motions[1]), ("stand", motions[0]), ("again", motions[0])], CFG, stats=(more := {})
+    )
     assert [r.clip_id for r in rev] == ["fly", "stand", "again"] and rev[1].mpkpe == pytest.approx(ok.mpkpe, abs=1e-6)
     assert rev[2].success and rev[2].mpkpe == pytest.approx(ok.mpkpe, abs=1e-4)
     from jaxschur.curate.rollout import control_lengths
@@ -212,8 +222,9 @@ def _store(tmp_path, motions):
 
     build(tmp_path / "ds", Source("t", "t:4", iterate, positional=True, total=4))
     with DatasetStore.open(tmp_path / "ds", write=True) as store:
-        store.add_robot([("clip-000", motions[0]), ("clip-001", motions[0]), ("clip-002", motions[0]),
-                         ("clip-003", motions[1])])  # fmt: skip
+        store.add_robot(
+            [("clip-000", motions[0]), ("clip-001", motions[0]), ("clip-002", motions[0]), ("clip-003", motions[1])]
+        )
     return tmp_path / "ds", tags
 
 
@@ -226,7 +237,11 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
     assert select.heldout_clips(store) == ["clip-000"]
     assert select.training_pool(store, exclude_tags=()) == ["clip-001", "clip-003"]
     every = select.heldout_clips(store, split="all")  # a store that is one evaluation set: every split
-    assert set(every) == {i for s in ("train", "test", "val") for i in select.heldout_clips(store, split=s)} >= {"clip-000", "clip-001"}
+    assert (
+        set(every)
+        == {i for s in ("train", "test", "val") for i in select.heldout_clips(store, split=s)}
+        >= {"clip-000", "clip-001"}
+    )
     res = select.curate(store, policy, CFG, clip_ids=["clip-000", "clip-003"], out_dir=tmp_path / "cur")
     assert [r.success for r in res] == [True, False] and res[1].motion is None  # failures are dropped
     back = select.load_results(tmp_path / "cur")
@@ -242,8 +257,10 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
     assert s["clean_false_rejection"] == 0.0 and s["mpkpe"] == pytest.approx(res[0].mpkpe)
     assert s["infeasible_recall_by_kind"] == {"floating": {"clips": 1, "recall": 1.0}}
     kept_bad = select.summary(res, {"clip-000": ("infeasible", "jitter"), "clip-003": ("infeasible",)})
-    assert kept_bad["infeasible_recall_by_kind"] == {"jitter": {"clips": 1, "recall": 0.0},
-                                                     "unspecified": {"clips": 1, "recall": 1.0}}  # fmt: skip
+    assert kept_bad["infeasible_recall_by_kind"] == {
+        "jitter": {"clips": 1, "recall": 0.0},
+        "unspecified": {"clips": 1, "recall": 1.0},
+    }
     assert "infeasible_recall_by_kind" not in select.summary(res, {})  # no tagged clip: no breakdown
 
 
@@ -285,7 +302,11 @@ def test_failure_mode_tells_a_fall_from_a_drift():
     tipped = q[:6].copy()
     tipped[-1, 3:7] = [np.cos(0.5), np.sin(0.5), 0.0, 0.0]  # last tracked frame rolled 1 rad about x
     f = failure_mode(ref, Motion.from_qpos(tipped, fps=30.0))  # cut to the 6 frames tracked
-    assert f["mode"] == "fell" and f["upright"] == pytest.approx(np.cos(1.0), abs=1e-5) and f["drop_m"] == pytest.approx(0, abs=1e-5)
+    assert (
+        f["mode"] == "fell"
+        and f["upright"] == pytest.approx(np.cos(1.0), abs=1e-5)
+        and f["drop_m"] == pytest.approx(0, abs=1e-5)
+    )
     sunk = q[:4].copy()
     sunk[:, 2] -= 0.3
     assert failure_mode(ref, Motion.from_qpos(sunk, fps=30.0))["mode"] == "fell"
@@ -356,9 +377,18 @@ def _worker(out_dir: str, store: str, policy: str) -> None:
     seconds = time.perf_counter() - t0
     with real_open(DatasetStore, store) as s:
         curated_after = sorted(r.id for r in s.clips() if r.has("curated"))
-    info = {"multi": multi, "process_count": jax.process_count(), "device_count": jax.device_count(),
-            "local_device_count": jax.local_device_count(), "is_main": parallel.is_main(), "code": code,
-            "writes": writes, "placed": placed, "curated_after": curated_after, "seconds": seconds}  # fmt: skip
+    info = {
+        "multi": multi,
+        "process_count": jax.process_count(),
+        "device_count": jax.device_count(),
+        "local_device_count": jax.local_device_count(),
+        "is_main": parallel.is_main(),
+        "code": code,
+        "writes": writes,
+        "placed": placed,
+        "curated_after": curated_after,
+        "seconds": seconds,
+    }
     (Path(out_dir) / f"result_{jax.process_index()}.json").write_text(json.dumps(info))
 
 
@@ -392,12 +422,24 @@ def dist_workers(cli_inputs):
     root = Path(__file__).resolve().parents[1]
     port, procs, logs = _free_port(), [], []
     for pid in range(2):
-        env = _env(1, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid),
-                   PYTHONPATH=str(root))  # fmt: skip
+        env = _env(
+            1,
+            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+            JAX_NUM_PROCESSES="2",
+            JAX_PROCESS_ID=str(pid),
+            PYTHONPATH=str(root),
+        )
         logs.append(tmp / f"dist_{pid}.log")
         with open(logs[-1], "w") as log:  # the worker keeps its own copy of the descriptor
-            procs.append(subprocess.Popen([sys.executable, __file__, str(out), str(dist), str(pol)], env=env, cwd=root,
-                                          stdout=log, stderr=subprocess.STDOUT))  # fmt: skip
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, __file__, str(out), str(dist), str(pol)],
+                    env=env,
+                    cwd=root,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                )
+            )
     try:
         yield {"dist": dist, "out": out, "procs": procs, "logs": logs}
     finally:
@@ -452,8 +494,13 @@ def _contents(path) -> dict:
     from jaxschur.dataset import DatasetStore
 
     store = DatasetStore.open(path)
-    return {r.id: (r.curation, {k: np.asarray(v) for k, v in store.load_stream(r.id, "curated").items()}
-                   if r.has("curated") else None) for r in store.clips()}  # fmt: skip
+    return {
+        r.id: (
+            r.curation,
+            {k: np.asarray(v) for k, v in store.load_stream(r.id, "curated").items()} if r.has("curated") else None,
+        )
+        for r in store.clips()
+    }
 
 
 def test_two_processes_curate_like_one(dist_workers, curated_cli):
@@ -505,8 +552,24 @@ def test_tracker_evaluate_cli_writes_per_clip_rows(policy, motions, tmp_path, mo
     save_policy(tmp_path / "policy", policy)
     monkeypatch.setattr(E, "evaluate", functools.partial(E.evaluate, cfg=CFG))  # the module's rollout shapes
     out = tmp_path / "heldout.jsonl"
-    assert main(["tracker", "evaluate", "--policy", str(tmp_path / "policy"), "--data", str(path),
-                 "--sim2sim-clips", "0", "--no-record", "--per-clip", str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "tracker",
+                "evaluate",
+                "--policy",
+                str(tmp_path / "policy"),
+                "--data",
+                str(path),
+                "--sim2sim-clips",
+                "0",
+                "--no-record",
+                "--per-clip",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["id"] for r in rows] == ["clip-000"] and rows[0]["caption"] == "clip clip-000"
     assert rows[0]["success"] and rows[0]["tags"] == [] and rows[0]["tracked_seconds"] == rows[0]["seconds"]
@@ -537,8 +600,22 @@ def test_tracker_train_set_overrides_reach_the_config(monkeypatch):
 
     calls = []
     monkeypatch.setattr(T, "train_from_store", lambda data, cfg, out, **kw: calls.append(cfg) or {"env_steps": 0})
-    assert main(["tracker", "train", "--data", "store", "--preset", "h100",
-                 "--set", "env.reward.keypoint_sigma=0.09", "ppo.learning_rate=1e-4"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "tracker",
+                "train",
+                "--data",
+                "store",
+                "--preset",
+                "h100",
+                "--set",
+                "env.reward.keypoint_sigma=0.09",
+                "ppo.learning_rate=1e-4",
+            ]
+        )
+        == 0
+    )
     (cfg,) = calls
     assert cfg.env.reward.keypoint_sigma == 0.09 and cfg.ppo.learning_rate == 1e-4
     assert cfg.env.reward.root_pos_sigma == T.get_config("h100").env.reward.root_pos_sigma

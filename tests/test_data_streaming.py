@@ -1,5 +1,6 @@
 """Streaming training data (issue #11): on-disk frame shards give the in-memory batches, lazily, and a
 build that is interrupted, torn or out of date is rebuilt rather than read."""
+
 import json
 import shutil
 
@@ -9,12 +10,12 @@ import pytest
 
 from jaxschur.core import parallel
 from jaxschur.core.io import atomic_write
+from jaxschur.core.parallel import make_mesh, shard_batch
 from jaxschur.dataset import DatasetStore, build
 from jaxschur.robot.motion import Motion
 from jaxschur.tokenizer import data as D
 from jaxschur.tokenizer import shards as SH
 from jaxschur.tokenizer.data import FrameSet, WindowSampler, eval_windows
-from jaxschur.core.parallel import make_mesh, shard_batch
 from tests.helpers import spinning_qpos
 from tests.test_dataset_store import fake_source
 
@@ -24,7 +25,9 @@ SHARD_ROWS = 128  # the fake clips are 30-72 frames: several shards, clips acros
 def _add_robot(d):
     with DatasetStore.open(d, write=True) as store:
         todo = [r for r in store.clips() if "robot" not in r.streams]
-        store.add_robot((r.id, Motion.from_qpos(spinning_qpos(r.num_frames, 0.5 + 0.1 * i))) for i, r in enumerate(todo))
+        store.add_robot(
+            (r.id, Motion.from_qpos(spinning_qpos(r.num_frames, 0.5 + 0.1 * i))) for i, r in enumerate(todo)
+        )
 
 
 @pytest.fixture(scope="module")
@@ -100,11 +103,13 @@ def test_interrupted_or_torn_build_is_rebuilt(store_dir, memory, tmp_path, small
     def dies_on_second(path, data):  # the disk fills while shard 1 is half written
         calls.append(path.name)
         if len(calls) == 2:
+
             def half(tmp):
                 with open(tmp, "wb") as f:
                     np.save(f, data)
                     f.truncate(f.tell() // 2)
                 raise OSError("no space left on device")
+
             atomic_write(path, half)
         real_write(path, data)
 
@@ -168,8 +173,11 @@ def test_token_set_streams_text_states(store_dir):
     cache = build_text_cache(store, _HashEncoder(), store_dir.parent / "text.safetensors")
     rng = np.random.default_rng(0)
     recs = store.clips(stream="robot")
-    tokens = {"ids": [r.id for r in recs], "splits": [r.split for r in recs],
-              "clips": {r.id: rng.integers(0, 50, rng.integers(3, 12)) for r in recs}}  # fmt: skip
+    tokens = {
+        "ids": [r.id for r in recs],
+        "splits": [r.split for r in recs],
+        "clips": {r.id: rng.integers(0, 50, rng.integers(3, 12)) for r in recs},
+    }
     mem = token_sets(store, tokens, cache, pad_id=51, max_len=12, stream=False)["train"]
     st = token_sets(store, tokens, cache, pad_id=51, max_len=12, stream=True)["train"]
     assert isinstance(st.text_states, CachedText) and st.streaming and not mem.streaming
@@ -274,8 +282,15 @@ def test_chunked_test_evaluation_equals_all_at_once(store_dir, memory, tmp_path,
     recon, idx = reconstruct_windows(cfg, p, q, windows, 4)
     want = M.evaluate_reconstruction(windows, recon, test.normalizer, test.layout)  # every window at once
     n = num_codes(cfg)
-    want.update(usage=M.usage(idx, n), usage_ceiling=M.usage_ceiling(idx.size, n), perplexity=M.perplexity(idx, n),
-                dead_codes=M.dead_codes(idx, n), codebook=n, windows=int(windows.shape[0]), frames=int(windows.shape[0] * 16))
+    want.update(
+        usage=M.usage(idx, n),
+        usage_ceiling=M.usage_ceiling(idx.size, n),
+        perplexity=M.perplexity(idx, n),
+        dead_codes=M.dead_codes(idx, n),
+        codebook=n,
+        windows=int(windows.shape[0]),
+        frames=int(windows.shape[0] * 16),
+    )
     streamed = _streamed(store_dir, tmp_path)
     for fs, chunk in ((test, 4), (test, 7), (streamed, 4), (test, 1 << 20)):
         got = evaluate_split(cfg, p, q, fs, 16, batch=4, chunk=chunk)
@@ -285,8 +300,10 @@ def test_chunked_test_evaluation_equals_all_at_once(store_dir, memory, tmp_path,
         for k in ("mpjpe", "mpkpe", "mpjpe_aligned", "l1"):
             np.testing.assert_allclose(got[k], want[k], rtol=1e-6, err_msg=k)
         codes = code_statistics(cfg, p, q, fs, 16, batch=4, chunk=chunk)  # the same counts, no errors
-        assert codes == {**{k: want[k] for k in ("usage", "usage_ceiling", "perplexity", "dead_codes", "codebook")},
-                         "tokens": int(idx.size)}
+        assert codes == {
+            **{k: want[k] for k in ("usage", "usage_ceiling", "perplexity", "dead_codes", "codebook")},
+            "tokens": int(idx.size),
+        }
 
 
 def test_sentence_embeddings_in_chunks(text_cache):

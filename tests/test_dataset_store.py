@@ -1,5 +1,6 @@
 """The dataset store: build + info, hash splits and nested fractions, append without rewriting,
 rejected inputs, SIGKILL-and-resume equal to a clean build, streams added later, export, the CLI."""
+
 import hashlib
 import json
 import os
@@ -21,13 +22,28 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Rest offsets child - parent (metres, x forward, y left, z up): a 1.70 m standing body, arms down.
 _OFFSETS = {
-    "l_hip": (0, 0.09, -0.08), "r_hip": (0, -0.09, -0.08), "spine1": (0, 0, 0.12), "l_knee": (0, 0, -0.40),
-    "r_knee": (0, 0, -0.40), "spine2": (0, 0, 0.13), "l_ankle": (0, 0, -0.40), "r_ankle": (0, 0, -0.40),
-    "spine3": (0, 0, 0.05), "l_foot": (0.12, 0, -0.05), "r_foot": (0.12, 0, -0.05), "neck": (0, 0, 0.22),
-    "l_collar": (0, 0.07, 0.15), "r_collar": (0, -0.07, 0.15), "head": (0, 0, 0.10), "l_shoulder": (0, 0.12, 0),
-    "r_shoulder": (0, -0.12, 0), "l_elbow": (0, 0, -0.27), "r_elbow": (0, 0, -0.27), "l_wrist": (0, 0, -0.25),
+    "l_hip": (0, 0.09, -0.08),
+    "r_hip": (0, -0.09, -0.08),
+    "spine1": (0, 0, 0.12),
+    "l_knee": (0, 0, -0.40),
+    "r_knee": (0, 0, -0.40),
+    "spine2": (0, 0, 0.13),
+    "l_ankle": (0, 0, -0.40),
+    "r_ankle": (0, 0, -0.40),
+    "spine3": (0, 0, 0.05),
+    "l_foot": (0.12, 0, -0.05),
+    "r_foot": (0.12, 0, -0.05),
+    "neck": (0, 0, 0.22),
+    "l_collar": (0, 0.07, 0.15),
+    "r_collar": (0, -0.07, 0.15),
+    "head": (0, 0, 0.10),
+    "l_shoulder": (0, 0.12, 0),
+    "r_shoulder": (0, -0.12, 0),
+    "l_elbow": (0, 0, -0.27),
+    "r_elbow": (0, 0, -0.27),
+    "l_wrist": (0, 0, -0.25),
     "r_wrist": (0, 0, -0.25),
-}  # fmt: skip
+}
 
 
 def standing_joints(T: int, seed: int = 0) -> np.ndarray:
@@ -41,7 +57,9 @@ def standing_joints(T: int, seed: int = 0) -> np.ndarray:
     t = np.arange(T) / S.FPS
     yaw = turn * t
     c, s = np.cos(yaw), np.sin(yaw)
-    rot = np.stack([np.stack([c, -s, 0 * c], -1), np.stack([s, c, 0 * c], -1), np.stack([0 * c, 0 * c, 1 + 0 * c], -1)], -2)  # (T, 3, 3)
+    rot = np.stack(
+        [np.stack([c, -s, 0 * c], -1), np.stack([s, c, 0 * c], -1), np.stack([0 * c, 0 * c, 1 + 0 * c], -1)], -2
+    )  # (T, 3, 3)
     body = np.einsum("tab,jb->tja", rot, rest - rest[0])
     root = np.stack([speed * t, 0.1 * np.sin(t), 0.95 + 0.02 * np.sin(4 * t)], -1)  # (T, 3)
     return (body + root[:, None]).astype(np.float32)
@@ -50,8 +68,13 @@ def standing_joints(T: int, seed: int = 0) -> np.ndarray:
 def fake_clip(i: int, prefix: str = "fake") -> S.HumanClip:
     T = 30 + (i * 7) % 45  # 1.0 - 2.5 s
     tags = ("walk",) if i % 2 == 0 else ("walk", "turn")
-    return S.HumanClip(standing_joints(T, i), captions=(f"a person walks, clip {i}",), source=prefix, tags=tags,
-                       clip_id=f"{prefix}-{i:05d}")  # fmt: skip
+    return S.HumanClip(
+        standing_joints(T, i),
+        captions=(f"a person walks, clip {i}",),
+        source=prefix,
+        tags=tags,
+        clip_id=f"{prefix}-{i:05d}",
+    )
 
 
 def fake_source(n: int, prefix: str = "fake", delay: float = 0.0, positional: bool = True, extra=()) -> Source:
@@ -68,8 +91,11 @@ def fake_source(n: int, prefix: str = "fake", delay: float = 0.0, positional: bo
 
 
 def _tree_hashes(d: Path) -> dict[str, str]:
-    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(d.rglob("*")) if p.is_file() and p.name != ".lock"}  # fmt: skip
+    return {
+        str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(d.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }
 
 
 # ----------------------------------------------------------------------------- fake skeleton is valid
@@ -201,13 +227,16 @@ def test_bad_clips_are_rejected_and_build_goes_on(tmp_path):
     wrong_shape = S.HumanClip(np.zeros((40, 17, 3), np.float32), clip_id="bad-shape", source="bad")
     centimetres = S.HumanClip(standing_joints(40) * 100, clip_id="bad-units", source="bad")
     extra = [
-        nan, short, wrong_shape, centimetres,
+        nan,
+        short,
+        wrong_shape,
+        centimetres,
         S.Rejected("bad-file", "bad", "could not parse header", path="/data/x.bvh"),
         fake_clip(0, "fake"),  # duplicate id within the source
         S.HumanClip(standing_joints(40), clip_id="", source="bad"),
         "not a clip",
         S.HumanClip(standing_joints(80)[::2], fps=15.0, clip_id="ok-15fps", source="bad"),  # resampled, kept
-    ]  # fmt: skip
+    ]
     rep = build(tmp_path / "ds", fake_source(12, extra=extra), shard_frames=300)
     assert rep.added == 13 and rep.rejected == 8 and rep.complete
     store = DatasetStore.open(tmp_path / "ds")
@@ -257,8 +286,12 @@ def _committed_shards(d: Path) -> int:
 def test_sigkill_then_resume_equals_clean_build(tmp_path, positional):
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     build(clean, fake_source(60, positional=positional), shard_frames=150)
-    child = subprocess.Popen([sys.executable, "-c", _CHILD.format(root=str(ROOT), d=str(killed), positional=positional)],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "JAX_PLATFORMS": "cpu"})  # fmt: skip
+    child = subprocess.Popen(
+        [sys.executable, "-c", _CHILD.format(root=str(ROOT), d=str(killed), positional=positional)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
     deadline = time.time() + 30
     while _committed_shards(killed) < 3 and time.time() < deadline and child.poll() is None:
         time.sleep(0.01)
@@ -312,8 +345,13 @@ def _fake_motion_fields(T: int) -> dict:
     q[:, 0] = 1
     kq = np.zeros((T, 17, 4), np.float32)
     kq[..., 0] = 1
-    return {"root_pos": np.zeros((T, 3)) + [0, 0, 0.79], "root_quat": q, "dof_pos": np.full((T, 29), 0.1),
-            "keypoint_pos": np.ones((T, 17, 3)), "keypoint_quat": kq}  # fmt: skip
+    return {
+        "root_pos": np.zeros((T, 3)) + [0, 0, 0.79],
+        "root_quat": q,
+        "dof_pos": np.full((T, 29), 0.1),
+        "keypoint_pos": np.ones((T, 17, 3)),
+        "keypoint_quat": kq,
+    }
 
 
 def test_drop_stream_replaces_a_derived_stream(tmp_path):
@@ -325,7 +363,9 @@ def test_drop_stream_replaces_a_derived_stream(tmp_path):
     spec = StreamSpec("curated", robot_spec().fields, robot_spec().fps)
     with DatasetStore.open(d, write=True) as store:
         ids = [r.id for r in store.clips()]
-        store.add_stream(spec, ((i, _fake_motion_fields(store.record(i).num_frames)) for i in ids[:4]), shard_frames=100)
+        store.add_stream(
+            spec, ((i, _fake_motion_fields(store.record(i).num_frames)) for i in ids[:4]), shard_frames=100
+        )
         old_files = sorted(p.name for p in (d / "shards").glob("curated-*"))
         assert old_files
         with pytest.raises(ValueError):
@@ -351,7 +391,9 @@ def test_robot_stream_update_and_export(tmp_path):
 
     with DatasetStore.open(d, write=True) as store:
         ids = [r.id for r in store.clips()][:4]
-        n = store.add_stream(robot_spec(), ((i, _fake_motion_fields(store.record(i).num_frames)) for i in ids), shard_frames=100)
+        n = store.add_stream(
+            robot_spec(), ((i, _fake_motion_fields(store.record(i).num_frames)) for i in ids), shard_frames=100
+        )
         assert n == 4
         assert store.add_stream(robot_spec(), ((i, _fake_motion_fields(3)) for i in ids)) == 0  # resumable: skipped
         store.update_clip(ids[0], curation={"tracked": True, "mpjpe": 0.03})
@@ -417,7 +459,9 @@ def test_cli_build_joints_files_end_to_end(tmp_path, capsys):
     np.save(src / "take_nan.npy", bad)
     (src / "take_junk.npy").write_bytes(b"not numpy")
     jmap = tmp_path / "map.json"
-    jmap.write_text(json.dumps({"fps": 30, "up": "z", "scale": 1.0, "joints": {n: i for i, n in enumerate(S.JOINT_NAMES)}}))
+    jmap.write_text(
+        json.dumps({"fps": 30, "up": "z", "scale": 1.0, "joints": {n: i for i, n in enumerate(S.JOINT_NAMES)}})
+    )
     d = tmp_path / "ds"
     args = ["data", "build", str(d), "--source", "joints", str(src), "--joint-map", str(jmap), "--quiet"]
     assert cli.main(args) == 0

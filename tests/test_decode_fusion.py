@@ -14,13 +14,36 @@ def test_decode_fusion_smoke(tmp_path, monkeypatch):
     table = tmp_path / "tilings.json"
     config = BG.model_config  # the layers unrolled, as the 343M preset has them: the prefill-as-a-loop row runs too
     monkeypatch.setattr(BG, "model_config", lambda *a, **k: dataclasses.replace(config(*a, **k), scan_unroll=2))
-    run = DF.main(["--size", "mu", "--codebook", "200", "--layers", "1", "--sample-len", "3", "--repeats", "1",
-                   "--no-record", "--profile", "--tilings-out", str(table), "--lens", "1", "--interleave", "2"])
+    run = DF.main(
+        [
+            "--size",
+            "mu",
+            "--codebook",
+            "200",
+            "--layers",
+            "1",
+            "--sample-len",
+            "3",
+            "--repeats",
+            "1",
+            "--no-record",
+            "--profile",
+            "--tilings-out",
+            str(table),
+            "--lens",
+            "1",
+            "--interleave",
+            "2",
+        ]
+    )
     rows = run["rows"]
     full = [r for r in rows if r["layers"] == 2]
     assert [r["variant"] for r in full[:4]] == list(DF.LEVELS)
-    assert {(r["variant"], r["layers"]) for r in rows if r["layers"] == 1} == {("fused3", 1), ("fused5", 1),
-                                                                             ("fused3/profile", 1)}
+    assert {(r["variant"], r["layers"]) for r in rows if r["layers"] == 1} == {
+        ("fused3", 1),
+        ("fused5", 1),
+        ("fused3/profile", 1),
+    }
     tilings = [r for r in full if "mlp_tiling" in r]
     assert tilings and all(r["mlp_tiling"][1] <= 64 and r["mlp_tiling"][2] <= 64 for r in tilings)  # D = 64 only
     assert {r["variant"] for r in full if "loop" in r and "rounds" not in r} == {f"fused3/{k}" for k in DF.LOOPS}
@@ -31,7 +54,10 @@ def test_decode_fusion_smoke(tmp_path, monkeypatch):
     (best,) = [r for r in full if r["variant"] == "fused3/best"]  # the fastest MLP and qkv tilings together
     assert best["mlp_tiling"] in [r["mlp_tiling"] for r in tilings] and "profile" in best
     assert best["qkv_tiling"] in [r.get("qkv_tiling") for r in full]
-    assert [(r["variant"], r["tokens"]) for r in full if "tokens" in r] == [("fused3/len1", 1), ("fused3/len1/profile", 1)]
+    assert [(r["variant"], r["tokens"]) for r in full if "tokens" in r] == [
+        ("fused3/len1", 1),
+        ("fused3/len1/profile", 1),
+    ]
     assert all(64 % r["split"] == 0 for r in full if "split" in r) and any("split" in r for r in full)
     assert not any("error" in r for r in rows) and all(r["latency_ms"] > 0 for r in rows)
     profiled = [r for r in rows if r["variant"] == "fused3/profile"]
@@ -63,6 +89,7 @@ def test_interleaved_rotates_and_pairs(monkeypatch):
         def call(seed):
             order.append(name)
             clock[0] += cost[name] * (1 + seed % 2)  # odd rounds twice as slow for all: the drift pairs cancel
+
         return call, 0.0
 
     monkeypatch.setattr(BG, "sample_call", fake_call)

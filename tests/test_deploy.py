@@ -35,8 +35,10 @@ def _mu_policy(normalize: bool = False, seed: int = 0, privileged: bool = False)
     norm, pol, val = init_params(jax.random.PRNGKey(seed), O, A, cfg.network, tracking.actor_share(cfg.env))
     if normalize:
         rng = np.random.default_rng(seed)
-        norm = norm.replace(mean=jnp.asarray(rng.normal(0, 0.5, O), jnp.float32),
-                            std=jnp.asarray(rng.uniform(0.05, 2.0, O), jnp.float32))  # fmt: skip
+        norm = norm.replace(
+            mean=jnp.asarray(rng.normal(0, 0.5, O), jnp.float32),
+            std=jnp.asarray(rng.uniform(0.05, 2.0, O), jnp.float32),
+        )
     return TrackerPolicy(cfg, (norm, pol, val), O, A)
 
 
@@ -134,13 +136,23 @@ def test_layout_matches_the_env_observation(root_lin_vel):
     kpos = rng.normal(0, 0.3, (NUM_KEYPOINTS, 3)).astype(np.float32)
     last = rng.uniform(-1, 1, 23).astype(np.float32)
     refs = {
-        "qpos": np.tile(RC.stand_qpos(), (K, 1)).astype(np.float32), "kpos": rng.normal(0, 0.3, (K, NUM_KEYPOINTS, 3)).astype(np.float32),
-        "root_lin_vel": rng.normal(0, 1, (K, 3)).astype(np.float32), "root_ang_vel": rng.normal(0, 1, (K, 3)).astype(np.float32),
-    }  # fmt: skip
+        "qpos": np.tile(RC.stand_qpos(), (K, 1)).astype(np.float32),
+        "kpos": rng.normal(0, 0.3, (K, NUM_KEYPOINTS, 3)).astype(np.float32),
+        "root_lin_vel": rng.normal(0, 1, (K, 3)).astype(np.float32),
+        "root_ang_vel": rng.normal(0, 1, (K, 3)).astype(np.float32),
+    }
     refs["qpos"][:, 2] = [0.7, 0.75, 0.8]
     refs["qpos"][:, 7:] += rng.normal(0, 0.1, (K, RC.NUM_DOF)).astype(np.float32)
-    obs = np.asarray(tracking.observe(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(kpos), jnp.asarray(last),
-                                      {k: jnp.asarray(v) for k, v in refs.items()}, root_lin_vel))  # fmt: skip
+    obs = np.asarray(
+        tracking.observe(
+            jnp.asarray(qpos),
+            jnp.asarray(qvel),
+            jnp.asarray(kpos),
+            jnp.asarray(last),
+            {k: jnp.asarray(v) for k, v in refs.items()},
+            root_lin_vel,
+        )
+    )
     assert obs.shape == (sum(p["size"] for p in layout.values()),) == (tracking.observation_size(cfg),)
     assert ("base_lin_vel" in layout) == root_lin_vel
 
@@ -158,8 +170,16 @@ def test_layout_matches_the_env_observation(root_lin_vel):
         turned[3:7] = np.asarray(R.yaw_quat(jnp.float32(np.pi / 2)))
         v = qvel.copy()
         v[:3] = [0.0, 0.7, 0.2]
-        o2 = np.asarray(tracking.observe(jnp.asarray(turned), jnp.asarray(v), jnp.asarray(kpos), jnp.asarray(last),
-                                         {k: jnp.asarray(x) for k, x in refs.items()}, True))  # fmt: skip
+        o2 = np.asarray(
+            tracking.observe(
+                jnp.asarray(turned),
+                jnp.asarray(v),
+                jnp.asarray(kpos),
+                jnp.asarray(last),
+                {k: jnp.asarray(x) for k, x in refs.items()},
+                True,
+            )
+        )
         p = layout["base_lin_vel"]
         np.testing.assert_allclose(o2[p["offset"] : p["offset"] + 3], [0.7, 0.0, 0.2], atol=1e-5)
     np.testing.assert_allclose(piece("gravity"), [0, 0, -1], atol=1e-6)  # stand pose: upright
@@ -219,11 +239,30 @@ def test_cli_export_formats(tmp_path, capsys):
     save_policy(step_dir(str(run), 8192), policy)
     assert cli.main(["tracker", "export", "--run", str(run), "--format", "deploy", "--out", str(tmp_path / "a")]) == 0
     assert cli.main(["tracker", "export", "--policy", str(step_dir(str(run), 8192)), "--out", str(tmp_path / "b")]) == 0
-    assert cli.main(["tracker", "export", "--policy", str(tmp_path / "b"), "--format", "deploy", "--out", str(tmp_path / "c")]) == 0
+    assert (
+        cli.main(
+            ["tracker", "export", "--policy", str(tmp_path / "b"), "--format", "deploy", "--out", str(tmp_path / "c")]
+        )
+        == 0
+    )
     a, c = DeployPolicy.load(tmp_path / "a"), DeployPolicy.load(tmp_path / "c")
     obs = _typical_obs(a, n=8)
     np.testing.assert_array_equal(a.act(obs), c.act(obs))  # through the jaxschur format and back: the same policy
     assert load_policy(tmp_path / "b").env_steps == 0
     assert cli.main(["tracker", "export", "--policy", str(tmp_path / "b"), "--format", "deploy"]) == 2  # no --out
-    assert cli.main(["tracker", "export", "--policy", str(tmp_path / "nothing"), "--format", "deploy", "--out", str(tmp_path / "d")]) == 1
+    assert (
+        cli.main(
+            [
+                "tracker",
+                "export",
+                "--policy",
+                str(tmp_path / "nothing"),
+                "--format",
+                "deploy",
+                "--out",
+                str(tmp_path / "d"),
+            ]
+        )
+        == 1
+    )
     assert "error:" in capsys.readouterr().err

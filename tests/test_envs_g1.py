@@ -2,6 +2,7 @@
 observation invariance, domain randomisation. One MJX compilation for the whole module (a jitted
 reset + scan of wrapped steps, shared through a module fixture); JAX's persistent compilation
 cache is on, so a second run of the module skips it."""
+
 import dataclasses
 import os
 import tempfile
@@ -77,7 +78,9 @@ def test_observation_is_heading_invariant(root_lin_vel):
     clips = ReferenceClips.from_motions(synthetic_motions(1, seconds=0.6))
     bank = clips.bank()
     rng = np.random.default_rng(0)
-    qpos = jnp.asarray(clips.qpos[0, 3] + np.r_[0.1, -0.05, 0.0, np.zeros(4), 0.05 * rng.normal(size=29)].astype(np.float32))
+    qpos = jnp.asarray(
+        clips.qpos[0, 3] + np.r_[0.1, -0.05, 0.0, np.zeros(4), 0.05 * rng.normal(size=29)].astype(np.float32)
+    )
     qvel = jnp.asarray(rng.normal(size=35).astype(np.float32))
     offsets = (1, 5)
 
@@ -94,8 +97,12 @@ def test_observation_is_heading_invariant(root_lin_vel):
             return rot(p) + jnp.broadcast_to(shift, p.shape)
 
         refs = frames_ahead(bank, 0, 3, offsets, C.CTRL_DT)
-        moved = {"qpos": move_q(refs["qpos"]), "kpos": move_p(refs["kpos"]),
-                 "root_lin_vel": rot(refs["root_lin_vel"]), "root_ang_vel": rot(refs["root_ang_vel"])}  # fmt: skip
+        moved = {
+            "qpos": move_q(refs["qpos"]),
+            "kpos": move_p(refs["kpos"]),
+            "root_lin_vel": rot(refs["root_lin_vel"]),
+            "root_ang_vel": rot(refs["root_ang_vel"]),
+        }
         refs = jax.tree.map(lambda a, b: jnp.where(ref_too, a, b), moved, refs)
         q = move_q(qpos)
         v = qvel.at[:3].set(rot(qvel[:3]))  # world-frame linear velocity turns; the angular part is local
@@ -130,10 +137,28 @@ def unrolled(env):
         def body(s, k):
             a = 0.3 * jax.random.normal(k, (B, env.action_size))
             s = wenv.step(s, a)
-            info = {n: s.info[n] for n in ("clip", "phase", "since_reset", "terminated", "time_out", "truncation",
-                                           "episode_metrics", "episode_totals", "clip_stats")}  # fmt: skip
-            return s, {"obs": s.obs, "reward": s.reward, "done": s.done, **info,
-                       "qpos": s.pipeline_state.qpos, "metrics": s.metrics}  # fmt: skip
+            info = {
+                n: s.info[n]
+                for n in (
+                    "clip",
+                    "phase",
+                    "since_reset",
+                    "terminated",
+                    "time_out",
+                    "truncation",
+                    "episode_metrics",
+                    "episode_totals",
+                    "clip_stats",
+                )
+            }
+            return s, {
+                "obs": s.obs,
+                "reward": s.reward,
+                "done": s.done,
+                **info,
+                "qpos": s.pipeline_state.qpos,
+                "metrics": s.metrics,
+            }
 
         _, out = jax.lax.scan(body, s0, jax.random.split(k_act, STEPS))
         return s0, out
@@ -223,8 +248,9 @@ def test_episode_totals_add_up_finished_episodes(unrolled):
     late = done[t + 1 :]
     assert means["episode/count"] == late.sum() > 0
     np.testing.assert_allclose(means["episode/length"], em["length"][t + 1 :][late].mean(), rtol=1e-5)
-    np.testing.assert_allclose(means["episode/reward_per_step"],
-                               (em["sum_reward"] / em["length"])[t + 1 :][late].mean(), rtol=1e-4)  # fmt: skip
+    np.testing.assert_allclose(
+        means["episode/reward_per_step"], (em["sum_reward"] / em["length"])[t + 1 :][late].mean(), rtol=1e-4
+    )
     assert episode_means(after, after) == {}
 
 

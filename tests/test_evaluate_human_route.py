@@ -1,4 +1,5 @@
 """The human route of the evaluation: human clips are retargeted before the robot evaluator reads them."""
+
 import numpy as np
 
 from jaxschur.evaluate import data as D

@@ -1,5 +1,6 @@
 """Generation metrics (jaxschur.evaluate.metrics): FID, R-precision, matching, diversity, multimodality and
 the repetition protocol, against their definitions written out naively; the results table."""
+
 import json
 
 import numpy as np
@@ -119,12 +120,26 @@ def test_evaluate_embeddings_protocol():
 
 
 def test_report_merges_rows_and_writes_markdown(tmp_path):
-    row = lambda s, v: report.make_row(s, {**{k: v for k in M.KEYS}, "ci95": {k: 0.01 for k in M.KEYS}, "n": 3, "repeats": 20})  # noqa: E731
+    row = lambda s, v: report.make_row(
+        s, {**{k: v for k in M.KEYS}, "ci95": {k: 0.01 for k in M.KEYS}, "n": 3, "repeats": 20}
+    )  # noqa: E731
     report.record([row("real", 0.5)], preset="p", results_dir=tmp_path, command="test")
-    path, md, rows = report.record([row("ours", 0.4), row("real", 0.6)], preset="p", results_dir=tmp_path, command="test")
+    path, md, rows = report.record(
+        [row("ours", 0.4), row("real", 0.6)], preset="p", results_dir=tmp_path, command="test"
+    )
     doc = json.loads(path.read_text())
     assert len(doc["runs"]) == 1 and [r["setting"] for r in doc["runs"][0]["rows"]] == ["real", "ours"]
     assert doc["runs"][0]["rows"][0]["r1"] == 0.6  # replaced, not duplicated
-    assert set(doc["runs"][0]["rows"][0]) >= {"setting", "fid", "r1", "r2", "r3", "matching", "diversity", "multimodality", "ci95"}
+    assert set(doc["runs"][0]["rows"][0]) >= {
+        "setting",
+        "fid",
+        "r1",
+        "r2",
+        "r3",
+        "matching",
+        "diversity",
+        "multimodality",
+        "ci95",
+    }
     text = md.read_text()
     assert "| real | 0.600 ± 0.010" in text and "| ours |" in text and "R@1" in text

@@ -1,6 +1,7 @@
 """The evaluator (jaxschur.evaluate): "mu" shapes, padding invariance and jit agreement, the masked
 InfoNCE, window re-canonicalisation; training on a tiny store of eight motion families with their own
 captions lifts R@1 far above chance; scoring through the CLI, and the dataset-version guard."""
+
 import json
 import shutil
 
@@ -26,8 +27,23 @@ FAMILIES = (  # (captions, what moves)
     (("a person bows forward", "someone leans the upper body forward"), "bow"),
 )
 N_CLIPS = 64
-TRAIN = ["train", "--size", "mu", "--steps", "160", "--batch", "32", "--lr", "2e-3", "--eval-every", "80",
-         "--ckpt-every", "120", "--repeats", "5"]  # fmt: skip
+TRAIN = [
+    "train",
+    "--size",
+    "mu",
+    "--steps",
+    "160",
+    "--batch",
+    "32",
+    "--lr",
+    "2e-3",
+    "--eval-every",
+    "80",
+    "--ckpt-every",
+    "120",
+    "--repeats",
+    "5",
+]
 
 
 def family_qpos(T: int, kind: str, seed: int) -> np.ndarray:
@@ -74,13 +90,19 @@ def _family_store(d, n=N_CLIPS, prefix="fam"):
 
     def clips(start):
         for i in range(start, n):
-            yield S.HumanClip(standing_joints(lengths[i], i), captions=FAMILIES[i % len(FAMILIES)][0], source=prefix,
-                              clip_id=f"{prefix}-{i:05d}")  # fmt: skip
+            yield S.HumanClip(
+                standing_joints(lengths[i], i),
+                captions=FAMILIES[i % len(FAMILIES)][0],
+                source=prefix,
+                clip_id=f"{prefix}-{i:05d}",
+            )
 
     build(d, Source("fake", f"fake:{prefix}:{n}", clips, {"n": n}, positional=True, total=n), shard_frames=4000)
     with DatasetStore.open(d, write=True) as store:
-        store.add_robot((f"{prefix}-{i:05d}", Motion.from_qpos(family_qpos(lengths[i], FAMILIES[i % len(FAMILIES)][1], i)))
-                        for i in range(n))  # fmt: skip
+        store.add_robot(
+            (f"{prefix}-{i:05d}", Motion.from_qpos(family_qpos(lengths[i], FAMILIES[i % len(FAMILIES)][1], i)))
+            for i in range(n)
+        )
     return d
 
 
@@ -126,11 +148,15 @@ def test_mu_shapes_padding_invariance_and_jit():
     # whatever sits in padded slots leaves every embedding unchanged
     junk = np.random.default_rng(1).normal(size=motion.shape).astype(np.float32) * 100
     zm2 = E.encode_motion(params, jnp.asarray(np.where(mmask[..., None], motion, junk)), jnp.asarray(mmask))
-    zt2 = E.encode_text(params, jnp.asarray(np.where(tmask[..., None], text, junk[:, :7, :1] + 0 * text)), jnp.asarray(tmask))
+    zt2 = E.encode_text(
+        params, jnp.asarray(np.where(tmask[..., None], text, junk[:, :7, :1] + 0 * text)), jnp.asarray(tmask)
+    )
     np.testing.assert_allclose(zm2, zm, atol=1e-5)
     np.testing.assert_allclose(zt2, zt, atol=1e-5)
     # a longer padded window (more frames masked out) gives the same embedding
-    zm3 = E.encode_motion(params, jnp.asarray(np.pad(motion, ((0, 0), (0, 5), (0, 0)))), jnp.asarray(np.pad(mmask, ((0, 0), (0, 5)))))
+    zm3 = E.encode_motion(
+        params, jnp.asarray(np.pad(motion, ((0, 0), (0, 5), (0, 0)))), jnp.asarray(np.pad(mmask, ((0, 0), (0, 5))))
+    )
     np.testing.assert_allclose(zm3, zm, atol=1e-5)
     np.testing.assert_allclose(jax.jit(E.encode_motion)(params, motion, mmask), zm, atol=1e-5)
     np.testing.assert_allclose(jax.jit(E.encode_text)(params, text, tmask), zt, atol=1e-5)
@@ -160,7 +186,10 @@ def test_windows_are_packed_like_a_clip_of_their_own():
     from jaxschur.robot.representation import FULL
     from jaxschur.tokenizer.data import motion_frames
 
-    motions = [Motion.from_qpos(family_qpos(T, kind, seed)) for seed, (T, kind) in enumerate([(90, "turn"), (30, "walk"), (70, "side")])]
+    motions = [
+        Motion.from_qpos(family_qpos(T, kind, seed))
+        for seed, (T, kind) in enumerate([(90, "turn"), (30, "walk"), (70, "side")])
+    ]
     clips = RobotClips.from_motions(motions)
     clip, start = np.resize([0, 0, 1, 2, 0], 32), np.resize([0, 17, 0, 40, 85], 32)  # the training batch shape
     frames, mask = clips.windows(clip, start, 64, FULL)

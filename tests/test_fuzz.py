@@ -32,8 +32,13 @@ from tests.helpers import spinning_qpos
 from tests.test_dataset_store import fake_source
 from tests.test_human_formats import LAFAN1, _bvh_motion, to_y_up, walk, write_bvh
 
-FUZZ = settings(max_examples=40, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])  # fmt: skip
+FUZZ = settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 CLEAR = (ValueError, FileNotFoundError, StoreError)
 LEAKS = (json.JSONDecodeError, UnicodeDecodeError)  # ValueError subclasses that are not a clear error
 
@@ -62,10 +67,17 @@ def real(tmp_path_factory) -> Path:
     np.save(r / "hml" / "new_joints" / "000001.npy", to_y_up(walk(41, 20.0)).astype(np.float32))
     (r / "hml" / "texts" / "000001.txt").write_text("a man walks forward.#a/DET man/NOUN#0.0#0.0\n")
     j22 = walk(40, 30.0)
-    np.savez(r / "joints.npz", joints=np.concatenate([j22, j22[:, 20:22]], axis=1).astype(np.float32), fps=np.float32(30))
+    np.savez(
+        r / "joints.npz", joints=np.concatenate([j22, j22[:, 20:22]], axis=1).astype(np.float32), fps=np.float32(30)
+    )
     save_tokens(r / "tokens.npz", ["a", "b"], [np.arange(5), np.arange(3)], ["train", "test"], 512, 4, "run")
-    save_checkpoint(str(r / "ckpt"), {"enc": {"w": np.ones((3, 4), np.float32)}, "ids": np.arange(3)},
-                    config={"width": 4}, step=7, extra_state={"data": 1})  # fmt: skip
+    save_checkpoint(
+        str(r / "ckpt"),
+        {"enc": {"w": np.ones((3, 4), np.float32)}, "ids": np.arange(3)},
+        config={"width": 4},
+        step=7,
+        extra_state={"data": 1},
+    )
     Normalizer(np.zeros(5, np.float32), np.ones(5, np.float32)).save(r / "norm.npz")
     build(r / "store", fake_source(3), shard_frames=200)
     cfg = T.get_config("mu")

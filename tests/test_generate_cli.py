@@ -1,4 +1,5 @@
 """`generator train` + `generate` end to end on a tiny store, and the keypoint-consistent decoding."""
+
 import numpy as np
 
 from jaxschur.cli import main
@@ -22,14 +23,46 @@ def test_consistent_motion_fits_the_keypoints():
 
 def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # noqa: F811
     gen = tmp_path / "gen"
-    args = ["generator", "train", "--data", str(store_dir), "--tokenizer", str(run_dir), "--out", str(gen),
-            "--steps", "4", "--batch", "4", "--set", "log_every=2", "eval_every=4", "ckpt_every=2"]
+    args = [
+        "generator",
+        "train",
+        "--data",
+        str(store_dir),
+        "--tokenizer",
+        str(run_dir),
+        "--out",
+        str(gen),
+        "--steps",
+        "4",
+        "--batch",
+        "4",
+        "--set",
+        "log_every=2",
+        "eval_every=4",
+        "ckpt_every=2",
+    ]
     assert main(args) == 0
     assert (gen / "tokens.npz").exists() and (gen / "step_00000004" / "config.json").exists()
     assert (store_dir / "text_cache").is_dir()  # text states cached once for the store
     out = tmp_path / "m.npz"
-    assert main(["generate", "--generator", str(gen), "--text", "a person walks", "--text", "wave, then jump",
-                 "--seconds", "2", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "generate",
+                "--generator",
+                str(gen),
+                "--text",
+                "a person walks",
+                "--text",
+                "wave, then jump",
+                "--seconds",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     for i in range(2):
         m = load_motion(tmp_path / f"m_{i}.npz")
         assert m.num_frames % 4 == 0 and 4 <= m.num_frames <= 60 + 8
@@ -55,12 +88,68 @@ def test_evaluate_scores_a_generator_run(store_dir, run_dir, tmp_path):  # noqa:
     import json
 
     gen, ev, res = tmp_path / "gen", tmp_path / "ev", tmp_path / "res"
-    assert main(["generator", "train", "--data", str(store_dir), "--tokenizer", str(run_dir), "--out", str(gen),
-                 "--steps", "2", "--batch", "4"]) == 0
-    assert main(["evaluate", "train", "--data", str(store_dir), "--out", str(ev), "--size", "mu", "--steps", "2",
-                 "--batch", "4"]) == 0
-    assert main(["evaluate", "--evaluator", str(ev), "--data", str(store_dir), "--generator", str(gen), "--seconds", "2",
-                 "--repeats", "2", "--mm-texts", "2", "--mm-samples", "2", "--results-dir", str(res)]) == 0
+    assert (
+        main(
+            [
+                "generator",
+                "train",
+                "--data",
+                str(store_dir),
+                "--tokenizer",
+                str(run_dir),
+                "--out",
+                str(gen),
+                "--steps",
+                "2",
+                "--batch",
+                "4",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "evaluate",
+                "train",
+                "--data",
+                str(store_dir),
+                "--out",
+                str(ev),
+                "--size",
+                "mu",
+                "--steps",
+                "2",
+                "--batch",
+                "4",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "evaluate",
+                "--evaluator",
+                str(ev),
+                "--data",
+                str(store_dir),
+                "--generator",
+                str(gen),
+                "--seconds",
+                "2",
+                "--repeats",
+                "2",
+                "--mm-texts",
+                "2",
+                "--mm-samples",
+                "2",
+                "--results-dir",
+                str(res),
+            ]
+        )
+        == 0
+    )
     rows = {r["setting"]: r for r in json.loads((res / "generation_eval.json").read_text())["runs"][0]["rows"]}
     assert set(rows) == {"real", "ours"}
     assert rows["ours"]["fid"] > 0 and 0 <= rows["ours"]["r1"] <= 1 and rows["ours"]["multimodality"] is not None
@@ -83,8 +172,22 @@ def test_human_route_generator_and_data_views(store_dir, tmp_path, capsys):  # n
     assert json.loads((tok / "run.json").read_text())["layout"] == "human"
     metrics = json.loads((tok / "metrics.json").read_text())
     assert metrics["mpjpe"] > 0 and metrics["mpkpe"] > 0  # scored on the robot, after retargeting both sides
-    args = ["generator", "train", "--data", str(store_dir), "--tokenizer", str(tok), "--out", str(gen),
-            "--steps", "2", "--batch", "4", "--fraction", "0.5"]
+    args = [
+        "generator",
+        "train",
+        "--data",
+        str(store_dir),
+        "--tokenizer",
+        str(tok),
+        "--out",
+        str(gen),
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--fraction",
+        "0.5",
+    ]
     assert main(args) == 0
     tokens = load_tokens(gen / "tokens.npz")
     assert tokens["stream"] == "robot"

@@ -1,5 +1,6 @@
 """Generator model and sampler: prefix-mask invariants, padding invariance, KV cache == recomputation,
 classifier-free guidance limits, logit filters, context continuation and long-horizon generation."""
+
 import dataclasses
 import functools
 
@@ -48,8 +49,9 @@ def test_shapes_sizes_and_jit():
     assert params["layers"]["wqkv"].shape == (2, 64, 3, 4, 16) and params["layers"]["w_in"].shape == (2, 64, 2, 256)
     # LLaMA's FFN rule: 8/3 D rounded up to a multiple of 256
     assert [G.PRESETS[k].ffn_dim for k in ("44M", "111M", "343M", "775M", "1B")] == [1536, 2048, 2816, 3584, 4096]
-    shapes = jax.eval_shape(lambda: G.init_generator(jax.random.key(0), dataclasses.replace(
-        G.PRESETS["44M"], codebook_size=15360)))
+    shapes = jax.eval_shape(
+        lambda: G.init_generator(jax.random.key(0), dataclasses.replace(G.PRESETS["44M"], codebook_size=15360))
+    )
     assert abs(count_params(shapes) / 1e6 - 43.2) < 0.1
     assert G.compute_dtype(dataclasses.replace(MU, compute_dtype="auto")) == jnp.float32  # CPU
     assert G.resolve_attention(MU) == "xla"  # "auto" picks cuDNN only on GPU in bfloat16
@@ -64,8 +66,8 @@ def test_changing_motion_token_leaves_earlier_logits_unchanged():
         changed = tokens.at[:, t].set((tokens[:, t] + 5) % MU.codebook_size)
         out = np.asarray(_apply(params, MU, states, mask, changed))
         # row j predicts token j from slots up to m_{j-1}: rows 0..t never see m_t
-        np.testing.assert_array_equal(out[:, :t + 1], base[:, :t + 1])
-        assert np.all(np.abs(out[:, t + 1:] - base[:, t + 1:]).max(axis=-1) > 1e-6)
+        np.testing.assert_array_equal(out[:, : t + 1], base[:, : t + 1])
+        assert np.all(np.abs(out[:, t + 1 :] - base[:, t + 1 :]).max(axis=-1) > 1e-6)
 
 
 def test_changing_any_text_token_changes_every_position():
@@ -225,11 +227,10 @@ def test_sampling_stops_and_pads():
     toks, lens = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
     assert toks.shape == (3, 12) and lens.shape == (3,)
     for r in range(3):
-        assert (toks[r, :lens[r]] < MU.codebook_size).all()
-        assert (toks[r, lens[r]:] == MU.pad_id).all()
+        assert (toks[r, : lens[r]] < MU.codebook_size).all()
+        assert (toks[r, lens[r] :] == MU.pad_id).all()
     again, _ = S.generate_tokens(params, MU, states, mask, key=3, sample_cfg=sc)
     np.testing.assert_array_equal(toks, again)
-
 
 
 @pytest.mark.parametrize("temperature", [0.0, 1.0])
@@ -253,6 +254,7 @@ def test_tokens_per_iter_and_fixed_trip_count_give_the_same_tokens(temperature):
     lengths = np.concatenate(lengths)
     assert (lengths < 11).any() and len(set(lengths.tolist())) > 1, lengths  # the per-row END logic was exercised
 
+
 def test_pallas_decode_attention_matches_xla():
     # the fused RoPE + cache-write + attention kernel (Pallas' interpreter on CPU) against the XLA
     # path: the op itself on a masked cache, with and without RoPE, then whole sampled sequences (its
@@ -272,16 +274,21 @@ def test_pallas_decode_attention_matches_xla():
             np.testing.assert_allclose(g, r, atol=1e-6)
             np.testing.assert_allclose(g[:, 9], new, atol=1e-6)  # the new (rotated) row is written
             np.testing.assert_array_equal(np.asarray(g)[:, keep], np.asarray(before)[:, keep])  # the others kept
-    assert not np.allclose(got[0], K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9))[0], atol=1e-3)  # RoPE matters
+    assert not np.allclose(
+        got[0], K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9))[0], atol=1e-3
+    )  # RoPE matters
     with pytest.raises(ValueError, match="power-of-two"):
         K.decode_attention("pallas", qkv, ck[:, :12], cv[:, :12], valid[:, :12], jnp.int32(3))
     params = _params()
     states, mask = _text()
     for sc in (GREEDY, S.SampleConfig(max_len=9, temperature=1.0, cfg_scale=2.0)):
         ref_toks, ref_lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=sc)
-        for kw in ({"attention": "pallas"}, {"attention": "pallas", "matvec": "pallas"},
-                   {"attention": "pallas", "matvec": "pallas", "mlp": "pallas"},
-                   {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"}):
+        for kw in (
+            {"attention": "pallas"},
+            {"attention": "pallas", "matvec": "pallas"},
+            {"attention": "pallas", "matvec": "pallas", "mlp": "pallas"},
+            {"attention": "pallas", "matvec": "pallas", "mlp": "pallas", "attention_out": "pallas"},
+        ):
             toks, lens = S.generate_tokens(params, MU, states, mask, key=2, sample_cfg=dataclasses.replace(sc, **kw))
             np.testing.assert_array_equal(lens, ref_lens, err_msg=str(kw))
             np.testing.assert_array_equal(toks, ref_toks, err_msg=str(kw))
@@ -301,8 +308,12 @@ def test_pallas_matvec_matches_xla(prologue, rows):
     kw["swiglu"] = prologue == "swiglu"
     # the default tiling, then per-chunk reduction unrolled (weights loaded as used, or all first) and a
     # looped one with wide tiles
-    tilings = (None, K.Tiling(8, 16, reduce="chunk", unroll=True), K.Tiling(8, 16, "chunk", True, preload=True),
-               K.Tiling(4, 16, reduce="chunk"))
+    tilings = (
+        None,
+        K.Tiling(8, 16, reduce="chunk", unroll=True),
+        K.Tiling(8, 16, "chunk", True, preload=True),
+        K.Tiling(4, 16, reduce="chunk"),
+    )
     for residual in (None, res):
         ref = K.matvec("xla", x, w_t, residual=residual, **kw)
         for tiling in tilings:
@@ -333,15 +344,22 @@ def test_pallas_attention_with_output_projection():
     want = acc + attn.reshape(b, -1) @ wo
     assert K.attention_out_split(h, d) == 2 and K.attention_out_split(16, 1024) == 8  # >= 32 columns per block
     for split in (None, 1, 2):
-        got, got_k, got_v = K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc,
-                                               split=split)
+        got, got_k, got_v = K.decode_attention(
+            "pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc, split=split
+        )
         assert got.dtype == jnp.float32
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(split))
         np.testing.assert_allclose(got_k, ref_k, atol=1e-6)
         np.testing.assert_allclose(got_v, ref_v, atol=1e-6)
-    np.testing.assert_allclose(K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc)[0],
-                               want, rtol=1e-5, atol=1e-4)
-    with pytest.raises(ValueError, match="split 3"):  # a split asked for that does not divide D: an error, not XLA's path
+    np.testing.assert_allclose(
+        K.decode_attention("xla", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc)[0],
+        want,
+        rtol=1e-5,
+        atol=1e-4,
+    )
+    with pytest.raises(
+        ValueError, match="split 3"
+    ):  # a split asked for that does not divide D: an error, not XLA's path
         K.decode_attention("pallas", qkv, ck, cv, valid, jnp.int32(9), rope=rope, wo=wo, acc=acc, split=3)
     # the qkv kernel's side outputs: the attention's accumulator (x) and the MLP's (zeros)
     x = jnp.asarray(rng.normal(size=(b, 48)), jnp.float32)
@@ -370,8 +388,13 @@ def test_pallas_decode_mlp_matches_xla(rows):
     h = x / jnp.sqrt(jnp.mean(x * x, axis=-1, keepdims=True) + 1e-5) * norm[None, :]
     gu = h @ w_in_t.T
     want = acc + (jax.nn.silu(gu[:, :f]) * gu[:, f:]) @ w_out
-    for tiling in (None, K.MlpTiling(8, 16, 48), K.MlpTiling(32, 48, 16), K.MlpTiling(8, 16, 16, prefetch=True),
-                   K.MlpTiling(8, 16, 16, prefetch=True, preload=True)):
+    for tiling in (
+        None,
+        K.MlpTiling(8, 16, 48),
+        K.MlpTiling(32, 48, 16),
+        K.MlpTiling(8, 16, 16, prefetch=True),
+        K.MlpTiling(8, 16, 16, prefetch=True, preload=True),
+    ):
         got = K.decode_mlp("pallas", x, w_in_t, w_out, norm, acc=acc, tiling=tiling)
         assert got.dtype == jnp.float32 and got.shape == (rows, d)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=str(tiling))
@@ -411,27 +434,32 @@ def test_long_horizon_parts_are_concatenated():
     sc = GREEDY
     toks, lens = S.generate_long(params, MU, parts, key=0, sample_cfg=sc)
     assert toks.shape == (3, 30)
-    first, first_len = S.generate_tokens(params, MU, *parts[0], key=jax.random.fold_in(jax.random.key(0), 0),
-                                         sample_cfg=sc)
+    first, first_len = S.generate_tokens(
+        params, MU, *parts[0], key=jax.random.fold_in(jax.random.key(0), 0), sample_cfg=sc
+    )
     for r in range(3):
-        assert lens[r] >= 3 * 3 and (toks[r, lens[r]:] == MU.pad_id).all()
-        np.testing.assert_array_equal(toks[r, :first_len[r]], first[r, :first_len[r]])
+        assert lens[r] >= 3 * 3 and (toks[r, lens[r] :] == MU.pad_id).all()
+        np.testing.assert_array_equal(toks[r, : first_len[r]], first[r, : first_len[r]])
     # part 2 continues from the last <= 4 tokens of part 1 (greedy: reproducible by hand)
     ctx = np.full((3, 4), MU.pad_id, np.int32)
     ctx_len = np.minimum(first_len, 4)
     for r in range(3):
-        ctx[r, :ctx_len[r]] = first[r, :first_len[r]][-4:]
-    second, second_len = S.generate_tokens(params, MU, *parts[1], key=0, sample_cfg=sc, context=ctx,
-                                           context_lengths=ctx_len)
+        ctx[r, : ctx_len[r]] = first[r, : first_len[r]][-4:]
+    second, second_len = S.generate_tokens(
+        params, MU, *parts[1], key=0, sample_cfg=sc, context=ctx, context_lengths=ctx_len
+    )
     for r in range(3):
-        np.testing.assert_array_equal(toks[r, first_len[r]:first_len[r] + second_len[r]], second[r, :second_len[r]])
+        np.testing.assert_array_equal(toks[r, first_len[r] : first_len[r] + second_len[r]], second[r, : second_len[r]])
 
 
-@pytest.mark.parametrize("prompt,parts", [
-    ("walk forward, then turn left, then sit down", ["walk forward", "turn left", "sit down"]),
-    ("jump. Then wave and then bow", ["jump", "wave", "bow"]),
-    ("a person runs in a circle", ["a person runs in a circle"]),
-])
+@pytest.mark.parametrize(
+    "prompt,parts",
+    [
+        ("walk forward, then turn left, then sit down", ["walk forward", "turn left", "sit down"]),
+        ("jump. Then wave and then bow", ["jump", "wave", "bow"]),
+        ("a person runs in a circle", ["a person runs in a circle"]),
+    ],
+)
 def test_split_horizon(prompt, parts):
     assert S.split_horizon(prompt) == parts
 
@@ -447,9 +475,15 @@ def test_bfloat16_and_remat_paths():
     # rematerialisation and unrolling the layer scan change memory and schedule, not values
     loss = lambda p, c: jnp.mean(G.apply(p, c, states, mask, tokens) ** 2)  # noqa: E731
     g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, MU)
-    variants = ({"remat": "full"}, {"remat": "dots_attn"},  # dots_attn == dots under XLA attention
-                {"remat": "dots", "scan_unroll": MU.n_layers}, {"split_products": True},
-                {"head_pad": 0}, {"head_grad": "autodiff"}, {"head_pad": 0, "head_grad": "autodiff"})
+    variants = (
+        {"remat": "full"},
+        {"remat": "dots_attn"},  # dots_attn == dots under XLA attention
+        {"remat": "dots", "scan_unroll": MU.n_layers},
+        {"split_products": True},
+        {"head_pad": 0},
+        {"head_grad": "autodiff"},
+        {"head_pad": 0, "head_grad": "autodiff"},
+    )
     for kw in variants:
         g = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(MU, **kw))
         for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):

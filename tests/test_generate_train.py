@@ -1,6 +1,7 @@
 """Generator training: the loss covers motion targets only, batches are step-indexed, a "mu" model
 memorises text -> tokens pairs, resume is exact, and the 2-device step (replicated and FSDP) equals
 the single-device step."""
+
 import dataclasses
 
 import jax
@@ -8,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxschur.core.loop import root_keys
 from jaxschur.core.optim import OptimConfig
+from jaxschur.core.parallel import shard_batch
 from jaxschur.generate import sample as S
 from jaxschur.generate import train as TR
 from jaxschur.generate import transformer as G
-from jaxschur.core.loop import root_keys
-from jaxschur.core.parallel import shard_batch
 
 MU = dataclasses.replace(G.PRESETS["mu"], codebook_size=32, d_text=16, compute_dtype="float32")
 
@@ -33,8 +34,18 @@ OPTIM = OptimConfig(lr=1e-2, warmup_steps=10, total_steps=150, weight_decay=0.0)
 
 
 def _cfg(steps, **kw):
-    return TR.TrainConfig(steps=steps, batch=4, seed=0, cfg_dropout=0.1, log_every=0, eval_every=0, ckpt_every=0,
-                          optim=OPTIM, model=MU, **kw)
+    return TR.TrainConfig(
+        steps=steps,
+        batch=4,
+        seed=0,
+        cfg_dropout=0.1,
+        log_every=0,
+        eval_every=0,
+        ckpt_every=0,
+        optim=OPTIM,
+        model=MU,
+        **kw,
+    )
 
 
 def _flat(tree):
@@ -56,19 +67,22 @@ def test_loss_counts_motion_targets_only(ts):
     lengths = np.asarray(ts.lengths)
     assert float(aux["n_tokens"]) == float(np.sum(lengths + 1))  # tokens + END, no text, no PAD
     # by hand from the teacher-forced logits
-    logits = np.asarray(jax.jit(G.apply, static_argnums=1)(params, MU, batch["text_states"], batch["text_mask"],
-                                                           batch["tokens"], batch["lengths"]))
+    logits = np.asarray(
+        jax.jit(G.apply, static_argnums=1)(
+            params, MU, batch["text_states"], batch["text_mask"], batch["tokens"], batch["lengths"]
+        )
+    )
     logp = logits - jax.scipy.special.logsumexp(logits, axis=-1, keepdims=True)
     nll = []
     for r in range(4):
-        target = list(np.asarray(ts.tokens[r, :lengths[r]])) + [MU.end_id]
+        target = list(np.asarray(ts.tokens[r, : lengths[r]])) + [MU.end_id]
         nll += [-logp[r, j, target[j]] for j in range(lengths[r] + 1)]
     np.testing.assert_allclose(float(loss), np.mean(nll), rtol=1e-5)
     # whatever sits in PAD slots and masked text slots does not matter
     tokens = np.array(ts.tokens)
     states = np.array(ts.text_states)
     for r in range(4):
-        tokens[r, lengths[r]:] = (r + 3) % MU.codebook_size
+        tokens[r, lengths[r] :] = (r + 3) % MU.codebook_size
         states[r, ~ts.text_mask[r]] = 100.0
     noisy = dict(batch, tokens=jnp.asarray(tokens), text_states=jnp.asarray(states))
     np.testing.assert_allclose(float(_loss(params, MU, noisy)[0]), float(loss), rtol=1e-6)
@@ -92,11 +106,12 @@ def test_token_set_batches_are_step_indexed(tmp_path):
 def test_mu_model_memorises_four_pairs(ts, tmp_path):
     state = TR.train(_cfg(60), ts, str(tmp_path / "run"), resume=False)  # 10% of rows lose their text
     sc = S.SampleConfig(max_len=ts.tokens.shape[1] + 2, temperature=0.0)
-    toks, lens = S.generate_tokens(state["params"], MU, ts.text_states.astype(np.float32), ts.text_mask, key=0,
-                                   sample_cfg=sc)
+    toks, lens = S.generate_tokens(
+        state["params"], MU, ts.text_states.astype(np.float32), ts.text_mask, key=0, sample_cfg=sc
+    )
     np.testing.assert_array_equal(lens, ts.lengths)
     for r in range(len(ts)):
-        np.testing.assert_array_equal(toks[r, :lens[r]], ts.tokens[r, :ts.lengths[r]])
+        np.testing.assert_array_equal(toks[r, : lens[r]], ts.tokens[r, : ts.lengths[r]])
 
 
 def test_resume_is_exact(ts, tmp_path):

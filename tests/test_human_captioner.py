@@ -25,8 +25,17 @@ def _found(res, name, side="none"):
 
 
 @pytest.mark.parametrize("index", range(3))
-@pytest.mark.parametrize("actions", [("walk", "wave"), ("squat", "kick"), ("jump_in_place", "raise_arm"),
-                                     ("sidestep", "punch"), ("hop", "clap"), ("turn_in_place", "lean")])  # fmt: skip
+@pytest.mark.parametrize(
+    "actions",
+    [
+        ("walk", "wave"),
+        ("squat", "kick"),
+        ("jump_in_place", "raise_arm"),
+        ("sidestep", "punch"),
+        ("hop", "clap"),
+        ("turn_in_place", "lean"),
+    ],
+)
 def test_known_actions_found_with_sides_in_order(actions, index):
     clip, labels = _forced(100 + index, list(actions))
     res = captioner.describe(clip)
@@ -42,9 +51,20 @@ def test_known_actions_found_with_sides_in_order(actions, index):
     # the caption names the actions in order, joined by "then", with the side words
     text = res.caption.lower()
     assert text.startswith("a person ") and " then " in text
-    words = {"walk": "walks", "wave": "waves", "squat": "squats", "kick": "kicks", "jump_in_place": "jumps",
-             "raise_arm": "raises", "sidestep": "sidesteps", "punch": "punches", "hop": "hops", "clap": "claps",
-             "turn_in_place": "turns", "lean": "leans"}  # fmt: skip
+    words = {
+        "walk": "walks",
+        "wave": "waves",
+        "squat": "squats",
+        "kick": "kicks",
+        "jump_in_place": "jumps",
+        "raise_arm": "raises",
+        "sidestep": "sidesteps",
+        "punch": "punches",
+        "hop": "hops",
+        "clap": "claps",
+        "turn_in_place": "turns",
+        "lean": "leans",
+    }
     pos = [text.index(words[g.name]) for g in labels.segments]
     assert pos == sorted(pos), text
     for g in labels.segments:
@@ -94,11 +114,17 @@ def test_mirroring_swaps_sides_and_ground_rotation_changes_nothing(actions):
 
 def test_compose_orders_actions_and_nests_arms_in_locomotion():
     S = captioner.CaptionSegment
-    segs = [S("walk", 0, 100, speed="slow", turning="left"), S("wave", 20, 80, track="arms", side="right"),
-            S("idle", 100, 120), S("kick", 120, 160, side="left", direction="side", reps=2),
-            S("clap", 170, 220, track="arms", side="both")]  # fmt: skip
-    assert captioner.compose(segs) == ("A person walks forward slowly while turning left and waving with the right "
-                                       "hand, then kicks to the side with the left leg twice, then claps the hands.")
+    segs = [
+        S("walk", 0, 100, speed="slow", turning="left"),
+        S("wave", 20, 80, track="arms", side="right"),
+        S("idle", 100, 120),
+        S("kick", 120, 160, side="left", direction="side", reps=2),
+        S("clap", 170, 220, track="arms", side="both"),
+    ]
+    assert captioner.compose(segs) == (
+        "A person walks forward slowly while turning left and waving with the right "
+        "hand, then kicks to the side with the left leg twice, then claps the hands."
+    )
     assert captioner.compose([S("idle", 0, 50)]) == "A person stands still."
 
 
@@ -173,11 +199,12 @@ def test_llm_caption_sends_openai_request_and_returns_content(monkeypatch):
     clip, _ = _forced(5, ["walk", "wave"])
     monkeypatch.setenv("TEST_LLM_KEY", "sk-test")
     with _Server(body=_reply("  A person walks forward, then waves with the right hand.\n")) as srv:
-        cfg = llm_caption.LLMCaptionConfig(url=srv.url, model="tiny-lm", api_key_env="TEST_LLM_KEY", enabled=True,
-                                           timeout=5.0)  # fmt: skip
+        cfg = llm_caption.LLMCaptionConfig(
+            url=srv.url, model="tiny-lm", api_key_env="TEST_LLM_KEY", enabled=True, timeout=5.0
+        )
         text = llm_caption.caption_with_llm(cfg, clip)
     assert text == "A person walks forward, then waves with the right hand."
-    (path, headers, body), = srv.requests
+    ((path, headers, body),) = srv.requests
     assert path == "/v1/chat/completions"
     assert headers.get("Authorization") == "Bearer sk-test"
     assert body["model"] == "tiny-lm" and isinstance(body["temperature"], float)
@@ -191,13 +218,20 @@ def test_llm_caption_accepts_a_summary_and_a_v1_url():
     with _Server(body=_reply("A person jumps.")) as srv:
         cfg = llm_caption.LLMCaptionConfig(url=srv.url + "/v1/", model="m", api_key_env="", enabled=True)
         assert llm_caption.caption_with_llm(cfg, "Body: 0-1 s jump in place") == "A person jumps."
-    (path, headers, body), = srv.requests
+    ((path, headers, body),) = srv.requests
     assert path == "/v1/chat/completions" and "Authorization" not in headers
     assert "jump in place" in body["messages"][1]["content"]
 
 
-@pytest.mark.parametrize("status,body", [(500, {"error": {"message": "boom"}}), (200, b"not json {"),
-                                         (200, {"choices": []}), (200, {"choices": [{"message": {}}]})])  # fmt: skip
+@pytest.mark.parametrize(
+    "status,body",
+    [
+        (500, {"error": {"message": "boom"}}),
+        (200, b"not json {"),
+        (200, {"choices": []}),
+        (200, {"choices": [{"message": {}}]}),
+    ],
+)
 def test_llm_caption_errors(status, body):
     with _Server(status=status, body=body) as srv:
         cfg = llm_caption.LLMCaptionConfig(url=srv.url, model="m", enabled=True, timeout=5.0)

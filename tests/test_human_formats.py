@@ -5,6 +5,7 @@ knee and arm swing and a slow yaw) with the source's own axes, units and frame r
 must give that person back to 1e-4 m. BVH positions are checked against an independent per-frame
 4x4 loop (Rodrigues rotations) and the Euler convention against scipy where it is installed.
 """
+
 import json
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 
 from jaxschur.human import formats as F
 from jaxschur.human import skeleton as sk
-from jaxschur.human.skeleton import J, JOINT_NAMES, HumanClip, Rejected
+from jaxschur.human.skeleton import JOINT_NAMES, HumanClip, J, Rejected
 
 TOL = 1e-4  # metres
 
@@ -24,18 +25,27 @@ def _rest() -> np.ndarray:
     a joint map that omits them reproduces them exactly.
     """
     p = {
-        "pelvis": (0, 0, 0.95), "spine1": (0, 0, 1.06), "spine3": (0, 0, 1.26), "head": (0, 0, 1.56),
-        "l_hip": (0, 0.09, 0.86), "l_knee": (0.01, 0.10, 0.48), "l_ankle": (-0.02, 0.10, 0.08), "l_foot": (0.12, 0.11, 0.02),
-        "l_collar": (0, 0.07, 1.42), "l_shoulder": (0, 0.18, 1.44), "l_elbow": (0, 0.44, 1.44), "l_wrist": (0, 0.68, 1.44),
-    }  # fmt: skip
+        "pelvis": (0, 0, 0.95),
+        "spine1": (0, 0, 1.06),
+        "spine3": (0, 0, 1.26),
+        "head": (0, 0, 1.56),
+        "l_hip": (0, 0.09, 0.86),
+        "l_knee": (0.01, 0.10, 0.48),
+        "l_ankle": (-0.02, 0.10, 0.08),
+        "l_foot": (0.12, 0.11, 0.02),
+        "l_collar": (0, 0.07, 1.42),
+        "l_shoulder": (0, 0.18, 1.44),
+        "l_elbow": (0, 0.44, 1.44),
+        "l_wrist": (0, 0.68, 1.44),
+    }
     for n in list(p):
         if n.startswith("l_"):
             x, y, z = p[n]
             p["r_" + n[2:]] = (x, -y, z)
     p = {k: np.array(v, float) for k, v in p.items()}
-    (a, b, f), = [r for r in F.INTERPOLATION["spine2"] if r[:2] == ("spine1", "spine3")]
+    ((a, b, f),) = [r for r in F.INTERPOLATION["spine2"] if r[:2] == ("spine1", "spine3")]
     p["spine2"] = p[a] + f * (p[b] - p[a])
-    (a, b, f), = [r for r in F.INTERPOLATION["neck"] if r[:2] == ("spine3", "head")]
+    ((a, b, f),) = [r for r in F.INTERPOLATION["neck"] if r[:2] == ("spine3", "head")]
     p["neck"] = p[a] + f * (p[b] - p[a])
     return np.stack([p[n] for n in JOINT_NAMES])
 
@@ -105,8 +115,18 @@ def test_interpolation_fractions_agree_with_the_smpl_spine_in_any_combination():
     for n, h in heights.items():
         base[n] = np.array([[0.0, 0.0, 1.0 + h]])
     base["l_hip"], base["r_hip"] = np.array([[0.0, 0.07, 0.909]]), np.array([[0.0, -0.07, 0.909]])
-    for drop in (("spine1",), ("spine2",), ("spine3",), ("neck",), ("spine1", "spine2"), ("spine2", "spine3"),
-                 ("spine1", "spine2", "spine3"), ("spine3", "neck"), ("pelvis",), ("pelvis", "spine1")):  # fmt: skip
+    for drop in (
+        ("spine1",),
+        ("spine2",),
+        ("spine3",),
+        ("neck",),
+        ("spine1", "spine2"),
+        ("spine2", "spine3"),
+        ("spine1", "spine2", "spine3"),
+        ("spine3", "neck"),
+        ("pelvis",),
+        ("pelvis", "spine1"),
+    ):
         joints, filled = F.fill_missing({n: v for n, v in base.items() if n not in drop})
         assert set(filled) == set(drop)
         for n in drop:
@@ -128,14 +148,19 @@ def _write_humanml3d(root, name, canon, lines=None, variant="new_joints"):
 
 def test_humanml3d_round_trip_fps_captions_and_sub_spans(tmp_path):
     canon = walk(41, 20.0)  # 2 s at HumanML3D's 20 fps
-    _write_humanml3d(tmp_path, "000001", canon, [
-        "a man walks forward.#a/DET man/NOUN walk/VERB forward/ADV#0.0#0.0",
-        "a person strolls ahead#a/DET person/NOUN stroll/VERB ahead/ADV#nan#nan",
-        "a man walks forward.#a/DET man/NOUN walk/VERB forward/ADV#0.0#0.0",
-        "he lifts his left leg#he/PRON lift/VERB his/DET left/ADJ leg/NOUN#0.5#1.5",
-        "someone takes a step#someone/PRON take/VERB a/DET step/NOUN#0.5#1.5",
-        "",
-    ])  # fmt: skip
+    _write_humanml3d(
+        tmp_path,
+        "000001",
+        canon,
+        [
+            "a man walks forward.#a/DET man/NOUN walk/VERB forward/ADV#0.0#0.0",
+            "a person strolls ahead#a/DET person/NOUN stroll/VERB ahead/ADV#nan#nan",
+            "a man walks forward.#a/DET man/NOUN walk/VERB forward/ADV#0.0#0.0",
+            "he lifts his left leg#he/PRON lift/VERB his/DET left/ADJ leg/NOUN#0.5#1.5",
+            "someone takes a step#someone/PRON take/VERB a/DET step/NOUN#0.5#1.5",
+            "",
+        ],
+    )
     np.save(tmp_path / "new_joints" / "000002.npy", np.zeros((30, 22), np.float32))  # wrong shape
     _write_humanml3d(tmp_path, "000003", canon[:25])  # no text file: an uncaptioned clip
     results = list(F.iter_source("humanml3d", tmp_path))
@@ -179,7 +204,11 @@ def test_humanml3d_span_outside_the_clip_is_rejected_and_joints_variant_uses_fir
 
 def test_caption_parser_strips_tokens_and_reads_nan_as_whole():
     text = "A man waves.#a/DET man/NOUN wave/VERB#nan#nan\nkicks#kick/VERB#1.25#2.5\njust a caption\n\n"
-    assert F.parse_humanml3d_text(text) == [("A man waves.", 0.0, 0.0), ("kicks", 1.25, 2.5), ("just a caption", 0.0, 0.0)]
+    assert F.parse_humanml3d_text(text) == [
+        ("A man waves.", 0.0, 0.0),
+        ("kicks", 1.25, 2.5),
+        ("just a caption", 0.0, 0.0),
+    ]
 
 
 # ------------------------------------------------------------------------------------------ BVH
@@ -193,18 +222,29 @@ POS_ZYX = ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xro
 # (name, parent, canonical joint it sits on or a fixed offset in cm, channels), depth-first.
 LAFAN1 = [
     ("Hips", None, "pelvis", ROOT6),
-    ("LeftUpLeg", "Hips", "l_hip", ZXY), ("LeftLeg", "LeftUpLeg", "l_knee", ZXY),
-    ("LeftFoot", "LeftLeg", "l_ankle", ZXY), ("LeftToe", "LeftFoot", "l_foot", ZXY),
-    ("RightUpLeg", "Hips", "r_hip", YZX), ("RightLeg", "RightUpLeg", "r_knee", YZX),
-    ("RightFoot", "RightLeg", "r_ankle", YZX), ("RightToe", "RightFoot", "r_foot", YZX),
-    ("Spine", "Hips", "spine1", POS_ZYX), ("Spine1", "Spine", "spine2", XYZ), ("Spine2", "Spine1", "spine3", XYZ),
-    ("Neck", "Spine2", "neck", XYZ), ("Head", "Neck", "head", XYZ),
-    ("LeftShoulder", "Spine2", "l_collar", XYZ), ("LeftArm", "LeftShoulder", "l_shoulder", XYZ),
-    ("LeftForeArm", "LeftArm", "l_elbow", XYZ), ("LeftHand", "LeftForeArm", "l_wrist", XYZ),
+    ("LeftUpLeg", "Hips", "l_hip", ZXY),
+    ("LeftLeg", "LeftUpLeg", "l_knee", ZXY),
+    ("LeftFoot", "LeftLeg", "l_ankle", ZXY),
+    ("LeftToe", "LeftFoot", "l_foot", ZXY),
+    ("RightUpLeg", "Hips", "r_hip", YZX),
+    ("RightLeg", "RightUpLeg", "r_knee", YZX),
+    ("RightFoot", "RightLeg", "r_ankle", YZX),
+    ("RightToe", "RightFoot", "r_foot", YZX),
+    ("Spine", "Hips", "spine1", POS_ZYX),
+    ("Spine1", "Spine", "spine2", XYZ),
+    ("Spine2", "Spine1", "spine3", XYZ),
+    ("Neck", "Spine2", "neck", XYZ),
+    ("Head", "Neck", "head", XYZ),
+    ("LeftShoulder", "Spine2", "l_collar", XYZ),
+    ("LeftArm", "LeftShoulder", "l_shoulder", XYZ),
+    ("LeftForeArm", "LeftArm", "l_elbow", XYZ),
+    ("LeftHand", "LeftForeArm", "l_wrist", XYZ),
     ("LeftHandThumb", "LeftHand", (3.0, 0.0, 3.0), ZXY),  # not mapped: must be ignored
-    ("RightShoulder", "Spine2", "r_collar", ZXY), ("RightArm", "RightShoulder", "r_shoulder", ZXY),
-    ("RightForeArm", "RightArm", "r_elbow", ZXY), ("RightHand", "RightForeArm", "r_wrist", ZXY),
-]  # fmt: skip
+    ("RightShoulder", "Spine2", "r_collar", ZXY),
+    ("RightArm", "RightShoulder", "r_shoulder", ZXY),
+    ("RightForeArm", "RightArm", "r_elbow", ZXY),
+    ("RightHand", "RightForeArm", "r_wrist", ZXY),
+]
 CANON_OF = {name: at for name, _, at, _ in LAFAN1 if isinstance(at, str)}
 
 
@@ -302,7 +342,7 @@ def test_bvh_all_zero_rotations_give_the_offsets_summed(tmp_path):
     pos = F.bvh_positions(bvh)  # (T, K, 3) file units and axes
     summed = {}
     for k, (name, parent, _, _) in enumerate(LAFAN1):
-        summed[name] = (to_y_up(REST[J["pelvis"]]) * 100 if parent is None else summed[parent] + _offset_cm(LAFAN1, k))
+        summed[name] = to_y_up(REST[J["pelvis"]]) * 100 if parent is None else summed[parent] + _offset_cm(LAFAN1, k)
         np.testing.assert_allclose(pos[:, bvh.names.index(name)], np.tile(summed[name], (3, 1)), atol=1e-5)
     assert "LeftToe/End" in bvh.names and bvh.fps == 30.0
     clip = F.load_bvh(path)
@@ -357,23 +397,42 @@ def test_bvh_mixamo_and_cmu_names_are_detected(tmp_path):
     motion = _bvh_motion(LAFAN1, 31, 30.0)
     lafan = F.load_bvh(write_bvh(tmp_path / "lafan.bvh", LAFAN1, motion, 30.0))
     rename = {"LeftToe": "LeftToeBase", "RightToe": "RightToeBase"}
-    mixamo = F.load_bvh(write_bvh(tmp_path / "mixamo.bvh", LAFAN1, motion, 30.0, rename=lambda n: "mixamorig:" + rename.get(n, n)))
+    mixamo = F.load_bvh(
+        write_bvh(tmp_path / "mixamo.bvh", LAFAN1, motion, 30.0, rename=lambda n: "mixamorig:" + rename.get(n, n))
+    )
     np.testing.assert_allclose(mixamo.joints, lafan.joints, atol=1e-6)
 
     # CMU (cgspeed): LHipJoint and LowerBack on the pelvis, Neck and Shoulders on Spine1, CMU units.
     cmu = [
-        ("Hips", None, "pelvis", ROOT6), ("LHipJoint", "Hips", "pelvis", ZXY), ("LeftUpLeg", "LHipJoint", "l_hip", ZXY),
-        ("LeftLeg", "LeftUpLeg", "l_knee", ZXY), ("LeftFoot", "LeftLeg", "l_ankle", ZXY), ("LeftToeBase", "LeftFoot", "l_foot", ZXY),
-        ("RHipJoint", "Hips", "pelvis", ZXY), ("RightUpLeg", "RHipJoint", "r_hip", ZXY), ("RightLeg", "RightUpLeg", "r_knee", ZXY),
-        ("RightFoot", "RightLeg", "r_ankle", ZXY), ("RightToeBase", "RightFoot", "r_foot", ZXY),
-        ("LowerBack", "Hips", "pelvis", ZXY), ("Spine", "LowerBack", "spine1", ZXY), ("Spine1", "Spine", "spine3", ZXY),
-        ("Neck", "Spine1", "spine3", ZXY), ("Neck1", "Neck", "neck", ZXY), ("Head", "Neck1", "head", ZXY),
-        ("LeftShoulder", "Spine1", "spine3", ZXY), ("LeftArm", "LeftShoulder", "l_shoulder", ZXY),
-        ("LeftForeArm", "LeftArm", "l_elbow", ZXY), ("LeftHand", "LeftForeArm", "l_wrist", ZXY),
-        ("RightShoulder", "Spine1", "spine3", ZXY), ("RightArm", "RightShoulder", "r_shoulder", ZXY),
-        ("RightForeArm", "RightArm", "r_elbow", ZXY), ("RightHand", "RightForeArm", "r_wrist", ZXY),
-    ]  # fmt: skip
-    path = write_bvh(tmp_path / "cmu.bvh", cmu, _bvh_motion(cmu, 31, 30.0, moving=False), 30.0, unit_scale=0.01 / F.UNITS["cmu"])
+        ("Hips", None, "pelvis", ROOT6),
+        ("LHipJoint", "Hips", "pelvis", ZXY),
+        ("LeftUpLeg", "LHipJoint", "l_hip", ZXY),
+        ("LeftLeg", "LeftUpLeg", "l_knee", ZXY),
+        ("LeftFoot", "LeftLeg", "l_ankle", ZXY),
+        ("LeftToeBase", "LeftFoot", "l_foot", ZXY),
+        ("RHipJoint", "Hips", "pelvis", ZXY),
+        ("RightUpLeg", "RHipJoint", "r_hip", ZXY),
+        ("RightLeg", "RightUpLeg", "r_knee", ZXY),
+        ("RightFoot", "RightLeg", "r_ankle", ZXY),
+        ("RightToeBase", "RightFoot", "r_foot", ZXY),
+        ("LowerBack", "Hips", "pelvis", ZXY),
+        ("Spine", "LowerBack", "spine1", ZXY),
+        ("Spine1", "Spine", "spine3", ZXY),
+        ("Neck", "Spine1", "spine3", ZXY),
+        ("Neck1", "Neck", "neck", ZXY),
+        ("Head", "Neck1", "head", ZXY),
+        ("LeftShoulder", "Spine1", "spine3", ZXY),
+        ("LeftArm", "LeftShoulder", "l_shoulder", ZXY),
+        ("LeftForeArm", "LeftArm", "l_elbow", ZXY),
+        ("LeftHand", "LeftForeArm", "l_wrist", ZXY),
+        ("RightShoulder", "Spine1", "spine3", ZXY),
+        ("RightArm", "RightShoulder", "r_shoulder", ZXY),
+        ("RightForeArm", "RightArm", "r_elbow", ZXY),
+        ("RightHand", "RightForeArm", "r_wrist", ZXY),
+    ]
+    path = write_bvh(
+        tmp_path / "cmu.bvh", cmu, _bvh_motion(cmu, 31, 30.0, moving=False), 30.0, unit_scale=0.01 / F.UNITS["cmu"]
+    )
     clip = F.load_bvh(path)
     assert isinstance(clip, HumanClip), clip
     j = clip.joints[0]
@@ -417,7 +476,9 @@ def test_malformed_bvh_files_are_rejected_and_the_rest_still_load(tmp_path):
     zxy = "Zrotation Xrotation Yrotation"
     (tmp_path / "d_channels.bvh").write_text(good.replace(f"CHANNELS 3 {zxy}", f"CHANNELS 4 {zxy}", 1))
     row = lines[-3].split()
-    (tmp_path / "e_nonnumeric.bvh").write_text("\n".join(lines[:-3] + [" ".join(row[:1] + ["abc"] + row[2:])] + lines[-2:]))
+    (tmp_path / "e_nonnumeric.bvh").write_text(
+        "\n".join(lines[:-3] + [" ".join(row[:1] + ["abc"] + row[2:])] + lines[-2:])
+    )
     (tmp_path / "f_no_motion.bvh").write_text(good.split("MOTION")[0][:-40])
     tiny = write_bvh(tmp_path / "g_units.bvh", LAFAN1, _bvh_motion(LAFAN1, 31, 30.0), 30.0, unit_scale=1e-4)
     (tmp_path / "h_extra_values.bvh").write_text(good.replace(lines[-1], lines[-1] + " 1.0"))
@@ -428,12 +489,15 @@ def test_malformed_bvh_files_are_rejected_and_the_rest_still_load(tmp_path):
     ok, bad = _ok(results), _rejected(results)
     assert list(ok) == ["a_good"] and tiny.stem in bad
     expect = {
-        "b_truncated": "truncated: frame 26 has", "c_few_frames": "truncated: header says Frames: 31, file holds 26",
-        "d_channels": "CHANNELS 4 but 3 channel name(s)", "e_nonnumeric": "non-numeric value in MOTION",
-        "f_no_motion": "no MOTION section", "g_units": "cannot tell the length unit",
+        "b_truncated": "truncated: frame 26 has",
+        "c_few_frames": "truncated: header says Frames: 31, file holds 26",
+        "d_channels": "CHANNELS 4 but 3 channel name(s)",
+        "e_nonnumeric": "non-numeric value in MOTION",
+        "f_no_motion": "no MOTION section",
+        "g_units": "cannot tell the length unit",
         "h_extra_values": f"frame 30 has {C + 1} values but the HIERARCHY declares {C} channels",
         "i_no_wrist": "l_wrist (LeftHand)",
-    }  # fmt: skip
+    }
     for name, words in expect.items():
         assert words in bad[name].reason, (name, bad[name].reason)
         assert bad[name].source == "bvh" and bad[name].path.endswith(f"{name}.bvh")
@@ -456,7 +520,9 @@ def _foreign(canon: np.ndarray) -> np.ndarray:
 
 
 def _map(omit=(), by_index=("l_knee",), **kw):
-    joints = {n: (SOURCE_NAMES.index(f"src_{n}") if n in by_index else f"src_{n}") for n in JOINT_NAMES if n not in omit}
+    joints = {
+        n: (SOURCE_NAMES.index(f"src_{n}") if n in by_index else f"src_{n}") for n in JOINT_NAMES if n not in omit
+    }
     return {"fps": 60, "up": "y", "scale": 0.001, "names": SOURCE_NAMES, "joints": joints, **kw}
 
 
@@ -487,10 +553,13 @@ def test_joint_arrays_with_maps_interpolation_and_rejections(tmp_path):
         np.testing.assert_allclose(clip.joints, canon[::2], atol=TOL)  # spine2, neck rebuilt in a_walk
         assert sk.check_clip(clip.joints, clip.fps) == []
     expect = {
-        "c_no_wrist": "missing joints l_wrist", "d_shape": "(T, J, 3), got (61, 25, 2)",
-        "e_bad_json": "bad joint map", "f_typo": "unknown canonical joint(s) ['pelvsi']",
-        "g_no_map": "no joint map", "h_mirrored": "mirrored",
-    }  # fmt: skip
+        "c_no_wrist": "missing joints l_wrist",
+        "d_shape": "(T, J, 3), got (61, 25, 2)",
+        "e_bad_json": "bad joint map",
+        "f_typo": "unknown canonical joint(s) ['pelvsi']",
+        "g_no_map": "no joint map",
+        "h_mirrored": "mirrored",
+    }
     assert set(bad) == set(expect)
     for name, words in expect.items():
         assert words in bad[name].reason, (name, bad[name].reason)

@@ -10,11 +10,42 @@ from jaxschur.human.skeleton import ANKLE_TO_SOLE, J
 
 CLEAN = synth.SynthConfig(seed=3, infeasible_share=0.0)
 ISSUE_ACTIONS = (
-    "walk", "jog", "run", "walk_backwards", "sidestep", "turn_in_place", "walk_circle", "march", "crouch_walk",
-    "hop", "skip", "squat", "lunge", "jump_in_place", "jump_forward", "jumping_jacks", "bow", "kneel", "kick",
-    "spin", "balance", "stretch", "twist", "wave", "raise_arm", "raise_arms", "clap", "punch", "point", "reach",
-    "arm_circles", "shrug", "conduct", "throw", "cross_arms",
-)  # fmt: skip
+    "walk",
+    "jog",
+    "run",
+    "walk_backwards",
+    "sidestep",
+    "turn_in_place",
+    "walk_circle",
+    "march",
+    "crouch_walk",
+    "hop",
+    "skip",
+    "squat",
+    "lunge",
+    "jump_in_place",
+    "jump_forward",
+    "jumping_jacks",
+    "bow",
+    "kneel",
+    "kick",
+    "spin",
+    "balance",
+    "stretch",
+    "twist",
+    "wave",
+    "raise_arm",
+    "raise_arms",
+    "clap",
+    "punch",
+    "point",
+    "reach",
+    "arm_circles",
+    "shrug",
+    "conduct",
+    "throw",
+    "cross_arms",
+)
 TAG_WORDS = ("infeasible", *synth.INFEASIBLE_KINDS, "floating", "jitter", "dropped", "intersect", "invisible")
 
 

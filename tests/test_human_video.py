@@ -24,9 +24,11 @@ from jaxschur.human import skeleton as S  # noqa: E402
 from jaxschur.human import video as V  # noqa: E402
 from jaxschur.human.skeleton import J  # noqa: E402
 
+
 def _rot_y(a):  # pitch about the lateral axis (y is left)
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
 
 def puppet_joints(action, T=60, fps=30.0):
     """Procedural 22-joint motion (T,22,3), z up, facing +x, left +y."""
@@ -35,8 +37,10 @@ def puppet_joints(action, T=60, fps=30.0):
     for k, tk in enumerate(t):
         ph = 2 * np.pi * 1.0 * tk
         root = np.array([0.0, 0.0, 0.93])
-        hip_p = {"l": 0.0, "r": 0.0}; knee = {"l": 0.05, "r": 0.05}
-        sh = {"l": (0.1, 0.15), "r": (0.1, 0.15)}; elb = {"l": 0.3, "r": 0.3}  # (pitch fwd, abduct), elbow bend
+        hip_p = {"l": 0.0, "r": 0.0}
+        knee = {"l": 0.05, "r": 0.05}
+        sh = {"l": (0.1, 0.15), "r": (0.1, 0.15)}
+        elb = {"l": 0.3, "r": 0.3}  # (pitch fwd, abduct), elbow bend
         if action == "walk":
             root = np.array([0.9 * tk, 0.0, 0.92 + 0.015 * np.cos(2 * ph)])
             hip_p = {"l": 0.45 * np.sin(ph), "r": -0.45 * np.sin(ph)}
@@ -48,8 +52,10 @@ def puppet_joints(action, T=60, fps=30.0):
             elb = {"l": 0.2, "r": 1.2 + 0.6 * np.sin(2 * np.pi * 1.5 * tk)}  # forearm swings about 70 deg bend, 1.5 Hz
         elif action == "squat":
             d = 0.5 * (1 - np.cos(ph))  # 0..1..0 once per second
-            hip_p = {"l": 1.3 * d, "r": 1.3 * d}; knee = {"l": 2.0 * d + 0.05, "r": 2.0 * d + 0.05}
-            sh = {"l": (1.4 * d, 0.1), "r": (1.4 * d, 0.1)}; elb = {"l": 0.2, "r": 0.2}
+            hip_p = {"l": 1.3 * d, "r": 1.3 * d}
+            knee = {"l": 2.0 * d + 0.05, "r": 2.0 * d + 0.05}
+            sh = {"l": (1.4 * d, 0.1), "r": (1.4 * d, 0.1)}
+            elb = {"l": 0.2, "r": 0.2}
             # keep the feet on the ground: pelvis height from the leg chain
             th, kn = 1.3 * d, 2.0 * d + 0.05
             root = np.array([0.1 * d, 0.0, 0.06 + 0.42 * np.cos(th) + 0.42 * np.cos(th - kn) + 0.02])
@@ -61,7 +67,12 @@ def puppet_joints(action, T=60, fps=30.0):
             Rs = Rt @ _rot_y(knee[s])  # knee bends the shin backward
             an = kn + Rs @ [0, 0, -0.42]
             ft = an + np.array([0.13, 0, -0.05])
-            out[k, J[f"{s}_hip"]], out[k, J[f"{s}_knee"]], out[k, J[f"{s}_ankle"]], out[k, J[f"{s}_foot"]] = hip, kn, an, ft
+            out[k, J[f"{s}_hip"]], out[k, J[f"{s}_knee"]], out[k, J[f"{s}_ankle"]], out[k, J[f"{s}_foot"]] = (
+                hip,
+                kn,
+                an,
+                ft,
+            )
         lean = 0.35 * (0.5 * (1 - np.cos(ph))) if action == "squat" else 0.0
         Rl = _rot_y(lean)
         for name, h in (("spine1", 0.10), ("spine2", 0.23), ("spine3", 0.36), ("neck", 0.52), ("head", 0.65)):
@@ -76,31 +87,54 @@ def puppet_joints(action, T=60, fps=30.0):
             el = shp + 0.28 * d0
             # forearm bends forward/up in the plane of upper arm and +x (or +z for raised arm)
             ref = np.array([1.0, 0, 0]) if a < 1.5 else np.array([0, 0, 1.0])
-            perp = ref - d0 * (ref @ d0); perp /= np.linalg.norm(perp)
+            perp = ref - d0 * (ref @ d0)
+            perp /= np.linalg.norm(perp)
             d1 = np.cos(elb[s]) * d0 + np.sin(elb[s]) * perp
             wr = el + 0.26 * d1
             out[k, J[f"{s}_shoulder"]], out[k, J[f"{s}_elbow"]], out[k, J[f"{s}_wrist"]] = shp, el, wr
     return out
 
-SKIN = (0.87, 0.68, 0.55, 1); SHIRT = (0.2, 0.35, 0.75, 1); PANTS = (0.2, 0.2, 0.25, 1)
+
+SKIN = (0.87, 0.68, 0.55, 1)
+SHIRT = (0.2, 0.35, 0.75, 1)
+PANTS = (0.2, 0.2, 0.25, 1)
+
+
 def _limbs():
     L = []
     for s in "lr":
-        L += [(f"{s}_hip", f"{s}_knee", 0.065, PANTS), (f"{s}_knee", f"{s}_ankle", 0.05, PANTS), (f"{s}_ankle", f"{s}_foot", 0.04, PANTS),
-              (f"{s}_shoulder", f"{s}_elbow", 0.045, SHIRT), (f"{s}_elbow", f"{s}_wrist", 0.038, SKIN), (f"{s}_collar", f"{s}_shoulder", 0.06, SHIRT)]
-    L += [("pelvis", "spine2", 0.13, SHIRT), ("spine2", "neck", 0.15, SHIRT), ("l_hip", "r_hip", 0.08, PANTS), ("neck", "head", 0.045, SKIN)]
+        L += [
+            (f"{s}_hip", f"{s}_knee", 0.065, PANTS),
+            (f"{s}_knee", f"{s}_ankle", 0.05, PANTS),
+            (f"{s}_ankle", f"{s}_foot", 0.04, PANTS),
+            (f"{s}_shoulder", f"{s}_elbow", 0.045, SHIRT),
+            (f"{s}_elbow", f"{s}_wrist", 0.038, SKIN),
+            (f"{s}_collar", f"{s}_shoulder", 0.06, SHIRT),
+        ]
+    L += [
+        ("pelvis", "spine2", 0.13, SHIRT),
+        ("spine2", "neck", 0.15, SHIRT),
+        ("l_hip", "r_hip", 0.08, PANTS),
+        ("neck", "head", 0.045, SKIN),
+    ]
     return L
+
 
 XML = """<mujoco><visual><global offwidth="640" offheight="480"/><headlight ambient="0.5 0.5 0.5" diffuse="0.6 0.6 0.6"/></visual>
 <asset><texture name="g" type="2d" builtin="flat" rgb1="{floor}" width="8" height="8"/><material name="g" texture="g"/></asset>
 <worldbody><geom type="plane" size="20 20 0.1" material="g"/></worldbody></mujoco>"""
 
+
 def render_video(joints, path, width=320, height=240, fps=30.0, az=135.0, empty=False, floor="0.75 0.75 0.72"):
-    import cv2, mujoco
+    import cv2
+    import mujoco
+
     model = mujoco.MjModel.from_xml_string(XML.replace("{floor}", floor))
-    data = mujoco.MjData(model); mujoco.mj_forward(model, data)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
     r = mujoco.Renderer(model, height, width)
-    cam = mujoco.MjvCamera(); cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.distance, cam.azimuth, cam.elevation = 3.6, az, -8.0
     cam.lookat[:] = [joints[:, 0, 0].mean(), joints[:, 0, 1].mean(), 0.9]
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
@@ -111,24 +145,42 @@ def render_video(joints, path, width=320, height=240, fps=30.0, az=135.0, empty=
         if not empty:
             for a, b, rad, rgba in _limbs():
                 g = scn.geoms[scn.ngeom]
-                mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), I, np.array(rgba, np.float32))
+                mujoco.mjv_initGeom(
+                    g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), I, np.array(rgba, np.float32)
+                )
                 mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, rad, q[J[a]], q[J[b]])
                 scn.ngeom += 1
             head = q[J["head"]] + [0, 0, 0.05]
             fwd = np.array([1.0, 0, 0])
-            for pos, size, rgba in [(head, 0.1, SKIN), (head + 0.09 * fwd + [0, 0.035, 0.02], 0.014, (0.1, 0.1, 0.1, 1)),
-                                    (head + 0.09 * fwd + [0, -0.035, 0.02], 0.014, (0.1, 0.1, 0.1, 1)), (head + 0.1 * fwd - [0, 0, 0.01], 0.02, SKIN),
-                                    (head - 0.03 * fwd + [0, 0, 0.06], 0.085, (0.25, 0.15, 0.1, 1))]:
+            for pos, size, rgba in [
+                (head, 0.1, SKIN),
+                (head + 0.09 * fwd + [0, 0.035, 0.02], 0.014, (0.1, 0.1, 0.1, 1)),
+                (head + 0.09 * fwd + [0, -0.035, 0.02], 0.014, (0.1, 0.1, 0.1, 1)),
+                (head + 0.1 * fwd - [0, 0, 0.01], 0.02, SKIN),
+                (head - 0.03 * fwd + [0, 0, 0.06], 0.085, (0.25, 0.15, 0.1, 1)),
+            ]:
                 g = scn.geoms[scn.ngeom]
-                mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([size, 0, 0]), np.asarray(pos, float), I, np.array(rgba, np.float32))
+                mujoco.mjv_initGeom(
+                    g,
+                    mujoco.mjtGeom.mjGEOM_SPHERE,
+                    np.array([size, 0, 0]),
+                    np.asarray(pos, float),
+                    I,
+                    np.array(rgba, np.float32),
+                )
                 scn.ngeom += 1
             for s in "lr":  # hands
                 g = scn.geoms[scn.ngeom]
-                hp = q[J[f"{s}_wrist"]] + 0.06 * (q[J[f"{s}_wrist"]] - q[J[f"{s}_elbow"]]) / np.linalg.norm(q[J[f"{s}_wrist"]] - q[J[f"{s}_elbow"]])
-                mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.045, 0, 0]), hp, I, np.array(SKIN, np.float32))
+                hp = q[J[f"{s}_wrist"]] + 0.06 * (q[J[f"{s}_wrist"]] - q[J[f"{s}_elbow"]]) / np.linalg.norm(
+                    q[J[f"{s}_wrist"]] - q[J[f"{s}_elbow"]]
+                )
+                mujoco.mjv_initGeom(
+                    g, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.045, 0, 0]), hp, I, np.array(SKIN, np.float32)
+                )
                 scn.ngeom += 1
         w.write(cv2.cvtColor(r.render(), cv2.COLOR_RGB2BGR))
-    w.release(); r.close()
+    w.release()
+    r.close()
 
 
 def _elbow(q):
@@ -174,7 +226,10 @@ def test_detection_bones_and_axes(videos, act):
     L = S.bone_lengths(c.joints)
     assert np.abs(L - L[0]).max() < 1e-4  # bone lengths fixed to the clip medians
     assert (c.joints[:, J["head"], 2] > c.joints[:, J["pelvis"], 2] + 0.3).all()  # z up, not mirrored upside down
-    assert abs(np.percentile(np.minimum(c.joints[:, J["l_ankle"], 2], c.joints[:, J["r_ankle"], 2]), 10) - S.ANKLE_TO_SOLE) < 0.03
+    assert (
+        abs(np.percentile(np.minimum(c.joints[:, J["l_ankle"], 2], c.joints[:, J["r_ankle"], 2]), 10) - S.ANKLE_TO_SOLE)
+        < 0.03
+    )
 
 
 def test_elbow_angle_follows_rendered(videos):

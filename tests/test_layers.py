@@ -11,6 +11,7 @@ LAYERS lists the project bottom to top, each layer a list of module prefixes (a 
 and everything under it; the most specific prefix decides). A module may import its own layer and the
 layers below it, never one above. docs/architecture.md ("Layers") says why the order is this one.
 """
+
 from __future__ import annotations
 
 import ast
@@ -169,8 +170,10 @@ def test_no_import_cycles():
         members = set(comp)
         lines.append("cycle among " + ", ".join(comp) + ":")
         lines += ["    " + _where(e) for e in EDGES if e[0] in members and e[1] in members]
-    assert not found, "import cycles (an artifact must not import its training module; move the shared " \
-                      "part to a module both import):\n" + "\n".join(lines)
+    assert not found, (
+        "import cycles (an artifact must not import its training module; move the shared "
+        "part to a module both import):\n" + "\n".join(lines)
+    )
 
 
 def test_every_module_has_a_layer():

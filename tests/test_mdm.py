@@ -1,5 +1,6 @@
 """The MDM baseline (jaxschur.baselines.mdm): schedule, guidance, padding mask, exact resume, overfitting
 one clip through the store -> run directory -> DDIM sampling path, and the `mdm` command line."""
+
 import argparse
 import json
 import shutil
@@ -21,8 +22,18 @@ def _store(root, clips):
     from jaxschur.dataset import DatasetStore, Source, build
 
     clips = list(clips)
-    build(root, Source("fake", f"fake:mdm:{len(clips)}:{root.name}", lambda start: iter(clips[start:]), {"n": len(clips)},
-                       positional=True, total=len(clips)), shard_frames=10_000)  # fmt: skip
+    build(
+        root,
+        Source(
+            "fake",
+            f"fake:mdm:{len(clips)}:{root.name}",
+            lambda start: iter(clips[start:]),
+            {"n": len(clips)},
+            positional=True,
+            total=len(clips),
+        ),
+        shard_frames=10_000,
+    )
     with DatasetStore.open(root, write=True) as store:
         store.add_robot((r.id, Motion.from_qpos(smooth_qpos(r.num_frames, i))) for i, r in enumerate(store.clips()))
     return root
@@ -61,7 +72,11 @@ def _batch(B=3, T=24, lengths=(24, 13, 5), seed=0):
     rng = np.random.default_rng(seed)
     mask = np.arange(T)[None, :] < np.asarray(lengths)[:, None]  # (B, T)
     x0 = np.where(mask[..., None], rng.normal(size=(B, T, MU.d_frame)), 0.0).astype(np.float32)
-    return {"x0": jnp.asarray(x0), "mask": jnp.asarray(mask), "text": jnp.asarray(rng.normal(size=(B, MU.d_text)), jnp.float32)}
+    return {
+        "x0": jnp.asarray(x0),
+        "mask": jnp.asarray(mask),
+        "text": jnp.asarray(rng.normal(size=(B, MU.d_text)), jnp.float32),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -205,8 +220,28 @@ def test_cli_generate(run, tmp_path):
     from jaxschur.robot.motion import load_motion
 
     out, m = run[0], tmp_path / "m.npz"
-    assert _cli_main(["mdm", "generate", "--run", str(out), "--text", "a person walks", "--text", "wave",
-                      "--seconds", "1", "--steps", str(DDIM), "--no-ik", "--out", str(m)]) == 0  # fmt: skip
+    assert (
+        _cli_main(
+            [
+                "mdm",
+                "generate",
+                "--run",
+                str(out),
+                "--text",
+                "a person walks",
+                "--text",
+                "wave",
+                "--seconds",
+                "1",
+                "--steps",
+                str(DDIM),
+                "--no-ik",
+                "--out",
+                str(m),
+            ]
+        )
+        == 0
+    )
     for i, text in enumerate(("a person walks", "wave")):
         motion = load_motion(tmp_path / f"m_{i}.npz")
         assert motion.num_frames == 30 and motion.text == (text,) and motion.fk_error()[0] < 1e-4
@@ -236,8 +271,9 @@ def test_generated_set_scores_mdm_at_the_ground_truth_lengths(run, store):
     model = mdm.MDM.load(run[0])
     ev = SimpleNamespace(layout=FULL, cfg=SimpleNamespace(max_len=40))
     with DatasetStore.open(store) as s:
-        texts, motions, mm, real = generated_set(model, ev, s, "test", seconds=10.0, cfg_scale=2.5, mm_texts=1,
-                                                 mm_samples=2)  # fmt: skip
+        texts, motions, mm, real = generated_set(
+            model, ev, s, "test", seconds=10.0, cfg_scale=2.5, mm_texts=1, mm_samples=2
+        )
     assert len(texts) == len(motions) == len(real) == 2  # the two test clips
     assert [m.shape for m in motions] == [r.shape for r in real]  # 34 and 48 frames, capped at 40
     assert [len(r) for r in real] == [34, 40]

@@ -7,6 +7,7 @@ the environment rules of `core.parallel.distributed_args`. JAX's own multi-proce
 This file is also the worker: `python tests/test_multihost.py OUT_DIR RUN_DIR RESUME_AT STEPS` runs
 one process (distributed when JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID are set).
 """
+
 import json
 import os
 import socket
@@ -44,8 +45,17 @@ def _cfg(steps):
     from jaxschur.tokenizer.train import TrainConfig
 
     model = dataclasses.replace(PRESETS["mu"], in_dim=E)  # FSQ: compiles faster than VQ (qstate {})
-    return TrainConfig(steps=steps, batch=4, window=16, seed=0, log_every=1, eval_every=4, ckpt_every=0,
-                       optim=OptimConfig(lr=3e-3, warmup_steps=2, total_steps=40), model=model)
+    return TrainConfig(
+        steps=steps,
+        batch=4,
+        window=16,
+        seed=0,
+        log_every=1,
+        eval_every=4,
+        ckpt_every=0,
+        optim=OptimConfig(lr=3e-3, warmup_steps=2, total_steps=40),
+        model=model,
+    )
 
 
 def _worker(out_dir: str, run_dir: str, resume_at: int, steps: int) -> None:
@@ -91,11 +101,21 @@ def _worker(out_dir: str, run_dir: str, resume_at: int, steps: int) -> None:
     pid = jax.process_index()
     np.savez(Path(out_dir) / f"result_{pid}.npz", **ckpt.flatten_pytree(host))  # keys "params/enc/...", "opt/..."
     np.savez(Path(out_dir) / f"gen_{pid}.npz", **ckpt.flatten_pytree(parallel.to_host(gen)))
-    info = {"multi": multi, "process_count": jax.process_count(), "device_count": jax.device_count(),
-            "local_device_count": jax.local_device_count(), "is_main": parallel.is_main(), "writes": tok_writes,
-            "log_steps": logs, "latest": T.latest_checkpoint(run_dir), "gen_writes": writes,
-            "gen_split_leaves": split, "gen_latest": T.latest_checkpoint(run_dir + "-gen"),
-            "tokenizer_seconds": t_tok, "seconds": time.perf_counter() - t0}
+    info = {
+        "multi": multi,
+        "process_count": jax.process_count(),
+        "device_count": jax.device_count(),
+        "local_device_count": jax.local_device_count(),
+        "is_main": parallel.is_main(),
+        "writes": tok_writes,
+        "log_steps": logs,
+        "latest": T.latest_checkpoint(run_dir),
+        "gen_writes": writes,
+        "gen_split_leaves": split,
+        "gen_latest": T.latest_checkpoint(run_dir + "-gen"),
+        "tokenizer_seconds": t_tok,
+        "seconds": time.perf_counter() - t0,
+    }
     (Path(out_dir) / f"result_{pid}.json").write_text(json.dumps(info))
 
 
@@ -109,16 +129,20 @@ def _free_port() -> int:
 
 
 def _env(devices: int, **extra) -> dict:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("SLURM_", "JAX_", "JAXSCHUR_DISTRIBUTED", "OMPI_", "PMI_"))}  # no auto-detection
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("SLURM_", "JAX_", "JAXSCHUR_DISTRIBUTED", "OMPI_", "PMI_"))
+    }  # no auto-detection
     env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **extra)
     return env
 
 
 def _launch(env, out_dir, run_dir, resume_at, steps, log_path):
     args = [sys.executable, __file__, str(out_dir), str(run_dir), str(resume_at), str(steps)]
-    return subprocess.Popen(args, env=env, cwd=Path(__file__).resolve().parents[1], stdout=open(log_path, "w"),
-                            stderr=subprocess.STDOUT)  # fmt: skip
+    return subprocess.Popen(
+        args, env=env, cwd=Path(__file__).resolve().parents[1], stdout=open(log_path, "w"), stderr=subprocess.STDOUT
+    )
 
 
 def _wait(procs, logs, timeout):
@@ -210,21 +234,35 @@ def test_fsdp_state_is_gathered_across_processes(runs):
 def test_distributed_args_rules():
     from jaxschur.core.parallel import distributed_args
 
-    slurm = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "node[01-02]", "SLURM_PROCID": "5", "SLURM_LOCALID": "1",
-             "SLURM_NODEID": "1"}  # fmt: skip
+    slurm = {
+        "SLURM_JOB_ID": "7",
+        "SLURM_STEP_NODELIST": "node[01-02]",
+        "SLURM_PROCID": "5",
+        "SLURM_LOCALID": "1",
+        "SLURM_NODEID": "1",
+    }
     assert distributed_args({}) is None
     assert distributed_args({**slurm, "SLURM_NTASKS": "1", "SLURM_STEP_NUM_TASKS": "1"}) is None
     assert distributed_args({**slurm, "SLURM_NTASKS": "8"}) is None  # a batch script's shell, not srun
     assert distributed_args({"JAXSCHUR_DISTRIBUTED": ""}) is None
     assert distributed_args({"JAX_COORDINATOR_ADDRESS": "h:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}) == {
-        "coordinator_address": "h:1234", "num_processes": 4, "process_id": 3}
+        "coordinator_address": "h:1234",
+        "num_processes": 4,
+        "process_id": 3,
+    }
     assert distributed_args({"JAX_COORDINATOR_ADDRESS": "h:1", "JAXSCHUR_DISTRIBUTED": "0"}) is None
     explicit = {"coordinator_address": "h:1", "num_processes": 2, "process_id": 0}
     assert distributed_args({"JAXSCHUR_DISTRIBUTED": "0"}, **explicit) == explicit  # explicit arguments win
     assert distributed_args({}, num_processes=1) is None
     assert distributed_args({"JAXSCHUR_DISTRIBUTED": "1"}) == {}  # JAX's own cluster auto-detection
     # one task per GPU: JAX's default ([SLURM_LOCALID]) unless SLURM bound one GPU to the task
-    per_gpu = {**slurm, "SLURM_NTASKS": "8", "SLURM_STEP_NUM_TASKS": "8", "SLURM_STEP_TASKS_PER_NODE": "4(x2)", "CUDA_VISIBLE_DEVICES": "0,1,2,3"}
+    per_gpu = {
+        **slurm,
+        "SLURM_NTASKS": "8",
+        "SLURM_STEP_NUM_TASKS": "8",
+        "SLURM_STEP_TASKS_PER_NODE": "4(x2)",
+        "CUDA_VISIBLE_DEVICES": "0,1,2,3",
+    }
     assert distributed_args(per_gpu) == {}
     assert distributed_args({**per_gpu, "CUDA_VISIBLE_DEVICES": "1"}) == {"local_device_ids": [0]}
     # one task per host: every GPU of the host, not just the first

@@ -1,4 +1,5 @@
 """docs/results.md's tables and README's headline table are generated from results/*.json and kept current."""
+
 import pytest
 
 from experiments import readme_results as RR

@@ -1,5 +1,6 @@
 """The real-motion evaluation set: the committed manifest is well formed, and clips are cut, captioned and
 tagged from a fetched file as the manifest says (a synthetic clip stands in for the fetched file)."""
+
 import json
 
 import numpy as np
@@ -26,12 +27,39 @@ def fake_set(tmp_path):
     clip = synth.make_clip(synth.SynthConfig(seed=0), 0)
     np.save(tmp_path / "take.npy", clip.joints)
     jmap = {"fps": clip.fps, "up": "z", "scale": 1.0, "joints": {n: i for i, n in enumerate(JOINT_NAMES)}}
-    doc = {"sources": {"take": {"package": "x", "version": "1", "member": "a/take.npy", "sha256": "0" * 64, "format": "joints",
-                                "options": {"joint_map": jmap}, "licence": "test"}},
-           "clips": [{"name": "a", "source": "take", "start_s": 0.0, "end_s": 1.5, "caption": "A person stands.",
-                      "feasible": True, "split": "dev"},
-                     {"name": "b", "source": "take", "start_s": 1.0, "end_s": 2.5, "caption": "A person sits on nothing.",
-                      "feasible": False, "split": "heldout"}]}  # fmt: skip
+    doc = {
+        "sources": {
+            "take": {
+                "package": "x",
+                "version": "1",
+                "member": "a/take.npy",
+                "sha256": "0" * 64,
+                "format": "joints",
+                "options": {"joint_map": jmap},
+                "licence": "test",
+            }
+        },
+        "clips": [
+            {
+                "name": "a",
+                "source": "take",
+                "start_s": 0.0,
+                "end_s": 1.5,
+                "caption": "A person stands.",
+                "feasible": True,
+                "split": "dev",
+            },
+            {
+                "name": "b",
+                "source": "take",
+                "start_s": 1.0,
+                "end_s": 2.5,
+                "caption": "A person sits on nothing.",
+                "feasible": False,
+                "split": "heldout",
+            },
+        ],
+    }
     path = tmp_path / "manifest.json"
     path.write_text(json.dumps(doc))
     return RM.load_manifest(path), clip, tmp_path
@@ -55,8 +83,10 @@ def test_build_store_and_errors(fake_set, tmp_path):
     rep = RM.build_store(doc, tmp_path / "store", cache)
     assert rep.added == 2
     with DatasetStore.open(tmp_path / "store") as store:
-        assert {r.id: r.tags for r in store.clips()} == {"real-a": ("real", "dev", "feasible"),
-                                                         "real-b": ("real", "heldout", "infeasible")}
+        assert {r.id: r.tags for r in store.clips()} == {
+            "real-a": ("real", "dev", "feasible"),
+            "real-b": ("real", "heldout", "infeasible"),
+        }
     assert RM.build_store(doc, tmp_path / "store", cache).added == 0  # again: nothing duplicated
     with pytest.raises(FileNotFoundError, match="fetch"):
         list(RM.clips(doc, tmp_path / "nowhere"))

@@ -1,6 +1,7 @@
 """Side-by-side human | G1 videos (`render.side_by_side`, `render --human`, `render --store --clip`):
 frame count from the longer duration and the output fps, width of two panels, each panel moving
 exactly while its clip does (so the clips are on one clock), atomic writes and one-line errors."""
+
 import itertools
 
 import numpy as np
@@ -26,10 +27,10 @@ def waving_joints(T: int) -> np.ndarray:
     c, s = np.cos(a)[:, None], np.sin(a)[:, None]
     for j in (el, wr):
         r = joints[:, j] - joints[:, sh]  # (T, 3), rotated about the shoulder's x axis: a sideways wave
-        joints[:, j] = joints[:, sh] + np.concatenate([r[:, :1], c * r[:, 1:2] - s * r[:, 2:], s * r[:, 1:2] + c * r[:, 2:]], -1)
+        joints[:, j] = joints[:, sh] + np.concatenate(
+            [r[:, :1], c * r[:, 1:2] - s * r[:, 2:], s * r[:, 1:2] + c * r[:, 2:]], -1
+        )
     return joints.astype(np.float32)
-
-
 
 
 def _change(frames, cols: slice) -> np.ndarray:
@@ -73,8 +74,22 @@ def test_cli_human_file_via_loader(tmp_path, robot):
     y_up = np.einsum("ba,tjb->tja", Y_UP_TO_Z_UP, waving_joints(40))  # read as 40 frames at 20 fps, y up
     np.save(tmp_path / "hml" / "new_joints" / "000001.npy", y_up)
     out = tmp_path / "x.mp4"
-    argv = ["render", str(tmp_path / "m.npz"), "--human", str(tmp_path / "hml" / "new_joints" / "000001.npy"),
-            "--format", "humanml3d", "--backend", "stick", "--width", str(W), "--height", str(H), "--out", str(out)]  # fmt: skip
+    argv = [
+        "render",
+        str(tmp_path / "m.npz"),
+        "--human",
+        str(tmp_path / "hml" / "new_joints" / "000001.npy"),
+        "--format",
+        "humanml3d",
+        "--backend",
+        "stick",
+        "--width",
+        str(W),
+        "--height",
+        str(H),
+        "--out",
+        str(out),
+    ]
     assert cli.main(argv) == 0
     frames = video_frames(out)
     assert len(frames) == 59 and frames[0].shape == (H, 2 * W, 3)  # the loader's 59 frames at 30 fps (1.97 s)
@@ -107,7 +122,10 @@ def test_cli_store_clip(tmp_path, capsys):
     frames = video_frames(out)
     assert len(frames) == rec.num_frames and frames[0].shape == (H, 2 * W, 3)  # side by side by default
     assert "side by side" in capsys.readouterr().out
-    assert cli.main(["render", "--store", str(d), "--clip", "fake-00000", "--no-side-by-side", *size, "--out", str(out)]) == 0
+    assert (
+        cli.main(["render", "--store", str(d), "--clip", "fake-00000", "--no-side-by-side", *size, "--out", str(out)])
+        == 0
+    )
     assert video_frames(out)[0].shape == (H, W, 3)
     capsys.readouterr()
     assert cli.main(["render", "--store", str(d), "--clip", "nope", "--out", str(out)]) == 1

@@ -1,4 +1,5 @@
 """Retargeting: IK recovers FK-generated poses, respects limits, batch == loop, calibration invariance."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,18 +18,22 @@ CFG = pipeline.RetargetConfig(lanes=2, window=16, first_chunk=4)
 
 def robot_targets(q):
     m = Motion.from_qpos(q)
-    return {k: np.asarray(v) for k, v in ik.targets_from_keypoints(jnp.asarray(m.keypoint_pos), jnp.asarray(m.keypoint_quat)).items()}
+    return {
+        k: np.asarray(v)
+        for k, v in ik.targets_from_keypoints(jnp.asarray(m.keypoint_pos), jnp.asarray(m.keypoint_quat)).items()
+    }
 
 
 # Weak priors: reaching exact FK targets is the solver's test; the priors trade accuracy for smoothness.
-EXACT = pipeline.RetargetConfig(ik=ik.IKConfig(w_posture=1e-3, w_smooth=0.02, rot_keypoints=ik.ALL_ROT_KEYPOINTS),
-                                lanes=2, window=16, first_chunk=4)  # fmt: skip
+EXACT = pipeline.RetargetConfig(
+    ik=ik.IKConfig(w_posture=1e-3, w_smooth=0.02, rot_keypoints=ik.ALL_ROT_KEYPOINTS), lanes=2, window=16, first_chunk=4
+)
 
 
 @pytest.fixture(scope="module")
 def fk_solution():
     q = spinning_qpos(40)
-    (qs, err), = pipeline.solve_targets([robot_targets(q)], EXACT)
+    ((qs, err),) = pipeline.solve_targets([robot_targets(q)], EXACT)
     return q, qs, err
 
 
@@ -122,7 +127,7 @@ def test_clips_packed_on_lanes_equal_each_clip_alone():
     clips = [robot_targets(q[a:b]) for a, b in ((0, 23), (5, 40), (30, 37), (10, 70), (50, 61))]
     packed = pipeline.solve_targets(clips, EXACT)
     for tgt, (qs, err) in zip(clips, packed, strict=True):
-        (alone, err_alone), = pipeline.solve_targets([tgt], EXACT)
+        ((alone, err_alone),) = pipeline.solve_targets([tgt], EXACT)
         assert qs.shape == (len(tgt["kpos"]), 36)
         np.testing.assert_allclose(qs, alone, atol=2e-5)
         np.testing.assert_allclose(err, err_alone, atol=2e-6)
@@ -140,7 +145,7 @@ def test_limits_hold_and_unreachable_targets_are_flagged():
     far = robot_targets(q)
     rng = np.random.default_rng(0)
     far["kpos"] = far["kpos"] + rng.normal(scale=1.0, size=far["kpos"].shape).astype(np.float32)
-    (qs, err), = pipeline.solve_targets([far], EXACT)
+    ((qs, err),) = pipeline.solve_targets([far], EXACT)
     assert np.isfinite(qs).all() and np.isfinite(err).all()
     dof = qs[:, 7:]
     assert (dof >= C.JOINT_LIMITS[:, 0] - 1e-6).all() and (dof <= C.JOINT_LIMITS[:, 1] + 1e-6).all()
@@ -186,9 +191,13 @@ def test_hip_foot_lateral_keeps_the_pelvis_over_the_stance_ankle():
         s_hip = calib.bone_scale[calibrate.BONES.index((KP["pelvis"], KP[a.replace("ankle", "hip")]))]
         np.testing.assert_allclose(lat(hip, a), s_hip * lat(hk, a), atol=1e-5)
     moved = hip - bone
-    np.testing.assert_allclose(np.sum(moved * y[:, None], axis=-1)[:, :, None] * y[:, None], moved, atol=1e-6)  # sideways only
+    np.testing.assert_allclose(
+        np.sum(moved * y[:, None], axis=-1)[:, :, None] * y[:, None], moved, atol=1e-6
+    )  # sideways only
     legs = [KP[n] for n in ("left_ankle", "right_ankle", "left_knee", "right_knee")]
-    np.testing.assert_allclose(np.delete(moved, legs, axis=1), 0.0, atol=1e-6)  # the rest of the body is untouched (float32 rounding)
+    np.testing.assert_allclose(
+        np.delete(moved, legs, axis=1), 0.0, atol=1e-6
+    )  # the rest of the body is untouched (float32 rounding)
     with pytest.raises(ValueError, match="foot_lateral"):
         calibrate.make_targets(clip.joints, calib, foot_lateral="wide")
 
@@ -202,8 +211,11 @@ def test_store_refuses_to_resume_with_another_foot_lateral(tmp_path, capsys):
     rec = next(iter(DatasetStore.open(tmp_path / "ds").clips()))
     assert rec.extra["retarget"]["foot_lateral"] == "bone"
     with pytest.raises(ValueError, match="foot_lateral"):
-        pipeline.retarget_store(tmp_path / "ds", pipeline.RetargetConfig(lanes=2, window=16, first_chunk=4, foot_lateral="hip"),
-                                progress=False)  # fmt: skip
+        pipeline.retarget_store(
+            tmp_path / "ds",
+            pipeline.RetargetConfig(lanes=2, window=16, first_chunk=4, foot_lateral="hip"),
+            progress=False,
+        )
     assert pipeline.retarget_store(tmp_path / "ds", CFG, progress=False)["already_done"] == 2  # same setting: resumes
     from jaxschur import cli
 
@@ -264,7 +276,9 @@ def test_segments_pad_to_a_clip_of_their_own_and_take_numpys_median():
     lengths = (1, 2, 5, 8, 0, 3)
     offsets, rows = segments.layout(lengths, multiple=16)
     assert rows == 32 and len(offsets) == segments.bucket(len(lengths) + 1) + 1
-    assert offsets[len(lengths)] == sum(lengths) and (offsets[len(lengths) + 1 :] == rows).all()  # rows 19:32 one more clip
+    assert (
+        offsets[len(lengths)] == sum(lengths) and (offsets[len(lengths) + 1 :] == rows).all()
+    )  # rows 19:32 one more clip
     clip, lo, hi = (np.asarray(a) for a in segments.bounds(offsets, rows))
     np.testing.assert_array_equal(clip, np.searchsorted(offsets, np.arange(rows), side="right") - 1)
     x = np.random.default_rng(0).normal(size=(rows, 3)).astype(np.float32)

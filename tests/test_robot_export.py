@@ -1,11 +1,12 @@
 """Exports: G1 CSV and BeyondMimic npz round-trip through our importers; velocities are right."""
+
 import numpy as np
 import pytest
 
 from jaxschur.cli import main
 from jaxschur.robot import rotations as R
-from jaxschur.robot.export import _angular_velocity, beyondmimic_arrays, export_motion
-from jaxschur.robot.motion import Motion, MotionFileError, import_motion, load_motion, save_motion
+from jaxschur.robot.export import _angular_velocity, export_motion
+from jaxschur.robot.motion import Motion, MotionFileError, import_motion, save_motion
 from tests.helpers import spinning_qpos
 
 
@@ -53,13 +54,20 @@ def test_angular_velocity_of_a_constant_spin():
     axis = w / np.linalg.norm(w)
     q = np.concatenate([np.cos(angle / 2)[:, None], np.sin(angle / 2)[:, None] * axis], axis=1)
     q[5] *= -1  # a sign flip in the data must not matter
-    np.testing.assert_allclose(_angular_velocity(q, 1 / 50.0), np.tile(w, (20, 1)), atol=1e-5)  # float32 quaternion product
+    np.testing.assert_allclose(
+        _angular_velocity(q, 1 / 50.0), np.tile(w, (20, 1)), atol=1e-5
+    )  # float32 quaternion product
 
 
 def test_beyondmimic_import_errors(tmp_path):
     bad = tmp_path / "bad.npz"
-    np.savez(bad, fps=np.array([50.0]), joint_pos=np.zeros((4, 28)), body_pos_w=np.zeros((4, 1, 3)),
-             body_quat_w=np.tile([1.0, 0, 0, 0], (4, 1, 1)))
+    np.savez(
+        bad,
+        fps=np.array([50.0]),
+        joint_pos=np.zeros((4, 28)),
+        body_pos_w=np.zeros((4, 1, 3)),
+        body_quat_w=np.tile([1.0, 0, 0, 0], (4, 1, 1)),
+    )
     with pytest.raises(MotionFileError, match="joint_pos"):
         import_motion(bad, "beyondmimic")
     np.savez(bad, fps=np.array([50.0]))

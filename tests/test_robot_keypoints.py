@@ -1,4 +1,5 @@
 """The keypoint table: consistent with its design, symmetric, world-aligned in the T-pose."""
+
 import json
 
 import jax.numpy as jnp

@@ -1,4 +1,5 @@
 """FK parity with MuJoCo, constants against the model file, jit/vmap/grad behaviour."""
+
 import jax
 import jax.numpy as jnp
 import mujoco

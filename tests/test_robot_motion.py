@@ -1,4 +1,5 @@
 """The robot-motion file: round trip, FK consistency, imports, and clear errors on bad files."""
+
 import numpy as np
 import pytest
 
@@ -28,8 +29,9 @@ def test_save_load_round_trip_and_fk_consistency(motion, tmp_path):
 
 
 def test_fk_error_detects_tampered_keypoints(motion):
-    bad = Motion(motion.fps, motion.root_pos, motion.root_quat, motion.dof_pos,
-                 motion.keypoint_pos + 0.01, motion.keypoint_quat)  # fmt: skip
+    bad = Motion(
+        motion.fps, motion.root_pos, motion.root_quat, motion.dof_pos, motion.keypoint_pos + 0.01, motion.keypoint_quat
+    )
     assert bad.fk_error()[0] > 0.009
 
 

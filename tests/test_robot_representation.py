@@ -1,5 +1,6 @@
 """The 137-number frame: round trips to the canonical clip, invariance to shift and turn, windows,
 unwrapping, canonicalisation, normalisation."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np

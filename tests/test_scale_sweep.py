@@ -1,5 +1,6 @@
 """experiments.scale_sweep: the tiny grid end to end on CPU, resumed without redoing cells, outputs
 made from the results file."""
+
 import copy
 import json
 

@@ -3,6 +3,7 @@ shapes, padding and batching invariances, paraphrase similarity (fails with rand
 cosine matrix sentence-transformers publishes for this model, truncation, the missing-model error,
 the registry, the dataset text cache (build, reuse, rebuild on a caption change), the fixture
 format, and parity with PyTorch when the fixture is present."""
+
 import dataclasses
 
 import jax
@@ -13,14 +14,28 @@ import pytest
 from jaxschur.core.nn import count_params
 from jaxschur.dataset import DatasetStore, Source, build
 from jaxschur.text import (
-    ENCODERS, ENV_VAR, MiniLMEncoder, MissingModelError, TextEncoderConfig, build_text_cache, dataset_text_key,
-    load_text_cache, load_text_encoder, minilm, register_text_encoder,
-)  # fmt: skip
+    ENCODERS,
+    ENV_VAR,
+    MiniLMEncoder,
+    MissingModelError,
+    TextEncoderConfig,
+    build_text_cache,
+    dataset_text_key,
+    load_text_cache,
+    load_text_encoder,
+    minilm,
+    register_text_encoder,
+)
 from jaxschur.text.reference import DEFAULT_FIXTURE, compare_with_reference, load_reference, write_reference
 from tests.test_dataset_store import fake_clip
 
-TEXTS = ["a man walks forward", "someone jumps up and down twice, then sits", "wave", "the robot turns left",
-         "a person runs in a circle while waving both arms above the head"]  # fmt: skip
+TEXTS = [
+    "a man walks forward",
+    "someone jumps up and down twice, then sits",
+    "wave",
+    "the robot turns left",
+    "a person runs in a circle while waving both arms above the head",
+]
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +87,9 @@ def test_extra_padding_and_pad_ids_do_not_change_real_tokens(encoder):
     n = int(tok.mask.sum())
     ref, ref_sent = encoder.forward(tok.ids, tok.mask)  # (1, 16, D)
     long = encoder.vocab.tokenize([TEXTS[1]], pad_to=48)
-    junk = np.where(long.mask, long.ids, np.random.default_rng(0).integers(1000, 30000, long.ids.shape)).astype(np.int32)
+    junk = np.where(long.mask, long.ids, np.random.default_rng(0).integers(1000, 30000, long.ids.shape)).astype(
+        np.int32
+    )
     for ids in (long.ids, junk):  # more [PAD]s, or arbitrary ids under the mask
         out, sent = encoder.forward(ids, long.mask)
         _close(out[0, :n], ref[0, :n], 1e-5)
@@ -83,8 +100,9 @@ def test_extra_padding_and_pad_ids_do_not_change_real_tokens(encoder):
 
 
 def test_batch_equals_one_at_a_time(encoder):
-    small = MiniLMEncoder(dataclasses.replace(encoder.cfg, batch_size=2), encoder.files, encoder.params,
-                          encoder.bert_cfg, encoder.vocab)  # fmt: skip  (5 texts -> chunks of 2, 2, 1)
+    small = MiniLMEncoder(
+        dataclasses.replace(encoder.cfg, batch_size=2), encoder.files, encoder.params, encoder.bert_cfg, encoder.vocab
+    )  # (5 texts -> chunks of 2, 2, 1)
     states, mask = small.encode(TEXTS)
     sent = small.embed(TEXTS)
     for i, t in enumerate(TEXTS):
@@ -96,8 +114,15 @@ def test_batch_equals_one_at_a_time(encoder):
 
 
 def test_paraphrases_are_closer_than_unrelated(encoder):
-    e = encoder.embed(["a man walks forward", "a person is walking ahead", "the stock market fell",
-                       "someone jumps up and down", "a person hops in place repeatedly"])  # fmt: skip
+    e = encoder.embed(
+        [
+            "a man walks forward",
+            "a person is walking ahead",
+            "the stock market fell",
+            "someone jumps up and down",
+            "a person hops in place repeatedly",
+        ]
+    )
     cos = e @ e.T
     assert cos[0, 1] > 0.5 > cos[0, 2] + 0.3, cos
     assert cos[3, 4] > cos[3, 2] + 0.3 and cos[3, 4] > cos[0, 2] + 0.3, cos
@@ -168,8 +193,11 @@ def test_registry_swaps_in_another_encoder(monkeypatch):
 
 def _store(tmp_path, n=6):
     d = tmp_path / "ds"
-    build(d, Source("fake", f"fake:text:{n}", lambda start: (fake_clip(i, "text") for i in range(start, n)), {"n": n}),
-          shard_frames=10_000)  # fmt: skip
+    build(
+        d,
+        Source("fake", f"fake:text:{n}", lambda start: (fake_clip(i, "text") for i in range(start, n)), {"n": n}),
+        shard_frames=10_000,
+    )
     return d
 
 
@@ -177,8 +205,12 @@ def test_cache_build_reuse_and_rebuild(tmp_path):
     d = _store(tmp_path)
     enc = _HashEncoder()
     with DatasetStore.open(d, write=True) as s:  # two captions for one clip, one caption shared by two clips
-        s.update_clips({"text-00000": {"captions": ["a person walks, clip 0", "walks slowly"]},
-                        "text-00001": {"captions": ["walks slowly"]}})  # fmt: skip
+        s.update_clips(
+            {
+                "text-00000": {"captions": ["a person walks, clip 0", "walks slowly"]},
+                "text-00001": {"captions": ["walks slowly"]},
+            }
+        )
     store = DatasetStore.open(d)
     path = tmp_path / "cache.safetensors"
     cache = build_text_cache(store, enc, path)
@@ -225,15 +257,19 @@ def test_reference_file_round_trip(tmp_path, encoder):
     """The fixture format that experiments/record_text_reference.py writes, filled with our own outputs."""
     tok = encoder.vocab.tokenize(TEXTS[:3])
     states, sent = encoder.forward(tok.ids, tok.mask)
-    path = write_reference(tmp_path / "ref.npz", TEXTS[:3], tok.ids, tok.mask.astype(np.int64), states, sent, {"max_len": 128})
+    path = write_reference(
+        tmp_path / "ref.npz", TEXTS[:3], tok.ids, tok.mask.astype(np.int64), states, sent, {"max_len": 128}
+    )
     report = compare_with_reference(encoder, load_reference(path))
     assert report["ids_match"] and report["sentences"] == 3
     assert report["max_abs_diff"] < 1e-5 and report["max_abs_diff_sentence_embedding"] < 1e-5  # batch 3 vs 4 rows
 
 
-@pytest.mark.skipif(not DEFAULT_FIXTURE.is_file(),
-                    reason=f"{DEFAULT_FIXTURE.name} not recorded yet: run experiments/record_text_reference.py "
-                           "where torch + transformers are installed")  # fmt: skip
+@pytest.mark.skipif(
+    not DEFAULT_FIXTURE.is_file(),
+    reason=f"{DEFAULT_FIXTURE.name} not recorded yet: run experiments/record_text_reference.py "
+    "where torch + transformers are installed",
+)
 def test_parity_with_pytorch_fixture(encoder):
     ref = load_reference(DEFAULT_FIXTURE)
     report = compare_with_reference(encoder, ref)

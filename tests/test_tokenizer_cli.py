@@ -1,5 +1,6 @@
 """`tokenizer train|eval|encode|decode` end to end on a tiny store: run directory, resume, metrics,
 token files, decoding back to a valid robot motion; bf16 compute stays close to fp32."""
+
 import dataclasses
 import json
 

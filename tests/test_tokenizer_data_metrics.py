@@ -1,5 +1,6 @@
 """Tokenizer data and metrics: frames round trip to the canonical clip, FrameSet offsets / save / train-only
 normaliser, deterministic resumable windows that never cross clips, MPJPE / MPKPE / L1 / usage."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,10 +22,14 @@ def smooth_qpos(T: int, seed: int) -> np.ndarray:
     lo, hi = C.JOINT_LIMITS[:, 0], C.JOINT_LIMITS[:, 1]
     mid, half = (lo + hi) / 2, (hi - lo) / 2
     phase, freq = rng.uniform(0, 2 * np.pi, (2, C.NUM_DOF)), rng.uniform(0.2, 1.0, (2, C.NUM_DOF))
-    wave = 0.5 * (np.sin(freq[0] * t[:, None] + phase[0]) + np.sin(freq[1] * t[:, None] + phase[1]))  # (T, 29) in [-1, 1]
+    wave = 0.5 * (
+        np.sin(freq[0] * t[:, None] + phase[0]) + np.sin(freq[1] * t[:, None] + phase[1])
+    )  # (T, 29) in [-1, 1]
     dof = mid + 0.6 * half * wave
     yaw = rng.uniform(-np.pi, np.pi) + rng.uniform(-1, 1) * t
-    root = np.stack([rng.uniform(-3, 3) + 0.5 * t, rng.uniform(-3, 3) + 0.2 * np.sin(t), 0.75 + 0.02 * np.sin(3 * t)], -1)
+    root = np.stack(
+        [rng.uniform(-3, 3) + 0.5 * t, rng.uniform(-3, 3) + 0.2 * np.sin(t), 0.75 + 0.02 * np.sin(3 * t)], -1
+    )
     quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)
     return np.concatenate([root, quat, dof], axis=-1).astype(np.float32)
 
@@ -42,7 +47,9 @@ def test_motion_frames_round_trip():
     for layout in (REP.FULL, REP.NAIVE):
         frames = motion_frames(m, layout)
         assert frames.shape == (90, layout.dim) and frames.dtype == np.float32
-        rp, rq, kp, kq = jax.jit(REP.canonicalize)(*(jnp.asarray(a) for a in (m.root_pos, m.root_quat, m.keypoint_pos, m.keypoint_quat)))
+        rp, rq, kp, kq = jax.jit(REP.canonicalize)(
+            *(jnp.asarray(a) for a in (m.root_pos, m.root_quat, m.keypoint_pos, m.keypoint_quat))
+        )
         out = REP.unpack(frames, layout)
         np.testing.assert_allclose(out["root_pos"], rp, atol=1e-5)
         np.testing.assert_allclose(out["dof"], m.dof_pos, atol=1e-6)

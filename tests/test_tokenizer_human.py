@@ -1,10 +1,10 @@
 """Human-motion ablation: heading-frame human frames (round trip, placement-free), and the retarget-then-compare scoring (identical
 decoding scores zero; a perturbed decoding scores more)."""
+
 import jax
 import numpy as np
 import pytest
 
-from jaxschur.retarget import pipeline
 from jaxschur.tokenizer import conv, human, run
 from tests.test_retarget import CFG  # the retarget shapes the retarget tests already compile
 
@@ -61,8 +61,11 @@ def setup():
 
 def test_identical_decoding_scores_zero(setup, monkeypatch):
     cfg, params, qstate, fs, robot_norm = setup
-    monkeypatch.setattr(run, "reconstruct_windows",
-                        lambda c, p, q, w, batch=64: (w.copy(), np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))
+    monkeypatch.setattr(
+        run,
+        "reconstruct_windows",
+        lambda c, p, q, w, batch=64: (w.copy(), np.zeros((w.shape[0], w.shape[1] // 4), np.int32)),
+    )
     m = human.evaluate_human_route(cfg, params, qstate, fs, robot_norm, window=32, retarget_cfg=CFG)
     assert m["windows"] == 2
     assert m["mpjpe"] < 1e-6 and m["mpkpe"] < 1e-6 and m["l1"] < 1e-6
@@ -70,8 +73,13 @@ def test_identical_decoding_scores_zero(setup, monkeypatch):
     # (a constant shift would not: each window is scored from its own first frame)
     shift = np.zeros(human.HUMAN.dim, np.float32)
     shift[3::3] = 0.1 / fs.normalizer.std[3::3]  # every joint's forward coordinate
-    monkeypatch.setattr(run, "reconstruct_windows",
-                        lambda c, p, q, w, batch=64: (w + shift * np.linspace(0, 1, w.shape[1], dtype=np.float32)[:, None],
-                                                      np.zeros((w.shape[0], w.shape[1] // 4), np.int32)))  # fmt: skip
+    monkeypatch.setattr(
+        run,
+        "reconstruct_windows",
+        lambda c, p, q, w, batch=64: (
+            w + shift * np.linspace(0, 1, w.shape[1], dtype=np.float32)[:, None],
+            np.zeros((w.shape[0], w.shape[1] // 4), np.int32),
+        ),
+    )
     m2 = human.evaluate_human_route(cfg, params, qstate, fs, robot_norm, window=32, retarget_cfg=CFG)
     assert 0.01 < m2["mpjpe"] < 0.2, m2

@@ -1,5 +1,6 @@
 """Tests for jaxschur.tokenizer (fsq, vq, conv): FSQ round trips and grid, STE gradients, the VQ EMA
 step against a hand computation, dead-code reset, shapes, jit agreement, and a tiny overfit run."""
+
 import dataclasses
 import functools
 import itertools
@@ -32,7 +33,13 @@ def _init(cfg):
     """init_tokenizer(key 0, cfg), shared between tests (eager init costs seconds of CPU per call).
     Params depend only on quantizer, in_dim and the sizes, which the tests take from "mu"."""
     assert (cfg.width, cfg.depth, cfg.down, cfg.latent, cfg.fsq_levels, cfg.codebook_size) == (
-        MU.width, MU.depth, MU.down, MU.latent, MU.fsq_levels, MU.codebook_size), cfg
+        MU.width,
+        MU.depth,
+        MU.down,
+        MU.latent,
+        MU.fsq_levels,
+        MU.codebook_size,
+    ), cfg
     return _init_cached(cfg.quantizer, cfg.in_dim)
 
 
@@ -79,8 +86,9 @@ def test_fsq_quantize_on_grid_and_valid_indices(bound_kind, levels):
     assert idx.dtype == np.int32 and idx.min() >= 0 and idx.max() < fsq.codebook_size(levels)
     # Large inputs reach both ends of every channel's range (all L levels are reachable).
     ext = fsq.quantize(jnp.asarray([[-20.0] * len(levels), [20.0] * len(levels)]), levels, bound_kind=bound_kind)
-    np.testing.assert_allclose(np.asarray(ext) * half + half, [[0] * len(levels), list(np.array(levels) - 1)],
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(ext) * half + half, [[0] * len(levels), list(np.array(levels) - 1)], atol=1e-5
+    )
     np.testing.assert_array_equal(fsq.indices_to_codes(jnp.asarray(idx), levels), codes)
 
 
@@ -139,17 +147,22 @@ def test_fsq_levels_for_and_num_codes():
 def _toy_state(cluster_size, embed_sum):
     cs = np.asarray(cluster_size, np.float32)
     es = np.asarray(embed_sum, np.float32)
-    return {"codebook": jnp.asarray(es / cs[:, None]), "cluster_size": jnp.asarray(cs),
-            "embed_sum": jnp.asarray(es), "unused": jnp.zeros((3,), jnp.int32),
-            "initialised": jnp.ones((), jnp.bool_)}
+    return {
+        "codebook": jnp.asarray(es / cs[:, None]),
+        "cluster_size": jnp.asarray(cs),
+        "embed_sum": jnp.asarray(es),
+        "unused": jnp.zeros((3,), jnp.int32),
+        "initialised": jnp.ones((), jnp.bool_),
+    }
 
 
 def test_vq_ema_update_matches_hand_computation():
     state = _toy_state([2.0, 3.0, 4.0], [[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])  # codes (0,0), (1,0), (0,1)
     z = jnp.asarray([[[0.1, 0.0], [0.9, 0.1], [1.1, 0.0], [0.0, 0.8]]])  # (1, 4, 2) -> codes 0, 1, 1, 2
     decay, eps = 0.99, 1e-5
-    zq, idx, aux, new = _vq_quantize(state, z, jax.random.key(0), train=True, decay=decay,
-                                       dead_threshold=0.0, dead_steps=1000)
+    zq, idx, aux, new = _vq_quantize(
+        state, z, jax.random.key(0), train=True, decay=decay, dead_threshold=0.0, dead_steps=1000
+    )
     np.testing.assert_array_equal(idx, [[0, 1, 1, 2]])
     np.testing.assert_allclose(zq, [[[0, 0], [1, 0], [1, 0], [0, 1]]], atol=1e-6)  # old codebook
     counts = np.array([1.0, 2.0, 1.0])
@@ -251,7 +264,9 @@ def test_fsq_model_codes_helpers_and_bounds():
 def test_presets():
     assert set(conv.PRESETS) == {"mu", "small", "2M", "t2m"}
     small = conv.PRESETS["2M"]  # the shipped size: under 2.5M parameters, 5 MB in bfloat16
-    params, _ = jax.eval_shape(lambda: conv.init_tokenizer(jax.random.key(0), dataclasses.replace(small, levels=(8, 8, 8, 6, 5))))
+    params, _ = jax.eval_shape(
+        lambda: conv.init_tokenizer(jax.random.key(0), dataclasses.replace(small, levels=(8, 8, 8, 6, 5)))
+    )
     assert sum(int(np.prod(a.shape)) for a in jax.tree.leaves(params)) < 2_500_000
     t2m = conv.PRESETS["t2m"]
     assert (t2m.width, t2m.depth, t2m.down, t2m.dilation_growth, t2m.stride) == (512, 3, 2, 3, 4)
@@ -281,7 +296,9 @@ def test_mu_model_overfits_one_clip(quantizer):
 
     @jax.jit
     def train_step(params, qstate, opt, key):
-        (loss, (aux, qstate)), grads = jax.value_and_grad(conv.tokenizer_loss, has_aux=True)(params, qstate, cfg, x, key)
+        (loss, (aux, qstate)), grads = jax.value_and_grad(conv.tokenizer_loss, has_aux=True)(
+            params, qstate, cfg, x, key
+        )
         params, opt, _ = opt_update(grads, opt, params)
         enc_grad = jnp.sum(jnp.abs(grads["encoder"]["conv_in"]["w"]))  # nonzero: gradient crosses the bottleneck
         finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))

@@ -1,19 +1,27 @@
 """Tokenizer training loop: resume exactness, frames on the devices == windows from the host, sharded ==
 single-device step, loss goes down."""
+
 import dataclasses
 
 import jax
 import numpy as np
 import pytest
 
+from jaxschur.core.loop import root_keys
 from jaxschur.core.optim import OptimConfig
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.tokenizer.conv import PRESETS
 from jaxschur.tokenizer.data import FrameSet, WindowSampler
-from jaxschur.core.loop import root_keys
-from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.tokenizer.run import load_tokenizer
-from jaxschur.tokenizer.train import (TrainConfig, evaluate, gather_windows, init_state, latest_checkpoint,
-                                      make_train_step, train)
+from jaxschur.tokenizer.train import (
+    TrainConfig,
+    evaluate,
+    gather_windows,
+    init_state,
+    latest_checkpoint,
+    make_train_step,
+    train,
+)
 
 E = 137
 
@@ -32,8 +40,9 @@ def _frameset(seed=0, n_clips=3, length=80):
 def _cfg(steps, **kw):
     model = dataclasses.replace(PRESETS["mu"], in_dim=E)
     optim = OptimConfig(lr=3e-3, warmup_steps=2, total_steps=40)
-    return TrainConfig(steps=steps, batch=4, window=16, seed=0, log_every=1, eval_every=0, ckpt_every=0,
-                       optim=optim, model=model, **kw)
+    return TrainConfig(
+        steps=steps, batch=4, window=16, seed=0, log_every=1, eval_every=0, ckpt_every=0, optim=optim, model=model, **kw
+    )
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +90,10 @@ def test_device_data_trains_the_same_parameters(fs, tmp_path):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
     x = WindowSampler(fs, cfg.window, cfg.batch, cfg.seed)
-    np.testing.assert_array_equal(np.asarray(gather_windows(jax.numpy.asarray(fs.normalized()),
-                                                            jax.numpy.asarray(x.firsts_at(3)), cfg.window)),
-                                  x.batch_at(3))  # fmt: skip
+    np.testing.assert_array_equal(
+        np.asarray(gather_windows(jax.numpy.asarray(fs.normalized()), jax.numpy.asarray(x.firsts_at(3)), cfg.window)),
+        x.batch_at(3),
+    )
 
 
 def test_sharded_step_matches_single_device(fs):
@@ -115,8 +125,14 @@ def test_loss_decreases(fs, tmp_path):
     losses, evals = [], []
     cfg = dataclasses.replace(_cfg(30), eval_every=15)
     before = evaluate(cfg, init_state(cfg), fs)["eval_loss"]
-    state = train(cfg, fs, str(tmp_path / "run"), test_set=fs, resume=False,
-                  log_fn=lambda s, m: losses.append(m["loss"]) if "loss" in m else evals.append(m))
+    state = train(
+        cfg,
+        fs,
+        str(tmp_path / "run"),
+        test_set=fs,
+        resume=False,
+        log_fn=lambda s, m: losses.append(m["loss"]) if "loss" in m else evals.append(m),
+    )
     assert len(losses) == 30 and len(evals) == 2
     after = evaluate(cfg, state, fs)["eval_loss"]
     np.testing.assert_allclose(after, evals[-1]["eval_loss"], rtol=1e-5)

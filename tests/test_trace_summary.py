@@ -1,5 +1,6 @@
 """experiments.trace_summary: busy time is the union of a device's events, idle the rest of the span,
 and a real jax.profiler trace is found and read."""
+
 import jax
 import jax.numpy as jnp
 
@@ -11,11 +12,14 @@ def _meta(pid, name):
 
 
 def test_busy_is_the_union_of_overlapping_events():
-    ev = [_meta(1, "/device:GPU:0"), _meta(2, "/host:CPU"),
-          {"ph": "X", "pid": 1, "tid": 7, "ts": 0.0, "dur": 10.0, "name": "gemv"},
-          {"ph": "X", "pid": 1, "tid": 8, "ts": 5.0, "dur": 10.0, "name": "gemv"},  # overlaps on another stream
-          {"ph": "X", "pid": 1, "tid": 7, "ts": 30.0, "dur": 10.0, "name": "fusion", "args": {"hlo_op": "add.3"}},
-          {"ph": "X", "pid": 2, "tid": 1, "ts": 0.0, "dur": 99.0, "name": "host"}]
+    ev = [
+        _meta(1, "/device:GPU:0"),
+        _meta(2, "/host:CPU"),
+        {"ph": "X", "pid": 1, "tid": 7, "ts": 0.0, "dur": 10.0, "name": "gemv"},
+        {"ph": "X", "pid": 1, "tid": 8, "ts": 5.0, "dur": 10.0, "name": "gemv"},  # overlaps on another stream
+        {"ph": "X", "pid": 1, "tid": 7, "ts": 30.0, "dur": 10.0, "name": "fusion", "args": {"hlo_op": "add.3"}},
+        {"ph": "X", "pid": 2, "tid": 1, "ts": 0.0, "dur": 99.0, "name": "host"},
+    ]
     out = TS.summarise_events(ev, "/device:GPU")
     assert list(out) == ["/device:GPU:0"]
     s = out["/device:GPU:0"]
@@ -28,8 +32,12 @@ def test_busy_is_the_union_of_overlapping_events():
 
 def test_gaps_are_binned_by_length():
     gaps = TS._gaps_us([(0.0, 1.0), (2.0, 3.0), (8.0, 9.0), (50.0, 60.0), (55.0, 58.0), (400.0, 401.0)])
-    assert gaps == {"<2us": {"count": 1, "total_us": 1.0}, "2-10us": {"count": 1, "total_us": 5.0},
-                    "10-100us": {"count": 1, "total_us": 41.0}, ">100us": {"count": 1, "total_us": 340.0}}
+    assert gaps == {
+        "<2us": {"count": 1, "total_us": 1.0},
+        "2-10us": {"count": 1, "total_us": 5.0},
+        "10-100us": {"count": 1, "total_us": 41.0},
+        ">100us": {"count": 1, "total_us": 340.0},
+    }
 
 
 def test_reads_a_real_trace(tmp_path):

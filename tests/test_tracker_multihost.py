@@ -10,6 +10,7 @@ checkpoints it saved, the env steps it reached and a hash of its final parameter
 process 0's chunk clock jumps past the budget once it has saved that many checkpoints (the other
 processes' clocks stay real, so only a shared decision stops them all).
 """
+
 import dataclasses
 import hashlib
 import json
@@ -71,12 +72,34 @@ def _worker(out_dir: str, store: str, run_dir: str, total_steps: int, tag: str, 
 
     T.save_checkpoint, T.train = spy_save, spy_train
     t0 = time.perf_counter()
-    code = main(["tracker", "train", "--data", store, "--out", run_dir, "--preset", "mu", "--total-steps", str(total_steps),
-                 "--set", *PRIVILEGED])  # fmt: skip
+    code = main(
+        [
+            "tracker",
+            "train",
+            "--data",
+            store,
+            "--out",
+            run_dir,
+            "--preset",
+            "mu",
+            "--total-steps",
+            str(total_steps),
+            "--set",
+            *PRIVILEGED,
+        ]
+    )
     out = outs[0] if outs else {}
-    info = {"multi": multi, "process_count": jax.process_count(), "local_device_count": jax.local_device_count(),
-            "code": code, "saves": saves, "env_steps": out.get("env_steps"), "checkpoint": out.get("checkpoint"),
-            "params": _params_hash(out["params"]) if out else None, "seconds": time.perf_counter() - t0}  # fmt: skip
+    info = {
+        "multi": multi,
+        "process_count": jax.process_count(),
+        "local_device_count": jax.local_device_count(),
+        "code": code,
+        "saves": saves,
+        "env_steps": out.get("env_steps"),
+        "checkpoint": out.get("checkpoint"),
+        "params": _params_hash(out["params"]) if out else None,
+        "seconds": time.perf_counter() - t0,
+    }
     (Path(out_dir) / f"{tag}_{jax.process_index()}.json").write_text(json.dumps(info))
 
 
@@ -90,7 +113,9 @@ def store(tmp_path_factory):
     from tests.test_curate import _store
     from tests.test_envs_g1 import flying_motion
 
-    path, _ = _store(tmp_path_factory.mktemp("tracker_mh_store"), [synthetic_motions(1, seconds=1.0)[0], flying_motion()])
+    path, _ = _store(
+        tmp_path_factory.mktemp("tracker_mh_store"), [synthetic_motions(1, seconds=1.0)[0], flying_motion()]
+    )
     return path
 
 
@@ -99,11 +124,26 @@ def _run_two(tmp, store, run_dir, total_steps, tag, cache, time_up_after=0):
 
     port, procs, logs = _free_port(), [], []
     for pid in range(2):
-        env = _env(1, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid),
-                   PYTHONPATH=str(ROOT), JAXSCHUR_JAX_CACHE=str(cache))  # fmt: skip
+        env = _env(
+            1,
+            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+            JAX_NUM_PROCESSES="2",
+            JAX_PROCESS_ID=str(pid),
+            PYTHONPATH=str(ROOT),
+            JAXSCHUR_JAX_CACHE=str(cache),
+        )
         logs.append(tmp / f"{tag}_{pid}.log")
         with open(logs[-1], "w") as log:
-            args = [sys.executable, __file__, str(tmp), str(store), str(run_dir), str(total_steps), tag, str(time_up_after)]
+            args = [
+                sys.executable,
+                __file__,
+                str(tmp),
+                str(store),
+                str(run_dir),
+                str(total_steps),
+                tag,
+                str(time_up_after),
+            ]
             procs.append(subprocess.Popen(args, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT))
     _wait(procs, logs, timeout=1500)
     return [json.loads((tmp / f"{tag}_{pid}.json").read_text()) for pid in range(2)], logs
@@ -121,7 +161,9 @@ def test_two_processes_train_and_resume(store, tmp_path):
 
     run, cache = tmp_path / "run", tmp_path / "jax-cache"  # one cache: the second call reuses what it can
     first, logs = _run_two(tmp_path, store, run, 4 * EPOCH, "first", cache)
-    assert [(i["multi"], i["process_count"], i["local_device_count"], i["code"]) for i in first] == [(True, 2, 1, 0)] * 2
+    assert [(i["multi"], i["process_count"], i["local_device_count"], i["code"]) for i in first] == [
+        (True, 2, 1, 0)
+    ] * 2
     assert first[0]["saves"] == [f"step_{s * EPOCH:08d}" for s in (1, 2, 3, 4)] and first[1]["saves"] == []
     assert first[0]["env_steps"] == first[1]["env_steps"] == 4 * EPOCH
     assert first[0]["params"] == first[1]["params"], "the processes' parameters differ"

@@ -1,5 +1,6 @@
 """experiments.tracker_skills: the per-action, per-category and per-speed totals and the probe clips; the
 speed measures of jaxschur.tracker.evaluate they use, which `tracker evaluate --per-clip` rows carry too."""
+
 import pytest
 
 from experiments import tracker_skills as TS
@@ -7,8 +8,14 @@ from jaxschur.tracker import evaluate as E
 
 
 def _row(action, category, success, frac, failure_s=1.0, failure=None):
-    return {"action": action, "category": category, "success": success, "tracked_fraction": frac,
-            "failure_s": failure_s, "failure": failure}  # fmt: skip
+    return {
+        "action": action,
+        "category": category,
+        "success": success,
+        "tracked_fraction": frac,
+        "failure_s": failure_s,
+        "failure": failure,
+    }
 
 
 def test_totals_per_action_and_category():
@@ -53,7 +60,9 @@ def test_ground_speed_counts_moving_frames_only():
     assert E.ground_speed(sway, fps) == 0.0  # swaying in place (0.6 m/s at its fastest) travels nowhere
     assert E.top_speed(sway, fps) < 0.05 and E.top_speed(np.zeros((1, 3)), fps) == 0.0
     tb = np.arange(135) / fps  # 0.3 m/s for 3 s, then 1.2 m/s for 1.5 s
-    burst = np.stack([np.where(tb < 3.0, 0.3 * tb, 0.9 + 1.2 * (tb - 3.0)), np.zeros_like(tb), np.zeros_like(tb)], axis=1)
+    burst = np.stack(
+        [np.where(tb < 3.0, 0.3 * tb, 0.9 + 1.2 * (tb - 3.0)), np.zeros_like(tb), np.zeros_like(tb)], axis=1
+    )
     assert E.ground_speed(burst, fps) == pytest.approx(0.3, abs=0.02)
     assert E.top_speed(burst, fps) == pytest.approx(1.2, abs=0.02)
     assert E.ground_speed(np.zeros((40, 3)), fps) == 0.0 and E.ground_speed(np.zeros((1, 3)), fps) == 0.0
@@ -91,7 +100,11 @@ def test_heldout_rows_say_how_fast_the_reference_travels():
     q[:, 0] = np.where(t < 2.0, 0.0, 0.8 * (t - 2.0))  # stands 2 s, then walks at 0.8 m/s
     m = Motion.from_qpos(q, fps=fps)
     store = types.SimpleNamespace(record=lambda cid: types.SimpleNamespace(captions=("walks",), tags=()))
-    res = [ClipResult("a", False, 0.1, 0.2, 120, 60, None, {"mode": "fell", "upright": 0.2, "drop_m": 0.3, "root_xy_m": 0.1})]
+    res = [
+        ClipResult(
+            "a", False, 0.1, 0.2, 120, 60, None, {"mode": "fell", "upright": 0.2, "drop_m": 0.3, "root_xy_m": 0.1}
+        )
+    ]
     (row,) = E.clip_rows(store, res, [("a", m)])
     assert row["ground_speed"] == pytest.approx(0.8, abs=0.02) and row["top_speed"] == pytest.approx(0.8, abs=0.02)
     assert row["failure"] == "fell" and row["tracked_seconds"] == pytest.approx(2.0)

@@ -1,6 +1,7 @@
 """Tracker training (jaxschur/tracker): a tiny real Brax PPO run on the MJX tracking env whose reward
 rises, the checkpoint and exported policy round trip, and chunked resume (with ppo.train stubbed,
 so the chunk logic is tested without a second compilation)."""
+
 import dataclasses
 import json
 import os
@@ -69,8 +70,7 @@ with open(out + "/summary.json", "w") as f:
 
 
 def _train_in_subprocess(out: str):
-    proc = subprocess.run([sys.executable, "-c", _TRAIN, out], cwd=ROOT, capture_output=True, text=True,
-                          timeout=1200)  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", _TRAIN, out], cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     with open(os.path.join(out, "summary.json")) as f:
         got = json.load(f)
@@ -153,15 +153,20 @@ def test_checkpoint_and_exported_policy(trained, tmp_path):
     assert back.config == policy.config
     obs = np.random.default_rng(0).normal(size=(4, policy.obs_size)).astype(np.float32)
     brax_policy = ppo_networks.make_inference_fn(back.networks)(back.params, deterministic=True)
-    np.testing.assert_allclose(np.asarray(back.act(back.params, obs)), np.asarray(brax_policy(obs, jax.random.PRNGKey(1))[0]),
-                               atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(back.act(back.params, obs)), np.asarray(brax_policy(obs, jax.random.PRNGKey(1))[0]), atol=1e-6
+    )
     total = sum(p.stat().st_size for p in dest.iterdir())
     assert total < 1e6  # the "mu" networks; the H100 preset's are a few MB
     # the checkpoint keeps brax's Adam state (what the next chunk starts from): its step count is the
     # number of minibatch updates the run made, its moments those of the policy and value networks
     cfg = _cfg().ppo
-    updates = summary["env_steps"] // (cfg.batch_size * cfg.num_minibatches * cfg.unroll_length) \
-        * cfg.num_minibatches * cfg.num_updates_per_batch
+    updates = (
+        summary["env_steps"]
+        // (cfg.batch_size * cfg.num_minibatches * cfg.unroll_length)
+        * cfg.num_minibatches
+        * cfg.num_updates_per_batch
+    )
     leaves = T.load_optimizer_state(T.latest_checkpoint(out))
     counts = [x for x in leaves if x.ndim == 0]
     assert counts and all(int(c) == updates for c in counts), (counts, updates)
@@ -185,6 +190,7 @@ def test_init_with_fewer_inputs_is_widened(trained, clips, tmp_path, monkeypatch
     normaliser entries start at mean 0, std 1. An --init whose observation lacks one of the old
     pieces is refused."""
     from brax.training.agents.ppo import train as ppo
+
     from envs.g1 import tracking
 
     run, summary, _ = trained
@@ -206,8 +212,13 @@ def test_init_with_fewer_inputs_is_widened(trained, clips, tmp_path, monkeypatch
     assert new.obs_size == tracking.observation_size(cfg.env) == old.obs_size + 3 + tracking.PRIVILEGED_SIZE
     assert new.meta["data"]["init_widened"]["gained"] == ["base_lin_vel", "privileged"]
     # a later chunk of the run resumes its own checkpoint and still records where the run came from
-    more = T.train(dataclasses.replace(cfg, total_steps=cfg.total_steps + 1024), clips, str(tmp_path / "wide"),
-                   chunks=1, data={"store": "s"})  # fmt: skip
+    more = T.train(
+        dataclasses.replace(cfg, total_steps=cfg.total_steps + 1024),
+        clips,
+        str(tmp_path / "wide"),
+        chunks=1,
+        data={"store": "s"},
+    )
     assert more["env_steps"] == s["env_steps"] + 1024
     again = T.load_latest_policy(str(tmp_path / "wide")).meta["data"]
     assert again["store"] == "s" and again["init_widened"] == new.meta["data"]["init_widened"]
@@ -220,8 +231,9 @@ def test_init_with_fewer_inputs_is_widened(trained, clips, tmp_path, monkeypatch
     wide = rng.normal(size=(6, new.obs_size)).astype(np.float32)
     narrow = np.delete(wide, np.r_[lin.start : lin.stop, priv.start : new.obs_size], axis=1)
     assert narrow.shape[1] == old.obs_size
-    np.testing.assert_allclose(np.asarray(new.act(new.params, wide)), np.asarray(old.act(old.params, narrow)),
-                               atol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(new.act(new.params, wide)), np.asarray(old.act(old.params, narrow)), atol=1e-5
+    )
     value = lambda p, o: np.asarray(p.networks.value_network.apply(p.params[0], p.params[2], o))  # noqa: E731
     with jax.numpy_rank_promotion("allow"):
         np.testing.assert_allclose(value(new, wide), value(old, narrow), atol=1e-4)
@@ -278,10 +290,17 @@ def test_chunks_resume_from_the_last_checkpoint(clips, tmp_path, monkeypatch):
     s_init = T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init=str(shipped))
     assert s_init["env_steps"] == 3072 and calls[-1]["seed"] == cfg.seed + 2
     np.testing.assert_allclose(bias(calls[-1]["restore_params"]), bias(calls[1]["restore_params"]) + 4.0)
-    assert T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init="/nonexistent")["chunks_run"] == 0  # own ckpt first
+    assert (
+        T.train(cfg, clips, str(tmp_path / "continued"), chunks=1, init="/nonexistent")["chunks_run"] == 0
+    )  # own ckpt first
     # --init a training run dir: its latest checkpoint (the 3072-step one of "continued")
-    T.train(dataclasses.replace(cfg, total_steps=4096), clips, str(tmp_path / "from_run"), chunks=1,
-            init=str(tmp_path / "continued"))  # fmt: skip
+    T.train(
+        dataclasses.replace(cfg, total_steps=4096),
+        clips,
+        str(tmp_path / "from_run"),
+        chunks=1,
+        init=str(tmp_path / "continued"),
+    )
     np.testing.assert_allclose(bias(calls[-1]["restore_params"]), bias(calls[2]["restore_params"]) + 4.0)
     with pytest.raises(ValueError, match="observations"):
         T._checked_init(str(shipped), 1, 23)
@@ -383,8 +402,17 @@ def test_adaptive_kl_schedule_reaches_brax_and_its_rate_carries_over(clips, tmp_
     got = []
 
     def fake_train(**kw):
-        got.append({k: kw[k] for k in ("learning_rate_schedule", "desired_kl", "learning_rate_schedule_min_lr",
-                                       "learning_rate_schedule_max_lr")})  # fmt: skip
+        got.append(
+            {
+                k: kw[k]
+                for k in (
+                    "learning_rate_schedule",
+                    "desired_kl",
+                    "learning_rate_schedule_min_lr",
+                    "learning_rate_schedule_max_lr",
+                )
+            }
+        )
         kw["policy_params_fn"](0, None, kw["restore_params"])
         return None, kw["restore_params"], {}
 
@@ -393,10 +421,20 @@ def test_adaptive_kl_schedule_reaches_brax_and_its_rate_carries_over(clips, tmp_
     T.train(cfg, clips, str(tmp_path / "none"), chunks=1)
     kl = dataclasses.replace(cfg.ppo, learning_rate_schedule="adaptive_kl", desired_kl=0.02, lr_min=1e-6, lr_max=1e-3)
     T.train(dataclasses.replace(cfg, ppo=kl), clips, str(tmp_path / "kl"), chunks=1)
-    assert got == [{"learning_rate_schedule": ppo_optimizer.LRSchedule.NONE, "desired_kl": 0.01,
-                    "learning_rate_schedule_min_lr": 1e-5, "learning_rate_schedule_max_lr": 1e-2},
-                   {"learning_rate_schedule": ppo_optimizer.LRSchedule.ADAPTIVE_KL, "desired_kl": 0.02,
-                    "learning_rate_schedule_min_lr": 1e-6, "learning_rate_schedule_max_lr": 1e-3}]  # fmt: skip
+    assert got == [
+        {
+            "learning_rate_schedule": ppo_optimizer.LRSchedule.NONE,
+            "desired_kl": 0.01,
+            "learning_rate_schedule_min_lr": 1e-5,
+            "learning_rate_schedule_max_lr": 1e-2,
+        },
+        {
+            "learning_rate_schedule": ppo_optimizer.LRSchedule.ADAPTIVE_KL,
+            "desired_kl": 0.02,
+            "learning_rate_schedule_min_lr": 1e-6,
+            "learning_rate_schedule_max_lr": 1e-3,
+        },
+    ]
     bad = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, learning_rate_schedule="cosine"))
     with pytest.raises(ValueError, match="learning_rate_schedule 'cosine'"):
         T.train(bad, clips, str(tmp_path / "bad"), chunks=1)
@@ -445,7 +483,11 @@ def test_episode_curve_without_host_callback(clips, tmp_path, monkeypatch):
         per_epoch = kw["num_timesteps"] // (kw["num_evals"] - 1)
         for e in range(1, kw["num_evals"]):  # epoch e: e more episodes, each 10 steps long, reward 2e
             done = np.full(2, 0.5 * e * (e + 1))
-            totals = {"episodes": done, "length": 10 * done, "sum_reward": np.full(2, 10.0 * e * (e + 1) * (2 * e + 1) / 6)}
+            totals = {
+                "episodes": done,
+                "length": 10 * done,
+                "sum_reward": np.full(2, 10.0 * e * (e + 1) * (2 * e + 1) / 6),
+            }
             ppo._strip_weak_type((_adam_like(e, 0.0), env_state({"episode_totals": totals}), {}))
             kw["policy_params_fn"](e * per_epoch, None, kw["restore_params"])
         return None, kw["restore_params"], {}
@@ -476,15 +518,21 @@ def test_thin_history_spans_the_whole_run_and_keeps_the_newest_rows():
         assert steps[0] == 0 and steps[-1] == 999_000  # each curve still starts at the run's first epoch
         assert len(steps) >= 50 and steps == sorted(steps)
     assert T.thin_history(rows[:90], 300) == rows[:90]  # short histories untouched
-    marks = [{"step": e * 1000, "train/env_steps_per_s": 7e4, "train/compiled_in_epoch": float(e % 100 == 1)}
-             for e in range(1000)]  # chunks of 100 epochs: the one at 1 of every 100 compiled
+    marks = [
+        {"step": e * 1000, "train/env_steps_per_s": 7e4, "train/compiled_in_epoch": float(e % 100 == 1)}
+        for e in range(1000)
+    ]  # chunks of 100 epochs: the one at 1 of every 100 compiled
     thinned = T.thin_history(marks, 200)
-    assert len(thinned) <= 200 and T.chunk_starts(thinned) == T.chunk_starts(marks) == [e * 1000 for e in range(1, 1000, 100)]
+    assert len(thinned) <= 200 and T.chunk_starts(thinned) == T.chunk_starts(marks) == [
+        e * 1000 for e in range(1, 1000, 100)
+    ]
 
 
 def test_steady_rate_leaves_out_the_first_epoch_of_every_chunk():
-    epoch = lambda step, sps, first: [{"step": step, "training/sps": sps},  # noqa: E731
-                                      {"step": step, "train/env_steps_per_s": sps, "train/compiled_in_epoch": float(first)}]
+    epoch = lambda step, sps, first: [
+        {"step": step, "training/sps": sps},  # noqa: E731
+        {"step": step, "train/env_steps_per_s": sps, "train/compiled_in_epoch": float(first)},
+    ]
     two_chunks = epoch(1, 18e3, True) + epoch(2, 73e3, False) + epoch(3, 19e3, True) + epoch(4, 75e3, False)
     assert T.steady_env_steps_per_s(two_chunks) == pytest.approx(74e3)
     brax_only = [h for h in two_chunks if "training/sps" in h]  # a history from before our record
@@ -494,8 +542,10 @@ def test_steady_rate_leaves_out_the_first_epoch_of_every_chunk():
 
 def test_curve_leaves_out_episode_totals_of_each_chunks_first_epochs(tmp_path):
     # two chunks of three epochs; a chunk's first epochs see only the short episodes begun at its restart
-    epoch = lambda step, length, first: [{"step": step, "episode/length": length, "training/entropy_loss": 0.1},  # noqa: E731
-                                         {"step": step, "train/env_steps_per_s": 7e4, "train/compiled_in_epoch": float(first)}]
+    epoch = lambda step, length, first: [
+        {"step": step, "episode/length": length, "training/entropy_loss": 0.1},  # noqa: E731
+        {"step": step, "train/env_steps_per_s": 7e4, "train/compiled_in_epoch": float(first)},
+    ]
     lengths = {10: 90.0, 20: 220.0, 30: 290.0, 40: 100.0, 50: 230.0, 60: 300.0}
     history = [r for s, v in lengths.items() for r in epoch(s, v, s in (10, 40))]
     assert T.chunk_starts(history) == [10, 40] and T.CURVE_SKIP_EPOCHS == 2
@@ -503,6 +553,8 @@ def test_curve_leaves_out_episode_totals_of_each_chunks_first_epochs(tmp_path):
     assert [s for s, _ in T.curve_points(history, "training/entropy_loss")] == list(lengths)  # losses are kept
     legacy = [h for h in history if "episode/length" in h]  # no per-epoch record and no rates: nothing to leave out
     assert [s for s, _ in T.curve_points(legacy, "episode/length")] == list(lengths)
-    brax = [{**h, "training/sps": 2e4 if h["step"] in (10, 40) else 7e4} for h in legacy]  # the compiling epochs are slow
+    brax = [
+        {**h, "training/sps": 2e4 if h["step"] in (10, 40) else 7e4} for h in legacy
+    ]  # the compiling epochs are slow
     assert T.curve_points(brax, "episode/length") == [(30, 290.0), (60, 300.0)]
     assert T.plot_curve(history, tmp_path / "c.png").is_file()

@@ -51,8 +51,9 @@ class ReferenceClips:
         return int(self.qpos.shape[1])
 
     @classmethod
-    def from_motions(cls, motions, ctrl_dt: float = C.CTRL_DT, pad_to: int | None = None,
-                     min_frames: int = 2) -> ReferenceClips:  # fmt: skip
+    def from_motions(
+        cls, motions, ctrl_dt: float = C.CTRL_DT, pad_to: int | None = None, min_frames: int = 2
+    ) -> ReferenceClips:
         """Robot `Motion`s -> bank at 1 / ctrl_dt. pad_to fixes T (one compiled shape for many banks);
         clips longer than it are cut."""
         from jaxschur.robot.motion import resample
@@ -77,8 +78,14 @@ class ReferenceClips:
             qpos[i, :n], kpos[i, :n] = q, m.keypoint_pos[:n]
             qpos[i, n:], kpos[i, n:] = q[n - 1], m.keypoint_pos[n - 1]  # pad by holding the last frame
             length[i] = n
-        return cls(qpos, kpos, length, fps, np.array([m.fps for m in motions], np.float32),
-                   np.array([m.num_frames for m in motions], np.int32))  # fmt: skip
+        return cls(
+            qpos,
+            kpos,
+            length,
+            fps,
+            np.array([m.fps for m in motions], np.float32),
+            np.array([m.num_frames for m in motions], np.int32),
+        )
 
     def bank(self) -> dict[str, jax.Array]:
         """The device arrays the env reads (a pytree: pass it as a jit argument, or close over it)."""
@@ -87,8 +94,14 @@ class ReferenceClips:
     def take(self, index) -> ReferenceClips:
         """A sub-bank of the clips at `index` (numpy indices), same padding."""
         index = np.asarray(index)
-        return dataclasses.replace(self, qpos=self.qpos[index], kpos=self.kpos[index], length=self.length[index],
-                                   source_fps=self.source_fps[index], source_frames=self.source_frames[index])  # fmt: skip
+        return dataclasses.replace(
+            self,
+            qpos=self.qpos[index],
+            kpos=self.kpos[index],
+            length=self.length[index],
+            source_fps=self.source_fps[index],
+            source_frames=self.source_frames[index],
+        )
 
 
 def _row(bank, clip, t):
@@ -117,7 +130,7 @@ def frame(bank: dict, clip, t, dt: float) -> dict:
         "kpos": k,
         "root_lin_vel": (q1[:3] - q0[:3]) / span,
         "root_ang_vel": ang,
-        "dof_vel": (q1[C.QPOS_DOF:] - q0[C.QPOS_DOF:]) / span,
+        "dof_vel": (q1[C.QPOS_DOF :] - q0[C.QPOS_DOF :]) / span,
     }
 
 
@@ -130,16 +143,37 @@ def synthetic_motions(n: int = 2, seconds: float = 1.0, fps: float = RC.DEFAULT_
     rng = np.random.default_rng(seed)
     stand_ankle = keypoints_for(RC.stand_qpos()[None])[0][0, [C.LEFT_ANKLE_KEYPOINT, C.RIGHT_ANKLE_KEYPOINT], 2].min()
     names = RC.JOINT_NAMES
-    arms = [names.index(j) for j in ("left_shoulder_pitch_joint", "right_shoulder_pitch_joint", "left_elbow_joint",
-                                     "right_elbow_joint", "waist_yaw_joint")]  # fmt: skip
-    legs = [names.index(j) for j in ("left_hip_pitch_joint", "right_hip_pitch_joint", "left_knee_joint",
-                                     "right_knee_joint", "left_ankle_pitch_joint", "right_ankle_pitch_joint")]  # fmt: skip
+    arms = [
+        names.index(j)
+        for j in (
+            "left_shoulder_pitch_joint",
+            "right_shoulder_pitch_joint",
+            "left_elbow_joint",
+            "right_elbow_joint",
+            "waist_yaw_joint",
+        )
+    ]
+    legs = [
+        names.index(j)
+        for j in (
+            "left_hip_pitch_joint",
+            "right_hip_pitch_joint",
+            "left_knee_joint",
+            "right_knee_joint",
+            "left_ankle_pitch_joint",
+            "right_ankle_pitch_joint",
+        )
+    ]
     out = []
     for i in range(n):
         T = max(2, int(round(seconds * (1 + i / max(n, 1)) * fps)))
         t = np.arange(T) / fps
         q = np.tile(RC.stand_qpos().astype(np.float64), (T, 1))
-        amp, freq, ph = rng.uniform(0.1, 0.4, len(arms)), rng.uniform(0.3, 1.0, len(arms)), rng.uniform(0, 2 * np.pi, len(arms))
+        amp, freq, ph = (
+            rng.uniform(0.1, 0.4, len(arms)),
+            rng.uniform(0.3, 1.0, len(arms)),
+            rng.uniform(0, 2 * np.pi, len(arms)),
+        )
         for j, a, f, p in zip(arms, amp, freq, ph):
             q[:, 7 + j] += a * (np.sin(2 * np.pi * f * t + p) - np.sin(p))  # starts at the stand pose
         bend = 0.15 * rng.uniform(0, 1) * (1 - np.cos(2 * np.pi * 0.5 * t))  # a shallow knee bend

@@ -189,8 +189,8 @@ def observe(qpos, qvel, kpos, last_action, refs: dict, root_lin_vel: bool = Fals
     inv_yaw = _heading_inv(quat)
     gravity = R.quat_rotate(R.quat_conj(quat), jnp.array([0.0, 0.0, -1.0], qpos.dtype))
     proprio = [
-        qpos[C.QPOS_DOF:] - jnp.asarray(RC.STAND_DOF),
-        0.05 * qvel[C.QVEL_DOF:],
+        qpos[C.QPOS_DOF :] - jnp.asarray(RC.STAND_DOF),
+        0.05 * qvel[C.QVEL_DOF :],
         0.25 * qvel[3:6],  # a free joint's angular velocity is in the body frame
         *([R.quat_rotate(inv_yaw, qvel[:3])] if root_lin_vel else []),  # its linear velocity is in the world
         gravity,
@@ -211,7 +211,7 @@ def observe(qpos, qvel, kpos, last_action, refs: dict, root_lin_vel: bool = Fals
             jnp.stack([jnp.cos(dyaw), jnp.sin(dyaw)], axis=-1),
             refs["qpos"][:, 2:3],
             ref_gravity,
-            refs["qpos"][:, C.QPOS_DOF:] - jnp.asarray(RC.STAND_DOF)[None],
+            refs["qpos"][:, C.QPOS_DOF :] - jnp.asarray(RC.STAND_DOF)[None],
         ],
         axis=-1,
     )  # (K, FRAME_OBS_SIZE)
@@ -226,10 +226,16 @@ def privileged(qpos, qvel, kpos, force, kp_err):
     forces)."""
     quat = R.quat_normalize(qpos[3:7])
     feet = kpos[jnp.array([C.LEFT_ANKLE_KEYPOINT, C.RIGHT_ANKLE_KEYPOINT]), 2]
-    return jnp.concatenate([
-        R.quat_rotate(_heading_inv(quat), qvel[:3]), qpos[2:3], _feet_contact(kpos), feet,
-        jnp.reshape(kp_err, (1,)), 0.01 * force,
-    ]).astype(jnp.float32)  # fmt: skip
+    return jnp.concatenate(
+        [
+            R.quat_rotate(_heading_inv(quat), qvel[:3]),
+            qpos[2:3],
+            _feet_contact(kpos),
+            feet,
+            jnp.reshape(kp_err, (1,)),
+            0.01 * force,
+        ]
+    ).astype(jnp.float32)
 
 
 def frames_ahead(bank, clip, phase, offsets, dt) -> dict:
@@ -246,7 +252,9 @@ def keypoint_error(kpos, ref_kpos):
 def fallen(cfg: TrackingConfig, qpos, ref_qpos):
     """The pelvis dropped `fall_drop` below the reference's, or tipped over while the reference is upright."""
     drop = ref_qpos[2] - qpos[2] > cfg.fall_drop
-    tipped = (_upright(R.quat_normalize(qpos[3:7])) < cfg.min_upright) & (_upright(R.quat_normalize(ref_qpos[3:7])) > 0.7)
+    tipped = (_upright(R.quat_normalize(qpos[3:7])) < cfg.min_upright) & (
+        _upright(R.quat_normalize(ref_qpos[3:7])) > 0.7
+    )
     return drop | tipped
 
 
@@ -341,14 +349,20 @@ class TrackingEnv(G1Env):
         if cfg.init_noise > 0:
             noise = jax.random.uniform(k_noise, (RC.NUM_DOF,), minval=-cfg.init_noise, maxval=cfg.init_noise)
             lim = jnp.asarray(RC.JOINT_LIMITS)
-            qpos = qpos.at[C.QPOS_DOF:].set(jnp.clip(qpos[C.QPOS_DOF:] + noise, lim[:, 0], lim[:, 1]))
+            qpos = qpos.at[C.QPOS_DOF :].set(jnp.clip(qpos[C.QPOS_DOF :] + noise, lim[:, 0], lim[:, 1]))
         qpos = qpos.at[3:7].set(R.quat_normalize(qpos[3:7]))
-        data = self.pipeline_init(qpos, reset_qvel(ref), ref["qpos"][C.QPOS_DOF:])
+        data = self.pipeline_init(qpos, reset_qvel(ref), ref["qpos"][C.QPOS_DOF :])
         last_action = jnp.zeros(C.NUM_DRIVEN, jnp.float32)
         kpos, _ = keypoints_from_bodies(self._kps, data.xpos, data.xquat)
         kp_err = keypoint_error(kpos, ref["kpos"])
-        obs = observe(data.qpos, data.qvel, kpos, last_action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
-                      cfg.observe_root_lin_vel)
+        obs = observe(
+            data.qpos,
+            data.qvel,
+            kpos,
+            last_action,
+            frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
+            cfg.observe_root_lin_vel,
+        )
         if cfg.privileged_critic:
             obs = jnp.concatenate([obs, privileged(data.qpos, data.qvel, kpos, data.actuator_force, kp_err)])
         zero = jnp.zeros((), jnp.float32)
@@ -375,7 +389,7 @@ class TrackingEnv(G1Env):
         data = state.pipeline_state
         if cfg.randomize.push:
             data = data.replace(qvel=randomize.push(k_push, data.qvel, info["since_reset"], cfg.randomize, self.dt))
-        data = self.pipeline_step(data, targets(cfg, action, ref["qpos"][C.QPOS_DOF:]))
+        data = self.pipeline_step(data, targets(cfg, action, ref["qpos"][C.QPOS_DOF :]))
 
         qpos, qvel = data.qpos, data.qvel
         kpos, _ = keypoints_from_bodies(self._kps, data.xpos, data.xquat)
@@ -384,15 +398,27 @@ class TrackingEnv(G1Env):
         terminated = ~finite | (kp_err > cfg.max_keypoint_error) | fallen(cfg, qpos, ref["qpos"])
         time_out = (phase >= bank["length"][clip] - 1) & ~terminated
         ctx = {
-            "qpos": qpos, "qvel": qvel, "kpos": kpos, "force": data.actuator_force,
-            "action": action, "last_action": info["last_action"], "ref": ref, "terminated": terminated,
-        }  # fmt: skip
+            "qpos": qpos,
+            "qvel": qvel,
+            "kpos": kpos,
+            "force": data.actuator_force,
+            "action": action,
+            "last_action": info["last_action"],
+            "ref": ref,
+            "terminated": terminated,
+        }
         terms = {n: jnp.nan_to_num(getattr(self, f"_reward_{n}")(ctx)) for n in self._reward_names}
         reward = sum(getattr(cfg.reward.scales, n) * terms[n] for n in self._reward_names)
         reward = jnp.where(finite, reward, cfg.reward.scales.termination).astype(jnp.float32)
 
-        obs = observe(qpos, qvel, kpos, action, frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
-                      cfg.observe_root_lin_vel)
+        obs = observe(
+            qpos,
+            qvel,
+            kpos,
+            action,
+            frames_ahead(bank, clip, phase, cfg.future_frames, self.dt),
+            cfg.observe_root_lin_vel,
+        )
         if cfg.privileged_critic:
             obs = jnp.concatenate([obs, privileged(qpos, qvel, kpos, data.actuator_force, kp_err)])
         obs = jnp.where(finite, jnp.nan_to_num(obs), 0.0)
@@ -424,7 +450,7 @@ class TrackingEnv(G1Env):
 
     def _reward_joint_vel(self, ctx):
         driven = jnp.asarray(C.DRIVEN_INDICES)
-        d2 = (ctx["qvel"][C.QVEL_DOF:][driven] - ctx["ref"]["dof_vel"][driven]) ** 2
+        d2 = (ctx["qvel"][C.QVEL_DOF :][driven] - ctx["ref"]["dof_vel"][driven]) ** 2
         return jnp.exp(-jnp.mean(d2) / self._config.reward.joint_vel_sigma)
 
     def _reward_root_pos(self, ctx):
@@ -558,8 +584,11 @@ class FullResetWrapper(Wrapper):
             info = dict(state.info)
             for k, v in new.info.items():
                 info[k] = jax.tree.map(where, v, state.info[k])
-            return state.replace(pipeline_state=jax.tree.map(where, new.pipeline_state, state.pipeline_state),
-                                 obs=where(new.obs, state.obs), info=info)  # fmt: skip
+            return state.replace(
+                pipeline_state=jax.tree.map(where, new.pipeline_state, state.pipeline_state),
+                obs=where(new.obs, state.obs),
+                info=info,
+            )
 
         return jax.lax.cond(jnp.any(state.done > 0), fresh, lambda s: s, state)
 
@@ -569,8 +598,10 @@ class FullResetWrapper(Wrapper):
         clip, done = state.info["clip"], state.done
         fail = done * state.info["terminated"]
         decay = self._sampling.decay
-        return {"tries": decay * stats["tries"] + jax.ops.segment_sum(done, clip, n_clips),
-                "fails": decay * stats["fails"] + jax.ops.segment_sum(fail, clip, n_clips)}  # fmt: skip
+        return {
+            "tries": decay * stats["tries"] + jax.ops.segment_sum(done, clip, n_clips),
+            "fails": decay * stats["fails"] + jax.ops.segment_sum(fail, clip, n_clips),
+        }
 
 
 def draw_clips(stats, cfg: SamplingConfig, keys):

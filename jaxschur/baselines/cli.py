@@ -5,6 +5,7 @@
 
 Register it with `baselines_cli.add_parser(sub)` in jaxschur/cli.py; heavy imports stay in the handlers.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,17 +17,28 @@ def add_parser(sub) -> None:
     p = sub.add_parser("mdm", help="the MDM baseline (Tevet et al. 2022): train a motion diffusion model, generate")
     msub = p.add_subparsers(dest="mdm_cmd", required=True)
 
-    t = msub.add_parser("train", help="train on a store's captioned robot clips (resumes from --out's latest checkpoint)")
+    t = msub.add_parser(
+        "train", help="train on a store's captioned robot clips (resumes from --out's latest checkpoint)"
+    )
     t.add_argument("--data", required=True, help="dataset store (retargeted: `data retarget`)")
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--preset", default="mu", help="mu | small | paper (MDM's 8 layers, 512 wide; default mu)")
     t.add_argument("--steps", type=int, default=None, help="training steps (the lr schedule follows)")
     t.add_argument("--batch", type=int, default=None)
     t.add_argument("--lr", type=float, default=None)
-    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="any MDMTrainConfig field, e.g. max_frames=120 model.n_layers=4")  # fmt: skip
-    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
+    t.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any MDMTrainConfig field, e.g. max_frames=120 model.n_layers=4",
+    )
+    t.add_argument(
+        "--stream-data",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)",
+    )
     t.set_defaults(func=run_train)
 
     g = msub.add_parser("generate", help="text -> MDM sample (DDIM, classifier-free guidance) -> G1 motion file")
@@ -38,7 +50,9 @@ def add_parser(sub) -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--guidance", type=float, default=None, help="classifier-free guidance scale (default 2.5, MDM's)")
     g.add_argument("--steps", type=int, default=None, help="DDIM steps over the 1000 (default 50)")
-    g.add_argument("--no-ik", action="store_true", help="keep the sampled root + DoF instead of re-solving them from the keypoints")
+    g.add_argument(
+        "--no-ik", action="store_true", help="keep the sampled root + DoF instead of re-solving them from the keypoints"
+    )
     g.set_defaults(func=run_generate)
 
 
@@ -52,8 +66,10 @@ def run_train(args) -> int:
     try:
         cfg = mdm.train_config(args.preset, steps=args.steps, batch=args.batch, lr=args.lr, overrides=args.set)
         m = cfg.model
-        print(f"mdm: {args.preset}, {m.n_layers} layers x {m.d_model} wide, {m.n_heads} heads; {cfg.steps} steps of "
-              f"batch {cfg.batch}, windows of {cfg.max_frames} frames")  # fmt: skip
+        print(
+            f"mdm: {args.preset}, {m.n_layers} layers x {m.d_model} wide, {m.n_heads} heads; {cfg.steps} steps of "
+            f"batch {cfg.batch}, windows of {cfg.max_frames} frames"
+        )
         summary = mdm.train_from_store(args.data, cfg, args.out, stream=args.stream_data)
     except (ValueError, FileNotFoundError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -72,6 +72,7 @@ functions of (seed, s)); another config, or another dataset version, into the sa
 Shapes: x (B, T, E) standardised frames, mask (B, T) bool (True = a real frame), t (B,) int32,
 text_emb (B, d_text) float32, drop_text (B,) bool; everything float32.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -110,16 +111,17 @@ Params = dict
 class MDMConfig:
     """Denoiser sizes and the diffusion process. d_frame: E (137 full, 35 naive); d_text: the pooled
     text width (MiniLM 384)."""
-    d_frame: int = 137           # E
-    d_model: int = 512           # D (MDM latent_dim)
-    n_layers: int = 8            # L
-    n_heads: int = 4             # H; K = D / H
-    d_ff: int = 1024             # F (MDM ff_size)
+
+    d_frame: int = 137  # E
+    d_model: int = 512  # D (MDM latent_dim)
+    n_layers: int = 8  # L
+    n_heads: int = 4  # H; K = D / H
+    d_ff: int = 1024  # F (MDM ff_size)
     d_text: int = 384
     dropout: float = 0.1
     norm_eps: float = 1e-5
     diffusion_steps: int = 1000  # training timesteps
-    cosine_s: float = 0.008      # the cosine schedule's offset
+    cosine_s: float = 0.008  # the cosine schedule's offset
     max_beta: float = 0.999
 
     @property
@@ -134,6 +136,7 @@ class MDMTrainConfig:
     shorter ones padded; when every train clip is shorter, the window is the longest one).
     log/eval/ckpt_every <= 0 disables that periodic action (a final checkpoint is always written).
     eval_batches: test batches (of `batch` windows) in each evaluation."""
+
     steps: int = 400_000
     batch: int = 64
     max_frames: int = 196
@@ -145,23 +148,44 @@ class MDMTrainConfig:
     ckpt_every: int = 5000
     eval_batches: int = 4
     text: TextEncoderConfig = dataclasses.field(default_factory=TextEncoderConfig)
-    optim: OptimConfig = dataclasses.field(default_factory=lambda: OptimConfig(
-        lr=1e-4, b1=0.9, b2=0.999, weight_decay=0.0, clip_norm=None, warmup_steps=1000, total_steps=400_000,
-        final_lr_frac=1.0))  # fmt: skip
+    optim: OptimConfig = dataclasses.field(
+        default_factory=lambda: OptimConfig(
+            lr=1e-4,
+            b1=0.9,
+            b2=0.999,
+            weight_decay=0.0,
+            clip_norm=None,
+            warmup_steps=1000,
+            total_steps=400_000,
+            final_lr_frac=1.0,
+        )
+    )
     model: MDMConfig = dataclasses.field(default_factory=MDMConfig)
 
 
 PRESETS: dict[str, MDMTrainConfig] = {
     "mu": MDMTrainConfig(
-        steps=2000, batch=8, max_frames=64, log_every=100, eval_every=500, ckpt_every=500, eval_batches=1,
+        steps=2000,
+        batch=8,
+        max_frames=64,
+        log_every=100,
+        eval_every=500,
+        ckpt_every=500,
+        eval_batches=1,
         optim=OptimConfig(lr=3e-3, b2=0.999, weight_decay=0.0, clip_norm=1.0, warmup_steps=50, total_steps=2000),
-        model=MDMConfig(d_model=32, n_layers=2, n_heads=4, d_ff=64, dropout=0.0)),
+        model=MDMConfig(d_model=32, n_layers=2, n_heads=4, d_ff=64, dropout=0.0),
+    ),
     "small": MDMTrainConfig(
-        steps=50_000, batch=64, max_frames=196, eval_every=2000, ckpt_every=2000,
+        steps=50_000,
+        batch=64,
+        max_frames=196,
+        eval_every=2000,
+        ckpt_every=2000,
         optim=OptimConfig(lr=2e-4, b2=0.999, weight_decay=0.0, clip_norm=1.0, warmup_steps=1000, total_steps=50_000),
-        model=MDMConfig(d_model=256, n_layers=4, n_heads=4, d_ff=512, dropout=0.1)),
+        model=MDMConfig(d_model=256, n_layers=4, n_heads=4, d_ff=512, dropout=0.1),
+    ),
     "paper": MDMTrainConfig(),  # MDM: 8 layers, 512 wide, 4 heads, FFN 1024, dropout 0.1, lr 1e-4, batch 64
-}  # fmt: skip
+}
 
 
 def get_config(name: str) -> MDMTrainConfig:
@@ -169,15 +193,22 @@ def get_config(name: str) -> MDMTrainConfig:
     return get_preset(PRESETS, name)
 
 
-def train_config(preset: str = "mu", *, steps: int | None = None, batch: int | None = None, lr: float | None = None,
-                 overrides: Sequence[str] = ()) -> MDMTrainConfig:  # fmt: skip
+def train_config(
+    preset: str = "mu",
+    *,
+    steps: int | None = None,
+    batch: int | None = None,
+    lr: float | None = None,
+    overrides: Sequence[str] = (),
+) -> MDMTrainConfig:
     """A preset with the usual command-line changes: steps (the schedule's total_steps follows, the
     warmup is capped at a tenth of the run), batch, lr, then `section.field=value` overrides."""
     cfg = get_config(preset)
     if steps is not None:
         warm = min(cfg.optim.warmup_steps, max(steps // 10, 1))
-        cfg = dataclasses.replace(cfg, steps=steps, optim=dataclasses.replace(cfg.optim, total_steps=steps,
-                                                                              warmup_steps=warm))
+        cfg = dataclasses.replace(
+            cfg, steps=steps, optim=dataclasses.replace(cfg.optim, total_steps=steps, warmup_steps=warm)
+        )
     if batch is not None:
         cfg = dataclasses.replace(cfg, batch=batch)
     if lr is not None:
@@ -236,10 +267,13 @@ def _init_layer(key, cfg: MDMConfig) -> Params:
     k_attn, k_fc1, k_fc2 = jax.random.split(key, 3)
     del key
     D = cfg.d_model
-    return {"attn_norm": nn.init_layernorm(None, D),
-            "attn": nn.init_attention(k_attn, nn.AttentionConfig(D, cfg.n_heads, bias=True)),
-            "mlp_norm": nn.init_layernorm(None, D),
-            "fc1": nn.init_dense(k_fc1, D, cfg.d_ff), "fc2": nn.init_dense(k_fc2, cfg.d_ff, D)}
+    return {
+        "attn_norm": nn.init_layernorm(None, D),
+        "attn": nn.init_attention(k_attn, nn.AttentionConfig(D, cfg.n_heads, bias=True)),
+        "mlp_norm": nn.init_layernorm(None, D),
+        "fc1": nn.init_dense(k_fc1, D, cfg.d_ff),
+        "fc2": nn.init_dense(k_fc2, cfg.d_ff, D),
+    }
 
 
 def init_params(key, cfg: MDMConfig) -> Params:
@@ -250,12 +284,14 @@ def init_params(key, cfg: MDMConfig) -> Params:
     del key
     E, D = cfg.d_frame, cfg.d_model
     layers = jax.vmap(lambda k: _init_layer(k, cfg))(jax.random.split(k_layers, cfg.n_layers))
-    return {"input": nn.init_dense(k_in, E, D),
-            "time": {"fc1": nn.init_dense(k_t1, D, D), "fc2": nn.init_dense(k_t2, D, D)},
-            "text": nn.init_dense(k_text, cfg.d_text, D),
-            "layers": layers,
-            "final_norm": nn.init_layernorm(None, D),
-            "output": nn.init_dense(k_out, D, E)}
+    return {
+        "input": nn.init_dense(k_in, E, D),
+        "time": {"fc1": nn.init_dense(k_t1, D, D), "fc2": nn.init_dense(k_t2, D, D)},
+        "text": nn.init_dense(k_text, cfg.d_text, D),
+        "layers": layers,
+        "final_norm": nn.init_layernorm(None, D),
+        "output": nn.init_dense(k_out, D, E),
+    }
 
 
 def _dropout(key, x: jax.Array, rate: float) -> jax.Array:
@@ -265,8 +301,17 @@ def _dropout(key, x: jax.Array, rate: float) -> jax.Array:
     return jnp.where(keep, x / (1.0 - rate), 0.0)
 
 
-def apply(params: Params, cfg: MDMConfig, x_t: jax.Array, t: jax.Array, text_emb: jax.Array, mask: jax.Array,
-          drop_text: jax.Array, *, key=None) -> jax.Array:  # fmt: skip
+def apply(
+    params: Params,
+    cfg: MDMConfig,
+    x_t: jax.Array,
+    t: jax.Array,
+    text_emb: jax.Array,
+    mask: jax.Array,
+    drop_text: jax.Array,
+    *,
+    key=None,
+) -> jax.Array:
     """The denoiser's x0 prediction (B, T, E).
 
     x_t (B, T, E) noisy standardised frames; t (B,) int timesteps in [0, diffusion_steps); text_emb
@@ -275,7 +320,11 @@ def apply(params: Params, cfg: MDMConfig, x_t: jax.Array, t: jax.Array, text_emb
     randomness (None: no dropout, as at evaluation and sampling).
     """
     B, T, E = x_t.shape
-    assert E == cfg.d_frame and t.shape == (B,) and text_emb.shape == (B, cfg.d_text), (x_t.shape, t.shape, text_emb.shape)
+    assert E == cfg.d_frame and t.shape == (B,) and text_emb.shape == (B, cfg.d_text), (
+        x_t.shape,
+        t.shape,
+        text_emb.shape,
+    )
     assert mask.shape == (B, T) and drop_text.shape == (B,), (mask.shape, drop_text.shape)
     D, L = cfg.d_model, cfg.n_layers
     k_pos, k_layers = (None, None) if key is None else jax.random.split(key)
@@ -313,8 +362,15 @@ def guided_x0(params: Params, cfg: MDMConfig, x_t, t, text_emb, mask, scale) -> 
     s = 1 returns the conditional prediction exactly. scale: a float or traced scalar."""
     B = x_t.shape[0]
     drop = jnp.concatenate([jnp.zeros((B,), jnp.bool_), jnp.ones((B,), jnp.bool_)])  # (2B,)
-    both = apply(params, cfg, jnp.concatenate([x_t, x_t]), jnp.concatenate([t, t]),
-                 jnp.concatenate([text_emb, text_emb]), jnp.concatenate([mask, mask]), drop)  # (2B, T, E)
+    both = apply(
+        params,
+        cfg,
+        jnp.concatenate([x_t, x_t]),
+        jnp.concatenate([t, t]),
+        jnp.concatenate([text_emb, text_emb]),
+        jnp.concatenate([mask, mask]),
+        drop,
+    )  # (2B, T, E)
     cond, uncond = both[:B], both[B:]
     return cond + (jnp.asarray(scale, jnp.float32) - 1.0) * (cond - uncond)
 
@@ -327,8 +383,9 @@ def masked_mse(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array
     return sq / n
 
 
-def mdm_loss(params: Params, cfg: MDMConfig, batch: dict, key, drop_prob: float = 0.0, *, dropout: bool = True
-             ) -> tuple[jax.Array, dict]:  # fmt: skip
+def mdm_loss(
+    params: Params, cfg: MDMConfig, batch: dict, key, drop_prob: float = 0.0, *, dropout: bool = True
+) -> tuple[jax.Array, dict]:
     """The diffusion training loss of one batch {"x0" (B, T, E), "mask" (B, T), "text" (B, d_text)}:
     t ~ U[0, diffusion_steps), noise ~ N(0, I), text dropped with probability drop_prob, masked MSE
     of the x0 prediction, averaged over the batch. dropout=False turns the network's dropout off.
@@ -348,9 +405,11 @@ def mdm_loss(params: Params, cfg: MDMConfig, batch: dict, key, drop_prob: float 
 
 def _start_noise(key, sample_ids: jax.Array, T: int, E: int) -> jax.Array:
     """(B, T, E): frame t of sample i from fold_in(fold_in(key, i), t)."""
+
     def one(i):
         ki = jax.random.fold_in(key, i)
         return jax.vmap(lambda f: jax.random.normal(jax.random.fold_in(ki, f), (E,), jnp.float32))(jnp.arange(T))
+
     return jax.vmap(one)(sample_ids)
 
 
@@ -377,8 +436,16 @@ def _sampler(cfg: MDMConfig, steps: int) -> Callable:
     return jax.jit(run)
 
 
-def ddim_sample(params: Params, cfg: MDMConfig, text_emb, mask, key, guidance: float = DEFAULT_GUIDANCE,
-                steps: int = DEFAULT_STEPS, sample_ids=None) -> jax.Array:  # fmt: skip
+def ddim_sample(
+    params: Params,
+    cfg: MDMConfig,
+    text_emb,
+    mask,
+    key,
+    guidance: float = DEFAULT_GUIDANCE,
+    steps: int = DEFAULT_STEPS,
+    sample_ids=None,
+) -> jax.Array:
     """Deterministic DDIM (eta = 0) with classifier-free guidance: standardised frames (B, T, E).
 
     text_emb (B, d_text); mask (B, T) bool (the lengths); key: a typed or raw key; sample_ids (B,) int:
@@ -387,8 +454,9 @@ def ddim_sample(params: Params, cfg: MDMConfig, text_emb, mask, key, guidance: f
     B = mask.shape[0]
     ids = jnp.arange(B, dtype=jnp.int32) if sample_ids is None else jnp.asarray(sample_ids, jnp.int32)
     key = jax.random.key(key) if isinstance(key, int) else key
-    return _sampler(cfg, int(steps))(params, jnp.asarray(text_emb, jnp.float32), jnp.asarray(mask, jnp.bool_), ids,
-                                     key, jnp.float32(guidance))  # fmt: skip
+    return _sampler(cfg, int(steps))(
+        params, jnp.asarray(text_emb, jnp.float32), jnp.asarray(mask, jnp.bool_), ids, key, jnp.float32(guidance)
+    )
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -419,7 +487,7 @@ def prepare_frames(raw: jax.Array, mask: jax.Array, mean: jax.Array, std: jax.Ar
     parts, o = {}, 0
     for name, shape in fields:
         n = int(np.prod(shape, dtype=int))
-        parts[name] = raw[..., o:o + n].reshape((B, W) + tuple(shape))  # (B, W, *shape)
+        parts[name] = raw[..., o : o + n].reshape((B, W) + tuple(shape))  # (B, W, *shape)
         o += n
     assert o == R, (o, R)
 
@@ -427,8 +495,9 @@ def prepare_frames(raw: jax.Array, mask: jax.Array, mean: jax.Array, std: jax.Ar
         root_pos, root_quat, kpos, kquat = canonicalize(root_pos, root_quat, kpos, kquat)
         return pack(root_pos, root_quat, dof, kpos, kquat, layout=layout)
 
-    frames = jax.vmap(one)(parts["root_pos"], parts["root_quat"], parts["dof_pos"], parts["keypoint_pos"],
-                           parts["keypoint_quat"])  # (B, W, E)  # fmt: skip
+    frames = jax.vmap(one)(
+        parts["root_pos"], parts["root_quat"], parts["dof_pos"], parts["keypoint_pos"], parts["keypoint_quat"]
+    )  # (B, W, E)
     z = (frames - mean.reshape(1, 1, -1)) / std.reshape(1, 1, -1)
     return jnp.where(mask[..., None], z, 0.0)
 
@@ -445,8 +514,17 @@ class MotionTextSampler:
     normalizer: the train frames' mean/std (`stats`).
     """
 
-    def __init__(self, clips, text_emb: np.ndarray, rows: Sequence[Sequence[int]], normalizer, *, batch: int,
-                 window: int, seed: int = 0):  # fmt: skip
+    def __init__(
+        self,
+        clips,
+        text_emb: np.ndarray,
+        rows: Sequence[Sequence[int]],
+        normalizer,
+        *,
+        batch: int,
+        window: int,
+        seed: int = 0,
+    ):
         self.clips, self.text_emb = clips, np.asarray(text_emb, np.float32)
         self.rows = [np.asarray(r, np.int64) for r in rows]
         assert len(self.rows) == clips.num_clips, (len(self.rows), clips.num_clips)
@@ -493,8 +571,11 @@ class MotionTextSampler:
 
         clip, start, cap = self._draw(step)
         rows, mask = self._rows(clip, start)
-        raw = parallel.HostBatch(rows.shape + (self.clips.spec.dim,), np.float32,
-                                 lambda r: np.asarray(self.clips.frames[rows[r]], np.float32))  # fmt: skip
+        raw = parallel.HostBatch(
+            rows.shape + (self.clips.spec.dim,),
+            np.float32,
+            lambda r: np.asarray(self.clips.frames[rows[r]], np.float32),
+        )
         return {"raw": raw, "mask": mask, "text": self.text_emb[cap]}
 
     def fixed_batches(self, n_batches: int) -> list[dict[str, np.ndarray]]:
@@ -503,7 +584,7 @@ class MotionTextSampler:
         order = np.resize(self.items, -(-self.items.size // self.batch) * self.batch)[: n_batches * self.batch]
         out = []
         for i in range(0, order.size, self.batch):
-            clip = order[i:i + self.batch]
+            clip = order[i : i + self.batch]
             out.append(self._take(clip, np.zeros_like(clip), np.array([self.rows[c][0] for c in clip], np.int64)))
         return out
 
@@ -518,6 +599,7 @@ def _init_fn(model: MDMConfig) -> Callable:
     def init(key):
         params = init_params(key, model)
         return {"params": params, "opt": adamw_init(params)}
+
     return jax.jit(init)
 
 
@@ -570,8 +652,10 @@ def _jitted_step(model: MDMConfig, optim: OptimConfig, drop_prob: float, fields,
 def _eval_fn(model: MDMConfig, fields, layout) -> Callable:
     def loss(params, batch, key, stats):
         x0 = prepare_frames(batch["raw"], batch["mask"], stats["mean"], stats["std"], fields, layout)
-        return mdm_loss(params, model, {"x0": x0, "mask": batch["mask"], "text": batch["text"]}, key, 0.0,
-                        dropout=False)[0]  # fmt: skip
+        return mdm_loss(
+            params, model, {"x0": x0, "mask": batch["mask"], "text": batch["text"]}, key, 0.0, dropout=False
+        )[0]
+
     return jax.jit(loss)
 
 
@@ -588,8 +672,16 @@ def evaluate(cfg: MDMTrainConfig, params: Params, sampler: MotionTextSampler, ba
 # ------------------------------------------------------------------------------------------ loop
 
 
-def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_sampler: MotionTextSampler | None = None,
-          resume: bool = True, mesh=None, log_fn: Callable[[int, dict], None] | None = None) -> dict:  # fmt: skip
+def train(
+    cfg: MDMTrainConfig,
+    sampler: MotionTextSampler,
+    out_dir,
+    *,
+    test_sampler: MotionTextSampler | None = None,
+    resume: bool = True,
+    mesh=None,
+    log_fn: Callable[[int, dict], None] | None = None,
+) -> dict:
     """Train to cfg.steps; returns the final state {"params", "opt"}.
 
     `core.loop.fit`, placed as every model here is: a 1-D "data" mesh over the local devices, the state
@@ -608,7 +700,8 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
     mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
     assert cfg.batch % n_dev == 0 and sampler.batch == cfg.batch, (
-        f"batch {cfg.batch} (sampler {sampler.batch}) must be divisible by the device count {n_dev}")
+        f"batch {cfg.batch} (sampler {sampler.batch}) must be divisible by the device count {n_dev}"
+    )
     _, k_train = root_keys(cfg.seed)
     eval_batches = test_sampler.fixed_batches(cfg.eval_batches) if test_sampler is not None else []
 
@@ -626,9 +719,20 @@ def train(cfg: MDMTrainConfig, sampler: MotionTextSampler, out_dir, *, test_samp
         return jitted(st, batch, jax.random.fold_in(k_train, step), stats)
 
     eval_fn = (lambda st: evaluate(cfg, st["params"], test_sampler, eval_batches)) if eval_batches else None
-    return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
-               log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
-               log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="mdm.train")
+    return fit(
+        state,
+        step_fn,
+        lambda st, step: save_state(out_dir, cfg, st, step),
+        start=start,
+        steps=cfg.steps,
+        log_every=cfg.log_every,
+        eval_every=cfg.eval_every,
+        ckpt_every=cfg.ckpt_every,
+        eval_fn=eval_fn,
+        log_fn=log_fn,
+        has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,
+        name="mdm.train",
+    )
 
 
 def _samplers(store, cfg: MDMTrainConfig, cache, normalizer, stream: bool | None = None):
@@ -644,15 +748,31 @@ def _samplers(store, cfg: MDMTrainConfig, cache, normalizer, stream: bool | None
     train_s = MotionTextSampler(train_clips, emb, train_rows, normalizer, batch=cfg.batch, window=window, seed=cfg.seed)
     try:
         test_clips = RobotClips.from_store(store, "test", stream=stream)
-        test_s = MotionTextSampler(test_clips, emb, [cache.rows(c) for c in test_clips.clip_ids], normalizer,
-                                   batch=cfg.batch, window=window, seed=cfg.seed)  # fmt: skip
+        test_s = MotionTextSampler(
+            test_clips,
+            emb,
+            [cache.rows(c) for c in test_clips.clip_ids],
+            normalizer,
+            batch=cfg.batch,
+            window=window,
+            seed=cfg.seed,
+        )
     except ValueError:  # no test clip, or none with a caption
         test_s = None
     return train_s, test_s
 
 
-def train_from_store(store_dir, cfg: MDMTrainConfig, out_dir, *, resume: bool = True, text_encoder=None, mesh=None,
-                     log_fn: Callable[[int, dict], None] | None = None, stream: bool | None = None) -> dict:  # fmt: skip
+def train_from_store(
+    store_dir,
+    cfg: MDMTrainConfig,
+    out_dir,
+    *,
+    resume: bool = True,
+    text_encoder=None,
+    mesh=None,
+    log_fn: Callable[[int, dict], None] | None = None,
+    stream: bool | None = None,
+) -> dict:
     """Train MDM on a store's captioned robot clips (train split; the test split is evaluated) into the run
     directory `out_dir` (module docstring), resuming from its latest checkpoint. Logs to RUN/log.jsonl.
     stream: read the robot rows from the store's on-disk frame cache (None: when a split is too big for
@@ -681,16 +801,26 @@ def train_from_store(store_dir, cfg: MDMTrainConfig, out_dir, *, resume: bool = 
         if (out / RUN_FILE).exists():  # write_run_file checks the config; this, the data
             old = json.loads((out / RUN_FILE).read_text()).get("data", {})
             if old.get("dataset_key") not in (None, key):
-                raise ValueError(f"{out} was trained on another version of the dataset (its clips or captions "
-                                 f"changed); use a new --out")  # fmt: skip
+                raise ValueError(
+                    f"{out} was trained on another version of the dataset (its clips or captions "
+                    f"changed); use a new --out"
+                )
         cache = build_text_cache(store, enc)
         if (out / RUN_FILE).exists() and (out / NORMALIZER_FILE).exists():  # resuming: its own statistics
             normalizer = Normalizer.load(out / NORMALIZER_FILE)
         else:
             normalizer = FrameSet.from_store(store, "train", layout=layout, stream=stream).normalizer
-        data = {"store": str(Path(store.root).resolve()), "fps": float(store.fps), "dataset_key": key,
-                "text_encoder": {"name": enc.name, "max_len": int(enc.max_len), "fingerprint": enc.fingerprint,
-                                 "dtype": cache.dtype}}  # fmt: skip
+        data = {
+            "store": str(Path(store.root).resolve()),
+            "fps": float(store.fps),
+            "dataset_key": key,
+            "text_encoder": {
+                "name": enc.name,
+                "max_len": int(enc.max_len),
+                "fingerprint": enc.fingerprint,
+                "dtype": cache.dtype,
+            },
+        }
         write_run_file(out, cfg, layout, data, normalizer)
         normalizer = Normalizer.load(out / NORMALIZER_FILE)  # float32 as saved, resumed or not
         train_s, test_s = _samplers(store, cfg, cache, normalizer, stream)
@@ -708,9 +838,14 @@ def train_from_store(store_dir, cfg: MDMTrainConfig, out_dir, *, resume: bool = 
         (log_fn or (lambda s, mm: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in mm.items()))))(step, m)
 
     state = train(cfg, train_s, out, test_sampler=test_s, resume=resume, mesh=mesh, log_fn=write_log)
-    summary = {"run": str(out), "step": int(cfg.steps), "train_clips": len(train_s),
-               "train_captions": int(sum(train_s.rows[c].size for c in train_s.items)), "window": train_s.window,
-               "params": nn.count_params(state["params"])}  # fmt: skip
+    summary = {
+        "run": str(out),
+        "step": int(cfg.steps),
+        "train_clips": len(train_s),
+        "train_captions": int(sum(train_s.rows[c].size for c in train_s.items)),
+        "window": train_s.window,
+        "params": nn.count_params(state["params"]),
+    }
     if "loss" in last:
         summary["loss"] = last["loss"]
     if test_s is not None:
@@ -761,18 +896,35 @@ class MDM:
         text_meta = meta.get("data", {}).get("text_encoder", {})
         want = text_meta.get("fingerprint")
         if want is not None and enc.fingerprint != want:
-            raise ValueError(f"{run_dir}: trained with text encoder {text_meta.get('name')} fingerprint {want[:12]}, "
-                             f"the one loaded is {enc.fingerprint[:12]}")  # fmt: skip
-        return cls(tcfg.model, jax.device_put(params), Normalizer.load(run_dir / NORMALIZER_FILE),
-                   as_layout(meta["layout"]), enc, float(meta.get("data", {}).get("fps", 30.0)),
-                   text_meta.get("dtype", "float16"), int(info["step"]), str(ckpt))  # fmt: skip
+            raise ValueError(
+                f"{run_dir}: trained with text encoder {text_meta.get('name')} fingerprint {want[:12]}, "
+                f"the one loaded is {enc.fingerprint[:12]}"
+            )
+        return cls(
+            tcfg.model,
+            jax.device_put(params),
+            Normalizer.load(run_dir / NORMALIZER_FILE),
+            as_layout(meta["layout"]),
+            enc,
+            float(meta.get("data", {}).get("fps", 30.0)),
+            text_meta.get("dtype", "float16"),
+            int(info["step"]),
+            str(ckpt),
+        )
 
     def embed(self, texts: Sequence[str]) -> np.ndarray:
         """Texts -> (B, d_text) pooled embeddings, as training saw them."""
         return pooled_embeddings(self.encoder, texts, self.text_dtype)
 
-    def sample_frames(self, texts: Sequence[str], num_frames, seed: int = 0, guidance: float = DEFAULT_GUIDANCE,
-                      steps: int = DEFAULT_STEPS, batch_size: int = 64) -> np.ndarray:  # fmt: skip
+    def sample_frames(
+        self,
+        texts: Sequence[str],
+        num_frames,
+        seed: int = 0,
+        guidance: float = DEFAULT_GUIDANCE,
+        steps: int = DEFAULT_STEPS,
+        batch_size: int = 64,
+    ) -> np.ndarray:
         """Texts -> de-normalised frames (B, T, E), T = max(num_frames).
 
         num_frames: one length for all, or one per text; rows past their length repeat the row's last
@@ -795,19 +947,26 @@ class MDM:
             n = min(batch_size, len(texts) - start)
             rows = _rows_bucket(n, batch_size)
             e = np.zeros((rows, self.cfg.d_text), np.float32)
-            e[:n] = emb[start:start + n]
+            e[:n] = emb[start : start + n]
             mask = np.zeros((rows, T_pad), bool)
-            mask[:n] = np.arange(T_pad)[None, :] < lengths[start:start + n, None]
+            mask[:n] = np.arange(T_pad)[None, :] < lengths[start : start + n, None]
             mask[n:, 0] = True  # filler rows: one frame, discarded
             ids = np.arange(start, start + rows, dtype=np.int32)
             x = np.asarray(ddim_sample(self.params, self.cfg, e, mask, key, guidance, steps, ids))[:n, :T]
-            out[start:start + n] = np.asarray(self.normalizer.denormalize(x), np.float32)
+            out[start : start + n] = np.asarray(self.normalizer.denormalize(x), np.float32)
         last = out[np.arange(len(texts)), lengths - 1]  # (B, E)
         past = np.arange(T)[None, :] >= lengths[:, None]  # (B, T)
         return np.where(past[..., None], last[:, None, :], out).astype(np.float32)
 
-    def frames(self, prompts: Sequence[str], *, seconds=10.0, seed: int = 0, cfg_scale: float = DEFAULT_GUIDANCE,
-               steps: int = DEFAULT_STEPS) -> list[np.ndarray]:  # fmt: skip
+    def frames(
+        self,
+        prompts: Sequence[str],
+        *,
+        seconds=10.0,
+        seed: int = 0,
+        cfg_scale: float = DEFAULT_GUIDANCE,
+        steps: int = DEFAULT_STEPS,
+    ) -> list[np.ndarray]:
         """Prompts -> de-normalised frames [(T_i, E)], T_i = round(seconds * fps) (seconds: one value or one per
         prompt); the keywords of `generate.pipeline.TextToMotion.tokens`."""
         secs = np.broadcast_to(np.asarray(seconds, np.float64), (len(prompts),))
@@ -815,8 +974,17 @@ class MDM:
         x = self.sample_frames(prompts, lengths, seed=seed, guidance=cfg_scale, steps=steps)
         return [x[i, :n] for i, n in enumerate(lengths)]
 
-    def motion(self, prompts: Sequence[str], *, seconds=10.0, seed: int = 0, cfg_scale: float = DEFAULT_GUIDANCE,
-               steps: int = DEFAULT_STEPS, fps: float | None = None, consistent: bool = True) -> list:  # fmt: skip
+    def motion(
+        self,
+        prompts: Sequence[str],
+        *,
+        seconds=10.0,
+        seed: int = 0,
+        cfg_scale: float = DEFAULT_GUIDANCE,
+        steps: int = DEFAULT_STEPS,
+        fps: float | None = None,
+        consistent: bool = True,
+    ) -> list:
         """Prompts -> robot Motions (each with its prompt as text). consistent=True re-solves root + DoF
         against the sampled keypoints by the retargeting IK (`generate.pipeline.consistent_motion`, as
         `TextToMotion.motion`); False takes the sampled root + DoF (clipped to the joint limits) and
@@ -825,7 +993,9 @@ class MDM:
 
         fps = self.fps if fps is None else fps
         out = []
-        for prompt, f in zip(prompts, self.frames(prompts, seconds=seconds, seed=seed, cfg_scale=cfg_scale, steps=steps)):
+        for prompt, f in zip(
+            prompts, self.frames(prompts, seconds=seconds, seed=seed, cfg_scale=cfg_scale, steps=steps)
+        ):
             if consistent and self.layout.keypoints:
                 from jaxschur.generate.pipeline import consistent_motion
 

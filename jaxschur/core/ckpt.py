@@ -13,6 +13,7 @@ each offending key. safetensors' numpy API has no bfloat16, so dtypes it lacks (
 are stored as same-width unsigned ints and their true dtype recorded in the file's metadata under
 "jaxschur.dtypes"; this module restores them.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -35,8 +36,24 @@ from jaxschur.core.io import atomic_write
 FORMAT = "jaxschur-ckpt-1"
 PARAMS_FILE, OPT_FILE, META_FILE = "params.safetensors", "opt_state.safetensors", "config.json"
 _DTYPES_KEY = "jaxschur.dtypes"
-_NATIVE = {np.dtype(t) for t in (np.float64, np.float32, np.float16, np.int64, np.int32, np.int16, np.int8,
-                                 np.uint64, np.uint32, np.uint16, np.uint8, np.bool_, np.complex64)}
+_NATIVE = {
+    np.dtype(t)
+    for t in (
+        np.float64,
+        np.float32,
+        np.float16,
+        np.int64,
+        np.int32,
+        np.int16,
+        np.int8,
+        np.uint64,
+        np.uint32,
+        np.uint16,
+        np.uint8,
+        np.bool_,
+        np.complex64,
+    )
+}
 _STEP_DIR = re.compile(r"^step_(\d+)$")
 
 
@@ -95,7 +112,7 @@ def unflatten_pytree(flat: dict[str, Any]) -> dict:
         for i, part in enumerate(parents):
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise ValueError(f"key {key!r} nests under leaf {'/'.join(parents[:i + 1])!r}")
+                raise ValueError(f"key {key!r} nests under leaf {'/'.join(parents[: i + 1])!r}")
         node[last] = flat[key]
     return root
 
@@ -124,8 +141,10 @@ def _load_arrays(path: str) -> dict[str, np.ndarray]:
         for k, name in json.loads(metadata.get(_DTYPES_KEY, "{}")).items():
             flat[k] = flat[k].view(np.dtype(getattr(ml_dtypes, name)))
     except Exception as e:  # SafetensorError (truncated / corrupt header), bad dtype metadata
-        raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {' '.join(str(e).split())}); "
-                         "the checkpoint is damaged, save or copy it again") from e  # fmt: skip
+        raise ValueError(
+            f"{path}: not a readable safetensors file ({type(e).__name__}: {' '.join(str(e).split())}); "
+            "the checkpoint is damaged, save or copy it again"
+        ) from e
     return flat
 
 
@@ -158,8 +177,9 @@ def _restore(flat: dict[str, np.ndarray], like, what: str):
         want = expected[k]
         shape, dtype = (want.shape, want.dtype) if hasattr(want, "dtype") else (np.shape(want), np.asarray(want).dtype)
         if tuple(flat[k].shape) != tuple(shape):
-            problems.append(f"shape mismatch at {k!r}: file {_fmt_shape(flat[k].shape)} "
-                            f"vs expected {_fmt_shape(shape)}")
+            problems.append(
+                f"shape mismatch at {k!r}: file {_fmt_shape(flat[k].shape)} vs expected {_fmt_shape(shape)}"
+            )
         elif flat[k].dtype != np.dtype(dtype):
             problems.append(f"dtype mismatch at {k!r}: file {flat[k].dtype} vs expected {np.dtype(dtype)}")
     if problems:
@@ -175,8 +195,9 @@ def step_dir(root: str, step: int) -> str:
     return os.path.join(root, f"step_{int(step):08d}")
 
 
-def save_checkpoint(ckpt_dir: str, params, *, config, step: int, rng=None, opt_state=None,
-                    extra_state: dict | None = None) -> str:
+def save_checkpoint(
+    ckpt_dir: str, params, *, config, step: int, rng=None, opt_state=None, extra_state: dict | None = None
+) -> str:
     """Write params (and opt_state) as safetensors, then config.json last. Returns ckpt_dir.
 
     config: a dataclass (stored via `to_dict`) or a JSON-ready dict. rng: a typed key
@@ -211,14 +232,21 @@ def save_checkpoint(ckpt_dir: str, params, *, config, step: int, rng=None, opt_s
         if rng.dtype != np.uint32:
             raise TypeError(f"rng must be a typed PRNG key or uint32 key data, got dtype {rng.dtype}")
         rng_data = rng.tolist()
-    meta = {"format": FORMAT, "step": int(step),
-            "config": to_dict(config) if dataclasses.is_dataclass(config) else (config or {}),
-            "rng": rng_data, "rng_impl": rng_impl, "extra": extra_state or {}, "files": files}
+    meta = {
+        "format": FORMAT,
+        "step": int(step),
+        "config": to_dict(config) if dataclasses.is_dataclass(config) else (config or {}),
+        "rng": rng_data,
+        "rng_impl": rng_impl,
+        "extra": extra_state or {},
+        "files": files,
+    }
     text = json.dumps(meta, indent=2, default=_json_default)
 
     def write(tmp):
         with open(tmp, "w") as f:
             f.write(text)
+
     atomic_write(meta_path, write)
     return ckpt_dir
 
@@ -233,8 +261,9 @@ def load_meta(ckpt_dir: str) -> dict:
         with open(meta_path, encoding="utf-8") as f:
             meta = json.load(f)
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-        raise ValueError(f"{meta_path}: not valid JSON ({type(e).__name__}: {e}); the checkpoint is damaged, "
-                         "save or copy it again") from e  # fmt: skip
+        raise ValueError(
+            f"{meta_path}: not valid JSON ({type(e).__name__}: {e}); the checkpoint is damaged, save or copy it again"
+        ) from e
     if not isinstance(meta, dict) or not isinstance(meta.get("step"), int):
         raise ValueError(f"{meta_path}: not a checkpoint's config.json (no integer 'step'); save or copy it again")
     return meta
@@ -262,8 +291,14 @@ def load_checkpoint(ckpt_dir: str, like=None, *, opt_like=None):
         rng = jnp.asarray(np.asarray(rng, np.uint32))
         if meta.get("rng_impl"):
             rng = jax.random.wrap_key_data(rng, impl=meta["rng_impl"])
-    return params, {"step": meta["step"], "config": meta.get("config", {}), "rng": rng,
-                    "extra": meta.get("extra", {}), "opt_state": opt_state, "path": ckpt_dir}
+    return params, {
+        "step": meta["step"],
+        "config": meta.get("config", {}),
+        "rng": rng,
+        "extra": meta.get("extra", {}),
+        "opt_state": opt_state,
+        "path": ckpt_dir,
+    }
 
 
 def _step_dirs(root: str) -> list[tuple[int, str]]:

@@ -6,6 +6,7 @@ field's annotated type (resolved with `typing.get_type_hints`, so `from __future
 is fine) and rebuilds with `dataclasses.replace`. `to_dict`/`from_dict` round-trip through JSON
 (tuples become lists and back). `get_preset` is big_vision's named-variant lookup with a clear error.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -42,6 +43,7 @@ def _type_name(tp) -> str:
 
 def _parse(text: str, tp, where: str):
     """Parse one command-line string as type tp; raise ConfigError naming `where` on failure."""
+
     def bad():
         return ConfigError(f"{where} expects {_type_name(tp)}, got {text!r}")
 
@@ -106,8 +108,9 @@ def _set(cfg, path: list[str], depth: int, text: str):
             raise ConfigError(f"{here} is a field, not a section (in {'.'.join(path)!r})")
         return dataclasses.replace(cfg, **{name: _set(current, path, depth + 1, text)})
     if dataclasses.is_dataclass(current):
-        raise ConfigError(f"{here} is a section; set one of its fields: "
-                          f"{', '.join(f'{here}.{f}' for f in _fields(current))}")
+        raise ConfigError(
+            f"{here} is a section; set one of its fields: {', '.join(f'{here}.{f}' for f in _fields(current))}"
+        )
     return dataclasses.replace(cfg, **{name: _parse(text, _hints(type(cfg))[name], here)})
 
 
@@ -124,6 +127,7 @@ def apply_overrides(cfg: T, overrides: Sequence[str]) -> T:
 
 def to_dict(cfg) -> dict[str, Any]:
     """Dataclass -> nested dict of JSON-ready values (tuples become lists)."""
+
     def conv(v):
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
             return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
@@ -132,6 +136,7 @@ def to_dict(cfg) -> dict[str, Any]:
         if isinstance(v, dict):
             return {k: conv(x) for k, x in v.items()}
         return v
+
     assert dataclasses.is_dataclass(cfg), type(cfg)
     return conv(cfg)
 

@@ -75,7 +75,9 @@ def read_npz(path, what: str, fix: str) -> dict:
     except FileNotFoundError:
         raise
     except Exception as e:  # zipfile.BadZipFile, EOFError, npy format errors, pickled objects
-        raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}: {' '.join(str(e).split())}); {fix}") from e
+        raise ValueError(
+            f"{path}: not a readable {what} ({type(e).__name__}: {' '.join(str(e).split())}); {fix}"
+        ) from e
 
 
 class MemmapCache(dict):

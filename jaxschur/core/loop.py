@@ -17,6 +17,7 @@ schedule, as Brax's and big_vision's loops do:
 
 A period <= 0 turns that action off (the final checkpoint is always written).
 """
+
 from __future__ import annotations
 
 import logging
@@ -45,10 +46,21 @@ def _due(done: int, every: int, last: int) -> bool:
     return every > 0 and (done % every == 0 or done == last)
 
 
-def fit(state, step_fn: Callable, save_fn: Callable[[object, int], None], *, start: int, steps: int,
-        log_every: int, eval_every: int, ckpt_every: int, eval_fn: Callable[[object], dict] | None = None,
-        log_fn: Callable[[int, dict], None] | None = None, has_checkpoint: Callable[[], bool] = lambda: True,
-        name: str = "train") -> object:  # fmt: skip
+def fit(
+    state,
+    step_fn: Callable,
+    save_fn: Callable[[object, int], None],
+    *,
+    start: int,
+    steps: int,
+    log_every: int,
+    eval_every: int,
+    ckpt_every: int,
+    eval_fn: Callable[[object], dict] | None = None,
+    log_fn: Callable[[int, dict], None] | None = None,
+    has_checkpoint: Callable[[], bool] = lambda: True,
+    name: str = "train",
+) -> object:
     """Run steps [start, steps) of `step_fn` (module docstring) and return the final state.
 
     has_checkpoint() -> whether the run directory holds a checkpoint (asked only when the loop ran

@@ -13,6 +13,7 @@ position embedding (Su et al. 2021). Departures and choices:
 Shapes use the letters of `jaxschur/__init__.py`; all broadcasting is explicit (the tests run with
 `jax_numpy_rank_promotion="raise"`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -98,8 +99,13 @@ def conv1d(params: Params, x: jax.Array, *, stride: int = 1, dilation: int = 1, 
     else:
         raise ValueError(f"padding must be 'same', 'causal' or 'valid', got {padding!r}")
     y = jax.lax.conv_general_dilated(
-        x, w.astype(x.dtype), window_strides=(stride,), padding=pad, rhs_dilation=(dilation,),
-        dimension_numbers=("NWC", "WIO", "NWC"))  # (B, T', C_out)
+        x,
+        w.astype(x.dtype),
+        window_strides=(stride,),
+        padding=pad,
+        rhs_dilation=(dilation,),
+        dimension_numbers=("NWC", "WIO", "NWC"),
+    )  # (B, T', C_out)
     if "b" in params:
         y = y + _last(params["b"].astype(x.dtype), 3)
     return y
@@ -191,9 +197,11 @@ def init_swiglu(key, d_model: int, d_ff: int) -> Params:
     """Params {"w_gate": (D, F), "w_up": (D, F), "w_down": (F, D)}, no biases (LLaMA)."""
     k_gate, k_up, k_down = jax.random.split(key, 3)
     del key
-    return {"w_gate": _normal(k_gate, (d_model, d_ff), d_model**-0.5),
-            "w_up": _normal(k_up, (d_model, d_ff), d_model**-0.5),
-            "w_down": _normal(k_down, (d_ff, d_model), d_ff**-0.5)}
+    return {
+        "w_gate": _normal(k_gate, (d_model, d_ff), d_model**-0.5),
+        "w_up": _normal(k_up, (d_model, d_ff), d_model**-0.5),
+        "w_down": _normal(k_down, (d_ff, d_model), d_ff**-0.5),
+    }
 
 
 def swiglu(params: Params, x: jax.Array) -> jax.Array:
@@ -230,7 +238,7 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
         cos, sin = cos[None], sin[None]  # (1, S, K/2)
     cos, sin = cos[:, :, None, :], sin[:, :, None, :]  # (B|1, S, 1, K/2)
     h = x.astype(jnp.float32)
-    x1, x2 = h[..., : k // 2], h[..., k // 2:]
+    x1, x2 = h[..., : k // 2], h[..., k // 2 :]
     out = jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)  # (B, S, H, K)
     return out.astype(x.dtype)
 
@@ -241,6 +249,7 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 @dataclasses.dataclass(frozen=True)
 class AttentionConfig:
     """Multi-head attention sizes. d_context: width of the k/v source (cross attention), default D."""
+
     d_model: int
     n_heads: int
     head_dim: int | None = None  # default d_model // n_heads
@@ -255,11 +264,19 @@ def init_attention(key, cfg: AttentionConfig) -> Params:
     d, dc = cfg.d_model, cfg.d_context or cfg.d_model
     kq, kk, kv, ko = jax.random.split(key, 4)
     del key
-    p = {"wq": _normal(kq, (d, h, k), d**-0.5), "wk": _normal(kk, (dc, h, k), dc**-0.5),
-         "wv": _normal(kv, (dc, h, k), dc**-0.5), "wo": _normal(ko, (h, k, d), (h * k) ** -0.5)}
+    p = {
+        "wq": _normal(kq, (d, h, k), d**-0.5),
+        "wk": _normal(kk, (dc, h, k), dc**-0.5),
+        "wv": _normal(kv, (dc, h, k), dc**-0.5),
+        "wo": _normal(ko, (h, k, d), (h * k) ** -0.5),
+    }
     if cfg.bias:
-        p |= {"bq": jnp.zeros((h, k), jnp.float32), "bk": jnp.zeros((h, k), jnp.float32),
-              "bv": jnp.zeros((h, k), jnp.float32), "bo": jnp.zeros((d,), jnp.float32)}
+        p |= {
+            "bq": jnp.zeros((h, k), jnp.float32),
+            "bk": jnp.zeros((h, k), jnp.float32),
+            "bv": jnp.zeros((h, k), jnp.float32),
+            "bo": jnp.zeros((d,), jnp.float32),
+        }
     return p
 
 
@@ -274,15 +291,19 @@ def _mask4(mask: jax.Array) -> jax.Array:
     return mask
 
 
-def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None
-                          ) -> tuple[jax.Array, jax.Array]:
+def dot_product_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
     """softmax(q k^T / sqrt(K)) v with a boolean mask (True = attend).
 
     q (B, Sq, H, K), k and v (B, Sk, H, K); mask broadcastable as in `_mask4`.
     Returns (out (B, Sq, H, K) in v's dtype, weights (B, H, Sq, Sk) float32, exactly 0 where masked).
     """
     assert q.ndim == 4 and k.shape == v.shape and q.shape[0] == k.shape[0] and q.shape[2:] == k.shape[2:], (
-        q.shape, k.shape, v.shape)
+        q.shape,
+        k.shape,
+        v.shape,
+    )
     logits = jnp.einsum("bqhk,bshk->bhqs", q, k, preferred_element_type=jnp.float32)  # (B, H, Sq, Sk)
     logits = logits * (q.shape[-1] ** -0.5)
     if mask is not None:
@@ -296,9 +317,15 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Ar
     return out, weights
 
 
-def attention(params: Params, x: jax.Array, mask: jax.Array | None = None, *, context: jax.Array | None = None,
-              rope: tuple[jax.Array, jax.Array] | None = None,
-              rope_context: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+def attention(
+    params: Params,
+    x: jax.Array,
+    mask: jax.Array | None = None,
+    *,
+    context: jax.Array | None = None,
+    rope: tuple[jax.Array, jax.Array] | None = None,
+    rope_context: tuple[jax.Array, jax.Array] | None = None,
+) -> jax.Array:
     """Multi-head attention. x (B, Sq, D) -> (B, Sq, D).
 
     context (B, Sk, Dc): source of keys/values (cross attention, or a cache of past frames);
@@ -309,7 +336,11 @@ def attention(params: Params, x: jax.Array, mask: jax.Array | None = None, *, co
     ctx = x if context is None else context
     assert x.ndim == 3 and ctx.ndim == 3 and x.shape[0] == ctx.shape[0], (x.shape, ctx.shape)
     assert x.shape[-1] == params["wq"].shape[0] and ctx.shape[-1] == params["wk"].shape[0], (
-        x.shape, ctx.shape, params["wq"].shape, params["wk"].shape)
+        x.shape,
+        ctx.shape,
+        params["wq"].shape,
+        params["wk"].shape,
+    )
     dt = x.dtype
     q = jnp.einsum("bsd,dhk->bshk", x, params["wq"].astype(dt))  # (B, Sq, H, K)
     k = jnp.einsum("bsd,dhk->bshk", ctx, params["wk"].astype(dt))  # (B, Sk, H, K)

@@ -7,6 +7,7 @@ nanoGPT, decay applies only to arrays with ndim >= 2 (matrices, embeddings, conv
 to biases, norm scales or other vectors. Moments are kept in float32 whatever the param dtype.
 All functions are pure and jittable; the optimiser state is a plain dict {"mu", "nu", "count"}.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -47,12 +48,12 @@ def warmup_cosine(step, base_lr: float, warmup_steps: int, total_steps: int, fin
 def adamw_init(params) -> dict:
     """State {"mu": zeros like params (f32), "nu": same, "count": int32 0}."""
     zeros = lambda p: jnp.zeros(jnp.shape(p), jnp.float32)  # noqa: E731
-    return {"mu": jax.tree.map(zeros, params), "nu": jax.tree.map(zeros, params),
-            "count": jnp.zeros((), jnp.int32)}
+    return {"mu": jax.tree.map(zeros, params), "nu": jax.tree.map(zeros, params), "count": jnp.zeros((), jnp.int32)}
 
 
-def adamw_update(grads, state: dict, params, lr, *, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8,
-                 weight_decay: float = 0.0):
+def adamw_update(
+    grads, state: dict, params, lr, *, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8, weight_decay: float = 0.0
+):
     """One AdamW step. Returns (new_params, new_state); lr may be a traced scalar.
 
     p <- p - lr * (m_hat / (sqrt(v_hat) + eps) + wd * p * [p.ndim >= 2]),
@@ -78,6 +79,7 @@ def adamw_update(grads, state: dict, params, lr, *, b1: float = 0.9, b2: float =
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     """AdamW + clipping + warmup-cosine. clip_norm=None (or <= 0) disables clipping."""
+
     lr: float = 3e-4
     b1: float = 0.9
     b2: float = 0.95
@@ -95,14 +97,16 @@ def make_optimizer(cfg: OptimConfig) -> tuple[Callable, Callable]:
     update_fn clips grads to cfg.clip_norm, takes lr = warmup_cosine(state["count"], ...) and
     applies `adamw_update`; stats = {"grad_norm": norm before clipping, "lr": lr used}. Jittable.
     """
+
     def update_fn(grads, state, params):
         if cfg.clip_norm is not None and cfg.clip_norm > 0:
             grads, norm = clip_by_global_norm(grads, cfg.clip_norm)
         else:
             norm = global_norm(grads)
         lr = warmup_cosine(state["count"], cfg.lr, cfg.warmup_steps, cfg.total_steps, cfg.final_lr_frac)
-        params, state = adamw_update(grads, state, params, lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
-                                     weight_decay=cfg.weight_decay)
+        params, state = adamw_update(
+            grads, state, params, lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay
+        )
         return params, state, {"grad_norm": norm, "lr": lr}
 
     return adamw_init, update_fn

@@ -22,6 +22,7 @@ files are written by process 0 only (`is_main`); docs/multihost.md has the launc
 rules are in `distributed_args`), so one code path serves a laptop and a SLURM job. jax is imported
 lazily: the CLI calls `initialize()` before any command runs and `--help` stays fast.
 """
+
 from __future__ import annotations
 
 import logging
@@ -64,9 +65,14 @@ def _slurm_local_device_ids(env: Mapping[str, str]) -> list[int] | None:
     return None
 
 
-def distributed_args(env: Mapping[str, str] | None = None, *, coordinator_address: str | None = None,
-                     num_processes: int | None = None, process_id: int | None = None,
-                     local_device_ids: list[int] | None = None) -> dict | None:
+def distributed_args(
+    env: Mapping[str, str] | None = None,
+    *,
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    local_device_ids: list[int] | None = None,
+) -> dict | None:
     """Keyword arguments for `jax.distributed.initialize`, or None when this is a one-process run.
 
     Distributed when any explicit argument is given, or JAXSCHUR_DISTRIBUTED=1, or
@@ -95,20 +101,33 @@ def distributed_args(env: Mapping[str, str] | None = None, *, coordinator_addres
         return None
     if local_device_ids is None and not env.get("JAX_LOCAL_DEVICE_IDS") and in_slurm_step:
         local_device_ids = _slurm_local_device_ids(env)
-    kw = {"coordinator_address": coordinator_address, "num_processes": num_processes, "process_id": process_id,
-          "local_device_ids": local_device_ids}
+    kw = {
+        "coordinator_address": coordinator_address,
+        "num_processes": num_processes,
+        "process_id": process_id,
+        "local_device_ids": local_device_ids,
+    }
     return {k: v for k, v in kw.items() if v is not None}
 
 
-def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
-               process_id: int | None = None, local_device_ids: list[int] | None = None, **kwargs) -> bool:
+def initialize(
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    local_device_ids: list[int] | None = None,
+    **kwargs,
+) -> bool:
     """Start jax.distributed when `distributed_args` says so (before any JAX computation). Idempotent;
     a no-op on one process. Extra kwargs (initialization_timeout, ...) go to jax.distributed.initialize.
     Returns whether this is a multi-process run."""
     if "jax" in sys.modules and sys.modules["jax"].distributed.is_initialized():
         return sys.modules["jax"].process_count() > 1
-    args = distributed_args(coordinator_address=coordinator_address, num_processes=num_processes,
-                            process_id=process_id, local_device_ids=local_device_ids)  # fmt: skip
+    args = distributed_args(
+        coordinator_address=coordinator_address,
+        num_processes=num_processes,
+        process_id=process_id,
+        local_device_ids=local_device_ids,
+    )
     if args is None:
         return False  # without importing jax: the CLI's --help stays fast
     import jax
@@ -116,8 +135,13 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
     if getattr(jax.config, "jax_cpu_collectives_implementation", "gloo") is None:  # CPU processes talk
         jax.config.update("jax_cpu_collectives_implementation", "gloo")  # through it (jax 0.9's default)
     jax.distributed.initialize(**args, **kwargs)
-    log.info("jax.distributed: process %d of %d, %d local / %d global devices", jax.process_index(),
-             jax.process_count(), jax.local_device_count(), jax.device_count())  # fmt: skip
+    log.info(
+        "jax.distributed: process %d of %d, %d local / %d global devices",
+        jax.process_index(),
+        jax.process_count(),
+        jax.local_device_count(),
+        jax.device_count(),
+    )
     return jax.process_count() > 1
 
 
@@ -186,8 +210,11 @@ def to_host(tree):
     from jax.experimental import multihost_utils
 
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    split = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array) and not x.is_fully_addressable
-             and not x.is_fully_replicated]  # fmt: skip
+    split = [
+        i
+        for i, x in enumerate(leaves)
+        if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated
+    ]
     gathered = {}
     if split:
         gathered = dict(zip(split, multihost_utils.process_allgather([leaves[i] for i in split], tiled=True)))
@@ -248,6 +275,5 @@ def shard_batch(x, mesh):
     from jax.sharding import PartitionSpec as P
 
     n = mesh.devices.size
-    assert x.shape[0] % n == 0, (f"batch size {x.shape[0]} must be divisible by the number of devices "
-                                 f"in the mesh ({n})")  # fmt: skip
+    assert x.shape[0] % n == 0, f"batch size {x.shape[0]} must be divisible by the number of devices in the mesh ({n})"
     return global_array(x, NamedSharding(mesh, P("data")))

@@ -50,9 +50,17 @@ from jax.sharding import PartitionSpec as P
 from envs.g1 import constants as EC
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
-from envs.g1.tracking import (TrackingEnv, eval_config, fallen, frames_ahead, keypoint_error, observe, reset_qvel,
-                              targets)
 from envs.g1.reference import frame as ref_frame
+from envs.g1.tracking import (
+    TrackingEnv,
+    eval_config,
+    fallen,
+    frames_ahead,
+    keypoint_error,
+    observe,
+    reset_qvel,
+    targets,
+)
 from jaxschur.core import parallel
 from jaxschur.robot import constants as RC
 
@@ -83,8 +91,13 @@ class ClipResult:
 
     def curation(self) -> dict:
         """JSON-ready fields for `DatasetStore.update_clip(clip_id, curation=...)`."""
-        out = {"success": bool(self.success), "mpjpe": float(self.mpjpe), "mpkpe": float(self.mpkpe),
-               "tracked_frames": int(self.tracked_frames), "num_frames": int(self.num_frames)}  # fmt: skip
+        out = {
+            "success": bool(self.success),
+            "mpjpe": float(self.mpjpe),
+            "mpkpe": float(self.mpkpe),
+            "tracked_frames": int(self.tracked_frames),
+            "num_frames": int(self.num_frames),
+        }
         if self.failure is not None:
             out["failure"] = self.failure["mode"]
         return out
@@ -113,9 +126,13 @@ def failure_mode(original, sim) -> dict:
     up, ref_up = float(_upright_np(sim.root_quat[t])), float(_upright_np(original.root_quat[t]))
     drop = float(original.root_pos[t, 2] - sim.root_pos[t, 2])
     fell = (up < FELL_UPRIGHT <= ref_up) or drop > FELL_DROP
-    return {"mode": "fell" if fell else "drifted", "upright": up, "drop_m": drop,
-            "root_xy_m": float(np.linalg.norm(sim.root_pos[t, :2] - original.root_pos[t, :2])),
-            "keypoint_m": float(np.linalg.norm(sim.keypoint_pos[t] - original.keypoint_pos[t], axis=-1).mean())}
+    return {
+        "mode": "fell" if fell else "drifted",
+        "upright": up,
+        "drop_m": drop,
+        "root_xy_m": float(np.linalg.norm(sim.root_pos[t, :2] - original.root_pos[t, :2])),
+        "keypoint_m": float(np.linalg.norm(sim.keypoint_pos[t] - original.keypoint_pos[t], axis=-1).mean()),
+    }
 
 
 # ----------------------------------------------------------------------------- the MJX rollout
@@ -209,8 +226,13 @@ def _local_rollout(env: TrackingEnv, policy, lanes: int | None, params, bank):
 
 @functools.lru_cache(maxsize=8)
 def _compiled_rollout(env: TrackingEnv, policy, mesh: Mesh, lanes: int | None = None):
-    fn = jax.shard_map(functools.partial(_local_rollout, env, policy, lanes), mesh=mesh,
-                       in_specs=(P(), P("clips")), out_specs=P("clips"), check_vma=False)  # fmt: skip
+    fn = jax.shard_map(
+        functools.partial(_local_rollout, env, policy, lanes),
+        mesh=mesh,
+        in_specs=(P(), P("clips")),
+        out_specs=P("clips"),
+        check_vma=False,
+    )
     return jax.jit(fn)
 
 
@@ -247,8 +269,9 @@ def _chunks(lengths: np.ndarray, chunk: int) -> list[np.ndarray]:
     return [order[i : i + chunk] for i in range(0, len(order), chunk)]
 
 
-def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, env=None, mesh=None,
-                    stats: dict | None = None) -> list[dict]:  # fmt: skip
+def rollout_motions(
+    policy, motions: list, cfg: CurateConfig | None = None, *, env=None, mesh=None, stats: dict | None = None
+) -> list[dict]:
     """Roll the policy out on every motion. Returns per motion {"qpos" (L, 36) at the control rate,
     frame 0 included, cut to the frames tracked; "success"; "tracked" (control frames)}. Under
     jax.distributed every process passes the same motions in the same order and gets every result.
@@ -295,12 +318,22 @@ def rollout_motions(policy, motions: list, cfg: CurateConfig | None = None, *, e
             t_total += dt
             for j in np.flatnonzero(real):
                 n = int(res["tracked"][j])
-                out[rows[j]] = {"qpos": res["qpos"][j, :n], "success": bool(res["success"][j]), "tracked": n,
-                                "length": int(length[j])}  # fmt: skip
+                out[rows[j]] = {
+                    "qpos": res["qpos"][j, :n],
+                    "success": bool(res["success"][j]),
+                    "tracked": n,
+                    "length": int(length[j]),
+                }
                 steps += n - 1
     if stats is not None:
-        stats.update(seconds=t_total, steps=steps, first_call_seconds=first, chunk_clips=C, pad_frames=T,
-                     lanes=lanes or C // n_dev)  # fmt: skip
+        stats.update(
+            seconds=t_total,
+            steps=steps,
+            first_call_seconds=first,
+            chunk_clips=C,
+            pad_frames=T,
+            lanes=lanes or C // n_dev,
+        )
     return out
 
 
@@ -352,12 +385,21 @@ def clip_result(clip_id: str, original, qpos50: np.ndarray, success: bool, ctrl_
         n = sim.num_frames
     mpjpe = float(np.linalg.norm(body_positions(q) - body_positions(original.qpos[:n]), axis=-1).mean())
     mpkpe = float(np.linalg.norm(sim.keypoint_pos - original.keypoint_pos[:n], axis=-1).mean())
-    return ClipResult(clip_id, bool(success), mpjpe, mpkpe, original.num_frames, n if not success else original.num_frames,
-                      sim, None if success else failure_mode(original, sim))  # fmt: skip
+    return ClipResult(
+        clip_id,
+        bool(success),
+        mpjpe,
+        mpkpe,
+        original.num_frames,
+        n if not success else original.num_frames,
+        sim,
+        None if success else failure_mode(original, sim),
+    )
 
 
-def curate_motions(policy, items: list[tuple[str, object]], cfg: CurateConfig | None = None,
-                   stats: dict | None = None) -> list[ClipResult]:  # fmt: skip
+def curate_motions(
+    policy, items: list[tuple[str, object]], cfg: CurateConfig | None = None, stats: dict | None = None
+) -> list[ClipResult]:
     """(clip_id, Motion) pairs -> one ClipResult each (in input order), rolled out in MJX."""
     if not items:
         return []
@@ -399,7 +441,7 @@ def _cpu_fns(policy, cfg):
         obs = jax.vmap(obs_one)(clips, qpos, qvel, last_action)
         action = policy.act(params, obs)
         ref = jax.vmap(lambda c: ref_frame(bank, c, phase + 1, cfg.ctrl_dt)["qpos"])(clips)
-        ctrl = jax.vmap(lambda a, r: targets(cfg, a, r[EC.QPOS_DOF:]))(action, ref)
+        ctrl = jax.vmap(lambda a, r: targets(cfg, a, r[EC.QPOS_DOF :]))(action, ref)
         return ctrl, action
 
     def check(bank, phase, clips, qpos, qvel):
@@ -429,8 +471,9 @@ def _in_blocks(fn, n: int, *args, rows=()):
     return res if len(res) > 1 else res[0]
 
 
-def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threads: int | None = None,
-                stats: dict | None = None) -> list[dict]:  # fmt: skip
+def rollout_cpu(
+    policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threads: int | None = None, stats: dict | None = None
+) -> list[dict]:
     """The MJX rollout's twin in C MuJoCo: same outputs as `rollout_motions`."""
     import mujoco
     from mujoco import rollout as mj_rollout
@@ -470,14 +513,22 @@ def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threa
                 running = alive & (t + 1 <= length - 1)
                 if not running.any():
                     break
-                ctrl, action = _in_blocks(act, B, params, bank, jnp.int32(t), rows=(
-                    qpos.astype(np.float32), qvel.astype(np.float32), last_action))  # fmt: skip
+                ctrl, action = _in_blocks(
+                    act,
+                    B,
+                    params,
+                    bank,
+                    jnp.int32(t),
+                    rows=(qpos.astype(np.float32), qvel.astype(np.float32), last_action),
+                )
                 ctrl = ctrl.astype(np.float64)
                 ctrl = np.clip(ctrl, model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1])
                 out, _ = pool.rollout(model, datas, state, np.repeat(ctrl[:, None], nsub, axis=1), nstep=nsub)
                 new = out[:, -1]
                 nqpos, nqvel = new[:, 1 : 1 + nq], new[:, 1 + nq : 1 + nq + nv]
-                term = _in_blocks(check, B, bank, jnp.int32(t + 1), rows=(nqpos.astype(np.float32), nqvel.astype(np.float32)))
+                term = _in_blocks(
+                    check, B, bank, jnp.int32(t + 1), rows=(nqpos.astype(np.float32), nqvel.astype(np.float32))
+                )
                 failed = running & term
                 ok = running & ~failed
                 steps += int(running.sum()) * nsub
@@ -489,12 +540,20 @@ def rollout_cpu(policy, motions: list, *, variant: str = EC.SCENE_VARIANT, threa
         seconds = time.perf_counter() - t0
     if stats is not None:
         stats.update(seconds=seconds, physics_steps=steps, threads=threads)
-    return [{"qpos": traj[i, : tracked[i]], "success": bool(alive[i]), "tracked": int(tracked[i]), "length": int(length[i])}
-            for i in range(B)]  # fmt: skip
+    return [
+        {"qpos": traj[i, : tracked[i]], "success": bool(alive[i]), "tracked": int(tracked[i]), "length": int(length[i])}
+        for i in range(B)
+    ]
 
 
-def evaluate_cpu(policy, items: list[tuple[str, object]], *, variant: str = EC.SCENE_VARIANT, threads: int | None = None,
-                 stats: dict | None = None) -> list[ClipResult]:  # fmt: skip
+def evaluate_cpu(
+    policy,
+    items: list[tuple[str, object]],
+    *,
+    variant: str = EC.SCENE_VARIANT,
+    threads: int | None = None,
+    stats: dict | None = None,
+) -> list[ClipResult]:
     """Sim-to-sim: ClipResults of the policy run in C MuJoCo on (clip_id, Motion) pairs."""
     if not items:
         return []

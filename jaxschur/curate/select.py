@@ -24,20 +24,25 @@ import numpy as np
 INFEASIBLE_TAG = "infeasible"
 
 
-def training_pool(store, split: str = "train", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None,
-                  seed: int = 0) -> list[str]:  # fmt: skip
+def training_pool(
+    store, split: str = "train", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None, seed: int = 0
+) -> list[str]:
     """Clip ids of the tracker's training pool (store order; a seeded sample when capped); split "all":
     every split (a store that is one evaluation set, e.g. the real-motion set's)."""
-    ids = [r.id for r in store.clips(split=None if split == "all" else split, stream="robot")
-           if not set(r.tags) & set(exclude_tags)]
+    ids = [
+        r.id
+        for r in store.clips(split=None if split == "all" else split, stream="robot")
+        if not set(r.tags) & set(exclude_tags)
+    ]
     if max_clips is not None and len(ids) > max_clips:
         pick = np.sort(np.random.default_rng(seed).choice(len(ids), max_clips, replace=False))
         ids = [ids[i] for i in pick]
     return ids
 
 
-def heldout_clips(store, split: str = "test", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None,
-                  seed: int = 0) -> list[str]:  # fmt: skip
+def heldout_clips(
+    store, split: str = "test", exclude_tags=(INFEASIBLE_TAG,), max_clips: int | None = None, seed: int = 0
+) -> list[str]:
     """Clip ids the tracker is scored on (a split it never trains on), feasible ones by default."""
     return training_pool(store, split, exclude_tags, max_clips, seed)
 
@@ -76,7 +81,9 @@ def _assert_same_clips(ids: list[str]) -> None:
         from jax.experimental import multihost_utils
 
         digest = np.uint32(zlib.crc32("\n".join(ids).encode()))
-        multihost_utils.assert_equal(digest, "curate: the processes read different clip lists (store written meanwhile?)")
+        multihost_utils.assert_equal(
+            digest, "curate: the processes read different clip lists (store written meanwhile?)"
+        )
 
 
 def save_results(results, out_dir) -> Path:
@@ -164,6 +171,7 @@ def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
             i = t.index(INFEASIBLE_TAG)
             by_kind.setdefault(t[i + 1] if i + 1 < len(t) else "unspecified", []).append(not r.success)
         if by_kind:
-            out["infeasible_recall_by_kind"] = {k: {"clips": len(v), "recall": float(np.mean(v))}
-                                                for k, v in sorted(by_kind.items())}  # fmt: skip
+            out["infeasible_recall_by_kind"] = {
+                k: {"clips": len(v), "recall": float(np.mean(v))} for k, v in sorted(by_kind.items())
+            }
     return out

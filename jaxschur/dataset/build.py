@@ -112,10 +112,15 @@ def file_source(kind: str, path, **options) -> Source:
         raise FileNotFoundError(f"{path}: no such file or folder")
     # a map given as a file is named by its absolute path (the source key must not depend on the cwd);
     # a ready-made map name or a dict stays as it is
-    opts = {k: (str(Path(v).resolve()) if isinstance(v, (str, Path)) and Path(v).is_file() else v)
-            for k, v in options.items() if v is not None}  # fmt: skip
+    opts = {
+        k: (str(Path(v).resolve()) if isinstance(v, (str, Path)) and Path(v).is_file() else v)
+        for k, v in options.items()
+        if v is not None
+    }
     describe = {"path": str(path), "options": _jsonable(opts)}
-    key = f"{kind}:{path}" + (":" + json.dumps(describe["options"], sort_keys=True, separators=(",", ":")) if opts else "")
+    key = f"{kind}:{path}" + (
+        ":" + json.dumps(describe["options"], sort_keys=True, separators=(",", ":")) if opts else ""
+    )
     return Source(kind, key, lambda start: formats.iter_source(kind, path, **opts), describe, path=str(path))
 
 
@@ -133,7 +138,9 @@ def video_source(path, cache=None, progress: bool = False, focal: float = 1.0) -
     cfg = video.VideoConfig(focal=float(focal))
     describe = {"path": str(path), "options": {"focal": cfg.focal, "backend": video.MediaPipePose.name}}
     key = f"video:{path}" + (f":focal={cfg.focal:g}" if cfg.focal != 1.0 else "")
-    return Source("video", key, lambda start: video.iter_videos(path, cache, progress, cfg=cfg), describe, path=str(path))
+    return Source(
+        "video", key, lambda start: video.iter_videos(path, cache, progress, cfg=cfg), describe, path=str(path)
+    )
 
 
 def make_source(kind: str, path_or_cfg=None, *, hours: float | None = None, **options) -> Source:
@@ -152,8 +159,16 @@ def _jsonable(x):
     return json.loads(json.dumps(x, default=str))
 
 
-def build(directory, source: str | Source, path_or_cfg=None, *, hours: float | None = None,
-          shard_frames: int = DEFAULT_SHARD_FRAMES, progress: bool = False, **options) -> BuildReport:  # fmt: skip
+def build(
+    directory,
+    source: str | Source,
+    path_or_cfg=None,
+    *,
+    hours: float | None = None,
+    shard_frames: int = DEFAULT_SHARD_FRAMES,
+    progress: bool = False,
+    **options,
+) -> BuildReport:
     """Add one source to the store at `directory` (created if missing), resuming a killed run.
 
     source: a `Source`, or a kind ("synth", "humanml3d", "bvh", "joints", "video") with `path_or_cfg`
@@ -176,13 +191,28 @@ class _Builder:
     def __init__(self, store: DatasetStore, src: Source, shard_frames: int, progress: bool):
         self.store, self.src, self.shard_frames, self.progress = store, src, int(shard_frames), progress
         old = next((s for s in store.manifest["sources"] if s["key"] == src.key), None)
-        self.entry = dict(old) if old else {"key": src.key, "kind": src.kind, **src.describe, "position": 0,
-                                            "clips": 0, "frames": 0, "rejected": 0, "complete": False}  # fmt: skip
+        self.entry = (
+            dict(old)
+            if old
+            else {
+                "key": src.key,
+                "kind": src.kind,
+                **src.describe,
+                "position": 0,
+                "clips": 0,
+                "frames": 0,
+                "rejected": 0,
+                "complete": False,
+            }
+        )
         self.entry.update(src.describe)  # e.g. a larger synth target
         self.mine = {r.id for r in store.clips() if r.origin == src.key}  # committed by earlier runs
         self.others = {r.id: r.origin for r in store.clips() if r.origin != src.key}
-        self.mine_rejects = {_reject_key(d["id"], d.get("path", ""), d.get("at", -1)) for d in store.rejected()
-                             if d.get("origin") == src.key}  # fmt: skip
+        self.mine_rejects = {
+            _reject_key(d["id"], d.get("path", ""), d.get("at", -1))
+            for d in store.rejected()
+            if d.get("origin") == src.key
+        }
         self.pos = 0  # index of the current item in the source
         self.run_ids: set[str] = set()
         self.clips: list[S.HumanClip] = []
@@ -197,8 +227,15 @@ class _Builder:
         start = int(self.entry["position"]) if src.positional else 0
         pos, complete = start, True
         it = src.iterate(start)
-        with tqdm(total=src.total, initial=start if src.positional else 0, unit="clip", file=sys.stderr,
-                  disable=not self.progress, desc=src.kind, dynamic_ncols=True) as bar:  # fmt: skip
+        with tqdm(
+            total=src.total,
+            initial=start if src.positional else 0,
+            unit="clip",
+            file=sys.stderr,
+            disable=not self.progress,
+            desc=src.kind,
+            dynamic_ncols=True,
+        ) as bar:
             while True:
                 try:
                     item = next(it)
@@ -218,8 +255,9 @@ class _Builder:
                     bar.set_postfix(shards=self.shards, rejected=self.rejected)
             self._commit(pos, complete=complete)
             bar.set_postfix(shards=self.shards, rejected=self.rejected)
-        return BuildReport(src.key, self.added, self.added_frames, self.rejected, self.skipped, self.shards,
-                           complete, time.time() - t0)  # fmt: skip
+        return BuildReport(
+            src.key, self.added, self.added_frames, self.rejected, self.skipped, self.shards, complete, time.time() - t0
+        )
 
     def _reject(self, clip_id: str, source: str, path: str, reason: str) -> None:
         key = _reject_key(clip_id, path, self.pos)
@@ -227,8 +265,9 @@ class _Builder:
             self.skipped += 1
             return
         self.mine_rejects.add(key)
-        self.rejects.append({"id": clip_id, "source": source, "origin": self.src.key, "path": path, "reason": reason,
-                             "at": self.pos})  # fmt: skip
+        self.rejects.append(
+            {"id": clip_id, "source": source, "origin": self.src.key, "path": path, "reason": reason, "at": self.pos}
+        )
 
     def _admit(self, item) -> None:
         src, fps = self.src, self.store.fps
@@ -273,7 +312,9 @@ class _Builder:
 
             captions = (describe(S.HumanClip(joints=joints.astype(np.float32), fps=fps)).caption,)
             tags += ("auto_caption",)
-        clip = S.HumanClip(joints=joints.astype(np.float32), fps=fps, captions=captions, source=name, tags=tags, clip_id=cid)
+        clip = S.HumanClip(
+            joints=joints.astype(np.float32), fps=fps, captions=captions, source=name, tags=tags, clip_id=cid
+        )
         self.clips.append(clip)
         self.frames += clip.num_frames
 

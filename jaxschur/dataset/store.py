@@ -111,9 +111,11 @@ class StreamSpec:
     def to_json(self) -> dict:
         sl = self.slices
         return {
-            "fps": self.fps, "dim": self.dim, "dtype": "float32",
+            "fps": self.fps,
+            "dim": self.dim,
+            "dtype": "float32",
             "fields": {f: {"shape": list(shape), "start": sl[f].start, "stop": sl[f].stop} for f, shape in self.fields},
-        }  # fmt: skip
+        }
 
     @classmethod
     def from_json(cls, name: str, d: dict) -> StreamSpec:
@@ -127,7 +129,9 @@ class StreamSpec:
         for f, shape in self.fields:
             a = np.asarray(arrays[f], np.float32)
             if a.ndim < 1 or tuple(a.shape[1:]) != tuple(shape):
-                raise ValueError(f"stream {self.name!r}: field {f!r} must be (T, {', '.join(map(str, shape))}), got {a.shape}")
+                raise ValueError(
+                    f"stream {self.name!r}: field {f!r} must be (T, {', '.join(map(str, shape))}), got {a.shape}"
+                )
             if T is None:
                 T = a.shape[0]
             elif a.shape[0] != T:
@@ -149,8 +153,17 @@ def robot_spec(fps: float = S.FPS) -> StreamSpec:
     from jaxschur.robot.constants import NUM_DOF
 
     n = 17  # jaxschur.robot.keypoints.NUM_KEYPOINTS (that module imports jax)
-    return StreamSpec("robot", (("root_pos", (3,)), ("root_quat", (4,)), ("dof_pos", (NUM_DOF,)),
-                                ("keypoint_pos", (n, 3)), ("keypoint_quat", (n, 4))), fps)  # fmt: skip
+    return StreamSpec(
+        "robot",
+        (
+            ("root_pos", (3,)),
+            ("root_quat", (4,)),
+            ("dof_pos", (NUM_DOF,)),
+            ("keypoint_pos", (n, 3)),
+            ("keypoint_quat", (n, 4)),
+        ),
+        fps,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,9 +190,17 @@ class ClipRecord:
         return stream in self.streams
 
     def to_json(self) -> dict:
-        d = {"id": self.id, "source": self.source, "origin": self.origin, "captions": list(self.captions),
-             "tags": list(self.tags), "num_frames": self.num_frames, "fps": self.fps, "split": self.split,
-             "streams": self.streams}  # fmt: skip
+        d = {
+            "id": self.id,
+            "source": self.source,
+            "origin": self.origin,
+            "captions": list(self.captions),
+            "tags": list(self.tags),
+            "num_frames": self.num_frames,
+            "fps": self.fps,
+            "split": self.split,
+            "streams": self.streams,
+        }
         if self.curation is not None:
             d["curation"] = self.curation
         d.update(self.extra)
@@ -189,10 +210,18 @@ class ClipRecord:
     def from_json(cls, d: dict) -> ClipRecord:
         known = {"id", "source", "origin", "captions", "tags", "num_frames", "fps", "split", "streams", "curation"}
         return cls(
-            id=d["id"], source=d.get("source", ""), origin=d.get("origin", ""), captions=tuple(d.get("captions", ())),
-            tags=tuple(d.get("tags", ())), num_frames=int(d["num_frames"]), fps=float(d["fps"]), split=d["split"],
-            streams=d.get("streams", {}), curation=d.get("curation"), extra={k: v for k, v in d.items() if k not in known},
-        )  # fmt: skip
+            id=d["id"],
+            source=d.get("source", ""),
+            origin=d.get("origin", ""),
+            captions=tuple(d.get("captions", ())),
+            tags=tuple(d.get("tags", ())),
+            num_frames=int(d["num_frames"]),
+            fps=float(d["fps"]),
+            split=d["split"],
+            streams=d.get("streams", {}),
+            curation=d.get("curation"),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
 
 
 def _merge(base: dict, patch: dict) -> dict:
@@ -228,11 +257,15 @@ def _read_log(path: Path, nbytes: int) -> list[dict]:
     try:
         lines = [json.loads(line) for line in data.decode("utf-8").splitlines() if line.strip()]
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-        raise StoreError(f"{path}: a committed line is not valid JSON ({type(e).__name__}: {e}); the store is damaged, "
-                         "restore the file or rebuild the store with `python -m jaxschur data build`") from e  # fmt: skip
+        raise StoreError(
+            f"{path}: a committed line is not valid JSON ({type(e).__name__}: {e}); the store is damaged, "
+            "restore the file or rebuild the store with `python -m jaxschur data build`"
+        ) from e
     if not all(isinstance(d, dict) for d in lines):
-        raise StoreError(f"{path}: a committed line is not a JSON object; the store is damaged, "
-                         "restore the file or rebuild the store with `python -m jaxschur data build`")  # fmt: skip
+        raise StoreError(
+            f"{path}: a committed line is not a JSON object; the store is damaged, "
+            "restore the file or rebuild the store with `python -m jaxschur data build`"
+        )
     return lines
 
 
@@ -244,20 +277,30 @@ def _read_manifest(path: Path) -> dict:
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-        raise StoreError(f"{path}: not valid JSON ({type(e).__name__}: {e}); the store is damaged, "
-                         "restore its manifest or rebuild it with `python -m jaxschur data build`") from e  # fmt: skip
+        raise StoreError(
+            f"{path}: not valid JSON ({type(e).__name__}: {e}); the store is damaged, "
+            "restore its manifest or rebuild it with `python -m jaxschur data build`"
+        ) from e
     missing = [k for k in _MANIFEST_KEYS if k not in manifest] if isinstance(manifest, dict) else list(_MANIFEST_KEYS)
     if missing:
-        raise StoreError(f"{path}: not a store manifest (missing {missing}); the store is damaged, "
-                         "restore its manifest or rebuild it with `python -m jaxschur data build`")  # fmt: skip
+        raise StoreError(
+            f"{path}: not a store manifest (missing {missing}); the store is damaged, "
+            "restore its manifest or rebuild it with `python -m jaxschur data build`"
+        )
     return manifest
 
 
 def _stats_json(frames: int, s: np.ndarray, ss: np.ndarray) -> dict:
     mean = s / max(frames, 1)
     std = np.sqrt(np.maximum(ss / max(frames, 1) - mean**2, 0.0))
-    return {"split": "train", "frames": int(frames), "sum": s.tolist(), "sumsq": ss.tolist(),
-            "mean": mean.tolist(), "std": std.tolist()}  # fmt: skip
+    return {
+        "split": "train",
+        "frames": int(frames),
+        "sum": s.tolist(),
+        "sumsq": ss.tolist(),
+        "mean": mean.tolist(),
+        "std": std.tolist(),
+    }
 
 
 def _save(path: Path, write) -> Path:
@@ -298,8 +341,10 @@ class DatasetStore:
                 else:
                     self._records[d["id"]] = ClipRecord.from_json(d)
             except (KeyError, TypeError, ValueError, AttributeError) as e:  # a damaged line
-                raise StoreError(f"{root / CLIPS}: bad record for clip {d.get('id')!r} ({type(e).__name__}: {e}); "
-                                 "the store is damaged, rebuild it with `python -m jaxschur data build`") from e  # fmt: skip
+                raise StoreError(
+                    f"{root / CLIPS}: bad record for clip {d.get('id')!r} ({type(e).__name__}: {e}); "
+                    "the store is damaged, rebuild it with `python -m jaxschur data build`"
+                ) from e
         self._rejected = _read_log(root / REJECTED, manifest["rejected_bytes"])
 
     # ------------------------------------------------------------------ opening
@@ -312,7 +357,9 @@ class DatasetStore:
         if create and not write:
             raise ValueError("create=True needs write=True")
         if not create and not (root / MANIFEST).is_file():
-            raise StoreError(f"{root}: not a dataset store (no {MANIFEST}); build one with `python -m jaxschur data build`")
+            raise StoreError(
+                f"{root}: not a dataset store (no {MANIFEST}); build one with `python -m jaxschur data build`"
+            )
         lock_fd = None
         if write:
             root.mkdir(parents=True, exist_ok=True)
@@ -326,11 +373,15 @@ class DatasetStore:
             path = root / MANIFEST
             if not path.is_file():
                 if not create:
-                    raise StoreError(f"{root}: not a dataset store (no {MANIFEST}); build one with `python -m jaxschur data build`")
+                    raise StoreError(
+                        f"{root}: not a dataset store (no {MANIFEST}); build one with `python -m jaxschur data build`"
+                    )
                 _save_text(path, json.dumps(_empty_manifest(fps), indent=1))
             manifest = _read_manifest(path)
             if manifest.get("schema_version") != SCHEMA_VERSION:
-                raise StoreError(f"{path}: schema version {manifest.get('schema_version')}, this code reads {SCHEMA_VERSION}")
+                raise StoreError(
+                    f"{path}: schema version {manifest.get('schema_version')}, this code reads {SCHEMA_VERSION}"
+                )
             if write:
                 _discard_uncommitted(root, manifest)
             return cls(root, manifest, write, lock_fd)
@@ -373,8 +424,13 @@ class DatasetStore:
         except KeyError:
             raise KeyError(f"no clip {clip_id!r} in {self.root}") from None
 
-    def clips(self, split: str | None = None, fraction: float | None = None, source: str | None = None,
-              stream: str | None = None) -> list[ClipRecord]:  # fmt: skip
+    def clips(
+        self,
+        split: str | None = None,
+        fraction: float | None = None,
+        source: str | None = None,
+        stream: str | None = None,
+    ) -> list[ClipRecord]:
         """Clip records in store order. `fraction` selects the nested train subset (split must be
         None or "train"); `source` matches the clip's source name or its origin key; `stream`
         keeps clips that have that stream."""
@@ -416,7 +472,9 @@ class DatasetStore:
         joints = self.load_frames(clip_id, "human").reshape(-1, S.NUM_JOINTS, 3)  # (T, 22, 3)
         return S.HumanClip(joints=joints, fps=r.fps, captions=r.captions, source=r.source, tags=r.tags, clip_id=r.id)
 
-    def iter_human(self, split: str | None = None, fraction: float | None = None, source: str | None = None) -> Iterator[S.HumanClip]:
+    def iter_human(
+        self, split: str | None = None, fraction: float | None = None, source: str | None = None
+    ) -> Iterator[S.HumanClip]:
         for r in self.clips(split=split, fraction=fraction, source=source):
             yield self.load_human(r.id)
 
@@ -426,8 +484,9 @@ class DatasetStore:
         from jaxschur.robot.motion import Motion
 
         f = self.load_stream(clip_id, stream)
-        return Motion(fps=self.streams[stream].fps, text=self.record(clip_id).captions,
-                      **{k: np.array(v) for k, v in f.items()})  # fmt: skip
+        return Motion(
+            fps=self.streams[stream].fps, text=self.record(clip_id).captions, **{k: np.array(v) for k, v in f.items()}
+        )
 
     def stats(self, stream: str = "human") -> tuple[np.ndarray, np.ndarray]:
         """Per-feature mean and std (D,) over the train split, from the manifest's running sums."""
@@ -453,18 +512,31 @@ class DatasetStore:
 
         splits = group(lambda r: (r.split,))
         return {
-            "dir": str(self.root), "schema_version": self.manifest["schema_version"], "fps": self.fps,
-            "clips": len(recs), "frames": frames, "hours": round(sum(r.duration for r in recs) / 3600, 4),
+            "dir": str(self.root),
+            "schema_version": self.manifest["schema_version"],
+            "fps": self.fps,
+            "clips": len(recs),
+            "frames": frames,
+            "hours": round(sum(r.duration for r in recs) / 3600, 4),
             "splits": {s: splits.get(s, {"clips": 0, "hours": 0.0}) for s, _ in SPLITS},
             "sources": group(lambda r: (r.source,)),
             "tags": dict(sorted(Counter(t for r in recs for t in r.tags).items())),
-            "streams": {n: {"clips": sum(n in r.streams for r in recs), "shards": len(d["shards"]),
-                            "frames": sum(s["frames"] for s in d["shards"])} for n, d in self.manifest["streams"].items()},  # fmt: skip
+            "streams": {
+                n: {
+                    "clips": sum(n in r.streams for r in recs),
+                    "shards": len(d["shards"]),
+                    "frames": sum(s["frames"] for s in d["shards"]),
+                }
+                for n, d in self.manifest["streams"].items()
+            },
             "curated": sum(r.curation is not None for r in recs),
             "rejected": len(self._rejected),
             "rejected_by_source": dict(sorted(Counter(d.get("source", "") for d in self._rejected).items())),
-            "origins": [{k: s[k] for k in ("key", "kind", "clips", "frames", "rejected", "complete")} for s in self.manifest["sources"]],
-        }  # fmt: skip
+            "origins": [
+                {k: s[k] for k in ("key", "kind", "clips", "frames", "rejected", "complete")}
+                for s in self.manifest["sources"]
+            ],
+        }
 
     # ------------------------------------------------------------------ export
 
@@ -475,10 +547,15 @@ class DatasetStore:
         r = self.record(clip_id)
         arrays = {
             "joints": np.array(self.load_frames(clip_id, "human")).reshape(-1, S.NUM_JOINTS, 3),  # (T, 22, 3)
-            "fps": np.float32(r.fps), "human_fps": np.float32(r.fps), "human_joint_names": np.array(S.JOINT_NAMES),
-            "captions": np.array(r.captions, dtype=str), "tags": np.array(r.tags, dtype=str),
-            "clip_id": np.array(r.id), "source": np.array(r.source), "split": np.array(r.split),
-        }  # fmt: skip
+            "fps": np.float32(r.fps),
+            "human_fps": np.float32(r.fps),
+            "human_joint_names": np.array(S.JOINT_NAMES),
+            "captions": np.array(r.captions, dtype=str),
+            "tags": np.array(r.tags, dtype=str),
+            "clip_id": np.array(r.id),
+            "source": np.array(r.source),
+            "split": np.array(r.split),
+        }
         if r.curation is not None:
             arrays["curation"] = np.array(json.dumps(r.curation))
         if "robot" in r.streams:
@@ -486,8 +563,11 @@ class DatasetStore:
             from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
             arrays.update({k: np.array(v) for k, v in self.load_stream(clip_id, "robot").items()})
-            arrays.update(fps=np.float32(self.streams["robot"].fps), joint_names=np.array(G1_JOINTS),
-                          keypoint_names=np.array(KEYPOINT_NAMES))  # fmt: skip
+            arrays.update(
+                fps=np.float32(self.streams["robot"].fps),
+                joint_names=np.array(G1_JOINTS),
+                keypoint_names=np.array(KEYPOINT_NAMES),
+            )
             if r.captions:
                 arrays["text"] = np.array(r.captions)
         buf = io.BytesIO()
@@ -507,14 +587,27 @@ class DatasetStore:
         data = np.concatenate(frames, axis=0).astype(np.float32)  # (F, D)
 
         _save(self.root / SHARDS / f"{name}.npy", lambda f: np.save(f, data))
-        _save_text(self.root / SHARDS / f"{name}.index.json", json.dumps({"stream": stream, "clip_ids": ids, "offsets": offsets}))
+        _save_text(
+            self.root / SHARDS / f"{name}.index.json",
+            json.dumps({"stream": stream, "clip_ids": ids, "offsets": offsets}),
+        )
         ptrs = [{"shard": name, "start": a, "stop": b} for a, b in zip(offsets[:-1], offsets[1:])]
         return name, ptrs
 
-    def _add_shard_entry(self, manifest: dict, stream: str, name: str, ids: list[str], frames: list[np.ndarray],
-                         origin: str, train: list[bool]) -> None:  # fmt: skip
+    def _add_shard_entry(
+        self,
+        manifest: dict,
+        stream: str,
+        name: str,
+        ids: list[str],
+        frames: list[np.ndarray],
+        origin: str,
+        train: list[bool],
+    ) -> None:
         d = manifest["streams"][stream]
-        d["shards"].append({"name": name, "clips": len(ids), "frames": int(sum(f.shape[0] for f in frames)), "origin": origin})
+        d["shards"].append(
+            {"name": name, "clips": len(ids), "frames": int(sum(f.shape[0] for f in frames)), "origin": origin}
+        )
         st = d["stats"]
         s, ss, n = np.asarray(st["sum"], np.float64), np.asarray(st["sumsq"], np.float64), st["frames"]
         kept = [f for f, is_train in zip(frames, train) if is_train]
@@ -547,7 +640,9 @@ class DatasetStore:
     def _manifest_copy(self) -> dict:
         return json.loads(json.dumps(self.manifest))
 
-    def commit_human_shard(self, origin: str, clips: list[S.HumanClip], rejects: list[dict], source_entry: dict) -> None:
+    def commit_human_shard(
+        self, origin: str, clips: list[S.HumanClip], rejects: list[dict], source_entry: dict
+    ) -> None:
         """Builder step: write `clips` (already checked, at the store's fps) as one human shard, and
         commit them together with `rejects` and the updated manifest entry of their source."""
         self._need_write()
@@ -560,9 +655,19 @@ class DatasetStore:
             splits = [split_of(i) for i in ids]
             self._add_shard_entry(m, "human", name, ids, frames, origin, [s == SPLITS[0][0] for s in splits])
             for c, sp, ptr in zip(clips, splits, ptrs):
-                lines.append(ClipRecord(id=c.clip_id, source=c.source, origin=origin, captions=tuple(c.captions),
-                                        tags=tuple(c.tags), num_frames=c.num_frames, fps=float(c.fps), split=sp,
-                                        streams={"human": ptr}).to_json())  # fmt: skip
+                lines.append(
+                    ClipRecord(
+                        id=c.clip_id,
+                        source=c.source,
+                        origin=origin,
+                        captions=tuple(c.captions),
+                        tags=tuple(c.tags),
+                        num_frames=c.num_frames,
+                        fps=float(c.fps),
+                        split=sp,
+                        streams={"human": ptr},
+                    ).to_json()
+                )
         keys = [s["key"] for s in m["sources"]]
         if origin in keys:
             m["sources"][keys.index(origin)] = source_entry
@@ -590,8 +695,12 @@ class DatasetStore:
         if lines:
             self._commit(self._manifest_copy(), lines, [])
 
-    def add_stream(self, spec: StreamSpec, items: Iterable[tuple[str, dict[str, np.ndarray]]],
-                   shard_frames: int = DEFAULT_SHARD_FRAMES) -> int:  # fmt: skip
+    def add_stream(
+        self,
+        spec: StreamSpec,
+        items: Iterable[tuple[str, dict[str, np.ndarray]]],
+        shard_frames: int = DEFAULT_SHARD_FRAMES,
+    ) -> int:
         """Add a stream (e.g. `robot`) to existing clips: items are (clip_id, {field: (T, *shape)}).
         Written in its own shards, committed per shard; clips that already have the stream are
         skipped, so a killed run resumes by calling this again. Returns the number of clips added."""
@@ -613,7 +722,9 @@ class DatasetStore:
                 return
             m = self._manifest_copy()
             name, ptrs = self._write_shard(spec.name, ids, frames)
-            self._add_shard_entry(m, spec.name, name, ids, frames, "", [self._records[i].split == SPLITS[0][0] for i in ids])
+            self._add_shard_entry(
+                m, spec.name, name, ids, frames, "", [self._records[i].split == SPLITS[0][0] for i in ids]
+            )
             self._commit(m, [{"id": i, "update": {"streams": {spec.name: p}}} for i, p in zip(ids, ptrs)], [])
             added += len(ids)
             ids, frames = [], []
@@ -685,8 +796,11 @@ def _empty_manifest(fps: float) -> dict:
     return {
         "schema_version": SCHEMA_VERSION,
         "fps": fps,
-        "splits": {"rule": "u = first 8 bytes of sha1(clip_id) / 2^64; train u < 0.80, test u < 0.95, else val",
-                   "shares": dict(SPLITS), "fraction_rule": "fraction f = train clips with u < 0.80 * f"},  # fmt: skip
+        "splits": {
+            "rule": "u = first 8 bytes of sha1(clip_id) / 2^64; train u < 0.80, test u < 0.95, else val",
+            "shares": dict(SPLITS),
+            "fraction_rule": "fraction f = train clips with u < 0.80 * f",
+        },
         "streams": {"human": human},
         "sources": [],
         "clips_bytes": 0,

@@ -14,6 +14,7 @@ per caption for multimodality (Guo et al.: 30 samples for each of 100 captions).
 `--generator RUN` generates one motion per split clip from its first caption (and, with --mm-texts N,
 --mm-samples samples for N captions) with a generator run, then scores them as the "ours" row.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,20 +29,39 @@ DEFAULT_EVALUATOR = Path(__file__).resolve().parents[2] / "assets" / "evaluator"
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("evaluate", help="FID, R-precision, diversity with the trained evaluator; `evaluate train` trains one",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("action", nargs="?", choices=("score", "train"), default="score",
-                   help="score (default): the metrics table; train: train an evaluator on --data")  # fmt: skip
+    p = sub.add_parser(
+        "evaluate",
+        help="FID, R-precision, diversity with the trained evaluator; `evaluate train` trains one",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "action",
+        nargs="?",
+        choices=("score", "train"),
+        default="score",
+        help="score (default): the metrics table; train: train an evaluator on --data",
+    )
     g = p.add_argument_group("score")
-    g.add_argument("--evaluator", default=None, help=f"evaluator run directory or checkpoint (default {DEFAULT_EVALUATOR})")
+    g.add_argument(
+        "--evaluator", default=None, help=f"evaluator run directory or checkpoint (default {DEFAULT_EVALUATOR})"
+    )
     g.add_argument("--data", default=None, help="dataset store (score: default the one the evaluator was trained on)")
     g.add_argument("--split", default="test", choices=("train", "test", "val"))
-    g.add_argument("--motions", default=None, help="generated robot motion .npz (caption in `text`), or a folder of them")
+    g.add_argument(
+        "--motions", default=None, help="generated robot motion .npz (caption in `text`), or a folder of them"
+    )
     g.add_argument("--setting", default="ours", help="row name of --motions: ours | human_route | data_20 | mdm")
-    g.add_argument("--generator", default=None, help="generator run: generate one motion per split clip from its first caption, then score")
+    g.add_argument(
+        "--generator",
+        default=None,
+        help="generator run: generate one motion per split clip from its first caption, then score",
+    )
     g.add_argument("--seconds", type=float, default=10.0, help="--generator: length cap of a generated motion")
     g.add_argument("--cfg-scale", type=float, default=1.0, help="--generator: classifier-free guidance scale")
-    g.add_argument("--mm-texts", type=int, default=0, help="--generator: captions for multimodality (the protocol's 100)")
+    g.add_argument(
+        "--mm-texts", type=int, default=0, help="--generator: captions for multimodality (the protocol's 100)"
+    )
     g.add_argument("--mm-samples", type=int, default=30, help="--generator: samples per multimodality caption")
     g.add_argument("--real-only", action="store_true", help="score only the ground truth (the reference row)")
     g.add_argument("--force", action="store_true", help="score a store of another dataset version than the evaluator's")
@@ -60,10 +80,16 @@ def add_parser(sub) -> None:
     t.add_argument("--layout", choices=("full", "naive"), default=None)
     t.add_argument("--eval-every", type=int, default=None)
     t.add_argument("--ckpt-every", type=int, default=None)
-    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=128")
+    t.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=128"
+    )
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has checkpoints")
-    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="train: read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
+    t.add_argument(
+        "--stream-data",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="train: read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)",
+    )
 
 
 def run(args) -> int:
@@ -109,7 +135,9 @@ def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
 
             c = load_clip(f)
             if not c.captions:
-                raise ValueError(f"{f}: no caption in the clip's `captions`; the metrics pair each motion with its text")
+                raise ValueError(
+                    f"{f}: no caption in the clip's `captions`; the metrics pair each motion with its text"
+                )
             return c.captions[0], c
         m = load_motion(f)
         if not m.text:
@@ -124,8 +152,18 @@ def load_generated(path) -> tuple[list[str], list, dict[str, list]]:
     return list(texts), list(motions), mm
 
 
-def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0, cfg_scale: float = 1.0, seed: int = 0,
-                  mm_texts: int = 0, mm_samples: int = 30):  # fmt: skip
+def generated_set(
+    t2m,
+    ev,
+    store,
+    split: str = "test",
+    *,
+    seconds: float = 10.0,
+    cfg_scale: float = 1.0,
+    seed: int = 0,
+    mm_texts: int = 0,
+    mm_samples: int = 30,
+):
     """Motions of a generator (`generate.pipeline.TextToMotion`, or a frame-space model such as
     `baselines.mdm.MDM`) for the split's captions:
     (texts, frames, {caption: samples}, real frames).
@@ -141,7 +179,9 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
         return _frame_model_set(t2m, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples)
     human = t2m.tokenizer.layout.name == "human"  # the human route: HumanClips, retargeted by as_frames
     if not human and t2m.tokenizer.layout.name != ev.layout.name:
-        raise ValueError(f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}")
+        raise ValueError(
+            f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}"
+        )
 
     def decode(toks, text):
         return t2m.motion(toks, (text,), retarget=False) if human else t2m.tokenizer.decode_frames(toks)
@@ -155,7 +195,10 @@ def generated_set(t2m, ev, store, split: str = "test", *, seconds: float = 10.0,
         texts.append(prompt)
         motions.append(decode(toks, prompt))
     if empty:
-        print(f"{empty} of {len(prompts)} captions gave no motion tokens (END first); scored without them", file=sys.stderr)
+        print(
+            f"{empty} of {len(prompts)} captions gave no motion tokens (END first); scored without them",
+            file=sys.stderr,
+        )
     mm = {}
     for i, prompt in enumerate(prompts[:mm_texts]):
         toks = t2m.tokens([prompt] * mm_samples, seed=10_000 * (i + 1) + seed, **opts)
@@ -204,13 +247,22 @@ def _score(args) -> int:
             from jaxschur.generate.pipeline import TextToMotion
 
             texts, motions, mm, real = generated_set(
-                TextToMotion.load(args.generator), ev, store, args.split, seconds=args.seconds, cfg_scale=args.cfg_scale,
-                seed=args.seed, mm_texts=args.mm_texts, mm_samples=args.mm_samples)  # fmt: skip
+                TextToMotion.load(args.generator),
+                ev,
+                store,
+                args.split,
+                seconds=args.seconds,
+                cfg_scale=args.cfg_scale,
+                seed=args.seed,
+                mm_texts=args.mm_texts,
+                mm_samples=args.mm_samples,
+            )
             metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
             rows.append(report.make_row(args.setting, metrics))
     preset = args.preset or ev.meta["dataset"].get("preset", "default")
-    json_path, md_path, merged = report.record(rows, preset=preset, evaluator=ev, results_dir=args.results_dir,
-                                               out_md=args.out_md)  # fmt: skip
+    json_path, md_path, merged = report.record(
+        rows, preset=preset, evaluator=ev, results_dir=args.results_dir, out_md=args.out_md
+    )
     print(report.markdown_table(merged))
     print(f"wrote {json_path} and {md_path}")
     return 0
@@ -227,10 +279,17 @@ def train_config_from_args(args):
 
     model = get_preset(VARIANTS, args.size)
     layout = args.layout or "full"
-    model = dataclasses.replace(model, motion_dim=LAYOUTS[layout].dim, **({"max_len": args.max_len} if args.max_len else {}))
+    model = dataclasses.replace(
+        model, motion_dim=LAYOUTS[layout].dim, **({"max_len": args.max_len} if args.max_len else {})
+    )
     cfg = TrainConfig(model=model, layout=layout)
-    top = {k: v for k, v in dict(steps=args.steps, batch=args.batch, seed=args.seed, eval_every=args.eval_every,
-                                 ckpt_every=args.ckpt_every).items() if v is not None}  # fmt: skip
+    top = {
+        k: v
+        for k, v in dict(
+            steps=args.steps, batch=args.batch, seed=args.seed, eval_every=args.eval_every, ckpt_every=args.ckpt_every
+        ).items()
+        if v is not None
+    }
     cfg = dataclasses.replace(cfg, **top)
     if args.lr:
         cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr=args.lr))
@@ -252,10 +311,19 @@ def _train(args) -> int:
     cfg = train_config_from_args(args)
     enc = load_text_encoder(cfg.text)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, text_dim=enc.dim))
-    print(f"evaluator: size {args.size}, latent {cfg.model.latent}, {cfg.steps} steps of batch {cfg.batch}, "
-          f"max_len {cfg.model.max_len} frames, text encoder {enc.name}")  # fmt: skip
-    ev = T.train(cfg, args.data, args.out, resume=not args.no_resume, text_encoder=enc, preset=args.preset,
-                 stream=args.stream_data)
+    print(
+        f"evaluator: size {args.size}, latent {cfg.model.latent}, {cfg.steps} steps of batch {cfg.batch}, "
+        f"max_len {cfg.model.max_len} frames, text encoder {enc.name}"
+    )
+    ev = T.train(
+        cfg,
+        args.data,
+        args.out,
+        resume=not args.no_resume,
+        text_encoder=enc,
+        preset=args.preset,
+        stream=args.stream_data,
+    )
     with DatasetStore.open(args.data) as store:
         if not any(r.captions for r in store.clips(split="test", stream="robot")):
             print(f"wrote {args.out} (no captioned robot clip in the test split to score)")

@@ -16,6 +16,7 @@ A split too big for memory streams (issue #11): `RobotClips.from_store(stream=..
 stream's rows in `tokenizer.shards`' frame cache (layout "raw") and a batch gathers only its windows'
 rows, so batches are the in-memory ones exactly.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -25,7 +26,6 @@ import numpy as np
 
 from jaxschur.robot.representation import FrameLayout, Normalizer, canonicalize, pack
 from jaxschur.text.vocab import DEFAULT_BUCKET, bucket_len
-
 
 HUMAN_ROUTE_RETARGET = None  # RetargetConfig for the human route (None: one lane, the default IK)
 
@@ -151,8 +151,9 @@ class RobotClips:
     def lengths(self) -> np.ndarray:
         return np.diff(self.offsets)
 
-    def windows(self, clip: np.ndarray, start: np.ndarray, max_len: int, layout: FrameLayout
-                ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    def windows(
+        self, clip: np.ndarray, start: np.ndarray, max_len: int, layout: FrameLayout
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Canonical frames (B, max_len, E), un-normalised, of clip[b] from frame start[b] (the window's own
         first frame at the origin facing +x), and mask (B, max_len). Past a clip's end the last frame
         repeats (as motion_frames pads), masked out."""
@@ -164,8 +165,9 @@ class RobotClips:
         b = clip.size
         raw = np.asarray(self.frames[rows.reshape(-1)], np.float32)  # (B * L, D)
         parts = {k: v.reshape((b, max_len) + v.shape[1:]) for k, v in self.spec.unpack(raw).items()}  # (B, L, ...)
-        frames = _windows_fn(layout)(parts["root_pos"], parts["root_quat"], parts["dof_pos"], parts["keypoint_pos"],
-                                     parts["keypoint_quat"])  # fmt: skip
+        frames = _windows_fn(layout)(
+            parts["root_pos"], parts["root_quat"], parts["dof_pos"], parts["keypoint_pos"], parts["keypoint_quat"]
+        )
         return np.asarray(frames, np.float32), np.arange(max_len)[None, :] < take[:, None]
 
 
@@ -195,10 +197,26 @@ class PairSampler:
     caption used, rounded up to the vocabulary's bucket).
     """
 
-    def __init__(self, clips: RobotClips, normalizer: Normalizer, layout: FrameLayout, cache, *, batch: int,
-                 max_len: int, seed: int = 0, neg_threshold: float = 0.8, text_len: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        clips: RobotClips,
+        normalizer: Normalizer,
+        layout: FrameLayout,
+        cache,
+        *,
+        batch: int,
+        max_len: int,
+        seed: int = 0,
+        neg_threshold: float = 0.8,
+        text_len: int | None = None,
+    ):
         self.clips, self.normalizer, self.layout, self.cache = clips, normalizer, layout, cache
-        self.batch, self.max_len, self.seed, self.neg_threshold = int(batch), int(max_len), int(seed), float(neg_threshold)
+        self.batch, self.max_len, self.seed, self.neg_threshold = (
+            int(batch),
+            int(max_len),
+            int(seed),
+            float(neg_threshold),
+        )
         rows = [np.asarray(cache.rows(cid), np.int64) for cid in clips.clip_ids]
         self.items = np.array([c for c, r in enumerate(rows) if r.size], np.int64)  # (C',) clip indices
         self.skipped = int(clips.num_clips - self.items.size)

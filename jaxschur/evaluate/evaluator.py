@@ -26,6 +26,7 @@ forced.
 Shapes: text states (B, S, 384), text mask (B, S) bool; motion (B, T, E) normalised, mask (B, T)
 bool (True = a real frame); embeddings (B, latent) float32, unit norm.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -56,6 +57,7 @@ class EvaluatorConfig:
     """Encoder sizes. text_dim: the frozen text encoder's width; motion_dim: frame features (137 full,
     35 naive); max_len: motion frames the encoder sees (longer motions are cut to their first max_len
     frames; 196 is HumanML3D's cap, 6.5 s at our 30 fps)."""
+
     latent: int = 256
     width: int = 256
     heads: int = 4
@@ -81,8 +83,13 @@ VARIANTS = {
 def _init_block(key, d: int, heads: int, mlp: int) -> Params:
     k_att, k_up, k_down = jax.random.split(key, 3)
     del key
-    return {"ln1": nn.init_layernorm(None, d), "att": nn.init_attention(k_att, nn.AttentionConfig(d, heads, bias=True)),
-            "ln2": nn.init_layernorm(None, d), "up": nn.init_dense(k_up, d, mlp), "down": nn.init_dense(k_down, mlp, d)}
+    return {
+        "ln1": nn.init_layernorm(None, d),
+        "att": nn.init_attention(k_att, nn.AttentionConfig(d, heads, bias=True)),
+        "ln2": nn.init_layernorm(None, d),
+        "up": nn.init_dense(k_up, d, mlp),
+        "down": nn.init_dense(k_down, mlp, d),
+    }
 
 
 def _block(p: Params, x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -94,9 +101,13 @@ def _block(p: Params, x: jax.Array, mask: jax.Array) -> jax.Array:
 def _init_tower(key, d_in: int, cfg: EvaluatorConfig, layers: int, positions: int) -> Params:
     k_in, k_cls, k_pos, k_layers, k_out = jax.random.split(key, 5)
     del key
-    p = {"in": nn.init_dense(k_in, d_in, cfg.width), "cls": 0.02 * jax.random.normal(k_cls, (cfg.width,), jnp.float32),
-         "layers": jax.vmap(lambda k: _init_block(k, cfg.width, cfg.heads, cfg.mlp))(jax.random.split(k_layers, layers)),
-         "ln": nn.init_layernorm(None, cfg.width), "out": nn.init_dense(k_out, cfg.width, cfg.latent)}
+    p = {
+        "in": nn.init_dense(k_in, d_in, cfg.width),
+        "cls": 0.02 * jax.random.normal(k_cls, (cfg.width,), jnp.float32),
+        "layers": jax.vmap(lambda k: _init_block(k, cfg.width, cfg.heads, cfg.mlp))(jax.random.split(k_layers, layers)),
+        "ln": nn.init_layernorm(None, cfg.width),
+        "out": nn.init_dense(k_out, cfg.width, cfg.latent),
+    }
     if positions:
         p["pos"] = nn.init_embedding(k_pos, positions, cfg.width)
     return p
@@ -121,8 +132,10 @@ def init_evaluator(key, cfg: EvaluatorConfig) -> Params:
     """{"text": tower, "motion": tower}; the motion tower has positions for [CLS] + max_len frames."""
     k_text, k_motion = jax.random.split(key)
     del key
-    return {"text": _init_tower(k_text, cfg.text_dim, cfg, cfg.text_layers, 0),
-            "motion": _init_tower(k_motion, cfg.motion_dim, cfg, cfg.motion_layers, cfg.max_len + 1)}
+    return {
+        "text": _init_tower(k_text, cfg.text_dim, cfg, cfg.text_layers, 0),
+        "motion": _init_tower(k_motion, cfg.motion_dim, cfg, cfg.motion_layers, cfg.max_len + 1),
+    }
 
 
 def encode_text(params: Params, states: jax.Array, mask: jax.Array) -> jax.Array:
@@ -173,8 +186,10 @@ class DatasetVersionError(ValueError):
 def dataset_fingerprint(store) -> str:
     """sha256 of a DatasetStore's robot clips: sorted (id, split, captions, robot frames), plus the robot
     stream's mean/std rounded to 4 decimals (they move when the same clips are retargeted again)."""
-    items = sorted((r.id, r.split, list(r.captions), int(r.streams["robot"]["stop"]) - int(r.streams["robot"]["start"]))
-                   for r in store.clips(stream="robot"))
+    items = sorted(
+        (r.id, r.split, list(r.captions), int(r.streams["robot"]["stop"]) - int(r.streams["robot"]["start"]))
+        for r in store.clips(stream="robot")
+    )
     stats = store.manifest["streams"].get("robot", {}).get("stats") or {}
     rounded = {k: np.round(np.asarray(stats[k], np.float64), 4).tolist() for k in ("mean", "std") if k in stats}
     text = json.dumps({"clips": items, "robot_stats": rounded}, ensure_ascii=False, separators=(",", ":"))
@@ -215,15 +230,28 @@ class Evaluator:
         like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), model))
         params, info = load_checkpoint(str(ckpt), like=like)
         normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
-        enc = text_encoder if text_encoder is not None else load_text_encoder(
-            from_dict(TextEncoderConfig, meta["train"].get("text", {})))
+        enc = (
+            text_encoder
+            if text_encoder is not None
+            else load_text_encoder(from_dict(TextEncoderConfig, meta["train"].get("text", {})))
+        )
         want = meta["text_encoder"]["fingerprint"]
         if enc.fingerprint != want:
-            raise ValueError(f"{run_dir}: trained with text encoder {meta['text_encoder']['name']} fingerprint {want[:12]}, "
-                             f"the one loaded is {enc.fingerprint[:12]}; its word states would not be the ones it learned")  # fmt: skip
+            raise ValueError(
+                f"{run_dir}: trained with text encoder {meta['text_encoder']['name']} fingerprint {want[:12]}, "
+                f"the one loaded is {enc.fingerprint[:12]}; its word states would not be the ones it learned"
+            )
         meta = {**meta, "dataset": {**meta["dataset"], **info["extra"].get("dataset", {})}}
-        return cls(model, jax.device_put(params), normalizer, as_layout(meta["layout"]), enc, meta,
-                   int(info["step"]), str(ckpt))  # fmt: skip
+        return cls(
+            model,
+            jax.device_put(params),
+            normalizer,
+            as_layout(meta["layout"]),
+            enc,
+            meta,
+            int(info["step"]),
+            str(ckpt),
+        )
 
     # -- dataset version
 
@@ -238,11 +266,13 @@ class Evaluator:
         if found == self.dataset_version:
             return None
         trained_on = self.meta["dataset"].get("store", "?")
-        msg = (f"{store.root} is dataset version {found[:12]}, but this evaluator ({self.path}) was trained on "
-               f"version {self.dataset_version[:12]} ({trained_on}). Its embeddings and normaliser are fit to that "
-               f"data, so scores on another version are not comparable with published ones. Train an evaluator on "
-               f"this store (`python -m jaxschur evaluate train --data {store.root} --out DIR`) or pass --force "
-               f"to score anyway.")  # fmt: skip
+        msg = (
+            f"{store.root} is dataset version {found[:12]}, but this evaluator ({self.path}) was trained on "
+            f"version {self.dataset_version[:12]} ({trained_on}). Its embeddings and normaliser are fit to that "
+            f"data, so scores on another version are not comparable with published ones. Train an evaluator on "
+            f"this store (`python -m jaxschur evaluate train --data {store.root} --out DIR`) or pass --force "
+            f"to score anyway."
+        )
         if not force:
             raise DatasetVersionError(msg)
         return "warning (--force): " + msg
@@ -277,7 +307,9 @@ class Evaluator:
         for i in range(0, len(clips), self.batch):
             chunk = clips[i : i + self.batch]
             x, mask = pad_windows(chunk, self.cfg.max_len, self.normalizer, rows=self.batch)  # (batch, L, E)
-            out[i : i + len(chunk)] = np.asarray(enc_motion(self.params, jnp.asarray(x), jnp.asarray(mask)))[: len(chunk)]
+            out[i : i + len(chunk)] = np.asarray(enc_motion(self.params, jnp.asarray(x), jnp.asarray(mask)))[
+                : len(chunk)
+            ]
         return out
 
     def embed_motions(self, motions) -> np.ndarray:
@@ -285,4 +317,3 @@ class Evaluator:
         from jaxschur.evaluate.data import as_frames
 
         return self.embed_frames([as_frames(m, self.layout, self.cfg.max_len) for m in motions])
-

@@ -22,6 +22,7 @@ interval is 0 (pass several generated sets as repetitions through `evaluate_embe
 one). Smaller sets than the protocol needs are scored with what there is: R-precision batches of
 min(32, N) (reported as "r_batch"; chance top-k is k / r_batch), min(300, N) diversity pairs.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -56,8 +57,9 @@ def top_k_hits(dist: np.ndarray, top_k: int = TOP_K) -> np.ndarray:
     return np.cumsum(hit, axis=1) > 0
 
 
-def r_precision(text: np.ndarray, motion: np.ndarray, batch: int = R_BATCH, top_k: int = TOP_K,
-                order: np.ndarray | None = None) -> tuple[np.ndarray, float]:  # fmt: skip
+def r_precision(
+    text: np.ndarray, motion: np.ndarray, batch: int = R_BATCH, top_k: int = TOP_K, order: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """(top-k fractions (top_k,), matching score) over consecutive batches of `order` (default the
     given order; pass a permutation to shuffle). Rows i of text and motion are a pair."""
     n = text.shape[0]
@@ -132,10 +134,18 @@ def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
 # ------------------------------------------------------------------------------------- protocol
 
 
-def evaluate_embeddings(text_sets: Sequence[np.ndarray], motion: np.ndarray | Sequence[np.ndarray],
-                        real: np.ndarray | None = None, mm: np.ndarray | None = None, *,
-                        repeats: int = REPEATS, seed: int = 0, r_batch: int = R_BATCH,
-                        diversity_pairs: int = DIVERSITY_PAIRS, mm_times: int = MM_TIMES) -> dict:  # fmt: skip
+def evaluate_embeddings(
+    text_sets: Sequence[np.ndarray],
+    motion: np.ndarray | Sequence[np.ndarray],
+    real: np.ndarray | None = None,
+    mm: np.ndarray | None = None,
+    *,
+    repeats: int = REPEATS,
+    seed: int = 0,
+    r_batch: int = R_BATCH,
+    diversity_pairs: int = DIVERSITY_PAIRS,
+    mm_times: int = MM_TIMES,
+) -> dict:
     """The protocol on embeddings.
 
     text_sets: per motion i, the embeddings (K_i, D) of its captions; each repetition draws one.

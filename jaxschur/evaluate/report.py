@@ -6,6 +6,7 @@ the reference row), "ours", "human_route", "data_20", "mdm". Rows are scored one
 a new row replaces the row of the same setting in this device + preset's run and keeps the others
 (`jaxschur.results.record_run` then replaces that run, leaving other devices' runs alone).
 """
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,15 @@ from jaxschur.evaluate.metrics import KEYS
 
 RESULTS_NAME = "generation_eval.json"
 SETTINGS = ("real", "ours", "human_route", "data_20", "mdm")
-COLUMNS = (("r1", "R@1 ↑"), ("r2", "R@2 ↑"), ("r3", "R@3 ↑"), ("fid", "FID ↓"), ("matching", "MM-Dist ↓"),
-           ("diversity", "Diversity →"), ("multimodality", "MModality ↑"))  # fmt: skip
+COLUMNS = (
+    ("r1", "R@1 ↑"),
+    ("r2", "R@2 ↑"),
+    ("r3", "R@3 ↑"),
+    ("fid", "FID ↓"),
+    ("matching", "MM-Dist ↓"),
+    ("diversity", "Diversity →"),
+    ("multimodality", "MModality ↑"),
+)
 
 
 def make_row(setting: str, metrics: dict) -> dict:
@@ -52,8 +60,9 @@ def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
     return sorted(by.values(), key=lambda r: (rank.get(r["setting"], len(rank)), r["setting"]))
 
 
-def record(rows: list[dict], *, preset: str, evaluator=None, results_dir=None, out_md=None,
-           command: str | None = None) -> tuple[Path, Path, list[dict]]:  # fmt: skip
+def record(
+    rows: list[dict], *, preset: str, evaluator=None, results_dir=None, out_md=None, command: str | None = None
+) -> tuple[Path, Path, list[dict]]:
     """Merge `rows` into this device + preset's run of generation_eval.json and write the markdown
     (default beside the JSON: generation_eval.md). Returns (json path, markdown path, all rows)."""
     rdir = Path(results_dir or results.RESULTS_DIR)
@@ -67,8 +76,12 @@ def record(rows: list[dict], *, preset: str, evaluator=None, results_dir=None, o
     merged = merge_rows(old, rows)
     run = {**header, "rows": merged}
     if evaluator is not None:
-        run["evaluator"] = {"path": evaluator.path, "step": evaluator.step,
-                            "dataset_version": evaluator.dataset_version, "config": evaluator.meta.get("train", {}).get("model")}  # fmt: skip
+        run["evaluator"] = {
+            "path": evaluator.path,
+            "step": evaluator.step,
+            "dataset_version": evaluator.dataset_version,
+            "config": evaluator.meta.get("train", {}).get("model"),
+        }
     results.record_run(RESULTS_NAME, run, rdir)
     md = Path(out_md) if out_md else rdir / "generation_eval.md"
     atomic_write_text(md, markdown_file(json.loads(path.read_text())["runs"]))
@@ -77,11 +90,21 @@ def record(rows: list[dict], *, preset: str, evaluator=None, results_dir=None, o
 
 def markdown_file(runs: list[dict]) -> str:
     """generation_eval.md: one table per run (device + preset) of generation_eval.json."""
-    parts = ["# Generation metrics", "",
-             "Guo et al. protocol: R-precision over batches of 32, Euclidean distance in the evaluator's latent; "
-             "mean ± 95% interval over the repetitions named.", ""]  # fmt: skip
+    parts = [
+        "# Generation metrics",
+        "",
+        "Guo et al. protocol: R-precision over batches of 32, Euclidean distance in the evaluator's latent; "
+        "mean ± 95% interval over the repetitions named.",
+        "",
+    ]
     for run in runs:
         reps = max((r.get("repeats") or 0) for r in run["rows"]) if run["rows"] else 0
-        parts += [f"## {run['preset']}", "", f"{run['device']}, {run['date']}, commit {run['git_commit']}, {reps} repetitions.",
-                  "", markdown_table(run["rows"]), ""]  # fmt: skip
+        parts += [
+            f"## {run['preset']}",
+            "",
+            f"{run['device']}, {run['date']}, commit {run['git_commit']}, {reps} repetitions.",
+            "",
+            markdown_table(run["rows"]),
+            "",
+        ]
     return "\n".join(parts)

@@ -16,6 +16,7 @@ Run directory (what `python -m jaxschur evaluate train --out RUN` writes):
   RUN/metrics.json      the final checkpoint's reference row (ground truth of the test split)
 Resuming into a directory with another config or another dataset version is refused.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,14 +32,21 @@ import numpy as np
 
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, locate_run, save_checkpoint, step_dir
-from jaxschur.core.loop import fit, log_info
 from jaxschur.core.config import to_dict
 from jaxschur.core.io import atomic_write_text
+from jaxschur.core.loop import fit, log_info
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.evaluate.evaluator import (
-    NORMALIZER_FILE, RUN_FILE, VARIANTS, Evaluator, EvaluatorConfig, contrastive_loss, dataset_fingerprint,
-    init_evaluator, jitted_encoders,
-)  # fmt: skip
+    NORMALIZER_FILE,
+    RUN_FILE,
+    VARIANTS,
+    Evaluator,
+    EvaluatorConfig,
+    contrastive_loss,
+    dataset_fingerprint,
+    init_evaluator,
+    jitted_encoders,
+)
 from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig
 
@@ -52,6 +60,7 @@ METRICS_FILE = "metrics.json"
 class TrainConfig:
     """Evaluator training run. log/eval/ckpt_every <= 0 disables that periodic action (a final
     checkpoint is always written). neg_threshold: TMR's `threshold_selfsim` on (cos + 1) / 2."""
+
     steps: int = 20_000
     batch: int = 256
     seed: int = 0
@@ -63,8 +72,11 @@ class TrainConfig:
     ckpt_every: int = 1000
     eval_repeats: int = 5
     text: TextEncoderConfig = dataclasses.field(default_factory=TextEncoderConfig)
-    optim: OptimConfig = dataclasses.field(default_factory=lambda: OptimConfig(
-        lr=1e-4, b2=0.999, weight_decay=0.01, clip_norm=1.0, warmup_steps=100, final_lr_frac=1.0))
+    optim: OptimConfig = dataclasses.field(
+        default_factory=lambda: OptimConfig(
+            lr=1e-4, b2=0.999, weight_decay=0.01, clip_norm=1.0, warmup_steps=100, final_lr_frac=1.0
+        )
+    )
     model: EvaluatorConfig = dataclasses.field(default_factory=lambda: VARIANTS["base"])
 
 
@@ -157,10 +169,14 @@ def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer
         old = json.loads(run_file.read_text())
         check_frame_format(old, out)
         if old.get("train") != meta["train"] or old.get("layout") != meta["layout"]:
-            raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
+            raise ValueError(
+                f"{out} holds a run with a different config; resume with the same settings or use a new --out"
+            )
         if old.get("dataset", {}).get("fingerprint") != meta["dataset"]["fingerprint"]:
-            raise ValueError(f"{out} was trained on another dataset version ({old['dataset']['fingerprint'][:12]}, "
-                             f"now {meta['dataset']['fingerprint'][:12]}); use a new --out")  # fmt: skip
+            raise ValueError(
+                f"{out} was trained on another dataset version ({old['dataset']['fingerprint'][:12]}, "
+                f"now {meta['dataset']['fingerprint'][:12]}); use a new --out"
+            )
         return
     normalizer.save(out / NORMALIZER_FILE)
     atomic_write_text(run_file, json.dumps(meta, indent=2))
@@ -169,8 +185,14 @@ def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int, dataset: dict) -> str:
     """Checkpoint `state` at `step`: call on every process, process 0 writes (core.ckpt)."""
     host = parallel.to_host(state)
-    return save_checkpoint(step_dir(out_dir, step), host["params"], config=cfg, step=step, opt_state=host["opt"],
-                           extra_state={"data_step": int(step), "dataset": dataset})  # fmt: skip
+    return save_checkpoint(
+        step_dir(out_dir, step),
+        host["params"],
+        config=cfg,
+        step=step,
+        opt_state=host["opt"],
+        extra_state={"data_step": int(step), "dataset": dataset},
+    )
 
 
 def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
@@ -182,8 +204,9 @@ def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
     dst = Path(dst)
     params, info = load_checkpoint(str(ckpt))
     meta = json.loads((ckpt / "config.json").read_text())
-    save_checkpoint(step_dir(str(dst), info["step"]), params, config=meta["config"], step=info["step"],
-                    extra_state=info["extra"])  # fmt: skip
+    save_checkpoint(
+        step_dir(str(dst), info["step"]), params, config=meta["config"], step=info["step"], extra_state=info["extra"]
+    )
     for name in (RUN_FILE, NORMALIZER_FILE, METRICS_FILE):
         if (run_dir / name).exists():
             shutil.copy(run_dir / name, dst / name)
@@ -193,9 +216,19 @@ def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
 # --------------------------------------------------------------------------------- loop
 
 
-def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder=None, preset: str | None = None,
-          mesh=None, log_fn: Callable[[int, dict], None] | None = None, val_split: str = "val",
-          stream: bool | None = None) -> Evaluator:  # fmt: skip
+def train(
+    cfg: TrainConfig,
+    store,
+    out_dir,
+    *,
+    resume: bool = True,
+    text_encoder=None,
+    preset: str | None = None,
+    mesh=None,
+    log_fn: Callable[[int, dict], None] | None = None,
+    val_split: str = "val",
+    stream: bool | None = None,
+) -> Evaluator:
     """Train on `store`'s train split (a DatasetStore or its folder) to cfg.steps; returns the Evaluator.
 
     Writes the run directory (module docstring), validates every eval_every steps on `val_split`
@@ -204,12 +237,12 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
     store's on-disk frame cache (`RobotClips.from_store`, `FrameSet.from_store`; None: when a split is
     too big for memory); the batches, and so the run, are the same either way.
     """
+    from jaxschur.core.parallel import make_mesh, replicate, shard_batch
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.data import PairSampler, RobotClips
     from jaxschur.text.cache import build_text_cache
     from jaxschur.text.encoder import load_text_encoder
     from jaxschur.tokenizer.data import FrameSet
-    from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 
     opened = not isinstance(store, DatasetStore)
     store = DatasetStore.open(store) if opened else store
@@ -226,21 +259,40 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
             if any(r.captions for r in store.clips(split=split, stream="robot")):
                 val_fs = FrameSet.from_store(store, split, layout=layout, normalizer=normalizer, stream=stream)
                 break
-        dataset = {"fingerprint": dataset_fingerprint(store), "text_key": cache.dataset_key,
-                   "store": str(Path(store.root).resolve()), "preset": preset or Path(store.root).resolve().name,
-                   "train_clips": int(n_train)}  # fmt: skip
-        text_meta = {"name": enc.name, "max_len": int(enc.max_len), "fingerprint": enc.fingerprint, "dtype": cache.dtype}
+        dataset = {
+            "fingerprint": dataset_fingerprint(store),
+            "text_key": cache.dataset_key,
+            "store": str(Path(store.root).resolve()),
+            "preset": preset or Path(store.root).resolve().name,
+            "train_clips": int(n_train),
+        }
+        text_meta = {
+            "name": enc.name,
+            "max_len": int(enc.max_len),
+            "fingerprint": enc.fingerprint,
+            "dtype": cache.dtype,
+        }
         meta = {"layout": layout.name, "dataset": dataset, "text_encoder": text_meta, "frame_format": FRAME_FORMAT}
         write_run_file(out_dir, cfg, meta, normalizer)
-        sampler = PairSampler(RobotClips.from_store(store, "train", stream=stream), normalizer, layout, cache, batch=cfg.batch,
-                              max_len=cfg.model.max_len, seed=cfg.seed, neg_threshold=cfg.neg_threshold)  # fmt: skip
+        sampler = PairSampler(
+            RobotClips.from_store(store, "train", stream=stream),
+            normalizer,
+            layout,
+            cache,
+            batch=cfg.batch,
+            max_len=cfg.model.max_len,
+            seed=cfg.seed,
+            neg_threshold=cfg.neg_threshold,
+        )
         score = make_scorer(cfg, cache, val_fs, normalizer, cfg.eval_repeats) if val_fs is not None else None
     finally:
         if opened:
             store.close()
 
     mesh = make_mesh() if mesh is None else mesh
-    assert cfg.batch % mesh.devices.size == 0, f"batch {cfg.batch} must be divisible by the device count {mesh.devices.size}"
+    assert cfg.batch % mesh.devices.size == 0, (
+        f"batch {cfg.batch} must be divisible by the device count {mesh.devices.size}"
+    )
     log_path = Path(out_dir) / LOG_FILE
 
     def write_log(step, m):  # fit calls it on process 0 only: one writer of log.jsonl
@@ -264,8 +316,18 @@ def train(cfg: TrainConfig, store, out_dir, *, resume: bool = True, text_encoder
         r = score(st["params"])
         return {f"val_{k}": r[k] for k in ("r1", "r2", "r3", "matching", "diversity")}
 
-    fit(state, step_fn, lambda st, step: save_state(str(out_dir), cfg, st, step, dataset), start=start,
-        steps=cfg.steps, log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every,
-        eval_fn=eval_fn if score is not None else None, log_fn=write_log,
-        has_checkpoint=lambda: latest_checkpoint(str(out_dir)) is not None, name="evaluate.train")  # every process loads it next
+    fit(
+        state,
+        step_fn,
+        lambda st, step: save_state(str(out_dir), cfg, st, step, dataset),
+        start=start,
+        steps=cfg.steps,
+        log_every=cfg.log_every,
+        eval_every=cfg.eval_every,
+        ckpt_every=cfg.ckpt_every,
+        eval_fn=eval_fn if score is not None else None,
+        log_fn=write_log,
+        has_checkpoint=lambda: latest_checkpoint(str(out_dir)) is not None,
+        name="evaluate.train",
+    )  # every process loads it next
     return Evaluator.load(out_dir, text_encoder=enc)

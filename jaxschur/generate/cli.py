@@ -1,4 +1,5 @@
 """`python -m jaxschur generator train ...` and `python -m jaxschur generate --text ...`."""
+
 from __future__ import annotations
 
 import argparse
@@ -13,10 +14,15 @@ DEFAULT_TOKENIZER = Path(__file__).resolve().parents[2] / "assets" / "tokenizer"
 def add_parsers(sub) -> None:
     g = sub.add_parser("generator", help="train the text-prefix motion-token generator")
     gsub = g.add_subparsers(dest="gen_cmd", required=True)
-    t = gsub.add_parser("train", help="train on a store's captioned robot clips, tokenised by a tokenizer run (resumes)")
+    t = gsub.add_parser(
+        "train", help="train on a store's captioned robot clips, tokenised by a tokenizer run (resumes)"
+    )
     t.add_argument("--data", required=True, help="dataset store (retargeted)")
-    t.add_argument("--tokenizer", default=str(DEFAULT_TOKENIZER),
-                   help="tokenizer run directory (`tokenizer train --out`; default: the shipped assets/tokenizer)")
+    t.add_argument(
+        "--tokenizer",
+        default=str(DEFAULT_TOKENIZER),
+        help="tokenizer run directory (`tokenizer train --out`; default: the shipped assets/tokenizer)",
+    )
     t.add_argument("--out", required=True, help="generator run directory")
     t.add_argument("--preset", default="mu", help="model size: mu | 44M | 111M | 343M | 775M | 1B (default mu)")
     t.add_argument("--steps", type=int, default=None)
@@ -24,17 +30,33 @@ def add_parsers(sub) -> None:
     t.add_argument("--lr", type=float, default=None)
     t.add_argument("--precision", default="auto", help="auto (bf16 on GPU) | fp32 | bf16")
     t.add_argument("--fsdp", action="store_true", help="shard parameters and optimiser state over the devices")
-    t.add_argument("--fraction", type=float, default=None, help="train on the nested train subset of this share (e.g. 0.2)")
-    t.add_argument("--stream", default="robot", choices=["robot", "curated"],
-                   help="robot: the retargeted clips; curated: the tracker's replays of the clips `curate` kept")
-    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.n_layers=4")
-    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="read text states from the memory-mapped cache per batch (default: when they exceed a quarter of RAM)")
+    t.add_argument(
+        "--fraction", type=float, default=None, help="train on the nested train subset of this share (e.g. 0.2)"
+    )
+    t.add_argument(
+        "--stream",
+        default="robot",
+        choices=["robot", "curated"],
+        help="robot: the retargeted clips; curated: the tracker's replays of the clips `curate` kept",
+    )
+    t.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.n_layers=4"
+    )
+    t.add_argument(
+        "--stream-data",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="read text states from the memory-mapped cache per batch (default: when they exceed a quarter of RAM)",
+    )
     g.set_defaults(func=run_generator)
 
     p = sub.add_parser("generate", help="text -> motion tokens -> G1 motion file (and mp4)")
-    p.add_argument("--text", required=True, action="append",
-                   help='prompt (repeatable); "A, then B" generates the parts in sequence as one motion')
+    p.add_argument(
+        "--text",
+        required=True,
+        action="append",
+        help='prompt (repeatable); "A, then B" generates the parts in sequence as one motion',
+    )
     p.add_argument("--generator", required=True, help="generator run directory")
     p.add_argument("--tokenizer", default=None, help="tokenizer run (default: the one the generator was trained with)")
     p.add_argument("--out", required=True, help="motion .npz (several prompts: OUT_0.npz, OUT_1.npz, ...)")
@@ -45,7 +67,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--top-k", type=int, default=0)
     p.add_argument("--top-p", type=float, default=1.0)
     p.add_argument("--cfg-scale", type=float, default=1.0, help="classifier-free guidance scale (1 = off)")
-    p.add_argument("--no-ik", action="store_true", help="keep decoded root + DoF instead of re-solving them from the keypoints")
+    p.add_argument(
+        "--no-ik", action="store_true", help="keep decoded root + DoF instead of re-solving them from the keypoints"
+    )
     p.set_defaults(func=run_generate)
 
 
@@ -56,13 +80,18 @@ def train_config_from_args(args):
     from jaxschur.tokenizer.run import Tokenizer, resolve_precision
 
     tok = Tokenizer.load(args.tokenizer)
-    model = dataclasses.replace(get_preset(PRESETS, args.preset), codebook_size=tok.num_codes,
-                                compute_dtype=resolve_precision(args.precision))
+    model = dataclasses.replace(
+        get_preset(PRESETS, args.preset), codebook_size=tok.num_codes, compute_dtype=resolve_precision(args.precision)
+    )
     cfg = TrainConfig(model=model, fsdp=args.fsdp)
     top = {k: v for k, v in dict(steps=args.steps, batch=args.batch).items() if v is not None}
     cfg = dataclasses.replace(cfg, **top)
-    optim = dataclasses.replace(cfg.optim, total_steps=cfg.steps, warmup_steps=min(cfg.optim.warmup_steps, max(cfg.steps // 10, 1)),
-                                **({"lr": args.lr} if args.lr else {}))
+    optim = dataclasses.replace(
+        cfg.optim,
+        total_steps=cfg.steps,
+        warmup_steps=min(cfg.optim.warmup_steps, max(cfg.steps // 10, 1)),
+        **({"lr": args.lr} if args.lr else {}),
+    )
     return apply_overrides(dataclasses.replace(cfg, optim=optim), args.set)
 
 
@@ -74,10 +103,19 @@ def run_generator(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         cfg = train_config_from_args(args)
-        print(f"generator: {args.preset}, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch "
-              f"{cfg.batch}, {cfg.model.compute_dtype}")
-        metrics = train_from_store(cfg, args.data, args.tokenizer, args.out, fraction=args.fraction, stream=args.stream,
-                                   stream_data=args.stream_data)
+        print(
+            f"generator: {args.preset}, {cfg.model.codebook_size} codes + END/PAD, {cfg.steps} steps of batch "
+            f"{cfg.batch}, {cfg.model.compute_dtype}"
+        )
+        metrics = train_from_store(
+            cfg,
+            args.data,
+            args.tokenizer,
+            args.out,
+            fraction=args.fraction,
+            stream=args.stream,
+            stream_data=args.stream_data,
+        )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -100,14 +138,23 @@ def run_generate(args) -> int:
 
     try:
         t2m = TextToMotion.load(args.generator, tokenizer_run=args.tokenizer)
-        tokens = t2m.tokens(args.text, seconds=args.seconds, seed=args.seed, temperature=args.temperature,
-                            top_k=args.top_k, top_p=args.top_p, cfg_scale=args.cfg_scale)
+        tokens = t2m.tokens(
+            args.text,
+            seconds=args.seconds,
+            seed=args.seed,
+            temperature=args.temperature,
+            top_k=args.top_k,
+            top_p=args.top_p,
+            cfg_scale=args.cfg_scale,
+        )
         n = len(args.text)
         for i, (prompt, toks) in enumerate(zip(args.text, tokens)):
             motion = t2m.motion(toks, text=(prompt,), consistent=not args.no_ik)
             out = _numbered(args.out, i, n)
             save_motion(out, motion)
-            print(f"wrote {out}: {len(toks)} tokens -> {motion.num_frames} frames ({motion.duration:.1f} s) for {prompt!r}")
+            print(
+                f"wrote {out}: {len(toks)} tokens -> {motion.num_frames} frames ({motion.duration:.1f} s) for {prompt!r}"
+            )
             video = _numbered(args.video, i, n)
             if video:
                 from jaxschur.render import render_motion

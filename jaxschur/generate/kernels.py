@@ -105,8 +105,14 @@ def _smoke_error(op: str) -> str | None:
         rope = nn.rope_tables(jnp.asarray([4, 7]), 64)
         kw = {}
         if op == "attention_out":
-            kw = {"wo": jax.random.normal(keys[3], (128, 256), bf16), "acc": jnp.ones((2, 256), jnp.float32), "split": 4}
-        got, ref = (decode_attention(i, qkv, ck, cv, valid, jnp.int32(4), rope=rope, **kw)[0] for i in ("pallas", "xla"))
+            kw = {
+                "wo": jax.random.normal(keys[3], (128, 256), bf16),
+                "acc": jnp.ones((2, 256), jnp.float32),
+                "split": 4,
+            }
+        got, ref = (
+            decode_attention(i, qkv, ck, cv, valid, jnp.int32(4), rope=rope, **kw)[0] for i in ("pallas", "xla")
+        )
     elif op == "matvec":
         x = jax.random.normal(keys[0], (2, 256), bf16)
         w_t = jax.random.normal(keys[1], (128, 256), bf16)
@@ -143,16 +149,27 @@ def decode_attention(impl: str, qkv, ck, cv, valid, idx, rope=None, *, wo=None, 
         split = split or attention_out_split(h, wo.shape[1])
         if impl == "pallas" and fits(split):
             bias = jnp.where(valid, 0.0, MASKED).astype(jnp.float32)
-            return _pallas(qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope, wo, acc.astype(jnp.float32),
-                           interpret=jax.default_backend() != "gpu", split=split)
+            return _pallas(
+                qkv,
+                ck,
+                cv,
+                bias,
+                jnp.asarray(idx, jnp.int32).reshape(1),
+                rope,
+                wo,
+                acc.astype(jnp.float32),
+                interpret=jax.default_backend() != "gpu",
+                split=split,
+            )
         attn, ck, cv = _xla(qkv, ck, cv, valid, idx, rope)
         out = jnp.einsum("bn,nd->bd", attn.reshape(b, -1).astype(wo.dtype), wo, preferred_element_type=jnp.float32)
         return acc.astype(jnp.float32) + out, ck, cv
     if impl == "xla":
         return _xla(qkv, ck, cv, valid, idx, rope)
     bias = jnp.where(valid, 0.0, MASKED).astype(jnp.float32)
-    return _pallas(qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope,
-                   interpret=jax.default_backend() != "gpu")
+    return _pallas(
+        qkv, ck, cv, bias, jnp.asarray(idx, jnp.int32).reshape(1), rope, interpret=jax.default_backend() != "gpu"
+    )
 
 
 def attention_out_split(heads: int, d: int) -> int | None:
@@ -240,8 +257,9 @@ def _kernel(*refs, scale, has_rope, out_proj=False):
     dt = parts[0].dtype  # the attention output rounded as XLA's path returns it
     o1, o2 = o1.astype(dt).astype(f32), o2.astype(dt).astype(f32)
     bd = wo_ref.shape[1]
-    share = (jnp.sum(w1.astype(f32) * o1[:, None], axis=0)
-             + jnp.sum(w2.astype(f32) * o2[:, None], axis=0))  # (BD,): this head's part of the block
+    share = jnp.sum(w1.astype(f32) * o1[:, None], axis=0) + jnp.sum(
+        w2.astype(f32) * o2[:, None], axis=0
+    )  # (BD,): this head's part of the block
     start = pl.multiple_of(pl.program_id(2) * bd, bd)
     pltriton.atomic_add(acc_ref, (pl.program_id(0), pl.ds(start, bd)), share)
 
@@ -258,8 +276,13 @@ def _pallas(qkv, ck, cv, bias, idx, rope, wo=None, acc=None, *, interpret: bool,
     # block shape a power of two, as Triton's tensors must be (a (3, K) block would not be)
     part = lambda c: pl.BlockSpec((sq, sq, sq, k), lambda i, j, *_: (i, c, j, 0))  # noqa: E731
     operands = [idx, bias, qkv, qkv, qkv]
-    specs = [pl.BlockSpec((1,), lambda *_: (0,)), pl.BlockSpec((sq, s), lambda i, *_: (i, 0)),
-             part(0), part(1), part(2)]
+    specs = [
+        pl.BlockSpec((1,), lambda *_: (0,)),
+        pl.BlockSpec((sq, s), lambda i, *_: (i, 0)),
+        part(0),
+        part(1),
+        part(2),
+    ]
     if rope is not None:
         operands += [r.astype(jnp.float32) for r in rope]
         specs += [pl.BlockSpec((sq, k // 2), lambda i, *_: (i, 0))] * 2
@@ -271,17 +294,27 @@ def _pallas(qkv, ck, cv, bias, idx, rope, wo=None, acc=None, *, interpret: bool,
     if wo is None:
         vec = pl.BlockSpec((sq, sq, k), lambda i, j: (i, j, 0))  # one (row, head) vector of (B, H, K)
         return pl.pallas_call(
-            kernel, grid=(b, h), in_specs=specs, out_specs=[vec, col, col],
+            kernel,
+            grid=(b, h),
+            in_specs=specs,
+            out_specs=[vec, col, col],
             out_shape=[jax.ShapeDtypeStruct((b, h, k), qkv.dtype)] + caches,
-            input_output_aliases={n - 2: 1, n - 1: 2}, interpret=interpret, name="decode_attention",
+            input_output_aliases={n - 2: 1, n - 1: 2},
+            interpret=interpret,
+            name="decode_attention",
         )(*operands)
     d = wo.shape[1]
     bd = d // split
     whole = pl.BlockSpec((b, d), lambda *_: (0, 0))
     return pl.pallas_call(
-        kernel, grid=(b, h, split), in_specs=specs + [pl.BlockSpec((k, bd), lambda i, j, c: (j, c)), whole],
-        out_specs=[whole, col, col], out_shape=[jax.ShapeDtypeStruct((b, d), jnp.float32)] + caches,
-        input_output_aliases={n + 1: 0, n - 2: 1, n - 1: 2}, interpret=interpret, name="decode_attention_out",
+        kernel,
+        grid=(b, h, split),
+        in_specs=specs + [pl.BlockSpec((k, bd), lambda i, j, c: (j, c)), whole],
+        out_specs=[whole, col, col],
+        out_shape=[jax.ShapeDtypeStruct((b, d), jnp.float32)] + caches,
+        input_output_aliases={n + 1: 0, n - 2: 1, n - 1: 2},
+        interpret=interpret,
+        name="decode_attention_out",
     )(*operands, wo, acc)
 
 
@@ -311,12 +344,28 @@ class Tiling:
 
     def fits(self, shape) -> bool:
         n, d = shape
-        return (n % self.bn == 0 and d % self.bk == 0 and self.reduce in ("end", "chunk")
-                and (self.unroll or not self.preload))
+        return (
+            n % self.bn == 0
+            and d % self.bk == 0
+            and self.reduce in ("end", "chunk")
+            and (self.unroll or not self.preload)
+        )
 
 
-def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = False, residual=None,
-           tiling: Tiling | None = None, out_dtype=None, copies: int = 1, side: tuple[str, ...] = ()):
+def matvec(
+    impl: str,
+    x,
+    w_t,
+    *,
+    norm=None,
+    eps: float = 1e-5,
+    swiglu: bool = False,
+    residual=None,
+    tiling: Tiling | None = None,
+    out_dtype=None,
+    copies: int = 1,
+    side: tuple[str, ...] = (),
+):
     """prologue(x) (R, D_in) @ w_t.T, w_t (N, D), + residual (R, N); out in out_dtype (default w_t's).
     The prologue is rmsnorm(x) * norm when norm (D,) is given, silu(gate) * up of x = [gate | up]
     (R, 2D) with swiglu. tiling: the kernel's `Tiling` (default `default_tiling(w_t.shape)`).
@@ -332,8 +381,19 @@ def matvec(impl: str, x, w_t, *, norm=None, eps: float = 1e-5, swiglu: bool = Fa
     if impl == "pallas" and x.shape[0] <= MATVEC_ROWS and tiling is not None:
         if not tiling.fits(w_t.shape):
             raise ValueError(f"tiling {tiling} does not divide w_t {w_t.shape}")
-        out = _matvec_pallas(x, w_t, norm, residual, eps=eps, swiglu=swiglu, tiling=tiling, out_dtype=out_dtype,
-                             copies=copies, side=tuple(side), interpret=jax.default_backend() != "gpu")
+        out = _matvec_pallas(
+            x,
+            w_t,
+            norm,
+            residual,
+            eps=eps,
+            swiglu=swiglu,
+            tiling=tiling,
+            out_dtype=out_dtype,
+            copies=copies,
+            side=tuple(side),
+            interpret=jax.default_backend() != "gpu",
+        )
         return out[0] if len(out) == 1 else tuple(out)
     y = _matvec_xla(x, w_t, norm, residual, eps=eps, swiglu=swiglu).astype(out_dtype)
     extra = tuple(jnp.copy(y) for _ in range(copies - 1)) + tuple(_side(x, kind) for kind in side)
@@ -388,8 +448,12 @@ def _tuned(path: str, mtime_ns: int = 0) -> dict:
 
 def tilings_json(tilings: dict) -> dict:
     """The TILINGS_ENV file's content for {(N, D): Tiling, ("mlp", F, D): MlpTiling}."""
-    return {(f"{k[0]}:" + "x".join(map(str, k[1:])) if isinstance(k[0], str) else "x".join(map(str, k))):
-            dataclasses.asdict(t) for k, t in tilings.items()}
+    return {
+        (
+            f"{k[0]}:" + "x".join(map(str, k[1:])) if isinstance(k[0], str) else "x".join(map(str, k))
+        ): dataclasses.asdict(t)
+        for k, t in tilings.items()
+    }
 
 
 def _env_tiling(key):
@@ -430,7 +494,8 @@ def _rows_per_program(n: int) -> int | None:
     """A power of two dividing n that leaves >= 128 programs where it can (the H100's 132 SMs each
     stream a slice), else the largest of 4, 2, 1 that divides; None if none does."""
     return next((b for b in (32, 16, 8, 4) if n % b == 0 and n // b >= 128), None) or next(
-        (b for b in (4, 2, 1) if n % b == 0), None)
+        (b for b in (4, 2, 1) if n % b == 0), None
+    )
 
 
 def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=()):
@@ -441,12 +506,13 @@ def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=
     r_ref = next(it) if has_res else None
     o_refs = tuple(it)
     if side:
-        o_refs, side_refs = o_refs[: -len(side)], o_refs[-len(side):]
+        o_refs, side_refs = o_refs[: -len(side)], o_refs[-len(side) :]
 
         @pl.when(pl.program_id(0) == 0)
         def _():
             for kind, ref in zip(side, side_refs):
                 ref[...] = x_ref[...].astype(ref.dtype) if kind == "x" else jnp.zeros(ref.shape, ref.dtype)
+
     bk = tiling.bk
     n_chunks = d // bk
     bn = w_ref.shape[0]
@@ -469,13 +535,17 @@ def _matvec_kernel(*refs, rows, d, tiling, eps, has_norm, swiglu, has_res, side=
 
     scale = [None] * rows
     if has_norm:
-        ss = chunks(lambda k0, acc: tuple(a + jnp.square(x_chunk(r, k0)) for r, a in enumerate(acc)),
-                    tuple(jnp.zeros((bk,), f32) for _ in range(rows)))
+        ss = chunks(
+            lambda k0, acc: tuple(a + jnp.square(x_chunk(r, k0)) for r, a in enumerate(acc)),
+            tuple(jnp.zeros((bk,), f32) for _ in range(rows)),
+        )
         scale = [jax.lax.rsqrt(jnp.sum(v) / d + eps) for v in ss]
     per_chunk = tiling.reduce == "chunk"
 
     def body(k0, acc):
-        w = (preloaded[k0 // bk] if preloaded else w_ref[:, pl.ds(k0, bk)]).astype(f32)  # (BN, BK), read once for every row
+        w = (preloaded[k0 // bk] if preloaded else w_ref[:, pl.ds(k0, bk)]).astype(
+            f32
+        )  # (BN, BK), read once for every row
         g = g_ref[pl.ds(k0, bk)].astype(f32) if has_norm else None
         out = []
         for r, a in enumerate(acc):
@@ -518,15 +588,29 @@ def _matvec_pallas(x, w_t, norm, residual, *, eps, swiglu, tiling, out_dtype, co
     if residual is not None:
         operands.append(residual)
         specs.append(pl.BlockSpec((rows, bn), lambda j: (0, j)))
-    kernel = functools.partial(_matvec_kernel, rows=rows, d=d, tiling=tiling, eps=eps, has_norm=norm is not None,
-                               swiglu=swiglu, has_res=residual is not None, side=side)
+    kernel = functools.partial(
+        _matvec_kernel,
+        rows=rows,
+        d=d,
+        tiling=tiling,
+        eps=eps,
+        has_norm=norm is not None,
+        swiglu=swiglu,
+        has_res=residual is not None,
+        side=side,
+    )
     out = pl.BlockSpec((rows, bn), lambda j: (0, j))
     whole = pl.BlockSpec(x.shape, lambda j: (0, 0))
     return pl.pallas_call(
-        kernel, grid=(n // bn,), in_specs=specs, out_specs=[out] * copies + [whole] * len(side),
+        kernel,
+        grid=(n // bn,),
+        in_specs=specs,
+        out_specs=[out] * copies + [whole] * len(side),
         out_shape=[jax.ShapeDtypeStruct((rows, n), out_dtype)] * copies
         + [jax.ShapeDtypeStruct(x.shape, jnp.float32)] * len(side),
-        interpret=interpret, name="decode_matvec", **_compiler_params(tiling, interpret),
+        interpret=interpret,
+        name="decode_matvec",
+        **_compiler_params(tiling, interpret),
     )(*operands)
 
 
@@ -577,8 +661,18 @@ def default_mlp_tiling(f: int, d: int) -> MlpTiling | None:
     return None if bk is None else MlpTiling(bf, bk, bk, num_warps=4)
 
 
-def decode_mlp(impl: str, x, w_in_t, w_out, norm, *, eps: float = 1e-5, acc=None, add_input: bool = False,
-               tiling: MlpTiling | None = None):
+def decode_mlp(
+    impl: str,
+    x,
+    w_in_t,
+    w_out,
+    norm,
+    *,
+    eps: float = 1e-5,
+    acc=None,
+    add_input: bool = False,
+    tiling: MlpTiling | None = None,
+):
     """A LLaMA MLP with its residual for a few rows, float32 out (R, D):
     acc + (silu(g) * u) @ w_out, [g | u] = (rmsnorm(x) * norm) @ w_in_t.T, with w_in_t (2F, D) (gate
     rows, then up rows: `transformer.prepare_decode`'s), w_out (F, D) (its own layout), norm (D,),
@@ -599,8 +693,17 @@ def decode_mlp(impl: str, x, w_in_t, w_out, norm, *, eps: float = 1e-5, acc=None
     if impl == "pallas" and r <= MATVEC_ROWS and tiling is not None:
         if not tiling.fits(f, d):
             raise ValueError(f"tiling {tiling} does not divide F={f}, D={d}")
-        return _mlp_pallas(x, w_in_t, w_out, norm, acc.astype(jnp.float32), eps=eps, tiling=tiling,
-                           add_input=add_input, interpret=jax.default_backend() != "gpu")
+        return _mlp_pallas(
+            x,
+            w_in_t,
+            w_out,
+            norm,
+            acc.astype(jnp.float32),
+            eps=eps,
+            tiling=tiling,
+            add_input=add_input,
+            interpret=jax.default_backend() != "gpu",
+        )
     gu = _matvec_xla(x, w_in_t, norm, None, eps=eps, swiglu=False).astype(w_in_t.dtype)
     out = _matvec_xla(gu, w_out.T, None, acc, eps=eps, swiglu=True)
     return out + x.astype(jnp.float32) if add_input else out
@@ -647,12 +750,23 @@ def _mlp_pallas(x, w_in_t, w_out, norm, acc, *, eps, tiling, add_input, interpre
     bf = tiling.bf
     nb = f // bf
     whole = pl.BlockSpec((rows, d), lambda j: (0, 0))
-    specs = [whole, pl.BlockSpec((d,), lambda j: (0,)),
-             pl.BlockSpec((bf, d), lambda j: (j, 0)),  # gate rows of w_in_t
-             pl.BlockSpec((bf, d), lambda j: (j + nb, 0)),  # up rows: the same buffer, F rows on
-             pl.BlockSpec((bf, d), lambda j: (j, 0)), whole]
+    specs = [
+        whole,
+        pl.BlockSpec((d,), lambda j: (0,)),
+        pl.BlockSpec((bf, d), lambda j: (j, 0)),  # gate rows of w_in_t
+        pl.BlockSpec((bf, d), lambda j: (j + nb, 0)),  # up rows: the same buffer, F rows on
+        pl.BlockSpec((bf, d), lambda j: (j, 0)),
+        whole,
+    ]
     kernel = functools.partial(_mlp_kernel, rows=rows, d=d, tiling=tiling, eps=eps, add_input=add_input)
     return pl.pallas_call(
-        kernel, grid=(nb,), in_specs=specs, out_specs=whole, out_shape=jax.ShapeDtypeStruct((rows, d), jnp.float32),
-        input_output_aliases={5: 0}, interpret=interpret, name="decode_mlp", **_compiler_params(tiling, interpret),
+        kernel,
+        grid=(nb,),
+        in_specs=specs,
+        out_specs=whole,
+        out_shape=jax.ShapeDtypeStruct((rows, d), jnp.float32),
+        input_output_aliases={5: 0},
+        interpret=interpret,
+        name="decode_mlp",
+        **_compiler_params(tiling, interpret),
     )(x, norm, w_in_t, w_in_t, w_out, acc)

@@ -13,6 +13,7 @@ its text and the previous parts' tokens), sampled with the KV cache, decoded by 
 root + DoF are re-solved by the retargeting IK against the decoded keypoints (warm-started, within
 joint limits), so the written motion's root, DoF and keypoints agree (keypoints recomputed by FK).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,15 +44,21 @@ def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
     out_path = Path(out_path)
     if out_path.exists():
         tf = load_tokens(out_path)
-        if tf["codebook"] == tokenizer.num_codes and tf["run"] == str(tokenizer.path) and tf.get("stream", "robot") == stream:
+        if (
+            tf["codebook"] == tokenizer.num_codes
+            and tf["run"] == str(tokenizer.path)
+            and tf.get("stream", "robot") == stream
+        ):
             return tf
     human = tokenizer.layout.name == "human"  # the human route: canonical joints of the same clips
     if human:
         from jaxschur.tokenizer.human import human_frames_of
     ids, toks, splits = [], [], []
     if stream not in store.streams:
-        raise ValueError(f"{store.root}: no {stream!r} stream (streams: {sorted(store.streams)}); "
-                         + ("run `python -m jaxschur curate` first" if stream == "curated" else "retarget the store first"))
+        raise ValueError(
+            f"{store.root}: no {stream!r} stream (streams: {sorted(store.streams)}); "
+            + ("run `python -m jaxschur curate` first" if stream == "curated" else "retarget the store first")
+        )
     for r in store.clips(stream=stream):
         try:
             if human:
@@ -67,8 +74,9 @@ def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
     return load_tokens(out_path)
 
 
-def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: float | None = None,
-               stream: bool | None = None) -> dict:  # fmt: skip
+def token_sets(
+    store, tokens: dict, cache, pad_id: int, max_len: int, fraction: float | None = None, stream: bool | None = None
+) -> dict:
     """{"train": TokenSet, "test": TokenSet | None}: one example per (caption, clip); `fraction`
     keeps the store's nested train subset of that size (the 20%-data ablation), test untouched.
     stream: keep the text states in the memory-mapped text cache and gather them per batch
@@ -93,7 +101,9 @@ def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: 
         rows, seqs = by_split[split]
         states = CachedText(cache, rows, "states")
         if want_stream(stream, 4 * int(np.prod(states.shape))):
-            out[split] = TokenSet.from_sequences(states, CachedText(cache, rows, "mask", states.pad_to), seqs, pad_id, max_len)
+            out[split] = TokenSet.from_sequences(
+                states, CachedText(cache, rows, "mask", states.pad_to), seqs, pad_id, max_len
+            )
             continue
         states, mask = cache.batch(rows)
         out[split] = TokenSet.from_sequences(states.astype(np.float32), mask, seqs, pad_id, max_len)
@@ -103,8 +113,12 @@ def token_sets(store, tokens: dict, cache, pad_id: int, max_len: int, fraction: 
 def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"train": to_dict(tcfg), "tokenizer": str(Path(tokenizer_run).resolve()), "text_encoder": to_dict(text_cfg),
-            "data": data}
+    meta = {
+        "train": to_dict(tcfg),
+        "tokenizer": str(Path(tokenizer_run).resolve()),
+        "text_encoder": to_dict(text_cfg),
+        "data": data,
+    }
     path = out / RUN_FILE
     if path.exists():
         old = json.loads(path.read_text())
@@ -113,14 +127,27 @@ def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
             return d.get("fraction"), d.get("stream", "robot")
 
         same_data = view(old.get("data", {})) == view(data)
-        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("tokenizer") != meta["tokenizer"] or not same_data:
+        if (
+            old.get("train") != json.loads(json.dumps(meta["train"]))
+            or old.get("tokenizer") != meta["tokenizer"]
+            or not same_data
+        ):
             raise ValueError(f"{out} holds a generator run with a different config, tokenizer or data; use a new --out")
         return
     atomic_write_text(path, json.dumps(meta, indent=2))
 
 
-def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max_tokens: int | None = None,
-                     fraction: float | None = None, stream: str = "robot", stream_data: bool | None = None) -> dict:  # fmt: skip
+def train_from_store(
+    tcfg,
+    store_dir,
+    tokenizer_run,
+    out_dir,
+    text_cfg=None,
+    max_tokens: int | None = None,
+    fraction: float | None = None,
+    stream: str = "robot",
+    stream_data: bool | None = None,
+) -> dict:
     """Tokenise the store, cache its text states, train the generator (resumable). Returns test metrics.
 
     fraction: train on the nested train subset of that share (Table II's 20% data); stream: "robot"
@@ -134,8 +161,9 @@ def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max
     text_cfg = text_cfg or TextEncoderConfig()
     tok = Tokenizer.load(tokenizer_run)
     if tok.num_codes != tcfg.model.codebook_size:
-        raise ValueError(f"the tokenizer has {tok.num_codes} codes but the generator's codebook_size is "
-                         f"{tcfg.model.codebook_size}")
+        raise ValueError(
+            f"the tokenizer has {tok.num_codes} codes but the generator's codebook_size is {tcfg.model.codebook_size}"
+        )
     data = {"store": str(Path(store_dir).resolve()), "fraction": fraction, "stream": stream}
     write_run(out_dir, tcfg, tokenizer_run, text_cfg, data)
     with DatasetStore.open(store_dir) as store:
@@ -143,12 +171,17 @@ def train_from_store(tcfg, store_dir, tokenizer_run, out_dir, text_cfg=None, max
         enc = load_text_encoder(text_cfg)
         cache = build_text_cache(store, enc)
         longest = max((len(t) for t in tokens["clips"].values()), default=1)
-        sets = token_sets(store, tokens, cache, tcfg.model.pad_id, max_tokens or longest, fraction=fraction,
-                          stream=stream_data)
+        sets = token_sets(
+            store, tokens, cache, tcfg.model.pad_id, max_tokens or longest, fraction=fraction, stream=stream_data
+        )
     if sets["train"] is None or len(sets["train"]) == 0:
         raise ValueError(f"{store_dir}: no captioned train clips with robot motion")
-    log.info("generator data: %d train examples, %s test; %d tokens max", len(sets["train"]),
-             len(sets["test"]) if sets["test"] is not None else 0, sets["train"].tokens.shape[1])
+    log.info(
+        "generator data: %d train examples, %s test; %d tokens max",
+        len(sets["train"]),
+        len(sets["test"]) if sets["test"] is not None else 0,
+        sets["train"].tokens.shape[1],
+    )
     state = G.train(tcfg, sets["train"], str(out_dir), sets["test"])
     return G.evaluate(tcfg, state["params"], sets["test"]) if sets["test"] is not None else {}
 
@@ -186,8 +219,18 @@ class TextToMotion:
         enc = load_text_encoder(from_dict(TextEncoderConfig, meta.get("text_encoder", {})))
         return cls(params, cfg, tok, enc, ckpt)
 
-    def tokens(self, prompts: list[str], *, seconds: float = 10.0, seed: int = 0, temperature: float = 1.0,
-               top_k: int = 0, top_p: float = 1.0, cfg_scale: float = 1.0, batch: int = 64) -> list[np.ndarray]:
+    def tokens(
+        self,
+        prompts: list[str],
+        *,
+        seconds: float = 10.0,
+        seed: int = 0,
+        temperature: float = 1.0,
+        top_k: int = 0,
+        top_p: float = 1.0,
+        cfg_scale: float = 1.0,
+        batch: int = 64,
+    ) -> list[np.ndarray]:
         """Prompts -> token arrays (END/PAD stripped). A prompt with ", then" is generated part by part.
 
         Prompts with the same number of parts are sampled together, `batch` rows a call (a short last
@@ -261,5 +304,5 @@ def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=N
     cfg = retarget_cfg or RetargetConfig(lanes=1)
     targets = ik.targets_from_keypoints(parts["kpos"], parts["kquat"], cfg.ik.rot_keypoints)
     targets = {k: np.asarray(v, np.float32) for k, v in targets.items()}
-    (qpos, _), = solve_targets([targets], cfg)
+    ((qpos, _),) = solve_targets([targets], cfg)
     return Motion.from_qpos(qpos, fps=fps, text=text)

@@ -32,6 +32,7 @@ the RoPE positions have been seen.
 Outputs: tokens (B, max_len) int32, PAD after each row's end (END itself is not included), and
 lengths (B,) int32 = number of motion tokens before END (max_len if END never came).
 """
+
 from __future__ import annotations
 
 import collections
@@ -53,33 +54,34 @@ from jaxschur.generate.transformer import GeneratorConfig, decode_step, prefill,
 class SampleConfig:
     """Sampling settings; static under jit (a new value compiles a new sampler), except cfg_scale
     (traced: guidance sweeps reuse one compiled sampler) and window (used outside the jit)."""
-    max_len: int = 50          # motion-token cap per prompt (or per part); 50 tokens = 200 frames at x4
-    min_len: int = 1           # END is masked before this many tokens
-    temperature: float = 1.0   # 0 -> greedy
-    top_k: int = 0             # 0 -> off
-    top_p: float = 1.0         # 1 -> off
-    cfg_scale: float = 1.0     # classifier-free guidance; 1 -> conditional only
-    window: int = 32           # long horizon: context = the last `window` tokens so far (0: parts independent)
-    tokens_per_iter: int = 1   # decode steps unrolled per while_loop iteration (stop test every k tokens)
-    early_exit: bool = True    # False: fixed trip count, no stop test (decodes max_len tokens every time)
-    min_rows: int = 0          # unguided batches smaller than this run padded to it (0: 1 where the decode
-                               # runs the fused matvec kernels, else 2 on GPU and 1 elsewhere: with XLA's
-                               # kernels a GPU decodes 2 rows faster than 1)
-    attention: str = "auto"    # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
-                               # kernel per layer and token; interpreted, so slow, off GPU) | "auto" (pallas
-                               # on a GPU where kernels.kernel_works checks it once per process, else xla)
-    matvec: str = "auto"       # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
-                               # residuals fused into each layer's four matrix-vector kernels; faster than
-                               # XLA's for one row, slower for two) | "auto" (pallas for a one-row
-                               # decode on a GPU where kernels.kernel_works checks it, else xla)
-    mlp: str = "auto"          # with the fused products: each layer's MLP as two kernels ("xla") or one
-                               # ("pallas": kernels.decode_mlp, the hidden units split over programs that
-                               # add their shares of the output by atomics) | "auto" (pallas where
-                               # kernels.kernel_works checks it)
+
+    max_len: int = 50  # motion-token cap per prompt (or per part); 50 tokens = 200 frames at x4
+    min_len: int = 1  # END is masked before this many tokens
+    temperature: float = 1.0  # 0 -> greedy
+    top_k: int = 0  # 0 -> off
+    top_p: float = 1.0  # 1 -> off
+    cfg_scale: float = 1.0  # classifier-free guidance; 1 -> conditional only
+    window: int = 32  # long horizon: context = the last `window` tokens so far (0: parts independent)
+    tokens_per_iter: int = 1  # decode steps unrolled per while_loop iteration (stop test every k tokens)
+    early_exit: bool = True  # False: fixed trip count, no stop test (decodes max_len tokens every time)
+    min_rows: int = 0  # unguided batches smaller than this run padded to it (0: 1 where the decode
+    # runs the fused matvec kernels, else 2 on GPU and 1 elsewhere: with XLA's
+    # kernels a GPU decodes 2 rows faster than 1)
+    attention: str = "auto"  # decode attention (kernels.decode_attention): "xla" | "pallas" (one fused
+    # kernel per layer and token; interpreted, so slow, off GPU) | "auto" (pallas
+    # on a GPU where kernels.kernel_works checks it once per process, else xla)
+    matvec: str = "auto"  # decode products (kernels.matvec): "xla" | "pallas" (norms, SwiGLU and
+    # residuals fused into each layer's four matrix-vector kernels; faster than
+    # XLA's for one row, slower for two) | "auto" (pallas for a one-row
+    # decode on a GPU where kernels.kernel_works checks it, else xla)
+    mlp: str = "auto"  # with the fused products: each layer's MLP as two kernels ("xla") or one
+    # ("pallas": kernels.decode_mlp, the hidden units split over programs that
+    # add their shares of the output by atomics) | "auto" (pallas where
+    # kernels.kernel_works checks it)
     attention_out: str = "auto"  # with the fused MLP too: the output projection inside the attention
-                               # kernel ("pallas": each (row, head, column block) program adds its share by
-                               # atomics; three kernels per layer) | "xla" | "auto"
-                               # (timings of each level: results/decode_fusion.json, docs/results.md)
+    # kernel ("pallas": each (row, head, column block) program adds its share by
+    # atomics; three kernels per layer) | "xla" | "auto"
+    # (timings of each level: results/decode_fusion.json, docs/results.md)
 
 
 def filter_logits(logits, sc: SampleConfig, step, cfg: GeneratorConfig):
@@ -165,8 +167,22 @@ def _prepare(params, cfg, matvec, mlp, attention_out):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows", "seeded"))
-def _sample_jit(key, params, prep, text_states, text_mask, context, context_lengths, cfg_scale, *, cfg, sc,
-                guided, pad_rows=0, seeded=False):
+def _sample_jit(
+    key,
+    params,
+    prep,
+    text_states,
+    text_mask,
+    context,
+    context_lengths,
+    cfg_scale,
+    *,
+    cfg,
+    sc,
+    guided,
+    pad_rows=0,
+    seeded=False,
+):
     # everything a call needs is made here, in one program: an eager op before it costs a dispatch each
     key = jax.random.key(key) if seeded else key
     decode_params, prefill_layers = prep
@@ -188,8 +204,16 @@ def _sample_jit(key, params, prep, text_states, text_mask, context, context_leng
     attention = kernels.resolve(sc.attention)
     if attention == "pallas":  # Triton block shapes are powers of two; the extra slots stay masked
         cache_len = 1 << (cache_len - 1).bit_length()
-    logits, cache = prefill(dict(params, layers=prefill_layers), cfg, text_states, text_mask, context, context_valid,
-                            cache_len, head=decode_params)  # the head cast once, in `prepared`
+    logits, cache = prefill(
+        dict(params, layers=prefill_layers),
+        cfg,
+        text_states,
+        text_mask,
+        context,
+        context_valid,
+        cache_len,
+        head=decode_params,
+    )  # the head cast once, in `prepared`
     params = decode_params  # `prepared`: split, cast (and transposed) once, outside the loop and this call
 
     def guide(lg):
@@ -215,7 +239,9 @@ def _sample_jit(key, params, prep, text_states, text_mask, context, context_leng
         done = done | is_end
         out = jax.lax.dynamic_update_slice(out, tok[:, None], (jnp.zeros((), jnp.int32), t))
         feed = jnp.concatenate([tok, tok], axis=0) if guided else tok
-        lg, cache = decode_step(params, cfg, cache, feed, attention, sc.matvec, sc.mlp, sc.attention_out)  # past the cache end: clamped writes, results unused
+        lg, cache = decode_step(
+            params, cfg, cache, feed, attention, sc.matvec, sc.mlp, sc.attention_out
+        )  # past the cache end: clamped writes, results unused
         return t + 1, lg, cache, done, out, lengths
 
     def body(carry):
@@ -227,13 +253,19 @@ def _sample_jit(key, params, prep, text_states, text_mask, context, context_leng
         t, _, _, done, _, _ = carry
         return (t < sc.max_len) & ~jnp.all(done)
 
-    init = (jnp.zeros((), jnp.int32), logits, cache, jnp.arange(b) >= b_out,
-            jnp.full((b, cols), cfg.pad_id, jnp.int32), jnp.full((b,), sc.max_len, jnp.int32))
+    init = (
+        jnp.zeros((), jnp.int32),
+        logits,
+        cache,
+        jnp.arange(b) >= b_out,
+        jnp.full((b, cols), cfg.pad_id, jnp.int32),
+        jnp.full((b,), sc.max_len, jnp.int32),
+    )
     if sc.early_exit:
         carry = jax.lax.while_loop(cond_fn, body, init)
     else:
         carry = jax.lax.fori_loop(0, n_iter, lambda i, c: body(c), init)
-    out, lengths = carry[4][:b_out, :sc.max_len], carry[5][:b_out]
+    out, lengths = carry[4][:b_out, : sc.max_len], carry[5][:b_out]
     return out, lengths
 
 
@@ -249,8 +281,18 @@ def _as_key(key):
     return jax.random.key(key) if isinstance(key, int) else key
 
 
-def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: SampleConfig, *, context=None,
-           context_lengths=None, guided: bool | None = None):
+def sample(
+    key,
+    params,
+    cfg: GeneratorConfig,
+    text_states,
+    text_mask,
+    sc: SampleConfig,
+    *,
+    context=None,
+    context_lengths=None,
+    guided: bool | None = None,
+):
     """Sample a batch of motion-token sequences (jitted; device arrays out).
 
     text_states (B, S, d_text), text_mask (B, S) bool; context (B, C) int motion tokens to continue
@@ -272,13 +314,32 @@ def sample(key, params, cfg: GeneratorConfig, text_states, text_mask, sc: Sample
     # each fusion level needs the one before (transformer.decode_fusion): check only the kernels that can run
     mlp = kernels.resolve(sc.mlp, "mlp") if matvec == "pallas" else "xla"
     attention_out = kernels.resolve(sc.attention_out, "attention_out") if mlp == "pallas" else "xla"
-    static = dataclasses.replace(sc, cfg_scale=1.0, window=0, min_rows=0,  # the scale is traced: no recompile per scale
-                                 attention=kernels.resolve(sc.attention), matvec=matvec, mlp=mlp,
-                                 attention_out=attention_out)
-    seeded = isinstance(key, (int, np.integer)) and 0 <= key < 2 ** 31  # the key made inside (jax.random.key's own)
-    return _sample_jit(np.int32(key) if seeded else _as_key(key), params, prepared(params, cfg, static), text_states,
-                       text_mask, context, lengths, np.float32(sc.cfg_scale), cfg=cfg, sc=static, guided=guided,
-                       pad_rows=pad_rows, seeded=seeded)
+    static = dataclasses.replace(
+        sc,
+        cfg_scale=1.0,
+        window=0,
+        min_rows=0,  # the scale is traced: no recompile per scale
+        attention=kernels.resolve(sc.attention),
+        matvec=matvec,
+        mlp=mlp,
+        attention_out=attention_out,
+    )
+    seeded = isinstance(key, (int, np.integer)) and 0 <= key < 2**31  # the key made inside (jax.random.key's own)
+    return _sample_jit(
+        np.int32(key) if seeded else _as_key(key),
+        params,
+        prepared(params, cfg, static),
+        text_states,
+        text_mask,
+        context,
+        lengths,
+        np.float32(sc.cfg_scale),
+        cfg=cfg,
+        sc=static,
+        guided=guided,
+        pad_rows=pad_rows,
+        seeded=seeded,
+    )
 
 
 def _array(x):
@@ -286,17 +347,26 @@ def _array(x):
     return x if isinstance(x, (np.ndarray, jax.Array)) else np.asarray(x)
 
 
-def generate_tokens(params, cfg: GeneratorConfig, text_states, text_mask, *, key,
-                    sample_cfg: SampleConfig | None = None, context=None, context_lengths=None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def generate_tokens(
+    params,
+    cfg: GeneratorConfig,
+    text_states,
+    text_mask,
+    *,
+    key,
+    sample_cfg: SampleConfig | None = None,
+    context=None,
+    context_lengths=None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The CLI's entry point: text-encoder states -> motion tokens, as numpy.
 
     text_states (B, S, d_text), text_mask (B, S) bool; key: a PRNG key or an int seed.
     Returns (tokens (B, max_len) int32 with PAD after each row's end, lengths (B,) int32).
     """
     sc = sample_cfg or SampleConfig()
-    out, lengths = sample(key, params, cfg, text_states, text_mask, sc, context=context,
-                          context_lengths=context_lengths)
+    out, lengths = sample(
+        key, params, cfg, text_states, text_mask, sc, context=context, context_lengths=context_lengths
+    )
     return np.asarray(out), np.asarray(lengths)
 
 
@@ -306,8 +376,9 @@ def split_horizon(prompt: str) -> list[str]:
     return [p.strip() for p in parts if p.strip()]
 
 
-def generate_long(params, cfg: GeneratorConfig, parts: Sequence[tuple], *, key, sample_cfg: SampleConfig | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def generate_long(
+    params, cfg: GeneratorConfig, parts: Sequence[tuple], *, key, sample_cfg: SampleConfig | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Long-horizon generation: one part per (text_states (B, S, d_text), text_mask (B, S)) in order.
 
     Part i is sampled with its own text as prefix and the last sc.window tokens of the sequence so
@@ -324,13 +395,21 @@ def generate_long(params, cfg: GeneratorConfig, parts: Sequence[tuple], *, key, 
             ctx = np.full((b, sc.window), cfg.pad_id, np.int32)  # (B, window), right-padded
             ctx_len = np.zeros((b,), np.int32)
             for r, seq in enumerate(seqs):
-                tail = seq[-sc.window:]
-                ctx[r, :tail.size], ctx_len[r] = tail, tail.size
-        toks, lens = generate_tokens(params, cfg, states, mask, key=jax.random.fold_in(key, i), sample_cfg=sc,
-                                     context=ctx, context_lengths=ctx_len)
-        seqs = [np.concatenate([seq, toks[r, :lens[r]]]) for r, seq in enumerate(seqs)]
+                tail = seq[-sc.window :]
+                ctx[r, : tail.size], ctx_len[r] = tail, tail.size
+        toks, lens = generate_tokens(
+            params,
+            cfg,
+            states,
+            mask,
+            key=jax.random.fold_in(key, i),
+            sample_cfg=sc,
+            context=ctx,
+            context_lengths=ctx_len,
+        )
+        seqs = [np.concatenate([seq, toks[r, : lens[r]]]) for r, seq in enumerate(seqs)]
     lengths = np.array([seq.size for seq in seqs], np.int32)
     out = np.full((b, len(parts) * sc.max_len), cfg.pad_id, np.int32)
     for r, seq in enumerate(seqs):
-        out[r, :seq.size] = seq
+        out[r, : seq.size] = seq
     return out, lengths

@@ -25,6 +25,7 @@ Checkpoints (jaxschur.core.ckpt, out_dir/step_XXXXXXXX): params.safetensors (the
 opt_state.safetensors (AdamW), config.json (the TrainConfig, step, extra {"data_step": step}).
 `load_generator(ckpt_dir)` -> (params, GeneratorConfig) rebuilds the model config from config.json.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,16 +44,31 @@ from jax.sharding import PartitionSpec as P
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import META_FILE, latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict
-from jaxschur.core.optim import OptimConfig, make_optimizer
-from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply, init_generator
 from jaxschur.core.loop import fit, root_keys
+from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
+from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply, init_generator
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CachedText", "TokenSet", "TrainConfig", "generator_loss", "init_state", "state_shardings", "place_state",
-           "make_train_step", "jit_train_step", "evaluate", "save_state", "load_state", "load_generator", "train",
-           "make_mesh", "latest_checkpoint"]
+__all__ = [
+    "CachedText",
+    "TokenSet",
+    "TrainConfig",
+    "generator_loss",
+    "init_state",
+    "state_shardings",
+    "place_state",
+    "make_train_step",
+    "jit_train_step",
+    "evaluate",
+    "save_state",
+    "load_state",
+    "load_generator",
+    "train",
+    "make_mesh",
+    "latest_checkpoint",
+]
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -85,6 +101,7 @@ class TokenSet:
     """Training pairs. text_states (N, S, d_text) float16/32, text_mask (N, S) bool (numpy arrays, or
     `CachedText` read from the text cache per batch: streaming), tokens (N, T_max) int32 (entries at
     or after lengths are ignored), lengths (N,) int32 in [0, T_max]."""
+
     text_states: np.ndarray
     text_mask: np.ndarray
     tokens: np.ndarray
@@ -94,7 +111,9 @@ class TokenSet:
         n, s, _ = self.text_states.shape
         assert self.text_mask.shape == (n, s), (self.text_mask.shape, self.text_states.shape)
         assert self.tokens.ndim == 2 and self.tokens.shape[0] == n and self.lengths.shape == (n,), (
-            self.tokens.shape, self.lengths.shape)
+            self.tokens.shape,
+            self.lengths.shape,
+        )
         assert self.lengths.min(initial=0) >= 0 and self.lengths.max(initial=0) <= self.tokens.shape[1], "bad lengths"
 
     @classmethod
@@ -106,7 +125,7 @@ class TokenSet:
         lengths = np.zeros((len(sequences),), np.int32)
         for i, seq in enumerate(sequences):
             seq = np.asarray(seq, np.int32)[:max_len]
-            tokens[i, :seq.size], lengths[i] = seq, seq.size
+            tokens[i, : seq.size], lengths[i] = seq, seq.size
         if not isinstance(text_states, CachedText):
             text_states, text_mask = np.asarray(text_states), np.asarray(text_mask, bool)
         return cls(text_states, text_mask, tokens, lengths)
@@ -132,8 +151,12 @@ class TokenSet:
         return out
 
     def take(self, idx) -> dict[str, np.ndarray]:
-        return {"text_states": self.text_states[idx], "text_mask": self.text_mask[idx],
-                "tokens": self.tokens[idx], "lengths": self.lengths[idx]}
+        return {
+            "text_states": self.text_states[idx],
+            "text_mask": self.text_mask[idx],
+            "tokens": self.tokens[idx],
+            "lengths": self.lengths[idx],
+        }
 
     def batch_at(self, step: int, batch: int, seed: int) -> dict[str, np.ndarray]:
         """{"text_states" (B, S, d_text), "text_mask" (B, S), "tokens" (B, T_max), "lengths" (B,)}."""
@@ -143,8 +166,12 @@ class TokenSet:
         """`batch_at` as `HostBatch`es: a field's rows are gathered only when asked for (each process
         of a multi-process run reads its own devices' rows)."""
         idx = self.indices_at(step, batch, seed)
-        fields = {"text_states": self.text_states, "text_mask": self.text_mask, "tokens": self.tokens,
-                  "lengths": self.lengths}
+        fields = {
+            "text_states": self.text_states,
+            "text_mask": self.text_mask,
+            "tokens": self.tokens,
+            "lengths": self.lengths,
+        }
 
         def lazy(a):
             return parallel.HostBatch((batch,) + tuple(a.shape[1:]), a.dtype, lambda rows: a[idx[rows]])
@@ -158,8 +185,12 @@ class TokenSet:
     @classmethod
     def load(cls, path: str) -> TokenSet:
         with np.load(path) as z:
-            return cls(z["text_states"], z["text_mask"].astype(bool), z["tokens"].astype(np.int32),
-                       z["lengths"].astype(np.int32))
+            return cls(
+                z["text_states"],
+                z["text_mask"].astype(bool),
+                z["tokens"].astype(np.int32),
+                z["lengths"].astype(np.int32),
+            )
 
 
 # ------------------------------------------------------------------------------------------ loss
@@ -176,8 +207,9 @@ def targets_and_weights(cfg: GeneratorConfig, tokens, lengths) -> tuple[jax.Arra
     return targets, (j <= len_).astype(jnp.float32)
 
 
-def generator_loss(params, cfg: GeneratorConfig, batch: dict, key=None, drop_prob: float = 0.0, *,
-                   gather: Callable | None = None) -> tuple[jax.Array, dict]:
+def generator_loss(
+    params, cfg: GeneratorConfig, batch: dict, key=None, drop_prob: float = 0.0, *, gather: Callable | None = None
+) -> tuple[jax.Array, dict]:
     """Mean next-token cross-entropy over the batch's motion targets (incl. END). batch as
     `TokenSet.batch_at`; key drives the text dropout (none if key is None or drop_prob is 0).
     Returns (loss, {"accuracy", "n_tokens", "dropped"})."""
@@ -197,8 +229,11 @@ def generator_loss(params, cfg: GeneratorConfig, batch: dict, key=None, drop_pro
     n = jnp.maximum(jnp.sum(weights), 1.0)
     loss = jnp.sum(nll * weights) / n
     correct = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
-    return loss, {"accuracy": jnp.sum(correct * weights) / n, "n_tokens": jnp.sum(weights),
-                  "dropped": jnp.mean(dropped.astype(jnp.float32))}
+    return loss, {
+        "accuracy": jnp.sum(correct * weights) / n,
+        "n_tokens": jnp.sum(weights),
+        "dropped": jnp.mean(dropped.astype(jnp.float32)),
+    }
 
 
 # ---------------------------------------------------------------------------------------- config
@@ -208,6 +243,7 @@ def generator_loss(params, cfg: GeneratorConfig, batch: dict, key=None, drop_pro
 class TrainConfig:
     """Generator training run. log/eval/ckpt_every <= 0 disables that periodic action (a final
     checkpoint is always written). fsdp: shard params and optimiser state over the devices."""
+
     steps: int = 20_000
     batch: int = 64
     seed: int = 0
@@ -216,8 +252,9 @@ class TrainConfig:
     log_every: int = 100
     eval_every: int = 1000
     ckpt_every: int = 1000
-    optim: OptimConfig = dataclasses.field(default_factory=lambda: OptimConfig(lr=2e-4, warmup_steps=1000,
-                                                                               total_steps=20_000))
+    optim: OptimConfig = dataclasses.field(
+        default_factory=lambda: OptimConfig(lr=2e-4, warmup_steps=1000, total_steps=20_000)
+    )
     model: GeneratorConfig = dataclasses.field(default_factory=lambda: PRESETS["44M"])
 
 
@@ -231,6 +268,7 @@ def _init_fn(model: GeneratorConfig, optim: OptimConfig) -> Callable:
     def init(key):
         params = init_generator(key, model)
         return {"params": params, "opt": opt_init(params)}
+
     return jax.jit(init)
 
 
@@ -333,8 +371,14 @@ def evaluate(cfg: TrainConfig, params, test_set: TokenSet, max_examples: int = 4
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int) -> str:
     """Checkpoint `state` at `step`: call on every process (FSDP shards are all-gathered), process 0 writes."""
     host = parallel.to_host(state)
-    return save_checkpoint(step_dir(out_dir, step), host["params"], config=cfg, step=step, opt_state=host["opt"],
-                           extra_state={"data_step": int(step)})
+    return save_checkpoint(
+        step_dir(out_dir, step),
+        host["params"],
+        config=cfg,
+        step=step,
+        opt_state=host["opt"],
+        extra_state={"data_step": int(step)},
+    )
 
 
 def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
@@ -358,8 +402,16 @@ def load_generator(ckpt_dir: str, cfg: GeneratorConfig | None = None) -> tuple[d
 # ------------------------------------------------------------------------------------------ loop
 
 
-def train(cfg: TrainConfig, train_set: TokenSet, out_dir: str, test_set: TokenSet | None = None, resume: bool = True,
-          *, mesh: Mesh | None = None, log_fn: Callable[[int, dict], None] | None = None) -> dict:
+def train(
+    cfg: TrainConfig,
+    train_set: TokenSet,
+    out_dir: str,
+    test_set: TokenSet | None = None,
+    resume: bool = True,
+    *,
+    mesh: Mesh | None = None,
+    log_fn: Callable[[int, dict], None] | None = None,
+) -> dict:
     """Train to cfg.steps; returns the final state {"params", "opt"} (device arrays on the mesh).
 
     resume: continue from latest_checkpoint(out_dir) if there is one. mesh: defaults to make_mesh().
@@ -383,6 +435,17 @@ def train(cfg: TrainConfig, train_set: TokenSet, out_dir: str, test_set: TokenSe
         return jitted(st, batch, jax.random.fold_in(k_train, step))
 
     eval_fn = (lambda st: evaluate(cfg, st["params"], test_set)) if test_set is not None else None
-    return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
-               log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
-               log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="generate.train")
+    return fit(
+        state,
+        step_fn,
+        lambda st, step: save_state(out_dir, cfg, st, step),
+        start=start,
+        steps=cfg.steps,
+        log_every=cfg.log_every,
+        eval_every=cfg.eval_every,
+        ckpt_every=cfg.ckpt_every,
+        eval_fn=eval_fn,
+        log_fn=log_fn,
+        has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,
+        name="generate.train",
+    )

@@ -43,6 +43,7 @@ logits (B, T + 1, V) float32 (row j predicts motion token j, or END at j == leng
 KV cache: {"k", "v": tuples of L arrays (B, S_cache, H, K), "valid": (B, S_cache) bool, "pos": (B,) int32
 next RoPE position, "index": () int32 next slot}.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -62,26 +63,27 @@ Params = dict
 class GeneratorConfig:
     """Decoder sizes and numerics. Set codebook_size to the tokenizer's real code count
     (`tokenizer.conv.num_codes`); V = codebook_size + 2."""
-    codebook_size: int = 1000     # motion codes (FSQ (8, 5, 5, 5) = 1000)
-    d_model: int = 512            # D
-    n_layers: int = 8             # L
-    n_heads: int = 8              # H; K = D / H
-    d_ff: int | None = None       # F; None -> LLaMA's 8/3 D rounded up to ffn_multiple_of
+
+    codebook_size: int = 1000  # motion codes (FSQ (8, 5, 5, 5) = 1000)
+    d_model: int = 512  # D
+    n_layers: int = 8  # L
+    n_heads: int = 8  # H; K = D / H
+    d_ff: int | None = None  # F; None -> LLaMA's 8/3 D rounded up to ffn_multiple_of
     ffn_multiple_of: int = 256
-    d_text: int = 384             # width of the text-encoder states (MiniLM-L6: 384)
+    d_text: int = 384  # width of the text-encoder states (MiniLM-L6: 384)
     norm_eps: float = 1e-5
     rope_base: float = 10000.0
-    compute_dtype: str = "auto"   # "auto" (bfloat16 on GPU, else float32) | "float32" | "bfloat16"
+    compute_dtype: str = "auto"  # "auto" (bfloat16 on GPU, else float32) | "float32" | "bfloat16"
     attention_impl: str = "auto"  # training attention (`jax.nn.dot_product_attention`): "auto" | "xla" | "cudnn"
-    remat: str = "none"           # rematerialise the layer body: "none" | "dots" (keep matmuls) | "dots_attn" | "full"
-    scan_unroll: int = 1          # layers per iteration of the layer scan (n_layers: straight-line code, no loop)
+    remat: str = "none"  # rematerialise the layer body: "none" | "dots" (keep matmuls) | "dots_attn" | "full"
+    scan_unroll: int = 1  # layers per iteration of the layer scan (n_layers: straight-line code, no loop)
     split_products: bool = False  # q / k / v and gate / up as one matmul each (weight slices) instead of one
     #                               fused matmul whose output is sliced: the backward then has no (B, S, 2F)
     #                               pad + add of the sliced activations' gradients
-    head_pad: int = 128           # training head (`apply`): the vocabulary's columns padded with zeros to a
+    head_pad: int = 128  # training head (`apply`): the vocabulary's columns padded with zeros to a
     #                               multiple of this for the matmul, logits sliced back (0: off). A row of V =
     #                               15362 bf16 columns is not 16-byte aligned, which sends cuBLAS to slow kernels
-    head_grad: str = "compute"    # the training head's backward: "compute" (the float32 logits' cotangent cast
+    head_grad: str = "compute"  # the training head's backward: "compute" (the float32 logits' cotangent cast
     #                               to the compute dtype, both products bf16 x bf16 like every other layer's)
     #                               | "autodiff" (jax's transpose: float32 x bf16, run as float32 gemms)
 
@@ -147,9 +149,9 @@ def resolve_attention(cfg: GeneratorConfig) -> str:
 
 def init_generator(key, cfg: GeneratorConfig) -> Params:
     """Params (all float32):
-      text_proj {"w": (d_text, D)}, start (D,), embed {"table": (V, D)}, final_norm {"scale": (D,)},
-      head {"w": (D, V)}, layers {attn_norm {"scale": (L, D)}, wqkv (L, D, 3, H, K), wo (L, H, K, D),
-      mlp_norm {"scale": (L, D)}, w_in (L, D, 2, F), w_out (L, F, D)}.
+    text_proj {"w": (d_text, D)}, start (D,), embed {"table": (V, D)}, final_norm {"scale": (D,)},
+    head {"w": (D, V)}, layers {attn_norm {"scale": (L, D)}, wqkv (L, D, 3, H, K), wo (L, H, K, D),
+    mlp_norm {"scale": (L, D)}, w_in (L, D, 2, F), w_out (L, F, D)}.
     """
     L, D, H, K, F, V = cfg.n_layers, cfg.d_model, cfg.n_heads, cfg.head_dim, cfg.ffn_dim, cfg.vocab
     k_text, k_start, k_embed, k_head, k_qkv, k_o, k_in, k_out = jax.random.split(key, 8)
@@ -164,12 +166,14 @@ def init_generator(key, cfg: GeneratorConfig) -> Params:
         "w_in": normal(k_in, (L, D, 2, F), D**-0.5),
         "w_out": normal(k_out, (L, F, D), F**-0.5 * resid),
     }
-    return {"text_proj": nn.init_dense(k_text, cfg.d_text, D, bias=False),
-            "start": normal(k_start, (D,), 0.02),
-            "embed": nn.init_embedding(k_embed, V, D),
-            "layers": layers,
-            "final_norm": nn.init_rmsnorm(None, D),
-            "head": nn.init_dense(k_head, D, V, bias=False)}
+    return {
+        "text_proj": nn.init_dense(k_text, cfg.d_text, D, bias=False),
+        "start": normal(k_start, (D,), 0.02),
+        "embed": nn.init_embedding(k_embed, V, D),
+        "layers": layers,
+        "final_norm": nn.init_rmsnorm(None, D),
+        "head": nn.init_dense(k_head, D, V, bias=False),
+    }
 
 
 # ---------------------------------------------------------------------------------------- pieces
@@ -303,14 +307,18 @@ def embed_sequence(params: Params, cfg: GeneratorConfig, text_states, text_mask,
     t = tokens.shape[1]
     assert dtext == cfg.d_text, (text_states.shape, cfg.d_text)
     assert text_mask.shape == (b, s) and tokens.shape == (b, t) and token_valid.shape == (b, t), (
-        text_mask.shape, tokens.shape, token_valid.shape)
+        text_mask.shape,
+        tokens.shape,
+        token_valid.shape,
+    )
     dt = compute_dtype(cfg)
     text = nn.dense(params["text_proj"], text_states.astype(dt))  # (B, S, D)
     start = jnp.broadcast_to(params["start"].astype(dt)[None, None, :], (b, 1, cfg.d_model))  # (B, 1, D)
     motion = nn.embedding(params["embed"], tokens).astype(dt)  # (B, T, D)
     x = jnp.concatenate([text, start, motion], axis=1)  # (B, S + 1 + T, D)
-    valid = jnp.concatenate([text_mask.astype(jnp.bool_), jnp.ones((b, 1), jnp.bool_), token_valid.astype(jnp.bool_)],
-                            axis=1)  # (B, S + 1 + T)
+    valid = jnp.concatenate(
+        [text_mask.astype(jnp.bool_), jnp.ones((b, 1), jnp.bool_), token_valid.astype(jnp.bool_)], axis=1
+    )  # (B, S + 1 + T)
     return x, valid
 
 
@@ -328,8 +336,17 @@ def prefix_mask(valid, prefix_len: int) -> jax.Array:
     return ((causal | prefix)[None] & valid[:, None, :])[:, None]  # (B, 1, S, S)
 
 
-def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
-            gather: Callable | None = None, return_kv: bool = False, attention_impl: str | None = None):
+def forward(
+    params: Params,
+    cfg: GeneratorConfig,
+    x,
+    valid,
+    prefix_len: int,
+    *,
+    gather: Callable | None = None,
+    return_kv: bool = False,
+    attention_impl: str | None = None,
+):
     """The layer stack over a whole sequence. x (B, S, D), valid (B, S) bool.
 
     prefix_len: the first prefix_len slots attend bidirectionally among themselves.
@@ -364,8 +381,16 @@ def forward(params: Params, cfg: GeneratorConfig, x, valid, prefix_len: int, *,
     return h, kv
 
 
-def apply(params: Params, cfg: GeneratorConfig, text_states, text_mask, tokens, lengths=None, *,
-          gather: Callable | None = None) -> jax.Array:
+def apply(
+    params: Params,
+    cfg: GeneratorConfig,
+    text_states,
+    text_mask,
+    tokens,
+    lengths=None,
+    *,
+    gather: Callable | None = None,
+) -> jax.Array:
     """Teacher-forced logits. text_states (B, S, d_text), text_mask (B, S) bool, tokens (B, T) int,
     lengths (B,) (default T: all tokens valid). Returns logits (B, T + 1, V) float32 at START and the
     T motion slots: row j predicts motion token j (END at j == length)."""
@@ -397,8 +422,9 @@ def split_layers(params: Params) -> Params:
     return dict(params, layers=tuple(jax.tree.map(lambda a, i=i: a[i], layers) for i in range(n)))
 
 
-def prepare_decode(params: Params, cfg: GeneratorConfig, matvec: str = "xla", mlp: str = "xla",
-                   attention_out: str = "xla") -> Params:
+def prepare_decode(
+    params: Params, cfg: GeneratorConfig, matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla"
+) -> Params:
     """`split_layers` and the matmul weights cast to the compute dtype: call once before a decoding
     loop so that each step reads the weights as they are, with no per-token slice or cast. matvec
     "pallas" (see `decode_step`): each layer's matrices as the transposed (N, D) weights
@@ -433,8 +459,10 @@ def _layout_fusion(lp: Params) -> int:
 def _check_layout(lp: Params, fusion: int) -> None:
     have = _layout_fusion(lp)
     if have and have != fusion:
-        raise ValueError(f"decode params were prepared for {have} kernels a layer, but this step runs {fusion}: "
-                         "call prepare_decode with the same matvec / mlp / attention_out as decode_step")
+        raise ValueError(
+            f"decode params were prepared for {have} kernels a layer, but this step runs {fusion}: "
+            "call prepare_decode with the same matvec / mlp / attention_out as decode_step"
+        )
 
 
 def _transposed(lp: Params, fusion: int = 5) -> Params:
@@ -447,8 +475,9 @@ def _transposed(lp: Params, fusion: int = 5) -> Params:
     return dict(rest, wqkv_t=lp["wqkv"].reshape(d, -1).T, w_in_t=lp["w_in"].reshape(d, -1).T, **out)
 
 
-def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, valid, idx, attention: str,
-                        fusion: int = 5):
+def _decode_layer_fused(
+    cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, valid, idx, attention: str, fusion: int = 5
+):
     """One layer for one token in `fusion` kernels (`decode_fusion`): 5, `kernels.matvec` (norms,
     SwiGLU and residuals fused into the four products) and `kernels.decode_attention`; 4, the MLP's
     two products as one `kernels.decode_mlp`; 3, also the output projection inside the attention
@@ -459,12 +488,14 @@ def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, v
     x = h[:, 0]
     rope = (cos[:, 0], sin[:, 0])
     if fusion == 3:  # the qkv kernel also writes the two accumulators: x for the attention, zeros for the MLP
-        qkv, acc, acc2 = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps,
-                                        side=("x", "zeros"))
+        qkv, acc, acc2 = kernels.matvec(
+            "pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps, side=("x", "zeros")
+        )
         qkv = qkv.reshape(b, 3, cfg.n_heads, cfg.head_dim)
         x, ck, cv = kernels.decode_attention(attention, qkv, ck, cv, valid, idx, rope=rope, wo=lp["wo"], acc=acc)
-        x = kernels.decode_mlp("pallas", x, lp["w_in_t"], lp["w_out"], lp["mlp_norm"]["scale"], eps=eps, acc=acc2,
-                               add_input=True)
+        x = kernels.decode_mlp(
+            "pallas", x, lp["w_in_t"], lp["w_out"], lp["mlp_norm"]["scale"], eps=eps, acc=acc2, add_input=True
+        )
         return x[:, None], ck, cv
     qkv = kernels.matvec("pallas", x, lp["wqkv_t"], norm=lp["attn_norm"]["scale"], eps=eps)
     qkv = qkv.reshape(b, 3, cfg.n_heads, cfg.head_dim)
@@ -479,8 +510,16 @@ def _decode_layer_fused(cfg: GeneratorConfig, lp: Params, h, cos, sin, ck, cv, v
     return x[:, None], ck, cv
 
 
-def prefill(params: Params, cfg: GeneratorConfig, text_states, text_mask, context, context_valid,
-            cache_len: int, head: Params | None = None) -> tuple[jax.Array, dict]:
+def prefill(
+    params: Params,
+    cfg: GeneratorConfig,
+    text_states,
+    text_mask,
+    context,
+    context_valid,
+    cache_len: int,
+    head: Params | None = None,
+) -> tuple[jax.Array, dict]:
     """Run the prefix [text | START | context] once and build the KV cache.
 
     context (B, C) int motion tokens already generated (C may be 0), context_valid (B, C) bool (any
@@ -496,13 +535,20 @@ def prefill(params: Params, cfg: GeneratorConfig, text_states, text_mask, contex
     h, (k, v) = forward(params, cfg, x, valid, s + 1, return_kv=True, attention_impl="xla")  # k[i], v[i] (B, P, H, K)
     last = p - 1 - jnp.argmax(valid[:, ::-1], axis=1)  # (B,) last valid slot
     h_last = jnp.take_along_axis(h, last[:, None, None], axis=1)[:, 0]  # (B, D)
-    top = _cast({"final_norm": params["final_norm"], "head": params["head"]}, compute_dtype(cfg)) if head is None else head
+    top = (
+        _cast({"final_norm": params["final_norm"], "head": params["head"]}, compute_dtype(cfg))
+        if head is None
+        else head
+    )
     logits = _head(cfg, top, h_last)  # (B, V)
     pad4 = ((0, 0), (0, cache_len - p), (0, 0), (0, 0))
-    cache = {"k": tuple(jnp.pad(k[i], pad4) for i in range(cfg.n_layers)),
-             "v": tuple(jnp.pad(v[i], pad4) for i in range(cfg.n_layers)),
-             "valid": jnp.pad(valid, ((0, 0), (0, cache_len - p))),
-             "pos": jnp.sum(valid, axis=1, dtype=jnp.int32), "index": jnp.asarray(p, jnp.int32)}
+    cache = {
+        "k": tuple(jnp.pad(k[i], pad4) for i in range(cfg.n_layers)),
+        "v": tuple(jnp.pad(v[i], pad4) for i in range(cfg.n_layers)),
+        "valid": jnp.pad(valid, ((0, 0), (0, cache_len - p))),
+        "pos": jnp.sum(valid, axis=1, dtype=jnp.int32),
+        "index": jnp.asarray(p, jnp.int32),
+    }
     return logits, cache
 
 
@@ -517,8 +563,16 @@ def _stacked(layers):
     return layers
 
 
-def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, attention: str = "xla",
-                matvec: str = "xla", mlp: str = "xla", attention_out: str = "xla") -> tuple[jax.Array, dict]:
+def decode_step(
+    params: Params,
+    cfg: GeneratorConfig,
+    cache: dict,
+    tokens,
+    attention: str = "xla",
+    matvec: str = "xla",
+    mlp: str = "xla",
+    attention_out: str = "xla",
+) -> tuple[jax.Array, dict]:
     """Append one motion token per row at slot cache["index"]. tokens (B,) int.
     Returns (logits (B, V) float32 for the following token, updated cache).
 
@@ -565,8 +619,11 @@ def decode_step(params: Params, cfg: GeneratorConfig, cache: dict, tokens, atten
 def matmul_params(cfg: GeneratorConfig) -> dict[str, int]:
     """Matmul weights applied per slot: {"layers": all L blocks, "text_proj", "head"}."""
     d, hk, f = cfg.d_model, cfg.n_heads * cfg.head_dim, cfg.ffn_dim
-    return {"layers": cfg.n_layers * (d * 3 * hk + hk * d + d * 2 * f + f * d),
-            "text_proj": cfg.d_text * d, "head": d * cfg.vocab}
+    return {
+        "layers": cfg.n_layers * (d * 3 * hk + hk * d + d * 2 * f + f * d),
+        "text_proj": cfg.d_text * d,
+        "head": d * cfg.vocab,
+    }
 
 
 def train_flops(cfg: GeneratorConfig, batch: int, text_len: int, motion_len: int) -> float:
@@ -579,6 +636,10 @@ def train_flops(cfg: GeneratorConfig, batch: int, text_len: int, motion_len: int
     """
     n = matmul_params(cfg)
     t_all = text_len + 1 + motion_len
-    fwd = (2 * n["layers"] * t_all + 2 * n["text_proj"] * text_len + 2 * n["head"] * (motion_len + 1)
-           + cfg.n_layers * 4 * t_all**2 * cfg.n_heads * cfg.head_dim)
+    fwd = (
+        2 * n["layers"] * t_all
+        + 2 * n["text_proj"] * text_len
+        + 2 * n["head"] * (motion_len + 1)
+        + cfg.n_layers * 4 * t_all**2 * cfg.n_heads * cfg.head_dim
+    )
     return 3.0 * fwd * batch

@@ -51,17 +51,78 @@ from jaxschur.human.skeleton import ANKLE_TO_SOLE, FPS, HumanClip, J
 # Labels the captioner can emit; all but "idle" are synth.ACTIONS names ("raise_arm" with side "both"
 # is the synthesiser's "raise_arms").
 VOCABULARY: tuple[str, ...] = (
-    "idle", "walk", "jog", "run", "walk_backwards", "sidestep", "turn_in_place", "walk_circle", "march",
-    "crouch_walk", "hop", "skip", "tiptoe", "step", "squat", "lunge", "jump_in_place", "jump_forward",
-    "jumping_jacks", "bow", "kneel", "kick", "spin", "balance", "stretch", "twist", "toe_touch", "calf_raise",
-    "lean", "stomp", "wave", "raise_arm", "clap", "punch", "point", "reach", "arm_circles", "shrug", "conduct",
-    "throw", "cross_arms", "salute", "flap_arms", "hands_on_hips", "look_around",
-)  # fmt: skip
-LOCOMOTION = ("walk", "jog", "run", "walk_backwards", "sidestep", "walk_circle", "march", "crouch_walk", "skip",
-              "tiptoe", "step", "hop")  # fmt: skip
+    "idle",
+    "walk",
+    "jog",
+    "run",
+    "walk_backwards",
+    "sidestep",
+    "turn_in_place",
+    "walk_circle",
+    "march",
+    "crouch_walk",
+    "hop",
+    "skip",
+    "tiptoe",
+    "step",
+    "squat",
+    "lunge",
+    "jump_in_place",
+    "jump_forward",
+    "jumping_jacks",
+    "bow",
+    "kneel",
+    "kick",
+    "spin",
+    "balance",
+    "stretch",
+    "twist",
+    "toe_touch",
+    "calf_raise",
+    "lean",
+    "stomp",
+    "wave",
+    "raise_arm",
+    "clap",
+    "punch",
+    "point",
+    "reach",
+    "arm_circles",
+    "shrug",
+    "conduct",
+    "throw",
+    "cross_arms",
+    "salute",
+    "flap_arms",
+    "hands_on_hips",
+    "look_around",
+)
+LOCOMOTION = (
+    "walk",
+    "jog",
+    "run",
+    "walk_backwards",
+    "sidestep",
+    "walk_circle",
+    "march",
+    "crouch_walk",
+    "skip",
+    "tiptoe",
+    "step",
+    "hop",
+)
 # Body labels during which the arm track is read (the others move the arms themselves).
-_ARMS_FREE = ("idle", "walk", "walk_backwards", "sidestep", "turn_in_place", "walk_circle", "step", "tiptoe",
-              "crouch_walk")  # fmt: skip
+_ARMS_FREE = (
+    "idle",
+    "walk",
+    "walk_backwards",
+    "sidestep",
+    "turn_in_place",
+    "walk_circle",
+    "step",
+    "tiptoe",
+    "crouch_walk",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,7 +196,7 @@ def _dilate(mask: np.ndarray, before: int, after: int) -> np.ndarray:
     T = len(mask)
     out = np.zeros(T, bool)
     for a, b in _runs(mask):
-        out[max(0, a - before):min(T, b + after)] = True
+        out[max(0, a - before) : min(T, b + after)] = True
     return out
 
 
@@ -241,12 +302,38 @@ def features(joints: np.ndarray, fps: float = FPS) -> dict[str, np.ndarray]:
     shz = _box(np.sum((so - s3[:, None]) * ax[:, None], -1).mean(1), int(round(0.3 * fps)))
     shrug = (shz - np.percentile(shz, 10)) / arm
     return dict(
-        fps=np.array(fps), leg=np.array(leg), arm=np.array(arm), heading=heading, yaw_rate=yaw_rate, vf=vf, vl=vl,
-        hip_xy=hipc[:, :2], drop=drop, ank_h=ank_h, toe_h=toe_h, foot_fwd=foot_fwd, foot_lat=foot_lat,
-        toe_v=toe_v, knee_h=knee_h, pitch=pitch, roll=roll, twist=twist, head_lat=head_lat, head_fwd=head_fwd,
-        w_fwd=w_fwd, w_out=w_out, w_up=w_up, elbow=elbow, arm_flex=arm_flex, w_rel_v=w_rel_v, w_v=w_v,
-        w_dist=w_dist, w_head=w_head, w_osc=w_osc, shrug=shrug,
-    )  # fmt: skip
+        fps=np.array(fps),
+        leg=np.array(leg),
+        arm=np.array(arm),
+        heading=heading,
+        yaw_rate=yaw_rate,
+        vf=vf,
+        vl=vl,
+        hip_xy=hipc[:, :2],
+        drop=drop,
+        ank_h=ank_h,
+        toe_h=toe_h,
+        foot_fwd=foot_fwd,
+        foot_lat=foot_lat,
+        toe_v=toe_v,
+        knee_h=knee_h,
+        pitch=pitch,
+        roll=roll,
+        twist=twist,
+        head_lat=head_lat,
+        head_fwd=head_fwd,
+        w_fwd=w_fwd,
+        w_out=w_out,
+        w_up=w_up,
+        elbow=elbow,
+        arm_flex=arm_flex,
+        w_rel_v=w_rel_v,
+        w_v=w_v,
+        w_dist=w_dist,
+        w_head=w_head,
+        w_osc=w_osc,
+        shrug=shrug,
+    )
 
 
 # ------------------------------------------------------------------------------- body labels
@@ -284,7 +371,7 @@ def _group(runs, gap: int) -> list[list[tuple[int, int]]]:
 
 def _span(T, a, b) -> np.ndarray:
     m = np.zeros(T, bool)
-    m[max(0, int(a)):min(T, int(b))] = True
+    m[max(0, int(a)) : min(T, int(b))] = True
     return m
 
 
@@ -366,7 +453,7 @@ def _body_labels(F) -> _Track:
     for a, b in _runs(_dilate(pitch > 0.3, sec(0.2), sec(0.2))):
         p = float(pitch[a:b].max())
         flex = F["arm_flex"][a:b].max(0)
-        if F["w_v"][max(0, a - sec(0.6)):b + sec(0.6)].max() > 5.5:  # a throw's follow-through, for the arm track
+        if F["w_v"][max(0, a - sec(0.6)) : b + sec(0.6)].max() > 5.5:  # a throw's follow-through, for the arm track
             continue
         if float(drop[a:b].max()) > 0.07 and p < 0.95 and flex.max() > 0.8:
             s = flex > 0.8
@@ -414,8 +501,9 @@ def _flight_bout(F, tr: _Track, bout, sec):
         h = F["heading"][x]
         dx = float(np.dot(F["hip_xy"][post] - F["hip_xy"][pre], [np.cos(h), np.sin(h)]))
         fwd = dx > 0.22 * leg
-        tr.put_span(x - sec(0.6), y + sec(0.7), "jump_forward" if fwd else "jump_in_place",
-                    d="forward" if fwd else "none")  # fmt: skip
+        tr.put_span(
+            x - sec(0.6), y + sec(0.7), "jump_forward" if fwd else "jump_in_place", d="forward" if fwd else "none"
+        )
 
 
 def _foot_events(F, tr: _Track, speed, sec):
@@ -429,13 +517,20 @@ def _foot_events(F, tr: _Track, speed, sec):
             if b - a < 3:
                 continue
             a1 = max(0, a - 1)
-            events.append((a, b, k, float(toe_h[a:b, k].max()),
-                           float(np.abs(F["foot_fwd"][a:b, k] - F["foot_fwd"][a1, k]).max()),
-                           float(np.abs(F["foot_lat"][a:b, k] - F["foot_lat"][a1, k]).max())))  # fmt: skip
+            events.append(
+                (
+                    a,
+                    b,
+                    k,
+                    float(toe_h[a:b, k].max()),
+                    float(np.abs(F["foot_fwd"][a:b, k] - F["foot_fwd"][a1, k]).max()),
+                    float(np.abs(F["foot_lat"][a:b, k] - F["foot_lat"][a1, k]).max()),
+                )
+            )
     events.sort()
     high = [e for e in events if e[3] > 0.15 * leg and e[1] - e[0] < sec(1.0)]
     for e in high:  # marching: high knee lifts alternating between the feet, in place or slowly forward
-        v = float(speed[e[0]:e[1]].mean())
+        v = float(speed[e[0] : e[1]].mean())
         if v < 1.0 and e[3] < 0.45 * leg and any(o[2] != e[2] and abs(o[0] - e[0]) < sec(1.3) for o in high):
             tr.put_span(e[0] - sec(0.4), e[1] + sec(0.4), "march", d="forward" if v > 0.2 else "in place")
     for a, b, k, peak, rf, rl in events:
@@ -514,7 +609,7 @@ def _arm_labels(F, body: _Track) -> _Track:
     hits = np.zeros((T, 2), bool)
     for k in (0, 1):
         for a, b in _runs((fw[:, k] > 0.8) & (elb[:, k] < 0.5) & (np.abs(up[:, k]) < 0.4)):
-            if b - a < sec(0.45) and elb[max(0, a - sec(0.4)):a + 1, k].max() > 1.4:
+            if b - a < sec(0.45) and elb[max(0, a - sec(0.4)) : a + 1, k].max() > 1.4:
                 hits[a:b, k] = True
     guard = _dilate(hits.any(1), sec(0.5), sec(0.5)) | ((elb > 1.0).any(1) & (fw > 0.2).any(1))
     for a, b in _runs(guard):  # the punches with the guard held before, between and after them
@@ -546,9 +641,12 @@ def _arm_labels(F, body: _Track) -> _Track:
                 lab2[a:b, k] = "conduct"
     still = _box(F["w_rel_v"], sec(0.3)) < 0.6  # arm lengths per second, relative to the shoulder
     straight = elb < 0.6
-    poses = (("salute", (F["w_head"] < 0.4) & (elb > 1.2)), ("up", (up > 0.6) & straight),
-             ("forward", (fw > 0.7) & (np.abs(up) < 0.45) & straight),
-             ("sideways", (out > 0.7) & (np.abs(up) < 0.45) & straight))  # fmt: skip
+    poses = (
+        ("salute", (F["w_head"] < 0.4) & (elb > 1.2)),
+        ("up", (up > 0.6) & straight),
+        ("forward", (fw > 0.7) & (np.abs(up) < 0.45) & straight),
+        ("sideways", (out > 0.7) & (np.abs(up) < 0.45) & straight),
+    )
     for name, m in poses:
         m = m & still & (lab2 == "")
         lab2[m] = "salute" if name == "salute" else "raise_arm"
@@ -652,7 +750,7 @@ def _track_segments(F, lab, side, dirn, track, cfg: CaptionerConfig) -> list[Cap
     while i + 1 < len(runs):  # repetitions with a short rest between them are one segment
         if runs[i][0].startswith("idle|") and runs[i][2] - runs[i][1] < gap and runs[i - 1][0] == runs[i + 1][0]:
             runs[i - 1][2] = runs[i + 1][2]
-            del runs[i:i + 2]
+            del runs[i : i + 2]
         else:
             i += 1
     out = []
@@ -668,8 +766,18 @@ def _attributes(F, seg: CaptionSegment) -> CaptionSegment:
     kw = {}
     if seg.label in LOCOMOTION and seg.label not in ("hop", "step"):
         v = float(np.median(np.hypot(F["vf"][a:b], F["vl"][a:b])))
-        nominal = {"walk": 1.15, "jog": 2.1, "run": 3.1, "walk_backwards": 0.65, "sidestep": 0.33,
-                   "walk_circle": 0.95, "march": 0.55, "crouch_walk": 0.6, "skip": 1.3, "tiptoe": 0.55}  # fmt: skip
+        nominal = {
+            "walk": 1.15,
+            "jog": 2.1,
+            "run": 3.1,
+            "walk_backwards": 0.65,
+            "sidestep": 0.33,
+            "walk_circle": 0.95,
+            "march": 0.55,
+            "crouch_walk": 0.6,
+            "skip": 1.3,
+            "tiptoe": 0.55,
+        }
         r = v / _froude(F) / nominal.get(seg.label, 1.0)
         kw["speed"] = "slow" if r < 0.85 else ("fast" if r > 1.2 else "")
         kw["value"] = round(v, 2)
@@ -682,12 +790,15 @@ def _attributes(F, seg: CaptionSegment) -> CaptionSegment:
         if seg.label == "spin":
             kw["reps"] = max(1, int(round(deg / 360)))
     count = {
-        "squat": lambda: F["drop"][a:b] > 0.15, "jump_in_place": lambda: F["drop"][a:b] < -0.05,
-        "jump_forward": lambda: F["drop"][a:b] < -0.05, "bow": lambda: F["pitch"][a:b] > 0.3,
-        "toe_touch": lambda: F["pitch"][a:b] > 0.75, "lunge": lambda: F["drop"][a:b] > 0.2,
+        "squat": lambda: F["drop"][a:b] > 0.15,
+        "jump_in_place": lambda: F["drop"][a:b] < -0.05,
+        "jump_forward": lambda: F["drop"][a:b] < -0.05,
+        "bow": lambda: F["pitch"][a:b] > 0.3,
+        "toe_touch": lambda: F["pitch"][a:b] > 0.75,
+        "lunge": lambda: F["drop"][a:b] > 0.2,
         "kick": lambda: F["toe_h"][a:b, 0 if seg.side == "left" else 1] > 0.15,
         "stomp": lambda: F["toe_h"][a:b, 0 if seg.side == "left" else 1] > 0.06,
-    }.get(seg.label)  # fmt: skip
+    }.get(seg.label)
     if count is not None:
         kw["reps"] = max(1, len([r for r in _runs(count()) if r[1] - r[0] >= 3]))
     return dataclasses.replace(seg, **kw)
@@ -710,29 +821,51 @@ def phrase(seg: CaptionSegment) -> str:
     s, d = seg.side, seg.direction
     P = {
         "idle": "stands still",
-        "walk": f"walks forward{adv}{turning}", "jog": f"jogs forward{adv}{turning}",
-        "run": f"runs forward{adv}{turning}", "walk_backwards": f"walks backwards{adv}{turning}",
-        "sidestep": f"sidesteps to the {d}{adv}", "turn_in_place": f"turns {_turn_words(seg)}",
+        "walk": f"walks forward{adv}{turning}",
+        "jog": f"jogs forward{adv}{turning}",
+        "run": f"runs forward{adv}{turning}",
+        "walk_backwards": f"walks backwards{adv}{turning}",
+        "sidestep": f"sidesteps to the {d}{adv}",
+        "turn_in_place": f"turns {_turn_words(seg)}",
         "walk_circle": f"walks in a circle to the {d}{adv}",
         "march": "marches in place" if d == "in place" else f"marches forward{adv}",
-        "crouch_walk": f"walks forward in a crouch{adv}", "skip": f"skips forward{adv}",
+        "crouch_walk": f"walks forward in a crouch{adv}",
+        "skip": f"skips forward{adv}",
         "tiptoe": f"walks forward on tiptoes{adv}",
-        "hop": f"hops {'forward ' if d == 'forward' else ''}on the {s} leg", "step": _step_words(d),
-        "squat": f"squats{times}", "lunge": f"lunges forward with the {s} leg{times}",
-        "jump_in_place": f"jumps in place{times}", "jump_forward": f"jumps forward{times}",
-        "jumping_jacks": "does jumping jacks", "bow": f"bows{times}", "kneel": f"kneels on the {s} knee",
+        "hop": f"hops {'forward ' if d == 'forward' else ''}on the {s} leg",
+        "step": _step_words(d),
+        "squat": f"squats{times}",
+        "lunge": f"lunges forward with the {s} leg{times}",
+        "jump_in_place": f"jumps in place{times}",
+        "jump_forward": f"jumps forward{times}",
+        "jumping_jacks": "does jumping jacks",
+        "bow": f"bows{times}",
+        "kneel": f"kneels on the {s} knee",
         "kick": f"kicks {'to the side' if d == 'side' else 'forward'} with the {s} leg{times}",
-        "spin": f"spins around to the {d}", "balance": f"balances on the {s} leg",
+        "spin": f"spins around to the {d}",
+        "balance": f"balances on the {s} leg",
         "stretch": f"stretches to the {s} with arms raised" if d == "side" else "stretches both arms overhead",
-        "twist": "twists the torso from side to side", "toe_touch": f"bends down and touches the toes{times}",
-        "calf_raise": "rises up on the toes", "lean": f"leans to the {d}", "stomp": f"stomps the {s} foot{times}",
-        "wave": f"waves with {_hand(s)}", "raise_arm": _raise_words(s, d), "clap": "claps the hands",
-        "punch": f"punches with {_hand(s)}", "point": f"points {'up' if d == 'up' else 'to the ' + s} with {_hand(s)}",
-        "reach": f"reaches {d} with {_hand(s)}", "arm_circles": f"makes {d} circles with {_hand(s, 'arm')}",
-        "shrug": "shrugs the shoulders", "conduct": f"conducts with {_hand(s)}", "throw": f"throws with {_hand(s)}",
-        "cross_arms": "crosses the arms", "salute": f"salutes with {_hand(s)}", "flap_arms": "flaps the arms",
-        "hands_on_hips": "puts the hands on the hips", "look_around": f"looks to the {d} and around",
-    }  # fmt: skip
+        "twist": "twists the torso from side to side",
+        "toe_touch": f"bends down and touches the toes{times}",
+        "calf_raise": "rises up on the toes",
+        "lean": f"leans to the {d}",
+        "stomp": f"stomps the {s} foot{times}",
+        "wave": f"waves with {_hand(s)}",
+        "raise_arm": _raise_words(s, d),
+        "clap": "claps the hands",
+        "punch": f"punches with {_hand(s)}",
+        "point": f"points {'up' if d == 'up' else 'to the ' + s} with {_hand(s)}",
+        "reach": f"reaches {d} with {_hand(s)}",
+        "arm_circles": f"makes {d} circles with {_hand(s, 'arm')}",
+        "shrug": "shrugs the shoulders",
+        "conduct": f"conducts with {_hand(s)}",
+        "throw": f"throws with {_hand(s)}",
+        "cross_arms": "crosses the arms",
+        "salute": f"salutes with {_hand(s)}",
+        "flap_arms": "flaps the arms",
+        "hands_on_hips": "puts the hands on the hips",
+        "look_around": f"looks to the {d} and around",
+    }
     return P.get(seg.label, seg.label.replace("_", " "))
 
 
@@ -789,11 +922,28 @@ def _gerund(p: str) -> str:
     """'waves with the left hand' -> 'waving with the left hand'."""
     verb, _, rest = p.partition(" ")
     stem = verb[:-1] if verb.endswith("s") else verb
-    irregular = {"puts": "putting", "runs": "running", "sidesteps": "sidestepping", "claps": "clapping",
-                 "stretches": "stretching", "crosses": "crossing", "touches": "touching", "reaches": "reaching",
-                 "punches": "punching", "does": "doing", "makes": "making", "rises": "rising", "waves": "waving",
-                 "raises": "raising", "salutes": "saluting", "lunges": "lunging", "shrugs": "shrugging",
-                 "flaps": "flapping", "skips": "skipping", "hops": "hopping"}  # fmt: skip
+    irregular = {
+        "puts": "putting",
+        "runs": "running",
+        "sidesteps": "sidestepping",
+        "claps": "clapping",
+        "stretches": "stretching",
+        "crosses": "crossing",
+        "touches": "touching",
+        "reaches": "reaching",
+        "punches": "punching",
+        "does": "doing",
+        "makes": "making",
+        "rises": "rising",
+        "waves": "waving",
+        "raises": "raising",
+        "salutes": "saluting",
+        "lunges": "lunging",
+        "shrugs": "shrugging",
+        "flaps": "flapping",
+        "skips": "skipping",
+        "hops": "hopping",
+    }
     g = irregular.get(verb, stem + "ing")
     return f"{g} {rest}".strip()
 
@@ -814,8 +964,9 @@ def describe(clip: HumanClip, cfg: CaptionerConfig | None = None) -> CaptionResu
     F = features(joints, clip.fps)
     body = _body_labels(F)
     arms = _arm_labels(F, body)
-    segs = (_track_segments(F, body.lab, body.side, body.dirn, "body", cfg)
-            + _track_segments(F, arms.lab, arms.side, arms.dirn, "arms", cfg))  # fmt: skip
+    segs = _track_segments(F, body.lab, body.side, body.dirn, "body", cfg) + _track_segments(
+        F, arms.lab, arms.side, arms.dirn, "arms", cfg
+    )
     segs.sort(key=lambda s: (s.start, s.track))
     return CaptionResult(compose(segs), tuple(segs), clip.fps)
 
@@ -888,7 +1039,10 @@ def evaluate(clips: int = 300, seed: int = 1, jitter_m: float = 0.0, cfg: Captio
     per_action = {n: round(float(np.mean(v)), 4) for n, v in hits.items() if v}
     supported = set(VOCABULARY) | {"raise_arms"}
     return {
-        "clips": clips, "seed": seed, "jitter_m": jitter_m, "seconds": round(seconds, 1),
+        "clips": clips,
+        "seed": seed,
+        "jitter_m": jitter_m,
+        "seconds": round(seconds, 1),
         "accuracy": round(float(np.mean(list(per_action.values()))), 4),
         "per_action": per_action,
         "per_action_label_only": {n: round(float(np.mean(v)), 4) for n, v in label_hits.items() if v},
@@ -900,4 +1054,4 @@ def evaluate(clips: int = 300, seed: int = 1, jitter_m: float = 0.0, cfg: Captio
         "precision": round(n_pred_ok / max(n_pred, 1), 4),
         "detected_segments": n_pred,
         "true_segments": int(sum(len(v) for v in hits.values())),
-    }  # fmt: skip
+    }

@@ -72,27 +72,43 @@ _HIPS = ("l_hip", "r_hip")
 INTERPOLATION: dict[str, tuple[tuple[str | tuple[str, ...], str, float], ...]] = {
     "pelvis": ((_HIPS, "spine1", 0.455), (_HIPS, "spine2", 0.272), (_HIPS, "spine3", 0.234), (_HIPS, "neck", 0.151)),
     "spine1": (("pelvis", "spine2", 0.447), ("pelvis", "spine3", 0.367), ("pelvis", "neck", 0.213)),
-    "spine2": (("spine1", "spine3", 0.718), ("spine1", "neck", 0.336), ("pelvis", "spine3", 0.822), ("pelvis", "neck", 0.478)),
+    "spine2": (
+        ("spine1", "spine3", 0.718),
+        ("spine1", "neck", 0.336),
+        ("pelvis", "spine3", 0.822),
+        ("pelvis", "neck", 0.478),
+    ),
     "spine3": (("spine2", "neck", 0.199), ("spine1", "neck", 0.468), ("pelvis", "neck", 0.582)),
     "neck": (("spine3", "head", 0.767), ("spine2", "head", 0.804)),
     "l_collar": ((("spine3", "neck"), "l_shoulder", 0.46), ("spine3", "l_shoulder", 0.62)),
     "r_collar": ((("spine3", "neck"), "r_shoulder", 0.46), ("spine3", "r_shoulder", 0.62)),
-}  # fmt: skip
+}
 
 # BVH joint name -> canonical joint, per skeleton family.
 _LAFAN1 = {
     "pelvis": "Hips",
-    "l_hip": "LeftUpLeg", "r_hip": "RightUpLeg",
-    "l_knee": "LeftLeg", "r_knee": "RightLeg",
-    "l_ankle": "LeftFoot", "r_ankle": "RightFoot",
-    "l_foot": "LeftToe", "r_foot": "RightToe",
-    "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2",
-    "neck": "Neck", "head": "Head",
-    "l_collar": "LeftShoulder", "r_collar": "RightShoulder",
-    "l_shoulder": "LeftArm", "r_shoulder": "RightArm",
-    "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
-    "l_wrist": "LeftHand", "r_wrist": "RightHand",
-}  # fmt: skip
+    "l_hip": "LeftUpLeg",
+    "r_hip": "RightUpLeg",
+    "l_knee": "LeftLeg",
+    "r_knee": "RightLeg",
+    "l_ankle": "LeftFoot",
+    "r_ankle": "RightFoot",
+    "l_foot": "LeftToe",
+    "r_foot": "RightToe",
+    "spine1": "Spine",
+    "spine2": "Spine1",
+    "spine3": "Spine2",
+    "neck": "Neck",
+    "head": "Head",
+    "l_collar": "LeftShoulder",
+    "r_collar": "RightShoulder",
+    "l_shoulder": "LeftArm",
+    "r_shoulder": "RightArm",
+    "l_elbow": "LeftForeArm",
+    "r_elbow": "RightForeArm",
+    "l_wrist": "LeftHand",
+    "r_wrist": "RightHand",
+}
 # CMU (cgspeed BVH): LowerBack and L/RHipJoint sit on the pelvis, Neck and both Shoulders on Spine1
 # (zero offsets), so spine3 = Spine1 where the arms hang, neck = Neck1, and spine2 and the collars
 # are interpolated rather than mapped to zero-length bones.
@@ -101,17 +117,26 @@ BVH_MAPS: dict[str, dict[str, str]] = {
     "mixamo": {**_LAFAN1, "l_foot": "LeftToeBase", "r_foot": "RightToeBase"},
     "cmu": {
         "pelvis": "Hips",
-        "l_hip": "LeftUpLeg", "r_hip": "RightUpLeg",
-        "l_knee": "LeftLeg", "r_knee": "RightLeg",
-        "l_ankle": "LeftFoot", "r_ankle": "RightFoot",
-        "l_foot": "LeftToeBase", "r_foot": "RightToeBase",
-        "spine1": "Spine", "spine3": "Spine1",
-        "neck": "Neck1", "head": "Head",
-        "l_shoulder": "LeftArm", "r_shoulder": "RightArm",
-        "l_elbow": "LeftForeArm", "r_elbow": "RightForeArm",
-        "l_wrist": "LeftHand", "r_wrist": "RightHand",
+        "l_hip": "LeftUpLeg",
+        "r_hip": "RightUpLeg",
+        "l_knee": "LeftLeg",
+        "r_knee": "RightLeg",
+        "l_ankle": "LeftFoot",
+        "r_ankle": "RightFoot",
+        "l_foot": "LeftToeBase",
+        "r_foot": "RightToeBase",
+        "spine1": "Spine",
+        "spine3": "Spine1",
+        "neck": "Neck1",
+        "head": "Head",
+        "l_shoulder": "LeftArm",
+        "r_shoulder": "RightArm",
+        "l_elbow": "LeftForeArm",
+        "r_elbow": "RightForeArm",
+        "l_wrist": "LeftHand",
+        "r_wrist": "RightHand",
     },
-}  # fmt: skip
+}
 
 _SMPL_H_HANDS = tuple(
     f"{side}_{finger}{k}"
@@ -122,15 +147,17 @@ _SMPL_H_HANDS = tuple(
 # Ready-made joint maps (the JSON map as a dict). AMASS convention: z up, metres; fps comes from the
 # option, the map, or an `fps` / `mocap_framerate` array in the .npz.
 SMPL_24: dict = {
-    "up": "z", "scale": 1.0,
+    "up": "z",
+    "scale": 1.0,
     "names": [*JOINT_NAMES, "l_hand", "r_hand"],
     "joints": {n: i for i, n in enumerate(JOINT_NAMES)},
-}  # fmt: skip
+}
 SMPL_H_52: dict = {
-    "up": "z", "scale": 1.0,
+    "up": "z",
+    "scale": 1.0,
     "names": [*JOINT_NAMES, *_SMPL_H_HANDS],
     "joints": {n: i for i, n in enumerate(JOINT_NAMES)},
-}  # fmt: skip
+}
 JOINT_MAPS: dict[str, dict] = {"smpl_24": SMPL_24, "smpl_h_52": SMPL_H_52}
 _MAP_KEYS = ("fps", "up", "scale", "joints", "names", "key", "description")
 
@@ -198,7 +225,9 @@ def _resolve_scale(scale, joints: np.ndarray) -> float:
         fits = [u for u, h in heights.items() if lo <= h <= hi]
         if not fits:
             seen = ", ".join(f"{h:.2f} m in {u}" for u, h in heights.items())
-            raise _Reject(f"cannot tell the length unit: body height would be {seen}; none in {lo}-{hi} m (pass scale=)")
+            raise _Reject(
+                f"cannot tell the length unit: body height would be {seen}; none in {lo}-{hi} m (pass scale=)"
+            )
         return UNITS[min(fits, key=lambda u: abs(math.log(heights[u] / TYPICAL_HEIGHT)))]
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
         raise _Reject(f"scale must be a positive number of metres per unit, a unit name or 'auto', got {scale!r}")
@@ -285,7 +314,9 @@ def _humanml3d_file(path: Path, text_path: Path, fps: float) -> Iterator[HumanCl
     T = z.shape[0]
 
     def clip(frames: np.ndarray, captions, clip_id: str) -> HumanClip:
-        return HumanClip(sk.resample(frames, fps, FPS).astype(np.float32), FPS, _dedupe(captions), "humanml3d", (), clip_id)
+        return HumanClip(
+            sk.resample(frames, fps, FPS).astype(np.float32), FPS, _dedupe(captions), "humanml3d", (), clip_id
+        )
 
     yield clip(z, (c for c, s, e in lines if s == 0.0 and e == 0.0), name)
     spans: dict[tuple[float, float], list[str]] = {}
@@ -379,7 +410,9 @@ def _parse_hierarchy(tokens: list[str]):
             try:
                 offsets[stack[-1]] = [float(t) for t in tokens[i + 1 : i + 4]]
             except ValueError:
-                raise _Reject(f"joint {names[stack[-1]]}: OFFSET is not three numbers: {tokens[i + 1 : i + 4]}") from None
+                raise _Reject(
+                    f"joint {names[stack[-1]]}: OFFSET is not three numbers: {tokens[i + 1 : i + 4]}"
+                ) from None
             i += 4
         elif tok == "CHANNELS":
             need(1, "CHANNELS")
@@ -451,7 +484,9 @@ def _parse_bvh(text: str) -> BvhMotion:
         frames = int(header["Frames"])
         frame_time = float(header["Frame Time"])
     except ValueError:
-        raise _Reject(f"unreadable MOTION header: Frames: {header['Frames']!r}, Frame Time: {header['Frame Time']!r}") from None
+        raise _Reject(
+            f"unreadable MOTION header: Frames: {header['Frames']!r}, Frame Time: {header['Frame Time']!r}"
+        ) from None
     if frames < 1:
         raise _Reject(f"Frames: {frames}, no motion")
     if not (math.isfinite(frame_time) and frame_time > 0):
@@ -521,8 +556,10 @@ def read_bvh_joint_map(path) -> dict[str, str]:
     A name that is neither a `BVH_MAPS` key nor a readable map file raises ValueError saying so."""
     p = Path(path)
     if not p.is_file():
-        raise ValueError(f"unknown BVH joint map {str(path)!r}: not one of 'auto', {sorted(BVH_MAPS)}, "
-                         "nor a JSON file {canonical joint: BVH joint}")  # fmt: skip
+        raise ValueError(
+            f"unknown BVH joint map {str(path)!r}: not one of 'auto', {sorted(BVH_MAPS)}, "
+            "nor a JSON file {canonical joint: BVH joint}"
+        )
     try:
         mapping = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -661,7 +698,9 @@ def _read_array(path: Path, key: str | None):
             raise _Reject(f".npz has no array {key!r} (holds {files})")
         arr = z[key]
         names = next((tuple(str(n) for n in z[f].reshape(-1)) for f in ("joint_names", "names") if f in files), None)
-        fps = next((float(z[f].reshape(-1)[0]) for f in ("fps", "mocap_framerate") if f in files and z[f].size == 1), None)
+        fps = next(
+            (float(z[f].reshape(-1)[0]) for f in ("fps", "mocap_framerate") if f in files and z[f].size == 1), None
+        )
     return arr, names, fps
 
 

@@ -16,10 +16,29 @@ from pathlib import Path
 import numpy as np
 
 JOINT_NAMES: tuple[str, ...] = (
-    "pelvis", "l_hip", "r_hip", "spine1", "l_knee", "r_knee", "spine2", "l_ankle", "r_ankle", "spine3",
-    "l_foot", "r_foot", "neck", "l_collar", "r_collar", "head", "l_shoulder", "r_shoulder",
-    "l_elbow", "r_elbow", "l_wrist", "r_wrist",
-)  # fmt: skip
+    "pelvis",
+    "l_hip",
+    "r_hip",
+    "spine1",
+    "l_knee",
+    "r_knee",
+    "spine2",
+    "l_ankle",
+    "r_ankle",
+    "spine3",
+    "l_foot",
+    "r_foot",
+    "neck",
+    "l_collar",
+    "r_collar",
+    "head",
+    "l_shoulder",
+    "r_shoulder",
+    "l_elbow",
+    "r_elbow",
+    "l_wrist",
+    "r_wrist",
+)
 NUM_JOINTS = len(JOINT_NAMES)  # 22
 PARENTS: tuple[int, ...] = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
 BONES: tuple[tuple[int, int], ...] = tuple((p, c) for c, p in enumerate(PARENTS) if p >= 0)
@@ -99,14 +118,18 @@ def check_clip(joints: np.ndarray, fps: float) -> list[str]:
     worst = int(np.argmax(change))
     if change[worst] > MAX_BONE_CHANGE:
         p, c = BONES[worst]
-        reasons.append(f"bone {JOINT_NAMES[p]}-{JOINT_NAMES[c]} changes length by {100 * change[worst]:.0f}% over the clip")
+        reasons.append(
+            f"bone {JOINT_NAMES[p]}-{JOINT_NAMES[c]} changes length by {100 * change[worst]:.0f}% over the clip"
+        )
     height = estimate_height(joints)
     if not HEIGHT_RANGE[0] <= height <= HEIGHT_RANGE[1]:
         reasons.append(f"body height {height:.2f} m outside {HEIGHT_RANGE[0]}-{HEIGHT_RANGE[1]} m (wrong units?)")
     speed = np.linalg.norm(np.diff(joints, axis=0), axis=-1) * fps  # (T-1, 22)
     if speed.max() > MAX_JOINT_SPEED:
         t, j = np.unravel_index(int(np.argmax(speed)), speed.shape)
-        reasons.append(f"teleport: {JOINT_NAMES[j]} moves at {speed[t, j]:.1f} m/s at frame {int(t) + 1} (> {MAX_JOINT_SPEED:.0f})")
+        reasons.append(
+            f"teleport: {JOINT_NAMES[j]} moves at {speed[t, j]:.1f} m/s at frame {int(t) + 1} (> {MAX_JOINT_SPEED:.0f})"
+        )
     return reasons
 
 

@@ -42,8 +42,16 @@ import numpy as np
 from jaxschur.human import captions as _captions
 from jaxschur.human.skeleton import ANKLE_TO_SOLE, HEAD_TO_CROWN, NUM_JOINTS, HumanClip, J
 
-INFEASIBLE_KINDS = ("sit_on_air", "lie_on_air", "invisible_steps", "floating", "extreme_speed",
-                    "self_intersection", "jitter", "dropped_frames")  # fmt: skip
+INFEASIBLE_KINDS = (
+    "sit_on_air",
+    "lie_on_air",
+    "invisible_steps",
+    "floating",
+    "extreme_speed",
+    "self_intersection",
+    "jitter",
+    "dropped_frames",
+)
 CATEGORIES = ("locomotion", "whole_body", "arms")
 _MAX_SPEED = 13.5  # m/s: defects stay below skeleton.MAX_JOINT_SPEED (15) so check_clip passes them
 
@@ -168,18 +176,51 @@ def sample_body(rng: np.random.Generator, height_range=(1.5, 1.95)) -> Body:
     spine_total = H - ANKLE_TO_SOLE - HEAD_TO_CROWN - leg - drop
     share = _SPINE_SHARE * r[3:8]
     spine = tuple(float(x) for x in spine_total * share / share.sum())
-    return Body(height=H, thigh=thigh, shin=leg - thigh, drop=drop, hip_w=0.05 * H * r[8],
-                spine=spine, collar=(0.0, 0.043 * H, 0.063 * H), shoulder=(0.0, 0.068 * H * r[9], -0.01 * H),
-                upper_arm=0.172 * H * r[8] ** 0.5, forearm=0.146 * H * r[9] ** 0.5,
-                foot_f=0.075 * H, foot_d=0.055 * H / 1.75)  # fmt: skip
+    return Body(
+        height=H,
+        thigh=thigh,
+        shin=leg - thigh,
+        drop=drop,
+        hip_w=0.05 * H * r[8],
+        spine=spine,
+        collar=(0.0, 0.043 * H, 0.063 * H),
+        shoulder=(0.0, 0.068 * H * r[9], -0.01 * H),
+        upper_arm=0.172 * H * r[8] ** 0.5,
+        forearm=0.146 * H * r[9] ** 0.5,
+        foot_f=0.075 * H,
+        foot_d=0.055 * H / 1.75,
+    )
 
 
 # ------------------------------------------------------------------------------------- channels
 
-_CH = ("v_fwd", "v_lat", "yaw_rate", "off_fwd", "off_lat", "dz", "pelvis_yaw",
-       "sp_pitch", "sp_roll", "sp_yaw", "nk_pitch", "nk_yaw", "nk_roll",
-       "l_shrug", "l_flex", "l_azim", "l_twist", "l_elbow",
-       "r_shrug", "r_flex", "r_azim", "r_twist", "r_elbow", "l_knee_out", "r_knee_out")  # fmt: skip
+_CH = (
+    "v_fwd",
+    "v_lat",
+    "yaw_rate",
+    "off_fwd",
+    "off_lat",
+    "dz",
+    "pelvis_yaw",
+    "sp_pitch",
+    "sp_roll",
+    "sp_yaw",
+    "nk_pitch",
+    "nk_yaw",
+    "nk_roll",
+    "l_shrug",
+    "l_flex",
+    "l_azim",
+    "l_twist",
+    "l_elbow",
+    "r_shrug",
+    "r_flex",
+    "r_azim",
+    "r_twist",
+    "r_elbow",
+    "l_knee_out",
+    "r_knee_out",
+)
 _C = {n: i for i, n in enumerate(_CH)}
 _ARM_KEYS = ("shrug", "flex", "azim", "twist", "elbow")
 _ANGLE_CH = [_C[n] for n in _CH[7:23]]
@@ -271,11 +312,37 @@ class _Part:
 # --------------------------------------------------------------------------------------- gaits
 
 
-def _gait(name, b: Body, p: Params, k: _K, rng, *, run: float, stride: float, duty: float, lift: float,
-          v: float = 0.0, lat: float = 0.0, turn: float = 0.0, heel: float = 0.0, alpha: float = 0.45,
-          first: int | None = None, pattern: str = "alt", bump=(0.0, 0.0, 0.0), rise: float = 0.5,
-          arms: float = 0.0, elbow: float = 0.25, pelvis: float = 0.0, lean: float = 0.0, dz: float = 0.0,
-          lead: float = 0.0, tip: float = 0.0, width: float = 0.0, value: float = 0.0, **extra) -> _Part:
+def _gait(
+    name,
+    b: Body,
+    p: Params,
+    k: _K,
+    rng,
+    *,
+    run: float,
+    stride: float,
+    duty: float,
+    lift: float,
+    v: float = 0.0,
+    lat: float = 0.0,
+    turn: float = 0.0,
+    heel: float = 0.0,
+    alpha: float = 0.45,
+    first: int | None = None,
+    pattern: str = "alt",
+    bump=(0.0, 0.0, 0.0),
+    rise: float = 0.5,
+    arms: float = 0.0,
+    elbow: float = 0.25,
+    pelvis: float = 0.0,
+    lean: float = 0.0,
+    dz: float = 0.0,
+    lead: float = 0.0,
+    tip: float = 0.0,
+    width: float = 0.0,
+    value: float = 0.0,
+    **extra,
+) -> _Part:
     """A stepping action: velocity/turn ramps, footstep rhythm, arm swing and pelvis rotation.
 
     `run` seconds at full speed (plus two 0.5 s ramps), `stride` seconds per full cycle of one foot,
@@ -301,8 +368,23 @@ def _gait(name, b: Body, p: Params, k: _K, rng, *, run: float, stride: float, du
         part.add("yaw_rate", turn / ((tv - t0 - r) / fps) * act)
     if first is None:
         first = int(rng.integers(2))
-    part.gait = dict(pattern=pattern, t0=t0, tv=tv, te=te, S=S, duty=duty, lift=lift, heel=heel, alpha=alpha,
-                     first=first, bump=bump, rise=rise, tip=tip, width=width, **extra)  # fmt: skip
+    part.gait = dict(
+        pattern=pattern,
+        t0=t0,
+        tv=tv,
+        te=te,
+        S=S,
+        duty=duty,
+        lift=lift,
+        heel=heel,
+        alpha=alpha,
+        first=first,
+        bump=bump,
+        rise=rise,
+        tip=tip,
+        width=width,
+        **extra,
+    )
     if arms or pelvis:
         t_land_left = t0 + (1 - duty) * S + (0.0 if first == 0 else 0.5 * S)
         c = np.cos(2 * np.pi * (t - t_land_left) / S) * act
@@ -329,75 +411,235 @@ def _ankle_rise(b: Body, pitch):
 
 
 def _walk(b, p, k, rng):
-    return _gait("walk", b, p, k, rng, v=1.15 * p.speed * b.s**0.5, run=p.seconds, stride=1.08 / p.speed**0.4,
-                 duty=0.6, lift=0.07 * b.s, heel=0.7, alpha=0.45, arms=0.3 * p.amplitude, elbow=0.3,
-                 pelvis=0.07 * p.amplitude, dz=-0.02 * b.s)  # fmt: skip
+    return _gait(
+        "walk",
+        b,
+        p,
+        k,
+        rng,
+        v=1.15 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=1.08 / p.speed**0.4,
+        duty=0.6,
+        lift=0.07 * b.s,
+        heel=0.7,
+        alpha=0.45,
+        arms=0.3 * p.amplitude,
+        elbow=0.3,
+        pelvis=0.07 * p.amplitude,
+        dz=-0.02 * b.s,
+    )
 
 
 def _jog(b, p, k, rng):
-    return _gait("jog", b, p, k, rng, v=2.1 * p.speed * b.s**0.5, run=p.seconds, stride=0.78 / p.speed**0.3,
-                 duty=0.42, lift=0.12 * b.s, heel=0.6, alpha=0.42, arms=0.4 * p.amplitude, elbow=1.3,
-                 pelvis=0.08, lean=0.08)  # fmt: skip
+    return _gait(
+        "jog",
+        b,
+        p,
+        k,
+        rng,
+        v=2.1 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=0.78 / p.speed**0.3,
+        duty=0.42,
+        lift=0.12 * b.s,
+        heel=0.6,
+        alpha=0.42,
+        arms=0.4 * p.amplitude,
+        elbow=1.3,
+        pelvis=0.08,
+        lean=0.08,
+    )
 
 
 def _run(b, p, k, rng):
-    return _gait("run", b, p, k, rng, v=3.1 * p.speed * b.s**0.5, run=p.seconds, stride=0.68 / p.speed**0.3,
-                 duty=0.33, lift=0.2 * b.s, heel=0.7, alpha=0.42, arms=0.55 * p.amplitude, elbow=1.5,
-                 pelvis=0.1, lean=0.15)  # fmt: skip
+    return _gait(
+        "run",
+        b,
+        p,
+        k,
+        rng,
+        v=3.1 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=0.68 / p.speed**0.3,
+        duty=0.33,
+        lift=0.2 * b.s,
+        heel=0.7,
+        alpha=0.42,
+        arms=0.55 * p.amplitude,
+        elbow=1.5,
+        pelvis=0.1,
+        lean=0.15,
+    )
 
 
 def _walk_backwards(b, p, k, rng):
-    return _gait("walk_backwards", b, p, k, rng, v=-0.65 * p.speed * b.s**0.5, run=p.seconds,
-                 stride=1.05 / p.speed**0.3, duty=0.65, lift=0.06 * b.s, alpha=0.5, arms=0.15, elbow=0.3,
-                 lean=-0.03)  # fmt: skip
+    return _gait(
+        "walk_backwards",
+        b,
+        p,
+        k,
+        rng,
+        v=-0.65 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=1.05 / p.speed**0.3,
+        duty=0.65,
+        lift=0.06 * b.s,
+        alpha=0.5,
+        arms=0.15,
+        elbow=0.3,
+        lean=-0.03,
+    )
 
 
 def _sidestep(b, p, k, rng):
     sg = _sgn(p.direction)
-    return _gait("sidestep", b, p, k, rng, lat=sg * 0.35 * p.speed * b.s, run=p.seconds, stride=1.0 / p.speed**0.3,
-                 duty=0.7, lift=0.05 * b.s, alpha=0.5, first=_foot(p.direction), width=0.05 * b.s,
-                 elbow=0.2)  # fmt: skip
+    return _gait(
+        "sidestep",
+        b,
+        p,
+        k,
+        rng,
+        lat=sg * 0.35 * p.speed * b.s,
+        run=p.seconds,
+        stride=1.0 / p.speed**0.3,
+        duty=0.7,
+        lift=0.05 * b.s,
+        alpha=0.5,
+        first=_foot(p.direction),
+        width=0.05 * b.s,
+        elbow=0.2,
+    )
 
 
 def _turn_in_place(b, p, k, rng):
     deg = float(rng.choice([90, 180, 360]))
     ang = math.radians(deg)
-    return _gait("turn_in_place", b, p, k, rng, turn=_sgn(p.direction) * ang, run=max(0.1, ang / (1.3 * p.speed) - 0.5),
-                 stride=0.9, duty=0.65, lift=0.05 * b.s, alpha=0.5, first=_foot(p.direction), value=deg)  # fmt: skip
+    return _gait(
+        "turn_in_place",
+        b,
+        p,
+        k,
+        rng,
+        turn=_sgn(p.direction) * ang,
+        run=max(0.1, ang / (1.3 * p.speed) - 0.5),
+        stride=0.9,
+        duty=0.65,
+        lift=0.05 * b.s,
+        alpha=0.5,
+        first=_foot(p.direction),
+        value=deg,
+    )
 
 
 def _walk_circle(b, p, k, rng):
     radius = 1.2 * p.amplitude * b.s
     v = 0.95 * p.speed * b.s**0.5
     run = 2 * np.pi * radius / v - 0.5
-    return _gait("walk_circle", b, p, k, rng, v=v, turn=_sgn(p.direction) * 2 * np.pi, run=run,
-                 stride=1.05 / p.speed**0.35, duty=0.62, lift=0.07 * b.s, heel=0.4, alpha=0.42, arms=0.25,
-                 elbow=0.3, pelvis=0.06, first=_foot(p.direction), value=radius)  # fmt: skip
+    return _gait(
+        "walk_circle",
+        b,
+        p,
+        k,
+        rng,
+        v=v,
+        turn=_sgn(p.direction) * 2 * np.pi,
+        run=run,
+        stride=1.05 / p.speed**0.35,
+        duty=0.62,
+        lift=0.07 * b.s,
+        heel=0.4,
+        alpha=0.42,
+        arms=0.25,
+        elbow=0.3,
+        pelvis=0.06,
+        first=_foot(p.direction),
+        value=radius,
+    )
 
 
 def _march(b, p, k, rng):
     v = 0.55 * p.speed * b.s**0.5 if p.direction == "forward" else 0.0
-    return _gait("march", b, p, k, rng, v=v, run=p.seconds, stride=1.1 / p.speed**0.3, duty=0.6, lift=0.04,
-                 bump=(0.12 * b.s, 0.0, 0.24 * b.s * p.amplitude), rise=0.4, alpha=0.5, arms=0.6 * p.amplitude,
-                 elbow=1.45)  # fmt: skip
+    return _gait(
+        "march",
+        b,
+        p,
+        k,
+        rng,
+        v=v,
+        run=p.seconds,
+        stride=1.1 / p.speed**0.3,
+        duty=0.6,
+        lift=0.04,
+        bump=(0.12 * b.s, 0.0, 0.24 * b.s * p.amplitude),
+        rise=0.4,
+        alpha=0.5,
+        arms=0.6 * p.amplitude,
+        elbow=1.45,
+    )
 
 
 def _crouch_walk(b, p, k, rng):
-    return _gait("crouch_walk", b, p, k, rng, v=0.6 * p.speed * b.s**0.5, run=p.seconds, stride=1.2 / p.speed**0.3,
-                 duty=0.66, lift=0.06 * b.s, heel=0.2, alpha=0.45, arms=0.15, elbow=0.6, lean=0.35,
-                 dz=-0.27 * b.leg * p.amplitude, lead=0.5)  # fmt: skip
+    return _gait(
+        "crouch_walk",
+        b,
+        p,
+        k,
+        rng,
+        v=0.6 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=1.2 / p.speed**0.3,
+        duty=0.66,
+        lift=0.06 * b.s,
+        heel=0.2,
+        alpha=0.45,
+        arms=0.15,
+        elbow=0.6,
+        lean=0.35,
+        dz=-0.27 * b.leg * p.amplitude,
+        lead=0.5,
+    )
 
 
 def _skip(b, p, k, rng):
-    return _gait("skip", b, p, k, rng, v=1.3 * p.speed * b.s**0.5, run=p.seconds, stride=0.8 / p.speed**0.3,
-                 duty=0.55, lift=0.12 * b.s, heel=0.3, alpha=0.42, arms=0.6 * p.amplitude, elbow=1.1,
-                 pattern="skip", hop_lift=0.07 * b.s)  # fmt: skip
+    return _gait(
+        "skip",
+        b,
+        p,
+        k,
+        rng,
+        v=1.3 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=0.8 / p.speed**0.3,
+        duty=0.55,
+        lift=0.12 * b.s,
+        heel=0.3,
+        alpha=0.42,
+        arms=0.6 * p.amplitude,
+        elbow=1.1,
+        pattern="skip",
+        hop_lift=0.07 * b.s,
+    )
 
 
 def _tiptoe(b, p, k, rng):
-    return _gait("tiptoe", b, p, k, rng, v=0.55 * p.speed * b.s**0.5, run=p.seconds, stride=0.85 / p.speed**0.3,
-                 duty=0.62, lift=0.05 * b.s, alpha=0.45, arms=0.15, elbow=0.5, tip=0.55 * p.amplitude,
-                 lead=0.45)  # fmt: skip
+    return _gait(
+        "tiptoe",
+        b,
+        p,
+        k,
+        rng,
+        v=0.55 * p.speed * b.s**0.5,
+        run=p.seconds,
+        stride=0.85 / p.speed**0.3,
+        duty=0.62,
+        lift=0.05 * b.s,
+        alpha=0.45,
+        arms=0.15,
+        elbow=0.5,
+        tip=0.55 * p.amplitude,
+        lead=0.45,
+    )
 
 
 def _climb_stairs(b, p, k, rng):
@@ -405,13 +647,31 @@ def _climb_stairs(b, p, k, rng):
     tread, rise_h = 0.28 * b.s, float(rng.uniform(0.13, 0.19))
     S = 1.2 / p.speed**0.3
     v = tread / (0.5 * S)
-    return _gait("climb_stairs", b, p, k, rng, v=v, run=max(0.2, steps * tread / v - 0.5), stride=S, duty=0.65,
-                 lift=0.12, heel=0.2, alpha=0.4, arms=0.15, elbow=0.3, lean=0.1, pattern="climb",
-                 steps=steps, step_h=rise_h, value=steps)  # fmt: skip
+    return _gait(
+        "climb_stairs",
+        b,
+        p,
+        k,
+        rng,
+        v=v,
+        run=max(0.2, steps * tread / v - 0.5),
+        stride=S,
+        duty=0.65,
+        lift=0.12,
+        heel=0.2,
+        alpha=0.4,
+        arms=0.15,
+        elbow=0.3,
+        lean=0.1,
+        pattern="climb",
+        steps=steps,
+        step_h=rise_h,
+        value=steps,
+    )
 
 
 def _hop(b, p, k, rng):
-    fps, B = k.fps, k.B
+    B = k.B
     h = _foot(p.side)
     sg = _sgn(p.side)
     Sh = k.f(0.55 / p.speed)
@@ -428,9 +688,20 @@ def _hop(b, p, k, rng):
         part.add("v_fwd", 0.5 * p.speed * b.s * _win(t, t_first - k.f(0.1), t_last, k.f(0.25)))
     part.add("off_lat", sg * 0.9 * b.stance_w * _win(t, 0.0, part.n, B + k.f(0.3)))
     part.arm("both", flex=0.5, azim=1.2, elbow=0.6)
-    part.gait = dict(pattern="hop", hop=h, t_up=t_up, t_down=t_down, hops=hops, tv=t_last, duty=0.58, S=Sh,
-                     lift=0.1 * p.amplitude * b.s, alpha=0.45, hold_bump=(-0.1 * b.s, 0.0, 0.22 * b.s),
-                     hold_rise=k.f(0.3) / (t_down - t_up))  # fmt: skip
+    part.gait = dict(
+        pattern="hop",
+        hop=h,
+        t_up=t_up,
+        t_down=t_down,
+        hops=hops,
+        tv=t_last,
+        duty=0.58,
+        S=Sh,
+        lift=0.1 * p.amplitude * b.s,
+        alpha=0.45,
+        hold_bump=(-0.1 * b.s, 0.0, 0.22 * b.s),
+        hold_rise=k.f(0.3) / (t_down - t_up),
+    )
     return part
 
 
@@ -599,7 +870,7 @@ def _bow(b, p, k, rng):
 
 def _kneel(b, p, k, rng):
     B = k.B
-    f, o = _foot(p.side), 1 - _foot(p.side)
+    f = _foot(p.side)
     knee_r = 0.06 * b.s
     theta = 1.2  # toes tucked under
     z_h = knee_r + b.thigh * 0.995
@@ -653,9 +924,20 @@ def _kick(b, p, k, rng):
 
 def _spin(b, p, k, rng):
     turns = p.reps
-    part = _gait("spin", b, p, k, rng, turn=_sgn(p.direction) * 2 * np.pi * turns,
-                 run=max(0.1, turns * 1.3 / p.speed - 0.5), stride=0.55, duty=0.55, lift=0.05 * b.s, alpha=0.5,
-                 first=_foot(p.direction))  # fmt: skip
+    part = _gait(
+        "spin",
+        b,
+        p,
+        k,
+        rng,
+        turn=_sgn(p.direction) * 2 * np.pi * turns,
+        run=max(0.1, turns * 1.3 / p.speed - 0.5),
+        stride=0.55,
+        duty=0.55,
+        lift=0.05 * b.s,
+        alpha=0.5,
+        first=_foot(p.direction),
+    )
     part.arm("both", flex=1.2 * p.amplitude, azim=1.4, elbow=0.3)
     return part
 
@@ -949,8 +1231,12 @@ def _conduct(b, p, k, rng):
     tc = B + r
     ph = 2 * np.pi * f * np.clip(t - tc, 0, active) / k.fps
     a = p.amplitude
-    part.arm(p.side, flex=1.15 * u + 0.22 * a * np.sin(ph), azim=0.55 * u + 0.18 * a * np.sin(0.5 * ph),
-             elbow=1.3 * u + 0.2 * np.sin(ph + 0.5))  # fmt: skip
+    part.arm(
+        p.side,
+        flex=1.15 * u + 0.22 * a * np.sin(ph),
+        azim=0.55 * u + 0.18 * a * np.sin(0.5 * ph),
+        elbow=1.3 * u + 0.2 * np.sin(ph + 0.5),
+    )
     return part
 
 
@@ -965,10 +1251,15 @@ def _throw(b, p, k, rng):
     part = _Part("throw", p, B + p.reps * P + B)
     t = part.t
     keys = {
-        f"{s}_flex": [0, 2.5, 1.7, 0.7, 0], f"{s}_azim": [0, 1.9, 0.1, -0.6, 0], f"{s}_elbow": [0, 1.7, 0.3, 0.4, 0],
-        f"{s}_twist": [0, 0.9, 0.0, -0.3, 0], "sp_yaw": [0, sg * 0.45, -sg * 0.35, -sg * 0.4, 0],
-        "sp_pitch": [0, -0.1, 0.25, 0.35, 0], f"{o}_flex": [0, 1.2, 0.6, 0.3, 0], f"{o}_azim": [0, 0.3, 0.3, 0.3, 0],
-    }  # fmt: skip
+        f"{s}_flex": [0, 2.5, 1.7, 0.7, 0],
+        f"{s}_azim": [0, 1.9, 0.1, -0.6, 0],
+        f"{s}_elbow": [0, 1.7, 0.3, 0.4, 0],
+        f"{s}_twist": [0, 0.9, 0.0, -0.3, 0],
+        "sp_yaw": [0, sg * 0.45, -sg * 0.35, -sg * 0.4, 0],
+        "sp_pitch": [0, -0.1, 0.25, 0.35, 0],
+        f"{o}_flex": [0, 1.2, 0.6, 0.3, 0],
+        f"{o}_azim": [0, 0.3, 0.3, 0.3, 0],
+    }
     for i in range(p.reps):
         tk = B + i * P + k.f(ts)
         for key, vs in keys.items():
@@ -1063,72 +1354,143 @@ def _spec(name, category, render, **kw):
     return name, ActionSpec(name=name, category=category, render=render, **kw)
 
 
-ACTIONS: dict[str, ActionSpec] = dict([
-    _spec("walk", "locomotion", _walk, directions=("forward",), speed=(0.7, 1.3)),
-    _spec("jog", "locomotion", _jog, directions=("forward",), speed=(0.8, 1.2)),
-    _spec("run", "locomotion", _run, directions=("forward",), speed=(0.85, 1.2)),
-    _spec("walk_backwards", "locomotion", _walk_backwards, directions=("backward",), speed=(0.7, 1.2)),
-    _spec("sidestep", "locomotion", _sidestep, directions=_S_LR, speed=(0.7, 1.25)),
-    _spec("turn_in_place", "locomotion", _turn_in_place, directions=_S_LR, speed=(0.7, 1.3)),
-    _spec("walk_circle", "locomotion", _walk_circle, directions=_S_LR, speed=(0.8, 1.2), amplitude=(0.85, 1.3)),
-    _spec("march", "locomotion", _march, directions=("in place", "forward"), speed=(0.8, 1.25)),
-    _spec("crouch_walk", "locomotion", _crouch_walk, directions=("forward",), speed=(0.75, 1.2),
-          amplitude=(0.85, 1.15)),
-    _spec("hop", "locomotion", _hop, directions=("in place", "forward"), sides=_S_LR, reps=(3, 8), speed=(0.85, 1.2),
-          amplitude=(0.7, 1.3)),
-    _spec("skip", "locomotion", _skip, directions=("forward",), speed=(0.8, 1.2)),
-    _spec("tiptoe", "locomotion", _tiptoe, directions=("forward",), speed=(0.75, 1.25), amplitude=(0.85, 1.15)),
-    _spec("step", "locomotion", _step, directions=("forward", "backward", "left", "right"), reps=(1, 2),
-          speed=(0.8, 1.25)),
-    _spec("squat", "whole_body", _squat, reps=(1, 4), speed=(0.75, 1.3), amplitude=(0.75, 1.3)),
-    _spec("lunge", "whole_body", _lunge, directions=("forward",), sides=_S_LR, reps=(1, 3), speed=(0.8, 1.25),
-          amplitude=(0.85, 1.15)),
-    _spec("jump_in_place", "whole_body", _jump_in_place, reps=(1, 4), amplitude=(0.7, 1.4)),
-    _spec("jump_forward", "whole_body", _jump_forward, directions=("forward",), reps=(1, 3), amplitude=(0.7, 1.3)),
-    _spec("jumping_jacks", "whole_body", _jumping_jacks, reps=(2, 8), speed=(0.8, 1.25)),
-    _spec("bow", "whole_body", _bow, reps=(1, 2), speed=(0.75, 1.3), amplitude=(0.6, 1.45)),
-    _spec("kneel", "whole_body", _kneel, sides=_S_LR, speed=(0.8, 1.2)),
-    _spec("kick", "whole_body", _kick, directions=("forward", "side"), sides=_S_LR, reps=(1, 3),
-          amplitude=(0.75, 1.25)),
-    _spec("spin", "whole_body", _spin, directions=_S_LR, reps=(1, 2), speed=(0.8, 1.25)),
-    _spec("balance", "whole_body", _balance, directions=("forward", "back"), sides=_S_LR),
-    _spec("stretch", "whole_body", _stretch, directions=("up", "side"), sides=_S_LR, reps=(1, 2),
-          side_only_for=("side",)),
-    _spec("twist", "whole_body", _twist, reps=(2, 5)),
-    _spec("toe_touch", "whole_body", _toe_touch, reps=(1, 3), amplitude=(0.85, 1.15)),
-    _spec("calf_raise", "whole_body", _calf_raise, reps=(2, 6)),
-    _spec("lean", "whole_body", _lean, directions=_S_LR, reps=(1, 2)),
-    _spec("stomp", "whole_body", _stomp, sides=_S_LR, reps=(2, 5)),
-    _spec("wave", "arms", _wave, sides=_S_LRB, reps=(2, 6)),
-    _spec("raise_arm", "arms", _raise_arm, directions=("up", "forward", "sideways"), sides=_S_LR, reps=(1, 2)),
-    _spec("raise_arms", "arms", _raise_arms, directions=("up", "forward", "sideways"), sides=("both",), reps=(1, 2)),
-    _spec("clap", "arms", _clap, reps=(3, 8)),
-    _spec("punch", "arms", _punch, sides=_S_LRB, reps=(2, 6)),
-    _spec("point", "arms", _point, directions=("forward", "up", "side"), sides=_S_LR),
-    _spec("reach", "arms", _reach, directions=("forward", "up", "down"), sides=_S_LRB, reps=(1, 2)),
-    _spec("arm_circles", "arms", _arm_circles, directions=("forward", "backward"), sides=_S_LRB, reps=(3, 8)),
-    _spec("shrug", "arms", _shrug, reps=(1, 4)),
-    _spec("conduct", "arms", _conduct, sides=_S_LRB, reps=(4, 10)),
-    _spec("throw", "arms", _throw, sides=_S_LR, reps=(1, 2)),
-    _spec("cross_arms", "arms", _cross_arms),
-    _spec("salute", "arms", _salute, sides=_S_LR),
-    _spec("flap_arms", "arms", _flap_arms, reps=(3, 8)),
-    _spec("hands_on_hips", "arms", _hands_on_hips),
-    _spec("look_around", "arms", _look_around, directions=_S_LR, reps=(1, 2)),
-])  # fmt: skip
+ACTIONS: dict[str, ActionSpec] = dict(
+    [
+        _spec("walk", "locomotion", _walk, directions=("forward",), speed=(0.7, 1.3)),
+        _spec("jog", "locomotion", _jog, directions=("forward",), speed=(0.8, 1.2)),
+        _spec("run", "locomotion", _run, directions=("forward",), speed=(0.85, 1.2)),
+        _spec("walk_backwards", "locomotion", _walk_backwards, directions=("backward",), speed=(0.7, 1.2)),
+        _spec("sidestep", "locomotion", _sidestep, directions=_S_LR, speed=(0.7, 1.25)),
+        _spec("turn_in_place", "locomotion", _turn_in_place, directions=_S_LR, speed=(0.7, 1.3)),
+        _spec("walk_circle", "locomotion", _walk_circle, directions=_S_LR, speed=(0.8, 1.2), amplitude=(0.85, 1.3)),
+        _spec("march", "locomotion", _march, directions=("in place", "forward"), speed=(0.8, 1.25)),
+        _spec(
+            "crouch_walk",
+            "locomotion",
+            _crouch_walk,
+            directions=("forward",),
+            speed=(0.75, 1.2),
+            amplitude=(0.85, 1.15),
+        ),
+        _spec(
+            "hop",
+            "locomotion",
+            _hop,
+            directions=("in place", "forward"),
+            sides=_S_LR,
+            reps=(3, 8),
+            speed=(0.85, 1.2),
+            amplitude=(0.7, 1.3),
+        ),
+        _spec("skip", "locomotion", _skip, directions=("forward",), speed=(0.8, 1.2)),
+        _spec("tiptoe", "locomotion", _tiptoe, directions=("forward",), speed=(0.75, 1.25), amplitude=(0.85, 1.15)),
+        _spec(
+            "step",
+            "locomotion",
+            _step,
+            directions=("forward", "backward", "left", "right"),
+            reps=(1, 2),
+            speed=(0.8, 1.25),
+        ),
+        _spec("squat", "whole_body", _squat, reps=(1, 4), speed=(0.75, 1.3), amplitude=(0.75, 1.3)),
+        _spec(
+            "lunge",
+            "whole_body",
+            _lunge,
+            directions=("forward",),
+            sides=_S_LR,
+            reps=(1, 3),
+            speed=(0.8, 1.25),
+            amplitude=(0.85, 1.15),
+        ),
+        _spec("jump_in_place", "whole_body", _jump_in_place, reps=(1, 4), amplitude=(0.7, 1.4)),
+        _spec("jump_forward", "whole_body", _jump_forward, directions=("forward",), reps=(1, 3), amplitude=(0.7, 1.3)),
+        _spec("jumping_jacks", "whole_body", _jumping_jacks, reps=(2, 8), speed=(0.8, 1.25)),
+        _spec("bow", "whole_body", _bow, reps=(1, 2), speed=(0.75, 1.3), amplitude=(0.6, 1.45)),
+        _spec("kneel", "whole_body", _kneel, sides=_S_LR, speed=(0.8, 1.2)),
+        _spec(
+            "kick",
+            "whole_body",
+            _kick,
+            directions=("forward", "side"),
+            sides=_S_LR,
+            reps=(1, 3),
+            amplitude=(0.75, 1.25),
+        ),
+        _spec("spin", "whole_body", _spin, directions=_S_LR, reps=(1, 2), speed=(0.8, 1.25)),
+        _spec("balance", "whole_body", _balance, directions=("forward", "back"), sides=_S_LR),
+        _spec(
+            "stretch",
+            "whole_body",
+            _stretch,
+            directions=("up", "side"),
+            sides=_S_LR,
+            reps=(1, 2),
+            side_only_for=("side",),
+        ),
+        _spec("twist", "whole_body", _twist, reps=(2, 5)),
+        _spec("toe_touch", "whole_body", _toe_touch, reps=(1, 3), amplitude=(0.85, 1.15)),
+        _spec("calf_raise", "whole_body", _calf_raise, reps=(2, 6)),
+        _spec("lean", "whole_body", _lean, directions=_S_LR, reps=(1, 2)),
+        _spec("stomp", "whole_body", _stomp, sides=_S_LR, reps=(2, 5)),
+        _spec("wave", "arms", _wave, sides=_S_LRB, reps=(2, 6)),
+        _spec("raise_arm", "arms", _raise_arm, directions=("up", "forward", "sideways"), sides=_S_LR, reps=(1, 2)),
+        _spec(
+            "raise_arms", "arms", _raise_arms, directions=("up", "forward", "sideways"), sides=("both",), reps=(1, 2)
+        ),
+        _spec("clap", "arms", _clap, reps=(3, 8)),
+        _spec("punch", "arms", _punch, sides=_S_LRB, reps=(2, 6)),
+        _spec("point", "arms", _point, directions=("forward", "up", "side"), sides=_S_LR),
+        _spec("reach", "arms", _reach, directions=("forward", "up", "down"), sides=_S_LRB, reps=(1, 2)),
+        _spec("arm_circles", "arms", _arm_circles, directions=("forward", "backward"), sides=_S_LRB, reps=(3, 8)),
+        _spec("shrug", "arms", _shrug, reps=(1, 4)),
+        _spec("conduct", "arms", _conduct, sides=_S_LRB, reps=(4, 10)),
+        _spec("throw", "arms", _throw, sides=_S_LR, reps=(1, 2)),
+        _spec("cross_arms", "arms", _cross_arms),
+        _spec("salute", "arms", _salute, sides=_S_LR),
+        _spec("flap_arms", "arms", _flap_arms, reps=(3, 8)),
+        _spec("hands_on_hips", "arms", _hands_on_hips),
+        _spec("look_around", "arms", _look_around, directions=_S_LR, reps=(1, 2)),
+    ]
+)
 ACTION_NAMES: tuple[str, ...] = tuple(ACTIONS)
 
 # Motions that only infeasible clips contain (they need support that is not there).
-_DEFECT_ACTIONS: dict[str, ActionSpec] = dict([
-    _spec("sit_down", "whole_body", _sit_down, directions=("stand", "stay")),
-    _spec("lie_down", "whole_body", _lie_down),
-    _spec("climb_stairs", "locomotion", _climb_stairs, directions=("up",), reps=(3, 8), speed=(0.8, 1.2)),
-])  # fmt: skip
+_DEFECT_ACTIONS: dict[str, ActionSpec] = dict(
+    [
+        _spec("sit_down", "whole_body", _sit_down, directions=("stand", "stay")),
+        _spec("lie_down", "whole_body", _lie_down),
+        _spec("climb_stairs", "locomotion", _climb_stairs, directions=("up",), reps=(3, 8), speed=(0.8, 1.2)),
+    ]
+)
 # Slow enough that a 3-5x time compression stays under check_clip's teleport limit.
-_CALM = tuple(n for n in ACTION_NAMES if n not in {
-    "run", "jog", "skip", "hop", "jump_in_place", "jump_forward", "jumping_jacks", "kick", "spin", "stomp",
-    "throw", "punch", "flap_arms", "wave", "clap", "arm_circles", "conduct", "march", "walk_circle", "lunge",
-})  # fmt: skip
+_CALM = tuple(
+    n
+    for n in ACTION_NAMES
+    if n
+    not in {
+        "run",
+        "jog",
+        "skip",
+        "hop",
+        "jump_in_place",
+        "jump_forward",
+        "jumping_jacks",
+        "kick",
+        "spin",
+        "stomp",
+        "throw",
+        "punch",
+        "flap_arms",
+        "wave",
+        "clap",
+        "arm_circles",
+        "conduct",
+        "march",
+        "walk_circle",
+        "lunge",
+    }
+)
 
 
 def sample_params(spec: ActionSpec, rng: np.random.Generator, cfg: SynthConfig) -> Params:
@@ -1156,8 +1518,30 @@ class _Track:
     def _hold(self, t):
         if t > self.t:
             x, y, z = self.toe
-            self.seg.append((self.t, t, x, y, z, x, y, z, self.yaw, self.yaw, self.pitch, self.pitch,
-                             0.0, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0))  # fmt: skip
+            self.seg.append(
+                (
+                    self.t,
+                    t,
+                    x,
+                    y,
+                    z,
+                    x,
+                    y,
+                    z,
+                    self.yaw,
+                    self.yaw,
+                    self.pitch,
+                    self.pitch,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.5,
+                    0.0,
+                    0.0,
+                    0.0,
+                )
+            )
             self.t = t
 
     def pivot(self, t0, t1, pitch):
@@ -1165,8 +1549,9 @@ class _Track:
         t1 = max(t1, t0 + 1.0)
         self._hold(t0)
         x, y, z = self.toe
-        self.seg.append((t0, t1, x, y, z, x, y, z, self.yaw, self.yaw, self.pitch, pitch,
-                         0.0, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0))  # fmt: skip
+        self.seg.append(
+            (t0, t1, x, y, z, x, y, z, self.yaw, self.yaw, self.pitch, pitch, 0.0, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0)
+        )
         self.pitch, self.t = pitch, t1
 
     def swing(self, t0, t1, toe, yaw, pitch=0.0, lift=0.0, bump=(0.0, 0.0, 0.0), rise=0.5, para=0, pbump=0.0):
@@ -1174,8 +1559,30 @@ class _Track:
         t1 = max(t1, t0 + 2.0)
         self._hold(t0)
         x, y, z = self.toe
-        self.seg.append((t0, t1, x, y, z, toe[0], toe[1], toe[2], self.yaw, yaw, self.pitch, pitch,
-                         lift, bump[0], bump[1], bump[2], rise, float(para), pbump, 1.0))  # fmt: skip
+        self.seg.append(
+            (
+                t0,
+                t1,
+                x,
+                y,
+                z,
+                toe[0],
+                toe[1],
+                toe[2],
+                self.yaw,
+                yaw,
+                self.pitch,
+                pitch,
+                lift,
+                bump[0],
+                bump[1],
+                bump[2],
+                rise,
+                float(para),
+                pbump,
+                1.0,
+            )
+        )
         self.toe, self.yaw, self.pitch, self.t = toe, yaw, pitch, t1
 
     def close_to(self, toe, yaw) -> bool:
@@ -1206,17 +1613,33 @@ def _plan(parts, starts, b: Body, T: int, fps: float, bx, by, heading, cross_par
                 tr.pivot(a + t0, a + t1, kw["pitch"])
                 continue
             toe, yaw = neutral(f, a + kw.get("ref", t1), kw.get("dx", 0.0), kw.get("dy", 0.0), kw.get("dz", 0.0))
-            tr.swing(a + t0, a + t1, toe, yaw, pitch=kw.get("pitch", 0.0), lift=kw.get("lift", 0.0),
-                     bump=world(kw.get("bump", (0.0, 0.0, 0.0)), yaw), rise=kw.get("rise", 0.5),
-                     para=kw.get("para", 0), pbump=kw.get("pbump", 0.0))  # fmt: skip
+            tr.swing(
+                a + t0,
+                a + t1,
+                toe,
+                yaw,
+                pitch=kw.get("pitch", 0.0),
+                lift=kw.get("lift", 0.0),
+                bump=world(kw.get("bump", (0.0, 0.0, 0.0)), yaw),
+                rise=kw.get("rise", 0.5),
+                para=kw.get("para", 0),
+                pbump=kw.get("pbump", 0.0),
+            )
         g = part.gait
         if g is None:
             continue
         if g["pattern"] == "hop":
             h, o = g["hop"], 1 - g["hop"]
             toe, yaw = neutral(o, a + g["t_down"])
-            tracks[o].swing(a + g["t_up"], a + g["t_down"], toe, yaw, bump=world(g["hold_bump"], yaw),
-                            rise=g["hold_rise"], pbump=0.3)  # fmt: skip
+            tracks[o].swing(
+                a + g["t_up"],
+                a + g["t_down"],
+                toe,
+                yaw,
+                bump=world(g["hold_bump"], yaw),
+                rise=g["hold_rise"],
+                pbump=0.3,
+            )
             stance = g["duty"] * g["S"]
             for tl, tland in g["hops"]:
                 toe, yaw = neutral(h, a + min(tland + g["alpha"] * stance, g["tv"]))
@@ -1464,9 +1887,9 @@ def _apply_jitter(C, rng, fps):
         L = int(rng.integers(3, 13))
         t = int(rng.integers(0, max(1, T - L)))
         cols = rng.choice(_ANGLE_CH, size=int(rng.integers(3, 9)), replace=False)
-        noise[t:t + L, cols] = rng.normal(0.0, rng.uniform(0.12, 0.3), size=(min(L, T - t), len(cols)))
+        noise[t : t + L, cols] = rng.normal(0.0, rng.uniform(0.12, 0.3), size=(min(L, T - t), len(cols)))
         for name in ("off_fwd", "off_lat", "dz"):
-            noise[t:t + L, _C[name]] = rng.normal(0.0, 0.012, size=min(L, T - t))
+            noise[t : t + L, _C[name]] = rng.normal(0.0, 0.012, size=min(L, T - t))
     return noise
 
 
@@ -1527,7 +1950,7 @@ def _build(cfg: SynthConfig, index: int, actions=None, defect=None):
         if not part.meta.get("keep_end"):
             env = env * _ss((n - 0.5 - t) / B)
         for key, v in part.ch.items():
-            C[a:a + n, _C[key]] += v * env
+            C[a : a + n, _C[key]] += v * env
     tt = np.arange(T) / fps
     ph = rng.uniform(0, 2 * np.pi, 2)
     C[:, _C["off_fwd"]] += 0.006 * body.s * np.sin(2 * np.pi * tt / 3.7 + ph[0])  # idle sway
@@ -1590,19 +2013,43 @@ def _build(cfg: SynthConfig, index: int, actions=None, defect=None):
             while m > 1 and np.sqrt(((P[t + m] - P[t]) ** 2).sum(-1)).max() * fps >= _MAX_SPEED:
                 m -= 1
             if m > 1:
-                P[t + 1:t + m] = P[t]
+                P[t + 1 : t + m] = P[t]
 
     segments = tuple(
-        Segment(name=part.name, category=spec.category, start=s0, end=s1, speed=p.speed, amplitude=p.amplitude,
-                direction=p.direction, side=p.side, reps=p.reps, seconds=(s1 - s0) / fps, value=float(part.value))
+        Segment(
+            name=part.name,
+            category=spec.category,
+            start=s0,
+            end=s1,
+            speed=p.speed,
+            amplitude=p.amplitude,
+            direction=p.direction,
+            side=p.side,
+            reps=p.reps,
+            seconds=(s1 - s0) / fps,
+            value=float(part.value),
+        )
         for part, spec, p, (s0, s1) in zip(parts, specs, params, seg_bounds)
-    )  # fmt: skip
+    )
     clip_id = f"synth-{cfg.seed}-{index:08d}"
     text = _captions.describe(segments, rng, cfg.captions_per_clip)
-    clip = HumanClip(joints=P.astype(np.float32), fps=fps, captions=text, source="synth",
-                     tags=("infeasible", defect) if defect else (), clip_id=clip_id)  # fmt: skip
-    labels = ClipLabels(clip_id=clip_id, segments=segments, height=body.height, flat_contact=flat, toe_contact=toe_c,
-                        defect=defect, time_scale=kf)  # fmt: skip
+    clip = HumanClip(
+        joints=P.astype(np.float32),
+        fps=fps,
+        captions=text,
+        source="synth",
+        tags=("infeasible", defect) if defect else (),
+        clip_id=clip_id,
+    )
+    labels = ClipLabels(
+        clip_id=clip_id,
+        segments=segments,
+        height=body.height,
+        flat_contact=flat,
+        toe_contact=toe_c,
+        defect=defect,
+        time_scale=kf,
+    )
     return clip, labels, err
 
 

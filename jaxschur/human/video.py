@@ -57,16 +57,60 @@ from jaxschur.human.skeleton import FPS, HumanClip, J, Rejected
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
 NUM_LANDMARKS = 33
 BLAZE = {
-    n: i for i, n in enumerate((
-        "nose", "l_eye_inner", "l_eye", "l_eye_outer", "r_eye_inner", "r_eye", "r_eye_outer", "l_ear", "r_ear",
-        "mouth_l", "mouth_r", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_pinky",
-        "r_pinky", "l_index", "r_index", "l_thumb", "r_thumb", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle",
-        "r_ankle", "l_heel", "r_heel", "l_foot_index", "r_foot_index",
-    ))
-}  # fmt: skip
+    n: i
+    for i, n in enumerate(
+        (
+            "nose",
+            "l_eye_inner",
+            "l_eye",
+            "l_eye_outer",
+            "r_eye_inner",
+            "r_eye",
+            "r_eye_outer",
+            "l_ear",
+            "r_ear",
+            "mouth_l",
+            "mouth_r",
+            "l_shoulder",
+            "r_shoulder",
+            "l_elbow",
+            "r_elbow",
+            "l_wrist",
+            "r_wrist",
+            "l_pinky",
+            "r_pinky",
+            "l_index",
+            "r_index",
+            "l_thumb",
+            "r_thumb",
+            "l_hip",
+            "r_hip",
+            "l_knee",
+            "r_knee",
+            "l_ankle",
+            "r_ankle",
+            "l_heel",
+            "r_heel",
+            "l_foot_index",
+            "r_foot_index",
+        )
+    )
+}
 TORSO = np.array([BLAZE[n] for n in ("l_shoulder", "r_shoulder", "l_hip", "r_hip")])
-DIRECT = ("l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_hip", "r_hip", "l_knee", "r_knee",
-          "l_ankle", "r_ankle")  # fmt: skip
+DIRECT = (
+    "l_shoulder",
+    "r_shoulder",
+    "l_elbow",
+    "r_elbow",
+    "l_wrist",
+    "r_wrist",
+    "l_hip",
+    "r_hip",
+    "l_knee",
+    "r_knee",
+    "l_ankle",
+    "r_ankle",
+)
 # camera (x right, y down, z away) -> ours (x forward = away from the camera, y left, z up); det +1
 FLIGHT_MARGIN = 0.08  # metres the image track must lift the hips above contact to count as flight
 CAMERA_TO_WORLD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -112,21 +156,30 @@ class MediaPipePose:
 
     name = "mediapipe-blazepose-full"
 
-    def __init__(self, model_complexity: int = 1, min_detection_confidence: float = 0.5,
-                 min_tracking_confidence: float = 0.5):  # fmt: skip
+    def __init__(
+        self, model_complexity: int = 1, min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5
+    ):
         if model_complexity != 1:
-            raise ValueError(f"model_complexity={model_complexity} is not available offline: the mediapipe "
-                             "wheel ships only the full model (1); 0 (lite) and 2 (heavy) are downloaded at first "
-                             "use and fail without network")  # fmt: skip
+            raise ValueError(
+                f"model_complexity={model_complexity} is not available offline: the mediapipe "
+                "wheel ships only the full model (1); 0 (lite) and 2 (heavy) are downloaded at first "
+                "use and fail without network"
+            )
         try:
             import mediapipe as mp
         except ImportError as e:
-            raise ImportError(f"video pose estimation needs mediapipe ({e}); run `make setup` or "
-                              "`pip install --no-deps mediapipe==0.10.21` (see the Makefile)") from e  # fmt: skip
+            raise ImportError(
+                f"video pose estimation needs mediapipe ({e}); run `make setup` or "
+                "`pip install --no-deps mediapipe==0.10.21` (see the Makefile)"
+            ) from e
         self._mp = mp
-        self._args = dict(static_image_mode=False, model_complexity=1, smooth_landmarks=True,
-                          min_detection_confidence=min_detection_confidence,
-                          min_tracking_confidence=min_tracking_confidence)  # fmt: skip
+        self._args = dict(
+            static_image_mode=False,
+            model_complexity=1,
+            smooth_landmarks=True,
+            min_detection_confidence=min_detection_confidence,
+            min_tracking_confidence=min_tracking_confidence,
+        )
         self._pose = None
 
     def reset(self) -> None:
@@ -187,8 +240,9 @@ def _hist(bgr: np.ndarray) -> np.ndarray:
     return cv2.normalize(h, h).astype(np.float32)
 
 
-def read_track(path, backend: PoseBackend | None = None, cfg: VideoConfig | None = None,
-               progress: bool = False) -> VideoTrack:  # fmt: skip
+def read_track(
+    path, backend: PoseBackend | None = None, cfg: VideoConfig | None = None, progress: bool = False
+) -> VideoTrack:
     """Run the pose backend over every frame of a video. Raises `VideoError` for an unreadable file."""
     import cv2
 
@@ -213,8 +267,15 @@ def read_track(path, backend: PoseBackend | None = None, cfg: VideoConfig | None
     prev = None
     from tqdm import tqdm
 
-    bar = tqdm(total=header or None, unit="frame", desc=path.name[:24], file=sys.stderr, disable=not progress,
-               leave=False, dynamic_ncols=True)  # fmt: skip
+    bar = tqdm(
+        total=header or None,
+        unit="frame",
+        desc=path.name[:24],
+        file=sys.stderr,
+        disable=not progress,
+        leave=False,
+        dynamic_ncols=True,
+    )
     try:
         while True:
             ok, bgr = cap.read()
@@ -245,7 +306,9 @@ def read_track(path, backend: PoseBackend | None = None, cfg: VideoConfig | None
     T = len(world)
     if T == 0:
         raise VideoError("no frame could be decoded (empty, corrupt or truncated video)")
-    note = f"decoding stopped at frame {T} of {header} (truncated or corrupt file)" if header and T < 0.95 * header else ""
+    note = (
+        f"decoding stopped at frame {T} of {header} (truncated or corrupt file)" if header and T < 0.95 * header else ""
+    )
     return VideoTrack(fps, W, H, np.array(world), np.array(vis), np.array(image), np.array(shots, bool), header, note)
 
 
@@ -277,7 +340,9 @@ def landmarks_to_joints(world: np.ndarray, visibility: np.ndarray) -> tuple[np.n
     return out, v
 
 
-def camera_translation(world: np.ndarray, image: np.ndarray, visibility: np.ndarray, f: float, c: np.ndarray) -> np.ndarray:
+def camera_translation(
+    world: np.ndarray, image: np.ndarray, visibility: np.ndarray, f: float, c: np.ndarray
+) -> np.ndarray:
     """Per-frame camera-frame position of the hip centre: (T, 33, 3), (T, 33, 2), (T, 33) -> (T, 3).
 
     Minimises sum_i w_i |pi(X_i + t) - u_i|^2 linearised as f (X + t_x) - (u - c_x)(Z + t_z) = 0 (and
@@ -370,8 +435,12 @@ def _piece(track: VideoTrack, a: int, b: int, good: np.ndarray, stem: str, cfg: 
     g = good[a:b]
     low = 1.0 - g.mean()
     if low > cfg.max_low_confidence:
-        return Rejected(cid, "video", f"person tracked in only {100 * (1 - low):.0f}% of frames {a}-{b} "
-                                      f"(needs {100 * (1 - cfg.max_low_confidence):.0f}%)")  # fmt: skip
+        return Rejected(
+            cid,
+            "video",
+            f"person tracked in only {100 * (1 - low):.0f}% of frames {a}-{b} "
+            f"(needs {100 * (1 - cfg.max_low_confidence):.0f}%)",
+        )
     world, image, vis = track.world[a:b], track.image[a:b], track.visibility[a:b].copy()
     vis[~g] = 0.0
     world, image = _interpolate(world, g), _interpolate(image, g)
@@ -413,8 +482,13 @@ def track_to_clips(track: VideoTrack, stem: str, cfg: VideoConfig | None = None)
     good = detected & (track.visibility[:, TORSO].mean(1) >= cfg.min_visibility)
     out: list[VideoClip | Rejected] = []
     if detected.mean() < cfg.min_detection_rate:
-        return [Rejected(f"{stem}_{0:07.2f}-{T / fps:07.2f}", "video",
-                         f"nobody detected: a person in {int(detected.sum())} of {T} frames")]  # fmt: skip
+        return [
+            Rejected(
+                f"{stem}_{0:07.2f}-{T / fps:07.2f}",
+                "video",
+                f"nobody detected: a person in {int(detected.sum())} of {T} frames",
+            )
+        ]
     # long losses split the video; short ones stay inside a piece (interpolated)
     lost_long = np.zeros(T, bool)
     for a, b in _runs(~good):
@@ -426,8 +500,13 @@ def track_to_clips(track: VideoTrack, stem: str, cfg: VideoConfig | None = None)
         for a, b in _runs(keep[s0:s1]):
             a, b = a + s0, b + s0
             if (b - a) < S.MIN_SECONDS * fps:
-                out.append(Rejected(f"{stem}_{a / fps:07.2f}-{b / fps:07.2f}", "video",
-                                    f"tracked piece too short: {(b - a) / fps:.2f} s < {S.MIN_SECONDS:.0f} s"))  # fmt: skip
+                out.append(
+                    Rejected(
+                        f"{stem}_{a / fps:07.2f}-{b / fps:07.2f}",
+                        "video",
+                        f"tracked piece too short: {(b - a) / fps:.2f} s < {S.MIN_SECONDS:.0f} s",
+                    )
+                )
                 continue
             out.append(_piece(track, a, b, good, stem, cfg))
     if not out:
@@ -435,8 +514,14 @@ def track_to_clips(track: VideoTrack, stem: str, cfg: VideoConfig | None = None)
     return out
 
 
-def load_video(path, backend: PoseBackend | None = None, cfg: VideoConfig | None = None, *,
-               track: VideoTrack | None = None, progress: bool = False) -> list[VideoClip | Rejected]:  # fmt: skip
+def load_video(
+    path,
+    backend: PoseBackend | None = None,
+    cfg: VideoConfig | None = None,
+    *,
+    track: VideoTrack | None = None,
+    progress: bool = False,
+) -> list[VideoClip | Rejected]:
     """One video -> its clips and rejections; never raises for a bad video."""
     path = Path(path)
     stem = path.stem
@@ -481,20 +566,36 @@ def _save_track(p: Path, tr: VideoTrack) -> None:
 
     buf = io.BytesIO()
     meta = {"fps": tr.fps, "width": tr.width, "height": tr.height, "header_frames": tr.header_frames, "note": tr.note}
-    np.savez(buf, world=tr.world.astype(np.float32), visibility=tr.visibility.astype(np.float32),
-             image=tr.image.astype(np.float32), shot_start=tr.shot_start, meta=np.array(json.dumps(meta)))  # fmt: skip
+    np.savez(
+        buf,
+        world=tr.world.astype(np.float32),
+        visibility=tr.visibility.astype(np.float32),
+        image=tr.image.astype(np.float32),
+        shot_start=tr.shot_start,
+        meta=np.array(json.dumps(meta)),
+    )
     atomic_write_bytes(p, buf.getvalue())
 
 
 def _load_track(p: Path) -> VideoTrack:
     with np.load(p, allow_pickle=False) as z:
         m = json.loads(str(z["meta"]))
-        return VideoTrack(m["fps"], m["width"], m["height"], z["world"].astype(float), z["visibility"].astype(float),
-                          z["image"].astype(float), z["shot_start"], m["header_frames"], m["note"])  # fmt: skip
+        return VideoTrack(
+            m["fps"],
+            m["width"],
+            m["height"],
+            z["world"].astype(float),
+            z["visibility"].astype(float),
+            z["image"].astype(float),
+            z["shot_start"],
+            m["header_frames"],
+            m["note"],
+        )
 
 
-def iter_videos(path, cache=None, progress: bool = False, backend: PoseBackend | None = None,
-                cfg: VideoConfig | None = None) -> Iterator[HumanClip | Rejected]:  # fmt: skip
+def iter_videos(
+    path, cache=None, progress: bool = False, backend: PoseBackend | None = None, cfg: VideoConfig | None = None
+) -> Iterator[HumanClip | Rejected]:
     """Clips and rejections of a video file or a folder of them, for `dataset.build`.
 
     cache: folder for each finished video's landmarks (pose estimation is the slow part; a rerun after
@@ -502,7 +603,9 @@ def iter_videos(path, cache=None, progress: bool = False, backend: PoseBackend |
     """
     files = video_files(path)
     if not files:
-        yield Rejected(Path(path).name, "video", f"no video files ({', '.join(VIDEO_SUFFIXES)}) under {path}", str(path))
+        yield Rejected(
+            Path(path).name, "video", f"no video files ({', '.join(VIDEO_SUFFIXES)}) under {path}", str(path)
+        )
         return
     cache = Path(cache) if cache else None
     frames, t0 = 0, time.time()
@@ -527,7 +630,10 @@ def iter_videos(path, cache=None, progress: bool = False, backend: PoseBackend |
             items = [Rejected(f.stem, "video", f"video error: {type(e).__name__}: {e}", str(f))]
         if progress:
             rate = frames / max(time.time() - t0, 1e-9)
-            print(f"[video {k + 1}/{len(files)}] {f.name}: {sum(isinstance(i, VideoClip) for i in items)} clip(s), "
-                  f"{rate:.1f} frames/s", file=sys.stderr)  # fmt: skip
+            print(
+                f"[video {k + 1}/{len(files)}] {f.name}: {sum(isinstance(i, VideoClip) for i in items)} clip(s), "
+                f"{rate:.1f} frames/s",
+                file=sys.stderr,
+            )
         for it in items:
             yield it.clip if isinstance(it, VideoClip) else it

@@ -42,14 +42,23 @@ J = S.J
 # keypoint -> [(human joint, weight)]
 CORRESPONDENCE: dict[str, tuple[tuple[str, float], ...]] = {
     "pelvis": (("l_hip", 0.5), ("r_hip", 0.5)),
-    "right_hip": (("r_hip", 1.0),), "right_knee": (("r_knee", 1.0),), "right_ankle": (("r_ankle", 1.0),),
-    "left_hip": (("l_hip", 1.0),), "left_knee": (("l_knee", 1.0),), "left_ankle": (("l_ankle", 1.0),),
+    "right_hip": (("r_hip", 1.0),),
+    "right_knee": (("r_knee", 1.0),),
+    "right_ankle": (("r_ankle", 1.0),),
+    "left_hip": (("l_hip", 1.0),),
+    "left_knee": (("l_knee", 1.0),),
+    "left_ankle": (("l_ankle", 1.0),),
     "spine": (("spine2", 1.0),),
     "thorax": (("l_shoulder", 0.5), ("r_shoulder", 0.5)),
-    "neck": (("neck", 1.0),), "head": (("head", 1.0),),
-    "left_shoulder": (("l_shoulder", 1.0),), "left_elbow": (("l_elbow", 1.0),), "left_wrist": (("l_wrist", 1.0),),
-    "right_shoulder": (("r_shoulder", 1.0),), "right_elbow": (("r_elbow", 1.0),), "right_wrist": (("r_wrist", 1.0),),
-}  # fmt: skip
+    "neck": (("neck", 1.0),),
+    "head": (("head", 1.0),),
+    "left_shoulder": (("l_shoulder", 1.0),),
+    "left_elbow": (("l_elbow", 1.0),),
+    "left_wrist": (("l_wrist", 1.0),),
+    "right_shoulder": (("r_shoulder", 1.0),),
+    "right_elbow": (("r_elbow", 1.0),),
+    "right_wrist": (("r_wrist", 1.0),),
+}
 
 
 def _correspondence_matrix() -> np.ndarray:
@@ -92,12 +101,15 @@ def bone_lengths(hk):
 @functools.cache
 def robot_reference() -> dict:
     """G1 keypoints in the T-pose: bone lengths (in `BONES` order) and the hip-centre height."""
-    kpos = np.asarray(jax.jit(keypoint_fk)(jnp.asarray(C.t_pose_qpos()))[0])  # jitted: op by op it compiled ~100 tiny programs
+    kpos = np.asarray(
+        jax.jit(keypoint_fk)(jnp.asarray(C.t_pose_qpos()))[0]
+    )  # jitted: op by op it compiled ~100 tiny programs
     lengths = np.array([np.linalg.norm(kpos[c] - kpos[p]) for p, c in BONES], np.float32)
     leg = 0.5 * sum(
-        np.linalg.norm(kpos[KP[f"{s}_hip"]] - kpos[KP[f"{s}_knee"]]) + np.linalg.norm(kpos[KP[f"{s}_knee"]] - kpos[KP[f"{s}_ankle"]])
+        np.linalg.norm(kpos[KP[f"{s}_hip"]] - kpos[KP[f"{s}_knee"]])
+        + np.linalg.norm(kpos[KP[f"{s}_knee"]] - kpos[KP[f"{s}_ankle"]])
         for s in ("left", "right")
-    )  # fmt: skip
+    )
     return {"bone_lengths": lengths, "hip_height": float(kpos[KP["pelvis"], 2]), "leg": float(leg)}
 
 
@@ -134,8 +146,11 @@ def _scales(human):
     scale = jnp.asarray(ref["bone_lengths"])[None] / jnp.maximum(human, 1e-3)
     # Standing hip height of the human: straight leg plus the ankle-to-sole offset of skeleton.py;
     # the robot's: its keypoint leg plus its ankle keypoint height, i.e. its T-pose hip height.
-    leg = {s: human[:, BONES.index((KP[f"{s}_hip"], KP[f"{s}_knee"]))] + human[:, BONES.index((KP[f"{s}_knee"], KP[f"{s}_ankle"]))]
-           for s in ("left", "right")}  # fmt: skip
+    leg = {
+        s: human[:, BONES.index((KP[f"{s}_hip"], KP[f"{s}_knee"]))]
+        + human[:, BONES.index((KP[f"{s}_knee"], KP[f"{s}_ankle"]))]
+        for s in ("left", "right")
+    }
     human_leg = 0.5 * (leg["left"] + leg["right"])
     return scale, ref["hip_height"] / (human_leg + S.ANKLE_TO_SOLE)
 
@@ -206,10 +221,16 @@ def _batch_targets(joints, offsets, scales, foot_lateral):
     tgt = pelvis[:, None] + jnp.einsum("nb,tbc->tnc", _PATH, bones)  # (T, N, 3): down the tree from the pelvis
     if foot_lateral == "hip":
         tgt = place_feet_by_hip_width(tgt, hk, bone_scale)
-    pelvis_axes = _frame_axes(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["spine1"]] - joints[:, J["pelvis"]])
-    torso_axes = _frame_axes(joints[:, J["l_shoulder"]] - joints[:, J["r_shoulder"]], joints[:, J["neck"]] - joints[:, J["spine3"]])
+    pelvis_axes = _frame_axes(
+        joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["spine1"]] - joints[:, J["pelvis"]]
+    )
+    torso_axes = _frame_axes(
+        joints[:, J["l_shoulder"]] - joints[:, J["r_shoulder"]], joints[:, J["neck"]] - joints[:, J["spine3"]]
+    )
     assert HUMAN_ROT_KEYPOINTS == ("pelvis", "thorax")
-    toe = jnp.stack([joints[:, J["l_foot"]] - joints[:, J["l_ankle"]], joints[:, J["r_foot"]] - joints[:, J["r_ankle"]]], 1)
+    toe = jnp.stack(
+        [joints[:, J["l_foot"]] - joints[:, J["l_ankle"]], joints[:, J["r_foot"]] - joints[:, J["r_ankle"]]], 1
+    )
     targets = {
         "kpos": tgt,
         "kweight": jnp.ones((T, NUM_KEYPOINTS), jnp.float32),
@@ -236,8 +257,12 @@ def _padded_batch(joints, offsets, calib, foot_lateral: str = "bone"):
     return batch_targets(segments.pad_rows(joints, rows), padded, foot_lateral, scales)
 
 
-def make_targets(joints: np.ndarray, calib: Calibration | list[Calibration] | None = None, foot_lateral: str = "bone",
-                 offsets: np.ndarray | None = None) -> dict:  # fmt: skip
+def make_targets(
+    joints: np.ndarray,
+    calib: Calibration | list[Calibration] | None = None,
+    foot_lateral: str = "bone",
+    offsets: np.ndarray | None = None,
+) -> dict:
     """Human joints (T, 22, 3) -> IK targets (see `ik.py`) with leading T axis, as numpy float32
     (`batch_targets`; calib by default `calibrate`'s).
 

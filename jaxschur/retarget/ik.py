@@ -64,7 +64,9 @@ ALL_ROT_KEYPOINTS = ("pelvis", "thorax", "left_ankle", "right_ankle", "left_wris
 @dataclasses.dataclass(frozen=True)
 class IKConfig:
     iters_first: int = 40  # first frame, from the standing pose
-    iters: int = 2  # later frames, warm-started from the constant-velocity prediction (2 vs 4: same error on synthetic clips)
+    iters: int = (
+        2  # later frames, warm-started from the constant-velocity prediction (2 vs 4: same error on synthetic clips)
+    )
     rot_keypoints: tuple[str, ...] = HUMAN_ROT_KEYPOINTS  # targets carry kaxes for exactly these
     lam_init: float = 1e-2
     line_search: bool = False  # accept/reject steps on warm-started frames (first frames always do)
@@ -111,8 +113,15 @@ def _joint_arrays():
 @functools.cache
 def _statics():
     body, axis, anchor, mask = _joint_arrays()
-    return {"jbody": body, "jaxis": axis, "janchor": anchor, "mask": mask,
-            "lo": C.JOINT_LIMITS[:, 0], "hi": C.JOINT_LIMITS[:, 1], "rest": C.STAND_DOF}  # fmt: skip
+    return {
+        "jbody": body,
+        "jaxis": axis,
+        "janchor": anchor,
+        "mask": mask,
+        "lo": C.JOINT_LIMITS[:, 0],
+        "hi": C.JOINT_LIMITS[:, 1],
+        "rest": C.STAND_DOF,
+    }
 
 
 def _skew_cols(v):
@@ -164,7 +173,9 @@ def targets_from_keypoints(kpos, kquat, rot_keypoints: tuple[str, ...] = ALL_ROT
     }
 
 
-def residual_and_jacobian(cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = False, jac: bool = True, full: bool = True):
+def residual_and_jacobian(
+    cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = False, jac: bool = True, full: bool = True
+):
     """Weighted residual r (M,) and Jacobian dr/d(update) (M, 35) for one frame.
 
     With `full=False` the Jacobian holds only the dense rows (keypoints, axes, headings), and the
@@ -196,6 +207,7 @@ def residual_and_jacobian(cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = Fal
     if not jac:
         return r, None
     if autodiff:
+
         def res_of_update(d):
             return residual_and_jacobian(cfg, apply_update(x, d, clip=False), x_prev, tgt, jac=False)[0]
 
@@ -211,18 +223,37 @@ def residual_and_jacobian(cfg: IKConfig, x, x_prev, tgt, *, autodiff: bool = Fal
     a_x_o = jnp.cross(axes, anchors).T  # (3, 29)
     n_kp, n_rot = kpos.shape[0], rot_axes.shape[0] * 2
     m_rot = jnp.repeat(mask[jnp.array(rot_kp)], 2, axis=0)  # (2R, 29)
-    j_kp = jnp.concatenate([
-        jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), (n_kp, 3, 3)),
-        _skew_cols(kpos - root_pos[None]),
-        (cross[:n_kp] - a_x_o[None]) * mask[:, None, :],
-    ], axis=-1) * w_kp[..., None]  # (N, 3, 35)  # fmt: skip
+    j_kp = (
+        jnp.concatenate(
+            [
+                jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), (n_kp, 3, 3)),
+                _skew_cols(kpos - root_pos[None]),
+                (cross[:n_kp] - a_x_o[None]) * mask[:, None, :],
+            ],
+            axis=-1,
+        )
+        * w_kp[..., None]
+    )  # (N, 3, 35)
     u_rot = rot_axes.reshape(-1, 3)
-    j_rot = jnp.concatenate([
-        jnp.zeros((n_rot, 3, 3), r.dtype), _skew_cols(u_rot), cross[n_kp : n_kp + n_rot] * m_rot[:, None, :],
-    ], axis=-1) * jnp.repeat(w_rot[:, 0], 2, axis=0)[:, None, :]  # (2R, 3, 35)  # fmt: skip
-    j_foot = jnp.concatenate([
-        jnp.zeros((2, 3, 3), r.dtype), _skew_cols(foot_x), cross[n_kp + n_rot :] * mask[jnp.array(_FOOT_KP)][:, None, :],
-    ], axis=-1)[:, :2]  # (2, 2, 35)  # fmt: skip
+    j_rot = (
+        jnp.concatenate(
+            [
+                jnp.zeros((n_rot, 3, 3), r.dtype),
+                _skew_cols(u_rot),
+                cross[n_kp : n_kp + n_rot] * m_rot[:, None, :],
+            ],
+            axis=-1,
+        )
+        * jnp.repeat(w_rot[:, 0], 2, axis=0)[:, None, :]
+    )  # (2R, 3, 35)
+    j_foot = jnp.concatenate(
+        [
+            jnp.zeros((2, 3, 3), r.dtype),
+            _skew_cols(foot_x),
+            cross[n_kp + n_rot :] * mask[jnp.array(_FOOT_KP)][:, None, :],
+        ],
+        axis=-1,
+    )[:, :2]  # (2, 2, 35)
     # d(v / |v|) = (I - n n^T) / |v| dv for the ground projection v of the toe axis
     proj = (jnp.eye(2, dtype=r.dtype)[None] - foot_dir[:, :, None] * foot_dir[:, None, :]) / foot_len[..., None]
     j_head = jnp.einsum("pij,pjk->pik", proj, j_foot) * w_head[..., None]  # (2, 2, 35)
@@ -245,8 +276,12 @@ def _normal_equations(cfg: IKConfig, r, J_dense):
     r_post = r[n_dense : n_dense + C.NUM_DOF]
     r_sm_root = r[n_dense + C.NUM_DOF : n_dense + C.NUM_DOF + 3]
     r_sm_dof = r[n_dense + C.NUM_DOF + 3 :]
-    diag = jnp.concatenate([jnp.full(3, cfg.w_smooth**2), jnp.zeros(3), jnp.full(C.NUM_DOF, cfg.w_posture**2 + cfg.w_smooth**2)])
-    g = g + jnp.concatenate([cfg.w_smooth * r_sm_root, jnp.zeros(3, r.dtype), cfg.w_posture * r_post + cfg.w_smooth * r_sm_dof])
+    diag = jnp.concatenate(
+        [jnp.full(3, cfg.w_smooth**2), jnp.zeros(3), jnp.full(C.NUM_DOF, cfg.w_posture**2 + cfg.w_smooth**2)]
+    )
+    g = g + jnp.concatenate(
+        [cfg.w_smooth * r_sm_root, jnp.zeros(3, r.dtype), cfg.w_posture * r_post + cfg.w_smooth * r_sm_dof]
+    )
     return H + jnp.diag(diag.astype(r.dtype)), g
 
 
@@ -267,7 +302,9 @@ def _arrow(rot_keypoints: tuple[str, ...]):
     shared = sorted(j for j in range(C.NUM_DOF) if sum(j in c for c in chains) > 1)
     branches = sorted((sorted(c - set(shared)) for c in chains if c - set(shared)), key=min)
     nb = max(len(b) for b in branches)
-    assert sorted(shared + [j for b in branches for j in b]) == list(range(C.NUM_DOF)), "every DoF in the hub or one branch"
+    assert sorted(shared + [j for b in branches for j in b]) == list(range(C.NUM_DOF)), (
+        "every DoF in the hub or one branch"
+    )
 
     def branch_of(k):
         own = [g for g, b in enumerate(branches) if sets[k] - set(shared) <= set(b)]
@@ -299,12 +336,18 @@ def _arrow(rot_keypoints: tuple[str, ...]):
         "order": np.array(order),  # (Vt + G vg,) into [vectors..., zero pad]
         "is_pos": np.array([v < NUM_KEYPOINTS for v in order], np.float32),
         "mask_shared": np.stack([vec_mask(v, shared) for v in order]),  # (V, S)
-        "mask_branch": np.stack([np.stack([vec_mask(v, branch_dof[g]) * branch_valid[g] for v in order[nt + g * vg : nt + (g + 1) * vg]])
-                                 for g in range(len(branches))]),  # (G, vg, nb)
+        "mask_branch": np.stack(
+            [
+                np.stack([vec_mask(v, branch_dof[g]) * branch_valid[g] for v in order[nt + g * vg : nt + (g + 1) * vg]])
+                for g in range(len(branches))
+            ]
+        ),  # (G, vg, nb)
         "foot_branch": np.array(feet),  # (2,)
         "foot_mask_shared": mask[list(_FOOT_KP)][:, shared].astype(np.float32),  # (2, S)
-        "foot_mask_branch": np.stack([mask[k][branch_dof[g]] * branch_valid[g] for k, g in zip(_FOOT_KP, feet)]).astype(np.float32),
-        "dof_inverse": np.argsort(dof_cols)[np.sum(dof_cols < 0):],  # (29,) arrow layout -> DoF order
+        "foot_mask_branch": np.stack([mask[k][branch_dof[g]] * branch_valid[g] for k, g in zip(_FOOT_KP, feet)]).astype(
+            np.float32
+        ),
+        "dof_inverse": np.argsort(dof_cols)[np.sum(dof_cols < 0) :],  # (29,) arrow layout -> DoF order
     }
 
 
@@ -326,7 +369,9 @@ def _arrow_system(cfg: IKConfig, x, x_prev, tgt):
     order = jnp.asarray(a["order"])
     vec = jnp.concatenate([kpos, rot_axes, zero])[order]  # (V, 3) grouped residual vectors
     target = jnp.concatenate([tgt["kpos"], tgt["kaxes"].reshape(-1, 3), zero])[order]
-    w = jnp.concatenate([cfg.w_pos * tgt["kweight"], jnp.repeat(cfg.w_rot * tgt["rot_weight"], 2), jnp.zeros(1, dt)])[order]
+    w = jnp.concatenate([cfg.w_pos * tgt["kweight"], jnp.repeat(cfg.w_rot * tgt["rot_weight"], 2), jnp.zeros(1, dt)])[
+        order
+    ]
     is_pos = jnp.asarray(a["is_pos"])  # (V,)
     res = w[:, None] * (vec - target)  # (V, 3)
     # Rows d vec / d update, split into hub columns (root 6, shared DoF) and branch columns:
@@ -335,9 +380,17 @@ def _arrow_system(cfg: IKConfig, x, x_prev, tgt):
     sh = jnp.asarray(a["shared"])
     rel_sh = vec[:, None] - is_pos[:, None, None] * anchors[sh][None]  # (V, S, 3)
     j_sh = jnp.cross(axes[sh][None], rel_sh) * jnp.asarray(a["mask_shared"])[..., None]  # (V, S, 3)
-    j_hub = jnp.concatenate([
-        is_pos[:, None, None] * jnp.eye(3, dtype=dt)[None], _skew_cols(lever), jnp.swapaxes(j_sh, 1, 2),
-    ], axis=-1) * w[:, None, None]  # (V, 3, nh)  # fmt: skip
+    j_hub = (
+        jnp.concatenate(
+            [
+                is_pos[:, None, None] * jnp.eye(3, dtype=dt)[None],
+                _skew_cols(lever),
+                jnp.swapaxes(j_sh, 1, 2),
+            ],
+            axis=-1,
+        )
+        * w[:, None, None]
+    )  # (V, 3, nh)
     nt, G, vg = a["n_hub_vecs"], a["branch_dof"].shape[0], a["vecs_per_branch"]
     nh = 6 + len(a["shared"])  # hub columns
     bd = jnp.asarray(a["branch_dof"])  # (G, nb)
@@ -352,13 +405,21 @@ def _arrow_system(cfg: IKConfig, x, x_prev, tgt):
     foot_dir = foot_xy / foot_len
     w_head = cfg.w_heading * tgt["heading_weight"][:, None]  # (2, 1)
     res_head = w_head * (foot_dir - tgt["heading"])  # (2, 2)
-    proj = (jnp.eye(2, dtype=dt)[None] - foot_dir[:, :, None] * foot_dir[:, None, :]) / foot_len[..., None] * w_head[..., None]
+    proj = (
+        (jnp.eye(2, dtype=dt)[None] - foot_dir[:, :, None] * foot_dir[:, None, :])
+        / foot_len[..., None]
+        * w_head[..., None]
+    )
     fb = jnp.asarray(a["foot_branch"])
     f_sh = jnp.cross(axes[sh][None], foot_x[:, None]) * jnp.asarray(a["foot_mask_shared"])[..., None]  # (2, S, 3)
     f_b = jnp.cross(axes[bd[fb]], foot_x[:, None]) * jnp.asarray(a["foot_mask_branch"])[..., None]  # (2, nb, 3)
-    f_hub = jnp.concatenate([jnp.zeros((2, 3, 3), dt), _skew_cols(foot_x), jnp.swapaxes(f_sh, 1, 2)], axis=-1)  # (2, 3, nh)
+    f_hub = jnp.concatenate(
+        [jnp.zeros((2, 3, 3), dt), _skew_cols(foot_x), jnp.swapaxes(f_sh, 1, 2)], axis=-1
+    )  # (2, 3, nh)
     f_rows = jnp.concatenate([jnp.swapaxes(f_b, 1, 2), f_hub], axis=-1)  # (2, 3, nb + nh)
-    h = proj[..., 0:1] * f_rows[:, None, 0] + proj[..., 1:2] * f_rows[:, None, 1]  # (2, 2, nb + nh): proj @ f_rows[:, :2]
+    h = (
+        proj[..., 0:1] * f_rows[:, None, 0] + proj[..., 1:2] * f_rows[:, None, 1]
+    )  # (2, 2, nb + nh): proj @ f_rows[:, :2]
     # Rows [J_branch | J_hub | r] per branch group (one Gram matrix gives H, g and the coupling)
     rows_b = jnp.concatenate([j_b, j_hub[nt:].reshape(G, vg, 3, nh), res[nt:].reshape(G, vg, 3, 1)], axis=-1)
     rows_b = rows_b.reshape(G, vg * 3, -1)  # (G, 3 vg, nb + nh + 1)
@@ -377,7 +438,9 @@ def _arrow_system(cfg: IKConfig, x, x_prev, tgt):
     g_h = jnp.concatenate([sm * (root_pos - x_prev[0]), jnp.zeros(3, dt), dgrad[sh]])
     hub = hub + jnp.concatenate([jnp.diag(diag_h), g_h[:, None]], axis=1)
     diag_b = (post + sm) * valid + (1.0 - valid)  # padding: identity rows, zero gradient
-    branch = branch + jnp.concatenate([jax.vmap(jnp.diag)(diag_b), jnp.zeros((G, nb, nh), dt), (dgrad[bd] * valid)[..., None]], axis=-1)
+    branch = branch + jnp.concatenate(
+        [jax.vmap(jnp.diag)(diag_b), jnp.zeros((G, nb, nh), dt), (dgrad[bd] * valid)[..., None]], axis=-1
+    )
     return hub, branch
 
 
@@ -455,7 +518,9 @@ def apply_update(x, d, clip: bool = True):
     return root_pos + d[:3], R.quat_normalize(R.quat_mul(dq, root_quat)), new_dof
 
 
-def solve_frame(cfg: IKConfig, x0, x_anchor, tgt, iters, w_smooth=None, line_search: bool = True, with_err: bool = True):
+def solve_frame(
+    cfg: IKConfig, x0, x_anchor, tgt, iters, w_smooth=None, line_search: bool = True, with_err: bool = True
+):
     """LM iterations for one frame from x0; `iters` and `w_smooth` may be traced.
 
     With `line_search` a step is kept only if it lowers the cost (lam adapts); without, every
@@ -536,8 +601,16 @@ def stream_step(cfg: IKConfig, carry, inputs, with_err: bool = True):
     x1 = _split(q1)
     pred = (2 * q1[:3] - q2[:3], x1[1], apply_update(x1, jnp.concatenate([jnp.zeros(6, q1.dtype), q1[7:] - q2[7:]]))[2])
     start = jax.tree.map(lambda a, b: jnp.where(reset, a, b), _split(q_first), pred)
-    x, err = solve_frame(cfg, start, start, tgt, cfg.iters, w_smooth=jnp.where(reset, 0.0, cfg.w_smooth),
-                         line_search=cfg.line_search, with_err=with_err)  # fmt: skip
+    x, err = solve_frame(
+        cfg,
+        start,
+        start,
+        tgt,
+        cfg.iters,
+        w_smooth=jnp.where(reset, 0.0, cfg.w_smooth),
+        line_search=cfg.line_search,
+        with_err=with_err,
+    )
     q = jnp.where(valid, jnp.concatenate(x), q1)
     q_prev = jnp.where(reset, q, q1)
     return (q, q_prev), (q, jnp.where(valid, err, 0.0) if with_err else None)

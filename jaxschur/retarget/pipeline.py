@@ -71,7 +71,9 @@ def lanes_of(cfg: RetargetConfig) -> int:
     return cfg.lanes or default_lanes()
 
 
-def solve_targets(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+def solve_targets(
+    targets: Sequence[dict], cfg: RetargetConfig, timings: dict | None = None
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """IK for a list of per-clip targets (leaves (T_i, ...)). Returns [(qpos (T_i, 36), err (T_i,))].
 
     The clips' frames are concatenated into one table per target leaf (`solve_tables`), and the
@@ -170,8 +172,16 @@ def solve_tables(tables: dict, offsets: np.ndarray, cfg: RetargetConfig, timings
     lap("pack")
     # 3) Run the lanes window by window, split over the local devices where they divide evenly.
     for s in range(0, total, W):
-        carry, q_out, e_out = _window(icfg, carry, q_out, e_out, frames, _put(src[:, s : s + W], sharding),
-                                      _put(valid[:, s : s + W], sharding), scatter)  # fmt: skip
+        carry, q_out, e_out = _window(
+            icfg,
+            carry,
+            q_out,
+            e_out,
+            frames,
+            _put(src[:, s : s + W], sharding),
+            _put(valid[:, s : s + W], sharding),
+            scatter,
+        )
     jax.block_until_ready(q_out)
     lap("windows")
     if split:
@@ -230,8 +240,7 @@ def _scatter_per_device(mesh):
         q_o, e_o = _scatter_rows(q_out[0], e_out[0], src, valid, q, e)
         return q_o[None], e_o[None]
 
-    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec,) * 6, out_specs=(spec, spec)),
-                   donate_argnums=(0, 1))
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(spec,) * 6, out_specs=(spec, spec)), donate_argnums=(0, 1))
 
 
 def use_cpu_devices(n: int | None = None) -> None:
@@ -276,8 +285,15 @@ def fk_chunk() -> int:
     return 4096 if jax.default_backend() == "cpu" else 65536
 
 
-def finish(clips: Sequence[HumanClip], qpos, err, joints, offsets: np.ndarray, calibs: Sequence[calibrate.Calibration],
-           cfg: RetargetConfig) -> list[RetargetResult]:  # fmt: skip
+def finish(
+    clips: Sequence[HumanClip],
+    qpos,
+    err,
+    joints,
+    offsets: np.ndarray,
+    calibs: Sequence[calibrate.Calibration],
+    cfg: RetargetConfig,
+) -> list[RetargetResult]:
     """Post-process the clips' IK solutions into robot Motions, all frames at once on the device:
     qpos (R, 36), err (R,) and the human joints (R, 22, 3) hold clip i at rows offsets[i]:offsets[i + 1]
     (`segments.layout`, R a multiple of `fk_chunk()`). Smoothing and height correction work per clip
@@ -298,7 +314,9 @@ def finish(clips: Sequence[HumanClip], qpos, err, joints, offsets: np.ndarray, c
     out = []
     for i, (clip, calib) in enumerate(zip(clips, calibs)):
         a, b = offsets[i], offsets[i + 1]
-        motion = Motion(float(clip.fps), q[a:b, :3], q[a:b, 3:7], q[a:b, 7:], kpos[a:b], kquat[a:b]).with_text(clip.captions)
+        motion = Motion(float(clip.fps), q[a:b, :3], q[a:b, 3:7], q[a:b, 7:], kpos[a:b], kquat[a:b]).with_text(
+            clip.captions
+        )
         e = err[a:b]
         out.append(RetargetResult(clip.clip_id, motion, e, calib, bool(e.mean() > cfg.ik.unreachable_m)))
     return out
@@ -328,8 +346,9 @@ def _height_corrected(parts, fk, joints, fps, offsets, height_correction: bool):
     return q, kpos, kquat
 
 
-def retarget_clips(clips: Sequence[HumanClip], cfg: RetargetConfig | None = None,
-                   progress: Callable[[int], None] | None = None) -> list[RetargetResult]:  # fmt: skip
+def retarget_clips(
+    clips: Sequence[HumanClip], cfg: RetargetConfig | None = None, progress: Callable[[int], None] | None = None
+) -> list[RetargetResult]:
     """Human clips (any lengths, 30 fps) -> robot motions, in one batched IK pass."""
     cfg = cfg or RetargetConfig()
     if not clips:
@@ -370,7 +389,9 @@ def throughput(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | Non
     return frames / dt, dt, out
 
 
-def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | None = None, progress: bool = True) -> dict:
+def retarget_store(
+    root, cfg: RetargetConfig | None = None, batch_frames: int | None = None, progress: bool = True
+) -> dict:
     """Retarget every clip of a dataset store that has no robot stream yet, and store the motions.
 
     Committed batch by batch (`DatasetStore.add_robot`), so a killed run resumes where it stopped.
@@ -390,8 +411,10 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | 
     made = {(r.extra.get("retarget") or {}).get("foot_lateral", "bone") for r in done_recs}  # older records: "bone"
     if made - {cfg.foot_lateral}:
         store.close()
-        raise ValueError(f"{root}: its robot stream was made with foot_lateral={sorted(made)}, not "
-                         f"{cfg.foot_lateral!r}: resume with the same setting, or retarget into a new store")  # fmt: skip
+        raise ValueError(
+            f"{root}: its robot stream was made with foot_lateral={sorted(made)}, not "
+            f"{cfg.foot_lateral!r}: resume with the same setting, or retarget into a new store"
+        )
     done = {r.id for r in done_recs}
     todo = [r.id for r in store.clips() if r.id not in done]
     bar = tqdm(total=len(todo), desc="retarget", unit="clip", disable=not progress)
@@ -415,8 +438,18 @@ def retarget_store(root, cfg: RetargetConfig | None = None, batch_frames: int | 
         res = finish(clips, *solved, cfg)
         with lock:
             store.add_robot([(r.clip_id, r.motion) for r in res])
-            store.update_clips({r.clip_id: {"retarget": {"mean_err_m": round(r.mean_error, 5), "unreachable": r.unreachable,
-                                                          "foot_lateral": cfg.foot_lateral}} for r in res})
+            store.update_clips(
+                {
+                    r.clip_id: {
+                        "retarget": {
+                            "mean_err_m": round(r.mean_error, 5),
+                            "unreachable": r.unreachable,
+                            "foot_lateral": cfg.foot_lateral,
+                        }
+                    }
+                    for r in res
+                }
+            )
         bar.update(len(res))
         return sum(r.unreachable for r in res)
 

@@ -127,7 +127,9 @@ def fk_batch():
 def human_contacts(joints, fps, offsets=None):
     """(T, 22, 3) -> (T,) bool: some foot is low (for its clip, with `offsets`) and (nearly) still;
     fps a number or (T,) per frame."""
-    feet = jnp.asarray(joints, jnp.float32)[:, jnp.array([S.J["l_ankle"], S.J["l_foot"], S.J["r_ankle"], S.J["r_foot"]])]  # (T, 4, 3)
+    feet = jnp.asarray(joints, jnp.float32)[
+        :, jnp.array([S.J["l_ankle"], S.J["l_foot"], S.J["r_ankle"], S.J["r_foot"]])
+    ]  # (T, 4, 3)
     h = feet[..., 2]
     T = h.shape[0]
     clip, lo, hi, n = _bounds(T, offsets)

@@ -12,6 +12,7 @@
 Every writer is atomic. Reading a BeyondMimic-style file back is `robot.motion.import_motion`'s
 (`import_beyondmimic`): imports live with the file format, so it needs nothing from here.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -83,6 +84,7 @@ def export_beyondmimic(motion: Motion, path, fps: float = BEYONDMIMIC_FPS) -> Pa
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
+
     return atomic_write(path, write)
 
 

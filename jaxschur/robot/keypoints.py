@@ -28,19 +28,48 @@ import numpy as np
 from jaxschur.robot import rotations as R
 
 KEYPOINT_NAMES: tuple[str, ...] = (
-    "pelvis", "right_hip", "right_knee", "right_ankle", "left_hip", "left_knee", "left_ankle",
-    "spine", "thorax", "neck", "head",
-    "left_shoulder", "left_elbow", "left_wrist", "right_shoulder", "right_elbow", "right_wrist",
-)  # fmt: skip  (Human3.6M order)
+    "pelvis",
+    "right_hip",
+    "right_knee",
+    "right_ankle",
+    "left_hip",
+    "left_knee",
+    "left_ankle",
+    "spine",
+    "thorax",
+    "neck",
+    "head",
+    "left_shoulder",
+    "left_elbow",
+    "left_wrist",
+    "right_shoulder",
+    "right_elbow",
+    "right_wrist",
+)  # (Human3.6M order)
 NUM_KEYPOINTS = len(KEYPOINT_NAMES)  # 17
 
 # Bones for drawing and bone-length statistics: (parent, child) keypoint indices.
 BONES: tuple[tuple[int, int], ...] = (
-    (0, 1), (1, 2), (2, 3), (0, 4), (4, 5), (5, 6), (0, 7), (7, 8), (8, 9), (9, 10),
-    (8, 11), (11, 12), (12, 13), (8, 14), (14, 15), (15, 16),
-)  # fmt: skip
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (0, 4),
+    (4, 5),
+    (5, 6),
+    (0, 7),
+    (7, 8),
+    (8, 9),
+    (9, 10),
+    (8, 11),
+    (11, 12),
+    (12, 13),
+    (8, 14),
+    (14, 15),
+    (15, 16),
+)
 MIRROR = tuple(
-    KEYPOINT_NAMES.index(n.replace("left_", "@").replace("right_", "left_").replace("@", "right_")) for n in KEYPOINT_NAMES
+    KEYPOINT_NAMES.index(n.replace("left_", "@").replace("right_", "left_").replace("@", "right_"))
+    for n in KEYPOINT_NAMES
 )
 
 # Design: keypoint -> (G1 body, offset from the body origin in WORLD axes, in the T-pose).
@@ -111,7 +140,14 @@ def design_table() -> list[dict]:
     rows = []
     for name in KEYPOINT_NAMES:
         body, pos, quat = table[name]
-        rows.append({"name": name, "body": body, "pos": [round(float(v), 7) + 0.0 for v in pos], "quat": [round(float(v), 7) + 0.0 for v in quat]})
+        rows.append(
+            {
+                "name": name,
+                "body": body,
+                "pos": [round(float(v), 7) + 0.0 for v in pos],
+                "quat": [round(float(v), 7) + 0.0 for v in quat],
+            }
+        )
     return rows
 
 
@@ -139,7 +175,9 @@ def load_keypoints(path: str | None = None) -> KeypointSet:
 
     path = Path(path) if path else assets_dir() / ASSET_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"keypoint table {path} is missing; regenerate it with `python -m jaxschur.robot.keypoints`")
+        raise FileNotFoundError(
+            f"keypoint table {path} is missing; regenerate it with `python -m jaxschur.robot.keypoints`"
+        )
     rows = json.loads(path.read_text())["keypoints"]
     names = tuple(r["name"] for r in rows)
     if names != KEYPOINT_NAMES:

@@ -59,7 +59,9 @@ def tree_from_mujoco(model) -> KinematicTree:
         for j in range(adr, adr + num) if num > 0 else ():
             jtype, qadr = int(model.jnt_type[j]), int(model.jnt_qposadr[j])
             qpos0 = float(model.qpos0[qadr]) if jtype in (_SLIDE, _HINGE) else 0.0
-            js.append((jtype, qadr, np.array(model.jnt_axis[j], np.float64), np.array(model.jnt_pos[j], np.float64), qpos0))
+            js.append(
+                (jtype, qadr, np.array(model.jnt_axis[j], np.float64), np.array(model.jnt_pos[j], np.float64), qpos0)
+            )
         joints.append(tuple(js))
     parent = np.array(model.body_parentid, np.int32)
     parent[0] = -1
@@ -100,14 +102,24 @@ def _levels(tree: KinematicTree):
         groups = []
         for sig in sigs:
             bs = [b for b in bodies if tuple(j[0] for j in tree.joints[b]) == sig]
-            groups.append({
-                "bodies": bs,
-                "parent": np.array([slot[tree.parent[b]][1] for b in bs]),
-                "pos": tree.body_pos[bs], "quat": tree.body_quat[bs],
-                "joints": [(t, np.array([tree.joints[b][i][1] for b in bs]), np.stack([tree.joints[b][i][2] for b in bs]),
-                            np.stack([tree.joints[b][i][3] for b in bs]), np.array([tree.joints[b][i][4] for b in bs]))
-                           for i, t in enumerate(sig)],
-            })  # fmt: skip
+            groups.append(
+                {
+                    "bodies": bs,
+                    "parent": np.array([slot[tree.parent[b]][1] for b in bs]),
+                    "pos": tree.body_pos[bs],
+                    "quat": tree.body_quat[bs],
+                    "joints": [
+                        (
+                            t,
+                            np.array([tree.joints[b][i][1] for b in bs]),
+                            np.stack([tree.joints[b][i][2] for b in bs]),
+                            np.stack([tree.joints[b][i][3] for b in bs]),
+                            np.array([tree.joints[b][i][4] for b in bs]),
+                        )
+                        for i, t in enumerate(sig)
+                    ],
+                }
+            )
         order = [b for g in groups for b in g["bodies"]]
         for i, b in enumerate(order):
             slot[b] = (d, i)

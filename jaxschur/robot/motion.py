@@ -36,7 +36,16 @@ from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
 from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS
 
-REQUIRED_KEYS = ("fps", "joint_names", "root_pos", "root_quat", "dof_pos", "keypoint_names", "keypoint_pos", "keypoint_quat")
+REQUIRED_KEYS = (
+    "fps",
+    "joint_names",
+    "root_pos",
+    "root_quat",
+    "dof_pos",
+    "keypoint_names",
+    "keypoint_pos",
+    "keypoint_quat",
+)
 FK_CHUNK = 256  # frames per FK call: one compiled shape serves every clip length
 
 
@@ -88,9 +97,12 @@ class Motion:
         T = self.num_frames
         _check(np.isfinite(self.fps) and self.fps > 0, f"{where}: fps must be positive, got {self.fps}")
         expected = {
-            "root_pos": (T, 3), "root_quat": (T, 4), "dof_pos": (T, C.NUM_DOF),
-            "keypoint_pos": (T, NUM_KEYPOINTS, 3), "keypoint_quat": (T, NUM_KEYPOINTS, 4),
-        }  # fmt: skip
+            "root_pos": (T, 3),
+            "root_quat": (T, 4),
+            "dof_pos": (T, C.NUM_DOF),
+            "keypoint_pos": (T, NUM_KEYPOINTS, 3),
+            "keypoint_quat": (T, NUM_KEYPOINTS, 4),
+        }
         _check(T >= 1, f"{where}: no frames")
         for key, shape in expected.items():
             arr = getattr(self, key)
@@ -98,9 +110,14 @@ class Motion:
             bad = ~np.isfinite(arr)
             if bad.any():
                 frame = int(np.argwhere(bad)[0][0])
-                raise MotionFileError(f"{where}: '{key}' has {int(bad.sum())} non-finite values (first at frame {frame})")
+                raise MotionFileError(
+                    f"{where}: '{key}' has {int(bad.sum())} non-finite values (first at frame {frame})"
+                )
         qn = np.linalg.norm(self.root_quat, axis=-1)
-        _check(bool(np.all(np.abs(qn - 1) < 1e-3)), f"{where}: 'root_quat' is not unit (norms {qn.min():.4f}..{qn.max():.4f})")
+        _check(
+            bool(np.all(np.abs(qn - 1) < 1e-3)),
+            f"{where}: 'root_quat' is not unit (norms {qn.min():.4f}..{qn.max():.4f})",
+        )
         return self
 
     def limit_violations(self, tol: float = 1e-3) -> int:
@@ -112,15 +129,21 @@ class Motion:
         """Max keypoint position (m) and rotation (rad) difference from FK of this file's root and DoF."""
         kpos, kquat = keypoints_for(self.qpos)
         pos_err = float(np.abs(kpos - self.keypoint_pos).max())
-        rot_err = float(np.asarray(R.quat_angle(jnp.asarray(kquat), jnp.asarray(self.keypoint_quat, jnp.float32))).max())
+        rot_err = float(
+            np.asarray(R.quat_angle(jnp.asarray(kquat), jnp.asarray(self.keypoint_quat, jnp.float32))).max()
+        )
         return pos_err, rot_err
 
     def slice(self, start: int, stop: int) -> Motion:
         sl = np.s_[start:stop]
         return dataclasses.replace(
-            self, root_pos=self.root_pos[sl], root_quat=self.root_quat[sl], dof_pos=self.dof_pos[sl],
-            keypoint_pos=self.keypoint_pos[sl], keypoint_quat=self.keypoint_quat[sl],
-        )  # fmt: skip
+            self,
+            root_pos=self.root_pos[sl],
+            root_quat=self.root_quat[sl],
+            dof_pos=self.dof_pos[sl],
+            keypoint_pos=self.keypoint_pos[sl],
+            keypoint_quat=self.keypoint_quat[sl],
+        )
 
 
 def _check(cond, message: str) -> None:
@@ -218,8 +241,10 @@ def _read_table(path: Path) -> np.ndarray:
         except MotionFileError:
             raise
         except Exception as e:  # truncated / corrupt npy or zip, pickled objects
-            raise MotionFileError(f"{path}: not a readable {suffix} ({type(e).__name__}: {' '.join(str(e).split())}); "
-                                  "write it with numpy.save / numpy.savez") from e  # fmt: skip
+            raise MotionFileError(
+                f"{path}: not a readable {suffix} ({type(e).__name__}: {' '.join(str(e).split())}); "
+                "write it with numpy.save / numpy.savez"
+            ) from e
     delim = "," if suffix == ".csv" else None
     try:
         return np.loadtxt(path, delimiter=delim, dtype=np.float64, ndmin=2)
@@ -253,14 +278,22 @@ def import_motion(path, fmt: str, fps: float | None = None, text=()) -> Motion:
     if fmt == "beyondmimic":  # carries its own fps (50 Hz as exported)
         return import_beyondmimic(path, text=text)
     raw = _read_table(path)
-    _check(np.issubdtype(raw.dtype, np.number), f"{path}: the table is not numeric (dtype {raw.dtype}); give (T, {C.QPOS_SIZE}) numbers")
+    _check(
+        np.issubdtype(raw.dtype, np.number),
+        f"{path}: the table is not numeric (dtype {raw.dtype}); give (T, {C.QPOS_SIZE}) numbers",
+    )
     table = np.asarray(raw, np.float64)
-    _check(table.ndim == 2 and table.shape[1] == C.QPOS_SIZE,
-           f"{path}: expected a (T, {C.QPOS_SIZE}) table for format {fmt!r}, got shape {table.shape}")  # fmt: skip
+    _check(
+        table.ndim == 2 and table.shape[1] == C.QPOS_SIZE,
+        f"{path}: expected a (T, {C.QPOS_SIZE}) table for format {fmt!r}, got shape {table.shape}",
+    )
     if fmt == "g1csv":
         table = np.concatenate([table[:, :3], table[:, [6, 3, 4, 5]], table[:, 7:]], axis=1)  # xyzw -> wxyz
     bad = ~np.isfinite(table)
-    _check(not bad.any(), f"{path}: {int(bad.sum())} non-finite values (first at frame {int(np.argwhere(bad)[0][0]) if bad.any() else 0})")
+    _check(
+        not bad.any(),
+        f"{path}: {int(bad.sum())} non-finite values (first at frame {int(np.argwhere(bad)[0][0]) if bad.any() else 0})",
+    )
     qpos = table.copy()
     qpos[:, 3:7] = R.quat_continuous(qpos[:, 3:7])
     try:
@@ -276,8 +309,10 @@ def import_beyondmimic(path, text=()) -> Motion:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
     except Exception as e:  # OSError, zipfile.BadZipFile, EOFError, npy format errors, pickled objects
-        raise MotionFileError(f"{path}: not a readable .npz ({type(e).__name__}: {' '.join(str(e).split())}); "
-                              "write it with `motion export --format beyondmimic`") from e  # fmt: skip
+        raise MotionFileError(
+            f"{path}: not a readable .npz ({type(e).__name__}: {' '.join(str(e).split())}); "
+            "write it with `motion export --format beyondmimic`"
+        ) from e
     missing = {"fps", "joint_pos", "body_pos_w", "body_quat_w"} - set(d)
     if missing:
         raise MotionFileError(f"{path}: a BeyondMimic motion needs {sorted(missing)}")
@@ -292,8 +327,9 @@ def import_beyondmimic(path, text=()) -> Motion:
         raise MotionFileError(f"{path}: joint_pos must be (T, {C.NUM_DOF}), got {jp.shape}")
     T = jp.shape[0]
     if bp.ndim != 3 or bp.shape[0] != T or bp.shape[1] < 1 or bp.shape[2] != 3 or bq.shape != bp.shape[:2] + (4,):
-        raise MotionFileError(f"{path}: body_pos_w / body_quat_w must be ({T}, nb, 3) / ({T}, nb, 4), "
-                              f"got {bp.shape} / {bq.shape}")  # fmt: skip
+        raise MotionFileError(
+            f"{path}: body_pos_w / body_quat_w must be ({T}, nb, 3) / ({T}, nb, 4), got {bp.shape} / {bq.shape}"
+        )
     if fps.size != 1 or not fps[0] > 0:
         raise MotionFileError(f"{path}: fps must be one positive number, got {fps.tolist()}")
     qpos = np.concatenate([bp[:, 0], bq[:, 0], jp], axis=1).astype(np.float64)

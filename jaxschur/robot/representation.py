@@ -72,9 +72,11 @@ def check_frame_format(meta: dict, where) -> None:
     """Refuse a run (its run.json `meta`) trained on frames of another format than `pack` makes."""
     found = int(meta.get("frame_format", 1))
     if found != FRAME_FORMAT:
-        raise ValueError(f"{where} was trained on motion frames of format {found}; this version packs format "
-                         f"{FRAME_FORMAT} (root and keypoints in the heading frame, representation.py), so its "
-                         f"inputs would mean something else: train it again")  # fmt: skip
+        raise ValueError(
+            f"{where} was trained on motion frames of format {found}; this version packs format "
+            f"{FRAME_FORMAT} (root and keypoints in the heading frame, representation.py), so its "
+            f"inputs would mean something else: train it again"
+        )
 
 
 def _turn(yaw, v):
@@ -92,7 +94,10 @@ def pack(root_pos, root_quat, dof, kpos=None, kquat=None, layout: FrameLayout = 
     """
     T = root_pos.shape[0]
     assert root_pos.shape == (T, 3) and root_quat.shape == (T, 4) and dof.shape == (T, NUM_DOF), (
-        root_pos.shape, root_quat.shape, dof.shape)  # fmt: skip
+        root_pos.shape,
+        root_quat.shape,
+        dof.shape,
+    )
     root_pos = jnp.asarray(root_pos, jnp.float32)
     rpy = R.unwrap(R.quat_to_rpy(jnp.asarray(root_quat, jnp.float32)), axis=0)  # (T, 3)
     yaw = rpy[:, 2]  # (T,)
@@ -211,8 +216,10 @@ class Normalizer:
 
         d = read_npz(path, "normaliser .npz", "save it again with Normalizer.save")
         if not {"mean", "std"} <= set(d) or d["mean"].shape != d["std"].shape or d["mean"].ndim != 1:
-            raise ValueError(f"{path}: a normaliser .npz holds 1-d 'mean' and 'std' of one shape, got "
-                             f"{ {k: v.shape for k, v in d.items()} }; save it again with Normalizer.save")  # fmt: skip
+            raise ValueError(
+                f"{path}: a normaliser .npz holds 1-d 'mean' and 'std' of one shape, got "
+                f"{ {k: v.shape for k, v in d.items()} }; save it again with Normalizer.save"
+            )
         try:
             return cls.from_arrays(d)
         except (TypeError, ValueError) as e:  # non-numeric arrays

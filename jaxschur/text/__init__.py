@@ -16,12 +16,31 @@ Typical use:
 from jaxschur.text.assets import ENV_VAR, MissingModelError, minilm_dir
 from jaxschur.text.cache import TextCache, build_text_cache, dataset_text_key, default_cache_path, load_text_cache
 from jaxschur.text.encoder import (
-    ENCODERS, MiniLMEncoder, TextEncoder, TextEncoderConfig, load_text_encoder, register_text_encoder,
-)  # fmt: skip
+    ENCODERS,
+    MiniLMEncoder,
+    TextEncoder,
+    TextEncoderConfig,
+    load_text_encoder,
+    register_text_encoder,
+)
 from jaxschur.text.vocab import TokenBatch, Vocab, bucket_len
 
 __all__ = [
-    "ENCODERS", "ENV_VAR", "MiniLMEncoder", "MissingModelError", "TextCache", "TextEncoder", "TextEncoderConfig",
-    "TokenBatch", "Vocab", "bucket_len", "build_text_cache", "dataset_text_key", "default_cache_path",
-    "load_text_cache", "load_text_encoder", "minilm_dir", "register_text_encoder",
-]  # fmt: skip
+    "ENCODERS",
+    "ENV_VAR",
+    "MiniLMEncoder",
+    "MissingModelError",
+    "TextCache",
+    "TextEncoder",
+    "TextEncoderConfig",
+    "TokenBatch",
+    "Vocab",
+    "bucket_len",
+    "build_text_cache",
+    "dataset_text_key",
+    "default_cache_path",
+    "load_text_cache",
+    "load_text_encoder",
+    "minilm_dir",
+    "register_text_encoder",
+]

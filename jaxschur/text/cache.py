@@ -80,7 +80,9 @@ class TextCache:
         self.states = tensor("states")  # (N_tokens, D), memory-mapped
         self.offsets = np.asarray(tensor("offsets"), np.int64)  # (N + 1,)
         assert self.states.shape[1:] == (self.dim,) and self.offsets.shape == (len(self.texts) + 1,), (
-            self.states.shape, self.offsets.shape)
+            self.states.shape,
+            self.offsets.shape,
+        )
 
     def __len__(self) -> int:
         return len(self.texts)
@@ -107,8 +109,9 @@ class TextCache:
         """(S_row, D) float32 states of one row."""
         return np.asarray(self.states[self.offsets[row] : self.offsets[row + 1]], np.float32)
 
-    def batch(self, rows: Sequence[int], *, pad_to: int | None = None, bucket: int = DEFAULT_BUCKET
-              ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    def batch(
+        self, rows: Sequence[int], *, pad_to: int | None = None, bucket: int = DEFAULT_BUCKET
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Rows -> (states (B, S, D) float32, 0 at padding; mask (B, S) bool), S = `pad_to` or the
         longest row rounded up to a multiple of `bucket`."""
         lens = self.lengths[np.asarray(rows, np.int64)] if len(rows) else np.zeros(0, np.int64)
@@ -134,11 +137,16 @@ def _matches(path: Path, dataset_key: str, encoder, dtype: str) -> bool:
     except (OSError, ValueError, struct.error):
         return False
     return (meta.get("format"), meta.get("dataset_key"), meta.get("encoder"), meta.get("dtype")) == (
-        FORMAT, dataset_key, encoder.fingerprint, dtype)
+        FORMAT,
+        dataset_key,
+        encoder.fingerprint,
+        dtype,
+    )
 
 
-def build_text_cache(store, encoder, out_path: str | Path | None = None, *, dtype: str = "float16",
-                     force: bool = False) -> TextCache:  # fmt: skip
+def build_text_cache(
+    store, encoder, out_path: str | Path | None = None, *, dtype: str = "float16", force: bool = False
+) -> TextCache:
     """Encode every distinct caption of `store` (a DatasetStore) with `encoder` and write the cache
     atomically to `out_path` (default `default_cache_path`). A file already there with the same
     dataset key, encoder fingerprint and dtype is reused unless `force`."""
@@ -161,9 +169,18 @@ def build_text_cache(store, encoder, out_path: str | Path | None = None, *, dtyp
             lengths.append(int(m.sum()))
     flat = np.concatenate(parts, axis=0) if parts else np.zeros((0, encoder.dim), dtype)  # (N_tokens, D)
     offsets = np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)]).astype(np.int64)  # (N + 1,)
-    meta = {"format": FORMAT, "dataset_key": key, "encoder": encoder.fingerprint, "encoder_name": encoder.name,
-            "dim": str(encoder.dim), "dtype": dtype, "max_len": str(encoder.max_len),
-            "texts": json.dumps(texts, ensure_ascii=False),
-            "clips": json.dumps({r.id: [row[c] for c in r.captions] for r in recs}, ensure_ascii=False)}  # fmt: skip
-    atomic_write(path, lambda tmp: save_file({"states": np.ascontiguousarray(flat), "offsets": offsets}, tmp, metadata=meta))
+    meta = {
+        "format": FORMAT,
+        "dataset_key": key,
+        "encoder": encoder.fingerprint,
+        "encoder_name": encoder.name,
+        "dim": str(encoder.dim),
+        "dtype": dtype,
+        "max_len": str(encoder.max_len),
+        "texts": json.dumps(texts, ensure_ascii=False),
+        "clips": json.dumps({r.id: [row[c] for c in r.captions] for r in recs}, ensure_ascii=False),
+    }
+    atomic_write(
+        path, lambda tmp: save_file({"states": np.ascontiguousarray(flat), "offsets": offsets}, tmp, metadata=meta)
+    )
     return TextCache(path)

@@ -68,8 +68,9 @@ def _file_sha256(path: Path) -> str:
 class MiniLMEncoder:
     """all-MiniLM-L6-v2 in pure JAX (jaxschur.text.minilm) with its WordPiece vocabulary."""
 
-    def __init__(self, cfg: TextEncoderConfig, files: Path, params: minilm.Params, bert_cfg: minilm.BertConfig,
-                 vocab: Vocab):  # fmt: skip
+    def __init__(
+        self, cfg: TextEncoderConfig, files: Path, params: minilm.Params, bert_cfg: minilm.BertConfig, vocab: Vocab
+    ):
         if cfg.max_len > bert_cfg.max_positions:
             raise ValueError(f"max_len {cfg.max_len} exceeds the model's {bert_cfg.max_positions} positions")
         self.cfg, self.files, self.bert_cfg, self.vocab = cfg, files, bert_cfg, vocab

@@ -47,14 +47,22 @@ class BertConfig:
         """Read a Hugging Face BERT config.json (checks it is a BERT with exact GELU)."""
         d = json.loads(Path(path).read_text())
         if d.get("model_type") != "bert" or d.get("hidden_act") != "gelu":
-            raise ValueError(f"{path}: expected a BERT config with hidden_act 'gelu', got "
-                             f"{d.get('model_type')!r} / {d.get('hidden_act')!r}")  # fmt: skip
+            raise ValueError(
+                f"{path}: expected a BERT config with hidden_act 'gelu', got "
+                f"{d.get('model_type')!r} / {d.get('hidden_act')!r}"
+            )
         if d.get("position_embedding_type", "absolute") != "absolute":
             raise ValueError(f"{path}: only absolute position embeddings are supported")
-        return cls(vocab_size=d["vocab_size"], width=d["hidden_size"], layers=d["num_hidden_layers"],
-                   heads=d["num_attention_heads"], mlp_width=d["intermediate_size"],
-                   max_positions=d["max_position_embeddings"], type_vocab_size=d["type_vocab_size"],
-                   eps=float(d["layer_norm_eps"]))  # fmt: skip
+        return cls(
+            vocab_size=d["vocab_size"],
+            width=d["hidden_size"],
+            layers=d["num_hidden_layers"],
+            heads=d["num_attention_heads"],
+            mlp_width=d["intermediate_size"],
+            max_positions=d["max_position_embeddings"],
+            type_vocab_size=d["type_vocab_size"],
+            eps=float(d["layer_norm_eps"]),
+        )
 
 
 VARIANTS: dict[str, BertConfig] = {
@@ -76,17 +84,23 @@ def init_bert(key, cfg: BertConfig) -> Params:
 
     def layer(k):
         k_att, k_in, k_out = jax.random.split(k, 3)
-        return {"attn": nn.init_attention(k_att, acfg), "norm1": nn.init_layernorm(None, d),
-                "mlp_in": nn.init_dense(k_in, d, cfg.mlp_width), "mlp_out": nn.init_dense(k_out, cfg.mlp_width, d),
-                "norm2": nn.init_layernorm(None, d)}  # fmt: skip
+        return {
+            "attn": nn.init_attention(k_att, acfg),
+            "norm1": nn.init_layernorm(None, d),
+            "mlp_in": nn.init_dense(k_in, d, cfg.mlp_width),
+            "mlp_out": nn.init_dense(k_out, cfg.mlp_width, d),
+            "norm2": nn.init_layernorm(None, d),
+        }
 
     return {
-        "embed": {"word": nn.init_embedding(k_word, cfg.vocab_size, d),
-                  "position": nn.init_embedding(k_pos, cfg.max_positions, d),
-                  "token_type": nn.init_embedding(k_type, cfg.type_vocab_size, d),
-                  "norm": nn.init_layernorm(None, d)},
+        "embed": {
+            "word": nn.init_embedding(k_word, cfg.vocab_size, d),
+            "position": nn.init_embedding(k_pos, cfg.max_positions, d),
+            "token_type": nn.init_embedding(k_type, cfg.type_vocab_size, d),
+            "norm": nn.init_layernorm(None, d),
+        },
         "layers": jax.vmap(layer)(jax.random.split(k_layers, cfg.layers)),  # each leaf (L, ...)
-    }  # fmt: skip
+    }
 
 
 def load_bert_params(model_dir: str | Path) -> tuple[Params, BertConfig]:
@@ -121,19 +135,27 @@ def load_bert_params(model_dir: str | Path) -> tuple[Params, BertConfig]:
                 att[f"b{ours}"] = get(f"{p}attention.self.{theirs}.bias", (d,)).reshape(h, k)  # (H, K)
             att["wo"] = get(f"{p}attention.output.dense.weight", (d, d)).T.reshape(h, k, d)  # (H, K, D)
             att["bo"] = get(f"{p}attention.output.dense.bias", (d,))
-            return {"attn": att, "norm1": norm(f"{p}attention.output.LayerNorm"),
-                    "mlp_in": {"w": get(f"{p}intermediate.dense.weight", (f, d)).T, "b": get(f"{p}intermediate.dense.bias", (f,))},
-                    "mlp_out": {"w": get(f"{p}output.dense.weight", (d, f)).T, "b": get(f"{p}output.dense.bias", (d,))},
-                    "norm2": norm(f"{p}output.LayerNorm")}  # fmt: skip
+            return {
+                "attn": att,
+                "norm1": norm(f"{p}attention.output.LayerNorm"),
+                "mlp_in": {
+                    "w": get(f"{p}intermediate.dense.weight", (f, d)).T,
+                    "b": get(f"{p}intermediate.dense.bias", (f,)),
+                },
+                "mlp_out": {"w": get(f"{p}output.dense.weight", (d, f)).T, "b": get(f"{p}output.dense.bias", (d,))},
+                "norm2": norm(f"{p}output.LayerNorm"),
+            }
 
         layers = [block(i) for i in range(cfg.layers)]
         params = {
-            "embed": {"word": {"table": get("embeddings.word_embeddings.weight", (cfg.vocab_size, d))},
-                      "position": {"table": get("embeddings.position_embeddings.weight", (cfg.max_positions, d))},
-                      "token_type": {"table": get("embeddings.token_type_embeddings.weight", (cfg.type_vocab_size, d))},
-                      "norm": norm("embeddings.LayerNorm")},
+            "embed": {
+                "word": {"table": get("embeddings.word_embeddings.weight", (cfg.vocab_size, d))},
+                "position": {"table": get("embeddings.position_embeddings.weight", (cfg.max_positions, d))},
+                "token_type": {"table": get("embeddings.token_type_embeddings.weight", (cfg.type_vocab_size, d))},
+                "norm": norm("embeddings.LayerNorm"),
+            },
             "layers": jax.tree.map(lambda *xs: np.ascontiguousarray(np.stack(xs)), *layers),  # each leaf (L, ...)
-        }  # fmt: skip
+        }
     return params, cfg
 
 
@@ -175,6 +197,7 @@ def mean_pool(states: jax.Array, mask: jax.Array) -> jax.Array:
 def make_forward(cfg: BertConfig):
     """Jitted `(params, ids (B, S), mask (B, S)) -> (states (B, S, D), sentence (B, D))`, run at true
     float32 matmul precision. Callers pad B and S to buckets so it compiles once per bucket."""
+
     def states_and_sentence(params, ids, mask):
         states = bert(params, ids, mask, eps=cfg.eps)
         return states, mean_pool(states, mask)

@@ -27,8 +27,15 @@ class Reference:
     meta: dict
 
 
-def write_reference(path: str | Path, sentences, input_ids: np.ndarray, attention_mask: np.ndarray,
-                    hidden: np.ndarray, sentence_embedding: np.ndarray, meta: dict) -> Path:
+def write_reference(
+    path: str | Path,
+    sentences,
+    input_ids: np.ndarray,
+    attention_mask: np.ndarray,
+    hidden: np.ndarray,
+    sentence_embedding: np.ndarray,
+    meta: dict,
+) -> Path:
     """Write a fixture atomically. input_ids, attention_mask (B, S) right-padded; hidden (B, S, D); only
     the real tokens' states are kept (float32), row after row."""
     from jaxschur.core.io import atomic_write_bytes
@@ -38,11 +45,15 @@ def write_reference(path: str | Path, sentences, input_ids: np.ndarray, attentio
     assert all(mask[i, :n].all() for i, n in enumerate(lengths)), "padding must be on the right"
     buf = io.BytesIO()
     np.savez_compressed(
-        buf, sentences=np.array(list(sentences)), input_ids=np.asarray(input_ids).astype(np.int32),
-        attention_mask=mask.astype(np.int8), lengths=lengths.astype(np.int32),
+        buf,
+        sentences=np.array(list(sentences)),
+        input_ids=np.asarray(input_ids).astype(np.int32),
+        attention_mask=mask.astype(np.int8),
+        lengths=lengths.astype(np.int32),
         states=np.concatenate([np.asarray(hidden)[i, :n] for i, n in enumerate(lengths)]).astype(np.float32),
-        sentence_embedding=np.asarray(sentence_embedding, np.float32), meta=np.array(json.dumps(meta)),
-    )  # fmt: skip
+        sentence_embedding=np.asarray(sentence_embedding, np.float32),
+        meta=np.array(json.dumps(meta)),
+    )
     return atomic_write_bytes(path, buf.getvalue())
 
 
@@ -54,8 +65,9 @@ def load_reference(path: str | Path = DEFAULT_FIXTURE) -> Reference:
             sentences=tuple(str(s) for s in z["sentences"]),
             ids=[z["input_ids"][i, :n].tolist() for i, n in enumerate(lengths)],
             states=[z["states"][a:b] for a, b in zip(offsets[:-1], offsets[1:])],
-            sentence_embedding=z["sentence_embedding"], meta=json.loads(str(z["meta"])),
-        )  # fmt: skip
+            sentence_embedding=z["sentence_embedding"],
+            meta=json.loads(str(z["meta"])),
+        )
 
 
 def compare_with_reference(encoder, ref: Reference) -> dict:
@@ -66,6 +78,10 @@ def compare_with_reference(encoder, ref: Reference) -> dict:
     states, mask = encoder.encode(ref.sentences)  # (B, S, D), (B, S)
     sentence = encoder.embed(ref.sentences)  # (B, D)
     diffs = [float(np.abs(states[i][mask[i]] - ref.states[i]).max()) for i in range(len(ref.sentences)) if i not in bad]
-    return {"sentences": len(ref.sentences), "ids_match": not bad, "ids_mismatched": bad,
-            "max_abs_diff": max(diffs) if diffs else float("nan"),
-            "max_abs_diff_sentence_embedding": float(np.abs(sentence - ref.sentence_embedding).max())}  # fmt: skip
+    return {
+        "sentences": len(ref.sentences),
+        "ids_match": not bad,
+        "ids_mismatched": bad,
+        "max_abs_diff": max(diffs) if diffs else float("nan"),
+        "max_abs_diff_sentence_embedding": float(np.abs(sentence - ref.sentence_embedding).max()),
+    }

@@ -9,6 +9,7 @@ Token file (.npz, numpy reads it): ids (C,) str, offsets (C + 1,) int64, tokens 
 splits (C,) str, codebook () int, stride () int, run () str. Clip c's tokens are
 tokens[offsets[c]:offsets[c + 1]].
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,9 +32,15 @@ def add_parser(sub) -> None:
     t.add_argument("--quantizer", choices=["fsq", "vq"], default="fsq")
     t.add_argument("--codebook", type=int, default=None, help="codebook size (FSQ picks the listed levels nearest it)")
     t.add_argument("--levels", default=None, help="FSQ levels, e.g. 8,5,5,5 (overrides --codebook for FSQ)")
-    t.add_argument("--bound", choices=["tanh", "sigmoid"], default=None, help="FSQ bound (tanh: reference; sigmoid: paper)")
-    t.add_argument("--layout", choices=["full", "naive", "human"], default="full",
-                   help="137-d frames, root + DoF (35-d), or the 22 human joints (69-d: the human route)")
+    t.add_argument(
+        "--bound", choices=["tanh", "sigmoid"], default=None, help="FSQ bound (tanh: reference; sigmoid: paper)"
+    )
+    t.add_argument(
+        "--layout",
+        choices=["full", "naive", "human"],
+        default="full",
+        help="137-d frames, root + DoF (35-d), or the 22 human joints (69-d: the human route)",
+    )
     t.add_argument("--fraction", type=float, default=None, help="train on this nested share of the train split")
     t.add_argument("--steps", type=int, default=None)
     t.add_argument("--batch", type=int, default=None)
@@ -43,15 +50,27 @@ def add_parser(sub) -> None:
     t.add_argument("--eval-every", type=int, default=None)
     t.add_argument("--ckpt-every", type=int, default=None)
     t.add_argument("--precision", default="auto", help="auto (bf16 on GPU, fp32 on CPU) | fp32 | bf16")
-    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=256")
+    t.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="any TrainConfig field, e.g. model.width=256"
+    )
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has checkpoints")
-    t.add_argument("--stream-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)")
-    t.add_argument("--device-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="keep the training frames on the devices and gather windows there (default: when they "
-                        "fit a quarter of device memory and are not streamed)")
+    t.add_argument(
+        "--stream-data",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="read frames from memory-mapped shards on disk (default: when a split exceeds a quarter of RAM)",
+    )
+    t.add_argument(
+        "--device-data",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="keep the training frames on the devices and gather windows there (default: when they "
+        "fit a quarter of device memory and are not streamed)",
+    )
 
-    x = tsub.add_parser("export", help="one checkpoint of a run as a small bfloat16 run directory (e.g. assets/tokenizer)")
+    x = tsub.add_parser(
+        "export", help="one checkpoint of a run as a small bfloat16 run directory (e.g. assets/tokenizer)"
+    )
     x.add_argument("run", help="run directory or one of its step_XXXXXXXX checkpoints")
     x.add_argument("--out", required=True)
     x.add_argument("--step", type=int, default=None)
@@ -90,7 +109,9 @@ def _export(args) -> int:
 
 def run(args) -> int:
     try:
-        return {"train": _train, "eval": _eval, "encode": _encode, "decode": _decode, "export": _export}[args.tok_cmd](args)
+        return {"train": _train, "eval": _eval, "encode": _encode, "decode": _decode, "export": _export}[args.tok_cmd](
+            args
+        )
     except (ValueError, FileNotFoundError) as e:  # bad input: one clear line, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -103,13 +124,16 @@ def train_config_from_args(args):
     from jaxschur.core.config import apply_overrides, get_preset
     from jaxschur.tokenizer.conv import PRESETS
     from jaxschur.tokenizer.fsq import fsq_levels_for
-    from jaxschur.tokenizer.run import resolve_precision
     from jaxschur.tokenizer.layouts import as_layout
+    from jaxschur.tokenizer.run import resolve_precision
     from jaxschur.tokenizer.train import TrainConfig
 
     model = get_preset(PRESETS, args.preset)
-    changes = {"quantizer": args.quantizer, "in_dim": as_layout(args.layout).dim,
-               "compute_dtype": resolve_precision(args.precision)}
+    changes = {
+        "quantizer": args.quantizer,
+        "in_dim": as_layout(args.layout).dim,
+        "compute_dtype": resolve_precision(args.precision),
+    }
     if args.codebook is not None:
         changes["codebook_size"] = args.codebook
         changes["levels"] = fsq_levels_for(args.codebook) if args.quantizer == "fsq" else model.levels
@@ -119,8 +143,18 @@ def train_config_from_args(args):
         changes["fsq_bound"] = args.bound
     model = dataclasses.replace(model, **changes)
     base = TrainConfig(model=model)
-    top = {k: v for k, v in dict(steps=args.steps, batch=args.batch, window=args.window, seed=args.seed,
-                                 eval_every=args.eval_every, ckpt_every=args.ckpt_every).items() if v is not None}
+    top = {
+        k: v
+        for k, v in dict(
+            steps=args.steps,
+            batch=args.batch,
+            window=args.window,
+            seed=args.seed,
+            eval_every=args.eval_every,
+            ckpt_every=args.ckpt_every,
+        ).items()
+        if v is not None
+    }
     cfg = dataclasses.replace(base, **top)
     optim = dataclasses.replace(cfg.optim, total_steps=cfg.steps, **({"lr": args.lr} if args.lr else {}))
     cfg = dataclasses.replace(cfg, optim=optim)
@@ -139,16 +173,20 @@ def _train(args) -> int:
     if args.layout == "human":
         from jaxschur.tokenizer.human import train_human_run
 
-        print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes on human joints; "
-              f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
+        print(
+            f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes on human joints; "
+            f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}"
+        )
         metrics = train_human_run(cfg, args.data, args.out, args.fraction, data=data, resume=not args.no_resume)
         print(json.dumps({k: metrics[k] for k in ("mpjpe", "mpkpe", "l1") if k in metrics}))
         print(f"wrote {args.out}")
         return 0
     train, test = framesets_from_store(args.data, args.layout, args.fraction, stream=args.stream_data)
-    print(f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
-          f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
-          f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}")
+    print(
+        f"tokenizer: {cfg.model.quantizer} with {num_codes(cfg.model)} codes, {train.num_clips} train clips "
+        f"({train.num_frames} frames), {0 if test is None else test.num_clips} test clips; "
+        f"{cfg.steps} steps of batch {cfg.batch} x {cfg.window} frames, {cfg.model.compute_dtype}"
+    )
     data["train_clips"] = train.num_clips
     metrics = train_run(cfg, train, args.out, test, data=data, resume=not args.no_resume, device_data=args.device_data)
     if metrics:
@@ -190,14 +228,21 @@ def save_tokens(path, ids, token_lists, splits, codebook: int, stride: int, run:
     from jaxschur.core.io import atomic_write
 
     lengths = [len(t) for t in token_lists]
-    arrays = dict(ids=np.array(ids, dtype=str), offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-                  tokens=(np.concatenate(token_lists) if token_lists else np.zeros(0)).astype(np.int32),
-                  splits=np.array(splits, dtype=str), codebook=np.int64(codebook), stride=np.int64(stride),
-                  run=np.array(str(run)), stream=np.array(str(stream)))
+    arrays = dict(
+        ids=np.array(ids, dtype=str),
+        offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        tokens=(np.concatenate(token_lists) if token_lists else np.zeros(0)).astype(np.int32),
+        splits=np.array(splits, dtype=str),
+        codebook=np.int64(codebook),
+        stride=np.int64(stride),
+        run=np.array(str(run)),
+        stream=np.array(str(stream)),
+    )
 
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
+
     atomic_write(path, write)
 
 
@@ -210,16 +255,31 @@ def load_tokens(path) -> dict:
     if missing:
         raise ValueError(f"{path}: not a token file (missing {sorted(missing)})")
     off, n = d["offsets"].reshape(-1), d["ids"].size
-    if not np.issubdtype(off.dtype, np.integer) or off.shape != (n + 1,) or np.any(np.diff(off) < 0) or off[-1] > d["tokens"].size:
-        raise ValueError(f"{path}: offsets {off.shape} do not index {n} clips into {d['tokens'].size} tokens; "
-                         "write it again with `tokenizer encode`")  # fmt: skip
+    if (
+        not np.issubdtype(off.dtype, np.integer)
+        or off.shape != (n + 1,)
+        or np.any(np.diff(off) < 0)
+        or off[-1] > d["tokens"].size
+    ):
+        raise ValueError(
+            f"{path}: offsets {off.shape} do not index {n} clips into {d['tokens'].size} tokens; "
+            "write it again with `tokenizer encode`"
+        )
     ids = [str(i) for i in d["ids"].reshape(-1)]
     try:
-        return {"ids": ids, "splits": [str(s) for s in d["splits"].reshape(-1)], "codebook": int(d["codebook"]),
-                "stride": int(d["stride"]), "run": str(d["run"]), "stream": str(d["stream"]) if "stream" in d else "robot",
-                "clips": {i: d["tokens"][off[c]:off[c + 1]] for c, i in enumerate(ids)}}
+        return {
+            "ids": ids,
+            "splits": [str(s) for s in d["splits"].reshape(-1)],
+            "codebook": int(d["codebook"]),
+            "stride": int(d["stride"]),
+            "run": str(d["run"]),
+            "stream": str(d["stream"]) if "stream" in d else "robot",
+            "clips": {i: d["tokens"][off[c] : off[c + 1]] for c, i in enumerate(ids)},
+        }
     except (TypeError, ValueError) as e:  # codebook / stride not one integer
-        raise ValueError(f"{path}: codebook and stride must be single integers ({e}); write it again with `tokenizer encode`") from e
+        raise ValueError(
+            f"{path}: codebook and stride must be single integers ({e}); write it again with `tokenizer encode`"
+        ) from e
 
 
 def _encode(args) -> int:
@@ -235,7 +295,10 @@ def _encode(args) -> int:
         with DatasetStore.open(src) as store:
             records = store.clips(split=args.split, stream="robot")
             if not records:
-                print(f"error: {src} has no retargeted clips{' in split ' + args.split if args.split else ''}", file=sys.stderr)
+                print(
+                    f"error: {src} has no retargeted clips{' in split ' + args.split if args.split else ''}",
+                    file=sys.stderr,
+                )
                 return 2
             failed = 0
             for r in records:
@@ -273,8 +336,10 @@ def _decode(args) -> int:
             print(f"error: clip {clip!r} is not in {args.tokens}", file=sys.stderr)
             return 2
         if tf["codebook"] != tok.num_codes:
-            print(f"error: {args.tokens} holds tokens of a {tf['codebook']}-code tokenizer, this one has {tok.num_codes}",
-                  file=sys.stderr)
+            print(
+                f"error: {args.tokens} holds tokens of a {tf['codebook']}-code tokenizer, this one has {tok.num_codes}",
+                file=sys.stderr,
+            )
             return 2
         idx = tf["clips"][clip]
     else:

@@ -12,6 +12,7 @@ projects back (params "fsq_in", "fsq_out"); "vq" looks up a codebook of size cod
 kept in a separate EMA state (vq.py), not in params. `qstate` is {} for FSQ.
 Shapes: x (B, T, E) with T divisible by 2^down; z, zq (B, S, code_dim); indices (B, S) int32.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,21 +28,22 @@ from jaxschur.tokenizer import vq as vq_lib
 @dataclasses.dataclass(frozen=True)
 class TokenizerConfig:
     """Tokenizer sizes and bottleneck. code_dim None -> width. levels None -> fsq_levels_for(codebook_size)."""
-    in_dim: int = 137             # E: 137 (full G1 frame) or 35
-    width: int = 512              # W
-    depth: int = 3                # residual blocks per level
-    down: int = 2                 # stride-2 levels (2 -> x4)
+
+    in_dim: int = 137  # E: 137 (full G1 frame) or 35
+    width: int = 512  # W
+    depth: int = 3  # residual blocks per level
+    down: int = 2  # stride-2 levels (2 -> x4)
     dilation_growth: int = 3
-    code_dim: int | None = None   # latent width at the bottleneck (C)
-    quantizer: str = "fsq"        # "fsq" | "vq"
+    code_dim: int | None = None  # latent width at the bottleneck (C)
+    quantizer: str = "fsq"  # "fsq" | "vq"
     levels: tuple[int, ...] | None = (8, 5, 5, 5)
-    codebook_size: int = 1024     # vq codebook size (and fsq target when levels is None)
-    fsq_bound: str = "tanh"       # "tanh" (reference) | "sigmoid" (paper)
-    commitment: float = 0.02      # vq commitment weight (T2M-GPT)
+    codebook_size: int = 1024  # vq codebook size (and fsq target when levels is None)
+    fsq_bound: str = "tanh"  # "tanh" (reference) | "sigmoid" (paper)
+    commitment: float = 0.02  # vq commitment weight (T2M-GPT)
     ema_decay: float = 0.99
-    dead_threshold: float = 1.0   # EMA count below which a vq code is reset (T2M-GPT)
-    dead_steps: int = 100         # ... or unused for this many training steps
-    recon: str = "smooth_l1"      # "smooth_l1" (T2M-GPT, beta 1) | "l1"
+    dead_threshold: float = 1.0  # EMA count below which a vq code is reset (T2M-GPT)
+    dead_steps: int = 100  # ... or unused for this many training steps
+    recon: str = "smooth_l1"  # "smooth_l1" (T2M-GPT, beta 1) | "l1"
     compute_dtype: str = "float32"  # encoder/decoder activations and matmuls: "float32" | "bfloat16"
 
     @property
@@ -90,8 +92,10 @@ def _dilations(cfg: TokenizerConfig) -> list[int]:
 def _init_resblocks(key, cfg: TokenizerConfig) -> list:
     keys = jax.random.split(key, 2 * cfg.depth)
     w = cfg.width
-    return [{"conv1": nn.init_conv1d(keys[2 * i], w, w, 3), "conv2": nn.init_conv1d(keys[2 * i + 1], w, w, 1)}
-            for i in range(cfg.depth)]
+    return [
+        {"conv1": nn.init_conv1d(keys[2 * i], w, w, 3), "conv2": nn.init_conv1d(keys[2 * i + 1], w, w, 1)}
+        for i in range(cfg.depth)
+    ]
 
 
 def _resblocks(blocks: list, cfg: TokenizerConfig, x: jax.Array) -> jax.Array:
@@ -108,20 +112,28 @@ def _resblocks(blocks: list, cfg: TokenizerConfig, x: jax.Array) -> jax.Array:
 def init_encoder(key, cfg: TokenizerConfig) -> dict:
     """Params {"conv_in", "levels": [{"down", "res"}...], "conv_out"}."""
     k_in, k_out, *k_lv = jax.random.split(key, 2 + 2 * cfg.down)
-    return {"conv_in": nn.init_conv1d(k_in, cfg.in_dim, cfg.width, 3),
-            "levels": [{"down": nn.init_conv1d(k_lv[2 * i], cfg.width, cfg.width, 4),
-                        "res": _init_resblocks(k_lv[2 * i + 1], cfg)} for i in range(cfg.down)],
-            "conv_out": nn.init_conv1d(k_out, cfg.width, cfg.latent, 3)}
+    return {
+        "conv_in": nn.init_conv1d(k_in, cfg.in_dim, cfg.width, 3),
+        "levels": [
+            {"down": nn.init_conv1d(k_lv[2 * i], cfg.width, cfg.width, 4), "res": _init_resblocks(k_lv[2 * i + 1], cfg)}
+            for i in range(cfg.down)
+        ],
+        "conv_out": nn.init_conv1d(k_out, cfg.width, cfg.latent, 3),
+    }
 
 
 def init_decoder(key, cfg: TokenizerConfig) -> dict:
     """Params {"conv_in", "levels": [{"res", "up"}...], "conv_mid", "conv_out"}."""
     k_in, k_mid, k_out, *k_lv = jax.random.split(key, 3 + 2 * cfg.down)
-    return {"conv_in": nn.init_conv1d(k_in, cfg.latent, cfg.width, 3),
-            "levels": [{"res": _init_resblocks(k_lv[2 * i], cfg),
-                        "up": nn.init_conv1d(k_lv[2 * i + 1], cfg.width, cfg.width, 3)} for i in range(cfg.down)],
-            "conv_mid": nn.init_conv1d(k_mid, cfg.width, cfg.width, 3),
-            "conv_out": nn.init_conv1d(k_out, cfg.width, cfg.in_dim, 3)}
+    return {
+        "conv_in": nn.init_conv1d(k_in, cfg.latent, cfg.width, 3),
+        "levels": [
+            {"res": _init_resblocks(k_lv[2 * i], cfg), "up": nn.init_conv1d(k_lv[2 * i + 1], cfg.width, cfg.width, 3)}
+            for i in range(cfg.down)
+        ],
+        "conv_mid": nn.init_conv1d(k_mid, cfg.width, cfg.width, 3),
+        "conv_out": nn.init_conv1d(k_out, cfg.width, cfg.in_dim, 3),
+    }
 
 
 def encode(params: dict, cfg: TokenizerConfig, x: jax.Array) -> jax.Array:
@@ -170,12 +182,15 @@ def init_tokenizer(key, cfg: TokenizerConfig) -> tuple[dict, dict]:
 def _histogram_aux(indices: jax.Array, v: int) -> dict:
     counts = jnp.zeros((v,), jnp.float32).at[indices.reshape(-1)].add(1.0)
     probs = counts / jnp.sum(counts)
-    return {"usage": jnp.mean((counts > 0).astype(jnp.float32)),
-            "perplexity": jnp.exp(-jnp.sum(probs * jnp.log(probs + 1e-10)))}
+    return {
+        "usage": jnp.mean((counts > 0).astype(jnp.float32)),
+        "perplexity": jnp.exp(-jnp.sum(probs * jnp.log(probs + 1e-10))),
+    }
 
 
-def quantize(params: dict, qstate: dict, cfg: TokenizerConfig, z: jax.Array, key=None, train: bool = False
-             ) -> tuple[jax.Array, jax.Array, dict, dict]:
+def quantize(
+    params: dict, qstate: dict, cfg: TokenizerConfig, z: jax.Array, key=None, train: bool = False
+) -> tuple[jax.Array, jax.Array, dict, dict]:
     """z (B, S, C) -> (zq (B, S, C), indices (B, S) int32, aux, new_qstate).
 
     aux: "commit_loss" (0 for FSQ), "usage" (fraction of the vocabulary used in the batch),
@@ -189,8 +204,9 @@ def quantize(params: dict, qstate: dict, cfg: TokenizerConfig, z: jax.Array, key
         zq = nn.dense(params["fsq_out"], codes.astype(z.dtype))  # (B, S, C)
         aux = {"commit_loss": jnp.zeros((), jnp.float32), **_histogram_aux(indices, num_codes(cfg))}
         return zq, indices, aux, qstate
-    return vq_lib.vq_quantize(qstate, z, key, train=train, decay=cfg.ema_decay,
-                              dead_threshold=cfg.dead_threshold, dead_steps=cfg.dead_steps)
+    return vq_lib.vq_quantize(
+        qstate, z, key, train=train, decay=cfg.ema_decay, dead_threshold=cfg.dead_threshold, dead_steps=cfg.dead_steps
+    )
 
 
 def indices_to_codes(cfg: TokenizerConfig, indices: jax.Array) -> jax.Array:
@@ -232,8 +248,9 @@ def compute_dtype(cfg: TokenizerConfig):
     return jnp.dtype(cfg.compute_dtype)
 
 
-def apply(params: dict, qstate: dict, cfg: TokenizerConfig, x: jax.Array, key=None, train: bool = False
-          ) -> tuple[jax.Array, jax.Array, dict, dict]:
+def apply(
+    params: dict, qstate: dict, cfg: TokenizerConfig, x: jax.Array, key=None, train: bool = False
+) -> tuple[jax.Array, jax.Array, dict, dict]:
     """x (B, T, E) -> (recon (B, T, E) float32, indices (B, S), aux, new_qstate).
 
     The convolutions run in cfg.compute_dtype (parameters stay float32 and are cast per use); the
@@ -250,8 +267,9 @@ def _smooth_l1(d: jax.Array, beta: float = 1.0) -> jax.Array:
     return jnp.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
 
 
-def tokenizer_loss(params: dict, qstate: dict, cfg: TokenizerConfig, x: jax.Array, key=None, train: bool = True
-                   ) -> tuple[jax.Array, tuple[dict, dict]]:
+def tokenizer_loss(
+    params: dict, qstate: dict, cfg: TokenizerConfig, x: jax.Array, key=None, train: bool = True
+) -> tuple[jax.Array, tuple[dict, dict]]:
     """Training loss, jittable with cfg static: reconstruction (cfg.recon) + commitment * commit (VQ only).
 
     Returns (loss, (aux, new_qstate)); aux adds "recon" (the cfg.recon term), "recon_l1" (mean |x - recon|)

@@ -91,13 +91,16 @@ class FrameSet:
         assert np.all(np.diff(self.offsets) >= 0), "offsets must be non-decreasing"
         assert len(self.clip_ids) == len(self.offsets) - 1, (len(self.clip_ids), len(self.offsets))
         if self.normalizer.mean.shape != (E,):
-            raise ValueError(f"normalizer has {self.normalizer.mean.shape[0]} features, {self.layout.name} frames have {E}")
+            raise ValueError(
+                f"normalizer has {self.normalizer.mean.shape[0]} features, {self.layout.name} frames have {E}"
+            )
 
     # ------------------------------------------------------------------ building
 
     @classmethod
-    def from_frames(cls, clips, clip_ids=None, layout=FULL, normalizer: Normalizer | None = None,
-                    split: str = "") -> FrameSet:  # fmt: skip
+    def from_frames(
+        cls, clips, clip_ids=None, layout=FULL, normalizer: Normalizer | None = None, split: str = ""
+    ) -> FrameSet:
         """Clips of packed frames [(T_i, E), ...] -> FrameSet. With no `normalizer`, one is fit on these frames."""
         layout = as_layout(layout)
         clips = [np.asarray(c, np.float32) for c in clips]
@@ -113,15 +116,24 @@ class FrameSet:
         return cls(frames, offsets, ids, layout, normalizer, split)
 
     @classmethod
-    def from_motions(cls, motions, clip_ids=None, layout=FULL, normalizer: Normalizer | None = None,
-                     split: str = "") -> FrameSet:  # fmt: skip
+    def from_motions(
+        cls, motions, clip_ids=None, layout=FULL, normalizer: Normalizer | None = None, split: str = ""
+    ) -> FrameSet:
         """Robot Motions -> FrameSet (canonicalised per clip). Pass the train normaliser for test/val."""
         layout = as_layout(layout)
         return cls.from_frames([motion_frames(m, layout) for m in motions], clip_ids, layout, normalizer, split)
 
     @classmethod
-    def from_store(cls, store, split: str = "train", fraction: float | None = None, layout=FULL,
-                   normalizer: Normalizer | None = None, stream: bool | None = None, cache_dir=None) -> FrameSet:  # fmt: skip
+    def from_store(
+        cls,
+        store,
+        split: str = "train",
+        fraction: float | None = None,
+        layout=FULL,
+        normalizer: Normalizer | None = None,
+        stream: bool | None = None,
+        cache_dir=None,
+    ) -> FrameSet:
         """Clips of a `DatasetStore` (or its folder) that have a robot stream.
 
         `fraction` selects the nested train subset (the data-fraction ablation; its normaliser is fit
@@ -133,7 +145,9 @@ class FrameSet:
         from jaxschur.dataset.store import DatasetStore
 
         if normalizer is None and split != "train":
-            raise ValueError(f"split {split!r} needs the train split's normalizer (FrameSet.from_store(..., normalizer=train.normalizer))")
+            raise ValueError(
+                f"split {split!r} needs the train split's normalizer (FrameSet.from_store(..., normalizer=train.normalizer))"
+            )
         opened = not isinstance(store, DatasetStore)
         store = DatasetStore.open(store) if opened else store
         try:
@@ -198,10 +212,14 @@ class FrameSet:
     def save(self, path) -> Path:
         """One `.npz` (numpy alone reads it): frames, offsets, mean, std, layout, clip_ids, split."""
         arrays = dict(
-            format_version=np.int32(FORMAT_VERSION), frames=np.asarray(self.frames, np.float32),
-            offsets=self.offsets.astype(np.int64), layout=np.array(self.layout.name), clip_ids=np.array(self.clip_ids, dtype=str),
-            split=np.array(self.split), **{k: v.astype(np.float32) for k, v in self.normalizer.to_arrays().items()},
-        )  # fmt: skip
+            format_version=np.int32(FORMAT_VERSION),
+            frames=np.asarray(self.frames, np.float32),
+            offsets=self.offsets.astype(np.int64),
+            layout=np.array(self.layout.name),
+            clip_ids=np.array(self.clip_ids, dtype=str),
+            split=np.array(self.split),
+            **{k: v.astype(np.float32) for k, v in self.normalizer.to_arrays().items()},
+        )
 
         def write(tmp):
             with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a path
@@ -217,10 +235,13 @@ class FrameSet:
         if version != FORMAT_VERSION:
             raise ValueError(f"{path}: FrameSet format {version}, this code reads {FORMAT_VERSION}")
         return cls(
-            frames=d["frames"].astype(np.float32), offsets=d["offsets"].astype(np.int64),
-            clip_ids=tuple(str(i) for i in d["clip_ids"].reshape(-1)), layout=as_layout(str(d["layout"])),
-            normalizer=Normalizer.from_arrays(d), split=str(d["split"]),
-        )  # fmt: skip
+            frames=d["frames"].astype(np.float32),
+            offsets=d["offsets"].astype(np.int64),
+            clip_ids=tuple(str(i) for i in d["clip_ids"].reshape(-1)),
+            layout=as_layout(str(d["layout"])),
+            normalizer=Normalizer.from_arrays(d),
+            split=str(d["split"]),
+        )
 
 
 class WindowSampler:
@@ -237,8 +258,9 @@ class WindowSampler:
         self.clips = np.flatnonzero(lengths >= window)  # (C',) usable clip indices
         self.skipped = int(frameset.num_clips - self.clips.size)
         if self.clips.size == 0:
-            raise ValueError(f"no clip is at least {window} frames long (longest {int(lengths.max())}); "
-                             f"{self.skipped} clips skipped")  # fmt: skip
+            raise ValueError(
+                f"no clip is at least {window} frames long (longest {int(lengths.max())}); {self.skipped} clips skipped"
+            )
         counts = lengths[self.clips] - window + 1  # (C',) start positions per clip
         self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # (C' + 1,)
         self.num_starts = int(self._cum[-1])
@@ -313,7 +335,9 @@ def eval_windows(frameset: FrameSet, window: int = 64, max_windows: int | None =
     return eval_windows_at(frameset, first, window), ids
 
 
-def eval_window_starts(frameset: FrameSet, window: int = 64, max_windows: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def eval_window_starts(
+    frameset: FrameSet, window: int = 64, max_windows: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """`eval_windows`' windows as global first frames (M,) int64 and clip ids (M,) str, nothing gathered."""
     firsts, ids = [], []
     for c, L in enumerate(frameset.lengths):

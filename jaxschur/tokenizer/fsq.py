@@ -16,6 +16,7 @@ same thing under both. The tanh bound needs levels >= 3 (for L = 2 the reference
 a number > 1, NaN), so it raises there; the sigmoid bound handles L = 2. The projections in/out of the C-dim FSQ space live with the model (conv.py).
 Shapes: z (..., C) with C = len(levels); indices (...) int32.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -26,10 +27,10 @@ import numpy as np
 
 # Levels recommended by the FSQ paper (Table 1) for target codebook sizes 2^8 .. 2^16.
 FSQ_LEVELS: dict[int, tuple[int, ...]] = {
-    2**8: (8, 6, 5),          # 240 codes
-    2**10: (8, 5, 5, 5),      # 1000
-    2**12: (7, 5, 5, 5, 5),   # 4375
-    2**14: (8, 8, 8, 6, 5),   # 15360
+    2**8: (8, 6, 5),  # 240 codes
+    2**10: (8, 5, 5, 5),  # 1000
+    2**12: (7, 5, 5, 5, 5),  # 4375
+    2**14: (8, 8, 8, 6, 5),  # 15360
     2**16: (8, 8, 8, 5, 5, 5),  # 64000
 }
 

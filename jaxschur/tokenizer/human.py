@@ -13,6 +13,7 @@ the same retargeting (#5, calibrated per window); MPJPE / MPKPE compare the two 
 and keypoint positions per window, L1 their 137-d frames normalised with the robot train statistics.
 Both sides share the retargeter, so the numbers measure what the tokenizer loses, seen through the robot.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,6 +24,7 @@ from jaxschur.tokenizer import metrics as M
 from jaxschur.tokenizer.data import FrameSet, eval_windows
 from jaxschur.tokenizer.layouts import HUMAN, NUM_JOINTS
 from jaxschur.tokenizer.train import framesets_from_store, train_run
+
 
 def _heading(joints) -> np.ndarray:
     """(T, J, 3) -> (T,) the yaw the hips face (left hip - right hip points to +y when facing +x)."""
@@ -70,8 +72,9 @@ def unpack_joints(frames) -> np.ndarray:
     return np.concatenate([ground, local[..., 2:]], axis=-1).astype(np.float32)
 
 
-def human_frameset(store, split: str = "train", fraction: float | None = None,
-                   normalizer: Normalizer | None = None) -> FrameSet:  # fmt: skip
+def human_frameset(
+    store, split: str = "train", fraction: float | None = None, normalizer: Normalizer | None = None
+) -> FrameSet:
     """Human joints of a store's clips that also have a robot stream (the same clips as the robot route)."""
     from jaxschur.dataset.store import DatasetStore
 
@@ -90,12 +93,22 @@ def human_frameset(store, split: str = "train", fraction: float | None = None,
 
 def _robot_frames(motion) -> np.ndarray:
     """A retargeted Motion -> (T, 137) frames in its own world frame (no re-canonicalisation)."""
-    return np.asarray(pack(motion.root_pos, motion.root_quat, motion.dof_pos, motion.keypoint_pos,
-                           motion.keypoint_quat, layout=FULL), np.float32)  # fmt: skip
+    return np.asarray(
+        pack(motion.root_pos, motion.root_quat, motion.dof_pos, motion.keypoint_pos, motion.keypoint_quat, layout=FULL),
+        np.float32,
+    )
 
 
-def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: Normalizer, window: int = 64,
-                         max_windows: int | None = None, retarget_cfg=None) -> dict:  # fmt: skip
+def evaluate_human_route(
+    cfg,
+    params,
+    qstate,
+    test: FrameSet,
+    robot_normalizer: Normalizer,
+    window: int = 64,
+    max_windows: int | None = None,
+    retarget_cfg=None,
+) -> dict:
     """Decode the human test windows, retarget original and decoded alike, compare on the robot.
 
     Returns {"mpjpe", "mpkpe" (m), "l1" (robot frames, robot train statistics), "usage", "windows"}.
@@ -120,12 +133,25 @@ def evaluate_human_route(cfg, params, qstate, test: FrameSet, robot_normalizer: 
     dec = np.stack([_robot_frames(m) for m in motions[N:]])
     mpjpe, mpkpe, _ = M.per_frame_errors(orig, dec, FULL)
     l1 = M.l1(robot_normalizer.normalize(orig), robot_normalizer.normalize(dec))
-    return {"mpjpe": float(mpjpe.mean()), "mpkpe": float(mpkpe.mean()), "l1": l1,
-            "usage": M.usage(indices, conv.num_codes(cfg)), "windows": int(N), "frames": int(N * window)}
+    return {
+        "mpjpe": float(mpjpe.mean()),
+        "mpkpe": float(mpkpe.mean()),
+        "l1": l1,
+        "usage": M.usage(indices, conv.num_codes(cfg)),
+        "windows": int(N),
+        "frames": int(N * window),
+    }
 
 
-def train_human_run(tcfg, store, out_dir, fraction: float | None = None, data: dict | None = None,
-                    final_windows: int | None = None, resume: bool = True) -> dict:  # fmt: skip
+def train_human_run(
+    tcfg,
+    store,
+    out_dir,
+    fraction: float | None = None,
+    data: dict | None = None,
+    final_windows: int | None = None,
+    resume: bool = True,
+) -> dict:
     """Train a tokenizer on the store's human joints (`human_frameset`) into a run directory.
 
     Periodic evaluation: the human-frame L1 on the test windows (cheap). Final metrics: the robot-side

@@ -56,7 +56,9 @@ def window_positions(frames, layout=FULL):
 def window_errors(orig, recon, layout=FULL):
     """Denormalised windows (T, E), (T, E) -> per-frame (T, 3): MPJPE, MPKPE, pelvis-aligned MPJPE (m).
     Body 0 of `window_positions` (body 1 of the model, after the world) is the pelvis."""
-    body, key = jax.vmap(functools.partial(window_positions, layout=layout))(jnp.stack([orig, recon]))  # one FK trace for both
+    body, key = jax.vmap(functools.partial(window_positions, layout=layout))(
+        jnp.stack([orig, recon])
+    )  # one FK trace for both
     joint = jnp.linalg.norm(body[1] - body[0], axis=-1).mean(-1)  # (T,)
     aligned = body - body[:, :, :1]  # (2, T, nbody - 1, 3) pelvis at the origin
     joint_aligned = jnp.linalg.norm(aligned[1] - aligned[0], axis=-1).mean(-1)  # (T,)
@@ -97,7 +99,9 @@ def l1(orig, recon) -> float:
     return float(np.abs(orig - recon).mean())
 
 
-def evaluate_reconstruction(orig, recon, normalizer: Normalizer, layout=FULL, chunk: int = EVAL_CHUNK) -> dict[str, float]:
+def evaluate_reconstruction(
+    orig, recon, normalizer: Normalizer, layout=FULL, chunk: int = EVAL_CHUNK
+) -> dict[str, float]:
     """Normalised windows (N, T, E): original and decoded -> {"mpjpe", "mpkpe", "mpjpe_aligned"
     (metres), "l1"}. Every frame counts once (windows are equal length): means over all N * T frames.
     """
@@ -108,8 +112,12 @@ def evaluate_reconstruction(orig, recon, normalizer: Normalizer, layout=FULL, ch
     raw_o = np.asarray(normalizer.denormalize(orig), np.float32)  # (N, T, E)
     raw_r = np.asarray(normalizer.denormalize(recon), np.float32)
     joint, key, aligned = per_frame_errors(raw_o, raw_r, layout, chunk)
-    return {"mpjpe": float(joint.mean()), "mpkpe": float(key.mean()), "mpjpe_aligned": float(aligned.mean()),
-            "l1": l1(orig, recon)}
+    return {
+        "mpjpe": float(joint.mean()),
+        "mpkpe": float(key.mean()),
+        "mpjpe_aligned": float(aligned.mean()),
+        "l1": l1(orig, recon),
+    }
 
 
 def usage(indices, num_codes: int) -> float:

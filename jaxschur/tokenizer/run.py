@@ -14,6 +14,7 @@ no optimiser state (run.json says "params_dtype": "bfloat16"): what assets/token
 `Tokenizer.load(RUN)` gives the model and the frame conventions together, so encode/decode need no
 other arguments: motion (T frames, any length) -> S = ceil(T / stride) token indices, and back.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,7 +45,7 @@ METRICS_FILE = "metrics.json"
 
 
 def resolve_precision(precision: str) -> str:
-    """"auto" -> "bfloat16" on GPU/TPU, "float32" on CPU; "fp32"/"bf16" aliases accepted."""
+    """ "auto" -> "bfloat16" on GPU/TPU, "float32" on CPU; "fp32"/"bf16" aliases accepted."""
     alias = {"fp32": "float32", "float32": "float32", "bf16": "bfloat16", "bfloat16": "bfloat16"}
     if precision == "auto":
         return "float32" if jax.default_backend() == "cpu" else "bfloat16"
@@ -80,8 +81,15 @@ class Tokenizer:
         params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
         normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
         _, info = load_checkpoint(str(ckpt))
-        return cls(model, jax.device_put(params), jax.device_put(qstate), normalizer, as_layout(meta["layout"]),
-                   int(info["step"]), str(ckpt))
+        return cls(
+            model,
+            jax.device_put(params),
+            jax.device_put(qstate),
+            normalizer,
+            as_layout(meta["layout"]),
+            int(info["step"]),
+            str(ckpt),
+        )
 
     @property
     def num_codes(self) -> int:
@@ -110,7 +118,9 @@ class Tokenizer:
         if idx.size == 0:
             raise ValueError("no tokens to decode")
         if idx.min() < 0 or idx.max() >= self.num_codes:
-            raise ValueError(f"token indices span [{idx.min()}, {idx.max()}], outside the codebook [0, {self.num_codes})")
+            raise ValueError(
+                f"token indices span [{idx.min()}, {idx.max()}], outside the codebook [0, {self.num_codes})"
+            )
         S = idx.size
         padded = np.concatenate([idx, np.repeat(idx[-1:], _bucket(S) - S)])[None]
         x = np.asarray(_decode_fn(self.cfg)(self.params, self.qstate, jnp.asarray(padded)))[0, : S * self.stride]
@@ -156,6 +166,7 @@ def _recon_fn(cfg):
     def f(p, q, x):
         recon, indices, _, _ = conv.apply(p, q, cfg, x)
         return recon, indices
+
     return jax.jit(f)
 
 
@@ -167,8 +178,10 @@ def load_tokenizer(ckpt_dir: str, cfg: conv.TokenizerConfig, stored_dtype: str =
     """(params, qstate) of a checkpoint, for inference, as float32. stored_dtype: the dtype its float
     arrays were written in ("bfloat16" for an export, `export_run`)."""
     like = dict(zip(("params", "qstate"), jax.eval_shape(lambda: conv.init_tokenizer(jax.random.key(0), cfg))))
-    stored = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, stored_dtype if jnp.issubdtype(x.dtype, jnp.floating)
-                                                         else x.dtype), like)  # fmt: skip
+    stored = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, stored_dtype if jnp.issubdtype(x.dtype, jnp.floating) else x.dtype),
+        like,
+    )
     tree, _ = load_checkpoint(ckpt_dir, like=stored)
     tree = jax.tree.map(lambda x, want: np.asarray(x, want.dtype), tree, like)
     return tree["params"], tree["qstate"]
@@ -185,8 +198,10 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
     meta = json.loads((run_dir / RUN_FILE).read_text())
     model = from_dict(conv.TokenizerConfig, meta["train"]["model"])
     params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
-    cast = jax.tree.map(lambda x: np.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x,
-                        {"params": params, "qstate": qstate})  # fmt: skip
+    cast = jax.tree.map(
+        lambda x: np.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x,
+        {"params": params, "qstate": qstate},
+    )
     _, info = load_checkpoint(str(ckpt))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -216,7 +231,7 @@ def reconstruct_windows(cfg, params, qstate, windows, batch: int = 64) -> tuple[
     N = windows.shape[0]
     recons, idx = [], []
     for i in range(0, N, batch):
-        x = windows[i:i + batch]
+        x = windows[i : i + batch]
         n = x.shape[0]
         if n < batch:  # pad to the compiled shape
             x = np.concatenate([x, np.repeat(x[-1:], batch - n, axis=0)])
@@ -229,8 +244,16 @@ def reconstruct_windows(cfg, params, qstate, windows, batch: int = 64) -> tuple[
 EVAL_WINDOWS = 2048  # windows `evaluate_split` holds in RAM at once (72 MB of 64-frame 137-d windows)
 
 
-def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, batch: int = 64,
-                   max_windows: int | None = None, chunk: int = EVAL_WINDOWS) -> dict:
+def evaluate_split(
+    cfg,
+    params,
+    qstate,
+    frameset: FrameSet,
+    window: int = 64,
+    batch: int = 64,
+    max_windows: int | None = None,
+    chunk: int = EVAL_WINDOWS,
+) -> dict:
     """Paper Sec. V-B metrics over the split's non-overlapping windows.
 
     The windows are gathered, reconstructed and scored `chunk` at a time (rounded down to a multiple
@@ -257,17 +280,37 @@ def evaluate_split(cfg, params, qstate, frameset: FrameSet, window: int = 64, ba
     indices = np.concatenate(indices)
     err = np.concatenate(errors).mean(0)  # (3,)
     n = conv.num_codes(cfg)
-    return {"mpjpe": float(err[0]), "mpkpe": float(err[1]), "mpjpe_aligned": float(err[2]),
-            "l1": abs_sum / (N * window * frameset.layout.dim), **_code_stats(indices, n), "windows": N, "frames": N * window}
+    return {
+        "mpjpe": float(err[0]),
+        "mpkpe": float(err[1]),
+        "mpjpe_aligned": float(err[2]),
+        "l1": abs_sum / (N * window * frameset.layout.dim),
+        **_code_stats(indices, n),
+        "windows": N,
+        "frames": N * window,
+    }
 
 
 def _code_stats(indices, n: int) -> dict:
-    return {"usage": M.usage(indices, n), "usage_ceiling": M.usage_ceiling(int(np.size(indices)), n),
-            "perplexity": M.perplexity(indices, n), "dead_codes": M.dead_codes(indices, n), "codebook": n}
+    return {
+        "usage": M.usage(indices, n),
+        "usage_ceiling": M.usage_ceiling(int(np.size(indices)), n),
+        "perplexity": M.perplexity(indices, n),
+        "dead_codes": M.dead_codes(indices, n),
+        "codebook": n,
+    }
 
 
-def code_statistics(cfg, params, qstate, frameset: FrameSet, window: int = 64, batch: int = 64,
-                    max_windows: int | None = None, chunk: int = EVAL_WINDOWS) -> dict:
+def code_statistics(
+    cfg,
+    params,
+    qstate,
+    frameset: FrameSet,
+    window: int = 64,
+    batch: int = 64,
+    max_windows: int | None = None,
+    chunk: int = EVAL_WINDOWS,
+) -> dict:
     """Codebook statistics of a split's non-overlapping windows (as `evaluate_split` counts them, no
     errors): {"usage", "usage_ceiling", "perplexity", "dead_codes", "codebook", "tokens"}. On the train
     split it tells whether codes unused on a small test split are dead or only not drawn there."""
@@ -275,6 +318,10 @@ def code_statistics(cfg, params, qstate, frameset: FrameSet, window: int = 64, b
     if first.size == 0:
         raise ValueError(f"split {frameset.split!r} has no clip of at least {window} frames")
     step = max(batch, int(chunk) // batch * batch)
-    indices = np.concatenate([reconstruct_windows(cfg, params, qstate, eval_windows_at(frameset, first[a:a + step], window),
-                                                  batch)[1] for a in range(0, first.size, step)])
+    indices = np.concatenate(
+        [
+            reconstruct_windows(cfg, params, qstate, eval_windows_at(frameset, first[a : a + step], window), batch)[1]
+            for a in range(0, first.size, step)
+        ]
+    )
     return {**_code_stats(indices, conv.num_codes(cfg)), "tokens": int(indices.size)}

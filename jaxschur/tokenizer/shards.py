@@ -207,13 +207,28 @@ def dataset_key(store, records, layout, split: str, fraction: float | None) -> s
     """sha256 naming one version of a split's frames (see the module docstring)."""
     robot = store.manifest["streams"].get("robot", {})
     stats = robot.get("stats") or {}
-    text = json.dumps({
-        "format": FORMAT, "layout": layout.name, "dim": layout.dim, "split": split, "fraction": fraction,
-        "robot": {"fields": robot.get("fields"), "fps": robot.get("fps"), "shards": robot.get("shards"),
-                  "sum": stats.get("sum"), "sumsq": stats.get("sumsq"), "frames": stats.get("frames")},
-        "clips": [[r.id, r.streams["robot"]["shard"], r.streams["robot"]["start"], r.streams["robot"]["stop"]]
-                  for r in records],
-    }, separators=(",", ":"))  # fmt: skip
+    text = json.dumps(
+        {
+            "format": FORMAT,
+            "layout": layout.name,
+            "dim": layout.dim,
+            "split": split,
+            "fraction": fraction,
+            "robot": {
+                "fields": robot.get("fields"),
+                "fps": robot.get("fps"),
+                "shards": robot.get("shards"),
+                "sum": stats.get("sum"),
+                "sumsq": stats.get("sumsq"),
+                "frames": stats.get("frames"),
+            },
+            "clips": [
+                [r.id, r.streams["robot"]["shard"], r.streams["robot"]["start"], r.streams["robot"]["stop"]]
+                for r in records
+            ],
+        },
+        separators=(",", ":"),
+    )
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
@@ -242,7 +257,9 @@ def _npy_complete(path: Path, shape: tuple[int, int]) -> bool:
         size = path.stat().st_size
     except (OSError, ValueError, KeyError):  # missing, torn header, unknown .npy version
         return False
-    return (tuple(got), fortran, dtype) == (shape, False, np.dtype(np.float32)) and size == data_start + 4 * shape[0] * shape[1]
+    return (tuple(got), fortran, dtype) == (shape, False, np.dtype(np.float32)) and size == data_start + 4 * shape[
+        0
+    ] * shape[1]
 
 
 def _open_built(folder: Path, key: str) -> FrameShards | None:
@@ -309,14 +326,31 @@ def _build(store, records, layout, key: str, folder: Path, shard_rows: int, moti
             _write_npy(path, buf)
             log.info("frame cache %s: shard %d/%d written", folder.name, k + 1, n)
         shards.append({"name": name, "rows": hi - lo, "bytes": path.stat().st_size})
-    index = {"format": FORMAT, "key": key, "store": str(store.root), "layout": layout.name, "dim": E,
-             "rows_per_shard": R, "frames": F, "shards": shards, "clip_ids": [r.id for r in records],
-             "offsets": offsets.tolist()}  # fmt: skip
+    index = {
+        "format": FORMAT,
+        "key": key,
+        "store": str(store.root),
+        "layout": layout.name,
+        "dim": E,
+        "rows_per_shard": R,
+        "frames": F,
+        "shards": shards,
+        "clip_ids": [r.id for r in records],
+        "offsets": offsets.tolist(),
+    }
     atomic_write_text(folder / INDEX, json.dumps(index))
 
 
-def build_frame_shards(store, split: str = "train", fraction: float | None = None, layout=FULL, *,
-                       frames_of=None, cache_dir=None, shard_rows: int | None = None) -> FrameShards:  # fmt: skip
+def build_frame_shards(
+    store,
+    split: str = "train",
+    fraction: float | None = None,
+    layout=FULL,
+    *,
+    frames_of=None,
+    cache_dir=None,
+    shard_rows: int | None = None,
+) -> FrameShards:
     """The split's robot clips as `FrameShards`, built (or resumed) unless this version is on disk.
 
     store: an open `DatasetStore`; layout: a frame layout, or `raw_layout(store)` for the robot
@@ -333,7 +367,9 @@ def build_frame_shards(store, split: str = "train", fraction: float | None = Non
     if not records:
         raise ValueError(f"{store.root}: no clips with a robot stream in split {split!r} (fraction {fraction})")
     key = dataset_key(store, records, layout, split, fraction)
-    folder = (Path(cache_dir) if cache_dir is not None else Path(store.root) / CACHE_DIR) / f"{_tag(split, fraction, layout)}-{key[:16]}"
+    folder = (
+        Path(cache_dir) if cache_dir is not None else Path(store.root) / CACHE_DIR
+    ) / f"{_tag(split, fraction, layout)}-{key[:16]}"
     shards = _open_built(folder, key)
     if shards is not None:
         return shards

@@ -18,6 +18,7 @@ Checkpoint layout (jaxschur.core.ckpt, one directory per step, out_dir/step_XXXX
 `tokenizer.run`'s docstring); load for inference with `run.load_tokenizer(ckpt_dir, cfg)` -> (params,
 qstate) or `run.Tokenizer.load(run_dir)`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -52,6 +53,7 @@ log = logging.getLogger(__name__)
 class TrainConfig:
     """Tokenizer training run. log/eval/ckpt_every <= 0 disables that periodic action
     (a final checkpoint is always written)."""
+
     steps: int = 10_000
     batch: int = 32
     window: int = 64
@@ -110,9 +112,11 @@ def use_device_data(train_set: FrameSet, device_data: bool | None) -> bool:
 
 def make_eval_fn(cfg: TrainConfig) -> Callable:
     """eval_fn(params, qstate, x) -> aux of tokenizer_loss with train=False (no EMA update)."""
+
     def eval_fn(params, qstate, x):
         _, (aux, _) = tokenizer_loss(params, qstate, cfg.model, x, None, False)
         return aux
+
     return jax.jit(eval_fn)
 
 
@@ -124,7 +128,7 @@ def evaluate(cfg: TrainConfig, state: dict, test_set: FrameSet, eval_fn=None, ma
         return {}
     sums, n = {}, 0
     for i in range(0, windows.shape[0], cfg.batch):
-        x = windows[i:i + cfg.batch]
+        x = windows[i : i + cfg.batch]
         aux = jax.device_get(eval_fn(state["params"], state["qstate"], jnp.asarray(x)))
         for k, v in aux.items():
             sums[k] = sums.get(k, 0.0) + float(v) * x.shape[0]
@@ -138,8 +142,14 @@ def evaluate(cfg: TrainConfig, state: dict, test_set: FrameSet, eval_fn=None, ma
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int) -> str:
     """Checkpoint `state` at `step`: call on every process, process 0 writes (core.ckpt)."""
     host = parallel.to_host(state)
-    return save_checkpoint(step_dir(out_dir, step), {"params": host["params"], "qstate": host["qstate"]},
-                           config=cfg, step=step, opt_state=host["opt"], extra_state={"data_step": int(step)})
+    return save_checkpoint(
+        step_dir(out_dir, step),
+        {"params": host["params"], "qstate": host["qstate"]},
+        config=cfg,
+        step=step,
+        opt_state=host["opt"],
+        extra_state={"data_step": int(step)},
+    )
 
 
 def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
@@ -154,9 +164,18 @@ def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
 # --------------------------------------------------------------------------------- loop
 
 
-def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSet | None = None,
-          resume: bool = True, *, mesh: Mesh | None = None, log_fn: Callable[[int, dict], None] | None = None,
-          eval_fn: Callable[[dict], dict] | None = None, device_data: bool | None = None) -> dict:
+def train(
+    cfg: TrainConfig,
+    train_set: FrameSet,
+    out_dir: str,
+    test_set: FrameSet | None = None,
+    resume: bool = True,
+    *,
+    mesh: Mesh | None = None,
+    log_fn: Callable[[int, dict], None] | None = None,
+    eval_fn: Callable[[dict], dict] | None = None,
+    device_data: bool | None = None,
+) -> dict:
     """Train to cfg.steps; returns the final state (replicated device arrays).
 
     device_data (`use_device_data`): the normalised frames are replicated on the mesh once and each
@@ -191,27 +210,45 @@ def train(cfg: TrainConfig, train_set: FrameSet, out_dir: str, test_set: FrameSe
 
         def device_step(st, fr, block, i, key, step):  # one dispatch a step: no host gather, no host fold_in
             return inner(st, gather_windows(fr, block[i], cfg.window), jax.random.fold_in(key, step))
-        gathered = jax.jit(device_step, donate_argnums=0)  # frames passed, not closed over: a closure would be a constant
+
+        gathered = jax.jit(
+            device_step, donate_argnums=0
+        )  # frames passed, not closed over: a closure would be a constant
         starts = {}  # the window starts of DEVICE_BLOCK steps, sent at once: {"first": step, "block": (K, B)}
 
         def step_fn(st, step):
             b0 = step - step % DEVICE_BLOCK
             if starts.get("first") != b0:
-                block = np.stack([sampler.firsts_at(s) for s in range(b0, b0 + DEVICE_BLOCK)]).astype(np.int32)  # (K, B)
+                block = np.stack([sampler.firsts_at(s) for s in range(b0, b0 + DEVICE_BLOCK)]).astype(
+                    np.int32
+                )  # (K, B)
                 starts.update(first=b0, block=parallel.global_array(block, NamedSharding(mesh, P(None, "data"))))
             return gathered(st, frames, starts["block"], np.int32(step - b0), k_train, np.int32(step))
+
         log.info("training frames on the devices (%d frames, %.0f MB)", train_set.num_frames, frames.nbytes / 1e6)
     else:
         jitted = jax.jit(make_train_step(cfg), donate_argnums=0)
 
         def step_fn(st, step):
             return jitted(st, shard_batch(sampler.lazy_batch_at(step), mesh), jax.random.fold_in(k_train, step))
+
     if eval_fn is None and test_set is not None:
         loss_eval = make_eval_fn(cfg)
         eval_fn = lambda st: evaluate(cfg, st, test_set, loss_eval)  # noqa: E731
-    return fit(state, step_fn, lambda st, step: save_state(out_dir, cfg, st, step), start=start, steps=cfg.steps,
-               log_every=cfg.log_every, eval_every=cfg.eval_every, ckpt_every=cfg.ckpt_every, eval_fn=eval_fn,
-               log_fn=log_fn, has_checkpoint=lambda: latest_checkpoint(out_dir) is not None, name="tokenizer.train")
+    return fit(
+        state,
+        step_fn,
+        lambda st, step: save_state(out_dir, cfg, st, step),
+        start=start,
+        steps=cfg.steps,
+        log_every=cfg.log_every,
+        eval_every=cfg.eval_every,
+        ckpt_every=cfg.ckpt_every,
+        eval_fn=eval_fn,
+        log_fn=log_fn,
+        has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,
+        name="tokenizer.train",
+    )
 
 
 # --------------------------------------------------------------------------------- run directory
@@ -227,14 +264,25 @@ def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) ->
         old = json.loads(run_file.read_text())
         check_frame_format(old, out)
         if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
-            raise ValueError(f"{out} holds a run with a different config; resume with the same settings or use a new --out")
+            raise ValueError(
+                f"{out} holds a run with a different config; resume with the same settings or use a new --out"
+            )
         return
     normalizer.save(out / NORMALIZER_FILE)
     atomic_write_text(run_file, json.dumps(meta, indent=2))
 
 
-def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = None, data: dict | None = None,
-              eval_windows_max: int = 2048, resume: bool = True, score=None, device_data: bool | None = None) -> dict:
+def train_run(
+    tcfg,
+    train_set: FrameSet,
+    out_dir,
+    test_set: FrameSet | None = None,
+    data: dict | None = None,
+    eval_windows_max: int = 2048,
+    resume: bool = True,
+    score=None,
+    device_data: bool | None = None,
+) -> dict:
     """Train (resuming if out_dir has checkpoints), log to log.jsonl, evaluate the final checkpoint
     and write metrics.json (with the train split's `code_statistics` as train_usage, ...). Returns the final metrics (empty without a test set or `score`).
     device_data: keep the training frames on the devices (`train.use_device_data`; None: if they fit).
@@ -252,15 +300,18 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
         log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in m.items()))
 
     if score is None and test_set is not None:
+
         def score(params, qstate, max_windows):
             return evaluate_split(tcfg.model, params, qstate, test_set, tcfg.window, max_windows=max_windows)
+
     eval_fn = None
     if score is not None:
+
         def eval_fn(state):
             m = score(state["params"], state["qstate"], eval_windows_max)
             return {f"eval_{k}": v for k, v in m.items()}
-    state = train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn,
-                    device_data=device_data)
+
+    state = train(tcfg, train_set, str(out_dir), resume=resume, log_fn=log_fn, eval_fn=eval_fn, device_data=device_data)
     if score is None:
         return {}
     metrics = score(state["params"], state["qstate"], None)
@@ -271,8 +322,9 @@ def train_run(tcfg, train_set: FrameSet, out_dir, test_set: FrameSet | None = No
     return metrics
 
 
-def framesets_from_store(store, layout="full", fraction: float | None = None, test_split: str = "test",
-                         stream: bool | None = None) -> tuple[FrameSet, FrameSet | None]:
+def framesets_from_store(
+    store, layout="full", fraction: float | None = None, test_split: str = "test", stream: bool | None = None
+) -> tuple[FrameSet, FrameSet | None]:
     """(train, test) FrameSets of a store's robot stream; test uses the train normaliser (None if empty).
     stream: read frames from the on-disk shard cache (None: when a split is too big for memory;
     `FrameSet.from_store`); the batches are the same either way."""

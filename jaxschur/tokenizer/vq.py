@@ -20,6 +20,7 @@ All of this is state, not params: `vq_state` = {"codebook": (V, C), "cluster_siz
 "embed_sum": (V, C), "unused": (V,) int32, "initialised": () bool}, returned updated by `vq_quantize`
 so the train step carries it. Shapes: z (B, S, C), indices (B, S).
 """
+
 from __future__ import annotations
 
 import jax
@@ -29,14 +30,22 @@ import jax.numpy as jnp
 def init_vq_state(key, codebook_size: int, code_dim: int) -> dict:
     """Fresh EMA state; the codebook starts N(0, 1) and is replaced by batch vectors at the first train step."""
     cb = jax.random.normal(key, (codebook_size, code_dim), jnp.float32)
-    return {"codebook": cb, "cluster_size": jnp.ones((codebook_size,), jnp.float32), "embed_sum": jnp.array(cb, copy=True),
-            "unused": jnp.zeros((codebook_size,), jnp.int32), "initialised": jnp.zeros((), jnp.bool_)}
+    return {
+        "codebook": cb,
+        "cluster_size": jnp.ones((codebook_size,), jnp.float32),
+        "embed_sum": jnp.array(cb, copy=True),
+        "unused": jnp.zeros((codebook_size,), jnp.int32),
+        "initialised": jnp.zeros((), jnp.bool_),
+    }
 
 
 def nearest(codebook: jax.Array, flat: jax.Array) -> jax.Array:
     """Index of the nearest codebook row (Euclidean) for each row of flat (N, C) -> (N,) int32."""
-    d = (jnp.sum(flat * flat, axis=-1, keepdims=True) - 2.0 * jnp.einsum("nc,vc->nv", flat, codebook)
-         + jnp.sum(codebook * codebook, axis=-1)[None, :])  # (N, V)
+    d = (
+        jnp.sum(flat * flat, axis=-1, keepdims=True)
+        - 2.0 * jnp.einsum("nc,vc->nv", flat, codebook)
+        + jnp.sum(codebook * codebook, axis=-1)[None, :]
+    )  # (N, V)
     return jnp.argmin(d, axis=-1).astype(jnp.int32)
 
 
@@ -45,8 +54,17 @@ def _random_rows(key, flat: jax.Array, n: int) -> jax.Array:
     return flat[jax.random.randint(key, (n,), 0, flat.shape[0])]
 
 
-def ema_update(state: dict, flat: jax.Array, idx: jax.Array, key, *, decay: float, eps: float = 1e-5,
-               dead_threshold: float = 1.0, dead_steps: int = 100) -> tuple[dict, jax.Array]:
+def ema_update(
+    state: dict,
+    flat: jax.Array,
+    idx: jax.Array,
+    key,
+    *,
+    decay: float,
+    eps: float = 1e-5,
+    dead_threshold: float = 1.0,
+    dead_steps: int = 100,
+) -> tuple[dict, jax.Array]:
     """One EMA codebook step from encoder outputs flat (N, C) assigned to idx (N,).
 
     Returns (new state, reset mask (V,) bool of the codes re-initialised this step).
@@ -65,17 +83,26 @@ def ema_update(state: dict, flat: jax.Array, idx: jax.Array, key, *, decay: floa
     dead = (cluster_size < dead_threshold) | (unused >= dead_steps)  # (V,)
     fresh = _random_rows(key, flat, v)  # (V, C)
     m = dead[:, None]
-    new = {"codebook": jnp.where(m, fresh, codebook),
-           "cluster_size": jnp.where(dead, 1.0, cluster_size),
-           "embed_sum": jnp.where(m, fresh, embed_sum),
-           "unused": jnp.where(dead, 0, unused).astype(jnp.int32),
-           "initialised": jnp.ones((), jnp.bool_)}
+    new = {
+        "codebook": jnp.where(m, fresh, codebook),
+        "cluster_size": jnp.where(dead, 1.0, cluster_size),
+        "embed_sum": jnp.where(m, fresh, embed_sum),
+        "unused": jnp.where(dead, 0, unused).astype(jnp.int32),
+        "initialised": jnp.ones((), jnp.bool_),
+    }
     return new, dead
 
 
-def vq_quantize(state: dict, z: jax.Array, key=None, *, train: bool = False, decay: float = 0.99,
-                dead_threshold: float = 1.0, dead_steps: int = 100
-                ) -> tuple[jax.Array, jax.Array, dict, dict]:
+def vq_quantize(
+    state: dict,
+    z: jax.Array,
+    key=None,
+    *,
+    train: bool = False,
+    decay: float = 0.99,
+    dead_threshold: float = 1.0,
+    dead_steps: int = 100,
+) -> tuple[jax.Array, jax.Array, dict, dict]:
     """Quantise z (B, S, C) to its nearest codes.
 
     Returns (zq (B, S, C) with straight-through gradients, indices (B, S) int32,
@@ -96,8 +123,7 @@ def vq_quantize(state: dict, z: jax.Array, key=None, *, train: bool = False, dec
         # T2M-GPT's init_codebook: the first training batch seeds every code.
         sg_flat = jax.lax.stop_gradient(flat)
         codebook = jnp.where(state["initialised"], codebook, _random_rows(k_init, sg_flat, v))
-        state = dict(state, codebook=codebook,
-                     embed_sum=jnp.where(state["initialised"], state["embed_sum"], codebook))
+        state = dict(state, codebook=codebook, embed_sum=jnp.where(state["initialised"], state["embed_sum"], codebook))
     idx = nearest(jax.lax.stop_gradient(codebook), jax.lax.stop_gradient(flat))  # (B*S,)
     e = jnp.take(codebook, idx, axis=0).reshape(b, s, c)  # (B, S, C)
     e = jax.lax.stop_gradient(e)
@@ -108,11 +134,16 @@ def vq_quantize(state: dict, z: jax.Array, key=None, *, train: bool = False, dec
     probs = counts / jnp.sum(counts)
     perplexity = jnp.exp(-jnp.sum(probs * jnp.log(probs + 1e-10)))
     if train:
-        state, dead = ema_update(state, flat, idx, k_reset, decay=decay, dead_threshold=dead_threshold,
-                                 dead_steps=dead_steps)
+        state, dead = ema_update(
+            state, flat, idx, k_reset, decay=decay, dead_threshold=dead_threshold, dead_steps=dead_steps
+        )
         n_reset = jnp.sum(dead.astype(jnp.int32))
-    aux = {"commit_loss": commit, "usage": jnp.mean((counts > 0).astype(jnp.float32)),
-           "perplexity": perplexity, "n_reset": n_reset}
+    aux = {
+        "commit_loss": commit,
+        "usage": jnp.mean((counts > 0).astype(jnp.float32)),
+        "perplexity": perplexity,
+        "n_reset": n_reset,
+    }
     return zq, idx.reshape(b, s), aux, state
 
 

@@ -1,4 +1,5 @@
 """`python -m jaxschur tracker train|export|evaluate` and `python -m jaxschur curate DATASET`."""
+
 from __future__ import annotations
 
 import json
@@ -17,47 +18,86 @@ def add_parsers(sub) -> None:
     tr.add_argument("--preset", default="mu", help="mu (CPU smoke) | h100 (thousands of envs on a GPU)")
     tr.add_argument("--chunks", type=int, default=1, help="chunks to run now (0: until the run is done)")
     tr.add_argument("--export", default=None, help="also write the policy here (e.g. assets/tracker)")
-    tr.add_argument("--chunk-seconds", type=float, default=None,
-                    help="wall-clock budget of this call, compile included (default: the preset's, 540 s for h100)")
+    tr.add_argument(
+        "--chunk-seconds",
+        type=float,
+        default=None,
+        help="wall-clock budget of this call, compile included (default: the preset's, 540 s for h100)",
+    )
     tr.add_argument("--total-steps", type=int, default=None, help="env steps of the whole run (default: the preset's)")
-    tr.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="any TrackerConfig field, e.g. env.reward.keypoint_sigma=0.09 (pass the same on every chunk "
-                         "of a run: a chunk trains with the config of its own command)")
-    tr.add_argument("--init", default=None, help="where --out holds no checkpoint yet: continue from this exported "
-                                                 "policy, checkpoint or run dir (its latest checkpoint), e.g. "
-                                                 "assets/tracker, instead of from scratch; one trained without "
-                                                 "inputs this env adds (env.observe_root_lin_vel, "
-                                                 "env.privileged_critic) is widened, the new inputs at zero weight")
-    ex = tsub.add_parser("export", help="a training run's latest policy -> a policy folder with its training curve (PNG), "
-                                        "or (--format deploy) plain weights + layout a stack loads without JAX")
+    tr.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any TrackerConfig field, e.g. env.reward.keypoint_sigma=0.09 (pass the same on every chunk "
+        "of a run: a chunk trains with the config of its own command)",
+    )
+    tr.add_argument(
+        "--init",
+        default=None,
+        help="where --out holds no checkpoint yet: continue from this exported "
+        "policy, checkpoint or run dir (its latest checkpoint), e.g. "
+        "assets/tracker, instead of from scratch; one trained without "
+        "inputs this env adds (env.observe_root_lin_vel, "
+        "env.privileged_critic) is widened, the new inputs at zero weight",
+    )
+    ex = tsub.add_parser(
+        "export",
+        help="a training run's latest policy -> a policy folder with its training curve (PNG), "
+        "or (--format deploy) plain weights + layout a stack loads without JAX",
+    )
     src = ex.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", help="training run (tracker train --out)")
     src.add_argument("--policy", help="an exported policy folder (e.g. assets/tracker)")
-    ex.add_argument("--out", default=None, help="destination folder (default: this checkout's assets/tracker; required with --format deploy)")
-    ex.add_argument("--format", default="jaxschur", choices=("jaxschur", "deploy"),
-                    help="jaxschur: our checkpoint (config.json + params.safetensors, curve.png); "
-                         "deploy: policy.npz + policy.json (numpy-only, jaxschur/tracker/deploy.py)")
+    ex.add_argument(
+        "--out",
+        default=None,
+        help="destination folder (default: this checkout's assets/tracker; required with --format deploy)",
+    )
+    ex.add_argument(
+        "--format",
+        default="jaxschur",
+        choices=("jaxschur", "deploy"),
+        help="jaxschur: our checkpoint (config.json + params.safetensors, curve.png); "
+        "deploy: policy.npz + policy.json (numpy-only, jaxschur/tracker/deploy.py)",
+    )
     ev = tsub.add_parser("evaluate", help="held-out success / MPJPE / MPKPE in MJX, and sim-to-sim in C MuJoCo")
-    ev.add_argument("--policy", default=str(ASSET_DIR), help="policy folder (export) or training run (default: the shipped "
-                    "assets/tracker)")
+    ev.add_argument(
+        "--policy",
+        default=str(ASSET_DIR),
+        help="policy folder (export) or training run (default: the shipped assets/tracker)",
+    )
     ev.add_argument("--data", required=True)
     ev.add_argument("--split", default="test", help="train|test|val, or all (a store that is one evaluation set)")
     ev.add_argument("--max-clips", type=int, default=None)
-    ev.add_argument("--sim2sim-clips", type=int, default=32,
-                    help="held-out clips (spread over the list) also run in C MuJoCo; 0: none")
+    ev.add_argument(
+        "--sim2sim-clips",
+        type=int,
+        default=32,
+        help="held-out clips (spread over the list) also run in C MuJoCo; 0: none",
+    )
     ev.add_argument("--no-record", action="store_true", help="print only; do not write results/tracker.json")
-    ev.add_argument("--per-clip", default=None, metavar="FILE.jsonl",
-                    help="also write one line per held-out clip (id, caption, tags, success, MPJPE, MPKPE, "
-                         "seconds, tracked_seconds; for a failure how it ended: fell or drifted)")
+    ev.add_argument(
+        "--per-clip",
+        default=None,
+        metavar="FILE.jsonl",
+        help="also write one line per held-out clip (id, caption, tags, success, MPJPE, MPKPE, "
+        "seconds, tracked_seconds; for a failure how it ended: fell or drifted)",
+    )
     t.set_defaults(func=run_tracker)
 
     c = sub.add_parser("curate", help="replay every clip with the tracker in one MJX rollout, drop failures")
     c.add_argument("data", help="dataset store (retargeted)")
     c.add_argument("--policy", default=str(ASSET_DIR), help="default: the shipped assets/tracker")
     c.add_argument("--chunk-clips", type=int, default=8192, help="clips per rollout call (memory)")
-    c.add_argument("--lanes", type=int, default=None,
-                   help="envs stepping at once per device; a freed env takes the next clip (default: half of a "
-                        "device's share of the chunk; 0: one env per clip)")
+    c.add_argument(
+        "--lanes",
+        type=int,
+        default=None,
+        help="envs stepping at once per device; a freed env takes the next clip (default: half of a "
+        "device's share of the chunk; 0: one env per clip)",
+    )
     c.add_argument("--no-record", action="store_true", help="do not write results/curation.json")
     c.set_defaults(func=run_curate)
 
@@ -76,14 +116,22 @@ def run_tracker(args) -> int:
             from jaxschur.core.config import apply_overrides
 
             cfg = T.get_config(args.preset)
-            over = {k: v for k, v in (("chunk_seconds", args.chunk_seconds), ("total_steps", args.total_steps)) if v is not None}
+            over = {
+                k: v
+                for k, v in (("chunk_seconds", args.chunk_seconds), ("total_steps", args.total_steps))
+                if v is not None
+            }
             cfg = apply_overrides(dataclasses.replace(cfg, **over), args.set)
             from jaxschur.core import parallel
 
             # under jax.distributed every process trains (docs/multihost.md); process 0 alone writes
             out = T.train_from_store(args.data, cfg, args.out, chunks=args.chunks or None, init=args.init)
             if parallel.is_main():
-                print(json.dumps({k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}))
+                print(
+                    json.dumps(
+                        {k: out[k] for k in ("env_steps", "train_seconds", "ppo_env_steps_per_s", "done") if k in out}
+                    )
+                )
                 if args.export:
                     print(f"wrote {T.export_policy(args.out, args.export)}")
             parallel.barrier("tracker train: exported")  # no process ends before process 0 wrote
@@ -96,8 +144,14 @@ def run_tracker(args) -> int:
 
         rows: list = []
         with DatasetStore.open(args.data) as store:
-            m = evaluate(load_policy(args.policy), store, split=args.split, max_clips=args.max_clips,
-                         sim2sim_clips=args.sim2sim_clips, per_clip=rows)
+            m = evaluate(
+                load_policy(args.policy),
+                store,
+                split=args.split,
+                max_clips=args.max_clips,
+                sim2sim_clips=args.sim2sim_clips,
+                per_clip=rows,
+            )
         print(json.dumps(m, indent=2, default=float))
         if args.per_clip:
             from jaxschur.core.io import atomic_write_text
@@ -125,8 +179,7 @@ def _export(args, T) -> int:
 
         policy = load_policy(args.policy) if args.policy else T.load_latest_policy(args.run)
         dest = export_deploy(policy, args.out)
-        print(f"wrote {dest} (policy.npz, policy.json: obs {policy.policy_obs_size}, "
-              f"action {policy.action_size})")  # fmt: skip
+        print(f"wrote {dest} (policy.npz, policy.json: obs {policy.policy_obs_size}, action {policy.action_size})")
         return 0
     out = args.out or ASSET_DIR
     if args.run:
@@ -135,7 +188,9 @@ def _export(args, T) -> int:
         policy = load_policy(args.policy)
         dest = Path(out)
         save_policy(dest, policy)
-        T.plot_curve(policy.meta.get("history", []), dest / "curve.png", title=f"tracker: {policy.env_steps:,} env steps")
+        T.plot_curve(
+            policy.meta.get("history", []), dest / "curve.png", title=f"tracker: {policy.env_steps:,} env steps"
+        )
     print(f"wrote {dest} (policy, config.json, curve.png)")
     return 0
 

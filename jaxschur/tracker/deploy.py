@@ -68,7 +68,9 @@ class DeployPolicy:
         self.layout = layout
         O, A = int(layout["obs_size"]), int(layout["action_size"])
         if self.obs_mean.shape != (O,) or self.obs_std.shape != (O,):
-            raise ValueError(f"obs_mean/obs_std have shapes {self.obs_mean.shape}/{self.obs_std.shape}, expected ({O},)")
+            raise ValueError(
+                f"obs_mean/obs_std have shapes {self.obs_mean.shape}/{self.obs_std.shape}, expected ({O},)"
+            )
         width = O
         for i, (k, b) in enumerate(zip(self.kernels, self.biases)):
             if k.ndim != 2 or k.shape[0] != width or b.shape != (k.shape[1],):
@@ -83,7 +85,9 @@ class DeployPolicy:
         d = Path(directory)
         for name in (WEIGHTS_FILE, LAYOUT_FILE):
             if not (d / name).is_file():
-                raise FileNotFoundError(f"{d}: no {name}; write one with `python -m jaxschur tracker export --format deploy`")
+                raise FileNotFoundError(
+                    f"{d}: no {name}; write one with `python -m jaxschur tracker export --format deploy`"
+                )
         try:
             layout = json.loads((d / LAYOUT_FILE).read_text(encoding="utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -94,10 +98,17 @@ class DeployPolicy:
             n = int(layout["num_layers"])
             with np.load(d / WEIGHTS_FILE, allow_pickle=False) as z:
                 w = {k: z[k] for k in z.files}
-            args = (w["obs_mean"], w["obs_std"], [w[f"kernel_{i}"] for i in range(n)], [w[f"bias_{i}"] for i in range(n)])
+            args = (
+                w["obs_mean"],
+                w["obs_std"],
+                [w[f"kernel_{i}"] for i in range(n)],
+                [w[f"bias_{i}"] for i in range(n)],
+            )
         except Exception as e:  # zip / npy format errors, missing arrays or keys
-            raise ValueError(f"{d / WEIGHTS_FILE}: unreadable policy weights ({type(e).__name__}: {' '.join(str(e).split())}); "
-                             "export the policy again") from e  # fmt: skip
+            raise ValueError(
+                f"{d / WEIGHTS_FILE}: unreadable policy weights ({type(e).__name__}: {' '.join(str(e).split())}); "
+                "export the policy again"
+            ) from e
         try:
             return cls(*args, layout)
         except (ValueError, KeyError, TypeError) as e:
@@ -151,30 +162,55 @@ def observation_layout(env_cfg) -> list[dict]:
     pieces = [
         ("dof_pos", (D,), "joint positions minus the stand pose (rad), Menagerie order: qpos[7:] - stand_dof"),
         ("dof_vel", (D,), "0.05 * joint velocities (rad/s), Menagerie order: 0.05 * qvel[6:]"),
-        ("base_ang_vel", (3,), "0.25 * pelvis angular velocity in the pelvis frame (rad/s): 0.25 * qvel[3:6] of the free joint"),
-        *([("base_lin_vel", (3,), "pelvis linear velocity (m/s): qvel[0:3] of the free joint (world) rotated by minus "
-                                  "the robot's heading (yaw-only) into its heading frame; a state estimator's output on the "
-                                  "robot (present when tracking_config.observe_root_lin_vel)")]
-          if env_cfg.observe_root_lin_vel else []),
+        (
+            "base_ang_vel",
+            (3,),
+            "0.25 * pelvis angular velocity in the pelvis frame (rad/s): 0.25 * qvel[3:6] of the free joint",
+        ),
+        *(
+            [
+                (
+                    "base_lin_vel",
+                    (3,),
+                    "pelvis linear velocity (m/s): qvel[0:3] of the free joint (world) rotated by minus "
+                    "the robot's heading (yaw-only) into its heading frame; a state estimator's output on the "
+                    "robot (present when tracking_config.observe_root_lin_vel)",
+                )
+            ]
+            if env_cfg.observe_root_lin_vel
+            else []
+        ),
         ("gravity", (3,), "unit gravity (0, 0, -1) in the pelvis frame: R(root_quat)^T @ (0, 0, -1)"),
         ("last_action", (A,), "the previous control step's action (driven-joint order); zeros at the start"),
-    ]  # fmt: skip
+    ]
     for o in env_cfg.future_frames:
         p = f"ref{o}/"
         when = f"of the reference {o} control step(s) ahead (frame t+{o}, held at the clip's last frame)"
         pieces += [
-            (p + "keypoint_diff", (N, 3), f"reference minus robot keypoint positions (m) {when}, world vectors rotated "
-                                          "by minus the robot's heading (yaw-only) into its heading frame; keypoints in "
-                                          f"Human3.6M order {list(KEYPOINT_NAMES)}, x y z each"),
-            (p + "root_lin_vel", (3,), f"pelvis linear velocity (m/s, world, central differences) {when}, "
-                                       "rotated into the robot's heading frame"),
+            (
+                p + "keypoint_diff",
+                (N, 3),
+                f"reference minus robot keypoint positions (m) {when}, world vectors rotated "
+                "by minus the robot's heading (yaw-only) into its heading frame; keypoints in "
+                f"Human3.6M order {list(KEYPOINT_NAMES)}, x y z each",
+            ),
+            (
+                p + "root_lin_vel",
+                (3,),
+                f"pelvis linear velocity (m/s, world, central differences) {when}, "
+                "rotated into the robot's heading frame",
+            ),
             (p + "yaw_rate", (1,), f"0.25 * pelvis angular velocity about world z (rad/s) {when}"),
-            (p + "heading", (2,), f"cos and sin of (reference heading - robot heading) {when}; heading = atan2 of "
-                                  "the pelvis x axis's (y, x) in the world"),
+            (
+                p + "heading",
+                (2,),
+                f"cos and sin of (reference heading - robot heading) {when}; heading = atan2 of "
+                "the pelvis x axis's (y, x) in the world",
+            ),
             (p + "root_height", (1,), f"pelvis height z (m, world) {when}"),
             (p + "gravity", (3,), f"unit gravity in the reference pelvis frame {when}"),
             (p + "dof_pos", (D,), f"joint positions minus the stand pose (rad, Menagerie order) {when}"),
-        ]  # fmt: skip
+        ]
     out, offset = [], 0
     for name, shape, meaning in pieces:
         size = int(np.prod(shape))
@@ -216,7 +252,9 @@ def _policy_arrays(policy) -> dict[str, np.ndarray]:
         k, b = np.asarray(layers[name]["kernel"], np.float32), np.asarray(layers[name]["bias"], np.float32)
         if i == n - 1:
             if k.shape[1] != 2 * A:
-                raise ValueError(f"last policy layer has {k.shape[1]} outputs, expected 2 * {A} (tanh-normal loc, scale)")
+                raise ValueError(
+                    f"last policy layer has {k.shape[1]} outputs, expected 2 * {A} (tanh-normal loc, scale)"
+                )
             k, b = k[:, :A], b[:A]  # the loc half: the mode is tanh(loc)
         arrays[f"kernel_{i}"], arrays[f"bias_{i}"] = np.ascontiguousarray(k), np.ascontiguousarray(b)
     return arrays
@@ -232,8 +270,10 @@ def deploy_layout(policy) -> dict:
     obs = observation_layout(env)
     total = sum(p["size"] for p in obs)
     if total != actor_observation_size(env) or total != policy.policy_obs_size:
-        raise ValueError(f"observation layout sums to {total}, but the env's actor observation size is "
-                         f"{actor_observation_size(env)} and the policy's {policy.policy_obs_size}")  # fmt: skip
+        raise ValueError(
+            f"observation layout sums to {total}, but the env's actor observation size is "
+            f"{actor_observation_size(env)} and the policy's {policy.policy_obs_size}"
+        )
     if policy.action_size != len(RC.DRIVEN_JOINTS):
         raise ValueError(f"policy action size {policy.action_size} != {len(RC.DRIVEN_JOINTS)} driven joints")
     net = policy.config.network
@@ -287,9 +327,16 @@ def export_deploy(policy, out_dir, *, check: bool = True) -> Path:
     if len(arrays) != 2 + 2 * layout["num_layers"]:
         raise ValueError(f"policy has {(len(arrays) - 2) // 2} layers, its config says {layout['num_layers']}")
     if check:
-        _check_against_jax(policy, DeployPolicy(arrays["obs_mean"], arrays["obs_std"],
-                                                [arrays[f"kernel_{i}"] for i in range(layout["num_layers"])],
-                                                [arrays[f"bias_{i}"] for i in range(layout["num_layers"])], layout))  # fmt: skip
+        _check_against_jax(
+            policy,
+            DeployPolicy(
+                arrays["obs_mean"],
+                arrays["obs_std"],
+                [arrays[f"kernel_{i}"] for i in range(layout["num_layers"])],
+                [arrays[f"bias_{i}"] for i in range(layout["num_layers"])],
+                layout,
+            ),
+        )
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     atomic_write_bytes(out / WEIGHTS_FILE, buf.getvalue())
@@ -308,5 +355,7 @@ def _check_against_jax(policy, deployed: DeployPolicy, n: int = 64, tol: float =
     got = deployed.act(obs)
     err = float(np.abs(want - got).max())
     if not err <= tol:
-        raise ValueError(f"exported policy differs from the JAX policy by {err:.2e} (> {tol:g}); "
-                         "Brax's network or distribution changed, update jaxschur/tracker/deploy.py")  # fmt: skip
+        raise ValueError(
+            f"exported policy differs from the JAX policy by {err:.2e} (> {tol:g}); "
+            "Brax's network or distribution changed, update jaxschur/tracker/deploy.py"
+        )

@@ -15,8 +15,17 @@ from jaxschur.curate.select import failure_counts
 MOVING = 0.1  # m/s: a 1 s window whose root travels faster than this over the ground is moving
 
 
-def evaluate(policy, store, *, split: str = "test", max_clips: int | None = None, sim2sim_clips: int = 32,
-             sim2sim_variant: str = "scene_mjx", cfg=None, per_clip: list | None = None) -> dict:  # fmt: skip
+def evaluate(
+    policy,
+    store,
+    *,
+    split: str = "test",
+    max_clips: int | None = None,
+    sim2sim_clips: int = 32,
+    sim2sim_variant: str = "scene_mjx",
+    cfg=None,
+    per_clip: list | None = None,
+) -> dict:
     """The held-out metrics (a dict for results/tracker.json). per_clip: a list that gets one row per
     held-out clip (`clip_rows`), to see which motions fail and where."""
     from jaxschur.curate.rollout import curate_motions, evaluate_cpu
@@ -102,12 +111,24 @@ def clip_rows(store, res, items) -> list[dict]:
     for r, (clip_id, m) in zip(res, items, strict=True):
         rec = store.record(clip_id)
         f = r.failure or {}
-        rows.append({"id": clip_id, "caption": rec.captions[0] if rec.captions else "", "tags": list(rec.tags),
-                     "success": bool(r.success), "mpjpe": float(r.mpjpe), "mpkpe": float(r.mpkpe),
-                     "seconds": r.num_frames / m.fps, "tracked_seconds": r.tracked_frames / m.fps,
-                     "ground_speed": ground_speed(m.root_pos, m.fps), "top_speed": top_speed(m.root_pos, m.fps),
-                     "failure": f.get("mode"), "failure_upright": f.get("upright"), "failure_drop_m": f.get("drop_m"),
-                     "failure_root_xy_m": f.get("root_xy_m")})  # fmt: skip
+        rows.append(
+            {
+                "id": clip_id,
+                "caption": rec.captions[0] if rec.captions else "",
+                "tags": list(rec.tags),
+                "success": bool(r.success),
+                "mpjpe": float(r.mpjpe),
+                "mpkpe": float(r.mpkpe),
+                "seconds": r.num_frames / m.fps,
+                "tracked_seconds": r.tracked_frames / m.fps,
+                "ground_speed": ground_speed(m.root_pos, m.fps),
+                "top_speed": top_speed(m.root_pos, m.fps),
+                "failure": f.get("mode"),
+                "failure_upright": f.get("upright"),
+                "failure_drop_m": f.get("drop_m"),
+                "failure_root_xy_m": f.get("root_xy_m"),
+            }
+        )
     return rows
 
 

@@ -37,8 +37,8 @@ if TYPE_CHECKING:
 def make_networks(obs_size: int, action_size: int, net: NetworkConfig, actor_size: int | None = None):
     """Brax `PPONetworks` for flat observations of `obs_size`; with `actor_size` < obs_size the
     policy reads only the first actor_size entries (an asymmetric critic, see the module docstring)."""
-    from brax.training.acme import running_statistics
     from brax.training import types
+    from brax.training.acme import running_statistics
 
     pre = running_statistics.normalize if net.normalize_observations else types.identity_observation_preprocessor
     return network_factory(net, actor_size)(obs_size, action_size, preprocess_observations_fn=pre)
@@ -47,8 +47,7 @@ def make_networks(obs_size: int, action_size: int, net: NetworkConfig, actor_siz
 def _asymmetric_networks(obs_size, action_size, preprocess_observations_fn, *, actor_size: int, net: NetworkConfig):
     """make_ppo_networks's networks (same MLPs, activation, init and tanh-normal head) with the
     policy on the first actor_size normalised entries and the value on all obs_size."""
-    from brax.training import distribution
-    from brax.training import networks
+    from brax.training import distribution, networks
     from brax.training.agents.ppo import networks as ppo_networks
 
     if not isinstance(obs_size, int):  # ppo.train passes the observation's shape, (O,)
@@ -61,10 +60,19 @@ def _asymmetric_networks(obs_size, action_size, preprocess_observations_fn, *, a
         return preprocess_observations_fn(obs, params)[..., :actor_size]
 
     act = jax.nn.silu  # make_ppo_networks's default (swish); make_*_network's own default is relu
-    policy = networks.make_policy_network(dist.param_size, actor_size, preprocess_observations_fn=actor_pre,
-                                          hidden_layer_sizes=tuple(net.policy_hidden), activation=act)  # fmt: skip
-    value = networks.make_value_network(obs_size, preprocess_observations_fn=preprocess_observations_fn,
-                                        hidden_layer_sizes=tuple(net.value_hidden), activation=act)  # fmt: skip
+    policy = networks.make_policy_network(
+        dist.param_size,
+        actor_size,
+        preprocess_observations_fn=actor_pre,
+        hidden_layer_sizes=tuple(net.policy_hidden),
+        activation=act,
+    )
+    value = networks.make_value_network(
+        obs_size,
+        preprocess_observations_fn=preprocess_observations_fn,
+        hidden_layer_sizes=tuple(net.value_hidden),
+        activation=act,
+    )
     return ppo_networks.PPONetworks(policy_network=policy, value_network=value, parametric_action_distribution=dist)
 
 
@@ -74,14 +82,16 @@ def network_factory(net: NetworkConfig, actor_size: int | None = None):
 
     if actor_size is not None:
         return functools.partial(_asymmetric_networks, actor_size=int(actor_size), net=net)
-    return functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=tuple(net.policy_hidden),
-                             value_hidden_layer_sizes=tuple(net.value_hidden))  # fmt: skip
+    return functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=tuple(net.policy_hidden),
+        value_hidden_layer_sizes=tuple(net.value_hidden),
+    )
 
 
 def init_params(key, obs_size: int, action_size: int, net: NetworkConfig, actor_size: int | None = None):
     """Fresh (normalizer, policy, value) params, as Brax's PPO initialises them."""
-    from brax.training.acme import running_statistics
-    from brax.training.acme import specs
+    from brax.training.acme import running_statistics, specs
 
     nets = make_networks(obs_size, action_size, net, actor_size)
     k_pol, k_val = jax.random.split(key)
@@ -94,13 +104,16 @@ def params_to_tree(params) -> dict:
     norm, pol, val = jax.device_get(params)
     return {
         "normalizer": {
-            "mean": np.asarray(norm.mean, np.float32), "std": np.asarray(norm.std, np.float32),
+            "mean": np.asarray(norm.mean, np.float32),
+            "std": np.asarray(norm.std, np.float32),
             "summed_variance": np.asarray(norm.summed_variance, np.float32),
-            "count_hi": np.asarray(norm.count.hi, np.uint32), "count_lo": np.asarray(norm.count.lo, np.uint32),
+            "count_hi": np.asarray(norm.count.hi, np.uint32),
+            "count_lo": np.asarray(norm.count.lo, np.uint32),
             "std_eps": np.asarray(norm.std_eps, np.float32),
         },
-        "policy": jax.tree.map(np.asarray, dict(pol)), "value": jax.tree.map(np.asarray, dict(val)),
-    }  # fmt: skip
+        "policy": jax.tree.map(np.asarray, dict(pol)),
+        "value": jax.tree.map(np.asarray, dict(val)),
+    }
 
 
 def params_from_tree(tree: dict):
@@ -111,9 +124,11 @@ def params_from_tree(tree: dict):
     n = tree["normalizer"]
     norm = running_statistics.RunningStatisticsState(
         count=types.UInt64(hi=np.uint32(n["count_hi"]), lo=np.uint32(n["count_lo"])),
-        mean=jnp.asarray(n["mean"]), summed_variance=jnp.asarray(n["summed_variance"]), std=jnp.asarray(n["std"]),
+        mean=jnp.asarray(n["mean"]),
+        summed_variance=jnp.asarray(n["summed_variance"]),
+        std=jnp.asarray(n["std"]),
         std_eps=float(n.get("std_eps", 0.0)),
-    )  # fmt: skip
+    )
     return norm, jax.tree.map(jnp.asarray, tree["policy"]), jax.tree.map(jnp.asarray, tree["value"])
 
 
@@ -135,8 +150,10 @@ class TrackerPolicy:
             return
         want = self.policy_obs_size
         if width != want:
-            raise ValueError(f"the policy network reads {width} observations but its config gives {want} "
-                             "(init_params needs actor_size where env.privileged_critic is on)")  # fmt: skip
+            raise ValueError(
+                f"the policy network reads {width} observations but its config gives {want} "
+                "(init_params needs actor_size where env.privileged_critic is on)"
+            )
 
     @property
     def actor_size(self) -> int | None:
@@ -172,8 +189,9 @@ class TrackerPolicy:
 def save_policy(path, policy: TrackerPolicy) -> str:
     """Write the policy (a few MB) and its config; `load_policy` reads it back."""
     extra = {**policy.meta, "obs_size": policy.obs_size, "action_size": policy.action_size, "kind": "jaxschur-tracker"}
-    return save_checkpoint(str(path), params_to_tree(policy.params), config=policy.config,
-                           step=policy.env_steps, extra_state=extra)  # fmt: skip
+    return save_checkpoint(
+        str(path), params_to_tree(policy.params), config=policy.config, step=policy.env_steps, extra_state=extra
+    )
 
 
 def load_policy(path) -> TrackerPolicy:
@@ -187,8 +205,10 @@ def load_policy(path) -> TrackerPolicy:
         params = params_from_tree(tree)
     except (KeyError, TypeError, ValueError) as e:  # ConfigError is a ValueError
         what = f"missing {e}" if isinstance(e, KeyError) else " ".join(str(e).split())
-        raise ValueError(f"{path}: not a tracker policy ({type(e).__name__}: {what}); export it again with "
-                         "`python -m jaxschur tracker export`") from e  # fmt: skip
+        raise ValueError(
+            f"{path}: not a tracker policy ({type(e).__name__}: {what}); export it again with "
+            "`python -m jaxschur tracker export`"
+        ) from e
     return TrackerPolicy(cfg, params, *sizes, int(meta["step"]), dict(extra))
 
 

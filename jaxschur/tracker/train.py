@@ -50,13 +50,27 @@ from envs.g1 import randomize as rnd
 from envs.g1.base import allow_rank_promotion
 from envs.g1.reference import ReferenceClips
 from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
-from jaxschur.core.ckpt import (META_FILE, latest_checkpoint, load_checkpoint, load_meta, prune_checkpoints,
-                                save_checkpoint, step_dir)
+from jaxschur.core.ckpt import (
+    META_FILE,
+    latest_checkpoint,
+    load_checkpoint,
+    load_meta,
+    prune_checkpoints,
+    save_checkpoint,
+    step_dir,
+)
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.tracker import ASSET_DIR
 from jaxschur.tracker.config import NetworkConfig, PPOConfig, TrackerConfig
-from jaxschur.tracker.policy import (TrackerPolicy, init_params, load_policy, network_factory,
-                                     params_from_tree, params_to_tree, save_policy)
+from jaxschur.tracker.policy import (
+    TrackerPolicy,
+    init_params,
+    load_policy,
+    network_factory,
+    params_from_tree,
+    params_to_tree,
+    save_policy,
+)
 
 log = logging.getLogger(__name__)
 
@@ -76,11 +90,22 @@ PRESETS: dict[str, TrackerConfig] = {
     # observation normaliser (its early jumps dominate so short a run), a large learning rate.
     "mu": TrackerConfig(
         env=_smoke_env(),
-        ppo=PPOConfig(num_envs=16, episode_length=100, unroll_length=8, batch_size=16, num_minibatches=8,
-                      num_updates_per_batch=4, learning_rate=3e-3, entropy_cost=1e-3),
+        ppo=PPOConfig(
+            num_envs=16,
+            episode_length=100,
+            unroll_length=8,
+            batch_size=16,
+            num_minibatches=8,
+            num_updates_per_batch=4,
+            learning_rate=3e-3,
+            entropy_cost=1e-3,
+        ),
         network=NetworkConfig(policy_hidden=(32, 32), value_hidden=(32, 32), normalize_observations=False),
-        total_steps=8192, chunk_steps=8192, epochs_per_chunk=4, chunk_seconds=1e9,
-    ),  # fmt: skip
+        total_steps=8192,
+        chunk_steps=8192,
+        epochs_per_chunk=4,
+        chunk_seconds=1e9,
+    ),
     # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Brax's separate
     # evaluation off: on the first H100 run its 512 envs x 1000 sequential steps (and their compile)
     # took 130 s of a 6-minute chunk, more than a training epoch. Training-episode metrics from the
@@ -91,8 +116,12 @@ PRESETS: dict[str, TrackerConfig] = {
     # The actor sees its own pelvis velocity and the critic the privileged extras: the shipped policy's
     # layout since 2026-12-22 (held-out 50.0% -> 62.5-65.5% in 27.5M more steps, clips faster than
     # 0.8 m/s 0 -> 6-8 of 26), so a chunk --init from assets/tracker fits without --set.
-    "h100": TrackerConfig(env=TrackingConfig(observe_root_lin_vel=True, privileged_critic=True),
-                          ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=0), max_clips=1024, epochs_per_chunk=16),
+    "h100": TrackerConfig(
+        env=TrackingConfig(observe_root_lin_vel=True, privileged_critic=True),
+        ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=0),
+        max_clips=1024,
+        epochs_per_chunk=16,
+    ),
 }
 
 
@@ -103,13 +132,30 @@ def get_config(name: str) -> TrackerConfig:
 # --------------------------------------------------------------------------------- checkpoints
 
 
-def _save(out_dir: str, cfg: TrackerConfig, params, env_steps: int, chunk: int, obs_size: int, action_size: int,
-          history: list, train_seconds: float = 0.0, data: dict | None = None,
-          opt_state: list | None = None) -> str:  # fmt: skip
+def _save(
+    out_dir: str,
+    cfg: TrackerConfig,
+    params,
+    env_steps: int,
+    chunk: int,
+    obs_size: int,
+    action_size: int,
+    history: list,
+    train_seconds: float = 0.0,
+    data: dict | None = None,
+    opt_state: list | None = None,
+) -> str:
     """opt_state: the optimiser state's leaves (host arrays, jax.tree.leaves order), or None."""
     path = step_dir(out_dir, env_steps)
-    extra = {"obs_size": obs_size, "action_size": action_size, "chunk": chunk, "kind": "jaxschur-tracker",
-             "train_seconds": float(train_seconds), "history": thin_history(history), "data": data or {}}  # fmt: skip
+    extra = {
+        "obs_size": obs_size,
+        "action_size": action_size,
+        "chunk": chunk,
+        "kind": "jaxschur-tracker",
+        "train_seconds": float(train_seconds),
+        "history": thin_history(history),
+        "data": data or {},
+    }
     save_checkpoint(path, params_to_tree(params), config=cfg, step=env_steps, extra_state=extra, opt_state=opt_state)
     prune_checkpoints(out_dir, cfg.keep_checkpoints)  # by step: past 1e8 steps the names' order is not
     return path
@@ -144,8 +190,13 @@ def load_state(ckpt_dir: str):
     is the wall clock of all chunks so far, compiles included."""
     tree, meta = load_checkpoint(ckpt_dir)
     extra = meta["extra"]
-    return (params_from_tree(tree), int(meta["step"]), int(extra.get("chunk", 0)), list(extra.get("history", [])),
-            float(extra.get("train_seconds", 0.0)))  # fmt: skip
+    return (
+        params_from_tree(tree),
+        int(meta["step"]),
+        int(extra.get("chunk", 0)),
+        list(extra.get("history", [])),
+        float(extra.get("train_seconds", 0.0)),
+    )
 
 
 LINEAGE_KEYS = ("init_widened",)  # where a run came from: kept in `data` by every chunk after the one that set it
@@ -176,11 +227,16 @@ def _with_optimizer_state(ts, leaves: list[np.ndarray] | None):
     old, treedef = jax.tree.flatten(ts.optimizer_state)
     fits = len(old) == len(leaves) and all(tuple(o.shape[1:]) == tuple(n.shape) for o, n in zip(old, leaves))
     if not fits:
-        log.warning("the checkpoint's optimiser state (%d arrays) does not fit this optimiser (%d); Adam starts "
-                    "afresh", len(leaves), len(old))  # fmt: skip
+        log.warning(
+            "the checkpoint's optimiser state (%d arrays) does not fit this optimiser (%d); Adam starts afresh",
+            len(leaves),
+            len(old),
+        )
         return None
-    new = [jax.device_put(np.ascontiguousarray(np.broadcast_to(n.astype(o.dtype), o.shape)), o.sharding)
-           for o, n in zip(old, leaves)]  # fmt: skip
+    new = [
+        jax.device_put(np.ascontiguousarray(np.broadcast_to(n.astype(o.dtype), o.shape)), o.sharding)
+        for o, n in zip(old, leaves)
+    ]
     return ts.replace(optimizer_state=jax.tree.unflatten(treedef, new))
 
 
@@ -387,8 +443,10 @@ def _epoch_hooks(start=None, end=None):
 
     real = getattr(ppo, "_strip_weak_type", None)
     if real is None:
-        raise RuntimeError("brax's ppo.train has no _strip_weak_type: the tracker's per-epoch hooks need "
-                           "another place for this brax version")  # fmt: skip
+        raise RuntimeError(
+            "brax's ppo.train has no _strip_weak_type: the tracker's per-epoch hooks need "
+            "another place for this brax version"
+        )
 
     def strip(tree):
         out = real(tree)
@@ -433,9 +491,16 @@ def episode_means(before: dict | None, after: dict) -> dict[str, float]:
     return out
 
 
-def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: int | None = 1,
-          log_fn: Callable[[int, dict], None] | None = None, data: dict | None = None,
-          init: str | None = None) -> dict:  # fmt: skip
+def train(
+    cfg: TrackerConfig,
+    clips: ReferenceClips,
+    out_dir: str,
+    *,
+    chunks: int | None = 1,
+    log_fn: Callable[[int, dict], None] | None = None,
+    data: dict | None = None,
+    init: str | None = None,
+) -> dict:
     """Run up to `chunks` chunks (None: until total_steps or the time budget) from the latest
     checkpoint in out_dir; where out_dir has none and `init` names a checkpoint or an exported policy
     folder (`export_policy`'s, e.g. assets/tracker), from that one: its networks, normaliser, env-step
@@ -461,8 +526,10 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     n_proc, main = jax.process_count(), jax.process_index() == 0
     lr_schedule = _lr_schedule(cfg.ppo.learning_rate_schedule)
     if cfg.ppo.num_envs % (n_dev * n_proc):
-        raise ValueError(f"num_envs {cfg.ppo.num_envs} must be divisible by the {n_dev * n_proc} devices "
-                         f"({n_dev} per process x {n_proc} processes)")  # fmt: skip
+        raise ValueError(
+            f"num_envs {cfg.ppo.num_envs} must be divisible by the {n_dev * n_proc} devices "
+            f"({n_dev} per process x {n_proc} processes)"
+        )
 
     ckpt = latest_checkpoint(out_dir)
     if init is not None and not os.path.isfile(os.path.join(init, META_FILE)):
@@ -475,15 +542,25 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         params, gained = widen_params(params, old_env, cfg.env)
         opt_leaves = None  # Adam's moments have the old shapes
         data = {**(data or {}), "init_widened": {"from": str(ckpt), "env_steps": env_steps, "gained": gained}}
-        log.info("continuing from %s (%d env steps, chunk %d) with new inputs %s at zero weight, a fresh Adam",
-                 ckpt, env_steps, chunk, ", ".join(gained))  # fmt: skip
+        log.info(
+            "continuing from %s (%d env steps, chunk %d) with new inputs %s at zero weight, a fresh Adam",
+            ckpt,
+            env_steps,
+            chunk,
+            ", ".join(gained),
+        )
     elif ckpt is not None:  # the run's own checkpoint or --init: either must fit this env (say, the same --set env.*)
         ckpt = _checked_init(ckpt, obs_size, action_size)
         params, env_steps, chunk, history, seconds_before = load_state(ckpt)
         opt_leaves = load_optimizer_state(ckpt) if cfg.ppo.resume_optimizer else None
         data = _with_lineage(data, ckpt)
-        log.info("resuming from %s (%d env steps, chunk %d, %s)", ckpt, env_steps, chunk,
-                 "its Adam state" if opt_leaves is not None else "a fresh Adam")  # fmt: skip
+        log.info(
+            "resuming from %s (%d env steps, chunk %d, %s)",
+            ckpt,
+            env_steps,
+            chunk,
+            "its Adam state" if opt_leaves is not None else "a fresh Adam",
+        )
     else:
         params = init_params(jax.random.PRNGKey(cfg.seed), obs_size, action_size, cfg.network, actor_share(cfg.env))
         env_steps, chunk, history, seconds_before, opt_leaves = 0, 0, [], 0.0, None
@@ -493,8 +570,18 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         if _from_main(bool(_clock() - t0 > cfg.chunk_seconds)):  # process 0's clock decides for all
             break
         steps = int(min(cfg.chunk_steps, cfg.total_steps - env_steps))
-        start, state = env_steps, {"params": params, "epoch_t": _clock(), "epoch_s": 0.0, "steps": 0, "stop": False,
-                                   "epochs_begun": 0, "opt": opt_leaves}  # fmt: skip
+        start, state = (
+            env_steps,
+            {
+                "params": params,
+                "epoch_t": _clock(),
+                "epoch_s": 0.0,
+                "steps": 0,
+                "stop": False,
+                "epochs_begun": 0,
+                "opt": opt_leaves,
+            },
+        )
         t_chunk, timed_out, spent_before = _clock(), False, seconds_before + train_seconds
 
         def progress(step, metrics, start=start):
@@ -503,7 +590,9 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             history.append(m)
             log_fn(start + int(step), {k: v for k, v in m.items() if k != "step"})
 
-        def on_params(step, make_policy, p, start=start, chunk=chunk, state=state, t_chunk=t_chunk, spent_before=spent_before):
+        def on_params(
+            step, make_policy, p, start=start, chunk=chunk, state=state, t_chunk=t_chunk, spent_before=spent_before
+        ):
             if step == 0:
                 state["epoch_t"] = _clock()
                 return
@@ -511,9 +600,14 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             state["epoch_s"], state["epoch_t"] = now - state["epoch_t"], now
             # our own throughput record (Brax's training/sps needs its episode metrics on): the
             # first epoch of a chunk includes compiling the training step
-            history.append({"step": start + int(step), "train/epoch_seconds": state["epoch_s"],
-                            "train/env_steps_per_s": (int(step) - state["steps"]) / max(state["epoch_s"], 1e-9),
-                            "train/compiled_in_epoch": float(state.get("epochs", 0) == 0)})  # fmt: skip
+            history.append(
+                {
+                    "step": start + int(step),
+                    "train/epoch_seconds": state["epoch_s"],
+                    "train/env_steps_per_s": (int(step) - state["steps"]) / max(state["epoch_s"], 1e-9),
+                    "train/compiled_in_epoch": float(state.get("epochs", 0) == 0),
+                }
+            )
             state["params"], state["steps"], state["epochs"] = p, int(step), state.get("epochs", 0) + 1
             if state.get("episode"):  # this epoch's episodes (after_epoch), where Brax's logger is off
                 episode = state.pop("episode")
@@ -522,8 +616,19 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             nonlocal last_ckpt
             spent = spent_before + (now - t_chunk)
             if main:  # with several processes this runs on process 0 only (ppo.train), as it should
-                last_ckpt = _save(out_dir, cfg, p, start + int(step), chunk + 1, obs_size, action_size, history, spent, data,
-                                  opt_state=state["opt"])  # None unless resume_optimizer  # fmt: skip
+                last_ckpt = _save(
+                    out_dir,
+                    cfg,
+                    p,
+                    start + int(step),
+                    chunk + 1,
+                    obs_size,
+                    action_size,
+                    history,
+                    spent,
+                    data,
+                    opt_state=state["opt"],
+                )  # None unless resume_optimizer
             # the next epoch is expected to take as long as the last one (the first one also compiled)
             expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
             if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
@@ -545,6 +650,7 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
             raise _ChunkTimeUp
 
         p = cfg.ppo
+
         def after_epoch(ts, env_state, state=state):
             if p.resume_optimizer:  # for the checkpoint policy_params_fn saves next
                 state["opt"] = [np.asarray(x) for x in jax.tree.leaves(ppo._unpmap(ts.optimizer_state))]
@@ -561,22 +667,42 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
         try:
             with allow_rank_promotion(), _legacy_pmap(), hook:
                 _, params_out, _ = ppo.train(
-                    environment=env, num_timesteps=steps, max_devices_per_host=n_dev, wrap_env=True,
-                    wrap_env_fn=_wrap_fn(cfg, n_dev * n_proc), num_envs=p.num_envs, episode_length=p.episode_length,
-                    learning_rate=p.learning_rate, learning_rate_schedule=lr_schedule, desired_kl=p.desired_kl,
-                    learning_rate_schedule_min_lr=p.lr_min, learning_rate_schedule_max_lr=p.lr_max,
-                    entropy_cost=p.entropy_cost, discounting=p.discounting,
-                    unroll_length=p.unroll_length, batch_size=p.batch_size, num_minibatches=p.num_minibatches,
-                    num_updates_per_batch=p.num_updates_per_batch, normalize_observations=cfg.network.normalize_observations,
+                    environment=env,
+                    num_timesteps=steps,
+                    max_devices_per_host=n_dev,
+                    wrap_env=True,
+                    wrap_env_fn=_wrap_fn(cfg, n_dev * n_proc),
+                    num_envs=p.num_envs,
+                    episode_length=p.episode_length,
+                    learning_rate=p.learning_rate,
+                    learning_rate_schedule=lr_schedule,
+                    desired_kl=p.desired_kl,
+                    learning_rate_schedule_min_lr=p.lr_min,
+                    learning_rate_schedule_max_lr=p.lr_max,
+                    entropy_cost=p.entropy_cost,
+                    discounting=p.discounting,
+                    unroll_length=p.unroll_length,
+                    batch_size=p.batch_size,
+                    num_minibatches=p.num_minibatches,
+                    num_updates_per_batch=p.num_updates_per_batch,
+                    normalize_observations=cfg.network.normalize_observations,
                     normalize_observations_std_eps=cfg.network.obs_std_eps,
-                    reward_scaling=p.reward_scaling, clipping_epsilon=p.clipping_epsilon, gae_lambda=p.gae_lambda,
-                    max_grad_norm=p.max_grad_norm, network_factory=network_factory(cfg.network, actor_share(cfg.env)),
-                    seed=cfg.seed + chunk, num_evals=cfg.epochs_per_chunk + 1, run_evals=p.num_eval_envs > 0,
-                    num_eval_envs=max(p.num_eval_envs, 1), deterministic_eval=True,
+                    reward_scaling=p.reward_scaling,
+                    clipping_epsilon=p.clipping_epsilon,
+                    gae_lambda=p.gae_lambda,
+                    max_grad_norm=p.max_grad_norm,
+                    network_factory=network_factory(cfg.network, actor_share(cfg.env)),
+                    seed=cfg.seed + chunk,
+                    num_evals=cfg.epochs_per_chunk + 1,
+                    run_evals=p.num_eval_envs > 0,
+                    num_eval_envs=max(p.num_eval_envs, 1),
+                    deterministic_eval=True,
                     log_training_metrics=p.log_episode_metrics,
                     training_metrics_steps=max(1, steps // (4 * cfg.epochs_per_chunk)),
-                    progress_fn=progress, policy_params_fn=on_params, restore_params=params,
-                )  # fmt: skip
+                    progress_fn=progress,
+                    policy_params_fn=on_params,
+                    restore_params=params,
+                )
             state["steps"] = _from_main(state["steps"])  # only process 0 saw the epochs end (on_params)
         except _ChunkTimeUp:
             params_out, timed_out = state["params"], True
@@ -591,12 +717,16 @@ def train(cfg: TrackerConfig, clips: ReferenceClips, out_dir: str, *, chunks: in
     parallel.barrier("tracker train: checkpoints saved")  # on return, every process sees process 0's files
     sps = steady_env_steps_per_s(history[n_hist:])
     return {
-        "env_steps": env_steps, "chunks_run": chunks_run, "seconds": _clock() - t0,
+        "env_steps": env_steps,
+        "chunks_run": chunks_run,
+        "seconds": _clock() - t0,
         "train_seconds": seconds_before + train_seconds,  # all chunks so far (tracker.json's train_seconds)
         "ppo_env_steps_per_s": sps if sps is not None else trained / max(train_seconds, 1e-9),
-        "history": history, "checkpoint": last_ckpt, "done": env_steps >= cfg.total_steps,
+        "history": history,
+        "checkpoint": last_ckpt,
+        "done": env_steps >= cfg.total_steps,
         "params": params,  # (normaliser, policy, value), the same on every process
-    }  # fmt: skip
+    }
 
 
 def _lr_schedule(name: str):
@@ -614,11 +744,13 @@ def _checked_init(path: str, obs_size: int, action_size: int) -> str:
     fit this env, else a clear error."""
     policy = load_policy(path)
     if (policy.obs_size, policy.action_size) != (obs_size, action_size):
-        raise ValueError(f"{path}: its networks take {policy.obs_size} observations and give "
-                         f"{policy.action_size} actions; this env has {obs_size} and {action_size} (a run dir's own "
-                         "checkpoint must fit its env; an --init whose observation is a subset of this env's, e.g. "
-                         "without env.observe_root_lin_vel or env.privileged_critic, is widened; any other change "
-                         "starts from scratch, in a run dir of its own and without --init)")  # fmt: skip
+        raise ValueError(
+            f"{path}: its networks take {policy.obs_size} observations and give "
+            f"{policy.action_size} actions; this env has {obs_size} and {action_size} (a run dir's own "
+            "checkpoint must fit its env; an --init whose observation is a subset of this env's, e.g. "
+            "without env.observe_root_lin_vel or env.privileged_critic, is widened; any other change "
+            "starts from scratch, in a run dir of its own and without --init)"
+        )
     return str(path)
 
 
@@ -631,7 +763,9 @@ def _init_to_widen(path: str, cfg: TrackerConfig, obs_size: int, action_size: in
         return None
     old_net = getattr(policy.config, "network", None)
     if old_net is None or (tuple(old_net.policy_hidden), tuple(old_net.value_hidden)) != (
-            tuple(cfg.network.policy_hidden), tuple(cfg.network.value_hidden)):  # fmt: skip
+        tuple(cfg.network.policy_hidden),
+        tuple(cfg.network.value_hidden),
+    ):
         return None
     try:
         _source_rows(policy.config.env, cfg.env)
@@ -682,8 +816,11 @@ def widen_params(params, old_env: TrackingConfig, new_env: TrackingConfig):
     have = src >= 0
     take = lambda x, fill: np.where(have, np.asarray(x)[np.maximum(src, 0)], fill).astype(np.asarray(x).dtype)
     count = float(np.asarray(norm.count.hi)) * 2.0**32 + float(np.asarray(norm.count.lo))
-    norm = norm.replace(mean=jnp.asarray(take(norm.mean, 0.0)), std=jnp.asarray(take(norm.std, 1.0)),
-                        summed_variance=jnp.asarray(take(norm.summed_variance, max(count, 1.0))))  # fmt: skip
+    norm = norm.replace(
+        mean=jnp.asarray(take(norm.mean, 0.0)),
+        std=jnp.asarray(take(norm.std, 1.0)),
+        summed_variance=jnp.asarray(take(norm.summed_variance, max(count, 1.0))),
+    )
 
     def first_layer(net, rows):  # the kernel's input rows, in order: new zero rows where rows < 0
         net = jax.tree.map(np.asarray, net)
@@ -700,8 +837,11 @@ def steady_env_steps_per_s(history: list) -> float | None:
     """Mean PPO env steps/s over the epochs that did not compile: our per-epoch record, which marks
     the first epoch of every chunk (it compiles, or loads its program); else, for histories from
     before that record, Brax's training/sps after the first; None when every epoch compiled."""
-    sps = [h["train/env_steps_per_s"] for h in history
-           if "train/env_steps_per_s" in h and not h.get("train/compiled_in_epoch")]  # fmt: skip
+    sps = [
+        h["train/env_steps_per_s"]
+        for h in history
+        if "train/env_steps_per_s" in h and not h.get("train/compiled_in_epoch")
+    ]
     if not sps:
         sps = [h["training/sps"] for h in history if "training/sps" in h][1:]  # after the compiling epoch
     return float(np.mean(sps)) if sps else None
@@ -712,8 +852,16 @@ def config_from_checkpoint(ckpt_dir: str) -> TrackerConfig:
     return from_dict(TrackerConfig, meta["config"])
 
 
-def train_from_store(store_dir, cfg: TrackerConfig, out_dir: str, *, split: str = "train", chunks: int | None = 1,
-                     log_fn=None, init: str | None = None) -> dict:  # fmt: skip
+def train_from_store(
+    store_dir,
+    cfg: TrackerConfig,
+    out_dir: str,
+    *,
+    split: str = "train",
+    chunks: int | None = 1,
+    log_fn=None,
+    init: str | None = None,
+) -> dict:
     """`tracker train`: the training pool of a dataset store (its `split` clips with a robot stream and
     no infeasible tag, at most cfg.max_clips), then `train`."""
     from jaxschur.curate.select import load_motions, training_pool
@@ -722,13 +870,19 @@ def train_from_store(store_dir, cfg: TrackerConfig, out_dir: str, *, split: str 
     store = DatasetStore.open(store_dir)
     ids = training_pool(store, split=split, max_clips=cfg.max_clips, seed=cfg.seed)
     if not ids:
-        raise ValueError(f"{store_dir}: no clips for the tracker's training pool "
-                         f"(split {split!r}, robot stream, no 'infeasible' tag)")
+        raise ValueError(
+            f"{store_dir}: no clips for the tracker's training pool "
+            f"(split {split!r}, robot stream, no 'infeasible' tag)"
+        )
     motions = load_motions(store, ids)
     clips = ReferenceClips.from_motions(motions, cfg.env.ctrl_dt)
-    data = {"store": os.path.basename(os.path.normpath(str(store_dir))), "split": split, "pool_clips": len(ids),
-            "pool_hours": round(sum(m.duration for m in motions) / 3600, 3),
-            "rule": "clips of the split with a robot stream and no 'infeasible' tag"}  # fmt: skip
+    data = {
+        "store": os.path.basename(os.path.normpath(str(store_dir))),
+        "split": split,
+        "pool_clips": len(ids),
+        "pool_hours": round(sum(m.duration for m in motions) / 3600, 3),
+        "rule": "clips of the split with a robot stream and no 'infeasible' tag",
+    }
     out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn, data=data, init=init)
     out["pool_clips"] = len(ids)
     return out
