@@ -18,12 +18,12 @@ jax.config.update("jax_enable_x64", False)
 # the light modules fill in behind: the suite's wall time is then about its CPU time / 2, not the
 # heaviest module's tail. A module missing here keeps its place after these.
 HEAVY_FIRST = (  # by their share of the suite's time in a 2-worker run
+    "test_tracker_multihost",  # its one test runs ~17 min on 2 busy cores: started first, it is no tail
     "test_curate",
     "test_tracker_train",
     "test_retarget",
     "test_generate_cli",
     "test_generate_model",
-    "test_tracker_multihost",
     "test_decode_fusion",
     "test_envs_g1",
     "test_evaluator",

@@ -134,7 +134,13 @@ def _env(devices: int, **extra) -> dict:
         for k, v in os.environ.items()
         if not k.startswith(("SLURM_", "JAX_", "JAXSCHUR_DISTRIBUTED", "OMPI_", "PMI_"))
     }  # no auto-detection
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **extra)
+    root = str(Path(__file__).resolve().parents[1])  # the checkout under test, whatever is installed
+    env.update(
+        PYTHONPATH=os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p),
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    )
+    env.update(extra)
     return env
 
 
