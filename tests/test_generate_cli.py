@@ -208,6 +208,6 @@ def test_human_route_generator_and_data_views(store_dir, tmp_path, capsys):  # n
     assert 0 < len(half["train"]) < len(full["train"]) and len(half["test"]) == len(full["test"])
     assert len(half["train"]) >= n_half  # one example per caption of each kept clip
     assert main(args[:-2] + ["--fraction", "0.2"]) == 1
-    assert "different config, tokenizer or data" in capsys.readouterr().err
+    assert "generator run with a different data" in capsys.readouterr().err  # names what differs
     assert main(args[:-2] + ["--stream", "curated", "--out", str(tmp_path / "g2")]) == 1
     assert "run `python -m jaxschur curate` first" in capsys.readouterr().err

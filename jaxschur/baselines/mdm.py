@@ -77,7 +77,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
 import math
 from pathlib import Path
@@ -88,16 +87,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core import nn
-from jaxschur.core.config import ConfigError, apply_overrides, from_dict, get_preset
+from jaxschur.core.config import ConfigError, apply_overrides, from_dict, get_preset, to_dict
 from jaxschur.core.optim import OptimConfig, make_optimizer
-from jaxschur.robot.representation import check_frame_format
+from jaxschur.core.run import RUN_FILE, log_writer, open_run, write_run_json
+from jaxschur.robot.representation import FRAME_FORMAT, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig
 
 log = logging.getLogger(__name__)
 
-RUN_FILE = "run.json"
 NORMALIZER_FILE = "normalizer.npz"
-LOG_FILE = "log.jsonl"
 DEFAULT_GUIDANCE = 2.5  # MDM's HumanML3D guidance_param
 DEFAULT_STEPS = 50  # DDIM steps
 
@@ -787,7 +785,6 @@ def train_from_store(
     from jaxschur.text.encoder import load_text_encoder
     from jaxschur.tokenizer.data import FrameSet
     from jaxschur.tokenizer.layouts import as_layout
-    from jaxschur.tokenizer.train import write_run_file
 
     layout = as_layout(cfg.layout)
     if cfg.model.d_frame != layout.dim:
@@ -798,13 +795,6 @@ def train_from_store(
         if enc.dim != cfg.model.d_text:
             raise ValueError(f"model.d_text={cfg.model.d_text} but the text encoder {enc.name} is {enc.dim} wide")
         key = dataset_text_key(store)
-        if (out / RUN_FILE).exists():  # write_run_file checks the config; this, the data
-            old = json.loads((out / RUN_FILE).read_text()).get("data", {})
-            if old.get("dataset_key") not in (None, key):
-                raise ValueError(
-                    f"{out} was trained on another version of the dataset (its clips or captions "
-                    f"changed); use a new --out"
-                )
         cache = build_text_cache(store, enc)
         if (out / RUN_FILE).exists() and (out / NORMALIZER_FILE).exists():  # resuming: its own statistics
             normalizer = Normalizer.load(out / NORMALIZER_FILE)
@@ -821,21 +811,34 @@ def train_from_store(
                 "dtype": cache.dtype,
             },
         }
-        write_run_file(out, cfg, layout, data, normalizer)
+
+        def check(old):
+            check_frame_format(old, out)
+            if old.get("data", {}).get("dataset_key") not in (None, key):  # None: runs before the key
+                raise ValueError(
+                    f"{out} was trained on another version of the dataset (its clips or captions "
+                    f"changed); use a new --out"
+                )
+
+        write_run_json(
+            out,
+            {"train": to_dict(cfg), "layout": layout.name, "data": data, "frame_format": FRAME_FORMAT},
+            {"config": lambda m: m.get("train"), "layout": lambda m: m.get("layout")},
+            what="an MDM run",
+            check=check,
+            first=lambda d: normalizer.save(d / NORMALIZER_FILE),
+        )
         normalizer = Normalizer.load(out / NORMALIZER_FILE)  # float32 as saved, resumed or not
         train_s, test_s = _samplers(store, cfg, cache, normalizer, stream)
     if train_s.skipped:
         log.warning("%d train clips have no caption; skipped", train_s.skipped)
     last: dict = {}
 
-    def write_log(step, m):
-        from jaxschur.core.parallel import is_main
+    to_log = log_writer(out, log_fn)
 
-        if is_main():  # one writer on a shared filesystem (docs/multihost.md)
-            with open(out / LOG_FILE, "a") as f:
-                f.write(json.dumps({"step": step, **m}) + "\n")
+    def write_log(step, m):
         last.update(m)
-        (log_fn or (lambda s, mm: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in mm.items()))))(step, m)
+        to_log(step, m)
 
     state = train(cfg, train_s, out, test_sampler=test_s, resume=resume, mesh=mesh, log_fn=write_log)
     summary = {
@@ -878,13 +881,12 @@ class MDM:
     @classmethod
     def load(cls, run_or_ckpt, step: int | None = None, text_encoder=None) -> MDM:
         """From a run directory (its latest checkpoint, or `step`) or one of its step_XXXXXXXX folders."""
-        from jaxschur.core.ckpt import load_checkpoint, locate_run
+        from jaxschur.core.ckpt import load_checkpoint
         from jaxschur.robot.representation import Normalizer
         from jaxschur.text.encoder import load_text_encoder
         from jaxschur.tokenizer.layouts import as_layout
 
-        run_dir, ckpt = locate_run(Path(run_or_ckpt), step, RUN_FILE, "an MDM run")
-        meta = json.loads((run_dir / RUN_FILE).read_text())
+        run_dir, ckpt, meta = open_run(run_or_ckpt, step, "an MDM run")
         check_frame_format(meta, run_dir)
         try:
             tcfg = from_dict(MDMTrainConfig, meta["train"])

@@ -334,27 +334,3 @@ def latest_checkpoint(root: str) -> str | None:
             if best is None or int(m.group(1)) > best[0]:
                 best = (int(m.group(1)), name)
     return None if best is None else os.path.join(root, best[1])
-
-
-def locate_run(path, step: int | None = None, run_file: str = "run.json", what: str = "run"):
-    """(run directory, checkpoint directory) of a training run directory or one of its step_XXXXXXXX
-    checkpoints; the run directory holds `run_file`. step picks a checkpoint (default the latest)."""
-    from pathlib import Path
-
-    path = Path(path)
-    if (path / run_file).exists():
-        run_dir = path
-        if step is not None:
-            ckpt = Path(step_dir(str(path), step))
-        else:
-            latest = latest_checkpoint(str(path))
-            if latest is None:
-                raise FileNotFoundError(f"{path}: {what} with no complete checkpoint yet")
-            ckpt = Path(latest)
-    elif (path.parent / run_file).exists():
-        run_dir, ckpt = path.parent, path
-    else:
-        raise FileNotFoundError(f"{path}: not {what} directory (no {run_file}) nor one of its checkpoints")
-    if not (ckpt / META_FILE).exists():
-        raise FileNotFoundError(f"{ckpt}: no complete checkpoint there")
-    return run_dir, ckpt

@@ -20,26 +20,19 @@ A period <= 0 turns that action off (the final checkpoint is always written).
 
 from __future__ import annotations
 
-import logging
 import time
 from typing import Callable
 
 import jax
 
 from jaxschur.core import parallel
-
-log = logging.getLogger(__name__)
+from jaxschur.core.run import log_info
 
 
 def root_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     """(init_key, train_key) of a run's seed; step s uses fold_in(train_key, s)."""
     k_init, k_train = jax.random.split(jax.random.key(seed))
     return k_init, k_train
-
-
-def log_info(step: int, metrics: dict) -> None:
-    """The default `log_fn`: one logging line of `key=value` pairs."""
-    log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in metrics.items()))
 
 
 def _due(done: int, every: int, last: int) -> bool:

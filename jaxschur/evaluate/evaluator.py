@@ -33,22 +33,21 @@ import dataclasses
 import functools
 import hashlib
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core import nn
-from jaxschur.core.ckpt import load_checkpoint, locate_run
+from jaxschur.core.ckpt import load_checkpoint
 from jaxschur.core.config import from_dict
+from jaxschur.core.run import open_run
 from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig, load_text_encoder
 from jaxschur.tokenizer.layouts import as_layout
 
 Params = dict
 
-RUN_FILE = "run.json"  # the run directory's record (train.py's docstring lists the whole directory)
 NORMALIZER_FILE = "normalizer.npz"
 
 
@@ -223,8 +222,7 @@ class Evaluator:
         text_encoder: reuse a loaded one (must have the fingerprint the evaluator was trained with).
         Reads only what the evaluator is made of from run.json's training config: the model and the
         text encoder's config."""
-        run_dir, ckpt = locate_run(Path(run_or_ckpt), step, RUN_FILE, "an evaluator run")
-        meta = json.loads((run_dir / RUN_FILE).read_text())
+        run_dir, ckpt, meta = open_run(run_or_ckpt, step, "an evaluator run")
         check_frame_format(meta, run_dir)
         model = from_dict(EvaluatorConfig, meta["train"]["model"])
         like = jax.eval_shape(lambda: init_evaluator(jax.random.key(0), model))

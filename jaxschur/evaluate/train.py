@@ -31,14 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core import parallel
-from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, locate_run, save_checkpoint, step_dir
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import to_dict
-from jaxschur.core.io import atomic_write_text
-from jaxschur.core.loop import fit, log_info
+from jaxschur.core.loop import fit
 from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.core.run import METRICS_FILE, RUN_FILE, log_writer, open_run, write_run_json
 from jaxschur.evaluate.evaluator import (
     NORMALIZER_FILE,
-    RUN_FILE,
     VARIANTS,
     Evaluator,
     EvaluatorConfig,
@@ -51,9 +50,6 @@ from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_
 from jaxschur.text.encoder import TextEncoderConfig
 
 log = logging.getLogger(__name__)
-
-LOG_FILE = "log.jsonl"
-METRICS_FILE = "metrics.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,31 +151,20 @@ def make_scorer(cfg: TrainConfig, cache, frameset, normalizer: Normalizer, repea
 # --------------------------------------------------------------------------------- run directory
 
 
-def _locate(path, step: int | None) -> tuple[Path, Path]:
-    return locate_run(path, step, RUN_FILE, "an evaluator run")
-
-
 def write_run_file(out_dir, cfg: TrainConfig, meta: dict, normalizer: Normalizer) -> None:
     """run.json + normalizer.npz; an existing run must have the same config and dataset version."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    meta = json.loads(json.dumps({"train": to_dict(cfg), **meta}))
-    run_file = out / RUN_FILE
-    if run_file.exists():
-        old = json.loads(run_file.read_text())
-        check_frame_format(old, out)
-        if old.get("train") != meta["train"] or old.get("layout") != meta["layout"]:
-            raise ValueError(
-                f"{out} holds a run with a different config; resume with the same settings or use a new --out"
-            )
-        if old.get("dataset", {}).get("fingerprint") != meta["dataset"]["fingerprint"]:
-            raise ValueError(
-                f"{out} was trained on another dataset version ({old['dataset']['fingerprint'][:12]}, "
-                f"now {meta['dataset']['fingerprint'][:12]}); use a new --out"
-            )
-        return
-    normalizer.save(out / NORMALIZER_FILE)
-    atomic_write_text(run_file, json.dumps(meta, indent=2))
+    write_run_json(
+        out_dir,
+        {"train": to_dict(cfg), **meta},
+        {
+            "config": lambda m: m.get("train"),
+            "layout": lambda m: m.get("layout"),
+            "dataset version": lambda m: m.get("dataset", {}).get("fingerprint"),
+        },
+        what="an evaluator run",
+        check=lambda old: check_frame_format(old, out_dir),
+        first=lambda out: normalizer.save(out / NORMALIZER_FILE),
+    )
 
 
 def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int, dataset: dict) -> str:
@@ -200,7 +185,7 @@ def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
     run.json, normaliser and metrics.json: the folder to commit as the default evaluator."""
     import shutil
 
-    run_dir, ckpt = _locate(Path(run_or_ckpt), step)
+    run_dir, ckpt, _ = open_run(run_or_ckpt, step, "an evaluator run")
     dst = Path(dst)
     params, info = load_checkpoint(str(ckpt))
     meta = json.loads((ckpt / "config.json").read_text())
@@ -293,13 +278,6 @@ def train(
     assert cfg.batch % mesh.devices.size == 0, (
         f"batch {cfg.batch} must be divisible by the device count {mesh.devices.size}"
     )
-    log_path = Path(out_dir) / LOG_FILE
-
-    def write_log(step, m):  # fit calls it on process 0 only: one writer of log.jsonl
-        with open(log_path, "a") as f:
-            f.write(json.dumps({"step": step, **m}) + "\n")
-        (log_fn or log_info)(step, m)
-
     state, start = init_state(cfg), 0
     ckpt = latest_checkpoint(str(out_dir)) if resume else None
     if ckpt is not None:
@@ -326,7 +304,7 @@ def train(
         eval_every=cfg.eval_every,
         ckpt_every=cfg.ckpt_every,
         eval_fn=eval_fn if score is not None else None,
-        log_fn=write_log,
+        log_fn=log_writer(out_dir, log_fn),
         has_checkpoint=lambda: latest_checkpoint(str(out_dir)) is not None,
         name="evaluate.train",
     )  # every process loads it next

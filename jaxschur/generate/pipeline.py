@@ -4,6 +4,7 @@ Generator run directory (`python -m jaxschur generator train --out RUN`):
   RUN/run.json       {"train": generate.TrainConfig dict, "tokenizer": tokenizer run path,
                       "text_encoder": TextEncoderConfig dict, "data": {...}}
   RUN/tokens.npz     the store's clips tokenised by that tokenizer (tokenizer/cli.py's token file), made once
+  RUN/log.jsonl      one JSON object per logged step / evaluation
   RUN/step_XXXXXXXX/ checkpoints (generate/train.py)
 
 Training examples are (caption, clip) pairs: every caption of a clip is one example with the clip's
@@ -17,7 +18,6 @@ joint limits), so the written motion's root, DoF and keypoints agree (keypoints 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from pathlib import Path
 
@@ -25,11 +25,10 @@ import jax
 import numpy as np
 
 from jaxschur.core.config import from_dict, to_dict
-from jaxschur.core.io import atomic_write_text
+from jaxschur.core.run import log_writer, open_run, write_run_json
 
 log = logging.getLogger(__name__)
 
-RUN_FILE = "run.json"
 TOKENS_FILE = "tokens.npz"
 
 
@@ -111,30 +110,18 @@ def token_sets(
 
 
 def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     meta = {
         "train": to_dict(tcfg),
         "tokenizer": str(Path(tokenizer_run).resolve()),
         "text_encoder": to_dict(text_cfg),
         "data": data,
     }
-    path = out / RUN_FILE
-    if path.exists():
-        old = json.loads(path.read_text())
 
-        def view(d):  # which clips the run trains on (runs written before these fields: all, robot)
-            return d.get("fraction"), d.get("stream", "robot")
+    def clips(m):  # which clips the run trains on (runs written before these fields: all, robot)
+        return m.get("data", {}).get("fraction"), m.get("data", {}).get("stream", "robot")
 
-        same_data = view(old.get("data", {})) == view(data)
-        if (
-            old.get("train") != json.loads(json.dumps(meta["train"]))
-            or old.get("tokenizer") != meta["tokenizer"]
-            or not same_data
-        ):
-            raise ValueError(f"{out} holds a generator run with a different config, tokenizer or data; use a new --out")
-        return
-    atomic_write_text(path, json.dumps(meta, indent=2))
+    same = {"config": lambda m: m.get("train"), "tokenizer": lambda m: m.get("tokenizer"), "data": clips}
+    write_run_json(out_dir, meta, same, what="a generator run")
 
 
 def train_from_store(
@@ -182,7 +169,7 @@ def train_from_store(
         len(sets["test"]) if sets["test"] is not None else 0,
         sets["train"].tokens.shape[1],
     )
-    state = G.train(tcfg, sets["train"], str(out_dir), sets["test"])
+    state = G.train(tcfg, sets["train"], str(out_dir), sets["test"], log_fn=log_writer(out_dir))
     return G.evaluate(tcfg, state["params"], sets["test"]) if sets["test"] is not None else {}
 
 
@@ -201,23 +188,15 @@ class TextToMotion:
 
     @classmethod
     def load(cls, run_dir, step: int | None = None, tokenizer_run: str | None = None) -> TextToMotion:
-        from jaxschur.core.ckpt import latest_checkpoint
         from jaxschur.generate.train import load_generator
         from jaxschur.text import TextEncoderConfig, load_text_encoder
         from jaxschur.tokenizer.run import Tokenizer
 
-        run_dir = Path(run_dir)
-        meta_path = run_dir / RUN_FILE
-        if not meta_path.exists():
-            raise FileNotFoundError(f"{run_dir}: not a generator run directory (no {RUN_FILE})")
-        meta = json.loads(meta_path.read_text())
-        ckpt = str(run_dir / f"step_{int(step):08d}") if step is not None else latest_checkpoint(str(run_dir))
-        if ckpt is None or not Path(ckpt, "config.json").exists():
-            raise FileNotFoundError(f"{run_dir}: no complete generator checkpoint yet")
-        params, cfg = load_generator(ckpt)
+        _, ckpt, meta = open_run(run_dir, step, "a generator run")
+        params, cfg = load_generator(str(ckpt))
         tok = Tokenizer.load(tokenizer_run or meta["tokenizer"])
         enc = load_text_encoder(from_dict(TextEncoderConfig, meta.get("text_encoder", {})))
-        return cls(params, cfg, tok, enc, ckpt)
+        return cls(params, cfg, tok, enc, str(ckpt))
 
     def tokens(
         self,

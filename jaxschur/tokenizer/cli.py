@@ -200,12 +200,12 @@ def _train(args) -> int:
 
 def _eval(args) -> int:
     from jaxschur.core.io import atomic_write_text
+    from jaxschur.core.run import open_run
     from jaxschur.tokenizer.data import FrameSet
-    from jaxschur.tokenizer.run import RUN_FILE, Tokenizer, _locate, evaluate_split
+    from jaxschur.tokenizer.run import Tokenizer, evaluate_split
 
     tok = Tokenizer.load(args.run, args.step)
-    run_dir, _ = _locate(Path(args.run), args.step)
-    meta = json.loads((run_dir / RUN_FILE).read_text())
+    _, _, meta = open_run(args.run, args.step, "a tokenizer run")
     store = args.data or meta.get("data", {}).get("store")
     if not store:
         print("error: the run names no store; pass --data", file=sys.stderr)

@@ -27,9 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.core.ckpt import load_checkpoint, locate_run, save_checkpoint, step_dir
+from jaxschur.core.ckpt import load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict
 from jaxschur.core.io import atomic_write_text
+from jaxschur.core.run import METRICS_FILE, RUN_FILE, open_run
 from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format, unpack
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer import metrics as M
@@ -38,10 +39,7 @@ from jaxschur.tokenizer.layouts import as_layout
 
 log = logging.getLogger(__name__)
 
-RUN_FILE = "run.json"
 NORMALIZER_FILE = "normalizer.npz"
-LOG_FILE = "log.jsonl"
-METRICS_FILE = "metrics.json"
 
 
 def resolve_precision(precision: str) -> str:
@@ -73,8 +71,7 @@ class Tokenizer:
     def load(cls, run_or_ckpt, step: int | None = None, precision: str | None = None) -> Tokenizer:
         """From a run directory (its latest checkpoint, or `step`) or one step_XXXXXXXX directory.
         Of run.json's training config it reads the model's, all a tokenizer is made of."""
-        run_dir, ckpt = _locate(Path(run_or_ckpt), step)
-        meta = json.loads((run_dir / RUN_FILE).read_text())
+        run_dir, ckpt, meta = open_run(run_or_ckpt, step, "a tokenizer run")
         check_frame_format(meta, run_dir)
         model = from_dict(conv.TokenizerConfig, meta["train"]["model"])
         model = model if precision is None else dataclasses.replace(model, compute_dtype=resolve_precision(precision))
@@ -170,10 +167,6 @@ def _recon_fn(cfg):
     return jax.jit(f)
 
 
-def _locate(path, step: int | None) -> tuple[Path, Path]:
-    return locate_run(path, step, RUN_FILE, "a tokenizer run")
-
-
 def load_tokenizer(ckpt_dir: str, cfg: conv.TokenizerConfig, stored_dtype: str = "float32") -> tuple[dict, dict]:
     """(params, qstate) of a checkpoint, for inference, as float32. stored_dtype: the dtype its float
     arrays were written in ("bfloat16" for an export, `export_run`)."""
@@ -194,8 +187,7 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
     import shutil
     import tempfile
 
-    run_dir, ckpt = _locate(Path(run_or_ckpt), step)
-    meta = json.loads((run_dir / RUN_FILE).read_text())
+    run_dir, ckpt, meta = open_run(run_or_ckpt, step, "a tokenizer run")
     model = from_dict(conv.TokenizerConfig, meta["train"]["model"])
     params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
     cast = jax.tree.map(

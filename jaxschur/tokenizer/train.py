@@ -40,11 +40,12 @@ from jaxschur.core.io import atomic_write_text
 from jaxschur.core.loop import fit, root_keys
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
+from jaxschur.core.run import log_writer, write_run_json
 from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
 from jaxschur.tokenizer.conv import PRESETS, TokenizerConfig, init_tokenizer, tokenizer_loss
 from jaxschur.tokenizer.data import FrameSet, WindowSampler, device_budget, eval_windows
 from jaxschur.tokenizer.layouts import as_layout
-from jaxschur.tokenizer.run import LOG_FILE, METRICS_FILE, NORMALIZER_FILE, RUN_FILE, code_statistics, evaluate_split
+from jaxschur.tokenizer.run import METRICS_FILE, NORMALIZER_FILE, code_statistics, evaluate_split
 
 log = logging.getLogger(__name__)
 
@@ -256,20 +257,14 @@ def train(
 
 def write_run_file(out_dir, tcfg, layout, data: dict, normalizer: Normalizer) -> None:
     """run.json + normalizer.npz; an existing run must have the same config (resume) or it is an error."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     meta = {"train": to_dict(tcfg), "layout": as_layout(layout).name, "data": data, "frame_format": FRAME_FORMAT}
-    run_file = out / RUN_FILE
-    if run_file.exists():
-        old = json.loads(run_file.read_text())
-        check_frame_format(old, out)
-        if old.get("train") != json.loads(json.dumps(meta["train"])) or old.get("layout") != meta["layout"]:
-            raise ValueError(
-                f"{out} holds a run with a different config; resume with the same settings or use a new --out"
-            )
-        return
-    normalizer.save(out / NORMALIZER_FILE)
-    atomic_write_text(run_file, json.dumps(meta, indent=2))
+    write_run_json(
+        out_dir,
+        meta,
+        {"config": lambda m: m.get("train"), "layout": lambda m: m.get("layout")},
+        check=lambda old: check_frame_format(old, out_dir),
+        first=lambda out: normalizer.save(out / NORMALIZER_FILE),
+    )
 
 
 def train_run(
@@ -291,13 +286,7 @@ def train_run(
     periodic evaluation caps it at eval_windows_max windows, the final one uses every window).
     """
     write_run_file(out_dir, tcfg, train_set.layout, data or {}, train_set.normalizer)
-    log_path = Path(out_dir) / LOG_FILE
-
-    def log_fn(step, m):
-        line = json.dumps({"step": step, **{k: float(v) for k, v in m.items()}})
-        with open(log_path, "a") as f:
-            f.write(line + "\n")
-        log.info("step %d %s", step, " ".join(f"{k}={v:.4g}" for k, v in m.items()))
+    log_fn = log_writer(out_dir)
 
     if score is None and test_set is not None:
 
