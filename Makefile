@@ -27,4 +27,4 @@ test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: setup
-	$(PY) -m experiments.bench_kinematics
+	$(PY) -m experiments.bench.kinematics

@@ -17,8 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.g1.reference import ReferenceClips, synthetic_motions
-from envs.g1.tracking import observation_size
 from jaxschur.curate import select
 from jaxschur.curate.rollout import (
     CurateConfig,
@@ -30,6 +28,8 @@ from jaxschur.curate.rollout import (
     rollout_cpu,
     rollout_motions,
 )
+from jaxschur.envs.g1.reference import ReferenceClips, synthetic_motions
+from jaxschur.envs.g1.tracking import observation_size
 from jaxschur.tracker.policy import TrackerPolicy, init_params
 from jaxschur.tracker.train import PRESETS
 from tests.test_envs_g1 import _compile_cache, flying_motion  # noqa: F401  (module fixture: persistent cache)

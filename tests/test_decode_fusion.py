@@ -1,12 +1,12 @@
-"""experiments/decode_fusion.py's CPU smoke run: every fusion level samples (Pallas' interpreter), at the
+"""experiments/probes/decode_fusion.py's CPU smoke run: every fusion level samples (Pallas' interpreter), at the
 model's depth and at fewer layers, and the MLP tilings that do not fit the model's shapes are skipped."""
 
 import dataclasses
 import json
 import os
 
-import experiments.bench_generator as BG
-from experiments import decode_fusion as DF
+import experiments.bench.generator as BG
+from experiments.probes import decode_fusion as DF
 from jaxschur.generate import kernels as K
 
 

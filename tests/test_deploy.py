@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.g1 import tracking
 from jaxschur import cli
 from jaxschur.core.ckpt import step_dir
+from jaxschur.envs.g1 import tracking
 from jaxschur.robot import constants as RC
 from jaxschur.robot.keypoints import NUM_KEYPOINTS
 from jaxschur.tracker import train as T

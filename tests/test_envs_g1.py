@@ -1,4 +1,4 @@
-"""MJX tracking env (envs/g1): shapes and finiteness, the real reset, truncation vs termination,
+"""MJX tracking env (jaxschur/envs/g1): shapes and finiteness, the real reset, truncation vs termination,
 observation invariance, domain randomisation. One MJX compilation for the whole module (a jitted
 reset + scan of wrapped steps, shared through a module fixture); JAX's persistent compilation
 cache is on, so a second run of the module skips it."""
@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.g1 import constants as C
-from envs.g1.reference import ReferenceClips, frame, synthetic_motions
-from envs.g1.tracking import TrackingEnv, default_config, observation_size, observe, wrap_for_training
+from jaxschur.envs.g1 import constants as C
+from jaxschur.envs.g1.reference import ReferenceClips, frame, synthetic_motions
+from jaxschur.envs.g1.tracking import TrackingEnv, default_config, observation_size, observe, wrap_for_training
 from jaxschur.robot import constants as RC
 from jaxschur.robot import rotations as R
 from jaxschur.robot.motion import Motion
@@ -72,7 +72,7 @@ def test_reference_bank_pads_and_differentiates():
 def test_observation_is_heading_invariant(root_lin_vel):
     """Turning and moving the robot and its reference together leaves the observation unchanged
     (with or without the robot's own linear velocity); moving the robot alone changes it."""
-    from envs.g1.tracking import frames_ahead
+    from jaxschur.envs.g1.tracking import frames_ahead
     from jaxschur.robot.keypoints import keypoint_fk
 
     clips = ReferenceClips.from_motions(synthetic_motions(1, seconds=0.6))
@@ -163,7 +163,7 @@ def unrolled(env):
         _, out = jax.lax.scan(body, s0, jax.random.split(k_act, STEPS))
         return s0, out
 
-    from envs.g1.base import allow_rank_promotion
+    from jaxschur.envs.g1.base import allow_rank_promotion
 
     with allow_rank_promotion():
         s0, out = run(jax.random.PRNGKey(3))
@@ -274,7 +274,7 @@ def test_failure_sampling_counts_the_episodes_that_end(env, unrolled):
 
 
 def test_draw_clips_follows_failure_rates():
-    from envs.g1.tracking import SamplingConfig, draw_clips
+    from jaxschur.envs.g1.tracking import SamplingConfig, draw_clips
 
     cfg = SamplingConfig(uniform=0.2, prior=2.0)
     stats = {"tries": jnp.array([100.0, 100.0, 0.0, 100.0]), "fails": jnp.array([0.0, 50.0, 0.0, 100.0])}
@@ -297,8 +297,8 @@ def test_reward_terms_have_methods_and_scales():
 
 
 def test_randomize_model_draws_per_env():
-    from envs.g1 import randomize
-    from envs.g1.base import mj_model, put_model
+    from jaxschur.envs.g1 import randomize
+    from jaxschur.envs.g1.base import mj_model, put_model
 
     sys = put_model(mj_model())
     cfg = randomize.RandomizeConfig()

@@ -49,7 +49,7 @@ LEAKS = (json.JSONDecodeError, UnicodeDecodeError)  # ValueError subclasses that
 @pytest.fixture(scope="module")
 def real(tmp_path_factory) -> Path:
     """One real file (or folder) per loader, written by the repo's own writers."""
-    from envs.g1.tracking import observation_size
+    from jaxschur.envs.g1.tracking import observation_size
     from jaxschur.tracker import train as T
     from jaxschur.tracker.deploy import export_deploy
     from jaxschur.tracker.policy import TrackerPolicy, init_params, save_policy

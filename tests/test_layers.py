@@ -1,6 +1,6 @@
 """The import graph of the project: no cycles, and every import points down the layer order.
 
-A pure-AST scan (nothing is imported) of every module under jaxschur/, envs/ and experiments/. Every
+A pure-AST scan (nothing is imported) of every module under jaxschur/ and experiments/. Every
 `import` statement counts, at module level or inside a function: function-local imports are for heavy
 optional dependencies (MuJoCo, Brax, mediapipe, the renderer) and for keeping `--help` fast, never
 a way around an import cycle or a layer, so they obey the same two rules as the rest. `from pkg import
@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("jaxschur", "envs", "experiments")
+PACKAGES = ("jaxschur", "experiments")
 
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["jaxschur", "jaxschur.core", "jaxschur.gl", "jaxschur.results"]),
@@ -31,7 +31,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("text, tokenizer", ["jaxschur.text", "jaxschur.tokenizer"]),
     ("generate", ["jaxschur.generate"]),
     ("evaluate, baselines", ["jaxschur.evaluate", "jaxschur.baselines"]),
-    ("envs, curate, tracker", ["envs", "jaxschur.curate", "jaxschur.tracker"]),
+    ("envs, curate, tracker", ["jaxschur.envs", "jaxschur.curate", "jaxschur.tracker"]),
     ("demo", ["jaxschur.demo"]),
     ("cli", ["jaxschur.cli", "jaxschur.__main__"]),
     ("experiments", ["experiments"]),
@@ -154,9 +154,9 @@ SCAN_SECONDS = time.perf_counter() - _start
 
 def test_scan_is_fast_and_sees_the_project():
     assert SCAN_SECONDS < 10.0  # ~0.5 s on an idle core (ast.parse of ~26k lines): a bound, not a benchmark
-    assert {"jaxschur.cli", "jaxschur.tokenizer.run", "envs.g1.tracking"} <= set(MODULES)
-    # the scan resolves relative and function-local imports (envs/g1 uses `from . import constants`)
-    assert any(e[:2] == ("envs.g1.tracking", "envs.g1.constants") for e in EDGES)
+    assert {"jaxschur.cli", "jaxschur.tokenizer.run", "jaxschur.envs.g1.tracking"} <= set(MODULES)
+    # the scan resolves relative and function-local imports (jaxschur/envs/g1 uses `from . import constants`)
+    assert any(e[:2] == ("jaxschur.envs.g1.tracking", "jaxschur.envs.g1.constants") for e in EDGES)
     assert any(e[4] for e in EDGES)
 
 

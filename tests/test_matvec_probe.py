@@ -1,9 +1,9 @@
-"""experiments.matvec_probe on the CPU (interpreted kernels, --smoke): every product gets XLA's row
+"""experiments.probes.matvec on the CPU (interpreted kernels, --smoke): every product gets XLA's row
 and kernel rows that agree with it, and the tilings table it writes is what kernels.py then uses."""
 
 import json
 
-from experiments import matvec_probe as MP
+from experiments.probes import matvec as MP
 from jaxschur.generate import kernels as K
 
 

@@ -254,7 +254,7 @@ def test_cache_with_minilm_float32_is_exact(tmp_path, encoder):
 
 
 def test_reference_file_round_trip(tmp_path, encoder):
-    """The fixture format that experiments/record_text_reference.py writes, filled with our own outputs."""
+    """The fixture format that experiments/probes/record_text_reference.py writes, filled with our own outputs."""
     tok = encoder.vocab.tokenize(TEXTS[:3])
     states, sent = encoder.forward(tok.ids, tok.mask)
     path = write_reference(
@@ -267,7 +267,7 @@ def test_reference_file_round_trip(tmp_path, encoder):
 
 @pytest.mark.skipif(
     not DEFAULT_FIXTURE.is_file(),
-    reason=f"{DEFAULT_FIXTURE.name} not recorded yet: run experiments/record_text_reference.py "
+    reason=f"{DEFAULT_FIXTURE.name} not recorded yet: run experiments/probes/record_text_reference.py "
     "where torch + transformers are installed",
 )
 def test_parity_with_pytorch_fixture(encoder):

@@ -1,10 +1,10 @@
-"""experiments.trace_summary: busy time is the union of a device's events, idle the rest of the span,
+"""experiments.probes.trace_summary: busy time is the union of a device's events, idle the rest of the span,
 and a real jax.profiler trace is found and read."""
 
 import jax
 import jax.numpy as jnp
 
-from experiments import trace_summary as TS
+from experiments.probes import trace_summary as TS
 
 
 def _meta(pid, name):

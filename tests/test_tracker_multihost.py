@@ -109,7 +109,7 @@ def _worker(out_dir: str, store: str, run_dir: str, total_steps: int, tag: str, 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     """tests/test_curate.py's 4-clip store: its training pool is one standing clip."""
-    from envs.g1.reference import synthetic_motions
+    from jaxschur.envs.g1.reference import synthetic_motions
     from tests.test_curate import _store
     from tests.test_envs_g1 import flying_motion
 
@@ -195,7 +195,7 @@ def test_device_count_spans_processes(monkeypatch, tmp_path):
     wrapper's per-device randomised models are num_envs // that (brax's randomization batch)."""
     import jax
 
-    from envs.g1.reference import ReferenceClips, synthetic_motions
+    from jaxschur.envs.g1.reference import ReferenceClips, synthetic_motions
     from jaxschur.tracker import train as T
 
     cfg = dataclasses.replace(T.get_config("mu"), compile_cache=None)
@@ -215,10 +215,8 @@ def test_device_count_spans_processes(monkeypatch, tmp_path):
 
 
 def test_decisions_follow_process_0(monkeypatch):
-    """`_from_main` is the value itself on one process and process 0's broadcast on several; the
-    epoch hooks call `start` at each epoch's start and `end` on the epoch's 3-tuple result."""
+    """`_from_main` is the value itself on one process and process 0's broadcast on several."""
     import jax
-    from brax.training.agents.ppo import train as ppo
     from jax.experimental import multihost_utils
 
     from jaxschur.tracker import train as T
@@ -229,13 +227,6 @@ def test_decisions_follow_process_0(monkeypatch):
     monkeypatch.setattr(multihost_utils, "broadcast_one_to_all", lambda x: sent.append(x) or np.int32(0))
     assert T._from_main(True) is False and T._from_main(5) == 0  # process 0 said 0
     assert [np.asarray(s).dtype for s in sent] == [np.int32, np.int32]
-
-    starts, ends = [], []
-    real = ppo._strip_weak_type
-    with T._epoch_hooks(start=starts.append, end=lambda ts, env_state: ends.append((ts, env_state))):
-        ppo._strip_weak_type((np.float32(1), np.float32(2)))
-        ppo._strip_weak_type((np.float32(3), np.float32(4), {}))
-    assert starts == [1.0] and ends == [(3.0, 4.0)] and ppo._strip_weak_type is real
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ import jax
 import numpy as np
 import pytest
 
-from envs.g1.reference import ReferenceClips, synthetic_motions
+from jaxschur.envs.g1.reference import ReferenceClips, synthetic_motions
 from jaxschur.tracker import train as T
+from jaxschur.tracker.brax_adapter import device_put_replicated, unpmap, with_optimizer_state
 from jaxschur.tracker.policy import load_policy, params_to_tree
 
 STEPS = 8192
@@ -58,6 +59,7 @@ import json, sys
 import jax
 jax.config.update("jax_numpy_rank_promotion", "raise")  # as tests/conftest.py sets it
 from jaxschur.tracker import train as T
+from jaxschur.tracker.brax_adapter import device_put_replicated, unpmap, with_optimizer_state
 from tests.test_tracker_train import _cfg, _clips
 out = sys.argv[1]
 logs = []
@@ -91,7 +93,7 @@ def check_privileged_policy(policy, tmp_path):
     (extras changed or dropped, same action), the export for deployment carries the actor's part,
     and the env puts `privileged` after it. tests/test_tracker_multihost.py's two-process run is the
     real PPO run it checks (one PPO compilation for both tests)."""
-    from envs.g1 import tracking
+    from jaxschur.envs.g1 import tracking
     from jaxschur.tracker.deploy import DeployPolicy, export_deploy, observation_layout
 
     n = tracking.actor_observation_size(policy.config.env)
@@ -191,7 +193,7 @@ def test_init_with_fewer_inputs_is_widened(trained, clips, tmp_path, monkeypatch
     pieces is refused."""
     from brax.training.agents.ppo import train as ppo
 
-    from envs.g1 import tracking
+    from jaxschur.envs.g1 import tracking
 
     run, summary, _ = trained
     out = T.latest_checkpoint(run)  # --init takes a checkpoint or an exported policy
@@ -339,7 +341,7 @@ class _TS(NamedTuple):
 
 
 def _adam_like(count, mu):
-    return _TS(T._device_put_replicated((np.int32(count), {"mu": np.full(3, mu, np.float32)}), jax.local_devices()[:1]))
+    return _TS(device_put_replicated((np.int32(count), {"mu": np.full(3, mu, np.float32)}), jax.local_devices()[:1]))
 
 
 def test_adam_state_carries_over_chunks(clips, tmp_path, monkeypatch):
@@ -356,7 +358,7 @@ def test_adam_state_carries_over_chunks(clips, tmp_path, monkeypatch):
         ts, per_epoch = _adam_like(0, 0.0), kw["num_timesteps"] // (kw["num_evals"] - 1)
         for e in range(1, kw["num_evals"]):
             ts, _ = ppo._strip_weak_type((ts, None))
-            count, mu = ppo._unpmap(ts.optimizer_state)
+            count, mu = unpmap(ts.optimizer_state)
             seen.append(int(count))
             ts = _adam_like(int(count) + 1, float(mu["mu"][0]) + 0.5)  # "one update"
             ppo._strip_weak_type((ts, env_state({}), {}))
@@ -383,10 +385,10 @@ def test_adam_state_carries_over_chunks(clips, tmp_path, monkeypatch):
     assert seen == [0, 1, 2, 3] * 2 and T.load_optimizer_state(s["checkpoint"]) is None
     # a saved state that does not fit this optimiser (another network): a fresh Adam, not an error
     ts = _adam_like(0, 0.0)
-    assert T._with_optimizer_state(ts, [np.int32(5), np.zeros(4, np.float32)]) is None
-    assert T._with_optimizer_state(ts, None) is None
-    put = T._with_optimizer_state(ts, [np.int32(5), np.ones(3, np.float32)])
-    count, mu = ppo._unpmap(put.optimizer_state)
+    assert with_optimizer_state(ts, [np.int32(5), np.zeros(4, np.float32)]) is None
+    assert with_optimizer_state(ts, None) is None
+    put = with_optimizer_state(ts, [np.int32(5), np.ones(3, np.float32)])
+    count, mu = unpmap(put.optimizer_state)
     assert int(count) == 5 and count.dtype == np.int32 and np.allclose(mu["mu"], 1.0)
     assert put.optimizer_state[0].sharding == ts.optimizer_state[0].sharding
 
@@ -443,28 +445,13 @@ def test_adaptive_kl_schedule_reaches_brax_and_its_rate_carries_over(clips, tmp_
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.inject_hyperparams(optax.adam)(learning_rate=3e-4))
     adapted, lr = ppo_optimizer.adaptive_kl_learning_rate(opt.init({"w": np.ones(3, np.float32)}), 1.0, 0.01)
     saved = [np.asarray(x) for x in jax.tree.leaves(adapted)]  # what after_epoch writes to the checkpoint
-    fresh = _TS(T._device_put_replicated(opt.init({"w": np.ones(3, np.float32)}), jax.local_devices()[:1]))
-    put = T._with_optimizer_state(fresh, saved)
-    restored = ppo._unpmap(put.optimizer_state)[-1].hyperparams["learning_rate"]
+    fresh = _TS(device_put_replicated(opt.init({"w": np.ones(3, np.float32)}), jax.local_devices()[:1]))
+    put = with_optimizer_state(fresh, saved)
+    restored = unpmap(put.optimizer_state)[-1].hyperparams["learning_rate"]
     assert np.isclose(float(restored), 2e-4) and np.isclose(float(lr), 2e-4)
     # a checkpoint from the other schedule does not fit: a fresh optimiser, not an error
     plain = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(3e-4)).init({"w": np.ones(3, np.float32)})
-    assert T._with_optimizer_state(fresh, [np.asarray(x) for x in jax.tree.leaves(plain)]) is None
-
-
-def test_device_put_replicated_replacement_matches_jax():
-    """The stand-in for jax.device_put_replicated (gone in JAX 0.11) gives what brax's _unpmap reads:
-    one copy per device, stacked, each shard of leading size 1, equal to the original."""
-    from jaxschur.tracker.train import _device_put_replicated
-
-    devices = jax.local_devices()
-    value = {"w": np.arange(6.0, dtype=np.float32).reshape(2, 3), "n": np.float32(3.0)}
-    out = _device_put_replicated(value, devices)
-    assert out["w"].shape == (len(devices), 2, 3) and out["n"].shape == (len(devices),)
-    for leaf, ref in ((out["w"], value["w"]), (out["n"], value["n"])):
-        shard = leaf.addressable_shards[0].data
-        assert shard.shape[0] == 1
-        np.testing.assert_array_equal(np.asarray(shard)[0], ref)
+    assert with_optimizer_state(fresh, [np.asarray(x) for x in jax.tree.leaves(plain)]) is None
 
 
 def test_episode_curve_without_host_callback(clips, tmp_path, monkeypatch):

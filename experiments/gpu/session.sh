@@ -107,11 +107,11 @@ while [ $# -gt 0 ]; do
         runs/gpu/evaluator/metrics.json 2>/dev/null
       ;;
     retarget-rate)
-      timeout 300 python3 -m experiments.bench_retarget --clips 8192 --lanes 4096 --unique-clips 1024 --window 64 \
+      timeout 300 python3 -m experiments.bench.retarget --clips 8192 --lanes 4096 --unique-clips 1024 --window 64 \
         --mink-frames 0 --metric-clips 256 --store-hours 10 --preset gpu-lanes4096-store10h
       ;;
     tokbench)
-      timeout 400 python3 -m experiments.bench_tokenizer --no-torch --data $TSTORE 2>&1 | grep -v "^step"
+      timeout 400 python3 -m experiments.bench.tokenizer --no-torch --data $TSTORE 2>&1 | grep -v "^step"
       ;;
     tok)
       name=$1 steps=$2; shift 2
@@ -150,16 +150,16 @@ while [ $# -gt 0 ]; do
       timeout 300 python3 -m jaxschur curate $STORE --policy assets/tracker | tail -30
       ;;
     bench-curate)
-      timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
+      timeout 420 python3 -m experiments.bench.curate --preset h100 --policy assets/tracker
       ;;
     bench-retarget)
-      timeout 240 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
+      timeout 240 python3 -m experiments.bench.retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
       ;;
     bench)
-      timeout 150 python3 -m experiments.bench_tokenizer
-      timeout 200 python3 -m experiments.bench_generator
-      timeout 240 python3 -m experiments.bench_retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
-      timeout 420 python3 -m experiments.bench_curate --preset h100 --policy assets/tracker
+      timeout 150 python3 -m experiments.bench.tokenizer
+      timeout 200 python3 -m experiments.bench.generator
+      timeout 240 python3 -m experiments.bench.retarget --clips 32768 --lanes 32768 --unique-clips 2048 --window 64 --mink-frames 0 --metric-clips 256 --preset gpu-clips32768-lanes32768
+      timeout 420 python3 -m experiments.bench.curate --preset h100 --policy assets/tracker
       ;;
     *) echo "unknown step $step"; exit 2;;
   esac

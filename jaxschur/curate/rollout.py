@@ -1,6 +1,6 @@
 """Curation: the tracker rolled out on every clip of a dataset at once, in MJX; and the same in C MuJoCo.
 
-`rollout_bank` is one jitted program over a bank of clips (`envs.g1.reference`): each clip starts on
+`rollout_bank` is one jitted program over a bank of clips (`jaxschur.envs.g1.reference`): each clip starts on
 its frame 0 with the reference's velocities and is stepped by the deterministic policy (the mean
 action) until it ends or fails (a fall or a mean keypoint error above 0.5 m: the env's own
 termination). Clips are padded to one length and masked: a clip that has ended or failed records no
@@ -47,11 +47,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from envs.g1 import constants as EC
-from envs.g1.base import allow_rank_promotion
-from envs.g1.reference import ReferenceClips
-from envs.g1.reference import frame as ref_frame
-from envs.g1.tracking import (
+from jaxschur.core import parallel
+from jaxschur.envs.g1 import constants as EC
+from jaxschur.envs.g1.base import allow_rank_promotion
+from jaxschur.envs.g1.reference import ReferenceClips
+from jaxschur.envs.g1.reference import frame as ref_frame
+from jaxschur.envs.g1.tracking import (
     TrackingEnv,
     eval_config,
     fallen,
@@ -61,7 +62,6 @@ from envs.g1.tracking import (
     reset_qvel,
     targets,
 )
-from jaxschur.core import parallel
 from jaxschur.robot import constants as RC
 
 CTRL_FPS_ROUND = 50  # pad lengths up to a multiple of this many control frames
@@ -478,7 +478,7 @@ def rollout_cpu(
     import mujoco
     from mujoco import rollout as mj_rollout
 
-    from envs.g1.base import mj_model, n_substeps
+    from jaxschur.envs.g1.base import mj_model, n_substeps
 
     cfg = eval_config(policy.config.env)
     model = mj_model(variant)

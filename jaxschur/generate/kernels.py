@@ -1,8 +1,8 @@
 """Decode-time kernels: a few rows through the model, one token at a time, fused to cut launches.
 
 With XLA's kernels a sampler's token is many small kernels per layer, and a layer's weight product
-costs about the same per launch whatever kernel streams it (experiments/gen_probe's profile rows,
-experiments/matvec_probe; docs/results.md), so fewer, fused kernels are what move its latency. Two
+costs about the same per launch whatever kernel streams it (experiments/probes/generator's profile rows,
+experiments/probes/matvec; docs/results.md), so fewer, fused kernels are what move its latency. Two
 ops, each with an "xla" reference and a "pallas" kernel (Triton on a GPU; Pallas' interpreter
 elsewhere, which is how the CPU tests check one against the other):
 
@@ -426,8 +426,8 @@ def _matvec_xla(x, w_t, norm, residual, *, eps, swiglu):
     return y
 
 
-# a JSON file {"NxD": {Tiling's fields}, "mlp:FxD": {MlpTiling's fields}} (experiments.matvec_probe,
-# experiments.decode_fusion --tilings-out)
+# a JSON file {"NxD": {Tiling's fields}, "mlp:FxD": {MlpTiling's fields}} (experiments.probes.matvec,
+# experiments.probes.decode_fusion --tilings-out)
 TILINGS_ENV = "JAXSCHUR_MATVEC_TILINGS"
 
 
@@ -463,7 +463,7 @@ def _env_tiling(key):
     return _tuned(path, os.stat(path).st_mtime_ns).get(key) if path else None
 
 
-# The 343M preset's four products: the fastest tilings `experiments.matvec_probe` measured (one row,
+# The 343M preset's four products: the fastest tilings `experiments.probes.matvec` measured (one row,
 # bf16; results/matvec_probe.json).
 MEASURED_TILINGS = {
     (3072, 1024): Tiling(4, 512, "chunk", True, 4),  # wqkv
@@ -475,7 +475,7 @@ MEASURED_TILINGS = {
 
 def default_tiling(shape) -> Tiling | None:
     """The `Tiling` for w_t (N, D): the file named by $JAXSCHUR_MATVEC_TILINGS where it lists the
-    shape (`experiments.matvec_probe --tilings-out` measures one for a GPU), else MEASURED_TILINGS',
+    shape (`experiments.probes.matvec --tilings-out` measures one for a GPU), else MEASURED_TILINGS',
     else bn a power of two dividing N that leaves >= 128 programs where it can (the H100's 132 SMs
     each stream a slice), bk a power of two dividing D with a (bn, bk) tile of ~4K elements; None if
     none divides."""
@@ -641,7 +641,7 @@ class MlpTiling:
 
 
 # (F, D) -> MlpTiling, as MEASURED_TILINGS for the MLP kernel: the 343M's, the fastest of
-# `experiments.decode_fusion`'s MLP sweep (results/decode_fusion.json): 8 hidden units a program (352
+# `experiments.probes.decode_fusion`'s MLP sweep (results/decode_fusion.json): 8 hidden units a program (352
 # programs), half the heuristic's 16
 MEASURED_MLP_TILINGS = {(2816, 1024): MlpTiling(8, 512, 512, 4)}
 

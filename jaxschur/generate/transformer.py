@@ -135,7 +135,7 @@ def compute_dtype(cfg: GeneratorConfig):
 def resolve_attention(cfg: GeneratorConfig) -> str:
     """The training attention: cfg.attention_impl, with "auto" = "cudnn" (fused flash attention, bias
     from the mask) on GPU in bfloat16 and "xla" otherwise (cuDNN the faster at 343M:
-    experiments/bench_generator.py)."""
+    experiments/bench/generator.py)."""
     if cfg.attention_impl == "auto":
         gpu = jax.default_backend() in ("gpu", "cuda", "rocm")
         return "cudnn" if gpu and compute_dtype(cfg) == jnp.bfloat16 else "xla"

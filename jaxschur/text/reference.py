@@ -1,6 +1,6 @@
 """Comparison of a text encoder with a PyTorch `transformers.BertModel` fixture.
 
-The fixture is written by `experiments/record_text_reference.py` (see its docstring for the layout):
+The fixture is written by `experiments/probes/record_text_reference.py` (see its docstring for the layout):
 reference word-piece ids and the last hidden states at real tokens, plus mean-pooled sentence
 embeddings. `compare_with_reference` tokenises and encodes the fixture's sentences with our code and
 reports the largest absolute differences; tokenisation must match exactly.

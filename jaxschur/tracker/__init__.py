@@ -1,4 +1,4 @@
-"""The whole-body tracker: Brax PPO on the MJX tracking env (`envs.g1`), resumable chunks (`train`),
+"""The whole-body tracker: Brax PPO on the MJX tracking env (`jaxschur.envs.g1`), resumable chunks (`train`),
 the saved policy (`policy`) and its held-out and sim-to-sim scores (`evaluate`)."""
 
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""The tracker's configuration: the env (`envs.g1.tracking.TrackingConfig`), Brax PPO's arguments and
+"""The tracker's configuration: the env (`jaxschur.envs.g1.tracking.TrackingConfig`), Brax PPO's arguments and
 the networks' sizes, as one frozen `TrackerConfig`.
 
 Its own module because both sides read it: training (`train.py`, with the presets) and the saved
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from envs.g1.tracking import TrackingConfig
+from jaxschur.envs.g1.tracking import TrackingConfig
 
 
 @dataclasses.dataclass(frozen=True)

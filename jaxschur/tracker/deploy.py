@@ -23,7 +23,7 @@ for the networks `jaxschur.tracker.policy.make_networks` builds (brax 0.14.2):
                                           the loc half is exported, the scale half only matters when
                                           sampling.
 
-The action then becomes position targets exactly as `envs.g1.tracking.targets` computes them
+The action then becomes position targets exactly as `jaxschur.envs.g1.tracking.targets` computes them
 (`DeployPolicy.targets` here). `DeployPolicy.load(dir).act(obs)` is the reference implementation; this
 module imports only numpy, json and the standard library at the top (JAX is imported inside
 `export_deploy`), so it can be copied into a stack on its own. `export_deploy` checks its output against
@@ -154,7 +154,7 @@ class DeployPolicy:
 
 
 def observation_layout(env_cfg) -> list[dict]:
-    """The pieces of `envs.g1.tracking.observe`'s vector in order: name, offset, size, shape, meaning."""
+    """The pieces of `jaxschur.envs.g1.tracking.observe`'s vector in order: name, offset, size, shape, meaning."""
     from jaxschur.robot import constants as RC
     from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
@@ -221,7 +221,7 @@ def observation_layout(env_cfg) -> list[dict]:
 
 def _actuators(variant: str) -> dict:
     """Per-joint PD gains and target ranges of the simulated position actuators (Menagerie order)."""
-    from envs.g1.base import mj_model
+    from jaxschur.envs.g1.base import mj_model
 
     m = mj_model(variant)
     return {
@@ -262,8 +262,8 @@ def _policy_arrays(policy) -> dict[str, np.ndarray]:
 
 def deploy_layout(policy) -> dict:
     """policy.json's content for a `TrackerPolicy` (sizes checked against the env's actor observation)."""
-    from envs.g1.tracking import actor_observation_size
     from jaxschur.core.config import to_dict
+    from jaxschur.envs.g1.tracking import actor_observation_size
     from jaxschur.robot import constants as RC
 
     env = policy.config.env

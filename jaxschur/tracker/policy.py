@@ -11,7 +11,7 @@ Curation and evaluation act with the mean action (`deterministic=True`: tanh of 
 Brax's `mode`), training samples.
 
 An asymmetric actor-critic (`TrackingConfig.privileged_critic`) keeps one flat observation: the
-actor's part first, the critic's privileged extras after it (`envs.g1.tracking.observation_size`
+actor's part first, the critic's privileged extras after it (`jaxschur.envs.g1.tracking.observation_size`
 counts both, `actor_observation_size` the first part). Both networks share Brax's normaliser over
 the whole vector; the policy MLP reads the normalised first `actor_size` entries, the value MLP
 all of them, so a deployed actor needs nothing the robot cannot measure.
@@ -158,7 +158,7 @@ class TrackerPolicy:
     @property
     def actor_size(self) -> int | None:
         """Observations the policy network reads: None when it reads all obs_size (no privileged critic)."""
-        from envs.g1.tracking import actor_share
+        from jaxschur.envs.g1.tracking import actor_share
 
         env = getattr(self.config, "env", None)
         return actor_share(env) if env is not None else None

@@ -12,7 +12,8 @@ and the chunk index (new env/epoch keys for every chunk: ppo's seed is `seed + c
 `ppo.train` has no way to pass the optimiser state in (`restore_checkpoint_path` and
 `restore_params` restore only normaliser, policy and value; `TrainingState.optimizer_state` is always
 `optimizer.init`ed), so every epoch's end copies the optimiser state to the host for the checkpoint,
-and the next chunk's first epoch gets it back through the per-epoch hook (`_epoch_hooks`). Without
+and the next chunk's first epoch gets it back through the per-epoch hook (`brax_adapter`, which
+holds every adaptation to Brax). Without
 that, each chunk's first updates ran with Adam's second moments at zero: bias-corrected steps of
 about the learning rate in every parameter at once. What does not carry over: every env restarts
 from a fresh reset, so resume is not bit-exact, unlike the tokenizer's, and a chunk's first episode
@@ -26,19 +27,17 @@ local devices x processes and pmeans the gradients over all of them; it calls `p
 and `progress_fn` after an epoch on process 0 only. So process 0 alone saves checkpoints (the
 others read the latest one of the shared `out_dir` when a call starts), and the time budget, a
 per-process clock, is process 0's decision broadcast to all: the stop after an epoch is taken at
-the start of the next one, the one point of ppo's loop that every process passes (a hook on brax's
-`_strip_weak_type`), so that no process enters an epoch's collectives alone.
+the start of the next one, the one point of ppo's loop that every process passes (the adapter's
+start-of-epoch hook), so that no process enters an epoch's collectives alone.
 """
 
 from __future__ import annotations
 
 import bisect
-import contextlib
 import dataclasses
 import logging
 import os
 import time
-import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -46,10 +45,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.g1 import randomize as rnd
-from envs.g1.base import allow_rank_promotion
-from envs.g1.reference import ReferenceClips
-from envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
 from jaxschur.core.ckpt import (
     META_FILE,
     latest_checkpoint,
@@ -60,7 +55,12 @@ from jaxschur.core.ckpt import (
     step_dir,
 )
 from jaxschur.core.config import from_dict, get_preset
+from jaxschur.envs.g1 import randomize as rnd
+from jaxschur.envs.g1.base import allow_rank_promotion
+from jaxschur.envs.g1.reference import ReferenceClips
+from jaxschur.envs.g1.tracking import TrackingConfig, TrackingEnv, actor_share, observation_size, wrap_for_training
 from jaxschur.tracker import ASSET_DIR
+from jaxschur.tracker.brax_adapter import StopTraining, ppo_session, unpmap, with_optimizer_state
 from jaxschur.tracker.config import NetworkConfig, PPOConfig, TrackerConfig
 from jaxschur.tracker.policy import (
     TrackerPolicy,
@@ -218,28 +218,6 @@ def load_optimizer_state(ckpt_dir: str) -> list[np.ndarray] | None:
     return None if flat is None else [np.asarray(flat[str(i)]) for i in range(len(flat))]
 
 
-def _with_optimizer_state(ts, leaves: list[np.ndarray] | None):
-    """ppo's (replicated) training state with its optimizer_state's leaves set to `leaves`, each on
-    the devices and sharding of the leaf it replaces; None where there is nothing to restore or the
-    saved state does not fit this optimiser (another network or optimiser: a warning, a fresh Adam)."""
-    if leaves is None:
-        return None
-    old, treedef = jax.tree.flatten(ts.optimizer_state)
-    fits = len(old) == len(leaves) and all(tuple(o.shape[1:]) == tuple(n.shape) for o, n in zip(old, leaves))
-    if not fits:
-        log.warning(
-            "the checkpoint's optimiser state (%d arrays) does not fit this optimiser (%d); Adam starts afresh",
-            len(leaves),
-            len(old),
-        )
-        return None
-    new = [
-        jax.device_put(np.ascontiguousarray(np.broadcast_to(n.astype(o.dtype), o.shape)), o.sharding)
-        for o, n in zip(old, leaves)
-    ]
-    return ts.replace(optimizer_state=jax.tree.unflatten(treedef, new))
-
-
 def load_latest_policy(out_dir: str) -> TrackerPolicy:
     ckpt = latest_checkpoint(out_dir)
     if ckpt is None:
@@ -323,74 +301,22 @@ def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
 # --------------------------------------------------------------------------------- training
 
 
-class _ChunkTimeUp(Exception):
-    pass
-
-
-@contextlib.contextmanager
-def _legacy_pmap():
-    """jax 0.9's default pmap (`jax_pmap_shmap_merge=True`, pmap over jit + shard_map) compiles Brax's
-    pmapped training epoch twice: the first call's outputs come back with other shardings than its
-    inputs had, and the second call misses the in-memory cache (same HLO, a second full compile).
-    The classic pmap path does not; use it where the flag still exists."""
-    name = "jax_pmap_shmap_merge"
-    if name not in getattr(jax.config, "values", {}):
-        yield
-        return
-    old = jax.config.values[name]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # "deprecated in JAX v0.9.0"
-        jax.config.update(name, False)
-    try:
-        yield
-    finally:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            jax.config.update(name, old)
-
-
-def _device_put_replicated(value, devices):
-    """`jax.device_put_replicated` as JAX's pmap migration guide replaces it: stack one copy per
-    device and shard the stack's leading axis over them (each shard (1, ...), as pmap's outputs)."""
-    devices = list(devices)
-    mesh = jax.sharding.Mesh(np.array(devices), ("i",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("i"))
-    return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), value)
-
-
-def _ensure_device_put_replicated() -> None:
-    """brax 0.14.2 calls `jax.device_put_replicated`, which newer JAX (0.11 on our GPU image)
-    removed; put the documented replacement in its place where it is gone."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # 0.9: still there, deprecated
-        try:
-            jax.device_put_replicated  # noqa: B018
-        except AttributeError:
-            jax.device_put_replicated = _device_put_replicated
-
-
 def enable_compile_cache(path: str) -> None:
     """Turn on JAX's persistent compilation cache at `path` (later chunks of a run then skip compiling
     when their program is unchanged), even after this process has compiled something."""
+    from jax.experimental.compilation_cache import compilation_cache
+
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    try:
-        from jax._src import compilation_cache
-
-        compilation_cache.reset_cache()  # the first compile fixes the cache choice; undo that
-    except Exception:  # a jax without this private hook: the setting applies to a fresh process
-        pass
+    compilation_cache.reset_cache()  # the first compile fixes the cache choice; undo that
 
 
 def disable_compile_cache() -> None:
     """Turn JAX's persistent compilation cache off again (after `enable_compile_cache`)."""
-    jax.config.update("jax_compilation_cache_dir", None)
-    try:
-        from jax._src import compilation_cache
+    from jax.experimental.compilation_cache import compilation_cache
 
-        compilation_cache.reset_cache()
-    except Exception:  # see enable_compile_cache
-        pass
+    jax.config.update("jax_compilation_cache_dir", None)
+    compilation_cache.reset_cache()
 
 
 def make_env(cfg: TrackerConfig, clips: ReferenceClips) -> TrackingEnv:
@@ -428,41 +354,6 @@ def _from_main(value):
 
     out = multihost_utils.broadcast_one_to_all(np.asarray(value, np.int32))  # bools and step counts < 2**31
     return type(value)(np.asarray(out).item())
-
-
-@contextlib.contextmanager
-def _epoch_hooks(start=None, end=None):
-    """Call start(training_state) on every process at the start of each of ppo.train's training
-    epochs (a training state it returns replaces ppo's for that epoch), and end(training_state,
-    env_state) at each one's end (before ppo's progress_fn and policy_params_fn see it).
-
-    brax 0.14.2 gives no such callbacks (`policy_params_fn` runs on process 0 only, without the env
-    state); its epoch begins with `_strip_weak_type((training_state, env_state))` on every process and
-    ends with `_strip_weak_type((training_state, env_state, metrics))`, so that function is wrapped."""
-    from brax.training.agents.ppo import train as ppo
-
-    real = getattr(ppo, "_strip_weak_type", None)
-    if real is None:
-        raise RuntimeError(
-            "brax's ppo.train has no _strip_weak_type: the tracker's per-epoch hooks need "
-            "another place for this brax version"
-        )
-
-    def strip(tree):
-        out = real(tree)
-        if isinstance(out, tuple) and len(out) == 2 and start is not None:
-            ts = start(out[0])
-            if ts is not None:  # start may hand back a replacement training state
-                out = (ts, out[1])
-        if isinstance(out, tuple) and len(out) == 3 and end is not None:
-            end(out[0], out[1])
-        return out
-
-    ppo._strip_weak_type = strip
-    try:
-        yield
-    finally:
-        ppo._strip_weak_type = real
 
 
 def _local_sum(x) -> float:
@@ -514,7 +405,6 @@ def train(
 
     from jaxschur.core import parallel
 
-    _ensure_device_put_replicated()
     os.makedirs(out_dir, exist_ok=True)
     if cfg.compile_cache and not getattr(jax.config, "jax_compilation_cache_dir", None):
         enable_compile_cache(os.path.expanduser(os.environ.get("JAXSCHUR_JAX_CACHE", cfg.compile_cache)))
@@ -633,7 +523,7 @@ def train(
             expect = state["epoch_s"] if state["epochs"] > 1 else 0.0
             if now - t0 + expect > cfg.chunk_seconds and start + int(step) < cfg.total_steps:
                 if n_proc == 1:
-                    raise _ChunkTimeUp
+                    raise StopTraining
                 state["stop"] = True  # taken by every process at the next epoch's start (before_epoch)
 
         def before_epoch(ts, state=state):
@@ -642,18 +532,18 @@ def train(
             # params and steps from ppo's state, the same on every process
             state["epochs_begun"] += 1
             if state["epochs_begun"] == 1:
-                return _with_optimizer_state(ts, state["opt"])
+                return with_optimizer_state(ts, state["opt"])
             if n_proc == 1 or not _from_main(bool(state["stop"])):
                 return None
-            state["params"] = ppo._unpmap((ts.normalizer_params, ts.params.policy, ts.params.value))
-            state["steps"] = int(ppo._unpmap(ts.env_steps))
-            raise _ChunkTimeUp
+            state["params"] = unpmap((ts.normalizer_params, ts.params.policy, ts.params.value))
+            state["steps"] = int(unpmap(ts.env_steps))
+            raise StopTraining
 
         p = cfg.ppo
 
         def after_epoch(ts, env_state, state=state):
             if p.resume_optimizer:  # for the checkpoint policy_params_fn saves next
-                state["opt"] = [np.asarray(x) for x in jax.tree.leaves(ppo._unpmap(ts.optimizer_state))]
+                state["opt"] = [np.asarray(x) for x in jax.tree.leaves(unpmap(ts.optimizer_state))]
             if p.log_episode_metrics:
                 return
             # the training curve without Brax's host callback: episodes finished during this epoch
@@ -663,9 +553,8 @@ def train(
 
         start_fn = before_epoch if n_proc > 1 or p.resume_optimizer else None
         end_fn = after_epoch if p.resume_optimizer or not p.log_episode_metrics else None
-        hook = _epoch_hooks(start_fn, end_fn) if start_fn or end_fn else contextlib.nullcontext()  # brax untouched else
         try:
-            with allow_rank_promotion(), _legacy_pmap(), hook:
+            with allow_rank_promotion(), ppo_session(start_fn, end_fn):
                 _, params_out, _ = ppo.train(
                     environment=env,
                     num_timesteps=steps,
@@ -704,7 +593,7 @@ def train(
                     restore_params=params,
                 )
             state["steps"] = _from_main(state["steps"])  # only process 0 saw the epochs end (on_params)
-        except _ChunkTimeUp:
+        except StopTraining:
             params_out, timed_out = state["params"], True
         if not main and state["steps"]:
             last_ckpt = step_dir(out_dir, start + state["steps"])  # process 0 saved it
@@ -777,7 +666,7 @@ def _init_to_widen(path: str, cfg: TrackerConfig, obs_size: int, action_size: in
 def observation_rows(env_cfg: TrackingConfig) -> dict[str, tuple[int, int]]:
     """Each named piece of the env's full observation (the actor's `observation_layout`, then the
     critic's `privileged` block where env.privileged_critic): name -> (offset, size)."""
-    from envs.g1.tracking import PRIVILEGED_SIZE, actor_observation_size
+    from jaxschur.envs.g1.tracking import PRIVILEGED_SIZE, actor_observation_size
     from jaxschur.tracker.deploy import observation_layout
 
     rows = {p["name"]: (p["offset"], p["size"]) for p in observation_layout(env_cfg)}
@@ -809,7 +698,7 @@ def widen_params(params, old_env: TrackingConfig, new_env: TrackingConfig):
     (so policy and value compute exactly what they did), normaliser mean 0 and std 1 (their summed
     variance is the count, so the running statistics treat the prior as `count` samples of unit
     variance); every other weight and statistic is copied. Returns (params, the new pieces' names)."""
-    from envs.g1.tracking import actor_observation_size
+    from jaxschur.envs.g1.tracking import actor_observation_size
 
     norm, pol, val = params
     src, gained = _source_rows(old_env, new_env)

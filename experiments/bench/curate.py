@@ -3,8 +3,8 @@ model and batch, and beside C MuJoCo running the same policy on all the machine'
 The batch is the rollout's envs stepping at once (`lanes` per device; each env takes the next clip
 when its clip ends or fails), over more clips than envs, as `curate` runs a dataset.
 
-Command:   python -m experiments.bench_curate --preset tiny           (CPU smoke test)
-           python -m experiments.bench_curate --preset h100 [--policy assets/tracker] [--impl warp]
+Command:   python -m experiments.bench.curate --preset tiny           (CPU smoke test)
+           python -m experiments.bench.curate --preset h100 [--policy assets/tracker] [--impl warp]
 Runtime:   tiny: ~2.5 min on the 2-core CPU (MJX compilations of ~30-50 s); h100: ~5.5 min on one
            H100 (compiles 79 s rollout + 46 s bare; the two bare runs share one program; the C
            MuJoCo side runs on the host's 16 cores).
@@ -65,7 +65,7 @@ def zero_policy(tracker_preset: str):
     import jax
     import jax.numpy as jnp
 
-    from envs.g1.tracking import actor_share, observation_size
+    from jaxschur.envs.g1.tracking import actor_share, observation_size
     from jaxschur.tracker.policy import TrackerPolicy, init_params
     from jaxschur.tracker.train import get_config
 
@@ -87,7 +87,7 @@ def bare_mjx(impl: str, batch: int, steps: int, starts=(None,)) -> tuple[list[fl
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from envs.g1.base import allow_rank_promotion, mj_model, put_model
+    from jaxschur.envs.g1.base import allow_rank_promotion, mj_model, put_model
     from jaxschur.robot import constants as RC
 
     sys = put_model(mj_model(), impl)
@@ -128,9 +128,9 @@ def clip_states(policy, motions, batch: int, impl: str, seed: int = 0):
     import jax
     import jax.numpy as jnp
 
-    from envs.g1.base import allow_rank_promotion
-    from envs.g1.reference import ReferenceClips
-    from envs.g1.tracking import TrackingEnv, eval_config
+    from jaxschur.envs.g1.base import allow_rank_promotion
+    from jaxschur.envs.g1.reference import ReferenceClips
+    from jaxschur.envs.g1.tracking import TrackingEnv, eval_config
 
     env = TrackingEnv(None, dataclasses.replace(eval_config(policy.config.env), impl=impl))
     clips = ReferenceClips.from_motions(motions, ctrl_dt=env.dt)
@@ -163,8 +163,8 @@ def main(argv=None) -> None:
 
     import jax
 
-    from envs.g1.reference import synthetic_motions
     from jaxschur.curate.rollout import CurateConfig, control_lengths, pad_frames, rollout_cpu, rollout_motions
+    from jaxschur.envs.g1.reference import synthetic_motions
     from jaxschur.robot import constants as RC
     from jaxschur.tracker.policy import load_policy
 

@@ -1,11 +1,11 @@
 """Generator speed probe: which training remat policy / batch and which sampler loop / XLA flags move
 343M towards its targets (>= 40% MFU; < 50 ms for 75 tokens at batch 1), measured side by side.
 
-Command:   python -m experiments.gen_probe                              (one H100: every default variant)
-           python -m experiments.gen_probe --list                       (the plan and estimates, runs nothing)
-           python -m experiments.gen_probe --only 'sample/default/*' train/dots/b256   (a subset; fnmatch
+Command:   python -m experiments.probes.generator                              (one H100: every default variant)
+           python -m experiments.probes.generator --list                       (the plan and estimates, runs nothing)
+           python -m experiments.probes.generator --only 'sample/default/*' train/dots/b256   (a subset; fnmatch
                                                                         or substring; extras included)
-           python -m experiments.gen_probe --size mu --batch-div 32 --codebook 1000 --sample-len 20 \
+           python -m experiments.probes.generator --size mu --batch-div 32 --codebook 1000 --sample-len 20 \
                --repeats 3 --steps 2 --out /tmp/gen_probe.json                        (CPU smoke, every path)
 Runtime:   one H100: ~5 min estimated for the default set (~296 s, printed per group before it starts);
            --budget-s (default 280) skips a group when less than 60% of its estimate is left and caps
@@ -19,7 +19,7 @@ Writes:    --out (default results/gen_probe.json) through `jaxschur.results.reco
            the shared run header (device taken from a worker, since this parent never initialises
            jax) and "variants": the JSON lines printed on stdout, one per variant, in run order.
 
-Each group of variants runs in its own subprocess (`python -m experiments.gen_probe --worker SPEC`),
+Each group of variants runs in its own subprocess (`python -m experiments.probes.generator --worker SPEC`),
 so groups can use different XLA_FLAGS (appended to the inherited XLA_FLAGS; an unknown flag aborts
 only that worker, which is reported as an error) and each is bounded by a timeout (the process group
 is killed; finished variants of the group are kept). A training group is one variant (an OOM must
@@ -49,7 +49,7 @@ Variants (names are GROUP/ITEM; the measurement code is bench_generator's bench_
          --only or --all names them: cmdbuf_while (WHILE without unrolling, the earlier slower
          setting), cmdbuf_excl (min1 + --xla_gpu_require_exclusive_lock, cheaper graph updates),
          double_buffer (XLA unrolls a known-trip-count loop by 2), cublaslt, default_k5, profile (b2 and
-         b1 with `_prof`: one more call traced, its device time summarised by experiments.trace_summary:
+         b1 with `_prof`: one more call traced, its device time summarised by experiments.probes.trace_summary:
          busy vs idle, the largest kernels), dump_hlo (XLA's
          optimised HLO of the b1 sampler to /tmp/gen_probe_hlo: which kernels one token runs),
          train_dump_hlo (the same for the 343M training step, to /tmp/gen_probe_hlo_train), and
@@ -78,7 +78,7 @@ from pathlib import Path
 
 from jaxschur import results  # stdlib-only at import: this parent must not initialise jax
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TAG = "@@gen_probe "  # prefix of a worker's result lines on its stdout
 
 _CMDBUF = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN"  # XLA's default command types
@@ -89,7 +89,7 @@ class Train:
     remat: str
     batch: int  # before --batch-div
     attention: str = "auto"
-    profile: bool = False  # one more step under jax.profiler.trace, summarised (experiments.trace_summary)
+    profile: bool = False  # one more step under jax.profiler.trace, summarised (experiments.probes.trace_summary)
     unroll: int = 1  # GeneratorConfig.scan_unroll
     split: bool = False  # GeneratorConfig.split_products
 
@@ -103,7 +103,7 @@ class Sample:
     rows: str = "b1"  # "b1": batch 1; "cfg": batch 1 with CFG scale 3 (batch 2 inside); "b2": batch 2
     tokens_per_iter: int = 1
     early_exit: bool = True
-    profile: bool = False  # one more call under jax.profiler.trace, summarised (experiments.trace_summary)
+    profile: bool = False  # one more call under jax.profiler.trace, summarised (experiments.probes.trace_summary)
     attention: str = "xla"  # SampleConfig.attention: "pallas" = the fused decode-attention kernel (its
     #                         default is "auto", pallas on GPU; the probe's baseline variants stay on XLA's)
     matvec: str = "xla"  # SampleConfig.matvec: "pallas" = fused norm / SwiGLU / residual matrix-vector kernels
@@ -292,9 +292,9 @@ def _peak_gb():
 
 
 def _trace_summary(trace_dir: str, backend: str) -> dict:
-    """experiments.trace_summary of a traced call: the GPU's processes, or the host's where there is
+    """experiments.probes.trace_summary of a traced call: the GPU's processes, or the host's where there is
     no GPU (the CPU smoke run)."""
-    from experiments import trace_summary as TS
+    from experiments.probes import trace_summary as TS
 
     return TS.summarise(trace_dir, "/device:GPU" if backend == "gpu" else "/host:CPU")
 
@@ -356,7 +356,7 @@ def worker(spec: dict) -> None:
     """Run one group (spec from the parent) and emit one result line per item."""
     import jax
 
-    from experiments import bench_generator as BG
+    from experiments.bench import generator as BG
     from jaxschur.generate import train as TR
     from jaxschur.generate import transformer as G
 
@@ -518,7 +518,7 @@ def run_group(group: Group, names: list[str], args, timeout: float) -> list[dict
     env["XLA_FLAGS"] = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), group.xla_flags) if f)
     t = time.perf_counter()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.gen_probe", "--worker", json.dumps(spec)],
+        [sys.executable, "-m", "experiments.probes.generator", "--worker", json.dumps(spec)],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,

@@ -1,7 +1,7 @@
 """Generator benchmark: training tokens/s and MFU, KV-cache sampling latency and throughput.
 
-Command:   python -m experiments.bench_generator --size 44M 343M          (one H100; one run per size)
-           python -m experiments.bench_generator --size mu --batch 8 --steps 3 --sample-batch 8   (CPU smoke)
+Command:   python -m experiments.bench.generator --size 44M 343M          (one H100; one run per size)
+           python -m experiments.bench.generator --size mu --batch 8 --steps 3 --sample-batch 8   (CPU smoke)
 Runtime:   one H100: ~1 min for 44M, ~1.5 min for 343M (compiles ~30 s); CPU smoke test: ~20-30 s on the
            2-core CPU. The script lets XLA take 95% of GPU memory (XLA_PYTHON_CLIENT_MEM_FRACTION).
 Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Measured on one H100 80GB
@@ -13,7 +13,7 @@ Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Meas
                    faster than the batch-1 gemv path), 86K sampled tok/s at batch 256.
            So 343M misses both targets (33% MFU, 92 ms); 44M meets the latency one. XLA command buffers
            for the while loop (--xla_gpu_enable_command_buffer=...,WHILE) made sampling slower.
-           experiments/gen_probe.py on one H200 (2026-12-13, results/gen_probe.json): batch 1 89 ms, CFG
+           experiments/probes/generator.py on one H200 (2026-12-13, results/gen_probe.json): batch 1 89 ms, CFG
            72 ms; 3 or 5 tokens per loop iteration (SampleConfig.tokens_per_iter) or a fixed-count loop
            (early_exit=False): 88.6-91.0 ms. The loop's per-token host sync is not the bottleneck; the
            ~13 kernels per layer per token are (~40 us per layer at any width).
@@ -21,7 +21,7 @@ Expected:  targets >= 40% MFU at 343M and < 50 ms for 75 tokens at batch 1. Meas
            with the layer loop unrolled (model.scan_unroll=24, now the 343M preset's), 33.5% with the
            scan, in one run. This script on one H200 (2026-12-13, tree 0084b84): 343M 41.3% MFU (157.2
            ms/step), batch 1 59.6 ms (the 5-kernel decode default of that tree; 3 kernels per layer,
-           now the default, 54.7 ms in experiments/decode_fusion.py the same session).
+           now the default, 54.7 ms in experiments/probes/decode_fusion.py the same session).
            This script on one H100 (2026-12-21, tree 060e848): 343M 43.5% MFU (149.2 ms/step), batch 1
            49.2 ms (CFG 67.3 ms); with the old head (--head-pad 0 --head-grad autodiff) 40.6% (159.9 ms/step).
 Writes:    results/bench_generator.json, preset = size (or "SIZE TAG" with --tag), keys: size, params, mfu, train_tokens_per_s,

@@ -1,6 +1,6 @@
 """Our batched LM retargeting against mink (the IK library behind GMR) on the same targets.
 
-Command:   python -m experiments.bench_retarget [--clips 64] [--mink-frames 600] [--lanes 64]
+Command:   python -m experiments.bench.retarget [--clips 64] [--mink-frames 600] [--lanes 64]
            (mink comes from `pip install mink`; without it only our side runs)
 Runtime:   ~2 min on the 2-core CPU (compile ~40 s); ~3 min on one H100 with --clips 4096 --lanes 4096.
 Expected:  similar keypoint error (ours a few mm, limits never violated), ours >= 30x mink's

@@ -1,6 +1,6 @@
 """Decode matrix-vector products, one layer product at a time: XLA's against `kernels.matvec` tilings.
 
-Command:   python -m experiments.matvec_probe [--size 343M] [--rows 1] [--budget-s 120] [--out ...]
+Command:   python -m experiments.probes.matvec [--size 343M] [--rows 1] [--budget-s 120] [--out ...]
 Writes:    --out (default results/matvec_probe.json) through `jaxschur.results.record_run`: per product
            of one decoder layer (wqkv with the attention RMSNorm, wo with the residual, w_in with the
            MLP RMSNorm, w_out with SwiGLU and the residual) and per variant ("xla", then

@@ -6,14 +6,14 @@ and the sampler's loop shapes (and the prefill's layers as a loop where the mode
 sweep's fastest together
 (`--tilings-out` writes them as the file $JAXSCHUR_MATVEC_TILINGS names), and the same width at fewer
 layers, which splits the latency into a per-layer part and a fixed part. `--profile` traces fused3 (and
-the best) and keeps experiments.trace_summary's summary, idle time binned by gap length. `--lens` times
+the best) and keeps experiments.probes.trace_summary's summary, idle time binned by gap length. `--lens` times
 fused3 at fewer tokens (what a call costs beyond its tokens: the prefill, transfers); `--tag` names a run
 under other XLA_FLAGS (its preset is "SIZE TAG", the flags kept in the run).
 
-Command:   python -m experiments.decode_fusion --profile                 (one GPU, ~4-5 min)
-           python -m experiments.decode_fusion --profile --levels fused3 --sweeps mlp qkv --max-tilings 3 --layers
+Command:   python -m experiments.probes.decode_fusion --profile                 (one GPU, ~4-5 min)
+           python -m experiments.probes.decode_fusion --profile --levels fused3 --sweeps mlp qkv --max-tilings 3 --layers
                                                                           (a short slot, ~2 min)
-           python -m experiments.decode_fusion --size mu --layers 1 --sample-len 3 --repeats 1 --no-record  (CPU smoke)
+           python -m experiments.probes.decode_fusion --size mu --layers 1 --sample-len 3 --repeats 1 --no-record  (CPU smoke)
 Expected:  one H100 (2026-12-13, tree 8a37d62): XLA 91.9 ms, 3 kernels 53.1 ms for 75 tokens (the traced
            device is busy ~50 ms, half of it in the MLP kernel, ~14.7 us a layer); every tiling,
            preload and split within 51.3-54.5 ms (noise), 4 hidden units a program 62-74;
@@ -121,7 +121,7 @@ def _interleaved(model, params, variants: dict, rounds: int, args) -> list[dict]
     per-round ratio to the first variant's (paired, so clock and thermal drift cancel)."""
     import statistics
 
-    import experiments.bench_generator as BG
+    import experiments.bench.generator as BG
 
     calls, compile_s = {}, {}
     for name, kw in variants.items():
@@ -183,7 +183,7 @@ def main(argv=None) -> dict:
         "--profile",
         action="store_true",
         help="also trace fused3 (full depth and the first --layers) "
-        "and keep experiments.trace_summary's summary in the row",
+        "and keep experiments.probes.trace_summary's summary in the row",
     )
     p.add_argument("--levels", nargs="*", default=list(LEVELS), choices=list(LEVELS), help="fusion levels to time")
     p.add_argument("--max-tilings", type=int, default=None, help="only the first N listed tilings of each sweep")
@@ -213,8 +213,8 @@ def main(argv=None) -> dict:
 
     import jax
 
-    import experiments.bench_generator as BG
-    from experiments import trace_summary as TS
+    import experiments.bench.generator as BG
+    from experiments.probes import trace_summary as TS
     from jaxschur.generate import kernels as K
     from jaxschur.generate import transformer as G
 

@@ -1,6 +1,6 @@
 """Throughput of the motion synthesiser: hours of captioned human motion per wall-clock second.
 
-Command:   python -m experiments.bench_data [--hours 300] [--workers 2] [--seed 0]
+Command:   python -m experiments.bench.data [--hours 300] [--workers 2] [--seed 0]
 Runtime:   ~3 min for 300 h on the 2-core CPU with 2 worker processes (~100K frames/s per core, under
            the issue's bar of 300 h in 15 min even on one core). Pure numpy: no accelerator needed.
 Expected:  seed 0, 300 h: `clips` = 80,768 (1-4 actions each, ~13 s on average), `hours` = 300.0,

@@ -1,12 +1,12 @@
 """Parity of the pure-JAX all-MiniLM-L6-v2 (jaxschur.text) with PyTorch `transformers.BertModel`.
 
-Command:   python -m experiments.text_encoder_parity [--fixture tests/fixtures/minilm_reference.npz]
+Command:   python -m experiments.probes.text_encoder_parity [--fixture tests/fixtures/minilm_reference.npz]
 Runtime:   ~10 s on the 2-core CPU (weights load ~1 s, one compile per length bucket); about the same
            on one H100 (compile dominates).
 Expected:  identical word-piece ids for all 16 sentences and max_abs_diff of the last hidden states
            at real tokens below 1e-4 (float32 both sides, matmuls at "highest" precision; typically
            ~1e-5), sentence embeddings closer still. The fixture comes from
-           `python -m experiments.record_text_reference` on a machine with torch + transformers.
+           `python -m experiments.probes.record_text_reference` on a machine with torch + transformers.
 Writes:    results/text_encoder_parity.json (keys: max_abs_diff, sentences; plus ids_match,
            max_abs_diff_sentence_embedding and the reference's versions).
 """

@@ -1,6 +1,6 @@
 """Batched pure-JAX forward kinematics vs a loop of `mujoco.mj_kinematics`.
 
-Command:   python -m experiments.bench_kinematics [--batch 4096] [--repeats 20]
+Command:   python -m experiments.bench.kinematics [--batch 4096] [--repeats 20]
 Runtime:   ~30 s on the 2-core CPU (compile ~5 s); ~1 min on one H100 (compile dominates).
 Expected:  on the 2-core CPU, jitted+vmapped FK of all 31 bodies plus the 17 keypoints runs at a
            few hundred thousand frames/s, a small multiple of C MuJoCo's single-thread loop

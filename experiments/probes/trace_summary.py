@@ -1,6 +1,6 @@
 """Where a device's time goes in one profiled call: a summary of a `jax.profiler.trace` directory.
 
-Command:   python -m experiments.trace_summary LOG_DIR [--device /device:GPU] [--top 30]
+Command:   python -m experiments.probes.trace_summary LOG_DIR [--device /device:GPU] [--top 30]
 Writes:    nothing; prints the summary as JSON. `summarise` is what the benchmarks call (gen_probe's
            `_prof` variants put it in their result row).
 

@@ -1,6 +1,6 @@
 """Tokenizer training throughput: ours (JAX) against the same architecture in PyTorch, side by side.
 
-Command:   python -m experiments.bench_tokenizer [--preset t2m] [--batch 256] [--window 64] [--steps 50]
+Command:   python -m experiments.bench.tokenizer [--preset t2m] [--batch 256] [--window 64] [--steps 50]
            [--precision bf16] [--no-torch] [--no-compile] [--data STORE [--data-steps 400]]
 Runtime:   ~3 min on one H100 (JAX compile ~30 s, torch.compile ~1 min); CPU smoke:
            `--preset mu --batch 8 --steps 5 --no-torch` in ~20 s.
