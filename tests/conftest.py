@@ -3,7 +3,11 @@
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+from jaxschur.core.xla_env import cpu_flags  # noqa: E402  (standard library only)
+
+# two host devices, and CPU collectives that wait for a late device instead of ending the process
+# (core/xla_env.py: two test workers and multi-process tests share the cores)
+os.environ["XLA_FLAGS"] = cpu_flags(os.environ.get("XLA_FLAGS", ""), devices=2)
 from jaxschur.gl import configure_mujoco_gl  # noqa: E402
 
 configure_mujoco_gl()  # before the first `import mujoco`

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxschur.core.xla_env import cpu_flags
+
 E = 137
 
 
@@ -138,7 +140,7 @@ def _env(devices: int, **extra) -> dict:
     env.update(
         PYTHONPATH=os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p),
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        XLA_FLAGS=cpu_flags(devices=devices),
     )
     env.update(extra)
     return env

@@ -248,7 +248,10 @@ def use_cpu_devices(n: int | None = None) -> None:
     over the cores. Only possible before JAX starts its backends; later (or off a CPU) a no-op."""
     import os
 
+    from jaxschur.core.xla_env import use_patient_cpu_collectives
+
     n = n or len(os.sched_getaffinity(0))
+    use_patient_cpu_collectives()  # host devices on busy cores: wait for a late one, never abort
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # a backend is already up: keep its devices
