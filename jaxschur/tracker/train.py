@@ -106,16 +106,14 @@ PRESETS: dict[str, TrackerConfig] = {
         epochs_per_chunk=4,
         chunk_seconds=1e9,
     ),
-    # One H100, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Brax's separate
-    # evaluation off: on the first H100 run its 512 envs x 1000 sequential steps (and their compile)
-    # took 130 s of a 6-minute chunk, more than a training epoch. Training-episode metrics from the
-    # on-device totals (log_episode_metrics off): no host callback, so a later chunk on the same
-    # machine loads the training program from the persistent compilation cache instead of spending
-    # 1-3 minutes compiling it. 16 epochs per chunk: a checkpoint every ~2M steps.
-    # The training pool is an HLO constant: 1024 clips of ~10 s are ~180 MB.
-    # The actor sees its own pelvis velocity and the critic the privileged extras: the shipped policy's
-    # layout since 2026-12-22 (held-out 50.0% -> 62.5-65.5% in 27.5M more steps, clips faster than
-    # 0.8 m/s 0 -> 6-8 of 26), so a chunk --init from assets/tracker fits without --set.
+    # One GPU, 9-minute chunks (mujoco_playground's G1 PPO settings; 8192 envs). Brax's separate
+    # evaluation is off (its sequential evaluation rollouts and their compile cost more than a training
+    # epoch), and the training-episode metrics come from the on-device totals (log_episode_metrics
+    # off): no host callback, so a later chunk loads the training program from the persistent
+    # compilation cache. 16 epochs per chunk: a checkpoint every ~2M steps. The training pool is an
+    # HLO constant (1024 clips of ~10 s are ~180 MB). The actor sees its own pelvis velocity and the
+    # critic the privileged extras, the shipped policy's layout (measurements: docs/tracker.md), so a
+    # chunk --init from assets/tracker fits without --set.
     "h100": TrackerConfig(
         env=TrackingConfig(observe_root_lin_vel=True, privileged_critic=True),
         ppo=PPOConfig(log_episode_metrics=False, num_eval_envs=0),
