@@ -565,6 +565,45 @@ def test_joint_arrays_with_maps_interpolation_and_rejections(tmp_path):
         assert words in bad[name].reason, (name, bad[name].reason)
 
 
+FIFTEEN = ("pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "spine3", "neck")
+FIFTEEN += ("l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist")
+
+
+def test_fifteen_joints_without_head_or_toes_are_estimated_and_tagged(tmp_path):
+    """A 15-joint skeleton (no head, toes, collars or lower spine; y up, millimetres) loads: the head
+    continues the spine3 -> neck line by `HEAD_RULES`, each toe sits FOOT_FORWARD shins ahead of its
+    ankle along the hips' facing and FOOT_DOWN shins below it, the clip is tagged with the estimated
+    joints, and the recorded joints come through untouched. A skeleton that lacks a wrist still fails."""
+    canon = walk(61, 60.0)
+    np.save(tmp_path / "fifteen.npy", _foreign(canon).astype(np.float32))
+    omit = tuple(n for n in JOINT_NAMES if n not in FIFTEEN)
+    assert len(FIFTEEN) == 15 and set(omit) >= {"head", "l_foot", "r_foot"}
+    (tmp_path / "fifteen.json").write_text(json.dumps(_map(omit=omit)))
+    (clip,) = F.iter_source("joints", tmp_path)
+    assert isinstance(clip, HumanClip), clip
+    assert set(clip.tags) == {"estimated:head", "estimated:l_foot", "estimated:r_foot"}  # not the torso joints
+    j, ref = clip.joints.astype(np.float64), canon[::2]
+    for n in FIFTEEN:
+        np.testing.assert_allclose(j[:, J[n]], ref[:, J[n]], atol=TOL)
+    ((a, b, f), *_) = F.HEAD_RULES
+    np.testing.assert_allclose(j[:, J["head"]], ref[:, J[a]] + f * (ref[:, J[b]] - ref[:, J[a]]), atol=TOL)
+    facing = np.cross(ref[:, J["l_hip"]] - ref[:, J["r_hip"]], [0.0, 0.0, 1.0])
+    facing /= np.linalg.norm(facing, axis=-1, keepdims=True)
+    for s in "lr":
+        toe = j[:, J[f"{s}_foot"]] - ref[:, J[f"{s}_ankle"]]
+        shin = np.median(np.linalg.norm(ref[:, J[f"{s}_knee"]] - ref[:, J[f"{s}_ankle"]], axis=-1))
+        np.testing.assert_allclose(np.einsum("tc,tc->t", toe, facing), F.FOOT_FORWARD * shin, atol=TOL)
+        np.testing.assert_allclose(toe[:, 2], -F.FOOT_DOWN * shin, atol=TOL)  # flat, below the ankle
+    assert sk.check_clip(clip.joints, clip.fps) == []
+    # z-up input gives the same clip (the estimate follows the source's vertical axis)
+    (tmp_path / "fifteen.json").write_text(json.dumps(_map(omit=omit, up="z", scale=1.0)))
+    np.save(tmp_path / "fifteen.npy", (from_y_up(_foreign(canon)) / 1000.0).astype(np.float32))
+    (again,) = F.iter_source("joints", tmp_path)
+    np.testing.assert_allclose(again.joints, clip.joints, atol=TOL)
+    with pytest.raises(ValueError, match="missing joints l_wrist"):
+        F.fill_missing({n: ref[:, J[n]] for n in FIFTEEN if n != "l_wrist"})
+
+
 def test_joint_map_options_override_and_ready_made_smpl_maps(tmp_path):
     canon = walk(31, 30.0)
     smplh = np.concatenate([canon, np.zeros((31, 30, 3))], axis=1)  # (T, 52, 3) z up, metres

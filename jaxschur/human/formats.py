@@ -28,7 +28,9 @@ Axes: sources that are y up are turned z up by the proper rotation `Y_UP_TO_Z_UP
 (z, x, y), which takes a character facing +z with its left at +x (SMPL / HumanML3D, and the usual
 BVH rest pose) to facing +x with its left at +y. The heading is otherwise left as recorded.
 Canonical joints a source lacks are interpolated along the chain by the explicit `INTERPOLATION`
-table (torso joints and collars only); any other missing joint rejects the clip. Loaders do not run
+table (torso joints and collars); a missing head or toe joint is estimated from its neighbours
+(`ESTIMATED`: the head on the line of the upper spine, a toe from its ankle, flat and along the hips'
+facing) and the clip tagged `estimated:<joint>`; any other missing joint rejects the clip. Loaders do not run
 `check_clip` (the dataset builder does); their own reasons are structural: shape, parse errors,
 missing joints, unknown units, a mirrored (left-handed) skeleton.
 """
@@ -66,8 +68,8 @@ HUMANML3D_FPS = 20.0
 # joint filled by another rule. Fractions are heights above the pelvis in the SMPL neutral rest pose
 # (hips' midpoint -0.091, spine1 0.109, spine2 0.244, spine3 0.297, neck 0.511, head 0.576 m), so
 # chained rules agree; the collar is SMPL's collar between the spine3-neck midpoint and the
-# shoulder (0.7 cm off that line). Hips, knees, ankles, feet, head, shoulders, elbows and wrists
-# carry the pose and are never guessed.
+# shoulder (0.7 cm off that line). Hips, knees, ankles, shoulders, elbows and wrists carry the pose
+# and are never guessed; the head and toes are estimated (`ESTIMATED`), and the clip says so.
 _HIPS = ("l_hip", "r_hip")
 INTERPOLATION: dict[str, tuple[tuple[str | tuple[str, ...], str, float], ...]] = {
     "pelvis": ((_HIPS, "spine1", 0.455), (_HIPS, "spine2", 0.272), (_HIPS, "spine3", 0.234), (_HIPS, "neck", 0.151)),
@@ -83,6 +85,18 @@ INTERPOLATION: dict[str, tuple[tuple[str | tuple[str, ...], str, float], ...]] =
     "l_collar": ((("spine3", "neck"), "l_shoulder", 0.46), ("spine3", "l_shoulder", 0.62)),
     "r_collar": ((("spine3", "neck"), "r_shoulder", 0.46), ("spine3", "r_shoulder", 0.62)),
 }
+
+# Joints that carry pose but that some skeletons lack (15-joint sets without head or toes): estimated,
+# and the clip tagged `estimated:<joint>`. The head continues the upper spine past the neck (SMPL rest
+# heights, as above: spine3 0.297, spine2 0.244, neck 0.511, head 0.576 m); a toe joint sits in front of
+# its ankle along the hips' horizontal facing and below it, the foot flat, at FOOT_FORWARD and
+# FOOT_DOWN shin lengths (knee to ankle): the synthesiser's body (synth.py: 0.075 and 0.031 of the
+# stature from ankle to toe joint) measured on its standing frames. A toe estimate cannot point the
+# foot (a kick, a tiptoe) and so cannot reveal a mirrored skeleton either.
+HEAD_RULES: tuple[tuple[str, str, float], ...] = (("spine3", "neck", 1.304), ("spine2", "neck", 1.243))
+FOOT_FORWARD, FOOT_DOWN = 0.32, 0.135
+ESTIMATED: tuple[str, ...] = ("head", "l_foot", "r_foot")
+ESTIMATED_TAG = "estimated:"
 
 # BVH joint name -> canonical joint, per skeleton family.
 _LAFAN1 = {
@@ -180,12 +194,34 @@ def _to_z_up(points: np.ndarray, up: str) -> np.ndarray:
     return points @ UP_AXES[up].T
 
 
-def fill_missing(known: Mapping[str, np.ndarray]) -> tuple[np.ndarray, tuple[str, ...]]:
-    """Canonical joints from a partial set, by `INTERPOLATION`.
+def _estimate(name: str, have: dict, up: np.ndarray) -> np.ndarray | None:
+    """An `ESTIMATED` joint from the joints in `have` (None while its neighbours are missing)."""
+    if name == "head":
+        for a, b, f in HEAD_RULES:
+            if a in have and b in have:
+                return have[a] + f * (have[b] - have[a])
+        return None
+    side = name[0]
+    need = (f"{side}_ankle", f"{side}_knee", "l_hip", "r_hip")
+    if not all(n in have for n in need):
+        return None
+    ankle, knee = have[f"{side}_ankle"], have[f"{side}_knee"]
+    facing = np.cross(have["l_hip"] - have["r_hip"], up)  # (T, 3): forward for a person upright along `up`
+    facing = facing / np.maximum(np.linalg.norm(facing, axis=-1, keepdims=True), 1e-9)
+    shin = np.nanmedian(np.linalg.norm(knee - ankle, axis=-1))
+    return ankle + shin * (FOOT_FORWARD * facing - FOOT_DOWN * up)
 
-    known: canonical name -> (T, 3). Returns (joints (T, 22, 3), names that were interpolated);
-    raises `ValueError` naming the joints that are missing and cannot be interpolated.
+
+def fill_missing(known: Mapping[str, np.ndarray], up: str = "z") -> tuple[np.ndarray, tuple[str, ...]]:
+    """Canonical joints from a partial set, by `INTERPOLATION` and `ESTIMATED`.
+
+    known: canonical name -> (T, 3), in axes whose vertical is `up` ("z" or "y"). Returns (joints
+    (T, 22, 3), names that were filled in); raises `ValueError` naming the joints that are missing
+    and can be neither interpolated nor estimated.
     """
+    if up not in UP_AXES:
+        raise _Reject(f"up must be one of {sorted(UP_AXES)}, got {up!r}")
+    up_vec = UP_AXES[up].T @ np.array([0.0, 0.0, 1.0])  # the source's vertical axis
     have = dict(known)
     missing = [n for n in JOINT_NAMES if n not in have]
     filled = []
@@ -198,16 +234,27 @@ def fill_missing(known: Mapping[str, np.ndarray]) -> tuple[np.ndarray, tuple[str
                 if all(e in have for e in ends):
                     pa = np.mean([have[e] for e in ends[:-1]], axis=0)  # (T, 3)
                     have[name] = pa + f * (have[b] - pa)
-                    missing.remove(name)
-                    filled.append(name)
-                    progress = True
                     break
+            else:
+                guess = _estimate(name, have, up_vec) if name in ESTIMATED else None
+                if guess is None:
+                    continue
+                have[name] = guess
+            missing.remove(name)
+            filled.append(name)
+            progress = True
     if missing:
         raise _Reject(
             f"missing joints {', '.join(missing)}: not in the joint map and not interpolable "
-            f"(only {', '.join(INTERPOLATION)} can be interpolated, from their neighbours)"
+            f"(only {', '.join(INTERPOLATION)} can be interpolated and {', '.join(ESTIMATED)} estimated, "
+            "from their neighbours)"
         )
     return np.stack([have[n] for n in JOINT_NAMES], axis=1), tuple(n for n in JOINT_NAMES if n in filled)
+
+
+def estimated_tags(filled: tuple[str, ...]) -> tuple[str, ...]:
+    """The clip tags saying which pose-carrying joints were estimated, not recorded."""
+    return tuple(ESTIMATED_TAG + n for n in filled if n in ESTIMATED)
 
 
 def _resolve_scale(scale, joints: np.ndarray) -> float:
@@ -248,7 +295,9 @@ def _mirrored(joints: np.ndarray) -> bool:
     return bool(len(agree) and np.median(agree) < 0)
 
 
-def _finish(joints: np.ndarray, fps: float, scale, *, source: str, clip_id: str, path: Path) -> HumanClip:
+def _finish(
+    joints: np.ndarray, fps: float, scale, *, source: str, clip_id: str, path: Path, tags: tuple[str, ...] = ()
+) -> HumanClip:
     """(T, 22, 3) z up in file units at `fps` -> a canonical clip: metres, 30 fps, handedness checked."""
     joints = joints * _resolve_scale(scale, joints)
     if _mirrored(joints):
@@ -260,6 +309,7 @@ def _finish(joints: np.ndarray, fps: float, scale, *, source: str, clip_id: str,
         joints=sk.resample(joints.astype(np.float64), fps, FPS).astype(np.float32),
         fps=FPS,
         source=source,
+        tags=tags,
         clip_id=clip_id,
     )
 
@@ -612,11 +662,19 @@ def load_bvh(path, scale="auto", up: str = "y", joint_map="auto") -> HumanClip |
         positions = bvh_positions(bvh)  # (T, K, 3)
         known = {c: positions[:, index[n]] for c, n in mapping.items() if n in index}
         try:
-            joints, _ = fill_missing(known)
+            joints, filled = fill_missing(known, up)
         except _Reject as e:
             absent = ", ".join(f"{c} ({mapping[c]})" for c in JOINT_NAMES if c in mapping and mapping[c] not in index)
             raise _Reject(f"{map_name} skeleton: {e}" + (f"; BVH lacks {absent}" if absent else "")) from None
-        return _finish(_to_z_up(joints, up), bvh.fps, scale, source="bvh", clip_id=path.stem, path=path)
+        return _finish(
+            _to_z_up(joints, up),
+            bvh.fps,
+            scale,
+            source="bvh",
+            clip_id=path.stem,
+            path=path,
+            tags=estimated_tags(filled),
+        )
     except Exception as e:  # one bad file never stops the folder
         return _rejected(path.stem, "bvh", path, e)
 
@@ -737,9 +795,17 @@ def load_joints(
         if not (math.isfinite(rate) and rate > 0):
             raise _Reject(f"fps must be a positive number, got {rate!r}")
         a = arr.astype(np.float64)
-        joints, _ = fill_missing({c: a[:, i] for c, i in source_index.items()})
+        joints, filled = fill_missing({c: a[:, i] for c, i in source_index.items()}, up or jm.up)
         scale = scale if scale is not None else jm.scale
-        return _finish(_to_z_up(joints, up or jm.up), float(rate), scale, source="joints", clip_id=path.stem, path=path)
+        return _finish(
+            _to_z_up(joints, up or jm.up),
+            float(rate),
+            scale,
+            source="joints",
+            clip_id=path.stem,
+            path=path,
+            tags=estimated_tags(filled),
+        )
     except Exception as e:  # one bad file never stops the folder
         return _rejected(path.stem, "joints", path, e)
 
