@@ -21,7 +21,9 @@ from jaxschur.gl import configure_mujoco_gl  # noqa: E402
 configure_mujoco_gl()  # before the first `import mujoco`
 
 from jaxschur.core.io import atomic_write  # noqa: E402
-from jaxschur.robot.keypoints import BONES  # noqa: E402
+from jaxschur.human import skeleton as S  # noqa: E402
+from jaxschur.robot import g1  # noqa: E402
+from jaxschur.robot.keypoints import BONES, KEYPOINT_NAMES  # noqa: E402
 from jaxschur.robot.motion import Motion  # noqa: E402
 
 BACKENDS = ("auto", "mujoco", "stick")
@@ -29,8 +31,6 @@ BACKENDS = ("auto", "mujoco", "stick")
 
 def _mujoco_frames(motion: Motion, width: int, height: int):
     import mujoco
-
-    from jaxschur.robot import g1
 
     model = g1.load_model("scene")
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
@@ -110,8 +110,6 @@ def draw_stick(
 
 
 def _stick_frames(motion: Motion, width: int, height: int):
-    from jaxschur.robot.keypoints import KEYPOINT_NAMES
-
     caption = motion.text[0] if motion.text else ""
     for t in range(motion.num_frames):
         yield draw_stick(
@@ -168,7 +166,6 @@ def _robot_frames(motion: Motion, width: int, height: int, backend: str, stick=N
                 ) from e
     if stick is not None:
         return stick(motion, width, height), "stick"
-    from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
     frames = (
         draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height)
@@ -225,7 +222,6 @@ def side_by_side(
     of its height as the robot's. Each panel carries its name and the time, the caption runs along
     the bottom. Returns the robot renderer used ("mujoco" or "stick").
     """
-    from jaxschur.human import skeleton as S
 
     joints = np.asarray(human.joints, np.float32)
     if joints.ndim != 3 or joints.shape[1:] != (S.NUM_JOINTS, 3) or joints.shape[0] < 1:
@@ -267,8 +263,6 @@ def before_after(
     human: a `HumanClip` at the motion's frame rate. Returns the robot renderer used.
     """
     import cv2
-
-    from jaxschur.human import skeleton as S
 
     w, h = size
     ts = np.linspace(0, motion.num_frames - 1, frames).round().astype(int)
@@ -329,7 +323,6 @@ def _stills(motion: Motion, ts: np.ndarray, width: int, height: int, backend: st
                     f"MuJoCo offscreen rendering is unavailable ({type(e).__name__}: {e}); "
                     "set MUJOCO_GL=egl or osmesa, or use --backend stick"
                 ) from e
-    from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
     stills = [draw_stick(motion.keypoint_pos[t], BONES, KEYPOINT_NAMES, motion.root_pos[t], width, height) for t in ts]
     return stills, "stick"

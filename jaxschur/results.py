@@ -15,6 +15,8 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
+from jaxschur.core.io import atomic_write_bytes
+
 RESULTS_DIR = Path(__file__).resolve().parents[1] / "results"
 _PACKAGES = ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx", "brax", "opencv-python-headless")
 
@@ -76,7 +78,6 @@ def run_header(preset: str, command: str | None = None, device: str | None = Non
 
 def record_run(name: str, run: dict, results_dir: Path | None = None) -> Path:
     """Append `run` to `results/<name>`, replacing a run with the same device and preset."""
-    from jaxschur.core.io import atomic_write_bytes
 
     path = Path(results_dir or RESULTS_DIR) / name
     doc = json.loads(path.read_text()) if path.is_file() else {"runs": []}

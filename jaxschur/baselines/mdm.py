@@ -86,12 +86,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.core import nn
+from jaxschur.core import nn, parallel
+from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
 from jaxschur.core.config import ConfigError, apply_overrides, from_dict, get_preset, to_dict
-from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.core.loop import fit, root_keys
+from jaxschur.core.optim import OptimConfig, adamw_init, make_optimizer
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.core.run import RUN_FILE, log_writer, open_run, write_run_json
-from jaxschur.robot.representation import FRAME_FORMAT, check_frame_format
-from jaxschur.text.encoder import TextEncoderConfig
+from jaxschur.dataset.store import DatasetStore
+from jaxschur.evaluate.data import RobotClips, sentence_embeddings
+from jaxschur.generate.train import load_state, save_state
+from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, canonicalize, check_frame_format, pack
+from jaxschur.text.cache import build_text_cache, dataset_text_key
+from jaxschur.text.encoder import TextEncoderConfig, load_text_encoder
+from jaxschur.tokenizer.data import FrameSet
+from jaxschur.tokenizer.layouts import as_layout
+from jaxschur.tokenizer.run import frames_to_motion
 
 log = logging.getLogger(__name__)
 
@@ -479,7 +489,6 @@ def prepare_frames(raw: jax.Array, mask: jax.Array, mean: jax.Array, std: jax.Ar
     xy origin facing +x) and packed, exactly as `evaluate.data.RobotClips.windows` does on the host.
     Jittable (the train step runs it on the device); fields and layout are static.
     """
-    from jaxschur.robot.representation import canonicalize, pack
 
     B, W, R = raw.shape
     parts, o = {}, 0
@@ -565,7 +574,6 @@ class MotionTextSampler:
     def lazy_batch_at(self, step: int) -> dict:
         """`batch_at(step)` with "raw" a `core.parallel.HostBatch`: each process gathers only its own
         devices' windows (a streaming set reads only those rows from disk); the same values."""
-        from jaxschur.core import parallel
 
         clip, start, cap = self._draw(step)
         rows, mask = self._rows(clip, start)
@@ -592,8 +600,6 @@ class MotionTextSampler:
 
 @functools.lru_cache(maxsize=16)
 def _init_fn(model: MDMConfig) -> Callable:
-    from jaxschur.core.optim import adamw_init
-
     def init(key):
         params = init_params(key, model)
         return {"params": params, "opt": adamw_init(params)}
@@ -605,7 +611,6 @@ def init_state(cfg: MDMTrainConfig) -> dict:
     """Fresh {"params", "opt"} from cfg.seed (the init half of `tokenizer.train.root_keys`). Jitted and
     cached on the sizes alone (dropout, the optimiser's settings and the run length change nothing here):
     each distinct jax.random shape costs a compile, several seconds in all on a CPU."""
-    from jaxschur.core.loop import root_keys
 
     k_init, _ = root_keys(cfg.seed)
     return _init_fn(dataclasses.replace(cfg.model, dropout=0.0))(k_init)
@@ -660,7 +665,6 @@ def _eval_fn(model: MDMConfig, fields, layout) -> Callable:
 def evaluate(cfg: MDMTrainConfig, params: Params, sampler: MotionTextSampler, batches: Sequence[dict]) -> dict:
     """{"eval_loss"}: the x0 loss (conditional, no dropout) over fixed batches of `sampler`'s clips with
     fixed t and noise (key fold_in(key(seed + 1), i) for batch i), so evaluations of one run compare."""
-    from jaxschur.tokenizer.layouts import as_layout
 
     fn, key = _eval_fn(cfg.model, sampler.fields, as_layout(cfg.layout)), jax.random.key(cfg.seed + 1)
     losses = [float(fn(params, b, jax.random.fold_in(key, i), sampler.stats)) for i, b in enumerate(batches)]
@@ -688,11 +692,6 @@ def train(
     through `generate.train.save_state` (params, AdamW state, extra {"data_step"}). test_sampler: its
     `fixed_batches(cfg.eval_batches)` are evaluated every eval_every steps.
     """
-    from jaxschur.core.ckpt import latest_checkpoint
-    from jaxschur.core.loop import fit, root_keys
-    from jaxschur.core.parallel import make_mesh, replicate, shard_batch
-    from jaxschur.generate.train import load_state, save_state
-    from jaxschur.tokenizer.layouts import as_layout
 
     out_dir = str(out_dir)
     mesh = make_mesh() if mesh is None else mesh
@@ -736,7 +735,6 @@ def train(
 def _samplers(store, cfg: MDMTrainConfig, cache, normalizer, stream: bool | None = None):
     """(train sampler, test sampler or None) over the store's captioned robot clips; stream: as
     `evaluate.data.RobotClips.from_store` (None: on-disk shards when a split is too big for memory)."""
-    from jaxschur.evaluate.data import RobotClips, sentence_embeddings
 
     emb = sentence_embeddings(cache)  # (N_rows, d_text)
     train_clips = RobotClips.from_store(store, "train", stream=stream)
@@ -779,12 +777,6 @@ def train_from_store(
     Returns {"run", "step", "loss" (last logged), "eval_loss" (final, if a test split), "train_clips",
     "train_captions", "window", "params"}.
     """
-    from jaxschur.dataset.store import DatasetStore
-    from jaxschur.robot.representation import Normalizer
-    from jaxschur.text.cache import build_text_cache, dataset_text_key
-    from jaxschur.text.encoder import load_text_encoder
-    from jaxschur.tokenizer.data import FrameSet
-    from jaxschur.tokenizer.layouts import as_layout
 
     layout = as_layout(cfg.layout)
     if cfg.model.d_frame != layout.dim:
@@ -881,10 +873,6 @@ class MDM:
     @classmethod
     def load(cls, run_or_ckpt, step: int | None = None, text_encoder=None) -> MDM:
         """From a run directory (its latest checkpoint, or `step`) or one of its step_XXXXXXXX folders."""
-        from jaxschur.core.ckpt import load_checkpoint
-        from jaxschur.robot.representation import Normalizer
-        from jaxschur.text.encoder import load_text_encoder
-        from jaxschur.tokenizer.layouts import as_layout
 
         run_dir, ckpt, meta = open_run(run_or_ckpt, step, "an MDM run")
         check_frame_format(meta, run_dir)
@@ -991,7 +979,6 @@ class MDM:
         against the sampled keypoints by the retargeting IK (`generate.pipeline.consistent_motion`, as
         `TextToMotion.motion`); False takes the sampled root + DoF (clipped to the joint limits) and
         recomputes the keypoints by FK. fps: the motion's frame rate (default the training data's)."""
-        from jaxschur.tokenizer.run import frames_to_motion
 
         fps = self.fps if fps is None else fps
         out = []

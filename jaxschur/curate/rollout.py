@@ -63,6 +63,10 @@ from jaxschur.envs.g1.tracking import (
     targets,
 )
 from jaxschur.robot import constants as RC
+from jaxschur.robot import rotations as R
+from jaxschur.robot.keypoints import keypoint_fk
+from jaxschur.robot.kinematics import forward_kinematics, g1_tree, map_in_chunks
+from jaxschur.robot.motion import Motion
 
 CTRL_FPS_ROUND = 50  # pad lengths up to a multiple of this many control frames
 
@@ -342,7 +346,6 @@ def rollout_motions(
 
 def _resample_to(qpos50: np.ndarray, ctrl_fps: float, fps: float, n_frames: int) -> np.ndarray:
     """Control-rate qpos (L, 36) -> the original's frames k / fps that it covers (linear, nlerp quats)."""
-    from jaxschur.robot import rotations as R
 
     L = qpos50.shape[0]
     span = (L - 1) / ctrl_fps
@@ -360,21 +363,17 @@ def _resample_to(qpos50: np.ndarray, ctrl_fps: float, fps: float, n_frames: int)
 
 @functools.cache
 def _bodies_fn():
-    from jaxschur.robot.kinematics import forward_kinematics, g1_tree
-
     return jax.jit(jax.vmap(lambda q: forward_kinematics(g1_tree(), q)[0][1:]))
 
 
 def body_positions(qpos: np.ndarray) -> np.ndarray:
     """(T, 36) -> (T, 30, 3) world positions of the G1 bodies (the world body left out)."""
-    from jaxschur.robot.kinematics import map_in_chunks
 
     return map_in_chunks(_bodies_fn(), np.asarray(qpos, np.float32), 256)
 
 
 def clip_result(clip_id: str, original, qpos50: np.ndarray, success: bool, ctrl_fps: float) -> ClipResult:
     """Metrics and the simulated Motion of one clip from its control-rate trajectory."""
-    from jaxschur.robot.motion import Motion
 
     q = _resample_to(qpos50, ctrl_fps, original.fps, original.num_frames)
     sim = Motion.from_qpos(q, fps=original.fps, text=original.text)
@@ -422,7 +421,6 @@ def _cpu_fns(policy, cfg):
     beside it: a batched matmul rounds differently per batch size (the policy's actions differ by
     ~3e-6 between batches of 12 and 120), and a rollout at the edge of what the policy can do
     amplifies that into success or failure."""
-    from jaxschur.robot.keypoints import keypoint_fk
 
     offsets = cfg.future_frames
 

@@ -24,8 +24,13 @@ import functools
 
 import numpy as np
 
+from jaxschur.dataset.store import robot_spec
+from jaxschur.human.skeleton import HumanClip
+from jaxschur.retarget.pipeline import RetargetConfig, retarget_clip
+from jaxschur.robot.motion import Motion
 from jaxschur.robot.representation import FrameLayout, Normalizer, canonicalize, pack
 from jaxschur.text.vocab import DEFAULT_BUCKET, bucket_len
+from jaxschur.tokenizer import shards as SH
 
 HUMAN_ROUTE_RETARGET = None  # RetargetConfig for the human route (None: one lane, the default IK)
 
@@ -34,8 +39,6 @@ def human_route_frames(clip, layout: FrameLayout, max_len: int) -> np.ndarray:
     """The human route (Table II's "Human Motion" column): a motion generated in human space (a
     `HumanClip`) is retargeted to the G1 by #5's IK (calibrated from the clip itself, smoothed,
     height-corrected) and its first max_len frames packed like any robot motion."""
-    from jaxschur.human.skeleton import HumanClip
-    from jaxschur.retarget.pipeline import RetargetConfig, retarget_clip
 
     clip = clip if isinstance(clip, HumanClip) else HumanClip(joints=np.asarray(clip.joints, np.float32))
     clip = HumanClip(joints=np.asarray(clip.joints[:max_len], np.float32), fps=clip.fps, captions=clip.captions)
@@ -49,7 +52,6 @@ def as_frames(motion, layout: FrameLayout, max_len: int) -> np.ndarray:
     A Motion's first max_len frames canonicalise exactly as the whole clip's do (frame 0 decides, and
     angle unwrapping is causal), so only those are packed.
     """
-    from jaxschur.robot.motion import Motion
 
     if isinstance(motion, Motion):
         from jaxschur.tokenizer.data import motion_frames
@@ -113,7 +115,6 @@ class RobotClips:
     def from_store(cls, store, split: str, stream: bool | None = None, cache_dir=None) -> RobotClips:
         """stream: None reads the rows from `tokenizer.shards`' frame cache (in `cache_dir`, default
         `<store>/frame_cache`) when they would exceed `shards.memory_budget()`; True / False force it."""
-        from jaxschur.tokenizer import shards as SH
 
         records = store.clips(split=split, stream="robot")
         if not records:
@@ -129,8 +130,6 @@ class RobotClips:
 
     @classmethod
     def from_motions(cls, motions, clip_ids=None) -> RobotClips:
-        from jaxschur.dataset.store import robot_spec
-
         motions = list(motions)
         spec = robot_spec(motions[0].fps)
         parts = [spec.pack({f: getattr(m, f) for f, _ in spec.fields}) for m in motions]

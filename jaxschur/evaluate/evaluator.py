@@ -42,6 +42,7 @@ from jaxschur.core import nn
 from jaxschur.core.ckpt import load_checkpoint
 from jaxschur.core.config import from_dict
 from jaxschur.core.run import open_run
+from jaxschur.evaluate.data import as_frames, pad_windows
 from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format
 from jaxschur.text.encoder import TextEncoderConfig, load_text_encoder
 from jaxschur.tokenizer.layouts import as_layout
@@ -297,7 +298,6 @@ class Evaluator:
 
     def embed_frames(self, clips) -> np.ndarray:
         """Un-normalised canonical frames [(T_i, E), ...] (first max_len used) -> (N, latent)."""
-        from jaxschur.evaluate.data import pad_windows
 
         clips = list(clips)
         out = np.zeros((len(clips), self.cfg.latent), np.float32)
@@ -312,6 +312,5 @@ class Evaluator:
 
     def embed_motions(self, motions) -> np.ndarray:
         """Robot `Motion`s or frame arrays (T_i, E), mixed freely -> (N, latent)."""
-        from jaxschur.evaluate.data import as_frames
 
         return self.embed_frames([as_frames(m, self.layout, self.cfg.max_len) for m in motions])

@@ -35,7 +35,10 @@ from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoi
 from jaxschur.core.config import to_dict
 from jaxschur.core.loop import fit
 from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.core.run import METRICS_FILE, RUN_FILE, log_writer, open_run, write_run_json
+from jaxschur.dataset.store import DatasetStore
+from jaxschur.evaluate.data import PairSampler, RobotClips, pad_windows
 from jaxschur.evaluate.evaluator import (
     NORMALIZER_FILE,
     VARIANTS,
@@ -46,8 +49,11 @@ from jaxschur.evaluate.evaluator import (
     init_evaluator,
     jitted_encoders,
 )
+from jaxschur.evaluate.metrics import evaluate_embeddings
 from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
-from jaxschur.text.encoder import TextEncoderConfig
+from jaxschur.text.cache import build_text_cache
+from jaxschur.text.encoder import TextEncoderConfig, load_text_encoder
+from jaxschur.tokenizer.data import FrameSet
 
 log = logging.getLogger(__name__)
 
@@ -117,8 +123,6 @@ def _jitted_step(optim: OptimConfig, temperature: float) -> Callable:
 def make_scorer(cfg: TrainConfig, cache, frameset, normalizer: Normalizer, repeats: int) -> Callable[[dict], dict]:
     """params -> the protocol's metrics on `frameset` (first max_len frames, every caption from the
     cache), without running the text encoder again."""
-    from jaxschur.evaluate.data import pad_windows
-    from jaxschur.evaluate.metrics import evaluate_embeddings
 
     ids = [c for c in frameset.clip_ids if cache.rows(c)]
     idx = {c: i for i, c in enumerate(frameset.clip_ids)}
@@ -222,12 +226,6 @@ def train(
     store's on-disk frame cache (`RobotClips.from_store`, `FrameSet.from_store`; None: when a split is
     too big for memory); the batches, and so the run, are the same either way.
     """
-    from jaxschur.core.parallel import make_mesh, replicate, shard_batch
-    from jaxschur.dataset.store import DatasetStore
-    from jaxschur.evaluate.data import PairSampler, RobotClips
-    from jaxschur.text.cache import build_text_cache
-    from jaxschur.text.encoder import load_text_encoder
-    from jaxschur.tokenizer.data import FrameSet
 
     opened = not isinstance(store, DatasetStore)
     store = DatasetStore.open(store) if opened else store

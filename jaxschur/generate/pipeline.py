@@ -26,6 +26,18 @@ import numpy as np
 
 from jaxschur.core.config import from_dict, to_dict
 from jaxschur.core.run import log_writer, open_run, write_run_json
+from jaxschur.dataset.store import DatasetStore
+from jaxschur.generate import train as G
+from jaxschur.generate.sample import SampleConfig, generate_long, generate_tokens, split_horizon
+from jaxschur.generate.train import CachedText, TokenSet, load_generator
+from jaxschur.retarget import ik
+from jaxschur.retarget.pipeline import RetargetConfig, solve_targets
+from jaxschur.robot.motion import Motion
+from jaxschur.robot.representation import unpack
+from jaxschur.text import TextEncoderConfig, build_text_cache, load_text_encoder
+from jaxschur.tokenizer.cli import load_tokens, save_tokens
+from jaxschur.tokenizer.run import Tokenizer, frames_to_motion
+from jaxschur.tokenizer.shards import want_stream
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +50,6 @@ TOKENS_FILE = "tokens.npz"
 def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
     """Every robot clip of the store -> token file (reused when it exists and matches the tokenizer).
     A human-motion tokenizer encodes the same clips' canonical human joints instead."""
-    from jaxschur.tokenizer.cli import load_tokens, save_tokens
 
     out_path = Path(out_path)
     if out_path.exists():
@@ -80,8 +91,6 @@ def token_sets(
     keeps the store's nested train subset of that size (the 20%-data ablation), test untouched.
     stream: keep the text states in the memory-mapped text cache and gather them per batch
     (`CachedText`; None: when a split's padded states would exceed `shards.memory_budget()`)."""
-    from jaxschur.generate.train import CachedText, TokenSet
-    from jaxschur.tokenizer.shards import want_stream
 
     keep = {r.id for r in store.clips(fraction=fraction)} if fraction is not None else None
     by_split: dict[str, tuple[list, list]] = {}
@@ -140,10 +149,6 @@ def train_from_store(
     fraction: train on the nested train subset of that share (Table II's 20% data); stream: "robot"
     (the retargeted clips) or "curated" (the tracker's replays of the clips it kept, `curate`);
     stream_data: read text states from the cache per batch (None: when too big for memory)."""
-    from jaxschur.dataset.store import DatasetStore
-    from jaxschur.generate import train as G
-    from jaxschur.text import TextEncoderConfig, build_text_cache, load_text_encoder
-    from jaxschur.tokenizer.run import Tokenizer
 
     text_cfg = text_cfg or TextEncoderConfig()
     tok = Tokenizer.load(tokenizer_run)
@@ -188,10 +193,6 @@ class TextToMotion:
 
     @classmethod
     def load(cls, run_dir, step: int | None = None, tokenizer_run: str | None = None) -> TextToMotion:
-        from jaxschur.generate.train import load_generator
-        from jaxschur.text import TextEncoderConfig, load_text_encoder
-        from jaxschur.tokenizer.run import Tokenizer
-
         _, ckpt, meta = open_run(run_dir, step, "a generator run")
         params, cfg = load_generator(str(ckpt))
         tok = Tokenizer.load(tokenizer_run or meta["tokenizer"])
@@ -215,7 +216,6 @@ class TextToMotion:
         Prompts with the same number of parts are sampled together, `batch` rows a call (a short last
         chunk padded with copies of its last prompt, so every call has one shape); rows sample
         independently, and a prompt's sample depends on `seed` and its position in `prompts`."""
-        from jaxschur.generate.sample import SampleConfig, generate_long, generate_tokens, split_horizon
 
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -264,7 +264,6 @@ class TextToMotion:
             return retarget_clip(clip, RetargetConfig(lanes=1)).motion if retarget else clip
         if consistent and self.tokenizer.layout.keypoints:
             return consistent_motion(frames, self.tokenizer.layout, fps, text)
-        from jaxschur.tokenizer.run import frames_to_motion
 
         return frames_to_motion(frames, self.tokenizer.layout, fps, text)
 
@@ -273,11 +272,6 @@ def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=N
     """Decoded frames (T, E) -> Motion whose root + DoF best reproduce the decoded keypoints: the
     retargeting IK (#5) with exact keypoint targets (positions, pelvis/thorax frames, feet headings)."""
     import jax.numpy as jnp
-
-    from jaxschur.retarget import ik
-    from jaxschur.retarget.pipeline import RetargetConfig, solve_targets
-    from jaxschur.robot.motion import Motion
-    from jaxschur.robot.representation import unpack
 
     parts = unpack(jnp.asarray(frames), layout)
     cfg = retarget_cfg or RetargetConfig(lanes=1)

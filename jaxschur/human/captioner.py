@@ -46,6 +46,7 @@ import dataclasses
 
 import numpy as np
 
+from jaxschur.human import synth
 from jaxschur.human.skeleton import ANKLE_TO_SOLE, FPS, HumanClip, J
 
 # Labels the captioner can emit; all but "idle" are synth.ACTIONS names ("raise_arm" with side "both"
@@ -1012,7 +1013,6 @@ def evaluate(clips: int = 300, seed: int = 1, jitter_m: float = 0.0, cfg: Captio
     `jitter_m` adds i.i.d. Gaussian noise of that many metres to every joint coordinate of every
     frame first (a tracker's jitter), from its own generator seeded by `seed`.
     """
-    from jaxschur.human import synth
 
     scfg = synth.SynthConfig(seed=seed, infeasible_share=0.0)
     rng = np.random.default_rng([seed, 1])

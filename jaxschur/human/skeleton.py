@@ -15,6 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxschur.core.io import atomic_write_bytes, read_npz
+from jaxschur.core.timeseries import resample_linear
+
 JOINT_NAMES: tuple[str, ...] = (
     "pelvis",
     "l_hip",
@@ -135,7 +138,6 @@ def check_clip(joints: np.ndarray, fps: float) -> list[str]:
 
 def resample(joints: np.ndarray, fps: float, target_fps: float = FPS) -> np.ndarray:
     """Linear resampling along time: (T, ..., 3) at `fps` -> (T', ..., 3) at `target_fps`."""
-    from jaxschur.core.timeseries import resample_linear
 
     return resample_linear(joints, fps, target_fps)
 
@@ -168,7 +170,6 @@ def clip_from_arrays(d) -> HumanClip:
 
 def save_clip(path, clip: HumanClip) -> Path:
     """Write a human clip `.npz` atomically."""
-    from jaxschur.core.io import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez(buf, **clip_to_arrays(clip))
@@ -178,7 +179,6 @@ def save_clip(path, clip: HumanClip) -> Path:
 
 def load_clip(path) -> HumanClip:
     """Our human clip .npz (`data export`, `video`); a damaged file is a ValueError naming it."""
-    from jaxschur.core.io import read_npz
 
     d = read_npz(path, "human clip .npz", "export it again with `python -m jaxschur data export` or `video`")
     try:

@@ -51,6 +51,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
+from jaxschur.core.io import atomic_write_bytes
 from jaxschur.human import skeleton as S
 from jaxschur.human.skeleton import FPS, HumanClip, J, Rejected
 
@@ -537,7 +538,6 @@ def load_video(
 
 def save_video_clip(path, vc: VideoClip) -> Path:
     """CLIP.npz: the human clip's arrays plus `visibility (T, 22)`."""
-    from jaxschur.core.io import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez(buf, **S.clip_to_arrays(vc.clip), visibility=vc.visibility.astype(np.float32))
@@ -562,8 +562,6 @@ def _cache_path(cache: Path, video: Path) -> Path:
 
 
 def _save_track(p: Path, tr: VideoTrack) -> None:
-    from jaxschur.core.io import atomic_write_bytes
-
     buf = io.BytesIO()
     meta = {"fps": tr.fps, "width": tr.width, "height": tr.height, "header_frames": tr.header_frames, "note": tr.note}
     np.savez(

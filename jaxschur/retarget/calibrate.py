@@ -33,6 +33,7 @@ import numpy as np
 
 from jaxschur.human import skeleton as S
 from jaxschur.retarget import segments
+from jaxschur.retarget.ik import HUMAN_ROT_KEYPOINTS
 from jaxschur.robot import constants as C
 from jaxschur.robot.keypoints import BONES, KEYPOINT_NAMES, NUM_KEYPOINTS, keypoint_fk
 
@@ -207,8 +208,6 @@ def batch_targets(joints, offsets, foot_lateral: str = "bone", scales=None):
 
 @functools.partial(jax.jit, static_argnums=3)
 def _batch_targets(joints, offsets, scales, foot_lateral):
-    from jaxschur.retarget.ik import HUMAN_ROT_KEYPOINTS
-
     joints = jnp.asarray(joints, jnp.float32)
     T = joints.shape[0]
     hk = human_keypoints(joints)  # (T, N, 3)

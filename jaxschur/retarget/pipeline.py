@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxschur.core.xla_env import use_patient_cpu_collectives
+from jaxschur.dataset.store import DEFAULT_SHARD_FRAMES, DatasetStore
 from jaxschur.human.skeleton import HumanClip
 from jaxschur.retarget import calibrate, ik, postprocess, segments
 from jaxschur.robot.motion import Motion
@@ -248,8 +250,6 @@ def use_cpu_devices(n: int | None = None) -> None:
     over the cores. Only possible before JAX starts its backends; later (or off a CPU) a no-op."""
     import os
 
-    from jaxschur.core.xla_env import use_patient_cpu_collectives
-
     n = n or len(os.sched_getaffinity(0))
     use_patient_cpu_collectives()  # host devices on busy cores: wait for a late one, never abort
     try:
@@ -405,8 +405,6 @@ def retarget_store(
     filtering (foot_lateral: the `RetargetConfig` setting that made its robot stream).
     """
     from tqdm import tqdm
-
-    from jaxschur.dataset.store import DEFAULT_SHARD_FRAMES, DatasetStore
 
     cfg = cfg or RetargetConfig()
     store = DatasetStore.open(root, write=True)

@@ -25,6 +25,10 @@ import numpy as np
 
 from jaxschur.human import skeleton as S
 from jaxschur.retarget import segments
+from jaxschur.robot import g1
+from jaxschur.robot import rotations as R
+from jaxschur.robot.keypoints import keypoints_from_bodies, load_keypoints
+from jaxschur.robot.kinematics import forward_kinematics, g1_tree, map_in_chunks
 
 CONTACT_HEIGHT = 0.05  # m above the clip's lowest foot height
 CONTACT_SPEED = 0.4  # m/s, horizontal
@@ -78,8 +82,6 @@ def _sole_spheres():
     """Body ids, local centres (8, 3) and radii (8,) of the G1's foot contact spheres."""
     import mujoco
 
-    from jaxschur.robot import g1
-
     m = g1.load_model("g1")
     ids, centres, radii = [], [], []
     for side in ("left", "right"):
@@ -100,7 +102,6 @@ def lowest_foot_point(qpos: np.ndarray) -> np.ndarray:
 def keypoints_and_lowest(qpos: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(T, 36) -> keypoint positions (T, N, 3), rotations (T, N, 4) and the lowest foot point (T,),
     all from one FK pass (`fk_batch`, `chunk` frames per compiled call), as numpy."""
-    from jaxschur.robot.kinematics import map_in_chunks
 
     return map_in_chunks(fk_batch(), np.asarray(qpos, np.float32), chunk)
 
@@ -108,9 +109,6 @@ def keypoints_and_lowest(qpos: np.ndarray, chunk: int = 256) -> tuple[np.ndarray
 @functools.cache
 def fk_batch():
     """Jitted qpos (B, 36) -> keypoint positions (B, N, 3), rotations (B, N, 4), lowest foot point (B,)."""
-    from jaxschur.robot import rotations as R
-    from jaxschur.robot.keypoints import keypoints_from_bodies, load_keypoints
-    from jaxschur.robot.kinematics import forward_kinematics, g1_tree
 
     ids, centres, radii = _sole_spheres()
 

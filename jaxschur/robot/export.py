@@ -22,6 +22,7 @@ import numpy as np
 from jaxschur.core.io import atomic_write, atomic_write_text
 from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
+from jaxschur.robot.kinematics import batched_forward_kinematics, g1_tree
 from jaxschur.robot.motion import Motion, MotionFileError, resample, save_motion
 
 EXPORT_FORMATS = ("g1csv", "beyondmimic", "npz")
@@ -57,8 +58,6 @@ def _angular_velocity(quat: np.ndarray, dt: float) -> np.ndarray:
 
 
 def beyondmimic_arrays(motion: Motion, fps: float = BEYONDMIMIC_FPS) -> dict[str, np.ndarray]:
-    from jaxschur.robot.kinematics import batched_forward_kinematics, g1_tree
-
     m = resample(motion, fps)
     tree = g1_tree()
     xpos, xquat = batched_forward_kinematics(tree, m.qpos)  # (T, nbody, 3), (T, nbody, 4)

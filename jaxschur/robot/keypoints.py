@@ -25,7 +25,9 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.robot import constants, g1
 from jaxschur.robot import rotations as R
+from jaxschur.robot.kinematics import forward_kinematics, g1_tree
 
 KEYPOINT_NAMES: tuple[str, ...] = (
     "pelvis",
@@ -114,8 +116,6 @@ def design_table() -> list[dict]:
     """Compute the keypoint table from `_DESIGN` with MuJoCo's FK of the T-pose (needs mujoco)."""
     import mujoco
 
-    from jaxschur.robot import constants, g1
-
     model = g1.load_model("g1")
     data = mujoco.MjData(model)
     data.qpos[:] = constants.t_pose_qpos()
@@ -171,7 +171,6 @@ def write_table(path: Path | None = None) -> Path:
 @functools.cache
 def load_keypoints(path: str | None = None) -> KeypointSet:
     """Read `assets/keypoints.json` and resolve body names against the G1 tree."""
-    from jaxschur.robot.kinematics import g1_tree
 
     path = Path(path) if path else assets_dir() / ASSET_FILE
     if not path.is_file():
@@ -205,7 +204,6 @@ def keypoints_from_bodies(kps: KeypointSet, xpos, xquat, rot=None):
 
 def keypoint_fk(qpos):
     """One G1 configuration qpos (36,) -> keypoint positions (17, 3) and rotations (17, 4)."""
-    from jaxschur.robot.kinematics import forward_kinematics, g1_tree
 
     xpos, xquat = forward_kinematics(g1_tree(), qpos)
     return keypoints_from_bodies(load_keypoints(), xpos, xquat)

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.robot import g1
 from jaxschur.robot import rotations as R
 
 _FREE, _BALL, _SLIDE, _HINGE = 0, 1, 2, 3
@@ -78,7 +79,6 @@ def tree_from_mujoco(model) -> KinematicTree:
 @functools.cache
 def g1_tree() -> KinematicTree:
     """The kinematic tree of Menagerie's `g1.xml` (cached)."""
-    from jaxschur.robot import g1
 
     return tree_from_mujoco(g1.load_model("g1"))
 

@@ -34,7 +34,8 @@ from jaxschur.core.io import atomic_write_bytes
 from jaxschur.core.timeseries import resample_linear
 from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
-from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS
+from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS, keypoint_fk
+from jaxschur.robot.kinematics import map_in_chunks
 
 REQUIRED_KEYS = (
     "fps",
@@ -161,8 +162,6 @@ def _as_text(text) -> tuple[str, ...]:
 
 @functools.cache
 def _keypoint_fk_batch():
-    from jaxschur.robot.keypoints import keypoint_fk
-
     return jax.jit(jax.vmap(keypoint_fk))
 
 
@@ -171,7 +170,6 @@ def keypoints_for(qpos) -> tuple[np.ndarray, np.ndarray]:
 
     Frames go through in fixed chunks of `FK_CHUNK`, so clips of any length reuse one compiled function.
     """
-    from jaxschur.robot.kinematics import map_in_chunks
 
     kpos, kquat = map_in_chunks(_keypoint_fk_batch(), np.asarray(qpos, np.float32), FK_CHUNK)
     return kpos.astype(np.float32), kquat.astype(np.float32)

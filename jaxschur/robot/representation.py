@@ -32,6 +32,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core.io import atomic_write, read_npz
 from jaxschur.robot import rotations as R
 from jaxschur.robot.constants import NUM_DOF
 from jaxschur.robot.keypoints import NUM_KEYPOINTS
@@ -202,7 +203,6 @@ class Normalizer:
 
     def save(self, path):
         """Atomically write mean and std as one .npz."""
-        from jaxschur.core.io import atomic_write
 
         def write(tmp):
             with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a path
@@ -212,8 +212,6 @@ class Normalizer:
 
     @classmethod
     def load(cls, path) -> Normalizer:
-        from jaxschur.core.io import read_npz
-
         d = read_npz(path, "normaliser .npz", "save it again with Normalizer.save")
         if not {"mean", "std"} <= set(d) or d["mean"].shape != d["std"].shape or d["mean"].ndim != 1:
             raise ValueError(

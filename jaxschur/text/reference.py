@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxschur.core.io import atomic_write_bytes
+
 DEFAULT_FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "minilm_reference.npz"
 
 
@@ -38,7 +40,6 @@ def write_reference(
 ) -> Path:
     """Write a fixture atomically. input_ids, attention_mask (B, S) right-padded; hidden (B, S, D); only
     the real tokens' states are kept (float32), row after row."""
-    from jaxschur.core.io import atomic_write_bytes
 
     mask = np.asarray(attention_mask).astype(bool)
     lengths = mask.sum(1)

@@ -33,6 +33,7 @@ import numpy as np
 
 from jaxschur.core import parallel
 from jaxschur.core.io import atomic_write
+from jaxschur.dataset.store import DatasetStore
 from jaxschur.robot.representation import FULL, FrameLayout, Normalizer, canonicalize, pack
 from jaxschur.tokenizer import shards as SH
 from jaxschur.tokenizer.layouts import as_layout
@@ -142,7 +143,6 @@ class FrameSet:
         `<store>/frame_cache`) when the frames and their normalised copy would exceed
         `shards.memory_budget()`; True / False force it. Either way the set holds the same values.
         """
-        from jaxschur.dataset.store import DatasetStore
 
         if normalizer is None and split != "train":
             raise ValueError(

@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxschur.dataset.store import DatasetStore
+from jaxschur.human.skeleton import HumanClip
+from jaxschur.retarget.pipeline import RetargetConfig, retarget_clips
 from jaxschur.robot.representation import FULL, Normalizer, pack
 from jaxschur.tokenizer import conv, run
 from jaxschur.tokenizer import metrics as M
@@ -76,7 +79,6 @@ def human_frameset(
     store, split: str = "train", fraction: float | None = None, normalizer: Normalizer | None = None
 ) -> FrameSet:
     """Human joints of a store's clips that also have a robot stream (the same clips as the robot route)."""
-    from jaxschur.dataset.store import DatasetStore
 
     opened = not isinstance(store, DatasetStore)
     store = DatasetStore.open(store) if opened else store
@@ -113,8 +115,6 @@ def evaluate_human_route(
 
     Returns {"mpjpe", "mpkpe" (m), "l1" (robot frames, robot train statistics), "usage", "windows"}.
     """
-    from jaxschur.human.skeleton import HumanClip
-    from jaxschur.retarget.pipeline import RetargetConfig, retarget_clips
 
     assert test.layout.dim == HUMAN.dim, test.layout
     windows, ids = eval_windows(test, window)
@@ -180,7 +180,6 @@ def human_frames_of(store, clip_id: str) -> np.ndarray:
 
 def frames_to_human_clip(frames, fps: float = 30.0, text=()):
     """Decoded human frames (T, 69) -> a canonical `HumanClip` (the human route's generated motion)."""
-    from jaxschur.human.skeleton import HumanClip
 
     joints = unpack_joints(frames)
     return HumanClip(joints=joints, fps=fps, captions=tuple(text) if not isinstance(text, str) else (text,))

@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.robot.keypoints import keypoints_from_bodies, load_keypoints
+from jaxschur.robot.kinematics import forward_kinematics, g1_tree, map_in_chunks, qpos_from_parts
 from jaxschur.robot.representation import FULL, Normalizer, unpack
 from jaxschur.tokenizer.layouts import as_layout
 
@@ -39,8 +41,6 @@ def window_positions(frames, layout=FULL):
 
     Keypoints are the frame's own for layouts that carry them, else FK of its root + DoF.
     """
-    from jaxschur.robot.keypoints import keypoints_from_bodies, load_keypoints
-    from jaxschur.robot.kinematics import forward_kinematics, g1_tree, qpos_from_parts
 
     assert frames.ndim == 2 and frames.shape[1] == layout.dim, (frames.shape, layout.dim)
     parts = unpack(frames, layout)  # (T, ...) each
@@ -85,7 +85,6 @@ def per_frame_errors(orig, recon, layout=FULL, chunk: int = EVAL_CHUNK) -> tuple
     if M_ * T == 0:
         z = np.zeros(0, np.float32)
         return z, z, z
-    from jaxschur.robot.kinematics import map_in_chunks
 
     pair = np.stack([orig, recon], axis=1)  # (M, 2, T, E)
     err = map_in_chunks(_errors_batch(layout), pair, max(1, chunk // T)).reshape(M_ * T, 3)  # (M T, 3)

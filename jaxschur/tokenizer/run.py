@@ -31,6 +31,8 @@ from jaxschur.core.ckpt import load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict
 from jaxschur.core.io import atomic_write_text
 from jaxschur.core.run import METRICS_FILE, RUN_FILE, open_run
+from jaxschur.robot import constants as C
+from jaxschur.robot.motion import Motion
 from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format, unpack
 from jaxschur.tokenizer import conv
 from jaxschur.tokenizer import metrics as M
@@ -134,8 +136,6 @@ class Tokenizer:
 
 def frames_to_motion(frames, layout: FrameLayout, fps: float = 30.0, text=()):
     """Un-normalised frames (T, E) -> Motion (keypoints by FK of the root + clipped DoF)."""
-    from jaxschur.robot import constants as C
-    from jaxschur.robot.motion import Motion
 
     parts = {k: np.asarray(v) for k, v in unpack(jnp.asarray(frames), layout).items()}
     dof = np.clip(parts["dof"], C.JOINT_LIMITS[:, 0], C.JOINT_LIMITS[:, 1])

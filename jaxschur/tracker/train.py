@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core import parallel
 from jaxschur.core.ckpt import (
     META_FILE,
     latest_checkpoint,
@@ -55,6 +56,7 @@ from jaxschur.core.ckpt import (
     step_dir,
 )
 from jaxschur.core.config import from_dict, get_preset
+from jaxschur.dataset.store import DatasetStore
 from jaxschur.envs.g1 import randomize as rnd
 from jaxschur.envs.g1.base import allow_rank_promotion
 from jaxschur.envs.g1.reference import ReferenceClips
@@ -400,8 +402,6 @@ def train(
     Under jax.distributed every process calls it alike (see the module docstring); history is
     process 0's, and only process 0 writes."""
     from brax.training.agents.ppo import train as ppo
-
-    from jaxschur.core import parallel
 
     os.makedirs(out_dir, exist_ok=True)
     if cfg.compile_cache and not getattr(jax.config, "jax_compilation_cache_dir", None):
@@ -752,7 +752,6 @@ def train_from_store(
     """`tracker train`: the training pool of a dataset store (its `split` clips with a robot stream and
     no infeasible tag, at most cfg.max_clips), then `train`."""
     from jaxschur.curate.select import load_motions, training_pool
-    from jaxschur.dataset.store import DatasetStore
 
     store = DatasetStore.open(store_dir)
     ids = training_pool(store, split=split, max_clips=cfg.max_clips, seed=cfg.seed)

@@ -27,6 +27,7 @@ import numpy as np
 from jaxschur.robot import constants as RC
 from jaxschur.robot import rotations as R
 from jaxschur.robot.keypoints import NUM_KEYPOINTS
+from jaxschur.robot.motion import Motion, keypoints_for, resample
 
 from . import constants as C
 
@@ -56,7 +57,6 @@ class ReferenceClips:
     ) -> ReferenceClips:
         """Robot `Motion`s -> bank at 1 / ctrl_dt. pad_to fixes T (one compiled shape for many banks);
         clips longer than it are cut."""
-        from jaxschur.robot.motion import resample
 
         fps = 1.0 / ctrl_dt
         done: dict[int, object] = {}  # a motion listed several times (a padded chunk, a benchmark) is resampled once
@@ -138,7 +138,6 @@ def synthetic_motions(n: int = 2, seconds: float = 1.0, fps: float = RC.DEFAULT_
     """Small feasible reference motions for tests and smoke runs: the stand keyframe with slow
     sinusoids on the arms, waist and (mildly) the knees, each clip its own amplitudes and phases.
     Clip i lasts `seconds * (1 + i / n)`, so lengths differ and padding is exercised."""
-    from jaxschur.robot.motion import Motion, keypoints_for
 
     rng = np.random.default_rng(seed)
     stand_ankle = keypoints_for(RC.stand_qpos()[None])[0][0, [C.LEFT_ANKLE_KEYPOINT, C.RIGHT_ANKLE_KEYPOINT], 2].min()
