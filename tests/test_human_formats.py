@@ -573,7 +573,8 @@ def test_fifteen_joints_without_head_or_toes_are_estimated_and_tagged(tmp_path):
     """A 15-joint skeleton (no head, toes, collars or lower spine; y up, millimetres) loads: the head
     continues the spine3 -> neck line by `HEAD_RULES`, each toe sits FOOT_FORWARD shins ahead of its
     ankle along the hips' facing and FOOT_DOWN shins below it, the clip is tagged with the estimated
-    joints, and the recorded joints come through untouched. A skeleton that lacks a wrist still fails."""
+    joints, and the recorded joints come through untouched; a mirrored one is refused (by its knees),
+    and a skeleton that lacks a wrist still fails."""
     canon = walk(61, 60.0)
     np.save(tmp_path / "fifteen.npy", _foreign(canon).astype(np.float32))
     omit = tuple(n for n in JOINT_NAMES if n not in FIFTEEN)
@@ -602,6 +603,10 @@ def test_fifteen_joints_without_head_or_toes_are_estimated_and_tagged(tmp_path):
     np.testing.assert_allclose(again.joints, clip.joints, atol=TOL)
     with pytest.raises(ValueError, match="missing joints l_wrist"):
         F.fill_missing({n: ref[:, J[n]] for n in FIFTEEN if n != "l_wrist"})
+    # the handedness is still checked, by the knees (estimated toes always agree with the hips)
+    np.save(tmp_path / "fifteen.npy", (from_y_up(_foreign(canon)) / 1000.0 * [1.0, -1.0, 1.0]).astype(np.float32))
+    (mirrored,) = F.iter_source("joints", tmp_path)
+    assert isinstance(mirrored, Rejected) and "knees bend backwards" in mirrored.reason, mirrored
 
 
 def test_joint_map_options_override_and_ready_made_smpl_maps(tmp_path):

@@ -77,6 +77,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import logging
 import math
 from pathlib import Path
@@ -787,6 +788,17 @@ def train_from_store(
         if enc.dim != cfg.model.d_text:
             raise ValueError(f"model.d_text={cfg.model.d_text} but the text encoder {enc.name} is {enc.dim} wide")
         key = dataset_text_key(store)
+
+        def check(old):  # an existing run: the same frame format and dataset version
+            check_frame_format(old, out)
+            if old.get("data", {}).get("dataset_key") not in (None, key):  # None: runs before the key
+                raise ValueError(
+                    f"{out} was trained on another version of the dataset (its clips or captions "
+                    f"changed); use a new --out"
+                )
+
+        if (out / RUN_FILE).exists():  # refused before any caption is encoded
+            check(json.loads((out / RUN_FILE).read_text()))
         cache = build_text_cache(store, enc)
         if (out / RUN_FILE).exists() and (out / NORMALIZER_FILE).exists():  # resuming: its own statistics
             normalizer = Normalizer.load(out / NORMALIZER_FILE)
@@ -803,15 +815,6 @@ def train_from_store(
                 "dtype": cache.dtype,
             },
         }
-
-        def check(old):
-            check_frame_format(old, out)
-            if old.get("data", {}).get("dataset_key") not in (None, key):  # None: runs before the key
-                raise ValueError(
-                    f"{out} was trained on another version of the dataset (its clips or captions "
-                    f"changed); use a new --out"
-                )
-
         write_run_json(
             out,
             {"train": to_dict(cfg), "layout": layout.name, "data": data, "frame_format": FRAME_FORMAT},

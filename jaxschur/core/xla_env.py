@@ -2,10 +2,11 @@
 backend. Standard library only: import it before `jax` initialises anything.
 
 CPU collectives across host devices (`--xla_force_host_platform_device_count`, `jax_num_cpu_devices`)
-meet in a rendezvous, and by default XLA ends the process when a device's thread is 40 s late
-("Termination timeout ... exceeded. Exiting to ensure a consistent program state"). On a machine
-whose cores are shared (two test workers, a multi-process run, other jobs) a thread can be that late
-without anything being wrong; `PATIENT_COLLECTIVES` makes XLA wait (it still warns when stuck).
+meet in a rendezvous, and by default XLA ends the process when a device's thread is 60 s late (a
+warning at 20 s, then "Termination timeout ... of 40 seconds exceeded. Exiting to ensure a consistent
+program state"). On a machine whose cores are shared (two test workers, a multi-process run, other
+jobs) a thread can be that late without anything being wrong; `PATIENT_COLLECTIVES` makes XLA wait
+(it still warns when stuck).
 """
 
 from __future__ import annotations

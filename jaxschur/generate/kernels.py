@@ -1,8 +1,8 @@
 """Decode-time kernels: a few rows through the model, one token at a time, fused to cut launches.
 
 With XLA's kernels a sampler's token is many small kernels per layer, and a layer's weight product
-costs about the same per launch whatever kernel streams it (experiments/probes/generator's profile rows,
-experiments/probes/matvec; docs/results.md), so fewer, fused kernels are what move its latency. Two
+costs about the same per launch whatever kernel streams it (experiments/probes/generator.py's profile rows,
+experiments/probes/matvec.py; docs/results.md), so fewer, fused kernels are what move its latency. Two
 ops, each with an "xla" reference and a "pallas" kernel (Triton on a GPU; Pallas' interpreter
 elsewhere, which is how the CPU tests check one against the other):
 

@@ -295,14 +295,41 @@ def _mirrored(joints: np.ndarray) -> bool:
     return bool(len(agree) and np.median(agree) < 0)
 
 
+def _knees_backward(joints: np.ndarray) -> bool:
+    """Whether left and right are swapped, read from the knees where the toes are estimated (and so
+    always agree with the hips' facing): a bent knee lies in front of its hip-ankle line. Frames
+    where a leg is straight (the hip-ankle distance over 95% of the leg) tell nothing; a clip with
+    fewer than 5 bent-leg frames is not judged.
+
+    joints: (T, 22, 3), z up."""
+    J = sk.J
+    facing = np.cross(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["neck"]] - joints[:, J["pelvis"]])
+    facing /= np.maximum(np.linalg.norm(facing, axis=-1, keepdims=True), 1e-9)
+    ahead = []
+    for s in "lr":
+        hip, knee, ankle = (joints[:, J[f"{s}_{n}"]] for n in ("hip", "knee", "ankle"))
+        line = ankle - hip
+        t = np.einsum("tc,tc->t", knee - hip, line) / np.maximum(np.einsum("tc,tc->t", line, line), 1e-12)
+        off = knee - (hip + t[:, None] * line)  # from the hip-ankle line to the knee
+        leg = np.linalg.norm(knee - hip, axis=-1) + np.linalg.norm(ankle - knee, axis=-1)
+        bent = np.linalg.norm(line, axis=-1) < 0.95 * leg
+        ahead.append(np.einsum("tc,tc->t", off, facing)[bent])
+    ahead = np.concatenate(ahead)
+    ahead = ahead[np.isfinite(ahead)]
+    return bool(len(ahead) >= 5 and np.median(ahead) < 0)
+
+
 def _finish(
     joints: np.ndarray, fps: float, scale, *, source: str, clip_id: str, path: Path, tags: tuple[str, ...] = ()
 ) -> HumanClip:
-    """(T, 22, 3) z up in file units at `fps` -> a canonical clip: metres, 30 fps, handedness checked."""
+    """(T, 22, 3) z up in file units at `fps` -> a canonical clip: metres, 30 fps, handedness checked
+    (by the toes, or by the knees where the toes are estimated)."""
     joints = joints * _resolve_scale(scale, joints)
-    if _mirrored(joints):
+    toes_estimated = any(t in tags for t in estimated_tags(("l_foot", "r_foot")))
+    if _knees_backward(joints) if toes_estimated else _mirrored(joints):
+        cue = "knees bend backwards" if toes_estimated else "toes point backwards"
         raise _Reject(
-            "left and right look mirrored (toes point backwards from the hips' facing): "
+            f"left and right look mirrored ({cue} from the hips' facing): "
             "left-handed axes or swapped Left/Right joint names"
         )
     return HumanClip(

@@ -235,7 +235,7 @@ def _scatter_per_device(mesh):
     (1, F, ...) slice of q_out / e_out (n_devices, F, ...), with no collective; a frame belongs to one
     lane, so the slices add up to the solution. A replicated q_out would need the lanes' solutions
     all-gathered in every window: on a CPU, host devices share a small thread pool, and that
-    collective waited past XLA's 40 s rendezvous timeout and aborted the process (2 cores, 1328 clips)."""
+    collective waited past XLA's rendezvous timeout and aborted the process (2 cores, 1328 clips; `core.xla_env` now makes CPU collectives wait instead)."""
     spec = PartitionSpec("lanes")
 
     def local(q_out, e_out, src, valid, q, e):

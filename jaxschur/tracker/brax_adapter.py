@@ -1,6 +1,6 @@
 """Every adaptation of Brax's PPO (`brax.training.agents.ppo.train`) the tracker needs, in one place.
 
-Written against brax `BRAX_VERSION` (pyproject.toml pins it; tests/test_tracker_train.py checks both
+Written against brax `BRAX_VERSION` (pyproject.toml pins it; tests/test_brax_adapter.py checks both
 that pin and the private names used below, so a Brax upgrade fails there first, not mid-run).
 What Brax does not offer, and how we get it:
 

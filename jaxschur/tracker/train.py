@@ -301,22 +301,30 @@ def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
 # --------------------------------------------------------------------------------- training
 
 
+def _reset_compile_cache() -> None:
+    """Let the next compile choose the persistent cache afresh (the first compile of a process fixes
+    it). Public since JAX 0.4 (`jax.experimental.compilation_cache`); where a JAX lacks it, the
+    setting applies to the next process only."""
+    try:
+        from jax.experimental.compilation_cache import compilation_cache
+
+        compilation_cache.reset_cache()
+    except (ImportError, AttributeError):
+        log.warning("this JAX cannot reset its compilation cache: the cache setting takes effect in a new process")
+
+
 def enable_compile_cache(path: str) -> None:
     """Turn on JAX's persistent compilation cache at `path` (later chunks of a run then skip compiling
     when their program is unchanged), even after this process has compiled something."""
-    from jax.experimental.compilation_cache import compilation_cache
-
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    compilation_cache.reset_cache()  # the first compile fixes the cache choice; undo that
+    _reset_compile_cache()
 
 
 def disable_compile_cache() -> None:
     """Turn JAX's persistent compilation cache off again (after `enable_compile_cache`)."""
-    from jax.experimental.compilation_cache import compilation_cache
-
     jax.config.update("jax_compilation_cache_dir", None)
-    compilation_cache.reset_cache()
+    _reset_compile_cache()
 
 
 def make_env(cfg: TrackerConfig, clips: ReferenceClips) -> TrackingEnv:
