@@ -192,7 +192,7 @@ def _cli_main(argv) -> int:
     return args.func(args)
 
 
-def test_resume_is_exact(run, store, tmp_path, capsys):
+def test_resume_is_exact(run, store, tmp_path, capsys, monkeypatch):
     out, _ = run
     assert sorted(p.name for p in out.glob("step_*")) == ["step_00000200", "step_00000400"]
     # the run as if killed after step 200, resumed by `mdm train` with the same settings: bit-identical
@@ -214,6 +214,12 @@ def test_resume_is_exact(run, store, tmp_path, capsys):
     assert _cli_main(["mdm", "train", "--data", str(store), "--out", str(killed), *TRAIN_ARGS, "--lr", "0.5"]) == 1
     assert "different config" in capsys.readouterr().err
     assert sorted(p.name for p in killed.glob("step_*")) == ["step_00000200", "step_00000400"]
+    # a run of another version of the dataset is refused before any caption is encoded
+    meta = json.loads((killed / mdm.RUN_FILE).read_text())
+    (killed / mdm.RUN_FILE).write_text(json.dumps({**meta, "data": {**meta["data"], "dataset_key": "0" * 64}}))
+    monkeypatch.setattr(mdm, "build_text_cache", lambda *a, **k: pytest.fail("encoded the captions"))
+    assert _cli_main(["mdm", "train", "--data", str(store), "--out", str(killed), *TRAIN_ARGS]) == 1
+    assert "another version of the dataset" in capsys.readouterr().err
 
 
 def test_cli_generate(run, tmp_path):
