@@ -23,8 +23,9 @@ test: setup
 	# one formatter and linter (ruff, configured in pyproject.toml): `ruff format .` fixes what the check finds
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
-	# two workers, a test file each at a time (tests/conftest.py sends the heaviest files first)
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	# two workers, a test file each at a time, in tests/conftest.py's order (the heaviest files first;
+	# without --no-loadscope-reorder xdist sends the files with the most tests first instead)
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 bench: setup
 	$(PY) -m experiments.bench.kinematics

@@ -18,9 +18,10 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_enable_x64", False)
 
 # The heaviest modules first (MJX programs, real PPO, multi-process runs, big compiles), so that with
-# `pytest -n 2 --dist loadfile` (the Makefile's `make test`) the two workers start on them and
-# the light modules fill in behind: the suite's wall time is then about its CPU time / 2, not the
-# heaviest module's tail. A module missing here keeps its place after these.
+# `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's `make test`; without the last
+# flag xdist sends the files with the most tests first) the two workers start on them and the light
+# modules fill in behind: the suite's wall time is then about its CPU time / 2, not the heaviest
+# module's tail. A module missing here keeps its place after these.
 HEAVY_FIRST = (  # by their share of the suite's time in a 2-worker run
     "test_tracker_multihost",  # its one test runs ~17 min on 2 busy cores: started first, it is no tail
     "test_curate",
