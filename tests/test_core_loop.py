@@ -4,7 +4,7 @@ resumed at step s ends where an uninterrupted one does."""
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.core.loop import fit
+from jaxschur.core.loop import LoopConfig, fit
 
 
 def _run(start, steps, state=0.0, saved=None, has_checkpoint=True, **periods):
@@ -18,17 +18,16 @@ def _run(start, steps, state=0.0, saved=None, has_checkpoint=True, **periods):
         calls["eval"].append(float(st))
         return {"eval_value": float(st)}
 
-    kw = dict(log_every=2, eval_every=3, ckpt_every=4) | periods
+    cfg = LoopConfig(steps=steps, **(dict(log_every=2, eval_every=3, ckpt_every=4) | periods))
     out = fit(
         state,
         step_fn,
         lambda st, s: calls["save"].append((s, float(st))),
         start=start,
-        steps=steps,
+        cfg=cfg,
         eval_fn=eval_fn,
         log_fn=lambda s, m: calls["log"].append((s, sorted(m))),
         has_checkpoint=lambda: has_checkpoint,
-        **kw,
     )
     return out, calls
 

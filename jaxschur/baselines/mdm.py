@@ -90,7 +90,7 @@ import numpy as np
 from jaxschur.core import nn, parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
 from jaxschur.core.config import ConfigError, apply_overrides, from_dict, get_preset, to_dict
-from jaxschur.core.loop import fit, root_keys
+from jaxschur.core.loop import LoopConfig, fit, root_keys
 from jaxschur.core.optim import OptimConfig, adamw_init, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.core.run import RUN_FILE, log_writer, open_run, write_run_json
@@ -140,19 +140,16 @@ class MDMConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class MDMTrainConfig:
-    """An MDM training run. max_frames: the training window (longer clips are cropped at random,
-    shorter ones padded; when every train clip is shorter, the window is the longest one).
-    log/eval/ckpt_every <= 0 disables that periodic action (a final checkpoint is always written).
-    eval_batches: test batches (of `batch` windows) in each evaluation."""
+class MDMTrainConfig(LoopConfig):
+    """An MDM training run (LoopConfig's fields). max_frames: the training window (longer clips are
+    cropped at random, shorter ones padded; when every train clip is shorter, the window is the
+    longest one). eval_batches: test batches (of `batch` windows) in each evaluation."""
 
     steps: int = 400_000
     batch: int = 64
     max_frames: int = 196
-    seed: int = 0
     cfg_dropout: float = 0.1
     layout: str = "full"
-    log_every: int = 100
     eval_every: int = 5000
     ckpt_every: int = 5000
     eval_batches: int = 4
@@ -722,10 +719,7 @@ def train(
         step_fn,
         lambda st, step: save_state(out_dir, cfg, st, step),
         start=start,
-        steps=cfg.steps,
-        log_every=cfg.log_every,
-        eval_every=cfg.eval_every,
-        ckpt_every=cfg.ckpt_every,
+        cfg=cfg,
         eval_fn=eval_fn,
         log_fn=log_fn,
         has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,

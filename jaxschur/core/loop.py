@@ -15,18 +15,37 @@ schedule, as Brax's and big_vision's loops do:
     the run directory holds none yet: a run resumed past its steps still leaves one);
   - a barrier at the end, so every process may read the final checkpoint next.
 
-A period <= 0 turns that action off (the final checkpoint is always written).
+A period <= 0 turns that action off (the final checkpoint is always written). The schedule and the
+other fields every run has (batch, seed, optimiser) are `LoopConfig`'s, which each model's training
+config extends with its own.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Callable
 
 import jax
 
 from jaxschur.core import parallel
+from jaxschur.core.optim import OptimConfig
 from jaxschur.core.run import log_info
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """What every training run has: its length, batch, seed, optimiser and `fit`'s schedule
+    (log/eval/ckpt_every <= 0 turns that action off; a final checkpoint is always written). A model's
+    training config extends it (and may give other defaults)."""
+
+    steps: int = 10_000
+    batch: int = 32
+    seed: int = 0
+    log_every: int = 100
+    eval_every: int = 1000
+    ckpt_every: int = 1000
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
 
 
 def root_keys(seed: int) -> tuple[jax.Array, jax.Array]:
@@ -45,20 +64,19 @@ def fit(
     save_fn: Callable[[object, int], None],
     *,
     start: int,
-    steps: int,
-    log_every: int,
-    eval_every: int,
-    ckpt_every: int,
+    cfg: LoopConfig,
     eval_fn: Callable[[object], dict] | None = None,
     log_fn: Callable[[int, dict], None] | None = None,
     has_checkpoint: Callable[[], bool] = lambda: True,
     name: str = "train",
 ) -> object:
-    """Run steps [start, steps) of `step_fn` (module docstring) and return the final state.
+    """Run steps [start, cfg.steps) of `step_fn` (module docstring) on cfg's schedule and return the
+    final state.
 
     has_checkpoint() -> whether the run directory holds a checkpoint (asked only when the loop ran
     no step, e.g. a run resumed at or past `steps`). name: the barrier's name, for hang reports.
     """
+    steps, log_every, eval_every, ckpt_every = cfg.steps, cfg.log_every, cfg.eval_every, cfg.ckpt_every
     log_fn = log_fn or log_info
     main = parallel.is_main()
     t0, last_saved = time.perf_counter(), start

@@ -33,7 +33,7 @@ import numpy as np
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import to_dict
-from jaxschur.core.loop import fit
+from jaxschur.core.loop import LoopConfig, fit
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.core.run import METRICS_FILE, RUN_FILE, log_writer, open_run, write_run_json
@@ -59,19 +59,15 @@ log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Evaluator training run. log/eval/ckpt_every <= 0 disables that periodic action (a final
-    checkpoint is always written). neg_threshold: TMR's `threshold_selfsim` on (cos + 1) / 2."""
+class TrainConfig(LoopConfig):
+    """Evaluator training run (LoopConfig's fields). neg_threshold: TMR's `threshold_selfsim` on
+    (cos + 1) / 2."""
 
     steps: int = 20_000
     batch: int = 256
-    seed: int = 0
     temperature: float = 0.1
     neg_threshold: float = 0.8
     layout: str = "full"
-    log_every: int = 100
-    eval_every: int = 1000
-    ckpt_every: int = 1000
     eval_repeats: int = 5
     text: TextEncoderConfig = dataclasses.field(default_factory=TextEncoderConfig)
     optim: OptimConfig = dataclasses.field(
@@ -297,10 +293,7 @@ def train(
         step_fn,
         lambda st, step: save_state(str(out_dir), cfg, st, step, dataset),
         start=start,
-        steps=cfg.steps,
-        log_every=cfg.log_every,
-        eval_every=cfg.eval_every,
-        ckpt_every=cfg.ckpt_every,
+        cfg=cfg,
         eval_fn=eval_fn if score is not None else None,
         log_fn=log_writer(out_dir, log_fn),
         has_checkpoint=lambda: latest_checkpoint(str(out_dir)) is not None,

@@ -44,7 +44,7 @@ from jax.sharding import PartitionSpec as P
 from jaxschur.core import parallel
 from jaxschur.core.ckpt import META_FILE, latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import from_dict
-from jaxschur.core.loop import fit, root_keys
+from jaxschur.core.loop import LoopConfig, fit, root_keys
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply, init_generator
@@ -240,18 +240,14 @@ def generator_loss(
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Generator training run. log/eval/ckpt_every <= 0 disables that periodic action (a final
-    checkpoint is always written). fsdp: shard params and optimiser state over the devices."""
+class TrainConfig(LoopConfig):
+    """Generator training run (LoopConfig's fields). fsdp: shard params and optimiser state over the
+    devices."""
 
     steps: int = 20_000
     batch: int = 64
-    seed: int = 0
     cfg_dropout: float = 0.1
     fsdp: bool = False
-    log_every: int = 100
-    eval_every: int = 1000
-    ckpt_every: int = 1000
     optim: OptimConfig = dataclasses.field(
         default_factory=lambda: OptimConfig(lr=2e-4, warmup_steps=1000, total_steps=20_000)
     )
@@ -440,10 +436,7 @@ def train(
         step_fn,
         lambda st, step: save_state(out_dir, cfg, st, step),
         start=start,
-        steps=cfg.steps,
-        log_every=cfg.log_every,
-        eval_every=cfg.eval_every,
-        ckpt_every=cfg.ckpt_every,
+        cfg=cfg,
         eval_fn=eval_fn,
         log_fn=log_fn,
         has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,

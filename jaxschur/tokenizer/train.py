@@ -37,8 +37,8 @@ from jaxschur.core import parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.config import to_dict
 from jaxschur.core.io import atomic_write_text
-from jaxschur.core.loop import fit, root_keys
-from jaxschur.core.optim import OptimConfig, make_optimizer
+from jaxschur.core.loop import LoopConfig, fit, root_keys
+from jaxschur.core.optim import make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
 from jaxschur.core.run import log_writer, write_run_json
 from jaxschur.robot.representation import FRAME_FORMAT, Normalizer, check_frame_format
@@ -51,18 +51,10 @@ log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Tokenizer training run. log/eval/ckpt_every <= 0 disables that periodic action
-    (a final checkpoint is always written)."""
+class TrainConfig(LoopConfig):
+    """Tokenizer training run (LoopConfig's fields and defaults, plus the window and the model)."""
 
-    steps: int = 10_000
-    batch: int = 32
     window: int = 64
-    seed: int = 0
-    log_every: int = 100
-    eval_every: int = 1000
-    ckpt_every: int = 1000
-    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     model: TokenizerConfig = dataclasses.field(default_factory=lambda: PRESETS["small"])
 
 
@@ -241,10 +233,7 @@ def train(
         step_fn,
         lambda st, step: save_state(out_dir, cfg, st, step),
         start=start,
-        steps=cfg.steps,
-        log_every=cfg.log_every,
-        eval_every=cfg.eval_every,
-        ckpt_every=cfg.ckpt_every,
+        cfg=cfg,
         eval_fn=eval_fn,
         log_fn=log_fn,
         has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,
