@@ -12,7 +12,10 @@ from jaxschur.gl import configure_mujoco_gl  # noqa: E402
 
 configure_mujoco_gl()  # before the first `import mujoco`
 
+import gc  # noqa: E402
+
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_enable_x64", False)
@@ -42,3 +45,16 @@ HEAVY_FIRST = (  # by their share of the suite's time in a 2-worker run
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.module.__name__.rpartition(".")[2], len(rank)))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _drop_compiled_programs():
+    """After each test module, drop every compiled program. XLA's CPU JIT maps memory regions for
+    each executable it keeps (~18 per small jitted function here), and past the kernel's
+    vm.max_map_count (65530) the next compile fails ("LLVM compilation error: Cannot allocate
+    memory") and segfaults: what ended a test worker that had kept every module's programs, twice,
+    in the same late test. Cleared, they are unmapped; a later module that needs one compiles it
+    again (the MJX modules share theirs through the persistent cache on disk)."""
+    yield
+    jax.clear_caches()
+    gc.collect()
