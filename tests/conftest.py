@@ -54,7 +54,17 @@ def _drop_compiled_programs():
     vm.max_map_count (65530) the next compile fails ("LLVM compilation error: Cannot allocate
     memory") and segfaults: what ended a test worker that had kept every module's programs, twice,
     in the same late test. Cleared, they are unmapped; a later module that needs one compiles it
-    again (the MJX modules share theirs through the persistent cache on disk)."""
+    again (the MJX modules share theirs through the persistent cache on disk), so they are dropped
+    only once a worker holds over MAX_MAPS (one module has added up to ~30,000)."""
     yield
-    jax.clear_caches()
-    gc.collect()
+    try:
+        with open("/proc/self/maps") as f:
+            held = sum(1 for _ in f)
+    except OSError:  # no /proc: drop them every time
+        held = MAX_MAPS + 1
+    if held > MAX_MAPS:
+        jax.clear_caches()
+        gc.collect()
+
+
+MAX_MAPS = 20_000
