@@ -281,6 +281,13 @@ def _resolve_scale(scale, joints: np.ndarray) -> float:
     return float(scale)
 
 
+def _facing(joints: np.ndarray) -> np.ndarray:
+    """(T, 3) (left hip - right hip) x (neck - pelvis), unnormalised: +x for a person standing z up
+    with the left hip at +y."""
+    J = sk.J
+    return np.cross(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["neck"]] - joints[:, J["pelvis"]])
+
+
 def _mirrored(joints: np.ndarray) -> bool:
     """Whether left and right are swapped: the toes point backwards from the hips' facing.
 
@@ -288,7 +295,7 @@ def _mirrored(joints: np.ndarray) -> bool:
     person standing z up with the left hip at +y; the toes (foot - ankle) point the same way.
     """
     J = sk.J
-    facing = np.cross(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["neck"]] - joints[:, J["pelvis"]])
+    facing = _facing(joints)
     toes = joints[:, [J["l_foot"], J["r_foot"]]] - joints[:, [J["l_ankle"], J["r_ankle"]]]  # (T, 2, 3)
     agree = np.einsum("tc,tsc->t", facing, toes)
     agree = agree[np.isfinite(agree)]
@@ -303,7 +310,7 @@ def _knees_backward(joints: np.ndarray) -> bool:
 
     joints: (T, 22, 3), z up."""
     J = sk.J
-    facing = np.cross(joints[:, J["l_hip"]] - joints[:, J["r_hip"]], joints[:, J["neck"]] - joints[:, J["pelvis"]])
+    facing = _facing(joints)
     facing /= np.maximum(np.linalg.norm(facing, axis=-1, keepdims=True), 1e-9)
     ahead = []
     for s in "lr":
