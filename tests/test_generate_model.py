@@ -53,6 +53,10 @@ def test_shapes_sizes_and_jit():
         lambda: G.init_generator(jax.random.key(0), dataclasses.replace(G.PRESETS["44M"], codebook_size=15360))
     )
     assert abs(count_params(shapes) / 1e6 - 43.2) < 0.1
+    shipped = jax.eval_shape(
+        lambda: G.init_generator(jax.random.key(0), dataclasses.replace(G.PRESETS["8M"], codebook_size=15360))
+    )
+    assert 2 * count_params(shipped) < 16e6  # bf16 beside the 3.9 MB tokenizer: under the 20 MB of assets
     assert G.compute_dtype(dataclasses.replace(MU, compute_dtype="auto")) == jnp.float32  # CPU
     assert G.resolve_attention(MU) == "xla"  # "auto" picks cuDNN only on GPU in bfloat16
 

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Callable
 
 from jaxschur.core import parallel
-from jaxschur.core.ckpt import META_FILE, latest_checkpoint, step_dir
+from jaxschur.core.ckpt import META_FILE, checkpoint_steps, latest_checkpoint, save_checkpoint, step_dir
 from jaxschur.core.io import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -108,3 +110,46 @@ def open_run(path, step: int | None = None, what: str = "a run") -> tuple[Path, 
     if not (ckpt / META_FILE).exists():
         raise FileNotFoundError(f"{ckpt}: no complete checkpoint there")
     return run_dir, ckpt, json.loads((run_dir / RUN_FILE).read_text())
+
+
+def export_run_dir(
+    out, params, *, config: dict, step: int, meta: dict, copy_from=None, files=(), extra: dict | None = None
+) -> Path:
+    """Write the loadable copy of a trained model that gets committed or shipped: RUN/run.json = meta,
+    one checkpoint at `step` holding `params` (already cast, no optimiser state) with `config` (and the
+    checkpoint's `extra` state), and
+    `files` copied from the run directory `copy_from` where they exist. Built in a folder beside
+    `out` and moved into place, so `out` is either the old copy or the whole new one."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        save_checkpoint(step_dir(str(tmp), int(step)), params, config=config, step=int(step), extra_state=extra)
+        for name in files:
+            if copy_from is not None and (Path(copy_from) / name).exists():
+                shutil.copy(Path(copy_from) / name, tmp / name)
+        atomic_write_text(tmp / RUN_FILE, json.dumps(meta, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out
+
+
+def best_step(run_dir, metric: str) -> int:
+    """The step of the run's complete checkpoint whose logged `metric` (log.jsonl, e.g. the periodic
+    "eval_loss" on val) is lowest; a FileNotFoundError where no checkpoint has that metric logged."""
+    run_dir = Path(run_dir)
+    logged = {}
+    if (run_dir / LOG_FILE).exists():
+        for line in (run_dir / LOG_FILE).read_text().splitlines():
+            row = json.loads(line) if line.strip() else {}
+            if metric in row:
+                logged[int(row["step"])] = float(row[metric])
+    done = [s for s in checkpoint_steps(str(run_dir)) if (Path(step_dir(str(run_dir), s)) / META_FILE).exists()]
+    scored = [(logged[s], s) for s in done if s in logged]
+    if not scored:
+        raise FileNotFoundError(f"{run_dir}: no complete checkpoint with {metric!r} in its {LOG_FILE}")
+    return min(scored)[1]

@@ -36,7 +36,7 @@ from jaxschur.core.config import to_dict
 from jaxschur.core.loop import LoopConfig, fit
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
-from jaxschur.core.run import METRICS_FILE, RUN_FILE, log_writer, open_run, write_run_json
+from jaxschur.core.run import METRICS_FILE, export_run_dir, log_writer, open_run, write_run_json
 from jaxschur.dataset.store import DatasetStore
 from jaxschur.evaluate.data import PairSampler, RobotClips, pad_windows
 from jaxschur.evaluate.evaluator import (
@@ -183,19 +183,19 @@ def save_state(out_dir: str, cfg: TrainConfig, state: dict, step: int, dataset: 
 def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
     """Copy a run's checkpoint (latest, or `step`) to `dst` without the optimiser state, with its
     run.json, normaliser and metrics.json: the folder to commit as the default evaluator."""
-    import shutil
-
-    run_dir, ckpt, _ = open_run(run_or_ckpt, step, "an evaluator run")
-    dst = Path(dst)
+    run_dir, ckpt, meta = open_run(run_or_ckpt, step, "an evaluator run")
     params, info = load_checkpoint(str(ckpt))
-    meta = json.loads((ckpt / "config.json").read_text())
-    save_checkpoint(
-        step_dir(str(dst), info["step"]), params, config=meta["config"], step=info["step"], extra_state=info["extra"]
+    config = json.loads((ckpt / "config.json").read_text())["config"]
+    return export_run_dir(
+        dst,
+        params,
+        config=config,
+        step=info["step"],
+        meta=meta,
+        copy_from=run_dir,
+        files=(NORMALIZER_FILE, METRICS_FILE),
+        extra=info["extra"],
     )
-    for name in (RUN_FILE, NORMALIZER_FILE, METRICS_FILE):
-        if (run_dir / name).exists():
-            shutil.copy(run_dir / name, dst / name)
-    return dst
 
 
 # --------------------------------------------------------------------------------- loop

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 DEFAULT_TOKENIZER = Path(__file__).resolve().parents[2] / "assets" / "tokenizer"  # the shipped FSQ tokenizer
+DEFAULT_GENERATOR = DEFAULT_TOKENIZER.parent / "generator"  # the shipped generator (trained on that tokenizer)
 
 
 def add_parsers(sub) -> None:
@@ -48,6 +49,20 @@ def add_parsers(sub) -> None:
         default=None,
         help="read text states from the memory-mapped cache per batch (default: when they exceed a quarter of RAM)",
     )
+    e = gsub.add_parser(
+        "export", help="a run's checkpoint -> a small loadable copy (bf16, no optimiser state) to commit or ship"
+    )
+    e.add_argument("run", help="generator run directory (or one of its step_XXXXXXXX checkpoints)")
+    e.add_argument("--out", required=True)
+    e.add_argument(
+        "--step", default=None, help="checkpoint step, or 'best': the lowest val loss logged (default: the latest)"
+    )
+    e.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    e.add_argument(
+        "--tokenizer",
+        default=None,
+        help="tokenizer run the copy names, absolute or relative to --out (e.g. ../tokenizer; default: the run's)",
+    )
     g.set_defaults(func=run_generator)
 
     p = sub.add_parser("generate", help="text -> motion tokens -> G1 motion file (and mp4)")
@@ -57,7 +72,9 @@ def add_parsers(sub) -> None:
         action="append",
         help='prompt (repeatable); "A, then B" generates the parts in sequence as one motion',
     )
-    p.add_argument("--generator", required=True, help="generator run directory")
+    p.add_argument(
+        "--generator", default=str(DEFAULT_GENERATOR), help="generator run directory (default: the shipped one)"
+    )
     p.add_argument("--tokenizer", default=None, help="tokenizer run (default: the one the generator was trained with)")
     p.add_argument("--out", required=True, help="motion .npz (several prompts: OUT_0.npz, OUT_1.npz, ...)")
     p.add_argument("--video", default=None, help="also render mp4 (same numbering)")
@@ -98,7 +115,22 @@ def train_config_from_args(args):
 def run_generator(args) -> int:
     import logging
 
-    from jaxschur.generate.pipeline import train_from_store
+    from jaxschur.core.run import best_step
+    from jaxschur.generate.pipeline import export_run, train_from_store
+
+    if args.gen_cmd == "export":
+        try:
+            step = args.step if args.step in (None, "best") else int(args.step)
+            if step == "best":
+                step = best_step(args.run, "eval_loss")
+                print(f"lowest val loss at step {step}")
+            out = export_run(args.run, args.out, step=step, dtype=args.dtype, tokenizer=args.tokenizer)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+        print(f"wrote {out} ({size / 1e6:.1f} MB, {args.dtype})")
+        return 0
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:

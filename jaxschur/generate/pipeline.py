@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from jaxschur.core.ckpt import load_meta
 from jaxschur.core.config import from_dict, to_dict
-from jaxschur.core.run import log_writer, open_run, write_run_json
+from jaxschur.core.run import LOG_FILE, export_run_dir, log_writer, open_run, write_run_json
 from jaxschur.dataset.store import DatasetStore
 from jaxschur.generate import train as G
 from jaxschur.generate.sample import SampleConfig, generate_long, generate_tokens, split_horizon
@@ -87,7 +89,7 @@ def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
 def token_sets(
     store, tokens: dict, cache, pad_id: int, max_len: int, fraction: float | None = None, stream: bool | None = None
 ) -> dict:
-    """{"train": TokenSet, "test": TokenSet | None}: one example per (caption, clip); `fraction`
+    """{"train", "val", "test": TokenSet | None}: one example per (caption, clip); `fraction`
     keeps the store's nested train subset of that size (the 20%-data ablation), test untouched.
     stream: keep the text states in the memory-mapped text cache and gather them per batch
     (`CachedText`; None: when a split's padded states would exceed `shards.memory_budget()`)."""
@@ -102,7 +104,7 @@ def token_sets(
             rows.append(row)
             seqs.append(tokens["clips"][cid])
     out = {}
-    for split in ("train", "test"):
+    for split in ("train", "val", "test"):
         if split not in by_split:
             out[split] = None
             continue
@@ -144,7 +146,8 @@ def train_from_store(
     stream: str = "robot",
     stream_data: bool | None = None,
 ) -> dict:
-    """Tokenise the store, cache its text states, train the generator (resumable). Returns test metrics.
+    """Tokenise the store, cache its text states, train the generator (resumable; its periodic
+    evaluation on the val split). Returns the test split's metrics.
 
     fraction: train on the nested train subset of that share (Table II's 20% data); stream: "robot"
     (the retargeted clips) or "curated" (the tracker's replays of the clips it kept, `curate`);
@@ -169,12 +172,12 @@ def train_from_store(
     if sets["train"] is None or len(sets["train"]) == 0:
         raise ValueError(f"{store_dir}: no captioned train clips with robot motion")
     log.info(
-        "generator data: %d train examples, %s test; %d tokens max",
+        "generator data: %d train examples, %d val, %d test; %d tokens max",
         len(sets["train"]),
-        len(sets["test"]) if sets["test"] is not None else 0,
+        *(len(sets[k]) if sets[k] is not None else 0 for k in ("val", "test")),
         sets["train"].tokens.shape[1],
     )
-    state = G.train(tcfg, sets["train"], str(out_dir), sets["test"], log_fn=log_writer(out_dir))
+    state = G.train(tcfg, sets["train"], str(out_dir), sets["val"], log_fn=log_writer(out_dir))
     return G.evaluate(tcfg, state["params"], sets["test"]) if sets["test"] is not None else {}
 
 
@@ -193,9 +196,11 @@ class TextToMotion:
 
     @classmethod
     def load(cls, run_dir, step: int | None = None, tokenizer_run: str | None = None) -> TextToMotion:
-        _, ckpt, meta = open_run(run_dir, step, "a generator run")
-        params, cfg = load_generator(str(ckpt))
-        tok = Tokenizer.load(tokenizer_run or meta["tokenizer"])
+        run, ckpt, meta = open_run(run_dir, step, "a generator run")
+        params, cfg = load_generator(str(ckpt), stored_dtype=meta.get("params_dtype", "float32"))
+        tok = Tokenizer.load(
+            tokenizer_run or os.path.normpath(run / meta["tokenizer"])
+        )  # an export names it relative to itself
         enc = load_text_encoder(from_dict(TextEncoderConfig, meta.get("text_encoder", {})))
         return cls(params, cfg, tok, enc, str(ckpt))
 
@@ -266,6 +271,22 @@ class TextToMotion:
             return consistent_motion(frames, self.tokenizer.layout, fps, text)
 
         return frames_to_motion(frames, self.tokenizer.layout, fps, text)
+
+
+def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16", tokenizer: str | None = None):
+    """A generator run's checkpoint (latest, or `step`) -> a loadable run directory `out` holding only it,
+    its arrays cast to `dtype` (no optimiser state), run.json ("params_dtype", "source") and log.jsonl.
+    tokenizer: the tokenizer run it names, absolute or relative to `out` (e.g. "../tokenizer" for a
+    generator shipped beside assets/tokenizer); default the run's. The token file is left behind."""
+    run_dir, ckpt, meta = open_run(run_or_ckpt, step, "a generator run")
+    params, _ = load_generator(str(ckpt), stored_dtype=meta.get("params_dtype", "float32"))
+    step = int(load_meta(str(ckpt))["step"])
+    ref = tokenizer or str(run_dir / meta["tokenizer"])
+    if not Path(os.path.normpath(Path(out) / ref)).exists():
+        raise FileNotFoundError(f"tokenizer {ref!r} not found (relative to {out}): pass the path the export will use")
+    meta.update(tokenizer=ref, params_dtype=dtype, source={"run": str(run_dir), "step": step})
+    cast = jax.tree.map(lambda x: np.asarray(x, dtype), params)
+    return export_run_dir(out, cast, config=meta["train"], step=step, meta=meta, copy_from=run_dir, files=(LOG_FILE,))
 
 
 def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=None):

@@ -385,14 +385,18 @@ def load_state(ckpt_dir: str, like: dict) -> tuple[dict, int]:
     return {"params": params, "opt": meta["opt_state"]}, int(meta["step"])
 
 
-def load_generator(ckpt_dir: str, cfg: GeneratorConfig | None = None) -> tuple[dict, GeneratorConfig]:
-    """(params, model config) of a training checkpoint, for sampling; cfg defaults to the one saved."""
+def load_generator(
+    ckpt_dir: str, cfg: GeneratorConfig | None = None, stored_dtype: str = "float32"
+) -> tuple[dict, GeneratorConfig]:
+    """(params as float32, model config) of a checkpoint, for sampling; cfg defaults to the one saved.
+    stored_dtype: the dtype its arrays were written in ("bfloat16" for an export, pipeline.export_run)."""
     if cfg is None:
         with open(os.path.join(ckpt_dir, META_FILE)) as f:
             cfg = from_dict(TrainConfig, json.load(f)["config"]).model
     like = jax.eval_shape(lambda: init_generator(jax.random.key(0), cfg))
-    params, _ = load_checkpoint(ckpt_dir, like=like)
-    return params, cfg
+    stored = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, stored_dtype), like)
+    params, _ = load_checkpoint(ckpt_dir, like=stored)
+    return jax.tree.map(lambda x: np.asarray(x, np.float32), params), cfg
 
 
 # ------------------------------------------------------------------------------------------ loop

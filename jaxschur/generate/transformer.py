@@ -114,6 +114,8 @@ class GeneratorConfig:
 
 PRESETS: dict[str, GeneratorConfig] = {
     "mu": GeneratorConfig(d_model=64, n_layers=2, n_heads=4),
+    # the shipped size: 7.8M parameters at 15360 codes (two thirds of them the embedding and head), 16 MB in bf16
+    "8M": GeneratorConfig(d_model=160, n_layers=8, n_heads=5),
     "44M": GeneratorConfig(d_model=512, n_layers=8, n_heads=8),
     "111M": GeneratorConfig(d_model=768, n_layers=12, n_heads=12),
     # the layer loop unrolled: faster to train than the scan at this size (gen_probe; docs/results.md)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
 from pathlib import Path
 
@@ -27,10 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.core.ckpt import load_checkpoint, save_checkpoint, step_dir
+from jaxschur.core.ckpt import load_checkpoint
 from jaxschur.core.config import from_dict
-from jaxschur.core.io import atomic_write_text
-from jaxschur.core.run import METRICS_FILE, RUN_FILE, open_run
+from jaxschur.core.run import METRICS_FILE, export_run_dir, open_run
 from jaxschur.robot import constants as C
 from jaxschur.robot.motion import Motion
 from jaxschur.robot.representation import FrameLayout, Normalizer, check_frame_format, unpack
@@ -183,10 +181,7 @@ def load_tokenizer(ckpt_dir: str, cfg: conv.TokenizerConfig, stored_dtype: str =
 def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16") -> Path:
     """A run's checkpoint (latest, or `step`) -> a loadable run directory `out` holding only it, its
     float arrays cast to `dtype` (no optimiser state), with run.json ("params_dtype", "source"),
-    normalizer.npz and the run's metrics.json. Written beside `out` first, then moved into place."""
-    import shutil
-    import tempfile
-
+    normalizer.npz and the run's metrics.json (core.run.export_run_dir)."""
     run_dir, ckpt, meta = open_run(run_or_ckpt, step, "a tokenizer run")
     model = from_dict(conv.TokenizerConfig, meta["train"]["model"])
     params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
@@ -194,24 +189,11 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
         lambda x: np.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x,
         {"params": params, "qstate": qstate},
     )
-    _, info = load_checkpoint(str(ckpt))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        save_checkpoint(step_dir(str(tmp), int(info["step"])), cast, config=meta["train"], step=int(info["step"]))
-        shutil.copy(run_dir / NORMALIZER_FILE, tmp / NORMALIZER_FILE)
-        if (run_dir / METRICS_FILE).exists():
-            shutil.copy(run_dir / METRICS_FILE, tmp / METRICS_FILE)
-        meta.update(params_dtype=dtype, source={"run": str(run_dir), "step": int(info["step"])})
-        atomic_write_text(tmp / RUN_FILE, json.dumps(meta, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-    return out
+    step = int(load_checkpoint(str(ckpt))[1]["step"])
+    meta.update(params_dtype=dtype, source={"run": str(run_dir), "step": step})
+    return export_run_dir(
+        out, cast, config=meta["train"], step=step, meta=meta, copy_from=run_dir, files=(NORMALIZER_FILE, METRICS_FILE)
+    )
 
 
 # ------------------------------------------------------------------------------------ evaluation
