@@ -455,6 +455,27 @@ def generation() -> list[str]:
     from jaxschur.evaluate.report import markdown_table
 
     out = []
+    for r in _runs("generator_runs.json"):
+        m = r["model"]
+        out += [
+            f"Generator {m['preset']} ({m['params'] / 1e6:.2f}M parameters) on {r['store']['hours']:g} h, {_dev(r)}, "
+            f"`results/generator_runs.json` (val split; exported at step {r['shipped']['step']}, the lowest val loss):",
+            "",
+            *_table(
+                ["step", "val loss", "val accuracy", "train loss", "train accuracy"],
+                [
+                    [
+                        str(x["step"]),
+                        f"{x['val_loss']:.3f}",
+                        f"{x['val_accuracy']:.3f}",
+                        f"{x['train_loss']:.3f}",
+                        f"{x['train_accuracy']:.3f}",
+                    ]
+                    for x in r["rows"]
+                ],
+            ),
+            "",
+        ]
     for r in _runs("generation_eval.json"):
         out += [
             f"Table II ({r['preset']}, {_dev(r)}, `results/generation_eval.json`; mean ± 95% interval):",
@@ -547,6 +568,27 @@ def headline() -> list[str]:
                 [
                     "generator 343M: training MFU, 75 tokens at batch 1",
                     f"{100 * r['mfu']:.1f}% MFU, {r['latency_75_tokens_ms']:.1f} ms",
+                    _dev(r),
+                ]
+            )
+    for r in _runs("generator_runs.json"):
+        x = r["shipped"]
+        rows.append(
+            [
+                f"shipped generator ({r['model']['preset']}), val split",
+                f"next-token loss {x['val_loss']:.2f}, accuracy {x['val_accuracy']:.2f} (step {x['step']}; later steps overfit)",
+                _dev(r),
+            ]
+        )
+    for r in _runs("tracker_table.json"):
+        by = {x["setting"]: x for x in r["rows"]}
+        if "success_rate" in by.get("generator", {}):
+            g, d = by["generator"], by.get("dataset", {})
+            vs = f" (the same captions' dataset clips: {d['success_rate']:.3f})" if "success_rate" in d else ""
+            rows.append(
+                [
+                    "shipped generator's motion tracked by the shipped tracker",
+                    f"{g['success_rate']:.3f} of {g['clips']} test captions{vs}",
                     _dev(r),
                 ]
             )

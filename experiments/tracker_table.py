@@ -1,7 +1,8 @@
 """Table III: can the tracker execute the motion? Dataset clips, the human route, uncurated and curated data.
 
 Command:   python -m experiments.tracker_table --data DIR [--policy assets/tracker] [--preset tiny|small]
-           [--max-clips 64] [--only dataset human_route raw_data ours] [--out runs/ablations]
+           [--max-clips 64] [--only dataset human_route raw_data ours generator] [--out runs/ablations]
+           [--generator assets/generator]
 Runtime:   tiny: ~10-20 minutes on the 2-core CPU (MJX rollouts compile for ~1 min per clip-count bucket,
            plus the models of experiments.ablations where they are not trained yet); small: one H100.
 Expected:  the paper's ordering: ours (a generator trained on the curated data) tracks best, then the
@@ -16,7 +17,9 @@ The rows (paper Sec. V-D), all rolled out by the same policy in MJX (`curate.rol
                captions, retargeted to the G1 by #5's IK;
   raw_data     the generator trained on the retargeted clips without curation (Table II's "ours");
   ours         the same generator trained on the store's `curated` stream (the tracker's replays of
-               the clips it kept): `curate` runs first if the store has no such stream.
+               the clips it kept): `curate` runs first if the store has no such stream;
+  generator    any generator run or export (--generator, default the shipped assets/generator), e.g.
+               `--only dataset generator`: will the robot do what the shipped models make?
 Generated rows use one motion per test caption (the first caption of each test clip, at most
 --max-clips). Models are shared with experiments.ablations (same --out, same preset): a model
 trained there is reused here. A row that cannot be made (say, curation kept no train clip) is
@@ -35,7 +38,7 @@ from jaxschur import results
 from jaxschur.tracker import ASSET_DIR
 
 RESULTS_NAME = "tracker_table.json"
-SETTINGS = ("dataset", "human_route", "raw_data", "ours")
+SETTINGS = ("dataset", "human_route", "raw_data", "ours", "generator")
 MODEL_OF = {"human_route": "human_route", "raw_data": "ours", "ours": "curated"}  # row -> ablations setting
 
 
@@ -116,7 +119,8 @@ def main(argv=None) -> None:
     p.add_argument("--data", required=True, help="dataset store (retargeted, with human clips)")
     p.add_argument("--policy", default=str(ASSET_DIR), help="tracker policy folder (default: the shipped one)")
     p.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
-    p.add_argument("--only", nargs="+", choices=SETTINGS, default=list(SETTINGS))
+    p.add_argument("--only", nargs="+", choices=SETTINGS, default=list(SETTINGS[:4]))
+    p.add_argument("--generator", default=None, help="the generator row's run (default: the shipped assets/generator)")
     p.add_argument("--max-clips", type=int, default=64, help="test clips / captions per row")
     p.add_argument("--out", default="runs/ablations", help="model run directories (shared with experiments.ablations)")
     p.add_argument("--results-dir", default=None)
@@ -141,6 +145,13 @@ def main(argv=None) -> None:
         try:
             if setting == "dataset":
                 row = track(policy, dataset_items)
+            elif setting == "generator":
+                from jaxschur.generate.cli import DEFAULT_GENERATOR
+                from jaxschur.generate.pipeline import TextToMotion
+
+                model = TextToMotion.load(args.generator or DEFAULT_GENERATOR)
+                row = track(policy, generated_items(model, prompts, float(spec["seconds"])))
+                row["generator"] = str(args.generator or "assets/generator")
             else:
                 if setting == "ours":
                     ensure_curated(args.data, args.policy)

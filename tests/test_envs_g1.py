@@ -38,7 +38,7 @@ def compile_cache_dir() -> str:
 @pytest.fixture(scope="module", autouse=True)
 def _compile_cache():
     """The persistent compilation cache for the MJX modules only: on for the module, off after it."""
-    from jaxschur.tracker.train import disable_compile_cache, enable_compile_cache
+    from jaxschur.core.compile_cache import disable_compile_cache, enable_compile_cache
 
     enable_compile_cache(compile_cache_dir())
     yield

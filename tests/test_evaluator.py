@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxschur.core.run import RUN_FILE
 from jaxschur.evaluate import evaluator as E
 from jaxschur.evaluate.cli import main
 from jaxschur.evaluate.data import RobotClips
@@ -246,9 +247,9 @@ def test_resume_is_exact(run_dir, store_dir, tmp_path, text_encoder):
     # the run as if killed after step 120, resumed by the same call: bit-identical to the uninterrupted one
     killed = tmp_path / "killed"
     shutil.copytree(run_dir / "step_00000120", killed / "step_00000120")
-    for name in (T.RUN_FILE, T.NORMALIZER_FILE):
+    for name in (RUN_FILE, T.NORMALIZER_FILE):
         shutil.copy(run_dir / name, killed / name)
-    cfg = from_dict(T.TrainConfig, json.loads((run_dir / T.RUN_FILE).read_text())["train"])
+    cfg = from_dict(T.TrainConfig, json.loads((run_dir / RUN_FILE).read_text())["train"])
     resumed = T.train(cfg, store_dir, killed, text_encoder=text_encoder)
     whole = E.Evaluator.load(run_dir, text_encoder=text_encoder)
     assert resumed.step == whole.step == 160

@@ -1,6 +1,10 @@
 """`generator train` + `generate` end to end on a tiny store, and the keypoint-consistent decoding."""
 
+import json
+
+import jax
 import numpy as np
+import pytest
 
 from jaxschur.cli import main
 from jaxschur.robot.motion import Motion, load_motion
@@ -78,6 +82,32 @@ def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # 
     assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, again))
     assert all(t.dtype == np.int32 and len(t) <= 15 and (t < t2m.tokenizer.num_codes).all() for t in got)
     assert all(np.array_equal(a, b) for a, b in zip(got, t2m.tokens(prompts, seconds=2, seed=3, batch=2)))
+    # export: the best-val checkpoint (both are logged), no optimiser state, the tokenizer named relative
+    # to the copy; a float32 copy samples exactly like the run, a bf16 one loads as float32
+    import shutil
+
+    from jaxschur.core.run import best_step
+
+    assert best_step(gen, "eval_loss") == 4  # step 2's checkpoint has no val loss logged
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint with 'nope'"):
+        best_step(gen, "nope")
+    shutil.copytree(run_dir, tmp_path / "assets" / "tokenizer")
+    for dtype in ("float32", "bfloat16"):
+        ship = tmp_path / "assets" / f"generator_{dtype}"
+        ex = ["generator", "export", str(gen), "--step", "best", "--out", str(ship), "--tokenizer", "../tokenizer"]
+        assert main([*ex, "--dtype", dtype]) == 0
+        meta = json.loads((ship / "run.json").read_text())
+        assert meta["tokenizer"] == "../tokenizer" and meta["params_dtype"] == dtype
+        assert not list(ship.glob("step_*/opt*")) and not (ship / "tokens.npz").exists()
+        shipped = TextToMotion.load(ship)
+        assert shipped.tokenizer.path.startswith(str(tmp_path / "assets" / "tokenizer"))
+        assert all(v.dtype == np.float32 for v in jax.tree.leaves(shipped.params))
+        if dtype == "float32":
+            best = TextToMotion.load(gen, step=best_step(gen, "eval_loss"))
+            want = best.tokens(prompts, seconds=2, seed=3, batch=2)
+            assert all(np.array_equal(a, b) for a, b in zip(want, shipped.tokens(prompts, seconds=2, seed=3, batch=2)))
+    assert main([*ex[:-1], "../nowhere"]) == 1
+    assert "tokenizer '../nowhere' not found" in capsys.readouterr().err
     # a generator run trained with a different config into the same directory is refused
     assert main(args[:-4] + ["--lr", "0.5"]) == 1
     assert "different config" in capsys.readouterr().err
@@ -85,7 +115,6 @@ def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # 
 
 
 def test_evaluate_scores_a_generator_run(store_dir, run_dir, tmp_path):  # noqa: F811
-    import json
 
     gen, ev, res = tmp_path / "gen", tmp_path / "ev", tmp_path / "res"
     assert (
@@ -158,7 +187,6 @@ def test_evaluate_scores_a_generator_run(store_dir, run_dir, tmp_path):  # noqa:
 def test_human_route_generator_and_data_views(store_dir, tmp_path, capsys):  # noqa: F811
     """The human route end to end: a tokenizer on human joints, a generator on its tokens (on half
     the train clips), motions decoded as HumanClips and retargeted to the G1; and the data views."""
-    import json
 
     from jaxschur.dataset import DatasetStore
     from jaxschur.generate.pipeline import TextToMotion, token_sets

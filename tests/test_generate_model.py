@@ -61,6 +61,18 @@ def test_shapes_sizes_and_jit():
     assert G.resolve_attention(MU) == "xla"  # "auto" picks cuDNN only on GPU in bfloat16
 
 
+def test_padding_for_cudnn_lengths_leaves_logits_unchanged(monkeypatch):
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    lengths = jnp.array([tokens.shape[1], 3, 5][: tokens.shape[0]], jnp.int32)
+    base = np.asarray(G.apply(params, MU, states, mask, tokens, lengths))
+    monkeypatch.setattr(G, "_pad_slots", lambda cfg, n: 3)  # cuDNN's even-length pad, here 3 slots
+    padded = np.asarray(G.apply(params, MU, states, mask, tokens, lengths))
+    assert padded.shape == base.shape
+    np.testing.assert_allclose(padded, base, atol=1e-5)
+
+
 def test_changing_motion_token_leaves_earlier_logits_unchanged():
     params = _params()
     states, mask = _text()

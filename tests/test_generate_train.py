@@ -153,3 +153,26 @@ def test_two_device_step_matches_single_device(ts, fsdp):
     assert abs(l1 - l2) < 1e-5
     for a, b in zip(p1, p2, strict=True):
         np.testing.assert_allclose(a, b, atol=2e-5)
+
+
+def test_token_noise_corrupts_inputs_not_targets(ts):
+    params = jax.jit(G.init_generator, static_argnums=1)(jax.random.key(1), MU)
+    batch = {k: jnp.asarray(v) for k, v in ts.take(np.arange(4)).items()}
+    loss = jax.jit(TR.generator_loss, static_argnums=(1, 4), static_argnames="token_noise")
+    key = jax.random.key(5)
+    clean, aux = loss(params, MU, batch, key, 0.0)
+    same, _ = loss(params, MU, batch, key, 0.0, token_noise=0.0)
+    assert float(same) == float(clean)  # off: the same loss as before the option existed
+    noisy, aux_n = loss(params, MU, batch, key, 0.0, token_noise=0.5)
+    assert float(aux_n["n_tokens"]) == float(aux["n_tokens"]) and float(noisy) != float(clean)
+    # the loss is the clean targets' NLL under the logits of the corrupted inputs, drawn as documented
+    tokens, lengths = batch["tokens"], batch["lengths"]
+    k_pick, k_code = jax.random.split(jax.random.fold_in(key, 1))
+    valid = jnp.arange(tokens.shape[1])[None, :] < lengths[:, None]
+    pick = jax.random.bernoulli(k_pick, 0.5, tokens.shape) & valid
+    assert 0 < int(pick.sum()) < int(valid.sum())
+    inputs = jnp.where(pick, jax.random.randint(k_code, tokens.shape, 0, MU.codebook_size), tokens)
+    logits = G.apply(params, MU, batch["text_states"], batch["text_mask"], inputs, lengths)
+    targets, weights = TR.targets_and_weights(MU, jnp.where(valid, tokens, MU.pad_id), lengths)
+    nll = jax.nn.logsumexp(logits, -1) - jnp.take_along_axis(logits, targets[..., None], -1)[..., 0]
+    np.testing.assert_allclose(float(noisy), float(jnp.sum(nll * weights) / jnp.sum(weights)), rtol=1e-5)

@@ -110,6 +110,12 @@ def test_tokenizer_round_trip_api(run_dir, store_dir):
     idx = tok.encode_frames(frames)
     assert idx.shape == (10,)
     assert tok.decode_frames(idx).shape == (40, tok.layout.dim)
+    # many clips at once (buckets, batches, padded short chunks) give each clip's own tokens
+    rng = np.random.default_rng(1)
+    clips = [rng.normal(size=(n, tok.layout.dim)).astype(np.float32) for n in (37, 5, 40, 70, 38, 1, 64)]
+    many = tok.encode_many(clips, batch=2)
+    assert [len(t) for t in many] == [-(-len(c) // tok.stride) for c in clips]
+    assert all(np.array_equal(a, tok.encode_frames(c)) for a, c in zip(many, clips))
     with pytest.raises(FileNotFoundError, match="not a tokenizer run"):
         Tokenizer.load(store_dir)
 

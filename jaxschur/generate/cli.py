@@ -165,6 +165,13 @@ def _numbered(path: str | None, i: int, n: int) -> str | None:
 
 
 def run_generate(args) -> int:
+    from jaxschur.core.compile_cache import compile_cache
+
+    with compile_cache():  # a second call loads the sampler and the IK programs the first compiled
+        return _generate(args)
+
+
+def _generate(args) -> int:
     from jaxschur.generate.pipeline import TextToMotion
     from jaxschur.robot.motion import save_motion
 

@@ -38,6 +38,7 @@ from jaxschur.robot.motion import Motion
 from jaxschur.robot.representation import unpack
 from jaxschur.text import TextEncoderConfig, build_text_cache, load_text_encoder
 from jaxschur.tokenizer.cli import load_tokens, save_tokens
+from jaxschur.tokenizer.data import motion_frames
 from jaxschur.tokenizer.run import Tokenizer, frames_to_motion
 from jaxschur.tokenizer.shards import want_stream
 
@@ -49,9 +50,10 @@ TOKENS_FILE = "tokens.npz"
 # ------------------------------------------------------------------------------------ data
 
 
-def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
-    """Every robot clip of the store -> token file (reused when it exists and matches the tokenizer).
-    A human-motion tokenizer encodes the same clips' canonical human joints instead."""
+def tokenize_store(tokenizer, store, out_path, stream: str = "robot", chunk: int = 1024) -> dict:
+    """Every robot clip of the store -> token file (reused when it exists and matches the tokenizer),
+    `chunk` clips encoded at a time (`Tokenizer.encode_many`). A human-motion tokenizer encodes the
+    same clips' canonical human joints instead."""
 
     out_path = Path(out_path)
     if out_path.exists():
@@ -65,23 +67,30 @@ def tokenize_store(tokenizer, store, out_path, stream: str = "robot") -> dict:
     human = tokenizer.layout.name == "human"  # the human route: canonical joints of the same clips
     if human:
         from jaxschur.tokenizer.human import human_frames_of
-    ids, toks, splits = [], [], []
+
     if stream not in store.streams:
         raise ValueError(
             f"{store.root}: no {stream!r} stream (streams: {sorted(store.streams)}); "
             + ("run `python -m jaxschur curate` first" if stream == "curated" else "retarget the store first")
         )
-    for r in store.clips(stream=stream):
-        try:
-            if human:
-                toks.append(tokenizer.encode_frames(human_frames_of(store, r.id)))
-            else:
-                toks.append(tokenizer.encode_motion(store.load_robot(r.id, stream)))
-        except Exception as e:  # noqa: BLE001 -- a bad clip is reported and skipped
-            log.warning("skipped %s: %s", r.id, e)
-            continue
-        ids.append(r.id)
-        splits.append(r.split)
+    ids, toks, splits = [], [], []
+    rows = list(store.clips(stream=stream))
+    for start in range(0, len(rows), chunk):  # frames of `chunk` clips in memory at a time
+        part, frames = [], []
+        for r in rows[start : start + chunk]:
+            try:
+                frames.append(
+                    human_frames_of(store, r.id)
+                    if human
+                    else motion_frames(store.load_robot(r.id, stream), tokenizer.layout)
+                )
+            except Exception as e:  # noqa: BLE001 -- a bad clip is reported and skipped
+                log.warning("skipped %s: %s", r.id, e)
+                continue
+            part.append(r)
+        toks.extend(tokenizer.encode_many(frames))
+        ids.extend(r.id for r in part)
+        splits.extend(r.split for r in part)
     save_tokens(out_path, ids, toks, splits, tokenizer.num_codes, tokenizer.stride, str(tokenizer.path), stream=stream)
     return load_tokens(out_path)
 
@@ -284,6 +293,7 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
     ref = tokenizer or str(run_dir / meta["tokenizer"])
     if not Path(os.path.normpath(Path(out) / ref)).exists():
         raise FileNotFoundError(f"tokenizer {ref!r} not found (relative to {out}): pass the path the export will use")
+    meta["train"]["model"]["compute_dtype"] = "auto"  # sampled in bf16 on a GPU, float32 on the CPU
     meta.update(tokenizer=ref, params_dtype=dtype, source={"run": str(run_dir), "step": step})
     cast = jax.tree.map(lambda x: np.asarray(x, dtype), params)
     return export_run_dir(out, cast, config=meta["train"], step=step, meta=meta, copy_from=run_dir, files=(LOG_FILE,))

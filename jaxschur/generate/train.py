@@ -208,11 +208,20 @@ def targets_and_weights(cfg: GeneratorConfig, tokens, lengths) -> tuple[jax.Arra
 
 
 def generator_loss(
-    params, cfg: GeneratorConfig, batch: dict, key=None, drop_prob: float = 0.0, *, gather: Callable | None = None
+    params,
+    cfg: GeneratorConfig,
+    batch: dict,
+    key=None,
+    drop_prob: float = 0.0,
+    *,
+    token_noise: float = 0.0,
+    gather: Callable | None = None,
 ) -> tuple[jax.Array, dict]:
     """Mean next-token cross-entropy over the batch's motion targets (incl. END). batch as
-    `TokenSet.batch_at`; key drives the text dropout (none if key is None or drop_prob is 0).
-    Returns (loss, {"accuracy", "n_tokens", "dropped"})."""
+    `TokenSet.batch_at`; key drives the text dropout (none if key is None or drop_prob is 0) and the
+    token noise: that share of the motion tokens fed in is replaced by random codes while the targets
+    stay the clean tokens (T2M-GPT's corruption: the model learns to continue from imperfect history,
+    as it must when sampling). Returns (loss, {"accuracy", "n_tokens", "dropped"})."""
     text_mask = batch["text_mask"].astype(jnp.bool_)
     b = text_mask.shape[0]
     dropped = jnp.zeros((b,), jnp.bool_)
@@ -222,7 +231,12 @@ def generator_loss(
     tokens, lengths = batch["tokens"], batch["lengths"].astype(jnp.int32)
     # PAD slots are ignored by the mask already; make them PAD so any id stored there is harmless.
     tokens = jnp.where(jnp.arange(tokens.shape[1])[None, :] < lengths[:, None], tokens, cfg.pad_id)
-    logits = apply(params, cfg, batch["text_states"], text_mask, tokens, lengths, gather=gather)  # (B, T+1, V)
+    inputs = tokens
+    if key is not None and token_noise > 0:
+        k_pick, k_code = jax.random.split(jax.random.fold_in(key, 1))  # the dropout's draw stays as it was
+        noisy = jax.random.bernoulli(k_pick, token_noise, tokens.shape) & (tokens != cfg.pad_id)
+        inputs = jnp.where(noisy, jax.random.randint(k_code, tokens.shape, 0, cfg.codebook_size), tokens)
+    logits = apply(params, cfg, batch["text_states"], text_mask, inputs, lengths, gather=gather)  # (B, T+1, V)
     targets, weights = targets_and_weights(cfg, tokens, lengths)
     picked = jnp.take_along_axis(logits, targets[..., None], axis=-1)[..., 0]  # (B, T + 1)
     nll = jax.nn.logsumexp(logits, axis=-1) - picked
@@ -241,12 +255,13 @@ def generator_loss(
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(LoopConfig):
-    """Generator training run (LoopConfig's fields). fsdp: shard params and optimiser state over the
-    devices."""
+    """Generator training run (LoopConfig's fields). token_noise: see generator_loss; fsdp: shard
+    params and optimiser state over the devices."""
 
     steps: int = 20_000
     batch: int = 64
     cfg_dropout: float = 0.1
+    token_noise: float = 0.0  # share of input motion tokens replaced by random codes (generator_loss)
     fsdp: bool = False
     optim: OptimConfig = dataclasses.field(
         default_factory=lambda: OptimConfig(lr=2e-4, warmup_steps=1000, total_steps=20_000)
@@ -314,7 +329,9 @@ def make_train_step(cfg: TrainConfig, mesh: Mesh | None = None) -> Callable:
         gather = functools.partial(jax.lax.with_sharding_constraint, shardings=replicated)
 
     def loss_fn(params, batch, key):
-        return generator_loss(params, cfg.model, batch, key, cfg.cfg_dropout, gather=gather)
+        return generator_loss(
+            params, cfg.model, batch, key, cfg.cfg_dropout, token_noise=cfg.token_noise, gather=gather
+        )
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 

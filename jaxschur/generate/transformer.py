@@ -383,6 +383,12 @@ def forward(
     return h, kv
 
 
+def _pad_slots(cfg: GeneratorConfig, n: int) -> int:
+    """Masked PAD slots appended to a training sequence of n positions: cuDNN's fused attention with a
+    mask takes even lengths only (1 for an odd n there, else 0)."""
+    return n % 2 if resolve_attention(cfg) == "cudnn" else 0
+
+
 def apply(
     params: Params,
     cfg: GeneratorConfig,
@@ -403,11 +409,14 @@ def apply(
         lengths = jnp.full((b,), t, jnp.int32)
     assert lengths.shape == (b,), lengths.shape
     top = gather({k: v for k, v in params.items() if k != "layers"})
-    token_valid = jnp.arange(t)[None, :] < lengths[:, None]  # (B, T)
+    extra = _pad_slots(cfg, s + 1 + t)
+    if extra:
+        tokens = jnp.pad(tokens, ((0, 0), (0, extra)), constant_values=cfg.pad_id)
+    token_valid = jnp.arange(t + extra)[None, :] < lengths[:, None]  # (B, T)
     x, valid = embed_sequence(top, cfg, text_states, text_mask, tokens, token_valid)
     h, _ = forward(params, cfg, x, valid, s + 1, gather=gather)
     top = _cast(top, compute_dtype(cfg))
-    return _train_head(cfg, top, h[:, s:])  # (B, T + 1, V)
+    return _train_head(cfg, top, h[:, s : s + t + 1])  # (B, T + 1, V)
 
 
 # -------------------------------------------------------------------------------------- KV cache

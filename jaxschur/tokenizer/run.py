@@ -99,15 +99,38 @@ class Tokenizer:
     # -- frames <-> tokens (un-normalised frames in, un-normalised frames out)
 
     def encode_frames(self, frames) -> np.ndarray:
-        """frames (T, E) -> indices (ceil(T / stride),) int32. The tail is padded by repeating the last frame."""
-        frames = np.asarray(frames, np.float32)
-        assert frames.ndim == 2 and frames.shape[1] == self.layout.dim, (frames.shape, self.layout.dim)
-        T = frames.shape[0]
-        S = -(-T // self.stride)
-        pad = _bucket(S) * self.stride - T  # bucketed lengths: few compilations over a dataset
-        x = np.concatenate([frames, np.repeat(frames[-1:], pad, axis=0)])
-        x = np.asarray(self.normalizer.normalize(x), np.float32)[None]
-        return np.asarray(_encode_fn(self.cfg)(self.params, self.qstate, jnp.asarray(x)))[0, :S].astype(np.int32)
+        """frames (T, E) -> indices (ceil(T / stride),) int32. The tail is padded by repeating the last
+        frame, to a bucketed length (few compilations over a dataset)."""
+        return self.encode_many([frames], batch=1)[0]
+
+    def encode_many(self, frames_list, batch: int = 64) -> list[np.ndarray]:
+        """encode_frames of many clips at once: clips of one length bucket share a call of `batch` rows
+        (a short chunk padded with copies to a power of two), so a store costs one dispatch per `batch` clips instead of
+        one per clip, and one compilation per bucket. Each row is padded exactly as encode_frames pads it."""
+        frames_list = [np.asarray(f, np.float32) for f in frames_list]
+        out: list[np.ndarray | None] = [None] * len(frames_list)
+        groups: dict[int, list[int]] = {}
+        for i, f in enumerate(frames_list):
+            assert f.ndim == 2 and f.shape[1] == self.layout.dim, (f.shape, self.layout.dim)
+            groups.setdefault(_bucket(-(-f.shape[0] // self.stride)), []).append(i)
+        fn = _encode_fn(self.cfg)
+        for bucket, rows in sorted(groups.items()):
+            n = bucket * self.stride
+            for start in range(0, len(rows), batch):
+                chunk = rows[start : start + batch]
+                x = np.stack(
+                    [
+                        np.concatenate([f, np.repeat(f[-1:], n - len(f), axis=0)])
+                        for f in map(frames_list.__getitem__, chunk)
+                    ]
+                )
+                x = np.asarray(self.normalizer.normalize(x), np.float32)
+                rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())  # a short chunk: the next power of 2
+                x = np.concatenate([x, np.repeat(x[-1:], rows_in_call - len(chunk), axis=0)])
+                idx = np.asarray(fn(self.params, self.qstate, jnp.asarray(x)))
+                for j, r in enumerate(chunk):
+                    out[r] = idx[j, : -(-len(frames_list[r]) // self.stride)].astype(np.int32)
+        return out
 
     def decode_frames(self, indices) -> np.ndarray:
         """indices (S,) -> frames (S * stride, E), un-normalised."""

@@ -55,6 +55,7 @@ from jaxschur.core.ckpt import (
     save_checkpoint,
     step_dir,
 )
+from jaxschur.core.compile_cache import cache_dir, enable_compile_cache
 from jaxschur.core.config import from_dict, get_preset
 from jaxschur.dataset.store import DatasetStore
 from jaxschur.envs.g1 import randomize as rnd
@@ -301,32 +302,6 @@ def plot_curve(history: list, path, title: str = "tracker") -> Path | None:
 # --------------------------------------------------------------------------------- training
 
 
-def _reset_compile_cache() -> None:
-    """Let the next compile choose the persistent cache afresh (the first compile of a process fixes
-    it). Public since JAX 0.4 (`jax.experimental.compilation_cache`); where a JAX lacks it, the
-    setting applies to the next process only."""
-    try:
-        from jax.experimental.compilation_cache import compilation_cache
-
-        compilation_cache.reset_cache()
-    except (ImportError, AttributeError):
-        log.warning("this JAX cannot reset its compilation cache: the cache setting takes effect in a new process")
-
-
-def enable_compile_cache(path: str) -> None:
-    """Turn on JAX's persistent compilation cache at `path` (later chunks of a run then skip compiling
-    when their program is unchanged), even after this process has compiled something."""
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    _reset_compile_cache()
-
-
-def disable_compile_cache() -> None:
-    """Turn JAX's persistent compilation cache off again (after `enable_compile_cache`)."""
-    jax.config.update("jax_compilation_cache_dir", None)
-    _reset_compile_cache()
-
-
 def make_env(cfg: TrackerConfig, clips: ReferenceClips) -> TrackingEnv:
     return TrackingEnv(clips, cfg.env)
 
@@ -413,7 +388,7 @@ def train(
 
     os.makedirs(out_dir, exist_ok=True)
     if cfg.compile_cache and not getattr(jax.config, "jax_compilation_cache_dir", None):
-        enable_compile_cache(os.path.expanduser(os.environ.get("JAXSCHUR_JAX_CACHE", cfg.compile_cache)))
+        enable_compile_cache(cache_dir(cfg.compile_cache))
     log_fn = log_fn or (lambda s, m: log.info("step %d %s", s, " ".join(f"{k}={v:.4g}" for k, v in m.items())))
     t0 = _clock()
     env = make_env(cfg, clips)
