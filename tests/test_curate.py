@@ -621,3 +621,30 @@ def test_tracker_train_set_overrides_reach_the_config(monkeypatch):
     assert cfg.env.reward.root_pos_sigma == T.get_config("h100").env.reward.root_pos_sigma
     assert main(["tracker", "train", "--data", "store", "--set", "env.reward.nope=1"]) != 0
     assert len(calls) == 1  # the refused override never reached training
+
+
+def test_track_cli_says_whether_each_file_tracks(policy, motions, tmp_path, monkeypatch, capsys):
+    """`track FILE...`: one MJX replay of every file, a line (or a JSON object) each, the simulated motion saved."""
+    import json
+
+    from jaxschur.cli import main
+    from jaxschur.robot.motion import load_motion, save_motion
+    from jaxschur.tracker import policy as P
+
+    paths = [str(save_motion(tmp_path / n, m)) for n, m in zip(("stand.npz", "fly.npz"), motions)]
+    monkeypatch.setattr(P, "load_policy", lambda path: policy)
+    assert main(["track", *paths, "--out", str(tmp_path / "sim.npz")]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()[-2:]
+    assert lines[0].startswith(f"{paths[0]}: tracked to the end; MPJPE")
+    assert lines[1].startswith(f"{paths[1]}: fell at ") and "of 1.0 s" in lines[1]
+    sim = load_motion(tmp_path / "sim_0.npz")
+    assert sim.num_frames == motions[0].num_frames and sim.fk_error()[0] < 1e-5
+    assert main(["track", *paths, "--json"]) == 0
+    out = capsys.readouterr().out
+    rows = json.loads(out[out.index("[") :])
+    assert [(r["file"], r["tracked"], r["failure"]) for r in rows] == [
+        (paths[0], True, None),
+        (paths[1], False, "fell"),
+    ]
+    assert rows[1]["tracked_seconds"] < rows[1]["seconds"] and rows[0]["mpkpe"] < 0.08
+    assert main(["track", str(tmp_path / "missing.npz")]) == 1

@@ -81,7 +81,7 @@ def run_train(args) -> int:
 
 def run_generate(args) -> int:
     from jaxschur.baselines import mdm
-    from jaxschur.generate.cli import _numbered
+    from jaxschur.generate.cli import numbered_path
     from jaxschur.robot.motion import save_motion
 
     try:
@@ -90,10 +90,10 @@ def run_generate(args) -> int:
         motions = model.motion(args.text, seconds=args.seconds, seed=args.seed, consistent=not args.no_ik, **opts)
         n = len(args.text)
         for i, (prompt, motion) in enumerate(zip(args.text, motions)):
-            out = _numbered(args.out, i, n)
+            out = numbered_path(args.out, i, n)
             save_motion(out, motion)
             print(f"wrote {out}: {motion.num_frames} frames ({motion.duration:.1f} s) for {prompt!r}")
-            video = _numbered(args.video, i, n)
+            video = numbered_path(args.video, i, n)
             if video:
                 from jaxschur.render import render_motion
 

@@ -157,7 +157,7 @@ def run_generator(args) -> int:
     return 0
 
 
-def _numbered(path: str | None, i: int, n: int) -> str | None:
+def numbered_path(path: str | None, i: int, n: int) -> str | None:
     if path is None or n == 1:
         return path
     p = Path(path)
@@ -189,12 +189,12 @@ def _generate(args) -> int:
         n = len(args.text)
         for i, (prompt, toks) in enumerate(zip(args.text, tokens)):
             motion = t2m.motion(toks, text=(prompt,), consistent=not args.no_ik)
-            out = _numbered(args.out, i, n)
+            out = numbered_path(args.out, i, n)
             save_motion(out, motion)
             print(
                 f"wrote {out}: {len(toks)} tokens -> {motion.num_frames} frames ({motion.duration:.1f} s) for {prompt!r}"
             )
-            video = _numbered(args.video, i, n)
+            video = numbered_path(args.video, i, n)
             if video:
                 from jaxschur.render import render_motion
 

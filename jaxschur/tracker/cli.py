@@ -101,6 +101,17 @@ def add_parsers(sub) -> None:
     c.add_argument("--no-record", action="store_true", help="do not write results/curation.json")
     c.set_defaults(func=run_curate)
 
+    k = sub.add_parser(
+        "track",
+        help="will the robot do this? the tracker replays motion files in MJX: tracked or where it fell, MPJPE/MPKPE",
+    )
+    k.add_argument("motions", nargs="+", help="robot motion .npz files (generated, imported, retargeted)")
+    k.add_argument("--policy", default=str(ASSET_DIR), help="default: the shipped assets/tracker")
+    k.add_argument("--out", default=None, help="the simulated motion .npz (several files: OUT_0.npz, OUT_1.npz, ...)")
+    k.add_argument("--video", default=None, help="also render the simulated motion (same numbering)")
+    k.add_argument("--json", action="store_true", help="print a JSON list, one object per file, instead of lines")
+    k.set_defaults(func=run_track)
+
 
 def run_tracker(args) -> int:
     import logging
@@ -227,4 +238,61 @@ def run_curate(args) -> int:
             run.update(s)
             print(f"-> {results.record_run('curation.json', run)}")
     parallel.barrier("curate: store and results written")  # no process exits before process 0 wrote
+    return 0
+
+
+def track_rows(policy, paths) -> list[tuple[dict, object]]:
+    """(row, simulated Motion) per motion file: the policy's MJX replay of each (one rollout for all).
+    row: {"file", "tracked", "seconds", "tracked_seconds", "mpjpe", "mpkpe", "failure"}."""
+    from jaxschur.curate.rollout import curate_motions
+    from jaxschur.robot.motion import load_motion
+
+    items = [(str(p), load_motion(p)) for p in paths]
+    out = []
+    for (path, m), r in zip(items, curate_motions(policy, items)):
+        row = {
+            "file": path,
+            "tracked": bool(r.success),
+            "seconds": m.num_frames / m.fps,
+            "tracked_seconds": r.tracked_frames / m.fps,
+            "mpjpe": r.mpjpe,
+            "mpkpe": r.mpkpe,
+            "failure": None if r.failure is None else r.failure["mode"],
+        }
+        out.append((row, r.motion))
+    return out
+
+
+def run_track(args) -> int:
+    from jaxschur.generate.cli import numbered_path
+    from jaxschur.robot.motion import MotionFileError, save_motion
+    from jaxschur.tracker.policy import load_policy
+
+    try:
+        rows = track_rows(load_policy(args.policy), args.motions)
+    except (ValueError, FileNotFoundError, MotionFileError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    for i, (row, sim) in enumerate(rows):
+        out, video = numbered_path(args.out, i, len(rows)), numbered_path(args.video, i, len(rows))
+        if out:
+            save_motion(out, sim)
+            row["sim"] = out
+        if video:
+            from jaxschur.render import render_motion
+
+            render_motion(sim, video)
+            row["video"] = video
+        if not args.json:
+            how = (
+                "tracked to the end"
+                if row["tracked"]
+                else f"{row['failure'] or 'failed'} at {row['tracked_seconds']:.1f} s of {row['seconds']:.1f} s"
+            )
+            print(
+                f"{row['file']}: {how}; MPJPE {100 * row['mpjpe']:.1f} cm, MPKPE {100 * row['mpkpe']:.1f} cm"
+                + (f" -> {out}" if out else "")
+            )
+    if args.json:
+        print(json.dumps([row for row, _ in rows], indent=2))
     return 0
