@@ -116,10 +116,9 @@ def export_run_dir(
     out, params, *, config: dict, step: int, meta: dict, copy_from=None, files=(), extra: dict | None = None
 ) -> Path:
     """Write the loadable copy of a trained model that gets committed or shipped: RUN/run.json = meta,
-    one checkpoint at `step` holding `params` (already cast, no optimiser state) with `config` (and the
-    checkpoint's `extra` state), and
-    `files` copied from the run directory `copy_from` where they exist. Built in a folder beside
-    `out` and moved into place, so `out` is either the old copy or the whole new one."""
+    one checkpoint at `step` holding `params` (already cast, no optimiser state) with `config` and
+    `extra` state, and `files` copied from the run directory `copy_from` where they exist. Built in
+    a folder beside `out` and moved into place, so `out` is either the old copy or the whole new one."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))

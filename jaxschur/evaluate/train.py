@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
 from pathlib import Path
 from typing import Callable
@@ -185,11 +184,10 @@ def export_run(run_or_ckpt, dst, step: int | None = None) -> Path:
     run.json, normaliser and metrics.json: the folder to commit as the default evaluator."""
     run_dir, ckpt, meta = open_run(run_or_ckpt, step, "an evaluator run")
     params, info = load_checkpoint(str(ckpt))
-    config = json.loads((ckpt / "config.json").read_text())["config"]
     return export_run_dir(
         dst,
         params,
-        config=config,
+        config=info["config"],
         step=info["step"],
         meta=meta,
         copy_from=run_dir,

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxschur.core.ckpt import load_checkpoint
+from jaxschur.core.ckpt import load_checkpoint, load_meta
 from jaxschur.core.config import from_dict
 from jaxschur.core.run import METRICS_FILE, export_run_dir, open_run
 from jaxschur.robot import constants as C
@@ -77,14 +77,13 @@ class Tokenizer:
         model = model if precision is None else dataclasses.replace(model, compute_dtype=resolve_precision(precision))
         params, qstate = load_tokenizer(str(ckpt), model, meta.get("params_dtype", "float32"))
         normalizer = Normalizer.load(run_dir / NORMALIZER_FILE)
-        _, info = load_checkpoint(str(ckpt))
         return cls(
             model,
             jax.device_put(params),
             jax.device_put(qstate),
             normalizer,
             as_layout(meta["layout"]),
-            int(info["step"]),
+            int(load_meta(str(ckpt))["step"]),  # its config.json only: the arrays are read once, above
             str(ckpt),
         )
 
@@ -105,8 +104,8 @@ class Tokenizer:
 
     def encode_many(self, frames_list, batch: int = 64) -> list[np.ndarray]:
         """encode_frames of many clips at once: clips of one length bucket share a call of `batch` rows
-        (a short chunk padded with copies to a power of two), so a store costs one dispatch per `batch` clips instead of
-        one per clip, and one compilation per bucket. Each row is padded exactly as encode_frames pads it."""
+        (a short chunk padded with copies to a power of two), so a store costs one dispatch per `batch`
+        clips instead of one per clip. Each row is padded exactly as encode_frames pads it."""
         frames_list = [np.asarray(f, np.float32) for f in frames_list]
         out: list[np.ndarray | None] = [None] * len(frames_list)
         groups: dict[int, list[int]] = {}
@@ -121,7 +120,7 @@ class Tokenizer:
                 x = np.stack(
                     [
                         np.concatenate([f, np.repeat(f[-1:], n - len(f), axis=0)])
-                        for f in map(frames_list.__getitem__, chunk)
+                        for f in (frames_list[r] for r in chunk)
                     ]
                 )
                 x = np.asarray(self.normalizer.normalize(x), np.float32)
@@ -212,7 +211,7 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
         lambda x: np.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x,
         {"params": params, "qstate": qstate},
     )
-    step = int(load_checkpoint(str(ckpt))[1]["step"])
+    step = int(load_meta(str(ckpt))["step"])
     meta.update(params_dtype=dtype, source={"run": str(run_dir), "step": step})
     return export_run_dir(
         out, cast, config=meta["train"], step=step, meta=meta, copy_from=run_dir, files=(NORMALIZER_FILE, METRICS_FILE)

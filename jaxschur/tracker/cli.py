@@ -243,23 +243,16 @@ def run_curate(args) -> int:
 
 def track_rows(policy, paths) -> list[tuple[dict, object]]:
     """(row, simulated Motion) per motion file: the policy's MJX replay of each (one rollout for all).
-    row: {"file", "tracked", "seconds", "tracked_seconds", "mpjpe", "mpkpe", "failure"}."""
+    row: {"file", "tracked", then `tracker.evaluate.result_row`'s fields but "success"}."""
     from jaxschur.curate.rollout import curate_motions
     from jaxschur.robot.motion import load_motion
+    from jaxschur.tracker.evaluate import result_row
 
     items = [(str(p), load_motion(p)) for p in paths]
     out = []
     for (path, m), r in zip(items, curate_motions(policy, items)):
-        row = {
-            "file": path,
-            "tracked": bool(r.success),
-            "seconds": m.num_frames / m.fps,
-            "tracked_seconds": r.tracked_frames / m.fps,
-            "mpjpe": r.mpjpe,
-            "mpkpe": r.mpkpe,
-            "failure": None if r.failure is None else r.failure["mode"],
-        }
-        out.append((row, r.motion))
+        row = result_row(r, m)
+        out.append(({"file": path, "tracked": row.pop("success"), **row}, r.motion))
     return out
 
 

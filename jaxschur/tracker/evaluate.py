@@ -101,34 +101,35 @@ def top_speed(root_pos, fps: float) -> float:
     return float(v.max()) if v.size else 0.0
 
 
+def result_row(r, m) -> dict:
+    """The JSON-ready outcome of one rolled-out motion `m` (a `ClipResult` r): success, MPJPE / MPKPE
+    (m), the motion's seconds and the seconds tracked before a failure (all of them on success), how
+    fast the reference travels (`ground_speed`, `top_speed`, m/s), and for a failure how it ended
+    ("failure": fell | drifted, with the pelvis' uprightness, its drop below the reference's and the
+    root's horizontal offset at the last tracked frame; null on success)."""
+    f = r.failure or {}
+    return {
+        "success": bool(r.success),
+        "mpjpe": float(r.mpjpe),
+        "mpkpe": float(r.mpkpe),
+        "seconds": r.num_frames / m.fps,
+        "tracked_seconds": r.tracked_frames / m.fps,
+        "ground_speed": ground_speed(m.root_pos, m.fps),
+        "top_speed": top_speed(m.root_pos, m.fps),
+        "failure": f.get("mode"),
+        "failure_upright": f.get("upright"),
+        "failure_drop_m": f.get("drop_m"),
+        "failure_root_xy_m": f.get("root_xy_m"),
+    }
+
+
 def clip_rows(store, res, items) -> list[dict]:
-    """One JSON-ready row per rolled-out clip: id, caption, tags, success, MPJPE / MPKPE (m), the
-    clip's seconds and the seconds tracked before a failure (all of them on success), how fast the
-    reference travels (`ground_speed`, `top_speed`, m/s), and for a failure how it ended ("failure":
-    fell | drifted, with the pelvis' uprightness, its drop below the reference's and the root's
-    horizontal offset at the last tracked frame; null on success)."""
+    """One JSON-ready row per rolled-out store clip: its id, caption and tags, then `result_row`."""
     rows = []
     for r, (clip_id, m) in zip(res, items, strict=True):
         rec = store.record(clip_id)
-        f = r.failure or {}
-        rows.append(
-            {
-                "id": clip_id,
-                "caption": rec.captions[0] if rec.captions else "",
-                "tags": list(rec.tags),
-                "success": bool(r.success),
-                "mpjpe": float(r.mpjpe),
-                "mpkpe": float(r.mpkpe),
-                "seconds": r.num_frames / m.fps,
-                "tracked_seconds": r.tracked_frames / m.fps,
-                "ground_speed": ground_speed(m.root_pos, m.fps),
-                "top_speed": top_speed(m.root_pos, m.fps),
-                "failure": f.get("mode"),
-                "failure_upright": f.get("upright"),
-                "failure_drop_m": f.get("drop_m"),
-                "failure_root_xy_m": f.get("root_xy_m"),
-            }
-        )
+        caption = rec.captions[0] if rec.captions else ""
+        rows.append({"id": clip_id, "caption": caption, "tags": list(rec.tags), **result_row(r, m)})
     return rows
 
 
