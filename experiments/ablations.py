@@ -228,8 +228,8 @@ def score_setting(model, ev, store, spec: dict, setting: str, seed: int = 0) -> 
     from jaxschur.evaluate.metrics import evaluate_motions
 
     scale = float(spec["mdm"]["guidance"]) if setting == "mdm" else 1.0
-    texts, motions, _, real = generated_set(
-        model, ev, store, "test", seconds=float(spec["seconds"]), seed=seed, cfg_scale=scale
+    texts, motions, _, real = generated_set(  # a fresh generated set for each repetition (Guo et al.)
+        model, ev, store, "test", seconds=float(spec["seconds"]), seed=seed, cfg_scale=scale, sets=int(spec["repeats"])
     )
     return evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]), seed=seed)
 

@@ -235,7 +235,9 @@ def _score_generation(run, evaluator: str, store: str, spec: dict) -> dict:
     ev = Evaluator.load(evaluator)
     with DatasetStore.open(store) as s:
         ev.check_dataset(s, force=False)
-        texts, motions, _, real = generated_set(TextToMotion.load(run), ev, s, "test", seconds=float(spec["seconds"]))
+        texts, motions, _, real = generated_set(
+            TextToMotion.load(run), ev, s, "test", seconds=float(spec["seconds"]), sets=int(spec["repeats"])
+        )
     m = evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]))
     return {k: m[k] for k in ("fid", "r1", "r2", "r3", "matching", "diversity") if k in m}
 

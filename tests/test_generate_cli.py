@@ -182,6 +182,8 @@ def test_evaluate_scores_a_generator_run(store_dir, run_dir, tmp_path):  # noqa:
     rows = {r["setting"]: r for r in json.loads((res / "generation_eval.json").read_text())["runs"][0]["rows"]}
     assert set(rows) == {"real", "ours"}
     assert rows["ours"]["fid"] > 0 and 0 <= rows["ours"]["r1"] <= 1 and rows["ours"]["multimodality"] is not None
+    # each repetition drew its own generated set, so FID (which no batching changes) varies across them
+    assert rows["ours"]["ci95"]["fid"] > 0 and rows["real"]["ci95"]["fid"] == 0
 
 
 def test_human_route_generator_and_data_views(store_dir, tmp_path, capsys):  # noqa: F811

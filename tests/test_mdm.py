@@ -277,10 +277,13 @@ def test_generated_set_scores_mdm_at_the_ground_truth_lengths(run, store):
     model = mdm.MDM.load(run[0])
     ev = SimpleNamespace(layout=FULL, cfg=SimpleNamespace(max_len=40))
     with DatasetStore.open(store) as s:
-        texts, motions, mm, real = generated_set(
-            model, ev, s, "test", seconds=10.0, cfg_scale=2.5, mm_texts=1, mm_samples=2
+        texts, sets, mm, real = generated_set(
+            model, ev, s, "test", seconds=10.0, cfg_scale=2.5, mm_texts=1, mm_samples=2, sets=2
         )
+    assert len(sets) == 2  # a fresh set for each repetition
+    motions = sets[0]
     assert len(texts) == len(motions) == len(real) == 2  # the two test clips
     assert [m.shape for m in motions] == [r.shape for r in real]  # 34 and 48 frames, capped at 40
+    assert np.abs(sets[0][0] - sets[1][0]).max() > 1e-3  # another set, another sample
     assert [len(r) for r in real] == [34, 40]
     assert len(mm) == 1 and all(f.shape == real[0].shape for f in next(iter(mm.values())))

@@ -116,6 +116,12 @@ def test_tokenizer_round_trip_api(run_dir, store_dir):
     many = tok.encode_many(clips, batch=2)
     assert [len(t) for t in many] == [-(-len(c) // tok.stride) for c in clips]
     assert all(np.array_equal(a, tok.encode_frames(c)) for a, c in zip(many, clips))
+    # and back: decoding many at once gives each array's own frames
+    decoded = tok.decode_many(many, batch=2)
+    assert [len(f) for f in decoded] == [len(t) * tok.stride for t in many]
+    assert all(np.allclose(f, tok.decode_frames(t), atol=1e-5) for f, t in zip(decoded, many))
+    with pytest.raises(ValueError, match="no tokens"):
+        tok.decode_many([many[0], np.zeros(0, np.int32)])
     with pytest.raises(FileNotFoundError, match="not a tokenizer run"):
         Tokenizer.load(store_dir)
 

@@ -11,8 +11,9 @@
 Generated motions: robot motion files (jaxschur.robot.motion.save_motion) whose `text` holds the
 caption: one file, or a folder of them; the folder's `mm/` subfolder, if any, holds several samples
 per caption for multimodality (Guo et al.: 30 samples for each of 100 captions).
-`--generator RUN` generates one motion per split clip from its first caption (and, with --mm-texts N,
---mm-samples samples for N captions) with a generator run, then scores them as the "ours" row.
+`--generator RUN` generates one motion per split clip from its first caption, a fresh generated set for
+each of the --repeats repetitions (Guo et al.; and, with --mm-texts N, --mm-samples samples for N
+captions) with a generator run, then scores them as the "ours" row.
 """
 
 from __future__ import annotations
@@ -55,8 +56,13 @@ def add_parser(sub) -> None:
     g.add_argument(
         "--generator",
         default=None,
-        help="generator run: generate one motion per split clip from its first caption, then score",
+        help="generator run: generate one motion per split clip from its first caption, a fresh set for each"
+        " repetition (--repeats), then score",
     )
+    g.add_argument(
+        "--max-captions", type=int, default=None, help="--generator: the split's first N clips (default all)"
+    )
+    g.add_argument("--gen-batch", type=int, default=64, help="--generator: captions sampled per call")
     g.add_argument("--seconds", type=float, default=10.0, help="--generator: length cap of a generated motion")
     g.add_argument("--cfg-scale", type=float, default=1.0, help="--generator: classifier-free guidance scale")
     g.add_argument(
@@ -163,61 +169,82 @@ def generated_set(
     seed: int = 0,
     mm_texts: int = 0,
     mm_samples: int = 30,
+    sets: int = 1,
+    max_captions: int | None = None,
+    batch: int = 64,
 ):
     """Motions of a generator (`generate.pipeline.TextToMotion`, or a frame-space model such as
-    `baselines.mdm.MDM`) for the split's captions:
-    (texts, frames, {caption: samples}, real frames).
+    `baselines.mdm.MDM`) for the split's captions: (texts, motion_sets, {caption: samples}, real frames).
 
-    One motion per clip from its first caption, decoded by the generator's tokenizer (frames straight
-    from the decoder; the evaluator reads frames, so no IK pass is needed). A human-route generator
-    gives HumanClips, which the scoring retargets (`evaluate.data.human_route_frames`)."""
+    motion_sets: `sets` generated sets (Guo et al. draw a fresh one for each of the 20 repetitions),
+    each one motion per entry of `texts` (a clip's first caption; the first `max_captions` clips),
+    decoded by the generator's tokenizer (frames straight from the decoder: the evaluator reads frames,
+    so no IK pass is needed). A human-route generator gives HumanClips, which the scoring retargets
+    (`evaluate.data.human_route_frames`). A caption whose sample ends at once (END first) is drawn
+    again with other seeds, and left out of every set if it still gives nothing."""
     from jaxschur.evaluate.metrics import real_set
 
+    if sets < 1:
+        raise ValueError(f"sets must be >= 1, got {sets}")
     captions, real, _ = real_set(store, split, ev.layout, ev.cfg.max_len)
-    prompts = [c[0] for c in captions]
+    prompts = [c[0] for c in captions][:max_captions]
     if hasattr(t2m, "frames"):  # a frame-space model (the MDM baseline): no tokens, no END
-        return _frame_model_set(t2m, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples)
+        return _frame_model_set(t2m, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples, sets)
     human = t2m.tokenizer.layout.name == "human"  # the human route: HumanClips, retargeted by as_frames
     if not human and t2m.tokenizer.layout.name != ev.layout.name:
         raise ValueError(
             f"the generator's tokenizer writes {t2m.tokenizer.layout.name} frames, the evaluator reads {ev.layout.name}"
         )
 
-    def decode(toks, text):
-        return t2m.motion(toks, (text,), retarget=False) if human else t2m.tokenizer.decode_frames(toks)
+    def decode(toks, texts):
+        if human:
+            return [t2m.motion(t, (text,), retarget=False) for t, text in zip(toks, texts)]
+        return t2m.tokenizer.decode_many(toks, batch=batch)
 
-    opts = dict(seconds=seconds, cfg_scale=cfg_scale)
-    texts, motions, empty = [], [], 0
-    for prompt, toks in zip(prompts, t2m.tokens(prompts, seed=seed, **opts)):
-        if len(toks) == 0:
-            empty += 1
-            continue
-        texts.append(prompt)
-        motions.append(decode(toks, prompt))
-    if empty:
+    opts = dict(seconds=seconds, cfg_scale=cfg_scale, batch=batch)
+
+    def draw(set_seed):
+        toks = t2m.tokens(prompts, seed=set_seed, **opts)
+        for attempt in range(1, 4):
+            miss = [i for i, t in enumerate(toks) if len(t) == 0]
+            if not miss:
+                break
+            again = t2m.tokens([prompts[i] for i in miss], seed=set_seed + 100_003 * attempt, **opts)
+            for i, t in zip(miss, again):
+                toks[i] = t
+        return toks
+
+    drawn = [draw(seed + 1009 * r) for r in range(sets)]
+    keep = [i for i in range(len(prompts)) if all(len(d[i]) for d in drawn)]
+    if len(keep) < len(prompts):
         print(
-            f"{empty} of {len(prompts)} captions gave no motion tokens (END first); scored without them",
+            f"{len(prompts) - len(keep)} of {len(prompts)} captions gave no motion tokens (END first) in 4 draws;"
+            " scored without them",
             file=sys.stderr,
         )
+    texts = [prompts[i] for i in keep]
+    motion_sets = [decode([d[i] for i in keep], texts) for d in drawn]
     mm = {}
     for i, prompt in enumerate(prompts[:mm_texts]):
-        toks = t2m.tokens([prompt] * mm_samples, seed=10_000 * (i + 1) + seed, **opts)
-        mm[prompt] = [decode(t, prompt) for t in toks if len(t)]
+        toks = [t for t in t2m.tokens([prompt] * mm_samples, seed=10_000 * (i + 1) + seed, **opts) if len(t)]
+        mm[prompt] = decode(toks, [prompt] * len(toks)) if toks else []
     mm = {k: v for k, v in mm.items() if len(v) >= 2}
-    return texts, motions, mm, real
+    return texts, motion_sets, mm, real
 
 
-def _frame_model_set(model, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples):
+def _frame_model_set(model, ev, prompts, real, seconds, cfg_scale, seed, mm_texts, mm_samples, sets):
     """generated_set for a model that samples frames of a given length (MDM): each caption gets its
     clip's ground-truth length, capped at `seconds` (MDM's protocol; token models stop at END)."""
     if model.layout.name != ev.layout.name:
         raise ValueError(f"the model writes {model.layout.name} frames, the evaluator reads {ev.layout.name}")
-    secs = [min(len(r) / model.fps, seconds) for r in real]
-    motions = model.frames(prompts, seconds=secs, seed=seed, cfg_scale=cfg_scale)
+    secs = [min(len(r) / model.fps, seconds) for r in real[: len(prompts)]]
+    motion_sets = [
+        model.frames(prompts, seconds=secs, seed=seed + 1009 * r, cfg_scale=cfg_scale) for r in range(sets)
+    ]
     mm = {}
     for i, (prompt, s) in enumerate(zip(prompts[:mm_texts], secs)):
         mm[prompt] = model.frames([prompt] * mm_samples, seconds=s, seed=10_000 * (i + 1) + seed, cfg_scale=cfg_scale)
-    return prompts, motions, mm, real
+    return prompts, motion_sets, mm, real
 
 
 def _score(args) -> int:
@@ -256,6 +283,9 @@ def _score(args) -> int:
                 seed=args.seed,
                 mm_texts=args.mm_texts,
                 mm_samples=args.mm_samples,
+                sets=args.repeats,
+                max_captions=args.max_captions,
+                batch=args.gen_batch,
             )
             metrics = evaluate_motions(ev, texts, motions, real=real, mm_motions=mm or None, **kw)
             rows.append(report.make_row(args.setting, metrics))

@@ -203,13 +203,14 @@ def evaluate_motions(evaluator, texts, motions, real=None, mm_motions: dict | No
     """Score generated motions with a trained `Evaluator`.
 
     texts: per motion its caption (str), or its captions (a random one per repetition).
-    motions: robot `Motion`s or un-normalised canonical frames (T_i, E). real: the same for ground
+    motions: robot `Motion`s or un-normalised canonical frames (T_i, E), one per text; or a list of
+    `repeats` such lists (a fresh generated set for each repetition). real: the same for ground
     truth test motion (for FID). mm_motions: {caption: [samples]}, every caption with the same
     number of samples (extra samples are dropped). kw: `evaluate_embeddings` options.
     """
-    motions = list(motions)
-    if len(texts) != len(motions):
-        raise ValueError(f"{len(texts)} texts for {len(motions)} motions")
+    sets = [list(m) for m in motions] if motions and isinstance(motions[0], (list, tuple)) else [list(motions)]
+    if any(len(texts) != len(m) for m in sets):
+        raise ValueError(f"{len(texts)} texts for {[len(m) for m in sets]} motions")
     real_emb = evaluator.embed_motions(list(real)) if real is not None else None
     mm = None
     if mm_motions:
@@ -218,7 +219,8 @@ def evaluate_motions(evaluator, texts, motions, real=None, mm_motions: dict | No
             raise ValueError("multimodality needs at least 2 samples per caption")
         flat = [m for v in mm_motions.values() for m in list(v)[:k]]
         mm = evaluator.embed_motions(flat).reshape(len(mm_motions), k, -1)  # (N_texts, N_samples, latent)
-    return evaluate_embeddings(_text_sets(evaluator, texts), evaluator.embed_motions(motions), real_emb, mm, **kw)
+    emb = [evaluator.embed_motions(m) for m in sets]
+    return evaluate_embeddings(_text_sets(evaluator, texts), emb[0] if len(emb) == 1 else emb, real_emb, mm, **kw)
 
 
 def real_set(store, split: str, layout, max_len: int) -> tuple[list[tuple[str, ...]], list[np.ndarray], list[str]]:

@@ -133,17 +133,35 @@ class Tokenizer:
 
     def decode_frames(self, indices) -> np.ndarray:
         """indices (S,) -> frames (S * stride, E), un-normalised."""
-        idx = np.asarray(indices).reshape(-1).astype(np.int32)
-        if idx.size == 0:
-            raise ValueError("no tokens to decode")
-        if idx.min() < 0 or idx.max() >= self.num_codes:
-            raise ValueError(
-                f"token indices span [{idx.min()}, {idx.max()}], outside the codebook [0, {self.num_codes})"
-            )
-        S = idx.size
-        padded = np.concatenate([idx, np.repeat(idx[-1:], _bucket(S) - S)])[None]
-        x = np.asarray(_decode_fn(self.cfg)(self.params, self.qstate, jnp.asarray(padded)))[0, : S * self.stride]
-        return np.asarray(self.normalizer.denormalize(x), np.float32)
+        return self.decode_many([indices], batch=1)[0]
+
+    def decode_many(self, indices_list, batch: int = 64) -> list[np.ndarray]:
+        """decode_frames of many token arrays at once, bucketed and batched as encode_many (one
+        dispatch per `batch` arrays of a length bucket); each row is padded as decode_frames pads it."""
+        seqs = [np.asarray(i).reshape(-1).astype(np.int32) for i in indices_list]
+        for idx in seqs:
+            if idx.size == 0:
+                raise ValueError("no tokens to decode")
+            if idx.min() < 0 or idx.max() >= self.num_codes:
+                raise ValueError(
+                    f"token indices span [{idx.min()}, {idx.max()}], outside the codebook [0, {self.num_codes})"
+                )
+        out: list[np.ndarray | None] = [None] * len(seqs)
+        groups: dict[int, list[int]] = {}
+        for i, idx in enumerate(seqs):
+            groups.setdefault(_bucket(idx.size), []).append(i)
+        fn = _decode_fn(self.cfg)
+        for bucket, rows in sorted(groups.items()):
+            for start in range(0, len(rows), batch):
+                chunk = rows[start : start + batch]
+                ids = np.stack([np.concatenate([seqs[r], np.repeat(seqs[r][-1:], bucket - seqs[r].size)]) for r in chunk])
+                rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())  # a short chunk: the next power of 2
+                ids = np.concatenate([ids, np.repeat(ids[-1:], rows_in_call - len(chunk), axis=0)])
+                x = np.asarray(fn(self.params, self.qstate, jnp.asarray(ids)))
+                for j, r in enumerate(chunk):
+                    frames = x[j, : seqs[r].size * self.stride]
+                    out[r] = np.asarray(self.normalizer.denormalize(frames), np.float32)
+        return out
 
     def encode_motion(self, motion) -> np.ndarray:
         return self.encode_frames(motion_frames(motion, self.layout))

@@ -110,6 +110,13 @@ def add_parsers(sub) -> None:
     k.add_argument("--out", default=None, help="the simulated motion .npz (several files: OUT_0.npz, OUT_1.npz, ...)")
     k.add_argument("--video", default=None, help="also render the simulated motion (same numbering)")
     k.add_argument("--json", action="store_true", help="print a JSON list, one object per file, instead of lines")
+    k.add_argument(
+        "--engine",
+        choices=("mjx", "mujoco"),
+        default="mjx",
+        help="mjx: every file in one batched MJX rollout (GPU or CPU); mujoco: C MuJoCo on the CPU threads, the"
+        " sim-to-sim check (same policy, observations and termination)",
+    )
     k.set_defaults(func=run_track)
 
 
@@ -241,18 +248,22 @@ def run_curate(args) -> int:
     return 0
 
 
-def track_rows(policy, paths) -> list[tuple[dict, object]]:
-    """(row, simulated Motion) per motion file: the policy's MJX replay of each (one rollout for all).
-    row: {"file", "tracked", then `tracker.evaluate.result_row`'s fields but "success"}."""
-    from jaxschur.curate.rollout import curate_motions
+def track_rows(policy, paths, engine: str = "mjx") -> list[tuple[dict, object]]:
+    """(row, simulated Motion) per motion file: the policy's replay of each, in MJX (one rollout for
+    all) or C MuJoCo (engine="mujoco"). row: {"file", "tracked", "engine", then
+    `tracker.evaluate.result_row`'s fields but "success"}."""
+    from jaxschur.curate.rollout import curate_motions, evaluate_cpu
     from jaxschur.robot.motion import load_motion
     from jaxschur.tracker.evaluate import result_row
 
+    if engine not in ("mjx", "mujoco"):
+        raise ValueError(f"engine must be 'mjx' or 'mujoco', got {engine!r}")
     items = [(str(p), load_motion(p)) for p in paths]
+    replay = curate_motions if engine == "mjx" else evaluate_cpu
     out = []
-    for (path, m), r in zip(items, curate_motions(policy, items)):
+    for (path, m), r in zip(items, replay(policy, items)):
         row = result_row(r, m)
-        out.append(({"file": path, "tracked": row.pop("success"), **row}, r.motion))
+        out.append(({"file": path, "tracked": row.pop("success"), "engine": engine, **row}, r.motion))
     return out
 
 
@@ -262,7 +273,7 @@ def run_track(args) -> int:
     from jaxschur.tracker.policy import load_policy
 
     try:
-        rows = track_rows(load_policy(args.policy), args.motions)
+        rows = track_rows(load_policy(args.policy), args.motions, args.engine)
     except (ValueError, FileNotFoundError, MotionFileError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
