@@ -651,6 +651,9 @@ def test_track_cli_says_whether_each_file_tracks(policy, motions, tmp_path, monk
     assert main(["track", *paths, "--json", "--engine", "mujoco"]) == 0
     out = capsys.readouterr().out
     cpu = json.loads(out[out.index("[") :])
-    assert [(r["tracked"], r["failure"], r["engine"]) for r in cpu] == [(True, None, "mujoco"), (False, "fell", "mujoco")]
+    assert [(r["tracked"], r["failure"], r["engine"]) for r in cpu] == [
+        (True, None, "mujoco"),
+        (False, "fell", "mujoco"),
+    ]
     assert cpu[0]["mpkpe"] < 0.08
     assert main(["track", str(tmp_path / "missing.npz")]) == 1

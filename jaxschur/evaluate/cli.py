@@ -238,9 +238,7 @@ def _frame_model_set(model, ev, prompts, real, seconds, cfg_scale, seed, mm_text
     if model.layout.name != ev.layout.name:
         raise ValueError(f"the model writes {model.layout.name} frames, the evaluator reads {ev.layout.name}")
     secs = [min(len(r) / model.fps, seconds) for r in real[: len(prompts)]]
-    motion_sets = [
-        model.frames(prompts, seconds=secs, seed=seed + 1009 * r, cfg_scale=cfg_scale) for r in range(sets)
-    ]
+    motion_sets = [model.frames(prompts, seconds=secs, seed=seed + 1009 * r, cfg_scale=cfg_scale) for r in range(sets)]
     mm = {}
     for i, (prompt, s) in enumerate(zip(prompts[:mm_texts], secs)):
         mm[prompt] = model.frames([prompt] * mm_samples, seconds=s, seed=10_000 * (i + 1) + seed, cfg_scale=cfg_scale)

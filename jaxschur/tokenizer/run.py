@@ -154,7 +154,9 @@ class Tokenizer:
         for bucket, rows in sorted(groups.items()):
             for start in range(0, len(rows), batch):
                 chunk = rows[start : start + batch]
-                ids = np.stack([np.concatenate([seqs[r], np.repeat(seqs[r][-1:], bucket - seqs[r].size)]) for r in chunk])
+                ids = np.stack(
+                    [np.concatenate([seqs[r], np.repeat(seqs[r][-1:], bucket - seqs[r].size)]) for r in chunk]
+                )
                 rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())  # a short chunk: the next power of 2
                 ids = np.concatenate([ids, np.repeat(ids[-1:], rows_in_call - len(chunk), axis=0)])
                 x = np.asarray(fn(self.params, self.qstate, jnp.asarray(ids)))
