@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core.compile_cache import persistent
 from jaxschur.generate import kernels, transformer
 from jaxschur.generate.transformer import GeneratorConfig, decode_step, prefill, prepare_decode
 
@@ -166,6 +167,7 @@ def _prepare(params, cfg, matvec, mlp, attention_out):
     return prepare_decode(params, cfg, matvec, mlp, attention_out), layers
 
 
+@persistent(static_argnums=())
 @functools.partial(jax.jit, static_argnames=("cfg", "sc", "guided", "pad_rows", "seeded"))
 def _sample_jit(
     key,

@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core.compile_cache import persistent
 from jaxschur.robot import constants as C
 from jaxschur.robot import rotations as R
 from jaxschur.robot.keypoints import KEYPOINT_NAMES, NUM_KEYPOINTS, keypoints_from_bodies, load_keypoints
@@ -571,6 +572,7 @@ def initial_guess(tgt):
     return tgt["kpos"][KP["pelvis"]] + offset, R.yaw_quat(yaw), jnp.asarray(C.STAND_DOF)
 
 
+@persistent
 @functools.partial(jax.jit, static_argnums=0)
 def solve_first(cfg: IKConfig, tgt):
     """First frames of clips, from the standing pose: tgt leaves (B, ...) -> qpos (B, 36), err (B,)."""
@@ -616,6 +618,7 @@ def stream_step(cfg: IKConfig, carry, inputs, with_err: bool = True):
     return (q, q_prev), (q, jnp.where(valid, err, 0.0) if with_err else None)
 
 
+@persistent
 @functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
 def solve_window(cfg: IKConfig, carry, tgt, reset, valid, q_first):
     """W frames of B lanes: carry (B, 36) x 2; tgt leaves (B, W, ...); reset, valid (B, W);

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core.compile_cache import persistent
 from jaxschur.core.io import atomic_write_bytes
 from jaxschur.core.timeseries import resample_linear
 from jaxschur.robot import constants as C
@@ -162,7 +163,7 @@ def _as_text(text) -> tuple[str, ...]:
 
 @functools.cache
 def _keypoint_fk_batch():
-    return jax.jit(jax.vmap(keypoint_fk))
+    return persistent(jax.jit(jax.vmap(keypoint_fk)), static_argnums=(), name="robot.motion.keypoint_fk_batch")
 
 
 def keypoints_for(qpos) -> tuple[np.ndarray, np.ndarray]:
