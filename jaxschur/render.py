@@ -363,12 +363,19 @@ def _wrap(text: str, width: int) -> list[str]:
 
 
 def contact_sheet(
-    motion: Motion, out, *, frames: int = 8, size: tuple[int, int] = (320, 240), backend: str = "auto"
+    motion: Motion,
+    out,
+    *,
+    frames: int = 8,
+    size: tuple[int, int] = (320, 240),
+    backend: str = "auto",
+    columns: int = SHEET_COLUMNS,
+    title: str | None = None,
 ) -> str:
     """A PNG grid of `frames` stills evenly spaced over the clip (first and last frame included),
-    `SHEET_COLUMNS` a row, each labelled with its time, under the caption (`motion.text[0]`) as a
-    title when the motion has one. size: (width, height) of one still. A clip shorter than `frames`
-    gives one still per frame. Returns the renderer used ("mujoco" or "stick")."""
+    `columns` a row, each labelled with its time, under `title` (default the caption,
+    `motion.text[0]`, when the motion has one). size: (width, height) of one still. A clip shorter
+    than `frames` gives one still per frame. Returns the renderer used ("mujoco" or "stick")."""
     import cv2
 
     if frames < 1:
@@ -378,12 +385,13 @@ def contact_sheet(
     ts = np.linspace(0, motion.num_frames - 1, n).round().astype(int)
     stills, used = _stills(motion, ts, w, h, backend)
     tiles = [_label(img, f"{t / motion.fps:.2f} s  (frame {t})") for img, t in zip(stills, ts)]
-    cols = min(n, SHEET_COLUMNS)
+    cols = min(n, max(1, int(columns)))
     rows = -(-n // cols)
     tiles += [np.full((h, w, 3), 255, np.uint8)] * (rows * cols - n)
     grid = np.concatenate([np.concatenate(tiles[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0)
-    if motion.text:
-        lines = _wrap(motion.text[0], grid.shape[1])
+    title = title if title is not None else (motion.text[0] if motion.text else "")
+    if title:
+        lines = _wrap(title, grid.shape[1])
         band = np.full((len(lines) * _TITLE_LINE + _TITLE_PAD, grid.shape[1], 3), 255, np.uint8)
         for i, line in enumerate(lines):
             cv2.putText(
