@@ -16,13 +16,20 @@ from tests.test_tokenizer_data_metrics import smooth_qpos
 
 def test_consistent_motion_fits_the_keypoints():
     from jaxschur.generate.pipeline import consistent_motion
+    from jaxschur.retarget.postprocess import lowest_foot_point
 
-    frames = motion_frames(Motion.from_qpos(smooth_qpos(48, 5)))
-    m = consistent_motion(frames, FULL)
-    want = np.asarray(unpack(frames, FULL)["kpos"])
-    err = np.linalg.norm(m.keypoint_pos - want, axis=-1).mean()
-    assert err < 0.01, err  # root + DoF re-solved from the decoded keypoints reproduce them
-    assert m.limit_violations() == 0 and m.fk_error()[0] < 1e-4
+    q = smooth_qpos(48, 5)
+    for sink in (0.0, 0.6):  # a motion that floats, and the same sunk into the floor
+        q[:, 2] -= sink
+        frames = motion_frames(Motion.from_qpos(q))
+        m = consistent_motion(frames, FULL)
+        want = np.asarray(unpack(frames, FULL)["kpos"])
+        dz = (m.keypoint_pos[..., 2] - want[..., 2]).mean(axis=1, keepdims=True)  # the height correction's shift
+        err = np.linalg.norm(m.keypoint_pos - want - np.stack([0 * dz, 0 * dz, dz], -1), axis=-1).mean()
+        assert err < 0.01, err  # root + DoF re-solved from the decoded keypoints reproduce them, up to the shift
+        low = np.asarray(lowest_foot_point(np.concatenate([m.root_pos, m.root_quat, m.dof_pos], axis=1)))
+        assert -1e-4 < low.min() < 1e-3  # on the floor, never below it (decoded motion can sink)
+        assert m.limit_violations() == 0 and m.fk_error()[0] < 1e-4
 
 
 def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # noqa: F811

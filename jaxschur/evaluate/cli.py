@@ -60,7 +60,10 @@ def add_parser(sub) -> None:
         " repetition (--repeats), then score",
     )
     g.add_argument(
-        "--max-captions", type=int, default=None, help="--generator: the split's first N clips (default all)"
+        "--max-captions",
+        type=int,
+        default=None,
+        help="--generator: the split's first N clips, for the generated row and the real row (default all)",
     )
     g.add_argument("--gen-batch", type=int, default=64, help="--generator: captions sampled per call")
     g.add_argument("--seconds", type=float, default=10.0, help="--generator: length cap of a generated motion")
@@ -262,7 +265,11 @@ def _score(args) -> int:
         warning = ev.check_dataset(store, force=args.force)
         if warning:
             print(warning, file=sys.stderr)
-        rows = [report.make_row("real", score_real(ev, store, args.split, **kw))]
+        rows = [
+            report.make_row(
+                "real", score_real(ev, store, args.split, max_clips=args.max_captions if args.generator else None, **kw)
+            )
+        ]
         if args.motions:
             texts, motions, mm = load_generated(args.motions)
             _, real, _ = real_set(store, args.split, ev.layout, ev.cfg.max_len)

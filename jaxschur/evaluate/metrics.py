@@ -240,8 +240,10 @@ def real_set(store, split: str, layout, max_len: int) -> tuple[list[tuple[str, .
     return texts, frames, ids
 
 
-def score_real(evaluator, store, split: str = "test", **kw) -> dict:
-    """The reference row: ground-truth motion of `split` scored like generated motion (FID against itself)."""
+def score_real(evaluator, store, split: str = "test", max_clips: int | None = None, **kw) -> dict:
+    """The reference row: ground-truth motion of `split` (its first `max_clips` clips, the captions a
+    generated row with `max_captions` draws for) scored like generated motion (FID against itself)."""
     texts, frames, _ = real_set(store, split, evaluator.layout, evaluator.cfg.max_len)
+    texts, frames = texts[:max_clips], frames[:max_clips]
     emb = evaluator.embed_frames(frames)
     return evaluate_embeddings(_text_sets(evaluator, texts), emb, emb, None, **kw)

@@ -301,12 +301,22 @@ def export_run(run_or_ckpt, out, step: int | None = None, dtype: str = "bfloat16
 
 def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=None):
     """Decoded frames (T, E) -> Motion whose root + DoF best reproduce the decoded keypoints: the
-    retargeting IK (#5) with exact keypoint targets (positions, pelvis/thorax frames, feet headings)."""
+    retargeting IK (#5) with exact keypoint targets (positions, pelvis/thorax frames, feet headings),
+    then retargeting's height correction, so the motion meets the floor as the training clips do: in
+    frames where a G1 ankle is low and still the lowest sole point is put on the ground (interpolated
+    between them), and no frame goes below it (decoded motion otherwise sinks a few centimetres)."""
     import jax.numpy as jnp
+
+    from jaxschur.retarget.postprocess import correct_height, foot_contacts
+    from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
     parts = unpack(jnp.asarray(frames), layout)
     cfg = retarget_cfg or RetargetConfig(lanes=1)
     targets = ik.targets_from_keypoints(parts["kpos"], parts["kquat"], cfg.ik.rot_keypoints)
     targets = {k: np.asarray(v, np.float32) for k, v in targets.items()}
     ((qpos, _),) = solve_targets([targets], cfg)
+    ankles = Motion.from_qpos(qpos, fps=fps).keypoint_pos[
+        :, [KEYPOINT_NAMES.index(k) for k in ("left_ankle", "right_ankle")]
+    ]
+    qpos = correct_height(qpos, np.asarray(foot_contacts(ankles, np.float32(fps))))
     return Motion.from_qpos(qpos, fps=fps, text=text)

@@ -125,15 +125,26 @@ def fk_batch():
 def human_contacts(joints, fps, offsets=None):
     """(T, 22, 3) -> (T,) bool: some foot is low (for its clip, with `offsets`) and (nearly) still;
     fps a number or (T,) per frame."""
-    feet = jnp.asarray(joints, jnp.float32)[
-        :, jnp.array([S.J["l_ankle"], S.J["l_foot"], S.J["r_ankle"], S.J["r_foot"]])
-    ]  # (T, 4, 3)
+    return foot_contacts(
+        jnp.asarray(joints, jnp.float32)[:, jnp.array([S.J["l_ankle"], S.J["l_foot"], S.J["r_ankle"], S.J["r_foot"]])],
+        fps,
+        offsets,
+    )
+
+
+@jax.jit
+def foot_contacts(feet, fps, offsets=None):
+    """(T, K, 3) foot points (a human's ankles and toes, or the G1's ankle keypoints) -> (T,) bool:
+    some point is within CONTACT_HEIGHT of its clip's lowest and moves slower than CONTACT_SPEED."""
+    feet = jnp.asarray(feet, jnp.float32)
     h = feet[..., 2]
     T = h.shape[0]
     clip, lo, hi, n = _bounds(T, offsets)
     low = h < jax.ops.segment_min(h, clip, num_segments=n)[clip] + CONTACT_HEIGHT
     rate = jnp.broadcast_to(jnp.asarray(fps, jnp.float32), (T,))[1:, None]  # fps: one, or per frame (T,)
-    v = jnp.concatenate([jnp.zeros((1, 4)), jnp.linalg.norm(jnp.diff(feet[..., :2], axis=0), axis=-1) * rate])  # (T, 4)
+    v = jnp.concatenate(
+        [jnp.zeros((1, feet.shape[1])), jnp.linalg.norm(jnp.diff(feet[..., :2], axis=0), axis=-1) * rate]
+    )  # (T, K)
     t = jnp.arange(T)
     first = (t == lo)[:, None]  # a clip's first frame takes its second frame's speed
     v = jnp.where(first, jnp.where((hi - lo > 1)[:, None], v[jnp.minimum(t + 1, T - 1)], 0.0), v)
