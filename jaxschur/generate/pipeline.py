@@ -307,7 +307,7 @@ def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=N
     between them), and no frame goes below it (decoded motion otherwise sinks a few centimetres)."""
     import jax.numpy as jnp
 
-    from jaxschur.retarget.postprocess import correct_height, foot_contacts
+    from jaxschur.retarget.postprocess import correct_height, foot_contacts, keypoints_and_lowest
     from jaxschur.robot.keypoints import KEYPOINT_NAMES
 
     parts = unpack(jnp.asarray(frames), layout)
@@ -315,8 +315,7 @@ def consistent_motion(frames, layout, fps: float = 30.0, text=(), retarget_cfg=N
     targets = ik.targets_from_keypoints(parts["kpos"], parts["kquat"], cfg.ik.rot_keypoints)
     targets = {k: np.asarray(v, np.float32) for k, v in targets.items()}
     ((qpos, _),) = solve_targets([targets], cfg)
-    ankles = Motion.from_qpos(qpos, fps=fps).keypoint_pos[
-        :, [KEYPOINT_NAMES.index(k) for k in ("left_ankle", "right_ankle")]
-    ]
-    qpos = correct_height(qpos, np.asarray(foot_contacts(ankles, np.float32(fps))))
+    kpos, _, low = keypoints_and_lowest(qpos)  # one FK pass: the ankles' contacts and the lowest sole point
+    ankles = kpos[:, [KEYPOINT_NAMES.index(k) for k in ("left_ankle", "right_ankle")]]
+    qpos = correct_height(qpos, foot_contacts(ankles, np.float32(fps)), low=low)
     return Motion.from_qpos(qpos, fps=fps, text=text)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxschur.core.compile_cache import persistent
 from jaxschur.human import skeleton as S
 from jaxschur.retarget import segments
 from jaxschur.robot import g1
@@ -118,7 +119,7 @@ def fk_batch():
         kpos, kquat = keypoints_from_bodies(load_keypoints(), xpos, xquat)
         return kpos, kquat, jnp.min(world[:, 2] - jnp.asarray(radii))
 
-    return jax.jit(jax.vmap(one))
+    return persistent(jax.jit(jax.vmap(one)), static_argnums=(), name="retarget.postprocess.fk_batch")
 
 
 @jax.jit
@@ -171,8 +172,10 @@ def height_shift(low, contact, offsets=None):
     return jnp.maximum(shift, neg)  # no penetration anywhere
 
 
-def correct_height(qpos: np.ndarray, contact: np.ndarray, offsets=None) -> np.ndarray:
-    """Shift the root height so the feet meet the ground in contact frames and never go below it."""
+def correct_height(qpos: np.ndarray, contact: np.ndarray, offsets=None, low=None) -> np.ndarray:
+    """Shift the root height so the feet meet the ground in contact frames and never go below it.
+    low: the frames' lowest foot point where the caller has it already (else one FK pass here)."""
     out = np.array(qpos, np.float32)
-    out[:, 2] += np.asarray(height_shift(lowest_foot_point(qpos), contact, offsets))
+    low = lowest_foot_point(qpos) if low is None else low
+    out[:, 2] += np.asarray(height_shift(low, contact, offsets))
     return out

@@ -107,29 +107,18 @@ class Tokenizer:
         (a short chunk padded with copies to a power of two), so a store costs one dispatch per `batch`
         clips instead of one per clip. Each row is padded exactly as encode_frames pads it."""
         frames_list = [np.asarray(f, np.float32) for f in frames_list]
-        out: list[np.ndarray | None] = [None] * len(frames_list)
-        groups: dict[int, list[int]] = {}
-        for i, f in enumerate(frames_list):
+        for f in frames_list:
             assert f.ndim == 2 and f.shape[1] == self.layout.dim, (f.shape, self.layout.dim)
-            groups.setdefault(_bucket(-(-f.shape[0] // self.stride)), []).append(i)
+        counts = [-(-len(f) // self.stride) for f in frames_list]
         fn = _encode_fn(self.cfg)
-        for bucket, rows in sorted(groups.items()):
-            n = bucket * self.stride
-            for start in range(0, len(rows), batch):
-                chunk = rows[start : start + batch]
-                x = np.stack(
-                    [
-                        np.concatenate([f, np.repeat(f[-1:], n - len(f), axis=0)])
-                        for f in (frames_list[r] for r in chunk)
-                    ]
-                )
-                x = np.asarray(self.normalizer.normalize(x), np.float32)
-                rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())  # a short chunk: the next power of 2
-                x = np.concatenate([x, np.repeat(x[-1:], rows_in_call - len(chunk), axis=0)])
-                idx = np.asarray(fn(self.params, self.qstate, jnp.asarray(x)))
-                for j, r in enumerate(chunk):
-                    out[r] = idx[j, : -(-len(frames_list[r]) // self.stride)].astype(np.int32)
-        return out
+        rows = _in_buckets(
+            [np.asarray(self.normalizer.normalize(f), np.float32) for f in frames_list],
+            counts,
+            lambda bucket: bucket * self.stride,
+            batch,
+            lambda x: fn(self.params, self.qstate, jnp.asarray(x)),
+        )
+        return [r[:c].astype(np.int32) for r, c in zip(rows, counts)]
 
     def decode_frames(self, indices) -> np.ndarray:
         """indices (S,) -> frames (S * stride, E), un-normalised."""
@@ -146,24 +135,17 @@ class Tokenizer:
                 raise ValueError(
                     f"token indices span [{idx.min()}, {idx.max()}], outside the codebook [0, {self.num_codes})"
                 )
-        out: list[np.ndarray | None] = [None] * len(seqs)
-        groups: dict[int, list[int]] = {}
-        for i, idx in enumerate(seqs):
-            groups.setdefault(_bucket(idx.size), []).append(i)
         fn = _decode_fn(self.cfg)
-        for bucket, rows in sorted(groups.items()):
-            for start in range(0, len(rows), batch):
-                chunk = rows[start : start + batch]
-                ids = np.stack(
-                    [np.concatenate([seqs[r], np.repeat(seqs[r][-1:], bucket - seqs[r].size)]) for r in chunk]
-                )
-                rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())  # a short chunk: the next power of 2
-                ids = np.concatenate([ids, np.repeat(ids[-1:], rows_in_call - len(chunk), axis=0)])
-                x = np.asarray(fn(self.params, self.qstate, jnp.asarray(ids)))
-                for j, r in enumerate(chunk):
-                    frames = x[j, : seqs[r].size * self.stride]
-                    out[r] = np.asarray(self.normalizer.denormalize(frames), np.float32)
-        return out
+        rows = _in_buckets(
+            seqs,
+            [q.size for q in seqs],
+            lambda bucket: bucket,
+            batch,
+            lambda x: fn(self.params, self.qstate, jnp.asarray(x)),
+        )
+        return [
+            np.asarray(self.normalizer.denormalize(r[: q.size * self.stride]), np.float32) for r, q in zip(rows, seqs)
+        ]
 
     def encode_motion(self, motion) -> np.ndarray:
         return self.encode_frames(motion_frames(motion, self.layout))
@@ -186,6 +168,30 @@ def frames_to_motion(frames, layout: FrameLayout, fps: float = 30.0, text=()):
 def _bucket(n: int) -> int:
     """Round a token count up to a multiple of 16 (or the next power of two below 16)."""
     return 1 << max(n - 1, 0).bit_length() if n < 16 else -(-n // 16) * 16
+
+
+def _in_buckets(arrays, counts, pad_to, batch: int, fn) -> list[np.ndarray]:
+    """encode_many's and decode_many's batching: arrays grouped by the `_bucket` of their token count,
+    each padded to `pad_to(bucket)` rows by repeating its last row, a group sent `batch` at a time to
+    `fn` (a short chunk padded with copies to a power of two, so few shapes compile). Returns per
+    array its row of fn's output, padding included (the caller cuts it)."""
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(counts):
+        groups.setdefault(_bucket(c), []).append(i)
+    out: list[np.ndarray | None] = [None] * len(arrays)
+    for bucket, rows in sorted(groups.items()):
+        n = pad_to(bucket)
+        for start in range(0, len(rows), batch):
+            chunk = rows[start : start + batch]
+            x = np.stack(
+                [np.concatenate([arrays[r], np.repeat(arrays[r][-1:], n - len(arrays[r]), axis=0)]) for r in chunk]
+            )
+            rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())
+            x = np.concatenate([x, np.repeat(x[-1:], rows_in_call - len(chunk), axis=0)])
+            y = np.asarray(fn(x))
+            for j, r in enumerate(chunk):
+                out[r] = y[j]
+    return out
 
 
 @functools.cache
