@@ -457,9 +457,32 @@ def generation() -> list[str]:
     out = []
     for r in _runs("generator_runs.json"):
         m = r["model"]
+        head = f"Generator {m['preset']} ({m['params'] / 1e6:.2f}M parameters) on {r['store']['hours']:g} h, {_dev(r)}"
+        if "arms" in r:  # arms side by side: one row per evaluation of each
+            out += [
+                f"{head}, `results/generator_runs.json` (val split; shipped: arm {r['shipped']['arm']} at step "
+                f"{r['shipped']['step']}, the lowest val loss over the arms):",
+                "",
+                *_table(
+                    ["arm", "token noise", "step", "val loss", "val accuracy", "ended"],
+                    [
+                        [
+                            a["arm"],
+                            f"{a['token_noise']:g}",
+                            str(x["step"]),
+                            f"{x['val_loss']:.3f}",
+                            f"{x['val_accuracy']:.3f}",
+                        ]
+                        + [a["ended"] if x is a["rows"][-1] else ""]
+                        for a in r["arms"]
+                        for x in a["rows"]
+                    ],
+                ),
+                "",
+            ]
+            continue
         out += [
-            f"Generator {m['preset']} ({m['params'] / 1e6:.2f}M parameters) on {r['store']['hours']:g} h, {_dev(r)}, "
-            f"`results/generator_runs.json` (val split; exported at step {r['shipped']['step']}, the lowest val loss):",
+            f"{head}, `results/generator_runs.json` (val split; exported at step {r['shipped']['step']}, the lowest val loss):",
             "",
             *_table(
                 ["step", "val loss", "val accuracy", "train loss", "train accuracy"],
@@ -571,12 +594,12 @@ def headline() -> list[str]:
                     _dev(r),
                 ]
             )
-    for r in _runs("generator_runs.json"):
+    for r in _runs("generator_runs.json")[-1:]:
         x = r["shipped"]
         rows.append(
             [
                 f"shipped generator ({r['model']['preset']}), val split",
-                f"next-token loss {x['val_loss']:.2f}, accuracy {x['val_accuracy']:.2f} (step {x['step']}; later steps overfit)",
+                f"next-token loss {x['val_loss']:.2f}, accuracy {x['val_accuracy']:.2f} (step {x['step']}, {x['selected_by']})",
                 _dev(r),
             ]
         )
