@@ -188,6 +188,19 @@ def benchmarks() -> list[str]:
             ]
         )
     for r in _runs("captioner.json"):
+        if "main_accuracy" in r:  # the real-motion set against its hand labels
+            rows.append(
+                [
+                    f"kinematic captioner vs hand labels, real motion ({r['preset']}, {r['clips']} clips)",
+                    _dev(r),
+                    f"main action {r['main_accuracy']:.2f} of {r['main_scored']}, claim precision "
+                    f"{r['claim_precision']:.2f} of {r['claims']}",
+                    "-",
+                    _target(r["main_accuracy"] >= 0.8, "main action 0.8"),
+                    "captioner.json",
+                ]
+            )
+            continue
         rows.append(
             [
                 f"kinematic captioner vs the synthesiser's labels, {r['clips']} clips",

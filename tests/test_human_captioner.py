@@ -148,6 +148,46 @@ def test_evaluate_small():
     assert score["segment_accuracy"] > 0.8 and score["precision"] > 0.6
 
 
+def test_busy_stretches_say_less():
+    """Five short body segments in a row become one "move_around" (its net turn and side from the
+    heading), the arm segments inside it go unless they are held poses; four in a row, or a long
+    segment between, stay as they are."""
+    cfg = captioner.CaptionerConfig()
+    fps, n = 30.0, int(1.5 * 30)  # every piece 1.5 s, under busy_seconds
+    T = 12 * n
+    F = {"fps": np.array(fps), "heading": np.linspace(0.0, 2 * np.pi, T)}  # a full turn to the left
+    labels = ("step", "march", "crouch_walk", "tiptoe", "step", "walk")
+    body = [captioner.CaptionSegment(lab, i * n, (i + 1) * n) for i, lab in enumerate(labels)]
+    body.append(captioner.CaptionSegment("walk", 6 * n, 12 * n))  # long: ends the run
+    arms = [
+        captioner.CaptionSegment("conduct", n, 3 * n, track="arms", side="left"),
+        captioner.CaptionSegment("raise_arm", 2 * n, 4 * n, track="arms", side="both", direction="up"),
+        captioner.CaptionSegment("wave", 7 * n, 9 * n, track="arms", side="right"),
+    ]
+    out = captioner._say_less(F, body, arms, cfg)
+    moved = [s for s in out if s.label == "move_around"]
+    assert len(moved) == 1 and (moved[0].start, moved[0].end) == (0, 6 * n) and moved[0].direction == "left"
+    assert moved[0].value == pytest.approx(360.0 * (6 * n - 1) / (T - 1), abs=0.5)
+    assert [s.label for s in out if s.track == "body"] == ["move_around", "walk"]
+    assert {s.label for s in out if s.track == "arms"} == {"raise_arm", "wave"}  # the conducting went
+    assert captioner.compose(out).startswith("A person moves around, turning around to the left, then ")
+    few = captioner._say_less(F, body[2:], arms, cfg)  # four short ones: under busy_segments
+    assert [s.label for s in few if s.track == "body"] == [s.label for s in body[2:]] and len(few) == 8
+
+
+def test_score_labelled_main_action_and_claims():
+    clip, _ = _forced(100, ["walk", "wave"])
+    labels = {s.label for s in captioner.describe(clip).segments} - {"idle"}
+    assert {"walk", "wave"} <= labels
+    ok = captioner.score_labelled([(clip, ["walk"], labels)])
+    assert ok["main_accuracy"] == 1.0 and ok["claim_precision"] == 1.0 and ok["per_clip"][0]["wrong"] == []
+    strict = captioner.score_labelled([(clip, ["walk"], labels - {"wave"})])
+    assert strict["per_clip"][0]["wrong"] == ["wave"] and strict["claim_precision"] < 1.0
+    off = captioner.score_labelled([(clip, ["squat"], labels), (clip, [], labels)])
+    assert off["main_accuracy"] == 0.0 and off["main_scored"] == 1  # a clip without actions is not scored
+    assert [r["main_ok"] for r in off["per_clip"]] == [False, None]
+
+
 # ---------------------------------------------------------------------------------- LLM client
 
 

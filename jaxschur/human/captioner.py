@@ -49,8 +49,8 @@ import numpy as np
 from jaxschur.human import synth
 from jaxschur.human.skeleton import ANKLE_TO_SOLE, FPS, HumanClip, J
 
-# Labels the captioner can emit; all but "idle" are synth.ACTIONS names ("raise_arm" with side "both"
-# is the synthesiser's "raise_arms").
+# Labels the captioner can emit; all but "idle" and "move_around" are synth.ACTIONS names ("raise_arm"
+# with side "both" is the synthesiser's "raise_arms").
 VOCABULARY: tuple[str, ...] = (
     "idle",
     "walk",
@@ -97,6 +97,7 @@ VOCABULARY: tuple[str, ...] = (
     "flap_arms",
     "hands_on_hips",
     "look_around",
+    "move_around",  # not a synthesiser action: a busy stretch the rules do not name (see _say_less)
 )
 LOCOMOTION = (
     "walk",
@@ -160,6 +161,10 @@ class CaptionerConfig:
     smooth_seconds: float = 0.5  # majority filter window
     min_seconds: float = 0.4  # shorter runs are merged into a neighbour
     join_seconds: float = 1.0  # a pause shorter than this between two runs of one action joins them
+    # "say less": this many body segments in a row, each shorter than busy_seconds (dancing, free
+    # movement: what the rules were not written for), are read as one "move_around" segment
+    busy_segments: int = 5
+    busy_seconds: float = 2.0
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -432,7 +437,9 @@ def _body_labels(F) -> _Track:
     # 6. hips well down: a squat in place, a crouched walk when stepping along
     for a, b in _runs(_dilate(drop > 0.15, sec(0.3), sec(0.3))):
         if moving[a:b].mean() > 0.3:
-            tr.put_span(a, b, "crouch_walk", d="forward")
+            vf, vl = float(np.median(F["vf"][a:b])), float(np.median(F["vl"][a:b]))
+            d = ("left" if vl > 0 else "right") if abs(vl) > abs(vf) else ("forward" if vf >= 0 else "backward")
+            tr.put_span(a, b, "crouch_walk", d=d)
         elif (toe_h[a:b].max(1) < 0.03).mean() > 0.5:
             tr.put_span(a, b, "squat")
     # 7. heels up for a while: walking on tiptoes, or calf raises in place
@@ -643,7 +650,7 @@ def _arm_labels(F, body: _Track) -> _Track:
     still = _box(F["w_rel_v"], sec(0.3)) < 0.6  # arm lengths per second, relative to the shoulder
     straight = elb < 0.6
     poses = (
-        ("salute", (F["w_head"] < 0.4) & (elb > 1.2)),
+        ("salute", (F["w_head"] < 0.4) & (elb > 1.2) & (up > 0.15)),  # the hand at the brow, above the shoulder
         ("up", (up > 0.6) & straight),
         ("forward", (fw > 0.7) & (np.abs(up) < 0.45) & straight),
         ("sideways", (out > 0.7) & (np.abs(up) < 0.45) & straight),
@@ -761,6 +768,40 @@ def _track_segments(F, lab, side, dirn, track, cfg: CaptionerConfig) -> list[Cap
     return out
 
 
+# arm labels still said within a busy stretch: poses that hold still while the body moves
+_HELD_ARMS = ("raise_arm", "stretch")
+
+
+def _say_less(F, body: list, arms: list, cfg: CaptionerConfig) -> list[CaptionSegment]:
+    """A run of consecutive body segments each shorter than cfg.busy_seconds, with at least
+    cfg.busy_segments actions of three or more kinds among them, becomes one "move_around" segment (its net turn in `value`, its side in `direction`), and the arm
+    segments mostly inside it are kept only if they are held poses: rules written for one action at
+    a time name the pieces of a dance wrongly more often than rightly, so the caption says less."""
+    fps = float(F["fps"])
+    short = [s.end - s.start < cfg.busy_seconds * fps for s in body]
+    out, busy, i = [], [], 0
+    while i < len(body):
+        j = i
+        while j < len(body) and short[j]:
+            j += 1
+        acts = [s.label for s in body[i:j] if s.label != "idle"]
+        if len(acts) >= cfg.busy_segments and len(set(acts)) >= 3:  # not one action's repetitions
+            a, b = body[i].start, body[j - 1].end
+            turn = float(np.degrees(F["heading"][b - 1] - F["heading"][a]))
+            side = "left" if turn > 0 else "right"
+            out.append(CaptionSegment("move_around", a, b, "body", direction=side, value=abs(turn)))
+            busy.append((a, b))
+            i = j
+        else:
+            out.extend(body[i : max(j, i + 1)])
+            i = max(j, i + 1)
+    for s in arms:
+        inside = sum(max(0, min(s.end, b) - max(s.start, a)) for a, b in busy)
+        if inside <= 0.5 * (s.end - s.start) or s.label in _HELD_ARMS:
+            out.append(s)
+    return out
+
+
 def _attributes(F, seg: CaptionSegment) -> CaptionSegment:
     """Speed class, turning and repetitions of a segment."""
     a, b = seg.start, seg.end
@@ -830,7 +871,8 @@ def phrase(seg: CaptionSegment) -> str:
         "turn_in_place": f"turns {_turn_words(seg)}",
         "walk_circle": f"walks in a circle to the {d}{adv}",
         "march": "marches in place" if d == "in place" else f"marches forward{adv}",
-        "crouch_walk": f"walks forward in a crouch{adv}",
+        "crouch_walk": {"forward": "walks forward", "backward": "walks backwards"}.get(d, f"walks sideways to the {d}")
+        + f" in a crouch{adv}",
         "skip": f"skips forward{adv}",
         "tiptoe": f"walks forward on tiptoes{adv}",
         "hop": f"hops {'forward ' if d == 'forward' else ''}on the {s} leg",
@@ -866,6 +908,7 @@ def phrase(seg: CaptionSegment) -> str:
         "flap_arms": "flaps the arms",
         "hands_on_hips": "puts the hands on the hips",
         "look_around": f"looks to the {d} and around",
+        "move_around": "moves around" + (f", turning {_turn_words(seg)}" if seg.value > 90 else ""),
     }
     return P.get(seg.label, seg.label.replace("_", " "))
 
@@ -965,8 +1008,11 @@ def describe(clip: HumanClip, cfg: CaptionerConfig | None = None) -> CaptionResu
     F = features(joints, clip.fps)
     body = _body_labels(F)
     arms = _arm_labels(F, body)
-    segs = _track_segments(F, body.lab, body.side, body.dirn, "body", cfg) + _track_segments(
-        F, arms.lab, arms.side, arms.dirn, "arms", cfg
+    segs = _say_less(
+        F,
+        _track_segments(F, body.lab, body.side, body.dirn, "body", cfg),
+        _track_segments(F, arms.lab, arms.side, arms.dirn, "arms", cfg),
+        cfg,
     )
     segs.sort(key=lambda s: (s.start, s.track))
     return CaptionResult(compose(segs), tuple(segs), clip.fps)
@@ -1054,4 +1100,52 @@ def evaluate(clips: int = 300, seed: int = 1, jitter_m: float = 0.0, cfg: Captio
         "precision": round(n_pred_ok / max(n_pred, 1), 4),
         "detected_segments": n_pred,
         "true_segments": int(sum(len(v) for v in hits.values())),
+    }
+
+
+def main_action(res: CaptionResult) -> str:
+    """The body label that covers the most frames of a described clip, idle left out ("idle" if none)."""
+    frames: dict[str, int] = {}
+    for s in res.segments:
+        if s.track == "body" and s.label != "idle":
+            frames[s.label] = frames.get(s.label, 0) + s.end - s.start
+    return max(frames, key=lambda k: (frames[k], k)) if frames else "idle"
+
+
+def score_labelled(items, cfg: CaptionerConfig | None = None) -> dict:
+    """Score the captioner against hand labels. items: (clip, actions, allowed) per clip: `actions` the
+    labels that name its main action (empty when no label of VOCABULARY does, e.g. dancing), `allowed`
+    every label a caption may use for it without saying something wrong.
+
+    main_accuracy: share of the clips with actions whose `main_action` is one of them; claim_precision:
+    share of the detected segments (both tracks; neither "idle" nor "move_around", which claim nothing)
+    whose label is allowed; per clip the caption, its main action, the labels it got wrong (`wrong`)
+    and whether it said less (`said_less`: a "move_around" segment)."""
+    rows = []
+    for clip, actions, allowed in items:
+        res = describe(clip, cfg)
+        claims = [s.label for s in res.segments if s.label not in ("idle", "move_around")]
+        main = main_action(res)
+        rows.append(
+            {
+                "clip": clip.clip_id,
+                "caption": res.caption,
+                "main": main,
+                "actions": list(actions),
+                "main_ok": (main in actions) if actions else None,
+                "claims": len(claims),
+                "said_less": any(s.label == "move_around" for s in res.segments),
+                "wrong": sorted({c for c in claims if c not in allowed}),
+                "wrong_claims": sum(c not in allowed for c in claims),
+            }
+        )
+    scored = [r["main_ok"] for r in rows if r["main_ok"] is not None]
+    n_claims = sum(r["claims"] for r in rows)
+    return {
+        "clips": len(rows),
+        "main_scored": len(scored),
+        "main_accuracy": round(float(np.mean(scored)), 4) if scored else None,
+        "claim_precision": round(1.0 - sum(r["wrong_claims"] for r in rows) / max(n_claims, 1), 4),
+        "claims": n_claims,
+        "per_clip": rows,
     }
