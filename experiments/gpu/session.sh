@@ -42,6 +42,7 @@
 #     `wait` call in flight); log runs/gpu/bg_NAME.log, runs/gpu/bg_NAME.done when it ends. Each call's tree copy
 #     replaces tracked files, so the bg steps below write under runs/gpu/ only (results: runs/gpu/results)
 #   bash experiments/gpu/session.sh after NAME       (inside a bg chain) wait until chain NAME has ended
+#   bash experiments/gpu/session.sh stop NAME        end chain NAME now (all its processes) and mark it ended
 #   bash experiments/gpu/session.sh wait SECONDS     until every bg chain has ended or SECONDS passed, then pack
 #     everything they made into $OUT: gpu.tgz (logs, run.json/log.jsonl, runs/gpu/results), evaluator.tgz,
 #     generator.tgz (runs/gpu/ship/generator: commit it as assets/generator)
@@ -136,6 +137,11 @@ while [ $# -gt 0 ]; do
       ;;
     after)
       name=$1; shift; until [ -f runs/gpu/bg_$name.done ]; do sleep 5; done
+      ;;
+    stop)  # stop NAME: end chain NAME now (every process of its session: `timeout` puts its child in a group of
+      # its own, which killing the chain's group would miss) and mark it ended, so the chains after it go on
+      name=$1; shift; sid=$(pgrep -f "runs/gpu/bg_$name.log" | head -1)
+      [ -n "$sid" ] && pkill -KILL -s "$sid"; touch runs/gpu/bg_$name.done; echo "stopped $name"
       ;;
     wait)
       secs=$1; shift; t0=$SECONDS

@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -217,7 +218,12 @@ def generated_set(
                 toks[i] = t
         return toks
 
-    drawn = [draw(seed + 1009 * r) for r in range(sets)]
+    t0, drawn = time.perf_counter(), []
+    for r in range(sets):  # a CPU takes minutes a set: say how far it is
+        drawn.append(draw(seed + 1009 * r))
+        print(
+            f"generated set {r + 1}/{sets} ({len(prompts)} captions, {time.perf_counter() - t0:.0f} s)", file=sys.stderr
+        )
     keep = [i for i in range(len(prompts)) if all(len(d[i]) for d in drawn)]
     if len(keep) < len(prompts):
         print(

@@ -30,7 +30,10 @@ thresholded per frame and read as runs), extended with a few continuous ones:
   wind-up and recovery. The arm track is read only while the body stands, walks or turns, and not
   within 0.6 s of a whole-body action, whose own arm motion starts before and ends after it;
 - each track smoothed by a 0.5 s majority filter, runs shorter than `min_seconds` merged into a
-  neighbour, and repetitions separated by pauses under `join_seconds` joined into one segment.
+  neighbour, and repetitions separated by pauses under `join_seconds` joined into one segment;
+- where the body changes action every second or two among three or more kinds (a dance), the caption
+  says less: that stretch is one "move_around" segment ("moves around, turning to the left"), and only
+  held arm poses are named inside it (`_say_less`).
 
 Departures from a learned captioner: the thresholds were set by hand on the synthesiser's motion
 (seeds other than the scored one), so they suit clean, upright, mocap-like motion; actions that are
@@ -161,8 +164,9 @@ class CaptionerConfig:
     smooth_seconds: float = 0.5  # majority filter window
     min_seconds: float = 0.4  # shorter runs are merged into a neighbour
     join_seconds: float = 1.0  # a pause shorter than this between two runs of one action joins them
-    # "say less": this many body segments in a row, each shorter than busy_seconds (dancing, free
-    # movement: what the rules were not written for), are read as one "move_around" segment
+    # "say less": a run of body segments each shorter than busy_seconds holding at least busy_segments
+    # actions of three or more kinds (dancing, free movement: what the rules were not written for) is
+    # read as one "move_around" segment
     busy_segments: int = 5
     busy_seconds: float = 2.0
 
@@ -774,9 +778,10 @@ _HELD_ARMS = ("raise_arm", "stretch")
 
 def _say_less(F, body: list, arms: list, cfg: CaptionerConfig) -> list[CaptionSegment]:
     """A run of consecutive body segments each shorter than cfg.busy_seconds, with at least
-    cfg.busy_segments actions of three or more kinds among them, becomes one "move_around" segment (its net turn in `value`, its side in `direction`), and the arm
-    segments mostly inside it are kept only if they are held poses: rules written for one action at
-    a time name the pieces of a dance wrongly more often than rightly, so the caption says less."""
+    cfg.busy_segments actions of three or more kinds among them, becomes one "move_around" segment
+    (its net turn in `value`, its side in `direction`), and the arm segments mostly inside it are kept
+    only if they are held poses: rules written for one action at a time name the pieces of a dance
+    wrongly more often than rightly, so the caption says less."""
     fps = float(F["fps"])
     short = [s.end - s.start < cfg.busy_seconds * fps for s in body]
     out, busy, i = [], [], 0
