@@ -31,6 +31,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -172,7 +173,15 @@ def stage2_cells(spec: dict, s1: dict, store: str, out_root: Path):
 
 
 def run_stage2(
-    name: str, size: str, cb: int, spec: dict, s1: dict, store: str, out_root: Path, evaluator: str | None
+    name: str,
+    size: str,
+    cb: int,
+    spec: dict,
+    s1: dict,
+    store: str,
+    out_root: Path,
+    evaluator: str | None,
+    force: bool = False,
 ) -> dict:
     from jaxschur.core.io import atomic_write_text
     from jaxschur.core.nn import count_params
@@ -207,7 +216,7 @@ def run_stage2(
         metrics = dict(train_from_store(tcfg, store, tok_run, run))
         if evaluator:
             try:
-                metrics.update(_score_generation(run, evaluator, store, spec))
+                metrics.update(_score_generation(run, evaluator, store, spec, force))
             except ValueError as e:  # e.g. an evaluator of another dataset version: keep the loss, say why
                 metrics["not_scored"] = str(e)
                 print(f"{name}: generation not scored: {e}", flush=True)
@@ -225,7 +234,7 @@ def run_stage2(
     }
 
 
-def _score_generation(run, evaluator: str, store: str, spec: dict) -> dict:
+def _score_generation(run, evaluator: str, store: str, spec: dict, force: bool = False) -> dict:
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.cli import generated_set
     from jaxschur.evaluate.evaluator import Evaluator
@@ -234,7 +243,9 @@ def _score_generation(run, evaluator: str, store: str, spec: dict) -> dict:
 
     ev = Evaluator.load(evaluator)
     with DatasetStore.open(store) as s:
-        ev.check_dataset(s, force=False)
+        warning = ev.check_dataset(s, force=force)
+        if warning:
+            print(warning, file=sys.stderr)
         texts, motions, _, real = generated_set(
             TextToMotion.load(run), ev, s, "test", seconds=float(spec["seconds"]), sets=int(spec["repeats"])
         )
@@ -325,6 +336,7 @@ def main(argv=None) -> None:
         default=None,
         help="evaluator run for FID / R-precision (default: assets/evaluator if present; '' for none)",
     )
+    p.add_argument("--force", action="store_true", help="score with an evaluator trained on another dataset version")
     p.add_argument("--results-dir", default=None, help="default: results/scale_sweep in the repo")
     p.add_argument("--time-budget", type=float, default=None, help="seconds; start no new cell after this")
     p.add_argument("--plot-only", action="store_true")
@@ -362,7 +374,11 @@ def main(argv=None) -> None:
             if over():
                 pending.append(name)
                 continue
-            cells.append(run_stage2(name, size, cb, preset["stage2"], preset["stage1"], args.data, out_root, evaluator))
+            cells.append(
+                run_stage2(
+                    name, size, cb, preset["stage2"], preset["stage1"], args.data, out_root, evaluator, args.force
+                )
+            )
             print(f"{name}: {cells[-1]['metrics']}", flush=True)
     run = results.run_header(preset=args.preset)
     run.update(cells=cells, pending=pending, store=str(args.data), evaluator=evaluator)

@@ -50,7 +50,8 @@
 #     and evaluator runs that follow read the same file)
 #   bash experiments/gpu/session.sh genship NAME...  of the runs gen_NAME, the checkpoint of lowest val loss exported
 #     (bf16) to runs/gpu/ship/generator beside a copy of assets/tokenizer; runs/gpu/ship/best.txt names it
-#   bash experiments/gpu/session.sh geneval2 SPLIT GEN SETTING   GEN scored with the evaluator step's export on SPLIT
+#   bash experiments/gpu/session.sh geneval2 SPLIT GEN SETTING   GEN scored with the evaluator step's export (else
+#     assets/evaluator: a store rebuilt here may be another dataset version, GE_ARGS=--force scores anyway) on SPLIT
 #     (a fresh generated set per repetition, GE_CAPTIONS captions, multimodality 100 x 30), into
 #     runs/gpu/results/GE_TAG (default SPLIT: one folder per concurrent chain)
 #   bash experiments/gpu/session.sh tt GEN           tracker_table: dataset vs GEN on TT_CLIPS (200) test captions
@@ -173,7 +174,8 @@ print(min(rows)[1])" "$@"); shift $#
       ;;
     geneval2)  # SPLIT GEN SETTING
       split=$1 gen=$2 setting=$3; shift 3
-      timeout ${GE_TIMEOUT:-900} python3 -m jaxschur evaluate --evaluator runs/gpu/evaluator_export --data $TSTORE \
+      ev=runs/gpu/evaluator_export; [ -f $ev/run.json ] || ev=assets/evaluator  # this machine's, else the shipped one
+      timeout ${GE_TIMEOUT:-900} python3 -m jaxschur evaluate --evaluator $ev --data $TSTORE \
         --split $split --generator $gen --setting $setting --mm-texts ${GE_MM:-100} --gen-batch 256 \
         ${GE_CAPTIONS:+--max-captions $GE_CAPTIONS} --preset synth${TOK_HOURS}h-${GE_TAG:-$split} --results-dir $RDIR/${GE_TAG:-$split} \
         ${GE_ARGS:-} 2>&1 | tail -12
@@ -187,10 +189,10 @@ print(min(rows)[1])" "$@"); shift $#
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage1 --out runs/gpu/sweep \
         --evaluator "" --time-budget ${S1_BUDGET:-400} 2>&1 | grep -v "^step"
       ;;
-    fig4)  # stage 2 scored with this machine's evaluator of the store (the evaluator step), else unscored
-      ev=runs/gpu/evaluator_export; [ -f $ev/run.json ] || ev=""
+    fig4)  # stage 2 scored with this machine's evaluator of the store (the evaluator step), else the shipped one
+      ev=runs/gpu/evaluator_export; [ -f $ev/run.json ] || ev=assets/evaluator
       timeout ${S2_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage2 --out runs/gpu/sweep \
-        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} 2>&1 | grep -v "^step"
+        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} ${S2_ARGS:-} 2>&1 | grep -v "^step"  # S2_ARGS=--force: another version
       ;;
     table1)
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.tokenizer_sweep --data $TSTORE --which ablation --out runs/gpu/ablation \
