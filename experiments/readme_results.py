@@ -616,7 +616,8 @@ def headline() -> list[str]:
                 _dev(r),
             ]
         )
-    for r in _runs("tracker_table.json"):
+    with_gen = [r for r in _runs("tracker_table.json") if any(x["setting"] == "generator" for x in r["rows"])]
+    for r in with_gen[-1:]:  # the latest generator row
         by = {x["setting"]: x for x in r["rows"]}
         if "success_rate" in by.get("generator", {}):
             g, d = by["generator"], by.get("dataset", {})
