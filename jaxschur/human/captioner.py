@@ -794,14 +794,14 @@ def _say_less(F, body: list, arms: list, cfg: CaptionerConfig) -> list[CaptionSe
             a, b = body[i].start, body[j - 1].end
             turn = float(np.degrees(F["heading"][b - 1] - F["heading"][a]))
             side = "left" if turn > 0 else "right"
-            out.append(CaptionSegment("move_around", a, b, "body", direction=side, value=abs(turn)))
-            busy.append((a, b))
+            busy.append(CaptionSegment("move_around", a, b, "body", direction=side, value=abs(turn)))
+            out.append(busy[-1])
             i = j
         else:
             out.extend(body[i : max(j, i + 1)])
             i = max(j, i + 1)
     for s in arms:
-        inside = sum(max(0, min(s.end, b) - max(s.start, a)) for a, b in busy)
+        inside = sum(_overlap(s, m) for m in busy)
         if inside <= 0.5 * (s.end - s.start) or s.label in _HELD_ARMS:
             out.append(s)
     return out
