@@ -6,12 +6,15 @@ Command:   python -m experiments.scale_sweep --data DIR [--preset tiny|small|pap
            python -m experiments.scale_sweep --plot-only       (table and plots from the committed JSON)
 Runtime:   tiny: a few minutes on the 2-core CPU (2 cells: one "mu" tokenizer, one "mu" generator);
            small: stage 1 is 10 tokenizer cells of ~80 s each on one H100 (6000 steps, scoring included: two
-           10-minute calls on a 50 h store); stage 2 is 4 sizes x 2 codebooks of generator cells, smallest first;
+           10-minute calls on a 50 h store); stage 2 is 5 sizes x 2 codebooks of generator cells, smallest first
+           (3000 steps of batch 128 with token noise 0.2, scored at the checkpoint of lowest val loss);
            paper: the full grid (codebooks 2^8..2^16, generators mu..1B), for users with the hardware.
 Expected:  stage 1 as the tokenizer sweep (FSQ keeps codebook usage, VQ collapses); stage 2: FID falls
            and R-precision rises with parameters, more so with the large codebook (the paper's finding).
 Writes:    results/scale_sweep/results.json (cells: stage, quantizer, codebook, size, params, metrics),
-           results/scale_sweep/table.md, stage1.png, stage2.png.
+           results/scale_sweep/table.md, stage1.png, stage2.png. A run of one stage (--only) is recorded
+           as its own row (preset "small-stage2"); the table and plots take each stage from the newest
+           row that has it.
 
 Cells are keyed by a hash of their full config (and the store), so a changed setting is a new cell
 and a finished one is never redone; a cell's run directory resumes from its last checkpoint, and
@@ -72,13 +75,18 @@ PRESETS = {
             "codebooks": [256, 1024, 4096, 16384, 65536],
         },
         "stage2": {
-            "sizes": ["mu", "44M", "111M", "343M"],
+            "sizes": ["mu", "8M", "44M", "111M", "343M"],
             "codebooks": [256, 65536],
             "steps": 3000,
             "batch": 128,
             "lr": 2e-4,
+            # T2M-GPT's input corruption: without it the 8M generator's val loss turns up after 1000 steps on
+            # the 50 h store (0.2 gave the lowest val loss of 0 / 0.2 / 0.5: results/generator_runs.json)
+            "token_noise": 0.2,
             "seconds": 10.0,
             "repeats": 20,
+            "max_captions": 1000,
+            "gen_batch": 256,
         },
     },
     "paper": {
@@ -165,6 +173,7 @@ def stage2_cells(spec: dict, s1: dict, store: str, out_root: Path):
                 "steps": spec["steps"],
                 "batch": spec["batch"],
                 "lr": spec["lr"],
+                **({"token_noise": spec["token_noise"]} if spec.get("token_noise") else {}),
                 "tokenizer": to_dict(stage1_cells(dict(s1, quantizers=["fsq"], codebooks=[cb]), store)[0][1].train),
                 "store": str(Path(store).resolve()),
             }
@@ -185,6 +194,7 @@ def run_stage2(
 ) -> dict:
     from jaxschur.core.io import atomic_write_text
     from jaxschur.core.nn import count_params
+    from jaxschur.core.run import best_step
     from jaxschur.generate import train as G
     from jaxschur.generate.pipeline import TextToMotion, train_from_store
     from jaxschur.generate.transformer import PRESETS as GEN
@@ -208,20 +218,27 @@ def run_stage2(
             steps=steps,
             batch=int(spec["batch"]),
             log_every=max(steps // 10, 1),
-            eval_every=max(steps // 2, 1),
+            eval_every=max(steps // 6, 1),  # every checkpoint scored on val: the best one is the cell's model
             ckpt_every=max(steps // 6, 1),
+            token_noise=float(spec.get("token_noise", 0.0)),
             optim=optim,
             model=model,
         )
         metrics = dict(train_from_store(tcfg, store, tok_run, run))
+        metrics["best_step"] = best_step(run, "eval_loss")
+        metrics["best_eval_loss"] = min(
+            json.loads(line)["eval_loss"]
+            for line in (run / "log.jsonl").read_text().splitlines()
+            if "eval_loss" in line
+        )
         if evaluator:
             try:
-                metrics.update(_score_generation(run, evaluator, store, spec, force))
+                metrics.update(_score_generation(run, metrics["best_step"], evaluator, store, spec, force))
             except ValueError as e:  # e.g. an evaluator of another dataset version: keep the loss, say why
                 metrics["not_scored"] = str(e)
                 print(f"{name}: generation not scored: {e}", flush=True)
         atomic_write_text(done, json.dumps(metrics, indent=2))
-    t2m = TextToMotion.load(run)
+    t2m = TextToMotion.load(run, step=metrics.get("best_step"))
     return {
         "stage": 2,
         "name": name,
@@ -234,7 +251,7 @@ def run_stage2(
     }
 
 
-def _score_generation(run, evaluator: str, store: str, spec: dict, force: bool = False) -> dict:
+def _score_generation(run, step: int, evaluator: str, store: str, spec: dict, force: bool = False) -> dict:
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.cli import generated_set
     from jaxschur.evaluate.evaluator import Evaluator
@@ -247,7 +264,14 @@ def _score_generation(run, evaluator: str, store: str, spec: dict, force: bool =
         if warning:
             print(warning, file=sys.stderr)
         texts, motions, _, real = generated_set(
-            TextToMotion.load(run), ev, s, "test", seconds=float(spec["seconds"]), sets=int(spec["repeats"])
+            TextToMotion.load(run, step=step),
+            ev,
+            s,
+            "test",
+            seconds=float(spec["seconds"]),
+            sets=int(spec["repeats"]),
+            max_captions=spec.get("max_captions"),
+            batch=int(spec.get("gen_batch", 64)),
         )
     m = evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]))
     return {k: m[k] for k in ("fid", "r1", "r2", "r3", "matching", "diversity") if k in m}
@@ -260,9 +284,18 @@ def write_outputs(doc: dict, out_dir: Path) -> None:
     from jaxschur.core.io import atomic_write_text
 
     run = doc["runs"][-1]
-    cells = run["cells"]
+    base = run["preset"].split("-stage")[0]
+    cells, sources = [], []  # each stage from the newest run of this preset that has it
+    for stage in (1, 2):
+        for r in reversed(doc["runs"]):
+            got = [c for c in r["cells"] if c["stage"] == stage]
+            if r["preset"].split("-stage")[0] == base and got:
+                cells += got
+                sources.append(f"stage {stage}: {r['device']}, {r['date'][:10]}")
+                break
+    run = dict(run, preset=base)
     lines = [
-        f"# Scale sweep ({run['preset']}, {run['device']})",
+        f"# Scale sweep ({base}; {'; '.join(sources)})",
         "",
         "| stage | quantizer | codebook | size | params | metrics |",
         "|---|---|---|---|---|---|",
@@ -380,7 +413,7 @@ def main(argv=None) -> None:
                 )
             )
             print(f"{name}: {cells[-1]['metrics']}", flush=True)
-    run = results.run_header(preset=args.preset)
+    run = results.run_header(preset=args.preset if args.only is None else f"{args.preset}-{args.only}")
     run.update(cells=cells, pending=pending, store=str(args.data), evaluator=evaluator)
     path = results.record_run("results.json", run, out_dir)
     write_outputs(json.loads(path.read_text()), out_dir)

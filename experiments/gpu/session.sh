@@ -92,7 +92,8 @@ collect() { [ -n "${OUT:-}" ] && find results -type f -newer "$STAMP" | grep -q 
 # what the bg chains made (the wait step): logs, training logs, results, the evaluator and the shipped generator
 pack() { [ -n "${OUT:-}" ] || return 0
   tar -czf "$OUT/gpu.tgz" $(ls -d runs/gpu/bg_*.log runs/gpu/*.txt runs/gpu/gen_*/run.json runs/gpu/gen_*/log.jsonl \
-    runs/gpu/evaluator/log.jsonl runs/gpu/evaluator/metrics.json runs/gpu/results runs/gpu/ship/best.txt 2>/dev/null)
+    runs/gpu/evaluator/log.jsonl runs/gpu/evaluator/metrics.json runs/gpu/results runs/gpu/ship/best.txt \
+    runs/gpu/sweep/*/{log.jsonl,metrics.json,run.json} 2>/dev/null)
   [ -f runs/gpu/evaluator_export/run.json ] && tar -czf "$OUT/evaluator.tgz" -C runs/gpu evaluator_export
   [ -f runs/gpu/ship/generator/run.json ] && tar -czf "$OUT/generator.tgz" -C runs/gpu/ship generator; true; }
 RDIR=runs/gpu/results
@@ -189,10 +190,21 @@ print(min(rows)[1])" "$@"); shift $#
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage1 --out runs/gpu/sweep \
         --evaluator "" --time-budget ${S1_BUDGET:-400} 2>&1 | grep -v "^step"
       ;;
-    fig4)  # stage 2 scored with this machine's evaluator of the store (the evaluator step), else the shipped one
+    s2tok)  # stage 2's FSQ tokenizers (stage 1 cells at its codebooks), before fig4 needs them
+      timeout ${S1_TIMEOUT:-560} python3 -c "
+import sys
+from pathlib import Path
+from experiments.scale_sweep import PRESETS, fsq_tokenizer_for
+p = PRESETS['small']
+for cb in p['stage2']['codebooks']:
+    print(fsq_tokenizer_for(cb, p['stage1'], sys.argv[1], Path('runs/gpu/sweep')), flush=True)" $TSTORE 2>&1 | grep -v "^step"
+      ;;
+    fig4)  # stage 2 scored with this machine's evaluator of the store (the evaluator step), else the shipped one;
+      # results under runs/gpu/results/sweep (a call's tree copy replaces results/), beside the committed stage 1 row
       ev=runs/gpu/evaluator_export; [ -f $ev/run.json ] || ev=assets/evaluator
+      mkdir -p $RDIR/sweep && { [ -f $RDIR/sweep/results.json ] || cp results/scale_sweep/results.json $RDIR/sweep/; }
       timeout ${S2_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage2 --out runs/gpu/sweep \
-        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} ${S2_ARGS:-} 2>&1 | grep -v "^step"  # S2_ARGS=--force: another version
+        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} --results-dir $RDIR/sweep ${S2_ARGS:-} 2>&1 | grep -v "^step"  # S2_ARGS=--force: another version
       ;;
     table1)
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.tokenizer_sweep --data $TSTORE --which ablation --out runs/gpu/ablation \
