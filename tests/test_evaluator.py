@@ -237,6 +237,40 @@ def test_training_lifts_r_precision(run_dir, store_dir, text_encoder):
     assert test["fid"] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_rebuilt_store_is_the_same_version_within_tolerance(run_dir, store_dir, tmp_path, text_encoder):
+    """A store with the evaluator's clips whose robot statistics moved a little (the same clips
+    retargeted on another device) is accepted; statistics moved past the tolerance, or another
+    caption, are another version."""
+    from jaxschur.dataset import DatasetStore
+    from jaxschur.dataset.store import MANIFEST
+
+    ev = E.Evaluator.load(run_dir, text_encoder=text_encoder)
+    assert {"clips", "robot_stats"} <= set(ev.meta["dataset"])
+
+    def copy_with(name, shift):  # every robot feature's mean moved by `shift` of its std
+        out = tmp_path / name
+        shutil.copytree(store_dir, out, ignore=shutil.ignore_patterns("text_cache"))
+        m = json.loads((out / MANIFEST).read_text())
+        st = m["streams"]["robot"]["stats"]
+        st["mean"] = [a + shift * b for a, b in zip(st["mean"], st["std"])]
+        (out / MANIFEST).write_text(json.dumps(m))
+        return out
+
+    near, far = copy_with("near", 0.5 * E.STATS_TOLERANCE), copy_with("far", 2 * E.STATS_TOLERANCE)
+    with DatasetStore.open(near) as s:
+        assert E.dataset_fingerprint(s) != ev.dataset_version  # not the exact version ...
+        assert ev.check_dataset(s) is None  # ... but the same clips within rounding
+        first = next(iter(r.id for r in s.clips(stream="robot")))
+    with DatasetStore.open(near, write=True) as w:
+        w.update_clip(first, captions=["a person dances"])
+    with DatasetStore.open(near) as s, pytest.raises(E.DatasetVersionError, match="clips differ"):
+        ev.check_dataset(s)
+    with DatasetStore.open(far) as s, pytest.raises(E.DatasetVersionError, match="of its std"):
+        ev.check_dataset(s)
+    with DatasetStore.open(far) as s:
+        assert ev.check_dataset(s, force=True).startswith("warning (--force)")
+
+
 def test_resume_is_exact(run_dir, store_dir, tmp_path, text_encoder):
     import dataclasses
 

@@ -154,6 +154,16 @@ while [ $# -gt 0 ]; do
       for log in runs/gpu/bg_*.log; do echo "--- $log $([ -f "${log%.log}.done" ] && echo ended || echo running)"; tail -8 "$log"; done
       pack
       ;;
+    storeinfo)  # the store's dataset record (exact version, clips, robot statistics) into runs/gpu/results
+      mkdir -p $RDIR && python3 -c "
+import json, sys
+from jaxschur.dataset.store import DatasetStore
+from jaxschur.evaluate.evaluator import dataset_record
+with DatasetStore.open(sys.argv[1]) as s:
+    r = dataset_record(s)
+open(sys.argv[2], 'w').write(json.dumps(r))
+print(r['fingerprint'], r['clips'])" $TSTORE $RDIR/store_${TOK_HOURS}h.json
+      ;;
     textcache)
       python3 -c "
 import sys, time

@@ -183,17 +183,64 @@ class DatasetVersionError(ValueError):
     """The store differs from the one the evaluator was trained on."""
 
 
-def dataset_fingerprint(store) -> str:
-    """sha256 of a DatasetStore's robot clips: sorted (id, split, captions, robot frames), plus the robot
-    stream's mean/std rounded to 4 decimals (they move when the same clips are retargeted again)."""
-    items = sorted(
+def _clip_items(store) -> list:
+    return sorted(
         (r.id, r.split, list(r.captions), int(r.streams["robot"]["stop"]) - int(r.streams["robot"]["start"]))
         for r in store.clips(stream="robot")
     )
+
+
+def _sha(obj) -> str:
+    text = json.dumps(obj, ensure_ascii=False, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def dataset_fingerprint(store) -> str:
+    """sha256 of a DatasetStore's robot clips: sorted (id, split, captions, robot frames), plus the robot
+    stream's mean/std rounded to 4 decimals (they move when the same clips are retargeted again)."""
     stats = store.manifest["streams"].get("robot", {}).get("stats") or {}
     rounded = {k: np.round(np.asarray(stats[k], np.float64), 4).tolist() for k in ("mean", "std") if k in stats}
-    text = json.dumps({"clips": items, "robot_stats": rounded}, ensure_ascii=False, separators=(",", ":"))
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return _sha({"clips": _clip_items(store), "robot_stats": rounded})
+
+
+def dataset_record(store) -> dict:
+    """What an evaluator records of its training store: the exact version (`dataset_fingerprint`), the
+    clips alone ("clips": ids, splits, captions, frame counts) and the robot stream's train-split
+    mean/std, so that a rebuild of the same store elsewhere can be recognised (`same_clips_within`)."""
+    stats = store.manifest["streams"].get("robot", {}).get("stats") or {}
+    return {
+        "fingerprint": dataset_fingerprint(store),
+        "clips": _sha(_clip_items(store)),
+        "robot_stats": {k: [round(float(v), 6) for v in stats[k]] for k in ("mean", "std") if k in stats},
+    }
+
+
+# A rebuild of the same clips on another device retargets them again: the CPU and the GPU round
+# differently, and roll-pitch-yaw features near +-180 degrees wrap either way (the 50 h store rebuilt
+# on a CPU: means and stds of the GPU build's to a median 6e-5 of a std, a few keypoint angles by up
+# to 4%). A store whose clips are the same and whose every feature's mean and std are within this
+# share of the recorded std is the same dataset version.
+STATS_TOLERANCE = 0.1
+
+
+def same_clips_within(record: dict, found: dict, tolerance: float = STATS_TOLERANCE) -> str | None:
+    """None when `found` (dataset_record of a store) has `record`'s clips and robot statistics within
+    `tolerance` stds; else why not."""
+    if "clips" not in record or "robot_stats" not in record:
+        return "the evaluator records no clip list and statistics of its store (trained before they were kept)"
+    if found["clips"] != record["clips"]:
+        return "the clips differ (ids, splits, captions or lengths)"
+    want, got = record["robot_stats"], found["robot_stats"]
+    if set(want) != set(got) or any(len(want[k]) != len(got[k]) for k in want):
+        return "the robot streams have other features"
+    std = np.maximum(np.asarray(want["std"], np.float64), 1e-6)
+    dmean = np.abs(np.asarray(got["mean"], np.float64) - np.asarray(want["mean"], np.float64)) / std
+    dstd = np.abs(np.asarray(got["std"], np.float64) - np.asarray(want["std"], np.float64)) / std
+    worst = float(max(dmean.max(initial=0.0), dstd.max(initial=0.0)))
+    if worst > tolerance:
+        i = int(np.argmax(np.maximum(dmean, dstd)))
+        return f"the same clips, but robot feature {i}'s statistics differ by {worst:.3f} of its std (> {tolerance})"
+    return None
 
 
 # ------------------------------------------------------------------------------- the evaluator
@@ -261,16 +308,19 @@ class Evaluator:
     def check_dataset(self, store, force: bool = False) -> str | None:
         """Raise DatasetVersionError if `store` is another version than the training one (unless
         force, which returns the warning text instead). Returns None when the versions match."""
-        found = dataset_fingerprint(store)
-        if found == self.dataset_version:
+        found = dataset_record(store)
+        if found["fingerprint"] == self.dataset_version:
+            return None
+        why = same_clips_within(self.meta["dataset"], found)
+        if why is None:  # the same clips retargeted elsewhere: the same version within rounding
             return None
         trained_on = self.meta["dataset"].get("store", "?")
         msg = (
-            f"{store.root} is dataset version {found[:12]}, but this evaluator ({self.path}) was trained on "
-            f"version {self.dataset_version[:12]} ({trained_on}). Its embeddings and normaliser are fit to that "
-            f"data, so scores on another version are not comparable with published ones. Train an evaluator on "
-            f"this store (`python -m jaxschur evaluate train --data {store.root} --out DIR`) or pass --force "
-            f"to score anyway."
+            f"{store.root} is dataset version {found['fingerprint'][:12]}, but this evaluator ({self.path}) was "
+            f"trained on version {self.dataset_version[:12]} ({trained_on}): {why}. Its embeddings and normaliser "
+            f"are fit to that data, so scores on another version are not comparable with published ones. Train an "
+            f"evaluator on this store (`python -m jaxschur evaluate train --data {store.root} --out DIR`) or pass "
+            f"--force to score anyway."
         )
         if not force:
             raise DatasetVersionError(msg)

@@ -44,7 +44,7 @@ from jaxschur.evaluate.evaluator import (
     Evaluator,
     EvaluatorConfig,
     contrastive_loss,
-    dataset_fingerprint,
+    dataset_record,
     init_evaluator,
     jitted_encoders,
 )
@@ -237,7 +237,7 @@ def train(
                 val_fs = FrameSet.from_store(store, split, layout=layout, normalizer=normalizer, stream=stream)
                 break
         dataset = {
-            "fingerprint": dataset_fingerprint(store),
+            **dataset_record(store),
             "text_key": cache.dataset_key,
             "store": str(Path(store.root).resolve()),
             "preset": preset or Path(store.root).resolve().name,
