@@ -392,19 +392,20 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     cells, pending = [], []
 
-    def over() -> bool:
-        return args.time_budget is not None and time.perf_counter() - t0 > args.time_budget
+    def over(name: str) -> bool:  # a finished cell is always read back; the budget only stops new work
+        done = (out_root / name / "metrics.json").exists()
+        return not done and args.time_budget is not None and time.perf_counter() - t0 > args.time_budget
 
     if args.only in (None, "stage1"):
         for name, cell in stage1_cells(preset["stage1"], args.data):
-            if over():
+            if over(name):
                 pending.append(name)
                 continue
             cells.append(run_stage1(name, cell, args.data, out_root))
             print(f"{name}: {cells[-1]['metrics']}", flush=True)
     if args.only in (None, "stage2"):
         for name, size, cb in stage2_cells(preset["stage2"], preset["stage1"], args.data, out_root):
-            if over():
+            if over(name):
                 pending.append(name)
                 continue
             cells.append(
