@@ -316,7 +316,9 @@ def test_store_batches_by_frames_and_matches_one_batch(tmp_path):
     pipeline.retarget_store(tmp_path / "one", CFG, progress=False)
     first = DatasetStore.open(tmp_path / "one").clips()
     two = first[0].num_frames + first[1].num_frames  # two clips a batch: two commits
-    pipeline.retarget_store(tmp_path / "many", CFG, batch_frames=two, progress=False)
+    phases = {}
+    pipeline.retarget_store(tmp_path / "many", CFG, batch_frames=two, progress=False, timings=phases)
+    assert set(phases) == {"read", "solve", "finish", "write"} and min(phases.values()) > 0
     one, many = DatasetStore.open(tmp_path / "one"), DatasetStore.open(tmp_path / "many")
     assert len(many.manifest["streams"]["robot"]["shards"]) >= 2
     for r in one.clips():

@@ -155,8 +155,8 @@ def store_retarget(hours: float, bench_fps: float) -> dict:
         build_s = time.perf_counter() - t0
         with DatasetStore.open(tmp) as store:
             frames = sum(r.num_frames for r in store.clips())
-        t0 = time.perf_counter()
-        pipeline.retarget_store(tmp, progress=False)
+        t0, phases = time.perf_counter(), {}
+        pipeline.retarget_store(tmp, progress=False, timings=phases)
         secs = time.perf_counter() - t0
     return {
         "store_hours": hours,
@@ -166,6 +166,7 @@ def store_retarget(hours: float, bench_fps: float) -> dict:
         "store_frames_per_s": round(frames / secs),
         "bench_vs_store": round(bench_fps / (frames / secs), 2),
         "store_lanes": pipeline.lanes_of(pipeline.RetargetConfig()),
+        "store_phase_s": {k: round(v, 2) for k, v in phases.items()},  # retarget_store's timings
     }
 
 

@@ -18,6 +18,7 @@ writes the robot stream; on an accelerator, where the solve is fast, host work s
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import heapq
@@ -392,8 +393,23 @@ def throughput(targets: Sequence[dict], cfg: RetargetConfig, timings: dict | Non
     return frames / dt, dt, out
 
 
+@contextlib.contextmanager
+def _timed(timings: dict | None, name: str):
+    """Adds the block's wall seconds to timings[name] (nothing when timings is None)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        if timings is not None:
+            timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+
+
 def retarget_store(
-    root, cfg: RetargetConfig | None = None, batch_frames: int | None = None, progress: bool = True
+    root,
+    cfg: RetargetConfig | None = None,
+    batch_frames: int | None = None,
+    progress: bool = True,
+    timings: dict | None = None,
 ) -> dict:
     """Retarget every clip of a dataset store that has no robot stream yet, and store the motions.
 
@@ -403,6 +419,10 @@ def retarget_store(
     one's shape, so each program compiles once.
     Each clip's record gets `retarget = {mean_err_m, unreachable, foot_lateral}` for curation and
     filtering (foot_lateral: the `RetargetConfig` setting that made its robot stream).
+    `timings`, when given, receives wall seconds by phase: "read" (human clips from the store) and
+    "solve" (targets and the IK's dispatch) on this thread; "finish" (post-processing, waiting for the
+    device) and "write" (robot streams and records into the store) on the committing thread, which
+    overlaps the next batch's read and solve.
     """
     from tqdm import tqdm
 
@@ -436,8 +456,9 @@ def retarget_store(
     lock = threading.Lock()  # the store is read (next batch) and written (this one) from two threads
 
     def finish_and_commit(clips, solved) -> int:
-        res = finish(clips, *solved, cfg)
-        with lock:
+        with _timed(timings, "finish"):
+            res = finish(clips, *solved, cfg)
+        with lock, _timed(timings, "write"):
             store.add_robot([(r.clip_id, r.motion) for r in res])
             store.update_clips(
                 {
@@ -461,9 +482,10 @@ def retarget_store(
         with ThreadPoolExecutor(1) as pool:
             pending = None
             for batch in batches:
-                with lock:
+                with lock, _timed(timings, "read"):
                     clips = [store.load_human(c) for c, _ in batch]
-                solved = _solve_clips(clips, cfg, shape)
+                with _timed(timings, "solve"):
+                    solved = _solve_clips(clips, cfg, shape)
                 if pending is not None:
                     n_unreachable += pending.result()
                 pending = pool.submit(finish_and_commit, clips, solved)
