@@ -5,8 +5,9 @@ in C MuJoCo, and the curate CLI, in this process and as two jax.distributed proc
 The policy is Brax's PPO network with its output layer zeroed, so the action is 0: the robot follows
 the reference through its position actuators alone, which keeps a standing clip up and cannot
 follow a flying one. The MJX rollouts in this process compile four times: 2 clips x 100 padded
-frames over the 2 host devices (one clip each), the same on one device, the CLI's (its policy
-read from disk, 50 frames), and one clip for a policy that observes its root velocity. The CLI's two worker processes (one CPU device each, gloo collectives,
+frames over the 2 host devices (one clip each, `curate_motions`'s program too), the same on one
+device, the CLI's (its policy read from disk, 50 frames), and one clip for a policy that observes
+its root velocity. The CLI's two worker processes (one CPU device each, gloo collectives,
 a coordinator on localhost: tests/test_multihost.py's launch) compile once each; they start with the
 module's first test, so they compile side by side with this process; this file is their worker."""
 
@@ -62,8 +63,10 @@ def rolled(policy, motions):
     garbage["qpos"] = jnp.where(mask[..., None], 50.0, bank["qpos"])
     garbage["kpos"] = jnp.where(mask[..., None, None], -50.0, bank["kpos"])
     env, mesh = make_env(policy), make_mesh()
-    a = rollout_bank(env, policy, policy.params, bank, mesh)
-    b = rollout_bank(env, policy, policy.params, garbage, mesh)
+    # one env a device (one clip each), as `curate_motions` rolls these chunks of 2 out: the same
+    # program, which test_curate_motions_results then reads from the persistent cache
+    a = rollout_bank(env, policy, policy.params, bank, mesh, lanes=1)
+    b = rollout_bank(env, policy, policy.params, garbage, mesh, lanes=1)
     return clips, a, b
 
 
