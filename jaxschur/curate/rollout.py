@@ -104,6 +104,9 @@ class ClipResult:
         }
         if self.failure is not None:
             out["failure"] = self.failure["mode"]
+            if "defects" in self.failure:  # dropped for its human stream (`select.drop_defects`)
+                out["defects"] = list(self.failure["defects"])
+                out["tracker_failure"] = self.failure["tracker"]
         return out
 
 

@@ -6,6 +6,8 @@
   since splits are disjoint by construction (sha1 of the clip id, `jaxschur.dataset.store`).
 - `curate`: every clip of a store with a robot stream through one MJX rollout (`rollout.py`);
   failures are dropped, successes keep the tracked physical trajectory in place of the retargeted one.
+  A clip whose human stream has a defect the tracker rolls through (`defects.py`: frozen frames,
+  jitter, too fast, limbs through the body) is dropped too, its failure mode "defect".
   Returns the per-clip results and, with `out_dir`, writes them as `curation.jsonl` plus one motion
   `.npz` per kept clip (`motions/<n>.npz`, indexed in the jsonl), which the store update reads.
   Under jax.distributed every process gets every result and process 0 alone writes `out_dir`.
@@ -60,6 +62,7 @@ def curate(store, policy, cfg=None, clip_ids=None, out_dir=None, stats: dict | N
     ids = list(clip_ids) if clip_ids is not None else [r.id for r in store.clips(stream="robot")]
     _assert_same_clips(ids)
     results = curate_motions(policy, [(i, store.load_robot(i)) for i in ids], cfg, stats=stats)
+    drop_defects(store, results)
     for r in results:
         if not r.success:
             r.motion = None
@@ -68,6 +71,20 @@ def curate(store, policy, cfg=None, clip_ids=None, out_dir=None, stats: dict | N
             save_results(results, out_dir)
         parallel.barrier("curate: results written")  # the others may read them next
     return results
+
+
+def drop_defects(store, results) -> None:
+    """Mark the results whose clip's human stream has a defect (`defects.find_defects`) as dropped:
+    success False, failure {"mode": "defect", "defects": [...], "tracker": the tracker's own failure
+    mode or None}; the tracker's MPJPE / MPKPE stay."""
+    from jaxschur.curate.defects import find_defects
+
+    for r in results:
+        human = store.load_human(r.clip_id)
+        found = find_defects(human.joints, human.fps)
+        if found:
+            tracker = r.failure["mode"] if r.failure is not None else None
+            r.success, r.failure = False, {"mode": "defect", "defects": found, "tracker": tracker}
 
 
 def _assert_same_clips(ids: list[str]) -> None:
@@ -156,8 +173,10 @@ def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
         "success_rate": len(ok) / max(n, 1),
         "mpjpe": float(np.mean([r.mpjpe for r in ok])) if ok else float("nan"),
         "mpkpe": float(np.mean([r.mpkpe for r in ok])) if ok else float("nan"),
-        # how the dropped clips failed (ClipResult.failure): the robot fell, or drifted away upright
+        # how the dropped clips failed (ClipResult.failure): the robot fell, or drifted away upright, or
+        # the human stream has a defect (`drop_defects`)
         **{f"dropped_{mode}": k for mode, k in failure_counts(results).items()},
+        "dropped_defect": sum(1 for r in results if r.failure is not None and r.failure["mode"] == "defect"),
     }
     if tags is not None:
         bad = [r for r in results if INFEASIBLE_TAG in tags.get(r.clip_id, ())]

@@ -1,0 +1,111 @@
+"""Curation as a filter (#36 item 3): how much of a curated store's infeasible share curation drops, by the
+tracker alone and with the human-stream checks (`jaxschur.curate.defects`), and how many clean clips each drops.
+
+Command:   python -m experiments.curation_filter --data DIR [--no-record]
+Input:     a synthetic store (its clips tagged "infeasible", KIND by the synthesiser) that `curate` has run
+           on: each clip's `curation` record holds the tracker's verdict. Score it on a store of a seed
+           the tracker never trained on (the shipped tracker trained on seed 0), and choose the checks'
+           thresholds on yet another seed (defects.py: seed 2).
+Runtime:   seconds (the checks read the human stream; the rollouts were `curate`'s).
+Writes:    results/curation_filter.json, one row per store: for "tracker" (curation's verdict without
+           the checks) and "tracker+checks" the `select.summary` keys (infeasible_recall,
+           clean_false_rejection, infeasible_recall_by_kind, ...), and for the checks alone their recall
+           by kind and the clean clips they flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+from pathlib import Path
+
+from jaxschur import results
+from jaxschur.curate import select
+from jaxschur.curate.defects import find_defects
+from jaxschur.curate.rollout import ClipResult
+from jaxschur.dataset import DatasetStore
+
+
+def tracker_results(store) -> list[ClipResult]:
+    """The tracker's own verdict per curated clip, from its `curation` record (a clip dropped by the
+    checks keeps what the tracker said: `tracker_failure`)."""
+    out = []
+    for r in store.clips():
+        c = r.curation
+        if c is None:
+            continue
+        mode = c.get("tracker_failure") if c.get("failure") == "defect" else c.get("failure")
+        ok = c["success"] or (c.get("failure") == "defect" and mode is None)
+        out.append(
+            ClipResult(
+                r.id,
+                bool(ok),
+                c["mpjpe"],
+                c["mpkpe"],
+                c["num_frames"],
+                c["tracked_frames"],
+                None,
+                None if mode is None else {"mode": mode},
+            )
+        )
+    return out
+
+
+def score(store_dir: str) -> dict:
+    with DatasetStore.open(store_dir) as store:
+        tags = {r.id: tuple(r.tags) for r in store.clips()}
+        res = tracker_results(store)
+        if not res:
+            raise SystemExit(f"{store_dir}: no clip has a curation record: run `python -m jaxschur curate` first")
+        flags = {}
+        for r in res:
+            h = store.load_human(r.clip_id)
+            flags[r.clip_id] = find_defects(h.joints, h.fps)
+        tracker = select.summary(res, tags)
+        select.drop_defects(store, res)
+        both = select.summary(res, tags)
+    by_kind: dict[str, list[bool]] = collections.defaultdict(list)
+    clean_flags: collections.Counter = collections.Counter()
+    for cid, found in flags.items():
+        t = tags[cid]
+        if select.INFEASIBLE_TAG in t:
+            i = t.index(select.INFEASIBLE_TAG)
+            by_kind[t[i + 1] if i + 1 < len(t) else "unspecified"].append(bool(found))
+        else:
+            clean_flags.update(found)
+    n_clean = sum(select.INFEASIBLE_TAG not in tags[c] for c in flags)
+    return {
+        "store": str(store_dir),
+        "clips": len(res),
+        "tracker": tracker,
+        "tracker+checks": both,
+        "checks_alone": {
+            "recall_by_kind": {k: {"clips": len(v), "recall": sum(v) / len(v)} for k, v in sorted(by_kind.items())},
+            "clean_flagged": sum(bool(flags[c]) for c in flags if select.INFEASIBLE_TAG not in tags[c]),
+            "clean_clips": n_clean,
+            "clean_flags_by_check": dict(clean_flags),
+        },
+    }
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, help="a curated synthetic store")
+    p.add_argument("--no-record", action="store_true", help="do not write results/curation_filter.json")
+    args = p.parse_args(argv)
+    row = score(args.data)
+    for k in ("tracker", "tracker+checks"):
+        s = row[k]
+        print(
+            f"{k:15s} infeasible recall {s['infeasible_recall']:.3f}, clean dropped {s['clean_false_rejection']:.3f}, "
+            f"kept {s['success_rate']:.3f} of {s['clips']}"
+        )
+    print("checks alone:", row["checks_alone"])
+    if not args.no_record:
+        run = results.run_header(preset=Path(args.data).name)
+        run.update(row)
+        print("->", results.record_run("curation_filter.json", run))
+
+
+if __name__ == "__main__":
+    main()

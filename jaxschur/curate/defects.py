@@ -1,0 +1,94 @@
+"""Defects of a human clip that a tracker rolls through: it cannot see them, so curation finds them in
+the human stream itself. A tracker keeps balance through a capture that froze for a few frames, a
+burst of pose-estimation jitter, a clip played too fast or an arm that passes through the chest: the
+rollout smooths them away and the clip would be kept with its physics trajectory. Each check is a
+measure of the joints (T, 22, 3), SMPL order, metres, z up) against a threshold in physical units, so
+it reads the same at any frame rate:
+
+- `frozen_frames`: FROZEN_STEPS or more consecutive frames in which no joint moves more than
+  FROZEN_M: a capture that dropped frames and held the last pose (people are never that still).
+- `jitter`: a joint's acceleration (second difference x fps^2) above JITTER_ACC somewhere in the clip.
+- `too_fast`: the 90th percentile over frames of the fastest-accelerating joint above FAST_ACC: the
+  whole clip moves harder than people do (a clip played back faster than it was captured).
+- `arm_through_torso`: a forearm within ARM_TORSO_M of the spine (pelvis to neck) for at least 2% of
+  the clip: inside the chest or belly, not in front of it.
+- `legs_crossed`: the left ankle more than LEGS_CROSS_M to the right of the right one (across the
+  pelvis' left-right axis): the legs passed through each other.
+
+The thresholds were set on a 2 h synthetic store of seed 2 (its tagged defects against its clean
+clips) and are scored on another seed by `experiments.curation_filter`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxschur.human.skeleton import JOINT_NAMES
+
+FROZEN_M = 1e-5
+FROZEN_STEPS = 3
+JITTER_ACC = 300.0  # m/s^2
+FAST_ACC = 130.0  # m/s^2
+ARM_TORSO_M = 0.12
+LEGS_CROSS_M = 0.05
+
+_J = {n: i for i, n in enumerate(JOINT_NAMES)}
+_SPINE = [_J[k] for k in ("pelvis", "spine1", "spine2", "spine3", "neck")]
+
+
+def measures(joints: np.ndarray, fps: float) -> dict[str, float]:
+    """The checks' measures of one clip: frozen_steps (longest run), max_acc and p90_acc (m/s^2),
+    arm_torso_m (2nd percentile over frames of the nearest forearm-spine distance), legs_cross_m (how far
+    the left ankle goes right of the right one; <= 0 when it never does)."""
+    P = np.asarray(joints, np.float64)
+    if P.ndim != 3 or P.shape[1:] != (len(JOINT_NAMES), 3):
+        raise ValueError(f"joints must be (T, {len(JOINT_NAMES)}, 3), got {P.shape}")
+    out = {"frozen_steps": 0.0, "max_acc": 0.0, "p90_acc": 0.0}
+    if len(P) >= 2:
+        still = np.sqrt(((P[1:] - P[:-1]) ** 2).sum(-1)).max(-1) < FROZEN_M
+        out["frozen_steps"] = float(_longest_run(still))
+    if len(P) >= 3:
+        acc = np.sqrt(((P[2:] - 2 * P[1:-1] + P[:-2]) ** 2).sum(-1)).max(-1) * fps**2  # (T - 2,)
+        out["max_acc"], out["p90_acc"] = float(acc.max()), float(np.percentile(acc, 90))
+    near = np.full(len(P), np.inf)
+    for s in "lr":
+        elbow, wrist = P[:, _J[f"{s}_elbow"]], P[:, _J[f"{s}_wrist"]]
+        for u in (0.25, 0.5, 0.75, 1.0):
+            q = elbow + u * (wrist - elbow)
+            for a, b in zip(_SPINE[:-1], _SPINE[1:]):
+                near = np.minimum(near, _segment_distance(q, P[:, a], P[:, b]))
+    out["arm_torso_m"] = float(np.percentile(near, 2))
+    lat = P[:, _J["l_hip"]] - P[:, _J["r_hip"]]
+    lat[:, 2] = 0.0
+    lat /= np.maximum(np.linalg.norm(lat, axis=-1, keepdims=True), 1e-9)
+    side = ((P[:, _J["l_ankle"]] - P[:, _J["r_ankle"]]) * lat).sum(-1)  # > 0: left ankle on the left
+    out["legs_cross_m"] = float(max(-side.min(), 0.0))
+    return out
+
+
+def find_defects(joints: np.ndarray, fps: float) -> list[str]:
+    """The names of the checks a clip fails (empty: none found)."""
+    m = measures(joints, fps)
+    found = {
+        "frozen_frames": m["frozen_steps"] >= FROZEN_STEPS,
+        "jitter": m["max_acc"] > JITTER_ACC,
+        "too_fast": m["p90_acc"] > FAST_ACC,
+        "arm_through_torso": m["arm_torso_m"] < ARM_TORSO_M,
+        "legs_crossed": m["legs_cross_m"] > LEGS_CROSS_M,
+    }
+    return [k for k, v in found.items() if v]
+
+
+def _longest_run(flags: np.ndarray) -> int:
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of points p (T, 3) from segments a-b (T, 3), frame by frame."""
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    return np.sqrt(((a + t[:, None] * ab - p) ** 2).sum(-1))
