@@ -49,20 +49,12 @@ def _arm_in_chest(P):
     return P
 
 
-def _legs_crossed(P):
-    P = P.copy()
-    a, b = P[40:50, J["l_ankle"]].copy(), P[40:50, J["r_ankle"]].copy()
-    P[40:50, J["l_ankle"]], P[40:50, J["r_ankle"]] = b, a  # the feet swap sides
-    return P
-
-
 @pytest.mark.parametrize(
     "make, name",
     [
         (_frozen, "frozen_frames"),
         (_jitter, "jitter"),
         (_arm_in_chest, "arm_through_torso"),
-        (_legs_crossed, "legs_crossed"),
     ],
 )
 def test_each_defect_is_found_by_its_check(clean, make, name):
@@ -89,7 +81,6 @@ def test_measures_do_not_depend_on_the_frame_rate(clean):
         assert b["frozen_steps"] == a["frozen_steps"] == 0
         assert 0.4 < b["max_acc"] / a["max_acc"] < 2.5
         assert b["arm_torso_m"] == pytest.approx(a["arm_torso_m"], abs=0.01)
-        assert b["legs_cross_m"] == pytest.approx(a["legs_cross_m"], abs=1e-9)
 
 
 def test_bad_joints_are_refused():

@@ -12,11 +12,15 @@ it reads the same at any frame rate:
   whole clip moves harder than people do (a clip played back faster than it was captured).
 - `arm_through_torso`: a forearm within ARM_TORSO_M of the spine (pelvis to neck) for at least 2% of
   the clip: inside the chest or belly, not in front of it.
-- `legs_crossed`: the left ankle more than LEGS_CROSS_M to the right of the right one (across the
-  pelvis' left-right axis): the legs passed through each other.
+
+Legs that pass through each other (the synthesiser's other self-intersection) have no check: the
+left ankle's side of the pelvis separates them on synthetic clips, but real walks that turn put an
+ankle 0.15-0.5 m "across" (the pelvis turns over planted feet), and the shanks' nearest distance
+overlaps clean clips whose feet pass close.
 
 The thresholds were set on a 2 h synthetic store of seed 2 (its tagged defects against its clean
-clips) and are scored on another seed by `experiments.curation_filter`.
+clips), checked against the real-motion set (`assets/real_motion.json`: no real clip is flagged) and
+are scored on another seed by `experiments.curation_filter`.
 """
 
 from __future__ import annotations
@@ -30,7 +34,6 @@ FROZEN_STEPS = 3
 JITTER_ACC = 300.0  # m/s^2
 FAST_ACC = 130.0  # m/s^2
 ARM_TORSO_M = 0.12
-LEGS_CROSS_M = 0.05
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 _SPINE = [_J[k] for k in ("pelvis", "spine1", "spine2", "spine3", "neck")]
@@ -38,8 +41,7 @@ _SPINE = [_J[k] for k in ("pelvis", "spine1", "spine2", "spine3", "neck")]
 
 def measures(joints: np.ndarray, fps: float) -> dict[str, float]:
     """The checks' measures of one clip: frozen_steps (longest run), max_acc and p90_acc (m/s^2),
-    arm_torso_m (2nd percentile over frames of the nearest forearm-spine distance), legs_cross_m (how far
-    the left ankle goes right of the right one; <= 0 when it never does)."""
+    arm_torso_m (2nd percentile over frames of the nearest forearm-spine distance)."""
     P = np.asarray(joints, np.float64)
     if P.ndim != 3 or P.shape[1:] != (len(JOINT_NAMES), 3):
         raise ValueError(f"joints must be (T, {len(JOINT_NAMES)}, 3), got {P.shape}")
@@ -58,11 +60,6 @@ def measures(joints: np.ndarray, fps: float) -> dict[str, float]:
             for a, b in zip(_SPINE[:-1], _SPINE[1:]):
                 near = np.minimum(near, _segment_distance(q, P[:, a], P[:, b]))
     out["arm_torso_m"] = float(np.percentile(near, 2))
-    lat = P[:, _J["l_hip"]] - P[:, _J["r_hip"]]
-    lat[:, 2] = 0.0
-    lat /= np.maximum(np.linalg.norm(lat, axis=-1, keepdims=True), 1e-9)
-    side = ((P[:, _J["l_ankle"]] - P[:, _J["r_ankle"]]) * lat).sum(-1)  # > 0: left ankle on the left
-    out["legs_cross_m"] = float(max(-side.min(), 0.0))
     return out
 
 
@@ -74,7 +71,6 @@ def find_defects(joints: np.ndarray, fps: float) -> list[str]:
         "jitter": m["max_acc"] > JITTER_ACC,
         "too_fast": m["p90_acc"] > FAST_ACC,
         "arm_through_torso": m["arm_torso_m"] < ARM_TORSO_M,
-        "legs_crossed": m["legs_cross_m"] > LEGS_CROSS_M,
     }
     return [k for k, v in found.items() if v]
 
