@@ -9,8 +9,8 @@ Input:     a synthetic store (its clips tagged "infeasible", KIND by the synthes
 Runtime:   seconds (the checks read the human stream; the rollouts were `curate`'s).
 Writes:    results/curation_filter.json, one row per store: for "tracker" (curation's verdict without
            the checks) and "tracker+checks" the `select.summary` keys (infeasible_recall,
-           clean_false_rejection, infeasible_recall_by_kind, ...), and for the checks alone their recall
-           by kind and the clean clips they flag.
+           clean_false_rejection, infeasible_recall_by_kind, ...) with 95% Wilson intervals of the two
+           rates, and for the checks alone their recall by kind and the clean clips they flag.
 """
 
 from __future__ import annotations
@@ -51,6 +51,25 @@ def tracker_results(store) -> list[ClipResult]:
     return out
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """95% Wilson score interval of a rate of k in n (what varies: which clips the store drew)."""
+    if n == 0:
+        return [float("nan"), float("nan")]
+    p, d = k / n, 1 + z * z / n
+    mid, half = (p + z * z / (2 * n)) / d, z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / d
+    return [round(mid - half, 4), round(mid + half, 4)]
+
+
+def _with_intervals(summary: dict, n_bad: int, n_clean: int) -> dict:
+    k_bad = round(summary["infeasible_recall"] * n_bad)
+    k_clean = round(summary["clean_false_rejection"] * n_clean)
+    return {
+        **summary,
+        "infeasible_recall_ci95": wilson(k_bad, n_bad),
+        "clean_false_rejection_ci95": wilson(k_clean, n_clean),
+    }
+
+
 def score(store_dir: str) -> dict:
     with DatasetStore.open(store_dir) as store:
         tags = {r.id: tuple(r.tags) for r in store.clips()}
@@ -74,11 +93,12 @@ def score(store_dir: str) -> dict:
         else:
             clean_flags.update(found)
     n_clean = sum(select.INFEASIBLE_TAG not in tags[c] for c in flags)
+    n_bad = len(flags) - n_clean
     return {
         "store": str(store_dir),
         "clips": len(res),
-        "tracker": tracker,
-        "tracker+checks": both,
+        "tracker": _with_intervals(tracker, n_bad, n_clean),
+        "tracker+checks": _with_intervals(both, n_bad, n_clean),
         "checks_alone": {
             "recall_by_kind": {k: {"clips": len(v), "recall": sum(v) / len(v)} for k, v in sorted(by_kind.items())},
             "clean_flagged": sum(bool(flags[c]) for c in flags if select.INFEASIBLE_TAG not in tags[c]),
@@ -97,8 +117,9 @@ def main(argv=None) -> None:
     for k in ("tracker", "tracker+checks"):
         s = row[k]
         print(
-            f"{k:15s} infeasible recall {s['infeasible_recall']:.3f}, clean dropped {s['clean_false_rejection']:.3f}, "
-            f"kept {s['success_rate']:.3f} of {s['clips']}"
+            f"{k:15s} infeasible recall {s['infeasible_recall']:.3f} {s['infeasible_recall_ci95']}, clean dropped "
+            f"{s['clean_false_rejection']:.3f} {s['clean_false_rejection_ci95']}, kept {s['success_rate']:.3f} of "
+            f"{s['clips']}"
         )
     print("checks alone:", row["checks_alone"])
     if not args.no_record:

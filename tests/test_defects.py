@@ -150,3 +150,6 @@ def test_curation_filter_scores_the_tracker_and_the_checks(clean, tmp_path):
         "floating": {"clips": 1, "recall": 0.0},
     }
     assert row["checks_alone"]["clean_flagged"] == 0 and row["tracker+checks"]["dropped_defect"] == 1
+    lo, hi = row["tracker"]["infeasible_recall_ci95"]
+    assert 0 < lo < 0.5 < hi < 1  # 1 of 2: a wide interval around it
+    assert CF.wilson(50, 100) == pytest.approx([0.4038, 0.5962], abs=1e-4)
