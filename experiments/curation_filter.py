@@ -21,7 +21,6 @@ from pathlib import Path
 
 from jaxschur import results
 from jaxschur.curate import select
-from jaxschur.curate.defects import find_defects
 from jaxschur.curate.rollout import ClipResult
 from jaxschur.dataset import DatasetStore
 
@@ -76,12 +75,9 @@ def score(store_dir: str) -> dict:
         res = tracker_results(store)
         if not res:
             raise SystemExit(f"{store_dir}: no clip has a curation record: run `python -m jaxschur curate` first")
-        flags = {}
-        for r in res:
-            h = store.load_human(r.clip_id)
-            flags[r.clip_id] = find_defects(h.joints, h.fps)
+        flags = select.find_store_defects(store, [r.clip_id for r in res])
         tracker = select.summary(res, tags)
-        select.drop_defects(store, res)
+        select.drop_defects(res, flags)
         both = select.summary(res, tags)
     by_kind: dict[str, list[bool]] = collections.defaultdict(list)
     clean_flags: collections.Counter = collections.Counter()

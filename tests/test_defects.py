@@ -89,7 +89,7 @@ def test_bad_joints_are_refused():
 
 
 def test_curation_drops_a_clip_with_a_defect_and_keeps_the_trackers_word(clean, tmp_path):
-    """`select.drop_defects` on results the tracker passed: the clip with frozen frames is dropped with
+    """`select.find_store_defects` and `drop_defects` on results the tracker passed: the clip with frozen frames is dropped with
     mode "defect" (its curation fields name the check), the clean one stays kept."""
     from jaxschur.curate.rollout import ClipResult
     from jaxschur.dataset import DatasetStore, Source, build
@@ -104,7 +104,9 @@ def test_curation_drops_a_clip_with_a_defect_and_keeps_the_trackers_word(clean, 
     build(tmp_path / "ds", Source("t", "t:2", iterate, positional=True, total=2))
     store = DatasetStore.open(tmp_path / "ds")
     res = [ClipResult(cid, True, 0.03, 0.03, len(j), len(j), motion=object()) for cid, j in clips.items()]
-    select.drop_defects(store, res)
+    found = select.find_store_defects(store, list(clips))
+    assert found == {"ok": [], "frozen": ["frozen_frames"]}
+    select.drop_defects(res, found)
     ok, bad = res
     assert ok.success and ok.failure is None
     assert not bad.success and bad.failure == {"mode": "defect", "defects": ["frozen_frames"], "tracker": None}

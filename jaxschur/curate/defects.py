@@ -37,6 +37,8 @@ ARM_TORSO_M = 0.12
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 _SPINE = [_J[k] for k in ("pelvis", "spine1", "spine2", "spine3", "neck")]
+_ELBOWS, _WRISTS = [_J["l_elbow"], _J["r_elbow"]], [_J["l_wrist"], _J["r_wrist"]]
+_FOREARM = np.array([0.25, 0.5, 0.75, 1.0])  # points along each forearm, elbow (0) to wrist (1)
 
 
 def measures(joints: np.ndarray, fps: float) -> dict[str, float]:
@@ -52,13 +54,10 @@ def measures(joints: np.ndarray, fps: float) -> dict[str, float]:
     if len(P) >= 3:
         acc = np.sqrt(((P[2:] - 2 * P[1:-1] + P[:-2]) ** 2).sum(-1)).max(-1) * fps**2  # (T - 2,)
         out["max_acc"], out["p90_acc"] = float(acc.max()), float(np.percentile(acc, 90))
-    near = np.full(len(P), np.inf)
-    for s in "lr":
-        elbow, wrist = P[:, _J[f"{s}_elbow"]], P[:, _J[f"{s}_wrist"]]
-        for u in (0.25, 0.5, 0.75, 1.0):
-            q = elbow + u * (wrist - elbow)
-            for a, b in zip(_SPINE[:-1], _SPINE[1:]):
-                near = np.minimum(near, _segment_distance(q, P[:, a], P[:, b]))
+    elbow, wrist = P[:, _ELBOWS], P[:, _WRISTS]  # (T, 2, 3)
+    q = (elbow[:, :, None] + _FOREARM[:, None] * (wrist - elbow)[:, :, None]).reshape(len(P), -1, 3)  # (T, 8, 3)
+    a, b = P[:, _SPINE[:-1]], P[:, _SPINE[1:]]  # (T, 4, 3): the spine's segments
+    near = _segment_distance(q[:, :, None], a[:, None], b[:, None]).min((1, 2))  # (T,)
     out["arm_torso_m"] = float(np.percentile(near, 2))
     return out
 
@@ -76,15 +75,14 @@ def find_defects(joints: np.ndarray, fps: float) -> list[str]:
 
 
 def _longest_run(flags: np.ndarray) -> int:
-    best = run = 0
-    for f in flags:
-        run = run + 1 if f else 0
-        best = max(best, run)
-    return best
+    """The longest run of True in a 1-d bool array."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))  # run starts, ends
+    return int((edges[1::2] - edges[0::2]).max(initial=0))
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance of points p (T, 3) from segments a-b (T, 3), frame by frame."""
-    ab = b - a
-    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    return np.sqrt(((a + t[:, None] * ab - p) ** 2).sum(-1))
+    """Distance of points p (..., 3) from segments a-b (..., 3), broadcast."""
+    ab, ap = b - a, p - a
+    t = np.clip(np.einsum("...i,...i->...", ap, ab) / np.maximum(np.einsum("...i,...i->...", ab, ab), 1e-12), 0, 1)
+    d = ap - t[..., None] * ab
+    return np.sqrt(np.einsum("...i,...i->...", d, d))

@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +62,11 @@ def curate(store, policy, cfg=None, clip_ids=None, out_dir=None, stats: dict | N
 
     ids = list(clip_ids) if clip_ids is not None else [r.id for r in store.clips(stream="robot")]
     _assert_same_clips(ids)
-    results = curate_motions(policy, [(i, store.load_robot(i)) for i in ids], cfg, stats=stats)
-    drop_defects(store, results)
+    items = [(i, store.load_robot(i)) for i in ids]
+    with ThreadPoolExecutor(1) as pool:  # the human-stream checks run on the host beside the rollout
+        found = pool.submit(find_store_defects, store, ids)
+        results = curate_motions(policy, items, cfg, stats=stats)
+        drop_defects(results, found.result())
     for r in results:
         if not r.success:
             r.motion = None
@@ -73,18 +77,25 @@ def curate(store, policy, cfg=None, clip_ids=None, out_dir=None, stats: dict | N
     return results
 
 
-def drop_defects(store, results) -> None:
-    """Mark the results whose clip's human stream has a defect (`defects.find_defects`) as dropped:
-    success False, failure {"mode": "defect", "defects": [...], "tracker": the tracker's own failure
-    mode or None}; the tracker's MPJPE / MPKPE stay."""
+def find_store_defects(store, ids) -> dict[str, list[str]]:
+    """{clip_id: the checks its human stream fails (`defects.find_defects`)} for the clips `ids`."""
     from jaxschur.curate.defects import find_defects
 
+    out = {}
+    for i in ids:
+        human = store.load_human(i)
+        out[i] = find_defects(human.joints, human.fps)
+    return out
+
+
+def drop_defects(results, found: dict[str, list[str]]) -> None:
+    """Mark the results whose clip has a defect in `found` (`find_store_defects`) as dropped: success
+    False, failure {"mode": "defect", "defects": [...], "tracker": the tracker's own failure mode or
+    None}; the tracker's MPJPE / MPKPE stay."""
     for r in results:
-        human = store.load_human(r.clip_id)
-        found = find_defects(human.joints, human.fps)
-        if found:
+        if found.get(r.clip_id):
             tracker = r.failure["mode"] if r.failure is not None else None
-            r.success, r.failure = False, {"mode": "defect", "defects": found, "tracker": tracker}
+            r.success, r.failure = False, {"mode": "defect", "defects": found[r.clip_id], "tracker": tracker}
 
 
 def _assert_same_clips(ids: list[str]) -> None:
