@@ -194,7 +194,7 @@ def run_stage2(
 ) -> dict:
     from jaxschur.core.io import atomic_write_text
     from jaxschur.core.nn import count_params
-    from jaxschur.core.run import best_step
+    from jaxschur.core.run import best_step, logged_metric
     from jaxschur.generate import train as G
     from jaxschur.generate.pipeline import TextToMotion, train_from_store
     from jaxschur.generate.transformer import PRESETS as GEN
@@ -226,11 +226,7 @@ def run_stage2(
         )
         metrics = dict(train_from_store(tcfg, store, tok_run, run))
         metrics["best_step"] = best_step(run, "eval_loss")
-        metrics["best_eval_loss"] = min(
-            json.loads(line)["eval_loss"]
-            for line in (run / "log.jsonl").read_text().splitlines()
-            if "eval_loss" in line
-        )
+        metrics["best_eval_loss"] = logged_metric(run, "eval_loss")[metrics["best_step"]]
         if evaluator:
             try:
                 metrics.update(_score_generation(run, metrics["best_step"], evaluator, store, spec, force))

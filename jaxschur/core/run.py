@@ -137,16 +137,23 @@ def export_run_dir(
     return out
 
 
+def logged_metric(run_dir, metric: str) -> dict[int, float]:
+    """{step: value} of `metric` in the run's log.jsonl (empty when it has none)."""
+    path = Path(run_dir) / LOG_FILE
+    logged = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            row = json.loads(line) if line.strip() else {}
+            if metric in row:
+                logged[int(row["step"])] = float(row[metric])
+    return logged
+
+
 def best_step(run_dir, metric: str) -> int:
     """The step of the run's complete checkpoint whose logged `metric` (log.jsonl, e.g. the periodic
     "eval_loss" on val) is lowest; a FileNotFoundError where no checkpoint has that metric logged."""
     run_dir = Path(run_dir)
-    logged = {}
-    if (run_dir / LOG_FILE).exists():
-        for line in (run_dir / LOG_FILE).read_text().splitlines():
-            row = json.loads(line) if line.strip() else {}
-            if metric in row:
-                logged[int(row["step"])] = float(row[metric])
+    logged = logged_metric(run_dir, metric)
     done = [s for s in checkpoint_steps(str(run_dir)) if (Path(step_dir(str(run_dir), s)) / META_FILE).exists()]
     scored = [(logged[s], s) for s in done if s in logged]
     if not scored:

@@ -168,10 +168,11 @@ def write_to_store(store, results) -> None:
     store.add_stream(spec, ((cid, {f: getattr(m, f) for f in fields}) for cid, m in kept))
 
 
-def failure_counts(results) -> dict:
-    """{"fell": n, "drifted": n} over the failed ClipResults (`rollout.failure_mode`)."""
-    modes = [r.failure["mode"] for r in results if not r.success and r.failure is not None]
-    return {m: modes.count(m) for m in ("fell", "drifted")}
+def failure_counts(results, modes=("fell", "drifted")) -> dict:
+    """{"fell": n, "drifted": n} over the failed ClipResults (`rollout.failure_mode`); curation's summary
+    also counts "defect" (`drop_defects`)."""
+    found = [r.failure["mode"] for r in results if not r.success and r.failure is not None]
+    return {m: found.count(m) for m in modes}
 
 
 def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
@@ -186,8 +187,7 @@ def summary(results, tags: dict[str, tuple[str, ...]] | None = None) -> dict:
         "mpkpe": float(np.mean([r.mpkpe for r in ok])) if ok else float("nan"),
         # how the dropped clips failed (ClipResult.failure): the robot fell, or drifted away upright, or
         # the human stream has a defect (`drop_defects`)
-        **{f"dropped_{mode}": k for mode, k in failure_counts(results).items()},
-        "dropped_defect": sum(1 for r in results if r.failure is not None and r.failure["mode"] == "defect"),
+        **{f"dropped_{mode}": k for mode, k in failure_counts(results, ("fell", "drifted", "defect")).items()},
     }
     if tags is not None:
         bad = [r for r in results if INFEASIBLE_TAG in tags.get(r.clip_id, ())]

@@ -195,22 +195,29 @@ def _sha(obj) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+def _fingerprint(items: list, stats: dict) -> str:
+    rounded = {k: np.round(np.asarray(stats[k], np.float64), 4).tolist() for k in ("mean", "std") if k in stats}
+    return _sha({"clips": items, "robot_stats": rounded})
+
+
+def _robot_stats(store) -> dict:
+    return store.manifest["streams"].get("robot", {}).get("stats") or {}
+
+
 def dataset_fingerprint(store) -> str:
     """sha256 of a DatasetStore's robot clips: sorted (id, split, captions, robot frames), plus the robot
     stream's mean/std rounded to 4 decimals (they move when the same clips are retargeted again)."""
-    stats = store.manifest["streams"].get("robot", {}).get("stats") or {}
-    rounded = {k: np.round(np.asarray(stats[k], np.float64), 4).tolist() for k in ("mean", "std") if k in stats}
-    return _sha({"clips": _clip_items(store), "robot_stats": rounded})
+    return _fingerprint(_clip_items(store), _robot_stats(store))
 
 
 def dataset_record(store) -> dict:
     """What an evaluator records of its training store: the exact version (`dataset_fingerprint`), the
     clips alone ("clips": ids, splits, captions, frame counts) and the robot stream's train-split
     mean/std, so that a rebuild of the same store elsewhere can be recognised (`same_clips_within`)."""
-    stats = store.manifest["streams"].get("robot", {}).get("stats") or {}
+    items, stats = _clip_items(store), _robot_stats(store)
     return {
-        "fingerprint": dataset_fingerprint(store),
-        "clips": _sha(_clip_items(store)),
+        "fingerprint": _fingerprint(items, stats),
+        "clips": _sha(items),
         "robot_stats": {k: [round(float(v), 6) for v in stats[k]] for k in ("mean", "std") if k in stats},
     }
 
