@@ -506,6 +506,38 @@ def test_bfloat16_and_remat_paths():
             np.testing.assert_allclose(a, b, atol=1e-6)
 
 
+def test_head_nll_in_chunks_matches_the_logits(monkeypatch):
+    """The training loss's head, run over chunks of rows (padded: 24 rows in 5 chunks of 5) and
+    recomputed in the backward, gives the full logits' NLL, argmax hits and gradients."""
+    params = _params()
+    states, mask = _text()
+    tokens = _tokens()
+    lengths = jnp.asarray([7, 5, 2], jnp.int32)
+    targets = jnp.asarray(np.random.default_rng(3).integers(0, MU.vocab, size=(3, 8)), jnp.int32)
+
+    def from_logits(p, c):
+        logits = G.apply(p, c, states, mask, tokens, lengths)
+        nll = jax.nn.logsumexp(logits, -1) - jnp.take_along_axis(logits, targets[..., None], -1)[..., 0]
+        return nll, jnp.argmax(logits, -1) == targets
+
+    def chunked(p, c):
+        return G.apply_nll(p, c, states, mask, tokens, targets, lengths)
+
+    width = MU.vocab + -MU.vocab % MU.head_pad
+    monkeypatch.setattr(G, "LOGIT_CHUNK_BYTES", 4 * width * 5)  # 5 rows a chunk
+    seen = []
+    real_map = jax.lax.map
+    monkeypatch.setattr(jax.lax, "map", lambda f, xs: seen.append(xs[0].shape) or real_map(f, xs))
+    for cfg in (MU, dataclasses.replace(MU, compute_dtype="bfloat16")):
+        (n_ref, c_ref), (n, c) = from_logits(params, cfg), chunked(params, cfg)
+        np.testing.assert_allclose(n, n_ref, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(c, c_ref)
+        grad = lambda f: jax.grad(lambda p: jnp.mean(f(p, cfg)[0]))(params)  # noqa: B023, E731
+        for a, b in zip(jax.tree.leaves(grad(from_logits)), jax.tree.leaves(grad(chunked)), strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-5 if cfg is MU else 2e-3)
+    assert seen and all(shape[:2] == (5, 5) for shape in seen)
+
+
 def test_training_head_in_bfloat16():
     """The padded head gives the unpadded head's logits, and its bf16 backward (the cotangent cast to
     bf16 before both products) the gradients of jax's float32-product transpose, to bf16 rounding."""

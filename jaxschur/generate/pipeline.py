@@ -154,9 +154,12 @@ def train_from_store(
     fraction: float | None = None,
     stream: str = "robot",
     stream_data: bool | None = None,
+    tokens_file=None,
 ) -> dict:
     """Tokenise the store, cache its text states, train the generator (resumable; its periodic
     evaluation on the val split). Returns the test split's metrics.
+    tokens_file: where the store's tokens are kept (default: the run's own tokens.npz); runs that share
+    a tokenizer and a store may share one (a sweep's cells tokenise the store once per tokenizer).
 
     fraction: train on the nested train subset of that share (Table II's 20% data); stream: "robot"
     (the retargeted clips) or "curated" (the tracker's replays of the clips it kept, `curate`);
@@ -171,7 +174,7 @@ def train_from_store(
     data = {"store": str(Path(store_dir).resolve()), "fraction": fraction, "stream": stream}
     write_run(out_dir, tcfg, tokenizer_run, text_cfg, data)
     with DatasetStore.open(store_dir) as store:
-        tokens = tokenize_store(tok, store, Path(out_dir) / TOKENS_FILE, stream=stream)
+        tokens = tokenize_store(tok, store, tokens_file or Path(out_dir) / TOKENS_FILE, stream=stream)
         enc = load_text_encoder(text_cfg)
         cache = build_text_cache(store, enc)
         longest = max((len(t) for t in tokens["clips"].values()), default=1)

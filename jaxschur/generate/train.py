@@ -47,7 +47,7 @@ from jaxschur.core.config import from_dict
 from jaxschur.core.loop import LoopConfig, fit, root_keys
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
-from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply, init_generator
+from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply_nll, init_generator
 
 log = logging.getLogger(__name__)
 
@@ -236,13 +236,13 @@ def generator_loss(
         k_pick, k_code = jax.random.split(jax.random.fold_in(key, 1))  # the dropout's draw stays as it was
         noisy = jax.random.bernoulli(k_pick, token_noise, tokens.shape) & (tokens != cfg.pad_id)
         inputs = jnp.where(noisy, jax.random.randint(k_code, tokens.shape, 0, cfg.codebook_size), tokens)
-    logits = apply(params, cfg, batch["text_states"], text_mask, inputs, lengths, gather=gather)  # (B, T+1, V)
     targets, weights = targets_and_weights(cfg, tokens, lengths)
-    picked = jnp.take_along_axis(logits, targets[..., None], axis=-1)[..., 0]  # (B, T + 1)
-    nll = jax.nn.logsumexp(logits, axis=-1) - picked
+    nll, correct = apply_nll(
+        params, cfg, batch["text_states"], text_mask, inputs, targets, lengths, gather=gather
+    )  # (B, T + 1) each
     n = jnp.maximum(jnp.sum(weights), 1.0)
     loss = jnp.sum(nll * weights) / n
-    correct = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
+    correct = correct.astype(jnp.float32)
     return loss, {
         "accuracy": jnp.sum(correct * weights) / n,
         "n_tokens": jnp.sum(weights),

@@ -261,21 +261,63 @@ def _head_logits_bwd(res, g):
 head_logits.defvjp(_head_logits_fwd, _head_logits_bwd)
 
 
-def _train_head(cfg: GeneratorConfig, params: Params, h):
-    """`_head` for teacher-forced logits (training, evaluation), with cfg.head_pad and cfg.head_grad;
-    the same values. h (B, T, D) -> (B, T, V) float32."""
+def _train_head_weight(cfg: GeneratorConfig, params: Params):
+    """The training head's (D, V') weight with cfg.head_pad's zero columns, and V."""
     if cfg.head_grad not in ("compute", "autodiff"):
         raise ValueError(f"head_grad must be 'compute' or 'autodiff', got {cfg.head_grad!r}")
     if cfg.head_pad < 0:
         raise ValueError(f"head_pad must be >= 0 (0: off), got {cfg.head_pad}")
-    h = nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps)
     w = params["head"]["w"]
     v = w.shape[1]
     pad = -v % cfg.head_pad if cfg.head_pad else 0
-    if pad:
-        w = jnp.pad(w, ((0, 0), (0, pad)))
+    return (jnp.pad(w, ((0, 0), (0, pad))) if pad else w), v
+
+
+def _train_logits(cfg: GeneratorConfig, h, w, v):
+    """Normalised h (..., D) @ the padded head -> float32 logits (..., V), with cfg.head_grad."""
     logits = (head_logits if cfg.head_grad == "compute" else _logits)(h, w)
-    return logits[..., :v] if pad else logits
+    return logits[..., :v] if w.shape[1] != v else logits
+
+
+def _train_head(cfg: GeneratorConfig, params: Params, h):
+    """`_head` for teacher-forced logits (training, evaluation), with cfg.head_pad and cfg.head_grad;
+    the same values. h (B, T, D) -> (B, T, V) float32."""
+    w, v = _train_head_weight(cfg, params)
+    return _train_logits(cfg, nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps), w, v)
+
+
+# The float32 logits one chunk of `head_nll` may hold (its forward, and again in its backward).
+LOGIT_CHUNK_BYTES = 1 << 30
+
+
+def head_nll(cfg: GeneratorConfig, params: Params, h, targets):
+    """The head's negative log-likelihood of targets and whether its argmax hits them, without the
+    (B, T, V) logits: h (B, T, D) final hidden states, targets (B, T) int -> (nll (B, T) float32,
+    correct (B, T) bool), the values `_train_head`'s logits give. Rows run in chunks of at most
+    LOGIT_CHUNK_BYTES of logits, each recomputed in the backward, so a large codebook's head fits
+    (64002 codes x 128 sequences x 319 slots: 10 GB of float32 logits, twice that with their cotangent)."""
+    w, v = _train_head_weight(cfg, params)
+    h = nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps)
+    b, t, d = h.shape
+    n = b * t
+    flat_h, flat_t = h.reshape(n, d), targets.reshape(n).astype(jnp.int32)
+
+    def part(hc, tc):
+        logits = _train_logits(cfg, hc, w, v)  # (rows, V) float32
+        picked = jnp.take_along_axis(logits, tc[:, None], axis=-1)[:, 0]
+        return jax.nn.logsumexp(logits, axis=-1) - picked, jnp.argmax(logits, axis=-1) == tc
+
+    chunks = -(-n * 4 * w.shape[1] // LOGIT_CHUNK_BYTES)
+    if chunks <= 1:
+        nll, correct = part(flat_h, flat_t)
+    else:
+        rows = -(-n // chunks)
+        extra = chunks * rows - n
+        hp = jnp.pad(flat_h, ((0, extra), (0, 0))).reshape(chunks, rows, d)
+        tp = jnp.pad(flat_t, (0, extra)).reshape(chunks, rows)
+        nll, correct = jax.lax.map(lambda a: jax.checkpoint(part)(*a), (hp, tp))
+        nll, correct = nll.reshape(-1)[:n], correct.reshape(-1)[:n]
+    return nll.reshape(b, t), correct.reshape(b, t)
 
 
 def _dots_and_fused_attention_saveable(prim, *args, **params) -> bool:
@@ -389,19 +431,9 @@ def _pad_slots(cfg: GeneratorConfig, n: int) -> int:
     return n % 2 if resolve_attention(cfg) == "cudnn" else 0
 
 
-def apply(
-    params: Params,
-    cfg: GeneratorConfig,
-    text_states,
-    text_mask,
-    tokens,
-    lengths=None,
-    *,
-    gather: Callable | None = None,
-) -> jax.Array:
-    """Teacher-forced logits. text_states (B, S, d_text), text_mask (B, S) bool, tokens (B, T) int,
-    lengths (B,) (default T: all tokens valid). Returns logits (B, T + 1, V) float32 at START and the
-    T motion slots: row j predicts motion token j (END at j == length)."""
+def _teacher_forced(params, cfg, text_states, text_mask, tokens, lengths, gather):
+    """The layer stack's output at START and the T motion slots (B, T + 1, D), and the top-level
+    parameters in the compute dtype."""
     b, s, _ = text_states.shape
     t = tokens.shape[1]
     gather = gather or _identity
@@ -415,8 +447,41 @@ def apply(
     token_valid = jnp.arange(t + extra)[None, :] < lengths[:, None]  # (B, T)
     x, valid = embed_sequence(top, cfg, text_states, text_mask, tokens, token_valid)
     h, _ = forward(params, cfg, x, valid, s + 1, gather=gather)
-    top = _cast(top, compute_dtype(cfg))
-    return _train_head(cfg, top, h[:, s : s + t + 1])  # (B, T + 1, V)
+    return h[:, s : s + t + 1], _cast(top, compute_dtype(cfg))
+
+
+def apply(
+    params: Params,
+    cfg: GeneratorConfig,
+    text_states,
+    text_mask,
+    tokens,
+    lengths=None,
+    *,
+    gather: Callable | None = None,
+) -> jax.Array:
+    """Teacher-forced logits. text_states (B, S, d_text), text_mask (B, S) bool, tokens (B, T) int,
+    lengths (B,) (default T: all tokens valid). Returns logits (B, T + 1, V) float32 at START and the
+    T motion slots: row j predicts motion token j (END at j == length)."""
+    h, top = _teacher_forced(params, cfg, text_states, text_mask, tokens, lengths, gather)
+    return _train_head(cfg, top, h)  # (B, T + 1, V)
+
+
+def apply_nll(
+    params: Params,
+    cfg: GeneratorConfig,
+    text_states,
+    text_mask,
+    tokens,
+    targets,
+    lengths=None,
+    *,
+    gather: Callable | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """`apply`'s logits scored against targets (B, T + 1) without holding them all (`head_nll`):
+    (nll (B, T + 1) float32, correct (B, T + 1) bool). The training loss's path."""
+    h, top = _teacher_forced(params, cfg, text_states, text_mask, tokens, lengths, gather)
+    return head_nll(cfg, top, h, targets)
 
 
 # -------------------------------------------------------------------------------------- KV cache
