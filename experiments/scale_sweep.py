@@ -224,7 +224,8 @@ def run_stage2(
             optim=optim,
             model=model,
         )
-        metrics = dict(train_from_store(tcfg, store, tok_run, run))
+        # the tokenizer cell is made for this store (its key holds the store's path): its tokens, once
+        metrics = dict(train_from_store(tcfg, store, tok_run, run, tokens_file=Path(tok_run) / "tokens.npz"))
         metrics["best_step"] = best_step(run, "eval_loss")
         metrics["best_eval_loss"] = logged_metric(run, "eval_loss")[metrics["best_step"]]
         if evaluator:
@@ -286,20 +287,20 @@ def write_outputs(doc: dict, out_dir: Path) -> None:
         for r in reversed(doc["runs"]):
             got = [c for c in r["cells"] if c["stage"] == stage]
             if r["preset"].split("-stage")[0] == base and got:
-                cells += got
+                cells += [dict(c, made=c.get("recorded") or f"{r['device']}, {r['date'][:10]}") for c in got]
                 sources.append(f"stage {stage}: {r['device']}, {r['date'][:10]}")
                 break
     run = dict(run, preset=base)
     lines = [
         f"# Scale sweep ({base}; {'; '.join(sources)})",
         "",
-        "| stage | quantizer | codebook | size | params | metrics |",
-        "|---|---|---|---|---|---|",
+        "| stage | quantizer | codebook | size | params | metrics | made on |",
+        "|---|---|---|---|---|---|---|",
     ]
     for c in sorted(cells, key=lambda c: (c["stage"], c["quantizer"], c["codebook"], str(c["size"]))):
         m = ", ".join(f"{k} {v:.4g}" for k, v in c["metrics"].items() if isinstance(v, (int, float)))
         lines.append(
-            f"| {c['stage']} | {c['quantizer']} | {c['codebook']} | {c['size']} | {c['params'] or '-'} | {m} |"
+            f"| {c['stage']} | {c['quantizer']} | {c['codebook']} | {c['size']} | {c['params'] or '-'} | {m} | {c['made']} |"
         )
     if run.get("pending"):
         lines += ["", f"Pending (rerun to continue): {', '.join(run['pending'])}"]
@@ -412,7 +413,12 @@ def main(argv=None) -> None:
     recorded = recorded_cells(out_dir / "results.json", run["preset"])
 
     def record(pending: list) -> Path:  # after every cell, so a machine lost mid-sweep leaves what it finished
-        path = results.record_run("results.json", dict(run, cells=cells, pending=pending), out_dir)
+        names = {c["name"] for c in cells}
+
+        def carried(old: dict) -> bool:  # an earlier lease's row whose every cell this run has read back
+            return old.get("preset") == run["preset"] and {c["name"] for c in old.get("cells", [])} <= names
+
+        path = results.record_run("results.json", dict(run, cells=cells, pending=pending), out_dir, supersedes=carried)
         write_outputs(json.loads(path.read_text()), out_dir)
         return path
 

@@ -52,6 +52,13 @@ def test_tiny_grid_runs_resumes_and_plots(store_dir, tmp_path, monkeypatch):  # 
     assert not runs.exists() or not list(runs.rglob("*.safetensors"))
     moved = json.loads((res / "results.json").read_text())["runs"][-1]["cells"]
     assert [c["metrics"] for c in moved] == [c["metrics"] for c in cells] and all(c["recorded"] for c in moved)
+    # a row another machine wrote, whose cells this run carries, is replaced by it (one row per sweep)
+    doc = json.loads((res / "results.json").read_text())
+    doc["runs"][-1]["device"] = "an earlier lease's GPU"
+    (res / "results.json").write_text(json.dumps(doc))
+    scale_sweep.main(argv)
+    rows = [r for r in json.loads((res / "results.json").read_text())["runs"] if r["preset"] == "tiny"]
+    assert len(rows) == 1 and rows[0]["device"] != "an earlier lease's GPU"
     # the outputs are made from the results file alone
     (res / "table.md").unlink()
     scale_sweep.main(["--plot-only", "--results-dir", str(res)])
