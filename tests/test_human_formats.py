@@ -21,12 +21,14 @@ TOL = 1e-4  # metres
 def _rest() -> np.ndarray:
     """(22, 3) canonical rest pose: z up, facing +x, left at +y, T-pose arms, metres.
 
-    The spine is one vertical line with spine2 and neck at the first `INTERPOLATION` fractions, so
-    a joint map that omits them reproduces them exactly.
+    The spine is one vertical line from spine1 up, with spine2 and neck at the first `INTERPOLATION`
+    fractions, so a joint map that omits them reproduces them exactly; pelvis -> spine1 has the
+    canonical skeleton's lean (`skeleton.SPINE_REST_DIRS`), so importing keeps it as it is.
     """
+    lean = np.arctan2(sk.SPINE_REST_DIRS[0][0], sk.SPINE_REST_DIRS[0][2])
     p = {
         "pelvis": (0, 0, 0.95),
-        "spine1": (0, 0, 1.06),
+        "spine1": (0.11 * np.sin(lean), 0, 0.95 + 0.11 * np.cos(lean)),
         "spine3": (0, 0, 1.26),
         "head": (0, 0, 1.56),
         "l_hip": (0, 0.09, 0.86),
@@ -641,3 +643,42 @@ def test_iter_source_rejects_bad_calls_at_once(tmp_path):
     path = write_bvh(tmp_path / "rest.bvh", LAFAN1, _bvh_motion(LAFAN1, 2, 30.0, moving=False), 30.0)
     assert "up must be one of" in F.load_bvh(path, up="x").reason  # a direct call: Rejected, no raise
     assert F.SOURCE_KINDS == ("humanml3d", "bvh", "joints")
+
+
+def _turn_spine(joints: np.ndarray, degrees: dict) -> np.ndarray:
+    """Spine joints turned about the hip axis through the pelvis (positive: forward), written here
+    with `_rodrigues`, independently of the module."""
+    out = joints.copy()
+    for t in range(len(joints)):
+        for name, deg in degrees.items():
+            R = _rodrigues(joints[t, J["l_hip"]] - joints[t, J["r_hip"]], np.radians(deg))
+            out[t, J[name]] = joints[t, J["pelvis"]] + R @ (joints[t, J[name]] - joints[t, J["pelvis"]])
+    return out
+
+
+def test_a_skeletons_lower_spine_is_levelled_to_the_canonical_one(tmp_path):
+    """A capture whose first spine joint sits 25 degrees behind the canonical one (LAFAN1's ~26)
+    comes in with it where the canonical skeleton has it, every other joint untouched; a clip that
+    never stands upright is left as it is; so is a canonical one."""
+    canon = walk(90, 30.0)
+    back = _turn_spine(canon, {"spine1": -25.0})
+    level, angle = sk.level_lower_spine(back, 30.0)
+    assert angle == pytest.approx(-25.0, abs=0.5)
+    np.testing.assert_allclose(level, canon, atol=3e-3)
+    same, angle = sk.level_lower_spine(canon, 30.0)
+    assert angle == 0.0 and np.array_equal(same, canon)
+    # bent forward 30 degrees at the hips all clip long: no upright frame to read the offset from
+    bent = canon.copy()
+    upper = [
+        J[n] for n in JOINT_NAMES if n not in ("pelvis", "l_hip", "r_hip") and n[2:] not in ("knee", "ankle", "foot")
+    ]
+    R = _rodrigues((0, 1, 0), np.radians(30.0))
+    bent[:, upper] = bent[:, [J["pelvis"]]] + (bent[:, upper] - bent[:, [J["pelvis"]]]) @ R.T
+    bent = _turn_spine(bent, {"spine1": -25.0})
+    same, angle = sk.level_lower_spine(bent, 30.0)
+    assert angle == 0.0 and np.array_equal(same, bent)
+    # through an importer: the joint-array reader (BVH files take the same finishing step)
+    np.save(tmp_path / "back.npy", _foreign(back).astype(np.float32))
+    (tmp_path / "back.json").write_text(json.dumps(_map() | {"fps": 30}))
+    clip = _ok(F.iter_source("joints", tmp_path))["back"]
+    np.testing.assert_allclose(clip.joints, canon, atol=5e-3)

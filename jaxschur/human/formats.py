@@ -330,7 +330,8 @@ def _finish(
     joints: np.ndarray, fps: float, scale, *, source: str, clip_id: str, path: Path, tags: tuple[str, ...] = ()
 ) -> HumanClip:
     """(T, 22, 3) z up in file units at `fps` -> a canonical clip: metres, 30 fps, handedness checked
-    (by the toes, or by the knees where the toes are estimated)."""
+    (by the toes, or by the knees where the toes are estimated), the lower spine joint where the
+    canonical skeleton has it (`skeleton.level_lower_spine`)."""
     joints = joints * _resolve_scale(scale, joints)
     toes_estimated = any(t in tags for t in estimated_tags(("l_foot", "r_foot")))
     if _knees_backward(joints) if toes_estimated else _mirrored(joints):
@@ -339,8 +340,9 @@ def _finish(
             f"left and right look mirrored ({cue} from the hips' facing): "
             "left-handed axes or swapped Left/Right joint names"
         )
+    joints, _ = sk.level_lower_spine(joints.astype(np.float64), fps)
     return HumanClip(
-        joints=sk.resample(joints.astype(np.float64), fps, FPS).astype(np.float32),
+        joints=sk.resample(joints, fps, FPS).astype(np.float32),
         fps=FPS,
         source=source,
         tags=tags,

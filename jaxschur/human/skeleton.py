@@ -52,6 +52,15 @@ MIRROR: tuple[int, ...] = tuple(
 J = {n: i for i, n in enumerate(JOINT_NAMES)}  # name -> index
 FPS = 30.0
 
+# The canonical spine at rest, as the synthesiser builds it: the directions (x forward, z up) of
+# pelvis -> spine1 -> spine2 -> spine3 -> neck -> head, and each segment's share of their length.
+# Mocap skeletons place their first spine joint elsewhere (LAFAN1's ~26 degrees behind the hips);
+# `level_lower_spine` maps theirs to this one.
+SPINE_REST_DIRS = ((-0.05, 0.0, 1.0), (0.02, 0.0, 1.0), (0.03, 0.0, 1.0), (0.05, 0.0, 1.0), (0.12, 0.0, 1.0))
+SPINE_REST_SHARE = (0.17, 0.23, 0.09, 0.36, 0.15)
+UPRIGHT_TRUNK_DEG = 10.0  # frames whose pelvis -> neck line is this close to vertical, front to back
+SPINE_TOLERANCE_DEG = 1.0  # a lower spine this close to the canonical lean is kept exactly as read
+
 # Limits of `check_clip` (issue #3).
 MIN_SECONDS = 1.0
 HEIGHT_RANGE = (1.0, 2.3)  # metres, estimated stature
@@ -78,6 +87,47 @@ class HumanClip:
     @property
     def duration(self) -> float:
         return self.num_frames / self.fps
+
+
+def _sagittal_lean(joints: np.ndarray, joint: str) -> np.ndarray:
+    """(T,) radians: the pelvis -> joint line's forward lean from vertical, in the plane facing the
+    way the hips do (positive: forward)."""
+    y = joints[:, J["l_hip"]] - joints[:, J["r_hip"]]
+    fwd = np.stack([y[:, 1], -y[:, 0], np.zeros(len(y))], axis=-1)  # left x up, on the ground
+    fwd /= np.maximum(np.linalg.norm(fwd, axis=-1, keepdims=True), 1e-9)
+    u = joints[:, J[joint]] - joints[:, J["pelvis"]]
+    return np.arctan2(np.sum(u * fwd, axis=-1), u[:, 2])
+
+
+def level_lower_spine(joints: np.ndarray, fps: float) -> tuple[np.ndarray, float]:
+    """A mocap skeleton's first spine joint moved to where the canonical skeleton has it. joints
+    (T, 22, 3) z up -> (joints, the correction in degrees, 0 where none was made).
+
+    The retargeter reads the pelvis' pitch from the pelvis -> spine1 line, whose rest direction is
+    the skeleton's own (where a capture's template puts its lumbar joint): read as is, LAFAN1's
+    pitches the robot's pelvis back ~30 degrees in every frame. The median lean of that line in the
+    frames where the trunk (pelvis -> neck) is upright, against the canonical one's
+    (`SPINE_REST_DIRS`), is the skeleton's offset; spine1 is turned about the hip axis through the
+    pelvis by it in every frame (its distance to the pelvis kept). An offset within
+    `SPINE_TOLERANCE_DEG`, or a clip with under a second of upright frames, leaves the joints as
+    read. The joints above stay: turned about the pelvis too, they would stretch the bones to the
+    neck whenever the trunk bends (18% on a kneeling MocapBank take)."""
+    upright = np.abs(_sagittal_lean(joints, "neck")) < np.radians(UPRIGHT_TRUNK_DEG)
+    if upright.sum() < fps:
+        return joints, 0.0
+    rest = np.arctan2(SPINE_REST_DIRS[0][0], SPINE_REST_DIRS[0][2])
+    angle = float(np.median(_sagittal_lean(joints, "spine1")[upright]) - rest)  # > 0: forward of rest
+    if abs(angle) < np.radians(SPINE_TOLERANCE_DEG):
+        return joints, 0.0
+    axis = joints[:, J["l_hip"]] - joints[:, J["r_hip"]]
+    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+    v = joints[:, J["spine1"]] - joints[:, J["pelvis"]]
+    c, s = np.cos(-angle), np.sin(-angle)  # turned back by it (the hip axis points left)
+    out = joints.copy()
+    out[:, J["spine1"]] = (
+        joints[:, J["pelvis"]] + v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, -1, keepdims=True) * (1 - c)
+    )
+    return out, float(np.degrees(angle))
 
 
 def bone_lengths(joints: np.ndarray) -> np.ndarray:

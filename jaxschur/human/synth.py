@@ -40,7 +40,15 @@ from typing import Callable, Iterator
 import numpy as np
 
 from jaxschur.human import captions as _captions
-from jaxschur.human.skeleton import ANKLE_TO_SOLE, HEAD_TO_CROWN, NUM_JOINTS, HumanClip, J
+from jaxschur.human.skeleton import (
+    ANKLE_TO_SOLE,
+    HEAD_TO_CROWN,
+    NUM_JOINTS,
+    SPINE_REST_DIRS,
+    SPINE_REST_SHARE,
+    HumanClip,
+    J,
+)
 
 INFEASIBLE_KINDS = (
     "sit_on_air",
@@ -160,9 +168,9 @@ class Body:
         return 1.1 * self.hip_w
 
 
-_SPINE_DIRS = np.array([[-0.05, 0, 1], [0.02, 0, 1], [0.03, 0, 1], [0.05, 0, 1], [0.12, 0, 1]], float)
+_SPINE_DIRS = np.array(SPINE_REST_DIRS, float)
 _SPINE_DIRS /= np.linalg.norm(_SPINE_DIRS, axis=1, keepdims=True)
-_SPINE_SHARE = np.array([0.17, 0.23, 0.09, 0.36, 0.15])
+_SPINE_SHARE = np.array(SPINE_REST_SHARE)
 _ABD0 = 0.12  # rest abduction of the arms (rad)
 
 
