@@ -355,16 +355,28 @@ def _plot_stage2(cells, run, path) -> None:
 # ------------------------------------------------------------------------------------------ main
 
 
-def recorded_cells(path: Path, preset: str) -> dict[str, dict]:
-    """The cells that earlier runs of `preset` in results file `path` finished, by name (the newest of
-    each), each with `recorded`: the device and date that made it. A sweep spread over machines (a
-    GPU lease that ended, the next one) reads them back instead of training them again: a cell's name
-    holds the hash of its whole configuration and the store's path."""
+def dataset_fingerprint(store_dir) -> str:
+    """The store's exact dataset version (`evaluate.evaluator.dataset_record`: its clips and robot
+    statistics; the same on every machine that builds the same store)."""
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.evaluate.evaluator import dataset_record
+
+    with DatasetStore.open(store_dir) as store:
+        return dataset_record(store)["fingerprint"]
+
+
+def recorded_cells(path: Path, preset: str, dataset: str) -> dict[str, dict]:
+    """The cells that earlier runs of `preset` on the same dataset version in results file `path`
+    finished, by name (the newest of each), each with `recorded`: the device and date that made it. A
+    sweep spread over machines (a GPU lease that ended, the next one) reads them back instead of
+    training them again: a cell's name holds the hash of its whole configuration and the store's path,
+    and the run its store's fingerprint, so a store rebuilt at the same path from other data (a
+    changed synthesiser) trains its cells anew."""
     if not path.exists():
         return {}
     out = {}
     for r in json.loads(path.read_text())["runs"]:
-        if r["preset"] == preset:
+        if r["preset"] == preset and r.get("dataset") == dataset:
             for c in r["cells"]:
                 out[c["name"]] = dict(c, recorded=c.get("recorded") or f"{r['device']}, {r['date'][:10]}")
     return out
@@ -409,14 +421,18 @@ def main(argv=None) -> None:
         return not done and args.time_budget is not None and time.perf_counter() - t0 > args.time_budget
 
     run = results.run_header(preset=args.preset if args.only is None else f"{args.preset}-{args.only}")
-    run.update(store=str(args.data), evaluator=evaluator)
-    recorded = recorded_cells(out_dir / "results.json", run["preset"])
+    run.update(store=str(args.data), evaluator=evaluator, dataset=dataset_fingerprint(args.data))
+    recorded = recorded_cells(out_dir / "results.json", run["preset"], run["dataset"])
 
     def record(pending: list) -> Path:  # after every cell, so a machine lost mid-sweep leaves what it finished
         names = {c["name"] for c in cells}
 
         def carried(old: dict) -> bool:  # an earlier lease's row whose every cell this run has read back
-            return old.get("preset") == run["preset"] and {c["name"] for c in old.get("cells", [])} <= names
+            return (
+                old.get("preset") == run["preset"]
+                and old.get("dataset") == run["dataset"]
+                and {c["name"] for c in old.get("cells", [])} <= names
+            )
 
         path = results.record_run("results.json", dict(run, cells=cells, pending=pending), out_dir, supersedes=carried)
         write_outputs(json.loads(path.read_text()), out_dir)

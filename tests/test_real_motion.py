@@ -97,3 +97,14 @@ def test_build_store_and_errors(fake_set, tmp_path):
     bad.write_text(json.dumps(dict(doc, clips=[dict(doc["clips"][0], split="train")])))
     with pytest.raises(ValueError, match="split must be dev or heldout"):
         RM.load_manifest(bad)
+
+
+def test_track_builds_retargets_and_scores_each_clip(fake_set, tmp_path):
+    """`track`: a split's clips built, retargeted and rolled out by the shipped policy, one row per clip."""
+    doc, _, cache = fake_set
+    run = RM.track(doc, "dev", RM.ROOT / "assets" / "tracker", tmp_path / "store", cache)
+    assert run["preset"] == "tracker-real-dev" and run["heldout_clips"] == 1
+    (row,) = run["clips"]
+    assert row["id"] == "real-a" and isinstance(row["success"], bool) and 0 < row["mpkpe"] < 1
+    assert 0 < row["tracked_seconds"] <= row["seconds"] == pytest.approx(1.5, abs=0.05)
+    assert run["heldout_success_rate"] == float(row["success"])

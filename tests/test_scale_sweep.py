@@ -59,6 +59,15 @@ def test_tiny_grid_runs_resumes_and_plots(store_dir, tmp_path, monkeypatch):  # 
     scale_sweep.main(argv)
     rows = [r for r in json.loads((res / "results.json").read_text())["runs"] if r["preset"] == "tiny"]
     assert len(rows) == 1 and rows[0]["device"] != "an earlier lease's GPU"
+    # a store rebuilt at the same path from other data (another dataset version) trains its cells anew
+    doc = json.loads((res / "results.json").read_text())
+    doc["runs"][-1]["dataset"] = "another version"
+    (res / "results.json").write_text(json.dumps(doc))
+    shutil.rmtree(runs, ignore_errors=True)
+    scale_sweep.main(argv)
+    assert list(runs.rglob("*.safetensors"))
+    rows = [r for r in json.loads((res / "results.json").read_text())["runs"] if r["preset"] == "tiny"]
+    assert rows[-1]["dataset"] != "another version" and not any(c.get("recorded") for c in rows[-1]["cells"])
     # the outputs are made from the results file alone
     (res / "table.md").unlink()
     scale_sweep.main(["--plot-only", "--results-dir", str(res)])
