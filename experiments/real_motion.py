@@ -153,7 +153,8 @@ def build_store(doc: dict, store, cache: Path = CACHE, split: str = "all"):
 
 
 def track(doc: dict, split: str, policy_dir, store_dir, cache: Path = CACHE) -> dict:
-    """The split's clips built into store_dir (resumed where there), retargeted and tracked by the
+    """The split's clips built into store_dir (resumed where there: a store built by older import
+    code keeps its old joints), retargeted and tracked by the
     policy in MJX: its results row (the held-out metrics over the split's feasible clips, and per
     clip its id, caption, success, MPKPE, seconds tracked and how a failure ended)."""
     from jaxschur import results
@@ -186,7 +187,12 @@ def main(argv=None) -> int:
     t = sub.add_parser("track")
     t.add_argument("--split", default="heldout", choices=["dev", "heldout"])
     t.add_argument("--policy", default=str(ROOT / "assets" / "tracker"))
-    t.add_argument("--store", default=None, help="default: runs/real_<split>")
+    t.add_argument(
+        "--store",
+        default=None,
+        help="keep the store here (resumed where there: delete it after the import or retargeting changes); "
+        "default: a temporary one, built afresh",
+    )
     t.add_argument("--cache", default=str(CACHE))
     t.add_argument("--no-record", action="store_true", help="print only; do not write results/")
     args = p.parse_args(argv)
@@ -194,7 +200,8 @@ def main(argv=None) -> int:
     if args.cmd == "track":
         from jaxschur import results
 
-        run = track(doc, args.split, args.policy, args.store or f"runs/real_{args.split}", Path(args.cache))
+        with tempfile.TemporaryDirectory(prefix=f"real_{args.split}_") as tmp:
+            run = track(doc, args.split, args.policy, args.store or Path(tmp) / "store", Path(args.cache))
         for c in run["clips"]:
             print(
                 f"{c['id']:28s} {'tracked' if c['success'] else 'failed':8s} mpkpe {c['mpkpe']:.3f} "

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -132,10 +133,28 @@ def stage1_cells(spec: dict, store: str):
     return out
 
 
+def claim_run_dir(run: Path, store: str) -> None:
+    """A cell's run directory is tied to its store's dataset version (`dataset.txt`): a directory
+    made from another version (the store rebuilt at the same path from other data) is refused, since
+    its checkpoints, metrics and tokens would be reused as they are."""
+    from jaxschur.core.io import atomic_write_text
+
+    mark, have = Path(run) / "dataset.txt", dataset_fingerprint(store)
+    if mark.exists() and mark.read_text().strip() != have:
+        raise ValueError(
+            f"{run} was made from another version of {store} (dataset {mark.read_text().strip()[:8]}, now "
+            f"{have[:8]}): delete it or give another --out"
+        )
+    if not mark.exists():
+        Path(run).mkdir(parents=True, exist_ok=True)
+        atomic_write_text(mark, have + "\n")
+
+
 def run_stage1(name: str, cell, store: str, out_root: Path) -> dict:
     from experiments.tokenizer_sweep import SWEEP_KEYS, run_cell
     from jaxschur.tokenizer.conv import num_codes
 
+    claim_run_dir(out_root / name, store)
     m = run_cell(dataclasses.replace(cell, name=name), store, out_root)
     return {
         "stage": 1,
@@ -201,6 +220,7 @@ def run_stage2(
     from jaxschur.tokenizer.run import Tokenizer, resolve_precision
 
     run = out_root / name
+    claim_run_dir(run, store)
     done = run / "metrics.json"
     tok_run = fsq_tokenizer_for(cb, s1, store, out_root)
     if done.exists():
@@ -357,7 +377,13 @@ def _plot_stage2(cells, run, path) -> None:
 
 def dataset_fingerprint(store_dir) -> str:
     """The store's exact dataset version (`evaluate.evaluator.dataset_record`: its clips and robot
-    statistics; the same on every machine that builds the same store)."""
+    statistics; the same on every GPU that builds the same store, three H100 and H200 leases so far),
+    read once per process."""
+    return _fingerprint(str(Path(store_dir).resolve()))
+
+
+@functools.lru_cache(maxsize=4)
+def _fingerprint(store_dir: str) -> str:
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.evaluator import dataset_record
 
@@ -434,7 +460,9 @@ def main(argv=None) -> None:
                 and {c["name"] for c in old.get("cells", [])} <= names
             )
 
-        path = results.record_run("results.json", dict(run, cells=cells, pending=pending), out_dir, supersedes=carried)
+        path = results.record_run(
+            "results.json", dict(run, cells=cells, pending=pending), out_dir, supersedes=carried, replace_same=False
+        )
         write_outputs(json.loads(path.read_text()), out_dir)
         return path
 

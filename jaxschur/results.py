@@ -76,16 +76,20 @@ def run_header(preset: str, command: str | None = None, device: str | None = Non
     }
 
 
-def record_run(name: str, run: dict, results_dir: Path | None = None, supersedes=None) -> Path:
-    """Append `run` to `results/<name>`, replacing a run with the same device and preset, and any
-    other run for which `supersedes(old_run)` is true (e.g. one whose results the new run carries)."""
+def record_run(
+    name: str, run: dict, results_dir: Path | None = None, supersedes=None, replace_same: bool = True
+) -> Path:
+    """Append `run` to `results/<name>`, replacing a run with the same device and preset (unless
+    replace_same is false), and any run for which `supersedes(old_run)` is true (e.g. one whose
+    results the new run carries)."""
 
     path = Path(results_dir or RESULTS_DIR) / name
     doc = json.loads(path.read_text()) if path.is_file() else {"runs": []}
     doc["runs"] = [
         r
         for r in doc["runs"]
-        if (r.get("device"), r.get("preset")) != (run["device"], run["preset"]) and not (supersedes and supersedes(r))
+        if not (replace_same and (r.get("device"), r.get("preset")) == (run["device"], run["preset"]))
+        and not (supersedes and supersedes(r))
     ]
     doc["runs"].append(run)
     atomic_write_bytes(path, (json.dumps(doc, indent=2) + "\n").encode())

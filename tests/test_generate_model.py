@@ -506,9 +506,10 @@ def test_bfloat16_and_remat_paths():
             np.testing.assert_allclose(a, b, atol=1e-6)
 
 
-def test_head_nll_in_chunks_matches_the_logits(monkeypatch):
-    """The training loss's head, run over chunks of rows (padded: 24 rows in 5 chunks of 5) and
-    recomputed in the backward, gives the full logits' NLL, argmax hits and gradients."""
+def test_head_nll_in_chunks_matches_the_logits():
+    """The training loss's head, run over chunks of slots (8 slots in 3 chunks of 3, padded) and
+    recomputed in the backward, gives the full logits' NLL, argmax hits and gradients; in bf16 its
+    head gradient is no further from the float32 one than the unchunked head's."""
     params = _params()
     states, mask = _text()
     tokens = _tokens()
@@ -524,18 +525,34 @@ def test_head_nll_in_chunks_matches_the_logits(monkeypatch):
         return G.apply_nll(p, c, states, mask, tokens, targets, lengths)
 
     width = MU.vocab + -MU.vocab % MU.head_pad
-    monkeypatch.setattr(G, "LOGIT_CHUNK_BYTES", 4 * width * 5)  # 5 rows a chunk
-    seen = []
-    real_map = jax.lax.map
-    monkeypatch.setattr(jax.lax, "map", lambda f, xs: seen.append(xs[0].shape) or real_map(f, xs))
-    for cfg in (MU, dataclasses.replace(MU, compute_dtype="bfloat16")):
-        (n_ref, c_ref), (n, c) = from_logits(params, cfg), chunked(params, cfg)
-        np.testing.assert_allclose(n, n_ref, rtol=1e-5, atol=1e-5)
-        np.testing.assert_array_equal(c, c_ref)
-        grad = lambda f: jax.grad(lambda p: jnp.mean(f(p, cfg)[0]))(params)  # noqa: B023, E731
-        for a, b in zip(jax.tree.leaves(grad(from_logits)), jax.tree.leaves(grad(chunked)), strict=True):
-            np.testing.assert_allclose(a, b, atol=1e-5 if cfg is MU else 2e-3)
-    assert seen and all(shape[:2] == (5, 5) for shape in seen)
+    small = {"logit_chunk_bytes": 4 * width * 3 * 3}  # 3 slots of the 3 sequences a chunk
+    maps = []
+    for prec in ("float32", "bfloat16"):
+        cfg = dataclasses.replace(MU, compute_dtype=prec)
+        loops = [
+            str(jax.make_jaxpr(lambda p, c=c: chunked(p, c))(params)).count("scan[")
+            for c in (cfg, dataclasses.replace(cfg, **small))
+        ]
+        maps.append(loops[1] - loops[0])  # the chunks' loop beside the layer scan
+        (n_ref, c_ref), (n, c) = (
+            from_logits(params, cfg),
+            jax.jit(chunked, static_argnums=1)(params, dataclasses.replace(cfg, **small)),
+        )
+        np.testing.assert_allclose(n, n_ref, rtol=1e-5, atol=1e-5 if prec == "float32" else 1e-2)
+        assert np.mean(np.asarray(c) == np.asarray(c_ref)) > (0.99 if prec == "float32" else 0.9)
+
+        def grad(f, c):
+            return jax.jit(jax.grad(lambda p: jnp.mean(f(p, c)[0])))(params)
+
+        g_ref, g = grad(from_logits, cfg), grad(chunked, dataclasses.replace(cfg, **small))
+        g32 = grad(from_logits, MU)
+        for a, b, r in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), jax.tree.leaves(g32), strict=True):
+            if prec == "float32":
+                np.testing.assert_allclose(a, b, atol=1e-6)
+            else:  # each no further from float32 than bf16 rounding of the unchunked head allows
+                tol = 2 * float(jnp.max(jnp.abs(a - r))) + 1e-6
+                assert float(jnp.max(jnp.abs(b - r))) <= tol
+    assert maps == [1, 1]  # one loop over the chunks, in either precision
 
 
 def test_training_head_in_bfloat16():

@@ -677,8 +677,17 @@ def test_a_skeletons_lower_spine_is_levelled_to_the_canonical_one(tmp_path):
     bent = _turn_spine(bent, {"spine1": -25.0})
     same, angle = sk.level_lower_spine(bent, 30.0)
     assert angle == 0.0 and np.array_equal(same, bent)
-    # through an importer: the joint-array reader (BVH files take the same finishing step)
+    # through an importer (the joint-array reader; BVH files take the same step), also with a map that
+    # leaves spine2 out: interpolated after the levelling, it follows the levelled spine1
     np.save(tmp_path / "back.npy", _foreign(back).astype(np.float32))
     (tmp_path / "back.json").write_text(json.dumps(_map() | {"fps": 30}))
-    clip = _ok(F.iter_source("joints", tmp_path))["back"]
-    np.testing.assert_allclose(clip.joints, canon, atol=5e-3)
+    np.save(tmp_path / "back_no_spine2.npy", _foreign(back).astype(np.float32))
+    (tmp_path / "back_no_spine2.json").write_text(json.dumps(_map(omit=("spine2",)) | {"fps": 30}))
+    got = _ok(F.iter_source("joints", tmp_path))
+    for name in ("back", "back_no_spine2"):
+        np.testing.assert_allclose(got[name].joints, canon, atol=5e-3)
+    # a trunk leaning sideways is not upright: it gives no offset
+    side = canon.copy()
+    R = _rodrigues((1, 0, 0), np.radians(30.0))
+    side[:, upper] = side[:, [J["pelvis"]]] + (side[:, upper] - side[:, [J["pelvis"]]]) @ R.T
+    assert sk.lower_spine_offset(_turn_spine(side, {"spine1": -25.0}), 30.0) == 0.0

@@ -68,6 +68,11 @@ def test_tiny_grid_runs_resumes_and_plots(store_dir, tmp_path, monkeypatch):  # 
     assert list(runs.rglob("*.safetensors"))
     rows = [r for r in json.loads((res / "results.json").read_text())["runs"] if r["preset"] == "tiny"]
     assert rows[-1]["dataset"] != "another version" and not any(c.get("recorded") for c in rows[-1]["cells"])
+    assert rows[0]["dataset"] == "another version"  # the other version's results stay beside
+    # a run dir made from another version of the store is refused, not reused
+    (next(runs.glob("s1-*")) / "dataset.txt").write_text("another version\n")
+    with pytest.raises(ValueError, match="made from another version"):
+        scale_sweep.main(argv)
     # the outputs are made from the results file alone
     (res / "table.md").unlink()
     scale_sweep.main(["--plot-only", "--results-dir", str(res)])

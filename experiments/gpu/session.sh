@@ -69,7 +69,8 @@
 set -u
 cd "$(dirname "$0")/../.."
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH=/tmp/site:$PWD JAXSCHUR_G1_DIR=/tmp/g1/unitree_g1
-# the whole card for the one job that holds it (JAX's default cap is 75%: 60 of an H100's 80 GB)
+# the whole card for the one job that holds it (JAX's default cap is 75%: 60 of an H100's 80 GB); two bg
+# chains that both train at once share it: give each its part, e.g. XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.95}
 # the compilation cache under runs/ (kept by a warm machine between calls): a later tracker chunk loads its program
 export JAXSCHUR_JAX_CACHE=${JAXSCHUR_JAX_CACHE:-$PWD/runs/gpu/jax_cache}

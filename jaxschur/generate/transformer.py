@@ -83,6 +83,8 @@ class GeneratorConfig:
     head_pad: int = 128  # training head (`apply`): the vocabulary's columns padded with zeros to a
     #                               multiple of this for the matmul, logits sliced back (0: off). A row of V =
     #                               15362 bf16 columns is not 16-byte aligned, which sends cuBLAS to slow kernels
+    logit_chunk_bytes: int = 1 << 30  # the training loss's head (`head_nll`) runs over chunks of slots
+    #                               holding at most this many bytes of float32 logits (0: all at once)
     head_grad: str = "compute"  # the training head's backward: "compute" (the float32 logits' cotangent cast
     #                               to the compute dtype, both products bf16 x bf16 like every other layer's)
     #                               | "autodiff" (jax's transpose: float32 x bf16, run as float32 gemms)
@@ -286,38 +288,35 @@ def _train_head(cfg: GeneratorConfig, params: Params, h):
     return _train_logits(cfg, nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps), w, v)
 
 
-# The float32 logits one chunk of `head_nll` may hold (its forward, and again in its backward).
-LOGIT_CHUNK_BYTES = 1 << 30
-
-
 def head_nll(cfg: GeneratorConfig, params: Params, h, targets):
     """The head's negative log-likelihood of targets and whether its argmax hits them, without the
     (B, T, V) logits: h (B, T, D) final hidden states, targets (B, T) int -> (nll (B, T) float32,
-    correct (B, T) bool), the values `_train_head`'s logits give. Rows run in chunks of at most
-    LOGIT_CHUNK_BYTES of logits, each recomputed in the backward, so a large codebook's head fits
-    (64002 codes x 128 sequences x 319 slots: 10 GB of float32 logits, twice that with their cotangent)."""
+    correct (B, T) bool), the values `_train_head`'s logits give. The T slots run in chunks holding at
+    most cfg.logit_chunk_bytes of logits, each recomputed in the backward, so a large codebook's head
+    fits (64002 codes x 128 sequences x 319 slots: 10 GB of float32 logits, twice that with their
+    cotangent). Every chunk keeps the whole batch, so a batch sharded over devices stays sharded; the
+    head weight enters each chunk as float32, so its gradient sums over the chunks in float32."""
     w, v = _train_head_weight(cfg, params)
     h = nn.rmsnorm(params["final_norm"], h, eps=cfg.norm_eps)
     b, t, d = h.shape
-    n = b * t
-    flat_h, flat_t = h.reshape(n, d), targets.reshape(n).astype(jnp.int32)
+    targets = targets.astype(jnp.int32)
 
-    def part(hc, tc):
-        logits = _train_logits(cfg, hc, w, v)  # (rows, V) float32
-        picked = jnp.take_along_axis(logits, tc[:, None], axis=-1)[:, 0]
+    def part(w32, hc, tc):  # hc (B, t_c, D), tc (B, t_c)
+        logits = _train_logits(cfg, hc, w32.astype(w.dtype), v)  # (B, t_c, V) float32
+        picked = jnp.take_along_axis(logits, tc[..., None], axis=-1)[..., 0]
         return jax.nn.logsumexp(logits, axis=-1) - picked, jnp.argmax(logits, axis=-1) == tc
 
-    chunks = -(-n * 4 * w.shape[1] // LOGIT_CHUNK_BYTES)
+    chunks = min(t, -(-b * t * 4 * w.shape[1] // cfg.logit_chunk_bytes)) if cfg.logit_chunk_bytes else 1
     if chunks <= 1:
-        nll, correct = part(flat_h, flat_t)
-    else:
-        rows = -(-n // chunks)
-        extra = chunks * rows - n
-        hp = jnp.pad(flat_h, ((0, extra), (0, 0))).reshape(chunks, rows, d)
-        tp = jnp.pad(flat_t, (0, extra)).reshape(chunks, rows)
-        nll, correct = jax.lax.map(lambda a: jax.checkpoint(part)(*a), (hp, tp))
-        nll, correct = nll.reshape(-1)[:n], correct.reshape(-1)[:n]
-    return nll.reshape(b, t), correct.reshape(b, t)
+        return part(w, h, targets)
+    tc = -(-t // chunks)
+    extra = chunks * tc - t
+    hp = jnp.pad(h, ((0, 0), (0, extra), (0, 0))).reshape(b, chunks, tc, d).swapaxes(0, 1)  # (chunks, B, t_c, D)
+    tp = jnp.pad(targets, ((0, 0), (0, extra))).reshape(b, chunks, tc).swapaxes(0, 1)
+    w32 = w.astype(jnp.float32)
+    nll, correct = jax.lax.map(lambda a: jax.checkpoint(part)(w32, *a), (hp, tp))  # (chunks, B, t_c) each
+    unchunk = lambda x: x.swapaxes(0, 1).reshape(b, chunks * tc)[:, :t]  # noqa: E731
+    return unchunk(nll), unchunk(correct)
 
 
 def _dots_and_fused_attention_saveable(prim, *args, **params) -> bool:

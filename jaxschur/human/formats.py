@@ -212,6 +212,17 @@ def _estimate(name: str, have: dict, up: np.ndarray) -> np.ndarray | None:
     return ankle + shin * (FOOT_FORWARD * facing - FOOT_DOWN * up)
 
 
+def fill_levelled(known: Mapping[str, np.ndarray], up: str, fps: float) -> tuple[np.ndarray, tuple[str, ...]]:
+    """`fill_missing`, with a recorded spine1 first turned to where the canonical skeleton has it
+    (`skeleton.level_lower_spine`: the retargeter reads the pelvis' pitch from it), so the joints
+    interpolated from it (spine2 where a map leaves it out) follow it."""
+    joints, filled = fill_missing(known, up)
+    angle = sk.lower_spine_offset(_to_z_up(joints, up), fps) if "spine1" in known else 0.0
+    if angle == 0.0:
+        return joints, filled
+    return fill_missing(dict(known, spine1=sk.turn_about_hip_axis(joints, "spine1", -angle)), up)
+
+
 def fill_missing(known: Mapping[str, np.ndarray], up: str = "z") -> tuple[np.ndarray, tuple[str, ...]]:
     """Canonical joints from a partial set, by `INTERPOLATION` and `ESTIMATED`.
 
@@ -330,8 +341,7 @@ def _finish(
     joints: np.ndarray, fps: float, scale, *, source: str, clip_id: str, path: Path, tags: tuple[str, ...] = ()
 ) -> HumanClip:
     """(T, 22, 3) z up in file units at `fps` -> a canonical clip: metres, 30 fps, handedness checked
-    (by the toes, or by the knees where the toes are estimated), the lower spine joint where the
-    canonical skeleton has it (`skeleton.level_lower_spine`)."""
+    (by the toes, or by the knees where the toes are estimated)."""
     joints = joints * _resolve_scale(scale, joints)
     toes_estimated = any(t in tags for t in estimated_tags(("l_foot", "r_foot")))
     if _knees_backward(joints) if toes_estimated else _mirrored(joints):
@@ -340,9 +350,8 @@ def _finish(
             f"left and right look mirrored ({cue} from the hips' facing): "
             "left-handed axes or swapped Left/Right joint names"
         )
-    joints, _ = sk.level_lower_spine(joints.astype(np.float64), fps)
     return HumanClip(
-        joints=sk.resample(joints, fps, FPS).astype(np.float32),
+        joints=sk.resample(joints.astype(np.float64), fps, FPS).astype(np.float32),
         fps=FPS,
         source=source,
         tags=tags,
@@ -698,7 +707,7 @@ def load_bvh(path, scale="auto", up: str = "y", joint_map="auto") -> HumanClip |
         positions = bvh_positions(bvh)  # (T, K, 3)
         known = {c: positions[:, index[n]] for c, n in mapping.items() if n in index}
         try:
-            joints, filled = fill_missing(known, up)
+            joints, filled = fill_levelled(known, up, bvh.fps)
         except _Reject as e:
             absent = ", ".join(f"{c} ({mapping[c]})" for c in JOINT_NAMES if c in mapping and mapping[c] not in index)
             raise _Reject(f"{map_name} skeleton: {e}" + (f"; BVH lacks {absent}" if absent else "")) from None
@@ -831,7 +840,7 @@ def load_joints(
         if not (math.isfinite(rate) and rate > 0):
             raise _Reject(f"fps must be a positive number, got {rate!r}")
         a = arr.astype(np.float64)
-        joints, filled = fill_missing({c: a[:, i] for c, i in source_index.items()}, up or jm.up)
+        joints, filled = fill_levelled({c: a[:, i] for c, i in source_index.items()}, up or jm.up, float(rate))
         scale = scale if scale is not None else jm.scale
         return _finish(
             _to_z_up(joints, up or jm.up),

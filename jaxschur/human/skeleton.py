@@ -99,34 +99,49 @@ def _sagittal_lean(joints: np.ndarray, joint: str) -> np.ndarray:
     return np.arctan2(np.sum(u * fwd, axis=-1), u[:, 2])
 
 
+def lower_spine_offset(joints: np.ndarray, fps: float) -> float:
+    """Radians by which a skeleton's pelvis -> spine1 line leans forward of the canonical one
+    (`SPINE_REST_DIRS`), read in the frames where the trunk (pelvis -> neck) is within
+    `UPRIGHT_TRUNK_DEG` of vertical: the median of its front-to-back lean there. 0 where the clip
+    has under a second of such frames or the offset is within `SPINE_TOLERANCE_DEG`. joints
+    (T, 22, 3), z up."""
+    trunk = joints[:, J["neck"]] - joints[:, J["pelvis"]]
+    tilt = np.arccos(np.clip(trunk[:, 2] / np.maximum(np.linalg.norm(trunk, axis=-1), 1e-9), -1.0, 1.0))
+    upright = tilt < np.radians(UPRIGHT_TRUNK_DEG)  # NaN frames compare False
+    if upright.sum() < fps:
+        return 0.0
+    rest = np.arctan2(SPINE_REST_DIRS[0][0], SPINE_REST_DIRS[0][2])
+    angle = float(np.nanmedian(_sagittal_lean(joints, "spine1")[upright]) - rest)
+    return angle if abs(angle) >= np.radians(SPINE_TOLERANCE_DEG) else 0.0
+
+
+def turn_about_hip_axis(joints: np.ndarray, name: str, angle: float) -> np.ndarray:
+    """(T, 3): joint `name` turned by `angle` radians about the hip axis (right hip -> left hip)
+    through the pelvis, in every frame: positive turns an up direction forward. Any right-handed
+    axes (the rotation needs no vertical)."""
+    axis = joints[:, J["l_hip"]] - joints[:, J["r_hip"]]
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+    v = joints[:, J[name]] - joints[:, J["pelvis"]]
+    c, s = np.cos(angle), np.sin(angle)
+    return joints[:, J["pelvis"]] + v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, -1, keepdims=True) * (1 - c)
+
+
 def level_lower_spine(joints: np.ndarray, fps: float) -> tuple[np.ndarray, float]:
     """A mocap skeleton's first spine joint moved to where the canonical skeleton has it. joints
     (T, 22, 3) z up -> (joints, the correction in degrees, 0 where none was made).
 
     The retargeter reads the pelvis' pitch from the pelvis -> spine1 line, whose rest direction is
     the skeleton's own (where a capture's template puts its lumbar joint): read as is, LAFAN1's
-    pitches the robot's pelvis back ~30 degrees in every frame. The median lean of that line in the
-    frames where the trunk (pelvis -> neck) is upright, against the canonical one's
-    (`SPINE_REST_DIRS`), is the skeleton's offset; spine1 is turned about the hip axis through the
-    pelvis by it in every frame (its distance to the pelvis kept). An offset within
-    `SPINE_TOLERANCE_DEG`, or a clip with under a second of upright frames, leaves the joints as
-    read. The joints above stay: turned about the pelvis too, they would stretch the bones to the
-    neck whenever the trunk bends (18% on a kneeling MocapBank take)."""
-    upright = np.abs(_sagittal_lean(joints, "neck")) < np.radians(UPRIGHT_TRUNK_DEG)
-    if upright.sum() < fps:
+    pitches the robot's pelvis back ~30 degrees in every frame. spine1 is turned about the hip axis
+    through the pelvis by `lower_spine_offset` in every frame (its distance to the pelvis kept). The
+    joints above stay: turned about the pelvis too, they would stretch the bones to the neck
+    whenever the trunk bends (18% on a kneeling MocapBank take). The importers (`formats`) level the
+    recorded spine1 before interpolating the joints a map leaves out, so those follow it."""
+    angle = lower_spine_offset(joints, fps)
+    if angle == 0.0:
         return joints, 0.0
-    rest = np.arctan2(SPINE_REST_DIRS[0][0], SPINE_REST_DIRS[0][2])
-    angle = float(np.median(_sagittal_lean(joints, "spine1")[upright]) - rest)  # > 0: forward of rest
-    if abs(angle) < np.radians(SPINE_TOLERANCE_DEG):
-        return joints, 0.0
-    axis = joints[:, J["l_hip"]] - joints[:, J["r_hip"]]
-    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
-    v = joints[:, J["spine1"]] - joints[:, J["pelvis"]]
-    c, s = np.cos(-angle), np.sin(-angle)  # turned back by it (the hip axis points left)
     out = joints.copy()
-    out[:, J["spine1"]] = (
-        joints[:, J["pelvis"]] + v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, -1, keepdims=True) * (1 - c)
-    )
+    out[:, J["spine1"]] = turn_about_hip_axis(joints, "spine1", -angle)
     return out, float(np.degrees(angle))
 
 
