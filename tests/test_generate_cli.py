@@ -248,3 +248,24 @@ def test_human_route_generator_and_data_views(store_dir, tmp_path, capsys):  # n
     assert "generator run with a different data" in capsys.readouterr().err  # names what differs
     assert main(args[:-2] + ["--stream", "curated", "--out", str(tmp_path / "g2")]) == 1
     assert "run `python -m jaxschur curate` first" in capsys.readouterr().err
+
+
+def test_a_run_begun_before_a_config_field_existed_resumes(tmp_path):
+    """A run.json written before a config field was added (it lacks the key) is the same config as
+    the field's default; a changed value is still refused."""
+    import dataclasses
+    import json
+
+    from jaxschur.generate.pipeline import write_run
+    from jaxschur.generate.train import TrainConfig
+    from jaxschur.text import TextEncoderConfig
+
+    tcfg, data = TrainConfig(steps=3), {"store": "s", "fraction": None, "stream": "robot"}
+    write_run(tmp_path, tcfg, "tok", TextEncoderConfig(), data)
+    meta = json.loads((tmp_path / "run.json").read_text())
+    del meta["train"]["model"]["logit_chunk_bytes"]
+    (tmp_path / "run.json").write_text(json.dumps(meta))
+    write_run(tmp_path, tcfg, "tok", TextEncoderConfig(), data)  # resumes
+    other = dataclasses.replace(tcfg, model=dataclasses.replace(tcfg.model, logit_chunk_bytes=1 << 20))
+    with pytest.raises(ValueError, match="config"):
+        write_run(tmp_path, other, "tok", TextEncoderConfig(), data)

@@ -140,7 +140,10 @@ def write_run(out_dir, tcfg, tokenizer_run: str, text_cfg, data: dict) -> None:
     def clips(m):  # which clips the run trains on (runs written before these fields: all, robot)
         return m.get("data", {}).get("fraction"), m.get("data", {}).get("stream", "robot")
 
-    same = {"config": lambda m: m.get("train"), "tokenizer": lambda m: m.get("tokenizer"), "data": clips}
+    def config(m):  # as the dataclass reads it: a field added since the run began takes its default
+        return to_dict(from_dict(type(tcfg), m["train"])) if m.get("train") is not None else None
+
+    same = {"config": config, "tokenizer": lambda m: m.get("tokenizer"), "data": clips}
     write_run_json(out_dir, meta, same, what="a generator run")
 
 
