@@ -59,7 +59,9 @@ FPS = 30.0
 SPINE_REST_DIRS = ((-0.05, 0.0, 1.0), (0.02, 0.0, 1.0), (0.03, 0.0, 1.0), (0.05, 0.0, 1.0), (0.12, 0.0, 1.0))
 SPINE_REST_SHARE = (0.17, 0.23, 0.09, 0.36, 0.15)
 UPRIGHT_TRUNK_DEG = 10.0  # frames whose pelvis -> neck line is this close to vertical, front to back
-SPINE_TOLERANCE_DEG = 1.0  # a lower spine this close to the canonical lean is kept exactly as read
+# A lower spine this close to the canonical lean is kept exactly as read: the offsets corrected are a
+# template's (16-26 degrees on the mocap found), not the few degrees skeletons and people differ by.
+SPINE_TOLERANCE_DEG = 5.0
 
 # Limits of `check_clip` (issue #3).
 MIN_SECONDS = 1.0
