@@ -307,8 +307,8 @@ def write_outputs(doc: dict, out_dir: Path) -> None:
         for r in reversed(doc["runs"]):
             got = [c for c in r["cells"] if c["stage"] == stage]
             if r["preset"].split("-stage")[0] == base and got:
-                cells += [dict(c, made=c.get("recorded") or f"{r['device']}, {r['date'][:10]}") for c in got]
-                sources.append(f"stage {stage}: {r['device']}, {r['date'][:10]}")
+                cells += [dict(c, made=c.get("recorded") or _made_on(r)) for c in got]
+                sources.append(f"stage {stage}: {_made_on(r)}")
                 break
     run = dict(run, preset=base)
     lines = [
@@ -375,6 +375,11 @@ def _plot_stage2(cells, run, path) -> None:
 # ------------------------------------------------------------------------------------------ main
 
 
+def _made_on(run: dict) -> str:
+    """The machine and day of a results run, as cells and tables name them."""
+    return f"{run['device']}, {run['date'][:10]}"
+
+
 def dataset_fingerprint(store_dir) -> str:
     """The store's exact dataset version (`evaluate.evaluator.dataset_record`: its clips and robot
     statistics; the same on every GPU that builds the same store, three H100 and H200 leases so far),
@@ -404,7 +409,7 @@ def recorded_cells(path: Path, preset: str, dataset: str) -> dict[str, dict]:
     for r in json.loads(path.read_text())["runs"]:
         if r["preset"] == preset and r.get("dataset") == dataset:
             for c in r["cells"]:
-                out[c["name"]] = dict(c, recorded=c.get("recorded") or f"{r['device']}, {r['date'][:10]}")
+                out[c["name"]] = dict(c, recorded=c.get("recorded") or _made_on(r))
     return out
 
 

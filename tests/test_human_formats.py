@@ -662,11 +662,10 @@ def test_a_skeletons_lower_spine_is_levelled_to_the_canonical_one(tmp_path):
     never stands upright is left as it is; so is a canonical one."""
     canon = walk(90, 30.0)
     back = _turn_spine(canon, {"spine1": -25.0})
-    level, angle = sk.level_lower_spine(back, 30.0)
-    assert angle == pytest.approx(-25.0, abs=0.5)
-    np.testing.assert_allclose(level, canon, atol=3e-3)
-    same, angle = sk.level_lower_spine(canon, 30.0)
-    assert angle == 0.0 and np.array_equal(same, canon)
+    angle = sk.lower_spine_offset(back, 30.0)
+    assert np.degrees(angle) == pytest.approx(-25.0, abs=0.5)
+    np.testing.assert_allclose(sk.turn_about_hip_axis(back, "spine1", -angle), canon[:, J["spine1"]], atol=3e-3)
+    assert sk.lower_spine_offset(canon, 30.0) == 0.0
     # bent forward 30 degrees at the hips all clip long: no upright frame to read the offset from
     bent = canon.copy()
     upper = [
@@ -675,17 +674,19 @@ def test_a_skeletons_lower_spine_is_levelled_to_the_canonical_one(tmp_path):
     R = _rodrigues((0, 1, 0), np.radians(30.0))
     bent[:, upper] = bent[:, [J["pelvis"]]] + (bent[:, upper] - bent[:, [J["pelvis"]]]) @ R.T
     bent = _turn_spine(bent, {"spine1": -25.0})
-    same, angle = sk.level_lower_spine(bent, 30.0)
-    assert angle == 0.0 and np.array_equal(same, bent)
+    assert sk.lower_spine_offset(bent, 30.0) == 0.0
     # through an importer (the joint-array reader; BVH files take the same step), also with a map that
     # leaves spine2 out: interpolated after the levelling, it follows the levelled spine1
     np.save(tmp_path / "back.npy", _foreign(back).astype(np.float32))
     (tmp_path / "back.json").write_text(json.dumps(_map() | {"fps": 30}))
     np.save(tmp_path / "back_no_spine2.npy", _foreign(back).astype(np.float32))
     (tmp_path / "back_no_spine2.json").write_text(json.dumps(_map(omit=("spine2",)) | {"fps": 30}))
+    np.save(tmp_path / "bent.npy", _foreign(bent).astype(np.float32))
+    (tmp_path / "bent.json").write_text(json.dumps(_map() | {"fps": 30}))
     got = _ok(F.iter_source("joints", tmp_path))
     for name in ("back", "back_no_spine2"):
         np.testing.assert_allclose(got[name].joints, canon, atol=5e-3)
+    np.testing.assert_allclose(got["bent"].joints, bent, atol=1e-5)  # read as it is
     # a trunk leaning sideways is not upright: it gives no offset
     side = canon.copy()
     R = _rodrigues((1, 0, 0), np.radians(30.0))

@@ -214,7 +214,7 @@ def _estimate(name: str, have: dict, up: np.ndarray) -> np.ndarray | None:
 
 def fill_levelled(known: Mapping[str, np.ndarray], up: str, fps: float) -> tuple[np.ndarray, tuple[str, ...]]:
     """`fill_missing`, with a recorded spine1 first turned to where the canonical skeleton has it
-    (`skeleton.level_lower_spine`: the retargeter reads the pelvis' pitch from it), so the joints
+    (`skeleton.lower_spine_offset`: the retargeter reads the pelvis' pitch from it), so the joints
     interpolated from it (spine2 where a map leaves it out) follow it."""
     joints, filled = fill_missing(known, up)
     angle = sk.lower_spine_offset(_to_z_up(joints, up), fps) if "spine1" in known else 0.0

@@ -55,7 +55,7 @@ FPS = 30.0
 # The canonical spine at rest, as the synthesiser builds it: the directions (x forward, z up) of
 # pelvis -> spine1 -> spine2 -> spine3 -> neck -> head, and each segment's share of their length.
 # Mocap skeletons place their first spine joint elsewhere (LAFAN1's ~26 degrees behind the hips);
-# `level_lower_spine` maps theirs to this one.
+# the importers map theirs to this one (`lower_spine_offset`).
 SPINE_REST_DIRS = ((-0.05, 0.0, 1.0), (0.02, 0.0, 1.0), (0.03, 0.0, 1.0), (0.05, 0.0, 1.0), (0.12, 0.0, 1.0))
 SPINE_REST_SHARE = (0.17, 0.23, 0.09, 0.36, 0.15)
 UPRIGHT_TRUNK_DEG = 10.0  # frames whose pelvis -> neck line is this close to vertical, front to back
@@ -106,7 +106,14 @@ def lower_spine_offset(joints: np.ndarray, fps: float) -> float:
     (`SPINE_REST_DIRS`), read in the frames where the trunk (pelvis -> neck) is within
     `UPRIGHT_TRUNK_DEG` of vertical: the median of its front-to-back lean there. 0 where the clip
     has under a second of such frames or the offset is within `SPINE_TOLERANCE_DEG`. joints
-    (T, 22, 3), z up."""
+    (T, 22, 3), z up.
+
+    The retargeter reads the pelvis' pitch from that line, whose rest direction is the skeleton's own
+    (where a capture's template puts its lumbar joint): read as is, LAFAN1's pitches the robot's
+    pelvis back ~30 degrees in every frame. The importers (`formats.fill_levelled`) turn spine1 about
+    the hip axis by this offset (`turn_about_hip_axis`), before interpolating the joints a map
+    leaves out. The joints above stay: turned about the pelvis too, they would stretch the bones to
+    the neck whenever the trunk bends (18% on a kneeling MocapBank take)."""
     trunk = joints[:, J["neck"]] - joints[:, J["pelvis"]]
     tilt = np.arccos(np.clip(trunk[:, 2] / np.maximum(np.linalg.norm(trunk, axis=-1), 1e-9), -1.0, 1.0))
     upright = tilt < np.radians(UPRIGHT_TRUNK_DEG)  # NaN frames compare False
@@ -126,25 +133,6 @@ def turn_about_hip_axis(joints: np.ndarray, name: str, angle: float) -> np.ndarr
     v = joints[:, J[name]] - joints[:, J["pelvis"]]
     c, s = np.cos(angle), np.sin(angle)
     return joints[:, J["pelvis"]] + v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, -1, keepdims=True) * (1 - c)
-
-
-def level_lower_spine(joints: np.ndarray, fps: float) -> tuple[np.ndarray, float]:
-    """A mocap skeleton's first spine joint moved to where the canonical skeleton has it. joints
-    (T, 22, 3) z up -> (joints, the correction in degrees, 0 where none was made).
-
-    The retargeter reads the pelvis' pitch from the pelvis -> spine1 line, whose rest direction is
-    the skeleton's own (where a capture's template puts its lumbar joint): read as is, LAFAN1's
-    pitches the robot's pelvis back ~30 degrees in every frame. spine1 is turned about the hip axis
-    through the pelvis by `lower_spine_offset` in every frame (its distance to the pelvis kept). The
-    joints above stay: turned about the pelvis too, they would stretch the bones to the neck
-    whenever the trunk bends (18% on a kneeling MocapBank take). The importers (`formats`) level the
-    recorded spine1 before interpolating the joints a map leaves out, so those follow it."""
-    angle = lower_spine_offset(joints, fps)
-    if angle == 0.0:
-        return joints, 0.0
-    out = joints.copy()
-    out[:, J["spine1"]] = turn_about_hip_axis(joints, "spine1", -angle)
-    return out, float(np.degrees(angle))
 
 
 def bone_lengths(joints: np.ndarray) -> np.ndarray:
