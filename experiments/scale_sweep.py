@@ -6,8 +6,9 @@ Command:   python -m experiments.scale_sweep --data DIR [--preset tiny|small|pap
            python -m experiments.scale_sweep --plot-only       (table and plots from the committed JSON)
 Runtime:   tiny: a few minutes on the 2-core CPU (2 cells: one "mu" tokenizer, one "mu" generator);
            small: stage 1 is 10 tokenizer cells of ~80 s each on one H100 (6000 steps, scoring included: two
-           10-minute calls on a 50 h store); stage 2 is 5 sizes x 2 codebooks of generator cells, smallest first
-           (3000 steps of batch 128 with token noise 0.2, scored at the checkpoint of lowest val loss);
+           10-minute calls on a 50 h store); stage 2 is 4 sizes x 2 codebooks of generator cells, smallest first
+           (3000 steps of batch 128 with token noise 0.2, ended early once 2 evaluations have not lowered
+           the val loss, scored at the checkpoint of lowest val loss);
            paper: the full grid (codebooks 2^8..2^16, generators mu..1B), for users with the hardware.
 Expected:  stage 1 as the tokenizer sweep (FSQ keeps codebook usage, VQ collapses); stage 2: FID falls
            and R-precision rises with parameters, more so with the large codebook (the paper's finding).
@@ -84,6 +85,9 @@ PRESETS = {
             # T2M-GPT's input corruption: without it the 8M generator's val loss turns up after 1000 steps on
             # the 50 h store (0.2 gave the lowest val loss of 0 / 0.2 / 0.5: results/generator_runs.json)
             "token_noise": 0.2,
+            # early stop: a cell ends once 2 evaluations (every 500 steps) have not lowered its val loss;
+            # the 44M and 111M cells reach their lowest at 1000-1500 steps and rise after
+            "patience": 2,
             "seconds": 10.0,
             "repeats": 20,
             "max_captions": 1000,
@@ -193,6 +197,8 @@ def stage2_cells(spec: dict, s1: dict, store: str, out_root: Path):
                 "batch": spec["batch"],
                 "lr": spec["lr"],
                 **({"token_noise": spec["token_noise"]} if spec.get("token_noise") else {}),
+                # not "patience": the early stop ends a run, it changes none of the steps run before (its
+                # checkpoints are a full run's first ones), so a cell made without it keeps its key
                 "tokenizer": to_dict(stage1_cells(dict(s1, quantizers=["fsq"], codebooks=[cb]), store)[0][1].train),
                 "store": str(Path(store).resolve()),
             }
@@ -211,6 +217,7 @@ def run_stage2(
     evaluator: str | None,
     force: bool = False,
 ) -> dict:
+    from jaxschur.core.ckpt import checkpoint_steps
     from jaxschur.core.io import atomic_write_text
     from jaxschur.core.nn import count_params
     from jaxschur.core.run import best_step, logged_metric
@@ -241,11 +248,13 @@ def run_stage2(
             eval_every=max(steps // 6, 1),  # every checkpoint scored on val: the best one is the cell's model
             ckpt_every=max(steps // 6, 1),
             token_noise=float(spec.get("token_noise", 0.0)),
+            patience=int(spec.get("patience", 0)),
             optim=optim,
             model=model,
         )
         # the tokenizer cell is made for this store (its key holds the store's path): its tokens, once
         metrics = dict(train_from_store(tcfg, store, tok_run, run, tokens_file=Path(tok_run) / "tokens.npz"))
+        metrics["last_step"] = max(checkpoint_steps(str(run)))  # < steps where the early stop ended it
         metrics["best_step"] = best_step(run, "eval_loss")
         metrics["best_eval_loss"] = logged_metric(run, "eval_loss")[metrics["best_step"]]
         if evaluator:
@@ -291,7 +300,9 @@ def _score_generation(run, step: int, evaluator: str, store: str, spec: dict, fo
             batch=int(spec.get("gen_batch", 64)),
         )
     m = evaluate_motions(ev, texts, motions, real=real, repeats=int(spec["repeats"]))
-    return {k: m[k] for k in ("fid", "r1", "r2", "r3", "matching", "diversity") if k in m}
+    keys = [k for k in ("fid", "r1", "r2", "r3", "matching", "diversity") if k in m]
+    # ci95: the 95% interval's half-width over the generated sets (what sampling varies)
+    return {k: m[k] for k in keys} | {"ci95": {k: m["ci95"][k] for k in keys if k in m.get("ci95", {})}}
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -318,7 +329,12 @@ def write_outputs(doc: dict, out_dir: Path) -> None:
         "|---|---|---|---|---|---|---|",
     ]
     for c in sorted(cells, key=lambda c: (c["stage"], c["quantizer"], c["codebook"], str(c["size"]))):
-        m = ", ".join(f"{k} {v:.4g}" for k, v in c["metrics"].items() if isinstance(v, (int, float)))
+        ci = c["metrics"].get("ci95", {})
+        m = ", ".join(
+            f"{k} {v:.4g}" + (f" ± {ci[k]:.2g}" if k in ci else "")
+            for k, v in c["metrics"].items()
+            if isinstance(v, (int, float))
+        )
         lines.append(
             f"| {c['stage']} | {c['quantizer']} | {c['codebook']} | {c['size']} | {c['params'] or '-'} | {m} | {c['made']} |"
         )
@@ -358,9 +374,14 @@ def _plot_stage2(cells, run, path) -> None:
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
     for ax, key in zip(axes[0], keys):
         for cb in sorted({c["codebook"] for c in s2}):
-            pts = sorted((c["params"], c["metrics"][key]) for c in s2 if c["codebook"] == cb and key in c["metrics"])
+            pts = sorted(
+                (c["params"], c["metrics"][key], c["metrics"].get("ci95", {}).get(key, 0.0))
+                for c in s2
+                if c["codebook"] == cb and key in c["metrics"]
+            )
             if pts:
-                ax.plot(*zip(*pts), "o-", label=f"{cb} codes")
+                x, y, err = zip(*pts)
+                ax.errorbar(x, y, yerr=err, fmt="o-", capsize=3, label=f"{cb} codes")
         ax.set_xscale("log")
         ax.set_xlabel("generator parameters")
         ax.set_title(key)

@@ -35,16 +35,11 @@ OPTIM = OptimConfig(lr=1e-2, warmup_steps=10, total_steps=150, weight_decay=0.0)
 
 def _cfg(steps, **kw):
     return TR.TrainConfig(
-        steps=steps,
-        batch=4,
-        seed=0,
-        cfg_dropout=0.1,
-        log_every=0,
-        eval_every=0,
-        ckpt_every=0,
-        optim=OPTIM,
-        model=MU,
-        **kw,
+        **(
+            dict(steps=steps, batch=4, seed=0, cfg_dropout=0.1, log_every=0, eval_every=0, ckpt_every=0)
+            | dict(optim=OPTIM, model=MU)
+            | kw
+        )
     )
 
 
@@ -127,6 +122,25 @@ def test_resume_is_exact(ts, tmp_path):
     assert cfg == MU
     for a, b in zip(_flat(params), _flat(resumed["params"]), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_early_stop_on_val_loss_and_resume_stays_stopped(ts, tmp_path):
+    from jaxschur.core.run import log_writer, logged_metric
+
+    run = str(tmp_path / "run")
+    (tmp_path / "run").mkdir()
+    cfg = _cfg(60, eval_every=5, ckpt_every=5, patience=2)
+    val = _token_set(seed=1)  # other pairs: memorising the train pairs soon raises their loss
+    TR.train(cfg, ts, run, val, log_fn=log_writer(run))
+    losses = logged_metric(run, "eval_loss")
+    stop = TR.latest_checkpoint(run)
+    last = max(losses)
+    assert last < 60, "the val loss never turned up: nothing to stop"
+    best = min(losses, key=losses.get)
+    assert stop.endswith(f"step_{last:08d}") and last == best + 2 * 5  # two evals without a new low
+    assert logged_metric(run, "early_stop_best_step") == {last: float(best)}
+    TR.train(cfg, ts, run, val, log_fn=log_writer(run))  # resumed: no further step
+    assert TR.latest_checkpoint(run) == stop and logged_metric(run, "eval_loss") == losses
 
 
 @pytest.mark.parametrize("fsdp", [False, True])

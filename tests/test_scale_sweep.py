@@ -1,5 +1,5 @@
 """experiments.scale_sweep: the tiny grid end to end on CPU, resumed without redoing cells, outputs
-made from the results file."""
+made from the results file, cell keys."""
 
 import copy
 import json
@@ -77,3 +77,13 @@ def test_tiny_grid_runs_resumes_and_plots(store_dir, tmp_path, monkeypatch):  # 
     (res / "table.md").unlink()
     scale_sweep.main(["--plot-only", "--results-dir", str(res)])
     assert "| 2 | fsq | 240 | mu |" in (res / "table.md").read_text()
+
+
+def test_early_stop_keeps_the_cells_keys(tmp_path):
+    """A stage-2 cell made before the early stop keeps its key (its steps are the same); the steps do not."""
+    p = scale_sweep.PRESETS["small"]
+    names = lambda spec: [n for n, _, _ in scale_sweep.stage2_cells(spec, p["stage1"], "store", tmp_path)]  # noqa: E731
+    assert p["stage2"]["patience"] > 0
+    without = {k: v for k, v in p["stage2"].items() if k != "patience"}
+    assert names(p["stage2"]) == names(without)
+    assert names(p["stage2"]) != names(dict(without, steps=6000))

@@ -13,7 +13,11 @@ schedule, as Brax's and big_vision's loops do:
     spans the global state), its metrics logged on process 0;
   - a checkpoint every `ckpt_every` steps, and at the end unless the last step was just saved (or
     the run directory holds none yet: a run resumed past its steps still leaves one);
-  - a barrier at the end, so every process may read the final checkpoint next.
+  - a barrier at the end, so every process may read the final checkpoint next;
+  - where the model names a `monitor` (a metric of `eval_fn`, lower is better) and a `patience`, an
+    early stop: the run ends, with a checkpoint, once `patience` evaluations in a row have not
+    lowered it. `history` holds the values logged before `start`, so a resumed run counts on (and a
+    run that stopped stays stopped). The steps it ran are the same as a full run's first steps.
 
 A period <= 0 turns that action off (the final checkpoint is always written). The schedule and the
 other fields every run has (batch, seed, optimiser) are `LoopConfig`'s, which each model's training
@@ -69,18 +73,28 @@ def fit(
     log_fn: Callable[[int, dict], None] | None = None,
     has_checkpoint: Callable[[], bool] = lambda: True,
     name: str = "train",
+    monitor: str | None = None,
+    patience: int = 0,
+    history: dict[int, float] | None = None,
 ) -> object:
     """Run steps [start, cfg.steps) of `step_fn` (module docstring) on cfg's schedule and return the
     final state.
 
     has_checkpoint() -> whether the run directory holds a checkpoint (asked only when the loop ran
     no step, e.g. a run resumed at or past `steps`). name: the barrier's name, for hang reports.
+    monitor, patience, history: the early stop (module docstring; patience <= 0: off).
     """
     steps, log_every, eval_every, ckpt_every = cfg.steps, cfg.log_every, cfg.eval_every, cfg.ckpt_every
     log_fn = log_fn or log_info
     main = parallel.is_main()
+    if patience > 0 and (monitor is None or eval_fn is None):
+        raise ValueError(f"{name}: an early stop (patience {patience}) needs an evaluation and a metric to monitor")
+    stall = _Stall(patience)
+    for s in sorted(history or {}):
+        stall.add(s, history[s])
+    end = start if stall.stopped else steps
     t0, last_saved = time.perf_counter(), start
-    for step in range(start, steps):
+    for step in range(start, end):
         state, metrics = step_fn(state, step)
         done = step + 1
         if _due(done, log_every, steps) and main:
@@ -91,10 +105,35 @@ def fit(
             m = eval_fn(state)
             if main and m:
                 log_fn(done, m)
+            if patience > 0:
+                stall.add(done, float(m[monitor]))
         if ckpt_every > 0 and done % ckpt_every == 0:
             save_fn(state, done)
             last_saved = done
-    if (steps > start and last_saved != steps) or (steps <= start and not has_checkpoint()):
-        save_fn(state, max(steps, start))
+        if stall.stopped:
+            end = done
+            if main:
+                log_fn(done, {"early_stop_best_step": float(stall.best_step)})
+            break
+    if (end > start and last_saved != end) or (end <= start and not has_checkpoint()):
+        save_fn(state, max(end, start))
     parallel.barrier(f"{name}: final checkpoint written")
     return state
+
+
+class _Stall:
+    """Evaluations since the lowest value of the monitored metric (at best_step): stopped once
+    `patience` in a row did not lower it (never, for patience <= 0)."""
+
+    def __init__(self, patience: int):
+        self.patience, self.best, self.best_step, self.since = patience, float("inf"), -1, 0
+
+    def add(self, step: int, value: float) -> None:
+        if value < self.best:
+            self.best, self.best_step, self.since = value, step, 0
+        else:
+            self.since += 1
+
+    @property
+    def stopped(self) -> bool:
+        return self.patience > 0 and self.since >= self.patience

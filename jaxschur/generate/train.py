@@ -47,6 +47,7 @@ from jaxschur.core.config import from_dict
 from jaxschur.core.loop import LoopConfig, fit, root_keys
 from jaxschur.core.optim import OptimConfig, make_optimizer
 from jaxschur.core.parallel import make_mesh, replicate, shard_batch
+from jaxschur.core.run import logged_metric
 from jaxschur.generate.transformer import PRESETS, GeneratorConfig, apply_nll, init_generator
 
 log = logging.getLogger(__name__)
@@ -256,13 +257,15 @@ def generator_loss(
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(LoopConfig):
     """Generator training run (LoopConfig's fields). token_noise: see generator_loss; fsdp: shard
-    params and optimiser state over the devices."""
+    params and optimiser state over the devices; patience: end the run once this many evaluations in
+    a row have not lowered the val loss (core.loop's early stop; 0: all steps)."""
 
     steps: int = 20_000
     batch: int = 64
     cfg_dropout: float = 0.1
     token_noise: float = 0.0  # share of input motion tokens replaced by random codes (generator_loss)
     fsdp: bool = False
+    patience: int = 0
     optim: OptimConfig = dataclasses.field(
         default_factory=lambda: OptimConfig(lr=2e-4, warmup_steps=1000, total_steps=20_000)
     )
@@ -462,4 +465,7 @@ def train(
         log_fn=log_fn,
         has_checkpoint=lambda: latest_checkpoint(out_dir) is not None,
         name="generate.train",
+        monitor="eval_loss",
+        patience=cfg.patience,
+        history={s: v for s, v in logged_metric(out_dir, "eval_loss").items() if s <= start},
     )
