@@ -7,7 +7,12 @@ Command:   python -m experiments.real_motion fetch [--cache data/real]     (pip 
            python -m experiments.real_motion track [--split dev|heldout] [--policy assets/tracker]
                                                    (build, retarget and track one split; per clip and in all
                                                    into results/real_motion_tracking.json)
-Runtime:   fetch: two sdists, 8 MB; build: seconds; track: ~3 minutes a split on the 2-core CPU.
+           python -m experiments.real_motion coverage --synth STORE [--split dev|heldout] [--max-clips 400]
+                                                   (the split's retargeted frames against a retargeted
+                                                   synthetic store's, per pelvis angle and joint, into
+                                                   results/real_motion_coverage.json)
+Runtime:   fetch: two sdists, 8 MB; build: seconds; track: ~3 minutes a split on the 2-core CPU;
+           coverage: ~5 minutes on it (reading 400 synthetic clips and retargeting the split).
 Writes:    data/real/<source>.<ext> (the fetched files; not committed: their licences do not all allow
            redistribution) and a dataset store of the labelled clips.
 
@@ -30,6 +35,8 @@ import tarfile
 import tempfile
 import zipfile
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = ROOT / "assets" / "real_motion.json"
@@ -174,6 +181,87 @@ def track(doc: dict, split: str, policy_dir, store_dir, cache: Path = CACHE) -> 
     return run
 
 
+def robot_features(motion) -> dict[str, np.ndarray]:
+    """Per-frame features of a retargeted clip that say what a tracker has seen: the pelvis' pitch and
+    roll (ZYX Euler angles of the root orientation, rad), its height (m) and the 29 joint angles (rad)."""
+    from jaxschur.robot.constants import JOINT_NAMES
+    from jaxschur.robot.rotations import quat_to_rpy
+
+    rpy = np.asarray(quat_to_rpy(np.asarray(motion.root_quat, np.float32)), np.float64)
+    out = {
+        "pelvis_pitch": rpy[:, 1],
+        "pelvis_roll": rpy[:, 0],
+        "pelvis_height": np.asarray(motion.root_pos[:, 2], np.float64),
+    }
+    dof = np.asarray(motion.dof_pos, np.float64)
+    out.update({name.removesuffix("_joint"): dof[:, i] for i, name in enumerate(JOINT_NAMES)})
+    return out
+
+
+def compare_features(real: dict, synth: dict, slack: float = 1e-3) -> dict:
+    """Per feature: the synthetic 1st-99th percentile range, the share of real frames outside it by more
+    than `slack` (rad or m: joints the retargeting holds fixed read as zero to within rounding), and the
+    real 5th-95th percentiles, also in synthetic standard deviations from the synthetic mean."""
+    out = {}
+    for k, x in synth.items():
+        lo, hi = np.percentile(x, [1, 99])
+        mu, sd = float(x.mean()), float(max(x.std(), 1e-6))
+        r = real[k]
+        p5, p95 = np.percentile(r, [5, 95])
+        out[k] = {
+            "synth_p1": float(lo),
+            "synth_p99": float(hi),
+            "synth_mean": mu,
+            "synth_std": sd,
+            "outside": float(np.mean((r < lo - slack) | (r > hi + slack))),
+            "real_p5": float(p5),
+            "real_p95": float(p95),
+            "real_p5_z": float((p5 - mu) / sd),
+            "real_p95_z": float((p95 - mu) / sd),
+        }
+    return out
+
+
+def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE, max_clips: int = 400) -> dict:
+    """How far the real split's retargeted frames (its clips feasible on flat ground) lie outside a
+    synthetic store's (its first `max_clips` retargeted train clips), per feature (`compare_features`
+    of `robot_features`). A tracker trained on the synthetic store has seen little beyond that range."""
+    from jaxschur import results
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.evaluate.evaluator import dataset_fingerprint
+    from jaxschur.retarget.pipeline import retarget_store
+
+    def gather(store, ids):
+        rows = [robot_features(store.load_robot(i)) for i in ids]
+        return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+
+    build_store(doc, store_dir, cache, split)  # first: a missing fetch fails before the slow parts
+    with DatasetStore.open(synth_store) as st:
+        ids = [c.id for c in st.clips(split="train", stream="robot")][:max_clips]
+        if not ids:
+            raise ValueError(f"{synth_store}: no retargeted train clips (run `jaxschur data retarget` first)")
+        synth = gather(st, ids)
+        synth_version = dataset_fingerprint(st)
+    retarget_store(store_dir, progress=False)
+    with DatasetStore.open(store_dir) as st:
+        real_ids = [c.id for c in st.clips() if "robot" in c.streams and "feasible" in c.tags]
+        if not real_ids:
+            raise ValueError(f"the {split} split has no retargeted clip feasible on flat ground")
+        real = gather(st, real_ids)
+    feats = compare_features(real, synth)
+    run = results.run_header(preset=f"real-{split}-vs-{Path(synth_store).name}")
+    run.update(
+        synth_store=str(synth_store),
+        synth_dataset=synth_version,
+        synth_clips=len(ids),
+        real_clips=len(real_ids),
+        real_frames=int(len(real["pelvis_height"])),
+        mean_outside=float(np.mean([f["outside"] for f in feats.values()])),
+        features=feats,
+    )
+    return run
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -195,8 +283,32 @@ def main(argv=None) -> int:
     )
     t.add_argument("--cache", default=str(CACHE))
     t.add_argument("--no-record", action="store_true", help="print only; do not write results/")
+    c = sub.add_parser("coverage", help="the real split's retargeted frames against a synthetic store's")
+    c.add_argument("--synth", required=True, help="a retargeted synthetic store (e.g. a tracker's training store)")
+    c.add_argument("--split", default="dev", choices=["dev", "heldout"])
+    c.add_argument("--max-clips", type=int, default=400)
+    c.add_argument("--cache", default=str(CACHE))
+    c.add_argument("--no-record", action="store_true", help="print only; do not write results/")
     args = p.parse_args(argv)
     doc = load_manifest()
+    if args.cmd == "coverage":
+        from jaxschur import results
+
+        with tempfile.TemporaryDirectory(prefix=f"real_{args.split}_") as tmp:
+            run = coverage(doc, args.split, args.synth, Path(tmp) / "store", Path(args.cache), args.max_clips)
+        worst = sorted(run["features"].items(), key=lambda kv: -kv[1]["outside"])
+        for k, f in worst:
+            print(
+                f"{k:22s} outside {f['outside']:.3f}  synth p1..p99 {f['synth_p1']:+.3f}..{f['synth_p99']:+.3f}  "
+                f"real p5..p95 {f['real_p5']:+.3f}..{f['real_p95']:+.3f} ({f['real_p5_z']:+.1f}, "
+                f"{f['real_p95_z']:+.1f} synth std)"
+            )
+        print(
+            f"mean share outside: {run['mean_outside']:.3f} ({run['real_frames']} real frames, {run['synth_clips']} clips)"
+        )
+        if not args.no_record:
+            print(f"-> {results.record_run('real_motion_coverage.json', run)}")
+        return 0
     if args.cmd == "track":
         from jaxschur import results
 

@@ -180,7 +180,12 @@ def _data_build(args) -> int:
         except ImportError as e:
             print(f"error: the synthesiser is not available ({e})", file=sys.stderr)
             return 1
-        path_or_cfg, options = SynthConfig(seed=args.seed, infeasible_share=args.infeasible_share), {}
+        try:
+            cfg = SynthConfig(seed=args.seed, infeasible_share=args.infeasible_share, style=args.style)
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        path_or_cfg, options = cfg, {}
     else:
         if len(rest) != 1:
             print(f"error: --source {kind} needs exactly one PATH", file=sys.stderr)
@@ -419,6 +424,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--seed", type=int, default=0, help="synth: seed")
     b.add_argument("--infeasible-share", type=float, default=0.1, help="synth: share of clips the robot cannot perform")
+    b.add_argument(
+        "--style",
+        type=float,
+        default=0.0,
+        help="synth: spread of people's carriage (pelvic tilt, hip hinge and sway, toe-out, stance width); "
+        "0 (default): an upright pelvis that only yaws, the data the shipped models were trained on; 1: the "
+        "spread measured against the real-motion dev set",
+    )
     b.add_argument(
         "--joint-map",
         default=None,

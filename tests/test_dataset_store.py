@@ -497,6 +497,24 @@ def test_cli_build_synth_end_to_end(tmp_path, capsys):
     assert cli.main(["data", "build", str(d), "--source", "synth", "--hours", "0.01", "--seed", "1", "--quiet"]) == 0
     info = DatasetStore.open(d).info()
     assert len(info["origins"]) == 2 and info["clips"] > len(store)
+    # --style: people's carriage, a config of its own (another store here); out of range is refused
+    e = tmp_path / "styled"
+    assert cli.main(["data", "build", str(e), "--source", "synth", "--hours", "0.01", "--style", "1", "--quiet"]) == 0
+    styled = DatasetStore.open(e).load_human(r.id).joints
+    np.testing.assert_allclose(
+        styled, synth.make_clip(synth.SynthConfig(style=1.0), int(r.id.rsplit("-", 1)[1])).joints, atol=1e-6
+    )
+    assert styled.shape != ref.joints.shape or np.abs(styled - ref.joints).max() > 1e-3
+    assert (
+        cli.main(["data", "build", str(tmp_path / "bad"), "--source", "synth", "--hours", "0.01", "--style", "-1"]) == 2
+    )
+    assert "style must be in [0, 2]" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    # a field added later stays out of the source key at the value that makes the older stores' clips,
+    # so a store built before it resumes and extends as the same source
+    from jaxschur.dataset.build import synth_source
+
+    assert "style" not in synth_source(synth.SynthConfig(), clips=1).key
+    assert "style=1.0" in synth_source(synth.SynthConfig(style=1.0), clips=1).key
 
 
 def test_add_robot_motion_then_export_reads_as_motion(tmp_path):

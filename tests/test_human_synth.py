@@ -8,7 +8,7 @@ import pytest
 from jaxschur.human import captions, skeleton, synth
 from jaxschur.human.skeleton import ANKLE_TO_SOLE, J
 
-CLEAN = synth.SynthConfig(seed=3, infeasible_share=0.0)
+CLEAN = synth.SynthConfig(seed=3, infeasible_share=0.0, style=1.0)  # the invariants hold for every carriage
 ISSUE_ACTIONS = (
     "walk",
     "jog",
@@ -126,6 +126,36 @@ def test_ground_contact_matches_root_height(clean_clips):
         planted_toe = np.where(labels.toe_contact, feet_z, np.inf).min(axis=1)
         on = labels.toe_contact.any(axis=1)
         assert np.abs(planted_toe[on] - feet_z[on].min(axis=1)).max() < 0.02
+
+
+def _pelvis_tilt_and_hip_drop(P):
+    """Forward tilt of the pelvis segment (hips' midpoint -> pelvis joint) from vertical, and the left
+    hip's height over the right's."""
+    mid = 0.5 * (P[:, J["l_hip"]] + P[:, J["r_hip"]])
+    up = P[:, J["pelvis"]] - mid
+    up /= np.linalg.norm(up, axis=-1, keepdims=True)
+    fwd = np.cross(P[:, J["l_hip"]] - P[:, J["r_hip"]], [0.0, 0.0, 1.0])
+    fwd /= np.linalg.norm(fwd, axis=-1, keepdims=True)
+    return np.arcsin(np.sum(up * fwd, -1)), P[:, J["l_hip"], 2] - P[:, J["r_hip"], 2]
+
+
+def test_the_pelvis_tilts_hinges_and_sways(clean_clips):
+    """People carry the pelvis tilted forward or back, tilt it about the hips when they bend and drop the
+    swing side when they walk; a synthesiser whose pelvis only yaws gives a tracker none of that."""
+    by_action = {labels.segments[0].name: clip for clip, labels in clean_clips[: len(synth.ACTION_NAMES)]}
+    tilts = {a: _pelvis_tilt_and_hip_drop(c.joints.astype(np.float64)) for a, c in by_action.items()}
+    rest = [np.median(t) for a, (t, _) in tilts.items() if synth.ACTIONS[a].category == "arms"]
+    assert np.std(rest) > 0.03  # from person to person
+    assert tilts["bow"][0].max() > 0.3  # the pelvis takes a share of the bend
+    for gait in ("walk", "jog"):
+        assert np.std(tilts[gait][1]) > 0.003  # the hips rise and fall in turn
+    # style 0 (the default): the upright pelvis of the data the shipped models were trained on
+    upright = synth.SynthConfig(seed=3, infeasible_share=0.0)
+    for i, name in enumerate(("walk", "bow", "wave")):
+        tilt, drop = _pelvis_tilt_and_hip_drop(synth._build(upright, i, actions=[name])[0].joints.astype(np.float64))
+        assert np.abs(tilt).max() < 1e-3 and np.abs(drop).max() < 1e-4, name
+    with pytest.raises(ValueError, match="style"):
+        synth.SynthConfig(style=-1.0)
 
 
 def test_segments_cover_the_clip(clean_clips):

@@ -108,3 +108,56 @@ def test_track_builds_retargets_and_scores_each_clip(fake_set, tmp_path):
     assert row["id"] == "real-a" and isinstance(row["success"], bool) and 0 < row["mpkpe"] < 1
     assert 0 < row["tracked_seconds"] <= row["seconds"] == pytest.approx(1.5, abs=0.05)
     assert run["heldout_success_rate"] == float(row["success"])
+
+
+def test_robot_features_read_the_pelvis_angles():
+    from jaxschur.robot.constants import JOINT_NAMES
+    from jaxschur.robot.motion import Motion
+    from jaxschur.robot.rotations import rpy_to_quat
+    from tests.helpers import spinning_qpos
+
+    qpos = spinning_qpos(20)
+    rpy = np.stack([np.linspace(-0.2, 0.3, 20), np.linspace(0.4, -0.1, 20), np.linspace(0, 3, 20)], -1)
+    qpos[:, 3:7] = np.asarray(rpy_to_quat(rpy))
+    f = RM.robot_features(Motion.from_qpos(qpos))
+    assert set(f) == {"pelvis_pitch", "pelvis_roll", "pelvis_height"} | {n.removesuffix("_joint") for n in JOINT_NAMES}
+    np.testing.assert_allclose(f["pelvis_roll"], rpy[:, 0], atol=1e-5)  # the heading does not leak in
+    np.testing.assert_allclose(f["pelvis_pitch"], rpy[:, 1], atol=1e-5)
+    np.testing.assert_allclose(f["pelvis_height"], qpos[:, 2], atol=1e-6)
+    np.testing.assert_allclose(f["left_knee"], qpos[:, 7 + JOINT_NAMES.index("left_knee_joint")], atol=1e-6)
+
+
+def test_compare_features_measures_the_share_outside():
+    rng = np.random.default_rng(0)
+    synth = {"a": rng.normal(0, 1, 200_000), "b": rng.normal(0, 1, 200_000), "fixed": np.zeros(10)}
+    real = {"a": rng.normal(0, 1, 100_000), "b": rng.normal(3, 1, 100_000), "fixed": rng.normal(0, 1e-5, 100)}
+    f = RM.compare_features(real, synth)
+    assert f["fixed"]["outside"] == 0.0  # a joint held fixed, read to within rounding
+    assert f["a"]["outside"] == pytest.approx(0.02, abs=0.003)  # the same distribution: 1% each tail
+    assert f["b"]["outside"] == pytest.approx(0.75, abs=0.01)  # P(x > 2.326) for N(3, 1)
+    assert f["b"]["real_p5_z"] == pytest.approx(3 - 1.645, abs=0.03)
+    assert f["a"]["synth_p99"] == pytest.approx(2.326, abs=0.03)
+
+
+def test_coverage_against_a_synthetic_store(fake_set, tmp_path):
+    from jaxschur import cli
+    from jaxschur.dataset import DatasetStore
+    from jaxschur.evaluate.evaluator import dataset_fingerprint
+    from jaxschur.retarget.pipeline import retarget_store
+
+    doc, _, cache = fake_set
+    syn = tmp_path / "synth"
+    assert cli.main(["data", "build", str(syn), "--source", "synth", "--hours", "0.02", "--quiet"]) == 0
+    with pytest.raises(ValueError, match="no retargeted train clips"):
+        RM.coverage(doc, "dev", syn, tmp_path / "real", cache)
+    retarget_store(syn, progress=False)
+    run = RM.coverage(doc, "dev", syn, tmp_path / "real", cache)
+    with DatasetStore.open(syn) as st:
+        assert run["synth_dataset"] == dataset_fingerprint(st)
+        assert run["synth_clips"] == len(st.clips(split="train", stream="robot")) > 0
+    assert run["real_clips"] == 1 and run["real_frames"] == 45  # the one feasible dev clip, 1.5 s at 30 fps
+    assert len(run["features"]) == 32 and 0 <= run["mean_outside"] <= 1
+    for f in run["features"].values():
+        assert f["synth_p1"] <= f["synth_mean"] <= f["synth_p99"] and 0 <= f["outside"] <= 1
+    with pytest.raises(ValueError, match="no retargeted clip feasible"):
+        RM.coverage(doc, "heldout", syn, tmp_path / "real2", cache)

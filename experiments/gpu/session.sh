@@ -84,6 +84,9 @@ POLICY=assets/tracker; [ -n "${TRACKER_RUN:-}" ] && POLICY=runs/gpu/policy_$(bas
 # tracker train --set overrides for the chunk, space-separated KEY=VALUE items, e.g. "env.reward.keypoint_sigma=0.09"
 read -r -a SETS <<< "${TRACKER_SET:-}"
 TOK_HOURS=${TOK_HOURS:-50}; TSTORE=runs/gpu/synth${TOK_HOURS}h
+# data build flags of both synthetic stores, e.g. SYNTH_ARGS="--style 1" for people's carriage (pelvic tilt, sway,
+# toe-out: closer to the real-motion set; the default 0 is the data the shipped models were made on; docs/data.md)
+SYNTH_ARGS=${SYNTH_ARGS:-}
 tokpack() { [ -n "${OUT:-}" ] && tar -czf "$OUT/tok.tgz" $(ls runs/gpu/tok_*/{run,metrics,val}.json runs/gpu/tok_*/log.jsonl \
   runs/gpu/*.txt 2>/dev/null); true; }
 genpack() { [ -n "${OUT:-}" ] && tar -czf "$OUT/gen.tgz" $(ls runs/gpu/gen_*/{run.json,log.jsonl} 2>/dev/null); true; }
@@ -111,7 +114,7 @@ while [ $# -gt 0 ]; do
       ;;
     data)  # skipped when this machine already built it (a warm machine keeps runs/ between calls)
       if [ -f $STORE/.session_data_done ]; then echo "$STORE already built"; else
-        python3 -m jaxschur data build $STORE --source synth --hours 5 --quiet
+        python3 -m jaxschur data build $STORE --source synth --hours 5 --quiet $SYNTH_ARGS
         ( set -o pipefail; python3 -m jaxschur data retarget $STORE ${RETARGET_ARGS:-} 2>&1 | tail -2 ) && touch $STORE/.session_data_done
       fi
       ;;
@@ -119,7 +122,7 @@ while [ $# -gt 0 ]; do
       if [ -f $TSTORE/.session_data_done ]; then echo "$TSTORE already built"; else
         # marked built only when both commands succeed (retargeting needs the mujoco wheel: carry .whl)
         ( set -o pipefail
-          { /usr/bin/time -f "build %e s" python3 -m jaxschur data build $TSTORE --source synth --hours $TOK_HOURS --quiet && \
+          { /usr/bin/time -f "build %e s" python3 -m jaxschur data build $TSTORE --source synth --hours $TOK_HOURS --quiet $SYNTH_ARGS && \
             /usr/bin/time -f "retarget %e s" python3 -m jaxschur data retarget $TSTORE ${RETARGET_ARGS:-} 2>&1 | tail -3
           } 2>&1 | tee runs/gpu/tokdata_${TOK_HOURS}h.txt ) && touch $TSTORE/.session_data_done
       fi

@@ -64,6 +64,11 @@ class BuildReport:
         return self.frames / S.FPS / 3600
 
 
+# SynthConfig fields added after stores were built, with the value that makes the clips those stores
+# hold: at that value a field stays out of the source key, so such a store resumes and extends as before
+_SYNTH_ADDED = {"style": 0.0}
+
+
 def synth_clip_count(cfg, hours: float, probe: int = 64) -> int:
     """Clips for about `hours` of synthetic motion: hours / the mean duration of the first `probe` clips.
 
@@ -97,7 +102,8 @@ def synth_source(cfg=None, hours: float | None = None, clips: int | None = None)
                 yield S.Rejected(f"synth-{seed}-{i:08d}", "synth", f"synthesiser error: {type(e).__name__}: {e}")
 
     describe = {"config": _jsonable(dataclasses.asdict(cfg))}
-    key = "synth:" + ",".join(f"{k}={json.dumps(v)}" for k, v in sorted(describe["config"].items()))
+    named = {k: v for k, v in describe["config"].items() if _SYNTH_ADDED.get(k, object()) != v}
+    key = "synth:" + ",".join(f"{k}={json.dumps(v)}" for k, v in sorted(named.items()))
     return Source("synth", key, iterate, {**describe, "target_clips": n}, positional=True, total=n)
 
 

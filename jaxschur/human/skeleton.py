@@ -145,12 +145,14 @@ def bone_lengths(joints: np.ndarray) -> np.ndarray:
 def estimate_height(joints: np.ndarray) -> float:
     """Stature in metres from median bone lengths, independent of pose.
 
-    Leg (hip-knee-ankle, mean of both sides) + the pelvis-to-hip drop + spine chain up to the head
+    Leg (hip-knee-ankle, mean of both sides) + the pelvis-to-hip drop (pelvis joint to the hips'
+    midpoint, a distance, so a pelvis that tilts does not shorten it) + spine chain up to the head
     joint + fixed sole and crown offsets.
     """
     L = dict(zip(BONES, np.median(bone_lengths(joints), axis=0)))
     leg = 0.5 * sum(L[(J[f"{s}_hip"], J[f"{s}_knee"])] + L[(J[f"{s}_knee"], J[f"{s}_ankle"])] for s in "lr")
-    drop = np.median(np.abs(joints[:, J["pelvis"], 2] - 0.5 * (joints[:, J["l_hip"], 2] + joints[:, J["r_hip"], 2])))
+    mid = 0.5 * (joints[:, J["l_hip"]] + joints[:, J["r_hip"]])
+    drop = np.median(np.linalg.norm(joints[:, J["pelvis"]] - mid, axis=-1))
     chain = ("pelvis", "spine1", "spine2", "spine3", "neck", "head")
     spine = sum(L[(J[a], J[b])] for a, b in zip(chain, chain[1:]))
     return float(leg + drop + spine + ANKLE_TO_SOLE + HEAD_TO_CROWN)

@@ -25,8 +25,13 @@ robot cannot or should not execute; they are tagged ("infeasible", kind) with ki
 `INFEASIBLE_KINDS`, built to still pass `skeleton.check_clip` so curation can be scored on them.
 Captions come from `captions.describe` with the actual parameters and never mention the tags.
 
-Departures from the brief's sketch: the pelvis segment stays upright (torso bends are spine
-rotations about the pelvis joint) so the pelvis-to-hip drop that `estimate_height` measures is exact;
+How a person carries themselves is drawn per clip from a stream of its own (`_build`'s `style`) and
+scaled by `SynthConfig.style`: the pelvis rests tilted forward or back (the lower spine bent the other
+way, the chest level), takes a share of every trunk bend by tilting about the hips, drops on the swing
+side and tilts a little in gait; the toes turn out and the stance is narrow to wide. The ranges were
+set against the real-motion dev set's robot-side distributions (`experiments.real_motion coverage`).
+At style 0 the pelvis only yaws, so the pelvis-to-hip drop that `estimate_height` measures is vertical.
+
 `make_clip_with_labels` returns per-action segments and per-foot contact flags for the captioner
 and the tests. Everything is numpy, vectorised over frames; each clip depends on (seed, index) only.
 """
@@ -76,6 +81,15 @@ class SynthConfig:
     blend_seconds: float = 0.4  # overlap of consecutive actions
     height_range: tuple[float, float] = (1.5, 1.95)
     captions_per_clip: int = 3
+    # how far people's carriage spreads (`_build`'s style: pelvic tilt, hip hinge and sway, toe-out,
+    # stance width) as a share of the drawn ranges; 0: an upright pelvis that only yaws, toes straight
+    # ahead, ankles 1.1 hip half-widths apart (the data the shipped tracker was trained on); 1: the
+    # spread measured against the real-motion dev set
+    style: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.style <= 2.0:
+            raise ValueError(f"style must be in [0, 2] (a share of the drawn ranges), got {self.style}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +160,11 @@ class Body:
     forearm: float
     foot_f: float  # ankle -> toe joint, forward
     foot_d: float  # ankle -> toe joint, down
+    hinge: float = 0.0  # share of a trunk bend the pelvis takes (tilting about the hips)
+    toe_out: float = 0.0  # each foot's yaw outward of the heading when placed (rad)
+    rest_tilt: float = 0.0  # the pelvis' forward tilt at rest, the lower spine bent back as much (rad)
+    stance: float = 1.1  # ankle half-width in stance over the hip half-width
+    sway: float = 0.0  # the pelvis' roll and tilt in gait, per unit of its yaw
 
     @property
     def s(self) -> float:
@@ -165,7 +184,7 @@ class Body:
 
     @property
     def stance_w(self) -> float:  # ankle half-width in stance
-        return 1.1 * self.hip_w
+        return self.stance * self.hip_w
 
 
 _SPINE_DIRS = np.array(SPINE_REST_DIRS, float)
@@ -228,6 +247,8 @@ _CH = (
     "r_elbow",
     "l_knee_out",
     "r_knee_out",
+    "pelvis_pitch",
+    "pelvis_roll",
 )
 _C = {n: i for i, n in enumerate(_CH)}
 _ARM_KEYS = ("shrug", "flex", "azim", "twist", "elbow")
@@ -400,6 +421,11 @@ def _gait(
         part.add("r_flex", arms * c)
         part.add("pelvis_yaw", -pelvis * c)
         part.add("sp_yaw", 0.7 * pelvis * c)
+        # pelvic obliquity: the swing side drops, most at mid-stance of the other foot (left stance
+        # mid-way: the right side lowest, a positive roll); and a small tilt twice a stride
+        mid_left = 2 * np.pi * (t - t_land_left - 0.5 * duty * S) / S
+        part.add("pelvis_roll", 1.5 * b.sway * pelvis * np.cos(mid_left) * act)
+        part.add("pelvis_pitch", 0.3 * b.sway * pelvis * np.cos(2 * mid_left) * act)
     if elbow:
         part.arm("both", elbow=elbow)
     posture = _win(t, 0.0, part.n, B + lead_f) if lead_f else 1.0
@@ -1601,13 +1627,14 @@ def _plan(parts, starts, b: Body, T: int, fps: float, bx, by, heading, cross_par
     """Footsteps for all parts in order -> two tracks (left, right) and the final ground height."""
     ground = [0.0]
 
-    def neutral(f, t, dx=0.0, dy=0.0, dz=0.0, wide=0.0):
+    def neutral(f, t, dx=0.0, dy=0.0, dz=0.0, wide=0.0):  # toe and yaw of foot f placed at time t
         i = min(max(int(round(t)), 0), T - 1)
         h = float(heading[i])
         c, s = math.cos(h), math.sin(h)
-        lx = b.foot_f + dx
         ly = (1.0 if f == 0 else -1.0) * (b.stance_w + wide) + dy
-        return (float(bx[i]) + c * lx - s * ly, float(by[i]) + s * lx + c * ly, b.toe_h + ground[0] + dz), h
+        yaw = h + (1.0 if f == 0 else -1.0) * b.toe_out  # toes turned out about the ankle
+        ax, ay = float(bx[i]) + c * dx - s * ly, float(by[i]) + s * dx + c * ly
+        return (ax + b.foot_f * math.cos(yaw), ay + b.foot_f * math.sin(yaw), b.toe_h + ground[0] + dz), yaw
 
     def world(v, h):
         c, s = math.cos(h), math.sin(h)
@@ -1799,22 +1826,28 @@ def _kinematics(b: Body, C, bx, by, heading, feet):
     rz = b.z0 + ch("dz") + support
     pyaw = heading + ch("pelvis_yaw")
     cy, sy = np.cos(pyaw), np.sin(pyaw)
+    # the pelvis turns about the hip centre: its yaw, its tilt (own channel plus a share of every trunk
+    # bend: people hinge at the hips as well as the spine) and its roll (the swing side drops in gait)
+    sp = ch("sp_pitch")
+    tilt = b.rest_tilt + ch("pelvis_pitch") + b.hinge * sp
+    Rp = _rot_zyx(pyaw, tilt, ch("pelvis_roll"))
     Lr = b.leg * 0.997  # a little short of straight: knees never snap through full extension
     lower = np.zeros(T)
     hips = []
     for f, sg in ((0, 1.0), (1, -1.0)):
-        hx, hy = rx - sy * sg * b.hip_w, ry + cy * sg * b.hip_w
-        hips.append((hx, hy))
+        off = _mv(Rp, np.tile([0.0, sg * b.hip_w, 0.0], (T, 1)))
+        hx, hy = rx + off[:, 0], ry + off[:, 1]
+        hips.append((hx, hy, off[:, 2]))
         a = ank_t[f]
-        zmax = a[:, 2] + np.sqrt(np.maximum(Lr * Lr - (a[:, 0] - hx) ** 2 - (a[:, 1] - hy) ** 2, 0.0))
+        zmax = a[:, 2] - off[:, 2] + np.sqrt(np.maximum(Lr * Lr - (a[:, 0] - hx) ** 2 - (a[:, 1] - hy) ** 2, 0.0))
         lower = np.maximum(lower, np.logaddexp(0.0, 150.0 * (rz - zmax)) / 150.0)  # smooth "reach the foot"
     rz = rz - lower
     P = np.empty((T, NUM_JOINTS, 3))
-    pelvis = np.stack([rx, ry, rz + b.drop], -1)
+    pelvis = np.stack([rx, ry, rz], -1) + b.drop * Rp[:, :, 2]
     P[:, J["pelvis"]] = pelvis
     err = np.empty((T, 2))
     for f, (side, sg) in enumerate((("l", 1.0), ("r", -1.0))):
-        hip = np.stack([hips[f][0], hips[f][1], rz], -1)
+        hip = np.stack([hips[f][0], hips[f][1], rz + hips[f][2]], -1)
         fyaw = feet[f][1]
         py = np.arctan2(sy + np.sin(fyaw), cy + np.cos(fyaw)) + sg * ch(f"{side}_knee_out")
         fwd = np.stack([np.cos(py), np.sin(py), np.zeros(T)], -1)
@@ -1828,9 +1861,10 @@ def _kinematics(b: Body, C, bx, by, heading, feet):
         P[:, J[f"{side}_knee"]] = knee
         P[:, J[f"{side}_ankle"]] = ankle
         P[:, J[f"{side}_foot"]] = ankle + fv[f]
-    # spine: rotations about the pelvis joint and up the chain; the pelvis segment itself only yaws
-    sp, sr, sw = ch("sp_pitch"), ch("sp_roll"), ch("sp_yaw")
-    R = _rz(pyaw)
+    # spine: rotations about the pelvis joint and up the chain, the bend less the pelvis' share; the
+    # trunk keeps the pelvis' yaw and tilt, not its roll (people hold the chest level as the hips sway)
+    sp, sr, sw = (1.0 - b.hinge) * sp - b.rest_tilt, ch("sp_roll"), ch("sp_yaw")
+    R = _rot_zyx(pyaw, tilt, np.zeros(T))
     pos = pelvis
     offs = _SPINE_DIRS * np.array(b.spine)[:, None]
     for i, name in enumerate(("spine1", "spine2", "spine3")):
@@ -1922,6 +1956,17 @@ def _build(cfg: SynthConfig, index: int, actions=None, defect=None):
     fps = float(cfg.fps)
     k = _K(fps, cfg.blend_seconds)
     body = sample_body(rng, cfg.height_range)
+    # how this person carries themselves, from a stream of its own (the actions drawn below stay those
+    # of the same seed and index): hip hinge in bends, toe-out, a resting pelvic tilt and sway
+    style, w = np.random.default_rng([cfg.seed, index, 1]), float(cfg.style)
+    body = dataclasses.replace(
+        body,
+        hinge=w * float(style.uniform(0.2, 0.45)),
+        toe_out=w * float(style.uniform(0.0, 0.35)),
+        rest_tilt=w * float(style.uniform(-0.3, 0.15)),
+        stance=1.1 + w * (float(style.uniform(1.0, 1.6)) - 1.1),
+        sway=w,
+    )
     u_bad = rng.random()
     kind = INFEASIBLE_KINDS[int(rng.integers(len(INFEASIBLE_KINDS)))]
     if defect is None:
