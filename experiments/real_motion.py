@@ -224,8 +224,9 @@ def compare_features(real: dict, synth: dict, slack: float = 1e-3) -> dict:
 
 def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE, max_clips: int = 400) -> dict:
     """How far the real split's retargeted frames (its clips feasible on flat ground) lie outside a
-    synthetic store's (its first `max_clips` retargeted train clips), per feature (`compare_features`
-    of `robot_features`). A tracker trained on the synthetic store has seen little beyond that range."""
+    synthetic store's (its first `max_clips` retargeted train clips not tagged infeasible: what a
+    tracker trains on), per feature (`compare_features` of `robot_features`). A tracker trained on the
+    synthetic store has seen little beyond that range."""
     from jaxschur import results
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.evaluator import dataset_fingerprint
@@ -237,11 +238,12 @@ def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE,
 
     build_store(doc, store_dir, cache, split)  # first: a missing fetch fails before the slow parts
     with DatasetStore.open(synth_store) as st:
-        ids = [c.id for c in st.clips(split="train", stream="robot")][:max_clips]
+        # what a tracker trains on: the clips not tagged infeasible (a body lying on air rolls the pelvis 90 degrees)
+        ids = [c.id for c in st.clips(split="train", stream="robot") if "infeasible" not in c.tags][:max_clips]
         if not ids:
-            raise ValueError(f"{synth_store}: no retargeted train clips (run `jaxschur data retarget` first)")
+            raise ValueError(f"{synth_store}: no retargeted clean train clips (run `jaxschur data retarget` first)")
         synth = gather(st, ids)
-        synth_version = dataset_fingerprint(st)
+        synth_version, synth_sources = dataset_fingerprint(st), [o["key"] for o in st.info()["origins"]]
     retarget_store(store_dir, progress=False)
     with DatasetStore.open(store_dir) as st:
         real_ids = [c.id for c in st.clips() if "robot" in c.streams and "feasible" in c.tags]
@@ -253,6 +255,7 @@ def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE,
     run.update(
         synth_store=str(synth_store),
         synth_dataset=synth_version,
+        synth_sources=synth_sources,  # how it was built (the synthesiser's config, style included)
         synth_clips=len(ids),
         real_clips=len(real_ids),
         real_frames=int(len(real["pelvis_height"])),

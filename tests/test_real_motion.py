@@ -148,13 +148,14 @@ def test_coverage_against_a_synthetic_store(fake_set, tmp_path):
     doc, _, cache = fake_set
     syn = tmp_path / "synth"
     assert cli.main(["data", "build", str(syn), "--source", "synth", "--hours", "0.02", "--quiet"]) == 0
-    with pytest.raises(ValueError, match="no retargeted train clips"):
+    with pytest.raises(ValueError, match="no retargeted clean train clips"):
         RM.coverage(doc, "dev", syn, tmp_path / "real", cache)
     retarget_store(syn, progress=False)
     run = RM.coverage(doc, "dev", syn, tmp_path / "real", cache)
     with DatasetStore.open(syn) as st:
-        assert run["synth_dataset"] == dataset_fingerprint(st)
-        assert run["synth_clips"] == len(st.clips(split="train", stream="robot")) > 0
+        assert run["synth_dataset"] == dataset_fingerprint(st) and run["synth_sources"][0].startswith("synth:")
+        clean = [c for c in st.clips(split="train", stream="robot") if "infeasible" not in c.tags]
+        assert run["synth_clips"] == len(clean) > 0
     assert run["real_clips"] == 1 and run["real_frames"] == 45  # the one feasible dev clip, 1.5 s at 30 fps
     assert len(run["features"]) == 32 and 0 <= run["mean_outside"] <= 1
     for f in run["features"].values():
