@@ -246,7 +246,7 @@ def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE,
         synth_version, synth_sources = dataset_fingerprint(st), [o["key"] for o in st.info()["origins"]]
     retarget_store(store_dir, progress=False)
     with DatasetStore.open(store_dir) as st:
-        real_ids = [c.id for c in st.clips() if "robot" in c.streams and "feasible" in c.tags]
+        real_ids = [c.id for c in st.clips(stream="robot") if "feasible" in c.tags]
         if not real_ids:
             raise ValueError(f"the {split} split has no retargeted clip feasible on flat ground")
         real = gather(st, real_ids)
