@@ -550,26 +550,33 @@ def headline() -> list[str]:
                 _dev(r),
             ]
         )
-    tracker = [r for r in _runs("tracker.json") if "real_" not in r["preset"]]
-    if tracker:
-        r = max(tracker, key=lambda r: (r["env_steps"], r["heldout_clips"]))
-        rows.append(
-            [
-                f"tracker: held-out test clips tracked ({r['env_steps'] / 1e6:.1f}M PPO env steps)",
-                f"{r['heldout_success_rate']:.3f} of {r['heldout_clips']} (MPKPE {100 * r['heldout_mpkpe']:.1f} cm)",
-                _dev(r),
-            ]
-        )
-    for r in _runs("tracker.json"):
-        if r["preset"].endswith("real_heldout"):  # experiments.real_motion's held-out set
+    runs = _runs("tracker.json")
+    shipped = max((r["env_steps"] for r in runs), default=None)
+    for store, what in (
+        ("synth5h", "held-out test clips"),
+        ("synth5h_style1", "held-out clips of a `--style 1` store"),
+    ):
+        rows_of = [r for r in runs if r["preset"].endswith(store) and r["env_steps"] == shipped]
+        if rows_of:
+            r = rows_of[-1]
             rows.append(
                 [
-                    f"tracker on real people's motion (held-out real set, {r['env_steps'] / 1e6:.1f}M-step policy)",
-                    f"{r['heldout_success_rate']:.3f} of {r['heldout_clips']} clips (median fall after "
-                    f"{r['heldout_failure_s_median']:.1f} s)",
+                    f"tracker: {what} tracked ({r['env_steps'] / 1e6:.1f}M PPO env steps)",
+                    f"{r['heldout_success_rate']:.3f} of {r['heldout_clips']} (MPKPE {100 * r['heldout_mpkpe']:.1f} cm)",
                     _dev(r),
                 ]
             )
+    real = [r for r in _runs("real_motion_tracking.json") if r["preset"] == "tracker-real-heldout"]  # its held-out set
+    if real:
+        r = real[-1]
+        rows.append(
+            [
+                f"tracker on real people's motion (held-out real set, {r['env_steps'] / 1e6:.1f}M-step policy)",
+                f"{r['heldout_success_rate']:.3f} of {r['heldout_clips']} clips (median fall after "
+                f"{r['heldout_failure_s_median']:.1f} s)",
+                _dev(r),
+            ]
+        )
     for r in _runs("tokenizer_runs.json"):
         for x in r["rows"]:
             if x["name"] == "shipped" and x["split"] == "test":

@@ -269,3 +269,13 @@ def test_a_run_begun_before_a_config_field_existed_resumes(tmp_path):
     other = dataclasses.replace(tcfg, model=dataclasses.replace(tcfg.model, logit_chunk_bytes=1 << 20))
     with pytest.raises(ValueError, match="config"):
         write_run(tmp_path, other, "tok", TextEncoderConfig(), data)
+
+
+def test_numbered_paths_name_the_files_written():
+    from jaxschur.generate.cli import numbered_path
+
+    assert numbered_path(None, 0, 2, ".npz") is None
+    assert numbered_path("out/walk.npz", 0, 1, ".npz") == "out/walk.npz"
+    assert numbered_path("out/walk", 0, 1, ".npz") == "out/walk.npz"
+    assert [numbered_path("out/sim", i, 2, ".npz") for i in range(2)] == ["out/sim_0.npz", "out/sim_1.npz"]
+    assert numbered_path("clip.mp4", 1, 3, ".mp4") == "clip_1.mp4"

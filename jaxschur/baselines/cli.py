@@ -90,10 +90,10 @@ def run_generate(args) -> int:
         motions = model.motion(args.text, seconds=args.seconds, seed=args.seed, consistent=not args.no_ik, **opts)
         n = len(args.text)
         for i, (prompt, motion) in enumerate(zip(args.text, motions)):
-            out = numbered_path(args.out, i, n)
+            out = numbered_path(args.out, i, n, ".npz")
             save_motion(out, motion)
             print(f"wrote {out}: {motion.num_frames} frames ({motion.duration:.1f} s) for {prompt!r}")
-            video = numbered_path(args.video, i, n)
+            video = numbered_path(args.video, i, n, ".mp4")
             if video:
                 from jaxschur.render import render_motion
 

@@ -157,11 +157,14 @@ def run_generator(args) -> int:
     return 0
 
 
-def numbered_path(path: str | None, i: int, n: int) -> str | None:
-    if path is None or n == 1:
-        return path
+def numbered_path(path: str | None, i: int, n: int, suffix: str) -> str | None:
+    """The i-th of n output files named after `path` (PATH_i.EXT when n > 1); `suffix` (".npz", ".mp4")
+    where `path` has none, so the file written is the one printed."""
+    if path is None:
+        return None
     p = Path(path)
-    return str(p.with_name(f"{p.stem}_{i}{p.suffix}"))
+    p = p if p.suffix else p.with_name(p.name + suffix)
+    return str(p if n == 1 else p.with_name(f"{p.stem}_{i}{p.suffix}"))
 
 
 def run_generate(args) -> int:
@@ -189,12 +192,12 @@ def _generate(args) -> int:
         n = len(args.text)
         for i, (prompt, toks) in enumerate(zip(args.text, tokens)):
             motion = t2m.motion(toks, text=(prompt,), consistent=not args.no_ik)
-            out = numbered_path(args.out, i, n)
+            out = numbered_path(args.out, i, n, ".npz")
             save_motion(out, motion)
             print(
                 f"wrote {out}: {len(toks)} tokens -> {motion.num_frames} frames ({motion.duration:.1f} s) for {prompt!r}"
             )
-            video = numbered_path(args.video, i, n)
+            video = numbered_path(args.video, i, n, ".mp4")
             if video:
                 from jaxschur.render import render_motion
 

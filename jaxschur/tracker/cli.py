@@ -278,7 +278,7 @@ def run_track(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     for i, (row, sim) in enumerate(rows):
-        out, video = numbered_path(args.out, i, len(rows)), numbered_path(args.video, i, len(rows))
+        out, video = numbered_path(args.out, i, len(rows), ".npz"), numbered_path(args.video, i, len(rows), ".mp4")
         if out:
             save_motion(out, sim)
             row["sim"] = out
