@@ -228,6 +228,7 @@ def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE,
     tracker trains on), per feature (`compare_features` of `robot_features`). A tracker trained on the
     synthetic store has seen little beyond that range."""
     from jaxschur import results
+    from jaxschur.curate.select import training_pool
     from jaxschur.dataset.store import DatasetStore
     from jaxschur.evaluate.evaluator import dataset_fingerprint
     from jaxschur.retarget.pipeline import retarget_store
@@ -239,7 +240,7 @@ def coverage(doc: dict, split: str, synth_store, store_dir, cache: Path = CACHE,
     build_store(doc, store_dir, cache, split)  # first: a missing fetch fails before the slow parts
     with DatasetStore.open(synth_store) as st:
         # what a tracker trains on: the clips not tagged infeasible (a body lying on air rolls the pelvis 90 degrees)
-        ids = [c.id for c in st.clips(split="train", stream="robot") if "infeasible" not in c.tags][:max_clips]
+        ids = training_pool(st)[:max_clips]
         if not ids:
             raise ValueError(f"{synth_store}: no retargeted clean train clips (run `jaxschur data retarget` first)")
         synth = gather(st, ids)
