@@ -259,7 +259,9 @@ def run_stage2(
         metrics["best_eval_loss"] = logged_metric(run, "eval_loss")[metrics["best_step"]]
         if evaluator:
             try:
+                t0 = time.perf_counter()
                 metrics.update(_score_generation(run, metrics["best_step"], evaluator, store, spec, force))
+                print(f"{name}: scored in {time.perf_counter() - t0:.0f} s", flush=True)
             except ValueError as e:  # e.g. an evaluator of another dataset version: keep the loss, say why
                 metrics["not_scored"] = str(e)
                 print(f"{name}: generation not scored: {e}", flush=True)

@@ -32,7 +32,7 @@ def test_consistent_motion_fits_the_keypoints():
         assert m.limit_violations() == 0 and m.fk_error()[0] < 1e-4
 
 
-def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # noqa: F811
+def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys, monkeypatch):  # noqa: F811
     gen = tmp_path / "gen"
     args = [
         "generator",
@@ -89,6 +89,18 @@ def test_generator_train_and_generate(store_dir, run_dir, tmp_path, capsys):  # 
     assert len(got) == 5 and all(np.array_equal(a, b) for a, b in zip(got, again))
     assert all(t.dtype == np.int32 and len(t) <= 15 and (t < t2m.tokenizer.num_codes).all() for t in got)
     assert all(np.array_equal(a, b) for a, b in zip(got, t2m.tokens(prompts, seconds=2, seed=3, batch=2)))
+    # a call of 3 prompts runs the sampler of 4 (rows padded to a power of two): an evaluation's redraws of
+    # a varying few prompts compile no new sampler, and the samples are those of the 4-prompt call
+    import jaxschur.generate.pipeline as P
+
+    rows, sample = [], P.generate_tokens
+    monkeypatch.setattr(
+        P, "generate_tokens", lambda p, c, st, *a, **k: rows.append(len(st)) or sample(p, c, st, *a, **k)
+    )
+    single = ["a person walks", "a person runs", "a person sits", "a person jumps"]
+    four = t2m.tokens(single, seconds=2, seed=5, batch=8)
+    three = t2m.tokens(single[:3], seconds=2, seed=5, batch=8)
+    assert rows == [4, 4] and all(np.array_equal(a, b) for a, b in zip(three, four[:3]))
     # export: the best-val checkpoint (both are logged), no optimiser state, the tokenizer named relative
     # to the copy; a float32 copy samples exactly like the run, a bf16 one loads as float32
     import shutil

@@ -200,11 +200,11 @@ print(min(rows)[1])" "$@"); shift $#
     tt)
       gen=$1; shift
       timeout ${TT_TIMEOUT:-900} python3 -m experiments.tracker_table --data $TSTORE --preset small --only dataset generator \
-        --generator $gen --max-clips ${TT_CLIPS:-200} --results-dir $RDIR/tt 2>&1 | grep -v "^step" | tail -6
+        --generator $gen --max-clips ${TT_CLIPS:-200} --results-dir $RDIR/tt 2>&1 | grep --line-buffered -v "^step" | tail -6
       ;;
     fig3)
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage1 --out runs/gpu/sweep \
-        --evaluator "" --time-budget ${S1_BUDGET:-400} 2>&1 | grep -v "^step"
+        --evaluator "" --time-budget ${S1_BUDGET:-400} 2>&1 | grep --line-buffered -v "^step"
       ;;
     s2tok)  # stage 2's FSQ tokenizers (stage 1 cells at its codebooks), before fig4 needs them
       timeout ${S1_TIMEOUT:-560} python3 -c "
@@ -213,23 +213,23 @@ from pathlib import Path
 from experiments.scale_sweep import PRESETS, fsq_tokenizer_for
 p = PRESETS['small']
 for cb in p['stage2']['codebooks']:
-    print(fsq_tokenizer_for(cb, p['stage1'], sys.argv[1], Path('runs/gpu/sweep')), flush=True)" $TSTORE 2>&1 | grep -v "^step"
+    print(fsq_tokenizer_for(cb, p['stage1'], sys.argv[1], Path('runs/gpu/sweep')), flush=True)" $TSTORE 2>&1 | grep --line-buffered -v "^step"
       ;;
     fig4)  # stage 2 scored with this machine's evaluator of the store (the evaluator step), else the shipped one;
       # results under runs/gpu/results/sweep (a call's tree copy replaces results/), beside the committed stage 1 row
       ev=runs/gpu/evaluator_export; [ -f $ev/run.json ] || ev=assets/evaluator
       mkdir -p $RDIR/sweep && { [ -f $RDIR/sweep/results.json ] || cp results/scale_sweep/results.json $RDIR/sweep/; }
       timeout ${S2_TIMEOUT:-560} python3 -m experiments.scale_sweep --data $TSTORE --preset small --only stage2 --out runs/gpu/sweep \
-        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} --results-dir $RDIR/sweep ${S2_ARGS:-} 2>&1 | grep -v "^step"  # S2_ARGS=--force: another version
+        --evaluator "$ev" --time-budget ${S2_BUDGET:-400} --results-dir $RDIR/sweep ${S2_ARGS:-} 2>&1 | grep --line-buffered -v "^step"  # S2_ARGS=--force: another version
       ;;
     table1)
       timeout ${S1_TIMEOUT:-560} python3 -m experiments.tokenizer_sweep --data $TSTORE --which ablation --out runs/gpu/ablation \
-        --time-budget ${S1_BUDGET:-400} 2>&1 | grep -v "^step"
+        --time-budget ${S1_BUDGET:-400} 2>&1 | grep --line-buffered -v "^step"
       ;;
     evaluator)
       steps=$1; shift
       timeout ${EV_TIMEOUT:-500} python3 -m experiments.train_evaluator --data $TSTORE --out runs/gpu/evaluator --size small \
-        --steps "$steps" --preset synth${TOK_HOURS}h --export runs/gpu/evaluator_export --results-dir $RDIR ${EV_ARGS:-} 2>&1 | grep -v "^step" | tail -20
+        --steps "$steps" --preset synth${TOK_HOURS}h --export runs/gpu/evaluator_export --results-dir $RDIR ${EV_ARGS:-} 2>&1 | grep --line-buffered -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/evaluator.tgz" runs/gpu/evaluator_export runs/gpu/evaluator/log.jsonl \
         runs/gpu/evaluator/metrics.json 2>/dev/null
       ;;
@@ -238,7 +238,7 @@ for cb in p['stage2']['codebooks']:
         --mink-frames 0 --metric-clips 256 --store-hours 10 --preset gpu-lanes4096-store10h
       ;;
     tokbench)
-      timeout 400 python3 -m experiments.bench.tokenizer --no-torch --data $TSTORE 2>&1 | grep -v "^step"
+      timeout 400 python3 -m experiments.bench.tokenizer --no-torch --data $TSTORE 2>&1 | grep --line-buffered -v "^step"
       ;;
     tok)
       name=$1 steps=$2; shift 2
@@ -246,7 +246,7 @@ for cb in p['stage2']['codebooks']:
       root=$PWD; [[ $name == old* ]] && root=$PWD/.ab_old
       ( cd "$root" && PYTHONPATH=/tmp/site:$root timeout ${TOK_TIMEOUT:-560} python3 -m jaxschur tokenizer train --data "$OLDPWD/$TSTORE" \
           --out "$dir" --preset t2m --codebook 64000 --batch 256 --steps "$steps" --eval-every 5000 --ckpt-every 2000 \
-          ${TARGS[@]+"${TARGS[@]}"} 2>&1 | grep -v "^step" | tail -4
+          ${TARGS[@]+"${TARGS[@]}"} 2>&1 | grep --line-buffered -v "^step" | tail -4
         PYTHONPATH=/tmp/site:$root timeout 200 python3 -m jaxschur tokenizer eval "$dir" --split val --out "$dir/val.json" | tail -3 )
       tokpack
       ;;
@@ -261,7 +261,7 @@ for cb in p['stage2']['codebooks']:
       name=$1 steps=$2; shift 2; read -r -a GARGS <<< "${GEN_ARGS:-}"
       timeout ${GEN_TIMEOUT:-480} python3 -m jaxschur generator train --data $TSTORE --out runs/gpu/gen_$name \
         --preset ${GEN_PRESET:-8M} --steps "$steps" --batch ${GEN_BATCH:-256} \
-        --set eval_every=1000 ckpt_every=1000 ${GARGS[@]+"${GARGS[@]}"} 2>&1 | grep -v "^step" | tail -6
+        --set eval_every=1000 ckpt_every=1000 ${GARGS[@]+"${GARGS[@]}"} 2>&1 | grep --line-buffered -v "^step" | tail -6
       genpack
       ;;
     genexport)  # the checkpoint of lowest val loss -> assets/generator (naming ../tokenizer) -> $OUT/generator.tgz
@@ -281,7 +281,7 @@ for cb in p['stage2']['codebooks']:
       INIT=${TRACKER_INIT-assets/tracker}
       python3 -m jaxschur tracker train --data $STORE --out "$RUN" --preset h100 --chunk-seconds "$secs" ${INIT:+--init "$INIT"} \
         ${SETS[@]+--set "${SETS[@]}"} 2>&1 \
-        | grep -v "^step" | tail -20
+        | grep --line-buffered -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" "$RUN"
       ;;
     tracker-eval|tracker-heldout)  # tracker-heldout: export and held-out evaluation only (no curate)

@@ -89,6 +89,7 @@ import numpy as np
 
 from jaxschur.core import nn, parallel
 from jaxschur.core.ckpt import latest_checkpoint, load_checkpoint
+from jaxschur.core.compile_cache import rows_bucket
 from jaxschur.core.config import ConfigError, apply_overrides, from_dict, get_preset, to_dict
 from jaxschur.core.loop import LoopConfig, fit, root_keys
 from jaxschur.core.optim import OptimConfig, adamw_init, make_optimizer
@@ -848,11 +849,6 @@ def train_from_store(
 # ------------------------------------------------------------------------------------ inference
 
 
-def _rows_bucket(n: int, cap: int) -> int:
-    """Rows a chunk of n samples is padded to: the next power of two, at most cap."""
-    return min(1 << max(n - 1, 0).bit_length(), cap)
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class MDM:
     """A trained MDM with its frame conventions and text encoder, ready to sample."""
@@ -932,7 +928,7 @@ class MDM:
         out = np.zeros((len(texts), T, self.cfg.d_frame), np.float32)
         for start in range(0, len(texts), batch_size):
             n = min(batch_size, len(texts) - start)
-            rows = _rows_bucket(n, batch_size)
+            rows = rows_bucket(n, batch_size)
             e = np.zeros((rows, self.cfg.d_text), np.float32)
             e[:n] = emb[start : start + n]
             mask = np.zeros((rows, T_pad), bool)

@@ -29,6 +29,12 @@ log = logging.getLogger(__name__)
 DEFAULT_DIR = "~/.cache/jaxschur/jax"
 
 
+def rows_bucket(n: int, cap: int) -> int:
+    """Rows a batch of n is padded to before a jitted call: the next power of two, at most cap, so
+    calls of any size compile a few programs (pad by repeating a row, then cut the output)."""
+    return min(1 << max(n - 1, 0).bit_length(), cap)
+
+
 def cache_dir(default: str = DEFAULT_DIR) -> str:
     return os.path.expanduser(os.environ.get("JAXSCHUR_JAX_CACHE", default))
 

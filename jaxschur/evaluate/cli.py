@@ -208,21 +208,26 @@ def generated_set(
     opts = dict(seconds=seconds, cfg_scale=cfg_scale, batch=batch)
 
     def draw(set_seed):
-        toks = t2m.tokens(prompts, seed=set_seed, **opts)
+        toks, redrawn = t2m.tokens(prompts, seed=set_seed, **opts), 0
         for attempt in range(1, 4):
             miss = [i for i, t in enumerate(toks) if len(t) == 0]
             if not miss:
                 break
+            redrawn += len(miss)
             again = t2m.tokens([prompts[i] for i in miss], seed=set_seed + 100_003 * attempt, **opts)
             for i, t in zip(miss, again):
                 toks[i] = t
-        return toks
+        return toks, redrawn
 
     t0, drawn = time.perf_counter(), []
     for r in range(sets):  # a CPU takes minutes a set: say how far it is
-        drawn.append(draw(seed + 1009 * r))
+        toks, redrawn = draw(seed + 1009 * r)
+        drawn.append(toks)
         print(
-            f"generated set {r + 1}/{sets} ({len(prompts)} captions, {time.perf_counter() - t0:.0f} s)", file=sys.stderr
+            f"generated set {r + 1}/{sets} ({len(prompts)} captions, {redrawn} redrawn,"
+            f" {time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+            flush=True,
         )
     keep = [i for i in range(len(prompts)) if all(len(d[i]) for d in drawn)]
     if len(keep) < len(prompts):

@@ -26,6 +26,7 @@ import jax
 import numpy as np
 
 from jaxschur.core.ckpt import load_meta
+from jaxschur.core.compile_cache import rows_bucket
 from jaxschur.core.config import from_dict, to_dict
 from jaxschur.core.run import LOG_FILE, export_run_dir, log_writer, open_run, write_run_json
 from jaxschur.dataset.store import DatasetStore
@@ -233,9 +234,11 @@ class TextToMotion:
     ) -> list[np.ndarray]:
         """Prompts -> token arrays (END/PAD stripped). A prompt with ", then" is generated part by part.
 
-        Prompts with the same number of parts are sampled together, `batch` rows a call (a short last
-        chunk padded with copies of its last prompt, so every call has one shape); rows sample
-        independently, and a prompt's sample depends on `seed` and its position in `prompts`."""
+        Prompts with the same number of parts are sampled together, `batch` rows a call, a short
+        chunk padded with copies of its last prompt to a power of two (`rows_bucket`), so calls of
+        any size (an evaluation's redraws of a few prompts, set after set) reuse a few compiled
+        samplers; rows sample independently (padding rows changes no other row's sample), and a
+        prompt's sample depends on `seed` and its position in `prompts`."""
 
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -250,7 +253,7 @@ class TextToMotion:
             per = dataclasses.replace(sc, max_len=max(1, max_len // n_parts))
             for start in range(0, len(rows), batch):
                 chunk = rows[start : start + batch]
-                padded = chunk + [chunk[-1]] * (min(batch, len(rows)) - len(chunk))
+                padded = chunk + [chunk[-1]] * (rows_bucket(len(chunk), batch) - len(chunk))
                 key = jax.random.fold_in(jax.random.PRNGKey(seed), chunk[0])
                 if n_parts > 1:
                     encoded = [self.encoder.encode([parts[r][k] for r in padded]) for k in range(n_parts)]

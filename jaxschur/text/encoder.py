@@ -22,6 +22,7 @@ from typing import Callable, Protocol, Sequence
 import jax
 import numpy as np
 
+from jaxschur.core.compile_cache import rows_bucket
 from jaxschur.text import assets, minilm
 from jaxschur.text.vocab import DEFAULT_BUCKET, DEFAULT_MAX_LEN, Vocab, bucket_len
 
@@ -50,11 +51,6 @@ class TextEncoder(Protocol):
     def encode(self, texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]: ...
 
     def embed(self, texts: Sequence[str]) -> np.ndarray: ...
-
-
-def _rows_bucket(n: int, batch_size: int) -> int:
-    """Row count a chunk of n texts is padded to: the next power of two, at most batch_size."""
-    return min(1 << max(n - 1, 0).bit_length(), batch_size)
 
 
 def _file_sha256(path: Path) -> str:
@@ -116,7 +112,7 @@ class MiniLMEncoder:
             chunk = texts[start : start + bs]
             tok = self.vocab.tokenize(chunk)  # (n, S_chunk), S_chunk <= s_all
             n, s = tok.ids.shape
-            rows = _rows_bucket(n, bs)
+            rows = rows_bucket(n, bs)
             ids = np.full((rows, s), self.vocab.pad_id, np.int32)  # (rows, S)
             m = np.zeros((rows, s), bool)
             ids[:n], m[:n] = tok.ids, tok.mask

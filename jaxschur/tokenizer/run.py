@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxschur.core.ckpt import load_checkpoint, load_meta
+from jaxschur.core.compile_cache import rows_bucket
 from jaxschur.core.config import from_dict
 from jaxschur.core.run import METRICS_FILE, export_run_dir, open_run
 from jaxschur.robot import constants as C
@@ -186,7 +187,7 @@ def _in_buckets(arrays, counts, pad_to, batch: int, fn) -> list[np.ndarray]:
             x = np.stack(
                 [np.concatenate([arrays[r], np.repeat(arrays[r][-1:], n - len(arrays[r]), axis=0)]) for r in chunk]
             )
-            rows_in_call = min(batch, 1 << (len(chunk) - 1).bit_length())
+            rows_in_call = rows_bucket(len(chunk), batch)
             x = np.concatenate([x, np.repeat(x[-1:], rows_in_call - len(chunk), axis=0)])
             y = np.asarray(fn(x))
             for j, r in enumerate(chunk):
