@@ -10,7 +10,8 @@ Runtime:   seconds (the checks read the human stream; the rollouts were `curate`
 Writes:    results/curation_filter.json, one row per store: for "tracker" (curation's verdict without
            the checks) and "tracker+checks" the `select.summary` keys (infeasible_recall,
            clean_false_rejection, infeasible_recall_by_kind, ...) with 95% Wilson intervals of the two
-           rates, and for the checks alone their recall by kind and the clean clips they flag.
+           rates, for the checks alone their recall by kind and the clean clips they flag, and the
+           curated stream's DoF roughness against the retargeted one's (`roughness`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from __future__ import annotations
 import argparse
 import collections
 from pathlib import Path
+
+import numpy as np
 
 from jaxschur import results
 from jaxschur.curate import select
@@ -69,8 +72,35 @@ def _with_intervals(summary: dict, n_bad: int, n_clean: int) -> dict:
     }
 
 
+def dof_roughness(motion) -> float:
+    """Mean |second difference| of the DoF per frame (rad): the curated stream's roughness measure."""
+    d = np.asarray(motion.dof_pos, np.float64)
+    return float(np.abs(d[2:] - 2 * d[1:-1] + d[:-2]).mean()) if len(d) > 2 else 0.0
+
+
+def roughness(store) -> dict:
+    """The curated stream against the retargeted one over the clean clips curation kept: the median of
+    each stream's per-clip `dof_roughness`, their ratio, and the median of the per-clip ratios."""
+    pairs = [
+        (dof_roughness(store.load_robot(r.id, stream="curated")), dof_roughness(store.load_robot(r.id)))
+        for r in store.clips(stream="curated")
+        if select.INFEASIBLE_TAG not in r.tags
+    ]
+    if not pairs:
+        return {"clips": 0}
+    cur, ref = np.array(pairs).T
+    return {
+        "clips": len(pairs),
+        "curated_median": round(float(np.median(cur)), 6),
+        "retargeted_median": round(float(np.median(ref)), 6),
+        "ratio": round(float(np.median(cur) / max(np.median(ref), 1e-12)), 3),
+        "median_clip_ratio": round(float(np.median(cur / np.maximum(ref, 1e-12))), 3),
+    }
+
+
 def score(store_dir: str) -> dict:
     with DatasetStore.open(store_dir) as store:
+        rough = roughness(store) if "curated" in store.streams else {"clips": 0}
         tags = {r.id: tuple(r.tags) for r in store.clips()}
         res = tracker_results(store)
         if not res:
@@ -101,6 +131,7 @@ def score(store_dir: str) -> dict:
             "clean_clips": n_clean,
             "clean_flags_by_check": dict(clean_flags),
         },
+        "roughness": rough,
     }
 
 
@@ -118,6 +149,7 @@ def main(argv=None) -> None:
             f"{s['clips']}"
         )
     print("checks alone:", row["checks_alone"])
+    print("curated / retargeted DoF roughness (clean kept clips):", row["roughness"])
     if not args.no_record:
         run = results.run_header(preset=Path(args.data).name)
         run.update(row)

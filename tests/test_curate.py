@@ -252,6 +252,11 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
     np.testing.assert_allclose(back[0][2].dof_pos, res[0].motion.dof_pos, atol=1e-6)
     updates, kept = select.store_updates(res)
     assert [k for k, _ in kept] == ["clip-000"]
+    _, raw = select.store_updates(res, sigma=0)
+    np.testing.assert_array_equal(raw[0][1].dof_pos, res[0].motion.dof_pos)  # sigma 0: as simulated
+    rough = lambda m: float(np.abs(np.diff(m.dof_pos, 2, axis=0)).mean())  # noqa: E731
+    assert rough(kept[0][1]) < rough(res[0].motion)  # the stored replay smoothed, as retargeting smooths
+    assert kept[0][1].num_frames == res[0].motion.num_frames and kept[0][1].fk_error()[0] < 1e-4
     with DatasetStore.open(path, write=True) as w:
         w.update_clips(updates)
     assert DatasetStore.open(path).record("clip-003").curation["success"] is False
@@ -265,6 +270,24 @@ def test_pool_heldout_and_store_round_trip(policy, motions, tmp_path):
         "unspecified": {"clips": 1, "recall": 1.0},
     }
     assert "infeasible_recall_by_kind" not in select.summary(res, {})  # no tagged clip: no breakdown
+
+
+def test_smoothing_the_kept_replays_filters_each_clip_on_its_own():
+    """`select.smoothed`: a still clip beside a jittering one stays still (clips are filtered apart,
+    edges held), the jitter is damped, and lengths, fps and text are kept."""
+    from jaxschur.robot.motion import Motion
+
+    rng = np.random.default_rng(0)
+    pose = np.r_[0, 0, 0.75, 1, 0, 0, 0, np.full(29, 0.1)].astype(np.float32)
+    still, shaky = np.tile(pose, (20, 1)), np.tile(pose, (30, 1))
+    shaky[:, 7:] += 0.05 * rng.standard_normal((30, 29)).astype(np.float32)
+    a, b = Motion.from_qpos(shaky, fps=30.0, text=("shake",)), Motion.from_qpos(still, fps=50.0)
+    sa, sb = select.smoothed([a, b])
+    assert (sa.num_frames, sb.num_frames, sa.fps, sb.fps, sa.text) == (30, 20, 30.0, 50.0, ("shake",))
+    np.testing.assert_allclose(sb.qpos, b.qpos, atol=1e-6)
+    rough = lambda m: float(np.abs(np.diff(m.dof_pos, 2, axis=0)).mean())  # noqa: E731
+    assert rough(sa) < 0.5 * rough(a)
+    assert select.smoothed([a], sigma=0)[0] is a
 
 
 def test_tracker_evaluate_reports_how_far_clips_get(policy, motions, tmp_path):

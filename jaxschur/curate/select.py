@@ -11,7 +11,8 @@
   Returns the per-clip results and, with `out_dir`, writes them as `curation.jsonl` plus one motion
   `.npz` per kept clip (`motions/<n>.npz`, indexed in the jsonl), which the store update reads.
   Under jax.distributed every process gets every result and process 0 alone writes `out_dir`.
-- `write_to_store`: a curation into the store (verdicts in clips.jsonl, the `curated` stream).
+- `write_to_store`: a curation into the store (verdicts in clips.jsonl, the `curated` stream: the kept
+  replays smoothed over time as retargeting smooths its output, `smoothed`).
 - `summary`: the `curation.json` numbers (dropped share, recall of infeasible clips, false
   rejection of clean ones, success rate, mean MPJPE / MPKPE over kept clips).
 """
@@ -145,11 +146,32 @@ def load_results(out_dir) -> list[tuple[str, dict, object]]:
     return rows
 
 
-def store_updates(results) -> tuple[dict[str, dict], list[tuple[str, object]]]:
-    """({clip_id: {"curation": {...}}} for `update_clips`, [(clip_id, tracked Motion)] of the kept clips)."""
+# The kept clips' replays are smoothed as retargeting smooths its output (`RetargetConfig.smooth_sigma`,
+# frames): the simulated DoF carry the policy's balance corrections at 2-15 Hz, which the retargeted
+# stream lacks (docs/results.md, "curated stream roughness")
+SMOOTH_SIGMA = 1.0
+
+
+def smoothed(motions: list, sigma: float = SMOOTH_SIGMA) -> list:
+    """Motions with root and DoF filtered over time (`retarget.postprocess.smooth_qpos`, each clip on
+    its own, edges held), keypoints recomputed; all clips in one call."""
+    from jaxschur.retarget.postprocess import smooth_qpos
+    from jaxschur.robot.motion import Motion
+
+    if sigma <= 0 or not motions:
+        return list(motions)
+    lengths = np.array([m.num_frames for m in motions])
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    q = np.asarray(smooth_qpos(np.concatenate([m.qpos for m in motions]), float(sigma), offsets))
+    return [Motion.from_qpos(q[a:b], fps=m.fps, text=m.text) for m, a, b in zip(motions, offsets[:-1], offsets[1:])]
+
+
+def store_updates(results, sigma: float = SMOOTH_SIGMA) -> tuple[dict[str, dict], list[tuple[str, object]]]:
+    """({clip_id: {"curation": {...}}} for `update_clips`, [(clip_id, tracked Motion)] of the kept clips,
+    smoothed (`smoothed`; sigma 0: as simulated)."""
     updates = {r.clip_id: {"curation": r.curation()} for r in results}
-    kept = [(r.clip_id, r.motion) for r in results if r.success and r.motion is not None]
-    return updates, kept
+    kept = [r for r in results if r.success and r.motion is not None]
+    return updates, list(zip([r.clip_id for r in kept], smoothed([r.motion for r in kept], sigma)))
 
 
 def write_to_store(store, results) -> None:
