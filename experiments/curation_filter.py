@@ -100,7 +100,7 @@ def roughness(store) -> dict:
 
 def score(store_dir: str) -> dict:
     with DatasetStore.open(store_dir) as store:
-        rough = roughness(store) if "curated" in store.streams else {"clips": 0}
+        rough = roughness(store)
         tags = {r.id: tuple(r.tags) for r in store.clips()}
         res = tracker_results(store)
         if not res:

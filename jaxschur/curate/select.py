@@ -146,18 +146,17 @@ def load_results(out_dir) -> list[tuple[str, dict, object]]:
     return rows
 
 
-# The kept clips' replays are smoothed as retargeting smooths its output (`RetargetConfig.smooth_sigma`,
-# frames): the simulated DoF carry the policy's balance corrections at 2-15 Hz, which the retargeted
-# stream lacks (docs/results.md, "curated stream roughness")
-SMOOTH_SIGMA = 1.0
-
-
-def smoothed(motions: list, sigma: float = SMOOTH_SIGMA) -> list:
+def smoothed(motions: list, sigma: float | None = None) -> list:
     """Motions with root and DoF filtered over time (`retarget.postprocess.smooth_qpos`, each clip on
-    its own, edges held), keypoints recomputed; all clips in one call."""
+    its own, edges held), keypoints recomputed; all clips in one call. sigma (frames): by default the
+    retargeter's own (`RetargetConfig.smooth_sigma`), so a kept replay is smoothed as retargeting
+    smooths its output (the simulated DoF carry the policy's balance corrections, which the retargeted
+    stream lacks: docs/tracker.md); 0: as they are."""
+    from jaxschur.retarget.pipeline import RetargetConfig
     from jaxschur.retarget.postprocess import smooth_qpos
     from jaxschur.robot.motion import Motion
 
+    sigma = RetargetConfig().smooth_sigma if sigma is None else sigma
     if sigma <= 0 or not motions:
         return list(motions)
     lengths = np.array([m.num_frames for m in motions])
@@ -166,7 +165,7 @@ def smoothed(motions: list, sigma: float = SMOOTH_SIGMA) -> list:
     return [Motion.from_qpos(q[a:b], fps=m.fps, text=m.text) for m, a, b in zip(motions, offsets[:-1], offsets[1:])]
 
 
-def store_updates(results, sigma: float = SMOOTH_SIGMA) -> tuple[dict[str, dict], list[tuple[str, object]]]:
+def store_updates(results, sigma: float | None = None) -> tuple[dict[str, dict], list[tuple[str, object]]]:
     """({clip_id: {"curation": {...}}} for `update_clips`, [(clip_id, tracked Motion)] of the kept clips,
     smoothed (`smoothed`; sigma 0: as simulated)."""
     updates = {r.clip_id: {"curation": r.curation()} for r in results}
