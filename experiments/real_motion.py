@@ -7,6 +7,10 @@ Command:   python -m experiments.real_motion fetch [--cache data/real]     (pip 
            python -m experiments.real_motion track [--split dev|heldout] [--policy assets/tracker]
                                                    (build, retarget and track one split; per clip and in all
                                                    into results/real_motion_tracking.json)
+           python -m experiments.real_motion hold [--split dev|heldout] [--synth STORE] [--policy DIR]
+                                                   (the policy standing still in each clip's double-support
+                                                   poses, and in a synthetic store's, into
+                                                   results/real_motion_hold.json)
            python -m experiments.real_motion coverage --synth STORE [--split dev|heldout] [--max-clips 400]
                                                    (the split's retargeted frames against a retargeted
                                                    synthetic store's, per pelvis angle and joint, into
@@ -181,6 +185,86 @@ def track(doc: dict, split: str, policy_dir, store_dir, cache: Path = CACHE) -> 
     return run
 
 
+HOLD_FLOOR_M = 0.015  # a foot whose lowest point is this close to the floor stands on it
+
+
+def held_poses(motion, poses: int, frames: int) -> list[tuple[int, object]]:
+    """Up to `poses` frames of a robot motion where both feet stand on the floor (evenly spaced over
+    those frames), each as (frame, a motion of `frames` frames that holds that pose still)."""
+    from jaxschur.retarget.postprocess import sole_heights
+    from jaxschur.robot.motion import Motion
+
+    q = np.asarray(motion.qpos)
+    both = np.flatnonzero(np.all(sole_heights(q) < HOLD_FLOOR_M, axis=1))
+    if not len(both) or poses < 1:
+        return []
+    picked = np.unique(both[np.linspace(0, len(both) - 1, min(poses, len(both))).round().astype(int)])
+    return [(int(t), Motion.from_qpos(np.repeat(q[t : t + 1], frames, 0), motion.fps)) for t in picked]
+
+
+def hold(
+    doc: dict,
+    split: str,
+    policy_dir,
+    store_dir,
+    synth_store=None,
+    cache: Path = CACHE,
+    poses: int = 4,
+    seconds: float = 3.0,
+    synth_clips: int = 24,
+) -> dict:
+    """Can the policy stand still in the poses of a split's clips? Up to `poses` double-support frames
+    per feasible clip (`held_poses`), each held for `seconds`, replayed in one MJX rollout; beside them
+    the same for the first `synth_clips` clean test clips of a retarget synthetic store. Speed and
+    timing play no part (each pose starts at rest), so a pose that falls says the policy has not learnt to balance in it."""
+    from experiments.curation_filter import wilson
+    from jaxschur import results
+    from jaxschur.curate.rollout import curate_motions
+    from jaxschur.curate.select import training_pool
+    from jaxschur.dataset.store import DatasetStore
+    from jaxschur.retarget.pipeline import retarget_store
+    from jaxschur.tracker.policy import load_policy
+
+    build_store(doc, store_dir, cache, split)
+    retarget_store(store_dir, progress=False)
+    sets = {}
+    with DatasetStore.open(store_dir) as st:
+        sets["real"] = [(c.id, st.load_robot(c.id)) for c in st.clips(stream="robot") if "feasible" in c.tags]
+    if synth_store is not None:
+        with DatasetStore.open(synth_store) as st:
+            ids = training_pool(st, split="test")[:synth_clips]
+            sets["synth"] = [(i, st.load_robot(i)) for i in ids]
+    items, where = [], []
+    for name, clips in sets.items():
+        for cid, m in clips:
+            for t, held in held_poses(m, poses, max(2, int(round(seconds * m.fps)))):
+                items.append((f"{cid}@{t}", held))
+                where.append((name, cid, t))
+    if not items:
+        raise ValueError("no clip has a frame with both feet on the floor")
+    res = curate_motions(load_policy(policy_dir), items)
+    run = results.run_header(preset=f"{Path(policy_dir).name}-hold-{split}")
+    run.update(split=split, poses_per_clip=poses, seconds=seconds, floor_m=HOLD_FLOOR_M)
+    if synth_store is not None:
+        run["synth_store"] = str(synth_store)
+    for name in sets:
+        rows = [
+            {"id": cid, "frame": t, "held": bool(r.success), "seconds_held": r.tracked_frames / held.fps}
+            for (nm, cid, t), (_, held), r in zip(where, items, res)
+            if nm == name
+        ]
+        k = sum(r["held"] for r in rows)
+        run[name] = {
+            "clips": len(sets[name]),
+            "poses": len(rows),
+            "held": k,
+            "held_share": k / max(len(rows), 1),
+            "held_interval": wilson(k, len(rows)),  # 95%, over poses
+            "rows": rows,
+        }
+    return run
+
+
 def robot_features(motion) -> dict[str, np.ndarray]:
     """Per-frame features of a retargeted clip that say what a tracker has seen: the pelvis' pitch and
     roll (ZYX Euler angles of the root orientation, rad), its height (m) and the 29 joint angles (rad)."""
@@ -287,6 +371,17 @@ def main(argv=None) -> int:
     )
     t.add_argument("--cache", default=str(CACHE))
     t.add_argument("--no-record", action="store_true", help="print only; do not write results/")
+    t.add_argument("--results-dir", default=None, help="record there instead of results/")
+    h = sub.add_parser("hold", help="the policy standing still in the split's double-support poses (and a store's)")
+    h.add_argument("--split", default="dev", choices=["dev", "heldout"])
+    h.add_argument("--policy", default=str(ROOT / "assets" / "tracker"))
+    h.add_argument("--synth", default=None, help="also a retargeted synthetic store's clean test clips, for contrast")
+    h.add_argument("--synth-clips", type=int, default=24)
+    h.add_argument("--poses", type=int, default=4, help="double-support poses per clip")
+    h.add_argument("--seconds", type=float, default=3.0, help="how long each pose is held")
+    h.add_argument("--cache", default=str(CACHE))
+    h.add_argument("--no-record", action="store_true", help="print only; do not write results/")
+    h.add_argument("--results-dir", default=None, help="record there instead of results/")
     c = sub.add_parser("coverage", help="the real split's retargeted frames against a synthetic store's")
     c.add_argument("--synth", required=True, help="a retargeted synthetic store (e.g. a tracker's training store)")
     c.add_argument("--split", default="dev", choices=["dev", "heldout"])
@@ -313,6 +408,34 @@ def main(argv=None) -> int:
         if not args.no_record:
             print(f"-> {results.record_run('real_motion_coverage.json', run)}")
         return 0
+    if args.cmd == "hold":
+        from jaxschur import results
+
+        with tempfile.TemporaryDirectory(prefix=f"real_{args.split}_") as tmp:
+            run = hold(
+                doc,
+                args.split,
+                args.policy,
+                Path(tmp) / "store",
+                args.synth,
+                Path(args.cache),
+                args.poses,
+                args.seconds,
+                args.synth_clips,
+            )
+        for name in ("real", "synth"):
+            if name in run:
+                r = run[name]
+                lo, hi = r["held_interval"]
+                print(
+                    f"{name}: held {r['held']} of {r['poses']} poses ({r['clips']} clips), {r['held_share']:.2f} [{lo:.2f}, {hi:.2f}]"
+                )
+                for row in r["rows"]:
+                    if not row["held"]:
+                        print(f"  {row['id']} frame {row['frame']}: {row['seconds_held']:.2f} s")
+        if not args.no_record:
+            print(f"-> {results.record_run('real_motion_hold.json', run, args.results_dir)}")
+        return 0
     if args.cmd == "track":
         from jaxschur import results
 
@@ -325,7 +448,7 @@ def main(argv=None) -> int:
             )
         print(f"success {run['heldout_success_rate']:.3f} of {run['heldout_clips']}, MPKPE {run['heldout_mpkpe']:.3f}")
         if not args.no_record:
-            print(f"-> {results.record_run('real_motion_tracking.json', run)}")
+            print(f"-> {results.record_run('real_motion_tracking.json', run, args.results_dir)}")
         return 0
     if args.cmd == "fetch":
         for path in fetch(doc, Path(args.cache), args.only):

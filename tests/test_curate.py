@@ -665,9 +665,19 @@ def test_track_cli_says_whether_each_file_tracks(policy, motions, tmp_path, monk
     assert lines[1].startswith(f"{paths[1]}: fell at ") and "of 1.0 s" in lines[1]
     sim = load_motion(tmp_path / "sim_0.npz")
     assert sim.num_frames == motions[0].num_frames and sim.fk_error()[0] < 1e-5
+    from jaxschur.tracker import cli as tracker_cli
+
+    real_rows = tracker_cli.track_rows
+
+    def noisy(*a, **k):  # a library that prints on the way (MJX does when warp is missing)
+        print("Failed to import warp: No module named 'warp'")
+        return real_rows(*a, **k)
+
+    monkeypatch.setattr(tracker_cli, "track_rows", noisy)
     assert main(["track", *paths, "--json"]) == 0
-    out = capsys.readouterr().out
-    rows = json.loads(out[out.index("[") :])
+    out = capsys.readouterr()
+    rows = json.loads(out.out)  # stdout is the JSON alone
+    assert "warp" in out.err
     assert [(r["file"], r["tracked"], r["failure"]) for r in rows] == [
         (paths[0], True, None),
         (paths[1], False, "fell"),
@@ -675,8 +685,7 @@ def test_track_cli_says_whether_each_file_tracks(policy, motions, tmp_path, monk
     assert rows[1]["tracked_seconds"] < rows[1]["seconds"] and rows[0]["mpkpe"] < 0.08
     # the same verdicts in C MuJoCo (the sim-to-sim engine)
     assert main(["track", *paths, "--json", "--engine", "mujoco"]) == 0
-    out = capsys.readouterr().out
-    cpu = json.loads(out[out.index("[") :])
+    cpu = json.loads(capsys.readouterr().out)
     assert [(r["tracked"], r["failure"], r["engine"]) for r in cpu] == [
         (True, None, "mujoco"),
         (False, "fell", "mujoco"),

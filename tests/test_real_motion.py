@@ -162,3 +162,28 @@ def test_coverage_against_a_synthetic_store(fake_set, tmp_path):
         assert f["synth_p1"] <= f["synth_mean"] <= f["synth_p99"] and 0 <= f["outside"] <= 1
     with pytest.raises(ValueError, match="no retargeted clip feasible"):
         RM.coverage(doc, "heldout", syn, tmp_path / "real2", cache)
+
+
+def test_hold_stands_the_policy_in_each_double_support_pose(fake_set, tmp_path):
+    """`hold`: double-support frames of each feasible clip, each held still and rolled out; a frame
+    with a foot off the floor is never picked."""
+    from jaxschur.dataset import DatasetStore
+    from jaxschur.robot.motion import Motion
+
+    doc, _, cache = fake_set
+    run = RM.hold(doc, "dev", RM.ROOT / "assets" / "tracker", tmp_path / "store", None, cache, poses=3, seconds=1.0)
+    assert run["preset"] == "tracker-hold-dev" and "synth" not in run
+    real = run["real"]
+    assert real["clips"] == 1 and 1 <= real["poses"] <= 3 and len({r["frame"] for r in real["rows"]}) == real["poses"]
+    # the synthesiser's clip is what the shipped policy trained on: it stands in every one of its poses
+    assert real["held"] == real["poses"] and all(
+        r["seconds_held"] == pytest.approx(1.0, abs=0.05) for r in real["rows"]
+    )
+    with DatasetStore.open(tmp_path / "store") as st:
+        m = st.load_robot("real-a")
+    q = m.qpos.copy()
+    q[5:20, 2] += 0.05  # both feet off the floor in these frames
+    picked = RM.held_poses(Motion.from_qpos(q, m.fps), poses=50, frames=7)
+    assert picked and not {t for t, _ in picked} & set(range(5, 20))
+    for t, held in picked:
+        assert held.num_frames == 7 and np.allclose(held.qpos, q[t], atol=1e-6)

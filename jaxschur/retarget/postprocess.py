@@ -107,6 +107,19 @@ def keypoints_and_lowest(qpos: np.ndarray, chunk: int = 256) -> tuple[np.ndarray
     return map_in_chunks(fk_batch(), np.asarray(qpos, np.float32), chunk)
 
 
+def sole_heights(qpos: np.ndarray) -> np.ndarray:
+    """(T, 36) -> (T, 2) the height of the lowest point of the left and right foot."""
+    ids, centres, radii = _sole_spheres()
+    left = jnp.asarray(ids == ids[0])
+
+    def one(q):
+        xpos, xquat = forward_kinematics(g1_tree(), q)
+        z = (xpos[ids] + R.quat_rotate(xquat[ids], jnp.asarray(centres)))[:, 2] - jnp.asarray(radii)
+        return jnp.stack([jnp.min(jnp.where(left, z, jnp.inf)), jnp.min(jnp.where(left, jnp.inf, z))])
+
+    return np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(qpos, jnp.float32)))
+
+
 @functools.cache
 def fk_batch():
     """Jitted qpos (B, 36) -> keypoint positions (B, N, 3), rotations (B, N, 4), lowest foot point (B,)."""

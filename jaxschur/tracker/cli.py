@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -272,31 +273,36 @@ def run_track(args) -> int:
     from jaxschur.robot.motion import MotionFileError, save_motion
     from jaxschur.tracker.policy import load_policy
 
+    # with --json, stdout is the JSON alone: what the libraries print on the way (MJX's note that warp
+    # is missing, progress) goes to stderr
+    quiet = contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext()
     try:
-        rows = track_rows(load_policy(args.policy), args.motions, args.engine)
+        with quiet:
+            rows = track_rows(load_policy(args.policy), args.motions, args.engine)
     except (ValueError, FileNotFoundError, MotionFileError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    for i, (row, sim) in enumerate(rows):
-        out, video = numbered_path(args.out, i, len(rows), ".npz"), numbered_path(args.video, i, len(rows), ".mp4")
-        if out:
-            save_motion(out, sim)
-            row["sim"] = out
-        if video:
-            from jaxschur.render import render_motion
+    with quiet:  # a video's renderer may print too
+        for i, (row, sim) in enumerate(rows):
+            out, video = numbered_path(args.out, i, len(rows), ".npz"), numbered_path(args.video, i, len(rows), ".mp4")
+            if out:
+                save_motion(out, sim)
+                row["sim"] = out
+            if video:
+                from jaxschur.render import render_motion
 
-            render_motion(sim, video)
-            row["video"] = video
-        if not args.json:
-            how = (
-                "tracked to the end"
-                if row["tracked"]
-                else f"{row['failure'] or 'failed'} at {row['tracked_seconds']:.1f} s of {row['seconds']:.1f} s"
-            )
-            print(
-                f"{row['file']}: {how}; MPJPE {100 * row['mpjpe']:.1f} cm, MPKPE {100 * row['mpkpe']:.1f} cm"
-                + (f" -> {out}" if out else "")
-            )
+                render_motion(sim, video)
+                row["video"] = video
+            if not args.json:
+                how = (
+                    "tracked to the end"
+                    if row["tracked"]
+                    else f"{row['failure'] or 'failed'} at {row['tracked_seconds']:.1f} s of {row['seconds']:.1f} s"
+                )
+                print(
+                    f"{row['file']}: {how}; MPJPE {100 * row['mpjpe']:.1f} cm, MPKPE {100 * row['mpkpe']:.1f} cm"
+                    + (f" -> {out}" if out else "")
+                )
     if args.json:
         print(json.dumps([row for row, _ in rows], indent=2))
     return 0
