@@ -15,7 +15,8 @@ Command:   python -m experiments.real_motion fetch [--cache data/real]     (pip 
                                                    (the split's retargeted frames against a retargeted
                                                    synthetic store's, per pelvis angle and joint, into
                                                    results/real_motion_coverage.json)
-Runtime:   fetch: two sdists, 8 MB; build: seconds; track: ~3 minutes a split on the 2-core CPU;
+Runtime:   fetch: two sdists, 8 MB; build: seconds; track: ~3 minutes a split on the 2-core CPU; hold
+           (dev, 32 poses, with 24 synthetic clips' 96): ~5 minutes on it;
            coverage: ~5 minutes on it (reading 400 synthetic clips and retargeting the split).
 Writes:    data/real/<source>.<ext> (the fetched files; not committed: their licences do not all allow
            redistribution) and a dataset store of the labelled clips.
@@ -215,8 +216,9 @@ def hold(
 ) -> dict:
     """Can the policy stand still in the poses of a split's clips? Up to `poses` double-support frames
     per feasible clip (`held_poses`), each held for `seconds`, replayed in one MJX rollout; beside them
-    the same for the first `synth_clips` clean test clips of a retarget synthetic store. Speed and
-    timing play no part (each pose starts at rest), so a pose that falls says the policy has not learnt to balance in it."""
+    the same for the first `synth_clips` clean test clips of a retargeted synthetic store. Speed and
+    timing play no part (each pose starts at rest), so a lost pose is a posture the policy cannot
+    balance in."""
     from experiments.curation_filter import wilson
     from jaxschur import results
     from jaxschur.curate.rollout import curate_motions
