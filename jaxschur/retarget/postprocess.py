@@ -107,30 +107,38 @@ def keypoints_and_lowest(qpos: np.ndarray, chunk: int = 256) -> tuple[np.ndarray
     return map_in_chunks(fk_batch(), np.asarray(qpos, np.float32), chunk)
 
 
-def sole_heights(qpos: np.ndarray) -> np.ndarray:
-    """(T, 36) -> (T, 2) the height of the lowest point of the left and right foot."""
+def _sole_z(xpos, xquat):
+    """Body positions and rotations of one frame -> (8,) the height of each foot sphere's lowest point
+    (`_sole_spheres` order: left foot first)."""
     ids, centres, radii = _sole_spheres()
+    return (xpos[ids] + R.quat_rotate(xquat[ids], jnp.asarray(centres)))[:, 2] - jnp.asarray(radii)
+
+
+def sole_heights(qpos: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """(T, 36) -> (T, 2) the height of the lowest point of the left and right foot."""
+    return map_in_chunks(_sole_heights_batch(), np.asarray(qpos, np.float32), chunk)
+
+
+@functools.cache
+def _sole_heights_batch():
+    ids = _sole_spheres()[0]
     left = jnp.asarray(ids == ids[0])
 
     def one(q):
-        xpos, xquat = forward_kinematics(g1_tree(), q)
-        z = (xpos[ids] + R.quat_rotate(xquat[ids], jnp.asarray(centres)))[:, 2] - jnp.asarray(radii)
+        z = _sole_z(*forward_kinematics(g1_tree(), q))
         return jnp.stack([jnp.min(jnp.where(left, z, jnp.inf)), jnp.min(jnp.where(left, jnp.inf, z))])
 
-    return np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(qpos, jnp.float32)))
+    return jax.jit(jax.vmap(one))
 
 
 @functools.cache
 def fk_batch():
     """Jitted qpos (B, 36) -> keypoint positions (B, N, 3), rotations (B, N, 4), lowest foot point (B,)."""
 
-    ids, centres, radii = _sole_spheres()
-
     def one(q):
         xpos, xquat = forward_kinematics(g1_tree(), q)
-        world = xpos[ids] + R.quat_rotate(xquat[ids], jnp.asarray(centres))  # (8, 3)
         kpos, kquat = keypoints_from_bodies(load_keypoints(), xpos, xquat)
-        return kpos, kquat, jnp.min(world[:, 2] - jnp.asarray(radii))
+        return kpos, kquat, jnp.min(_sole_z(xpos, xquat))
 
     return persistent(jax.jit(jax.vmap(one)), static_argnums=(), name="retarget.postprocess.fk_batch")
 
