@@ -692,3 +692,35 @@ def test_track_cli_says_whether_each_file_tracks(policy, motions, tmp_path, monk
     ]
     assert cpu[0]["mpkpe"] < 0.08
     assert main(["track", str(tmp_path / "missing.npz")]) == 1
+
+
+def test_tracker_pool_from_several_stores(motions, tmp_path, monkeypatch):
+    """`tracker train --data A B:all`: one pool of A's train clips and every feasible clip of B (a
+    real-motion store beside a synthetic one), each store's share recorded; a bare path or one with
+    a colon that names no split stays a path; a store with no clip for the pool is refused."""
+    from jaxschur.dataset.store import StoreError
+    from jaxschur.tracker import train as T
+
+    a, _ = _store(tmp_path / "a", motions)
+    b, _ = _store(tmp_path / "b", motions)
+    assert T.pool_source(str(a)) == (str(a), "train")
+    assert T.pool_source(f"{b}:all") == (str(b), "all")
+    assert T.pool_source("C:/stores/x", "val") == ("C:/stores/x", "val")  # "/stores/x" is no split
+    seen = {}
+
+    def fake_train(cfg, clips, out, **kw):
+        seen["n"], seen["data"] = int(clips.length.shape[0]), kw["data"]
+        return {"env_steps": 0}
+
+    monkeypatch.setattr(T, "train", fake_train)
+    cfg = T.get_config("mu")
+    T.train_from_store([str(a), f"{b}:all"], cfg, str(tmp_path / "run"))
+    # a: clip-001 (train, feasible); b: clip-000, -001, -002 (every split, clip-003 infeasible)
+    assert seen["n"] == 4 and seen["data"]["pool_clips"] == 4
+    assert [(s["split"], s["clips"]) for s in seen["data"]["sources"]] == [("train", 1), ("all", 3)]
+    T.train_from_store(str(a), cfg, str(tmp_path / "run"))  # one store: the record as before
+    assert seen["n"] == 1 and "sources" not in seen["data"] and seen["data"]["store"] == "ds"
+    capped = T.train_from_store([str(a), f"{b}:all"], dataclasses.replace(cfg, max_clips=2), str(tmp_path / "r"))
+    assert seen["n"] == 2 == sum(s["clips"] for s in seen["data"]["sources"]) and capped["pool_clips"] == 2
+    with pytest.raises(StoreError, match="not a dataset store"):  # "test:x" names no split: part of the path
+        T.train_from_store([str(a), f"{b}:test:x"], cfg, str(tmp_path / "run"))

@@ -82,6 +82,8 @@ RUN=${TRACKER_RUN:-runs/gpu/tracker}  # another run dir for an A/B arm, e.g. TRA
 # folder of its own for an arm (so no arm replaces the policy the next arm's --init starts from, and its
 # results row is named after it: policy_tracker_wide-synth5h)
 POLICY=assets/tracker; [ -n "${TRACKER_RUN:-}" ] && POLICY=runs/gpu/policy_$(basename "$RUN")
+# more stores in the tracker's training pool, as tracker train --data takes them, e.g. TRACKER_POOL=runs/real_dev:all
+# (the real-motion dev set, built here by `python -m experiments.real_motion build runs/real_dev --split dev`, carried)
 # tracker train --set overrides for the chunk, space-separated KEY=VALUE items, e.g. "env.reward.keypoint_sigma=0.09"
 read -r -a SETS <<< "${TRACKER_SET:-}"
 TOK_HOURS=${TOK_HOURS:-50}; TSTORE=runs/gpu/synth${TOK_HOURS}h
@@ -282,7 +284,7 @@ for cb in p['stage2']['codebooks']:
       # --init: a fresh machine without the run dir continues from the shipped policy (no-op when $RUN has one);
       # an arm with more inputs widens it; TRACKER_INIT= (empty) starts from scratch
       INIT=${TRACKER_INIT-assets/tracker}
-      python3 -m jaxschur tracker train --data $STORE --out "$RUN" --preset h100 --chunk-seconds "$secs" ${INIT:+--init "$INIT"} \
+      python3 -m jaxschur tracker train --data $STORE ${TRACKER_POOL:-} --out "$RUN" --preset h100 --chunk-seconds "$secs" ${INIT:+--init "$INIT"} \
         ${SETS[@]+--set "${SETS[@]}"} 2>&1 \
         | grep --line-buffered -v "^step" | tail -20
       [ -n "${OUT:-}" ] && tar -czf "$OUT/tracker_run.tgz" "$RUN"

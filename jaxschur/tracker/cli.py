@@ -14,7 +14,14 @@ def add_parsers(sub) -> None:
     t = sub.add_parser("tracker", help="train / evaluate the MJX whole-body tracker (Brax PPO)")
     tsub = t.add_subparsers(dest="trk_cmd", required=True)
     tr = tsub.add_parser("train", help="PPO on the store's clean train clips; resumable chunks of <= 9 min")
-    tr.add_argument("--data", required=True, help="dataset store (retargeted)")
+    tr.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        metavar="STORE[:SPLIT]",
+        help="dataset store(s) (retargeted) whose clips make the training pool, each's train split or the "
+        "SPLIT named (train|val|test|all), e.g. runs/synth5h runs/real_dev:all",
+    )
     tr.add_argument("--out", default="runs/tracker")
     tr.add_argument("--preset", default="mu", help="mu (CPU smoke) | h100 (thousands of envs on a GPU)")
     tr.add_argument("--chunks", type=int, default=1, help="chunks to run now (0: until the run is done)")

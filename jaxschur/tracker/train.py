@@ -722,6 +722,18 @@ def config_from_checkpoint(ckpt_dir: str) -> TrackerConfig:
     return from_dict(TrackerConfig, meta["config"])
 
 
+POOL_SPLITS = ("train", "val", "test", "all")
+
+
+def pool_source(spec: str, split: str = "train") -> tuple[str, str]:
+    """A `tracker train --data` entry, "STORE" or "STORE:SPLIT" (SPLIT one of POOL_SPLITS), as
+    (store_dir, split); a bare STORE takes `split`."""
+    head, sep, tail = str(spec).rpartition(":")
+    if sep and head and tail in POOL_SPLITS:
+        return head, tail
+    return str(spec), split
+
+
 def train_from_store(
     store_dir,
     cfg: TrackerConfig,
@@ -732,26 +744,49 @@ def train_from_store(
     log_fn=None,
     init: str | None = None,
 ) -> dict:
-    """`tracker train`: the training pool of a dataset store (its `split` clips with a robot stream and
-    no infeasible tag, at most cfg.max_clips), then `train`."""
+    """`tracker train`: the training pool of one dataset store or several (`store_dir` a path or a list
+    of `pool_source` entries, e.g. a synthetic store's train split beside a real-motion store's
+    ":all"): each store's `split` clips with a robot stream and no infeasible tag, at most
+    cfg.max_clips in all (a seeded sample), then `train`. `data` records every store's share."""
     from jaxschur.curate.select import load_motions, training_pool
 
-    store = DatasetStore.open(store_dir)
-    ids = training_pool(store, split=split, max_clips=cfg.max_clips, seed=cfg.seed)
-    if not ids:
-        raise ValueError(
-            f"{store_dir}: no clips for the tracker's training pool "
-            f"(split {split!r}, robot stream, no 'infeasible' tag)"
+    specs = [store_dir] if isinstance(store_dir, (str, os.PathLike)) else list(store_dir)
+    sources = []
+    for spec in specs:
+        path, sp = pool_source(spec, split)
+        store = DatasetStore.open(path)
+        ids = training_pool(store, split=sp)
+        if not ids:
+            raise ValueError(
+                f"{path}: no clips for the tracker's training pool (split {sp!r}, robot stream, no 'infeasible' tag)"
+            )
+        sources.append((path, sp, store, ids))
+    picks = [(k, i) for k, (*_, ids) in enumerate(sources) for i in ids]
+    if cfg.max_clips is not None and len(picks) > cfg.max_clips:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(picks), cfg.max_clips, replace=False))
+        picks = [picks[i] for i in keep]
+    motions, shares = [], []
+    for k, (path, sp, store, _) in enumerate(sources):
+        mine = load_motions(store, [i for j, i in picks if j == k])
+        motions += mine
+        shares.append(
+            {
+                "store": os.path.basename(os.path.normpath(path)),
+                "split": sp,
+                "clips": len(mine),
+                "hours": round(sum(m.duration for m in mine) / 3600, 3),
+            }
         )
-    motions = load_motions(store, ids)
     clips = ReferenceClips.from_motions(motions, cfg.env.ctrl_dt)
     data = {
-        "store": os.path.basename(os.path.normpath(str(store_dir))),
-        "split": split,
-        "pool_clips": len(ids),
+        "store": "+".join(s["store"] for s in shares),
+        "split": "+".join(s["split"] for s in shares),
+        "pool_clips": len(motions),
         "pool_hours": round(sum(m.duration for m in motions) / 3600, 3),
         "rule": "clips of the split with a robot stream and no 'infeasible' tag",
     }
+    if len(shares) > 1:
+        data["sources"] = shares
     out = train(cfg, clips, out_dir, chunks=chunks, log_fn=log_fn, data=data, init=init)
-    out["pool_clips"] = len(ids)
+    out["pool_clips"] = len(motions)
     return out
