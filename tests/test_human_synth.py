@@ -140,8 +140,9 @@ def _pelvis_tilt_and_hip_drop(P):
 
 
 def test_the_pelvis_tilts_hinges_and_sways(clean_clips):
-    """People carry the pelvis tilted forward or back, tilt it about the hips when they bend and drop the
-    swing side when they walk; a synthesiser whose pelvis only yaws gives a tracker none of that."""
+    """People carry the pelvis tilted forward or back, tilt it about the hips when they bend, drop the
+    swing side when they walk and shift their weight from leg to leg when they stand; a synthesiser
+    whose pelvis only yaws gives a tracker none of that."""
     by_action = {labels.segments[0].name: clip for clip, labels in clean_clips[: len(synth.ACTION_NAMES)]}
     tilts = {a: _pelvis_tilt_and_hip_drop(c.joints.astype(np.float64)) for a, c in by_action.items()}
     rest = [np.median(t) for a, (t, _) in tilts.items() if synth.ACTIONS[a].category == "arms"]
@@ -149,6 +150,20 @@ def test_the_pelvis_tilts_hinges_and_sways(clean_clips):
     assert tilts["bow"][0].max() > 0.3  # the pelvis takes a share of the bend
     for gait in ("walk", "jog"):
         assert np.std(tilts[gait][1]) > 0.003  # the hips rise and fall in turn
+    # standing, people lean on one leg: the hips sit unlevel (by how much varies from person to person)
+    # and the weight shifts slowly, the hips over the loaded foot as its side rises
+    standing = [a for a in by_action if synth.ACTIONS[a].category == "arms"]
+    assert np.std([np.median(tilts[a][1]) for a in standing]) > 0.003
+    corr = []
+    for a in standing:
+        P = by_action[a].joints.astype(np.float64)
+        side = P[:, J["l_ankle"]] - P[:, J["r_ankle"]]
+        side /= np.linalg.norm(side, axis=-1, keepdims=True)
+        over = np.sum(
+            (0.5 * (P[:, J["l_hip"]] + P[:, J["r_hip"]] - P[:, J["l_ankle"]] - P[:, J["r_ankle"]])) * side, -1
+        )
+        corr.append(np.corrcoef(tilts[a][1], over)[0, 1])
+    assert np.median(corr) > 0.5, corr
     # style 0 (the default): the upright pelvis of the data the shipped models were trained on
     upright = synth.SynthConfig(seed=3, infeasible_share=0.0)
     for i, name in enumerate(("walk", "bow", "wave")):

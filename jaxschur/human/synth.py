@@ -27,8 +27,9 @@ Captions come from `captions.describe` with the actual parameters and never ment
 
 How a person carries themselves is drawn per clip from a stream of its own (`_build`'s `style`) and
 scaled by `SynthConfig.style`: the pelvis rests tilted forward or back (the lower spine bent the other
-way, the chest level), takes a share of every trunk bend by tilting about the hips, drops on the swing
-side and tilts a little in gait; the toes turn out and the stance is narrow to wide. The ranges were
+way, the chest level) and rolled a little to one side, takes a share of every trunk bend by tilting
+about the hips, drops on the swing side and tilts a little in gait, and shifts the weight slowly from
+leg to leg (rolling and moving over the loaded foot); the toes turn out and the stance is narrow to wide. The ranges were
 set against the real-motion dev set's robot-side distributions (`experiments.real_motion coverage`).
 At style 0 the pelvis only yaws, so the pelvis-to-hip drop that `estimate_height` measures is vertical.
 
@@ -165,6 +166,7 @@ class Body:
     rest_tilt: float = 0.0  # the pelvis' forward tilt at rest, the lower spine bent back as much (rad)
     stance: float = 1.1  # ankle half-width in stance over the hip half-width
     sway: float = 0.0  # the pelvis' roll and tilt in gait, per unit of its yaw
+    rest_roll: float = 0.0  # the pelvis' roll at rest (a habit of standing on one leg), the chest level (rad)
 
     @property
     def s(self) -> float:
@@ -1830,7 +1832,7 @@ def _kinematics(b: Body, C, bx, by, heading, feet):
     # bend: people hinge at the hips as well as the spine) and its roll (the swing side drops in gait)
     sp = ch("sp_pitch")
     tilt = b.rest_tilt + ch("pelvis_pitch") + b.hinge * sp
-    Rp = _rot_zyx(pyaw, tilt, ch("pelvis_roll"))
+    Rp = _rot_zyx(pyaw, tilt, b.rest_roll + ch("pelvis_roll"))
     Lr = b.leg * 0.997  # a little short of straight: knees never snap through full extension
     lower = np.zeros(T)
     hips = []
@@ -1962,11 +1964,15 @@ def _build(cfg: SynthConfig, index: int, actions=None, defect=None):
     body = dataclasses.replace(
         body,
         hinge=w * float(style.uniform(0.2, 0.45)),
-        toe_out=w * float(style.uniform(0.0, 0.35)),
+        toe_out=w * float(style.uniform(0.0, 0.5)),
         rest_tilt=w * float(style.uniform(-0.3, 0.15)),
-        stance=1.1 + w * (float(style.uniform(1.0, 1.6)) - 1.1),
+        stance=1.1 + w * (float(style.uniform(1.0, 1.9)) - 1.1),
         sway=w,
+        rest_roll=w * float(style.uniform(-0.12, 0.12)),
     )
+    # a slow weight shift from one leg to the other: the pelvis rolls (the unloaded side drops) and
+    # moves over the loaded foot, on a period of its own
+    shift = (w * float(style.uniform(0.0, 0.08)), float(style.uniform(4.0, 9.0)), float(style.uniform(0, 2 * np.pi)))
     u_bad = rng.random()
     kind = INFEASIBLE_KINDS[int(rng.integers(len(INFEASIBLE_KINDS)))]
     if defect is None:
@@ -2008,6 +2014,10 @@ def _build(cfg: SynthConfig, index: int, actions=None, defect=None):
     ph = rng.uniform(0, 2 * np.pi, 2)
     C[:, _C["off_fwd"]] += 0.006 * body.s * np.sin(2 * np.pi * tt / 3.7 + ph[0])  # idle sway
     C[:, _C["off_lat"]] += 0.008 * body.s * np.sin(2 * np.pi * tt / 4.9 + ph[1])
+    if shift[0]:
+        wave = shift[0] * np.sin(2 * np.pi * tt / shift[1] + shift[2])
+        C[:, _C["pelvis_roll"]] += wave  # positive: the right side lower, the weight on the left leg
+        C[:, _C["off_lat"]] += 0.5 * body.s * wave  # ~4 cm over the loaded foot at the largest shift
     heading = rng.uniform(-np.pi, np.pi) + np.cumsum(C[:, _C["yaw_rate"]]) / fps
     vf, vl = C[:, _C["v_fwd"]], C[:, _C["v_lat"]]
     c, s = np.cos(heading), np.sin(heading)
