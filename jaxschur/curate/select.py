@@ -38,10 +38,15 @@ def training_pool(
         for r in store.clips(split=None if split == "all" else split, stream="robot")
         if not set(r.tags) & set(exclude_tags)
     ]
-    if max_clips is not None and len(ids) > max_clips:
-        pick = np.sort(np.random.default_rng(seed).choice(len(ids), max_clips, replace=False))
-        ids = [ids[i] for i in pick]
-    return ids
+    return capped(ids, max_clips, seed)
+
+
+def capped(items: list, max_items: int | None, seed: int = 0) -> list:
+    """`items`, or a seeded sample of `max_items` of them in their order where there are more."""
+    if max_items is None or len(items) <= max_items:
+        return list(items)
+    pick = np.sort(np.random.default_rng(seed).choice(len(items), max_items, replace=False))
+    return [items[i] for i in pick]
 
 
 def heldout_clips(

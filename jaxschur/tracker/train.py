@@ -748,7 +748,7 @@ def train_from_store(
     of `pool_source` entries, e.g. a synthetic store's train split beside a real-motion store's
     ":all"): each store's `split` clips with a robot stream and no infeasible tag, at most
     cfg.max_clips in all (a seeded sample), then `train`. `data` records every store's share."""
-    from jaxschur.curate.select import load_motions, training_pool
+    from jaxschur.curate.select import capped, load_motions, training_pool
 
     specs = [store_dir] if isinstance(store_dir, (str, os.PathLike)) else list(store_dir)
     sources = []
@@ -761,10 +761,7 @@ def train_from_store(
                 f"{path}: no clips for the tracker's training pool (split {sp!r}, robot stream, no 'infeasible' tag)"
             )
         sources.append((path, sp, store, ids))
-    picks = [(k, i) for k, (*_, ids) in enumerate(sources) for i in ids]
-    if cfg.max_clips is not None and len(picks) > cfg.max_clips:
-        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(picks), cfg.max_clips, replace=False))
-        picks = [picks[i] for i in keep]
+    picks = capped([(k, i) for k, (*_, ids) in enumerate(sources) for i in ids], cfg.max_clips, cfg.seed)
     motions, shares = [], []
     for k, (path, sp, store, _) in enumerate(sources):
         mine = load_motions(store, [i for j, i in picks if j == k])
