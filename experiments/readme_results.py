@@ -551,7 +551,8 @@ def headline() -> list[str]:
             ]
         )
     runs = _runs("tracker.json")
-    shipped = max((r["env_steps"] for r in runs), default=None)
+    # the rows of the policy in assets/tracker (an A/B arm's rows, scored but not shipped, have other steps)
+    shipped = json.loads((ROOT / "assets" / "tracker" / "config.json").read_text())["step"]
     for store, what in (
         ("synth5h", "held-out test clips"),
         ("synth5h_style1", "held-out clips of a `--style 1` store"),
