@@ -428,7 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--style",
         type=float,
         default=0.0,
-        help="synth: spread of people's carriage (pelvic tilt, hip hinge and sway, toe-out, stance width); "
+        help="synth: spread of people's carriage (pelvic tilt, hip hinge and sway, a lean on one leg and a weight "
+        "shift, toe-out, stance width); "
         "0 (default): an upright pelvis that only yaws, the data the shipped models were trained on; 1: the "
         "spread measured against the real-motion dev set",
     )

@@ -696,8 +696,8 @@ def test_track_cli_says_whether_each_file_tracks(policy, motions, tmp_path, monk
 
 def test_tracker_pool_from_several_stores(motions, tmp_path, monkeypatch):
     """`tracker train --data A B:all`: one pool of A's train clips and every feasible clip of B (a
-    real-motion store beside a synthetic one), each store's share recorded; a bare path or one with
-    a colon that names no split stays a path; a store with no clip for the pool is refused."""
+    real-motion store beside a synthetic one), each store's share recorded; the cap falls on the first
+    store and keeps the others whole; a colon that names no split stays part of the path."""
     from jaxschur.dataset.store import StoreError
     from jaxschur.tracker import train as T
 
@@ -720,7 +720,9 @@ def test_tracker_pool_from_several_stores(motions, tmp_path, monkeypatch):
     assert [(s["split"], s["clips"]) for s in seen["data"]["sources"]] == [("train", 1), ("all", 3)]
     T.train_from_store(str(a), cfg, str(tmp_path / "run"))  # one store: the record as before
     assert seen["n"] == 1 and "sources" not in seen["data"] and seen["data"]["store"] == "ds"
-    capped = T.train_from_store([str(a), f"{b}:all"], dataclasses.replace(cfg, max_clips=2), str(tmp_path / "r"))
-    assert seen["n"] == 2 == sum(s["clips"] for s in seen["data"]["sources"]) and capped["pool_clips"] == 2
+    capped = T.train_from_store([f"{b}:all", str(a)], dataclasses.replace(cfg, max_clips=3), str(tmp_path / "r"))
+    assert [s["clips"] for s in seen["data"]["sources"]] == [2, 1] and capped["pool_clips"] == seen["n"] == 3
+    T.train_from_store([str(a), f"{b}:all"], dataclasses.replace(cfg, max_clips=2), str(tmp_path / "r"))
+    assert [s["clips"] for s in seen["data"]["sources"]] == [0, 2]  # the others alone pass the cap: sampled too
     with pytest.raises(StoreError, match="not a dataset store"):  # "test:x" names no split: part of the path
         T.train_from_store([str(a), f"{b}:test:x"], cfg, str(tmp_path / "run"))

@@ -173,6 +173,17 @@ def test_the_pelvis_tilts_hinges_and_sways(clean_clips):
         synth.SynthConfig(style=-1.0)
 
 
+def test_style_0_is_the_data_the_shipped_models_were_made_on():
+    """Each carriage added to `style` leaves style 0 as it was: seed 1's first clips, to 1e-5, as the
+    code before the one-leg lean and weight shift (commit 97128cb) made them."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for i in range(4):
+        h.update(np.round(np.asarray(synth.make_clip(synth.SynthConfig(seed=1), i).joints, np.float64), 5).tobytes())
+    assert h.hexdigest()[:16] == "9f38749960cd4096"
+
+
 def test_segments_cover_the_clip(clean_clips):
     for clip, labels in clean_clips:
         segs = labels.segments

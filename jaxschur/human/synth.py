@@ -82,8 +82,8 @@ class SynthConfig:
     blend_seconds: float = 0.4  # overlap of consecutive actions
     height_range: tuple[float, float] = (1.5, 1.95)
     captions_per_clip: int = 3
-    # how far people's carriage spreads (`_build`'s style: pelvic tilt, hip hinge and sway, toe-out,
-    # stance width) as a share of the drawn ranges; 0: an upright pelvis that only yaws, toes straight
+    # how far people's carriage spreads (`_build`'s style: pelvic tilt, hip hinge and sway, a lean on
+    # one leg and a slow weight shift, toe-out, stance width) as a share of the drawn ranges; 0: an upright pelvis that only yaws, toes straight
     # ahead, ankles 1.1 hip half-widths apart (the data the shipped tracker was trained on); 1: the
     # spread measured against the real-motion dev set
     style: float = 0.0
@@ -1959,7 +1959,7 @@ def _build(cfg: SynthConfig, index: int, actions=None, defect=None):
     k = _K(fps, cfg.blend_seconds)
     body = sample_body(rng, cfg.height_range)
     # how this person carries themselves, from a stream of its own (the actions drawn below stay those
-    # of the same seed and index): hip hinge in bends, toe-out, a resting pelvic tilt and sway
+    # of the same seed and index): hip hinge in bends, toe-out, a resting pelvic tilt and roll, sway
     style, w = np.random.default_rng([cfg.seed, index, 1]), float(cfg.style)
     body = dataclasses.replace(
         body,

@@ -747,7 +747,8 @@ def train_from_store(
     """`tracker train`: the training pool of one dataset store or several (`store_dir` a path or a list
     of `pool_source` entries, e.g. a synthetic store's train split beside a real-motion store's
     ":all"): each store's `split` clips with a robot stream and no infeasible tag, at most
-    cfg.max_clips in all (a seeded sample), then `train`. `data` records every store's share."""
+    cfg.max_clips in all (a seeded sample of the first store, the others kept whole), then `train`.
+    `data` records every store's share."""
     from jaxschur.curate.select import capped, load_motions, training_pool
 
     specs = [store_dir] if isinstance(store_dir, (str, os.PathLike)) else list(store_dir)
@@ -761,7 +762,11 @@ def train_from_store(
                 f"{path}: no clips for the tracker's training pool (split {sp!r}, robot stream, no 'infeasible' tag)"
             )
         sources.append((path, sp, store, ids))
-    picks = capped([(k, i) for k, (*_, ids) in enumerate(sources) for i in ids], cfg.max_clips, cfg.seed)
+    # the cap falls on the first store: the others (a few real clips beside a large synthetic store)
+    # are kept whole, and sampled too only where they alone pass it
+    rest = [(k, i) for k, (*_, ids) in enumerate(sources) if k > 0 for i in ids]
+    room = None if cfg.max_clips is None else max(cfg.max_clips - len(rest), 0)
+    picks = [(0, i) for i in capped(sources[0][3], room, cfg.seed)] + capped(rest, cfg.max_clips, cfg.seed)
     motions, shares = [], []
     for k, (path, sp, store, _) in enumerate(sources):
         mine = load_motions(store, [i for j, i in picks if j == k])
