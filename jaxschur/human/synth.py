@@ -29,8 +29,9 @@ How a person carries themselves is drawn per clip from a stream of its own (`_bu
 scaled by `SynthConfig.style`: the pelvis rests tilted forward or back (the lower spine bent the other
 way, the chest level) and rolled a little to one side, takes a share of every trunk bend by tilting
 about the hips, drops on the swing side and tilts a little in gait, and shifts the weight slowly from
-leg to leg (rolling and moving over the loaded foot); the toes turn out and the stance is narrow to wide. The ranges were
-set against the real-motion dev set's robot-side distributions (`experiments.real_motion coverage`).
+leg to leg (rolling and moving over the loaded foot); the toes turn out and the stance is narrow to
+wide. The ranges were set against the real-motion dev set's robot-side distributions
+(`experiments.real_motion coverage`).
 At style 0 the pelvis only yaws, so the pelvis-to-hip drop that `estimate_height` measures is vertical.
 
 `make_clip_with_labels` returns per-action segments and per-foot contact flags for the captioner
@@ -83,9 +84,9 @@ class SynthConfig:
     height_range: tuple[float, float] = (1.5, 1.95)
     captions_per_clip: int = 3
     # how far people's carriage spreads (`_build`'s style: pelvic tilt, hip hinge and sway, a lean on
-    # one leg and a slow weight shift, toe-out, stance width) as a share of the drawn ranges; 0: an upright pelvis that only yaws, toes straight
-    # ahead, ankles 1.1 hip half-widths apart (the data the shipped tracker was trained on); 1: the
-    # spread measured against the real-motion dev set
+    # one leg and a slow weight shift, toe-out, stance width) as a share of the drawn ranges; 0: an
+    # upright pelvis that only yaws, toes straight ahead, ankles 1.1 hip half-widths apart (the data
+    # the shipped tracker was first trained on); 1: the spread measured against the real-motion dev set
     style: float = 0.0
 
     def __post_init__(self):
